@@ -1,0 +1,107 @@
+"""The NeRF artifact: ``nerf.safetensors`` (weights + packed occupancy grid) and ``nerf.json``.
+
+Only safetensors and JSON, so the server never unpickles anything. nerf-pytorch checkpoints
+(pickled ``.tar``) are converted once by :func:`import_nerf_pytorch`, with
+``torch.load(weights_only=True)``.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from safetensors.torch import load_file, save_file
+
+from .model import NeRF, NerfConfig
+from .render import OccupancyGrid, RenderConfig
+
+WEIGHTS = "nerf.safetensors"
+META = "nerf.json"
+FORMAT_VERSION = 1
+
+
+def pack_grid(grid: OccupancyGrid) -> torch.Tensor:
+    return torch.from_numpy(np.packbits(grid.occupied.numpy().reshape(-1)))
+
+
+def unpack_grid(packed: torch.Tensor, res: int, lo: list[float], hi: list[float]) -> OccupancyGrid:
+    bits = np.unpackbits(packed.numpy())[: res ** 3].astype(bool).reshape(res, res, res)
+    return OccupancyGrid(torch.from_numpy(bits), torch.tensor(lo, dtype=torch.float32), torch.tensor(hi, dtype=torch.float32))
+
+
+def save_nerf(out_dir: str | Path, model: NeRF, grid: OccupancyGrid, render: RenderConfig,
+              extra: dict[str, Any] | None = None) -> Path:
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    tensors = {k: v.detach().contiguous() for k, v in model.state_dict().items()}
+    tensors["occupancy_grid"] = pack_grid(grid)
+    save_file(tensors, str(out / WEIGHTS))
+    meta = {
+        "format_version": FORMAT_VERSION,
+        "model": model.config.to_dict(),
+        "render": {"near": render.near, "far": render.far, "samples": render.samples,
+                   "white_background": render.white_background},
+        "grid": {"res": grid.res, "lo": grid.lo.tolist(), "hi": grid.hi.tolist()},
+        **(extra or {}),
+    }
+    (out / META).write_text(json.dumps(meta, indent=2) + "\n")
+    return out
+
+
+def load_nerf(nerf_dir: str | Path) -> tuple[NeRF, OccupancyGrid, RenderConfig, dict[str, Any]]:
+    """Load a NeRF artifact; errors name the file and the field at fault."""
+    d = Path(nerf_dir)
+    meta_path, w_path = d / META, d / WEIGHTS
+    for p in (meta_path, w_path):
+        if not p.is_file():
+            raise FileNotFoundError(f"{p}: missing")
+    try:
+        meta = json.loads(meta_path.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{meta_path}: not valid JSON ({e})") from e
+    for key in ("model", "render", "grid"):
+        if key not in meta:
+            raise ValueError(f"{meta_path}: missing field '{key}'")
+    model = NeRF(NerfConfig.from_dict(meta["model"]))
+    tensors = load_file(str(w_path))
+    packed = tensors.pop("occupancy_grid", None)
+    missing, unexpected = model.load_state_dict(tensors, strict=False)
+    if missing or unexpected:
+        raise ValueError(f"{w_path}: weights do not match {meta_path} field 'model' "
+                         f"(missing {missing[:4]}, unexpected {unexpected[:4]})")
+    g = meta["grid"]
+    grid = unpack_grid(packed, g["res"], g["lo"], g["hi"]) if packed is not None else OccupancyGrid.full(g["lo"][0], g["hi"][0])
+    r = meta["render"]
+    render = RenderConfig(near=r["near"], far=r["far"], samples=r["samples"], white_background=r["white_background"])
+    model.eval()
+    return model, grid, render, meta
+
+
+def import_nerf_pytorch(checkpoint: str | Path, out_dir: str | Path, use_fine: bool = True,
+                        box: float = 1.5) -> Path:
+    """Convert a nerf-pytorch ``.tar`` (``network_fn_state_dict`` / ``network_fine_state_dict``).
+
+    The fine network is taken where present (it is the one trained on the most samples). The
+    width and depth are read off the weights, so W=128 and W=256 both load. No occupancy grid
+    comes with such a checkpoint, so the imported grid is the full box.
+    """
+    ckpt = torch.load(str(checkpoint), map_location="cpu", weights_only=True)
+    key = "network_fine_state_dict" if use_fine and ckpt.get("network_fine_state_dict") else "network_fn_state_dict"
+    if key not in ckpt:
+        raise ValueError(f"{checkpoint}: no 'network_fn_state_dict' (not a nerf-pytorch checkpoint?)")
+    sd = {k: v.float() for k, v in ckpt[key].items()}
+    depth = len({k.split(".")[1] for k in sd if k.startswith("pts_linears.")})
+    width = sd["pts_linears.0.weight"].shape[0]
+    cin = sd["pts_linears.0.weight"].shape[1]
+    pos_freqs = (cin // 3 - 1) // 2
+    cdir = sd["views_linears.0.weight"].shape[1] - width
+    dir_freqs = (cdir // 3 - 1) // 2
+    skips = tuple(i for i in range(depth - 1) if sd[f"pts_linears.{i + 1}.weight"].shape[1] == width + cin)
+    model = NeRF(NerfConfig(depth=depth, width=width, pos_freqs=pos_freqs, dir_freqs=dir_freqs, skips=skips))
+    model.load_state_dict(sd, strict=True)
+    return save_nerf(out_dir, model, OccupancyGrid.full(-box, box), RenderConfig(),
+                     extra={"provenance": {"imported_from": Path(checkpoint).name, "network": key,
+                                           "global_step": int(ckpt.get("global_step", -1))}})

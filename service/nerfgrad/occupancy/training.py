@@ -1,0 +1,115 @@
+"""Training of the occupancy head (BCE, the paper's method) and of the MSE-regression baseline.
+
+Samples follow the paper: u ~ U(-1,1)^3 in the scene's normalised cube and r_n ~ U(r_min, r_max)
+normalised; world = centre + scale * u and r = scale * r_n. An *epoch* here is ``batches_per_epoch``
+fresh batches of ``batch_size`` samples: the sample space is continuous, so an epoch is a unit of
+work, not a pass over a fixed set.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from ..nerf.model import NeRF
+from .groundtruth import GroundTruth
+from .head import GeometryNet, HeadConfig, Trunk
+
+
+@dataclass(frozen=True)
+class Normalisation:
+    """world = centre + scale * u for u in [-1, 1]^3; one isotropic scale so distances map too."""
+
+    centre: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    scale: float = 1.5
+
+    def to_world(self, u: np.ndarray) -> np.ndarray:
+        return np.asarray(self.centre) + self.scale * u
+
+
+@dataclass(frozen=True)
+class HeadTrainConfig:
+    k: int = 2
+    head: HeadConfig = HeadConfig()
+    r_min: float = 0.005  # normalised radius range, as in the paper
+    r_max: float = 0.25
+    batch_size: int = 1000
+    batches_per_epoch: int = 100
+    epochs: int = 30
+    lr: float = 1e-3
+    lr_final: float = 1e-4
+    seed: int = 0
+    threads: int = 2
+    loss: str = "bce"  # "bce": the paper's occupancy head; "mse": the naive ESDF regression baseline
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["head"] = self.head.to_dict()
+        return d
+
+
+def sample_batch(rng: np.random.Generator, n: int, norm: Normalisation, r_min: float, r_max: float,
+                 truth: GroundTruth, loss: str) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    u = rng.uniform(-1.0, 1.0, size=(n, 3))
+    x = norm.to_world(u)
+    r = norm.scale * rng.uniform(r_min, r_max, size=n)
+    y = truth.label(x, r) if loss == "bce" else truth.signed_distance(x)
+    return (torch.from_numpy(x).float(), torch.from_numpy(r).float(), torch.from_numpy(np.asarray(y)).float())
+
+
+def build_net(nerf: NeRF, cfg: HeadTrainConfig, norm: Normalisation) -> GeometryNet:
+    net = GeometryNet(nerf.config, cfg.k, cfg.head, radius_scale=1.0 / (norm.scale * cfg.r_max))
+    net.trunk.pts_linears.load_state_dict(Trunk.from_nerf(nerf, cfg.k).pts_linears.state_dict())
+    net.trunk.requires_grad_(False)
+    return net
+
+
+def train_head(nerf: NeRF, truth: GroundTruth, norm: Normalisation, cfg: HeadTrainConfig,
+               progress: bool = True, desc: str | None = None) -> tuple[GeometryNet, dict]:
+    """Fit l_ir and l_add on a frozen trunk. Returns the net and a training summary."""
+    torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    net = build_net(nerf, cfg, norm)
+    opt = torch.optim.Adam(net.head.parameters(), lr=cfg.lr)
+    total = cfg.epochs * cfg.batches_per_epoch
+    bce = torch.nn.BCEWithLogitsLoss()
+    t0 = time.time()
+    bar = tqdm(total=total, desc=desc or f"head k={cfg.k} {cfg.loss}", disable=not progress, mininterval=5, ncols=100)
+    ema, step = None, 0
+    for epoch in range(cfg.epochs):
+        for _ in range(cfg.batches_per_epoch):
+            lr = cfg.lr * (cfg.lr_final / cfg.lr) ** (step / max(total, 1))
+            for g in opt.param_groups:
+                g["lr"] = lr
+            x, r, y = sample_batch(rng, cfg.batch_size, norm, cfg.r_min, cfg.r_max, truth, cfg.loss)
+            with torch.no_grad():
+                feats = net.features(x)
+            out = net.logit_from_features(feats, r)
+            loss = bce(out, y) if cfg.loss == "bce" else torch.mean((out - y) ** 2)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            step += 1
+            ema = loss.item() if ema is None else 0.98 * ema + 0.02 * loss.item()
+            bar.set_postfix(loss=f"{ema:.4f}", epoch=epoch + 1, refresh=False)
+            bar.update(1)
+    bar.close()
+    net.eval()
+    return net, {"steps": step, "wall_s": round(time.time() - t0, 1), "final_loss_ema": ema,
+                 "config": cfg.to_dict()}
+
+
+@torch.no_grad()
+def accuracy(net: GeometryNet, truth: GroundTruth, norm: Normalisation, cfg: HeadTrainConfig,
+             n: int = 100_000, seed: int = 12345) -> float:
+    """Held-out accuracy of sigmoid(lambda) > 0.5 on fresh samples from the training distribution."""
+    rng = np.random.default_rng(seed)
+    x, r, y = sample_batch(rng, n, norm, cfg.r_min, cfg.r_max, truth, "bce")
+    pred = torch.cat([net(x[i:i + 65536], r[i:i + 65536]) for i in range(0, n, 65536)]) >= 0
+    return float((pred.float() == y).float().mean())
