@@ -82,6 +82,9 @@ class NeRF(nn.Module):
         self.feature_linear = nn.Linear(W, W)
         self.views_linears = nn.ModuleList([nn.Linear(self.embed_dir.out_dims + W, W // 2)])
         self.rgb_linear = nn.Linear(W // 2, 3)
+        # A positive density bias at initialisation: with ReLU on sigma, a start where the raw
+        # density is negative everywhere has zero gradient and never learns (seen at W=32).
+        nn.init.constant_(self.alpha_linear.bias, 0.5)
 
     def trunk_features(self, x: torch.Tensor, k: int) -> torch.Tensor:
         """ReLU output of point layer k (1-based): what an occupancy head attached at depth k sees."""
