@@ -25,3 +25,35 @@ test: $(STAMP)
 
 clean:
 	rm -rf $(VENV)
+
+# --- Docker (README "Docker and scaling out"; needs a Docker daemon with BuildKit) ---------------
+# Overridable: DOCKER, IMAGE, PLANNER_IMAGE, BASE_IMAGE, TORCH_WHEEL, TORCH_WHEEL_DIR, CA_BUNDLE.
+# - TORCH_WHEEL_DIR: folders searched for a torch CPU cp311 wheel, linked into deploy/wheels/ for
+#   the build (default: pip's PIP_FIND_LINKS, which is how this machine's pip finds it). None found
+#   and no TORCH_WHEEL: the build takes torch from the PyTorch CPU index.
+# - CA_BUNDLE: passed to pip in the build stage as a BuildKit secret, never stored in the image;
+#   needed where TLS to PyPI is intercepted, harmless elsewhere.
+DOCKER ?= docker
+IMAGE ?= nerfgrad:latest
+PLANNER_IMAGE ?= nerfgrad-planner:latest
+BASE_IMAGE ?= python:3.11-slim
+TORCH_VERSION ?= 2.13.0
+TORCH_WHEEL ?=
+TORCH_WHEEL_DIR ?= $(PIP_FIND_LINKS)
+CA_BUNDLE ?= $(wildcard /etc/ssl/certs/ca-certificates.crt)
+comma := ,
+DOCKER_BUILD_ARGS = --build-arg BASE_IMAGE=$(BASE_IMAGE) --build-arg TORCH_VERSION=$(TORCH_VERSION) \
+	--build-arg TORCH_WHEEL=$(TORCH_WHEEL) $(if $(CA_BUNDLE),--secret id=ca$(comma)src=$(CA_BUNDLE))
+LOCAL_TORCH_WHEELS = $(firstword $(wildcard $(addsuffix /torch-$(TORCH_VERSION)+cpu-cp311-cp311-*.whl,$(TORCH_WHEEL_DIR))))
+
+.PHONY: docker docker-smoke
+
+docker:
+	$(if $(LOCAL_TORCH_WHEELS),ln -f $(LOCAL_TORCH_WHEELS) deploy/wheels/ 2>/dev/null || cp -f $(LOCAL_TORCH_WHEELS) deploy/wheels/)
+	DOCKER_BUILDKIT=1 $(DOCKER) build $(DOCKER_BUILD_ARGS) -t $(IMAGE) .
+	DOCKER_BUILDKIT=1 $(DOCKER) build $(DOCKER_BUILD_ARGS) --target planner -t $(PLANNER_IMAGE) .
+	$(DOCKER) image ls --format '{{.Repository}}:{{.Tag}}  {{.Size}}' $(IMAGE)
+	$(DOCKER) image ls --format '{{.Repository}}:{{.Tag}}  {{.Size}}' $(PLANNER_IMAGE)
+
+docker-smoke: docker
+	DOCKER=$(DOCKER) scripts/docker-smoke.sh $(IMAGE) $(PLANNER_IMAGE)
