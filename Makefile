@@ -4,16 +4,19 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: serve test venv bench clean
+.PHONY: serve test venv bench clean proto
 
 venv: $(STAMP)
 
 # torch==2.13.0 first: it is the CPU wheel on this machine's disk. A bare `torch` would pull a
 # multi-GB CUDA build. pyproject's range admits 2.13.0, so the second install adds nothing to it.
-$(STAMP): pyproject.toml
+# clients/python (the nerfgrad-client distribution) before the server: the server imports its
+# generated gRPC stubs, and installing it first means pip never looks `nerfgrad-client` up on PyPI.
+$(STAMP): pyproject.toml clients/python/pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
 	$(BIN)/pip install --quiet torch==2.13.0
+	$(BIN)/pip install --quiet -e clients/python
 	$(BIN)/pip install --quiet -e '.[test]'
 	touch $(STAMP)
 
@@ -25,6 +28,11 @@ test: $(STAMP)
 
 clean:
 	rm -rf $(VENV)
+
+# Regenerate the gRPC stubs from proto/nerfgrad/v1/geometry.proto into the client package (the one
+# copy, which the server imports too). Commit the result: tests/test_client.py fails on stale stubs.
+proto: $(STAMP)
+	$(BIN)/python proto/generate.py
 
 # --- Docker (README "Docker and scaling out"; needs a Docker daemon with BuildKit) ---------------
 # Overridable: DOCKER, IMAGE, PLANNER_IMAGE, BASE_IMAGE, TORCH_WHEEL, TORCH_WHEEL_DIR, CA_BUNDLE.

@@ -1,0 +1,30 @@
+"""nerfgrad-client: call a nerfgrad geometry service from a planner, over HTTP or gRPC.
+
+    from nerfgrad_client import Client, GrpcClient
+    with GrpcClient("127.0.0.1:50051") as c:
+        d, g = c.gradient("lego", points)            # (N,), (N, 3): numpy in and out
+        for step in c.plan_stream("lego", states(), goal=goal):
+            ...                                      # step.acceleration, units/s^2
+
+Twins: :class:`Client` / :class:`AsyncClient` (HTTP, httpx) and :class:`GrpcClient` /
+:class:`AsyncGrpcClient` (gRPC) have the same query methods and raise the same typed errors
+(:mod:`nerfgrad_client.errors`). No torch.
+
+Units and signs: positions, distances and radii in world (scene) units, velocities in units/s,
+accelerations in units/s^2. ``gradient`` is the gradient of the obstacle distance and points
+AWAY from the nearest obstacle.
+"""
+
+from .errors import (DeadlineExceededError, InvalidArgumentError, NerfgradError, NotFoundError, OverloadedError,
+                     ServerError, TooLargeError, TransportError)
+from .grpc_client import AsyncGrpcClient, AsyncPlanStream, GrpcClient, PlanStream
+from .http_client import AsyncClient, Client
+from .types import Distances, PlanStep, RmpResult, Rollout, SceneInfo
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "AsyncClient", "AsyncGrpcClient", "AsyncPlanStream", "Client", "DeadlineExceededError", "Distances",
+    "GrpcClient", "InvalidArgumentError", "NerfgradError", "NotFoundError", "OverloadedError", "PlanStep",
+    "PlanStream", "RmpResult", "Rollout", "SceneInfo", "ServerError", "TooLargeError", "TransportError",
+]

@@ -1,0 +1,273 @@
+"""HTTP client: `Client` (blocking) and `AsyncClient` (asyncio) twins over httpx, numpy in and out.
+
+Both build the same requests and read the same responses (:class:`_Rest` holds that once); they
+differ only in how they send. Errors are RFC 9457 problem documents mapped to the typed errors
+of :mod:`nerfgrad_client.errors`; 503 and connection failures are retried with backoff.
+
+Units and signs: world units in and out; ``gradient`` points away from obstacles.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Mapping
+
+import httpx
+import numpy as np
+
+from . import errors
+from ._retry import RetryPolicy
+from .types import Distances, RmpResult, Rollout, SceneInfo
+
+DEFAULT_URL = "http://127.0.0.1:8000"
+
+
+def _array(value: Any, name: str, cols: int | None = None) -> list:
+    a = np.asarray(value, dtype=np.float64)
+    if cols is not None:
+        if a.shape == (cols,):
+            a = a.reshape(1, cols)
+        if a.ndim != 2 or a.shape[1] != cols:
+            raise errors.InvalidArgumentError(f"{name} must have shape (N, {cols}), got {a.shape}", status="client")
+    return a.tolist()
+
+
+def _retry_after(r: httpx.Response) -> float | None:
+    v = r.headers.get("retry-after")
+    try:
+        return float(v) if v is not None else None
+    except ValueError:
+        return None
+
+
+def _check(r: httpx.Response) -> Any:
+    """The JSON body of a 2xx response, or the typed error of any other."""
+    if r.is_success:
+        return r.json()
+    try:
+        problem = r.json() if "json" in r.headers.get("content-type", "") else {}
+    except ValueError:
+        problem = {}
+    raise errors.http_error(r.status_code, problem if isinstance(problem, dict) else {}, r.text[:200],
+                            _retry_after(r))
+
+
+def _scene_info(d: Mapping[str, Any]) -> SceneInfo:
+    """SceneInfo from GET /scenes/{scene} (the scene.json metadata)."""
+    b = d.get("bounds", {})
+    rr = d.get("radius_range", {}).get("world", (float("nan"), float("nan")))
+    return SceneInfo(name=d["name"], units=d.get("units", ""),
+                     bounds_min=np.asarray(b.get("lo", (np.nan,) * 3), dtype=np.float64),
+                     bounds_max=np.asarray(b.get("hi", (np.nan,) * 3), dtype=np.float64),
+                     radius_range=(float(rr[0]), float(rr[1])),
+                     distance_method=d.get("distance", {}).get("method", ""),
+                     default_params={k: float(v) for k, v in (d.get("rmp") or {}).items()},
+                     max_points=d.get("max_points"), metadata=dict(d))
+
+
+class _Rest:
+    """The REST contract: paths, request bodies and response parsing, transport-free."""
+
+    @staticmethod
+    def occupancy(points: Any, radius: float | None, radii: Any) -> dict:
+        if (radius is None) == (radii is None):
+            raise errors.InvalidArgumentError("give exactly one of radius and radii", status="client")
+        body: dict[str, Any] = {"points": _array(points, "points", 3)}
+        if radius is not None:
+            body["radius"] = float(radius)
+        else:
+            body["radii"] = _array(radii, "radii")
+        return body
+
+    @staticmethod
+    def points(points: Any, method: str | None) -> dict:
+        body: dict[str, Any] = {"points": _array(points, "points", 3)}
+        if method:
+            body["method"] = method
+        return body
+
+    @staticmethod
+    def rmp(position: Any, velocity: Any, goal: Any, params: Mapping[str, float] | None) -> dict:
+        p = np.asarray(position, dtype=np.float64)
+        v = np.zeros_like(p) if velocity is None else np.asarray(velocity, dtype=np.float64)
+        g = np.broadcast_to(np.asarray(goal, dtype=np.float64), p.shape)
+        if p.ndim == 1:
+            body: dict[str, Any] = {"position": _array(p, "position"), "velocity": _array(v, "velocity"),
+                                    "goal": _array(g, "goal")}
+        else:
+            v = np.broadcast_to(v, p.shape)
+            body = {"states": [{"position": a.tolist(), "velocity": b.tolist(), "goal": c.tolist()}
+                               for a, b, c in zip(p, v, g)]}
+        if params:
+            body["params"] = dict(params)
+        return body
+
+    @staticmethod
+    def rmp_result(d: Mapping[str, Any]) -> RmpResult:
+        return RmpResult(acceleration=np.asarray(d["acceleration"], dtype=np.float64).reshape(-1, 3),
+                         distance=np.asarray(d["distance"], dtype=np.float64).reshape(-1),
+                         gradient=np.asarray(d["gradient"], dtype=np.float64).reshape(-1, 3))
+
+    @staticmethod
+    def plan(start: Any, goal: Any, dt: float | None, max_steps: int | None, tolerance: float | None,
+             params: Mapping[str, float] | None) -> dict:
+        body: dict[str, Any] = {"start": _array(start, "start"), "goal": _array(goal, "goal")}
+        for k, v in (("dt", dt), ("max_steps", max_steps), ("tolerance", tolerance)):
+            if v is not None:
+                body[k] = v
+        if params:
+            body["params"] = dict(params)
+        return body
+
+    @staticmethod
+    def rollout(d: Mapping[str, Any]) -> Rollout:
+        f = lambda k, *s: np.asarray(d[k], dtype=np.float32).reshape(*s)  # noqa: E731
+        return Rollout(status=d["status"], positions=f("positions", -1, 3), velocities=f("velocities", -1, 3),
+                       accelerations=f("accelerations", -1, 3), distance=f("distance", -1),
+                       min_clearance=float(d["min_clearance"]), path_length=float(d["path_length"]),
+                       steps=int(d["steps"]))
+
+    @staticmethod
+    def scenes(d: Any) -> list[str]:
+        items = d["scenes"] if isinstance(d, dict) else d
+        return [s["name"] if isinstance(s, dict) else str(s) for s in items]
+
+
+def _f32(v: Any) -> np.ndarray:
+    return np.asarray(v, dtype=np.float32)
+
+
+def _transport_error(e: httpx.HTTPError) -> errors.NerfgradError:
+    if isinstance(e, httpx.TimeoutException):
+        return errors.DeadlineExceededError(f"timed out: {e}", status="timeout")
+    return errors.TransportError(f"{type(e).__name__}: {e}", status="transport")
+
+
+class Client:
+    """Blocking HTTP client. ``timeout`` (s) applies to each attempt; ``retries`` extra attempts on
+    503 or a failed connection, with exponential backoff from ``backoff`` seconds."""
+
+    def __init__(self, base_url: str = DEFAULT_URL, *, timeout: float | None = 10.0, retries: int = 3,
+                 backoff: float = 0.05, http: httpx.Client | None = None) -> None:
+        self._http = http or httpx.Client(base_url=base_url, timeout=timeout)
+        self.timeout = timeout
+        self.retry = RetryPolicy(retries=retries, backoff=backoff)
+
+    def _call(self, method: str, path: str, body: Any = None, timeout: float | None = None) -> Any:
+        t = self.timeout if timeout is None else timeout
+
+        def once() -> Any:
+            try:
+                r = self._http.request(method, path, json=body, timeout=t)
+            except httpx.HTTPError as e:
+                raise _transport_error(e) from None
+            return _check(r)
+
+        return self.retry.call(once)
+
+    def list_scenes(self, *, timeout: float | None = None) -> list[SceneInfo]:
+        return [self.scene(n, timeout=timeout) for n in _Rest.scenes(self._call("GET", "/scenes", timeout=timeout))]
+
+    def scene(self, scene: str, *, timeout: float | None = None) -> SceneInfo:
+        return _scene_info(self._call("GET", f"/scenes/{scene}", timeout=timeout))
+
+    def occupancy(self, scene: str, points: Any, radius: float | None = None, *, radii: Any = None,
+                  timeout: float | None = None) -> np.ndarray:
+        """P(an obstacle within radius) at each of N points: (N,) float32."""
+        d = self._call("POST", f"/scenes/{scene}/occupancy", _Rest.occupancy(points, radius, radii), timeout)
+        return _f32(d["probability"])
+
+    def esdf(self, scene: str, points: Any, *, method: str | None = None, timeout: float | None = None) -> np.ndarray:
+        """Obstacle distance at each of N points: (N,) float32, world units."""
+        return _f32(self._call("POST", f"/scenes/{scene}/esdf", _Rest.points(points, method), timeout)["distance"])
+
+    def gradient(self, scene: str, points: Any, *, method: str | None = None,
+                 timeout: float | None = None) -> Distances:
+        """Distance (N,) and its gradient (N, 3), pointing away from obstacles."""
+        d = self._call("POST", f"/scenes/{scene}/gradient", _Rest.points(points, method), timeout)
+        return Distances(_f32(d["distance"]), _f32(d["gradient"]).reshape(-1, 3))
+
+    def rmp_step(self, scene: str, position: Any, velocity: Any, goal: Any,
+                 params: Mapping[str, float] | None = None, *, timeout: float | None = None) -> RmpResult:
+        """The next acceleration for one robot ((3,) inputs) or B robots ((B, 3) inputs)."""
+        d = self._call("POST", f"/scenes/{scene}/rmp", _Rest.rmp(position, velocity, goal, params), timeout)
+        return _Rest.rmp_result(d)
+
+    def rollout(self, scene: str, start: Any, goal: Any, *, dt: float | None = None,
+                max_steps: int | None = None, tolerance: float | None = None,
+                params: Mapping[str, float] | None = None, timeout: float | None = None) -> Rollout:
+        """A server-side rollout (POST /scenes/{scene}/plan)."""
+        body = _Rest.plan(start, goal, dt, max_steps, tolerance, params)
+        return _Rest.rollout(self._call("POST", f"/scenes/{scene}/plan", body, timeout))
+
+    def close(self) -> None:
+        self._http.close()
+
+    def __enter__(self) -> "Client":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+
+class AsyncClient:
+    """The asyncio twin of :class:`Client` (same methods, awaited)."""
+
+    def __init__(self, base_url: str = DEFAULT_URL, *, timeout: float | None = 10.0, retries: int = 3,
+                 backoff: float = 0.05, http: httpx.AsyncClient | None = None) -> None:
+        self._http = http or httpx.AsyncClient(base_url=base_url, timeout=timeout)
+        self.timeout = timeout
+        self.retry = RetryPolicy(retries=retries, backoff=backoff)
+
+    async def _call(self, method: str, path: str, body: Any = None, timeout: float | None = None) -> Any:
+        t = self.timeout if timeout is None else timeout
+
+        async def once() -> Any:
+            try:
+                r = await self._http.request(method, path, json=body, timeout=t)
+            except httpx.HTTPError as e:
+                raise _transport_error(e) from None
+            return _check(r)
+
+        return await self.retry.acall(once)
+
+    async def list_scenes(self, *, timeout: float | None = None) -> list[SceneInfo]:
+        names = _Rest.scenes(await self._call("GET", "/scenes", timeout=timeout))
+        return [await self.scene(n, timeout=timeout) for n in names]
+
+    async def scene(self, scene: str, *, timeout: float | None = None) -> SceneInfo:
+        return _scene_info(await self._call("GET", f"/scenes/{scene}", timeout=timeout))
+
+    async def occupancy(self, scene: str, points: Any, radius: float | None = None, *, radii: Any = None,
+                        timeout: float | None = None) -> np.ndarray:
+        d = await self._call("POST", f"/scenes/{scene}/occupancy", _Rest.occupancy(points, radius, radii), timeout)
+        return _f32(d["probability"])
+
+    async def esdf(self, scene: str, points: Any, *, method: str | None = None,
+                   timeout: float | None = None) -> np.ndarray:
+        d = await self._call("POST", f"/scenes/{scene}/esdf", _Rest.points(points, method), timeout)
+        return _f32(d["distance"])
+
+    async def gradient(self, scene: str, points: Any, *, method: str | None = None,
+                       timeout: float | None = None) -> Distances:
+        d = await self._call("POST", f"/scenes/{scene}/gradient", _Rest.points(points, method), timeout)
+        return Distances(_f32(d["distance"]), _f32(d["gradient"]).reshape(-1, 3))
+
+    async def rmp_step(self, scene: str, position: Any, velocity: Any, goal: Any,
+                       params: Mapping[str, float] | None = None, *, timeout: float | None = None) -> RmpResult:
+        d = await self._call("POST", f"/scenes/{scene}/rmp", _Rest.rmp(position, velocity, goal, params), timeout)
+        return _Rest.rmp_result(d)
+
+    async def rollout(self, scene: str, start: Any, goal: Any, *, dt: float | None = None,
+                      max_steps: int | None = None, tolerance: float | None = None,
+                      params: Mapping[str, float] | None = None, timeout: float | None = None) -> Rollout:
+        body = _Rest.plan(start, goal, dt, max_steps, tolerance, params)
+        return _Rest.rollout(await self._call("POST", f"/scenes/{scene}/plan", body, timeout))
+
+    async def aclose(self) -> None:
+        await self._http.aclose()
+
+    async def __aenter__(self) -> "AsyncClient":
+        return self
+
+    async def __aexit__(self, *exc: Any) -> None:
+        await self.aclose()

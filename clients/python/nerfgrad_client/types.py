@@ -1,0 +1,66 @@
+"""What the client returns: numpy arrays in small named containers, the same on both transports.
+
+Units and signs: positions, distances and radii in world (scene) units; velocities units/s;
+accelerations units/s^2. ``gradient`` is the gradient of the obstacle distance and points AWAY
+from the nearest obstacle; a zero gradient means no obstacle within the trained radius range.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, NamedTuple
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class SceneInfo:
+    """A scene's metadata. ``metadata`` is the full scene.json content the server exposes."""
+
+    name: str
+    units: str
+    bounds_min: np.ndarray          # (3,) world units
+    bounds_max: np.ndarray          # (3,)
+    radius_range: tuple[float, float]  # world units: valid occupancy radii
+    distance_method: str
+    default_params: dict[str, float] = field(default_factory=dict)
+    max_points: int | None = None   # the most points one request may carry, where the server says
+    metadata: dict[str, Any] = field(default_factory=dict)
+
+
+class Distances(NamedTuple):
+    """Distance and gradient at N points."""
+
+    distance: np.ndarray  # (N,) float32, world units
+    gradient: np.ndarray  # (N, 3) float32, grad d, pointing away from obstacles
+
+
+class RmpResult(NamedTuple):
+    """One motion-policy evaluation for B robots."""
+
+    acceleration: np.ndarray  # (B, 3) units/s^2
+    distance: np.ndarray      # (B,) units, at each robot's position
+    gradient: np.ndarray      # (B, 3) grad d at each position, pointing away from obstacles
+
+
+class PlanStep(NamedTuple):
+    """The answer to one state sent on a plan stream."""
+
+    acceleration: np.ndarray  # (3,) units/s^2: apply until the next tick
+    distance: float           # units, at the sent position
+    gradient: np.ndarray      # (3,) grad d, pointing away from obstacles
+    seq: int                  # 0-based index of the state this answers
+
+
+@dataclass(frozen=True)
+class Rollout:
+    """A server-side rollout from start to goal (REST /plan, gRPC Rollout)."""
+
+    status: str                # "reached" | "collided" | "max_steps" | "stalled"
+    positions: np.ndarray      # (S+1, 3) units, the state at each evaluation
+    velocities: np.ndarray     # (S+1, 3) units/s
+    accelerations: np.ndarray  # (S, 3) units/s^2, applied from state t to t+1
+    distance: np.ndarray       # (S+1,) units, at each position
+    min_clearance: float       # units
+    path_length: float         # units
+    steps: int                 # S
