@@ -1,7 +1,7 @@
 # nerfgrad: the geometry-query service (REST :8000, gRPC :50051) with CPU torch and the shipped scenes.
 #
 # Why multi-stage: the build stage needs pip, setuptools and (on hosts that intercept TLS) a CA
-# bundle; the runtime stage gets only the finished virtualenv, the entrypoint and scenes/.
+# bundle; the runtime stage gets only the finished virtualenv and scenes/.
 # Needs BuildKit (RUN --mount): Docker >= 23 does it by default, Docker 20.10 with DOCKER_BUILDKIT=1.
 # No `# syntax=` line on purpose: it would pull a frontend image from a registry.
 #
@@ -47,6 +47,15 @@ RUN --mount=type=bind,source=deploy/wheels,target=/wheels \
     fi; \
     python -c "import torch; assert not torch.version.cuda, 'not a CPU build: ' + str(torch.version.cuda); print('torch', torch.__version__)"
 
+# The nerfgrad-client distribution from this repository: the server imports its generated gRPC
+# stubs (one contract, one copy). Installed before the server's requirements, so that a
+# `nerfgrad-client` requirement is already satisfied and never looked up on PyPI.
+COPY clients/python /src/clients/python
+RUN --mount=type=secret,id=ca \
+    set -eu; \
+    if [ -s /run/secrets/ca ]; then export PIP_CERT=/run/secrets/ca; fi; \
+    pip install /src/clients/python
+
 # The other runtime dependencies, read from pyproject.toml so that the list lives in one place;
 # a layer of its own, rebuilt only when pyproject.toml changes. torch is already satisfied.
 COPY pyproject.toml README.md /src/
@@ -69,7 +78,12 @@ RUN --mount=type=secret,id=ca \
            "$site"/torch/bin/*Test "$site"/torch/bin/test_* "$site"/torch/bin/protoc*; \
     find "$site" -depth -type d -name tests -exec rm -rf {} +; \
     pip uninstall -y pip setuptools wheel >/dev/null 2>&1 || true; \
-    python -c "import nerfgrad, torch, fastapi, grpc; print('imports ok')"
+    python -c "import nerfgrad.cli, nerfgrad.server, torch; print('imports ok')"
+
+# Scenes last (they change most often). Made world-readable here: scene writers may leave files
+# 0600 (temp file + rename), and the runtime user is not their owner.
+COPY scenes/ /opt/nerfgrad/scenes/
+RUN chmod -R u=rwX,go=rX /opt/nerfgrad/scenes
 
 # ---------------------------------------------------------------------------------------------------
 # The planner example of deploy/docker-compose.yml: the nerfgrad-client distribution (no torch) and
@@ -101,15 +115,15 @@ LABEL org.opencontainers.image.title="nerfgrad" \
 RUN useradd --uid 10001 --user-group --no-log-init --create-home --home-dir /home/nerfgrad --shell /usr/sbin/nologin nerfgrad
 
 COPY --from=build /opt/venv /opt/venv
-COPY deploy/docker-entrypoint.sh /usr/local/bin/nerfgrad-entrypoint
-# Read-only, owned by root: the server only reads scenes (safetensors + JSON).
-COPY scenes/ /opt/nerfgrad/scenes/
+# Owned by root and read-only for the server, which only reads scenes (safetensors + JSON). Mount
+# a volume over /opt/nerfgrad/scenes (or set NERFGRAD_SCENES) to serve other scenes.
+COPY --from=build /opt/nerfgrad/scenes /opt/nerfgrad/scenes
 
-# Configuration, all by environment (deploy/docker-entrypoint.sh turns each set variable into the
-# `nerfgrad serve` flag of the same name; unset means the CLI's own default):
-#   NERFGRAD_SCENES, NERFGRAD_HOST, NERFGRAD_HTTP_PORT, NERFGRAD_GRPC_PORT, NERFGRAD_THREADS,
-#   NERFGRAD_MAX_BATCH_POINTS, NERFGRAD_MAX_WAIT_US, NERFGRAD_QUEUE_SIZE.
-# Threads: torch's intra-op pool; keep it at or below the container's CPU limit.
+# Configuration, all by environment: `nerfgrad serve` reads NERFGRAD_<FLAG> for each of its flags
+# (cli.py), e.g. NERFGRAD_SCENES, NERFGRAD_HOST, NERFGRAD_HTTP_PORT, NERFGRAD_GRPC_PORT,
+# NERFGRAD_THREADS, NERFGRAD_MAX_BATCH_POINTS, NERFGRAD_MAX_WAIT_US, NERFGRAD_QUEUE_SIZE.
+# Set NERFGRAD_THREADS to the container's CPU limit: torch otherwise sizes its pool to the
+# host's cores, which oversubscribes a limited container.
 ENV PATH=/opt/venv/bin:$PATH \
     PYTHONUNBUFFERED=1 \
     PYTHONDONTWRITEBYTECODE=1 \
@@ -129,8 +143,10 @@ EXPOSE 8000 50051
 HEALTHCHECK --interval=15s --timeout=5s --start-period=60s --retries=3 \
     CMD ["python", "-c", "import os, urllib.request; urllib.request.urlopen('http://127.0.0.1:%s/readyz' % os.environ.get('NERFGRAD_HTTP_PORT', '8000'), timeout=4)"]
 
-# Exec form, and the entrypoint execs the server: it is PID 1 and receives SIGTERM itself, which it
-# answers by draining requests and streams (docker stop, Kubernetes pod termination).
+# Exec form, no shell in between: the server is PID 1 and receives SIGTERM itself, which it
+# answers by draining HTTP requests and gRPC streams and exiting 0 (server.py).
+# `docker run IMAGE serve --threads 4` passes flags; `docker run IMAGE nerf eval ...` runs
+# another nerfgrad command.
 STOPSIGNAL SIGTERM
-ENTRYPOINT ["nerfgrad-entrypoint"]
-CMD []
+ENTRYPOINT ["nerfgrad"]
+CMD ["serve"]
