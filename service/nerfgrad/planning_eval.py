@@ -1,0 +1,446 @@
+"""Evaluation of the reactive planner: ``nerfgrad eval-planning``.
+
+Many seeded start/goal pairs in free space, driven in one batched rollout by the resolved RMP
+(rmp.py), judged against a ground-truth ESDF that the policy never sees (the kd-tree over baked
+NeRF points for a real scene, exact shapes for tests). Reports the success rate, ground-truth
+collisions, minimum clearance, path length over straight-line distance and control steps/s,
+with 3-D pictures of trajectories over the scene's occupied points (like the paper's Fig. 1).
+
+The policy side is a ``distance_and_gradient`` callable (the engine's one forward + one
+backward pass, or an analytic SDF); the judge side is a numpy ``signed_distance`` callable.
+All lengths are world units, times seconds; gradients point away from obstacles.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from .occupancy.groundtruth import AnalyticTruth, Box, Sphere
+from .rmp import DistanceAndGradient, RmpParams, RolloutResult, rollout
+
+#: points (N,3) float64 world units -> ground-truth ESDF (N,), positive outside obstacles
+SignedDistance = Callable[[np.ndarray], np.ndarray]
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """What is evaluated and how it is judged (world units, seconds)."""
+
+    pairs: int = 200
+    seed: int = 0
+    lo: tuple[float, float, float] = (-1.4, -1.4, -1.4)  # box that starts and goals are drawn in
+    hi: tuple[float, float, float] = (1.4, 1.4, 1.4)
+    margin: float = 0.1  # starts and goals have ground-truth clearance above this
+    min_separation: float = 1.0  # |goal - start| at least this
+    crossing_fraction: float = 0.6  # share of pairs whose straight line hits the model
+    collision_margin: float = 0.01  # ground-truth ESDF <= this counts as a collision
+    subsamples: int = 4  # ground-truth checks per control step along each segment
+    max_steps: int = 3000
+    tolerance: float = 0.05
+    speed_tolerance: float = 0.1
+    stall_time: float = 5.0
+    stall_progress: float = 0.01
+    policy_collision_distance: float = 0.0  # the policy's own "collided" threshold on its distance
+    bench_robots: tuple[int, ...] = (1, 1024)
+    bench_steps: int = 100
+    plots: int = 6
+
+
+# ----------------------------------------------------------------------------------------------
+# Analytic scenes: an exact SDF and gradient in torch, for tests and a network-free demo.
+
+
+def _sdf_torch(shapes: Sequence[object], x: torch.Tensor) -> torch.Tensor:
+    ds = []
+    for s in shapes:
+        if isinstance(s, Sphere):
+            ds.append(torch.linalg.vector_norm(x - x.new_tensor(s.centre), dim=-1) - s.radius)
+        elif isinstance(s, Box):
+            q = (x - x.new_tensor(s.centre)).abs() - x.new_tensor(s.half)
+            ds.append(torch.linalg.vector_norm(q.clamp_min(0.0), dim=-1) + q.max(-1).values.clamp_max(0.0))
+        else:
+            raise TypeError(f"unsupported analytic shape {type(s).__name__}")
+    return torch.stack(ds).min(0).values
+
+
+def analytic_distance_and_gradient(truth: AnalyticTruth) -> DistanceAndGradient:
+    """The exact ESDF of a union of spheres and boxes and its gradient (autograd, one backward
+    pass, pointing away from obstacles): the policy's input without a network."""
+
+    def dg(points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        x = points.detach().to(torch.float32).requires_grad_(True)
+        with torch.enable_grad():
+            d = _sdf_torch(truth.shapes, x)
+            (grad,) = torch.autograd.grad(d.sum(), x)
+        return d.detach(), grad
+
+    return dg
+
+
+def demo_scene() -> AnalyticTruth:
+    """A Lego-sized toy loader (about 1.8 x 1.6 x 1.2 units): body, cabin, engine block, a thin
+    shovel plate, a sphere and a beam, so that straight lines across it meet flat faces, edges,
+    thin parts and a gap."""
+    return AnalyticTruth([
+        Box((0.0, 0.0, -0.3), (0.6, 0.4, 0.2)),  # body
+        Box((-0.2, 0.0, 0.15), (0.22, 0.3, 0.25)),  # cabin
+        Box((0.85, 0.0, -0.15), (0.03, 0.55, 0.3)),  # shovel: a thin plate
+        Sphere((0.35, 0.0, 0.15), 0.22),  # engine dome
+        Box((0.45, 0.0, 0.35), (0.3, 0.04, 0.04)),  # arm: a thin beam
+        Sphere((-0.7, 0.5, -0.35), 0.15),  # a wheel
+        Sphere((-0.7, -0.5, -0.35), 0.15),
+    ])
+
+
+def surface_points(signed_distance: SignedDistance, lo: Sequence[float], hi: Sequence[float],
+                   n: int = 40_000, band: float = 0.02, seed: int = 0) -> np.ndarray:
+    """Points within ``band`` of the zero level set, for pictures of an analytic scene."""
+    rng = np.random.default_rng(seed)
+    out: list[np.ndarray] = []
+    got = 0
+    for _ in range(200):
+        x = rng.uniform(lo, hi, size=(200_000, 3))
+        keep = x[np.abs(signed_distance(x)) < band]
+        out.append(keep)
+        got += len(keep)
+        if got >= n:
+            break
+    return np.concatenate(out)[:n]
+
+
+# ----------------------------------------------------------------------------------------------
+# Ground truth judging.
+
+
+def segment_clearance(signed_distance: SignedDistance, a: np.ndarray, b: np.ndarray, subsamples: int) -> np.ndarray:
+    """Minimum ground-truth ESDF over ``subsamples`` evenly spaced points of each segment a->b
+    (the end point included, the start excluded: it was checked as the previous end)."""
+    a = np.asarray(a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    t = (np.arange(1, subsamples + 1) / subsamples)[:, None, None]
+    pts = a[None] + t * (b - a)[None]
+    return signed_distance(pts.reshape(-1, 3)).reshape(subsamples, -1).min(0)
+
+
+def straight_line_clearance(signed_distance: SignedDistance, a: np.ndarray, b: np.ndarray, spacing: float = 0.01) -> np.ndarray:
+    """Minimum ground-truth ESDF along straight segments a->b, sampled every ``spacing`` units."""
+    k = max(2, int(math.ceil(np.linalg.norm(b - a, axis=-1).max() / spacing)) + 1)
+    return np.minimum(signed_distance(a), segment_clearance(signed_distance, a, b, k))
+
+
+def sample_pairs(signed_distance: SignedDistance, cfg: EvalConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Seeded start/goal pairs in free space (clearance > margin, |goal-start| >= min_separation).
+
+    A share ``crossing_fraction`` has a straight line that passes through an obstacle (these test
+    avoidance); the rest go around the scene. Returns starts (N,3), goals (N,3), crossing (N,).
+    """
+    rng = np.random.default_rng(cfg.seed)
+    n_cross = int(round(cfg.crossing_fraction * cfg.pairs))
+    want = {True: n_cross, False: cfg.pairs - n_cross}
+    got: dict[bool, list[tuple[np.ndarray, np.ndarray]]] = {True: [], False: []}
+    for _ in range(1000):
+        pts = rng.uniform(cfg.lo, cfg.hi, size=(4 * cfg.pairs + 64, 3))
+        pts = pts[signed_distance(pts) > cfg.margin]
+        m = len(pts) // 2
+        s, g = pts[:m], pts[m: 2 * m]
+        ok = np.linalg.norm(g - s, axis=-1) >= cfg.min_separation
+        s, g = s[ok], g[ok]
+        crossing = straight_line_clearance(signed_distance, s, g) <= cfg.collision_margin
+        for i in range(len(s)):
+            c = bool(crossing[i])
+            if len(got[c]) < want[c]:
+                got[c].append((s[i], g[i]))
+        if all(len(got[c]) >= want[c] for c in (True, False)):
+            break
+    else:
+        raise RuntimeError(f"could not draw {cfg.pairs} pairs: the free space is too small for margin {cfg.margin}")
+    rows = [(s, g, c) for c in (True, False) for s, g in got[c]]
+    order = np.random.default_rng(cfg.seed + 1).permutation(len(rows))
+    rows = [rows[i] for i in order]
+    return (np.stack([r[0] for r in rows]), np.stack([r[1] for r in rows]), np.array([r[2] for r in rows]))
+
+
+def ground_truth_check(signed_distance: SignedDistance, cfg: EvalConfig) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]:
+    """A rollout's collision check: the segment comes within collision_margin of an obstacle."""
+
+    def check(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+        c = segment_clearance(signed_distance, a.detach().double().numpy(), b.detach().double().numpy(), cfg.subsamples)
+        return torch.from_numpy(c <= cfg.collision_margin)
+
+    return check
+
+
+def path_ground_truth_clearance(signed_distance: SignedDistance, res: RolloutResult, subsamples: int) -> np.ndarray:
+    """Per robot: the minimum ground-truth ESDF over the whole sub-sampled path."""
+    pos = res.positions.double().numpy()
+    out = np.empty(len(pos))
+    for i in range(len(pos)):
+        p = pos[i, : int(res.steps[i]) + 1]
+        c = signed_distance(p[:1])
+        if len(p) > 1:
+            c = np.minimum(c.min(), segment_clearance(signed_distance, p[:-1], p[1:], subsamples).min())
+        out[i] = float(np.min(c))
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# Speed.
+
+
+def control_rate(distance_and_gradient: DistanceAndGradient, params: RmpParams, starts: np.ndarray,
+                 goals: np.ndarray, robots: int, steps: int) -> dict[str, float]:
+    """Control steps/s for ``robots`` robots at once: each step is one distance_and_gradient call
+    plus one policy evaluation and integration for all of them. Nobody stops early."""
+    idx = np.arange(robots) % len(starts)
+    kw = dict(dt=params.dt, tolerance=1e-12, speed_tolerance=1e-12, stall_time=1e9, record=False)
+    rollout(distance_and_gradient, starts[idx[:1]], goals[idx[:1]], params, max_steps=3, **kw)  # warm-up
+    t0 = time.perf_counter()
+    res = rollout(distance_and_gradient, starts[idx], goals[idx], params, max_steps=steps, **kw)
+    wall = time.perf_counter() - t0
+    return {"robots": robots, "steps": steps, "seconds": wall, "steps_per_s": res.calls / wall,
+            "robot_steps_per_s": float(res.steps.sum()) / wall, "collided_or_stopped": int((res.steps < steps).sum())}
+
+
+# ----------------------------------------------------------------------------------------------
+# The evaluation.
+
+
+@dataclass
+class PlanningReport:
+    name: str
+    params: dict
+    config: dict
+    summary: dict
+    per_pair: list[dict] = field(default_factory=list)
+    images: list[str] = field(default_factory=list)
+
+
+def _percentiles(v: np.ndarray) -> dict[str, float]:
+    if len(v) == 0:
+        return {}
+    q = (0, 5, 25, 50, 75, 95, 100)
+    return {f"p{p}": float(x) for p, x in zip(q, np.percentile(v, q))}
+
+
+def evaluate_planning(distance_and_gradient: DistanceAndGradient, signed_distance: SignedDistance,
+                      occupied_points: np.ndarray, params: RmpParams = RmpParams(),
+                      cfg: EvalConfig = EvalConfig(), out_dir: Path | str | None = None,
+                      name: str = "scene", progress: bool = True) -> PlanningReport:
+    """Run cfg.pairs seeded start/goal pairs batched and judge them with the ground truth.
+
+    A pair succeeds when its robot "reached" the goal and its sub-sampled path never came within
+    collision_margin of an obstacle by the ground truth. Writes planning-<name>.{json,md} and
+    PNGs into ``out_dir`` when given.
+    """
+    torch.manual_seed(cfg.seed)
+    starts, goals, crossing = sample_pairs(signed_distance, cfg)
+    bar = tqdm(total=cfg.max_steps, desc=f"rollout {name} ({len(starts)} robots)", disable=not progress, leave=False)
+    t0 = time.perf_counter()
+    res = rollout(distance_and_gradient, starts, goals, params, dt=params.dt, max_steps=cfg.max_steps,
+                  tolerance=cfg.tolerance, speed_tolerance=cfg.speed_tolerance, stall_time=cfg.stall_time,
+                  stall_progress=cfg.stall_progress, collision_distance=cfg.policy_collision_distance,
+                  collision_check=ground_truth_check(signed_distance, cfg),
+                  on_step=lambda t, n: (bar.update(1), bar.set_postfix(active=n)))
+    wall = time.perf_counter() - t0
+    bar.close()
+    gt_clear = path_ground_truth_clearance(signed_distance, res, cfg.subsamples)
+    status = np.array(res.status)
+    collided = gt_clear <= cfg.collision_margin
+    success = (status == "reached") & ~collided
+    straight = np.linalg.norm(goals - starts, axis=-1)
+    ratio = res.path_length.double().numpy() / straight
+    bench = [control_rate(distance_and_gradient, params, starts, goals, n, cfg.bench_steps) for n in cfg.bench_robots]
+
+    def rate(mask: np.ndarray) -> float:
+        return float(success[mask].mean()) if mask.any() else float("nan")
+
+    summary = {
+        "pairs": int(len(starts)),
+        "success_rate": float(success.mean()),
+        "success_rate_crossing": rate(crossing),
+        "success_rate_around": rate(~crossing),
+        "crossing_pairs": int(crossing.sum()),
+        "collisions": int(collided.sum()),
+        "status": {s: int((status == s).sum()) for s in ("reached", "collided", "stalled", "max_steps")},
+        "min_clearance_ground_truth": _percentiles(gt_clear),
+        "min_clearance_policy": _percentiles(res.min_clearance.double().numpy()),
+        "path_ratio_reached": _percentiles(ratio[success]),
+        "steps_reached": _percentiles(res.steps.numpy()[success].astype(float)),
+        "rollout_seconds": wall,
+        "control_rate": bench,
+    }
+    per_pair = [{"start": starts[i].tolist(), "goal": goals[i].tolist(), "crossing": bool(crossing[i]),
+                 "status": res.status[i], "success": bool(success[i]), "steps": int(res.steps[i]),
+                 "path_length": float(res.path_length[i]), "straight": float(straight[i]),
+                 "min_clearance_ground_truth": float(gt_clear[i])} for i in range(len(starts))]
+    report = PlanningReport(name=name, params=params.to_dict(), config=_config_dict(cfg), summary=summary, per_pair=per_pair)
+    if out_dir is not None:
+        out = Path(out_dir)
+        out.mkdir(parents=True, exist_ok=True)
+        report.images = plot_trajectories(res, goals, occupied_points, crossing, success, out, name, cfg.plots)
+        write_report(report, out)
+    return report
+
+
+def _config_dict(cfg: EvalConfig) -> dict:
+    d = asdict(cfg)
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
+
+
+# ----------------------------------------------------------------------------------------------
+# Output.
+
+
+def plot_trajectories(res: RolloutResult, goals: np.ndarray, occupied_points: np.ndarray, crossing: np.ndarray,
+                      success: np.ndarray, out: Path, name: str, count: int) -> list[str]:
+    """3-D pictures of trajectories over the occupied points, coloured from start (purple) to
+    goal (yellow) as in the paper's Figure 1: crossing successes first, then any failures
+    (their goal is the star, where they stopped the cross)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rng = np.random.default_rng(0)
+    pts = occupied_points[rng.permutation(len(occupied_points))[:8000]] if len(occupied_points) else occupied_points
+    chosen = [i for i in np.flatnonzero(crossing & success)[: max(1, count - 2)]]
+    chosen += [int(i) for i in np.flatnonzero(~success)[: count - len(chosen)]]
+    chosen += [int(i) for i in np.flatnonzero(success & ~crossing)[: count - len(chosen)]]
+    files = []
+    for k, i in enumerate(chosen):
+        tr = res.trajectory(int(i))["positions"].numpy()
+        fig = plt.figure(figsize=(6, 6))
+        ax = fig.add_subplot(projection="3d")
+        if len(pts):
+            ax.scatter(pts[:, 0], pts[:, 1], pts[:, 2], s=0.3, c="0.55", alpha=0.25, depthshade=False)
+        col = plt.cm.plasma(np.linspace(0.0, 1.0, len(tr)))
+        ax.scatter(tr[:, 0], tr[:, 1], tr[:, 2], s=2, c=col, depthshade=False)
+        ax.scatter(*tr[0], s=60, c=[col[0]], marker="o", edgecolors="k")
+        ax.scatter(*goals[int(i)], s=90, c=[col[-1]], marker="*", edgecolors="k")
+        if not success[int(i)]:
+            ax.scatter(*tr[-1], s=60, c="red", marker="x")
+        ax.set_title(f"{name}: pair {int(i)}, {res.status[int(i)]}, {int(res.steps[int(i)])} steps", fontsize=9)
+        ax.set_xlabel("x")
+        ax.set_ylabel("y")
+        ax.set_zlabel("z")
+        lim = np.abs(np.concatenate([pts, tr, goals[int(i)][None]]) if len(pts) else tr).max()
+        ax.set_xlim(-lim, lim)
+        ax.set_ylim(-lim, lim)
+        ax.set_zlim(-lim, lim)
+        f = out / f"planning-{name}-{k}.png"
+        fig.savefig(f, dpi=110, bbox_inches="tight")
+        plt.close(fig)
+        files.append(f.name)
+    return files
+
+
+def write_report(report: PlanningReport, out: Path) -> tuple[Path, Path]:
+    js = out / f"planning-{report.name}.json"
+    js.write_text(json.dumps(asdict(report), indent=1))
+    s = report.summary
+    lines = [f"# Reactive planning on `{report.name}`", "",
+             f"{s['pairs']} seeded start/goal pairs ({s['crossing_pairs']} whose straight line passes through the model), "
+             "one batched rollout of the resolved RMP (goal attractor + obstacle avoidance), judged with the "
+             "ground-truth ESDF along sub-sampled segments. Units: world units and seconds.", "",
+             "| metric | value |", "|---|---|",
+             f"| success rate (reached, no collision) | {s['success_rate']:.1%} |",
+             f"| success rate, crossing pairs | {s['success_rate_crossing']:.1%} |",
+             f"| success rate, pairs around | {s['success_rate_around']:.1%} |",
+             f"| ground-truth collisions | {s['collisions']} |",
+             f"| status counts | {', '.join(f'{k} {v}' for k, v in s['status'].items())} |"]
+    for key, label in (("min_clearance_ground_truth", "min clearance (ground truth)"),
+                       ("min_clearance_policy", "min clearance (policy's distance)"),
+                       ("path_ratio_reached", "path length / straight line (successes)"),
+                       ("steps_reached", "control steps to reach")):
+        p = s[key]
+        if p:
+            lines.append(f"| {label}, p0/p5/p50/p95 | {p['p0']:.3f} / {p['p5']:.3f} / {p['p50']:.3f} / {p['p95']:.3f} |")
+    for b in s["control_rate"]:
+        lines.append(f"| control steps/s, {b['robots']} robot(s) | {b['steps_per_s']:.0f} "
+                     f"({b['robot_steps_per_s']:.0f} robot-steps/s) |")
+    lines += ["", "Parameters: `" + json.dumps(report.params) + "`", "",
+              "Config: `" + json.dumps(report.config) + "`", ""]
+    lines += [f"![trajectory]({f})" for f in report.images]
+    md = out / f"planning-{report.name}.md"
+    md.write_text("\n".join(lines) + "\n")
+    return js, md
+
+
+# ----------------------------------------------------------------------------------------------
+# Entry point.
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="nerfgrad eval-planning", description=__doc__.splitlines()[0])
+    p.add_argument("scene", nargs="?", help="served scene name, e.g. lego (policy: the scene's engine; "
+                   "judge: the kd-tree ground truth of its bake)")
+    p.add_argument("--analytic", action="store_true",
+                   help="the built-in analytic toy scene instead (exact SDF for policy and judge, no network)")
+    p.add_argument("--scenes", default=None, help="scenes directory (default: the repository's scenes/)")
+    p.add_argument("--work", default=None, help="the scene's bake work dir holding its ground truth (default runs/bake-<scene>)")
+    p.add_argument("--pairs", type=int, default=EvalConfig.pairs)
+    p.add_argument("--seed", type=int, default=EvalConfig.seed)
+    p.add_argument("--max-steps", type=int, default=EvalConfig.max_steps)
+    p.add_argument("--bench-steps", type=int, default=EvalConfig.bench_steps,
+                   help="control steps timed for each of 1 and 1024 robots")
+    p.add_argument("--params", default=None, help="JSON object of RMP parameter overrides, e.g. '{\"obstacle_r\": 0.25}'")
+    p.add_argument("--plots", type=int, default=EvalConfig.plots, help="trajectory pictures to write")
+    p.add_argument("--out", default="reports", help="directory for the summary and pictures")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--no-progress", action="store_true")
+    return p
+
+
+def main_eval_planning(argv: Sequence[str] | None = None) -> int:
+    """``nerfgrad eval-planning SCENE`` or ``nerfgrad eval-planning --analytic``; returns the exit code."""
+    p = _parser()
+    args = p.parse_args(argv)
+    if args.analytic == (args.scene is not None):
+        p.error("give a scene name or --analytic (not both)")
+    torch.set_num_threads(args.threads)
+    try:
+        overrides = json.loads(args.params) if args.params else None
+    except json.JSONDecodeError as e:
+        p.error(f"--params is not JSON: {e}")
+    cfg = EvalConfig(pairs=args.pairs, seed=args.seed, max_steps=args.max_steps, bench_steps=args.bench_steps,
+                     plots=args.plots)
+    if args.analytic:
+        name = "analytic"
+        truth = demo_scene()
+        dg = analytic_distance_and_gradient(truth)
+        sd: SignedDistance = truth.signed_distance
+        occupied = surface_points(sd, cfg.lo, cfg.hi, n=8000)
+        params = RmpParams().replace(overrides)
+    else:
+        from .engine import Engine
+        from .occupancy.pipeline import load_truth
+        from .scene import default_scenes_dir, load_scene
+
+        scene = load_scene(args.scenes or default_scenes_dir(), args.scene)
+        name = scene.name
+        engine = Engine(scene)
+        work = Path(args.work) if args.work else Path("runs") / f"bake-{name}"
+        gt, _ = load_truth(work)
+        dg, sd, occupied = engine.distance_and_gradient, gt.signed_distance, gt.points
+        params = RmpParams.for_scene(scene.rmp, overrides)
+        r_min, r_max = scene.radius_range.world
+        if scene.distance.method == "bisection":  # clamped to [r_min, r_max]: inside reads r_min
+            params.check_influence_radius(r_max)
+            cfg = replace(cfg, policy_collision_distance=float(r_min))
+        pad = 0.1  # keep starts and goals a little inside the box the head was trained on
+        cfg = replace(cfg, lo=tuple(v + pad for v in scene.bounds.lo), hi=tuple(v - pad for v in scene.bounds.hi))
+    rep = evaluate_planning(dg, sd, occupied, params, cfg, out_dir=args.out, name=name, progress=not args.no_progress)
+    s = rep.summary
+    print(f"success {s['success_rate']:.1%} over {s['pairs']} pairs, {s['collisions']} collisions, "
+          f"status {s['status']}; report in {Path(args.out) / f'planning-{name}.md'}")
+    return 0

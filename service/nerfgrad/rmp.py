@@ -1,0 +1,440 @@
+"""Riemannian Motion Policies for a point robot, and batched rollouts: pure torch, no I/O.
+
+The paper's planner (../shared/docs/rmp.md): a goal attractor plus the obstacle-avoidance
+policy of Ratliff et al. (arXiv 1801.02854, App. J), combined by ``resolve``. One policy
+evaluation needs only the obstacle distance d(x) and its gradient at the robot's position,
+i.e. one forward and one backward pass of the scene's network; everything here is batched
+over B robots so that many robots cost one network call.
+
+Units and signs (the contract, also stated in the API schemas):
+- positions: world (scene) units; velocities: units/s; accelerations: units/s^2; dt: seconds.
+- d: obstacle distance in world units, positive in free space, <= 0 on or inside an obstacle
+  (a distance clamped at a minimum, like the scene's bisection distance, never reaches 0:
+  ``rollout`` takes that minimum as ``collision_distance``).
+- grad_d: the gradient of d, pointing AWAY from the nearest obstacle (grad d = -dlambda/dx in
+  the paper, where the logit lambda grows toward obstacles). n = grad_d / |grad_d|. A zero
+  gradient (e.g. beyond the scene's trained radius range) means "no obstacle direction": the
+  obstacle policy is then silent.
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+from dataclasses import asdict, dataclass, fields, replace as dc_replace
+from typing import Callable, ClassVar, Mapping, Sequence
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from .validation import InvalidArgument
+
+
+class RmpInputError(InvalidArgument, ValueError):
+    """Bad motion-policy input: an unknown parameter, a wrong type, shape, non-finite or
+    out-of-range value. The service's InvalidArgument (REST 422 / gRPC INVALID_ARGUMENT, with
+    ``field`` naming the offender) and a ValueError for callers outside the service.
+    """
+
+
+#: How each parameter must be constrained; the strings are used in the error messages.
+_POSITIVE = "> 0"
+_NON_NEGATIVE = ">= 0"
+
+
+@dataclass(frozen=True)
+class RmpParams:
+    """Every tunable number of the goal attractor, the obstacle policy and the integrator.
+
+    Defaults are tuned for the Lego scene (about 2.5 world units across, the network's trained
+    radius range about [0.0075, 0.375] units); ``scene.json`` carries each scene's own defaults
+    and a request may override any of them (``replace``). Dimensions are given per field.
+
+    Why these values (the MAV release's are for scenes of tens of metres, see rmp.md):
+    - Cruise speed alpha/beta = 0.5 units/s and dt = 0.02 s: 1 cm per control step, a 3-unit
+      crossing in ~300 steps; beta*dt = 0.16 keeps the explicit step well inside stability.
+    - Near the goal the attractor is a spring alpha/(c ln 2) ~ 29 s^-2 with damping beta:
+      damping ratio ~0.74, so it settles in about a second without a long creep.
+    - r = 0.3 lies inside the trained radius range (max 0.375), so the metric never acts on a
+      clamped distance; the repulsion decays over nu_rep = 0.08 and is strong at contact
+      (eta_rep = 30 >> goal_weight*alpha = 4). Pushed straight into a face at full goal pull,
+      the robot stands off where w_r(d) alpha_rep(d) = alpha, about 0.1 units: a margin for
+      distance errors of a few hundredths.
+    - The damper (up to eta_damp/eps_damp = 400 /unit at contact) brakes only approach speed.
+    - On the analytic test scene (planning_eval.demo_scene) varying any single obstacle value
+      by 1.5-2x changed the success rate by at most 2 points; failures there are all "stalled"
+      (goal straight behind a flat face or in a pocket), never collisions.
+    """
+
+    # Goal attractor: f = alpha * s(goal - x) - beta * xd, A = weight * I.
+    goal_alpha: float = 4.0  # units/s^2: the attractor's acceleration far from the goal
+    goal_beta: float = 8.0  # 1/s: velocity damping; cruise speed is alpha/beta = 0.5 units/s
+    goal_c: float = 0.2  # units: soft-normalisation scale; the pull fades inside ~c ln2 of the goal
+    goal_weight: float = 1.0  # dimensionless: A_goal = goal_weight * I, the attractor's say in resolve
+    # Obstacle avoidance (Ratliff et al. App. J, as in the reactive_avoidance release).
+    obstacle_eta_rep: float = 30.0  # units/s^2: repulsion at contact, alpha_rep = eta_rep exp(-d/nu_rep)
+    obstacle_nu_rep: float = 0.08  # units: decay length of the repulsion
+    obstacle_eta_damp: float = 40.0  # 1/units: damping gain, alpha_damp = eta_damp / (d/nu_damp + eps)
+    obstacle_nu_damp: float = 0.1  # units: length scale of the damping
+    obstacle_eps_damp: float = 0.1  # dimensionless: caps the damping gain at eta_damp/eps at contact
+    obstacle_c: float = 0.2  # units/s^2: soft-normalisation scale of f_obs inside the metric
+    obstacle_r: float = 0.3  # units: influence radius, the metric is exactly zero for d > r
+    # Integrator.
+    dt: float = 0.02  # s: control period of rollouts (semi-implicit Euler)
+
+    _RULES: ClassVar[dict[str, str]] = {
+        "goal_alpha": _NON_NEGATIVE, "goal_beta": _NON_NEGATIVE, "goal_c": _POSITIVE,
+        "goal_weight": _NON_NEGATIVE,
+        "obstacle_eta_rep": _NON_NEGATIVE, "obstacle_nu_rep": _POSITIVE,
+        "obstacle_eta_damp": _NON_NEGATIVE, "obstacle_nu_damp": _POSITIVE,
+        "obstacle_eps_damp": _POSITIVE, "obstacle_c": _POSITIVE, "obstacle_r": _POSITIVE,
+        "dt": _POSITIVE,
+    }
+
+    def __post_init__(self) -> None:
+        for name in self.names():
+            v = getattr(self, name)
+            if isinstance(v, (bool, np.bool_)) or not isinstance(v, numbers.Real):
+                raise RmpInputError(f"RMP parameter {name!r} must be a number, got {type(v).__name__} {v!r}",
+                                    field=f"params.{name}")
+            if not math.isfinite(v):
+                raise RmpInputError(f"RMP parameter {name!r} must be finite, got {v!r}", field=f"params.{name}")
+            rule = self._RULES[name]
+            if (rule == _POSITIVE and not v > 0) or (rule == _NON_NEGATIVE and not v >= 0):
+                raise RmpInputError(f"RMP parameter {name!r} must be {rule}, got {v!r}", field=f"params.{name}")
+            object.__setattr__(self, name, float(v))
+
+    @classmethod
+    def names(cls) -> tuple[str, ...]:
+        return tuple(f.name for f in fields(cls))
+
+    def to_dict(self) -> dict[str, float]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, object], partial: bool = False) -> "RmpParams":
+        """Build from a JSON object. ``partial=False`` (scene.json) requires every key;
+        ``partial=True`` fills missing keys from the class defaults."""
+        if not isinstance(data, Mapping):
+            raise RmpInputError(f"RMP parameters must be a JSON object, got {type(data).__name__}", field="params")
+        cls._check_keys(data)
+        if not partial:
+            missing = [k for k in cls.names() if k not in data]
+            if missing:
+                raise RmpInputError(f"RMP parameters are missing {missing}", field="params")
+        return cls(**data)  # type: ignore[arg-type]
+
+    def replace(self, overrides: Mapping[str, object] | None) -> "RmpParams":
+        """A copy with a request's overrides applied; unknown keys and bad values are rejected."""
+        if not overrides:
+            return self
+        if not isinstance(overrides, Mapping):
+            raise RmpInputError(f"RMP parameters must be a JSON object, got {type(overrides).__name__}",
+                                field="params")
+        self._check_keys(overrides)
+        return dc_replace(self, **overrides)  # type: ignore[arg-type]
+
+    @classmethod
+    def for_scene(cls, scene_defaults: Mapping[str, object] | None,
+                  overrides: Mapping[str, object] | None = None) -> "RmpParams":
+        """A scene's parameters (scene.json's complete ``rmp`` object; empty: these class
+        defaults) with a request's overrides applied."""
+        base = cls.from_dict(scene_defaults) if scene_defaults else cls()
+        return base.replace(overrides)
+
+    def check_influence_radius(self, max_distance: float) -> "RmpParams":
+        """Reject an influence radius beyond the largest distance the scene resolves (its trained
+        radius range for the bisection distance, which is clamped there): beyond it the metric
+        would act on a clamped, constant distance."""
+        if self.obstacle_r > max_distance:
+            raise RmpInputError(f"RMP parameter 'obstacle_r' = {self.obstacle_r} exceeds the largest distance the "
+                                f"scene resolves, {max_distance} world units", field="params.obstacle_r")
+        return self
+
+    @classmethod
+    def _check_keys(cls, data: Mapping[str, object]) -> None:
+        unknown = sorted(str(k) for k in data if k not in cls.names())
+        if unknown:
+            raise RmpInputError(f"unknown RMP parameter(s) {unknown}; known: {list(cls.names())}", field="params")
+
+
+# ----------------------------------------------------------------------------------------------
+# The policies. Shapes: vectors (..., 3), metrics (..., 3, 3), scalars (...,).
+
+
+def soft_h(z: torch.Tensor, c: float) -> torch.Tensor:
+    """h(z) = z + c log(1 + exp(-2 c z)), written with softplus so it never overflows."""
+    return z + c * F.softplus(-2.0 * c * z)
+
+
+def soft_normalize(v: torch.Tensor, c: float) -> torch.Tensor:
+    """s(v) = v / h(|v|): like v/|v| far from 0, smooth (and 0) at 0 since h(0) = c ln 2 > 0."""
+    return v / soft_h(torch.linalg.vector_norm(v, dim=-1, keepdim=True), c)
+
+
+def unit_normal(grad_d: torch.Tensor, eps: float = 1e-12) -> torch.Tensor:
+    """n = grad d / |grad d|, pointing away from obstacles; 0 where the gradient vanishes."""
+    norm = torch.linalg.vector_norm(grad_d, dim=-1, keepdim=True)
+    return torch.where(norm > eps, grad_d / norm.clamp_min(eps), torch.zeros_like(grad_d))
+
+
+def goal_policy(x: torch.Tensor, xd: torch.Tensor, goal: torch.Tensor,
+                params: RmpParams) -> tuple[torch.Tensor, torch.Tensor]:
+    """Goal attractor: f = alpha s(goal - x) - beta xd, A = goal_weight * I."""
+    f = params.goal_alpha * soft_normalize(goal - x, params.goal_c) - params.goal_beta * xd
+    eye = torch.eye(3, dtype=x.dtype, device=x.device)
+    A = (params.goal_weight * eye).expand(*f.shape[:-1], 3, 3)
+    return f, A
+
+
+def obstacle_weight(d: torch.Tensor, r: float) -> torch.Tensor:
+    """w_r(d) = d^2/r^2 - 2d/r + 1 = (1 - d/r)^2 for d <= r, exactly 0 beyond r."""
+    return torch.where(d <= r, (1.0 - d / r) ** 2, torch.zeros_like(d))
+
+
+def obstacle_policy(xd: torch.Tensor, d: torch.Tensor, grad_d: torch.Tensor,
+                    params: RmpParams) -> tuple[torch.Tensor, torch.Tensor]:
+    """Obstacle avoidance for one obstacle term per (..., 3) state.
+
+    f = alpha_rep(d) n - alpha_damp(d) max(0, -xd.n) (n n^T) xd: repulsion along n, plus damping
+    of the velocity component toward the obstacle only (moving away is not braked).
+    A = w_r(d) s(f) s(f)^T: acts only along the obstacle force and fades to 0 at d = r.
+    """
+    n = unit_normal(grad_d)
+    alpha_rep = params.obstacle_eta_rep * torch.exp(-d / params.obstacle_nu_rep)
+    alpha_damp = params.obstacle_eta_damp / (d / params.obstacle_nu_damp + params.obstacle_eps_damp)
+    vn = (xd * n).sum(-1)  # velocity along n; negative means approaching the obstacle
+    toward = torch.clamp(-vn, min=0.0)
+    # (n n^T) xd = vn n
+    f = alpha_rep[..., None] * n - (alpha_damp * toward * vn)[..., None] * n
+    sf = soft_normalize(f, params.obstacle_c)
+    A = obstacle_weight(d, params.obstacle_r)[..., None, None] * (sf[..., :, None] * sf[..., None, :])
+    return f, A
+
+
+def resolve(policies: Sequence[tuple[torch.Tensor, torch.Tensor]], positive_definite: bool = False) -> torch.Tensor:
+    """xdd = pinv(sum_i A_i) sum_i A_i f_i (point robot: every task map is the identity).
+
+    ``positive_definite=True`` promises that the summed metric is positive definite (e.g. one
+    policy has A = w I with w > 0): then pinv(A) = A^-1 and a linear solve gives the same
+    answer about 10x faster than the batched pseudo-inverse.
+    """
+    if not policies:
+        raise ValueError("resolve needs at least one (f, A) policy")
+    A_sum = sum(A for _, A in policies)
+    Af_sum = sum((A @ f[..., None])[..., 0] for f, A in policies)
+    if positive_definite:
+        return torch.linalg.solve(A_sum, Af_sum[..., None])[..., 0]
+    return (torch.linalg.pinv(A_sum, hermitian=True) @ Af_sum[..., None])[..., 0]
+
+
+def rmp_step(x: torch.Tensor, xd: torch.Tensor, goal: torch.Tensor, d: torch.Tensor,
+             grad_d: torch.Tensor, params: RmpParams) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """One policy evaluation for B robots: the next acceleration (B,3) in units/s^2.
+
+    x, xd, goal: (B,3) (goal may be (3,) and broadcast). d: (B,) distances and grad_d: (B,3)
+    gradients at x, pointing away from obstacles; or (B,K) and (B,K,3) for K obstacle terms
+    per robot (several query points), whose policies are all summed. Returns the acceleration
+    and ``info`` with each policy's force and metric and the normal used.
+    """
+    goal = torch.as_tensor(goal, dtype=x.dtype, device=x.device).expand_as(x)
+    f_goal, A_goal = goal_policy(x, xd, goal, params)
+    if d.dim() == x.dim():  # (B,K): K obstacle terms per robot
+        f_obs, A_obs = obstacle_policy(xd[..., None, :], d, grad_d, params)
+        obstacles = [(f_obs[..., k, :], A_obs[..., k, :, :]) for k in range(d.shape[-1])]
+    else:
+        f_obs, A_obs = obstacle_policy(xd, d, grad_d, params)
+        obstacles = [(f_obs, A_obs)]
+    # A_goal = w I with w > 0 makes the summed metric positive definite (A_obs is PSD)
+    xdd = resolve([(f_goal, A_goal), *obstacles], positive_definite=params.goal_weight > 0)
+    info = {"f_goal": f_goal, "A_goal": A_goal, "f_obstacle": f_obs, "A_obstacle": A_obs,
+            "normal": unit_normal(grad_d)}
+    return xdd, info
+
+
+# ----------------------------------------------------------------------------------------------
+# Rollouts.
+
+#: points (N,3) float32 world units -> (d (N,) world units, grad_d (N,3) pointing away from obstacles)
+DistanceAndGradient = Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
+#: (segment starts (N,3), segment ends (N,3)) -> bool (N,): True where the segment hits an obstacle
+SegmentCheck = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+
+#: Terminal states of a robot, in the priority used when several hold at once.
+STATUSES = ("collided", "reached", "stalled", "max_steps")
+
+
+@dataclass
+class RolloutResult:
+    """B robots, S = the most steps any robot took. Histories are padded with NaN after a
+    robot's last state (``trajectory(i)`` gives one robot's unpadded arrays).
+
+    positions, velocities: (B, S+1, 3), the state at each evaluation t = 0..steps.
+    accelerations: (B, S, 3), the acceleration applied from t to t+1.
+    distance: (B, S+1), d(x_t) as returned by distance_and_gradient (world units).
+    min_clearance: (B,) the smallest of those distances; path_length: (B,) world units;
+    steps: (B,) integration steps taken; status: one of STATUSES per robot.
+    """
+
+    positions: torch.Tensor | None
+    velocities: torch.Tensor | None
+    accelerations: torch.Tensor | None
+    distance: torch.Tensor | None
+    final_position: torch.Tensor
+    final_velocity: torch.Tensor
+    min_clearance: torch.Tensor
+    path_length: torch.Tensor
+    steps: torch.Tensor
+    status: list[str]
+    calls: int  # how many times distance_and_gradient was called (one per control step)
+
+    def trajectory(self, i: int) -> dict[str, torch.Tensor]:
+        if self.positions is None:
+            raise ValueError("rollout ran with record=False: no histories")
+        k = int(self.steps[i])
+        return {"positions": self.positions[i, : k + 1], "velocities": self.velocities[i, : k + 1],
+                "accelerations": self.accelerations[i, :k], "distance": self.distance[i, : k + 1]}
+
+
+def _as_states(name: str, v: object, dtype: torch.dtype) -> torch.Tensor:
+    t = torch.as_tensor(np.asarray(v, dtype=np.float64) if not isinstance(v, torch.Tensor) else v)
+    t = t.to(dtype)
+    if t.dim() == 1:
+        t = t[None]
+    if t.dim() != 2 or t.shape[1] != 3:
+        raise RmpInputError(f"{name} must have shape (3,) or (B,3), got {tuple(t.shape)}", field=name)
+    if not torch.isfinite(t).all():
+        raise RmpInputError(f"{name} must be finite", field=name)
+    return t
+
+
+def _broadcast(name: str, t: torch.Tensor, B: int) -> torch.Tensor:
+    if t.shape[0] not in (1, B):
+        raise RmpInputError(f"{name} must have shape (3,) or ({B},3), got {tuple(t.shape)}", field=name)
+    return t.expand(B, 3)
+
+
+def rollout(distance_and_gradient: DistanceAndGradient, start: object, goal: object,
+            params: RmpParams = RmpParams(), *, dt: float | None = None, max_steps: int = 2000,
+            tolerance: float = 0.05, speed_tolerance: float = 0.1, stall_time: float = 5.0,
+            stall_progress: float = 0.01, collision_distance: float = 0.0, start_velocity: object | None = None,
+            collision_check: SegmentCheck | None = None, record: bool = True,
+            on_step: Callable[[int, int], object] | None = None,
+            dtype: torch.dtype = torch.float32) -> RolloutResult:
+    """Drive B point robots from ``start`` to ``goal`` with the resolved RMP, semi-implicit Euler:
+    a = xdd(x, xd); xd += a dt; x += xd dt.
+
+    Each control step makes exactly one ``distance_and_gradient`` call, on all robots still
+    moving (plus one at the final state, for the terminal checks): calls = max(steps) + 1.
+    Terminal checks on each evaluated state x_t, in this priority:
+      - "collided": d(x_t) <= collision_distance (0 for a signed distance; a distance that is
+        clamped at a minimum, like the bisection distance at the scene's smallest trained
+        radius, needs that minimum here), or ``collision_check`` flagged the segment that led
+        to x_t;
+      - "reached": |x_t - goal| < tolerance (units) and |xd_t| < speed_tolerance (units/s);
+      - "stalled": the best distance to the goal so far has not improved by at least
+        ``stall_progress`` units during the last ceil(stall_time/dt) steps;
+      - "max_steps": t == max_steps.
+    A stopped robot is no longer integrated nor queried. ``on_step(t, robots_moving)`` is called
+    after each step (e.g. to drive a progress bar: this module does no I/O itself).
+    """
+    dt = params.dt if dt is None else dt
+    for name, v, ok in (("dt", dt, dt is not None and dt > 0), ("tolerance", tolerance, tolerance > 0),
+                        ("speed_tolerance", speed_tolerance, speed_tolerance > 0),
+                        ("stall_time", stall_time, stall_time > 0), ("stall_progress", stall_progress, stall_progress >= 0),
+                        ("collision_distance", collision_distance, True)):
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not ok:
+            kind = {"stall_progress": "non-negative ", "collision_distance": ""}.get(name, "positive ")
+            raise RmpInputError(f"{name} must be a finite {kind}number, got {v!r}",
+                                field=name)
+    if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 0:
+        raise RmpInputError(f"max_steps must be an integer >= 0, got {max_steps!r}", field="max_steps")
+    x = _as_states("start", start, dtype).clone()
+    B = x.shape[0]
+    g_all = _broadcast("goal", _as_states("goal", goal, dtype), B)
+    v = torch.zeros_like(x) if start_velocity is None else \
+        _broadcast("start_velocity", _as_states("start_velocity", start_velocity, dtype), B).clone()
+    window = max(1, math.ceil(stall_time / dt - 1e-9))
+
+    active = torch.ones(B, dtype=torch.bool)
+    steps = torch.zeros(B, dtype=torch.long)
+    code = torch.full((B,), -1, dtype=torch.long)
+    min_clear = torch.full((B,), math.inf, dtype=dtype)
+    path_len = torch.zeros(B, dtype=dtype)
+    best = torch.linalg.vector_norm(x - g_all, dim=-1)
+    last_progress = torch.zeros(B, dtype=torch.long)
+    hit = torch.zeros(B, dtype=torch.bool)
+    hist_x: list[torch.Tensor] = []
+    hist_v: list[torch.Tensor] = []
+    hist_d: list[torch.Tensor] = []
+    hist_a: list[torch.Tensor] = []
+    nan3 = torch.full((B, 3), math.nan, dtype=dtype)
+    calls = 0
+    for t in range(max_steps + 1):
+        idx = active.nonzero().squeeze(1)
+        if idx.numel() == 0:
+            break
+        xa, va, ga = x[idx], v[idx], g_all[idx]
+        d, grad = distance_and_gradient(xa)
+        calls += 1
+        d = torch.as_tensor(d).to(dtype).reshape(-1)
+        grad = torch.as_tensor(grad).to(dtype)
+        if d.shape != (idx.numel(),) or grad.shape != (idx.numel(), 3):
+            raise ValueError(f"distance_and_gradient must return (N,) and (N,3) for N={idx.numel()} points, "
+                             f"got {tuple(d.shape)} and {tuple(grad.shape)}")
+        if not (torch.isfinite(d).all() and torch.isfinite(grad).all()):
+            raise ValueError(f"distance_and_gradient returned non-finite values at step {t}")
+        if record:
+            for hist, val in ((hist_x, xa), (hist_v, va)):
+                frame = nan3.clone()
+                frame[idx] = val
+                hist.append(frame)
+            frame_d = torch.full((B,), math.nan, dtype=dtype)
+            frame_d[idx] = d
+            hist_d.append(frame_d)
+        min_clear[idx] = torch.minimum(min_clear[idx], d)
+        gdist = torch.linalg.vector_norm(xa - ga, dim=-1)
+        improved = gdist < best[idx] - stall_progress
+        best[idx] = torch.where(improved, gdist, best[idx])
+        last_progress[idx] = torch.where(improved, torch.full_like(last_progress[idx], t), last_progress[idx])
+        collided = (d <= collision_distance) | hit[idx]
+        reached = (gdist < tolerance) & (torch.linalg.vector_norm(va, dim=-1) < speed_tolerance)
+        stalled = (t - last_progress[idx]) >= window
+        timeout = torch.full_like(collided, t == max_steps)
+        c = torch.full_like(last_progress[idx], -1)
+        for k, cond in reversed(list(enumerate((collided, reached, stalled, timeout)))):
+            c = torch.where(cond, torch.full_like(c, k), c)
+        stop = c >= 0
+        code[idx[stop]] = c[stop]
+        active[idx[stop]] = False
+        go = ~stop
+        ig = idx[go]
+        if on_step is not None:
+            on_step(t, int(ig.numel()))
+        if ig.numel() == 0:
+            continue
+        xg, vg = xa[go], va[go]
+        a, _ = rmp_step(xg, vg, ga[go], d[go], grad[go], params)
+        v_new = vg + a * dt
+        x_new = xg + v_new * dt
+        if record:
+            frame = nan3.clone()
+            frame[ig] = a
+            hist_a.append(frame)
+        if collision_check is not None:
+            hit[ig] = torch.as_tensor(collision_check(xg, x_new)).to(torch.bool).reshape(-1)
+        path_len[ig] += torch.linalg.vector_norm(x_new - xg, dim=-1)
+        x[ig] = x_new
+        v[ig] = v_new
+        steps[ig] += 1
+
+    S = int(steps.max()) if B else 0
+    stack = (lambda h, shape: torch.stack(h, dim=1) if h else torch.empty(shape, dtype=dtype))
+    return RolloutResult(
+        positions=stack(hist_x, (B, 0, 3))[:, : S + 1] if record else None,
+        velocities=stack(hist_v, (B, 0, 3))[:, : S + 1] if record else None,
+        accelerations=stack(hist_a, (B, 0, 3))[:, :S] if record else None,
+        distance=stack(hist_d, (B, 0))[:, : S + 1] if record else None,
+        final_position=x, final_velocity=v, min_clearance=min_clear, path_length=path_len,
+        steps=steps, status=[STATUSES[int(k)] for k in code], calls=calls)
