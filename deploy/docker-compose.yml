@@ -12,7 +12,7 @@
 # (`docker compose build`); elsewhere use `make docker` (README: "Docker and scaling out").
 services:
   nerfgrad:
-    image: ${NERFGRAD_IMAGE:-nerfgrad:latest}
+    image: ${IMAGE:-nerfgrad:latest}
     build:
       context: ..
       dockerfile: Dockerfile
