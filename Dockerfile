@@ -80,8 +80,8 @@ RUN --mount=type=secret,id=ca \
     pip uninstall -y pip setuptools wheel >/dev/null 2>&1 || true; \
     python -c "import nerfgrad.cli, nerfgrad.server, torch; print('imports ok')"
 
-# Scenes last (they change most often). Made world-readable here: scene writers may leave files
-# 0600 (temp file + rename), and the runtime user is not their owner.
+# Scenes last (they change most often). Made world-readable here: the scene writers leave files
+# 0600 (scene.py writes through tempfile.mkstemp), and the runtime user is not their owner.
 COPY scenes/ /opt/nerfgrad/scenes/
 RUN chmod -R u=rwX,go=rX /opt/nerfgrad/scenes
 
@@ -145,8 +145,8 @@ HEALTHCHECK --interval=15s --timeout=5s --start-period=60s --retries=3 \
 
 # Exec form, no shell in between: the server is PID 1 and receives SIGTERM itself, which it
 # answers by draining HTTP requests and gRPC streams and exiting 0 (server.py).
-# `docker run IMAGE serve --threads 4` passes flags; `docker run IMAGE nerf eval ...` runs
-# another nerfgrad command.
+# `docker run IMAGE serve --threads 4` passes flags; `docker run IMAGE --help` lists the other
+# nerfgrad commands, which run the same way.
 STOPSIGNAL SIGTERM
 ENTRYPOINT ["nerfgrad"]
 CMD ["serve"]
