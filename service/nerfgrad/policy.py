@@ -1,0 +1,142 @@
+"""Motion-policy queries on the data plane: validated RMP steps and rollouts, for every protocol.
+
+The geometry queries have :class:`~nerfgrad.dataplane.GeometryService`; this module adds the
+two policy queries on top of it, protocol-free, so that gRPC (RmpStep, Plan, Rollout) and REST
+(``POST /scenes/{scene}/rmp`` and ``/plan``) share one set of rules:
+
+- states are validated by :func:`nerfgrad.validation.check_points` (shape (B, 3), finite, at most
+  ``limits.max_points`` robots); parameters are the scene's scene.json defaults with the request's
+  overrides (:meth:`nerfgrad.rmp.RmpParams.for_scene`), whose errors are INVALID_ARGUMENT;
+- every distance and gradient goes through the scene's batcher, so many robots, streams and
+  rollouts share engine calls: one forward and one backward pass per control step;
+- the policy math is :func:`nerfgrad.rmp.rmp_step` / :func:`nerfgrad.rmp.rollout`, unchanged.
+
+Units: positions and distances in world units, velocities units/s, accelerations units/s^2,
+dt in seconds; gradients point away from obstacles.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+from dataclasses import dataclass
+from typing import Any, Mapping
+
+import numpy as np
+import torch
+
+from .dataplane import GeometryService
+from .rmp import RmpParams, RolloutResult, rmp_step, rollout
+from .validation import InvalidArgument, check_points
+
+#: The most control steps one rollout may take (a 100 Hz robot for 16 minutes).
+MAX_ROLLOUT_STEPS = 100_000
+DEFAULT_MAX_STEPS = 2000
+DEFAULT_TOLERANCE = 0.05  # world units
+
+
+def params_for(service: GeometryService, scene: str, overrides: Mapping[str, Any] | None) -> RmpParams:
+    """The scene's default parameters (scene.json ``rmp``) with a request's overrides applied.
+
+    With the bisection distance, which is clamped at the top of the trained radius range, an
+    influence radius beyond that range is rejected (the metric would act on a constant).
+    """
+    s = service.scene(scene)
+    params = RmpParams.for_scene(s.rmp, overrides)
+    if s.distance.method == "bisection":
+        params.check_influence_radius(s.radius_range.world[1])
+    return params
+
+
+def _states(service: GeometryService, position: Any, velocity: Any, goal: Any) -> tuple[np.ndarray, ...]:
+    x = check_points(position, service.limits, "position")
+    v = np.zeros_like(x) if velocity is None else check_points(velocity, service.limits, "velocity")
+    g = check_points(goal, service.limits, "goal")
+    for name, a in (("velocity", v), ("goal", g)):
+        if a.shape[0] not in (1, x.shape[0]):
+            raise InvalidArgument(f"'{name}' has {a.shape[0]} rows for {x.shape[0]} positions", field=name)
+    return x, np.broadcast_to(v, x.shape), np.broadcast_to(g, x.shape)
+
+
+@dataclass(frozen=True)
+class PolicyAnswer:
+    """One policy evaluation for B robots."""
+
+    acceleration: np.ndarray  # (B, 3) float32, units/s^2
+    distance: np.ndarray      # (B,) float32, units, at each position
+    gradient: np.ndarray      # (B, 3) float32, pointing away from obstacles
+
+
+async def rmp(service: GeometryService, scene: str, position: Any, velocity: Any, goal: Any,
+              params: RmpParams | Mapping[str, Any] | None = None) -> PolicyAnswer:
+    """The next RMP acceleration for B robots: position/velocity (B, 3) or (3,)-like rows, goal
+    one row for all or one per robot; ``params`` an RmpParams or overrides of the scene's."""
+    x, v, g = _states(service, position, velocity, goal)
+    p = params if isinstance(params, RmpParams) else params_for(service, scene, params)
+    d, grad = await service.gradient(scene, x)
+    t = lambda a: torch.from_numpy(np.array(a, dtype=np.float32))  # noqa: E731 - own, writable copies
+    acc, _ = rmp_step(t(x), t(v), t(g), t(d), t(grad), p)
+    return PolicyAnswer(acc.numpy(), d, grad)
+
+
+class _Cancelled(Exception):
+    """Raised inside a rollout's worker thread when its caller went away."""
+
+
+_running = 0
+_running_lock = threading.Lock()
+
+
+def running_rollouts() -> int:
+    """Rollout threads still running in this process (a cancelled one ends at its next step)."""
+    return _running
+
+
+async def plan(service: GeometryService, scene: str, start: Any, goal: Any, *, dt: float | None = None,
+               max_steps: int | None = None, tolerance: float | None = None,
+               params: Mapping[str, Any] | None = None) -> RolloutResult:
+    """A server-side rollout from ``start`` to ``goal`` (one robot), as REST /plan and gRPC Rollout.
+
+    The rollout loop runs in a worker thread; each of its control steps asks the scene's batcher
+    for one distance and gradient, so concurrent rollouts and streams share engine calls. If the
+    caller is cancelled (client gone, deadline passed) the rollout stops at its next step.
+    A bisection scene's distance bottoms out at its smallest trained radius, so reaching that
+    value counts as a collision.
+    """
+    s = service.scene(scene)
+    x0 = check_points(start, service.limits, "start")
+    g0 = check_points(goal, service.limits, "goal")
+    if x0.shape[0] != 1 or g0.shape[0] != 1:
+        raise InvalidArgument("a rollout has one 'start' and one 'goal' [x, y, z]", field="start")
+    steps = DEFAULT_MAX_STEPS if max_steps is None else max_steps
+    if isinstance(steps, bool) or not isinstance(steps, int) or not 0 <= steps <= MAX_ROLLOUT_STEPS:
+        raise InvalidArgument(f"'max_steps' must be an integer in 0..{MAX_ROLLOUT_STEPS}, got {steps!r}",
+                              field="max_steps")
+    p = params_for(service, scene, params)
+    collision = s.radius_range.world[0] if s.distance.method == "bisection" else 0.0
+    loop = asyncio.get_running_loop()
+    cancelled = threading.Event()
+
+    def distance_and_gradient(points: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
+        if cancelled.is_set():
+            raise _Cancelled()
+        fut = asyncio.run_coroutine_threadsafe(service.gradient(scene, points.numpy()), loop)
+        return fut.result()
+
+    def run() -> RolloutResult:
+        global _running
+        with _running_lock:
+            _running += 1
+        try:
+            return rollout(distance_and_gradient, x0[0], g0[0], p, dt=dt, max_steps=steps,
+                           tolerance=DEFAULT_TOLERANCE if tolerance is None else tolerance,
+                           collision_distance=collision)
+        finally:
+            with _running_lock:
+                _running -= 1
+
+    try:
+        return await asyncio.to_thread(run)
+    except BaseException:
+        cancelled.set()  # the thread stops at its next step; nothing else holds resources
+        raise
