@@ -24,13 +24,24 @@ class GroundTruth(Protocol):
     def label(self, x: np.ndarray, r: np.ndarray) -> np.ndarray:
         """1.0 where an obstacle lies within r of x, else 0.0."""
 
+    def signed_distance_gradient(self, x: np.ndarray) -> np.ndarray:
+        """Unit ESDF gradient (N,3), pointing away from obstacles (for evaluating served gradients)."""
+
 
 class PointCloudTruth:
     """Obstacles are the given points (e.g. NeRF samples above a density threshold).
 
     Inside/outside comes from an optional boolean occupancy grid over ``lo..hi`` (the grid the
-    points were baked on): the ESDF inside is minus the distance to the nearest free cell.
-    Without a grid everything is outside and the ESDF is the unsigned distance.
+    points were baked on): the ESDF inside is minus the distance to the nearest free cell centre,
+    and a point inside counts as "obstacle within r" for every r. Without a grid everything is
+    outside and the ESDF is the unsigned distance.
+
+    Only *boundary* free cells (a free cell with an occupied 6-neighbour) go into the free-space
+    tree. That is exact, not an approximation: for a point p in an occupied cell and its nearest
+    free centre f, a one-cell step from f towards p along the axis of largest offset gives a
+    centre strictly closer to p, which must therefore be occupied, so f is a boundary cell. The
+    same argument lets :meth:`from_voxels` keep only the surface voxels as obstacle points, which
+    makes the trees of a 500^3 bake a few hundred thousand points instead of ~10^8.
     """
 
     def __init__(self, points: np.ndarray, occupancy: np.ndarray | None = None,
@@ -41,13 +52,32 @@ class PointCloudTruth:
         self.tree = cKDTree(self.points)
         self.workers = workers
         self.occupancy = occupancy
+        self.free_tree = None
         if occupancy is not None:
+            occupancy = np.asarray(occupancy, dtype=bool)
+            if occupancy.ndim != 3 or len(set(occupancy.shape)) != 1:
+                raise ValueError(f"occupancy must be a cubic (G,G,G) grid, got shape {occupancy.shape}")
+            self.occupancy = occupancy
             self.lo = np.asarray(lo, dtype=np.float64)
             self.hi = np.asarray(hi, dtype=np.float64)
-            g = occupancy.shape[0]
-            cell = (self.hi - self.lo) / g
-            free = np.argwhere(~occupancy)
-            self.free_tree = cKDTree(self.lo + (free + 0.5) * cell) if len(free) else None
+            free = np.argwhere(boundary_free(occupancy))
+            if len(free):
+                self.free_tree = cKDTree(voxel_centres(free, self.lo, self.hi, occupancy.shape[0]))
+
+    @staticmethod
+    def from_voxels(occupancy: np.ndarray, lo, hi, workers: int = -1) -> "PointCloudTruth":
+        """Truth over the occupied cells of a voxel grid, represented by their centres (exactly)."""
+        occupancy = np.asarray(occupancy, dtype=bool)
+        surf = np.argwhere(surface_voxels(occupancy))
+        if len(surf) == 0:
+            raise ValueError("the occupancy grid has no occupied cell")
+        pts = voxel_centres(surf, np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64), occupancy.shape[0])
+        return PointCloudTruth(pts, occupancy, lo, hi, workers=workers)
+
+    def nearest(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(distance (N,), nearest obstacle point (N,3)), world units."""
+        d, i = self.tree.query(np.asarray(x, dtype=np.float64), workers=self.workers)
+        return d, self.points[i]
 
     def distance(self, x: np.ndarray) -> np.ndarray:
         return self.tree.query(np.asarray(x, dtype=np.float64), workers=self.workers)[0]
@@ -69,9 +99,61 @@ class PointCloudTruth:
             d[ins] = -self.free_tree.query(np.asarray(x)[ins], workers=self.workers)[0]
         return d
 
+    def signed_distance_gradient(self, x: np.ndarray) -> np.ndarray:
+        """Unit gradient (N,3) of the ESDF, pointing away from obstacles.
+
+        Outside: from the nearest obstacle point towards x (the exact gradient of the distance to
+        a point set, away from its medial axis). Inside: from x towards the nearest free cell.
+        """
+        x = np.asarray(x, dtype=np.float64)
+        d, p = self.nearest(x)
+        g = x - p
+        ins = self.inside(x)
+        if ins.any() and self.free_tree is not None:
+            _, j = self.free_tree.query(x[ins], workers=self.workers)
+            g[ins] = self.free_tree.data[j] - x[ins]
+        n = np.linalg.norm(g, axis=-1, keepdims=True)
+        return g / np.maximum(n, 1e-12)
+
     def label(self, x: np.ndarray, r: np.ndarray) -> np.ndarray:
-        # nearest-neighbour distance <= r is exactly "some point within r", in one query
-        return (self.distance(x) <= np.asarray(r)).astype(np.float32)
+        # nearest-neighbour distance <= r is exactly "some point within r", in one query; the
+        # search stops at max(r), which is what makes it ~5x cheaper than a full distance query
+        r = np.asarray(r, dtype=np.float64)
+        bound = float(np.max(r)) * (1 + 1e-9) + 1e-12 if r.size else 0.0
+        d = self.tree.query(np.asarray(x, dtype=np.float64), distance_upper_bound=bound, workers=self.workers)[0]
+        return ((d <= r) | self.inside(x)).astype(np.float32)
+
+
+def voxel_centres(index: np.ndarray, lo: np.ndarray, hi: np.ndarray, res: int) -> np.ndarray:
+    """World centres (N,3) of integer voxel indices (N,3) of a res^3 grid over lo..hi."""
+    return np.asarray(lo, dtype=np.float64) + (np.asarray(index, dtype=np.float64) + 0.5) * (
+        (np.asarray(hi, dtype=np.float64) - np.asarray(lo, dtype=np.float64)) / res)
+
+
+def _six_neighbour_any(mask: np.ndarray) -> np.ndarray:
+    """True where any 6-neighbour is True (outside the grid counts as False)."""
+    out = np.zeros_like(mask)
+    out[1:] |= mask[:-1]
+    out[:-1] |= mask[1:]
+    out[:, 1:] |= mask[:, :-1]
+    out[:, :-1] |= mask[:, 1:]
+    out[:, :, 1:] |= mask[:, :, :-1]
+    out[:, :, :-1] |= mask[:, :, 1:]
+    return out
+
+
+def surface_voxels(occupancy: np.ndarray) -> np.ndarray:
+    """Occupied cells with a free 6-neighbour, or on the grid's border (nothing known beyond it)."""
+    occ = np.asarray(occupancy, dtype=bool)
+    border = np.ones_like(occ)
+    border[1:-1, 1:-1, 1:-1] = False
+    return occ & (_six_neighbour_any(~occ) | border)
+
+
+def boundary_free(occupancy: np.ndarray) -> np.ndarray:
+    """Free cells with an occupied 6-neighbour: the only candidates for "nearest free cell"."""
+    occ = np.asarray(occupancy, dtype=bool)
+    return ~occ & _six_neighbour_any(occ)
 
 
 @dataclass
@@ -108,3 +190,10 @@ class AnalyticTruth:
 
     def label(self, x: np.ndarray, r: np.ndarray) -> np.ndarray:
         return (self.signed_distance(x) <= np.asarray(r)).astype(np.float32)
+
+    def signed_distance_gradient(self, x: np.ndarray, h: float = 1e-4) -> np.ndarray:
+        """Unit ESDF gradient (N,3) by central differences (exact shapes, so h can be tiny)."""
+        x = np.asarray(x, dtype=np.float64)
+        g = np.stack([(self.signed_distance(x + h * e) - self.signed_distance(x - h * e)) / (2 * h)
+                      for e in np.eye(3)], axis=-1)
+        return g / np.maximum(np.linalg.norm(g, axis=-1, keepdims=True), 1e-12)

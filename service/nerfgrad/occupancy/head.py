@@ -51,9 +51,29 @@ class Trunk(nn.Module):
         self.requires_grad_(False)
 
     @staticmethod
-    def from_nerf(nerf: NeRF, k: int) -> "Trunk":
+    def from_nerf(nerf: NeRF, k: int, encoding_sigma: float = 0.0) -> "Trunk":
+        """The NeRF's first k point layers; with ``encoding_sigma`` > 0, fed the low-passed encoding.
+
+        ``encoding_sigma`` (world units) replaces gamma(x) by its expectation under isotropic
+        Gaussian jitter x + n, n ~ N(0, sigma^2 I) (mip-NeRF's integrated encoding): the
+        components of frequency 2^l are scaled by exp(-(2^l sigma)^2 / 2). Why: gamma's top
+        frequencies (periods down to ~0.012 units) make the frozen features, and with them
+        d lambda / dx, rough at a scale far below any obstacle; a head cannot smooth that away.
+        The scaling is linear in gamma, so it is folded exactly into the columns of the layers
+        that read gamma (layer 1 and any skip layer): the forward pass and the scene format are
+        unchanged, and sigma = 0 is the NeRF's own layers bit for bit.
+        """
         t = Trunk(nerf.config, k)
-        t.pts_linears.load_state_dict(nerf.pts_linears[:k].state_dict())
+        sd = {name: v.detach().clone() for name, v in nerf.pts_linears[:k].state_dict().items()}
+        if encoding_sigma > 0:
+            att = encoding_attenuation(nerf.config.pos_freqs, encoding_sigma).to(sd["0.weight"].dtype)
+            cin = att.numel()
+            sd["0.weight"] = sd["0.weight"] * att[None, :]
+            for i in range(1, k):
+                if (i - 1) in nerf.config.skips:  # this layer reads cat(gamma, h): gamma comes first
+                    w = sd[f"{i}.weight"]
+                    sd[f"{i}.weight"] = torch.cat((w[:, :cin] * att[None, :], w[:, cin:]), dim=1)
+        t.pts_linears.load_state_dict(sd)
         t.requires_grad_(False)
         return t
 
@@ -69,6 +89,20 @@ class Trunk(nn.Module):
                 h = torch.cat((enc, h), dim=-1)
             h = torch.relu(layer(h))
         return h
+
+
+def encoding_attenuation(num_freqs: int, sigma: float, in_dims: int = 3) -> torch.Tensor:
+    """Factors (in_dims * (1 + 2 L),) that turn gamma(x) into E[gamma(x + n)], n ~ N(0, sigma^2 I).
+
+    E[sin(w (x + n))] = sin(w x) exp(-w^2 sigma^2 / 2) and likewise for cos; the identity part
+    is unchanged. Laid out like :class:`PositionalEncoding` (x, then sin and cos per frequency).
+    """
+    if sigma < 0:
+        raise ValueError(f"encoding sigma must be >= 0, got {sigma}")
+    per_freq = [torch.full((2 * in_dims,), float(torch.exp(torch.tensor(-0.5 * (2.0 ** l * sigma) ** 2,
+                                                                        dtype=torch.float64))))
+                for l in range(num_freqs)]
+    return torch.cat([torch.ones(in_dims)] + per_freq)
 
 
 class OccupancyHead(nn.Module):

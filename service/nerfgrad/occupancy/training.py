@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import asdict, dataclass
+from typing import Callable
 
 import numpy as np
 import torch
@@ -46,6 +47,8 @@ class HeadTrainConfig:
     seed: int = 0
     threads: int = 2
     loss: str = "bce"  # "bce": the paper's occupancy head; "mse": the naive ESDF regression baseline
+    encoding_sigma: float = 0.0  # world units; > 0 low-passes the trunk's encoding (Trunk.from_nerf); 0 = the paper
+    pool: int = 0  # loss="mse" only: draw x from a fixed pool of this many ESDF samples (0: fresh x every batch)
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -64,14 +67,33 @@ def sample_batch(rng: np.random.Generator, n: int, norm: Normalisation, r_min: f
 
 def build_net(nerf: NeRF, cfg: HeadTrainConfig, norm: Normalisation) -> GeometryNet:
     net = GeometryNet(nerf.config, cfg.k, cfg.head, radius_scale=1.0 / (norm.scale * cfg.r_max))
-    net.trunk.pts_linears.load_state_dict(Trunk.from_nerf(nerf, cfg.k).pts_linears.state_dict())
+    net.trunk.pts_linears.load_state_dict(Trunk.from_nerf(nerf, cfg.k, cfg.encoding_sigma).pts_linears.state_dict())
     net.trunk.requires_grad_(False)
     return net
 
 
+def _esdf_pool(rng: np.random.Generator, n: int, norm: Normalisation, truth: GroundTruth,
+               progress: bool) -> tuple[torch.Tensor, torch.Tensor]:
+    """n uniform points of the box and their ESDF, computed once.
+
+    Why: an unbounded nearest-neighbour query costs ~10x the bounded one the BCE labels need
+    (a far point has many almost equidistant candidates), so the MSE baseline draws its batches
+    from a fixed pool instead of fresh points; the ESDF does not depend on r.
+    """
+    x = norm.to_world(rng.uniform(-1.0, 1.0, size=(n, 3)))
+    y = np.concatenate([truth.signed_distance(x[i:i + 65536])
+                        for i in tqdm(range(0, n, 65536), desc="ESDF pool", disable=not progress, mininterval=5, ncols=100)])
+    return torch.from_numpy(x).float(), torch.from_numpy(y).float()
+
+
 def train_head(nerf: NeRF, truth: GroundTruth, norm: Normalisation, cfg: HeadTrainConfig,
-               progress: bool = True, desc: str | None = None) -> tuple[GeometryNet, dict]:
-    """Fit l_ir and l_add on a frozen trunk. Returns the net and a training summary."""
+               progress: bool = True, desc: str | None = None,
+               on_epoch: Callable[[int, GeometryNet], dict | None] | None = None) -> tuple[GeometryNet, dict]:
+    """Fit l_ir and l_add on a frozen trunk. Returns the net and a training summary.
+
+    ``on_epoch(epoch, net)`` runs after every epoch (1-based); a dict it returns is appended to
+    the summary's ``history`` with the epoch number (e.g. held-out accuracy for a learning curve).
+    """
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
@@ -82,12 +104,19 @@ def train_head(nerf: NeRF, truth: GroundTruth, norm: Normalisation, cfg: HeadTra
     t0 = time.time()
     bar = tqdm(total=total, desc=desc or f"head k={cfg.k} {cfg.loss}", disable=not progress, mininterval=5, ncols=100)
     ema, step = None, 0
+    history: list[dict] = []
+    pool = _esdf_pool(rng, cfg.pool, norm, truth, progress) if cfg.loss == "mse" and cfg.pool > 0 else None
     for epoch in range(cfg.epochs):
         for _ in range(cfg.batches_per_epoch):
             lr = cfg.lr * (cfg.lr_final / cfg.lr) ** (step / max(total, 1))
             for g in opt.param_groups:
                 g["lr"] = lr
-            x, r, y = sample_batch(rng, cfg.batch_size, norm, cfg.r_min, cfg.r_max, truth, cfg.loss)
+            if pool is None:
+                x, r, y = sample_batch(rng, cfg.batch_size, norm, cfg.r_min, cfg.r_max, truth, cfg.loss)
+            else:
+                idx = torch.from_numpy(rng.integers(0, len(pool[1]), size=cfg.batch_size))
+                x, y = pool[0][idx], pool[1][idx]
+                r = torch.from_numpy(norm.scale * rng.uniform(cfg.r_min, cfg.r_max, size=cfg.batch_size)).float()
             with torch.no_grad():
                 feats = net.features(x)
             out = net.logit_from_features(feats, r)
@@ -99,10 +128,16 @@ def train_head(nerf: NeRF, truth: GroundTruth, norm: Normalisation, cfg: HeadTra
             ema = loss.item() if ema is None else 0.98 * ema + 0.02 * loss.item()
             bar.set_postfix(loss=f"{ema:.4f}", epoch=epoch + 1, refresh=False)
             bar.update(1)
+        if on_epoch is not None:
+            rec = on_epoch(epoch + 1, net)
+            if rec:
+                history.append({"epoch": epoch + 1, "loss_ema": ema, **rec})
     bar.close()
     net.eval()
-    return net, {"steps": step, "wall_s": round(time.time() - t0, 1), "final_loss_ema": ema,
-                 "config": cfg.to_dict()}
+    out = {"steps": step, "wall_s": round(time.time() - t0, 1), "final_loss_ema": ema, "config": cfg.to_dict()}
+    if history:
+        out["history"] = history
+    return net, out
 
 
 @torch.no_grad()

@@ -1,0 +1,259 @@
+"""Density baking: the NeRF's density on a regular grid over the scene box, and the threshold
+that turns it into obstacle points for the kd-tree ground truth (the paper's 125 * 10^6 samples).
+
+Why this shape:
+- Density is *defined* as zero outside the NeRF's occupancy grid (``grid.lookup``) and as
+  ``relu(model.density(x))`` inside it, for rendering and baking alike. So the MLP runs only on
+  the cells the grid keeps (a few per cent of the box); everything else is zero for free.
+- The bake stores every cell with density >= ``floor`` (the lowest threshold of the sweep) as
+  a flat uint32 cell index plus a float16 density: ~6 bytes a cell, in the work dir (runs/),
+  so the threshold can be re-chosen and the ground truth rebuilt without touching the NeRF.
+- The threshold is chosen by how well the kept points' silhouettes match the training masks:
+  the density has no natural unit, the masks are the one geometric measurement the data set
+  has. IoU is pooled over all pixels of all views used (sum of intersections over sum of unions).
+
+Units: world (scene) units; cell centres are ``lo + (i + 0.5) * (hi - lo) / res``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from ..nerf.model import NeRF
+from ..nerf.render import OccupancyGrid
+from .groundtruth import PointCloudTruth
+
+BAKE_FILE = "baked.npz"
+
+
+@dataclass(frozen=True)
+class BakeConfig:
+    """A res^3 grid of cell centres over [lo, hi]^3; 500 is the paper's 125 * 10^6 samples."""
+
+    res: int = 500
+    lo: float = -1.5
+    hi: float = 1.5
+    floor: float = 0.5  # cells below this density are not stored (it is the lowest swept threshold)
+    chunk: int = 131072  # MLP points per forward: bounds memory (~0.2 GB of activations)
+    threads: int = 2
+
+    def cell(self) -> float:
+        return (self.hi - self.lo) / self.res
+
+
+@dataclass
+class BakedDensity:
+    """The sparse result of a bake: cells with density >= floor. Everything else has density < floor."""
+
+    res: int
+    lo: float
+    hi: float
+    floor: float
+    cells: np.ndarray  # (N,) uint32 flat index i * res^2 + j * res + k, [ix, iy, iz] order
+    sigma: np.ndarray  # (N,) float32 density (stored as float16)
+    evaluated: int  # cells where the MLP ran (inside the occupancy grid)
+    wall_s: float = 0.0
+
+    def index(self, threshold: float | None = None) -> np.ndarray:
+        """(M,3) int voxel indices of cells with density >= threshold (default: all stored)."""
+        c = self.cells if threshold is None else self.cells[self.sigma >= threshold]
+        return np.stack(np.unravel_index(c.astype(np.int64), (self.res,) * 3), axis=-1)
+
+    def points(self, threshold: float | None = None) -> np.ndarray:
+        """(M,3) float32 world cell centres of cells with density >= threshold."""
+        return (self.lo + (self.index(threshold) + 0.5) * ((self.hi - self.lo) / self.res)).astype(np.float32)
+
+    def occupancy(self, threshold: float) -> np.ndarray:
+        """Boolean (res,res,res) grid of the kept cells."""
+        occ = np.zeros(self.res ** 3, dtype=bool)
+        occ[self.cells[self.sigma >= threshold].astype(np.int64)] = True
+        return occ.reshape((self.res,) * 3)
+
+    def truth(self, threshold: float, workers: int = -1) -> PointCloudTruth:
+        """The kd-tree ground truth over the kept cells (surface voxels + inside grid, exact)."""
+        if threshold < self.floor:
+            raise ValueError(f"threshold {threshold} is below the bake's stored floor {self.floor}")
+        return PointCloudTruth.from_voxels(self.occupancy(threshold), [self.lo] * 3, [self.hi] * 3, workers=workers)
+
+    def save(self, path: str | Path) -> Path:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + ".tmp.npz")
+        np.savez(tmp, cells=self.cells.astype(np.uint32), sigma=self.sigma.astype(np.float16),
+                 meta=np.frombuffer(json.dumps({"res": self.res, "lo": self.lo, "hi": self.hi, "floor": self.floor,
+                                                "evaluated": self.evaluated, "wall_s": self.wall_s}).encode(), dtype=np.uint8))
+        tmp.replace(path)
+        return path
+
+    @staticmethod
+    def load(path: str | Path) -> "BakedDensity":
+        with np.load(Path(path)) as z:
+            meta = json.loads(bytes(z["meta"]).decode())
+            return BakedDensity(res=int(meta["res"]), lo=float(meta["lo"]), hi=float(meta["hi"]), floor=float(meta["floor"]),
+                                cells=z["cells"].astype(np.uint32), sigma=z["sigma"].astype(np.float32),
+                                evaluated=int(meta["evaluated"]), wall_s=float(meta.get("wall_s", 0.0)))
+
+
+@torch.no_grad()
+def bake_density(model: NeRF, grid: OccupancyGrid, cfg: BakeConfig = BakeConfig(), progress: bool = True) -> BakedDensity:
+    """Sigma at every cell centre of a cfg.res^3 grid, one x-slab at a time (bounded memory)."""
+    torch.set_num_threads(cfg.threads)
+    t0 = time.time()
+    res = cfg.res
+    if res > 2 ** 10:
+        raise ValueError(f"res={res}: flat cell indices must fit uint32 (res <= 1024)")
+    t = cfg.lo + (torch.arange(res, dtype=torch.float32) + 0.5) * cfg.cell()
+    yz = torch.stack(torch.meshgrid(t, t, indexing="ij"), dim=-1).reshape(-1, 2)  # (res^2, 2): [y, z] of one x-slab
+    slab = max(1, cfg.chunk // (res * res))  # x-slabs per step
+    cells_out, sig_out, evaluated = [], [], 0
+    bar = tqdm(total=res, desc=f"bake {res}^3", disable=not progress, mininterval=5, ncols=100, unit="slab")
+    for i0 in range(0, res, slab):
+        i1 = min(res, i0 + slab)
+        xs = t[i0:i1]
+        pts = torch.cat((xs.repeat_interleave(yz.shape[0])[:, None], yz.repeat(i1 - i0, 1)), dim=-1)
+        live = grid.lookup(pts).nonzero().squeeze(-1)  # density is zero outside the grid by definition
+        evaluated += live.numel()
+        for c0 in range(0, live.numel(), cfg.chunk):
+            idx = live[c0:c0 + cfg.chunk]
+            s = torch.relu(model.density(pts[idx]))
+            keep = s >= cfg.floor
+            cells_out.append((idx[keep] + i0 * res * res).numpy().astype(np.uint32))
+            sig_out.append(s[keep].numpy())
+        bar.update(i1 - i0)
+        bar.set_postfix(evaluated=evaluated, kept=sum(len(c) for c in cells_out), refresh=False)
+    bar.close()
+    cells = np.concatenate(cells_out) if cells_out else np.zeros(0, np.uint32)
+    # rounded to the stored float16 so that a fresh bake and a reloaded one threshold identically
+    sigma = np.concatenate(sig_out).astype(np.float16).astype(np.float32) if sig_out else np.zeros(0, np.float32)
+    return BakedDensity(res=res, lo=cfg.lo, hi=cfg.hi, floor=cfg.floor, cells=cells, sigma=sigma,
+                        evaluated=evaluated, wall_s=round(time.time() - t0, 1))
+
+
+# --- threshold choice -------------------------------------------------------------------------
+
+def project(points: torch.Tensor, c2w: torch.Tensor, focal: float, h: int, w: int) -> torch.Tensor:
+    """Flat pixel index (N,) of world points in a pinhole view (OpenGL c2w, camera looks down -z); -1 off-frame.
+
+    The same camera model as the data reader's ``camera_rays`` (pixel centres at +0.5).
+    """
+    w2c = torch.linalg.inv(c2w)
+    pc = points @ w2c[:3, :3].T + w2c[:3, 3]
+    z = -pc[:, 2]
+    zs = torch.where(z > 1e-6, z, torch.ones_like(z))
+    px = focal * pc[:, 0] / zs + 0.5 * w
+    py = -focal * pc[:, 1] / zs + 0.5 * h
+    ix, iy = px.floor().long(), py.floor().long()
+    ok = (z > 1e-6) & (ix >= 0) & (ix < w) & (iy >= 0) & (iy < h)
+    return torch.where(ok, iy * w + ix, torch.full_like(ix, -1))
+
+
+def max_density_images(points: np.ndarray, sigma: np.ndarray, c2w: torch.Tensor, focal: float, h: int, w: int,
+                       progress: bool = False) -> torch.Tensor:
+    """(V, H, W): per pixel, the largest density among the points that project onto it (0: none).
+
+    A pixel is in the silhouette of {sigma >= t} iff this value is >= t, so one projection
+    pass serves every threshold of the sweep.
+    """
+    pts = torch.from_numpy(np.asarray(points, dtype=np.float32))
+    sig = torch.from_numpy(np.asarray(sigma, dtype=np.float32))
+    out = torch.zeros(c2w.shape[0], h * w)
+    for v in tqdm(range(c2w.shape[0]), desc="silhouettes", disable=not progress, mininterval=5, ncols=100):
+        pix = project(pts, c2w[v], focal, h, w)
+        ok = pix >= 0
+        out[v].scatter_reduce_(0, pix[ok], sig[ok], reduce="amax", include_self=True)
+    return out.reshape(-1, h, w)
+
+
+def silhouette_iou(maxsig: torch.Tensor, masks: torch.Tensor, thresholds: list[float]) -> list[float]:
+    """Pooled IoU between {maxsig >= t} and the boolean masks, for each threshold t."""
+    ious = []
+    for t in thresholds:
+        pred = maxsig >= t
+        inter = (pred & masks).sum().item()
+        union = (pred | masks).sum().item()
+        ious.append(inter / union if union else 1.0)
+    return ious
+
+
+@dataclass
+class ThresholdChoice:
+    """The sweep and the chosen density threshold, with the rule that chose it."""
+
+    thresholds: list[float]
+    iou: list[float]
+    kept_cells: list[int]  # per threshold
+    chosen: float
+    chosen_iou: float
+    kept: int  # cells kept at the chosen threshold
+    rule: str
+    views: int
+    resolution: int
+    mask_alpha: float
+    held_out: dict = field(default_factory=dict)  # {"split", "views", "iou"} at the chosen threshold
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def sweep_thresholds(baked: BakedDensity, n: int = 17) -> list[float]:
+    """Log-spaced from the bake's floor to the 99.9th percentile of the stored densities."""
+    top = float(np.quantile(baked.sigma, 0.999)) if len(baked.sigma) else 2 * baked.floor
+    top = max(top, 2 * baked.floor)
+    return [float(f"{t:.4g}") for t in np.geomspace(baked.floor, top, n)]
+
+
+def choose_threshold(baked: BakedDensity, alpha: torch.Tensor, c2w: torch.Tensor, focal: float,
+                     thresholds: list[float] | None = None, mask_alpha: float = 0.5, tie: float = 0.002,
+                     refine: int = 8, progress: bool = True) -> ThresholdChoice:
+    """Pick the threshold whose kept cells best reproduce the masks (alpha >= mask_alpha).
+
+    Rule: the largest pooled IoU; thresholds within ``tie`` of it count as tied and the lowest
+    of them wins, because for planning an extra obstacle is safer than a missing one. The
+    log-spaced sweep is refined once with ``refine`` more values between the best one's
+    neighbours (the IoU curve can fall steeply just past its peak).
+    """
+    if len(baked.cells) == 0:
+        raise ValueError(f"the bake kept no cell above its floor {baked.floor}: nothing to threshold")
+    thresholds = sorted(thresholds or sweep_thresholds(baked))
+    if thresholds[0] < baked.floor:
+        raise ValueError(f"threshold {thresholds[0]} is below the bake's floor {baked.floor}")
+    _, h, w = alpha.shape
+    maxsig = max_density_images(baked.points(), baked.sigma, c2w, focal, h, w, progress=progress)
+    masks = alpha >= mask_alpha
+    ious = silhouette_iou(maxsig, masks, thresholds)
+    if refine and len(thresholds) >= 3:
+        b = int(np.argmax(ious))
+        lo_t, hi_t = thresholds[max(b - 1, 0)], thresholds[min(b + 1, len(thresholds) - 1)]
+        extra = [float(f"{t:.4g}") for t in np.geomspace(lo_t, hi_t, refine + 2)[1:-1]]
+        extra = [t for t in extra if t not in thresholds]
+        thresholds = sorted(thresholds + extra)
+        ious = silhouette_iou(maxsig, masks, thresholds)
+    best = max(ious)
+    chosen_i = next(i for i, v in enumerate(ious) if v >= best - tie)
+    kept = [int((baked.sigma >= t).sum()) for t in thresholds]
+    return ThresholdChoice(thresholds=thresholds, iou=[round(v, 5) for v in ious], kept_cells=kept,
+                           chosen=thresholds[chosen_i], chosen_iou=round(ious[chosen_i], 5), kept=kept[chosen_i],
+                           rule=f"max pooled silhouette IoU vs masks alpha>={mask_alpha}; ties within {tie} -> lowest threshold",
+                           views=int(alpha.shape[0]), resolution=int(w), mask_alpha=mask_alpha)
+
+
+def held_out_iou(baked: BakedDensity, threshold: float, alpha: torch.Tensor, c2w: torch.Tensor, focal: float,
+                 mask_alpha: float = 0.5) -> float:
+    """Pooled silhouette IoU of the kept cells on other views (e.g. the test split): a check, not a choice."""
+    _, h, w = alpha.shape
+    sel = baked.sigma >= threshold
+    maxsig = max_density_images(baked.points(threshold), baked.sigma[sel], c2w, focal, h, w)
+    return round(silhouette_iou(maxsig, alpha >= mask_alpha, [threshold])[0], 5)
+
+
+def alpha_per_sample(sigma: float, delta: float) -> float:
+    """Opacity 1 - exp(-sigma * delta) of one render sample of length delta: what a threshold means."""
+    return 1.0 - math.exp(-sigma * delta)

@@ -1,0 +1,527 @@
+"""`nerfgrad bake` and `nerfgrad report`: a NeRF artifact in, a served scene and its report out.
+
+    NeRF -> density bake (res^3 cell centres, MLP only inside the NeRF's occupancy grid)
+         -> threshold by silhouette IoU against the training masks -> kd-tree ground truth
+         -> attachment study k = 1..8 (held-out accuracy, the paper's Figure 2)
+         -> served head (k=2 by default) and the MSE-regression baseline
+         -> (a) logit calibration and (b) bisection distance, evaluated; the better one is served
+         -> scenes/<name>/ via scene.write_scene, and reports/<name>.md via report.py
+
+Everything expensive lands in the work dir (runs/bake-<name>/, outside the repo) and is reused:
+the bake (``baked.npz``), the threshold sweep, the heads, the full metrics and the arrays the
+figures are drawn from. The repo gets only the scene (tens of kB of JSON plus the head weights)
+and the report with its pictures. ``--quick`` is a smoke mode (small grid, short heads) that
+writes to runs/ unless told otherwise, so it never overwrites the shipped scene.
+
+An *epoch* is ``batches_per_epoch`` fresh batches of ``batch_size`` uniformly drawn samples
+(x in the box, r in the trained range), so its size is a unit of work, not a pass over a set.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import hashlib
+import json
+import platform
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors.torch import save_file
+
+from ..nerf.artifact import WEIGHTS as NERF_WEIGHTS
+from ..nerf.artifact import load_nerf
+from ..nerf.model import NeRF
+from .bake import BAKE_FILE, BakeConfig, BakedDensity, ThresholdChoice, bake_density, choose_threshold, held_out_iou
+from .evaluate import (RadiusRange, ValidationSet, accuracy_on, batched, bisection_method, cosine_stats,
+                       distance_metrics, fit_logit_calibration, logit_method, near_points, paper_protocol_mae,
+                       regression_method, slice_points, uniform_points)
+from .groundtruth import GroundTruth, PointCloudTruth
+from .head import GeometryNet, LogitCalibration
+from .training import HeadTrainConfig, Normalisation, train_head
+
+THRESHOLD_FILE = "threshold.json"
+METRICS_FILE = "metrics.json"
+EVAL_FILE = "eval.npz"
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    """Every knob of one bake. ``full()`` fits the 60-minute, 2-core budget; ``quick()`` is a smoke test."""
+
+    bake: BakeConfig = BakeConfig()
+    served: HeadTrainConfig = HeadTrainConfig(k=2, epochs=300, batches_per_epoch=100, lr=2e-3, lr_final=5e-5, seed=0)
+    baseline_epochs: int = 300  # the MSE baseline: the served head's config with loss="mse"
+    study: HeadTrainConfig = HeadTrainConfig(k=1, epochs=80, batches_per_epoch=100, lr=2e-3, lr_final=5e-5, seed=10)
+    study_ks: tuple[int, ...] = (1, 2, 3, 4, 5, 6, 7, 8)
+    # the attachment study runs at sigma = 0 (the paper's trunk) and at the served head's sigma
+    study_at_served_sigma: bool = True
+    # encoding low-pass sigma (world units) of the served head: None = chosen on validation from the sweep
+    sigma: float | None = None
+    sigma_sweep: tuple[float, ...] = (0.0, 0.03, 0.06, 0.12, 0.24)
+    control: bool = True  # also train a head on a *random* (untrained) trunk: what does the NeRF contribute?
+    baseline_pool: int = 1_000_000  # ESDF samples the MSE baseline draws its batches from
+    iou_resolution: int = 100  # masks are compared at this many pixels square
+    iou_views: int = 100  # training views used to choose the threshold
+    held_out_views: int = 25  # test views used to check it
+    curve_n: int = 20_000  # validation samples per learning-curve point
+    acc_n: int = 100_000  # final held-out accuracy samples
+    calib_n: int = 200_000  # points drawn for the logit calibration (those with ESDF in range are used)
+    test_n: int = 100_000  # random evaluation points
+    slice_n: int = 200  # the x=0 slice is slice_n x slice_n cell centres
+    quiver_n: int = 40
+    grad_n: int = 20_000  # points within `near` of an obstacle for the gradient cosine
+    near: float = 0.25  # world units
+    bisection_steps: int = 16
+    logit_radii_normalised: tuple[float, ...] = (0.005, 0.025, 0.05, 0.1, 0.15, 0.2, 0.25)
+    threads: int = 2
+
+    @staticmethod
+    def full() -> "PipelineConfig":
+        return PipelineConfig()
+
+    @staticmethod
+    def quick() -> "PipelineConfig":
+        c = PipelineConfig()
+        return replace(c, bake=replace(c.bake, res=160),
+                       served=replace(c.served, epochs=20, batches_per_epoch=50),
+                       baseline_epochs=20,
+                       study=replace(c.study, epochs=4, batches_per_epoch=50),
+                       iou_views=25, held_out_views=10, curve_n=5000, acc_n=20_000, calib_n=50_000,
+                       test_n=20_000, slice_n=100, quiver_n=30, grad_n=5000, sigma_sweep=(0.0, 0.06, 0.12),
+                       baseline_pool=100_000, study_ks=(1, 2, 4, 8))
+
+    def with_threads(self, threads: int) -> "PipelineConfig":
+        return replace(self, threads=threads, bake=replace(self.bake, threads=threads),
+                       served=replace(self.served, threads=threads), study=replace(self.study, threads=threads))
+
+    def baseline(self, sigma: float) -> HeadTrainConfig:
+        """The served head's architecture, trunk and schedule, with the MSE loss on the ESDF."""
+        return replace(self.served, loss="mse", epochs=self.baseline_epochs, seed=self.served.seed + 1,
+                       encoding_sigma=sigma, pool=self.baseline_pool)
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["served"], d["study"] = self.served.to_dict(), self.study.to_dict()
+        return d
+
+
+# --- small helpers ----------------------------------------------------------------------------
+
+def sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def git_commit() -> str | None:
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5,
+                             cwd=Path(__file__).resolve().parent)
+        return out.stdout.strip() or None
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
+def log(msg: str) -> None:
+    print(f"[bake] {msg}", flush=True)
+
+
+def save_head(net: GeometryNet, summary: dict, path: Path) -> None:
+    """Head weights (safetensors) and their training summary (JSON) in the work dir."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    save_file({k: v.detach().contiguous() for k, v in net.state_dict().items()}, str(path))
+    path.with_suffix(".json").write_text(json.dumps(summary, indent=2) + "\n")
+
+
+def load_truth(work: str | Path, workers: int = -1) -> tuple[PointCloudTruth, dict]:
+    """The kd-tree ground truth of a finished bake (for the report and the planning evaluation).
+
+    Returns the truth and the threshold record. World units, the scene box of the bake.
+    """
+    work = Path(work)
+    baked = BakedDensity.load(work / BAKE_FILE)
+    th = json.loads((work / THRESHOLD_FILE).read_text())
+    return baked.truth(float(th["chosen"]), workers=workers), th
+
+
+# --- stages -----------------------------------------------------------------------------------
+
+def stage_bake(model: NeRF, grid, nerf_sha: str, cfg: BakeConfig, work: Path, reuse: bool) -> BakedDensity:
+    path = work / BAKE_FILE
+    key_path = work / "bake_key.json"
+    key = {"nerf_sha256": nerf_sha, **dataclasses.asdict(replace(cfg, threads=0, chunk=0))}
+    if reuse and path.is_file() and key_path.is_file() and json.loads(key_path.read_text()) == key:
+        log(f"reusing {path} (same NeRF and bake config)")
+        return BakedDensity.load(path)
+    baked = bake_density(model, grid, cfg)
+    baked.save(path)
+    key_path.write_text(json.dumps(key, indent=2) + "\n")
+    return baked
+
+
+def stage_threshold(baked: BakedDensity, data: str | None, fixed: float | None, cfg: PipelineConfig,
+                    work: Path) -> dict:
+    if fixed is not None:
+        th = {"chosen": float(fixed), "rule": "given on the command line (--threshold)", "kept": int((baked.sigma >= fixed).sum())}
+    else:
+        from ..nerf.data import load_split
+
+        root = Path(data)
+        if not (root / "transforms_train.json").is_file():
+            raise SystemExit(f"{root}: no NeRF-synthetic data set here to choose the density threshold from the "
+                             "training masks; pass --data DIR, or --threshold SIGMA to fix it")
+        tr = load_split(root, "train", cfg.iou_resolution)
+        sel = np.linspace(0, len(tr.names) - 1, min(cfg.iou_views, len(tr.names))).round().astype(int)
+        choice: ThresholdChoice = choose_threshold(baked, tr.alpha[sel], tr.c2w[sel], tr.focal)
+        if cfg.held_out_views and (root / "transforms_test.json").is_file():
+            te = load_split(root, "test", cfg.iou_resolution, limit=cfg.held_out_views)
+            choice.held_out = {"split": "test", "views": len(te.names),
+                               "iou": held_out_iou(baked, choice.chosen, te.alpha, te.c2w, te.focal, choice.mask_alpha)}
+        th = choice.to_dict()
+    (work / THRESHOLD_FILE).write_text(json.dumps(th, indent=2) + "\n")
+    log(f"density threshold {th['chosen']:g} ({th['rule']}); {th['kept']} cells kept"
+        + (f", IoU {th['chosen_iou']:.4f}" if "chosen_iou" in th else ""))
+    return th
+
+
+def stage_study(model: NeRF, truth: GroundTruth, norm: Normalisation, cfg: PipelineConfig, sigma: float,
+                curve_set: ValidationSet, acc_set: ValidationSet) -> dict:
+    """Attachment study: the same head trained on trunks cut after k = 1..8 NeRF layers."""
+    out = {}
+    for k in cfg.study_ks:
+        hc = replace(cfg.study, k=k, seed=cfg.study.seed + k, encoding_sigma=sigma)
+        net, summ = train_head(model, truth, norm, hc, desc=f"study k={k} sigma={sigma:g}",
+                               on_epoch=lambda e, n: {"val_acc": accuracy_on(n, curve_set)})
+        acc = accuracy_on(net, acc_set)
+        out[str(k)] = {"val_acc": acc, "wall_s": summ["wall_s"], "steps": summ["steps"],
+                       "curve": [[h["epoch"], h["val_acc"]] for h in summ["history"]]}
+        log(f"study sigma={sigma:g} k={k}: held-out accuracy {acc:.4f} ({summ['wall_s']} s)")
+    return out
+
+
+@dataclass
+class ValidationProbe:
+    """What the sigma sweep is judged on: validation samples disjoint from every test set."""
+
+    acc: ValidationSet
+    near_x: np.ndarray
+    near_g: np.ndarray
+    uni_x: np.ndarray
+    uni_e: np.ndarray
+
+    @staticmethod
+    def draw(truth: GroundTruth, norm: Normalisation, cfg: PipelineConfig, acc: ValidationSet) -> "ValidationProbe":
+        near_x = near_points(truth, norm, max(cfg.grad_n // 4, 1000), cfg.near, seed=5005)
+        uni_x = uniform_points(norm, max(cfg.test_n // 5, 2000), seed=6006)
+        return ValidationProbe(acc, near_x, truth.signed_distance_gradient(near_x), uni_x, truth.signed_distance(uni_x))
+
+    def score(self, net: GeometryNet, rr: RadiusRange, steps: int) -> dict:
+        fn = bisection_method(net, rr, steps)
+        _, g = batched(fn, self.near_x, need_grad=True)
+        d, _ = batched(fn, self.uni_x, need_grad=False)
+        return {"val_acc": accuracy_on(net, self.acc), "val_cos_median": cosine_stats(g, self.near_g)["median"],
+                "val_mae_norm": distance_metrics(d, self.uni_e, rr)["mae_norm_clipped"]}
+
+
+def stage_sigma(model: NeRF, truth: GroundTruth, norm: Normalisation, cfg: PipelineConfig,
+                probe: ValidationProbe, rr: RadiusRange) -> tuple[float, dict]:
+    """Short k-served heads for each encoding sigma; pick one on validation, never on test data.
+
+    Rule: among the sigmas whose validation accuracy is within 0.005 of the sweep's best and
+    whose validation distance MAE (normalised) is within 0.005 of the best, the one with the
+    highest median gradient cosine near obstacles.
+    """
+    rows = []
+    for sg in cfg.sigma_sweep:
+        hc = replace(cfg.study, k=cfg.served.k, seed=cfg.study.seed + 100, encoding_sigma=sg)
+        net, summ = train_head(model, truth, norm, hc, desc=f"sigma sweep {sg:g}")
+        rows.append({"sigma": sg, **probe.score(net, rr, cfg.bisection_steps), "wall_s": summ["wall_s"]})
+        log(f"sigma {sg:g}: " + ", ".join(f"{k} {v:.4f}" for k, v in rows[-1].items() if k.startswith("val_")))
+    best_acc = max(r["val_acc"] for r in rows)
+    best_mae = min(r["val_mae_norm"] for r in rows)
+    ok = [r for r in rows if r["val_acc"] >= best_acc - 0.005 and r["val_mae_norm"] <= best_mae + 0.005] or rows
+    pick = max(ok, key=lambda r: r["val_cos_median"])
+    rule = ("highest validation median gradient cosine among sigmas within 0.005 of the best validation accuracy "
+            "and of the best validation distance MAE")
+    return float(pick["sigma"]), {"sweep": rows, "chosen": pick["sigma"], "rule": rule,
+                                  "head": cfg.study.to_dict() | {"k": cfg.served.k}}
+
+
+def stage_control(model: NeRF, truth: GroundTruth, norm: Normalisation, cfg: PipelineConfig, sigma: float,
+                  probe: ValidationProbe, rr: RadiusRange) -> dict:
+    """The same short head on an untrained NeRF trunk of the same shape (seeded): the NeRF's contribution."""
+    torch.manual_seed(cfg.served.seed + 99)
+    rand = NeRF(model.config).eval()
+    hc = replace(cfg.study, k=cfg.served.k, seed=cfg.study.seed + 100, encoding_sigma=sigma)
+    net, summ = train_head(rand, truth, norm, hc, desc="control: random trunk")
+    row = {"sigma": sigma, **probe.score(net, rr, cfg.bisection_steps), "wall_s": summ["wall_s"]}
+    log("control (random trunk): " + ", ".join(f"{k} {v:.4f}" for k, v in row.items() if k.startswith("val_")))
+    return row
+
+
+def evaluate_fields(nets: dict[str, GeometryNet], cal: LogitCalibration, truth: GroundTruth, norm: Normalisation,
+                    rr: RadiusRange, cfg: PipelineConfig) -> tuple[dict, dict]:
+    """Distance and gradient metrics of every method on the slice, random points and near points."""
+    methods = {
+        "bisection": bisection_method(nets["served"], rr, cfg.bisection_steps),
+        "logit": logit_method(nets["served"], cal),
+        "regression": regression_method(nets["baseline"], 0.5 * (rr.lo + rr.hi)),
+    }
+    lo, hi = float(norm.centre[0] - norm.scale), float(norm.centre[0] + norm.scale)
+    xs = slice_points(cfg.slice_n, lo, hi, x0=0.0)
+    xr = uniform_points(norm, cfg.test_n, seed=3003)
+    xn = near_points(truth, norm, cfg.grad_n, cfg.near, seed=4004)
+    es, er = truth.signed_distance(xs), truth.signed_distance(xr)
+    gt_near = truth.signed_distance_gradient(xn)
+    metrics: dict = {"slice_x0": {}, "random": {}, "gradient_near": {}, "paper_protocol": {}}
+    arrays: dict = {"slice_esdf": es.reshape(cfg.slice_n, cfg.slice_n).astype(np.float32),
+                    "slice_inside": truth.inside(xs).reshape(cfg.slice_n, cfg.slice_n) if hasattr(truth, "inside")
+                    else (es < 0).reshape(cfg.slice_n, cfg.slice_n)}
+    for name, fn in methods.items():
+        ds, _ = batched(fn, xs, need_grad=False)
+        dr, _ = batched(fn, xr, need_grad=False)
+        _, gn = batched(fn, xn, need_grad=True)
+        metrics["slice_x0"][name] = distance_metrics(ds, es, rr)
+        metrics["random"][name] = distance_metrics(dr, er, rr)
+        metrics["gradient_near"][name] = cosine_stats(gn, gt_near)
+        arrays[f"slice_{name}"] = ds.reshape(cfg.slice_n, cfg.slice_n).astype(np.float32)
+    # the paper's Figure 3 protocol: raw negated logit / raw regression, min-max normalised, unclipped
+    with torch.no_grad():
+        xt = torch.from_numpy(xs).float()
+        raw_logit = -torch.cat([nets["served"](xt[i:i + 32768], torch.full((len(xt[i:i + 32768]),), cal.radius))
+                                for i in range(0, len(xt), 32768)]).double().numpy()
+    arrays["slice_raw_logit"] = raw_logit.reshape(cfg.slice_n, cfg.slice_n).astype(np.float32)
+    metrics["paper_protocol"] = {
+        "slice_x0": {"logit_raw": paper_protocol_mae(raw_logit, es),
+                     "regression_raw": paper_protocol_mae(arrays["slice_regression"].reshape(-1).astype(np.float64), es)},
+        "note": "both raw fields min-max normalised over the x=0 slice, no clipping, no calibration (the paper's Figure 3)",
+    }
+    # the served gradient on a coarse slice for the quiver picture
+    xq = slice_points(cfg.quiver_n, lo, hi, x0=0.0)
+    for name in ("bisection", "logit"):
+        _, gq = batched(methods[name], xq, need_grad=True)
+        arrays[f"quiver_{name}"] = gq[:, 1:].reshape(cfg.quiver_n, cfg.quiver_n, 2).astype(np.float32)
+    return metrics, arrays
+
+
+def choose_method(metrics: dict) -> tuple[str, str]:
+    """Serve the method with the lower clipped world MAE over random points; say why."""
+    a, b = metrics["random"]["logit"]["mae_world_clipped"], metrics["random"]["bisection"]["mae_world_clipped"]
+    m = "bisection" if b <= a else "logit"
+    return m, (f"lower MAE over {metrics['random'][m]['n']} random points, both fields clipped to the trained "
+               f"radius range (bisection {b:.4f}, logit {a:.4f} world units)")
+
+
+# --- the command ------------------------------------------------------------------------------
+
+def run_bake(name: str, nerf_dir: Path, out: Path, work: Path, cfg: PipelineConfig, data: str | None,
+             threshold: float | None, reuse: bool, argv: list[str], report_dir: Path | None) -> dict:
+    from ..scene import DistanceSettings, write_scene
+
+    t_all = time.time()
+    timings: dict[str, float] = {}
+    torch.set_num_threads(cfg.threads)
+    work.mkdir(parents=True, exist_ok=True)
+    if out.name != name:
+        raise SystemExit(f"--out {out}: the scene directory's name must be the scene name {name!r}")
+
+    t = time.time()
+    model, grid, _, nerf_meta = load_nerf(nerf_dir)
+    nerf_sha = sha256(nerf_dir / NERF_WEIGHTS)
+    norm = Normalisation(centre=(0.0, 0.0, 0.0), scale=0.5 * (cfg.bake.hi - cfg.bake.lo))
+    if data is None:
+        data = nerf_meta.get("training", {}).get("config", {}).get("data", "../shared/data/lego")
+    baked = stage_bake(model, grid, nerf_sha, cfg.bake, work, reuse)
+    timings["bake_s"] = round(time.time() - t, 1)
+    log(f"bake: {baked.evaluated} of {cfg.bake.res ** 3} cells inside the NeRF grid evaluated, {len(baked.cells)} "
+        f"at density >= {baked.floor}; {timings['bake_s']} s")
+
+    t = time.time()
+    th = stage_threshold(baked, data, threshold, cfg, work)
+    truth = baked.truth(float(th["chosen"]))
+    timings["threshold_and_truth_s"] = round(time.time() - t, 1)
+    log(f"ground truth: {len(truth.points)} surface voxels in the kd-tree; {timings['threshold_and_truth_s']} s")
+
+    curve_set = ValidationSet.draw(truth, norm, cfg.served, cfg.curve_n, seed=1001)
+    acc_set = ValidationSet.draw(truth, norm, cfg.served, cfg.acc_n, seed=12345)
+    rr = RadiusRange.of(norm, cfg.served)
+
+    t = time.time()
+    probe = ValidationProbe.draw(truth, norm, cfg, curve_set)
+    if cfg.sigma is None:
+        sigma, sigma_rec = stage_sigma(model, truth, norm, cfg, probe, rr)
+    else:
+        sigma, sigma_rec = float(cfg.sigma), {"chosen": float(cfg.sigma), "rule": "given (--sigma)", "sweep": []}
+    if cfg.control:
+        sigma_rec["control_random_trunk"] = stage_control(model, truth, norm, cfg, sigma, probe, rr)
+    timings["sigma_sweep_s"] = round(time.time() - t, 1)
+    log(f"encoding sigma {sigma:g} ({sigma_rec['rule']})")
+
+    t = time.time()
+    studies = {"0": stage_study(model, truth, norm, cfg, 0.0, curve_set, acc_set)}
+    if cfg.study_at_served_sigma and sigma != 0.0:
+        studies[f"{sigma:g}"] = stage_study(model, truth, norm, cfg, sigma, curve_set, acc_set)
+    timings["study_s"] = round(time.time() - t, 1)
+
+    t = time.time()
+    served_cfg = replace(cfg.served, encoding_sigma=sigma)
+    served, s_sum = train_head(model, truth, norm, served_cfg, desc=f"served head k={cfg.served.k} sigma={sigma:g}",
+                               on_epoch=lambda e, n: {"val_acc": accuracy_on(n, curve_set)})
+    served_acc = accuracy_on(served, acc_set)
+    save_head(served, s_sum, work / "heads" / "served.safetensors")
+    timings["served_head_s"] = round(time.time() - t, 1)
+    log(f"served head k={cfg.served.k}: held-out accuracy {served_acc:.4f} ({s_sum['wall_s']} s)")
+
+    t = time.time()
+    base, b_sum = train_head(model, truth, norm, cfg.baseline(sigma), desc="baseline (MSE regression)")
+    save_head(base, b_sum, work / "heads" / "baseline.safetensors")
+    timings["baseline_head_s"] = round(time.time() - t, 1)
+
+    t = time.time()
+    radii = [norm.scale * r for r in cfg.logit_radii_normalised]
+    cal, cal_table = fit_logit_calibration(served, truth, norm, rr, radii, cfg.calib_n, seed=2002)
+    log(f"logit calibration: radius {cal.radius:.4f}, d = {cal.scale:.5f} * (-logit) + {cal.offset:.5f}")
+    if cal.scale <= 0:
+        raise SystemExit(f"logit calibration has a non-positive scale {cal.scale}: the head is not monotone in distance")
+    metrics_eval, arrays = evaluate_fields({"served": served, "baseline": base}, cal, truth, norm, rr, cfg)
+    method, why = choose_method(metrics_eval)
+    timings["evaluate_s"] = round(time.time() - t, 1)
+    log(f"serving distance method {method!r}: {why}")
+
+    curves = {f"s{sg}_k{k}": v["curve"] for sg, st in studies.items() for k, v in st.items()}
+    curves["served"] = [[h["epoch"], h["val_acc"]] for h in s_sum["history"]]
+    np.savez(work / EVAL_FILE, **arrays,
+             **{f"curve_{k}": np.asarray(v, dtype=np.float64) for k, v in curves.items()})
+
+    summary_metrics = {
+        "served": {"k": cfg.served.k, "encoding_sigma": sigma, "held_out_accuracy": served_acc, "acc_samples": cfg.acc_n},
+        "attachment_study": {f"sigma={sg}": {k: v["val_acc"] for k, v in st.items()} for sg, st in studies.items()},
+        "encoding_sigma": {k: v for k, v in sigma_rec.items() if k != "head"},
+        "distance_method": method,
+        "distance": {m: {"slice_x0": metrics_eval["slice_x0"][m], "random": metrics_eval["random"][m]}
+                     for m in ("bisection", "logit", "regression")},
+        "paper_protocol": metrics_eval["paper_protocol"],
+        "gradient_cosine_near": metrics_eval["gradient_near"],
+        "density_threshold": {k: th[k] for k in ("chosen", "rule", "kept", "chosen_iou", "held_out") if k in th},
+    }
+    timings["total_s"] = round(time.time() - t_all, 1)
+    full = {
+        "name": name, "argv": argv, "config": cfg.to_dict(), "timings": timings,
+        "nerf": {"dir": str(nerf_dir), "sha256": nerf_sha, "provenance": nerf_meta.get("provenance"),
+                 "training_summary": nerf_meta.get("training", {}).get("summary"),
+                 "test_psnr": nerf_meta.get("eval") or nerf_meta.get("test_psnr")},
+        "bake": {"res": baked.res, "evaluated": baked.evaluated, "stored": int(len(baked.cells)), "floor": baked.floor,
+                 "wall_s": baked.wall_s, "surface_voxels": int(len(truth.points))},
+        "threshold": th, "studies": studies, "sigma": sigma_rec,
+        "served_training": {k: v for k, v in s_sum.items() if k != "history"},
+        "baseline_training": {k: v for k, v in b_sum.items() if k != "history"},
+        "calibration": {"chosen": cal.to_dict(), "sweep": cal_table},
+        "distance_choice": {"method": method, "why": why},
+        "metrics": summary_metrics, "evaluation": metrics_eval,
+        "radius_range_world": [rr.lo, rr.hi],
+        "machine": {"python": platform.python_version(), "torch": torch.__version__, "threads": cfg.threads,
+                    "processor": platform.processor() or platform.machine()},
+        "git_commit": git_commit(),
+    }
+
+    rmp_defaults = _rmp_defaults()
+    provenance = {
+        "command": "nerfgrad " + " ".join(argv), "git_commit": full["git_commit"],
+        "nerf": {"dir": str(nerf_dir), "sha256": nerf_sha, "provenance": nerf_meta.get("provenance")},
+        "bake": {"res": baked.res, "box": [cfg.bake.lo, cfg.bake.hi], "density_threshold": th["chosen"],
+                 "threshold_rule": th["rule"], "kept_cells": th["kept"], "surface_voxels": int(len(truth.points))},
+        "distance_choice": why,
+        "timings_s": timings,
+    }
+    provenance["trunk"] = {"encoding_sigma": sigma, "note": "the NeRF's layers 1..k with the encoding low-passed by "
+                           "exp(-(2^l sigma)^2/2) folded into the columns that read it (head.Trunk.from_nerf)"}
+    scene_dir = write_scene(out.parent, name, served, served_cfg, norm,
+                            DistanceSettings(method=method, logit_calibration=cal, bisection_steps=cfg.bisection_steps),
+                            rmp=rmp_defaults, provenance=provenance, metrics=summary_metrics,
+                            units="Lego world units (the data set's camera-pose frame)" if name == "lego" else "scene units")
+    full["scene_dir"] = str(scene_dir)
+    (work / METRICS_FILE).write_text(json.dumps(full, indent=2) + "\n")
+    log(f"wrote {scene_dir} and {work / METRICS_FILE}; total {timings['total_s']} s")
+    if report_dir is not None:
+        from .report import write_report
+
+        write_report(name, work, report_dir)
+    return full
+
+
+def _rmp_defaults() -> dict:
+    """The planning engineer's defaults, if rmp.py provides them (else empty: the planner fills it)."""
+    try:
+        from ..rmp import RmpParams
+    except ImportError:
+        return {}
+    return RmpParams().to_dict()
+
+
+def _bake_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="nerfgrad bake", description="Turn a NeRF artifact into a served scene "
+                                "(density bake, threshold, ground truth, heads, evaluation, scene.json, report).")
+    p.add_argument("name", help="scene name, e.g. lego")
+    p.add_argument("--quick", action="store_true", help="smoke mode: 160^3 bake, short heads, writes under runs/")
+    p.add_argument("--nerf", default=None, help="NeRF artifact dir (default scenes/<name>/nerf)")
+    p.add_argument("--out", default=None, help="scene dir to write (default scenes/<name>; with --quick runs/bake-<name>-quick/scenes/<name>)")
+    p.add_argument("--work", default=None, help="work dir for the bake and metrics (default runs/bake-<name>[-quick])")
+    p.add_argument("--report", default=None, help="report dir (default reports/; with --quick <work>/report)")
+    p.add_argument("--no-report", action="store_true")
+    p.add_argument("--data", default=None, help="NeRF-synthetic data set for the masks (default: the NeRF's training data)")
+    p.add_argument("--threshold", type=float, default=None, help="fix the density threshold instead of choosing it")
+    p.add_argument("--res", type=int, default=None, help="bake grid resolution (default 500, quick 160)")
+    p.add_argument("--k", type=int, default=None, help="attachment depth of the served head (default 2)")
+    p.add_argument("--sigma", type=float, default=None,
+                   help="encoding low-pass sigma of the served head, world units (default: chosen by a validation sweep)")
+    p.add_argument("--rebake", action="store_true", help="bake again even if the work dir has a matching bake")
+    p.add_argument("--threads", type=int, default=2)
+    return p
+
+
+def main_bake(argv: list[str] | None = None) -> int:
+    """`nerfgrad bake NAME [--quick] [--nerf DIR] [--out DIR] [--work DIR]`."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    a = _bake_parser().parse_args(argv)
+    from ..scene import check_scene_name
+
+    name = check_scene_name(a.name)
+    cfg = (PipelineConfig.quick() if a.quick else PipelineConfig.full()).with_threads(a.threads)
+    if a.res:
+        cfg = replace(cfg, bake=replace(cfg.bake, res=a.res))
+    if a.k:
+        cfg = replace(cfg, served=replace(cfg.served, k=a.k))
+    if a.sigma is not None:
+        cfg = replace(cfg, sigma=a.sigma)
+    suffix = "-quick" if a.quick else ""
+    work = Path(a.work or f"runs/bake-{name}{suffix}")
+    out = Path(a.out or (work / "scenes" / name if a.quick else Path("scenes") / name))
+    nerf = Path(a.nerf or Path("scenes") / name / "nerf")
+    report = None if a.no_report else Path(a.report or (work / "report" if a.quick else "reports"))
+    run_bake(name, nerf, out, work, cfg, a.data, a.threshold, reuse=not a.rebake,
+             argv=["bake", *argv], report_dir=report)
+    return 0
+
+
+def main_report(argv: list[str] | None = None) -> int:
+    """`nerfgrad report NAME [--work DIR] [--out DIR]`: regenerate reports/NAME.md and its pictures."""
+    p = argparse.ArgumentParser(prog="nerfgrad report", description="Regenerate the scene's report from its bake's work dir.")
+    p.add_argument("name")
+    p.add_argument("--work", default=None, help="work dir of the bake (default runs/bake-<name>)")
+    p.add_argument("--out", default="reports", help="where <name>.md and its figures go")
+    a = p.parse_args(argv)
+    from ..scene import check_scene_name
+    from .report import write_report
+
+    name = check_scene_name(a.name)
+    path = write_report(name, Path(a.work or f"runs/bake-{name}"), Path(a.out))
+    print(f"wrote {path}")
+    return 0
