@@ -1,0 +1,456 @@
+"""The scene artifact: one format, one writer, one validating loader.
+
+A scene is a read-only directory ``<scenes_dir>/<name>/`` holding
+
+- ``scene.json``: everything but the weights (format version, name, units, world bounds, the
+  world-to-unit-cube normalisation, trunk architecture and attachment depth k, head
+  architecture, trained radius range, distance settings, default motion-policy parameters,
+  provenance and metrics);
+- ``geometry.safetensors``: the :class:`~nerfgrad.occupancy.head.GeometryNet` weights, keys
+  ``trunk.*`` (NeRF point layers 1..k) and ``head.*`` (l_ir and l_add).
+
+Why this shape: the server must load only JSON and safetensors (nothing that unpickles), every
+producer (tests, the baking pipeline, imports) must write the same thing, so there is exactly
+one :func:`write_scene`, and it validates what it writes with the same parser that
+:func:`load_scene` uses. ``GeometryNet.radius_scale`` is *not* stored in the weights: it is
+``1 / radius_range.world[1]`` by construction, so scene.json is its single source of truth.
+
+Scene names match :data:`SCENE_NAME_RE` and are checked before any path is built from them.
+Units: every length in scene.json except ``radius_range.normalised`` is in world (scene) units.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+import os
+import re
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Mapping
+
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+
+from . import __version__
+from .nerf.model import NerfConfig
+from .occupancy.head import GeometryNet, HeadConfig, LogitCalibration
+# Normalisation lives with the head trainer; it is a plain dataclass (see the report: it belongs
+# in a model-level module so that serving imports nothing from training).
+from .occupancy.training import HeadTrainConfig, Normalisation
+
+FORMAT_VERSION = 1
+SCENE_JSON = "scene.json"
+WEIGHTS = "geometry.safetensors"
+SCENE_NAME_RE = re.compile(r"^[a-z0-9][a-z0-9_-]{0,63}$")
+METHODS = ("bisection", "logit")
+MAX_BISECTION_STEPS = 40  # float32 radii stop changing long before this
+_TOP_LEVEL = ("format_version", "name", "units", "bounds", "normalisation", "trunk", "head", "radius_range",
+              "distance", "rmp", "provenance", "metrics")
+
+
+class SceneError(ValueError):
+    """A scene directory that cannot be served. The message names the file and the field."""
+
+
+def check_scene_name(name: object) -> str:
+    """Return ``name`` if it is a valid scene name, else raise :class:`SceneError`.
+
+    Called before any path is joined, so ``..``, ``/`` and the like never reach the filesystem.
+    """
+    if not isinstance(name, str) or not SCENE_NAME_RE.fullmatch(name):
+        raise SceneError(f"invalid scene name {name!r}: must match {SCENE_NAME_RE.pattern}")
+    return name
+
+
+def default_scenes_dir() -> Path:
+    """Where scenes live unless told otherwise.
+
+    ``$NERFGRAD_SCENES`` if set; else the repository's ``scenes/`` when running from a checkout
+    (service/nerfgrad/scene.py -> ../../scenes); else ``./scenes`` (an installed package has no
+    repository next to it, e.g. in a container whose working directory holds the scenes).
+    """
+    env = os.environ.get("NERFGRAD_SCENES")
+    if env:
+        return Path(env)
+    repo = Path(__file__).resolve().parents[2] / "scenes"
+    return repo if repo.is_dir() else Path.cwd() / "scenes"
+
+
+# --- the metadata types ------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Bounds:
+    """Axis-aligned world box that holds every obstacle of the scene (world units)."""
+
+    lo: tuple[float, float, float]
+    hi: tuple[float, float, float]
+
+    @staticmethod
+    def of(norm: Normalisation) -> "Bounds":
+        """The normalisation cube centre +- scale: the region the head was trained on."""
+        c, s = norm.centre, norm.scale
+        return Bounds(tuple(float(ci - s) for ci in c), tuple(float(ci + s) for ci in c))  # type: ignore[arg-type]
+
+    def to_dict(self) -> dict:
+        return {"lo": list(self.lo), "hi": list(self.hi)}
+
+
+@dataclass(frozen=True)
+class RadiusRange:
+    """The radius range the head was trained on: normalised (as in the paper) and in world units.
+
+    Occupancy queries must use radii inside ``world``; bisection distances are clamped to it.
+    """
+
+    normalised: tuple[float, float]
+    world: tuple[float, float]
+
+    def to_dict(self) -> dict:
+        return {"normalised": list(self.normalised), "world": list(self.world)}
+
+
+@dataclass(frozen=True)
+class DistanceSettings:
+    """How the scene turns the head into a metric distance.
+
+    method: ``"bisection"`` (the radius where P(obstacle within r) = 0.5, metric by
+    construction, gradient by the implicit function theorem) or ``"logit"`` (the paper's
+    ``scale * (-lambda(x, radius)) + offset``). Both stay selectable per request; ``method`` is
+    the default. ``scale`` must be positive so that the gradient keeps pointing away from
+    obstacles.
+    """
+
+    method: str
+    logit_calibration: LogitCalibration
+    bisection_steps: int = 16
+
+    def to_dict(self) -> dict:
+        return {"method": self.method, "logit_calibration": self.logit_calibration.to_dict(),
+                "bisection": {"steps": self.bisection_steps}}
+
+
+@dataclass(frozen=True, eq=False)
+class Scene:
+    """A loaded, validated scene: its metadata and its network (eval mode, no parameter grads)."""
+
+    name: str
+    path: Path
+    units: str
+    bounds: Bounds
+    normalisation: Normalisation
+    nerf_config: NerfConfig
+    k: int
+    head_config: HeadConfig
+    radius_range: RadiusRange
+    distance: DistanceSettings
+    net: GeometryNet = field(repr=False)
+    rmp: Mapping[str, Any] = field(default_factory=dict, repr=False)
+    provenance: Mapping[str, Any] = field(default_factory=dict, repr=False)
+    metrics: Mapping[str, Any] = field(default_factory=dict, repr=False)
+    format_version: int = FORMAT_VERSION
+
+    def metadata(self) -> dict:
+        """scene.json's content as a fresh dict (what ``GET /scenes/{scene}`` returns)."""
+        return {
+            "format_version": self.format_version,
+            "name": self.name,
+            "units": self.units,
+            "bounds": self.bounds.to_dict(),
+            "normalisation": {"centre": list(self.normalisation.centre), "scale": self.normalisation.scale},
+            "trunk": {"nerf": self.nerf_config.to_dict(), "k": self.k},
+            "head": self.head_config.to_dict(),
+            "radius_range": self.radius_range.to_dict(),
+            "distance": self.distance.to_dict(),
+            "rmp": copy.deepcopy(dict(self.rmp)),
+            "provenance": copy.deepcopy(dict(self.provenance)),
+            "metrics": copy.deepcopy(dict(self.metrics)),
+        }
+
+
+# --- scene.json parsing ------------------------------------------------------------------------
+
+class _Reader:
+    """Typed field access whose errors say ``<file>: field '<a.b.c>': <what is wrong>``."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+
+    def fail(self, where: str, msg: str) -> SceneError:
+        return SceneError(f"{self.path}: field '{where}': {msg}")
+
+    def get(self, obj: dict, key: str, where: str) -> Any:
+        if key not in obj:
+            raise self.fail(f"{where}.{key}".lstrip("."), "missing")
+        return obj[key]
+
+    def obj(self, obj: dict, key: str, where: str = "") -> dict:
+        v = self.get(obj, key, where)
+        if not isinstance(v, dict):
+            raise self.fail(f"{where}.{key}".lstrip("."), f"expected an object, got {type(v).__name__}")
+        return v
+
+    def num(self, obj: dict, key: str, where: str = "", *, positive: bool = False) -> float:
+        name = f"{where}.{key}".lstrip(".")
+        v = self.get(obj, key, where)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise self.fail(name, f"expected a finite number, got {v!r}")
+        if positive and v <= 0:
+            raise self.fail(name, f"must be > 0, got {v!r}")
+        return float(v)
+
+    def int_(self, obj: dict, key: str, where: str = "", lo: int = 0, hi: int | None = None) -> int:
+        name = f"{where}.{key}".lstrip(".")
+        v = self.get(obj, key, where)
+        if isinstance(v, bool) or not isinstance(v, int):
+            raise self.fail(name, f"expected an integer, got {v!r}")
+        if v < lo or (hi is not None and v > hi):
+            raise self.fail(name, f"must be in {lo}..{hi if hi is not None else 'inf'}, got {v}")
+        return v
+
+    def vec(self, obj: dict, key: str, where: str = "", n: int = 3) -> tuple[float, ...]:
+        name = f"{where}.{key}".lstrip(".")
+        v = self.get(obj, key, where)
+        if (not isinstance(v, list) or len(v) != n
+                or not all(isinstance(a, (int, float)) and not isinstance(a, bool) and math.isfinite(a) for a in v)):
+            raise self.fail(name, f"expected {n} finite numbers, got {v!r}")
+        return tuple(float(a) for a in v)
+
+    def str_(self, obj: dict, key: str, where: str = "") -> str:
+        v = self.get(obj, key, where)
+        if not isinstance(v, str) or not v:
+            raise self.fail(f"{where}.{key}".lstrip("."), f"expected a non-empty string, got {v!r}")
+        return v
+
+
+@dataclass(frozen=True)
+class _Meta:
+    name: str
+    units: str
+    bounds: Bounds
+    normalisation: Normalisation
+    nerf_config: NerfConfig
+    k: int
+    head_config: HeadConfig
+    radius_range: RadiusRange
+    distance: DistanceSettings
+    rmp: dict
+    provenance: dict
+    metrics: dict
+
+
+def _parse_meta(meta: Any, path: Path) -> _Meta:
+    """Validate every field of scene.json. The single place that knows the format."""
+    rd = _Reader(path)
+    if not isinstance(meta, dict):
+        raise SceneError(f"{path}: expected a JSON object at the top level")
+    unknown = sorted(set(meta) - set(_TOP_LEVEL))
+    if unknown:
+        raise rd.fail(unknown[0], f"unknown field (known: {', '.join(_TOP_LEVEL)})")
+    version = rd.int_(meta, "format_version")
+    if version != FORMAT_VERSION:
+        raise rd.fail("format_version", f"unsupported version {version} (this server reads {FORMAT_VERSION})")
+    name = rd.str_(meta, "name")
+    if not SCENE_NAME_RE.fullmatch(name):
+        raise rd.fail("name", f"{name!r} does not match {SCENE_NAME_RE.pattern}")
+    units = rd.str_(meta, "units")
+
+    nm = rd.obj(meta, "normalisation")
+    norm = Normalisation(centre=rd.vec(nm, "centre", "normalisation"),  # type: ignore[arg-type]
+                         scale=rd.num(nm, "scale", "normalisation", positive=True))
+
+    b = rd.obj(meta, "bounds")
+    bounds = Bounds(rd.vec(b, "lo", "bounds"), rd.vec(b, "hi", "bounds"))  # type: ignore[arg-type]
+    cube = Bounds.of(norm)
+    tol = 1e-6 * norm.scale
+    for i in range(3):
+        if not bounds.lo[i] < bounds.hi[i]:
+            raise rd.fail("bounds", f"lo must be below hi on every axis, got lo={list(bounds.lo)} hi={list(bounds.hi)}")
+        if bounds.lo[i] < cube.lo[i] - tol or bounds.hi[i] > cube.hi[i] + tol:
+            raise rd.fail("bounds", f"{bounds.to_dict()} leaves the normalisation cube {cube.to_dict()}, "
+                                    "where the head was never trained")
+
+    tr = rd.obj(meta, "trunk")
+    nc = rd.obj(tr, "nerf", "trunk")
+    depth = rd.int_(nc, "depth", "trunk.nerf", 1, 64)
+    width = rd.int_(nc, "width", "trunk.nerf", 1, 4096)
+    pos = rd.int_(nc, "pos_freqs", "trunk.nerf", 0, 32)
+    dirf = rd.int_(nc, "dir_freqs", "trunk.nerf", 0, 32)
+    skips = rd.get(nc, "skips", "trunk.nerf")
+    if not isinstance(skips, list) or not all(isinstance(s, int) and not isinstance(s, bool) and 0 <= s < depth
+                                              for s in skips):
+        raise rd.fail("trunk.nerf.skips", f"expected a list of layer indices in 0..{depth - 1}, got {skips!r}")
+    nerf_config = NerfConfig(depth=depth, width=width, pos_freqs=pos, dir_freqs=dirf, skips=tuple(skips))
+    k = rd.int_(tr, "k", "trunk", 1, depth)
+
+    hd = rd.obj(meta, "head")
+    rw = rd.int_(hd, "radius_width", "head", 1, 4096)
+    ah = rd.get(hd, "add_hidden", "head")
+    if not isinstance(ah, list) or not all(isinstance(h, int) and not isinstance(h, bool) and 1 <= h <= 4096 for h in ah):
+        raise rd.fail("head.add_hidden", f"expected a list of layer widths in 1..4096, got {ah!r}")
+    head_config = HeadConfig(radius_width=rw, add_hidden=tuple(ah))
+
+    rr = rd.obj(meta, "radius_range")
+    rn = rd.vec(rr, "normalised", "radius_range", 2)
+    rw_ = rd.vec(rr, "world", "radius_range", 2)
+    if not 0 < rn[0] < rn[1]:
+        raise rd.fail("radius_range.normalised", f"expected 0 < min < max, got {list(rn)}")
+    expect = (rn[0] * norm.scale, rn[1] * norm.scale)
+    if any(abs(a - e) > 1e-6 * max(1.0, abs(e)) for a, e in zip(rw_, expect)):
+        raise rd.fail("radius_range.world", f"{list(rw_)} is not normalised * normalisation.scale = {list(expect)}")
+    radius_range = RadiusRange(rn, rw_)  # type: ignore[arg-type]
+
+    ds = rd.obj(meta, "distance")
+    method = rd.get(ds, "method", "distance")
+    if method not in METHODS:
+        raise rd.fail("distance.method", f"expected one of {list(METHODS)}, got {method!r}")
+    lc = rd.obj(ds, "logit_calibration", "distance")
+    cal = LogitCalibration(radius=rd.num(lc, "radius", "distance.logit_calibration"),
+                           scale=rd.num(lc, "scale", "distance.logit_calibration", positive=True),
+                           offset=rd.num(lc, "offset", "distance.logit_calibration"))
+    if not rw_[0] <= cal.radius <= rw_[1]:
+        raise rd.fail("distance.logit_calibration.radius",
+                      f"{cal.radius} outside the trained radius range {list(rw_)} (world units)")
+    bis = rd.obj(ds, "bisection", "distance")
+    steps = rd.int_(bis, "steps", "distance.bisection", 1, MAX_BISECTION_STEPS)
+    distance = DistanceSettings(method=method, logit_calibration=cal, bisection_steps=steps)
+
+    extras = {}
+    for key in ("rmp", "provenance", "metrics"):
+        extras[key] = rd.obj(meta, key)
+    return _Meta(name=name, units=units, bounds=bounds, normalisation=norm, nerf_config=nerf_config, k=k,
+                 head_config=head_config, radius_range=radius_range, distance=distance, **extras)
+
+
+def _expected_tensors(net: GeometryNet) -> dict[str, torch.Tensor]:
+    return {k: v for k, v in net.state_dict().items() if k != "radius_scale"}
+
+
+def _build_net(m: _Meta) -> GeometryNet:
+    return GeometryNet(m.nerf_config, m.k, m.head_config, radius_scale=1.0 / m.radius_range.world[1])
+
+
+# --- public API --------------------------------------------------------------------------------
+
+def list_scenes(scenes_dir: str | Path) -> list[str]:
+    """Sorted names of the directories under ``scenes_dir`` that have a valid name and a scene.json.
+
+    Other entries (README files, hidden directories, a NeRF's working directory) are skipped.
+    """
+    d = Path(scenes_dir)
+    if not d.is_dir():
+        return []
+    return sorted(p.name for p in d.iterdir()
+                  if SCENE_NAME_RE.fullmatch(p.name) and (p / SCENE_JSON).is_file())
+
+
+def load_scene(scenes_dir: str | Path, name: str) -> Scene:
+    """Load and validate ``<scenes_dir>/<name>``; every failure is a :class:`SceneError` naming the
+    file and the field (or tensor) at fault."""
+    check_scene_name(name)
+    d = Path(scenes_dir) / name
+    meta_path, w_path = d / SCENE_JSON, d / WEIGHTS
+    for p in (meta_path, w_path):
+        if not p.is_file():
+            raise SceneError(f"{p}: missing")
+    try:
+        raw = json.loads(meta_path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise SceneError(f"{meta_path}: not valid JSON ({e})") from e
+    m = _parse_meta(raw, meta_path)
+    if m.name != name:
+        raise SceneError(f"{meta_path}: field 'name': {m.name!r} does not match its directory {name!r}")
+
+    try:
+        tensors = load_file(str(w_path))
+    except (SafetensorError, OSError, ValueError) as e:
+        raise SceneError(f"{w_path}: not a readable safetensors file ({e})") from e
+    net = _build_net(m)
+    expected = _expected_tensors(net)
+    missing = sorted(set(expected) - set(tensors))
+    unexpected = sorted(set(tensors) - set(expected))
+    if missing or unexpected:
+        raise SceneError(f"{w_path}: tensors do not match {meta_path.name} fields 'trunk' and 'head' "
+                         f"(missing {missing[:4]}, unexpected {unexpected[:4]})")
+    for key, ref in expected.items():
+        t = tensors[key]
+        if t.dtype != torch.float32:
+            raise SceneError(f"{w_path}: tensor '{key}': dtype {t.dtype}, expected float32")
+        if tuple(t.shape) != tuple(ref.shape):
+            raise SceneError(f"{w_path}: tensor '{key}': shape {list(t.shape)} does not match "
+                             f"{meta_path.name} ({list(ref.shape)} from fields 'trunk' and 'head')")
+        if not torch.isfinite(t).all():
+            raise SceneError(f"{w_path}: tensor '{key}': contains NaN or inf")
+    net.load_state_dict(tensors, strict=False)  # radius_scale comes from scene.json, checked above
+    net.eval().requires_grad_(False)
+    return Scene(name=m.name, path=d, units=m.units, bounds=m.bounds, normalisation=m.normalisation,
+                 nerf_config=m.nerf_config, k=m.k, head_config=m.head_config, radius_range=m.radius_range,
+                 distance=m.distance, net=net, rmp=m.rmp, provenance=m.provenance, metrics=m.metrics)
+
+
+def write_scene(scenes_dir: str | Path, name: str, net: GeometryNet, train_config: HeadTrainConfig,
+                normalisation: Normalisation, distance: DistanceSettings, *,
+                rmp: Mapping[str, Any] | None = None, provenance: Mapping[str, Any] | None = None,
+                metrics: Mapping[str, Any] | None = None, units: str = "scene units",
+                bounds: Bounds | None = None) -> Path:
+    """Write ``<scenes_dir>/<name>/`` for a trained GeometryNet; the one writer every producer uses.
+
+    ``train_config`` gives the attachment depth, head architecture and the trained (normalised)
+    radius range; they are checked against ``net`` so a scene cannot claim what its weights are
+    not. ``bounds`` defaults to the normalisation cube (the region the head was trained on).
+    ``rmp`` holds the scene's default motion-policy parameters (may be empty), ``provenance``
+    where it came from (the head-training config is added under ``head_training``), ``metrics``
+    its evaluation. The metadata is validated by the loader's own parser before anything is
+    written, and both files are replaced atomically. Returns the scene directory.
+    """
+    check_scene_name(name)
+    if net.trunk.k != train_config.k:
+        raise SceneError(f"net has attachment depth k={net.trunk.k}, train_config says k={train_config.k}")
+    if net.head.config != train_config.head:
+        raise SceneError(f"net head {net.head.config} differs from train_config.head {train_config.head}")
+    norm = Normalisation(centre=tuple(float(c) for c in normalisation.centre),  # type: ignore[arg-type]
+                         scale=float(normalisation.scale))
+    rr = RadiusRange((float(train_config.r_min), float(train_config.r_max)),
+                     (float(train_config.r_min * norm.scale), float(train_config.r_max * norm.scale)))
+    want_scale = 1.0 / rr.world[1]
+    if abs(float(net.radius_scale) - want_scale) > 1e-5 * want_scale:
+        raise SceneError(f"net.radius_scale {float(net.radius_scale)} != 1 / (normalisation.scale * r_max) "
+                         f"= {want_scale}: the net was built for another normalisation or radius range")
+    prov = {"written_by": f"nerfgrad {__version__}", "head_training": train_config.to_dict(), **dict(provenance or {})}
+    meta = {
+        "format_version": FORMAT_VERSION,
+        "name": name,
+        "units": units,
+        "bounds": (bounds or Bounds.of(norm)).to_dict(),
+        "normalisation": {"centre": list(norm.centre), "scale": norm.scale},
+        "trunk": {"nerf": net.trunk.nerf_config.to_dict(), "k": net.trunk.k},
+        "head": net.head.config.to_dict(),
+        "radius_range": rr.to_dict(),
+        "distance": distance.to_dict(),
+        "rmp": dict(rmp or {}),
+        "provenance": prov,
+        "metrics": dict(metrics or {}),
+    }
+    out = Path(scenes_dir) / name
+    meta = json.loads(json.dumps(meta))  # exactly what will be read back (tuples -> lists); fails on non-JSON
+    _parse_meta(meta, out / SCENE_JSON)
+    out.mkdir(parents=True, exist_ok=True)
+    tensors = {k: v.detach().to(torch.float32).contiguous().clone() for k, v in _expected_tensors(net).items()}
+    _atomic(out / WEIGHTS, lambda p: save_file(tensors, p, metadata={"format": "nerfgrad-geometry",
+                                                                     "format_version": str(FORMAT_VERSION)}))
+    _atomic(out / SCENE_JSON, lambda p: Path(p).write_text(json.dumps(meta, indent=2) + "\n", encoding="utf-8"))
+    return out
+
+
+def _atomic(target: Path, write) -> None:
+    fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.")
+    os.close(fd)
+    try:
+        write(tmp)
+        os.replace(tmp, target)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)

@@ -1,0 +1,209 @@
+"""The engine on a real trained scene: values, the sign convention, gradients against finite
+differences of the served distance, the answer outside the bounds, batch invariance, sizes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from nerfgrad.demo import DEMO_TRUTH
+from nerfgrad.engine import Engine
+from nerfgrad.occupancy.head import logit_distance
+
+METHODS = ("bisection", "logit")
+
+
+def _near_sphere(n: int, seed: int = 0) -> tuple[torch.Tensor, np.ndarray]:
+    """Points 0.05..0.3 outside the demo's first sphere and its outward normals there."""
+    rng = np.random.default_rng(seed)
+    u = rng.normal(size=(n, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    x = np.array([0.5, 0.0, 0.0]) + (0.4 + rng.uniform(0.05, 0.3, n))[:, None] * u
+    return torch.from_numpy(x).float(), u
+
+
+def _truth_gradient(x: np.ndarray, h: float = 1e-4) -> np.ndarray:
+    e = np.eye(3)
+    return np.stack([(DEMO_TRUTH.signed_distance(x + h * e[i]) - DEMO_TRUTH.signed_distance(x - h * e[i])) / (2 * h)
+                     for i in range(3)], -1)
+
+
+def _fd_gradient(engine: Engine, x: torch.Tensor, method: str, h: float) -> torch.Tensor:
+    e = torch.eye(3)
+    return torch.stack([(engine.esdf(x + h * e[i], method) - engine.esdf(x - h * e[i], method)) / (2 * h)
+                        for i in range(3)], -1)
+
+
+def test_occupancy_is_the_heads_probability(engine: Engine) -> None:
+    x = torch.rand(512, 3) * 2.8 - 1.4
+    r = torch.rand(512) * (engine.r_max - engine.r_min) + engine.r_min
+    p = engine.occupancy(x, r)
+    assert p.dtype == torch.float32 and p.shape == (512,)
+    assert torch.equal(p, torch.sigmoid(engine.net(x, r)))  # the engine's (batch-invariant) net
+    assert torch.allclose(p, torch.sigmoid(engine.scene.net(x, r)), atol=1e-6)  # = the trained net, to rounding
+    # one radius for all equals the same radius given per point
+    assert torch.equal(engine.occupancy(x, 0.1), engine.occupancy(x, torch.full((512,), 0.1)))
+    # monotone in the radius where it matters: a bigger ball holds at least as much obstacle, mostly
+    assert (engine.occupancy(x, engine.r_max) >= engine.occupancy(x, engine.r_min) - 0.05).float().mean() > 0.95
+
+
+def test_occupancy_matches_the_ground_truth(engine: Engine) -> None:
+    rng = np.random.default_rng(3)
+    x = rng.uniform(-1.5, 1.5, size=(4000, 3))
+    r = rng.uniform(engine.r_min, engine.r_max, size=4000)
+    pred = engine.occupancy(x, r.astype(np.float32)).numpy() > 0.5
+    assert (pred == (DEMO_TRUTH.label(x, r) > 0.5)).mean() > 0.9
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_esdf_values(engine: Engine, method: str) -> None:
+    x, _ = _near_sphere(300)
+    d = engine.esdf(x, method)
+    assert d.dtype == torch.float32 and d.shape == (300,)
+    assert torch.equal(d, engine.gradient(x, method)[0])  # esdf and gradient serve one distance
+    if method == "bisection":
+        assert d.min() >= engine.r_min and d.max() <= engine.r_max
+    else:
+        assert torch.allclose(d, logit_distance(engine.scene.net, x, engine.scene.distance.logit_calibration), atol=1e-6)
+    truth = DEMO_TRUTH.signed_distance(x.numpy().astype(np.float64))
+    # the demo head is trained for seconds on a random trunk: metric to about a tenth of a unit
+    assert np.abs(d.numpy() - truth).mean() < 0.2
+    assert np.corrcoef(d.numpy(), truth)[0, 1] > 0.5
+
+
+def test_default_method_comes_from_the_scene(engine: Engine) -> None:
+    x, _ = _near_sphere(10)
+    assert engine.scene.distance.method == "bisection"
+    assert torch.equal(engine.esdf(x), engine.esdf(x, "bisection"))
+    with pytest.raises(ValueError, match="unknown distance method"):
+        engine.esdf(x, "magic")
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_gradient_points_away_from_obstacles(engine: Engine, method: str) -> None:
+    x, normal = _near_sphere(400)
+    _, g = engine.gradient(x, method)
+    truth = _truth_gradient(x.numpy().astype(np.float64))
+    assert np.allclose(np.linalg.norm(truth, axis=1), 1, atol=1e-3)
+    cos = (g.numpy() * truth).sum(-1) / np.linalg.norm(g.numpy(), axis=-1)
+    assert np.median(cos) > 0.5 and (cos > 0).mean() > 0.8
+
+
+@pytest.mark.parametrize("method", METHODS)
+@pytest.mark.parametrize("where", ["inside", "outside"])
+def test_gradient_matches_finite_differences_of_the_served_distance(engine: Engine, method: str, where: str) -> None:
+    """Central differences (h = 1e-4) of esdf against gradient. The head is a ReLU network, so a
+    few percent of points sit within h of a kink, where a difference quotient straddles two
+    linear pieces; everywhere else the two agree to float32 precision."""
+    x, _ = _near_sphere(400, seed=1)
+    if where == "outside":  # beyond the bounds box on one, two or three axes
+        rng = np.random.default_rng(2)
+        x = torch.from_numpy(rng.uniform(-1, 1, size=(400, 3)) * 1.45).float()
+        axes = torch.from_numpy(rng.uniform(size=(400, 3)) < 0.5)
+        axes[:, 0] = True
+        x = torch.where(axes, torch.sign(x) * (1.5 + torch.rand(400, 3) * 0.4), x)
+    d, g = engine.gradient(x, method)
+    fd = _fd_gradient(engine, x, method, h=1e-4)
+    if method == "bisection":
+        lo, hi = torch.tensor(engine.scene.bounds.lo), torch.tensor(engine.scene.bounds.hi)
+        p = torch.minimum(torch.maximum(x, lo), hi)
+        dp = engine.esdf(p, method)
+        # where the network's distance is clamped to the radius range it is constant, and the
+        # served gradient is the IFT direction there (documented), not the zero derivative
+        resolved = (dp > engine.r_min + 1e-3) & (dp < engine.r_max - 1e-3)
+        if where == "inside":
+            g, fd = g[resolved], fd[resolved]
+            assert len(g) > 250
+        else:
+            # the box faces are farther than r_max from every demo obstacle, so d(p) is clamped
+            # everywhere: check the part that grows away from the box (the clamped axes)
+            assert not resolved.any()
+            clamped = (x != p).float()
+            g, fd = g * clamped, fd * clamped
+    rel = (g - fd).norm(dim=-1) / g.norm(dim=-1)
+    assert (rel < 5e-2).float().mean() > 0.97 and rel.median() < 5e-3, (rel.median(), (rel < 5e-2).float().mean())
+
+
+def test_outside_the_bounds_is_a_safe_bound_never_an_extrapolation(engine: Engine) -> None:
+    lo, hi = torch.tensor(engine.scene.bounds.lo), torch.tensor(engine.scene.bounds.hi)
+    seen: list[torch.Tensor] = []
+    hook = engine.net.trunk.register_forward_pre_hook(lambda m, a: seen.append(a[0].detach().clone()))
+    try:
+        rng = np.random.default_rng(4)
+        x = torch.from_numpy(rng.uniform(-6, 6, size=(2000, 3))).float()
+        outside = ((x < lo) | (x > hi)).any(-1)
+        assert outside.float().mean() > 0.9
+        for method in METHODS:
+            d, g = engine.gradient(x, method)
+            assert torch.equal(engine.esdf(x, method), d)
+            p = torch.minimum(torch.maximum(x, lo), hi)
+            e = (x - p).norm(dim=-1)
+            dp = engine.esdf(p, method)
+            # |x - p| <= D <= |x - p| + d(p): never less than the distance to the box, never more
+            # than the triangle inequality allows
+            assert (d[outside] >= e[outside] - 1e-5).all()
+            assert (d[outside] <= e[outside] + dp[outside].clamp(min=0) + 1e-5).all()
+            # its gradient's component away from the box is |x-p| / sqrt(d(p)^2 + |x-p|^2): -> 1 far away
+            away = (g * (x - p)).sum(-1)[outside] / e[outside]
+            s = torch.sqrt(dp.clamp(min=0) ** 2 + e ** 2)[outside]
+            assert torch.allclose(away, e[outside] / s, atol=1e-5)
+            assert torch.isfinite(d).all() and torch.isfinite(g).all()
+        prob = engine.occupancy(x, 0.2)
+        assert torch.equal(prob[e > 0.2], torch.zeros(int((e > 0.2).sum())))
+        assert all(((s >= lo) & (s <= hi)).all() for s in seen), "the network saw a point outside its box"
+    finally:
+        hook.remove()
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_continuous_across_the_boundary(engine: Engine, method: str) -> None:
+    rng = np.random.default_rng(5)
+    y = torch.from_numpy(rng.uniform(-1.4, 1.4, size=(200, 2))).float()
+    face = torch.full((200, 1), 1.5)
+    inside = torch.cat((face - 1e-4, y), 1)
+    outside = torch.cat((face + 1e-4, y), 1)
+    assert (engine.esdf(inside, method) - engine.esdf(outside, method)).abs().max() < 2e-3
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+@pytest.mark.parametrize("method", METHODS)
+def test_a_point_gets_the_same_bits_alone_or_in_any_batch(engine: Engine, method: str, threads: int) -> None:
+    """What lets the batcher merge requests without changing answers (plain MKL matmuls fail this)."""
+    torch.set_num_threads(threads)
+    try:
+        x = torch.rand(5000, 3) * 3.4 - 1.7
+        d, g = engine.gradient(x, method)
+        e = engine.esdf(x, method)
+        p = engine.occupancy(x, 0.05)
+        for n in (1, 2, 3, 7, 16, 33, 64, 100, 1000):
+            for i in (0, 3, 17, 1001):
+                di, gi = engine.gradient(x[i:i + n], method)
+                assert torch.equal(di, d[i:i + n]) and torch.equal(gi, g[i:i + n]), (n, i)
+                assert torch.equal(engine.esdf(x[i:i + n], method), e[i:i + n]), (n, i)
+                assert torch.equal(engine.occupancy(x[i:i + n], 0.05), p[i:i + n]), (n, i)
+    finally:
+        torch.set_num_threads(1)
+
+
+def test_sizes_dtypes_and_shapes(engine: Engine) -> None:
+    for n in (1, 64):
+        d, g = engine.gradient(torch.zeros(n, 3))
+        assert d.shape == (n,) and g.shape == (n, 3) and d.dtype == g.dtype == torch.float32
+    big = np.random.default_rng(6).uniform(-2, 2, size=(100_000, 3))  # float64 numpy in, float32 out
+    d, g = engine.gradient(big)
+    assert d.shape == (100_000,) and g.shape == (100_000, 3) and torch.isfinite(g).all()
+    assert engine.occupancy(big, 0.1).shape == (100_000,)
+    for bad in (torch.zeros(4, 2), torch.zeros(0, 3), torch.zeros(3)):
+        with pytest.raises(ValueError, match=r"shape \(N, 3\)"):
+            engine.esdf(bad)
+    with pytest.raises(ValueError, match="radii"):
+        engine.occupancy(torch.zeros(4, 3), torch.zeros(3))
+
+
+def test_distance_and_gradient_is_the_policy_callable(engine: Engine) -> None:
+    x, _ = _near_sphere(16)
+    d, g = engine.distance_and_gradient(x.numpy())
+    assert isinstance(d, torch.Tensor) and d.shape == (16,) and g.shape == (16, 3)
+    d2, g2 = engine.gradient(x, engine.scene.distance.method)
+    assert torch.equal(d, d2) and torch.equal(g, g2)
