@@ -15,7 +15,6 @@ Usage: python proto/generate.py [OUT_DIR]   (default: the client package's _prot
 from __future__ import annotations
 
 import argparse
-import shutil
 import sys
 import tempfile
 from pathlib import Path

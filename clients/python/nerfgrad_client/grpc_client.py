@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import json
 import queue
-import threading
 from typing import Any, AsyncIterable, AsyncIterator, Iterable, Iterator, Mapping, Sequence
 
 import grpc

@@ -9,6 +9,7 @@ Units and signs: world units in and out; ``gradient`` points away from obstacles
 
 from __future__ import annotations
 
+import json
 from typing import Any, Mapping
 
 import httpx
@@ -39,10 +40,21 @@ def _retry_after(r: httpx.Response) -> float | None:
         return None
 
 
-def _check(r: httpx.Response) -> Any:
-    """The JSON body of a 2xx response, or the typed error of any other."""
+def _json_body(kw: dict[str, Any]) -> dict[str, Any]:
+    """Encode a ``json=`` body ourselves: NaN/inf go out as JSON's NaN/Infinity literals so that the
+    server's validation (the one place that judges values) rejects them with its own message,
+    rather than httpx refusing to encode them."""
+    body = kw.pop("json", None)
+    if body is not None:
+        kw["content"] = json.dumps(body, separators=(",", ":")).encode()
+        kw["headers"] = {**(kw.get("headers") or {}), "content-type": "application/json"}
+    return kw
+
+
+def _check(r: httpx.Response) -> httpx.Response:
+    """The response if it is a 2xx, else the typed error it carries."""
     if r.is_success:
-        return r.json()
+        return r
     try:
         problem = r.json() if "json" in r.headers.get("content-type", "") else {}
     except ValueError:
@@ -66,24 +78,6 @@ def _scene_info(d: Mapping[str, Any]) -> SceneInfo:
 
 class _Rest:
     """The REST contract: paths, request bodies and response parsing, transport-free."""
-
-    @staticmethod
-    def occupancy(points: Any, radius: float | None, radii: Any) -> dict:
-        if (radius is None) == (radii is None):
-            raise errors.InvalidArgumentError("give exactly one of radius and radii", status="client")
-        body: dict[str, Any] = {"points": _array(points, "points", 3)}
-        if radius is not None:
-            body["radius"] = float(radius)
-        else:
-            body["radii"] = _array(radii, "radii")
-        return body
-
-    @staticmethod
-    def points(points: Any, method: str | None) -> dict:
-        body: dict[str, Any] = {"points": _array(points, "points", 3)}
-        if method:
-            body["method"] = method
-        return body
 
     @staticmethod
     def rmp(position: Any, velocity: Any, goal: Any, params: Mapping[str, float] | None) -> dict:
@@ -136,6 +130,70 @@ def _f32(v: Any) -> np.ndarray:
     return np.asarray(v, dtype=np.float32)
 
 
+BINARY = "application/octet-stream"
+#: From this many points on, queries travel as raw float32 (REST's binary format) instead of
+#: JSON: several times less to encode and parse on both sides.
+BINARY_THRESHOLD = 2048
+
+
+class _Query:
+    """One geometry query as HTTP: JSON for small batches, raw float32 for large ones.
+
+    Binary format (see the server's API docs): a row-major little-endian float32 body with an
+    ``X-Shape: N,C`` header; ``radius`` and ``method`` become query parameters; with
+    ``Accept: application/octet-stream`` the answer comes back the same way (``X-Shape``).
+    """
+
+    def __init__(self, path: str, points: Any, *, method: str | None = None, radius: float | None = None,
+                 radii: Any = None, occupancy: bool = False, threshold: int = BINARY_THRESHOLD) -> None:
+        self.path = path
+        pts = np.asarray(points, dtype=np.float64)
+        if pts.shape == (3,):
+            pts = pts.reshape(1, 3)
+        if pts.ndim != 2 or pts.shape[1] != 3:
+            raise errors.InvalidArgumentError(f"points must have shape (N, 3), got {pts.shape}", status="client")
+        if occupancy and (radius is None) == (radii is None):
+            raise errors.InvalidArgumentError("give exactly one of radius and radii", status="client")
+        self.binary = pts.shape[0] >= threshold
+        self.json: dict[str, Any] | None = None
+        self.content: bytes | None = None
+        self.params: dict[str, Any] = {}
+        self.headers: dict[str, str] = {}
+        if not self.binary:
+            self.json = {"points": pts.tolist()}
+            if method:
+                self.json["method"] = method
+            if radius is not None:
+                self.json["radius"] = float(radius)
+            if radii is not None:
+                self.json["radii"] = np.asarray(radii, dtype=np.float64).reshape(-1).tolist()
+            return
+        cols = pts
+        if radii is not None:
+            r = np.asarray(radii, dtype=np.float64).reshape(-1)
+            if r.shape != (pts.shape[0],):
+                raise errors.InvalidArgumentError(f"radii must have one value per point ({pts.shape[0]}), got "
+                                                  f"{np.shape(radii)}", status="client")
+            cols = np.column_stack((pts, r))
+        self.content = np.ascontiguousarray(cols, dtype="<f4").tobytes()
+        self.headers = {"content-type": BINARY, "accept": BINARY, "x-shape": f"{cols.shape[0]},{cols.shape[1]}"}
+        if method:
+            self.params["method"] = method
+        if radius is not None:
+            self.params["radius"] = float(radius)
+
+    def parse(self, r: httpx.Response, fields: tuple[str, ...]) -> tuple[np.ndarray, ...]:
+        """The named response fields, float32: (N,) for scalars, (N, 3) for the gradient."""
+        if r.headers.get("content-type", "").startswith(BINARY):
+            shape = tuple(int(v) for v in r.headers["x-shape"].split(","))
+            a = np.frombuffer(r.content, dtype="<f4").reshape(shape)
+            if a.ndim == 1:
+                return (a,)
+            return (a[:, 0], np.ascontiguousarray(a[:, 1:4]))  # gradient: distance, gx, gy, gz
+        d = r.json()
+        return tuple(_f32(d[f]).reshape(-1, 3) if f == "gradient" else _f32(d[f]) for f in fields)
+
+
 def _transport_error(e: httpx.HTTPError) -> errors.NerfgradError:
     if isinstance(e, httpx.TimeoutException):
         return errors.DeadlineExceededError(f"timed out: {e}", status="timeout")
@@ -144,25 +202,36 @@ def _transport_error(e: httpx.HTTPError) -> errors.NerfgradError:
 
 class Client:
     """Blocking HTTP client. ``timeout`` (s) applies to each attempt; ``retries`` extra attempts on
-    503 or a failed connection, with exponential backoff from ``backoff`` seconds."""
+    503 or a failed connection, with exponential backoff from ``backoff`` seconds. Batches of
+    ``binary_threshold`` points or more travel as raw float32 rather than JSON."""
 
     def __init__(self, base_url: str = DEFAULT_URL, *, timeout: float | None = 10.0, retries: int = 3,
-                 backoff: float = 0.05, http: httpx.Client | None = None) -> None:
+                 backoff: float = 0.05, binary_threshold: int = BINARY_THRESHOLD,
+                 http: httpx.Client | None = None) -> None:
         self._http = http or httpx.Client(base_url=base_url, timeout=timeout)
+        self.binary_threshold = binary_threshold
         self.timeout = timeout
         self.retry = RetryPolicy(retries=retries, backoff=backoff)
 
-    def _call(self, method: str, path: str, body: Any = None, timeout: float | None = None) -> Any:
+    def _send(self, method: str, path: str, timeout: float | None, **kw: Any) -> httpx.Response:
         t = self.timeout if timeout is None else timeout
 
-        def once() -> Any:
+        def once() -> httpx.Response:
             try:
-                r = self._http.request(method, path, json=body, timeout=t)
+                r = self._http.request(method, path, timeout=t, **_json_body(dict(kw)))
             except httpx.HTTPError as e:
                 raise _transport_error(e) from None
             return _check(r)
 
         return self.retry.call(once)
+
+    def _call(self, method: str, path: str, body: Any = None, timeout: float | None = None) -> Any:
+        return self._send(method, path, timeout, json=body).json()
+
+    def _query(self, q: _Query, fields: tuple[str, ...], timeout: float | None) -> tuple[np.ndarray, ...]:
+        r = self._send("POST", q.path, timeout, json=q.json, content=q.content, params=q.params or None,
+                       headers=q.headers or None)
+        return q.parse(r, fields)
 
     def list_scenes(self, *, timeout: float | None = None) -> list[SceneInfo]:
         return [self.scene(n, timeout=timeout) for n in _Rest.scenes(self._call("GET", "/scenes", timeout=timeout))]
@@ -173,18 +242,20 @@ class Client:
     def occupancy(self, scene: str, points: Any, radius: float | None = None, *, radii: Any = None,
                   timeout: float | None = None) -> np.ndarray:
         """P(an obstacle within radius) at each of N points: (N,) float32."""
-        d = self._call("POST", f"/scenes/{scene}/occupancy", _Rest.occupancy(points, radius, radii), timeout)
-        return _f32(d["probability"])
+        q = _Query(f"/scenes/{scene}/occupancy", points, radius=radius, radii=radii, occupancy=True,
+                   threshold=self.binary_threshold)
+        return self._query(q, ("probability",), timeout)[0]
 
     def esdf(self, scene: str, points: Any, *, method: str | None = None, timeout: float | None = None) -> np.ndarray:
         """Obstacle distance at each of N points: (N,) float32, world units."""
-        return _f32(self._call("POST", f"/scenes/{scene}/esdf", _Rest.points(points, method), timeout)["distance"])
+        q = _Query(f"/scenes/{scene}/esdf", points, method=method, threshold=self.binary_threshold)
+        return self._query(q, ("distance",), timeout)[0]
 
     def gradient(self, scene: str, points: Any, *, method: str | None = None,
                  timeout: float | None = None) -> Distances:
         """Distance (N,) and its gradient (N, 3), pointing away from obstacles."""
-        d = self._call("POST", f"/scenes/{scene}/gradient", _Rest.points(points, method), timeout)
-        return Distances(_f32(d["distance"]), _f32(d["gradient"]).reshape(-1, 3))
+        q = _Query(f"/scenes/{scene}/gradient", points, method=method, threshold=self.binary_threshold)
+        return Distances(*self._query(q, ("distance", "gradient"), timeout))
 
     def rmp_step(self, scene: str, position: Any, velocity: Any, goal: Any,
                  params: Mapping[str, float] | None = None, *, timeout: float | None = None) -> RmpResult:
@@ -213,22 +284,32 @@ class AsyncClient:
     """The asyncio twin of :class:`Client` (same methods, awaited)."""
 
     def __init__(self, base_url: str = DEFAULT_URL, *, timeout: float | None = 10.0, retries: int = 3,
-                 backoff: float = 0.05, http: httpx.AsyncClient | None = None) -> None:
+                 backoff: float = 0.05, binary_threshold: int = BINARY_THRESHOLD,
+                 http: httpx.AsyncClient | None = None) -> None:
         self._http = http or httpx.AsyncClient(base_url=base_url, timeout=timeout)
+        self.binary_threshold = binary_threshold
         self.timeout = timeout
         self.retry = RetryPolicy(retries=retries, backoff=backoff)
 
-    async def _call(self, method: str, path: str, body: Any = None, timeout: float | None = None) -> Any:
+    async def _send(self, method: str, path: str, timeout: float | None, **kw: Any) -> httpx.Response:
         t = self.timeout if timeout is None else timeout
 
-        async def once() -> Any:
+        async def once() -> httpx.Response:
             try:
-                r = await self._http.request(method, path, json=body, timeout=t)
+                r = await self._http.request(method, path, timeout=t, **_json_body(dict(kw)))
             except httpx.HTTPError as e:
                 raise _transport_error(e) from None
             return _check(r)
 
         return await self.retry.acall(once)
+
+    async def _call(self, method: str, path: str, body: Any = None, timeout: float | None = None) -> Any:
+        return (await self._send(method, path, timeout, json=body)).json()
+
+    async def _query(self, q: _Query, fields: tuple[str, ...], timeout: float | None) -> tuple[np.ndarray, ...]:
+        r = await self._send("POST", q.path, timeout, json=q.json, content=q.content, params=q.params or None,
+                             headers=q.headers or None)
+        return q.parse(r, fields)
 
     async def list_scenes(self, *, timeout: float | None = None) -> list[SceneInfo]:
         names = _Rest.scenes(await self._call("GET", "/scenes", timeout=timeout))
@@ -239,18 +320,19 @@ class AsyncClient:
 
     async def occupancy(self, scene: str, points: Any, radius: float | None = None, *, radii: Any = None,
                         timeout: float | None = None) -> np.ndarray:
-        d = await self._call("POST", f"/scenes/{scene}/occupancy", _Rest.occupancy(points, radius, radii), timeout)
-        return _f32(d["probability"])
+        q = _Query(f"/scenes/{scene}/occupancy", points, radius=radius, radii=radii, occupancy=True,
+                   threshold=self.binary_threshold)
+        return (await self._query(q, ("probability",), timeout))[0]
 
     async def esdf(self, scene: str, points: Any, *, method: str | None = None,
                    timeout: float | None = None) -> np.ndarray:
-        d = await self._call("POST", f"/scenes/{scene}/esdf", _Rest.points(points, method), timeout)
-        return _f32(d["distance"])
+        q = _Query(f"/scenes/{scene}/esdf", points, method=method, threshold=self.binary_threshold)
+        return (await self._query(q, ("distance",), timeout))[0]
 
     async def gradient(self, scene: str, points: Any, *, method: str | None = None,
                        timeout: float | None = None) -> Distances:
-        d = await self._call("POST", f"/scenes/{scene}/gradient", _Rest.points(points, method), timeout)
-        return Distances(_f32(d["distance"]), _f32(d["gradient"]).reshape(-1, 3))
+        q = _Query(f"/scenes/{scene}/gradient", points, method=method, threshold=self.binary_threshold)
+        return Distances(*(await self._query(q, ("distance", "gradient"), timeout)))
 
     async def rmp_step(self, scene: str, position: Any, velocity: Any, goal: Any,
                        params: Mapping[str, float] | None = None, *, timeout: float | None = None) -> RmpResult:

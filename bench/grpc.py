@@ -1,0 +1,193 @@
+"""gRPC benchmark: unary gradient latency, and Plan-stream step round trips for 1 and 64 streams,
+with dynamic batching on against off, in one run.
+
+    .venv/bin/python bench/grpc.py                        # scenes/lego if it exists
+    .venv/bin/python bench/grpc.py --demo                 # a synthetic scene built in seconds
+    .venv/bin/python bench/grpc.py --scenes DIR --scene NAME --steps 2000 --out bench/grpc.json
+
+Each configuration runs the real server (`nerfgrad serve`, REST and gRPC in one process) in its
+own subprocess, one at a time, and drives it from this process with the asyncio client
+(nerfgrad_client.AsyncGrpcClient): what a planner would see, client overhead included.
+
+- unary: sequential single-point Gradient calls -> p50/p99 round trip.
+- stream x1: one Plan stream in lock step (send a state, wait for its acceleration, integrate,
+  send the next) -> step round trip p50/p99 and steps/s.
+- stream x64: 64 such streams at once -> per-step round trip p50/p99 and total steps/s.
+Batching off is `--no-batching` (one request per engine call, same queue and worker thread).
+Targets (issue 6): one stream >= 1,000 steps/s with p99 < 2 ms; 64 streams >= 4x the
+throughput without batching. Not run in CI. Timings depend on the machine: say which, and what
+else ran on it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import platform
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from nerfgrad_client import AsyncGrpcClient
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Server:
+    """`nerfgrad serve` in a subprocess, on free ports, until the context ends (SIGTERM)."""
+
+    def __init__(self, scenes: Path, extra: list[str]) -> None:
+        self.http, self.grpc = _free_port(), _free_port()
+        self.cmd = [sys.executable, "-m", "nerfgrad", "serve", "--scenes", str(scenes), "--http-port", str(self.http),
+                    "--grpc-port", str(self.grpc), "--log-level", "warning", *extra]
+
+    def __enter__(self) -> "Server":
+        import httpx
+        self.proc = subprocess.Popen(self.cmd, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        deadline = time.monotonic() + 300
+        while True:
+            if self.proc.poll() is not None:
+                raise RuntimeError(f"server exited with {self.proc.returncode}: {' '.join(self.cmd)}")
+            try:
+                if httpx.get(f"http://127.0.0.1:{self.http}/readyz", timeout=1).status_code == 200:
+                    return self
+            except httpx.HTTPError:
+                pass
+            if time.monotonic() > deadline:
+                raise RuntimeError("server did not become ready")
+            time.sleep(0.2)
+
+    def __exit__(self, *exc: object) -> None:
+        self.proc.send_signal(signal.SIGTERM)
+        try:
+            self.proc.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+
+
+def _pct(ts: list[float]) -> dict[str, float]:
+    a = np.asarray(ts) * 1e3
+    return {"p50_ms": float(np.percentile(a, 50)), "p99_ms": float(np.percentile(a, 99)), "n": int(a.size)}
+
+
+async def unary(client: AsyncGrpcClient, scene: str, n: int, bar: tqdm) -> dict[str, float]:
+    x = np.array([[0.3, -0.2, 0.5]])
+    for _ in range(20):
+        await client.gradient(scene, x)
+    ts = []
+    for i in range(n):
+        t = time.perf_counter()
+        await client.gradient(scene, x)
+        ts.append(time.perf_counter() - t)
+        bar.update()
+    return _pct(ts)
+
+
+async def _robot(client: AsyncGrpcClient, scene: str, steps: int, seed: int, ts: list[float], bar: tqdm,
+                 start_gate: asyncio.Event) -> None:
+    """One 100 Hz point robot on its own Plan stream, from one box corner region to the opposite."""
+    rng = np.random.default_rng(seed)
+    x = rng.uniform(0.9, 1.3, 3) * rng.choice([-1, 1], 3)
+    goal, v, dt = -x, np.zeros(3), 0.01
+    stream = client.open_plan_stream(scene, goal)
+    await stream.step(x, v)  # open the stream before the clock starts
+    await start_gate.wait()
+    for _ in range(steps):
+        t = time.perf_counter()
+        s = await stream.step(x, v)
+        ts.append(time.perf_counter() - t)
+        v = v + s.acceleration * dt
+        x = x + v * dt
+        bar.update()
+    await stream.close()
+
+
+async def streams(client: AsyncGrpcClient, scene: str, k: int, steps: int, bar: tqdm) -> dict[str, float]:
+    ts: list[float] = []
+    gate = asyncio.Event()
+    tasks = [asyncio.create_task(_robot(client, scene, steps, i, ts, bar, gate)) for i in range(k)]
+    await asyncio.sleep(0.5)  # every stream open
+    t0 = time.perf_counter()
+    gate.set()
+    await asyncio.gather(*tasks)
+    wall = time.perf_counter() - t0
+    return {**_pct(ts), "steps_per_s": k * steps / wall, "streams": k}
+
+
+async def measure(target: str, scene: str, args: argparse.Namespace, label: str) -> dict[str, object]:
+    out: dict[str, object] = {}
+    async with AsyncGrpcClient(target, timeout=120) as client:
+        with tqdm(total=args.unary, desc=f"{label}: unary gradient", leave=False) as bar:
+            out["unary_gradient"] = await unary(client, scene, args.unary, bar)
+        with tqdm(total=args.steps, desc=f"{label}: 1 stream", leave=False) as bar:
+            out["stream_1"] = await streams(client, scene, 1, args.steps, bar)
+        with tqdm(total=args.concurrency * args.steps_many, desc=f"{label}: {args.concurrency} streams",
+                  leave=False) as bar:
+            out[f"stream_{args.concurrency}"] = await streams(client, scene, args.concurrency, args.steps_many, bar)
+    return out
+
+
+def _demo_scene() -> tuple[Path, str]:
+    from nerfgrad.demo import build_demo_scene
+    d = Path(tempfile.mkdtemp(prefix="nerfgrad-bench-"))
+    build_demo_scene(d, "demo", progress=True)
+    return d, "demo"
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scenes", type=Path, default=ROOT / "scenes")
+    ap.add_argument("--scene", default="lego")
+    ap.add_argument("--demo", action="store_true", help="benchmark a freshly built synthetic scene instead")
+    ap.add_argument("--threads", type=int, default=None, help="torch threads of the server (default: its own)")
+    ap.add_argument("--unary", type=int, default=1000, help="unary calls")
+    ap.add_argument("--steps", type=int, default=2000, help="steps of the single stream")
+    ap.add_argument("--concurrency", type=int, default=64, help="streams at once")
+    ap.add_argument("--steps-many", type=int, default=100, help="steps of each concurrent stream")
+    ap.add_argument("--out", type=Path, default=None, help="also write the figures as JSON here")
+    ap.add_argument("--serve-arg", action="append", default=[], help="extra `nerfgrad serve` argument (repeat)")
+    args = ap.parse_args(argv)
+
+    scenes, scene = _demo_scene() if args.demo else (args.scenes, args.scene)
+    common = [*args.serve_arg] + (["--threads", str(args.threads)] if args.threads else [])
+    results: dict[str, object] = {}
+    for label, extra in (("batching on", []), ("batching off", ["--no-batching"])):
+        with Server(scenes, common + extra) as srv:
+            results[label] = asyncio.run(measure(f"127.0.0.1:{srv.grpc}", scene, args, label))
+
+    on, off = results["batching on"], results["batching off"]
+    many = f"stream_{args.concurrency}"
+    ratio = on[many]["steps_per_s"] / off[many]["steps_per_s"]  # type: ignore[index]
+    report = {"scene": scene, "machine": f"{platform.node()} {platform.machine()}, {os.cpu_count()} CPUs",
+              "command": " ".join([Path(sys.executable).name, "bench/grpc.py", *(argv or sys.argv[1:])]),
+              "results": results, f"stream_{args.concurrency}_batching_ratio": ratio}
+    print(f"\nnerfgrad gRPC bench, scene {scene!r}, {report['machine']}")
+    print(f"{'':14} {'unary p50/p99 ms':>18} {'1 stream p50/p99 ms':>21} {'steps/s':>9} "
+          f"{f'{args.concurrency} streams p50/p99 ms':>23} {'steps/s':>9}")
+    for label, r in results.items():
+        u, s1, sk = r["unary_gradient"], r["stream_1"], r[many]  # type: ignore[index]
+        print(f"{label:14} {u['p50_ms']:8.2f} /{u['p99_ms']:7.2f}   {s1['p50_ms']:9.2f} /{s1['p99_ms']:7.2f}   "
+              f"{s1['steps_per_s']:9.0f} {sk['p50_ms']:11.2f} /{sk['p99_ms']:7.2f}   {sk['steps_per_s']:9.0f}")
+    print(f"{args.concurrency} streams, batching on / off: {ratio:.2f}x the steps/s")
+    if args.out:
+        args.out.write_text(json.dumps(report, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
