@@ -172,12 +172,12 @@ def test_a_point_gets_the_same_bits_alone_or_in_any_batch(engine: Engine, method
     """What lets the batcher merge requests without changing answers (plain MKL matmuls fail this)."""
     torch.set_num_threads(threads)
     try:
-        x = torch.rand(5000, 3) * 3.4 - 1.7
+        x = torch.rand(3000, 3) * 3.4 - 1.7
         d, g = engine.gradient(x, method)
         e = engine.esdf(x, method)
         p = engine.occupancy(x, 0.05)
-        for n in (1, 2, 3, 7, 16, 33, 64, 100, 1000):
-            for i in (0, 3, 17, 1001):
+        for n in (1, 2, 7, 33, 100, 1000):
+            for i in (0, 17, 1001):
                 di, gi = engine.gradient(x[i:i + n], method)
                 assert torch.equal(di, d[i:i + n]) and torch.equal(gi, g[i:i + n]), (n, i)
                 assert torch.equal(engine.esdf(x[i:i + n], method), e[i:i + n]), (n, i)

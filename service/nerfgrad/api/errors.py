@@ -1,0 +1,87 @@
+"""RFC 9457 problem details for every REST error.
+
+The status comes from the error class (:mod:`nerfgrad.validation` gives each one its HTTP status
+and gRPC code), so this module only renders. Every error, including FastAPI's own decoding
+errors, unknown routes and unexpected failures, leaves as ``application/problem+json`` with
+``type``, ``title``, ``status``, ``detail``, ``instance`` and the protocol-neutral ``code``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from http import HTTPStatus
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from pydantic import ValidationError
+from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.responses import Response
+
+from ..validation import Overloaded, ServiceError
+
+PROBLEM_JSON = "application/problem+json"
+log = logging.getLogger("nerfgrad")
+
+_CODES = {400: "INVALID_ARGUMENT", 404: "NOT_FOUND", 405: "UNIMPLEMENTED", 413: "RESOURCE_EXHAUSTED",
+          415: "INVALID_ARGUMENT", 422: "INVALID_ARGUMENT", 503: "UNAVAILABLE"}
+
+
+def problem_body(status: int, detail: str, *, instance: str | None = None, code: str | None = None,
+                 title: str | None = None, field: str | None = None, errors: list[dict[str, Any]] | None = None) -> bytes:
+    body: dict[str, Any] = {"type": "about:blank", "title": title or HTTPStatus(status).phrase, "status": status,
+                            "detail": detail, "instance": instance, "code": code or _CODES.get(status, "INTERNAL")}
+    if field is not None:
+        body["field"] = field
+    if errors:
+        body["errors"] = errors
+    return json.dumps(body).encode()
+
+
+def problem(status: int, detail: str, *, instance: str | None = None, headers: dict[str, str] | None = None,
+            **kw: Any) -> Response:
+    return Response(problem_body(status, detail, instance=instance, **kw), status_code=status,
+                    media_type=PROBLEM_JSON, headers=headers)
+
+
+def from_service_error(exc: ServiceError, instance: str | None) -> Response:
+    headers = {"Retry-After": str(exc.retry_after_s)} if isinstance(exc, Overloaded) else None
+    return problem(exc.http_status, exc.detail, instance=instance, code=exc.grpc_code, title=exc.title,
+                   field=exc.field, headers=headers)
+
+
+def _pydantic_errors(errs: list[dict[str, Any]]) -> tuple[str, list[dict[str, Any]]]:
+    out = [{"loc": [str(p) for p in e.get("loc", ())], "msg": e.get("msg", ""), "type": e.get("type", "")}
+           for e in errs[:20]]
+    first = out[0] if out else {"loc": [], "msg": "invalid request"}
+    where = ".".join(p for p in first["loc"] if p not in ("body",)) or "body"
+    more = f" (and {len(errs) - 1} more)" if len(errs) > 1 else ""
+    return f"{where}: {first['msg']}{more}", out
+
+
+def install(app: FastAPI) -> None:
+    """Register the handlers that turn every error into problem+json."""
+
+    @app.exception_handler(ServiceError)
+    async def _service(request: Request, exc: ServiceError) -> Response:
+        return from_service_error(exc, request.url.path)
+
+    @app.exception_handler(ValidationError)
+    async def _validation(request: Request, exc: ValidationError) -> Response:
+        detail, errs = _pydantic_errors(exc.errors(include_url=False, include_input=False))
+        return problem(422, detail, instance=request.url.path, errors=errs)
+
+    @app.exception_handler(RequestValidationError)
+    async def _request_validation(request: Request, exc: RequestValidationError) -> Response:
+        detail, errs = _pydantic_errors(list(exc.errors()))
+        return problem(422, detail, instance=request.url.path, errors=errs)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http(request: Request, exc: StarletteHTTPException) -> Response:
+        return problem(exc.status_code, str(exc.detail), instance=request.url.path, headers=exc.headers)
+
+    @app.exception_handler(Exception)
+    async def _unexpected(request: Request, exc: Exception) -> Response:
+        log.exception("unhandled error on %s", request.url.path)
+        return problem(500, "internal error; see the server log", instance=request.url.path, code="INTERNAL")

@@ -1,0 +1,315 @@
+"""The REST adapter (FastAPI): decode JSON or raw float32, call the data plane, encode the answer.
+
+Nothing here decides what a valid request is: :class:`~nerfgrad.dataplane.GeometryService` runs
+:mod:`nerfgrad.validation` for REST and gRPC alike. This module owns only what is HTTP's: content
+negotiation, the body size limit (413 before anything is parsed), problem+json rendering
+(api/errors.py), health, readiness and Prometheus metrics.
+
+Binary format (``application/octet-stream``), for large batches: the body is a row-major array
+of little-endian IEEE-754 float32 and the ``X-Shape: N,C`` header states its shape.
+
+- Requests: C = 3 (x, y, z) for every query; occupancy also takes C = 4 (x, y, z, radius) for
+  per-point radii, else the ``radius`` query parameter. ``method`` is a query parameter.
+- Responses, when the request's ``Accept`` header names ``application/octet-stream``: the same
+  encoding, with ``X-Shape`` and ``X-Fields`` (column names) headers. occupancy: ``N`` /
+  ``probability``; esdf: ``N`` / ``distance``; gradient: ``N,4`` / ``distance,gx,gy,gz``.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from contextlib import asynccontextmanager
+from typing import Any, Callable
+
+import numpy as np
+from fastapi import FastAPI, Query, Request
+from fastapi.responses import JSONResponse
+from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+from pydantic import BaseModel
+from starlette.responses import Response
+
+from .. import __version__, metrics
+from ..dataplane import GeometryService
+from ..validation import InvalidArgument
+from . import errors
+from .schemas import (METHOD_DOC, SIGN, UNITS, EsdfRequest, EsdfResponse, GradientRequest, GradientResponse,
+                      OccupancyRequest, OccupancyResponse, Problem, SceneMetadata, SceneSummary)
+
+BINARY = "application/octet-stream"
+SHAPE_HEADER = "X-Shape"
+FIELDS_HEADER = "X-Fields"
+
+API_DOC = f"""Sampling-free obstacle distance and gradient queries on NeRF scenes.
+
+**Units.** {UNITS}
+
+**Sign.** {SIGN}
+
+**Binary bodies.** Large batches may use `application/octet-stream`: row-major little-endian float32 with
+the shape in the `X-Shape: N,C` header (C = 3: x,y,z; occupancy also C = 4: x,y,z,radius). Send
+`Accept: application/octet-stream` to get the answer in the same encoding, described by the `X-Shape`
+and `X-Fields` response headers. In binary requests `radius` and `method` are query parameters.
+
+**Errors** are RFC 9457 `application/problem+json`: 404 unknown scene, 413 too many points or too large a
+body, 415 unsupported content type, 422 wrong shape, NaN/inf (also JSON's literal NaN) or a radius outside
+the scene's trained range, 503 (with `Retry-After`) when the scene's queue is full.
+"""
+
+_PROBLEM = {"content": {errors.PROBLEM_JSON: {"schema": Problem.model_json_schema()}}}
+_ERRORS = {404: {"description": "Unknown scene.", **_PROBLEM},
+           413: {"description": "Too many points or too large a body.", **_PROBLEM},
+           415: {"description": "Unsupported content type.", **_PROBLEM},
+           422: {"description": "Wrong shape, NaN/inf, radius outside the trained range, bad method.", **_PROBLEM},
+           503: {"description": "The scene's queue is full; retry after Retry-After seconds.", **_PROBLEM}}
+
+
+def _openapi_body(model: type[BaseModel], binary_doc: str) -> dict[str, Any]:
+    return {"requestBody": {"required": True, "content": {
+        "application/json": {"schema": model.model_json_schema()},
+        BINARY: {"schema": {"type": "string", "format": "binary", "description": binary_doc}}}}}
+
+
+def _responses(model: type[BaseModel], binary_doc: str) -> dict[int | str, Any]:
+    return {200: {"model": model, "description": "Per point, in request order.",
+                  "content": {BINARY: {"schema": {"type": "string", "format": "binary", "description": binary_doc}}}},
+            **_ERRORS}
+
+
+# --- ASGI middleware ---------------------------------------------------------------------------
+
+class BodyLimit:
+    """Read at most ``max_bytes`` of a request body, else answer 413 before the app parses anything.
+
+    The body is buffered (bounded) and replayed to the app, which covers both a declared
+    Content-Length and chunked uploads.
+    """
+
+    def __init__(self, app: Callable, max_bytes: int) -> None:
+        self.app, self.max_bytes = app, max_bytes
+
+    async def _reject(self, scope: dict, send: Callable, detail: str) -> None:
+        body = errors.problem_body(413, detail, instance=scope.get("path"))
+        await send({"type": "http.response.start", "status": 413,
+                    "headers": [(b"content-type", errors.PROBLEM_JSON.encode()),
+                                (b"content-length", str(len(body)).encode()), (b"connection", b"close")]})
+        await send({"type": "http.response.body", "body": body})
+
+    async def __call__(self, scope: dict, receive: Callable, send: Callable) -> None:
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        limit = f"the limit of {self.max_bytes} bytes"
+        for k, v in scope["headers"]:
+            if k == b"content-length" and (not v.isdigit() or int(v) > self.max_bytes):
+                return await self._reject(scope, send, f"body of {v.decode(errors='replace')} bytes exceeds {limit}")
+        chunks, size = [], 0
+        while True:
+            msg = await receive()
+            if msg["type"] == "http.disconnect":
+                return
+            part = msg.get("body", b"")
+            size += len(part)
+            if size > self.max_bytes:
+                return await self._reject(scope, send, f"body exceeds {limit}")
+            chunks.append(part)
+            if not msg.get("more_body", False):
+                break
+        body, replayed = b"".join(chunks), False
+
+        async def replay() -> dict:
+            nonlocal replayed
+            if not replayed:
+                replayed = True
+                return {"type": "http.request", "body": body, "more_body": False}
+            return await receive()
+
+        await self.app(scope, replay, send)
+
+
+class Observe:
+    """Prometheus request count and latency per route template (never the raw path) and status."""
+
+    def __init__(self, app: Callable) -> None:
+        self.app = app
+
+    async def __call__(self, scope: dict, receive: Callable, send: Callable) -> None:
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        t0, status = time.perf_counter(), [500]
+
+        async def send_status(msg: dict) -> None:
+            if msg["type"] == "http.response.start":
+                status[0] = msg["status"]
+            await send(msg)
+
+        try:
+            await self.app(scope, receive, send_status)
+        finally:
+            endpoint = getattr(scope.get("route"), "path", "unmatched")
+            metrics.REQUESTS.labels("rest", endpoint, str(status[0])).inc()
+            metrics.LATENCY.labels("rest", endpoint).observe(time.perf_counter() - t0)
+
+
+# --- encoding ----------------------------------------------------------------------------------
+
+def _content_type(request: Request) -> str:
+    return request.headers.get("content-type", "application/json").split(";")[0].strip().lower()
+
+
+def _is_binary(request: Request) -> bool:
+    ct = _content_type(request)
+    if ct == BINARY:
+        return True
+    if ct == "application/json" or ct.endswith("+json"):
+        return False
+    raise _Unsupported(ct)
+
+
+class _Unsupported(Exception):
+    def __init__(self, ct: str) -> None:
+        self.ct = ct
+
+
+def _binary_array(request: Request, body: bytes, cols: tuple[int, ...]) -> np.ndarray:
+    shape = request.headers.get(SHAPE_HEADER)
+    want = " or ".join(f"'N,{c}'" for c in cols)
+    if shape is None:
+        raise InvalidArgument(f"binary requests state their shape in the {SHAPE_HEADER} header ({want})",
+                              field=SHAPE_HEADER)
+    try:
+        n, c = (int(v) for v in shape.split(","))
+    except ValueError:
+        raise InvalidArgument(f"{SHAPE_HEADER} {shape!r} is not {want}", field=SHAPE_HEADER) from None
+    if c not in cols or n < 0:
+        raise InvalidArgument(f"{SHAPE_HEADER} {shape!r}: expected {want}", field=SHAPE_HEADER)
+    if len(body) != 4 * n * c:
+        raise InvalidArgument(f"body has {len(body)} bytes but {SHAPE_HEADER} {n},{c} needs {4 * n * c} "
+                              "(little-endian float32)", field=SHAPE_HEADER)
+    return np.frombuffer(body, dtype="<f4").reshape(n, c)
+
+
+def _no_query(request: Request, *names: str) -> None:
+    for name in names:
+        if name in request.query_params:
+            raise InvalidArgument(f"query parameter '{name}' is for binary bodies; put it in the JSON body", field=name)
+
+
+def _dumps(a: np.ndarray) -> str:
+    return json.dumps(a.tolist(), allow_nan=False)
+
+
+def _answer(request: Request, json_fields: dict[str, np.ndarray], columns: np.ndarray, names: str) -> Response:
+    if BINARY in request.headers.get("accept", ""):
+        data = np.ascontiguousarray(columns, dtype="<f4")
+        return Response(data.tobytes(), media_type=BINARY,
+                        headers={SHAPE_HEADER: ",".join(str(s) for s in data.shape), FIELDS_HEADER: names})
+    body = "{" + ",".join(f'"{k}":{_dumps(v)}' for k, v in json_fields.items()) + "}"
+    return Response(body, media_type="application/json")
+
+
+# --- the app -----------------------------------------------------------------------------------
+
+def create_app(service: GeometryService, *, own_lifecycle: bool = True) -> FastAPI:
+    """The FastAPI app over ``service``. With ``own_lifecycle`` the app's lifespan starts and stops
+    the service (tests, a REST-only process); server.py passes False because it runs the service
+    for both protocols."""
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        if own_lifecycle:
+            await service.start()
+        try:
+            yield
+        finally:
+            if own_lifecycle:
+                await service.stop()
+
+    app = FastAPI(title="nerfgrad", version=__version__, description=API_DOC, lifespan=lifespan)
+    app.state.service = service
+    errors.install(app)
+    app.add_middleware(BodyLimit, max_bytes=service.limits.max_body_bytes)
+    app.add_middleware(Observe)  # outermost: also counts the 413s of BodyLimit
+
+    @app.exception_handler(_Unsupported)
+    async def _unsupported(request: Request, exc: _Unsupported) -> Response:
+        return errors.problem(415, f"unsupported content type {exc.ct!r}: use application/json or {BINARY}",
+                              instance=request.url.path)
+
+    @app.get("/healthz", tags=["health"], summary="Liveness: the process answers.")
+    async def healthz() -> dict:
+        return {"status": "ok"}
+
+    @app.get("/readyz", tags=["health"], summary="Readiness: scenes loaded and warmed up.",
+             responses={503: {"description": "Not ready.", **_PROBLEM}})
+    async def readyz() -> Response:
+        if service.ready:
+            return JSONResponse({"status": "ready", "scenes": service.scene_names})
+        why = "scenes are loading or warming up" if service.scene_names else "no scenes loaded"
+        return errors.problem(503, why, instance="/readyz", code="UNAVAILABLE")
+
+    @app.get("/metrics", tags=["health"], summary="Prometheus metrics.",
+             responses={200: {"content": {CONTENT_TYPE_LATEST: {}}}})
+    async def prometheus() -> Response:
+        return Response(generate_latest(), media_type=CONTENT_TYPE_LATEST)
+
+    @app.get("/scenes", tags=["scenes"], summary="The loaded scenes.", response_model=list[SceneSummary])
+    async def list_scenes() -> list[dict]:
+        return [service.summary(n) for n in service.scene_names]
+
+    @app.get("/scenes/{scene}", tags=["scenes"], summary="A scene's metadata (its scene.json).",
+             responses={200: {"model": SceneMetadata}, 404: _ERRORS[404]})
+    async def get_scene(scene: str) -> Response:
+        return JSONResponse(service.describe(scene))
+
+    @app.post("/scenes/{scene}/occupancy", tags=["queries"], summary="P(obstacle within r of x).",
+              openapi_extra=_openapi_body(OccupancyRequest, "X-Shape: N,3 (x,y,z; radius query parameter) or "
+                                                            "N,4 (x,y,z,radius)."),
+              responses=_responses(OccupancyResponse, "X-Shape: N, X-Fields: probability"))
+    async def occupancy(scene: str, request: Request,
+                        radius: float | None = Query(None, description="Binary bodies only: one radius for all "
+                                                                        "points, world units.")) -> Response:
+        body = await request.body()
+        if _is_binary(request):
+            a = _binary_array(request, body, (3, 4))
+            pts, radii = (a, None) if a.shape[1] == 3 else (a[:, :3], a[:, 3])
+            if radii is not None and radius is not None:
+                raise InvalidArgument("give per-point radii (X-Shape N,4) or the radius query parameter, not both",
+                                      field="radius")
+            p = await service.occupancy(scene, pts, radius=radius, radii=radii)
+        else:
+            _no_query(request, "radius")
+            req = OccupancyRequest.model_validate_json(body)
+            p = await service.occupancy(scene, req.points, radius=req.radius, radii=req.radii)
+        return _answer(request, {"probability": p}, p, "probability")
+
+    async def _distance(scene: str, request: Request, model: type[EsdfRequest], method: str | None,
+                        with_gradient: bool) -> Response:
+        body = await request.body()
+        if _is_binary(request):
+            pts: Any = _binary_array(request, body, (3,))
+        else:
+            _no_query(request, "method")
+            req = model.model_validate_json(body)
+            pts, method = req.points, req.method
+        if not with_gradient:
+            d = await service.esdf(scene, pts, method=method)
+            return _answer(request, {"distance": d}, d, "distance")
+        d, g = await service.gradient(scene, pts, method=method)
+        return _answer(request, {"distance": d, "gradient": g}, np.column_stack((d, g)), "distance,gx,gy,gz")
+
+    @app.post("/scenes/{scene}/esdf", tags=["queries"], summary="Distance to the nearest obstacle (world units).",
+              openapi_extra=_openapi_body(EsdfRequest, "X-Shape: N,3 (x,y,z)."),
+              responses=_responses(EsdfResponse, "X-Shape: N, X-Fields: distance"))
+    async def esdf(scene: str, request: Request,
+                   method: str | None = Query(None, description="Binary bodies only. " + METHOD_DOC)) -> Response:
+        return await _distance(scene, request, EsdfRequest, method, with_gradient=False)
+
+    @app.post("/scenes/{scene}/gradient", tags=["queries"],
+              summary="Distance and its gradient, which points away from obstacles.",
+              openapi_extra=_openapi_body(GradientRequest, "X-Shape: N,3 (x,y,z)."),
+              responses=_responses(GradientResponse, "X-Shape: N,4, X-Fields: distance,gx,gy,gz"))
+    async def gradient(scene: str, request: Request,
+                       method: str | None = Query(None, description="Binary bodies only. " + METHOD_DOC)) -> Response:
+        return await _distance(scene, request, GradientRequest, method, with_gradient=True)
+
+    return app

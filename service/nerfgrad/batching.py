@@ -1,0 +1,262 @@
+"""The dynamic micro-batcher: many concurrent callers, one torch call per scene and query kind.
+
+Modelled on Triton's dynamic batcher. Each scene has one :class:`Batcher` with a bounded queue and
+one worker thread that owns the engine. The event-loop task that forms batches works like this:
+
+1. Wait for a request. It opens a batch.
+2. Add queued requests, in arrival order, while the batch has fewer than ``max_batch_points``
+   points (and fewer than ``max_batch_requests`` requests, when set), waiting at most
+   ``max_wait_us`` after the first request's admission for more to arrive. Requests that are
+   already queued join at once, so under load batches form with no waiting at all.
+3. Group the batch by (kind, method) and run each group as ONE engine call in the worker thread
+   (occupancy requests carry one radius per point, so requests with different radii merge),
+   then hand each caller its own slice of the result. The engine is batch-invariant (see
+   :meth:`nerfgrad.engine.Engine._pad`), so a merged answer is bit-for-bit the answer the
+   request would have got alone.
+
+A request larger than ``max_batch_points`` runs as a batch of its own (requests are bounded by
+:class:`~nerfgrad.validation.Limits` before they get here). At most ``queue_size`` requests are
+admitted and not yet answered; beyond that :meth:`Batcher.submit` raises
+:class:`~nerfgrad.validation.Overloaded` at once (HTTP 503 with Retry-After), so memory stays
+bounded under any load. ``BatchConfig.unbatched()`` turns merging off (one request per engine
+call, through the same queue and thread) for benchmarks. A cancelled request (a client that went
+away) is dropped before it is computed.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, replace
+from typing import Literal
+
+import numpy as np
+import torch
+
+from . import metrics
+from .engine import Engine
+from .validation import Overloaded
+
+Kind = Literal["occupancy", "esdf", "gradient"]
+KINDS: tuple[Kind, ...] = ("occupancy", "esdf", "gradient")
+
+
+@dataclass(frozen=True)
+class BatchConfig:
+    """Batching knobs for every scene of a server.
+
+    max_batch_points: the most points one engine call takes from merged requests.
+    max_wait_us: how long a batch may wait for more requests after its first was admitted.
+    queue_size: the most requests admitted and not yet answered, per scene.
+    max_batch_requests: the most requests merged into one call; 0 = no limit, 1 = batching off.
+    threads: torch intra-op threads of the scene's worker thread (None: torch's default). 1 by
+        default: on a small shared machine a second thread mostly waits for a core (and the
+        event loop needs one); raise it for throughput on large batches.
+    retry_after_s: what Overloaded tells callers to wait.
+    """
+
+    max_batch_points: int = 65536
+    max_wait_us: int = 200
+    queue_size: int = 1024
+    max_batch_requests: int = 0
+    threads: int | None = 1
+    retry_after_s: int = 1
+
+    def __post_init__(self) -> None:
+        if self.max_batch_points < 1 or self.max_wait_us < 0 or self.queue_size < 1 or self.max_batch_requests < 0:
+            raise ValueError(f"invalid batching config {self}")
+        if self.threads is not None and self.threads < 1:
+            raise ValueError(f"threads must be >= 1, got {self.threads}")
+
+    def unbatched(self) -> "BatchConfig":
+        """The same config with merging off: every request is its own engine call."""
+        return replace(self, max_wait_us=0, max_batch_requests=1)
+
+
+@dataclass(eq=False)
+class _Item:
+    kind: Kind
+    method: str | None
+    points: np.ndarray  # (n, 3) float32, validated
+    radii: np.ndarray | None  # (n,) float32 for occupancy
+    future: asyncio.Future
+    t_admit: float
+
+    @property
+    def n(self) -> int:
+        return self.points.shape[0]
+
+
+class Batcher:
+    """Merges concurrent requests for one scene. Create, ``await start()``, submit, ``await stop()``."""
+
+    def __init__(self, engine: Engine, config: BatchConfig = BatchConfig()) -> None:
+        self.engine = engine
+        self.config = config
+        self.scene = engine.scene.name
+        self.engine_calls = 0  # plain counters for tests and benchmarks; Prometheus has the rest
+        self.requests_done = 0
+        self._queue: collections.deque[_Item] = collections.deque()
+        self._pending = 0
+        self._wake = asyncio.Event()
+        self._closing = False
+        self._task: asyncio.Task | None = None
+        self._executor: ThreadPoolExecutor | None = None
+        self._loop: asyncio.AbstractEventLoop | None = None
+
+    # --- lifecycle -------------------------------------------------------------------------
+
+    async def start(self, warm_up: bool = True) -> None:
+        if self._task is not None:
+            return
+        self._loop = asyncio.get_running_loop()
+        threads = self.config.threads
+        self._executor = ThreadPoolExecutor(
+            max_workers=1, thread_name_prefix=f"engine-{self.scene}",
+            initializer=(lambda: torch.set_num_threads(threads)) if threads else None)
+        if warm_up:
+            await self._loop.run_in_executor(self._executor, self.engine.warm_up)
+        self._task = asyncio.create_task(self._run(), name=f"batcher-{self.scene}")
+
+    async def stop(self) -> None:
+        """Stop admitting, answer everything already admitted, then release the worker thread."""
+        self._closing = True
+        self._wake.set()
+        if self._task is not None:
+            await self._task
+            self._task = None
+        if self._executor is not None:
+            self._executor.shutdown(wait=True)
+            self._executor = None
+
+    @property
+    def pending(self) -> int:
+        """Requests admitted and not yet answered."""
+        return self._pending
+
+    # --- submission ------------------------------------------------------------------------
+
+    def submit(self, kind: Kind, points: np.ndarray, *, radii: np.ndarray | None = None,
+               method: str | None = None) -> asyncio.Future:
+        """Admit one validated request; returns a future of its result tuple.
+
+        Raises Overloaded when the queue is full or the batcher is stopping.
+        """
+        if self._task is None or self._closing:
+            raise Overloaded(f"scene '{self.scene}' is not accepting requests (starting or shutting down)",
+                             retry_after_s=self.config.retry_after_s)
+        if self._pending >= self.config.queue_size:
+            metrics.REJECTED.labels(self.scene).inc()
+            raise Overloaded(f"scene '{self.scene}' has {self._pending} requests queued (limit "
+                             f"{self.config.queue_size}); retry later", retry_after_s=self.config.retry_after_s)
+        assert self._loop is not None
+        fut = self._loop.create_future()
+        self._queue.append(_Item(kind, method, points, radii, fut, self._loop.time()))
+        self._pending += 1
+        metrics.QUEUE_DEPTH.labels(self.scene).set(self._pending)
+        self._wake.set()
+        return fut
+
+    async def occupancy(self, points: np.ndarray, radii: np.ndarray) -> np.ndarray:
+        """P(obstacle within radii[i] of points[i]), (N,) float32."""
+        (p,) = await self.submit("occupancy", points, radii=radii)
+        return p
+
+    async def esdf(self, points: np.ndarray, method: str | None = None) -> np.ndarray:
+        """Distance (N,) float32, world units."""
+        (d,) = await self.submit("esdf", points, method=method)
+        return d
+
+    async def gradient(self, points: np.ndarray, method: str | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(distance (N,), gradient (N,3)) float32; the gradient points away from obstacles."""
+        d, g = await self.submit("gradient", points, method=method)
+        return d, g
+
+    # --- the batching loop -----------------------------------------------------------------
+
+    async def _next_batch(self) -> list[_Item] | None:
+        assert self._loop is not None
+        while not self._queue:
+            if self._closing:
+                return None
+            self._wake.clear()
+            await self._wake.wait()
+        cfg = self.config
+        first = self._queue.popleft()
+        batch, npts = [first], first.n
+        deadline = first.t_admit + cfg.max_wait_us * 1e-6
+        while (cfg.max_batch_requests == 0 or len(batch) < cfg.max_batch_requests) and npts < cfg.max_batch_points:
+            if self._queue:
+                if npts + self._queue[0].n > cfg.max_batch_points:
+                    break
+                item = self._queue.popleft()
+                batch.append(item)
+                npts += item.n
+                continue
+            remaining = deadline - self._loop.time()
+            if remaining <= 0 or self._closing:
+                break
+            self._wake.clear()
+            try:
+                await asyncio.wait_for(self._wake.wait(), remaining)
+            except TimeoutError:
+                break
+        return batch
+
+    async def _run(self) -> None:
+        assert self._loop is not None
+        while True:
+            batch = await self._next_batch()
+            if batch is None:
+                return
+            live = [it for it in batch if not it.future.done()]  # drop callers that went away
+            self._pending -= len(batch) - len(live)
+            if live:
+                t0 = self._loop.time()
+                for it in live:
+                    metrics.QUEUE_DELAY.labels(self.scene).observe(t0 - it.t_admit)
+                results = await self._loop.run_in_executor(self._executor, self._compute, live)
+                for it, res in zip(live, results):
+                    if it.future.done():
+                        continue
+                    if isinstance(res, BaseException):
+                        it.future.set_exception(res)
+                    else:
+                        it.future.set_result(res)
+                self._pending -= len(live)
+                self.requests_done += len(live)
+            metrics.QUEUE_DEPTH.labels(self.scene).set(self._pending)
+
+    def _compute(self, items: list[_Item]) -> list[tuple[np.ndarray, ...] | BaseException]:
+        """Worker thread: one engine call per (kind, method) group, results split per request."""
+        groups: dict[tuple[str, str | None], list[int]] = {}
+        for i, it in enumerate(items):
+            groups.setdefault((it.kind, it.method), []).append(i)
+        results: list[tuple[np.ndarray, ...] | BaseException] = [None] * len(items)  # type: ignore[list-item]
+        for (kind, method), idx in groups.items():
+            members = [items[i] for i in idx]
+            try:
+                pts = members[0].points if len(members) == 1 else np.concatenate([m.points for m in members])
+                t0 = time.perf_counter()
+                if kind == "occupancy":
+                    radii = members[0].radii if len(members) == 1 else np.concatenate([m.radii for m in members])
+                    out: tuple[np.ndarray, ...] = (self.engine.occupancy(pts, radii).numpy(),)
+                elif kind == "esdf":
+                    out = (self.engine.esdf(pts, method).numpy(),)
+                else:
+                    d, g = self.engine.gradient(pts, method)
+                    out = (d.numpy(), g.numpy())
+                self.engine_calls += 1
+                metrics.ENGINE_SECONDS.labels(self.scene, kind).observe(time.perf_counter() - t0)
+                metrics.BATCH_POINTS.labels(self.scene, kind).observe(len(pts))
+                metrics.BATCH_REQUESTS.labels(self.scene, kind).observe(len(members))
+                a = 0
+                for i, m in zip(idx, members):
+                    results[i] = tuple(o[a:a + m.n] for o in out)
+                    a += m.n
+            except Exception as e:  # noqa: BLE001 - handed to each caller of this group
+                for i in idx:
+                    results[i] = e
+        return results

@@ -1,0 +1,28 @@
+"""Prometheus metrics, defined once for the process and shared by the batcher and both APIs.
+
+Label values are bounded: ``scene`` is only ever a loaded scene's name (or ``"-"``),
+``endpoint`` a route template, never a raw path, so a scan of unknown URLs cannot grow the
+series without bound. Durations are seconds, sizes are points or requests.
+"""
+
+from __future__ import annotations
+
+from prometheus_client import Counter, Gauge, Histogram
+
+_LATENCY_BUCKETS = (1e-4, 2.5e-4, 5e-4, 1e-3, 2e-3, 5e-3, 1e-2, 2.5e-2, 5e-2, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0)
+_SIZE_BUCKETS = (1, 2, 4, 8, 16, 32, 64, 256, 1024, 4096, 16384, 65536, 131072)
+
+REQUESTS = Counter("nerfgrad_requests_total", "Requests answered, by protocol, endpoint and status",
+                   ["protocol", "endpoint", "status"])
+LATENCY = Histogram("nerfgrad_request_duration_seconds", "Request latency from receipt to response",
+                    ["protocol", "endpoint"], buckets=_LATENCY_BUCKETS)
+BATCH_POINTS = Histogram("nerfgrad_batch_points", "Points per engine call", ["scene", "kind"],
+                         buckets=_SIZE_BUCKETS)
+BATCH_REQUESTS = Histogram("nerfgrad_batch_requests", "Requests merged into one engine call", ["scene", "kind"],
+                           buckets=_SIZE_BUCKETS)
+QUEUE_DELAY = Histogram("nerfgrad_queue_delay_seconds", "Time from admission to the start of its engine call",
+                        ["scene"], buckets=_LATENCY_BUCKETS)
+ENGINE_SECONDS = Histogram("nerfgrad_engine_seconds", "Duration of one engine call", ["scene", "kind"],
+                           buckets=_LATENCY_BUCKETS)
+QUEUE_DEPTH = Gauge("nerfgrad_queue_requests", "Requests admitted and not yet computed", ["scene"])
+REJECTED = Counter("nerfgrad_rejected_total", "Requests refused because the scene's queue was full", ["scene"])

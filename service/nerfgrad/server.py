@@ -1,0 +1,114 @@
+"""One process serving every protocol over one :class:`~nerfgrad.dataplane.GeometryService`.
+
+uvicorn runs the REST app; the servers registered in :data:`SIDE_SERVERS` (gRPC) run beside it on
+the same event loop, sharing the scenes, engines and batchers.
+
+Graceful shutdown: this module, not uvicorn, owns SIGINT and SIGTERM. On the first signal every
+server stops accepting and drains what it has in flight (HTTP requests, open streams) while the
+batchers keep answering; then the batchers answer what they admitted and stop, and the process
+exits 0. A second SIGINT forces the HTTP server down. (uvicorn's own handler would re-raise the
+signal after its shutdown and kill the process before the other servers had drained.)
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import importlib
+import logging
+import signal
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Protocol
+
+import torch
+import uvicorn
+
+from .api.rest import create_app
+from .batching import BatchConfig
+from .dataplane import GeometryService
+from .validation import Limits
+
+log = logging.getLogger("nerfgrad")
+
+
+@dataclass(frozen=True)
+class ServeConfig:
+    scenes_dir: Path
+    host: str = "127.0.0.1"
+    http_port: int = 8000
+    grpc_port: int | None = 50051  # used by the servers in SIDE_SERVERS
+    batch: BatchConfig = field(default_factory=BatchConfig)
+    limits: Limits = field(default_factory=Limits)
+    access_log: bool = False  # one log line per request costs latency at control rates
+    log_level: str = "info"
+    shutdown_grace_s: float = 10.0
+
+
+class SideServer(Protocol):
+    """A server that runs beside REST: started after the scenes are warm, stopped on shutdown."""
+
+    async def start(self) -> None: ...
+
+    async def stop(self, grace_s: float) -> None: ...
+
+
+#: "module:factory" of each server that runs beside REST; ``factory(service, config) -> SideServer``.
+SIDE_SERVERS: list[str] = ["nerfgrad.api.grpc:side_server"]
+
+
+def _resolve(path: str):
+    module, _, attr = path.partition(":")
+    return getattr(importlib.import_module(module), attr)
+
+
+class _Uvicorn(uvicorn.Server):
+    @contextlib.contextmanager
+    def capture_signals(self):  # signals are handled in run()
+        yield
+
+
+async def run(cfg: ServeConfig) -> None:
+    """Load the scenes, warm them up, serve until SIGINT/SIGTERM, then shut down gracefully."""
+    if cfg.batch.threads:
+        torch.set_num_threads(cfg.batch.threads)
+    service = GeometryService.from_dir(cfg.scenes_dir, cfg.batch, cfg.limits)
+    await service.start()
+    http = _Uvicorn(uvicorn.Config(create_app(service, own_lifecycle=False), host=cfg.host, port=cfg.http_port,
+                                   log_level=cfg.log_level, access_log=cfg.access_log, lifespan="on",
+                                   timeout_graceful_shutdown=cfg.shutdown_grace_s))
+    sides: list[SideServer] = [_resolve(p)(service, cfg) for p in SIDE_SERVERS]
+    for s in sides:
+        await s.start()
+    stopping = asyncio.Event()
+    loop = asyncio.get_running_loop()
+
+    def on_signal(sig: signal.Signals) -> None:
+        log.info("received %s: shutting down", sig.name)
+        if http.should_exit and sig == signal.SIGINT:
+            http.force_exit = True
+        http.should_exit = True
+        stopping.set()
+
+    async def stop_sides() -> None:
+        await stopping.wait()
+        await asyncio.gather(*(s.stop(cfg.shutdown_grace_s) for s in sides))
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, on_signal, sig)
+    sides_stopped = asyncio.create_task(stop_sides())
+    log.info("serving %s from %s on http://%s:%d", ", ".join(service.scene_names) or "no scenes",
+             cfg.scenes_dir, cfg.host, cfg.http_port)
+    try:
+        await http.serve()
+    finally:
+        stopping.set()
+        await sides_stopped
+        await service.stop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.remove_signal_handler(sig)
+        log.info("stopped")
+
+
+def serve(cfg: ServeConfig) -> None:
+    asyncio.run(run(cfg))
