@@ -26,6 +26,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "nerf eval": ("nerfgrad.nerf.evaluate:main_eval", "PSNR of a scene's NeRF on the test views, with a picture"),
     "nerf import": ("nerfgrad.nerf.evaluate:main_import", "convert a nerf-pytorch .tar checkpoint to safetensors"),
     "demo-scene": ("nerfgrad.demo:main_demo_scene", "write a small synthetic scene to try the server with"),
+    "bake": ("nerfgrad.occupancy.pipeline:main_bake", "turn a NeRF into a served scene: bake, heads, evaluation, report"),
+    "report": ("nerfgrad.occupancy.pipeline:main_report", "regenerate reports/<scene>.md from the bake's work dir"),
 }
 
 

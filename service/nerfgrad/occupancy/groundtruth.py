@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 from typing import Protocol
 
 import numpy as np
+from scipy import ndimage
 from scipy.spatial import cKDTree
 
 
@@ -53,6 +54,7 @@ class PointCloudTruth:
         self.workers = workers
         self.occupancy = occupancy
         self.free_tree = None
+        self.bounds: CoarseDistanceBounds | None = None  # set by from_voxels, where points == the voxels
         if occupancy is not None:
             occupancy = np.asarray(occupancy, dtype=bool)
             if occupancy.ndim != 3 or len(set(occupancy.shape)) != 1:
@@ -72,7 +74,9 @@ class PointCloudTruth:
         if len(surf) == 0:
             raise ValueError("the occupancy grid has no occupied cell")
         pts = voxel_centres(surf, np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64), occupancy.shape[0])
-        return PointCloudTruth(pts, occupancy, lo, hi, workers=workers)
+        truth = PointCloudTruth(pts, occupancy, lo, hi, workers=workers)
+        truth.bounds = CoarseDistanceBounds(occupancy, truth.lo, truth.hi)
+        return truth
 
     def nearest(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(distance (N,), nearest obstacle point (N,3)), world units."""
@@ -116,12 +120,63 @@ class PointCloudTruth:
         return g / np.maximum(n, 1e-12)
 
     def label(self, x: np.ndarray, r: np.ndarray) -> np.ndarray:
+        x = np.asarray(x, dtype=np.float64)
+        r = np.broadcast_to(np.asarray(r, dtype=np.float64), (len(x),))
+        hit = self.inside(x)
+        todo = ~hit
+        if self.bounds is not None:  # settle most samples from the coarse bounds, exactly
+            lower, upper = self.bounds.bounds(x)
+            hit |= upper <= r
+            todo = ~hit & (lower <= r)
+        if todo.any():
+            hit[todo] = self._within(x[todo], r[todo])
+        return hit.astype(np.float32)
+
+    def _within(self, x: np.ndarray, r: np.ndarray) -> np.ndarray:
         # nearest-neighbour distance <= r is exactly "some point within r", in one query; the
         # search stops at max(r), which is what makes it ~5x cheaper than a full distance query
-        r = np.asarray(r, dtype=np.float64)
-        bound = float(np.max(r)) * (1 + 1e-9) + 1e-12 if r.size else 0.0
-        d = self.tree.query(np.asarray(x, dtype=np.float64), distance_upper_bound=bound, workers=self.workers)[0]
-        return ((d <= r) | self.inside(x)).astype(np.float32)
+        bound = float(np.max(r)) * (1 + 1e-9) + 1e-12
+        return self.tree.query(x, distance_upper_bound=bound, workers=self.workers)[0] <= r
+
+
+class CoarseDistanceBounds:
+    """Exact lower and upper bounds on the distance from any x to a voxel set, from a 2x coarser EDT.
+
+    Why: a kd-tree query costs ~10 us a point on a 500^3 bake, and the head's labels only need
+    to know whether that distance is <= r. Let the coarse grid mark a cell occupied when any
+    fine voxel in it is, E(c) be the exact distance between coarse centres (scipy's EDT), q the
+    centre of x's coarse cell and rho the coarse half-diagonal. Every fine centre lies within rho
+    of an occupied coarse centre and every occupied coarse cell holds a fine centre within rho
+    of its centre, so by the triangle inequality
+
+        E(q) - |x - q| - rho  <=  d(x)  <=  E(q) + |x - q| + rho.
+
+    Labels whose r falls outside that interval (about 90% of them) need no query at all.
+    """
+
+    def __init__(self, occupancy: np.ndarray, lo: np.ndarray, hi: np.ndarray, factor: int = 2) -> None:
+        occ = np.asarray(occupancy, dtype=bool)
+        g = occ.shape[0]
+        gc = -(-g // factor)
+        pad = gc * factor - g
+        if pad:
+            occ = np.pad(occ, ((0, pad),) * 3)
+        coarse = occ.reshape(gc, factor, gc, factor, gc, factor).any(axis=(1, 3, 5))
+        self.lo = np.asarray(lo, dtype=np.float64)
+        self.cell = (np.asarray(hi, dtype=np.float64) - self.lo) / g * factor
+        self.gc = gc
+        self.rho = 0.5 * float(np.linalg.norm(self.cell))
+        if coarse.all():
+            self.edt = np.zeros(coarse.shape, dtype=np.float32)
+        else:
+            self.edt = ndimage.distance_transform_edt(~coarse, sampling=self.cell).astype(np.float32)
+
+    def bounds(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        idx = np.clip(np.floor((x - self.lo) / self.cell).astype(np.int64), 0, self.gc - 1)
+        q = self.lo + (idx + 0.5) * self.cell
+        e = self.edt[idx[:, 0], idx[:, 1], idx[:, 2]].astype(np.float64)
+        slack = np.linalg.norm(x - q, axis=-1) + self.rho + 1e-9
+        return e - slack, e + slack
 
 
 def voxel_centres(index: np.ndarray, lo: np.ndarray, hi: np.ndarray, res: int) -> np.ndarray:

@@ -57,7 +57,7 @@ class PipelineConfig:
     bake: BakeConfig = BakeConfig()
     served: HeadTrainConfig = HeadTrainConfig(k=2, epochs=300, batches_per_epoch=100, lr=2e-3, lr_final=5e-5, seed=0)
     baseline_epochs: int = 300  # the MSE baseline: the served head's config with loss="mse"
-    study: HeadTrainConfig = HeadTrainConfig(k=1, epochs=80, batches_per_epoch=100, lr=2e-3, lr_final=5e-5, seed=10)
+    study: HeadTrainConfig = HeadTrainConfig(k=1, epochs=50, batches_per_epoch=100, lr=2e-3, lr_final=5e-5, seed=10)
     study_ks: tuple[int, ...] = (1, 2, 3, 4, 5, 6, 7, 8)
     # the attachment study runs at sigma = 0 (the paper's trunk) and at the served head's sigma
     study_at_served_sigma: bool = True
@@ -79,7 +79,8 @@ class PipelineConfig:
     near: float = 0.25  # world units
     bisection_steps: int = 16
     logit_radii_normalised: tuple[float, ...] = (0.005, 0.025, 0.05, 0.1, 0.15, 0.2, 0.25)
-    threads: int = 2
+    threads: int = 2  # the bake's big matmuls use both cores
+    head_threads: int = 1  # a 1000-sample head step is too small to gain from a second thread (measured)
 
     @staticmethod
     def full() -> "PipelineConfig":
@@ -96,9 +97,9 @@ class PipelineConfig:
                        test_n=20_000, slice_n=100, quiver_n=30, grad_n=5000, sigma_sweep=(0.0, 0.06, 0.12),
                        baseline_pool=100_000, study_ks=(1, 2, 4, 8))
 
-    def with_threads(self, threads: int) -> "PipelineConfig":
-        return replace(self, threads=threads, bake=replace(self.bake, threads=threads),
-                       served=replace(self.served, threads=threads), study=replace(self.study, threads=threads))
+    def with_threads(self, threads: int, head_threads: int) -> "PipelineConfig":
+        return replace(self, threads=threads, head_threads=head_threads, bake=replace(self.bake, threads=threads),
+                       served=replace(self.served, threads=head_threads), study=replace(self.study, threads=head_threads))
 
     def baseline(self, sigma: float) -> HeadTrainConfig:
         """The served head's architecture, trunk and schedule, with the MSE loss on the ESDF."""
@@ -237,7 +238,8 @@ def stage_sigma(model: NeRF, truth: GroundTruth, norm: Normalisation, cfg: Pipel
 
     Rule: among the sigmas whose validation accuracy is within 0.005 of the sweep's best and
     whose validation distance MAE (normalised) is within 0.005 of the best, the one with the
-    highest median gradient cosine near obstacles.
+    highest median gradient cosine near obstacles; cosines within 0.01 of that count as tied and
+    the smallest sigma wins (it keeps the most geometric detail).
     """
     rows = []
     for sg in cfg.sigma_sweep:
@@ -248,9 +250,10 @@ def stage_sigma(model: NeRF, truth: GroundTruth, norm: Normalisation, cfg: Pipel
     best_acc = max(r["val_acc"] for r in rows)
     best_mae = min(r["val_mae_norm"] for r in rows)
     ok = [r for r in rows if r["val_acc"] >= best_acc - 0.005 and r["val_mae_norm"] <= best_mae + 0.005] or rows
-    pick = max(ok, key=lambda r: r["val_cos_median"])
-    rule = ("highest validation median gradient cosine among sigmas within 0.005 of the best validation accuracy "
-            "and of the best validation distance MAE")
+    top = max(r["val_cos_median"] for r in ok)
+    pick = min((r for r in ok if r["val_cos_median"] >= top - 0.01), key=lambda r: r["sigma"])
+    rule = ("highest validation median gradient cosine (ties within 0.01: the smallest sigma) among sigmas within "
+            "0.005 of the best validation accuracy and of the best validation distance MAE")
     return float(pick["sigma"]), {"sweep": rows, "chosen": pick["sigma"], "rule": rule,
                                   "head": cfg.study.to_dict() | {"k": cfg.served.k}}
 
@@ -386,6 +389,7 @@ def run_bake(name: str, nerf_dir: Path, out: Path, work: Path, cfg: PipelineConf
     timings["baseline_head_s"] = round(time.time() - t, 1)
 
     t = time.time()
+    torch.set_num_threads(cfg.threads)  # evaluation batches are large: both cores help again
     radii = [norm.scale * r for r in cfg.logit_radii_normalised]
     cal, cal_table = fit_logit_calibration(served, truth, norm, rr, radii, cfg.calib_n, seed=2002)
     log(f"logit calibration: radius {cal.radius:.4f}, d = {cal.scale:.5f} * (-logit) + {cal.offset:.5f}")
@@ -483,7 +487,8 @@ def _bake_parser() -> argparse.ArgumentParser:
     p.add_argument("--sigma", type=float, default=None,
                    help="encoding low-pass sigma of the served head, world units (default: chosen by a validation sweep)")
     p.add_argument("--rebake", action="store_true", help="bake again even if the work dir has a matching bake")
-    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--threads", type=int, default=2, help="torch threads of the bake")
+    p.add_argument("--head-threads", type=int, default=1, help="torch threads of head training")
     return p
 
 
@@ -494,7 +499,7 @@ def main_bake(argv: list[str] | None = None) -> int:
     from ..scene import check_scene_name
 
     name = check_scene_name(a.name)
-    cfg = (PipelineConfig.quick() if a.quick else PipelineConfig.full()).with_threads(a.threads)
+    cfg = (PipelineConfig.quick() if a.quick else PipelineConfig.full()).with_threads(a.threads, a.head_threads)
     if a.res:
         cfg = replace(cfg, bake=replace(cfg.bake, res=a.res))
     if a.k:
