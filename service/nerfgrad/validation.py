@@ -109,11 +109,11 @@ def check_points(points: Any, limits: Limits, field: str = "points") -> np.ndarr
             arr = points.astype(np.float32, copy=False)
     else:
         raise InvalidArgument(f"'{field}' must be a list of [x, y, z] triples, got {type(points).__name__}", field=field)
+    if arr.ndim >= 1 and arr.shape[0] == 0:
+        raise InvalidArgument(f"'{field}' is empty: give at least one point", field=field)
     if arr.ndim != 2 or arr.shape[1] != 3:
         raise InvalidArgument(f"'{field}' must have shape (N, 3), got {list(arr.shape)}", field=field)
     n = arr.shape[0]
-    if n == 0:
-        raise InvalidArgument(f"'{field}' is empty: give at least one point", field=field)
     if n > limits.max_points:
         raise TooLarge(f"{n} points in '{field}', more than the limit of {limits.max_points}", field=field)
     finite = np.isfinite(arr)

@@ -1,0 +1,150 @@
+"""The dynamic batcher: merged requests get exactly the numbers of separate calls; bounded queue;
+batching off; cancellation; errors; graceful stop."""
+
+from __future__ import annotations
+
+import asyncio
+
+import numpy as np
+import pytest
+
+from nerfgrad.batching import BatchConfig, Batcher
+from nerfgrad.engine import Engine
+from nerfgrad.validation import Overloaded
+
+
+def _requests(engine: Engine, n: int, seed: int = 0) -> list[tuple[str, np.ndarray, np.ndarray | None, str | None]]:
+    """Mixed kinds, methods, sizes (1 to 300 points, some outside the bounds) and radii."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(n):
+        k = int(rng.choice([1, 1, 2, 5, 17, 64, 300]))
+        pts = rng.uniform(-1.8, 1.8, size=(k, 3)).astype(np.float32)
+        kind = ("occupancy", "esdf", "gradient")[i % 3]
+        radii = rng.uniform(engine.r_min, engine.r_max, size=k).astype(np.float32) if kind == "occupancy" else None
+        method = None if kind == "occupancy" else ("bisection", "logit")[(i // 3) % 2]
+        out.append((kind, pts, radii, method))
+    return out
+
+
+def _alone(engine: Engine, kind: str, pts: np.ndarray, radii: np.ndarray | None, method: str | None) -> tuple:
+    if kind == "occupancy":
+        return (engine.occupancy(pts, radii).numpy(),)
+    if kind == "esdf":
+        return (engine.esdf(pts, method).numpy(),)
+    d, g = engine.gradient(pts, method)
+    return d.numpy(), g.numpy()
+
+
+async def _run(engine: Engine, config: BatchConfig, reqs: list) -> tuple[list, Batcher]:
+    b = Batcher(engine, config)
+    await b.start(warm_up=False)
+    try:
+        res = await asyncio.gather(*(b.submit(k, p, radii=r, method=m) for k, p, r, m in reqs))
+    finally:
+        await b.stop()
+    return res, b
+
+
+def test_merged_requests_get_exactly_the_numbers_of_separate_calls(engine: Engine) -> None:
+    reqs = _requests(engine, 60)
+    expected = [_alone(engine, *r) for r in reqs]
+    got, b = asyncio.run(_run(engine, BatchConfig(max_wait_us=50_000), reqs))
+    for want, have, (kind, pts, _, _) in zip(expected, got, reqs):
+        assert len(want) == len(have)
+        for w, h in zip(want, have):
+            assert h.shape[0] == len(pts) and np.array_equal(w, h), kind
+    # they really were merged: one call per (kind, method) group, not one per request
+    assert b.engine_calls <= 5 and b.requests_done == 60 and b.pending == 0
+
+
+def test_batching_off_is_one_call_per_request_with_the_same_numbers(engine: Engine) -> None:
+    reqs = _requests(engine, 12, seed=1)
+    got, b = asyncio.run(_run(engine, BatchConfig().unbatched(), reqs))
+    assert b.engine_calls == 12
+    for r, have in zip(reqs, got):
+        assert all(np.array_equal(w, h) for w, h in zip(_alone(engine, *r), have))
+
+
+def test_max_batch_points_splits_batches_and_big_requests_run_alone(engine: Engine) -> None:
+    reqs = [("esdf", np.full((150, 3), 0.1, np.float32), None, "bisection")]
+    reqs += [("esdf", np.full((40, 3), 0.2 + 0.01 * i, np.float32), None, "bisection") for i in range(5)]
+    got, b = asyncio.run(_run(engine, BatchConfig(max_batch_points=100, max_wait_us=20_000), reqs))
+    # 150 alone, then 40+40, 40+40, 40: never more than 100 points merged
+    assert b.engine_calls == 4
+    for r, have in zip(reqs, got):
+        assert np.array_equal(_alone(engine, *r)[0], have[0])
+
+
+def test_a_full_queue_refuses_at_once_and_memory_stays_bounded(engine: Engine) -> None:
+    async def go() -> None:
+        b = Batcher(engine, BatchConfig(queue_size=3, max_wait_us=300_000, retry_after_s=2))
+        await b.start(warm_up=False)
+        pts = np.zeros((1, 3), np.float32)
+        admitted = [b.submit("esdf", pts, method="bisection") for _ in range(3)]
+        assert b.pending == 3
+        with pytest.raises(Overloaded) as e:
+            b.submit("esdf", pts, method="bisection")
+        assert e.value.retry_after_s == 2 and "queued" in e.value.detail
+        assert b.pending == 3  # the refused request holds nothing
+        await asyncio.gather(*admitted)
+        assert b.pending == 0
+        (d,) = await b.submit("esdf", pts, method="bisection")  # room again
+        assert d.shape == (1,)
+        await b.stop()
+
+    asyncio.run(go())
+
+
+def test_a_cancelled_request_is_dropped_and_the_rest_answered(engine: Engine) -> None:
+    async def go() -> None:
+        b = Batcher(engine, BatchConfig(max_wait_us=100_000))
+        await b.start(warm_up=False)
+        pts = np.full((3, 3), 0.3, np.float32)
+        keep = asyncio.ensure_future(b.gradient(pts, "logit"))
+        gone = asyncio.ensure_future(b.gradient(pts, "logit"))
+        await asyncio.sleep(0)  # both admitted
+        gone.cancel()
+        d, g = await keep
+        assert gone.cancelled() and b.requests_done == 1 and b.pending == 0
+        assert np.array_equal(d, engine.gradient(pts, "logit")[0].numpy())
+        await b.stop()
+
+    asyncio.run(go())
+
+
+def test_an_engine_error_reaches_only_its_group(engine: Engine) -> None:
+    async def go() -> None:
+        b = Batcher(engine, BatchConfig(max_wait_us=50_000))
+        await b.start(warm_up=False)
+        pts = np.zeros((2, 3), np.float32)
+        bad = b.submit("esdf", pts, method="magic")  # validation normally stops this before
+        good = b.submit("esdf", pts, method="logit")
+        res = await asyncio.gather(bad, good, return_exceptions=True)
+        assert isinstance(res[0], ValueError) and "unknown distance method" in str(res[0])
+        assert np.array_equal(res[1][0], engine.esdf(pts, "logit").numpy())
+        await b.stop()
+
+    asyncio.run(go())
+
+
+def test_stop_answers_what_was_admitted_then_refuses(engine: Engine) -> None:
+    async def go() -> None:
+        b = Batcher(engine, BatchConfig(max_wait_us=2_000_000))
+        with pytest.raises(Overloaded, match="not accepting"):
+            b.submit("esdf", np.zeros((1, 3), np.float32))  # not started
+        await b.start(warm_up=False)
+        futs = [b.submit("esdf", np.full((1, 3), 0.1 * i, np.float32), method="bisection") for i in range(4)]
+        await b.stop()  # does not wait out the 2 s: stopping ends the wait and drains
+        assert all(f.done() and not f.exception() for f in futs)
+        with pytest.raises(Overloaded, match="not accepting"):
+            b.submit("esdf", np.zeros((1, 3), np.float32))
+
+    asyncio.run(go())
+
+
+@pytest.mark.parametrize("bad", [dict(max_batch_points=0), dict(max_wait_us=-1), dict(queue_size=0),
+                                 dict(max_batch_requests=-1), dict(threads=0)])
+def test_invalid_config(bad: dict) -> None:
+    with pytest.raises(ValueError):
+        BatchConfig(**bad)

@@ -1,0 +1,90 @@
+"""End to end: the real `nerfgrad serve` process (uvicorn on a free port, gRPC beside it), queried
+over real HTTP, stopped by SIGTERM; and the CLI's command registry."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+
+from nerfgrad import cli
+from nerfgrad.engine import Engine
+
+from conftest import SCENE
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_serve_end_to_end_and_graceful_sigterm(scenes_dir: Path, engine: Engine) -> None:
+    http, grpc = _free_port(), _free_port()
+    env = {**os.environ, "NERFGRAD_SCENES": str(scenes_dir)}  # the scenes dir comes from the environment
+    proc = subprocess.Popen([sys.executable, "-m", "nerfgrad", "serve", "--http-port", str(http),
+                             "--grpc-port", str(grpc), "--threads", "1"],
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    base = f"http://127.0.0.1:{http}"
+    try:
+        deadline = time.monotonic() + 120
+        while True:
+            assert proc.poll() is None, proc.stdout.read() if proc.stdout else ""
+            try:
+                if httpx.get(f"{base}/readyz", timeout=2).status_code == 200:
+                    break
+            except httpx.TransportError:
+                pass
+            assert time.monotonic() < deadline, "server did not become ready"
+            time.sleep(0.3)
+        with httpx.Client(base_url=base, timeout=30) as c:
+            assert [s["name"] for s in c.get("/scenes").json()] == [SCENE]
+            x = np.random.default_rng(0).uniform(-1.7, 1.7, size=(64, 3)).astype(np.float32)
+            d, g = engine.gradient(x)
+            r = c.post(f"/scenes/{SCENE}/gradient", json={"points": x.tolist()})
+            assert np.array_equal(np.array(r.json()["distance"], np.float32), d.numpy())
+            assert np.array_equal(np.array(r.json()["gradient"], np.float32), g.numpy())
+            r = c.post(f"/scenes/{SCENE}/gradient", content=x.astype("<f4").tobytes(),
+                       headers={"content-type": "application/octet-stream", "accept": "application/octet-stream",
+                                "x-shape": "64,3"})
+            out = np.frombuffer(r.content, "<f4").reshape(64, 4)
+            assert np.array_equal(out[:, 0], d.numpy()) and np.array_equal(out[:, 1:], g.numpy())
+            r = c.post("/scenes/nowhere/esdf", json={"points": x.tolist()})
+            assert r.status_code == 404 and r.headers["content-type"] == "application/problem+json"
+            assert "nerfgrad_batch_points" in c.get("/metrics").text
+        proc.send_signal(signal.SIGTERM)
+        out, _ = proc.communicate(timeout=60)
+        assert proc.returncode == 0, out
+        assert "received SIGTERM: shutting down" in out and "stopped" in out
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+def test_cli_lists_every_command_and_each_resolves(capsys: pytest.CaptureFixture) -> None:
+    assert cli.main(["--help"]) == 0
+    usage = capsys.readouterr().out
+    for words, (target, _) in cli.COMMANDS.items():
+        assert words in usage
+        assert callable(cli._resolve(target)), target  # a registered command that cannot import fails here
+
+
+def test_cli_dispatch(capsys: pytest.CaptureFixture) -> None:
+    with pytest.raises(SystemExit) as e:
+        cli.main(["nerf", "train", "--help"])
+    assert e.value.code == 0 and "usage: nerfgrad nerf train" in capsys.readouterr().out
+    with pytest.raises(SystemExit) as e:
+        cli.main(["serve", "--help"])
+    out = capsys.readouterr().out
+    assert e.value.code == 0 and "--grpc-port" in out and "--max-wait-us" in out and "NERFGRAD_" in out
+    assert cli.main(["teleport"]) == 2 and "unknown command 'teleport'" in capsys.readouterr().err
+    assert cli.main(["nerf"]) == 2
