@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import asyncio
 import threading
+import weakref
 from dataclasses import dataclass
 from typing import Any, Mapping
 
@@ -67,16 +68,79 @@ class PolicyAnswer:
     gradient: np.ndarray      # (B, 3) float32, pointing away from obstacles
 
 
+def _policy(items: list[tuple[np.ndarray, ...]], params: RmpParams) -> np.ndarray:
+    """rmp_step on the concatenated states of ``items`` (x, v, goal, d, grad), float32 (B, 3)."""
+    cat = [torch.from_numpy(np.ascontiguousarray(np.concatenate(col), dtype=np.float32)) for col in zip(*items)]
+    acc, _ = rmp_step(*cat, params)
+    return acc.numpy()
+
+
+class _Merger:
+    """Evaluates the policy once for all robots whose distances came back in the same event-loop
+    turn, i.e. from the same batched engine call.
+
+    The batcher merges the geometry of concurrent streams into one forward and backward pass;
+    without this, each stream would then run the (small, fixed-cost) policy math on its own, in
+    series on the event loop, and 64 streams would pay it 64 times. Nothing waits: a flush is
+    scheduled for the next loop turn, after the continuations that are already ready. Robots
+    with different parameters are evaluated in separate groups. Not used when batching is off
+    (``max_batch_requests == 1``), so that "off" means no merging of anything.
+    """
+
+    def __init__(self, loop: asyncio.AbstractEventLoop) -> None:
+        self.loop = loop
+        self.pending: list[tuple[RmpParams, tuple[np.ndarray, ...], asyncio.Future]] = []
+
+    def submit(self, params: RmpParams, item: tuple[np.ndarray, ...]) -> asyncio.Future:
+        fut = self.loop.create_future()
+        if not self.pending:
+            self.loop.call_soon(self._flush)
+        self.pending.append((params, item, fut))
+        return fut
+
+    def _flush(self) -> None:
+        batch, self.pending = self.pending, []
+        groups: dict[RmpParams, list[tuple[tuple[np.ndarray, ...], asyncio.Future]]] = {}
+        for params, item, fut in batch:
+            if not fut.done():  # a caller that went away is skipped
+                groups.setdefault(params, []).append((item, fut))
+        for params, members in groups.items():
+            try:
+                acc = _policy([it for it, _ in members], params)
+            except Exception as e:  # noqa: BLE001 - handed to each caller of the group
+                for _, fut in members:
+                    if not fut.done():
+                        fut.set_exception(e)
+                continue
+            a = 0
+            for it, fut in members:
+                n = it[0].shape[0]
+                if not fut.done():
+                    fut.set_result(acc[a:a + n])
+                a += n
+
+
+_mergers: "weakref.WeakKeyDictionary[asyncio.AbstractEventLoop, _Merger]" = weakref.WeakKeyDictionary()
+
+
 async def rmp(service: GeometryService, scene: str, position: Any, velocity: Any, goal: Any,
               params: RmpParams | Mapping[str, Any] | None = None) -> PolicyAnswer:
     """The next RMP acceleration for B robots: position/velocity (B, 3) or (3,)-like rows, goal
-    one row for all or one per robot; ``params`` an RmpParams or overrides of the scene's."""
+    one row for all or one per robot; ``params`` an RmpParams or overrides of the scene's.
+
+    One batched distance-and-gradient call (merged with other callers' by the scene's batcher),
+    then the policy, merged with the other robots answered by the same engine call."""
     x, v, g = _states(service, position, velocity, goal)
     p = params if isinstance(params, RmpParams) else params_for(service, scene, params)
     d, grad = await service.gradient(scene, x)
-    t = lambda a: torch.from_numpy(np.array(a, dtype=np.float32))  # noqa: E731 - own, writable copies
-    acc, _ = rmp_step(t(x), t(v), t(g), t(d), t(grad), p)
-    return PolicyAnswer(acc.numpy(), d, grad)
+    item = (x, v, g, d, grad)
+    if service.batch_config.max_batch_requests == 1:
+        return PolicyAnswer(_policy([item], p), d, grad)
+    loop = asyncio.get_running_loop()
+    merger = _mergers.get(loop)
+    if merger is None:
+        merger = _mergers[loop] = _Merger(loop)
+    return PolicyAnswer(await merger.submit(p, item), d, grad)
 
 
 class _Cancelled(Exception):

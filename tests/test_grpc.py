@@ -1,0 +1,380 @@
+"""The gRPC API end to end over real ports: every RPC, status codes, streams, cancellation,
+deadlines, health, reflection, and `nerfgrad serve` draining on SIGTERM.
+
+The server is the real one (tests/_live.py: GeometryService + GrpcServer + uvicorn on free
+ports) over the session's trained test scene (conftest.py); the scene is also served as a copy
+that uses the logit distance, which is several times cheaper per call, for the long stream.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import grpc
+import numpy as np
+import pytest
+import torch
+from grpc_health.v1 import health_pb2, health_pb2_grpc
+from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
+
+from _live import LiveServer, free_port
+from conftest import SCENE
+from nerfgrad import policy
+from nerfgrad.batching import BatchConfig
+from nerfgrad.rmp import RmpParams, rmp_step
+from nerfgrad_client._proto import geometry_pb2 as pb
+from nerfgrad_client._proto import geometry_pb2_grpc as pb_grpc
+from nerfgrad_client._wire import decode_f32, encode_f32, vec3
+from nerfgrad_client.grpc_client import channel_options
+
+FAST = "spheres-logit"
+
+
+@pytest.fixture(scope="module")
+def served_dir(scenes_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The test scene, plus a copy of it named FAST whose default distance is the logit one."""
+    d = tmp_path_factory.mktemp("grpc-scenes")
+    shutil.copytree(scenes_dir / SCENE, d / SCENE)
+    shutil.copytree(scenes_dir / SCENE, d / FAST)
+    meta = json.loads((d / FAST / "scene.json").read_text())
+    meta["name"], meta["distance"]["method"] = FAST, "logit"
+    (d / FAST / "scene.json").write_text(json.dumps(meta))
+    return d
+
+
+@pytest.fixture(scope="module")
+def server(served_dir: Path):
+    # max_wait_us=0: these tests mostly send one call at a time, which should not sit out a
+    # batching window (requests already queued still merge)
+    with LiveServer(served_dir, batch=BatchConfig(threads=1, max_wait_us=0), http=False) as srv:
+        yield srv
+
+
+@pytest.fixture(scope="module")
+def stub(server: LiveServer):
+    channel = grpc.insecure_channel(server.grpc_target, options=channel_options())
+    yield pb_grpc.GeometryStub(channel)
+    channel.close()
+
+
+def _pts(n: int, seed: int = 0, lo: float = -1.4, hi: float = 1.4) -> np.ndarray:
+    return np.random.default_rng(seed).uniform(lo, hi, size=(n, 3)).astype(np.float32)
+
+
+def _code(excinfo: pytest.ExceptionInfo) -> grpc.StatusCode:
+    return excinfo.value.code()
+
+
+def _wait_for(cond, what: str, limit_s: float = 20.0) -> None:
+    """Poll until ``cond()``; the limit only bounds a hang, nothing asserts a duration."""
+    end = time.monotonic() + limit_s
+    while not cond():
+        if time.monotonic() > end:
+            raise AssertionError(f"still waiting for {what}")
+        time.sleep(0.01)
+
+
+# --- unary RPCs --------------------------------------------------------------------------------
+
+def test_list_and_get_scene(stub, server):
+    names = [s.name for s in stub.ListScenes(pb.ListScenesRequest()).scenes]
+    assert names == sorted([SCENE, FAST])
+    s = stub.GetScene(pb.GetSceneRequest(scene=SCENE))
+    scene = server.service.scene(SCENE)
+    assert (s.radius_min, s.radius_max) == pytest.approx(scene.radius_range.world)
+    assert [s.bounds_min.x, s.bounds_min.y, s.bounds_min.z] == pytest.approx(scene.bounds.lo)
+    assert s.distance_method == "bisection" and s.max_points == server.service.limits.max_points
+    assert json.loads(s.metadata_json) == json.loads(json.dumps(server.service.describe(SCENE)))
+    # every parameter is set: what a request's overrides start from
+    assert {f.name for f, _ in s.default_params.ListFields()} == set(RmpParams.names())
+
+
+def test_geometry_rpcs_answer_what_the_engine_answers(stub, engine):
+    x = _pts(50)
+    d_ref, g_ref = engine.gradient(torch.from_numpy(x))
+    r = stub.Gradient(pb.GradientRequest(scene=SCENE, points=encode_f32(x)))
+    np.testing.assert_allclose(decode_f32(r.distance), d_ref.numpy(), rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(decode_f32(r.gradient, 3), g_ref.numpy(), rtol=1e-5, atol=1e-6)
+
+    e = stub.Esdf(pb.EsdfRequest(scene=SCENE, points=encode_f32(x)))
+    np.testing.assert_allclose(decode_f32(e.distance), engine.esdf(x).numpy(), rtol=1e-6, atol=1e-7)
+    e = stub.Esdf(pb.EsdfRequest(scene=SCENE, points=encode_f32(x), method="logit"))
+    np.testing.assert_allclose(decode_f32(e.distance), engine.esdf(x, "logit").numpy(), rtol=1e-6, atol=1e-7)
+
+    radii = np.linspace(0.01, 0.3, 50, dtype=np.float32)
+    o = stub.Occupancy(pb.OccupancyRequest(scene=SCENE, points=encode_f32(x), radii=encode_f32(radii)))
+    np.testing.assert_allclose(decode_f32(o.probability), engine.occupancy(x, radii).numpy(), rtol=1e-6, atol=1e-7)
+    o = stub.Occupancy(pb.OccupancyRequest(scene=SCENE, points=encode_f32(x), radius=0.1))
+    np.testing.assert_allclose(decode_f32(o.probability), engine.occupancy(x, 0.1).numpy(), rtol=1e-6, atol=1e-7)
+
+
+def test_100k_points_fit_one_message(stub, engine):
+    x = _pts(100_000, seed=1)
+    r = stub.Esdf(pb.EsdfRequest(scene=FAST, points=encode_f32(x)), timeout=120)
+    d = decode_f32(r.distance)
+    assert d.shape == (100_000,) and np.isfinite(d).all()
+    np.testing.assert_allclose(d[:100], engine.esdf(x[:100], "logit").numpy(), rtol=1e-5, atol=1e-6)
+
+
+def test_rmp_step_is_the_policy_on_the_served_gradient(stub, server, engine):
+    x, v, g = _pts(4, 2), _pts(4, 3, -0.5, 0.5), _pts(4, 4)
+    states = [pb.RobotState(position=vec3(a), velocity=vec3(b), goal=vec3(c)) for a, b, c in zip(x, v, g)]
+    r = stub.RmpStep(pb.RmpStepRequest(scene=SCENE, states=states, params=pb.RmpParams(goal_alpha=3.0)))
+    d, grad = engine.gradient(torch.from_numpy(x))
+    params = RmpParams.for_scene(server.service.scene(SCENE).rmp, {"goal_alpha": 3.0})
+    acc, _ = rmp_step(torch.from_numpy(x), torch.from_numpy(v), torch.from_numpy(g), d, grad, params)
+    got = np.array([[m.acceleration.x, m.acceleration.y, m.acceleration.z] for m in r.results])
+    np.testing.assert_allclose(got, acc.numpy(), rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose([m.distance for m in r.results], d.numpy(), rtol=1e-6, atol=1e-7)
+
+
+# --- streams -----------------------------------------------------------------------------------
+
+def test_rollout_streams_rest_plan_in_chunks(stub):
+    req = pb.RolloutRequest(scene=FAST, start=vec3([1.2, 1.2, 1.2]), goal=vec3([-1.2, -1.2, 1.2]), max_steps=600)
+    msgs = list(stub.Rollout(req, timeout=120))
+    chunks, summary = [m.chunk for m in msgs[:-1]], msgs[-1].summary
+    assert all(m.HasField("chunk") for m in msgs[:-1]) and msgs[-1].HasField("summary")
+    assert summary.status in ("reached", "collided", "max_steps", "stalled")
+    pos = np.concatenate([decode_f32(c.positions, 3) for c in chunks])
+    acc = np.concatenate([decode_f32(c.accelerations, 3) for c in chunks])
+    dist = np.concatenate([decode_f32(c.distance) for c in chunks])
+    assert [c.first_step for c in chunks] == list(range(0, len(pos), 256))
+    assert pos.shape == (summary.steps + 1, 3) and acc.shape == (summary.steps, 3) and dist.shape == (summary.steps + 1,)
+    np.testing.assert_allclose(pos[0], [1.2, 1.2, 1.2], atol=1e-6)
+    assert summary.min_clearance == pytest.approx(float(dist.min()))
+    assert summary.path_length == pytest.approx(float(np.linalg.norm(np.diff(pos, axis=0), axis=1).sum()), rel=1e-4)
+
+
+def test_plan_stream_survives_10000_steps(stub, server):
+    """One stream answers 10,000 states, each in order (pipelined: the client does not wait)."""
+    n = 10_000
+    goal = np.array([-1.2, -1.2, 1.2])
+
+    def requests():
+        yield pb.PlanRequest(scene=FAST, position=vec3([1.2, 1.2, 1.2]), goal=vec3(goal))
+        for i in range(1, n):  # positions along a circle: the server must answer each, in order
+            a = 2 * np.pi * i / n
+            yield pb.PlanRequest(position=vec3([1.2 * np.cos(a), 1.2 * np.sin(a), 1.2]),
+                                 velocity=vec3([0.1, 0.0, 0.0]))
+
+    seqs, last = 0, None
+    for m in stub.Plan(requests(), timeout=300):
+        assert m.seq == seqs
+        seqs += 1
+        last = m
+    assert seqs == n and np.isfinite([last.acceleration.x, last.distance]).all()
+    _wait_for(lambda: server.grpc.servicer.open_streams == 0, "the stream to be released")
+
+
+def test_plan_stream_goal_and_params_carry_over_and_change(stub, server, engine):
+    x = np.array([[1.0, 1.0, 1.0]], np.float32)
+    g1, g2 = [-1.0, -1.0, -1.0], [1.3, -1.0, 0.0]
+    reqs = [pb.PlanRequest(scene=SCENE, position=vec3(x[0]), goal=vec3(g1)),
+            pb.PlanRequest(position=vec3(x[0])),                          # goal g1 carries over
+            pb.PlanRequest(position=vec3(x[0]), goal=vec3(g2), params=pb.RmpParams(goal_alpha=1.0))]
+    out = list(stub.Plan(iter(reqs), timeout=60))
+    d, grad = engine.gradient(torch.from_numpy(x))
+    base = RmpParams.for_scene(server.service.scene(SCENE).rmp)
+    want = [rmp_step(torch.from_numpy(x), torch.zeros(1, 3), torch.tensor([g], dtype=torch.float32), d, grad, p)[0][0]
+            for g, p in ((g1, base), (g1, base), (g2, base.replace({"goal_alpha": 1.0})))]
+    for m, w in zip(out, want):
+        np.testing.assert_allclose([m.acceleration.x, m.acceleration.y, m.acceleration.z], w.numpy(), rtol=1e-4, atol=1e-5)
+    assert [m.seq for m in out] == [0, 1, 2]
+
+
+def test_cancelled_stream_frees_what_it_held(stub, server):
+    import queue
+    q: queue.SimpleQueue = queue.SimpleQueue()
+    call = stub.Plan(iter(q.get, None))
+    q.put(pb.PlanRequest(scene=SCENE, position=vec3([1.0, 1.0, 1.0]), goal=vec3([-1.0, -1.0, -1.0])))
+    next(call)
+    _wait_for(lambda: server.grpc.servicer.open_streams == 1, "the stream to be open")
+    call.cancel()
+    q.put(None)
+    _wait_for(lambda: server.grpc.servicer.open_streams == 0, "the cancelled stream to be released")
+    assert all(s["pending"] == 0 for s in server.service.stats().values())
+
+
+def test_rollout_deadline_is_honoured_and_stops_the_work(stub, server):
+    # dt = 0.1 ms: tens of thousands of steps before it could reach, stall or time out
+    req = pb.RolloutRequest(scene=SCENE, start=vec3([1.2, 1.2, 1.2]), goal=vec3([-1.2, -1.2, 1.2]), dt=1e-4,
+                            max_steps=policy.MAX_ROLLOUT_STEPS)
+    with pytest.raises(grpc.RpcError) as e:
+        list(stub.Rollout(req, timeout=0.5))
+    assert _code(e) == grpc.StatusCode.DEADLINE_EXCEEDED
+    _wait_for(lambda: policy.running_rollouts() == 0 and server.grpc.servicer.open_streams == 0,
+              "the rollout thread to stop")
+
+
+# --- errors ------------------------------------------------------------------------------------
+
+def _pt(*rows) -> bytes:
+    return encode_f32(np.array(rows, dtype=np.float32))
+
+
+@pytest.mark.parametrize("method,request_,code,words", [
+    ("GetScene", pb.GetSceneRequest(scene="nope"), "NOT_FOUND", "no scene named 'nope'"),
+    ("GetScene", pb.GetSceneRequest(scene="../etc"), "NOT_FOUND", "scene names match"),
+    ("Esdf", pb.EsdfRequest(scene="nope", points=_pt([0, 0, 0])), "NOT_FOUND", "nope"),
+    ("Esdf", pb.EsdfRequest(scene=SCENE, points=_pt([0, np.nan, 0])), "INVALID_ARGUMENT", "points[0][1] is not finite"),
+    ("Esdf", pb.EsdfRequest(scene=SCENE, points=_pt([0, np.inf, 0])), "INVALID_ARGUMENT", "not finite"),
+    ("Esdf", pb.EsdfRequest(scene=SCENE, points=b"\0" * 13), "INVALID_ARGUMENT", "float32"),
+    ("Esdf", pb.EsdfRequest(scene=SCENE, points=b"\0" * 16), "INVALID_ARGUMENT", "shape (N, 3)"),
+    ("Esdf", pb.EsdfRequest(scene=SCENE, points=b""), "INVALID_ARGUMENT", "empty"),
+    ("Gradient", pb.GradientRequest(scene=SCENE, points=_pt([0, 0, 0]), method="magic"), "INVALID_ARGUMENT",
+     "unknown distance method"),
+    ("Esdf", pb.EsdfRequest(scene=SCENE, points=encode_f32(np.zeros((100_001, 3)))), "RESOURCE_EXHAUSTED",
+     "more than the limit of 100000"),
+    ("Occupancy", pb.OccupancyRequest(scene=SCENE, points=_pt([0, 0, 0]), radius=5.0), "INVALID_ARGUMENT",
+     "outside the scene's trained range"),
+    ("Occupancy", pb.OccupancyRequest(scene=SCENE, points=_pt([0, 0, 0])), "INVALID_ARGUMENT", "exactly one of"),
+    ("Occupancy", pb.OccupancyRequest(scene=SCENE, points=_pt([0, 0, 0]), radii=encode_f32([0.1, 0.1])),
+     "INVALID_ARGUMENT", "one value per point"),
+    ("RmpStep", pb.RmpStepRequest(scene=SCENE), "INVALID_ARGUMENT", "'states' is empty"),
+    ("RmpStep", pb.RmpStepRequest(scene=SCENE, states=[pb.RobotState(position=vec3([0, 0, 0]))]),
+     "INVALID_ARGUMENT", "has no 'goal'"),
+    ("RmpStep", pb.RmpStepRequest(scene=SCENE, states=[pb.RobotState(position=vec3([0, 0, 0]), goal=vec3([1, 0, 0]))],
+                                  params=pb.RmpParams(goal_c=-1.0)), "INVALID_ARGUMENT", "goal_c"),
+    ("RmpStep", pb.RmpStepRequest(scene=SCENE, states=[pb.RobotState(position=vec3([0, np.nan, 0]),
+                                                                     goal=vec3([1, 0, 0]))]),
+     "INVALID_ARGUMENT", "not finite"),
+])
+def test_unary_errors_map_to_status_codes(stub, method, request_, code, words):
+    with pytest.raises(grpc.RpcError) as e:
+        getattr(stub, method)(request_, timeout=30)
+    assert _code(e).name == code
+    assert words in e.value.details()
+
+
+@pytest.mark.parametrize("reqs,code,words", [
+    ([pb.PlanRequest(position=vec3([0, 0, 0]), goal=vec3([1, 0, 0]))], "INVALID_ARGUMENT", "must name the 'scene'"),
+    ([pb.PlanRequest(scene="nope", position=vec3([0, 0, 0]), goal=vec3([1, 0, 0]))], "NOT_FOUND", "nope"),
+    ([pb.PlanRequest(scene=SCENE, position=vec3([0, 0, 0]))], "INVALID_ARGUMENT", "must give the 'goal'"),
+    ([pb.PlanRequest(scene=SCENE, goal=vec3([1, 0, 0]))], "INVALID_ARGUMENT", "has no 'position'"),
+    ([pb.PlanRequest(scene=SCENE, position=vec3([0, 0, 0]), goal=vec3([1, 0, 0])),
+      pb.PlanRequest(scene=FAST, position=vec3([0, 0, 0]))], "INVALID_ARGUMENT", "stays on one scene"),
+    ([pb.PlanRequest(scene=SCENE, position=vec3([0, 0, 0]), goal=vec3([1, 0, 0]),
+                     params=pb.RmpParams(obstacle_r=10.0))], "INVALID_ARGUMENT", "obstacle_r"),
+])
+def test_plan_stream_errors(stub, reqs, code, words):
+    with pytest.raises(grpc.RpcError) as e:
+        list(stub.Plan(iter(reqs), timeout=30))
+    assert _code(e).name == code and words in e.value.details()
+
+
+@pytest.mark.parametrize("req,words", [
+    (pb.RolloutRequest(scene=SCENE, start=vec3([0, 0, 0]), goal=vec3([1, 0, 0]), max_steps=10**6), "max_steps"),
+    (pb.RolloutRequest(scene=SCENE, start=vec3([0, 0, 0]), goal=vec3([1, 0, 0]), dt=-1.0), "dt"),
+    (pb.RolloutRequest(scene=SCENE, start=vec3([0, np.nan, 0]), goal=vec3([1, 0, 0])), "not finite"),
+])
+def test_rollout_errors(stub, req, words):
+    with pytest.raises(grpc.RpcError) as e:
+        list(stub.Rollout(req, timeout=30))
+    assert _code(e) == grpc.StatusCode.INVALID_ARGUMENT and words in e.value.details()
+
+
+def test_overload_is_unavailable_with_retry_after(served_dir):
+    """A queue of one: concurrent calls beyond it get UNAVAILABLE with the retry-after-ms trailer."""
+    with LiveServer(served_dir, batch=BatchConfig(threads=1, queue_size=1, max_batch_requests=1), http=False) as srv:
+        async def burst():
+            channel = grpc.aio.insecure_channel(srv.grpc_target)
+            s = pb_grpc.GeometryStub(channel)
+            calls = [s.Gradient(pb.GradientRequest(scene=SCENE, points=_pt([0.1 * i, 0, 0]))) for i in range(16)]
+            out = []
+            for c in calls:
+                try:
+                    await c
+                    out.append(("OK", None))
+                except grpc.aio.AioRpcError as e:
+                    out.append((e.code().name, dict(e.trailing_metadata() or ())))
+            await channel.close()
+            return out
+
+        out = asyncio.run(burst())
+    codes = [c for c, _ in out]
+    assert "OK" in codes and "UNAVAILABLE" in codes
+    assert all(md.get("retry-after-ms") == "1000" for c, md in out if c == "UNAVAILABLE")
+
+
+# --- health, reflection, message limits ----------------------------------------------------------
+
+def test_health_and_reflection(server):
+    channel = grpc.insecure_channel(server.grpc_target)
+    h = health_pb2_grpc.HealthStub(channel)
+    for service in ("", "nerfgrad.v1.Geometry"):
+        assert h.Check(health_pb2.HealthCheckRequest(service=service)).status == health_pb2.HealthCheckResponse.SERVING
+    r = reflection_pb2_grpc.ServerReflectionStub(channel)
+    (resp,) = r.ServerReflectionInfo(iter([reflection_pb2.ServerReflectionRequest(list_services="")]))
+    names = {s.name for s in resp.list_services_response.service}
+    assert {"nerfgrad.v1.Geometry", "grpc.health.v1.Health"} <= names
+    (resp,) = r.ServerReflectionInfo(iter([reflection_pb2.ServerReflectionRequest(
+        file_containing_symbol="nerfgrad.v1.Geometry")]))
+    assert resp.file_descriptor_response.file_descriptor_proto  # a client can build the API from it
+    channel.close()
+
+
+def test_message_limits_are_explicit(server):
+    """Beyond 64 MiB the transport refuses: RESOURCE_EXHAUSTED, not a hang or a crash."""
+    channel = grpc.insecure_channel(server.grpc_target, options=channel_options(128 * 1024 * 1024))
+    huge = pb.EsdfRequest(scene=SCENE, points=b"\0" * (65 * 1024 * 1024))
+    with pytest.raises(grpc.RpcError) as e:
+        pb_grpc.GeometryStub(channel).Esdf(huge, timeout=60)
+    assert _code(e) == grpc.StatusCode.RESOURCE_EXHAUSTED
+    channel.close()
+
+
+# --- the real command: both servers in one process, SIGTERM drains -----------------------------
+
+def test_serve_runs_both_protocols_and_drains_streams_on_sigterm(served_dir):
+    import httpx
+    http_port, grpc_port = free_port(), free_port()
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    proc = subprocess.Popen([sys.executable, "-m", "nerfgrad", "serve", "--scenes", str(served_dir), "--threads", "1",
+                             "--http-port", str(http_port), "--grpc-port", str(grpc_port), "--log-level", "warning"],
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        _wait_for(lambda: proc.poll() is not None or _ready(http_port), "the server to be ready", 180)
+        assert proc.poll() is None, proc.stdout.read()
+        channel = grpc.insecure_channel(f"127.0.0.1:{grpc_port}")
+        grpc.channel_ready_future(channel).result(timeout=30)
+        import queue
+        q: queue.SimpleQueue = queue.SimpleQueue()
+        call = pb_grpc.GeometryStub(channel).Plan(iter(q.get, None), timeout=120)
+        q.put(pb.PlanRequest(scene=FAST, position=vec3([1.0, 1.0, 1.0]), goal=vec3([-1.0, -1.0, -1.0])))
+        assert next(call).seq == 0
+        assert httpx.get(f"http://127.0.0.1:{http_port}/readyz").status_code == 200
+        proc.send_signal(signal.SIGTERM)
+        # the open stream answers its tick, then ends with UNAVAILABLE: reconnect elsewhere
+        statuses = []
+        for i in range(1, 1000):
+            q.put(pb.PlanRequest(position=vec3([1.0, 1.0, 1.0])))
+            try:
+                next(call)
+            except grpc.RpcError as e:
+                statuses.append(e.code())
+                break
+        q.put(None)
+        assert statuses == [grpc.StatusCode.UNAVAILABLE]
+        assert proc.wait(timeout=60) == 0
+        channel.close()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+def _ready(port: int) -> bool:
+    import httpx
+    try:
+        return httpx.get(f"http://127.0.0.1:{port}/readyz", timeout=1).status_code == 200
+    except httpx.HTTPError:
+        return False
