@@ -1,0 +1,104 @@
+"""Density baking and the silhouette-IoU threshold choice, on synthetic NeRF-like densities."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+from nerfgrad.nerf.data import camera_rays
+from nerfgrad.nerf.model import NeRF, NerfConfig
+from nerfgrad.nerf.render import OccupancyGrid
+from nerfgrad.occupancy.bake import (BakeConfig, BakedDensity, bake_density, choose_threshold, project,
+                                     silhouette_iou)
+from nerfgrad.occupancy.groundtruth import voxel_centres
+
+
+class BallDensity(NeRF):
+    """sigma(x) = 100 (1 - |x| / 0.5): {sigma >= t} is the ball of radius 0.5 (1 - t / 100)."""
+
+    def __init__(self) -> None:
+        super().__init__(NerfConfig(depth=2, width=8, pos_freqs=1, dir_freqs=1, skips=()))
+        self.calls = 0
+
+    def density(self, x: torch.Tensor) -> torch.Tensor:
+        self.calls += x.shape[0]
+        return 100.0 * (1.0 - x.norm(dim=-1) / 0.5)
+
+
+def radius_of(t: float) -> float:
+    return 0.5 * (1.0 - t / 100.0)
+
+
+def look_at(pos: np.ndarray) -> torch.Tensor:
+    """OpenGL camera-to-world at pos looking at the origin (camera looks down -z)."""
+    f = -pos / np.linalg.norm(pos)
+    right = np.cross(f, [0.0, 0.0, 1.0])
+    right /= np.linalg.norm(right)
+    up = np.cross(right, f)
+    m = np.eye(4)
+    m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = right, up, -f, pos
+    return torch.tensor(m, dtype=torch.float32)
+
+
+def sphere_masks(radius: float, n_views: int = 6, hw: int = 40, focal: float = 100.0):
+    c2w = torch.stack([look_at(4.0 * np.array([math.cos(a) * math.cos(e), math.sin(a) * math.cos(e), math.sin(e)]))
+                       for a, e in zip(np.linspace(0, 2 * math.pi, n_views, endpoint=False),
+                                       np.linspace(-0.6, 0.8, n_views))])
+    o, d = camera_rays(c2w, hw, hw, focal)
+    # distance from the origin to each pixel's ray (the rays start outside the sphere, look at it)
+    closest = o - (o * d).sum(-1, keepdim=True) * d
+    return (closest.norm(dim=-1) < radius).float(), c2w, focal
+
+
+def test_bake_evaluates_only_inside_the_grid_and_keeps_what_is_dense() -> None:
+    model = BallDensity()
+    occ = torch.zeros(2, 2, 2, dtype=torch.bool)
+    occ[0] = True  # only x < 0 may hold matter: density is zero elsewhere by definition
+    grid = OccupancyGrid(occ, torch.full((3,), -1.5), torch.full((3,), 1.5))
+    res = 30
+    baked = bake_density(model, grid, BakeConfig(res=res, floor=1.0, chunk=1000, threads=1), progress=False)
+    assert baked.evaluated == res ** 3 // 2 == model.calls
+    c = voxel_centres(np.argwhere(np.ones((res,) * 3, bool)), np.full(3, -1.5), np.full(3, 1.5), res)
+    sig = 100.0 * (1.0 - np.linalg.norm(c, axis=-1) / 0.5)
+    want = np.flatnonzero((sig >= 1.0) & (c[:, 0] < 0))
+    np.testing.assert_array_equal(np.sort(baked.cells), want)
+    np.testing.assert_allclose(baked.sigma[np.argsort(baked.cells)], sig[want], rtol=2e-3)  # float16 storage
+    assert baked.occupancy(50.0).sum() == int(((sig >= 50.0) & (c[:, 0] < 0)).sum())
+
+
+def test_bake_round_trips_through_its_file(tmp_path) -> None:
+    baked = bake_density(BallDensity(), OccupancyGrid.full(), BakeConfig(res=20, floor=1.0, threads=1), progress=False)
+    back = BakedDensity.load(baked.save(tmp_path / "baked.npz"))
+    np.testing.assert_array_equal(back.cells, baked.cells)
+    np.testing.assert_array_equal(back.sigma, baked.sigma)  # sigma is float16-rounded already in memory
+    assert (back.res, back.lo, back.hi, back.floor, back.evaluated) == (20, -1.5, 1.5, 1.0, baked.evaluated)
+    np.testing.assert_array_equal(back.points(30.0), baked.points(30.0))
+
+
+def test_projection_matches_the_data_readers_rays() -> None:
+    c2w = look_at(np.array([3.0, -2.0, 1.5]))
+    o, d = camera_rays(c2w, 24, 32, 40.0)
+    pts = (o + 2.5 * d).reshape(-1, 3)  # a point on each pixel's central ray
+    np.testing.assert_array_equal(project(pts, c2w, 40.0, 24, 32).numpy(), np.arange(24 * 32))
+
+
+def test_silhouette_iou_on_a_hand_made_case() -> None:
+    maxsig = torch.tensor([[[0.0, 5.0], [10.0, 20.0]]])
+    masks = torch.tensor([[[False, True], [True, False]]])
+    # t=1: pred {5,10,20} vs mask {5,10}: 2/3;  t=8: {10,20}: 1/3;  t=15: {20}: 0/3;  t=30: {}: 0/2
+    np.testing.assert_allclose(silhouette_iou(maxsig, masks, [1.0, 8.0, 15.0, 30.0]), [2 / 3, 1 / 3, 0.0, 0.0])
+
+
+def test_threshold_choice_recovers_the_sphere_seen_by_the_masks() -> None:
+    # The masks show a sphere of radius 0.3, i.e. the density level t = 40 of BallDensity.
+    baked = bake_density(BallDensity(), OccupancyGrid.full(), BakeConfig(res=96, floor=1.0, threads=1), progress=False)
+    alpha, c2w, focal = sphere_masks(0.3)
+    choice = choose_threshold(baked, alpha, c2w, focal, progress=False)
+    assert abs(radius_of(choice.chosen) - 0.3) < 0.02, choice  # half a pixel at the sphere's distance
+    assert choice.chosen_iou > 0.9
+    assert choice.kept == int((baked.sigma >= choice.chosen).sum())
+    # the sweep has a peak: much lower and much higher thresholds match the masks worse
+    ious = dict(zip(choice.thresholds, choice.iou))
+    assert ious[min(ious)] < choice.chosen_iou - 0.2 and ious[max(ious)] < choice.chosen_iou - 0.2
