@@ -315,12 +315,16 @@ def evaluate_fields(nets: dict[str, GeometryNet], cal: LogitCalibration, truth: 
     return metrics, arrays
 
 
-def choose_method(metrics: dict) -> tuple[str, str]:
-    """Serve the method with the lower clipped world MAE over random points; say why."""
-    a, b = metrics["random"]["logit"]["mae_world_clipped"], metrics["random"]["bisection"]["mae_world_clipped"]
-    m = "bisection" if b <= a else "logit"
-    return m, (f"lower MAE over {metrics['random'][m]['n']} random points, both fields clipped to the trained "
-               f"radius range (bisection {b:.4f}, logit {a:.4f} world units)")
+def choose_method(served: GeometryNet, cal: LogitCalibration, probe: ValidationProbe, rr: RadiusRange,
+                  steps: int) -> tuple[str, str]:
+    """Serve the method with the lower clipped world MAE on the *validation* points; say why."""
+    maes = {}
+    for name, fn in (("bisection", bisection_method(served, rr, steps)), ("logit", logit_method(served, cal))):
+        d, _ = batched(fn, probe.uni_x, need_grad=False)
+        maes[name] = distance_metrics(d, probe.uni_e, rr)["mae_world_clipped"]
+    m = "bisection" if maes["bisection"] <= maes["logit"] else "logit"
+    return m, (f"lower distance MAE on {len(probe.uni_e)} validation points (seed 6006), both fields clipped to the "
+               f"trained radius range (bisection {maes['bisection']:.4f}, logit {maes['logit']:.4f} world units)")
 
 
 # --- the command ------------------------------------------------------------------------------
@@ -396,7 +400,7 @@ def run_bake(name: str, nerf_dir: Path, out: Path, work: Path, cfg: PipelineConf
     if cal.scale <= 0:
         raise SystemExit(f"logit calibration has a non-positive scale {cal.scale}: the head is not monotone in distance")
     metrics_eval, arrays = evaluate_fields({"served": served, "baseline": base}, cal, truth, norm, rr, cfg)
-    method, why = choose_method(metrics_eval)
+    method, why = choose_method(served, cal, probe, rr, cfg.bisection_steps)
     timings["evaluate_s"] = round(time.time() - t, 1)
     log(f"serving distance method {method!r}: {why}")
 

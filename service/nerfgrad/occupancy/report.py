@@ -128,7 +128,8 @@ def write_report(name: str, work: Path, out_dir: Path) -> Path:
     w(f"Produced by `{bake_cmd}` (stage *sigma sweep*, {t['sigma_sweep_s']} s). The frozen trunk reads the NeRF's "
       "positional encoding gamma(x), whose top frequencies (2^9 rad per unit: periods of 0.012 units) make the "
       "frozen features, and so d lambda / dx, rough far below the scale of any obstacle; a head on top cannot "
-      "cancel that (we tried adding a gradient-alignment loss: it did not move the cosine). So the trunk may read "
+      "cancel that (in a development run on an early checkpoint, adding a loss aligning -d lambda / dx with the true "
+      "ESDF gradient left the median cosine near 0.2). So the trunk may read "
       "E[gamma(x + n)], n ~ N(0, sigma^2 I) instead (mip-NeRF's integrated encoding: frequency 2^l scaled by "
       "exp(-(2^l sigma)^2 / 2)), folded exactly into the first layer's columns, so serving and the scene format are "
       "unchanged and sigma = 0 is the paper's trunk. Each sigma gets a short head "
@@ -162,7 +163,17 @@ def write_report(name: str, work: Path, out_dir: Path) -> Path:
     for k in m["studies"][sgs[0]]:
         w(f"| {k} | " + " | ".join(f"{m['studies'][sg][k]['val_acc']:.4f}" if k in m["studies"][sg] else "" for sg in sgs) + " |")
     w(f"\nServed head: k={served_k}, sigma {sigma:g}, {sv['epochs']} epochs: held-out accuracy **{acc:.4f}** "
-      f"({m['served_training']['wall_s']} s).\n")
+      f"({m['served_training']['wall_s']} s).")
+    at = m["studies"].get(f"{sigma:g}") or m["studies"][sgs[0]]
+    if str(served_k) in at:
+        kb = max(at, key=lambda k: at[k]["val_acc"])
+        gap = at[kb]["val_acc"] - at[str(served_k)]["val_acc"]
+        w(f"Why k={served_k}: in the study at the served sigma the best depth is k={kb} "
+          f"({at[kb]['val_acc']:.4f}); k={served_k} is {gap:.4f} below it, and a shallower trunk is a cheaper query "
+          "(the paper also serves k=2, for its gradients). A gap above 0.005 would argue for the deeper k "
+          f"(`nerfgrad bake {name} --k K`).\n")
+    else:
+        w("")
     for sg in sgs:
         w(f"![attachment study, sigma {sg}]({rel[f'attachment_{sg}']})\n")
 
@@ -222,6 +233,8 @@ def write_report(name: str, work: Path, out_dir: Path) -> Path:
     w("- Distances and gradients inside the box come from the network as described; points outside the box never "
       "reach it: the engine answers with the documented conservative bound from the nearest box point (engine.py).")
     w("\n## 7. Time budget\n")
+    w(f"Budget: `nerfgrad bake {name}` within 60 minutes on 2 cores; this run: {t['total_s'] / 60:.1f} min "
+      f"(bake on {m['machine']['threads']} threads, heads on {cfg.get('head_threads', 1)}).\n")
     w("| stage | seconds |\n|---|---|")
     for k, v in t.items():
         w(f"| {k.removesuffix('_s')} | {v} |")
