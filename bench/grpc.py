@@ -21,23 +21,29 @@ else ran on it.
 
 from __future__ import annotations
 
-import argparse
-import asyncio
-import json
 import os
-import platform
-import signal
-import socket
-import subprocess
 import sys
-import tempfile
-import time
-from pathlib import Path
 
-import numpy as np
-from tqdm import tqdm
+# This file is bench/grpc.py, and Python puts the script's folder first on sys.path, where
+# "grpc" would then be this file instead of grpcio: drop that entry before importing anything.
+_HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path[:] = [p for p in sys.path if os.path.abspath(p or os.curdir) != _HERE]
 
-from nerfgrad_client import AsyncGrpcClient
+import argparse  # noqa: E402
+import asyncio  # noqa: E402
+import json  # noqa: E402
+import platform  # noqa: E402
+import signal  # noqa: E402
+import socket  # noqa: E402
+import subprocess  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+from tqdm import tqdm  # noqa: E402
+
+from nerfgrad_client import AsyncGrpcClient  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 

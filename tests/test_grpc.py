@@ -9,6 +9,7 @@ that uses the logit distance, which is several times cheaper per call, for the l
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import json
 import os
 import shutil
@@ -378,3 +379,22 @@ def _ready(port: int) -> bool:
         return httpx.get(f"http://127.0.0.1:{port}/readyz", timeout=1).status_code == 200
     except httpx.HTTPError:
         return False
+
+
+def test_drain_ends_an_idle_stream_at_once(served_dir):
+    """A stream whose robot is not sending when the server stops ends with UNAVAILABLE right away
+    (not after the drain grace), so the robot can reconnect elsewhere."""
+    import queue
+    with LiveServer(served_dir, batch=BatchConfig(threads=1, max_wait_us=0), http=False) as srv:
+        srv.grpc.config = dataclasses.replace(srv.grpc.config, drain_grace_s=600.0)  # a hang would show
+        channel = grpc.insecure_channel(srv.grpc_target)
+        q: queue.SimpleQueue = queue.SimpleQueue()
+        call = pb_grpc.GeometryStub(channel).Plan(iter(q.get, None), timeout=120)
+        q.put(pb.PlanRequest(scene=FAST, position=vec3([1.0, 1.0, 1.0]), goal=vec3([-1.0, -1.0, -1.0])))
+        assert next(call).seq == 0
+        srv.loop.call_soon_threadsafe(lambda: asyncio.ensure_future(srv.grpc.stop()))
+        with pytest.raises(grpc.RpcError) as e:
+            next(call)  # idle: nothing sent, the server ends the stream itself
+        assert _code(e) == grpc.StatusCode.UNAVAILABLE and "shutting down" in e.value.details()
+        q.put(None)
+        channel.close()

@@ -101,6 +101,26 @@ def _points(data: bytes, field: str = "points") -> np.ndarray:
     return flat.reshape(-1, 3) if flat.size % 3 == 0 else flat
 
 
+_DONE, _DRAINED = object(), object()
+_DRAIN_MESSAGE = "server is shutting down: reconnect (to another replica) and continue"
+
+
+async def _next_unless(requests: AsyncIterator[Any], stop: asyncio.Future) -> Any:
+    """The stream's next message; _DONE when the client half-closed; _DRAINED if ``stop`` came
+    first (the pending read is then cancelled: the call is about to be aborted)."""
+    if stop.done():
+        return _DRAINED
+    read = asyncio.ensure_future(anext(requests))
+    await asyncio.wait((read, stop), return_when=asyncio.FIRST_COMPLETED)
+    if not read.done():
+        read.cancel()
+        return _DRAINED
+    try:
+        return read.result()
+    except StopAsyncIteration:
+        return _DONE
+
+
 def _vec(m: pb.Vec3) -> list[float]:
     return [m.x, m.y, m.z]
 
@@ -184,8 +204,15 @@ class GeometryServicer(pb_grpc.GeometryServicer):
         scene: str | None = None
         goal: list[float] | None = None
         params = None
+        requests = aiter(requests)
+        drained = asyncio.ensure_future(self.draining.wait())
         try:
-            async for req in requests:
+            while True:
+                req = await _next_unless(requests, drained)
+                if req is _DONE:
+                    break
+                if req is _DRAINED:  # an idle stream when the server drains: end it now, not at the grace
+                    await context.abort(grpc.StatusCode.UNAVAILABLE, _DRAIN_MESSAGE)
                 if seq == 0:
                     if not req.scene:
                         raise InvalidArgument("the first Plan message must name the 'scene'", field="scene")
@@ -209,8 +236,7 @@ class GeometryServicer(pb_grpc.GeometryServicer):
                                       gradient=vec3(a.gradient[0]), seq=seq)
                 seq += 1
                 if self.draining.is_set():
-                    await context.abort(grpc.StatusCode.UNAVAILABLE,
-                                        "server is shutting down: reconnect (to another replica) and continue")
+                    await context.abort(grpc.StatusCode.UNAVAILABLE, _DRAIN_MESSAGE)
         except (ServiceError, WireError) as e:
             await _abort(context, e)
         except (asyncio.CancelledError, grpc.aio.AbortError):
@@ -218,6 +244,7 @@ class GeometryServicer(pb_grpc.GeometryServicer):
         except Exception as e:  # noqa: BLE001
             await _abort(context, e)
         finally:
+            drained.cancel()
             self.open_streams -= 1
             _observe("Plan", t0, context)
 
