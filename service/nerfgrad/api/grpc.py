@@ -111,7 +111,11 @@ async def _next_unless(requests: AsyncIterator[Any], stop: asyncio.Future) -> An
     if stop.done():
         return _DRAINED
     read = asyncio.ensure_future(anext(requests))
-    await asyncio.wait((read, stop), return_when=asyncio.FIRST_COMPLETED)
+    try:
+        await asyncio.wait((read, stop), return_when=asyncio.FIRST_COMPLETED)
+    except asyncio.CancelledError:  # the call was cancelled (client gone, deadline): leave nothing behind
+        read.cancel()
+        raise
     if not read.done():
         read.cancel()
         return _DRAINED
