@@ -156,3 +156,20 @@ def _rr(rec: dict):
     from nerfgrad.occupancy.evaluate import RadiusRange
 
     return RadiusRange(*rec["radius_range_world"])
+
+
+def test_heads_trained_in_threads_equal_heads_trained_one_by_one() -> None:
+    from nerfgrad.occupancy.groundtruth import AnalyticTruth, Sphere
+    from nerfgrad.occupancy.pipeline import HeadJob, train_many
+    from nerfgrad.occupancy.training import Normalisation
+
+    torch.manual_seed(0)
+    nerf = NeRF(NerfConfig(width=32))
+    truth, norm = AnalyticTruth([Sphere((0.0, 0.0, 0.0), 0.5)]), Normalisation()
+    jobs = [HeadJob(f"k={k}", nerf, HeadTrainConfig(k=k, epochs=2, batches_per_epoch=10, seed=k, threads=1))
+            for k in (1, 2, 3)]
+    one = train_many(jobs, truth, norm, workers=1)
+    two = train_many(jobs, truth, norm, workers=2)
+    for (a, _), (b, _) in zip(one, two):
+        for (ka, va), (kb, vb) in zip(a.state_dict().items(), b.state_dict().items()):
+            assert ka == kb and torch.equal(va, vb), ka

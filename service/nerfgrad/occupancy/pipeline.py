@@ -27,8 +27,10 @@ import platform
 import subprocess
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 import torch
@@ -81,6 +83,7 @@ class PipelineConfig:
     logit_radii_normalised: tuple[float, ...] = (0.005, 0.025, 0.05, 0.1, 0.15, 0.2, 0.25)
     threads: int = 2  # the bake's big matmuls use both cores
     head_threads: int = 1  # a 1000-sample head step is too small to gain from a second thread (measured)
+    parallel_heads: int = 2  # independent heads train this many at a time, in threads (see train_many)
 
     @staticmethod
     def full() -> "PipelineConfig":
@@ -193,18 +196,46 @@ def stage_threshold(baked: BakedDensity, data: str | None, fixed: float | None, 
     return th
 
 
-def stage_study(model: NeRF, truth: GroundTruth, norm: Normalisation, cfg: PipelineConfig, sigma: float,
-                curve_set: ValidationSet, acc_set: ValidationSet) -> dict:
+@dataclass
+class HeadJob:
+    """One head to train: which trunk, which config, and what to record each epoch."""
+
+    label: str
+    model: NeRF
+    cfg: HeadTrainConfig
+    on_epoch: Callable[[int, GeometryNet], dict | None] | None = None
+
+
+def train_many(jobs: list[HeadJob], truth: GroundTruth, norm: Normalisation,
+               workers: int) -> list[tuple[GeometryNet, dict]]:
+    """Train independent heads, ``workers`` at a time in threads (results in job order).
+
+    Why threads: a head step is a few small matmuls plus a kd-tree query, all of which release
+    the GIL, so two 1-thread heads keep both cores busy where one 2-thread head cannot (its
+    matmuls are too small to split). Each head's result depends only on its own seed.
+    """
+    if workers <= 1 or len(jobs) <= 1:
+        return [train_head(j.model, truth, norm, j.cfg, desc=j.label, on_epoch=j.on_epoch) for j in jobs]
+    with ThreadPoolExecutor(max_workers=workers) as ex:
+        futs = [ex.submit(train_head, j.model, truth, norm, j.cfg, True, j.label, j.on_epoch, i % workers)
+                for i, j in enumerate(jobs)]
+        return [f.result() for f in futs]
+
+
+def study_jobs(model: NeRF, cfg: PipelineConfig, sigma: float, curve_set: ValidationSet) -> list[HeadJob]:
     """Attachment study: the same head trained on trunks cut after k = 1..8 NeRF layers."""
+    return [HeadJob(f"study k={k} sigma={sigma:g}", model, replace(cfg.study, k=k, seed=cfg.study.seed + k,
+                                                                  encoding_sigma=sigma),
+                    lambda e, n: {"val_acc": accuracy_on(n, curve_set)}) for k in cfg.study_ks]
+
+
+def study_record(jobs: list[HeadJob], results: list[tuple[GeometryNet, dict]], acc_set: ValidationSet) -> dict:
     out = {}
-    for k in cfg.study_ks:
-        hc = replace(cfg.study, k=k, seed=cfg.study.seed + k, encoding_sigma=sigma)
-        net, summ = train_head(model, truth, norm, hc, desc=f"study k={k} sigma={sigma:g}",
-                               on_epoch=lambda e, n: {"val_acc": accuracy_on(n, curve_set)})
+    for job, (net, summ) in zip(jobs, results):
         acc = accuracy_on(net, acc_set)
-        out[str(k)] = {"val_acc": acc, "wall_s": summ["wall_s"], "steps": summ["steps"],
-                       "curve": [[h["epoch"], h["val_acc"]] for h in summ["history"]]}
-        log(f"study sigma={sigma:g} k={k}: held-out accuracy {acc:.4f} ({summ['wall_s']} s)")
+        out[str(job.cfg.k)] = {"val_acc": acc, "wall_s": summ["wall_s"], "steps": summ["steps"],
+                               "curve": [[h["epoch"], h["val_acc"]] for h in summ["history"]]}
+        log(f"{job.label}: held-out accuracy {acc:.4f} ({summ['wall_s']} s)")
     return out
 
 
@@ -233,7 +264,7 @@ class ValidationProbe:
 
 
 def stage_sigma(model: NeRF, truth: GroundTruth, norm: Normalisation, cfg: PipelineConfig,
-                probe: ValidationProbe, rr: RadiusRange) -> tuple[float, dict]:
+                probe: ValidationProbe, rr: RadiusRange, workers: int) -> tuple[float, dict]:
     """Short k-served heads for each encoding sigma; pick one on validation, never on test data.
 
     Rule: among the sigmas whose validation accuracy is within 0.005 of the sweep's best and
@@ -242,9 +273,9 @@ def stage_sigma(model: NeRF, truth: GroundTruth, norm: Normalisation, cfg: Pipel
     the smallest sigma wins (it keeps the most geometric detail).
     """
     rows = []
-    for sg in cfg.sigma_sweep:
-        hc = replace(cfg.study, k=cfg.served.k, seed=cfg.study.seed + 100, encoding_sigma=sg)
-        net, summ = train_head(model, truth, norm, hc, desc=f"sigma sweep {sg:g}")
+    jobs = [HeadJob(f"sigma sweep {sg:g}", model, replace(cfg.study, k=cfg.served.k, seed=cfg.study.seed + 100,
+                                                          encoding_sigma=sg)) for sg in cfg.sigma_sweep]
+    for sg, (net, summ) in zip(cfg.sigma_sweep, train_many(jobs, truth, norm, workers)):
         rows.append({"sigma": sg, **probe.score(net, rr, cfg.bisection_steps), "wall_s": summ["wall_s"]})
         log(f"sigma {sg:g}: " + ", ".join(f"{k} {v:.4f}" for k, v in rows[-1].items() if k.startswith("val_")))
     best_acc = max(r["val_acc"] for r in rows)
@@ -258,14 +289,18 @@ def stage_sigma(model: NeRF, truth: GroundTruth, norm: Normalisation, cfg: Pipel
                                   "head": cfg.study.to_dict() | {"k": cfg.served.k}}
 
 
-def stage_control(model: NeRF, truth: GroundTruth, norm: Normalisation, cfg: PipelineConfig, sigma: float,
-                  probe: ValidationProbe, rr: RadiusRange) -> dict:
-    """The same short head on an untrained NeRF trunk of the same shape (seeded): the NeRF's contribution."""
+def control_job(model: NeRF, cfg: PipelineConfig, sigma: float) -> HeadJob:
+    """The sweep's short head on an untrained NeRF trunk of the same shape (seeded): the NeRF's contribution."""
     torch.manual_seed(cfg.served.seed + 99)
     rand = NeRF(model.config).eval()
-    hc = replace(cfg.study, k=cfg.served.k, seed=cfg.study.seed + 100, encoding_sigma=sigma)
-    net, summ = train_head(rand, truth, norm, hc, desc="control: random trunk")
-    row = {"sigma": sigma, **probe.score(net, rr, cfg.bisection_steps), "wall_s": summ["wall_s"]}
+    return HeadJob("control: random trunk", rand,
+                   replace(cfg.study, k=cfg.served.k, seed=cfg.study.seed + 100, encoding_sigma=sigma))
+
+
+def control_record(result: tuple[GeometryNet, dict], sigma: float, probe: ValidationProbe, rr: RadiusRange,
+                   steps: int) -> dict:
+    net, summ = result
+    row = {"sigma": sigma, **probe.score(net, rr, steps), "wall_s": summ["wall_s"]}
     log("control (random trunk): " + ", ".join(f"{k} {v:.4f}" for k, v in row.items() if k.startswith("val_")))
     return row
 
@@ -362,35 +397,42 @@ def run_bake(name: str, nerf_dir: Path, out: Path, work: Path, cfg: PipelineConf
     rr = RadiusRange.of(norm, cfg.served)
 
     t = time.time()
+    workers = cfg.parallel_heads
     probe = ValidationProbe.draw(truth, norm, cfg, curve_set)
     if cfg.sigma is None:
-        sigma, sigma_rec = stage_sigma(model, truth, norm, cfg, probe, rr)
+        sigma, sigma_rec = stage_sigma(model, truth, norm, cfg, probe, rr, workers)
     else:
         sigma, sigma_rec = float(cfg.sigma), {"chosen": float(cfg.sigma), "rule": "given (--sigma)", "sweep": []}
-    if cfg.control:
-        sigma_rec["control_random_trunk"] = stage_control(model, truth, norm, cfg, sigma, probe, rr)
     timings["sigma_sweep_s"] = round(time.time() - t, 1)
     log(f"encoding sigma {sigma:g} ({sigma_rec['rule']})")
 
+    # the control and both attachment studies are independent: one batch of heads
     t = time.time()
-    studies = {"0": stage_study(model, truth, norm, cfg, 0.0, curve_set, acc_set)}
-    if cfg.study_at_served_sigma and sigma != 0.0:
-        studies[f"{sigma:g}"] = stage_study(model, truth, norm, cfg, sigma, curve_set, acc_set)
+    sigmas = [0.0] + ([sigma] if cfg.study_at_served_sigma and sigma != 0.0 else [])
+    groups = [study_jobs(model, cfg, sg, curve_set) for sg in sigmas]
+    jobs = ([control_job(model, cfg, sigma)] if cfg.control else []) + [j for g in groups for j in g]
+    results = train_many(jobs, truth, norm, workers)
+    if cfg.control:
+        sigma_rec["control_random_trunk"] = control_record(results.pop(0), sigma, probe, rr, cfg.bisection_steps)
+    studies = {}
+    for sg, g in zip(sigmas, groups):
+        studies[f"{sg:g}"] = study_record(g, results[:len(g)], acc_set)
+        results = results[len(g):]
     timings["study_s"] = round(time.time() - t, 1)
 
+    # the served head and the MSE baseline, side by side
     t = time.time()
     served_cfg = replace(cfg.served, encoding_sigma=sigma)
-    served, s_sum = train_head(model, truth, norm, served_cfg, desc=f"served head k={cfg.served.k} sigma={sigma:g}",
-                               on_epoch=lambda e, n: {"val_acc": accuracy_on(n, curve_set)})
+    (served, s_sum), (base, b_sum) = train_many([
+        HeadJob(f"served head k={cfg.served.k} sigma={sigma:g}", model, served_cfg,
+                lambda e, n: {"val_acc": accuracy_on(n, curve_set)}),
+        HeadJob("baseline (MSE regression)", model, cfg.baseline(sigma))], truth, norm, workers)
     served_acc = accuracy_on(served, acc_set)
     save_head(served, s_sum, work / "heads" / "served.safetensors")
-    timings["served_head_s"] = round(time.time() - t, 1)
-    log(f"served head k={cfg.served.k}: held-out accuracy {served_acc:.4f} ({s_sum['wall_s']} s)")
-
-    t = time.time()
-    base, b_sum = train_head(model, truth, norm, cfg.baseline(sigma), desc="baseline (MSE regression)")
     save_head(base, b_sum, work / "heads" / "baseline.safetensors")
-    timings["baseline_head_s"] = round(time.time() - t, 1)
+    timings["served_and_baseline_s"] = round(time.time() - t, 1)
+    log(f"served head k={cfg.served.k}: held-out accuracy {served_acc:.4f} ({s_sum['wall_s']} s; "
+        f"baseline {b_sum['wall_s']} s)")
 
     t = time.time()
     torch.set_num_threads(cfg.threads)  # evaluation batches are large: both cores help again
@@ -493,6 +535,7 @@ def _bake_parser() -> argparse.ArgumentParser:
     p.add_argument("--rebake", action="store_true", help="bake again even if the work dir has a matching bake")
     p.add_argument("--threads", type=int, default=2, help="torch threads of the bake")
     p.add_argument("--head-threads", type=int, default=1, help="torch threads of head training")
+    p.add_argument("--parallel-heads", type=int, default=2, help="independent heads trained at a time (threads)")
     return p
 
 
@@ -510,6 +553,7 @@ def main_bake(argv: list[str] | None = None) -> int:
         cfg = replace(cfg, served=replace(cfg.served, k=a.k))
     if a.sigma is not None:
         cfg = replace(cfg, sigma=a.sigma)
+    cfg = replace(cfg, parallel_heads=a.parallel_heads)
     suffix = "-quick" if a.quick else ""
     work = Path(a.work or f"runs/bake-{name}{suffix}")
     out = Path(a.out or (work / "scenes" / name if a.quick else Path("scenes") / name))

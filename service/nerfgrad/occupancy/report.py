@@ -179,7 +179,7 @@ def write_report(name: str, work: Path, out_dir: Path) -> Path:
 
     w("## 4. Distance\n")
     cal = m["calibration"]["chosen"]
-    w(f"Produced by `{bake_cmd}` (stage *evaluate*, {t['evaluate_s']} s; MSE baseline trained in {t['baseline_head_s']} s).\n")
+    w(f"Produced by `{bake_cmd}` (stage *evaluate*, {t['evaluate_s']} s; served head and MSE baseline trained side by side in {t['served_and_baseline_s']} s).\n")
     w(f"- (a) logit: d = scale * (-lambda(x, R)) + offset. Fitted by least squares on validation points (seed 2002) whose "
       f"true ESDF lies in the trained range, for each candidate R; the R with the lowest validation MAE is kept: "
       f"R = {cal['radius']:.4f}, scale = {cal['scale']:.5f}, offset = {cal['offset']:.5f}.")

@@ -9,6 +9,7 @@ work, not a pass over a fixed set.
 from __future__ import annotations
 
 import math
+import threading
 import time
 from dataclasses import asdict, dataclass
 from typing import Callable
@@ -72,6 +73,9 @@ def build_net(nerf: NeRF, cfg: HeadTrainConfig, norm: Normalisation) -> Geometry
     return net
 
 
+_INIT_LOCK = threading.Lock()
+
+
 def _esdf_pool(rng: np.random.Generator, n: int, norm: Normalisation, truth: GroundTruth,
                progress: bool) -> tuple[torch.Tensor, torch.Tensor]:
     """n uniform points of the box and their ESDF, computed once.
@@ -88,21 +92,26 @@ def _esdf_pool(rng: np.random.Generator, n: int, norm: Normalisation, truth: Gro
 
 def train_head(nerf: NeRF, truth: GroundTruth, norm: Normalisation, cfg: HeadTrainConfig,
                progress: bool = True, desc: str | None = None,
-               on_epoch: Callable[[int, GeometryNet], dict | None] | None = None) -> tuple[GeometryNet, dict]:
+               on_epoch: Callable[[int, GeometryNet], dict | None] | None = None,
+               position: int | None = None) -> tuple[GeometryNet, dict]:
     """Fit l_ir and l_add on a frozen trunk. Returns the net and a training summary.
 
     ``on_epoch(epoch, net)`` runs after every epoch (1-based); a dict it returns is appended to
     the summary's ``history`` with the epoch number (e.g. held-out accuracy for a learning curve).
+    Heads may train concurrently in threads (torch and the kd-tree release the GIL); ``position``
+    gives each its own progress line.
     """
     torch.set_num_threads(cfg.threads)
-    torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
-    net = build_net(nerf, cfg, norm)
+    with _INIT_LOCK:  # the head's init draws from torch's global RNG: keep it seeded when heads train in threads
+        torch.manual_seed(cfg.seed)
+        net = build_net(nerf, cfg, norm)
     opt = torch.optim.Adam(net.head.parameters(), lr=cfg.lr)
     total = cfg.epochs * cfg.batches_per_epoch
     bce = torch.nn.BCEWithLogitsLoss()
     t0 = time.time()
-    bar = tqdm(total=total, desc=desc or f"head k={cfg.k} {cfg.loss}", disable=not progress, mininterval=5, ncols=100)
+    bar = tqdm(total=total, desc=desc or f"head k={cfg.k} {cfg.loss}", disable=not progress, mininterval=5, ncols=100,
+               position=position, leave=position is None)
     ema, step = None, 0
     history: list[dict] = []
     pool = _esdf_pool(rng, cfg.pool, norm, truth, progress) if cfg.loss == "mse" and cfg.pool > 0 else None
