@@ -383,6 +383,7 @@ def run_bake(name: str, nerf_dir: Path, out: Path, work: Path, cfg: PipelineConf
         data = nerf_meta.get("training", {}).get("config", {}).get("data", "../shared/data/lego")
     baked = stage_bake(model, grid, nerf_sha, cfg.bake, work, reuse)
     timings["bake_s"] = round(time.time() - t, 1)
+    bake_reused = timings["bake_s"] < 0.5 * baked.wall_s  # loaded from the work dir, baked by an earlier run
     log(f"bake: {baked.evaluated} of {cfg.bake.res ** 3} cells inside the NeRF grid evaluated, {len(baked.cells)} "
         f"at density >= {baked.floor}; {timings['bake_s']} s")
 
@@ -469,7 +470,7 @@ def run_bake(name: str, nerf_dir: Path, out: Path, work: Path, cfg: PipelineConf
                  "training_summary": nerf_meta.get("training", {}).get("summary"),
                  "test_psnr": nerf_meta.get("eval") or nerf_meta.get("test_psnr")},
         "bake": {"res": baked.res, "evaluated": baked.evaluated, "stored": int(len(baked.cells)), "floor": baked.floor,
-                 "wall_s": baked.wall_s, "surface_voxels": int(len(truth.points))},
+                 "wall_s": baked.wall_s, "reused": bake_reused, "surface_voxels": int(len(truth.points))},
         "threshold": th, "studies": studies, "sigma": sigma_rec,
         "served_training": {k: v for k, v in s_sum.items() if k != "history"},
         "baseline_training": {k: v for k, v in b_sum.items() if k != "history"},

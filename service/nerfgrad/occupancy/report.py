@@ -97,7 +97,9 @@ def write_report(name: str, work: Path, out_dir: Path) -> Path:
 
     w("## 1. Density bake and threshold\n")
     b = m["bake"]
-    w(f"Produced by `{bake_cmd}` (stage *bake*, {t['bake_s']} s; threshold and kd-tree {t['threshold_and_truth_s']} s).\n")
+    bake_time = (f"reused from the work dir, baked in {b['wall_s']} s by an earlier run with the same NeRF and grid"
+                 if b.get("reused") else f"{t['bake_s']} s")
+    w(f"Produced by `{bake_cmd}` (stage *bake*: {bake_time}; threshold and kd-tree {t['threshold_and_truth_s']} s).\n")
     w(f"- Grid: {b['res']}^3 = {b['res'] ** 3:,} cell centres over the box. The NeRF's density is zero outside its "
       f"occupancy grid by definition, so the MLP ran on the {b['evaluated']:,} centres inside it "
       f"({b['evaluated'] / b['res'] ** 3:.2%}); {b['stored']:,} had density >= {b['floor']} and are stored in "
@@ -233,8 +235,11 @@ def write_report(name: str, work: Path, out_dir: Path) -> Path:
     w("- Distances and gradients inside the box come from the network as described; points outside the box never "
       "reach it: the engine answers with the documented conservative bound from the nearest box point (engine.py).")
     w("\n## 7. Time budget\n")
-    w(f"Budget: `nerfgrad bake {name}` within 60 minutes on 2 cores; this run: {t['total_s'] / 60:.1f} min "
-      f"(bake on {m['machine']['threads']} threads, heads on {cfg.get('head_threads', 1)}).\n")
+    total = t["total_s"] + (b["wall_s"] if b.get("reused") else 0.0)
+    w(f"Budget: `nerfgrad bake {name}` within 60 minutes on 2 cores; this run: {total / 60:.1f} min"
+      + (f" counting the reused bake's {b['wall_s']} s" if b.get("reused") else "")
+      + f" (bake on {m['machine']['threads']} threads, heads {cfg.get('parallel_heads', 1)} at a time on "
+        f"{cfg.get('head_threads', 1)} thread each).\n")
     w("| stage | seconds |\n|---|---|")
     for k, v in t.items():
         w(f"| {k.removesuffix('_s')} | {v} |")
