@@ -72,7 +72,15 @@ PAD_ROWS = 32
 
 
 class _TiledLinear(nn.Linear):
-    """nn.Linear computed as a batch of fixed-shape (TILE x in) @ (in x out) products."""
+    """nn.Linear computed as a batch of fixed-shape (TILE x in) @ (in x out) products.
+
+    ``weight_t`` is the weight transposed once and kept contiguous: a transposed view as the
+    batched operand makes MKL up to 6x slower.
+    """
+
+    def freeze(self) -> "_TiledLinear":
+        self.register_buffer("weight_t", self.weight.detach().t().contiguous(), persistent=False)
+        return self
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         m, k = x.shape if x.dim() == 2 else (-1, -1)
@@ -82,7 +90,7 @@ class _TiledLinear(nn.Linear):
             x2 = torch.cat((x2, x2.new_zeros(-n % TILE, x2.shape[1])), 0)
             return self.forward(x2)[:n].reshape(*x.shape[:-1], self.out_features)
         b = m // TILE
-        w = self.weight.t().expand(b, k, self.out_features)
+        w = self.weight_t.expand(b, k, self.out_features)
         xt = x.reshape(b, TILE, k)
         y = torch.bmm(xt, w) if self.bias is None else torch.baddbmm(self.bias, xt, w)
         return y.view(m, self.out_features)
@@ -117,7 +125,7 @@ def batch_invariant(net: GeometryNet) -> GeometryNet:
                 cls = _RowLinear if child.out_features == 1 else _TiledLinear
                 new = cls(child.in_features, child.out_features, bias=child.bias is not None)
                 new.load_state_dict(child.state_dict())
-                setattr(module, name, new)
+                setattr(module, name, new.freeze() if isinstance(new, _TiledLinear) else new)
     return inv.eval().requires_grad_(False)
 
 

@@ -450,6 +450,7 @@ def _atomic(target: Path, write) -> None:
     os.close(fd)
     try:
         write(tmp)
+        os.chmod(tmp, 0o644)  # mkstemp makes 0600; scenes are read by whoever serves them
         os.replace(tmp, target)
     finally:
         if os.path.exists(tmp):

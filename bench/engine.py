@@ -1,0 +1,151 @@
+"""Engine throughput (points/s) for occupancy, esdf and gradient at batch 1, 64, 4096 and 65536,
+against a roofline of plain torch.matmul over the same layer shapes, as a ratio, in one run.
+
+    .venv/bin/python bench/engine.py                       # scenes/lego if it has a scene.json
+    .venv/bin/python bench/engine.py --demo                # the synthetic demo scene, built in seconds
+    .venv/bin/python bench/engine.py --scenes DIR --scene NAME --threads 1 --seconds 1 --out bench/engine.json
+
+Roofline: for each query, the matrix products it cannot avoid, each timed alone as
+``torch.matmul`` of a random (batch x in) by (in x out) matrix, summed with their multiplicity:
+
+- occupancy: trunk layers 1..k and the head, once;
+- esdf, logit: the same; esdf, bisection: the trunk once and the head ``steps`` times;
+- gradient: the esdf's products, plus (bisection) the forward pass again for the implicit-function
+  gradient, plus the backward pass's input-gradient products (batch x out) by (out x in).
+
+ratio = roofline time / engine time (1.0 would mean no cost beyond those matmuls: no encoding,
+activations, concatenations, bisection bookkeeping or per-op overhead). Not run in CI. Timings
+depend on the machine and what else runs on it: say which.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+from tqdm import tqdm
+
+from nerfgrad.engine import Engine
+from nerfgrad.scene import Scene, default_scenes_dir, list_scenes, load_scene
+
+BATCHES = (1, 64, 4096, 65536)
+
+
+def _timeit(fn, seconds: float, min_reps: int = 3) -> float:
+    """Median seconds per call, after one warm-up call, over at least ``min_reps`` calls or ``seconds``."""
+    fn()
+    times: list[float] = []
+    t_end = time.perf_counter() + seconds
+    while len(times) < min_reps or time.perf_counter() < t_end:
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    times.sort()
+    return times[len(times) // 2]
+
+
+def layer_shapes(scene: Scene) -> tuple[list[tuple[int, int]], list[tuple[int, int]]]:
+    """(trunk, head) linear layer shapes (in, out), in evaluation order."""
+    net = scene.net
+    trunk = [(m.in_features, m.out_features) for m in net.trunk.pts_linears]
+    head = [(net.head.l_ir.in_features, net.head.l_ir.out_features)]
+    head += [(m.in_features, m.out_features) for m in net.head.l_add if isinstance(m, torch.nn.Linear)]
+    return trunk, head
+
+
+def roofline_products(scene: Scene, kind: str, method: str) -> dict[tuple[int, int], int]:
+    """(in, out) -> how many (batch x in) @ (in x out) products the query needs."""
+    trunk, head = layer_shapes(scene)
+    count: dict[tuple[int, int], int] = {}
+
+    def add(shapes: list[tuple[int, int]], times: int = 1) -> None:
+        for s in shapes:
+            count[s] = count.get(s, 0) + times
+
+    steps = scene.distance.bisection_steps
+    add(trunk)
+    if kind == "occupancy" or method == "logit":
+        add(head)
+    else:
+        add(head, steps)
+    if kind == "gradient":
+        if method == "bisection":
+            add(trunk)
+            add(head)  # the forward pass at r* that the implicit-function gradient differentiates
+        add([(o, i) for i, o in trunk + head])  # backward: input gradients
+    return count
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scenes", type=Path, default=None)
+    ap.add_argument("--scene", default=None)
+    ap.add_argument("--demo", action="store_true", help="benchmark the synthetic demo scene")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--seconds", type=float, default=1.0, help="time budget per measurement")
+    ap.add_argument("--batches", default=",".join(map(str, BATCHES)))
+    ap.add_argument("--out", type=Path, default=None, help="also write the results as JSON")
+    a = ap.parse_args(argv)
+    torch.set_num_threads(a.threads)
+
+    tmp = None
+    if a.demo or (a.scenes is None and not list_scenes(default_scenes_dir())):
+        from nerfgrad.demo import build_demo_scene
+
+        tmp = tempfile.TemporaryDirectory()
+        scenes_dir, name = Path(tmp.name), "demo"
+        build_demo_scene(scenes_dir, name, threads=a.threads)
+    else:
+        scenes_dir = a.scenes or default_scenes_dir()
+        name = a.scene or list_scenes(scenes_dir)[0]
+    scene = load_scene(scenes_dir, name)
+    engine = Engine(scene)
+    method = scene.distance.method
+    batches = [int(b) for b in a.batches.split(",")]
+    queries = {"occupancy": lambda x: engine.occupancy(x, 0.5 * (engine.r_min + engine.r_max)),
+               "esdf": lambda x: engine.esdf(x, method),
+               "gradient": lambda x: engine.gradient(x, method)}
+    lo, hi = torch.tensor(scene.bounds.lo), torch.tensor(scene.bounds.hi)
+    rows = []
+    bar = tqdm(total=len(batches) * len(queries), desc="engine bench", ncols=100)
+    for b in batches:
+        x = lo + (hi - lo) * torch.rand(b, 3)
+        mats = {}
+        for kind, fn in queries.items():
+            t_engine = _timeit(lambda: fn(x), a.seconds)
+            products = roofline_products(scene, kind, method)
+            t_roof = 0.0
+            for (i, o), times in products.items():
+                if (i, o) not in mats:
+                    m1, m2 = torch.randn(b, i), torch.randn(i, o)
+                    mats[(i, o)] = _timeit(lambda: torch.matmul(m1, m2), a.seconds / 4)
+                t_roof += times * mats[(i, o)]
+            rows.append({"kind": kind, "batch": b, "points_per_s": b / t_engine, "ms": 1e3 * t_engine,
+                         "roofline_points_per_s": b / t_roof, "ratio": t_roof / t_engine})
+            bar.update(1)
+    bar.close()
+
+    env = (f"{platform.machine()}, {torch.get_num_threads()} torch thread(s), torch {torch.__version__}, "
+           f"scene '{name}' (k={scene.k}, width {scene.nerf_config.width}, head {list(scene.head_config.add_hidden)}, "
+           f"distance {method}" + (f", {scene.distance.bisection_steps} bisection steps)" if method == "bisection" else ")"))
+    print(f"\n{env}\n")
+    print("| query | batch | ms / call | points/s | matmul roofline points/s | ratio |")
+    print("|---|---:|---:|---:|---:|---:|")
+    for r in rows:
+        print(f"| {r['kind']} | {r['batch']} | {r['ms']:.3f} | {r['points_per_s']:,.0f} | "
+              f"{r['roofline_points_per_s']:,.0f} | {r['ratio']:.2f} |")
+    if a.out:
+        a.out.write_text(json.dumps({"environment": env, "rows": rows}, indent=2) + "\n")
+    if tmp is not None:
+        tmp.cleanup()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,203 @@
+"""REST benchmark, in one run: single-point gradient requests/s and p50/p99 latency at 1 and 32
+concurrent clients with dynamic batching on and off (the ratio), and JSON against raw float32
+bodies for one 50,000-point gradient request.
+
+    .venv/bin/python bench/rest.py                  # scenes/lego if it has a scene.json, else --demo
+    .venv/bin/python bench/rest.py --demo           # the synthetic demo scene, built in seconds
+    .venv/bin/python bench/rest.py --seconds 5 --out bench/rest.json
+
+Each configuration runs the real server (`python -m nerfgrad serve`, a subprocess on free ports)
+and drives it from this process over keep-alive HTTP/1.1 connections with a minimal asyncio
+client (pre-encoded requests, no HTTP library), so that the client costs the server's 2 cores as
+little as possible. Batching off is `--no-batching`: one request per engine call, through the
+same queue and worker thread. Targets (issue 2): single-point p50 < 2 ms; at 32 clients batching
+on >= 3x the requests/s of batching off. Not run in CI; say which machine and what else ran.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import platform
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from nerfgrad.scene import default_scenes_dir, list_scenes
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Server:
+    """`nerfgrad serve` in a subprocess until the context ends (SIGTERM, graceful)."""
+
+    def __init__(self, scenes: Path, extra: list[str]) -> None:
+        self.port = _free_port()
+        self.cmd = [sys.executable, "-m", "nerfgrad", "serve", "--scenes", str(scenes), "--http-port", str(self.port),
+                    "--grpc-port", str(_free_port()), "--log-level", "warning", *extra]
+
+    def __enter__(self) -> "Server":
+        self.proc = subprocess.Popen(self.cmd)
+        deadline = time.monotonic() + 180
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                raise SystemExit(f"server exited with {self.proc.returncode}")
+            try:
+                status, _, _ = asyncio.run(_once(self.port, _request("GET", "/readyz", b"")))
+                if status == 200:
+                    return self
+            except OSError:
+                pass
+            time.sleep(0.3)
+        raise SystemExit("server not ready")
+
+    def __exit__(self, *exc) -> None:
+        self.proc.send_signal(signal.SIGTERM)
+        self.proc.wait(timeout=60)
+
+
+def _request(method: str, path: str, body: bytes, headers: dict[str, str] | None = None) -> bytes:
+    head = [f"{method} {path} HTTP/1.1", "Host: 127.0.0.1", f"Content-Length: {len(body)}"]
+    head += [f"{k}: {v}" for k, v in (headers or {}).items()]
+    return ("\r\n".join(head) + "\r\n\r\n").encode() + body
+
+
+async def _roundtrip(reader: asyncio.StreamReader, writer: asyncio.StreamWriter, req: bytes) -> tuple[int, dict, bytes]:
+    writer.write(req)
+    head = await reader.readuntil(b"\r\n\r\n")
+    lines = head.decode("latin-1").split("\r\n")
+    status = int(lines[0].split()[1])
+    headers = {k.lower(): v.strip() for k, _, v in (ln.partition(":") for ln in lines[1:] if ln)}
+    body = await reader.readexactly(int(headers.get("content-length", 0)))
+    return status, headers, body
+
+
+async def _once(port: int, req: bytes) -> tuple[int, dict, bytes]:
+    reader, writer = await asyncio.open_connection("127.0.0.1", port)
+    try:
+        return await _roundtrip(reader, writer, req)
+    finally:
+        writer.close()
+
+
+async def _load(port: int, req: bytes, clients: int, seconds: float) -> dict:
+    """``clients`` connections, each sending ``req`` back to back for ``seconds``."""
+    lat: list[float] = []
+    errors = 0
+    t_end = time.perf_counter() + seconds
+
+    async def client() -> None:
+        nonlocal errors
+        reader, writer = await asyncio.open_connection("127.0.0.1", port)
+        try:
+            await _roundtrip(reader, writer, req)  # warm the connection
+            while time.perf_counter() < t_end:
+                t0 = time.perf_counter()
+                status, _, _ = await _roundtrip(reader, writer, req)
+                lat.append(time.perf_counter() - t0)
+                errors += status != 200
+        finally:
+            writer.close()
+
+    t0 = time.perf_counter()
+    await asyncio.gather(*(client() for _ in range(clients)))
+    wall = time.perf_counter() - t0
+    a = np.sort(np.array(lat))
+    return {"clients": clients, "requests": len(a), "errors": errors, "rps": len(a) / wall,
+            "p50_ms": 1e3 * float(a[len(a) // 2]), "p99_ms": 1e3 * float(a[min(len(a) - 1, int(0.99 * len(a)))])}
+
+
+async def _big(port: int, reqs: dict[str, bytes], reps: int) -> dict:
+    out = {}
+    reader, writer = await asyncio.open_connection("127.0.0.1", port)
+    try:
+        for name, req in reqs.items():
+            await _roundtrip(reader, writer, req)
+            ts, size = [], 0
+            for _ in range(reps):
+                t0 = time.perf_counter()
+                status, _, body = await _roundtrip(reader, writer, req)
+                ts.append(time.perf_counter() - t0)
+                assert status == 200, body[:300]
+                size = len(body)
+            out[name] = {"ms": 1e3 * float(np.median(ts)), "request_bytes": len(req), "response_bytes": size}
+    finally:
+        writer.close()
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scenes", type=Path, default=None)
+    ap.add_argument("--scene", default=None)
+    ap.add_argument("--demo", action="store_true")
+    ap.add_argument("--seconds", type=float, default=3.0, help="per load configuration")
+    ap.add_argument("--big", type=int, default=50_000, help="points in the JSON-vs-binary request")
+    ap.add_argument("--reps", type=int, default=5)
+    ap.add_argument("--threads", type=int, default=1, help="server torch threads")
+    ap.add_argument("--out", type=Path, default=None)
+    a = ap.parse_args(argv)
+
+    tmp = None
+    if a.demo or (a.scenes is None and not list_scenes(default_scenes_dir())):
+        from nerfgrad.demo import build_demo_scene
+
+        tmp = tempfile.TemporaryDirectory()
+        scenes, name = Path(tmp.name), "demo"
+        build_demo_scene(scenes, name)
+    else:
+        scenes = a.scenes or default_scenes_dir()
+        name = a.scene or list_scenes(scenes)[0]
+
+    one = json.dumps({"points": [[0.1, 0.2, 0.3]]}).encode()
+    single = _request("POST", f"/scenes/{name}/gradient", one, {"Content-Type": "application/json"})
+    x = np.random.default_rng(0).uniform(-1, 1, size=(a.big, 3)).astype(np.float32)
+    big = {"json": _request("POST", f"/scenes/{name}/gradient", json.dumps({"points": x.tolist()}).encode(),
+                            {"Content-Type": "application/json"}),
+           "binary": _request("POST", f"/scenes/{name}/gradient", x.astype("<f4").tobytes(),
+                              {"Content-Type": "application/octet-stream", "Accept": "application/octet-stream",
+                               "X-Shape": f"{a.big},3"})}
+    results: dict = {"load": {}, "big": {}}
+    for mode, extra in (("on", []), ("off", ["--no-batching"])):
+        with Server(scenes, ["--threads", str(a.threads), *extra]) as srv:
+            for clients in (1, 32):
+                r = asyncio.run(_load(srv.port, single, clients, a.seconds))
+                results["load"][f"{mode}/{clients}"] = r
+                print(f"batching {mode:3} clients {clients:2}: {r['rps']:8.1f} req/s  p50 {r['p50_ms']:.2f} ms  "
+                      f"p99 {r['p99_ms']:.2f} ms  ({r['requests']} requests, {r['errors']} errors)", flush=True)
+            if mode == "on":
+                results["big"] = asyncio.run(_big(srv.port, big, a.reps))
+    load, bg = results["load"], results["big"]
+    env = f"{platform.machine()}, server torch threads {a.threads}, scene '{name}'"
+    print(f"\n{env}\n")
+    print("| clients | batching on req/s | p50 ms | p99 ms | batching off req/s | p50 ms | p99 ms | on/off |")
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|")
+    for c in (1, 32):
+        on, off = load[f"on/{c}"], load[f"off/{c}"]
+        print(f"| {c} | {on['rps']:.0f} | {on['p50_ms']:.2f} | {on['p99_ms']:.2f} | {off['rps']:.0f} | "
+              f"{off['p50_ms']:.2f} | {off['p99_ms']:.2f} | {on['rps'] / off['rps']:.2f}x |")
+    print(f"\n| {a.big:,}-point gradient | request bytes | response bytes | ms (median of {a.reps}) |")
+    print("|---|---:|---:|---:|")
+    for k, v in bg.items():
+        print(f"| {k} | {v['request_bytes']:,} | {v['response_bytes']:,} | {v['ms']:.1f} |")
+    print(f"\nbinary is {bg['json']['ms'] / bg['binary']['ms']:.1f}x faster than JSON end to end")
+    if a.out:
+        a.out.write_text(json.dumps({"environment": env, **results}, indent=2) + "\n")
+    if tmp is not None:
+        tmp.cleanup()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
