@@ -2,7 +2,7 @@
 against a roofline of plain torch.matmul over the same layer shapes, as a ratio, in one run.
 
     .venv/bin/python bench/engine.py                       # scenes/lego if it has a scene.json
-    .venv/bin/python bench/engine.py --demo                # the synthetic demo scene, built in seconds
+    .venv/bin/python bench/engine.py --demo                # a synthetic scene of the paper's layer widths
     .venv/bin/python bench/engine.py --scenes DIR --scene NAME --threads 1 --seconds 1 --out bench/engine.json
 
 Roofline: for each query, the matrix products it cannot avoid, each timed alone as
@@ -38,16 +38,19 @@ BATCHES = (1, 64, 4096, 65536)
 
 
 def _timeit(fn, seconds: float, min_reps: int = 3) -> float:
-    """Median seconds per call, after one warm-up call, over at least ``min_reps`` calls or ``seconds``."""
+    """Best (minimum) seconds per call over at least ``min_reps`` calls or ``seconds``, after one
+    warm-up call. The minimum, not the median: on a shared machine other jobs only ever add time,
+    and engine and roofline are then compared at their best."""
     fn()
-    times: list[float] = []
+    best = float("inf")
     t_end = time.perf_counter() + seconds
-    while len(times) < min_reps or time.perf_counter() < t_end:
+    reps = 0
+    while reps < min_reps or time.perf_counter() < t_end:
         t0 = time.perf_counter()
         fn()
-        times.append(time.perf_counter() - t0)
-    times.sort()
-    return times[len(times) // 2]
+        best = min(best, time.perf_counter() - t0)
+        reps += 1
+    return best
 
 
 def layer_shapes(scene: Scene) -> tuple[list[tuple[int, int]], list[tuple[int, int]]]:
@@ -87,6 +90,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scenes", type=Path, default=None)
     ap.add_argument("--scene", default=None)
     ap.add_argument("--demo", action="store_true", help="benchmark the synthetic demo scene")
+    ap.add_argument("--demo-shape", choices=("small", "paper"), default="paper",
+                    help="demo layer widths: 'paper' = NeRF W=128, L=10, head l_ir 16 + l_add (128, 128) as the "
+                         "Lego scene; 'small' = the test fixture's (W=64, L=4, head 8 + (64, 64))")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--seconds", type=float, default=1.0, help="time budget per measurement")
     ap.add_argument("--batches", default=",".join(map(str, BATCHES)))
@@ -100,7 +106,11 @@ def main(argv: list[str] | None = None) -> int:
 
         tmp = tempfile.TemporaryDirectory()
         scenes_dir, name = Path(tmp.name), "demo"
-        build_demo_scene(scenes_dir, name, threads=a.threads)
+        from nerfgrad.occupancy.head import HeadConfig
+
+        shape = (dict(width=128, pos_freqs=10, head=HeadConfig(radius_width=16, add_hidden=(128, 128)))
+                 if a.demo_shape == "paper" else {})
+        build_demo_scene(scenes_dir, name, threads=a.threads, **shape)
     else:
         scenes_dir = a.scenes or default_scenes_dir()
         name = a.scene or list_scenes(scenes_dir)[0]

@@ -71,14 +71,32 @@ TILE = 16
 PAD_ROWS = 32
 
 
-class _TiledLinear(nn.Linear):
-    """nn.Linear computed as a batch of fixed-shape (TILE x in) @ (in x out) products.
+class _TiledProduct(torch.autograd.Function):
+    """bias + x @ W per fixed-shape tile, and its input gradient g @ W^T the same way.
 
-    ``weight_t`` is the weight transposed once and kept contiguous: a transposed view as the
-    batched operand makes MKL up to 6x slower.
+    Written out so that both directions multiply by a contiguous matrix: autograd's own backward
+    of baddbmm would take the transposed view, which MKL runs up to 6x slower as a batched operand.
     """
 
+    @staticmethod
+    def forward(ctx, x3: torch.Tensor, bias: torch.Tensor | None, wt: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+        ctx.save_for_backward(w)
+        b, (k, n) = x3.shape[0], wt.shape
+        wt_b = wt.expand(b, k, n)
+        return torch.bmm(x3, wt_b) if bias is None else torch.baddbmm(bias, x3, wt_b)
+
+    @staticmethod
+    def backward(ctx, g: torch.Tensor):
+        (w,) = ctx.saved_tensors
+        n, k = w.shape
+        return torch.bmm(g.contiguous(), w.expand(g.shape[0], n, k)), None, None, None
+
+
+class _TiledLinear(nn.Linear):
+    """nn.Linear computed as a batch of fixed-shape (TILE x in) @ (in x out) products."""
+
     def freeze(self) -> "_TiledLinear":
+        # the weight transposed once and kept contiguous (see _TiledProduct)
         self.register_buffer("weight_t", self.weight.detach().t().contiguous(), persistent=False)
         return self
 
@@ -89,10 +107,7 @@ class _TiledLinear(nn.Linear):
             n = x2.shape[0]
             x2 = torch.cat((x2, x2.new_zeros(-n % TILE, x2.shape[1])), 0)
             return self.forward(x2)[:n].reshape(*x.shape[:-1], self.out_features)
-        b = m // TILE
-        w = self.weight_t.expand(b, k, self.out_features)
-        xt = x.reshape(b, TILE, k)
-        y = torch.bmm(xt, w) if self.bias is None else torch.baddbmm(self.bias, xt, w)
+        y = _TiledProduct.apply(x.reshape(m // TILE, TILE, k), self.bias, self.weight_t, self.weight)
         return y.view(m, self.out_features)
 
 
@@ -105,6 +120,14 @@ class _RowLinear(nn.Linear):
         return y if self.bias is None else y + self.bias
 
 
+class _ColLinear(nn.Linear):
+    """nn.Linear with one input, computed elementwise (its input gradient is then a per-row sum)."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        y = x * self.weight[:, 0]
+        return y if self.bias is None else y + self.bias
+
+
 def batch_invariant(net: GeometryNet) -> GeometryNet:
     """A copy of ``net`` whose answer for a point does not depend on the batch it is in.
 
@@ -113,8 +136,8 @@ def batch_invariant(net: GeometryNet) -> GeometryNet:
     kernel, blocking and thread split by matrix shape, and each sums in its own order, so a
     point's answer changes in the last bits with the size of its batch and its position in it.
     Here every Linear runs as a batch of fixed-shape TILE-row products (one kernel, whatever the
-    batch size; each row's result independent of its place in the tile), and the 1-wide output
-    layer as a per-row dot product. Same parameters and state_dict keys; the result differs from
+    batch size; each row's result independent of its place in the tile), the 1-wide output layer
+    as a per-row dot product and the 1-wide input layer (the radius) elementwise. Same parameters and state_dict keys; the result differs from
     ``net``'s only by float32 rounding. Throughput is that of one large matmul (bench/engine.py).
     tests/test_engine.py checks the invariance at 1 and 2 threads.
     """
@@ -122,7 +145,8 @@ def batch_invariant(net: GeometryNet) -> GeometryNet:
     for module in list(inv.modules()):
         for name, child in list(module.named_children()):
             if type(child) is nn.Linear:
-                cls = _RowLinear if child.out_features == 1 else _TiledLinear
+                cls = (_RowLinear if child.out_features == 1 else _ColLinear if child.in_features == 1
+                       else _TiledLinear)
                 new = cls(child.in_features, child.out_features, bias=child.bias is not None)
                 new.load_state_dict(child.state_dict())
                 setattr(module, name, new.freeze() if isinstance(new, _TiledLinear) else new)
