@@ -66,7 +66,7 @@ DistanceAndGradient = Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]
 
 
 #: Rows per tile of the batch-invariant layers (see :func:`batch_invariant`).
-TILE = 16
+TILE = 32
 #: Batches are padded to a multiple of this many rows per torch thread (see :meth:`Engine._pad`).
 PAD_ROWS = 32
 
@@ -107,7 +107,12 @@ class _TiledLinear(nn.Linear):
             n = x2.shape[0]
             x2 = torch.cat((x2, x2.new_zeros(-n % TILE, x2.shape[1])), 0)
             return self.forward(x2)[:n].reshape(*x.shape[:-1], self.out_features)
-        y = _TiledProduct.apply(x.reshape(m // TILE, TILE, k), self.bias, self.weight_t, self.weight)
+        x3 = x.reshape(m // TILE, TILE, k)
+        if torch.is_grad_enabled() and x.requires_grad:
+            y = _TiledProduct.apply(x3, self.bias, self.weight_t, self.weight)
+        else:  # the same forward product, without autograd.Function's per-call cost (bisection steps)
+            w = self.weight_t.expand(x3.shape[0], k, self.out_features)
+            y = torch.bmm(x3, w) if self.bias is None else torch.baddbmm(self.bias, x3, w)
         return y.view(m, self.out_features)
 
 
