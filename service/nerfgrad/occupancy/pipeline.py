@@ -23,6 +23,7 @@ import argparse
 import dataclasses
 import hashlib
 import json
+import os
 import platform
 import subprocess
 import sys
@@ -369,6 +370,7 @@ def run_bake(name: str, nerf_dir: Path, out: Path, work: Path, cfg: PipelineConf
     from ..scene import DistanceSettings, write_scene
 
     t_all = time.time()
+    load_start = round(os.getloadavg()[0], 2)
     timings: dict[str, float] = {}
     torch.set_num_threads(cfg.threads)
     work.mkdir(parents=True, exist_ok=True)
@@ -479,7 +481,9 @@ def run_bake(name: str, nerf_dir: Path, out: Path, work: Path, cfg: PipelineConf
         "metrics": summary_metrics, "evaluation": metrics_eval,
         "radius_range_world": [rr.lo, rr.hi],
         "machine": {"python": platform.python_version(), "torch": torch.__version__, "threads": cfg.threads,
-                    "processor": platform.processor() or platform.machine()},
+                    "processor": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
+                    # other work on the machine slows every stage: the 1-minute load at the start and the end
+                    "load_average_start_end": [load_start, round(os.getloadavg()[0], 2)]},
         "git_commit": git_commit(),
     }
 

@@ -239,7 +239,10 @@ def write_report(name: str, work: Path, out_dir: Path) -> Path:
     w(f"Budget: `nerfgrad bake {name}` within 60 minutes on 2 cores; this run: {total / 60:.1f} min"
       + (f" counting the reused bake's {b['wall_s']} s" if b.get("reused") else "")
       + f" (bake on {m['machine']['threads']} threads, heads {cfg.get('parallel_heads', 1)} at a time on "
-        f"{cfg.get('head_threads', 1)} thread each).\n")
+        f"{cfg.get('head_threads', 1)} thread each)"
+      + (f"; 1-minute load average {m['machine']['load_average_start_end'][0]} at the start and "
+         f"{m['machine']['load_average_start_end'][1]} at the end on {m['machine']['cpus']} CPUs (other work slows "
+         "every stage)" if "load_average_start_end" in m["machine"] else "") + ".\n")
     w("| stage | seconds |\n|---|---|")
     for k, v in t.items():
         w(f"| {k.removesuffix('_s')} | {v} |")
