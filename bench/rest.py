@@ -131,7 +131,9 @@ async def _big(port: int, reqs: dict[str, bytes], reps: int) -> dict:
                 ts.append(time.perf_counter() - t0)
                 assert status == 200, body[:300]
                 size = len(body)
-            out[name] = {"ms": 1e3 * float(np.median(ts)), "request_bytes": len(req), "response_bytes": size}
+            # the best of the repetitions: the engine's share is the same for both encodings, and
+            # other jobs on a shared machine only ever add time
+            out[name] = {"ms": 1e3 * float(np.min(ts)), "request_bytes": len(req), "response_bytes": size}
     finally:
         writer.close()
     return out
@@ -187,7 +189,7 @@ def main(argv: list[str] | None = None) -> int:
         on, off = load[f"on/{c}"], load[f"off/{c}"]
         print(f"| {c} | {on['rps']:.0f} | {on['p50_ms']:.2f} | {on['p99_ms']:.2f} | {off['rps']:.0f} | "
               f"{off['p50_ms']:.2f} | {off['p99_ms']:.2f} | {on['rps'] / off['rps']:.2f}x |")
-    print(f"\n| {a.big:,}-point gradient | request bytes | response bytes | ms (median of {a.reps}) |")
+    print(f"\n| {a.big:,}-point gradient | request bytes | response bytes | ms (best of {a.reps}) |")
     print("|---|---:|---:|---:|")
     for k, v in bg.items():
         print(f"| {k} | {v['request_bytes']:,} | {v['response_bytes']:,} | {v['ms']:.1f} |")

@@ -110,5 +110,15 @@ async def run(cfg: ServeConfig) -> None:
         log.info("stopped")
 
 
+def _loop_factory():
+    """uvloop where it is installed (a faster event loop for many small requests), else asyncio's."""
+    try:
+        import uvloop
+    except ImportError:
+        return None
+    return uvloop.new_event_loop
+
+
 def serve(cfg: ServeConfig) -> None:
-    asyncio.run(run(cfg))
+    with asyncio.Runner(loop_factory=_loop_factory()) as runner:
+        runner.run(run(cfg))
