@@ -148,6 +148,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--big", type=int, default=50_000, help="points in the JSON-vs-binary request")
     ap.add_argument("--reps", type=int, default=5)
     ap.add_argument("--threads", type=int, default=1, help="server torch threads")
+    ap.add_argument("--server-args", default="", help="more `nerfgrad serve` flags for the batching-on server, "
+                                                      "e.g. '--max-wait-us 0'")
     ap.add_argument("--out", type=Path, default=None)
     a = ap.parse_args(argv)
 
@@ -171,7 +173,7 @@ def main(argv: list[str] | None = None) -> int:
                               {"Content-Type": "application/octet-stream", "Accept": "application/octet-stream",
                                "X-Shape": f"{a.big},3"})}
     results: dict = {"load": {}, "big": {}}
-    for mode, extra in (("on", []), ("off", ["--no-batching"])):
+    for mode, extra in (("on", a.server_args.split()), ("off", ["--no-batching"])):
         with Server(scenes, ["--threads", str(a.threads), *extra]) as srv:
             for clients in (1, 32):
                 r = asyncio.run(_load(srv.port, single, clients, a.seconds))

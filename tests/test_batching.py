@@ -148,3 +148,25 @@ def test_stop_answers_what_was_admitted_then_refuses(engine: Engine) -> None:
 def test_invalid_config(bad: dict) -> None:
     with pytest.raises(ValueError):
         BatchConfig(**bad)
+
+
+def test_the_wait_applies_only_while_callers_arrive_concurrently(engine: Engine) -> None:
+    async def go() -> None:
+        b = Batcher(engine, BatchConfig(max_wait_us=60_000_000, max_batch_requests=2))
+        await b.start(warm_up=False)
+        pts = np.zeros((1, 3), np.float32)
+        # a lone caller is not held for the 60 s window
+        await asyncio.wait_for(b.esdf(pts, "bisection"), timeout=10)
+        assert b.engine_calls == 1
+        # two at once merge (and tell the batcher that callers are concurrent) ...
+        await asyncio.gather(b.esdf(pts, "bisection"), b.esdf(pts, "bisection"))
+        assert b.engine_calls == 2
+        # ... so the next batch waits for a second request that comes 50 ms later, and merges it
+        first = asyncio.ensure_future(b.esdf(pts, "bisection"))
+        await asyncio.sleep(0.05)
+        assert not first.done()
+        await asyncio.wait_for(asyncio.gather(first, b.esdf(pts, "bisection")), timeout=10)
+        assert b.engine_calls == 3
+        await b.stop()
+
+    asyncio.run(go())

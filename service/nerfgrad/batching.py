@@ -5,9 +5,11 @@ one worker thread that owns the engine. The event-loop task that forms batches w
 
 1. Wait for a request. It opens a batch.
 2. Add queued requests, in arrival order, while the batch has fewer than ``max_batch_points``
-   points (and fewer than ``max_batch_requests`` requests, when set), waiting at most
-   ``max_wait_us`` after the first request's admission for more to arrive. Requests that are
-   already queued join at once, so under load batches form with no waiting at all.
+   points (and fewer than ``max_batch_requests`` requests, when set). Requests that are already
+   queued join at once: under load, requests pile up while the worker computes and merge with
+   no waiting at all. When the queue runs dry the batch waits for more, at most ``max_wait_us``
+   after its first request's admission, but only if the previous batch merged several requests
+   (callers are arriving concurrently): a lone caller is never held back.
 3. Group the batch by (kind, method) and run each group as ONE engine call in the worker thread
    (occupancy requests carry one radius per point, so requests with different radii merge),
    then hand each caller its own slice of the result. The engine is batch-invariant (see
@@ -48,7 +50,8 @@ class BatchConfig:
     """Batching knobs for every scene of a server.
 
     max_batch_points: the most points one engine call takes from merged requests.
-    max_wait_us: how long a batch may wait for more requests after its first was admitted.
+    max_wait_us: how long a batch may wait for more requests after its first was admitted (only
+        while callers arrive concurrently, i.e. the previous batch merged several requests).
     queue_size: the most requests admitted and not yet answered, per scene.
     max_batch_requests: the most requests merged into one call; 0 = no limit, 1 = batching off.
     threads: torch intra-op threads of the scene's worker thread (None: torch's default). 1 by
@@ -100,11 +103,18 @@ class Batcher:
         self.requests_done = 0
         self._queue: collections.deque[_Item] = collections.deque()
         self._pending = 0
+        self._last_merged = 1  # requests in the previous batch: >1 means callers arrive concurrently
         self._wake = asyncio.Event()
         self._closing = False
         self._task: asyncio.Task | None = None
         self._executor: ThreadPoolExecutor | None = None
         self._loop: asyncio.AbstractEventLoop | None = None
+        # labelled metric children, looked up once (a labels() call per observation costs µs)
+        self._m_delay = metrics.QUEUE_DELAY.labels(self.scene)
+        self._m_depth = metrics.QUEUE_DEPTH.labels(self.scene)
+        self._m_rejected = metrics.REJECTED.labels(self.scene)
+        self._m_kind = {k: (metrics.ENGINE_SECONDS.labels(self.scene, k), metrics.BATCH_POINTS.labels(self.scene, k),
+                            metrics.BATCH_REQUESTS.labels(self.scene, k)) for k in KINDS}
 
     # --- lifecycle -------------------------------------------------------------------------
 
@@ -148,14 +158,14 @@ class Batcher:
             raise Overloaded(f"scene '{self.scene}' is not accepting requests (starting or shutting down)",
                              retry_after_s=self.config.retry_after_s)
         if self._pending >= self.config.queue_size:
-            metrics.REJECTED.labels(self.scene).inc()
+            self._m_rejected.inc()
             raise Overloaded(f"scene '{self.scene}' has {self._pending} requests queued (limit "
                              f"{self.config.queue_size}); retry later", retry_after_s=self.config.retry_after_s)
         assert self._loop is not None
         fut = self._loop.create_future()
         self._queue.append(_Item(kind, method, points, radii, fut, self._loop.time()))
         self._pending += 1
-        metrics.QUEUE_DEPTH.labels(self.scene).set(self._pending)
+        self._m_depth.set(self._pending)
         self._wake.set()
         return fut
 
@@ -186,7 +196,7 @@ class Batcher:
         cfg = self.config
         first = self._queue.popleft()
         batch, npts = [first], first.n
-        deadline = first.t_admit + cfg.max_wait_us * 1e-6
+        deadline = first.t_admit + (cfg.max_wait_us * 1e-6 if self._last_merged > 1 else 0.0)
         while (cfg.max_batch_requests == 0 or len(batch) < cfg.max_batch_requests) and npts < cfg.max_batch_points:
             if self._queue:
                 if npts + self._queue[0].n > cfg.max_batch_points:
@@ -203,6 +213,7 @@ class Batcher:
                 await asyncio.wait_for(self._wake.wait(), remaining)
             except TimeoutError:
                 break
+        self._last_merged = len(batch)
         return batch
 
     async def _run(self) -> None:
@@ -216,7 +227,7 @@ class Batcher:
             if live:
                 t0 = self._loop.time()
                 for it in live:
-                    metrics.QUEUE_DELAY.labels(self.scene).observe(t0 - it.t_admit)
+                    self._m_delay.observe(t0 - it.t_admit)
                 results = await self._loop.run_in_executor(self._executor, self._compute, live)
                 for it, res in zip(live, results):
                     if it.future.done():
@@ -227,7 +238,7 @@ class Batcher:
                         it.future.set_result(res)
                 self._pending -= len(live)
                 self.requests_done += len(live)
-            metrics.QUEUE_DEPTH.labels(self.scene).set(self._pending)
+            self._m_depth.set(self._pending)
 
     def _compute(self, items: list[_Item]) -> list[tuple[np.ndarray, ...] | BaseException]:
         """Worker thread: one engine call per (kind, method) group, results split per request."""
@@ -249,9 +260,10 @@ class Batcher:
                     d, g = self.engine.gradient(pts, method)
                     out = (d.numpy(), g.numpy())
                 self.engine_calls += 1
-                metrics.ENGINE_SECONDS.labels(self.scene, kind).observe(time.perf_counter() - t0)
-                metrics.BATCH_POINTS.labels(self.scene, kind).observe(len(pts))
-                metrics.BATCH_REQUESTS.labels(self.scene, kind).observe(len(members))
+                m_seconds, m_points, m_requests = self._m_kind[kind]
+                m_seconds.observe(time.perf_counter() - t0)
+                m_points.observe(len(pts))
+                m_requests.observe(len(members))
                 a = 0
                 for i, m in zip(idx, members):
                     results[i] = tuple(o[a:a + m.n] for o in out)
