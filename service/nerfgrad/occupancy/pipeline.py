@@ -230,13 +230,19 @@ def study_jobs(model: NeRF, cfg: PipelineConfig, sigma: float, curve_set: Valida
                     lambda e, n: {"val_acc": accuracy_on(n, curve_set)}) for k in cfg.study_ks]
 
 
-def study_record(jobs: list[HeadJob], results: list[tuple[GeometryNet, dict]], acc_set: ValidationSet) -> dict:
+def study_record(jobs: list[HeadJob], results: list[tuple[GeometryNet, dict]], acc_set: ValidationSet,
+                 probe: "ValidationProbe", rr: RadiusRange, steps: int) -> dict:
+    """Held-out accuracy per depth (the paper's measure), plus the validation distance and gradient
+    scores that the choice of k also rests on (the paper picked k=2 for its gradients)."""
     out = {}
     for job, (net, summ) in zip(jobs, results):
         acc = accuracy_on(net, acc_set)
-        out[str(job.cfg.k)] = {"val_acc": acc, "wall_s": summ["wall_s"], "steps": summ["steps"],
+        sc = probe.score(net, rr, steps)
+        out[str(job.cfg.k)] = {"val_acc": acc, "val_cos_median": sc["val_cos_median"], "val_mae_norm": sc["val_mae_norm"],
+                               "wall_s": summ["wall_s"], "steps": summ["steps"],
                                "curve": [[h["epoch"], h["val_acc"]] for h in summ["history"]]}
-        log(f"{job.label}: held-out accuracy {acc:.4f} ({summ['wall_s']} s)")
+        log(f"{job.label}: held-out accuracy {acc:.4f}, validation cosine {sc['val_cos_median']:.4f}, "
+            f"MAE {sc['val_mae_norm']:.4f} ({summ['wall_s']} s)")
     return out
 
 
@@ -419,7 +425,7 @@ def run_bake(name: str, nerf_dir: Path, out: Path, work: Path, cfg: PipelineConf
         sigma_rec["control_random_trunk"] = control_record(results.pop(0), sigma, probe, rr, cfg.bisection_steps)
     studies = {}
     for sg, g in zip(sigmas, groups):
-        studies[f"{sg:g}"] = study_record(g, results[:len(g)], acc_set)
+        studies[f"{sg:g}"] = study_record(g, results[:len(g)], acc_set, probe, rr, cfg.bisection_steps)
         results = results[len(g):]
     timings["study_s"] = round(time.time() - t, 1)
 

@@ -161,19 +161,30 @@ def write_report(name: str, work: Path, out_dir: Path) -> Path:
       f"Held-out accuracy: {mt['served']['acc_samples']:,} fresh samples (seed 12345, never trained on). "
       "The study runs on the paper's trunk (sigma 0) and on the served sigma.\n")
     sgs = list(m["studies"])
-    w("| k | " + " | ".join(f"accuracy, sigma {sg}" for sg in sgs) + " |\n|---|" + "---|" * len(sgs))
+    w("Accuracy is held-out (test seed); the cosine (median, near obstacles) and the distance MAE (normalised, "
+      "bisection) are on the validation points of section 2.\n")
+    w("| k | " + " | ".join(f"sigma {sg}: accuracy / cosine / MAE" for sg in sgs) + " |\n|---|" + "---|" * len(sgs))
+
+    def cell(r_: dict | None) -> str:
+        if r_ is None:
+            return ""
+        return f"{r_['val_acc']:.4f} / {_f(r_.get('val_cos_median'), 3)} / {_f(r_.get('val_mae_norm'), 4)}"
+
     for k in m["studies"][sgs[0]]:
-        w(f"| {k} | " + " | ".join(f"{m['studies'][sg][k]['val_acc']:.4f}" if k in m["studies"][sg] else "" for sg in sgs) + " |")
+        w(f"| {k} | " + " | ".join(cell(m["studies"][sg].get(k)) for sg in sgs) + " |")
     w(f"\nServed head: k={served_k}, sigma {sigma:g}, {sv['epochs']} epochs: held-out accuracy **{acc:.4f}** "
       f"({m['served_training']['wall_s']} s).")
     at = m["studies"].get(f"{sigma:g}") or m["studies"][sgs[0]]
     if str(served_k) in at:
         kb = max(at, key=lambda k: at[k]["val_acc"])
         gap = at[kb]["val_acc"] - at[str(served_k)]["val_acc"]
-        w(f"Why k={served_k}: in the study at the served sigma the best depth is k={kb} "
-          f"({at[kb]['val_acc']:.4f}); k={served_k} is {gap:.4f} below it, and a shallower trunk is a cheaper query "
-          "(the paper also serves k=2, for its gradients). A gap above 0.005 would argue for the deeper k "
-          f"(`nerfgrad bake {name} --k K`).\n")
+        sk = at[str(served_k)]
+        w(f"Why k={served_k}: in the study at the served sigma the most accurate depth is k={kb} "
+          f"({at[kb]['val_acc']:.4f}, cosine {_f(at[kb].get('val_cos_median'), 3)}, MAE {_f(at[kb].get('val_mae_norm'))}); "
+          f"k={served_k} is {gap:.4f} below it in accuracy (cosine {_f(sk.get('val_cos_median'), 3)}, "
+          f"MAE {_f(sk.get('val_mae_norm'))}). The paper serves k=2 for its gradients; we keep it unless another "
+          f"depth is better by more than 0.005 in accuracy *and* not worse in gradient cosine "
+          f"(to serve another: `nerfgrad bake {name} --k K`).\n")
     else:
         w("")
     for sg in sgs:
