@@ -157,9 +157,12 @@ def main(argv: list[str] | None = None) -> int:
     if a.demo or (a.scenes is None and not list_scenes(default_scenes_dir())):
         from nerfgrad.demo import build_demo_scene
 
+        from nerfgrad.occupancy.head import HeadConfig
+
         tmp = tempfile.TemporaryDirectory()
         scenes, name = Path(tmp.name), "demo"
-        build_demo_scene(scenes, name)
+        # the paper's layer widths (as the Lego scene): NeRF W=128, L=10, head 16 + (128, 128)
+        build_demo_scene(scenes, name, width=128, pos_freqs=10, head=HeadConfig(radius_width=16, add_hidden=(128, 128)))
     else:
         scenes = a.scenes or default_scenes_dir()
         name = a.scene or list_scenes(scenes)[0]
@@ -182,6 +185,21 @@ def main(argv: list[str] | None = None) -> int:
                       f"p99 {r['p99_ms']:.2f} ms  ({r['requests']} requests, {r['errors']} errors)", flush=True)
             if mode == "on":
                 results["big"] = asyncio.run(_big(srv.port, big, a.reps))
+    # the same 50k-point gradient in this process, engine alone: what the transport adds is the rest
+    import torch
+
+    from nerfgrad.engine import Engine
+    from nerfgrad.scene import load_scene
+
+    torch.set_num_threads(a.threads)
+    engine = Engine(load_scene(scenes, name))
+    engine.gradient(x)
+    t_engine = []
+    for _ in range(a.reps):
+        t0 = time.perf_counter()
+        engine.gradient(x)
+        t_engine.append(time.perf_counter() - t0)
+    results["big"]["engine_alone"] = {"ms": 1e3 * min(t_engine), "request_bytes": 0, "response_bytes": 0}
     load, bg = results["load"], results["big"]
     env = f"{platform.machine()}, server torch threads {a.threads}, scene '{name}'"
     print(f"\n{env}\n")
@@ -195,7 +213,10 @@ def main(argv: list[str] | None = None) -> int:
     print("|---|---:|---:|---:|")
     for k, v in bg.items():
         print(f"| {k} | {v['request_bytes']:,} | {v['response_bytes']:,} | {v['ms']:.1f} |")
-    print(f"\nbinary is {bg['json']['ms'] / bg['binary']['ms']:.1f}x faster than JSON end to end")
+    e = bg["engine_alone"]["ms"]
+    print(f"\nbinary is {bg['json']['ms'] / bg['binary']['ms']:.1f}x faster than JSON end to end; beyond the engine's "
+          f"{e:.0f} ms, JSON adds {bg['json']['ms'] - e:.0f} ms and binary {bg['binary']['ms'] - e:.0f} ms "
+          f"({(bg['json']['ms'] - e) / max(bg['binary']['ms'] - e, 1e-3):.0f}x less)")
     if a.out:
         a.out.write_text(json.dumps({"environment": env, **results}, indent=2) + "\n")
     if tmp is not None:
