@@ -142,9 +142,10 @@ def batch_invariant(net: GeometryNet) -> GeometryNet:
     point's answer changes in the last bits with the size of its batch and its position in it.
     Here every Linear runs as a batch of fixed-shape TILE-row products (one kernel, whatever the
     batch size; each row's result independent of its place in the tile), the 1-wide output layer
-    as a per-row dot product and the 1-wide input layer (the radius) elementwise. Same parameters and state_dict keys; the result differs from
-    ``net``'s only by float32 rounding. Throughput is that of one large matmul (bench/engine.py).
-    tests/test_engine.py checks the invariance at 1 and 2 threads.
+    as a per-row dot product and the 1-wide input layer (the radius) elementwise. Same parameters
+    and state_dict keys; the result differs from ``net``'s only by float32 rounding, and the tiled
+    products run about as fast as one large matmul. tests/test_engine.py checks the invariance at
+    1 and 2 threads.
     """
     inv = copy.deepcopy(net)
     for module in list(inv.modules()):
