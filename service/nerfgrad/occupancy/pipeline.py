@@ -68,6 +68,7 @@ class PipelineConfig:
     sigma: float | None = None
     sigma_sweep: tuple[float, ...] = (0.0, 0.03, 0.06, 0.12, 0.24)
     control: bool = True  # also train a head on a *random* (untrained) trunk: what does the NeRF contribute?
+    paper_heads: bool = True  # also train the served head and the baseline on the paper's trunk (sigma 0), to compare
     baseline_pool: int = 1_000_000  # ESDF samples the MSE baseline draws its batches from
     iou_resolution: int = 100  # masks are compared at this many pixels square
     iou_views: int = 100  # training views used to choose the threshold
@@ -312,14 +313,25 @@ def control_record(result: tuple[GeometryNet, dict], sigma: float, probe: Valida
     return row
 
 
-def evaluate_fields(nets: dict[str, GeometryNet], cal: LogitCalibration, truth: GroundTruth, norm: Normalisation,
-                    rr: RadiusRange, cfg: PipelineConfig) -> tuple[dict, dict]:
+#: evaluated distance fields: name -> (net key, kind). "paper_*" are the sigma = 0 heads (the paper's trunk).
+METHODS = {
+    "bisection": ("served", "bisection"), "logit": ("served", "logit"), "regression": ("baseline", "regression"),
+    "paper_logit": ("paper", "logit"), "paper_bisection": ("paper", "bisection"),
+    "paper_regression": ("paper_baseline", "regression"),
+}
+
+
+def evaluate_fields(nets: dict[str, GeometryNet], cals: dict[str, LogitCalibration], truth: GroundTruth,
+                    norm: Normalisation, rr: RadiusRange, cfg: PipelineConfig) -> tuple[dict, dict]:
     """Distance and gradient metrics of every method on the slice, random points and near points."""
-    methods = {
-        "bisection": bisection_method(nets["served"], rr, cfg.bisection_steps),
-        "logit": logit_method(nets["served"], cal),
-        "regression": regression_method(nets["baseline"], 0.5 * (rr.lo + rr.hi)),
-    }
+    methods = {}
+    for name, (key, kind) in METHODS.items():
+        if key not in nets:
+            continue
+        net = nets[key]
+        methods[name] = (bisection_method(net, rr, cfg.bisection_steps) if kind == "bisection" else
+                         logit_method(net, cals[key]) if kind == "logit" else
+                         regression_method(net, 0.5 * (rr.lo + rr.hi)))
     lo, hi = float(norm.centre[0] - norm.scale), float(norm.centre[0] + norm.scale)
     xs = slice_points(cfg.slice_n, lo, hi, x0=0.0)
     xr = uniform_points(norm, cfg.test_n, seed=3003)
@@ -327,9 +339,9 @@ def evaluate_fields(nets: dict[str, GeometryNet], cal: LogitCalibration, truth: 
     es, er = truth.signed_distance(xs), truth.signed_distance(xr)
     gt_near = truth.signed_distance_gradient(xn)
     metrics: dict = {"slice_x0": {}, "random": {}, "gradient_near": {}, "paper_protocol": {}}
-    arrays: dict = {"slice_esdf": es.reshape(cfg.slice_n, cfg.slice_n).astype(np.float32),
-                    "slice_inside": truth.inside(xs).reshape(cfg.slice_n, cfg.slice_n) if hasattr(truth, "inside")
-                    else (es < 0).reshape(cfg.slice_n, cfg.slice_n)}
+    n = cfg.slice_n
+    inside = truth.inside(xs) if hasattr(truth, "inside") else es < 0
+    arrays: dict = {"slice_esdf": es.reshape(n, n).astype(np.float32), "slice_inside": inside.reshape(n, n)}
     for name, fn in methods.items():
         ds, _ = batched(fn, xs, need_grad=False)
         dr, _ = batched(fn, xr, need_grad=False)
@@ -337,23 +349,30 @@ def evaluate_fields(nets: dict[str, GeometryNet], cal: LogitCalibration, truth: 
         metrics["slice_x0"][name] = distance_metrics(ds, es, rr)
         metrics["random"][name] = distance_metrics(dr, er, rr)
         metrics["gradient_near"][name] = cosine_stats(gn, gt_near)
-        arrays[f"slice_{name}"] = ds.reshape(cfg.slice_n, cfg.slice_n).astype(np.float32)
+        arrays[f"slice_{name}"] = ds.reshape(n, n).astype(np.float32)
     # the paper's Figure 3 protocol: raw negated logit / raw regression, min-max normalised, unclipped
-    with torch.no_grad():
-        xt = torch.from_numpy(xs).float()
-        raw_logit = -torch.cat([nets["served"](xt[i:i + 32768], torch.full((len(xt[i:i + 32768]),), cal.radius))
-                                for i in range(0, len(xt), 32768)]).double().numpy()
-    arrays["slice_raw_logit"] = raw_logit.reshape(cfg.slice_n, cfg.slice_n).astype(np.float32)
-    metrics["paper_protocol"] = {
-        "slice_x0": {"logit_raw": paper_protocol_mae(raw_logit, es),
-                     "regression_raw": paper_protocol_mae(arrays["slice_regression"].reshape(-1).astype(np.float64), es)},
-        "note": "both raw fields min-max normalised over the x=0 slice, no clipping, no calibration (the paper's Figure 3)",
-    }
-    # the served gradient on a coarse slice for the quiver picture
+    pp: dict = {"note": "both raw fields min-max normalised over the x=0 slice, no clipping, no calibration "
+                        "(the paper's Figure 3 protocol)"}
+    xt = torch.from_numpy(xs).float()
+    for key in ("served", "paper"):
+        if key in nets:
+            with torch.no_grad():
+                raw = -torch.cat([nets[key](xt[i:i + 32768], torch.full((len(xt[i:i + 32768]),), cals[key].radius))
+                                  for i in range(0, len(xt), 32768)]).double().numpy()
+            arrays[f"slice_raw_logit_{key}"] = raw.reshape(n, n).astype(np.float32)
+            pp[f"logit_raw_{key}"] = paper_protocol_mae(raw, es)
+    for name in ("regression", "paper_regression"):
+        if f"slice_{name}" in arrays:
+            pp[f"{name}_raw"] = paper_protocol_mae(arrays[f"slice_{name}"].reshape(-1).astype(np.float64), es)
+    metrics["paper_protocol"] = {"slice_x0": pp}
+    # gradients on a coarse slice for the quiver pictures
     xq = slice_points(cfg.quiver_n, lo, hi, x0=0.0)
-    for name in ("bisection", "logit"):
-        _, gq = batched(methods[name], xq, need_grad=True)
-        arrays[f"quiver_{name}"] = gq[:, 1:].reshape(cfg.quiver_n, cfg.quiver_n, 2).astype(np.float32)
+    for name in ("bisection", "logit", "paper_logit", "paper_bisection"):
+        if name in methods:
+            _, gq = batched(methods[name], xq, need_grad=True)
+            arrays[f"quiver_{name}"] = gq[:, 1:].reshape(cfg.quiver_n, cfg.quiver_n, 2).astype(np.float32)
+    arrays["quiver_inside"] = (truth.inside(xq) if hasattr(truth, "inside") else truth.signed_distance(xq) < 0
+                               ).reshape(cfg.quiver_n, cfg.quiver_n)
     return metrics, arrays
 
 
@@ -429,28 +448,40 @@ def run_bake(name: str, nerf_dir: Path, out: Path, work: Path, cfg: PipelineConf
         results = results[len(g):]
     timings["study_s"] = round(time.time() - t, 1)
 
-    # the served head and the MSE baseline, side by side
+    # the served head and the MSE baseline, and (for the comparison with the paper) the same two on
+    # the paper's trunk (sigma 0), all with the served head's schedule
     t = time.time()
     served_cfg = replace(cfg.served, encoding_sigma=sigma)
-    (served, s_sum), (base, b_sum) = train_many([
-        HeadJob(f"served head k={cfg.served.k} sigma={sigma:g}", model, served_cfg,
-                lambda e, n: {"val_acc": accuracy_on(n, curve_set)}),
-        HeadJob("baseline (MSE regression)", model, cfg.baseline(sigma))], truth, norm, workers)
+    curve = lambda e, n: {"val_acc": accuracy_on(n, curve_set)}  # noqa: E731
+    final = [HeadJob(f"served head k={cfg.served.k} sigma={sigma:g}", model, served_cfg, curve),
+             HeadJob("baseline (MSE regression)", model, cfg.baseline(sigma))]
+    if cfg.paper_heads and sigma != 0.0:
+        final += [HeadJob(f"paper head k={cfg.served.k} sigma=0", model, replace(served_cfg, encoding_sigma=0.0), curve),
+                  HeadJob("paper baseline (MSE, sigma=0)", model, cfg.baseline(0.0))]
+    trained = dict(zip(("served", "baseline", "paper", "paper_baseline"), train_many(final, truth, norm, workers)))
+    nets = {k: v[0] for k, v in trained.items()}
+    summaries = {k: v[1] for k, v in trained.items()}
+    served, s_sum = trained["served"]
     served_acc = accuracy_on(served, acc_set)
-    save_head(served, s_sum, work / "heads" / "served.safetensors")
-    save_head(base, b_sum, work / "heads" / "baseline.safetensors")
-    timings["served_and_baseline_s"] = round(time.time() - t, 1)
-    log(f"served head k={cfg.served.k}: held-out accuracy {served_acc:.4f} ({s_sum['wall_s']} s; "
-        f"baseline {b_sum['wall_s']} s)")
+    paper_acc = accuracy_on(nets["paper"], acc_set) if "paper" in nets else None
+    for k, (net_, summ_) in trained.items():
+        save_head(net_, summ_, work / "heads" / f"{k}.safetensors")
+    timings["served_and_baselines_s"] = round(time.time() - t, 1)
+    log(f"served head k={cfg.served.k}: held-out accuracy {served_acc:.4f} ({s_sum['wall_s']} s)"
+        + (f"; paper head (sigma 0): {paper_acc:.4f}" if paper_acc is not None else ""))
 
     t = time.time()
     torch.set_num_threads(cfg.threads)  # evaluation batches are large: both cores help again
     radii = [norm.scale * r for r in cfg.logit_radii_normalised]
-    cal, cal_table = fit_logit_calibration(served, truth, norm, rr, radii, cfg.calib_n, seed=2002)
+    cals, cal_tables = {}, {}
+    for key in ("served", "paper"):
+        if key in nets:
+            cals[key], cal_tables[key] = fit_logit_calibration(nets[key], truth, norm, rr, radii, cfg.calib_n, seed=2002)
+    cal = cals["served"]
     log(f"logit calibration: radius {cal.radius:.4f}, d = {cal.scale:.5f} * (-logit) + {cal.offset:.5f}")
     if cal.scale <= 0:
         raise SystemExit(f"logit calibration has a non-positive scale {cal.scale}: the head is not monotone in distance")
-    metrics_eval, arrays = evaluate_fields({"served": served, "baseline": base}, cal, truth, norm, rr, cfg)
+    metrics_eval, arrays = evaluate_fields(nets, cals, truth, norm, rr, cfg)
     method, why = choose_method(served, cal, probe, rr, cfg.bisection_steps)
     timings["evaluate_s"] = round(time.time() - t, 1)
     log(f"serving distance method {method!r}: {why}")
@@ -462,11 +493,12 @@ def run_bake(name: str, nerf_dir: Path, out: Path, work: Path, cfg: PipelineConf
 
     summary_metrics = {
         "served": {"k": cfg.served.k, "encoding_sigma": sigma, "held_out_accuracy": served_acc, "acc_samples": cfg.acc_n},
+        "paper_head": {"k": cfg.served.k, "encoding_sigma": 0.0, "held_out_accuracy": paper_acc},
         "attachment_study": {f"sigma={sg}": {k: v["val_acc"] for k, v in st.items()} for sg, st in studies.items()},
         "encoding_sigma": {k: v for k, v in sigma_rec.items() if k != "head"},
         "distance_method": method,
         "distance": {m: {"slice_x0": metrics_eval["slice_x0"][m], "random": metrics_eval["random"][m]}
-                     for m in ("bisection", "logit", "regression")},
+                     for m in metrics_eval["slice_x0"]},
         "paper_protocol": metrics_eval["paper_protocol"],
         "gradient_cosine_near": metrics_eval["gradient_near"],
         "density_threshold": {k: th[k] for k in ("chosen", "rule", "kept", "chosen_iou", "held_out") if k in th},
@@ -481,8 +513,10 @@ def run_bake(name: str, nerf_dir: Path, out: Path, work: Path, cfg: PipelineConf
                  "wall_s": baked.wall_s, "reused": bake_reused, "surface_voxels": int(len(truth.points))},
         "threshold": th, "studies": studies, "sigma": sigma_rec,
         "served_training": {k: v for k, v in s_sum.items() if k != "history"},
-        "baseline_training": {k: v for k, v in b_sum.items() if k != "history"},
-        "calibration": {"chosen": cal.to_dict(), "sweep": cal_table},
+        "baseline_training": {k: v for k, v in summaries["baseline"].items() if k != "history"},
+        "head_training": {key: {k: v for k, v in summ_.items() if k != "history"} for key, summ_ in summaries.items()},
+        "calibration": {"chosen": cal.to_dict(), "sweep": cal_tables["served"],
+                        "paper": ({"chosen": cals["paper"].to_dict(), "sweep": cal_tables["paper"]} if "paper" in cals else None)},
         "distance_choice": {"method": method, "why": why},
         "metrics": summary_metrics, "evaluation": metrics_eval,
         "radius_range_world": [rr.lo, rr.hi],

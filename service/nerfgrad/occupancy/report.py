@@ -17,6 +17,17 @@ from .figures import plot_attachment, plot_quiver, plot_slices, plot_threshold
 TARGETS = {"accuracy_k2": 0.97, "mae_norm": 0.039, "mae_norm_aim": 0.02, "cos_median": 0.9}
 
 
+LABELS = {
+    "bisection": "(b) bisection, sigma*", "logit": "(a) calibrated logit, sigma*", "regression": "MSE regression, sigma*",
+    "paper_logit": "paper: (a) calibrated logit, sigma 0", "paper_bisection": "(b) bisection, sigma 0",
+    "paper_regression": "paper: MSE regression, sigma 0",
+}
+
+
+def _label(method: str, served: str) -> str:
+    return LABELS.get(method, method) + (" **(served)**" if method == served else "")
+
+
 def _f(v, nd: int = 4) -> str:
     return "n/a" if v is None or (isinstance(v, float) and v != v) else f"{v:.{nd}f}"
 
@@ -43,14 +54,21 @@ def _draw(name: str, m: dict, ev: np.lib.npyio.NpzFile, fig_dir: Path) -> dict[s
         ("ground-truth ESDF (kd-tree)", clip(ev["slice_esdf"])),
         ("MSE regression baseline", clip(ev["slice_regression"])),
     ], ext, fig_dir / "slice_x0.png")
+    pk = "paper" if "slice_raw_logit_paper" in ev else "served"
+    preg = "paper_regression" if "slice_paper_regression" in ev else "regression"
     figs["slice_paper"] = plot_slices([
-        ("negated raw logit (paper)", minmax(np.asarray(ev["slice_raw_logit"], dtype=np.float64))),
+        (f"negated raw logit, sigma {0 if pk == 'paper' else 'sigma*'} (the paper's network)",
+         minmax(np.asarray(ev[f"slice_raw_logit_{pk}"], dtype=np.float64))),
         ("ground-truth ESDF, unclipped", minmax(np.asarray(ev["slice_esdf"], dtype=np.float64))),
-        ("MSE regression, unclipped", minmax(np.asarray(ev["slice_regression"], dtype=np.float64))),
+        (f"MSE regression{', sigma 0' if preg == 'paper_regression' else ''}, unclipped",
+         minmax(np.asarray(ev[f"slice_{preg}"], dtype=np.float64))),
     ], ext, fig_dir / "slice_x0_paper.png")
-    figs["quiver"] = plot_quiver(np.asarray(ev["slice_inside"], dtype=float), np.asarray(ev[f"quiver_{served}"]), ext,
-                                 fig_dir / "quiver_x0.png",
-                                 f"{name}: served gradient ({served}) at x=0, (y,z) components, unit length; occupancy black")
+    occ_q = np.asarray(ev["quiver_inside"] if "quiver_inside" in ev else ev["slice_inside"], dtype=float)
+    figs["quiver"] = plot_quiver(occ_q, np.asarray(ev[f"quiver_{served}"]), ext, fig_dir / "quiver_x0.png",
+                                 f"{name}: served gradient ({served}, sigma*) at x=0, (y,z), unit length; occupancy black")
+    if "quiver_paper_logit" in ev:
+        figs["quiver_paper"] = plot_quiver(occ_q, np.asarray(ev["quiver_paper_logit"]), ext, fig_dir / "quiver_x0_paper.png",
+                                           f"{name}: the paper's gradient (-dlambda/dx, sigma 0) at x=0; occupancy black")
     return figs
 
 
@@ -80,21 +98,31 @@ def write_report(name: str, work: Path, out_dir: Path) -> Path:
       f"[{cfg['bake']['lo']}, {cfg['bake']['hi']}]^3; trained radius range {rr[0]:.4f}..{rr[1]:.4f} "
       f"(normalised {cfg['served']['r_min']}..{cfg['served']['r_max']} of the half-box {0.5 * (cfg['bake']['hi'] - cfg['bake']['lo'])}).\n")
     w("## Summary against the targets\n")
-    w("| quantity | value | target |\n|---|---|---|")
-    acc = mt["served"]["held_out_accuracy"]
-    w(f"| held-out accuracy, served head k={served_k} | {_f(acc)} | >= {TARGETS['accuracy_k2']} at k=2 |")
     d = mt["distance"]
     sm = mt["distance_method"]
-    w(f"| distance MAE normalised, served ({sm}), x=0 slice | {_f(d[sm]['slice_x0']['mae_norm_clipped'])} | "
-      f"<= {TARGETS['mae_norm']} (aim {TARGETS['mae_norm_aim']}) |")
-    w(f"| distance MAE normalised, served ({sm}), random points | {_f(d[sm]['random']['mae_norm_clipped'])} | "
-      f"<= {TARGETS['mae_norm']} |")
+    g = mt["gradient_cosine_near"]
+    acc = mt["served"]["held_out_accuracy"]
+    pacc = (mt.get("paper_head") or {}).get("held_out_accuracy")
+    has_paper = "paper_logit" in d
+    sigma_s = mt["served"]["encoding_sigma"]
+    w(f"sigma* = {sigma_s:g} is the served trunk's encoding low-pass (section 2); \"paper\" columns are the same "
+      "head, schedule and evaluation on the paper's own trunk (sigma 0), serving the paper's distance (a).\n")
+    w("| quantity | served | paper's method, reproduced | target |\n|---|---|---|---|")
+    w(f"| held-out accuracy, k={served_k} | {_f(acc)} | {_f(pacc)} | >= {TARGETS['accuracy_k2']} at k=2 |")
+    pl = "paper_logit" if has_paper else None
+    for sname, key in (("x=0 slice", "slice_x0"), ("random points", "random")):
+        w(f"| distance MAE normalised (clipped protocol), {sname} | {_f(d[sm][key]['mae_norm_clipped'])} | "
+          f"{_f(d[pl][key]['mae_norm_clipped']) if pl else 'n/a'} | <= {TARGETS['mae_norm']} (aim {TARGETS['mae_norm_aim']}) |")
+    reg = "paper_regression" if "paper_regression" in d else "regression"
     w(f"| MSE-regression baseline, same protocol, x=0 slice | {_f(d['regression']['slice_x0']['mae_norm_clipped'])} | "
-      "paper: 0.175 |")
-    g = mt["gradient_cosine_near"][sm]
-    w(f"| median gradient cosine within {cfg['near']} of an obstacle, served | {_f(g['median'])} | >= {TARGETS['cos_median']} |")
+      f"{_f(d[reg]['slice_x0']['mae_norm_clipped'])} | reported (paper: 0.175) |")
+    w(f"| median gradient cosine within {cfg['near']} of an obstacle | {_f(g[sm]['median'])} | "
+      f"{_f(g[pl]['median']) if pl else 'n/a'} | >= {TARGETS['cos_median']} |")
+    pp = mt["paper_protocol"]["slice_x0"]
+    w(f"| paper protocol (raw fields, unclipped), x=0 slice: network / MSE | "
+      f"{_f(pp.get('logit_raw_served'))} / {_f(pp.get('regression_raw'))} | "
+      f"{_f(pp.get('logit_raw_paper'))} / {_f(pp.get('paper_regression_raw'))} | paper: 0.039 / 0.175 |")
     w("")
-
     w("## 1. Density bake and threshold\n")
     b = m["bake"]
     bake_time = (f"reused from the work dir, baked in {b['wall_s']} s by an earlier run with the same NeRF and grid"
@@ -192,7 +220,7 @@ def write_report(name: str, work: Path, out_dir: Path) -> Path:
 
     w("## 4. Distance\n")
     cal = m["calibration"]["chosen"]
-    w(f"Produced by `{bake_cmd}` (stage *evaluate*, {t['evaluate_s']} s; served head and MSE baseline trained side by side in {t['served_and_baseline_s']} s).\n")
+    w(f"Produced by `{bake_cmd}` (stage *evaluate*, {t['evaluate_s']} s; served head, MSE baseline and their sigma-0 twins trained two at a time in {t['served_and_baselines_s']} s).\n")
     w(f"- (a) logit: d = scale * (-lambda(x, R)) + offset. Fitted by least squares on validation points (seed 2002) whose "
       f"true ESDF lies in the trained range, for each candidate R; the R with the lowest validation MAE is kept: "
       f"R = {cal['radius']:.4f}, scale = {cal['scale']:.5f}, offset = {cal['offset']:.5f}.")
@@ -218,16 +246,20 @@ def write_report(name: str, work: Path, out_dir: Path) -> Path:
     w(f"Sets: the x=0 slice ({cfg['slice_n']}x{cfg['slice_n']} cell centres over the box's y-z face) and "
       f"{cfg['test_n']:,} uniform random points in the box (seed 3003).\n")
     w("| method | set | MAE clipped (world) | MAE clipped, normalised | MAE in range (world) | share in range |\n|---|---|---|---|---|---|")
-    for meth in ("bisection", "logit", "regression"):
+    for meth in d:
         for sname, key in (("x=0 slice", "slice_x0"), ("random", "random")):
             r_ = d[meth][key]
-            w(f"| {meth}{' (served)' if meth == sm else ''} | {sname} | {_f(r_['mae_world_clipped'])} | "
+            w(f"| {_label(meth, sm)} | {sname} | {_f(r_['mae_world_clipped'])} | "
               f"{_f(r_['mae_norm_clipped'])} | {_f(r_['mae_world_band'])} | {r_['band_fraction']:.3f} |")
-    pp = mt["paper_protocol"]["slice_x0"]
-    w(f"\nPaper protocol on the x=0 slice: negated raw logit at R {_f(pp['logit_raw'])} (paper 0.039), "
-      f"MSE regression {_f(pp['regression_raw'])} (paper 0.175).\n")
+    w(f"\nPaper protocol on the x=0 slice (raw fields, unclipped, min-max normalised): negated raw logit at R, "
+      f"sigma* {_f(pp.get('logit_raw_served'))}, sigma 0 {_f(pp.get('logit_raw_paper'))} (paper 0.039); MSE regression "
+      f"sigma* {_f(pp.get('regression_raw'))}, sigma 0 {_f(pp.get('paper_regression_raw'))} (paper 0.175).\n")
     w(f"![x=0 slice, clipped protocol]({rel['slice']})\n")
     w(f"![x=0 slice, paper protocol]({rel['slice_paper']})\n")
+    pc = (m["calibration"].get("paper") or {}).get("chosen")
+    if pc:
+        w(f"The paper's head (sigma 0) has its own calibration, fitted the same way: R = {pc['radius']:.4f}, "
+          f"scale = {pc['scale']:.5f}, offset = {pc['offset']:.5f}.\n")
 
     w("## 5. Gradient\n")
     w(f"Produced by `{bake_cmd}` (stage *evaluate*). Cosine similarity between a method's gradient and the ground-truth "
@@ -235,9 +267,11 @@ def write_report(name: str, work: Path, out_dir: Path) -> Path:
       f"0 < ESDF <= {cfg['near']} (seed 4004). A zero gradient counts as cosine 0.\n")
     w("| method | median | p10 | p25 | mean | share >= 0.9 |\n|---|---|---|---|---|---|")
     for meth, s_ in mt["gradient_cosine_near"].items():
-        w(f"| {meth}{' (served)' if meth == sm else ''} | {_f(s_['median'])} | {_f(s_['p10'])} | {_f(s_['p25'])} | "
+        w(f"| {_label(meth, sm)} | {_f(s_['median'])} | {_f(s_['p10'])} | {_f(s_['p25'])} | "
           f"{_f(s_['mean'])} | {_f(s_['share_ge_0.9'])} |")
     w(f"\n![gradient quiver at x=0]({rel['quiver']})\n")
+    if "quiver_paper" in rel:
+        w(f"![the paper's gradient at x=0]({rel['quiver_paper']})\n")
 
     w("## 6. What is served\n")
     w(f"- scenes/{name}/ (written by `{bake_cmd}` via scene.write_scene): trunk layers 1..{served_k} (encoding sigma "
