@@ -42,7 +42,7 @@ def plot_attachment(curves: dict[int, tuple[list[int], list[float]]], final: dic
         a1.plot(ep, acc, label=f"k={k}")
     a1.set_xlabel("epoch")
     a1.set_ylabel("validation accuracy")
-    a1.set_title("held-out accuracy during training" + (f" (last {last} epochs)" if last else ""))
+    a1.set_title("validation accuracy during training" + (f" (last {last} epochs)" if last else ""), fontsize=10)
     a1.grid(True, alpha=0.3)
     a1.legend(ncol=2, fontsize=8)
     ks = sorted(final)
@@ -50,7 +50,7 @@ def plot_attachment(curves: dict[int, tuple[list[int], list[float]]], final: dic
     lo = min(final.values())
     a2.set_ylim(max(0.0, lo - 0.02), min(1.0, max(final.values()) + 0.01))
     a2.set_xlabel("attachment depth k (last NeRF layer used)")
-    a2.set_ylabel("final validation accuracy")
+    a2.set_ylabel("final held-out accuracy")
     a2.grid(True, axis="y", alpha=0.3)
     if title:
         fig.suptitle(title, fontsize=10)
@@ -65,6 +65,8 @@ def plot_slices(panels: list[tuple[str, np.ndarray]], extent: tuple[float, float
         ax.set_title(title, fontsize=9)
         ax.set_xlabel("y")
     np.atleast_1d(axes)[0].set_ylabel("z")
+    for ax in np.atleast_1d(axes)[1:]:
+        ax.set_yticklabels([])
     fig.colorbar(im, ax=list(np.atleast_1d(axes)), shrink=0.8, label="normalised distance")
     return _save(fig, path)
 
