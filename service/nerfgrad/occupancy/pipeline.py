@@ -581,6 +581,10 @@ def _bake_parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=2, help="torch threads of the bake")
     p.add_argument("--head-threads", type=int, default=1, help="torch threads of head training")
     p.add_argument("--parallel-heads", type=int, default=2, help="independent heads trained at a time (threads)")
+    p.add_argument("--epochs", type=int, default=None,
+                   help="epochs of the served head, the MSE baseline and their sigma-0 twins (default 300; quick 20)")
+    p.add_argument("--study-epochs", type=int, default=None,
+                   help="epochs of each sigma-sweep, control and attachment-study head (default 50; quick 4)")
     return p
 
 
@@ -599,6 +603,10 @@ def main_bake(argv: list[str] | None = None) -> int:
     if a.sigma is not None:
         cfg = replace(cfg, sigma=a.sigma)
     cfg = replace(cfg, parallel_heads=a.parallel_heads)
+    if a.epochs:
+        cfg = replace(cfg, served=replace(cfg.served, epochs=a.epochs), baseline_epochs=a.epochs)
+    if a.study_epochs:
+        cfg = replace(cfg, study=replace(cfg.study, epochs=a.study_epochs))
     suffix = "-quick" if a.quick else ""
     work = Path(a.work or f"runs/bake-{name}{suffix}")
     out = Path(a.out or (work / "scenes" / name if a.quick else Path("scenes") / name))
