@@ -249,8 +249,9 @@ def test_grpc_policy_calls(live, engine):
 
         start, goal = [1.2, 1.2, 1.2], [-1.2, -1.2, 1.2]
         got = c.rollout(SCENE, start, goal, max_steps=400)
+    from nerfgrad.policy import collision_distance
     ref = rollout(engine.distance_and_gradient, start, goal, params, max_steps=400,
-                  collision_distance=engine.r_min)
+                  collision_distance=collision_distance(live.service.scene(SCENE)))
     assert got.status == ref.status[0] and got.steps == int(ref.steps[0])
     np.testing.assert_allclose(got.positions, ref.trajectory(0)["positions"].numpy(), rtol=1e-4, atol=1e-4)
     assert got.accelerations.shape == (got.steps, 3) and got.distance.shape == (got.steps + 1,)

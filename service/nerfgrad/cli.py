@@ -28,6 +28,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "demo-scene": ("nerfgrad.demo:main_demo_scene", "write a small synthetic scene to try the server with"),
     "bake": ("nerfgrad.occupancy.pipeline:main_bake", "turn a NeRF into a served scene: bake, heads, evaluation, report"),
     "report": ("nerfgrad.occupancy.pipeline:main_report", "regenerate reports/<scene>.md from the bake's work dir"),
+    "eval-planning": ("nerfgrad.planning_eval:main_eval_planning",
+                      "reactive planning on a scene: seeded pairs, ground-truth collisions, pictures in reports/"),
 }
 
 

@@ -424,6 +424,7 @@ def main_eval_planning(argv: Sequence[str] | None = None) -> int:
     else:
         from .engine import Engine
         from .occupancy.pipeline import load_truth
+        from .policy import collision_distance
         from .scene import default_scenes_dir, load_scene
 
         scene = load_scene(args.scenes or default_scenes_dir(), args.scene)
@@ -433,10 +434,10 @@ def main_eval_planning(argv: Sequence[str] | None = None) -> int:
         gt, _ = load_truth(work)
         dg, sd, occupied = engine.distance_and_gradient, gt.signed_distance, gt.points
         params = RmpParams.for_scene(scene.rmp, overrides)
-        r_min, r_max = scene.radius_range.world
-        if scene.distance.method == "bisection":  # clamped to [r_min, r_max]: inside reads r_min
-            params.check_influence_radius(r_max)
-            cfg = replace(cfg, policy_collision_distance=float(r_min))
+        if scene.distance.method == "bisection":  # clamped to the trained radius range
+            params.check_influence_radius(scene.radius_range.world[1])
+        # the same "collided" rule as REST /plan and gRPC Rollout (the bisection distance's floor)
+        cfg = replace(cfg, policy_collision_distance=collision_distance(scene))
         pad = 0.1  # keep starts and goals a little inside the box the head was trained on
         cfg = replace(cfg, lo=tuple(v + pad for v in scene.bounds.lo), hi=tuple(v - pad for v in scene.bounds.hi))
     rep = evaluate_planning(dg, sd, occupied, params, cfg, out_dir=args.out, name=name, progress=not args.no_progress)

@@ -28,6 +28,7 @@ import torch
 
 from .dataplane import GeometryService
 from .rmp import RmpParams, RolloutResult, rmp_step, rollout
+from .scene import Scene
 from .validation import InvalidArgument, check_points
 
 #: The most control steps one rollout may take (a 100 Hz robot for 16 minutes).
@@ -49,11 +50,31 @@ def params_for(service: GeometryService, scene: str, overrides: Mapping[str, Any
     return params
 
 
-def _states(service: GeometryService, position: Any, velocity: Any, goal: Any) -> tuple[np.ndarray, ...]:
-    x = check_points(position, service.limits, "position")
-    v = np.zeros_like(x) if velocity is None else check_points(velocity, service.limits, "velocity")
-    g = check_points(goal, service.limits, "goal")
-    for name, a in (("velocity", v), ("goal", g)):
+def collision_distance(scene: Scene) -> float:
+    """The distance at or below which the scene's default distance says "collided" (world units).
+
+    The logit distance is signed: 0. The bisection distance cannot go below its floor, which is
+    not r_min itself but the midpoint of the last bisection interval, r_min + (r_max - r_min) /
+    2^(steps + 1) (head.bisection_radius returns 0.5 (lo + hi)); a robot within r_min of an
+    obstacle reads exactly that value. Computed here with the same float32 arithmetic, so that
+    ``d <= collision_distance(scene)`` holds exactly there (a threshold of r_min never would).
+    Used by every rollout on a served scene: REST /plan, gRPC Rollout and eval-planning.
+    """
+    if scene.distance.method != "bisection":
+        return 0.0
+    r_lo, r_hi = scene.radius_range.world
+    lo, hi = torch.tensor(r_lo, dtype=torch.float32), torch.tensor(r_hi, dtype=torch.float32)
+    for _ in range(scene.distance.bisection_steps):
+        hi = 0.5 * (lo + hi)  # every probe finds an obstacle: the interval shrinks toward r_lo
+    return float(0.5 * (lo + hi))
+
+
+def _states(service: GeometryService, position: Any, velocity: Any, goal: Any,
+            prefix: str = "") -> tuple[np.ndarray, ...]:
+    x = check_points(position, service.limits, f"{prefix}position")
+    v = np.zeros_like(x) if velocity is None else check_points(velocity, service.limits, f"{prefix}velocity")
+    g = check_points(goal, service.limits, f"{prefix}goal")
+    for name, a in ((f"{prefix}velocity", v), (f"{prefix}goal", g)):
         if a.shape[0] not in (1, x.shape[0]):
             raise InvalidArgument(f"'{name}' has {a.shape[0]} rows for {x.shape[0]} positions", field=name)
     return x, np.broadcast_to(v, x.shape), np.broadcast_to(g, x.shape)
@@ -124,13 +145,14 @@ _mergers: "weakref.WeakKeyDictionary[asyncio.AbstractEventLoop, _Merger]" = weak
 
 
 async def rmp(service: GeometryService, scene: str, position: Any, velocity: Any, goal: Any,
-              params: RmpParams | Mapping[str, Any] | None = None) -> PolicyAnswer:
+              params: RmpParams | Mapping[str, Any] | None = None, *, field_prefix: str = "") -> PolicyAnswer:
     """The next RMP acceleration for B robots: position/velocity (B, 3) or (3,)-like rows, goal
     one row for all or one per robot; ``params`` an RmpParams or overrides of the scene's.
+    ``field_prefix`` (e.g. "states.") goes before the field names in error messages.
 
     One batched distance-and-gradient call (merged with other callers' by the scene's batcher),
     then the policy, merged with the other robots answered by the same engine call."""
-    x, v, g = _states(service, position, velocity, goal)
+    x, v, g = _states(service, position, velocity, goal, field_prefix)
     p = params if isinstance(params, RmpParams) else params_for(service, scene, params)
     d, grad = await service.gradient(scene, x)
     item = (x, v, g, d, grad)
@@ -164,8 +186,8 @@ async def plan(service: GeometryService, scene: str, start: Any, goal: Any, *, d
     The rollout loop runs in a worker thread; each of its control steps asks the scene's batcher
     for one distance and gradient, so concurrent rollouts and streams share engine calls. If the
     caller is cancelled (client gone, deadline passed) the rollout stops at its next step.
-    A bisection scene's distance bottoms out at its smallest trained radius, so reaching that
-    value counts as a collision.
+    A bisection scene's distance bottoms out at its floor (:func:`collision_distance`, just above
+    the smallest trained radius), so reaching that value counts as a collision.
     """
     s = service.scene(scene)
     x0 = check_points(start, service.limits, "start")
@@ -177,7 +199,7 @@ async def plan(service: GeometryService, scene: str, start: Any, goal: Any, *, d
         raise InvalidArgument(f"'max_steps' must be an integer in 0..{MAX_ROLLOUT_STEPS}, got {steps!r}",
                               field="max_steps")
     p = params_for(service, scene, params)
-    collision = s.radius_range.world[0] if s.distance.method == "bisection" else 0.0
+    collision = collision_distance(s)
     loop = asyncio.get_running_loop()
     cancelled = threading.Event()
 

@@ -27,14 +27,16 @@ from fastapi import FastAPI, Query, Request
 from fastapi.responses import JSONResponse
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from pydantic import BaseModel
+from starlette.exceptions import HTTPException
 from starlette.responses import Response
 
-from .. import __version__, metrics
+from .. import __version__, metrics, policy
 from ..dataplane import GeometryService
 from ..validation import InvalidArgument
 from . import errors
-from .schemas import (METHOD_DOC, SIGN, UNITS, EsdfRequest, EsdfResponse, GradientRequest, GradientResponse,
-                      OccupancyRequest, OccupancyResponse, Problem, SceneMetadata, SceneSummary)
+from .schemas import (METHOD_DOC, MOTION_SIGN, MOTION_UNITS, SIGN, UNITS, EsdfRequest, EsdfResponse, GradientRequest,
+                      GradientResponse, OccupancyRequest, OccupancyResponse, PlanRequest, PlanResponse, Problem,
+                      RmpRequest, RmpResponse, SceneMetadata, SceneSummary)
 
 BINARY = "application/octet-stream"
 SHAPE_HEADER = "X-Shape"
@@ -50,6 +52,11 @@ API_DOC = f"""Sampling-free obstacle distance and gradient queries on NeRF scene
 the shape in the `X-Shape: N,C` header (C = 3: x,y,z; occupancy also C = 4: x,y,z,radius). Send
 `Accept: application/octet-stream` to get the answer in the same encoding, described by the `X-Shape`
 and `X-Fields` response headers. In binary requests `radius` and `method` are query parameters.
+
+**Motion policies.** `POST /scenes/{{scene}}/rmp` returns the next acceleration of the scene's Riemannian
+Motion Policy (goal attractor + obstacle avoidance) for one or many robots, from one batched distance and
+gradient evaluation; `POST /scenes/{{scene}}/plan` runs a whole rollout on the server. {MOTION_UNITS}
+Parameters default to the scene's `rmp` (GET /scenes/{{scene}}) and may be overridden per request. JSON only.
 
 **Errors** are RFC 9457 `application/problem+json`: 404 unknown scene, 413 too many points or too large a
 body, 415 unsupported content type, 422 wrong shape, NaN/inf (also JSON's literal NaN) or a radius outside
@@ -68,6 +75,36 @@ def _openapi_body(model: type[BaseModel], binary_doc: str) -> dict[str, Any]:
     return {"requestBody": {"required": True, "content": {
         "application/json": {"schema": model.model_json_schema()},
         BINARY: {"schema": {"type": "string", "format": "binary", "description": binary_doc}}}}}
+
+
+def _inline_refs(schema: dict[str, Any]) -> dict[str, Any]:
+    """A pydantic JSON schema with its ``$defs`` substituted in place, so that it can sit inside an
+    OpenAPI operation (``#/$defs/...`` would not resolve there)."""
+    defs = schema.pop("$defs", {})
+
+    def sub(node: Any) -> Any:
+        if isinstance(node, dict):
+            ref = node.get("$ref", "")
+            if ref.startswith("#/$defs/"):
+                return sub(dict(defs[ref.rsplit("/", 1)[1]]))
+            return {k: sub(v) for k, v in node.items()}
+        if isinstance(node, list):
+            return [sub(v) for v in node]
+        return node
+
+    return sub(schema)
+
+
+def _openapi_json_body(model: type[BaseModel]) -> dict[str, Any]:
+    return {"requestBody": {"required": True, "content": {
+        "application/json": {"schema": _inline_refs(model.model_json_schema())}}}}
+
+
+def _json_object(fields: dict[str, Any]) -> Response:
+    """A JSON object of numpy arrays/scalars and strings, float32 values written exactly."""
+    body = "{" + ",".join(f'"{k}":{json.dumps(v) if isinstance(v, str) else _dumps(np.asarray(v))}'
+                          for k, v in fields.items()) + "}"
+    return Response(body, media_type="application/json")
 
 
 def _responses(model: type[BaseModel], binary_doc: str) -> dict[int | str, Any]:
@@ -311,5 +348,60 @@ def create_app(service: GeometryService, *, own_lifecycle: bool = True) -> FastA
     async def gradient(scene: str, request: Request,
                        method: str | None = Query(None, description="Binary bodies only. " + METHOD_DOC)) -> Response:
         return await _distance(scene, request, GradientRequest, method, with_gradient=True)
+
+    # --- motion policies (nerfgrad.policy: the same rules and batching as gRPC RmpStep/Rollout) ---
+
+    async def _json_only(request: Request) -> bytes:
+        ct = _content_type(request)
+        if ct != "application/json" and not ct.endswith("+json"):
+            raise HTTPException(415, f"unsupported content type {ct!r}: the motion endpoints take application/json")
+        return await request.body()
+
+    motion_errors = dict(_ERRORS)
+    motion_errors[413] = {"description": "Too many states or too large a body.", **_PROBLEM}
+    motion_errors[415] = {"description": "Not JSON: the motion endpoints take application/json only.", **_PROBLEM}
+    motion_errors[422] = {"description": "Wrong shape, NaN/inf, an unknown or out-of-range RMP parameter, a bad dt, "
+                                         "tolerance or max_steps.", **_PROBLEM}
+
+    @app.post("/scenes/{scene}/rmp", tags=["motion"],
+              summary="The next RMP acceleration for one or many robots (one batched forward + backward pass).",
+              description=f"{MOTION_UNITS} {MOTION_SIGN} The distance and gradient are the scene's default "
+                          "distance at each position, exactly as POST /scenes/{scene}/gradient answers them.",
+              openapi_extra=_openapi_json_body(RmpRequest),
+              responses={200: {"model": RmpResponse, "description": "Per robot, in request order."}, **motion_errors})
+    async def rmp(scene: str, request: Request) -> Response:
+        req = RmpRequest.model_validate_json(await _json_only(request))
+        if req.states is not None:
+            if req.position is not None or req.velocity is not None or req.goal is not None:
+                raise InvalidArgument("give one robot ('position', 'velocity', 'goal') or many ('states'), not both",
+                                      field="states")
+            a = await policy.rmp(service, scene, [st.position for st in req.states],
+                                 [st.velocity if st.velocity is not None else [0.0, 0.0, 0.0] for st in req.states],
+                                 [st.goal for st in req.states], req.params, field_prefix="states.")
+            return _json_object({"acceleration": a.acceleration, "distance": a.distance, "gradient": a.gradient})
+        for name in ("position", "goal"):
+            if getattr(req, name) is None:
+                raise InvalidArgument(f"give '{name}' (one robot), or 'states' (many)", field=name)
+        a = await policy.rmp(service, scene, [req.position], None if req.velocity is None else [req.velocity],
+                             [req.goal], req.params)
+        return _json_object({"acceleration": a.acceleration[0], "distance": a.distance[0], "gradient": a.gradient[0]})
+
+    @app.post("/scenes/{scene}/plan", tags=["motion"], summary="A server-side rollout from start to goal.",
+              description=f"{MOTION_UNITS} The robot starts at rest and integrates the scene's RMP (semi-implicit "
+                          "Euler), one batched distance and gradient per control step, until it reaches the goal, "
+                          "collides, stalls or runs out of steps (see 'status'). gRPC Rollout streams the same "
+                          "rollout in chunks.",
+              openapi_extra=_openapi_json_body(PlanRequest),
+              responses={200: {"model": PlanResponse, "description": "The trajectory and its summary."},
+                         **motion_errors})
+    async def plan(scene: str, request: Request) -> Response:
+        req = PlanRequest.model_validate_json(await _json_only(request))
+        r = await policy.plan(service, scene, [req.start], [req.goal], dt=req.dt, max_steps=req.max_steps,
+                              tolerance=req.tolerance, params=req.params)
+        tr = r.trajectory(0)
+        return _json_object({"status": r.status[0], "positions": tr["positions"], "velocities": tr["velocities"],
+                             "accelerations": tr["accelerations"], "distance": tr["distance"],
+                             "min_clearance": r.min_clearance[0], "path_length": r.path_length[0],
+                             "steps": r.steps[0]})
 
     return app

@@ -8,9 +8,9 @@ gradient points away from obstacles (along -dlambda/dx, the direction in which t
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Annotated, Any
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, WithJsonSchema
 
 UNITS = "World (scene) units, the frame and scale of the scene's bounds; see GET /scenes/{scene} 'units'."
 SIGN = ("The gradient of the distance with respect to the query point: it points AWAY from the nearest obstacle "
@@ -112,3 +112,121 @@ class Problem(BaseModel):
                                   "RESOURCE_EXHAUSTED, UNAVAILABLE, INTERNAL.")
     field: str | None = Field(None, description="The request field at fault, where there is one.")
     errors: list[dict[str, Any]] | None = Field(None, description="Per-field decoding errors, where there are several.")
+
+
+# --- motion policies (POST /scenes/{scene}/rmp and /plan) ---------------------------------------
+
+MOTION_UNITS = ("Positions and goals in world (scene) units, velocities in units/s, accelerations in units/s^2, "
+                "dt in seconds.")
+MOTION_SIGN = ("'gradient' is the gradient of the obstacle distance at the robot's position: it points AWAY from the "
+               "nearest obstacle; the obstacle policy pushes along it. A zero gradient means no obstacle direction "
+               "(the obstacle policy is then silent).")
+
+#: Every RMP parameter with its unit and role (the fields of nerfgrad.rmp.RmpParams; a test keeps them equal).
+RMP_PARAM_DOCS: dict[str, str] = {
+    "goal_alpha": "units/s^2, >= 0: the goal attractor's acceleration far from the goal "
+                  "(f_goal = goal_alpha s(goal - x) - goal_beta xd).",
+    "goal_beta": "1/s, >= 0: velocity damping of the attractor; cruise speed is goal_alpha/goal_beta.",
+    "goal_c": "units, > 0: soft-normalisation scale of the attractor; its pull fades within ~goal_c ln2 of the goal.",
+    "goal_weight": "dimensionless, >= 0: the attractor's metric A_goal = goal_weight I (its say in resolve).",
+    "obstacle_eta_rep": "units/s^2, >= 0: repulsion at contact, alpha_rep(d) = eta_rep exp(-d/nu_rep).",
+    "obstacle_nu_rep": "units, > 0: decay length of the repulsion.",
+    "obstacle_eta_damp": "1/units, >= 0: damping gain, alpha_damp(d) = eta_damp / (d/nu_damp + eps_damp); it brakes "
+                         "only the velocity component toward the obstacle.",
+    "obstacle_nu_damp": "units, > 0: length scale of the damping.",
+    "obstacle_eps_damp": "dimensionless, > 0: caps the damping gain at eta_damp/eps_damp at contact.",
+    "obstacle_c": "units/s^2, > 0: soft-normalisation scale of the obstacle force inside its metric.",
+    "obstacle_r": "units, > 0: influence radius; the obstacle metric is exactly 0 for d > r. With the bisection "
+                  "distance it may not exceed the top of the scene's trained radius range.",
+    "dt": "s, > 0: control period of rollouts (/plan; ignored by /rmp, which returns an acceleration).",
+}
+
+PARAMS_DOC = ("Overrides of the scene's default RMP parameters (GET /scenes/{scene} 'rmp'); omitted keys keep the "
+              "scene's values. Unknown keys, non-numbers, NaN/inf and out-of-range values are rejected with 422 "
+              "(field 'params' or 'params.<name>').")
+
+#: Decoded as a plain JSON object so that nerfgrad.rmp.RmpParams judges it (the rules gRPC applies too);
+#: documented in OpenAPI with every key.
+RmpParamsOverrides = Annotated[dict[str, Any] | None, WithJsonSchema({
+    "type": "object", "additionalProperties": False, "description": PARAMS_DOC,
+    "properties": {k: {"type": "number", "description": v} for k, v in RMP_PARAM_DOCS.items()},
+    "examples": [{"obstacle_r": 0.25, "goal_alpha": 3.0}]})]
+
+_VEC_DOC = "[x, y, z], "
+_EX_POS, _EX_VEL, _EX_GOAL = [1.2, 1.2, 1.2], [0.0, -0.1, 0.0], [-1.2, -1.2, 1.2]
+
+
+class RobotState(_Request):
+    """One point robot: where it is, how fast it moves and where it goes."""
+
+    position: list[float] = Field(description=_VEC_DOC + "world units.", examples=[_EX_POS])
+    velocity: list[float] | None = Field(None, description=_VEC_DOC + "units/s. Default: at rest [0, 0, 0].",
+                                         examples=[_EX_VEL])
+    goal: list[float] = Field(description=_VEC_DOC + "world units.", examples=[_EX_GOAL])
+
+
+class RmpRequest(_Request):
+    """One robot (position, velocity, goal) or many ('states'), never both; optional parameter overrides."""
+
+    position: list[float] | None = Field(None, description=_VEC_DOC + "world units (one robot).", examples=[_EX_POS])
+    velocity: list[float] | None = Field(None, description=_VEC_DOC + "units/s (one robot). Default: at rest.",
+                                         examples=[_EX_VEL])
+    goal: list[float] | None = Field(None, description=_VEC_DOC + "world units (one robot).", examples=[_EX_GOAL])
+    states: list[RobotState] | None = Field(None, description="Many robots, evaluated in one batched call (at most "
+                                                              "the server's max points).")
+    params: RmpParamsOverrides = Field(None)
+
+    model_config = ConfigDict(json_schema_extra={"examples": [
+        {"position": _EX_POS, "velocity": _EX_VEL, "goal": _EX_GOAL},
+        {"states": [{"position": _EX_POS, "goal": _EX_GOAL}, {"position": [0.0, 1.0, 0.8], "velocity": [0.2, 0.0, 0.0],
+                                                             "goal": [0.0, -1.0, 0.8]}],
+         "params": {"obstacle_r": 0.25}}]})
+
+
+class RmpResponse(BaseModel):
+    """For one robot: a vector, a number and a vector. For 'states': one row per state, in request order."""
+
+    acceleration: list[float] | list[list[float]] = Field(
+        description="The resolved RMP's acceleration, units/s^2: apply it for one control period.",
+        examples=[[-0.8, -0.9, 0.4]])
+    distance: float | list[float] = Field(description="The obstacle distance the policy used, world units.",
+                                          examples=[0.21])
+    gradient: list[float] | list[list[float]] = Field(description="The distance gradient the policy used. " + MOTION_SIGN,
+                                                      examples=[[0.1, 0.2, 0.97]])
+
+
+STATUS_DOC = ("'reached': within 'tolerance' of the goal and slower than 0.1 units/s; 'collided': the distance reached "
+              "the scene's collision threshold (0 for the logit distance; for the bisection distance its floor, "
+              "just above the smallest trained radius: the robot is within that radius of an obstacle); 'stalled': "
+              "no progress of 0.01 units toward the goal in 5 s; 'max_steps': out of steps.")
+
+
+class PlanRequest(_Request):
+    """A server-side rollout: semi-implicit Euler (v += a dt; x += v dt) from rest at 'start'."""
+
+    start: list[float] = Field(description=_VEC_DOC + "world units.", examples=[_EX_POS])
+    goal: list[float] = Field(description=_VEC_DOC + "world units.", examples=[_EX_GOAL])
+    dt: float | None = Field(None, description="Control period, seconds, > 0. Default: the parameters' 'dt'.",
+                             examples=[0.02])
+    max_steps: int | None = Field(None, description="Most control steps, 0..100000. Default 2000.", examples=[2000])
+    tolerance: float | None = Field(None, description="Goal tolerance, world units, > 0. Default 0.05.",
+                                    examples=[0.05])
+    params: RmpParamsOverrides = Field(None)
+
+    model_config = ConfigDict(json_schema_extra={"examples": [
+        {"start": _EX_POS, "goal": _EX_GOAL},
+        {"start": _EX_POS, "goal": _EX_GOAL, "dt": 0.02, "max_steps": 1500, "tolerance": 0.05,
+         "params": {"goal_alpha": 3.0}}]})
+
+
+class PlanResponse(BaseModel):
+    """The rollout's states t = 0..steps, the accelerations applied between them, and a summary."""
+
+    status: str = Field(description=STATUS_DOC, examples=["reached"])
+    positions: list[list[float]] = Field(description="(steps+1, 3) world units, the state at each control step.")
+    velocities: list[list[float]] = Field(description="(steps+1, 3) units/s.")
+    accelerations: list[list[float]] = Field(description="(steps, 3) units/s^2, applied from state t to t+1.")
+    distance: list[float] = Field(description="(steps+1,) the obstacle distance at each position, world units.")
+    min_clearance: float = Field(description="The smallest of 'distance', world units.", examples=[0.12])
+    path_length: float = Field(description="Length of the path, world units.", examples=[3.9])
+    steps: int = Field(description="Control steps taken.", examples=[412])

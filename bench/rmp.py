@@ -1,0 +1,172 @@
+"""Motion-policy benchmark, in one run: control steps/s of the batched RMP (the engine's distance and
+gradient, one forward + one backward pass, then rmp_step and the Euler update) for 1 and 1024
+robots, in-process and over REST (POST /scenes/{scene}/rmp), and the REST/in-process ratios.
+
+    .venv/bin/python bench/rmp.py                  # scenes/lego if it has a scene.json, else --demo
+    .venv/bin/python bench/rmp.py --demo           # the synthetic demo scene, built in seconds
+    .venv/bin/python bench/rmp.py --steps 200 --threads 2 --out bench/rmp.json
+
+- in-process: planning_eval.control_rate, i.e. rmp.rollout on Engine.distance_and_gradient with
+  every robot kept moving; plus the split of one step into the engine call and rmp_step alone.
+- REST: the real server (`nerfgrad serve`, a subprocess on free ports, bench/rest.py's Server and
+  keep-alive HTTP/1.1 client), one /rmp request per control step carrying every robot's state
+  ({"states": [...]}), closed loop: the client integrates the answer before it sends the next
+  step. JSON encoding and decoding on the client are part of the time, as for a real planner.
+
+A "step" is one control period for all B robots at once; robot-steps/s = B * steps/s. The
+in-process and server runs use the same torch thread count (--threads). Not run in CI; timings
+depend on the machine: say which, and what else ran on it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from nerfgrad.engine import Engine
+from nerfgrad.planning_eval import control_rate
+from nerfgrad.rmp import RmpParams, rmp_step
+from nerfgrad.scene import default_scenes_dir, list_scenes, load_scene
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from rest import Server, _request, _roundtrip  # noqa: E402  (bench/rest.py: the server and raw HTTP client)
+
+
+def _states(robots: int, seed: int, lo: float = -1.2, hi: float = 1.2) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    return rng.uniform(lo, hi, (robots, 3)), rng.uniform(lo, hi, (robots, 3))
+
+
+def _best(fn, reps: int) -> float:
+    """Best wall time of ``reps`` calls (other jobs on a shared machine only ever add time)."""
+    fn()
+    ts = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t0)
+    return min(ts)
+
+
+def in_process(engine: Engine, params: RmpParams, robots: int, steps: int, reps: int) -> dict:
+    starts, goals = _states(robots, 0)
+    rate = control_rate(engine.distance_and_gradient, params, starts, goals, robots, steps)
+    x = torch.from_numpy(starts.astype(np.float32))
+    v = torch.zeros_like(x)
+    g = torch.from_numpy(goals.astype(np.float32))
+    d, grad = engine.distance_and_gradient(x)
+    t_engine = _best(lambda: engine.distance_and_gradient(x), reps)
+    t_policy = _best(lambda: rmp_step(x, v, g, d, grad, params), reps)
+    return {"robots": robots, "steps": steps, "steps_per_s": rate["steps_per_s"],
+            "robot_steps_per_s": rate["robot_steps_per_s"], "engine_ms": 1e3 * t_engine, "rmp_step_ms": 1e3 * t_policy}
+
+
+async def over_rest(port: int, scene: str, params: RmpParams, robots: int, steps: int) -> dict:
+    """Closed loop over one keep-alive connection: POST the states, integrate the answers."""
+    starts, goals = _states(robots, 0)
+    x, v = starts.copy(), np.zeros_like(starts)
+    goal_rows = goals.tolist()
+    reader, writer = await asyncio.open_connection("127.0.0.1", port)
+    path = f"/scenes/{scene}/rmp"
+
+    async def step() -> None:
+        nonlocal x, v
+        body = json.dumps({"states": [{"position": p, "velocity": q, "goal": r}
+                                      for p, q, r in zip(x.tolist(), v.tolist(), goal_rows)]}).encode()
+        status, _, out = await _roundtrip(reader, writer, _request("POST", path, body,
+                                                                   {"Content-Type": "application/json"}))
+        if status != 200:
+            raise SystemExit(f"/rmp answered {status}: {out[:300]!r}")
+        a = np.asarray(json.loads(out)["acceleration"], dtype=np.float64)
+        v = v + a * params.dt
+        x = x + v * params.dt
+
+    try:
+        for _ in range(3):  # warm-up
+            await step()
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            await step()
+        wall = time.perf_counter() - t0
+    finally:
+        writer.close()
+    return {"robots": robots, "steps": steps, "steps_per_s": steps / wall, "robot_steps_per_s": robots * steps / wall,
+            "ms_per_step": 1e3 * wall / steps}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scenes", type=Path, default=None)
+    ap.add_argument("--scene", default=None)
+    ap.add_argument("--demo", action="store_true")
+    ap.add_argument("--robots", default="1,1024", help="comma-separated batch sizes")
+    ap.add_argument("--steps", type=int, default=100, help="control steps timed per configuration")
+    ap.add_argument("--reps", type=int, default=10, help="repetitions of the engine/rmp_step split (best of)")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads, in-process and in the server")
+    ap.add_argument("--out", type=Path, default=None)
+    a = ap.parse_args(argv)
+    robots = [int(r) for r in a.robots.split(",")]
+    torch.set_num_threads(a.threads)
+
+    tmp = None
+    if a.demo or (a.scenes is None and not list_scenes(default_scenes_dir())):
+        from nerfgrad.demo import build_demo_scene
+
+        tmp = tempfile.TemporaryDirectory()
+        scenes, name = Path(tmp.name), "demo"
+        build_demo_scene(scenes, name)
+    else:
+        scenes = a.scenes or default_scenes_dir()
+        name = a.scene or list_scenes(scenes)[0]
+    scene = load_scene(scenes, name)
+    engine = Engine(scene)
+    engine.warm_up()
+    params = RmpParams.for_scene(scene.rmp)
+
+    local = {}
+    for b in robots:
+        local[b] = in_process(engine, params, b, a.steps, a.reps)
+        r = local[b]
+        print(f"in-process {b:5} robots: {r['steps_per_s']:8.1f} steps/s ({r['robot_steps_per_s']:,.0f} robot-steps/s); "
+              f"engine {r['engine_ms']:.2f} ms + rmp_step {r['rmp_step_ms']:.2f} ms", flush=True)
+    remote = {}
+    with Server(scenes, ["--threads", str(a.threads)]) as srv:
+        for b in robots:
+            remote[b] = asyncio.run(over_rest(srv.port, name, params, b, a.steps))
+            r = remote[b]
+            print(f"REST       {b:5} robots: {r['steps_per_s']:8.1f} steps/s ({r['robot_steps_per_s']:,.0f} robot-steps/s)",
+                  flush=True)
+
+    env = f"{platform.machine()}, torch threads {a.threads}, scene '{name}', {a.steps} steps per configuration"
+    print(f"\n{env}\n")
+    print("| robots | in-process steps/s | robot-steps/s | engine ms | rmp_step ms | REST steps/s | robot-steps/s | "
+          "REST / in-process |")
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|")
+    for b in robots:
+        lo, re_ = local[b], remote[b]
+        print(f"| {b} | {lo['steps_per_s']:.0f} | {lo['robot_steps_per_s']:,.0f} | {lo['engine_ms']:.2f} | "
+              f"{lo['rmp_step_ms']:.2f} | {re_['steps_per_s']:.0f} | {re_['robot_steps_per_s']:,.0f} | "
+              f"{re_['steps_per_s'] / lo['steps_per_s']:.2f} |")
+    if len(robots) > 1:
+        b0, b1 = robots[0], robots[-1]
+        for label, res in (("in-process", local), ("REST", remote)):
+            gain = res[b1]["robot_steps_per_s"] / res[b0]["robot_steps_per_s"]
+            print(f"{label}: {b1} robots give {gain:.0f}x the robot-steps/s of {b0}")
+    if a.out:
+        a.out.write_text(json.dumps({"environment": env, "in_process": local, "rest": remote}, indent=2) + "\n")
+    if tmp is not None:
+        tmp.cleanup()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
