@@ -65,7 +65,10 @@ class PipelineConfig:
     # the attachment study runs at sigma = 0 (the paper's trunk) and at the served head's sigma
     study_at_served_sigma: bool = True
     # encoding low-pass sigma (world units) of the served head: None = chosen on validation from the sweep
+    # (run at the paper's depth, served.k = 2)
     sigma: float | None = None
+    # attachment depth of the served head: None = chosen on validation from the study at the chosen sigma
+    k: int | None = None
     sigma_sweep: tuple[float, ...] = (0.0, 0.03, 0.06, 0.12, 0.24)
     control: bool = True  # also train a head on a *random* (untrained) trunk: what does the NeRF contribute?
     paper_heads: bool = True  # also train the served head and the baseline on the paper's trunk (sigma 0), to compare
@@ -106,9 +109,9 @@ class PipelineConfig:
         return replace(self, threads=threads, head_threads=head_threads, bake=replace(self.bake, threads=threads),
                        served=replace(self.served, threads=head_threads), study=replace(self.study, threads=head_threads))
 
-    def baseline(self, sigma: float) -> HeadTrainConfig:
+    def baseline(self, sigma: float, k: int) -> HeadTrainConfig:
         """The served head's architecture, trunk and schedule, with the MSE loss on the ESDF."""
-        return replace(self.served, loss="mse", epochs=self.baseline_epochs, seed=self.served.seed + 1,
+        return replace(self.served, k=k, loss="mse", epochs=self.baseline_epochs, seed=self.served.seed + 1,
                        encoding_sigma=sigma, pool=self.baseline_pool)
 
     def to_dict(self) -> dict:
@@ -286,15 +289,30 @@ def stage_sigma(model: NeRF, truth: GroundTruth, norm: Normalisation, cfg: Pipel
     for sg, (net, summ) in zip(cfg.sigma_sweep, train_many(jobs, truth, norm, workers)):
         rows.append({"sigma": sg, **probe.score(net, rr, cfg.bisection_steps), "wall_s": summ["wall_s"]})
         log(f"sigma {sg:g}: " + ", ".join(f"{k} {v:.4f}" for k, v in rows[-1].items() if k.startswith("val_")))
-    best_acc = max(r["val_acc"] for r in rows)
-    best_mae = min(r["val_mae_norm"] for r in rows)
-    ok = [r for r in rows if r["val_acc"] >= best_acc - 0.005 and r["val_mae_norm"] <= best_mae + 0.005] or rows
-    top = max(r["val_cos_median"] for r in ok)
-    pick = min((r for r in ok if r["val_cos_median"] >= top - 0.01), key=lambda r: r["sigma"])
+    pick = pick_by_validation(rows, "sigma")
     rule = ("highest validation median gradient cosine (ties within 0.01: the smallest sigma) among sigmas within "
             "0.005 of the best validation accuracy and of the best validation distance MAE")
     return float(pick["sigma"]), {"sweep": rows, "chosen": pick["sigma"], "rule": rule,
                                   "head": cfg.study.to_dict() | {"k": cfg.served.k}}
+
+
+def pick_by_validation(rows: list[dict], key: str) -> dict:
+    """Among the rows within 0.005 of the best validation accuracy and of the best validation MAE,
+    the highest median gradient cosine; cosines within 0.01 of it are tied and the smallest ``key`` wins."""
+    best_acc = max(r["val_acc"] for r in rows)
+    best_mae = min(r["val_mae_norm"] for r in rows)
+    ok = [r for r in rows if r["val_acc"] >= best_acc - 0.005 and r["val_mae_norm"] <= best_mae + 0.005] or rows
+    top = max(r["val_cos_median"] for r in ok)
+    return min((r for r in ok if r["val_cos_median"] >= top - 0.01), key=lambda r: r[key])
+
+
+def choose_k(study: dict) -> tuple[int, str]:
+    """The served attachment depth from the study at the served sigma, by the sweep's own rule."""
+    rows = [{"k": int(k), "val_acc": v["val_acc"], "val_mae_norm": v["val_mae_norm"],
+             "val_cos_median": v["val_cos_median"]} for k, v in study.items()]
+    pick = pick_by_validation(rows, "k")
+    return pick["k"], ("highest validation median gradient cosine (ties within 0.01: the shallower k) among depths "
+                       "within 0.005 of the study's best held-out accuracy and of its best validation distance MAE")
 
 
 def control_job(model: NeRF, cfg: PipelineConfig, sigma: float) -> HeadJob:
@@ -447,17 +465,23 @@ def run_bake(name: str, nerf_dir: Path, out: Path, work: Path, cfg: PipelineConf
         studies[f"{sg:g}"] = study_record(g, results[:len(g)], acc_set, probe, rr, cfg.bisection_steps)
         results = results[len(g):]
     timings["study_s"] = round(time.time() - t, 1)
+    if cfg.k is None:
+        k, k_rule = choose_k(studies[f"{sigma:g}"] if f"{sigma:g}" in studies else studies["0"])
+    else:
+        k, k_rule = cfg.k, "given (--k)"
+    log(f"attachment depth k={k} ({k_rule})")
 
     # the served head and the MSE baseline, and (for the comparison with the paper) the same two on
     # the paper's trunk (sigma 0), all with the served head's schedule
     t = time.time()
-    served_cfg = replace(cfg.served, encoding_sigma=sigma)
+    served_cfg = replace(cfg.served, k=k, encoding_sigma=sigma)
+    pk = cfg.served.k  # the paper's configuration: its depth (2) on its own trunk (sigma 0)
     curve = lambda e, n: {"val_acc": accuracy_on(n, curve_set)}  # noqa: E731
-    final = [HeadJob(f"served head k={cfg.served.k} sigma={sigma:g}", model, served_cfg, curve),
-             HeadJob("baseline (MSE regression)", model, cfg.baseline(sigma))]
-    if cfg.paper_heads and sigma != 0.0:
-        final += [HeadJob(f"paper head k={cfg.served.k} sigma=0", model, replace(served_cfg, encoding_sigma=0.0), curve),
-                  HeadJob("paper baseline (MSE, sigma=0)", model, cfg.baseline(0.0))]
+    final = [HeadJob(f"served head k={k} sigma={sigma:g}", model, served_cfg, curve),
+             HeadJob("baseline (MSE regression)", model, cfg.baseline(sigma, k))]
+    if cfg.paper_heads and (sigma != 0.0 or k != pk):
+        final += [HeadJob(f"paper head k={pk} sigma=0", model, replace(cfg.served, encoding_sigma=0.0), curve),
+                  HeadJob(f"paper baseline (MSE, k={pk}, sigma=0)", model, cfg.baseline(0.0, pk))]
     trained = dict(zip(("served", "baseline", "paper", "paper_baseline"), train_many(final, truth, norm, workers)))
     nets = {k: v[0] for k, v in trained.items()}
     summaries = {k: v[1] for k, v in trained.items()}
@@ -467,7 +491,7 @@ def run_bake(name: str, nerf_dir: Path, out: Path, work: Path, cfg: PipelineConf
     for k, (net_, summ_) in trained.items():
         save_head(net_, summ_, work / "heads" / f"{k}.safetensors")
     timings["served_and_baselines_s"] = round(time.time() - t, 1)
-    log(f"served head k={cfg.served.k}: held-out accuracy {served_acc:.4f} ({s_sum['wall_s']} s)"
+    log(f"served head k={k}: held-out accuracy {served_acc:.4f} ({s_sum['wall_s']} s)"
         + (f"; paper head (sigma 0): {paper_acc:.4f}" if paper_acc is not None else ""))
 
     t = time.time()
@@ -492,8 +516,9 @@ def run_bake(name: str, nerf_dir: Path, out: Path, work: Path, cfg: PipelineConf
              **{f"curve_{k}": np.asarray(v, dtype=np.float64) for k, v in curves.items()})
 
     summary_metrics = {
-        "served": {"k": cfg.served.k, "encoding_sigma": sigma, "held_out_accuracy": served_acc, "acc_samples": cfg.acc_n},
-        "paper_head": {"k": cfg.served.k, "encoding_sigma": 0.0, "held_out_accuracy": paper_acc},
+        "served": {"k": k, "k_rule": k_rule, "encoding_sigma": sigma, "held_out_accuracy": served_acc,
+                   "acc_samples": cfg.acc_n},
+        "paper_head": {"k": pk, "encoding_sigma": 0.0, "held_out_accuracy": paper_acc},
         "attachment_study": {f"sigma={sg}": {k: v["val_acc"] for k, v in st.items()} for sg, st in studies.items()},
         "encoding_sigma": {k: v for k, v in sigma_rec.items() if k != "head"},
         "distance_method": method,
@@ -574,7 +599,8 @@ def _bake_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", default=None, help="NeRF-synthetic data set for the masks (default: the NeRF's training data)")
     p.add_argument("--threshold", type=float, default=None, help="fix the density threshold instead of choosing it")
     p.add_argument("--res", type=int, default=None, help="bake grid resolution (default 500, quick 160)")
-    p.add_argument("--k", type=int, default=None, help="attachment depth of the served head (default 2)")
+    p.add_argument("--k", type=int, default=None,
+                   help="attachment depth of the served head (default: chosen from the attachment study)")
     p.add_argument("--sigma", type=float, default=None,
                    help="encoding low-pass sigma of the served head, world units (default: chosen by a validation sweep)")
     p.add_argument("--rebake", action="store_true", help="bake again even if the work dir has a matching bake")
@@ -599,7 +625,7 @@ def main_bake(argv: list[str] | None = None) -> int:
     if a.res:
         cfg = replace(cfg, bake=replace(cfg.bake, res=a.res))
     if a.k:
-        cfg = replace(cfg, served=replace(cfg.served, k=a.k))
+        cfg = replace(cfg, k=a.k)
     if a.sigma is not None:
         cfg = replace(cfg, sigma=a.sigma)
     cfg = replace(cfg, parallel_heads=a.parallel_heads)

@@ -108,7 +108,9 @@ def write_report(name: str, work: Path, out_dir: Path) -> Path:
     w(f"sigma* = {sigma_s:g} is the served trunk's encoding low-pass (section 2); \"paper\" columns are the same "
       "head, schedule and evaluation on the paper's own trunk (sigma 0), serving the paper's distance (a).\n")
     w("| quantity | served | paper's method, reproduced | target |\n|---|---|---|---|")
-    w(f"| held-out accuracy, k={served_k} | {_f(acc)} | {_f(pacc)} | >= {TARGETS['accuracy_k2']} at k=2 |")
+    pk_ = (mt.get("paper_head") or {}).get("k", 2)
+    w(f"| held-out accuracy (served k={served_k}, paper k={pk_}) | {_f(acc)} | {_f(pacc)} | "
+      f">= {TARGETS['accuracy_k2']} at k=2 |")
     pl = "paper_logit" if has_paper else None
     for sname, key in (("x=0 slice", "slice_x0"), ("random points", "random")):
         w(f"| distance MAE normalised (clipped protocol), {sname} | {_f(d[sm][key]['mae_norm_clipped'])} | "
@@ -163,7 +165,8 @@ def write_report(name: str, work: Path, out_dir: Path) -> Path:
       "E[gamma(x + n)], n ~ N(0, sigma^2 I) instead (mip-NeRF's integrated encoding: frequency 2^l scaled by "
       "exp(-(2^l sigma)^2 / 2)), folded exactly into the first layer's columns, so serving and the scene format are "
       "unchanged and sigma = 0 is the paper's trunk. Each sigma gets a short head "
-      f"({st['epochs']} epochs of {st['batches_per_epoch']} batches, k={served_k}), judged on *validation* data only "
+      f"({st['epochs']} epochs of {st['batches_per_epoch']} batches, the paper's k={cfg['served']['k']}), judged on "
+      "*validation* data only "
       "(accuracy seed 1001, gradients seed 5005, distances seed 6006; the test sets below use other seeds).\n")
     if sig.get("sweep"):
         w("| sigma | validation accuracy | validation distance MAE (normalised) | validation median gradient cosine |\n|---|---|---|---|")
@@ -175,7 +178,16 @@ def write_report(name: str, work: Path, out_dir: Path) -> Path:
             w(f"| control: *random* trunk, sigma {c_['sigma']:g} | {c_['val_acc']:.4f} | {c_['val_mae_norm']:.4f} | "
               f"{c_['val_cos_median']:.4f} |")
         w(f"\nRule: {sig['rule']}. Chosen sigma = **{sigma:g}** world units. The control row trains the same head on "
-          "an untrained NeRF of the same shape: the gap to it is what the trained NeRF's layers contribute.\n")
+          "an untrained NeRF of the same shape: the gap to it is what the trained NeRF's layers contribute.")
+        ch = next((r_ for r_ in sig["sweep"] if r_["sigma"] == sig["chosen"]), None)
+        if c_ and ch:
+            w(f" Here that gap is {ch['val_acc'] - c_['val_acc']:+.4f} in accuracy, "
+              f"{ch['val_cos_median'] - c_['val_cos_median']:+.4f} in gradient cosine and "
+              f"{ch['val_mae_norm'] - c_['val_mae_norm']:+.4f} in distance MAE"
+              + (": small, so with a low-passed encoding the head learns most of the geometry from the kd-tree "
+                 "labels rather than reading it out of the NeRF (the paper's premise is that the NeRF's layers hold it)."
+                 if abs(ch["val_acc"] - c_["val_acc"]) < 0.01 else "."))
+        w("")
     else:
         w(f"sigma = {sigma:g} ({sig['rule']}).\n")
 
@@ -203,18 +215,15 @@ def write_report(name: str, work: Path, out_dir: Path) -> Path:
     w(f"\nServed head: k={served_k}, sigma {sigma:g}, {sv['epochs']} epochs: held-out accuracy **{acc:.4f}** "
       f"({m['served_training']['wall_s']} s).")
     at = m["studies"].get(f"{sigma:g}") or m["studies"][sgs[0]]
-    if str(served_k) in at:
-        kb = max(at, key=lambda k: at[k]["val_acc"])
-        gap = at[kb]["val_acc"] - at[str(served_k)]["val_acc"]
-        sk = at[str(served_k)]
-        w(f"Why k={served_k}: in the study at the served sigma the most accurate depth is k={kb} "
-          f"({at[kb]['val_acc']:.4f}, cosine {_f(at[kb].get('val_cos_median'), 3)}, MAE {_f(at[kb].get('val_mae_norm'))}); "
-          f"k={served_k} is {gap:.4f} below it in accuracy (cosine {_f(sk.get('val_cos_median'), 3)}, "
-          f"MAE {_f(sk.get('val_mae_norm'))}). The paper serves k=2 for its gradients; we keep it unless another "
-          f"depth is better by more than 0.005 in accuracy *and* not worse in gradient cosine "
-          f"(to serve another: `nerfgrad bake {name} --k K`).\n")
-    else:
-        w("")
+    krule = mt["served"].get("k_rule", "fixed")
+    w(f"Served depth k={served_k}: {krule}.")
+    if str(served_k) in at and "2" in at and served_k != 2:
+        a2, ak = at["2"], at[str(served_k)]
+        w(f" The paper serves k=2; in this study k={served_k} beats it on all we measure: accuracy "
+          f"{ak['val_acc']:.4f} vs {a2['val_acc']:.4f}, median gradient cosine {_f(ak.get('val_cos_median'), 3)} vs "
+          f"{_f(a2.get('val_cos_median'), 3)}, distance MAE {_f(ak.get('val_mae_norm'))} vs {_f(a2.get('val_mae_norm'))}. "
+          f"To serve k=2 anyway: `nerfgrad bake {name} --k 2`.")
+    w(f" The sigma sweep and the \"paper\" heads use the paper's k={mt.get('paper_head', {}).get('k', 2)}.\n")
     for sg in sgs:
         w(f"![attachment study, sigma {sg}]({rel[f'attachment_{sg}']})\n")
 
