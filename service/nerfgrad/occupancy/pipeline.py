@@ -236,13 +236,15 @@ def study_jobs(model: NeRF, cfg: PipelineConfig, sigma: float, curve_set: Valida
 
 def study_record(jobs: list[HeadJob], results: list[tuple[GeometryNet, dict]], acc_set: ValidationSet,
                  probe: "ValidationProbe", rr: RadiusRange, steps: int) -> dict:
-    """Held-out accuracy per depth (the paper's measure), plus the validation distance and gradient
-    scores that the choice of k also rests on (the paper picked k=2 for its gradients)."""
+    """Per depth: ``val_acc`` is the held-out accuracy on the test samples (seed 12345, the paper's
+    Figure 2 measure, reported); ``validation_acc``, ``val_cos_median`` and ``val_mae_norm`` are on
+    validation samples and are what :func:`choose_k` selects by, so no test number picks k."""
     out = {}
     for job, (net, summ) in zip(jobs, results):
         acc = accuracy_on(net, acc_set)
         sc = probe.score(net, rr, steps)
-        out[str(job.cfg.k)] = {"val_acc": acc, "val_cos_median": sc["val_cos_median"], "val_mae_norm": sc["val_mae_norm"],
+        out[str(job.cfg.k)] = {"val_acc": acc, "validation_acc": sc["val_acc"], "val_cos_median": sc["val_cos_median"],
+                               "val_mae_norm": sc["val_mae_norm"],
                                "wall_s": summ["wall_s"], "steps": summ["steps"],
                                "curve": [[h["epoch"], h["val_acc"]] for h in summ["history"]]}
         log(f"{job.label}: held-out accuracy {acc:.4f}, validation cosine {sc['val_cos_median']:.4f}, "
@@ -308,11 +310,11 @@ def pick_by_validation(rows: list[dict], key: str) -> dict:
 
 def choose_k(study: dict) -> tuple[int, str]:
     """The served attachment depth from the study at the served sigma, by the sweep's own rule."""
-    rows = [{"k": int(k), "val_acc": v["val_acc"], "val_mae_norm": v["val_mae_norm"],
+    rows = [{"k": int(k), "val_acc": v["validation_acc"], "val_mae_norm": v["val_mae_norm"],
              "val_cos_median": v["val_cos_median"]} for k, v in study.items()]
     pick = pick_by_validation(rows, "k")
     return pick["k"], ("highest validation median gradient cosine (ties within 0.01: the shallower k) among depths "
-                       "within 0.005 of the study's best held-out accuracy and of its best validation distance MAE")
+                       "within 0.005 of the study's best validation accuracy and of its best validation distance MAE")
 
 
 def control_job(model: NeRF, cfg: PipelineConfig, sigma: float) -> HeadJob:
