@@ -2,10 +2,15 @@
 
     NeRF -> density bake (res^3 cell centres, MLP only inside the NeRF's occupancy grid)
          -> threshold by silhouette IoU against the training masks -> kd-tree ground truth
-         -> attachment study k = 1..8 (held-out accuracy, the paper's Figure 2)
-         -> served head (k=2 by default) and the MSE-regression baseline
+         -> sigma sweep: the trunk encoding's low-pass, chosen on validation (k=2), + a random-trunk control
+         -> attachment study k = 1..8 at sigma 0 and at the chosen sigma (the paper's Figure 2);
+            the served k is chosen from it on validation
+         -> served head, MSE-regression baseline, and both again on the paper's trunk (k=2, sigma 0)
          -> (a) logit calibration and (b) bisection distance, evaluated; the better one is served
          -> scenes/<name>/ via scene.write_scene, and reports/<name>.md via report.py
+
+Every choice (threshold, sigma, k, distance method) is made on training masks or validation
+samples; the numbers reported as held-out or test use seeds no choice ever saw.
 
 Everything expensive lands in the work dir (runs/bake-<name>/, outside the repo) and is reused:
 the bake (``baked.npz``), the threshold sweep, the heads, the full metrics and the arrays the
