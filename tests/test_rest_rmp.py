@@ -364,4 +364,5 @@ def test_eval_planning_command_on_the_served_scene(tmp_path, scenes_dir, scene: 
     assert s["collisions"] == sum(p["min_clearance_ground_truth"] <= rep["config"]["collision_margin"]
                                   for p in rep["per_pair"])
     assert len(rep["images"]) == 1 and (out / rep["images"][0]).stat().st_size > 1000
-    assert f"planning-{SCENE}-0.png" in (out / f"planning-{SCENE}.md").read_text()
+    md = (out / f"planning-{SCENE}.md").read_text()
+    assert f"planning-{SCENE}-0.png" in md and f"Command: `nerfgrad eval-planning {SCENE} --scenes" in md

@@ -44,17 +44,26 @@ class Counting:
         return self.fn(pts)
 
 
-def test_goal_attractor_alone_converges_in_free_space():
+@pytest.mark.parametrize("params,overshoot", [
+    (P.replace({"goal_alpha": 4.0, "goal_beta": 8.0}), 1.05),  # well damped: nearly straight, small overshoot
+    (P, 1.3),  # the Lego defaults: lightly damped (see RmpParams), they overshoot, then settle
+])
+def test_goal_attractor_alone_converges_in_free_space(params, overshoot):
     start, goal = [0.0, 0.0, 0.0], [2.0, -1.0, 0.5]
-    res = rollout(free_space, start, goal, P, max_steps=2000, tolerance=0.01, speed_tolerance=0.02)
+    res = rollout(free_space, start, goal, params, max_steps=2000, tolerance=0.01, speed_tolerance=0.02)
     assert res.status == ["reached"]
     tr = res.trajectory(0)
     assert torch.linalg.vector_norm(tr["positions"][-1] - torch.tensor(goal)) < 0.01
     assert torch.linalg.vector_norm(tr["velocities"][-1]) < 0.02
     straight = math.dist(start, goal)
-    assert straight * 0.98 < float(res.path_length[0]) < straight * 1.05  # nearly straight, small overshoot
-    # cruise speed is alpha/beta (units/s)
-    assert float(tr["velocities"].norm(dim=-1).max()) == pytest.approx(P.goal_alpha / P.goal_beta, rel=0.1)
+    assert straight * 0.98 < float(res.path_length[0]) < straight * overshoot
+    # the path is a straight line: the attractor alone never leaves the start-goal line
+    u = torch.tensor(goal) / straight
+    off_line = tr["positions"] - (tr["positions"] @ u)[:, None] * u
+    assert float(off_line.norm(dim=-1).max()) < 1e-5
+    # cruise speed is alpha/beta (units/s): the terminal speed, approached from below (|s(v)| < 1)
+    cruise = params.goal_alpha / params.goal_beta
+    assert 0.85 * cruise < float(tr["velocities"].norm(dim=-1).max()) <= cruise
     assert int(res.steps[0]) == len(tr["accelerations"]) == len(tr["positions"]) - 1
 
 

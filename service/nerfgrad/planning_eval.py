@@ -16,6 +16,9 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
+import platform
+import sys
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -223,6 +226,7 @@ class PlanningReport:
     summary: dict
     per_pair: list[dict] = field(default_factory=list)
     images: list[str] = field(default_factory=list)
+    command: str = ""  # the command line that produced it, when run from the CLI
 
 
 def _percentiles(v: np.ndarray) -> dict[str, float]:
@@ -235,7 +239,7 @@ def _percentiles(v: np.ndarray) -> dict[str, float]:
 def evaluate_planning(distance_and_gradient: DistanceAndGradient, signed_distance: SignedDistance,
                       occupied_points: np.ndarray, params: RmpParams = RmpParams(),
                       cfg: EvalConfig = EvalConfig(), out_dir: Path | str | None = None,
-                      name: str = "scene", progress: bool = True) -> PlanningReport:
+                      name: str = "scene", progress: bool = True, command: str = "") -> PlanningReport:
     """Run cfg.pairs seeded start/goal pairs batched and judge them with the ground truth.
 
     A pair succeeds when its robot "reached" the goal and its sub-sampled path never came within
@@ -278,12 +282,15 @@ def evaluate_planning(distance_and_gradient: DistanceAndGradient, signed_distanc
         "steps_reached": _percentiles(res.steps.numpy()[success].astype(float)),
         "rollout_seconds": wall,
         "control_rate": bench,
+        "machine": {"processor": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
+                    "torch_threads": torch.get_num_threads()},
     }
     per_pair = [{"start": starts[i].tolist(), "goal": goals[i].tolist(), "crossing": bool(crossing[i]),
                  "status": res.status[i], "success": bool(success[i]), "steps": int(res.steps[i]),
                  "path_length": float(res.path_length[i]), "straight": float(straight[i]),
                  "min_clearance_ground_truth": float(gt_clear[i])} for i in range(len(starts))]
-    report = PlanningReport(name=name, params=params.to_dict(), config=_config_dict(cfg), summary=summary, per_pair=per_pair)
+    report = PlanningReport(name=name, params=params.to_dict(), config=_config_dict(cfg), summary=summary, per_pair=per_pair,
+                            command=command)
     if out_dir is not None:
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
@@ -338,7 +345,7 @@ def plot_trajectories(res: RolloutResult, goals: np.ndarray, occupied_points: np
         ax.set_ylim(-lim, lim)
         ax.set_zlim(-lim, lim)
         f = out / f"planning-{name}-{k}.png"
-        fig.savefig(f, dpi=110, bbox_inches="tight")
+        fig.savefig(f, dpi=80, bbox_inches="tight")  # ~70 KB a picture: reports/ is committed
         plt.close(fig)
         files.append(f.name)
     return files
@@ -368,6 +375,13 @@ def write_report(report: PlanningReport, out: Path) -> tuple[Path, Path]:
     for b in s["control_rate"]:
         lines.append(f"| control steps/s, {b['robots']} robot(s) | {b['steps_per_s']:.0f} "
                      f"({b['robot_steps_per_s']:.0f} robot-steps/s) |")
+    m = s.get("machine")
+    if m:
+        lines += ["", f"Control rates: the batched policy (one distance-and-gradient call + rmp_step + Euler step for "
+                      f"all robots) on {m['processor']}, {m['cpus']} CPUs, {m['torch_threads']} torch thread(s); "
+                      "other work on the machine only adds time."]
+    if report.command:
+        lines += ["", f"Command: `{report.command}`"]
     lines += ["", "Parameters: `" + json.dumps(report.params) + "`", "",
               "Config: `" + json.dumps(report.config) + "`", ""]
     lines += [f"![trajectory]({f})" for f in report.images]
@@ -440,7 +454,9 @@ def main_eval_planning(argv: Sequence[str] | None = None) -> int:
         cfg = replace(cfg, policy_collision_distance=collision_distance(scene))
         pad = 0.1  # keep starts and goals a little inside the box the head was trained on
         cfg = replace(cfg, lo=tuple(v + pad for v in scene.bounds.lo), hi=tuple(v - pad for v in scene.bounds.hi))
-    rep = evaluate_planning(dg, sd, occupied, params, cfg, out_dir=args.out, name=name, progress=not args.no_progress)
+    command = "nerfgrad eval-planning " + " ".join(sys.argv[1:] if argv is None else argv)  # as parse_args reads it
+    rep = evaluate_planning(dg, sd, occupied, params, cfg, out_dir=args.out, name=name, progress=not args.no_progress,
+                            command=command)
     s = rep.summary
     print(f"success {s['success_rate']:.1%} over {s['pairs']} pairs, {s['collisions']} collisions, "
           f"status {s['status']}; report in {Path(args.out) / f'planning-{name}.md'}")

@@ -52,24 +52,33 @@ class RmpParams:
     and a request may override any of them (``replace``). Dimensions are given per field.
 
     Why these values (the MAV release's are for scenes of tens of metres, see rmp.md):
-    - Cruise speed alpha/beta = 0.5 units/s and dt = 0.02 s: 1 cm per control step, a 3-unit
-      crossing in ~300 steps; beta*dt = 0.16 keeps the explicit step well inside stability.
-    - Near the goal the attractor is a spring alpha/(c ln 2) ~ 29 s^-2 with damping beta:
-      damping ratio ~0.74, so it settles in about a second without a long creep.
+    - Tuned on the Lego scene with ``nerfgrad eval-planning lego`` (200 seeded pairs, ground-truth
+      judge; reports/planning-lego.md). Nearly every failure is "stalled": the robot rests on a
+      flat (or concave) face with the goal straight behind it, where the goal's tangential pull
+      points back to the goal's projection on the face, a stable equilibrium of any purely
+      reactive attractor + repulsor pair. No parameter removes it; light damping lets robots
+      arrive with tangential momentum and swing past the face's edge. goal_alpha = goal_beta =
+      1.5 reached 81.5% / 76% of the pairs of seeds 0 / 1 with no ground-truth collision, against
+      73.5% / 68% for a well-damped attractor (alpha 4, beta 8); alpha = beta = 1 gave 83% / 79.5%
+      but paths 1.5x the straight line at the median (1.29x here). Stronger or longer-range
+      repulsion, a larger influence radius, other damper gains or goal weights changed the rate by
+      at most 2-3 points, or cost ground-truth clearance.
+    - The price: the attractor is underdamped near the goal (spring alpha/(c ln 2) ~ 11 s^-2,
+      damping ratio ~0.23), so a robot arriving at cruise speed overshoots by ~0.15 units before
+      it settles; a request that wants a well-damped stop can send goal_alpha 4, goal_beta 8.
+    - Cruise speed alpha/beta = 1 unit/s and dt = 0.02 s: 2 cm per control step, a 3-unit
+      crossing in ~150 steps; beta*dt = 0.03 keeps the explicit step well inside stability.
     - r = 0.3 lies inside the trained radius range (max 0.375), so the metric never acts on a
       clamped distance; the repulsion decays over nu_rep = 0.08 and is strong at contact
-      (eta_rep = 30 >> goal_weight*alpha = 4). Pushed straight into a face at full goal pull,
-      the robot stands off where w_r(d) alpha_rep(d) = alpha, about 0.1 units: a margin for
+      (eta_rep = 30 >> goal_weight*alpha = 1.5). Pushed straight into a face at full goal pull,
+      the robot stands off where w_r(d) alpha_rep(d) = alpha, about 0.14 units: a margin for
       distance errors of a few hundredths.
     - The damper (up to eta_damp/eps_damp = 400 /unit at contact) brakes only approach speed.
-    - On the analytic test scene (planning_eval.demo_scene) varying any single obstacle value
-      by 1.5-2x changed the success rate by at most 2 points; failures there are all "stalled"
-      (goal straight behind a flat face or in a pocket), never collisions.
     """
 
     # Goal attractor: f = alpha * s(goal - x) - beta * xd, A = weight * I.
-    goal_alpha: float = 4.0  # units/s^2: the attractor's acceleration far from the goal
-    goal_beta: float = 8.0  # 1/s: velocity damping; cruise speed is alpha/beta = 0.5 units/s
+    goal_alpha: float = 1.5  # units/s^2: the attractor's acceleration far from the goal
+    goal_beta: float = 1.5  # 1/s: velocity damping; cruise speed is alpha/beta = 1 unit/s
     goal_c: float = 0.2  # units: soft-normalisation scale; the pull fades inside ~c ln2 of the goal
     goal_weight: float = 1.0  # dimensionless: A_goal = goal_weight * I, the attractor's say in resolve
     # Obstacle avoidance (Ratliff et al. App. J, as in the reactive_avoidance release).
