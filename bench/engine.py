@@ -8,10 +8,13 @@ against a roofline of plain torch.matmul over the same layer shapes, as a ratio,
 Roofline: for each query, the matrix products it cannot avoid, each timed alone as
 ``torch.matmul`` of a random (batch x in) by (in x out) matrix, summed with their multiplicity:
 
-- occupancy: trunk layers 1..k and the head, once;
-- esdf, logit: the same; esdf, bisection: the trunk once and the head ``steps`` times;
-- gradient: the esdf's products, plus (bisection) the forward pass again for the implicit-function
-  gradient, plus the backward pass's input-gradient products (batch x out) by (out x in).
+- occupancy: trunk layers 1..k, the trunk half of l_add's first layer, and the per-radius head
+  layers (l_ir, the radius half of l_add's first layer, the rest of l_add), once;
+- esdf, logit: the same; esdf, bisection: the trunk and the trunk half once, the per-radius
+  layers ``steps`` times;
+- gradient: the esdf's products, plus (bisection) the per-radius layers once more at r* for the
+  implicit-function gradient, plus the backward pass's input-gradient products (batch x out) by
+  (out x in) of every layer.
 
 ratio = roofline time / engine time (1.0 would mean no cost beyond those matmuls: no encoding,
 activations, concatenations, bisection bookkeeping or per-op overhead). Not run in CI. Timings
@@ -53,18 +56,29 @@ def _timeit(fn, seconds: float, min_reps: int = 3) -> float:
     return best
 
 
-def layer_shapes(scene: Scene) -> tuple[list[tuple[int, int]], list[tuple[int, int]]]:
-    """(trunk, head) linear layer shapes (in, out), in evaluation order."""
+def layer_shapes(scene: Scene) -> tuple[list[tuple[int, int]], tuple[int, int], list[tuple[int, int]]]:
+    """(trunk layers, the trunk half of l_add's first layer, the per-radius head layers), each as
+    (in, out) in evaluation order. The per-radius part is l_ir, the radius half of l_add's first
+    layer, and the rest of l_add: what a radius changes, once the trunk half is computed."""
     net = scene.net
     trunk = [(m.in_features, m.out_features) for m in net.trunk.pts_linears]
-    head = [(net.head.l_ir.in_features, net.head.l_ir.out_features)]
-    head += [(m.in_features, m.out_features) for m in net.head.l_add if isinstance(m, torch.nn.Linear)]
-    return trunk, head
+    first, *rest = [m for m in net.head.l_add if isinstance(m, torch.nn.Linear)]
+    a = first.a_features
+    per_radius = [(net.head.l_ir.in_features, net.head.l_ir.out_features), (first.in_features - a, first.out_features)]
+    per_radius += [(m.in_features, m.out_features) for m in rest]
+    return trunk, (a, first.out_features), per_radius
 
 
 def roofline_products(scene: Scene, kind: str, method: str) -> dict[tuple[int, int], int]:
-    """(in, out) -> how many (batch x in) @ (in x out) products the query needs."""
-    trunk, head = layer_shapes(scene)
+    """(in, out) -> how many (batch x in) @ (in x out) products the query cannot avoid.
+
+    The trunk and the trunk half of l_add's first layer once; the per-radius layers once per
+    radius (a bisection: once per step, as step-by-step bisection needs them; the engine's
+    few-point path evaluates more radii per step, which counts against it); a gradient adds one
+    more per-radius pass at r* and the backward pass's input-gradient products, (batch x out) by
+    (out x in), for every layer.
+    """
+    trunk, left, per_radius = layer_shapes(scene)
     count: dict[tuple[int, int], int] = {}
 
     def add(shapes: list[tuple[int, int]], times: int = 1) -> None:
@@ -72,16 +86,12 @@ def roofline_products(scene: Scene, kind: str, method: str) -> dict[tuple[int, i
             count[s] = count.get(s, 0) + times
 
     steps = scene.distance.bisection_steps
-    add(trunk)
-    if kind == "occupancy" or method == "logit":
-        add(head)
-    else:
-        add(head, steps)
+    add(trunk + [left])
+    add(per_radius, 1 if kind == "occupancy" or method == "logit" else steps)
     if kind == "gradient":
         if method == "bisection":
-            add(trunk)
-            add(head)  # the forward pass at r* that the implicit-function gradient differentiates
-        add([(o, i) for i, o in trunk + head])  # backward: input gradients
+            add(per_radius)  # the head at r*, which the implicit-function gradient differentiates
+        add([(o, i) for i, o in trunk + [left] + per_radius])  # backward: input gradients
     return count
 
 

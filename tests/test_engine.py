@@ -207,3 +207,36 @@ def test_distance_and_gradient_is_the_policy_callable(engine: Engine) -> None:
     assert isinstance(d, torch.Tensor) and d.shape == (16,) and g.shape == (16, 3)
     d2, g2 = engine.gradient(x, engine.scene.distance.method)
     assert torch.equal(d, d2) and torch.equal(g, g2)
+
+
+@pytest.mark.parametrize("n", [1, 64, 2500])
+def test_hand_written_derivatives_equal_autograd(engine: Engine, n: int) -> None:
+    """The engine backpropagates by hand (no autograd graph); the scene's own net by autograd."""
+    x = torch.rand(n, 3) * 2.8 - 1.4
+    r = torch.rand(n) * (engine.r_max - engine.r_min) + engine.r_min
+    ft, tape = engine.net.feature_term_with_tape(x)
+    lam, gx, gr = engine.net.logit_and_grads(tape, r)
+    ref_ft, ref_tape = engine.scene.net.feature_term_with_tape(x)
+    ref_lam, ref_gx, ref_gr = engine.scene.net.logit_and_grads(ref_tape, r)
+    assert torch.allclose(ft, ref_ft, atol=1e-5)
+    assert torch.allclose(lam, ref_lam, atol=1e-4)
+    assert torch.allclose(gx, ref_gx, atol=1e-4, rtol=1e-4)
+    assert torch.allclose(gr, ref_gr, atol=1e-3, rtol=1e-4)
+    assert gx.abs().max() > 1e-3 and gr.abs().max() > 1e-3  # not trivially zero
+
+
+@pytest.mark.parametrize("n", [1, 3, 40, 700])
+def test_few_point_bisection_is_the_step_by_step_bisection(engine: Engine, n: int) -> None:
+    """Several bisection levels per head pass (few points) give the one-level-per-pass bits."""
+    from nerfgrad.occupancy.head import bisection_levels, bisection_radius
+
+    x = torch.rand(n, 3) * 2.8 - 1.4
+    with torch.no_grad():
+        ft = engine.net.feature_term(engine.net.features(x))
+    steps = engine.scene.distance.bisection_steps
+    one_level = bisection_radius(engine.net, ft, engine.r_min, engine.r_max, steps, max_rows=1)
+    assert bisection_levels(n, steps, 1) == [1] * steps
+    for max_rows in (64, 256, 4096):
+        assert sum(bisection_levels(n, steps, max_rows)) == steps
+        assert torch.equal(bisection_radius(engine.net, ft, engine.r_min, engine.r_max, steps, max_rows), one_level)
+    assert max(bisection_levels(1, steps, 64)) > 1  # the few-point path is taken

@@ -58,7 +58,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from .occupancy.head import GeometryNet, bisection_distance_and_gradient, logit_distance
+from .occupancy.head import ConcatLinear, GeometryNet, bisection_distance_and_gradient, logit_distance
 from .scene import METHODS, Scene
 
 #: ``points (N,3) -> (distance (N,), gradient (N,3))``, torch float32 in and out (numpy accepted in).
@@ -69,6 +69,12 @@ DistanceAndGradient = Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]
 TILE = 32
 #: Batches are padded to a multiple of this many rows per torch thread (see :meth:`Engine._pad`).
 PAD_ROWS = 32
+#: Rows per engine pass: a bigger query runs as consecutive chunks of this many rows (the same
+#: bits: every row's answer is batch-invariant). Why: a chunk's activations (1 MiB per 128-wide
+#: layer) then stay in the core's L2 cache across the 16 passes of a bisection, where a whole
+#: 4096-row batch streams every elementwise step through memory; about 1.6x faster at 4096 rows
+#: here (bench/engine.py). A multiple of PAD_ROWS times any power-of-two thread count up to 64.
+CHUNK_ROWS = 2048
 
 
 class _TiledProduct(torch.autograd.Function):
@@ -92,6 +98,35 @@ class _TiledProduct(torch.autograd.Function):
         return torch.bmm(g.contiguous(), w.expand(g.shape[0], n, k)), None, None, None
 
 
+def _tiled(x: torch.Tensor, wt: torch.Tensor, w: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
+    """bias + x @ wt for a 2-D batch x, as fixed-shape TILE-row products (any row count: a
+    ragged batch is padded here, each row's result is the same either way). ``wt`` is the
+    contiguous (in, out) weight and ``w`` its (out, in) transpose for the backward pass; ``bias``
+    is (out,) or a full (rows, out) term added inside the product."""
+    m, k = x.shape
+    n_out = wt.shape[1]
+    if m % TILE:
+        pad = -m % TILE
+        x = torch.cat((x, x.new_zeros(pad, k)), 0)
+        if bias is not None and bias.dim() == 2:
+            bias = torch.cat((bias, bias.new_zeros(pad, n_out)), 0)
+        return _tiled(x, wt, w, bias)[:m]
+    x3 = x.view(m // TILE, TILE, k)
+    b3 = bias.view(m // TILE, TILE, n_out) if bias is not None and bias.dim() == 2 else bias
+    if torch.is_grad_enabled() and x.requires_grad:
+        if b3 is not None and b3.dim() == 3:  # a full term that carries a gradient: add it outside
+            return _TiledProduct.apply(x3, None, wt, w).view(m, n_out) + bias
+        return _TiledProduct.apply(x3, b3, wt, w).view(m, n_out)
+    # the same forward product, without autograd.Function's per-call cost (bisection steps)
+    wb = wt.expand(x3.shape[0], k, n_out)
+    y = torch.bmm(x3, wb) if b3 is None else torch.baddbmm(b3, x3, wb)
+    return y.view(m, n_out)
+
+
+def _rows(x: torch.Tensor) -> torch.Tensor:
+    return x.reshape(-1, x.shape[-1])
+
+
 class _TiledLinear(nn.Linear):
     """nn.Linear computed as a batch of fixed-shape (TILE x in) @ (in x out) products."""
 
@@ -101,19 +136,29 @@ class _TiledLinear(nn.Linear):
         return self
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        m, k = x.shape if x.dim() == 2 else (-1, -1)
-        if m < 0 or m % TILE:  # not the engine's padded 2-D batch: pad here (same result per row)
-            x2 = x.reshape(-1, x.shape[-1])
-            n = x2.shape[0]
-            x2 = torch.cat((x2, x2.new_zeros(-n % TILE, x2.shape[1])), 0)
-            return self.forward(x2)[:n].reshape(*x.shape[:-1], self.out_features)
-        x3 = x.reshape(m // TILE, TILE, k)
-        if torch.is_grad_enabled() and x.requires_grad:
-            y = _TiledProduct.apply(x3, self.bias, self.weight_t, self.weight)
-        else:  # the same forward product, without autograd.Function's per-call cost (bisection steps)
-            w = self.weight_t.expand(x3.shape[0], k, self.out_features)
-            y = torch.bmm(x3, w) if self.bias is None else torch.baddbmm(self.bias, x3, w)
-        return y.view(m, self.out_features)
+        return _tiled(_rows(x), self.weight_t, self.weight, self.bias).view(*x.shape[:-1], self.out_features)
+
+
+class _TiledConcatLinear(ConcatLinear):
+    """:class:`~nerfgrad.occupancy.head.ConcatLinear` with both halves as tiled products; the
+    half that reads b adds ``left`` inside its product (baddbmm) when no gradient is tracked."""
+
+    def freeze(self) -> "_TiledConcatLinear":
+        a = self.a_features
+        w = self.weight.detach()
+        self.register_buffer("wa", w[:, :a].contiguous(), persistent=False)
+        self.register_buffer("wb", w[:, a:].contiguous(), persistent=False)
+        self.register_buffer("wa_t", self.wa.t().contiguous(), persistent=False)
+        self.register_buffer("wb_t", self.wb.t().contiguous(), persistent=False)
+        return self
+
+    def left(self, a: torch.Tensor) -> torch.Tensor:
+        return _tiled(_rows(a), self.wa_t, self.wa, self.bias).view(*a.shape[:-1], self.out_features)
+
+    def right(self, b: torch.Tensor, left: torch.Tensor) -> torch.Tensor:
+        shape = (*b.shape[:-1], self.out_features)
+        full = _rows(left.expand(shape))
+        return _tiled(_rows(b), self.wb_t, self.wb, full).view(shape)
 
 
 class _RowLinear(nn.Linear):
@@ -133,6 +178,152 @@ class _ColLinear(nn.Linear):
         return y if self.bias is None else y + self.bias
 
 
+class _InvariantNet(GeometryNet):
+    """:func:`batch_invariant`'s network: the same parameters, batch-invariant layers, and direct
+    paths for everything the engine runs without autograd.
+
+    Why direct paths: a bisection runs the head up to 16 times per query, mostly on few rows,
+    where each torch op's fixed cost (2-10 us here) and autograd's per-node cost outweigh the
+    arithmetic. So without autograd the trunk and head run as direct torch calls on weights
+    prepared once (rows padded to whole tiles once, l_add's first layer taking the feature term
+    inside its product), and :meth:`logit_and_grads` backpropagates by hand through the ReLU
+    network: the same tiled products and elementwise steps autograd would run, without its graph.
+    Values equal the module path's to float32 rounding (the same products, with the hidden
+    layers' bias added after their product); derivatives equal
+    :meth:`GeometryNet.logit_and_grads`'s (autograd) to float32 rounding, which
+    tests/test_engine.py checks. With autograd enabled on inputs that require it, the module
+    path runs instead (tiled, differentiable by autograd).
+    """
+
+    def __init__(self, net: GeometryNet) -> None:
+        super().__init__(net.trunk.nerf_config, net.trunk.k, net.head.config, float(net.radius_scale))
+        self.load_state_dict(net.state_dict())
+        for module in list(self.modules()):
+            for name, child in list(module.named_children()):
+                if type(child) is ConcatLinear:
+                    new = _TiledConcatLinear(child.a_features, child.in_features - child.a_features, child.out_features)
+                    new.load_state_dict(child.state_dict())
+                    setattr(module, name, new.freeze())
+                elif type(child) is nn.Linear:
+                    cls = (_RowLinear if child.out_features == 1 else _ColLinear if child.in_features == 1
+                           else _TiledLinear)
+                    new = cls(child.in_features, child.out_features, bias=child.bias is not None)
+                    new.load_state_dict(child.state_dict())
+                    setattr(module, name, new.freeze() if isinstance(new, _TiledLinear) else new)
+        self.eval().requires_grad_(False)
+        t = self.trunk
+        self._trunk_layers = [(m.weight_t, m.weight, m.bias) for m in t.pts_linears]
+        self._skips, self._cin, self._freqs = set(t.nerf_config.skips), t.embed_pos.out_dims, t.embed_pos.freqs
+        first, *rest = [m for m in self.head.l_add if isinstance(m, nn.Linear)]
+        assert isinstance(first, _TiledConcatLinear) and isinstance(rest[-1], _RowLinear)
+        self._first = first
+        self._w_ir, self._b_ir = self.head.l_ir.weight[:, 0].contiguous(), self.head.l_ir.bias
+        self._hidden = [(m.weight_t, m.weight, m.bias) for m in rest[:-1]]
+        self._w_out, self._b_out = rest[-1].weight[0].contiguous(), rest[-1].bias
+
+    @staticmethod
+    def _tracked(*ts: torch.Tensor) -> bool:
+        return torch.is_grad_enabled() and any(t.requires_grad for t in ts)
+
+    # --- forward ---------------------------------------------------------------------------
+
+    def _trunk(self, x: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]]:
+        """(gamma(x), the k layers' outputs), as :class:`~nerfgrad.occupancy.head.Trunk` computes them."""
+        enc = self.trunk.embed_pos(x)
+        h, acts = enc, []
+        for i, (wt, w, b) in enumerate(self._trunk_layers):
+            if i > 0 and (i - 1) in self._skips:
+                h = torch.cat((enc, h), dim=-1)
+            h = torch.relu(_tiled(h, wt, w, b))
+            acts.append(h)
+        return enc, acts
+
+    def _head(self, ft: torch.Tensor, rs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, list[torch.Tensor]]:
+        """(lambda (m,), l_ir's output (M, width), l_add's hidden outputs as (M/TILE, TILE, width)
+        tiles) for feature terms (m, H) and scaled radii (m,); M is m padded to whole tiles."""
+        m = ft.shape[0]
+        if m % TILE:
+            pad = -m % TILE
+            ft = torch.cat((ft, ft.new_zeros(pad, ft.shape[1])), 0)
+            rs = torch.cat((rs, rs.new_zeros(pad)), 0)
+        t = ft.shape[0] // TILE
+        a0 = torch.relu(rs[:, None] * self._w_ir + self._b_ir)
+        wb_t = self._first.wb_t
+        h = torch.baddbmm(ft.view(t, TILE, -1), a0.view(t, TILE, -1), wb_t.expand(t, *wb_t.shape)).relu_()
+        hs = [h]
+        for wt, _, b in self._hidden:  # bmm, then the bias in place: baddbmm would first copy it out
+            h = torch.bmm(h, wt.expand(t, *wt.shape)).add_(b).relu_()
+            hs.append(h)
+        return ((h * self._w_out).sum(-1).view(-1) + self._b_out)[:m], a0, hs
+
+    def features(self, x: torch.Tensor) -> torch.Tensor:
+        if self._tracked(x) or x.dim() != 2:
+            return super().features(x)
+        return self._trunk(x)[1][-1]
+
+    def logit_from_features(self, feats: torch.Tensor, r: torch.Tensor) -> torch.Tensor:
+        return self.logit_from_feature_term(self.feature_term(feats), r)
+
+    def logit_from_feature_term(self, ft: torch.Tensor, r: torch.Tensor) -> torch.Tensor:
+        if self._tracked(ft, r) or ft.dim() != 2 or r.shape != ft.shape[:1]:
+            return super().logit_from_feature_term(ft, r)
+        return self._head(ft, r * self.radius_scale)[0]
+
+    # --- derivatives -----------------------------------------------------------------------
+
+    def feature_term_with_tape(self, x: torch.Tensor) -> tuple[torch.Tensor, object]:
+        if x.dim() != 2:
+            return super().feature_term_with_tape(x)
+        with torch.no_grad():
+            enc, acts = self._trunk(x)
+            ft = self.feature_term(acts[-1])
+        return ft, (x, acts, ft)
+
+    def logit_and_grads(self, tape: object, r: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        if len(tape) != 3:  # a tape from the autograd path
+            return super().logit_and_grads(tape, r)
+        x, acts, ft = tape
+        with torch.no_grad():
+            m = x.shape[0]
+            lam, a0, hs = self._head(ft, r * self.radius_scale)
+            t = hs[0].shape[0]
+
+            def back(g: torch.Tensor, w: torch.Tensor) -> torch.Tensor:  # g @ W per tile: input gradient
+                return torch.bmm(g, w.expand(t, *w.shape))
+
+            g = self._w_out * (hs[-1] > 0)  # dlambda / d(pre-activation), layer by layer down
+            for (_, w, _), a in zip(reversed(self._hidden), reversed(hs[:-1])):
+                g = back(g, w) * (a > 0)
+            g_r = ((back(g, self._first.wb).view(-1, a0.shape[1]) * (a0 > 0)) * self._w_ir).sum(-1)[:m]
+            g_h = back(g, self._first.wa).view(-1, ft.shape[1])[:m]
+            g_enc = None
+            for i in reversed(range(len(acts))):
+                g_in = back(_tile_rows(g_h * (acts[i] > 0)), self._trunk_layers[i][1])
+                g_in = g_in.view(-1, g_in.shape[-1])[:m]
+                if i == 0:
+                    g_enc = g_in if g_enc is None else g_enc + g_in
+                elif (i - 1) in self._skips:
+                    g_enc = g_in[:, :self._cin] if g_enc is None else g_enc + g_in[:, :self._cin]
+                    g_h = g_in[:, self._cin:]
+                else:
+                    g_h = g_in
+            # gamma(x) = [x, sin(f_l x), cos(f_l x) per frequency f_l]
+            freqs = self._freqs
+            ge = g_enc[:, 3:].reshape(m, freqs.numel(), 2, 3)
+            xf = x[:, None, :] * freqs[:, None]
+            terms = freqs[:, None] * (torch.cos(xf) * ge[:, :, 0] - torch.sin(xf) * ge[:, :, 1])
+            g_x = g_enc[:, :3] + terms.transpose(1, 2).contiguous().sum(-1)
+        return lam, g_x, g_r * self.radius_scale
+
+
+def _tile_rows(x: torch.Tensor) -> torch.Tensor:
+    """(m, w) -> (ceil(m / TILE), TILE, w), zero-padded."""
+    pad = -x.shape[0] % TILE
+    if pad:
+        x = torch.cat((x, x.new_zeros(pad, x.shape[1])), 0)
+    return x.view(-1, TILE, x.shape[1])
+
+
 def batch_invariant(net: GeometryNet) -> GeometryNet:
     """A copy of ``net`` whose answer for a point does not depend on the batch it is in.
 
@@ -145,18 +336,9 @@ def batch_invariant(net: GeometryNet) -> GeometryNet:
     as a per-row dot product and the 1-wide input layer (the radius) elementwise. Same parameters
     and state_dict keys; the result differs from ``net``'s only by float32 rounding, and the tiled
     products run about as fast as one large matmul. tests/test_engine.py checks the invariance at
-    1 and 2 threads.
+    1 and 2 threads. See :class:`_InvariantNet` for its autograd-free paths.
     """
-    inv = copy.deepcopy(net)
-    for module in list(inv.modules()):
-        for name, child in list(module.named_children()):
-            if type(child) is nn.Linear:
-                cls = (_RowLinear if child.out_features == 1 else _ColLinear if child.in_features == 1
-                       else _TiledLinear)
-                new = cls(child.in_features, child.out_features, bias=child.bias is not None)
-                new.load_state_dict(child.state_dict())
-                setattr(module, name, new.freeze() if isinstance(new, _TiledLinear) else new)
-    return inv.eval().requires_grad_(False)
+    return _InvariantNet(net)
 
 
 def _as_points(points: torch.Tensor | np.ndarray) -> torch.Tensor:
@@ -209,19 +391,20 @@ class Engine:
             return n, (x, *more)
         return n, tuple(torch.cat((t, t[-1:].expand(m - n, *t.shape[1:])), 0) for t in (x, *more))
 
-    def _distance_at(self, p: torch.Tensor, method: str, need_grad: bool) -> tuple[torch.Tensor, torch.Tensor | None]:
+    def _distance_at(self, p: torch.Tensor, method: str, need_grad: bool,
+                     rows: int) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Distance (and gradient) at in-box points p; rows past ``rows`` are :meth:`_pad`'s copies."""
         if method == "bisection":
             s = self.scene.distance
-            return bisection_distance_and_gradient(self.net, p, self.r_min, self.r_max, s.bisection_steps, need_grad)
+            return bisection_distance_and_gradient(self.net, p, self.r_min, self.r_max, s.bisection_steps, need_grad,
+                                                   rows=rows)
         cal = self.scene.distance.logit_calibration
         if not need_grad:
             with torch.no_grad():
                 return logit_distance(self.net, p, cal), None
-        pg = p.detach().requires_grad_(True)
-        with torch.enable_grad():
-            d = logit_distance(self.net, pg, cal)
-            (g,) = torch.autograd.grad(d.sum(), pg)
-        return d.detach(), g
+        _, tape = self.net.feature_term_with_tape(p)
+        lam, gx, _ = self.net.logit_and_grads(tape, torch.full(p.shape[:-1], cal.radius, dtype=p.dtype))
+        return cal.scale * (-lam) + cal.offset, -cal.scale * gx
 
     @staticmethod
     def _beyond_bounds(d: torch.Tensor, g: torch.Tensor | None, e: torch.Tensor,
@@ -241,6 +424,17 @@ class Engine:
 
     # --- queries ---------------------------------------------------------------------------
 
+    def _in_chunks(self, fn: Callable, *tensors: torch.Tensor):
+        """fn over consecutive CHUNK_ROWS-row slices of ``tensors``, results concatenated: the
+        same bits as one call (every row's answer is batch-invariant), faster (see CHUNK_ROWS)."""
+        n = tensors[0].shape[0]
+        if n <= CHUNK_ROWS:
+            return fn(*tensors)
+        outs = [fn(*(t[i:i + CHUNK_ROWS] for t in tensors)) for i in range(0, n, CHUNK_ROWS)]
+        if isinstance(outs[0], tuple):
+            return tuple(torch.cat(o) for o in zip(*outs))
+        return torch.cat(outs)
+
     def occupancy(self, points: torch.Tensor | np.ndarray, radii: float | torch.Tensor | np.ndarray) -> torch.Tensor:
         """P(an obstacle lies within radius r of x), shape (N,), for world points (N,3) and one
         radius or one per point (world units, inside the scene's trained radius range)."""
@@ -249,6 +443,9 @@ class Engine:
         r = r.expand(x.shape[0]).contiguous() if r.ndim == 0 else r
         if r.shape != (x.shape[0],):
             raise ValueError(f"radii must be a scalar or shape ({x.shape[0]},), got {tuple(r.shape)}")
+        return self._in_chunks(self._occupancy, x, r)
+
+    def _occupancy(self, x: torch.Tensor, r: torch.Tensor) -> torch.Tensor:
         n, (x, r) = self._pad(x, r)
         p, e, _, outside = self._project(x)
         with torch.no_grad():
@@ -263,9 +460,12 @@ class Engine:
         """Distance to the nearest obstacle (N,), world units (see the module doc for the methods)."""
         x = _as_points(points)
         m = self.method(method)
+        return self._in_chunks(lambda xc: self._esdf(xc, m), x)
+
+    def _esdf(self, x: torch.Tensor, m: str) -> torch.Tensor:
         n, (x,) = self._pad(x)
         p, e, free, outside = self._project(x)
-        d, _ = self._distance_at(p if outside else x, m, need_grad=False)
+        d, _ = self._distance_at(p if outside else x, m, need_grad=False, rows=n)
         if outside:
             d, _ = self._beyond_bounds(d, None, e, free)
         return d[:n]
@@ -274,9 +474,12 @@ class Engine:
         """(distance (N,), gradient (N,3)): the gradient points away from obstacles, world units."""
         x = _as_points(points)
         m = self.method(method)
+        return self._in_chunks(lambda xc: self._gradient(xc, m), x)
+
+    def _gradient(self, x: torch.Tensor, m: str) -> tuple[torch.Tensor, torch.Tensor]:
         n, (x,) = self._pad(x)
         p, e, free, outside = self._project(x)
-        d, g = self._distance_at(p if outside else x, m, need_grad=True)
+        d, g = self._distance_at(p if outside else x, m, need_grad=True, rows=n)
         assert g is not None
         if outside:
             d, g = self._beyond_bounds(d, g, e, free)

@@ -15,8 +15,10 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 
+import numpy as np
 import torch
 from torch import nn
+from torch.nn import functional as F
 
 from ..nerf.model import NeRF, NerfConfig, PositionalEncoding
 
@@ -105,23 +107,65 @@ def encoding_attenuation(num_freqs: int, sigma: float, in_dims: int = 3) -> torc
     return torch.cat([torch.ones(in_dims)] + per_freq)
 
 
+class ConcatLinear(nn.Linear):
+    """nn.Linear over cat(a, b) (the same parameters and state_dict keys), evaluable by halves:
+
+        W [a; b] + c = (W_a a + c) + W_b b = right(b, left(a))
+
+    Why: l_add's first layer reads [trunk features, l_ir(r)], and a bisection on r evaluates it
+    at one x and many r. ``left`` (the trunk half, 128 of its 144 inputs) is then computed once
+    per query instead of once per radius, and nothing is concatenated per radius.
+    """
+
+    def __init__(self, a_features: int, b_features: int, out_features: int) -> None:
+        super().__init__(a_features + b_features, out_features)
+        self.a_features = a_features
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:  # the whole layer on cat(a, b)
+        return self.right(x[..., self.a_features:], self.left(x[..., :self.a_features]))
+
+    def left(self, a: torch.Tensor) -> torch.Tensor:
+        """W_a a + c: the part that does not depend on b."""
+        return F.linear(a, self.weight[:, :self.a_features], self.bias)
+
+    def right(self, b: torch.Tensor, left: torch.Tensor) -> torch.Tensor:
+        """left + W_b b, with ``left`` from :meth:`left` (broadcastable to the output)."""
+        return left + F.linear(b, self.weight[:, self.a_features:])
+
+
 class OccupancyHead(nn.Module):
-    """l_ir and l_add. Takes trunk features and a radius already scaled to about [0, 1]."""
+    """l_ir and l_add. Takes trunk features and a radius already scaled to about [0, 1].
+
+    Evaluated in two stages, ``logit_from_feature_term(feature_term(feats), r)``, so that the part
+    of l_add's first layer that reads the trunk is shared by every radius (see :class:`ConcatLinear`).
+    Training and serving run this same path.
+    """
 
     def __init__(self, in_dims: int, config: HeadConfig = HeadConfig()) -> None:
         super().__init__()
         self.config = config
         self.l_ir = nn.Linear(1, config.radius_width)
-        dims = [in_dims + config.radius_width, *config.add_hidden]
-        layers: list[nn.Module] = []
+        dims = [*config.add_hidden]
+        layers: list[nn.Module] = [ConcatLinear(in_dims, config.radius_width, dims[0]), nn.ReLU()]
         for a, b in zip(dims[:-1], dims[1:]):
             layers += [nn.Linear(a, b), nn.ReLU()]
         layers.append(nn.Linear(dims[-1], 1))
         self.l_add = nn.Sequential(*layers)
 
-    def forward(self, feats: torch.Tensor, r_scaled: torch.Tensor) -> torch.Tensor:
+    def feature_term(self, feats: torch.Tensor) -> torch.Tensor:
+        """The radius-independent part of l_add's first layer, (..., add_hidden[0])."""
+        return self.l_add[0].left(feats)
+
+    def logit_from_feature_term(self, ft: torch.Tensor, r_scaled: torch.Tensor) -> torch.Tensor:
         zr = torch.relu(self.l_ir(r_scaled[..., None]))
-        return self.l_add(torch.cat((feats, zr), dim=-1)).squeeze(-1)
+        layers = iter(self.l_add)  # not l_add[1:]: slicing a Sequential builds a new module per call
+        h = next(layers).right(zr, ft)
+        for layer in layers:
+            h = layer(h)
+        return h.squeeze(-1)
+
+    def forward(self, feats: torch.Tensor, r_scaled: torch.Tensor) -> torch.Tensor:
+        return self.logit_from_feature_term(self.feature_term(feats), r_scaled)
 
 
 class GeometryNet(nn.Module):
@@ -140,8 +184,34 @@ class GeometryNet(nn.Module):
     def logit_from_features(self, feats: torch.Tensor, r: torch.Tensor) -> torch.Tensor:
         return self.head(feats, r * self.radius_scale)
 
+    def feature_term(self, feats: torch.Tensor) -> torch.Tensor:
+        """What every radius shares at these points (see :meth:`OccupancyHead.feature_term`)."""
+        return self.head.feature_term(feats)
+
+    def logit_from_feature_term(self, ft: torch.Tensor, r: torch.Tensor) -> torch.Tensor:
+        return self.head.logit_from_feature_term(ft, r * self.radius_scale)
+
     def forward(self, x: torch.Tensor, r: torch.Tensor) -> torch.Tensor:
         return self.logit_from_features(self.features(x), r)
+
+    def feature_term_with_tape(self, x: torch.Tensor) -> tuple[torch.Tensor, object]:
+        """(feature term at x, detached; a tape for :meth:`logit_and_grads`): one trunk pass that
+        serves both a bisection on r and the derivatives at its result."""
+        xg = x.detach().requires_grad_(True)
+        with torch.enable_grad():
+            ft = self.feature_term(self.features(xg))
+        return ft.detach(), (xg, ft)
+
+    def logit_and_grads(self, tape: object, r: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(lambda, dlambda/dx (N, 3), dlambda/dr (N,)) at the tape's points and world radii r,
+        by autograd. This is the reference; the engine's batch-invariant net computes the same
+        derivatives by hand (tests/test_engine.py compares them)."""
+        xg, ft = tape
+        rg = r.detach().requires_grad_(True)
+        with torch.enable_grad():
+            lam = self.logit_from_feature_term(ft, rg)
+            gx, gr = torch.autograd.grad(lam.sum(), (xg, rg))
+        return lam.detach(), gx, gr
 
 
 # --- distance ---------------------------------------------------------------------------------
@@ -170,41 +240,110 @@ def logit_distance(net: GeometryNet, x: torch.Tensor, cal: LogitCalibration) -> 
     return cal.scale * (-net(x, r)) + cal.offset
 
 
-def bisection_radius(net: GeometryNet, feats: torch.Tensor, r_lo: float, r_hi: float, steps: int) -> torch.Tensor:
+#: Rows one head pass of :func:`bisection_radius` may use when it runs several bisection levels at once.
+BISECTION_ROWS = 64
+
+
+def bisection_levels(n: int, steps: int, max_rows: int = BISECTION_ROWS) -> list[int]:
+    """How many bisection levels each head pass evaluates for ``n`` points, in order (sums to
+    ``steps``): as few passes as n (2^b - 1) <= max_rows allows, levels spread evenly over them;
+    plain bisection (all 1s) when even b = 2 does not fit."""
+    b = 1
+    while b < steps and n * ((1 << (b + 1)) - 1) <= max_rows:
+        b += 1
+    passes = -(-steps // b)
+    return [steps // passes + (1 if i < steps % passes else 0) for i in range(passes)]
+
+
+def bisection_radius(net: GeometryNet, ft: torch.Tensor, r_lo: float, r_hi: float, steps: int,
+                     max_rows: int = BISECTION_ROWS) -> torch.Tensor:
     """(b) The radius r* with lambda(x, r*) = 0, by batched bisection on r, clamped to [r_lo, r_hi].
 
     P(obstacle within r) grows with r, so lambda < 0 at r means the obstacle is farther than r.
-    ``feats`` are computed once: only the head runs per step. No autograd graph is kept.
+    ``ft`` is the feature term (:meth:`GeometryNet.feature_term`) of the points, computed once:
+    only the radius half of the head runs per radius. No autograd graph is kept.
+
+    Few points: a call of a few points costs per torch op, not per row, so b levels of the
+    bisection tree run in one head pass (all 2^b - 1 midpoints the next b steps could visit,
+    :func:`bisection_levels` picks b), and the path is then walked through their signs. Every
+    midpoint is computed exactly as the step-by-step bisection computes it (0.5 (lo + hi) of the
+    same two floats) and each row's logit does not depend on its batch, so the result is the
+    step-by-step bisection's, bit for bit, whatever b is: a point gets the same answer alone
+    (b = 5 or 6) as in a batch of 4096 (b = 1), which is what lets the batcher merge requests.
     """
     with torch.no_grad():
-        lo = torch.full(feats.shape[:-1], r_lo, dtype=feats.dtype)
+        n = ft.shape[0]
+        lo = torch.full((n,), r_lo, dtype=ft.dtype)
         hi = torch.full_like(lo, r_hi)
-        for _ in range(steps):
-            mid = 0.5 * (lo + hi)
-            pos = net.logit_from_features(feats, mid) >= 0
-            hi = torch.where(pos, mid, hi)
-            lo = torch.where(pos, lo, mid)
+        for b in bisection_levels(n, steps, max_rows):
+            if b == 1:
+                mid = 0.5 * (lo + hi)
+                pos = net.logit_from_feature_term(ft, mid) >= 0
+                hi = torch.where(pos, mid, hi)
+                lo = torch.where(pos, lo, mid)
+            else:
+                lo, hi = _bisection_levels_at_once(net, ft, lo, hi, b)
         return 0.5 * (lo + hi)
 
 
+def _bisection_levels_at_once(net: GeometryNet, ft: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor,
+                              b: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """b bisection steps from [lo, hi] with one head pass over the 2^b - 1 tree midpoints.
+
+    The bookkeeping is numpy: it runs only for a few points, where each torch op's fixed cost
+    would dominate. float32 sums and halvings are exact IEEE operations in numpy as in torch, so
+    every midpoint has the bits the step-by-step bisection gives it.
+    """
+    n = ft.shape[0]
+    bounds = np.stack((lo.numpy(), hi.numpy()), 1)  # level l: the 2^l + 1 sorted interval ends
+    half = np.float32(0.5)
+    mids = []
+    for _ in range(b):
+        m = half * (bounds[:, :-1] + bounds[:, 1:])
+        mids.append(m)
+        nxt = np.empty((n, 2 * bounds.shape[1] - 1), dtype=np.float32)
+        nxt[:, 0::2], nxt[:, 1::2] = bounds, m
+        bounds = nxt
+    nodes = np.concatenate(mids, 1)  # (n, 2^b - 1), level by level
+    k = nodes.shape[1]
+    pos = (net.logit_from_feature_term(ft.repeat_interleave(k, 0), torch.from_numpy(nodes.reshape(-1)))
+           >= 0).view(n, k).numpy()
+    rows = np.arange(n)
+    j = np.zeros(n, dtype=np.int64)  # the interval's index within its level
+    for level in range(b):
+        # obstacle within the midpoint: keep [lo, mid] (index 2j one level down), else [mid, hi]
+        j = 2 * j + (~pos[rows, (1 << level) - 1 + j])
+    return torch.from_numpy(bounds[rows, j].copy()), torch.from_numpy(bounds[rows, j + 1].copy())
+
+
 def bisection_distance_and_gradient(net: GeometryNet, x: torch.Tensor, r_lo: float, r_hi: float, steps: int,
-                                    need_grad: bool) -> tuple[torch.Tensor, torch.Tensor | None]:
+                                    need_grad: bool, rows: int | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
     """Distance r*(x) and, by the implicit function theorem, grad r* = -(dlambda/dx) / (dlambda/dr).
 
     Points closer than r_lo report r_lo and points farther than r_hi report r_hi: the head cannot
     resolve beyond its trained radius range. Their gradient is still the IFT direction at the
     clamped radius, so it keeps pointing away from the nearest obstacle.
+
+    One trunk pass serves both: the bisection runs on its (detached) feature term, and the
+    gradient differentiates the head at r* through the same graph.
+
+    ``rows``: when x's rows past the first ``rows`` are copies of row ``rows - 1`` (a caller's
+    padding, see :meth:`nerfgrad.engine.Engine._pad`), the bisection runs on the first ``rows``
+    only and the copies get its last answer: the same bits, without bisecting the padding.
     """
-    with torch.no_grad():
-        feats = net.features(x)
-    r = bisection_radius(net, feats, r_lo, r_hi, steps)
+    def radius(ft: torch.Tensor) -> torch.Tensor:
+        if rows is None or rows >= ft.shape[0]:
+            return bisection_radius(net, ft, r_lo, r_hi, steps)
+        r = bisection_radius(net, ft[:rows], r_lo, r_hi, steps)
+        return torch.cat((r, r[-1:].expand(ft.shape[0] - rows)))
+
     if not need_grad:
-        return r, None
-    xg = x.detach().requires_grad_(True)
-    rg = r.detach().requires_grad_(True)
-    with torch.enable_grad():
-        lam = net(xg, rg)
-        gx, gr = torch.autograd.grad(lam.sum(), (xg, rg))
+        with torch.no_grad():
+            ft = net.feature_term(net.features(x))
+        return radius(ft), None
+    ft, tape = net.feature_term_with_tape(x)
+    r = radius(ft)
+    _, gx, gr = net.logit_and_grads(tape, r)
     # dlambda/dr is positive where the head is monotone in r; keep the sign and bound it away from 0
     gr = torch.where(gr.abs() < 1e-6, torch.full_like(gr, 1e-6), gr).clamp(min=1e-6)
     return r, -gx / gr[..., None]
