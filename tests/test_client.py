@@ -248,7 +248,9 @@ def test_grpc_policy_calls(live, engine):
         assert c.rmp_step(SCENE, x[0], None, g[0]).acceleration.shape == (1, 3)
 
         start, goal = [1.2, 1.2, 1.2], [-1.2, -1.2, 1.2]
-        got = c.rollout(SCENE, start, goal, max_steps=400)
+        got = c.rollout(SCENE, start, goal, max_steps=400, guide="none")
+        with pytest.raises(errors.InvalidArgumentError, match="guide"):
+            c.rollout(SCENE, start, goal, max_steps=10, guide="astar")
     from nerfgrad.policy import collision_distance
     ref = rollout(engine.distance_and_gradient, start, goal, params, max_steps=400,
                   collision_distance=collision_distance(live.service.scene(SCENE)))

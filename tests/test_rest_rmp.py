@@ -24,6 +24,7 @@ from nerfgrad.dataplane import GeometryService
 from nerfgrad.demo import DEMO_TRUTH
 from nerfgrad.engine import Engine
 from nerfgrad.policy import MAX_ROLLOUT_STEPS, collision_distance
+from nerfgrad.guide import FreeSpaceGrid, GuideConfig, follower
 from nerfgrad.rmp import RmpParams, rmp_step, rollout
 from nerfgrad.scene import Scene
 from nerfgrad.validation import Limits
@@ -135,16 +136,40 @@ def test_plan_reaches_in_free_space_and_is_the_rollout(client: TestClient, engin
     assert p["min_clearance"] == pytest.approx(dist.min(), rel=1e-6)
     assert p["path_length"] == pytest.approx(np.linalg.norm(np.diff(pos, axis=0), axis=1).sum(), rel=1e-4)
     assert np.all(DEMO_TRUTH.signed_distance(pos) > 0.3)  # really in free space all the way
+    # the default guide: the rollout follows the scene's grid path, as in process
+    grid = FreeSpaceGrid.build(lambda q: engine.esdf(q).numpy(), scene.bounds.lo, scene.bounds.hi, GuideConfig())
     ref = rollout(engine.distance_and_gradient, FREE_START, FREE_GOAL, RmpParams.for_scene(scene.rmp),
-                  max_steps=1500, tolerance=0.05, collision_distance=collision_distance(scene))
+                  max_steps=1500, tolerance=0.05, collision_distance=collision_distance(scene),
+                  guide=follower(grid, [FREE_START], [FREE_GOAL]))
     assert ref.status == ["reached"] and int(ref.steps[0]) == n
     np.testing.assert_allclose(pos, ref.trajectory(0)["positions"].numpy(), rtol=1e-5, atol=1e-5)
+    # "guide": "none" is the pure RMP
+    r = client.post(PLAN, json={"start": FREE_START, "goal": FREE_GOAL, "max_steps": 1500, "tolerance": 0.05,
+                                "guide": "none"})
+    pure = rollout(engine.distance_and_gradient, FREE_START, FREE_GOAL, RmpParams.for_scene(scene.rmp),
+                   max_steps=1500, tolerance=0.05, collision_distance=collision_distance(scene))
+    assert r.json()["steps"] == int(pure.steps[0])
+    np.testing.assert_allclose(r.json()["positions"], pure.trajectory(0)["positions"].numpy(), rtol=1e-5, atol=1e-5)
+
+
+def test_plan_guide_goes_around_the_sphere_where_the_pure_rmp_stalls(client: TestClient) -> None:
+    """Head-on at the demo's first sphere (centre [0.5, 0, 0], radius 0.4): a local minimum."""
+    body = {"start": [1.3, 0.0, 0.0], "goal": [-0.3, 0.0, 0.0], "max_steps": 3000}
+    pure = client.post(PLAN, json={**body, "guide": "none"}).json()
+    guided = client.post(PLAN, json=body).json()
+    assert pure["status"] == "stalled", pure["status"]
+    assert guided["status"] == "reached", guided["status"]  # so never at the distance's floor
+    pos = np.array(guided["positions"])
+    assert np.linalg.norm(pos[:, 1:], axis=1).max() > 0.4  # it went around the sphere, not through
+    # the demo head is coarse (a tenth of a unit), so judge the path by the truth with that slack
+    assert DEMO_TRUTH.signed_distance(pos).min() > -0.1
 
 
 def test_plan_stops_at_the_collision(client: TestClient, scene: Scene) -> None:
     """The goal attractor alone drives straight into the sphere; the rollout ends where the
     bisection distance reaches its floor, and that point is inside the true obstacle."""
-    r = client.post(PLAN, json={"start": THROUGH_START, "goal": THROUGH_GOAL, "max_steps": 1000, "params": BLIND})
+    r = client.post(PLAN, json={"start": THROUGH_START, "goal": THROUGH_GOAL, "max_steps": 1000, "params": BLIND,
+                                "guide": "none"})
     p = r.json()
     assert r.status_code == 200 and p["status"] == "collided", p["status"]
     dist, pos = np.array(p["distance"], np.float32), np.array(p["positions"])
@@ -308,13 +333,13 @@ def test_http_client_rmp_step_and_rollout_live(scenes_dir, engine: Engine, scene
         np.testing.assert_allclose(one.acceleration[0], _expected(engine, scene, x[:1], [[0, 0, 0]], g[:1])[0][0],
                                    rtol=1e-5, atol=1e-5)
 
-        got = c.rollout(SCENE, FREE_START, FREE_GOAL, max_steps=1500, tolerance=0.05)
+        got = c.rollout(SCENE, FREE_START, FREE_GOAL, max_steps=1500, tolerance=0.05, guide="none")
         ref = rollout(engine.distance_and_gradient, FREE_START, FREE_GOAL, RmpParams.for_scene(scene.rmp),
                       max_steps=1500, tolerance=0.05, collision_distance=collision_distance(scene))
         assert got.status == ref.status[0] == "reached" and got.steps == int(ref.steps[0])
         np.testing.assert_allclose(got.positions, ref.trajectory(0)["positions"].numpy(), rtol=1e-5, atol=1e-5)
         assert got.accelerations.shape == (got.steps, 3) and got.distance.shape == (got.steps + 1,)
-        blind = c.rollout(SCENE, THROUGH_START, THROUGH_GOAL, max_steps=1000, params=BLIND)
+        blind = c.rollout(SCENE, THROUGH_START, THROUGH_GOAL, max_steps=1000, params=BLIND, guide="none")
         assert blind.status == "collided" and blind.min_clearance == pytest.approx(collision_distance(scene))
 
         with pytest.raises(errors.NotFoundError):
@@ -323,6 +348,8 @@ def test_http_client_rmp_step_and_rollout_live(scenes_dir, engine: Engine, scene
             c.rmp_step(SCENE, x, v, g, params={"speed": 1.0})
         with pytest.raises(errors.InvalidArgumentError, match="max_steps"):
             c.rollout(SCENE, FREE_START, FREE_GOAL, max_steps=MAX_ROLLOUT_STEPS + 1)
+        with pytest.raises(errors.InvalidArgumentError, match="guide"):
+            c.rollout(SCENE, FREE_START, FREE_GOAL, guide="astar")
 
 
 # --- nerfgrad eval-planning on a served scene --------------------------------------------------------

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+from nerfgrad.guide import FreeSpaceGrid
 from nerfgrad.occupancy.groundtruth import AnalyticTruth, Box, Sphere
 from nerfgrad.planning_eval import (EvalConfig, analytic_distance_and_gradient, demo_scene, evaluate_planning,
                                     ground_truth_check, main_eval_planning, sample_pairs, straight_line_clearance)
@@ -185,9 +186,11 @@ def test_evaluate_planning_on_an_analytic_scene(tmp_path):
     cfg = EvalConfig(pairs=24, seed=0, lo=(-1.0, -1.0, -1.0), hi=(1.0, 1.0, 1.0), max_steps=1500,
                      bench_robots=(1, 16), bench_steps=10, plots=3)
     occupied = np.random.default_rng(0).uniform(-0.5, 0.5, size=(200, 3))
+    grid = FreeSpaceGrid.build(lambda q: SMALL.signed_distance(q.astype(np.float64)), (-1.5,) * 3, (1.5,) * 3)
     rep = evaluate_planning(analytic_distance_and_gradient(SMALL), SMALL.signed_distance, occupied, P, cfg,
-                            out_dir=tmp_path, name="small", progress=False)
+                            out_dir=tmp_path, name="small", progress=False, guide_grid=grid)
     s = rep.summary
+    assert s["guide"] == "grid" and s["guide_paths_found"] == 24
     assert s["pairs"] == 24 and s["collisions"] == 0
     assert s["success_rate"] >= 0.8
     assert sum(s["status"].values()) == 24
@@ -202,7 +205,7 @@ def test_evaluate_planning_on_an_analytic_scene(tmp_path):
 
 def test_ground_truth_judge_counts_collisions_of_a_blind_policy():
     cfg = EvalConfig(pairs=12, seed=1, lo=(-1.0, -1.0, -1.0), hi=(1.0, 1.0, 1.0), crossing_fraction=1.0,
-                     max_steps=800, bench_robots=(1,), bench_steps=2)
+                     max_steps=800, bench_robots=(1,), bench_steps=2, guide="none")
     blind = P.replace({"obstacle_eta_rep": 0.0, "obstacle_eta_damp": 0.0})
     rep = evaluate_planning(analytic_distance_and_gradient(SMALL), SMALL.signed_distance, np.zeros((0, 3)), blind,
                             cfg, progress=False)

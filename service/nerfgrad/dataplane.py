@@ -9,6 +9,7 @@ Results are float32 numpy arrays in world units; gradients point away from obsta
 from __future__ import annotations
 
 import logging
+import threading
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
@@ -16,6 +17,7 @@ import numpy as np
 
 from .batching import BatchConfig, Batcher
 from .engine import Engine
+from .guide import FreeSpaceGrid, GuideConfig
 from .scene import Scene, SceneError, list_scenes, load_scene
 from .validation import Limits, NotFound, check_method, check_points, check_radii, check_scene_name
 
@@ -36,6 +38,8 @@ class GeometryService:
         self._batchers = {name: Batcher(Engine(s), batch) for name, s in self._scenes.items()}
         self.ready = False
         self._started = False
+        self._grids: dict[str, FreeSpaceGrid] = {}
+        self._grid_lock = threading.Lock()
 
     @classmethod
     def from_dir(cls, scenes_dir: str | Path, batch: BatchConfig = BatchConfig(), limits: Limits = Limits(),
@@ -116,6 +120,21 @@ class GeometryService:
         s = self.scene(name)
         pts = check_points(points, self.limits)
         return await self._batchers[s.name].gradient(pts, check_method(s, method))
+
+    def guide_grid(self, name: str) -> FreeSpaceGrid:
+        """The scene's free-space grid for guided rollouts (:mod:`nerfgrad.guide`), built on first
+        use from the engine's own distance (resolution^3 points, about a second here) and kept.
+        It is a pure function of the read-only scene, so replicas stay interchangeable. Called
+        from worker threads (rollouts run in one); the engine is safe to share between threads."""
+        s = self.scene(name)
+        with self._grid_lock:
+            grid = self._grids.get(s.name)
+            if grid is None:
+                engine = self._batchers[s.name].engine
+                grid = FreeSpaceGrid.build(lambda p: engine.esdf(p).numpy(), s.bounds.lo, s.bounds.hi, GuideConfig())
+                self._grids[s.name] = grid
+                log.info("built the guide grid of scene %s (%d^3 nodes)", s.name, grid.config.resolution)
+        return grid
 
     def stats(self) -> Mapping[str, dict[str, int]]:
         return {n: {"engine_calls": b.engine_calls, "requests": b.requests_done, "pending": b.pending}

@@ -29,6 +29,7 @@ import torch
 from tqdm import tqdm
 
 from .occupancy.groundtruth import AnalyticTruth, Box, Sphere
+from .guide import GUIDES, FreeSpaceGrid, GuideConfig, follower
 from .rmp import DistanceAndGradient, RmpParams, RolloutResult, rollout
 
 #: points (N,3) float64 world units -> ground-truth ESDF (N,), positive outside obstacles
@@ -57,6 +58,7 @@ class EvalConfig:
     bench_robots: tuple[int, ...] = (1, 1024)
     bench_steps: int = 100
     plots: int = 6
+    guide: str = "grid"  # "grid": follow a path on the served distance's grid (nerfgrad.guide); "none": pure RMP
 
 
 # ----------------------------------------------------------------------------------------------
@@ -239,7 +241,8 @@ def _percentiles(v: np.ndarray) -> dict[str, float]:
 def evaluate_planning(distance_and_gradient: DistanceAndGradient, signed_distance: SignedDistance,
                       occupied_points: np.ndarray, params: RmpParams = RmpParams(),
                       cfg: EvalConfig = EvalConfig(), out_dir: Path | str | None = None,
-                      name: str = "scene", progress: bool = True, command: str = "") -> PlanningReport:
+                      name: str = "scene", progress: bool = True, command: str = "",
+                      guide_grid: FreeSpaceGrid | None = None) -> PlanningReport:
     """Run cfg.pairs seeded start/goal pairs batched and judge them with the ground truth.
 
     A pair succeeds when its robot "reached" the goal and its sub-sampled path never came within
@@ -248,12 +251,17 @@ def evaluate_planning(distance_and_gradient: DistanceAndGradient, signed_distanc
     """
     torch.manual_seed(cfg.seed)
     starts, goals, crossing = sample_pairs(signed_distance, cfg)
+    if (cfg.guide == "grid") != (guide_grid is not None):
+        raise ValueError(f"guide {cfg.guide!r} needs {'a' if cfg.guide == 'grid' else 'no'} guide grid")
+    t_guide = time.perf_counter()
+    guide = follower(guide_grid, starts, goals)
+    t_guide = time.perf_counter() - t_guide
     bar = tqdm(total=cfg.max_steps, desc=f"rollout {name} ({len(starts)} robots)", disable=not progress, leave=False)
     t0 = time.perf_counter()
     res = rollout(distance_and_gradient, starts, goals, params, dt=params.dt, max_steps=cfg.max_steps,
                   tolerance=cfg.tolerance, speed_tolerance=cfg.speed_tolerance, stall_time=cfg.stall_time,
                   stall_progress=cfg.stall_progress, collision_distance=cfg.policy_collision_distance,
-                  collision_check=ground_truth_check(signed_distance, cfg),
+                  collision_check=ground_truth_check(signed_distance, cfg), guide=guide,
                   on_step=lambda t, n: (bar.update(1), bar.set_postfix(active=n)))
     wall = time.perf_counter() - t0
     bar.close()
@@ -281,6 +289,10 @@ def evaluate_planning(distance_and_gradient: DistanceAndGradient, signed_distanc
         "path_ratio_reached": _percentiles(ratio[success]),
         "steps_reached": _percentiles(res.steps.numpy()[success].astype(float)),
         "rollout_seconds": wall,
+        "guide": cfg.guide,
+        "guide_config": guide_grid.config.to_dict() if guide_grid is not None else None,
+        "guide_paths_found": (int(sum(g is not None for g in guide.paths)) if guide is not None else None),
+        "guide_seconds_per_pair": t_guide / len(starts) if guide is not None else None,
         "control_rate": bench,
         "machine": {"processor": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
                     "torch_threads": torch.get_num_threads()},
@@ -294,7 +306,8 @@ def evaluate_planning(distance_and_gradient: DistanceAndGradient, signed_distanc
     if out_dir is not None:
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
-        report.images = plot_trajectories(res, goals, occupied_points, crossing, success, out, name, cfg.plots)
+        report.images = plot_trajectories(res, goals, occupied_points, crossing, success, out, name, cfg.plots,
+                                          guide.paths if guide is not None else None)
         write_report(report, out)
     return report
 
@@ -309,7 +322,8 @@ def _config_dict(cfg: EvalConfig) -> dict:
 
 
 def plot_trajectories(res: RolloutResult, goals: np.ndarray, occupied_points: np.ndarray, crossing: np.ndarray,
-                      success: np.ndarray, out: Path, name: str, count: int) -> list[str]:
+                      success: np.ndarray, out: Path, name: str, count: int,
+                      paths: Sequence[np.ndarray | None] | None = None) -> list[str]:
     """3-D pictures of trajectories over the occupied points, coloured from start (purple) to
     goal (yellow) as in the paper's Figure 1: crossing successes first, then any failures
     (their goal is the star, where they stopped the cross)."""
@@ -334,6 +348,8 @@ def plot_trajectories(res: RolloutResult, goals: np.ndarray, occupied_points: np
         ax.scatter(tr[:, 0], tr[:, 1], tr[:, 2], s=2, c=col, depthshade=False)
         ax.scatter(*tr[0], s=60, c=[col[0]], marker="o", edgecolors="k")
         ax.scatter(*goals[int(i)], s=90, c=[col[-1]], marker="*", edgecolors="k")
+        if paths is not None and paths[int(i)] is not None:  # the guide's path, dashed
+            ax.plot(*paths[int(i)].T, "--", c="tab:green", lw=1)
         if not success[int(i)]:
             ax.scatter(*tr[-1], s=60, c="red", marker="x")
         ax.set_title(f"{name}: pair {int(i)}, {res.status[int(i)]}, {int(res.steps[int(i)])} steps", fontsize=9)
@@ -359,6 +375,12 @@ def write_report(report: PlanningReport, out: Path) -> tuple[Path, Path]:
              f"{s['pairs']} seeded start/goal pairs ({s['crossing_pairs']} whose straight line passes through the model), "
              "one batched rollout of the resolved RMP (goal attractor + obstacle avoidance), judged with the "
              "ground-truth ESDF along sub-sampled segments. Units: world units and seconds.", "",
+             (f"Guide: `grid` ({s['guide_paths_found']} of {s['pairs']} pairs got a path, "
+              f"{1e3 * s['guide_seconds_per_pair']:.0f} ms per pair): the goal attractor follows a shortest clear "
+              "path on a grid of the served distance (nerfgrad/guide.py; dashed green in the pictures), the "
+              "obstacle policy reacts to the served distance and gradient at every step as without it."
+              if s.get("guide") == "grid" else
+              "Guide: `none`: the pure reactive RMP of docs/rmp.md, the goal attractor pulling straight at the goal."), "",
              "| metric | value |", "|---|---|",
              f"| success rate (reached, no collision) | {s['success_rate']:.1%} |",
              f"| success rate, crossing pairs | {s['success_rate_crossing']:.1%} |",
@@ -409,6 +431,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="control steps timed for each of 1 and 1024 robots")
     p.add_argument("--params", default=None, help="JSON object of RMP parameter overrides, e.g. '{\"obstacle_r\": 0.25}'")
     p.add_argument("--plots", type=int, default=EvalConfig.plots, help="trajectory pictures to write")
+    p.add_argument("--guide", choices=GUIDES, default=EvalConfig.guide,
+                   help="grid: follow a shortest clear path on a grid of the served distance (default); "
+                        "none: the pure reactive RMP (report planning-<scene>-rmp-only.md)")
     p.add_argument("--out", default="reports", help="directory for the summary and pictures")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--no-progress", action="store_true")
@@ -427,7 +452,7 @@ def main_eval_planning(argv: Sequence[str] | None = None) -> int:
     except json.JSONDecodeError as e:
         p.error(f"--params is not JSON: {e}")
     cfg = EvalConfig(pairs=args.pairs, seed=args.seed, max_steps=args.max_steps, bench_steps=args.bench_steps,
-                     plots=args.plots)
+                     plots=args.plots, guide=args.guide)
     if args.analytic:
         name = "analytic"
         truth = demo_scene()
@@ -435,6 +460,8 @@ def main_eval_planning(argv: Sequence[str] | None = None) -> int:
         sd: SignedDistance = truth.signed_distance
         occupied = surface_points(sd, cfg.lo, cfg.hi, n=8000)
         params = RmpParams().replace(overrides)
+        bounds = ((-1.5,) * 3, (1.5,) * 3)
+        esdf = lambda p: truth.signed_distance(p.astype(np.float64))  # noqa: E731
     else:
         from .engine import Engine
         from .occupancy.pipeline import load_truth
@@ -454,9 +481,16 @@ def main_eval_planning(argv: Sequence[str] | None = None) -> int:
         cfg = replace(cfg, policy_collision_distance=collision_distance(scene))
         pad = 0.1  # keep starts and goals a little inside the box the head was trained on
         cfg = replace(cfg, lo=tuple(v + pad for v in scene.bounds.lo), hi=tuple(v - pad for v in scene.bounds.hi))
+        bounds = (scene.bounds.lo, scene.bounds.hi)
+        esdf = lambda p: engine.esdf(p).numpy()  # noqa: E731
+    grid = None
+    if cfg.guide == "grid":
+        grid = FreeSpaceGrid.build(esdf, *bounds, GuideConfig())
+    if cfg.guide == "none":
+        name = f"{name}-rmp-only"
     command = "nerfgrad eval-planning " + " ".join(sys.argv[1:] if argv is None else argv)  # as parse_args reads it
     rep = evaluate_planning(dg, sd, occupied, params, cfg, out_dir=args.out, name=name, progress=not args.no_progress,
-                            command=command)
+                            command=command, guide_grid=grid)
     s = rep.summary
     print(f"success {s['success_rate']:.1%} over {s['pairs']} pairs, {s['collisions']} collisions, "
           f"status {s['status']}; report in {Path(args.out) / f'planning-{name}.md'}")

@@ -27,6 +27,7 @@ import numpy as np
 import torch
 
 from .dataplane import GeometryService
+from .guide import GUIDES, follower
 from .rmp import RmpParams, RolloutResult, rmp_step, rollout
 from .scene import Scene
 from .validation import InvalidArgument, check_points
@@ -35,6 +36,7 @@ from .validation import InvalidArgument, check_points
 MAX_ROLLOUT_STEPS = 100_000
 DEFAULT_MAX_STEPS = 2000
 DEFAULT_TOLERANCE = 0.05  # world units
+DEFAULT_GUIDE = "grid"  # rollouts follow the scene's guide grid unless asked for the pure RMP
 
 
 def params_for(service: GeometryService, scene: str, overrides: Mapping[str, Any] | None) -> RmpParams:
@@ -180,7 +182,7 @@ def running_rollouts() -> int:
 
 async def plan(service: GeometryService, scene: str, start: Any, goal: Any, *, dt: float | None = None,
                max_steps: int | None = None, tolerance: float | None = None,
-               params: Mapping[str, Any] | None = None) -> RolloutResult:
+               params: Mapping[str, Any] | None = None, guide: str | None = None) -> RolloutResult:
     """A server-side rollout from ``start`` to ``goal`` (one robot), as REST /plan and gRPC Rollout.
 
     The rollout loop runs in a worker thread; each of its control steps asks the scene's batcher
@@ -188,6 +190,10 @@ async def plan(service: GeometryService, scene: str, start: Any, goal: Any, *, d
     caller is cancelled (client gone, deadline passed) the rollout stops at its next step.
     A bisection scene's distance bottoms out at its floor (:func:`collision_distance`, just above
     the smallest trained radius), so reaching that value counts as a collision.
+
+    ``guide``: "grid" (the default) lets the goal attractor follow a shortest clear path on the
+    scene's guide grid (:mod:`nerfgrad.guide`), which takes the robot around faces where the
+    pure RMP stalls; "none" is the pure reactive RMP of docs/rmp.md.
     """
     s = service.scene(scene)
     x0 = check_points(start, service.limits, "start")
@@ -198,6 +204,9 @@ async def plan(service: GeometryService, scene: str, start: Any, goal: Any, *, d
     if isinstance(steps, bool) or not isinstance(steps, int) or not 0 <= steps <= MAX_ROLLOUT_STEPS:
         raise InvalidArgument(f"'max_steps' must be an integer in 0..{MAX_ROLLOUT_STEPS}, got {steps!r}",
                               field="max_steps")
+    guide = DEFAULT_GUIDE if guide is None else guide
+    if guide not in GUIDES:
+        raise InvalidArgument(f"'guide' must be one of {list(GUIDES)}, got {guide!r}", field="guide")
     p = params_for(service, scene, params)
     collision = collision_distance(s)
     loop = asyncio.get_running_loop()
@@ -214,9 +223,10 @@ async def plan(service: GeometryService, scene: str, start: Any, goal: Any, *, d
         with _running_lock:
             _running += 1
         try:
+            fol = follower(service.guide_grid(scene), x0, g0) if guide == "grid" else None
             return rollout(distance_and_gradient, x0[0], g0[0], p, dt=dt, max_steps=steps,
                            tolerance=DEFAULT_TOLERANCE if tolerance is None else tolerance,
-                           collision_distance=collision)
+                           collision_distance=collision, guide=fol)
         finally:
             with _running_lock:
                 _running -= 1

@@ -270,6 +270,9 @@ DistanceAndGradient = Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]
 #: (segment starts (N,3), segment ends (N,3)) -> bool (N,): True where the segment hits an obstacle
 SegmentCheck = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
+#: ``(robot indices (n,), positions (n,3)) -> (attractor targets (n,3), remaining path length (n,))``
+Guide = Callable[[torch.Tensor, torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
+
 #: Terminal states of a robot, in the priority used when several hold at once.
 STATUSES = ("collided", "reached", "stalled", "max_steps")
 
@@ -330,6 +333,7 @@ def rollout(distance_and_gradient: DistanceAndGradient, start: object, goal: obj
             stall_progress: float = 0.01, collision_distance: float = 0.0, start_velocity: object | None = None,
             collision_check: SegmentCheck | None = None, record: bool = True,
             on_step: Callable[[int, int], object] | None = None,
+            guide: Guide | None = None,
             dtype: torch.dtype = torch.float32) -> RolloutResult:
     """Drive B point robots from ``start`` to ``goal`` with the resolved RMP, semi-implicit Euler:
     a = xdd(x, xd); xd += a dt; x += xd dt.
@@ -347,6 +351,10 @@ def rollout(distance_and_gradient: DistanceAndGradient, start: object, goal: obj
       - "max_steps": t == max_steps.
     A stopped robot is no longer integrated nor queried. ``on_step(t, robots_moving)`` is called
     after each step (e.g. to drive a progress bar: this module does no I/O itself).
+
+    ``guide`` (e.g. :class:`nerfgrad.guide.PathFollower`): per step, the goal attractor pulls at
+    the guide's target instead of the goal, and "stalled" watches the guide's remaining path
+    length instead of the straight distance to the goal. "reached" is always about the goal.
     """
     dt = params.dt if dt is None else dt
     for name, v, ok in (("dt", dt, dt is not None and dt > 0), ("tolerance", tolerance, tolerance > 0),
@@ -371,7 +379,7 @@ def rollout(distance_and_gradient: DistanceAndGradient, start: object, goal: obj
     code = torch.full((B,), -1, dtype=torch.long)
     min_clear = torch.full((B,), math.inf, dtype=dtype)
     path_len = torch.zeros(B, dtype=dtype)
-    best = torch.linalg.vector_norm(x - g_all, dim=-1)
+    best = torch.full((B,), math.inf, dtype=dtype) if guide is not None else torch.linalg.vector_norm(x - g_all, dim=-1)
     last_progress = torch.zeros(B, dtype=torch.long)
     hit = torch.zeros(B, dtype=torch.bool)
     hist_x: list[torch.Tensor] = []
@@ -404,8 +412,12 @@ def rollout(distance_and_gradient: DistanceAndGradient, start: object, goal: obj
             hist_d.append(frame_d)
         min_clear[idx] = torch.minimum(min_clear[idx], d)
         gdist = torch.linalg.vector_norm(xa - ga, dim=-1)
-        improved = gdist < best[idx] - stall_progress
-        best[idx] = torch.where(improved, gdist, best[idx])
+        if guide is not None:
+            target, togo = guide(idx, xa)
+        else:
+            target, togo = ga, gdist
+        improved = togo < best[idx] - stall_progress
+        best[idx] = torch.where(improved, togo, best[idx])
         last_progress[idx] = torch.where(improved, torch.full_like(last_progress[idx], t), last_progress[idx])
         collided = (d <= collision_distance) | hit[idx]
         reached = (gdist < tolerance) & (torch.linalg.vector_norm(va, dim=-1) < speed_tolerance)
@@ -424,7 +436,7 @@ def rollout(distance_and_gradient: DistanceAndGradient, start: object, goal: obj
         if ig.numel() == 0:
             continue
         xg, vg = xa[go], va[go]
-        a, _ = rmp_step(xg, vg, ga[go], d[go], grad[go], params)
+        a, _ = rmp_step(xg, vg, target[go], d[go], grad[go], params)
         v_new = vg + a * dt
         x_new = xg + v_new * dt
         if record:

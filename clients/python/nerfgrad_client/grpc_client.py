@@ -125,8 +125,10 @@ def _rmp_result(r: pb.RmpStepResponse) -> RmpResult:
 
 
 def _rollout_request(scene: str, start: Any, goal: Any, dt: float | None, max_steps: int | None,
-                     tolerance: float | None, params: Mapping[str, float] | None) -> pb.RolloutRequest:
-    req = pb.RolloutRequest(scene=scene, start=vec3(start), goal=vec3(goal), params=_params(params))
+                     tolerance: float | None, params: Mapping[str, float] | None,
+                     guide: str | None = None) -> pb.RolloutRequest:
+    req = pb.RolloutRequest(scene=scene, start=vec3(start), goal=vec3(goal), params=_params(params),
+                            guide=guide or "")
     if dt is not None:
         req.dt = float(dt)
     if max_steps is not None:
@@ -329,9 +331,10 @@ class GrpcClient:
 
     def rollout(self, scene: str, start: Any, goal: Any, *, dt: float | None = None,
                 max_steps: int | None = None, tolerance: float | None = None,
-                params: Mapping[str, float] | None = None, timeout: float | None = None) -> Rollout:
+                params: Mapping[str, float] | None = None, guide: str | None = None,
+                timeout: float | None = None) -> Rollout:
         """A server-side rollout (REST POST /plan): the whole trajectory and how it ended."""
-        req = _rollout_request(scene, start, goal, dt, max_steps, tolerance, params)
+        req = _rollout_request(scene, start, goal, dt, max_steps, tolerance, params, guide)
         deadline = self.timeout if timeout is None else timeout
 
         def once() -> Rollout:
@@ -520,8 +523,9 @@ class AsyncGrpcClient:
 
     async def rollout(self, scene: str, start: Any, goal: Any, *, dt: float | None = None,
                       max_steps: int | None = None, tolerance: float | None = None,
-                      params: Mapping[str, float] | None = None, timeout: float | None = None) -> Rollout:
-        req = _rollout_request(scene, start, goal, dt, max_steps, tolerance, params)
+                      params: Mapping[str, float] | None = None, guide: str | None = None,
+                      timeout: float | None = None) -> Rollout:
+        req = _rollout_request(scene, start, goal, dt, max_steps, tolerance, params, guide)
         deadline = self.timeout if timeout is None else timeout
 
         async def once() -> Rollout:

@@ -103,9 +103,9 @@ class _Rest:
 
     @staticmethod
     def plan(start: Any, goal: Any, dt: float | None, max_steps: int | None, tolerance: float | None,
-             params: Mapping[str, float] | None) -> dict:
+             params: Mapping[str, float] | None, guide: str | None = None) -> dict:
         body: dict[str, Any] = {"start": _array(start, "start"), "goal": _array(goal, "goal")}
-        for k, v in (("dt", dt), ("max_steps", max_steps), ("tolerance", tolerance)):
+        for k, v in (("dt", dt), ("max_steps", max_steps), ("tolerance", tolerance), ("guide", guide)):
             if v is not None:
                 body[k] = v
         if params:
@@ -265,9 +265,10 @@ class Client:
 
     def rollout(self, scene: str, start: Any, goal: Any, *, dt: float | None = None,
                 max_steps: int | None = None, tolerance: float | None = None,
-                params: Mapping[str, float] | None = None, timeout: float | None = None) -> Rollout:
+                params: Mapping[str, float] | None = None, guide: str | None = None,
+                timeout: float | None = None) -> Rollout:
         """A server-side rollout (POST /scenes/{scene}/plan)."""
-        body = _Rest.plan(start, goal, dt, max_steps, tolerance, params)
+        body = _Rest.plan(start, goal, dt, max_steps, tolerance, params, guide)
         return _Rest.rollout(self._call("POST", f"/scenes/{scene}/plan", body, timeout))
 
     def close(self) -> None:
@@ -341,8 +342,9 @@ class AsyncClient:
 
     async def rollout(self, scene: str, start: Any, goal: Any, *, dt: float | None = None,
                       max_steps: int | None = None, tolerance: float | None = None,
-                      params: Mapping[str, float] | None = None, timeout: float | None = None) -> Rollout:
-        body = _Rest.plan(start, goal, dt, max_steps, tolerance, params)
+                      params: Mapping[str, float] | None = None, guide: str | None = None,
+                      timeout: float | None = None) -> Rollout:
+        body = _Rest.plan(start, goal, dt, max_steps, tolerance, params, guide)
         return _Rest.rollout(await self._call("POST", f"/scenes/{scene}/plan", body, timeout))
 
     async def aclose(self) -> None:

@@ -264,7 +264,8 @@ class GeometryServicer(pb_grpc.GeometryServicer):
                 dt=request.dt if request.HasField("dt") else None,
                 max_steps=request.max_steps if request.HasField("max_steps") else None,
                 tolerance=request.tolerance if request.HasField("tolerance") else None,
-                params=params_dict(request.params) if request.HasField("params") else None)
+                params=params_dict(request.params) if request.HasField("params") else None,
+                guide=request.guide or None)
             tr = r.trajectory(0)
             n = tr["positions"].shape[0]
             for a in range(0, n, ROLLOUT_CHUNK):

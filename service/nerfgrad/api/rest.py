@@ -397,7 +397,7 @@ def create_app(service: GeometryService, *, own_lifecycle: bool = True) -> FastA
     async def plan(scene: str, request: Request) -> Response:
         req = PlanRequest.model_validate_json(await _json_only(request))
         r = await policy.plan(service, scene, [req.start], [req.goal], dt=req.dt, max_steps=req.max_steps,
-                              tolerance=req.tolerance, params=req.params)
+                              tolerance=req.tolerance, params=req.params, guide=req.guide)
         tr = r.trajectory(0)
         return _json_object({"status": r.status[0], "positions": tr["positions"], "velocities": tr["velocities"],
                              "accelerations": tr["accelerations"], "distance": tr["distance"],

@@ -8,7 +8,7 @@ gradient points away from obstacles (along -dlambda/dx, the direction in which t
 
 from __future__ import annotations
 
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, WithJsonSchema
 
@@ -212,6 +212,11 @@ class PlanRequest(_Request):
     tolerance: float | None = Field(None, description="Goal tolerance, world units, > 0. Default 0.05.",
                                     examples=[0.05])
     params: RmpParamsOverrides = Field(None)
+    guide: Literal["grid", "none"] | None = Field(
+        None, description="'grid' (default): the goal attractor follows a shortest clear path on a grid of the "
+                          "scene's own distance, around faces where the pure RMP would stall; the obstacle policy "
+                          "still reacts to the distance and gradient at every step. 'none': the pure reactive RMP.",
+        examples=["grid"])
 
     model_config = ConfigDict(json_schema_extra={"examples": [
         {"start": _EX_POS, "goal": _EX_GOAL},

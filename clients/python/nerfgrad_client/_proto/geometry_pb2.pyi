@@ -200,7 +200,7 @@ class PlanResponse(_message.Message):
     def __init__(self, acceleration: _Optional[_Union[Vec3, _Mapping]] = ..., distance: _Optional[float] = ..., gradient: _Optional[_Union[Vec3, _Mapping]] = ..., seq: _Optional[int] = ...) -> None: ...
 
 class RolloutRequest(_message.Message):
-    __slots__ = ("scene", "start", "goal", "dt", "max_steps", "tolerance", "params")
+    __slots__ = ("scene", "start", "goal", "dt", "max_steps", "tolerance", "params", "guide")
     SCENE_FIELD_NUMBER: _ClassVar[int]
     START_FIELD_NUMBER: _ClassVar[int]
     GOAL_FIELD_NUMBER: _ClassVar[int]
@@ -208,6 +208,7 @@ class RolloutRequest(_message.Message):
     MAX_STEPS_FIELD_NUMBER: _ClassVar[int]
     TOLERANCE_FIELD_NUMBER: _ClassVar[int]
     PARAMS_FIELD_NUMBER: _ClassVar[int]
+    GUIDE_FIELD_NUMBER: _ClassVar[int]
     scene: str
     start: Vec3
     goal: Vec3
@@ -215,7 +216,8 @@ class RolloutRequest(_message.Message):
     max_steps: int
     tolerance: float
     params: RmpParams
-    def __init__(self, scene: _Optional[str] = ..., start: _Optional[_Union[Vec3, _Mapping]] = ..., goal: _Optional[_Union[Vec3, _Mapping]] = ..., dt: _Optional[float] = ..., max_steps: _Optional[int] = ..., tolerance: _Optional[float] = ..., params: _Optional[_Union[RmpParams, _Mapping]] = ...) -> None: ...
+    guide: str
+    def __init__(self, scene: _Optional[str] = ..., start: _Optional[_Union[Vec3, _Mapping]] = ..., goal: _Optional[_Union[Vec3, _Mapping]] = ..., dt: _Optional[float] = ..., max_steps: _Optional[int] = ..., tolerance: _Optional[float] = ..., params: _Optional[_Union[RmpParams, _Mapping]] = ..., guide: _Optional[str] = ...) -> None: ...
 
 class RolloutResponse(_message.Message):
     __slots__ = ("chunk", "summary")

@@ -1,0 +1,231 @@
+"""Global guidance for RMP rollouts: a shortest clear path through the scene's free space, on a
+coarse grid of the served distance, that the goal attractor then follows by pure pursuit.
+
+Why: the RMP of docs/rmp.md is purely reactive. Its goal attractor pulls straight at the goal
+and its obstacle term pushes along the distance gradient, so a robot whose goal lies behind a
+large face (the Lego model's base slab, its blade) comes to rest against it: a local minimum
+that no tuning removes (reports/planning-lego.md: every pure-RMP failure is such a stall). A
+guide replaces the attractor's target by a point a little ahead along a path that goes around
+the obstacle; the obstacle policy, the metric, the resolve and the per-step distance and
+gradient are unchanged, so the robot still reacts to the served geometry at every step.
+
+The grid is built once per scene from the engine's own distance (no other map): node distances
+on a ``resolution``^3 lattice over the scene bounds. Nodes closer than ``clearance`` to an
+obstacle are blocked; a 26-connected edge costs its length times 1 + ``clearance_weight`` *
+(the shortfall of its clearance below ``preferred_clearance``, relative), so paths keep away
+from surfaces where they can. Dijkstra (scipy.sparse.csgraph) gives the path, and a greedy
+shortcut pass (each vertex joined to the farthest later one whose straight segment stays
+``clearance`` clear, by trilinear interpolation of the grid) straightens it. Units: world units.
+A pair with no clear path (start or goal enclosed) gets no guide: the rollout then pulls at the
+goal directly, as without guidance.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from typing import Callable, Sequence
+
+import numpy as np
+import torch
+from scipy import ndimage, sparse
+from scipy.sparse import csgraph
+
+#: ``points (N,3) float32 numpy -> distance (N,)``, world units: the served esdf.
+DistanceFn = Callable[[np.ndarray], np.ndarray]
+
+GUIDES = ("grid", "none")
+
+
+@dataclass(frozen=True)
+class GuideConfig:
+    """resolution: grid nodes per axis over the scene bounds. clearance: the least distance
+    (world units) of a grid node and of a shortcut segment. preferred_clearance and
+    clearance_weight: how much an edge closer than preferred_clearance costs extra. lookahead:
+    how far ahead along the path (world units) the attractor's target runs."""
+
+    resolution: int = 48
+    clearance: float = 0.1
+    preferred_clearance: float = 0.25
+    clearance_weight: float = 4.0
+    lookahead: float = 0.3
+
+    def __post_init__(self) -> None:
+        if self.resolution < 4 or not 0 < self.clearance <= self.preferred_clearance or self.clearance_weight < 0 \
+                or self.lookahead <= 0:
+            raise ValueError(f"invalid guide config {self}")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+_OFFSETS = np.array([(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)
+                     if (i, j, k) > (0, 0, 0)])  # 13: one of each opposite pair
+
+
+class FreeSpaceGrid:
+    """The served distance sampled on a lattice over the scene bounds, and paths through it."""
+
+    def __init__(self, lo: Sequence[float], hi: Sequence[float], distance: np.ndarray,
+                 config: GuideConfig = GuideConfig()) -> None:
+        self.lo, self.hi = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
+        self.config = config
+        self.distance = np.asarray(distance, dtype=np.float32)
+        n = self.distance.shape
+        if len(n) != 3 or min(n) < 2:
+            raise ValueError(f"grid distance must be a 3-D array, got shape {n}")
+        self.step = (self.hi - self.lo) / (np.asarray(n) - 1)
+        self.free = self.distance >= config.clearance
+        self._graph = self._build_graph()
+        self._nodes = self.nodes()
+        self._free_ids = np.flatnonzero(self.free.reshape(-1))
+
+    @staticmethod
+    def build(esdf: DistanceFn, lo: Sequence[float], hi: Sequence[float],
+              config: GuideConfig = GuideConfig()) -> "FreeSpaceGrid":
+        """Sample ``esdf`` at every node (one call of resolution^3 points)."""
+        n = config.resolution
+        axes = [np.linspace(a, b, n) for a, b in zip(lo, hi)]
+        pts = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3).astype(np.float32)
+        return FreeSpaceGrid(lo, hi, np.asarray(esdf(pts), dtype=np.float32).reshape(n, n, n), config)
+
+    def nodes(self) -> np.ndarray:
+        n = self.distance.shape
+        idx = np.stack(np.meshgrid(*[np.arange(k) for k in n], indexing="ij"), -1).reshape(-1, 3)
+        return self.lo + idx * self.step
+
+    def _build_graph(self) -> sparse.csr_matrix:
+        cfg, n = self.config, self.distance.shape
+        ids = np.arange(self.distance.size).reshape(n)
+        rows, cols, weights = [], [], []
+        for off in _OFFSETS:
+            a = tuple(slice(max(0, -o), k - max(0, o)) for o, k in zip(off, n))
+            b = tuple(slice(max(0, o), k - max(0, -o)) for o, k in zip(off, n))
+            ok = self.free[a] & self.free[b]
+            clear = np.minimum(self.distance[a], self.distance[b])[ok]
+            length = float(np.linalg.norm(off * self.step))
+            short = np.clip((cfg.preferred_clearance - clear) / cfg.preferred_clearance, 0, None)
+            rows.append(ids[a][ok])
+            cols.append(ids[b][ok])
+            weights.append(length * (1 + cfg.clearance_weight * short))
+        N = self.distance.size
+        return sparse.csr_matrix((np.concatenate(weights), (np.concatenate(rows), np.concatenate(cols))), shape=(N, N))
+
+    def interpolate(self, points: np.ndarray) -> np.ndarray:
+        """Trilinear interpolation of the grid distance at world points (M,3)."""
+        coords = ((np.asarray(points, dtype=np.float64) - self.lo) / self.step).T
+        return ndimage.map_coordinates(self.distance, coords, order=1, mode="nearest")
+
+    def _nearest_free(self, p: np.ndarray, nodes: np.ndarray, free_ids: np.ndarray) -> int:
+        return int(free_ids[np.argmin(((nodes[free_ids] - p) ** 2).sum(-1))])
+
+    def path(self, start: Sequence[float], goal: Sequence[float]) -> np.ndarray | None:
+        """A clear polyline (K,3) from ``start`` to ``goal``, world units, or None if the grid
+        has no free path between the free nodes nearest to them."""
+        start, goal = np.asarray(start, dtype=np.float64), np.asarray(goal, dtype=np.float64)
+        nodes, free_ids = self._nodes, self._free_ids
+        if free_ids.size == 0:
+            return None
+        s, g = self._nearest_free(start, nodes, free_ids), self._nearest_free(goal, nodes, free_ids)
+        dist, pred = csgraph.dijkstra(self._graph, directed=False, indices=s, return_predecessors=True)
+        if not math.isfinite(dist[g]):
+            return None
+        chain = [g]
+        while chain[-1] != s:
+            chain.append(int(pred[chain[-1]]))
+        pts = np.concatenate([start[None], nodes[chain[::-1]], goal[None]])
+        return self._shortcut(pts)
+
+    def _shortcut(self, pts: np.ndarray) -> np.ndarray:
+        """Greedy: from each kept vertex, jump to the farthest later vertex in clear sight."""
+        h = float(self.step.min()) / 2
+        out, i = [pts[0]], 0
+        while i < len(pts) - 1:
+            cand = np.arange(len(pts) - 1, i, -1)
+            seg = pts[cand] - pts[i]
+            m = max(2, int(np.ceil(np.linalg.norm(seg, axis=1).max() / h)) + 1)
+            t = np.linspace(0, 1, m)
+            samples = pts[i] + t[None, :, None] * seg[:, None, :]  # (C, m, 3)
+            clear = self.interpolate(samples.reshape(-1, 3)).reshape(len(cand), m)
+            # the segment's own ends may sit closer (the start and goal are the robot's own)
+            ok = (clear[:, 1:-1] >= self.config.clearance).all(1) if m > 2 else np.ones(len(cand), bool)
+            j = int(cand[np.argmax(ok)]) if ok.any() else i + 1
+            out.append(pts[j])
+            i = j
+        return np.asarray(out)
+
+
+class PathFollower:
+    """Pure pursuit along one polyline per robot: the attractor's target is the point
+    ``lookahead`` ahead (in arc length) of the robot's progress along its path.
+
+    Progress only moves forward: each step it becomes the arc length of the path point nearest
+    the robot within [progress, progress + 2 lookahead] (so a path that passes near itself
+    cannot make a robot skip ahead). A robot without a path
+    (None) is pulled at its goal directly. ``remaining`` (path length still ahead, plus the
+    robot's offset from the path) is what stall detection watches instead of the straight
+    distance to the goal, which may grow while a robot goes around an obstacle.
+    """
+
+    def __init__(self, paths: Sequence[np.ndarray | None], goals: np.ndarray, lookahead: float,
+                 dtype: torch.dtype = torch.float32) -> None:
+        goals = np.asarray(goals, dtype=np.float64).reshape(-1, 3)
+        self.paths = list(paths)
+        polys = [p if p is not None and len(p) >= 2 else np.stack([g, g]) for p, g in zip(paths, goals)]
+        K = max(len(p) for p in polys)
+        padded = np.stack([np.concatenate([p, np.repeat(p[-1:], K - len(p), 0)]) for p in polys])
+        self.vertices = torch.as_tensor(padded, dtype=torch.float64)  # (B, K, 3)
+        seg = self.vertices[:, 1:] - self.vertices[:, :-1]
+        self.seg_len = torch.linalg.vector_norm(seg, dim=-1)  # (B, K-1)
+        self.arc = torch.cat((torch.zeros(len(polys), 1, dtype=torch.float64), self.seg_len.cumsum(1)), 1)  # (B, K)
+        self.total = self.arc[:, -1]
+        self.progress = torch.zeros(len(polys), dtype=torch.float64)
+        self.lookahead, self.dtype = float(lookahead), dtype
+
+    def _point_at(self, idx: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+        arc, v = self.arc[idx], self.vertices[idx]
+        s = torch.minimum(s, self.total[idx])
+        k = torch.clamp(torch.searchsorted(arc, s[:, None], right=True).squeeze(1) - 1, 0, arc.shape[1] - 2)
+        a0 = arc.gather(1, k[:, None]).squeeze(1)
+        L = self.seg_len[idx].gather(1, k[:, None]).squeeze(1)
+        u = torch.where(L > 0, (s - a0) / torch.where(L > 0, L, torch.ones_like(L)), torch.zeros_like(L)).clamp(0, 1)
+        p0 = v.gather(1, k[:, None, None].expand(-1, 1, 3)).squeeze(1)
+        p1 = v.gather(1, (k + 1)[:, None, None].expand(-1, 1, 3)).squeeze(1)
+        return p0 + u[:, None] * (p1 - p0)
+
+    def __call__(self, idx: torch.Tensor, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(targets (n,3), remaining (n,)) for robots ``idx`` at positions x (n,3)."""
+        xd = x.to(torch.float64)
+        v = self.vertices[idx]
+        p0, d = v[:, :-1], v[:, 1:] - v[:, :-1]
+        L, a0 = self.seg_len[idx], self.arc[idx, :-1]
+        s_now = self.progress[idx][:, None]
+        # the part of each segment inside the search window [progress, progress + 2 lookahead]
+        u_lo = ((s_now - a0) / torch.where(L > 0, L, torch.ones_like(L))).clamp(0, 1)
+        u_hi = ((s_now + 2 * self.lookahead - a0) / torch.where(L > 0, L, torch.ones_like(L))).clamp(0, 1)
+        inside = (a0 + L >= s_now - 1e-9) & (a0 <= s_now + 2 * self.lookahead)
+        L2 = (d * d).sum(-1)
+        u = torch.where(L2 > 0, ((xd[:, None] - p0) * d).sum(-1) / torch.where(L2 > 0, L2, torch.ones_like(L2)),
+                        torch.zeros_like(L2))
+        u = torch.minimum(torch.maximum(u, u_lo), u_hi)
+        off = torch.linalg.vector_norm(xd[:, None] - (p0 + u[..., None] * d), dim=-1)  # (n, K-1)
+        off = torch.where(inside, off, torch.full_like(off, math.inf))
+        best = off.argmin(1)
+        has = torch.isfinite(off.gather(1, best[:, None]).squeeze(1))
+        s_best = (a0 + u * L).gather(1, best[:, None]).squeeze(1)
+        s_new = torch.where(has, torch.maximum(s_now[:, 0], s_best), s_now[:, 0])
+        self.progress[idx] = s_new
+        target = self._point_at(idx, s_new + self.lookahead)
+        offset = torch.where(has, off.gather(1, best[:, None]).squeeze(1), torch.linalg.vector_norm(xd - target, dim=-1))
+        remaining = (self.total[idx] - s_new) + offset
+        return target.to(self.dtype), remaining.to(self.dtype)
+
+
+def follower(grid: FreeSpaceGrid | None, starts: np.ndarray, goals: np.ndarray,
+             dtype: torch.dtype = torch.float32) -> PathFollower | None:
+    """A :class:`PathFollower` over the grid's paths for B start/goal pairs (None without a grid)."""
+    if grid is None:
+        return None
+    starts, goals = np.asarray(starts, dtype=np.float64).reshape(-1, 3), np.asarray(goals, dtype=np.float64).reshape(-1, 3)
+    paths = [grid.path(s, g) for s, g in zip(starts, goals)]
+    return PathFollower(paths, goals, grid.config.lookahead, dtype)
