@@ -16,8 +16,13 @@ Roofline: for each query, the matrix products it cannot avoid, each timed alone 
   implicit-function gradient, plus the backward pass's input-gradient products (batch x out) by
   (out x in) of every layer.
 
+Two rooflines, both printed: the **layer-shape** one times the network's own layer shapes (l_add's
+first layer as its whole [trunk, l_ir] -> hidden product at every radius, as issue 2 defines the
+roofline), the **split-head** one only the products the engine cannot avoid (that layer's trunk
+half once per query, its radius half per radius; stricter, see :func:`roofline_products`).
 ratio = roofline time / engine time (1.0 would mean no cost beyond those matmuls: no encoding,
-activations, concatenations, bisection bookkeeping or per-op overhead). Not run in CI. Timings
+activations, bisection bookkeeping or per-op overhead; above 1 the engine avoids work, or keeps
+in cache what a lone large matmul streams through memory). Not run in CI. Timings
 depend on the machine and what else runs on it: say which.
 """
 
@@ -69,7 +74,7 @@ def layer_shapes(scene: Scene) -> tuple[list[tuple[int, int]], tuple[int, int], 
     return trunk, (a, first.out_features), per_radius
 
 
-def roofline_products(scene: Scene, kind: str, method: str) -> dict[tuple[int, int], int]:
+def roofline_products(scene: Scene, kind: str, method: str, split: bool = True) -> dict[tuple[int, int], int]:
     """(in, out) -> how many (batch x in) @ (in x out) products the query cannot avoid.
 
     The trunk and the trunk half of l_add's first layer once; the per-radius layers once per
@@ -79,6 +84,11 @@ def roofline_products(scene: Scene, kind: str, method: str) -> dict[tuple[int, i
     (out x in), for every layer.
     """
     trunk, left, per_radius = layer_shapes(scene)
+    if not split:  # the network's own layer shapes: l_add's first layer whole, once per radius
+        per_radius = [per_radius[0], (left[0] + per_radius[1][0], left[1])] + per_radius[2:]
+        left_once: list[tuple[int, int]] = []
+    else:
+        left_once = [left]
     count: dict[tuple[int, int], int] = {}
 
     def add(shapes: list[tuple[int, int]], times: int = 1) -> None:
@@ -86,12 +96,12 @@ def roofline_products(scene: Scene, kind: str, method: str) -> dict[tuple[int, i
             count[s] = count.get(s, 0) + times
 
     steps = scene.distance.bisection_steps
-    add(trunk + [left])
+    add(trunk + left_once)
     add(per_radius, 1 if kind == "occupancy" or method == "logit" else steps)
     if kind == "gradient":
         if method == "bisection":
             add(per_radius)  # the head at r*, which the implicit-function gradient differentiates
-        add([(o, i) for i, o in trunk + [left] + per_radius])  # backward: input gradients
+        add([(o, i) for i, o in trunk + left_once + per_radius])  # backward: input gradients
     return count
 
 
@@ -139,15 +149,18 @@ def main(argv: list[str] | None = None) -> int:
         mats = {}
         for kind, fn in queries.items():
             t_engine = _timeit(lambda: fn(x), a.seconds)
-            products = roofline_products(scene, kind, method)
-            t_roof = 0.0
-            for (i, o), times in products.items():
-                if (i, o) not in mats:
-                    m1, m2 = torch.randn(b, i), torch.randn(i, o)
-                    mats[(i, o)] = _timeit(lambda: torch.matmul(m1, m2), a.seconds / 4)
-                t_roof += times * mats[(i, o)]
+            t_roof = {}
+            for split in (True, False):
+                t_roof[split] = 0.0
+                for (i, o), times in roofline_products(scene, kind, method, split).items():
+                    if (i, o) not in mats:
+                        m1, m2 = torch.randn(b, i), torch.randn(i, o)
+                        mats[(i, o)] = _timeit(lambda: torch.matmul(m1, m2), a.seconds / 4)
+                    t_roof[split] += times * mats[(i, o)]
             rows.append({"kind": kind, "batch": b, "points_per_s": b / t_engine, "ms": 1e3 * t_engine,
-                         "roofline_points_per_s": b / t_roof, "ratio": t_roof / t_engine})
+                         "roofline_points_per_s": b / t_roof[True], "ratio": t_roof[True] / t_engine,
+                         "layer_roofline_points_per_s": b / t_roof[False],
+                         "layer_ratio": t_roof[False] / t_engine})
             bar.update(1)
     bar.close()
 
@@ -155,10 +168,12 @@ def main(argv: list[str] | None = None) -> int:
            f"scene '{name}' (k={scene.k}, width {scene.nerf_config.width}, head {list(scene.head_config.add_hidden)}, "
            f"distance {method}" + (f", {scene.distance.bisection_steps} bisection steps)" if method == "bisection" else ")"))
     print(f"\n{env}\n")
-    print("| query | batch | ms / call | points/s | matmul roofline points/s | ratio |")
-    print("|---|---:|---:|---:|---:|---:|")
+    print("| query | batch | ms / call | points/s | layer-shape roofline points/s | ratio | "
+          "split-head roofline points/s | ratio |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|")
     for r in rows:
         print(f"| {r['kind']} | {r['batch']} | {r['ms']:.3f} | {r['points_per_s']:,.0f} | "
+              f"{r['layer_roofline_points_per_s']:,.0f} | {r['layer_ratio']:.2f} | "
               f"{r['roofline_points_per_s']:,.0f} | {r['ratio']:.2f} |")
     if a.out:
         a.out.write_text(json.dumps({"environment": env, "rows": rows}, indent=2) + "\n")

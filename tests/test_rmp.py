@@ -172,3 +172,15 @@ def test_params_from_dict_requires_every_key_and_an_object():
         RmpParams.from_dict(d)
     with pytest.raises(RmpInputError, match="JSON object"):
         RmpParams.from_dict([1, 2])  # type: ignore[arg-type]
+
+
+def test_goal_metric_blends_from_far_weight_to_near_weight():
+    p = RmpParams().replace({"goal_weight": 1.0, "goal_weight_near": 20.0, "goal_sigma": 0.1})
+    goal = torch.zeros(1, 3)
+    for dist, want in ((0.0, 20.0), (0.1, 1.0 + 19.0 * math.exp(-0.5)), (2.0, 1.0)):
+        _, A = goal_policy(torch.tensor([[dist, 0.0, 0.0]]), torch.zeros(1, 3), goal, p)
+        assert torch.allclose(A[0], want * torch.eye(3), atol=1e-5), (dist, A[0])
+    # equal weights: rmp.md's constant metric
+    flat = p.replace({"goal_weight_near": 1.0})
+    _, A = goal_policy(torch.zeros(1, 3), torch.zeros(1, 3), goal, flat)
+    assert torch.allclose(A[0], torch.eye(3))

@@ -128,7 +128,10 @@ RMP_PARAM_DOCS: dict[str, str] = {
                   "(f_goal = goal_alpha s(goal - x) - goal_beta xd).",
     "goal_beta": "1/s, >= 0: velocity damping of the attractor; cruise speed is goal_alpha/goal_beta.",
     "goal_c": "units, > 0: soft-normalisation scale of the attractor; its pull fades within ~goal_c ln2 of the goal.",
-    "goal_weight": "dimensionless, >= 0: the attractor's metric A_goal = goal_weight I (its say in resolve).",
+    "goal_weight": "dimensionless, >= 0: the attractor's metric A_goal = w I (its say in resolve), w far from the goal.",
+    "goal_weight_near": "dimensionless, >= 0: w at the goal itself; w = goal_weight + (goal_weight_near - "
+                        "goal_weight) exp(-|goal - x|^2 / (2 goal_sigma^2)).",
+    "goal_sigma": "units, > 0: the width of that blend.",
     "obstacle_eta_rep": "units/s^2, >= 0: repulsion at contact, alpha_rep(d) = eta_rep exp(-d/nu_rep).",
     "obstacle_nu_rep": "units, > 0: decay length of the repulsion.",
     "obstacle_eta_damp": "1/units, >= 0: damping gain, alpha_damp(d) = eta_damp / (d/nu_damp + eps_damp); it brakes "

@@ -110,7 +110,7 @@ class GradientResponse(_message.Message):
     def __init__(self, distance: _Optional[bytes] = ..., gradient: _Optional[bytes] = ...) -> None: ...
 
 class RmpParams(_message.Message):
-    __slots__ = ("goal_alpha", "goal_beta", "goal_c", "goal_weight", "obstacle_eta_rep", "obstacle_nu_rep", "obstacle_eta_damp", "obstacle_nu_damp", "obstacle_eps_damp", "obstacle_c", "obstacle_r", "dt")
+    __slots__ = ("goal_alpha", "goal_beta", "goal_c", "goal_weight", "obstacle_eta_rep", "obstacle_nu_rep", "obstacle_eta_damp", "obstacle_nu_damp", "obstacle_eps_damp", "obstacle_c", "obstacle_r", "dt", "goal_weight_near", "goal_sigma")
     GOAL_ALPHA_FIELD_NUMBER: _ClassVar[int]
     GOAL_BETA_FIELD_NUMBER: _ClassVar[int]
     GOAL_C_FIELD_NUMBER: _ClassVar[int]
@@ -123,6 +123,8 @@ class RmpParams(_message.Message):
     OBSTACLE_C_FIELD_NUMBER: _ClassVar[int]
     OBSTACLE_R_FIELD_NUMBER: _ClassVar[int]
     DT_FIELD_NUMBER: _ClassVar[int]
+    GOAL_WEIGHT_NEAR_FIELD_NUMBER: _ClassVar[int]
+    GOAL_SIGMA_FIELD_NUMBER: _ClassVar[int]
     goal_alpha: float
     goal_beta: float
     goal_c: float
@@ -135,7 +137,9 @@ class RmpParams(_message.Message):
     obstacle_c: float
     obstacle_r: float
     dt: float
-    def __init__(self, goal_alpha: _Optional[float] = ..., goal_beta: _Optional[float] = ..., goal_c: _Optional[float] = ..., goal_weight: _Optional[float] = ..., obstacle_eta_rep: _Optional[float] = ..., obstacle_nu_rep: _Optional[float] = ..., obstacle_eta_damp: _Optional[float] = ..., obstacle_nu_damp: _Optional[float] = ..., obstacle_eps_damp: _Optional[float] = ..., obstacle_c: _Optional[float] = ..., obstacle_r: _Optional[float] = ..., dt: _Optional[float] = ...) -> None: ...
+    goal_weight_near: float
+    goal_sigma: float
+    def __init__(self, goal_alpha: _Optional[float] = ..., goal_beta: _Optional[float] = ..., goal_c: _Optional[float] = ..., goal_weight: _Optional[float] = ..., obstacle_eta_rep: _Optional[float] = ..., obstacle_nu_rep: _Optional[float] = ..., obstacle_eta_damp: _Optional[float] = ..., obstacle_nu_damp: _Optional[float] = ..., obstacle_eps_damp: _Optional[float] = ..., obstacle_c: _Optional[float] = ..., obstacle_r: _Optional[float] = ..., dt: _Optional[float] = ..., goal_weight_near: _Optional[float] = ..., goal_sigma: _Optional[float] = ...) -> None: ...
 
 class RobotState(_message.Message):
     __slots__ = ("position", "velocity", "goal")
