@@ -170,3 +170,32 @@ def test_the_wait_applies_only_while_callers_arrive_concurrently(engine: Engine)
         await b.stop()
 
     asyncio.run(go())
+
+
+def test_small_batches_run_on_the_loop_thread_and_big_ones_in_the_worker(engine: Engine) -> None:
+    """inline_max_points: a few points skip the thread hop; the answers are the same either way."""
+    import threading
+
+    seen: list[str] = []
+    real = engine.gradient
+
+    def spy(points, method=None):
+        seen.append(threading.current_thread().name)
+        return real(points, method)
+
+    rng = np.random.default_rng(5)
+    small, big = rng.uniform(-1, 1, (3, 3)).astype(np.float32), rng.uniform(-1, 1, (100, 3)).astype(np.float32)
+    engine.gradient = spy  # type: ignore[method-assign]
+    try:
+        for inline in (64, 0):
+            seen.clear()
+            got, _ = asyncio.run(_run(engine, BatchConfig(inline_max_points=inline), [("gradient", small, None, None)]))
+            assert seen == ([threading.main_thread().name] if inline else [seen[0]]) and seen[0].startswith(
+                "MainThread" if inline else "engine-")
+            np.testing.assert_array_equal(got[0][1], real(small)[1].numpy())
+        seen.clear()
+        got, _ = asyncio.run(_run(engine, BatchConfig(inline_max_points=64), [("gradient", big, None, None)]))
+        assert len(seen) == 1 and seen[0].startswith("engine-")
+        np.testing.assert_array_equal(got[0][1], real(big)[1].numpy())
+    finally:
+        del engine.gradient

@@ -285,7 +285,9 @@ def test_rollout_errors(stub, req, words):
 
 def test_overload_is_unavailable_with_retry_after(served_dir):
     """A queue of one: concurrent calls beyond it get UNAVAILABLE with the retry-after-ms trailer."""
-    with LiveServer(served_dir, batch=BatchConfig(threads=1, queue_size=1, max_batch_requests=1), http=False) as srv:
+    # inline_max_points=0: computed in the worker thread, so the loop keeps admitting (and refusing) calls
+    with LiveServer(served_dir, batch=BatchConfig(threads=1, queue_size=1, max_batch_requests=1, inline_max_points=0),
+                    http=False) as srv:
         async def burst():
             channel = grpc.aio.insecure_channel(srv.grpc_target)
             s = pb_grpc.GeometryStub(channel)

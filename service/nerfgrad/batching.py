@@ -10,8 +10,9 @@ one worker thread that owns the engine. The event-loop task that forms batches w
    no waiting at all. When the queue runs dry the batch waits for more, at most ``max_wait_us``
    after its first request's admission, but only if the previous batch merged several requests
    (callers are arriving concurrently): a lone caller is never held back.
-3. Group the batch by (kind, method) and run each group as ONE engine call in the worker thread
-   (occupancy requests carry one radius per point, so requests with different radii merge),
+3. Group the batch by (kind, method) and run each group as ONE engine call in the worker thread,
+   or on the event loop itself for a batch of a few points (``inline_max_points``; cheaper than
+   the thread hop) (occupancy requests carry one radius per point, so requests with different radii merge),
    then hand each caller its own slice of the result. The engine is batch-invariant (see
    :meth:`nerfgrad.engine.Engine._pad`), so a merged answer is bit-for-bit the answer the
    request would have got alone.
@@ -58,6 +59,12 @@ class BatchConfig:
         default: on a small shared machine a second thread mostly waits for a core (and the
         event loop needs one); raise it for throughput on large batches.
     retry_after_s: what Overloaded tells callers to wait.
+    inline_max_points: a batch of at most this many points runs on the event-loop thread itself
+        instead of the worker thread (0: never). Why: a single point costs the engine ~1 ms, and
+        handing it to a thread and back costs about as much again here (the hop's wake-ups, and
+        torch ops run slower in a freshly woken thread than in the busy one), while the loop is
+        blocked for no longer than that. Bigger batches always go to the worker thread, so
+        the loop never stalls on them.
     """
 
     max_batch_points: int = 65536
@@ -66,9 +73,11 @@ class BatchConfig:
     max_batch_requests: int = 0
     threads: int | None = 1
     retry_after_s: int = 1
+    inline_max_points: int = 64
 
     def __post_init__(self) -> None:
-        if self.max_batch_points < 1 or self.max_wait_us < 0 or self.queue_size < 1 or self.max_batch_requests < 0:
+        if self.max_batch_points < 1 or self.max_wait_us < 0 or self.queue_size < 1 or self.max_batch_requests < 0 \
+                or self.inline_max_points < 0:
             raise ValueError(f"invalid batching config {self}")
         if self.threads is not None and self.threads < 1:
             raise ValueError(f"threads must be >= 1, got {self.threads}")
@@ -228,7 +237,10 @@ class Batcher:
                 t0 = self._loop.time()
                 for it in live:
                     self._m_delay.observe(t0 - it.t_admit)
-                results = await self._loop.run_in_executor(self._executor, self._compute, live)
+                if sum(it.n for it in live) <= self.config.inline_max_points:
+                    results = self._compute(live)  # cheaper than the thread hop (see BatchConfig)
+                else:
+                    results = await self._loop.run_in_executor(self._executor, self._compute, live)
                 for it, res in zip(live, results):
                     if it.future.done():
                         continue
