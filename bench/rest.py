@@ -214,9 +214,12 @@ def main(argv: list[str] | None = None) -> int:
     for k, v in bg.items():
         print(f"| {k} | {v['request_bytes']:,} | {v['response_bytes']:,} | {v['ms']:.1f} |")
     e = bg["engine_alone"]["ms"]
+    over_j, over_b = bg['json']['ms'] - e, bg['binary']['ms'] - e
+    # the engine alone runs in this process, the requests in the server: when binary's overhead
+    # comes out below zero, it is smaller than their run-to-run difference, not negative
+    ratio = f"{over_j / over_b:.0f}x less" if over_b > 0 else "within the run-to-run noise of the engine time"
     print(f"\nbinary is {bg['json']['ms'] / bg['binary']['ms']:.1f}x faster than JSON end to end; beyond the engine's "
-          f"{e:.0f} ms, JSON adds {bg['json']['ms'] - e:.0f} ms and binary {bg['binary']['ms'] - e:.0f} ms "
-          f"({(bg['json']['ms'] - e) / max(bg['binary']['ms'] - e, 1e-3):.0f}x less)")
+          f"{e:.0f} ms, JSON adds {over_j:.0f} ms and binary {over_b:.0f} ms ({ratio})")
     if a.out:
         a.out.write_text(json.dumps({"environment": env, **results}, indent=2) + "\n")
     if tmp is not None:

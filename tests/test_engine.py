@@ -240,3 +240,16 @@ def test_few_point_bisection_is_the_step_by_step_bisection(engine: Engine, n: in
         assert sum(bisection_levels(n, steps, max_rows)) == steps
         assert torch.equal(bisection_radius(engine.net, ft, engine.r_min, engine.r_max, steps, max_rows), one_level)
     assert max(bisection_levels(1, steps, 64)) > 1  # the few-point path is taken
+
+
+def test_clamped_distances_get_a_unit_gradient_away_from_the_obstacle(engine: Engine) -> None:
+    """Beyond the trained range the bisection distance is flat: the gradient is then the unit
+    direction away from the obstacle, not the flat distance's zero derivative."""
+    far = torch.tensor([[0.5, 0.0, 1.3], [0.5, 1.2, 0.0]])  # > r_max from every demo obstacle
+    inside = torch.tensor([[0.5, 0.0, 0.05], [0.45, 0.02, 0.0]])  # deep in the first sphere
+    for x in (far, inside):
+        d, g = engine.gradient(x, "bisection")
+        assert ((d == engine.esdf(x, "bisection")) & ((d >= engine.r_max - 1e-4) | (d <= engine.r_min + 1e-4))).all()
+        assert torch.allclose(torch.linalg.vector_norm(g, dim=1), torch.ones(2), atol=1e-5)
+    _, g = engine.gradient(far, "bisection")
+    assert (g[:, 2] > 0.5).sum() >= 1 or (g[:, 1] > 0.5).sum() >= 1  # pointing away from the sphere below / beside

@@ -12,7 +12,8 @@ from nerfgrad.occupancy.evaluate import RadiusRange, fit_logit_calibration, logi
 from nerfgrad.occupancy.groundtruth import AnalyticTruth, Sphere
 from nerfgrad.occupancy.head import (HeadConfig, Trunk, bisection_distance_and_gradient, encoding_attenuation,
                                      fit_affine)
-from nerfgrad.occupancy.training import HeadTrainConfig, Normalisation, train_head
+from nerfgrad.occupancy.config import HeadTrainConfig, Normalisation
+from nerfgrad.occupancy.training import train_head
 
 SPHERE_R = 0.6
 

@@ -59,12 +59,16 @@ class BatchConfig:
         default: on a small shared machine a second thread mostly waits for a core (and the
         event loop needs one); raise it for throughput on large batches.
     retry_after_s: what Overloaded tells callers to wait.
-    inline_max_points: a batch of at most this many points runs on the event-loop thread itself
-        instead of the worker thread (0: never). Why: a single point costs the engine ~1 ms, and
-        handing it to a thread and back costs about as much again here (the hop's wake-ups, and
-        torch ops run slower in a freshly woken thread than in the busy one), while the loop is
-        blocked for no longer than that. Bigger batches always go to the worker thread, so
-        the loop never stalls on them.
+    inline_max_points: a lone caller's batch of at most this many points runs on the event-loop
+        thread itself instead of the worker thread (0: never). Why: a single point costs the
+        engine ~1 ms, and handing it to a thread and back costs about as much again here (the
+        hop's wake-ups, and torch ops run slower in a freshly woken thread), while the loop is
+        blocked for no longer than that. "Lone": the previous batch held one request and this
+        one arrived at least ``inline_idle_us`` after it was answered. Under concurrent load
+        requests arrive while a batch computes, and the loop must stay free to admit them so
+        they merge (gRPC delivers calls to the loop only while it runs), so such batches, and
+        every bigger batch, go to the worker thread.
+    inline_idle_us: see inline_max_points.
     """
 
     max_batch_points: int = 65536
@@ -74,10 +78,11 @@ class BatchConfig:
     threads: int | None = 1
     retry_after_s: int = 1
     inline_max_points: int = 64
+    inline_idle_us: int = 100
 
     def __post_init__(self) -> None:
         if self.max_batch_points < 1 or self.max_wait_us < 0 or self.queue_size < 1 or self.max_batch_requests < 0 \
-                or self.inline_max_points < 0:
+                or self.inline_max_points < 0 or self.inline_idle_us < 0:
             raise ValueError(f"invalid batching config {self}")
         if self.threads is not None and self.threads < 1:
             raise ValueError(f"threads must be >= 1, got {self.threads}")
@@ -113,6 +118,7 @@ class Batcher:
         self._queue: collections.deque[_Item] = collections.deque()
         self._pending = 0
         self._last_merged = 1  # requests in the previous batch: >1 means callers arrive concurrently
+        self._t_answered = -1.0  # loop time the previous batch was answered (see BatchConfig.inline_max_points)
         self._wake = asyncio.Event()
         self._closing = False
         self._task: asyncio.Task | None = None
@@ -228,6 +234,7 @@ class Batcher:
     async def _run(self) -> None:
         assert self._loop is not None
         while True:
+            prev_merged = self._last_merged
             batch = await self._next_batch()
             if batch is None:
                 return
@@ -237,7 +244,10 @@ class Batcher:
                 t0 = self._loop.time()
                 for it in live:
                     self._m_delay.observe(t0 - it.t_admit)
-                if sum(it.n for it in live) <= self.config.inline_max_points:
+                cfg = self.config
+                lone = (len(batch) == 1 and prev_merged == 1
+                        and live[0].t_admit - self._t_answered >= cfg.inline_idle_us * 1e-6)
+                if lone and live[0].n <= cfg.inline_max_points:
                     results = self._compute(live)  # cheaper than the thread hop (see BatchConfig)
                 else:
                     results = await self._loop.run_in_executor(self._executor, self._compute, live)
@@ -250,6 +260,7 @@ class Batcher:
                         it.future.set_result(res)
                 self._pending -= len(live)
                 self.requests_done += len(live)
+                self._t_answered = self._loop.time()
             self._m_depth.set(self._pending)
 
     def _compute(self, items: list[_Item]) -> list[tuple[np.ndarray, ...] | BaseException]:

@@ -19,7 +19,8 @@ import torch
 from .nerf.model import NeRF, NerfConfig
 from .occupancy.groundtruth import AnalyticTruth, Box, Sphere
 from .occupancy.head import HeadConfig, LogitCalibration, fit_affine
-from .occupancy.training import HeadTrainConfig, Normalisation, accuracy, train_head
+from .occupancy.config import HeadTrainConfig, Normalisation
+from .occupancy.training import accuracy, train_head
 from .scene import DistanceSettings, write_scene
 
 #: The demo obstacles, world units, all inside the default [-1.5, 1.5]^3 box.

@@ -18,7 +18,9 @@ Conventions, the contract every API repeats:
 - ``gradient`` is the gradient of the served distance with respect to the query point. It points
   *away* from the nearest obstacle (the distance grows along it), i.e. along ``-dlambda/dx``
   where ``lambda`` is the occupancy logit. It is not normalised: it is the derivative of exactly
-  the distance this engine returns, so central finite differences of ``esdf`` reproduce it.
+  the distance this engine returns, so central finite differences of ``esdf`` reproduce it, and
+  its length is about 1 where that distance is metric (median 0.96 on Lego). The exception:
+  where the bisection distance is clamped to its trained range (see below) it is a unit vector.
 
 Distance methods (``method=None`` takes the scene's default from scene.json):
 
@@ -26,7 +28,8 @@ Distance methods (``method=None`` takes the scene's default from scene.json):
   its gradient by the implicit function theorem. Metric by construction, but only resolvable
   inside the trained radius range: values are clamped to ``radius_range.world`` (a point inside
   an obstacle reports the minimum radius, a point farther than the maximum reports the maximum;
-  their gradient is still the IFT direction at the clamped radius, not zero).
+  their gradient is the IFT direction at the clamped radius as a unit vector, not the flat
+  distance's zero derivative).
 - ``"logit"``: the paper's calibrated ``scale * (-lambda(x, radius)) + offset``; may be negative
   inside obstacles. Its gradient is ``-scale * dlambda/dx`` by autograd.
 
@@ -277,28 +280,29 @@ class _InvariantNet(GeometryNet):
         with torch.no_grad():
             enc, acts = self._trunk(x)
             ft = self.feature_term(acts[-1])
-        return ft, (x, acts, ft)
+        return ft, (enc, acts, ft)
 
     def logit_and_grads(self, tape: object, r: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         if len(tape) != 3:  # a tape from the autograd path
             return super().logit_and_grads(tape, r)
-        x, acts, ft = tape
+        enc, acts, ft = tape
+        relu_back = torch.ops.aten.threshold_backward  # g where the ReLU's output > 0, else 0: one op
         with torch.no_grad():
-            m = x.shape[0]
+            m = enc.shape[0]
             lam, a0, hs = self._head(ft, r * self.radius_scale)
             t = hs[0].shape[0]
 
             def back(g: torch.Tensor, w: torch.Tensor) -> torch.Tensor:  # g @ W per tile: input gradient
                 return torch.bmm(g, w.expand(t, *w.shape))
 
-            g = self._w_out * (hs[-1] > 0)  # dlambda / d(pre-activation), layer by layer down
+            g = relu_back(self._w_out.expand_as(hs[-1]), hs[-1], 0.0)  # dlambda / d(pre-activation), downwards
             for (_, w, _), a in zip(reversed(self._hidden), reversed(hs[:-1])):
-                g = back(g, w) * (a > 0)
-            g_r = ((back(g, self._first.wb).view(-1, a0.shape[1]) * (a0 > 0)) * self._w_ir).sum(-1)[:m]
+                g = relu_back(back(g, w), a, 0.0)
+            g_r = (relu_back(back(g, self._first.wb).view(-1, a0.shape[1]), a0, 0.0) * self._w_ir).sum(-1)[:m]
             g_h = back(g, self._first.wa).view(-1, ft.shape[1])[:m]
             g_enc = None
             for i in reversed(range(len(acts))):
-                g_in = back(_tile_rows(g_h * (acts[i] > 0)), self._trunk_layers[i][1])
+                g_in = back(_tile_rows(relu_back(g_h, acts[i], 0.0)), self._trunk_layers[i][1])
                 g_in = g_in.view(-1, g_in.shape[-1])[:m]
                 if i == 0:
                     g_enc = g_in if g_enc is None else g_enc + g_in
@@ -307,11 +311,12 @@ class _InvariantNet(GeometryNet):
                     g_h = g_in[:, self._cin:]
                 else:
                     g_h = g_in
-            # gamma(x) = [x, sin(f_l x), cos(f_l x) per frequency f_l]
+            # gamma(x) = [x, sin(f_l x), cos(f_l x) per frequency f_l]: d sin = f cos, d cos = -f sin,
+            # with the sines and cosines the forward pass already computed
             freqs = self._freqs
             ge = g_enc[:, 3:].reshape(m, freqs.numel(), 2, 3)
-            xf = x[:, None, :] * freqs[:, None]
-            terms = freqs[:, None] * (torch.cos(xf) * ge[:, :, 0] - torch.sin(xf) * ge[:, :, 1])
+            sc = enc[:, 3:].reshape(m, freqs.numel(), 2, 3)
+            terms = freqs[:, None] * (sc[:, :, 1] * ge[:, :, 0] - sc[:, :, 0] * ge[:, :, 1])
             g_x = g_enc[:, :3] + terms.transpose(1, 2).contiguous().sum(-1)
         return lam, g_x, g_r * self.radius_scale
 

@@ -37,10 +37,8 @@ from safetensors.torch import load_file, save_file
 
 from . import __version__
 from .nerf.model import NerfConfig
+from .occupancy.config import HeadTrainConfig, Normalisation
 from .occupancy.head import GeometryNet, HeadConfig, LogitCalibration
-# Normalisation lives with the head trainer; it is a plain dataclass (see the report: it belongs
-# in a model-level module so that serving imports nothing from training).
-from .occupancy.training import HeadTrainConfig, Normalisation
 
 FORMAT_VERSION = 1
 SCENE_JSON = "scene.json"

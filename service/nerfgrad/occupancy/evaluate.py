@@ -27,7 +27,8 @@ import torch
 
 from .groundtruth import GroundTruth
 from .head import GeometryNet, LogitCalibration, bisection_distance_and_gradient, fit_affine, logit_distance
-from .training import HeadTrainConfig, Normalisation, sample_batch
+from .config import HeadTrainConfig, Normalisation
+from .training import sample_batch
 
 DistanceFn = Callable[[torch.Tensor, bool], tuple[torch.Tensor, "torch.Tensor | None"]]
 

@@ -321,8 +321,10 @@ def bisection_distance_and_gradient(net: GeometryNet, x: torch.Tensor, r_lo: flo
     """Distance r*(x) and, by the implicit function theorem, grad r* = -(dlambda/dx) / (dlambda/dr).
 
     Points closer than r_lo report r_lo and points farther than r_hi report r_hi: the head cannot
-    resolve beyond its trained radius range. Their gradient is still the IFT direction at the
-    clamped radius, so it keeps pointing away from the nearest obstacle.
+    resolve beyond its trained radius range. There the served distance is flat, so its own
+    derivative (zero) says nothing; they get the IFT direction at the clamped radius scaled to
+    unit length instead, which points away from the nearest obstacle as an ESDF's gradient does
+    (|grad| = 1). Inside the range the gradient is the served distance's exact derivative.
 
     One trunk pass serves both: the bisection runs on its (detached) feature term, and the
     gradient differentiates the head at r* through the same graph.
@@ -346,4 +348,10 @@ def bisection_distance_and_gradient(net: GeometryNet, x: torch.Tensor, r_lo: flo
     _, gx, gr = net.logit_and_grads(tape, r)
     # dlambda/dr is positive where the head is monotone in r; keep the sign and bound it away from 0
     gr = torch.where(gr.abs() < 1e-6, torch.full_like(gr, 1e-6), gr).clamp(min=1e-6)
-    return r, -gx / gr[..., None]
+    g = -gx / gr[..., None]
+    # clamped: every step went the same way, so r* is the midpoint of the first or last interval
+    last = (r_hi - r_lo) / 2 ** steps
+    clamped = (r <= r_lo + last) | (r >= r_hi - last)
+    norm = torch.linalg.vector_norm(g, dim=-1, keepdim=True)
+    unit = torch.where(norm > 0, g / torch.where(norm > 0, norm, torch.ones_like(norm)), g)
+    return r, torch.where(clamped[..., None], unit, g)

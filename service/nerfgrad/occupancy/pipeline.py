@@ -51,7 +51,8 @@ from .evaluate import (RadiusRange, ValidationSet, accuracy_on, batched, bisecti
                        regression_method, slice_points, uniform_points)
 from .groundtruth import GroundTruth, PointCloudTruth
 from .head import GeometryNet, LogitCalibration
-from .training import HeadTrainConfig, Normalisation, train_head
+from .config import HeadTrainConfig, Normalisation
+from .training import train_head
 
 THRESHOLD_FILE = "threshold.json"
 METRICS_FILE = "metrics.json"

@@ -11,7 +11,6 @@ from __future__ import annotations
 import math
 import threading
 import time
-from dataclasses import asdict, dataclass
 from typing import Callable
 
 import numpy as np
@@ -19,42 +18,9 @@ import torch
 from tqdm import tqdm
 
 from ..nerf.model import NeRF
+from .config import HeadTrainConfig, Normalisation
 from .groundtruth import GroundTruth
-from .head import GeometryNet, HeadConfig, Trunk
-
-
-@dataclass(frozen=True)
-class Normalisation:
-    """world = centre + scale * u for u in [-1, 1]^3; one isotropic scale so distances map too."""
-
-    centre: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    scale: float = 1.5
-
-    def to_world(self, u: np.ndarray) -> np.ndarray:
-        return np.asarray(self.centre) + self.scale * u
-
-
-@dataclass(frozen=True)
-class HeadTrainConfig:
-    k: int = 2
-    head: HeadConfig = HeadConfig()
-    r_min: float = 0.005  # normalised radius range, as in the paper
-    r_max: float = 0.25
-    batch_size: int = 1000
-    batches_per_epoch: int = 100
-    epochs: int = 30
-    lr: float = 1e-3
-    lr_final: float = 1e-4
-    seed: int = 0
-    threads: int = 2
-    loss: str = "bce"  # "bce": the paper's occupancy head; "mse": the naive ESDF regression baseline
-    encoding_sigma: float = 0.0  # world units; > 0 low-passes the trunk's encoding (Trunk.from_nerf); 0 = the paper
-    pool: int = 0  # loss="mse" only: draw x from a fixed pool of this many ESDF samples (0: fresh x every batch)
-
-    def to_dict(self) -> dict:
-        d = asdict(self)
-        d["head"] = self.head.to_dict()
-        return d
+from .head import GeometryNet, Trunk
 
 
 def sample_batch(rng: np.random.Generator, n: int, norm: Normalisation, r_min: float, r_max: float,
