@@ -15,7 +15,9 @@ from pydantic import BaseModel, ConfigDict, Field, WithJsonSchema
 UNITS = "World (scene) units, the frame and scale of the scene's bounds; see GET /scenes/{scene} 'units'."
 SIGN = ("The gradient of the distance with respect to the query point: it points AWAY from the nearest obstacle "
         "(the direction in which the distance grows), i.e. along -dlambda/dx for the occupancy logit lambda. "
-        "Not normalised: it is the exact derivative of the returned distance.")
+        "Not normalised: it is the exact derivative of the returned distance (length about 1 where that "
+        "distance is metric), except where the bisection distance is clamped to the trained radius range: "
+        "there the distance is flat and the gradient is the unit direction away from the nearest obstacle.")
 POINTS_DOC = ("Query points, shape (N, 3): [[x, y, z], ...], 1 <= N <= the server's max points (100,000 by default). "
               f"{UNITS} Finite numbers only: NaN or Infinity (also as JSON literals) is rejected with 422.")
 METHOD_DOC = ("Distance method: 'bisection' (metric: the radius where P(obstacle within r) = 0.5, clamped to the trained "
