@@ -179,7 +179,7 @@ def test_plan_stream_survives_10000_steps(stub, server):
 def test_plan_stream_goal_and_params_carry_over_and_change(stub, server, engine):
     x = np.array([[1.0, 1.0, 1.0]], np.float32)
     g1, g2 = [-1.0, -1.0, -1.0], [1.3, -1.0, 0.0]
-    reqs = [pb.PlanRequest(scene=SCENE, position=vec3(x[0]), goal=vec3(g1)),
+    reqs = [pb.PlanRequest(scene=SCENE, position=vec3(x[0]), goal=vec3(g1), guide="none"),
             pb.PlanRequest(position=vec3(x[0])),                          # goal g1 carries over
             pb.PlanRequest(position=vec3(x[0]), goal=vec3(g2), params=pb.RmpParams(goal_alpha=1.0))]
     out = list(stub.Plan(iter(reqs), timeout=60))
@@ -190,6 +190,49 @@ def test_plan_stream_goal_and_params_carry_over_and_change(stub, server, engine)
     for m, w in zip(out, want):
         np.testing.assert_allclose([m.acceleration.x, m.acceleration.y, m.acceleration.z], w.numpy(), rtol=1e-4, atol=1e-5)
     assert [m.seq for m in out] == [0, 1, 2]
+    assert [[m.target.x, m.target.y, m.target.z] for m in out] == [g1, g1, g2]  # no guide: the goal itself
+
+
+def _drive(stub, start, goal, guide, steps, dt=0.02):
+    """A point robot integrating a Plan stream's answers (semi-implicit Euler) until it is within
+    0.05 of the goal or out of steps; returns its positions and the answers' targets."""
+    import queue
+    q: queue.SimpleQueue = queue.SimpleQueue()
+    call = stub.Plan(iter(q.get, None), timeout=120)
+    x, v = np.array(start, np.float64), np.zeros(3)
+    xs, targets = [x.copy()], []
+    for i in range(steps):
+        q.put(pb.PlanRequest(position=vec3(x), velocity=vec3(v),
+                             **({"scene": SCENE, "goal": vec3(goal), "guide": guide} if i == 0 else {})))
+        m = next(call)
+        targets.append([m.target.x, m.target.y, m.target.z])
+        v = v + dt * np.array([m.acceleration.x, m.acceleration.y, m.acceleration.z])
+        x = x + dt * v
+        xs.append(x.copy())
+        if np.linalg.norm(x - goal) < 0.05:
+            break
+    q.put(None)
+    list(call)
+    return np.array(xs), np.array(targets)
+
+
+def test_plan_stream_guide_goes_around_the_sphere_where_the_pure_rmp_stalls(stub):
+    """Head-on at the demo's first sphere (centre [0.5, 0, 0], radius 0.4), streamed tick by tick."""
+    start, goal = [1.3, 0.0, 0.0], [-0.3, 0.0, 0.0]
+    pure, pure_t = _drive(stub, start, goal, "none", 700)
+    assert np.linalg.norm(pure[-1] - goal) > 0.5 and np.allclose(pure_t, goal)  # stuck in front of it
+    guided, targets = _drive(stub, start, goal, "grid", 700)
+    assert np.linalg.norm(guided[-1] - goal) < 0.05  # reached
+    assert np.linalg.norm(guided[:, 1:], axis=1).max() > 0.4  # around the sphere, not through it
+    assert not np.allclose(targets[0], goal) and np.allclose(targets[-1], goal, atol=1e-5)  # ahead on the path, then the goal
+
+
+def test_plan_stream_keeps_its_guide(stub):
+    reqs = [pb.PlanRequest(scene=SCENE, position=vec3([1.0, 1.0, 1.0]), goal=vec3([-1.0, -1.0, -1.0]), guide="none"),
+            pb.PlanRequest(position=vec3([1.0, 1.0, 1.0]), guide="grid")]
+    with pytest.raises(grpc.RpcError) as e:
+        list(stub.Plan(iter(reqs), timeout=60))
+    assert _code(e) == grpc.StatusCode.INVALID_ARGUMENT and "keeps its guide" in e.value.details()
 
 
 def test_cancelled_stream_frees_what_it_held(stub, server):
@@ -265,6 +308,10 @@ def test_unary_errors_map_to_status_codes(stub, method, request_, code, words):
       pb.PlanRequest(scene=FAST, position=vec3([0, 0, 0]))], "INVALID_ARGUMENT", "stays on one scene"),
     ([pb.PlanRequest(scene=SCENE, position=vec3([0, 0, 0]), goal=vec3([1, 0, 0]),
                      params=pb.RmpParams(obstacle_r=10.0))], "INVALID_ARGUMENT", "obstacle_r"),
+    ([pb.PlanRequest(scene=SCENE, position=vec3([0, 0, 0]), goal=vec3([1, 0, 0]), guide="astar")],
+     "INVALID_ARGUMENT", "'guide' must be one of"),
+    ([pb.PlanRequest(scene=SCENE, position=vec3([0, 0, 0]), goal=vec3([1, float("nan"), 0]))],
+     "INVALID_ARGUMENT", "goal"),
 ])
 def test_plan_stream_errors(stub, reqs, code, words):
     with pytest.raises(grpc.RpcError) as e:

@@ -167,6 +167,44 @@ async def rmp(service: GeometryService, scene: str, position: Any, velocity: Any
     return PolicyAnswer(await merger.submit(p, item), d, grad)
 
 
+def check_guide(guide: str | None) -> str:
+    """The guide a request asked for (None: the default), or InvalidArgument."""
+    guide = DEFAULT_GUIDE if guide is None else guide
+    if guide not in GUIDES:
+        raise InvalidArgument(f"'guide' must be one of {list(GUIDES)}, got {guide!r}", field="guide")
+    return guide
+
+
+class StreamGuide:
+    """One Plan stream's guide: where its goal attractor pulls at each tick.
+
+    With "grid", a shortest clear path on the scene's guide grid from the robot's position when
+    the goal was set (or changed) to the goal, followed by pure pursuit
+    (:class:`nerfgrad.guide.PathFollower`): what /plan does, one client tick at a time. With
+    "none", the goal itself. Planning a path takes tens of milliseconds, so it runs in a worker
+    thread, once per goal; a tick costs a few small tensor operations.
+    """
+
+    def __init__(self, service: GeometryService, scene: str, guide: str | None) -> None:
+        self.service, self.scene, self.kind = service, scene, check_guide(guide)
+        self._goal: list[float] | None = None
+        self._follow = None
+
+    async def set_goal(self, position: list[float], goal: list[float]) -> None:
+        self._goal = list(goal)
+        if self.kind == "grid":
+            grid = await asyncio.to_thread(self.service.guide_grid, self.scene)
+            self._follow = await asyncio.to_thread(follower, grid, [position], [goal])
+
+    def target(self, position: list[float]) -> list[float]:
+        """The attractor's target for the robot at ``position`` (world units)."""
+        assert self._goal is not None, "set_goal first"
+        if self._follow is None:
+            return self._goal
+        t, _ = self._follow(torch.zeros(1, dtype=torch.long), torch.tensor([position], dtype=torch.float32))
+        return t[0].tolist()
+
+
 class _Cancelled(Exception):
     """Raised inside a rollout's worker thread when its caller went away."""
 
@@ -204,9 +242,7 @@ async def plan(service: GeometryService, scene: str, start: Any, goal: Any, *, d
     if isinstance(steps, bool) or not isinstance(steps, int) or not 0 <= steps <= MAX_ROLLOUT_STEPS:
         raise InvalidArgument(f"'max_steps' must be an integer in 0..{MAX_ROLLOUT_STEPS}, got {steps!r}",
                               field="max_steps")
-    guide = DEFAULT_GUIDE if guide is None else guide
-    if guide not in GUIDES:
-        raise InvalidArgument(f"'guide' must be one of {list(GUIDES)}, got {guide!r}", field="guide")
+    guide = check_guide(guide)
     p = params_for(service, scene, params)
     collision = collision_distance(s)
     loop = asyncio.get_running_loop()

@@ -167,8 +167,8 @@ class _RolloutAssembler:
 
 
 def _plan_request(seq: int, scene: str, position: Any, velocity: Any, goal: Any,
-                  params: Mapping[str, float] | None) -> pb.PlanRequest:
-    req = pb.PlanRequest(position=vec3(position))
+                  params: Mapping[str, float] | None, guide: str | None = None) -> pb.PlanRequest:
+    req = pb.PlanRequest(position=vec3(position), guide=guide or "")
     if velocity is not None:
         req.velocity.CopyFrom(vec3(velocity))
     if goal is not None:
@@ -182,7 +182,7 @@ def _plan_request(seq: int, scene: str, position: Any, velocity: Any, goal: Any,
 
 def _plan_step(m: pb.PlanResponse) -> PlanStep:
     return PlanStep(acceleration=from_vec3(m.acceleration), distance=float(m.distance),
-                    gradient=from_vec3(m.gradient), seq=int(m.seq))
+                    gradient=from_vec3(m.gradient), seq=int(m.seq), target=from_vec3(m.target))
 
 
 def _split_state(state: Any) -> tuple[Any, Any, Any]:
@@ -209,8 +209,8 @@ class PlanStream:
     _END = object()
 
     def __init__(self, stub: GeometryStub, scene: str, goal: Any, params: Mapping[str, float] | None,
-                 timeout: float | None) -> None:
-        self._scene, self._goal, self._params = scene, goal, params
+                 timeout: float | None, guide: str | None = None) -> None:
+        self._scene, self._goal, self._params, self._guide = scene, goal, params, guide
         self._requests: queue.SimpleQueue = queue.SimpleQueue()
         self._call = stub.Plan(iter(self._requests.get, self._END), timeout=timeout)
         self._seq = 0
@@ -227,7 +227,8 @@ class PlanStream:
         first = self._seq == 0
         req = _plan_request(self._seq, self._scene, position, velocity,
                             self._goal if first and goal is None else goal,
-                            self._params if first and params is None else params)
+                            self._params if first and params is None else params,
+                            self._guide if first else None)
         self._requests.put(req)
         try:
             m = next(self._call)
@@ -349,21 +350,22 @@ class GrpcClient:
         return self.retry.call(once)
 
     def open_plan_stream(self, scene: str, goal: Any, params: Mapping[str, float] | None = None, *,
-                         timeout: float | None = None) -> PlanStream:
+                         timeout: float | None = None, guide: str | None = None) -> PlanStream:
         """Open a Plan stream toward ``goal``; drive it with ``step()``. ``timeout`` bounds the
-        whole stream (None: no deadline)."""
-        return PlanStream(self._stub, scene, goal, params, timeout)
+        whole stream (None: no deadline). ``guide``: "grid" (the server's default: accelerations
+        follow a clear path to the goal, replanned when the goal changes) or "none" (the pure RMP)."""
+        return PlanStream(self._stub, scene, goal, params, timeout, guide)
 
     def plan_stream(self, scene: str, states: Iterable[Sequence[Any]], goal: Any,
                     params: Mapping[str, float] | None = None, *,
-                    timeout: float | None = None) -> Iterator[PlanStep]:
+                    timeout: float | None = None, guide: str | None = None) -> Iterator[PlanStep]:
         """Yield one :class:`PlanStep` per state taken from ``states``, in lock step.
 
         ``states`` yields (position, velocity) or (position, velocity, goal). It is read lazily,
         one state after each answer, so a generator may compute the next state from the last
         acceleration. The stream closes when ``states`` is exhausted or the loop stops early.
         """
-        stream = self.open_plan_stream(scene, goal, params, timeout=timeout)
+        stream = self.open_plan_stream(scene, goal, params, timeout=timeout, guide=guide)
         ok = False
         try:
             for state in states:
@@ -415,8 +417,8 @@ class AsyncPlanStream:
     """One open Plan stream (asyncio); ``await step(...)`` sends a state and returns its answer."""
 
     def __init__(self, stub: GeometryStub, scene: str, goal: Any, params: Mapping[str, float] | None,
-                 timeout: float | None) -> None:
-        self._scene, self._goal, self._params = scene, goal, params
+                 timeout: float | None, guide: str | None = None) -> None:
+        self._scene, self._goal, self._params, self._guide = scene, goal, params, guide
         self._call = stub.Plan(timeout=timeout)
         self._seq = 0
         self._closed = False
@@ -428,7 +430,8 @@ class AsyncPlanStream:
         first = self._seq == 0
         req = _plan_request(self._seq, self._scene, position, velocity,
                             self._goal if first and goal is None else goal,
-                            self._params if first and params is None else params)
+                            self._params if first and params is None else params,
+                            self._guide if first else None)
         try:
             await self._call.write(req)
             m = await self._call.read()
@@ -540,14 +543,14 @@ class AsyncGrpcClient:
         return await self.retry.acall(once)
 
     def open_plan_stream(self, scene: str, goal: Any, params: Mapping[str, float] | None = None, *,
-                         timeout: float | None = None) -> AsyncPlanStream:
-        return AsyncPlanStream(self._stub, scene, goal, params, timeout)
+                         timeout: float | None = None, guide: str | None = None) -> AsyncPlanStream:
+        return AsyncPlanStream(self._stub, scene, goal, params, timeout, guide)
 
     async def plan_stream(self, scene: str, states: Iterable[Sequence[Any]] | AsyncIterable[Sequence[Any]],
                           goal: Any, params: Mapping[str, float] | None = None, *,
-                          timeout: float | None = None) -> AsyncIterator[PlanStep]:
+                          timeout: float | None = None, guide: str | None = None) -> AsyncIterator[PlanStep]:
         """Async generator: one :class:`PlanStep` per state, read lazily in lock step."""
-        stream = self.open_plan_stream(scene, goal, params, timeout=timeout)
+        stream = self.open_plan_stream(scene, goal, params, timeout=timeout, guide=guide)
         ok = False
         try:
             if hasattr(states, "__aiter__"):

@@ -50,6 +50,7 @@ class PlanStep(NamedTuple):
     distance: float           # units, at the sent position
     gradient: np.ndarray      # (3,) grad d, pointing away from obstacles
     seq: int                  # 0-based index of the state this answers
+    target: np.ndarray | None = None  # (3,) units: where the goal attractor pulled (the goal without a guide)
 
 
 @dataclass(frozen=True)

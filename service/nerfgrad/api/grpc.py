@@ -37,7 +37,7 @@ from nerfgrad_client._wire import WireError, decode_f32, encode_f32, params_dict
 
 from .. import metrics, policy
 from ..dataplane import GeometryService
-from ..validation import InvalidArgument, Overloaded, ServiceError
+from ..validation import InvalidArgument, Overloaded, ServiceError, check_points
 
 log = logging.getLogger("nerfgrad.grpc")
 
@@ -208,6 +208,7 @@ class GeometryServicer(pb_grpc.GeometryServicer):
         scene: str | None = None
         goal: list[float] | None = None
         params = None
+        guide: policy.StreamGuide | None = None
         requests = aiter(requests)
         drained = asyncio.ensure_future(self.draining.wait())
         try:
@@ -227,17 +228,27 @@ class GeometryServicer(pb_grpc.GeometryServicer):
                     raise InvalidArgument(f"a Plan stream stays on one scene: opened on '{scene}', got "
                                           f"'{req.scene}'", field="scene")
                 assert scene is not None
-                if req.HasField("goal"):
-                    goal = _vec(req.goal)
+                if seq == 0:
+                    guide = policy.StreamGuide(self.service, scene, req.guide or None)
+                elif req.guide and guide is not None and req.guide != guide.kind:
+                    raise InvalidArgument(f"a Plan stream keeps its guide: opened with '{guide.kind}', got "
+                                          f"'{req.guide}'", field="guide")
                 if seq == 0 or req.HasField("params"):
                     params = policy.params_for(self.service, scene,
                                                params_dict(req.params) if req.HasField("params") else None)
                 if not req.HasField("position"):
                     raise InvalidArgument(f"Plan message {seq} has no 'position'", field="position")
-                a = await policy.rmp(self.service, scene, [_vec(req.position)], [_vec(req.velocity)], [goal],
-                                     params)
+                position = _vec(req.position)
+                assert guide is not None
+                if req.HasField("goal"):
+                    goal = _vec(req.goal)
+                    for name, v in (("position", position), ("goal", goal)):  # finite before planning
+                        check_points([v], self.service.limits, name)
+                    await guide.set_goal(position, goal)
+                target = guide.target(position)
+                a = await policy.rmp(self.service, scene, [position], [_vec(req.velocity)], [target], params)
                 yield pb.PlanResponse(acceleration=vec3(a.acceleration[0]), distance=float(a.distance[0]),
-                                      gradient=vec3(a.gradient[0]), seq=seq)
+                                      gradient=vec3(a.gradient[0]), seq=seq, target=vec3(target))
                 seq += 1
                 if self.draining.is_set():
                     await context.abort(grpc.StatusCode.UNAVAILABLE, _DRAIN_MESSAGE)

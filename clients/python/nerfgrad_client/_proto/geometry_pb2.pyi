@@ -178,30 +178,34 @@ class RmpStepResponse(_message.Message):
     def __init__(self, results: _Optional[_Iterable[_Union[RmpResult, _Mapping]]] = ...) -> None: ...
 
 class PlanRequest(_message.Message):
-    __slots__ = ("scene", "position", "velocity", "goal", "params")
+    __slots__ = ("scene", "position", "velocity", "goal", "params", "guide")
     SCENE_FIELD_NUMBER: _ClassVar[int]
     POSITION_FIELD_NUMBER: _ClassVar[int]
     VELOCITY_FIELD_NUMBER: _ClassVar[int]
     GOAL_FIELD_NUMBER: _ClassVar[int]
     PARAMS_FIELD_NUMBER: _ClassVar[int]
+    GUIDE_FIELD_NUMBER: _ClassVar[int]
     scene: str
     position: Vec3
     velocity: Vec3
     goal: Vec3
     params: RmpParams
-    def __init__(self, scene: _Optional[str] = ..., position: _Optional[_Union[Vec3, _Mapping]] = ..., velocity: _Optional[_Union[Vec3, _Mapping]] = ..., goal: _Optional[_Union[Vec3, _Mapping]] = ..., params: _Optional[_Union[RmpParams, _Mapping]] = ...) -> None: ...
+    guide: str
+    def __init__(self, scene: _Optional[str] = ..., position: _Optional[_Union[Vec3, _Mapping]] = ..., velocity: _Optional[_Union[Vec3, _Mapping]] = ..., goal: _Optional[_Union[Vec3, _Mapping]] = ..., params: _Optional[_Union[RmpParams, _Mapping]] = ..., guide: _Optional[str] = ...) -> None: ...
 
 class PlanResponse(_message.Message):
-    __slots__ = ("acceleration", "distance", "gradient", "seq")
+    __slots__ = ("acceleration", "distance", "gradient", "seq", "target")
     ACCELERATION_FIELD_NUMBER: _ClassVar[int]
     DISTANCE_FIELD_NUMBER: _ClassVar[int]
     GRADIENT_FIELD_NUMBER: _ClassVar[int]
     SEQ_FIELD_NUMBER: _ClassVar[int]
+    TARGET_FIELD_NUMBER: _ClassVar[int]
     acceleration: Vec3
     distance: float
     gradient: Vec3
     seq: int
-    def __init__(self, acceleration: _Optional[_Union[Vec3, _Mapping]] = ..., distance: _Optional[float] = ..., gradient: _Optional[_Union[Vec3, _Mapping]] = ..., seq: _Optional[int] = ...) -> None: ...
+    target: Vec3
+    def __init__(self, acceleration: _Optional[_Union[Vec3, _Mapping]] = ..., distance: _Optional[float] = ..., gradient: _Optional[_Union[Vec3, _Mapping]] = ..., seq: _Optional[int] = ..., target: _Optional[_Union[Vec3, _Mapping]] = ...) -> None: ...
 
 class RolloutRequest(_message.Message):
     __slots__ = ("scene", "start", "goal", "dt", "max_steps", "tolerance", "params", "guide")
