@@ -13,6 +13,7 @@ from safetensors.torch import load_file, save_file
 
 from nerfgrad.occupancy.head import HeadConfig, LogitCalibration
 from nerfgrad.occupancy.training import HeadTrainConfig, Normalisation
+from nerfgrad.rmp import RmpParams
 from nerfgrad.scene import (SCENE_JSON, WEIGHTS, DistanceSettings, Scene, SceneError, list_scenes, load_scene,
                             write_scene)
 
@@ -111,6 +112,10 @@ _DELETE = object()
     ("distance.bisection.steps", 0, "field 'distance.bisection.steps'"),
     ("distance.bisection", _DELETE, "field 'distance.bisection': missing"),
     ("rmp", [], "field 'rmp': expected an object"),
+    ("rmp", {"eta_rep": 1.0}, "field 'rmp': unknown RMP parameter(s) ['eta_rep']"),
+    ("rmp", {**RmpParams().to_dict(), "goal_alpha": -1.0}, "field 'rmp.goal_alpha': RMP parameter 'goal_alpha' must be"),
+    ("rmp", {**RmpParams().to_dict(), "obstacle_r": 10.0}, "field 'rmp.obstacle_r': RMP parameter 'obstacle_r' = 10.0 "
+                                                         "exceeds the largest distance"),
     ("metrics", _DELETE, "field 'metrics': missing"),
     ("surprise", 1, "field 'surprise': unknown field"),
 ])
@@ -186,9 +191,9 @@ def test_write_scene_checks_what_it_writes(scene: Scene, tmp_path: Path) -> None
         write_scene(tmp_path, "x", scene.net, cfg, norm, DistanceSettings("logit", LogitCalibration(2.0, 0.1, 0.0)))
     assert not (tmp_path / "x").exists()  # nothing written by a rejected call
     out = write_scene(tmp_path, "copy", scene.net, cfg, norm, DistanceSettings("logit", dist.logit_calibration, 12),
-                      rmp={"eta_rep": 1.0}, provenance={"from": "test"}, metrics={"m": 1})
+                      rmp=RmpParams().replace({"goal_alpha": 2.0}).to_dict(), provenance={"from": "test"}, metrics={"m": 1})
     again = load_scene(tmp_path, "copy")
     assert out == tmp_path / "copy" and again.distance.method == "logit" and again.distance.bisection_steps == 12
-    assert again.rmp == {"eta_rep": 1.0} and again.provenance["from"] == "test" and again.metrics == {"m": 1}
+    assert again.rmp["goal_alpha"] == 2.0 and again.provenance["from"] == "test" and again.metrics == {"m": 1}
     x = torch.rand(32, 3) * 2 - 1
     assert torch.equal(again.net(x, torch.full((32,), 0.1)), scene.net(x, torch.full((32,), 0.1)))

@@ -319,6 +319,16 @@ def _parse_meta(meta: Any, path: Path) -> _Meta:
     extras = {}
     for key in ("rmp", "provenance", "metrics"):
         extras[key] = rd.obj(meta, key)
+    if extras["rmp"]:  # the defaults every policy request starts from: checked now, not on first use
+        from .rmp import RmpInputError, RmpParams
+
+        try:
+            params = RmpParams.from_dict(extras["rmp"])
+            if method == "bisection":
+                params.check_influence_radius(rw_[1])
+        except RmpInputError as e:
+            where = (e.field or "params").replace("params", "rmp", 1)
+            raise rd.fail(where, e.detail) from None
     return _Meta(name=name, units=units, bounds=bounds, normalisation=norm, nerf_config=nerf_config, k=k,
                  head_config=head_config, radius_range=radius_range, distance=distance, **extras)
 
