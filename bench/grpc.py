@@ -105,13 +105,17 @@ async def unary(client: AsyncGrpcClient, scene: str, n: int, bar: tqdm) -> dict[
 
 
 async def _robot(client: AsyncGrpcClient, scene: str, steps: int, seed: int, ts: list[float], bar: tqdm,
-                 start_gate: asyncio.Event) -> None:
+                 start_gate: asyncio.Event, opened: list[int], all_open: asyncio.Event, k: int,
+                 guide: str | None) -> None:
     """One 100 Hz point robot on its own Plan stream, from one box corner region to the opposite."""
     rng = np.random.default_rng(seed)
     x = rng.uniform(0.9, 1.3, 3) * rng.choice([-1, 1], 3)
     goal, v, dt = -x, np.zeros(3), 0.01
-    stream = client.open_plan_stream(scene, goal)
-    await stream.step(x, v)  # open the stream before the clock starts
+    stream = client.open_plan_stream(scene, goal, guide=guide)
+    await stream.step(x, v)  # open the stream (and plan its path, when guided) before the clock starts
+    opened[0] += 1
+    if opened[0] == k:
+        all_open.set()
     await start_gate.wait()
     for _ in range(steps):
         t = time.perf_counter()
@@ -123,11 +127,14 @@ async def _robot(client: AsyncGrpcClient, scene: str, steps: int, seed: int, ts:
     await stream.close()
 
 
-async def streams(client: AsyncGrpcClient, scene: str, k: int, steps: int, bar: tqdm) -> dict[str, float]:
+async def streams(client: AsyncGrpcClient, scene: str, k: int, steps: int, bar: tqdm,
+                  guide: str | None = None) -> dict[str, float]:
     ts: list[float] = []
-    gate = asyncio.Event()
-    tasks = [asyncio.create_task(_robot(client, scene, steps, i, ts, bar, gate)) for i in range(k)]
-    await asyncio.sleep(0.5)  # every stream open
+    gate, all_open, opened = asyncio.Event(), asyncio.Event(), [0]
+    tasks = [asyncio.create_task(_robot(client, scene, steps, i, ts, bar, gate, opened, all_open, k, guide))
+             for i in range(k)]
+    await asyncio.wait_for(all_open.wait(), timeout=600)  # every stream open (a guided one planned its path)
+    await asyncio.sleep(0.2)
     t0 = time.perf_counter()
     gate.set()
     await asyncio.gather(*tasks)
@@ -141,10 +148,11 @@ async def measure(target: str, scene: str, args: argparse.Namespace, label: str)
         with tqdm(total=args.unary, desc=f"{label}: unary gradient", leave=False) as bar:
             out["unary_gradient"] = await unary(client, scene, args.unary, bar)
         with tqdm(total=args.steps, desc=f"{label}: 1 stream", leave=False) as bar:
-            out["stream_1"] = await streams(client, scene, 1, args.steps, bar)
+            out["stream_1"] = await streams(client, scene, 1, args.steps, bar, args.guide)
         with tqdm(total=args.concurrency * args.steps_many, desc=f"{label}: {args.concurrency} streams",
                   leave=False) as bar:
-            out[f"stream_{args.concurrency}"] = await streams(client, scene, args.concurrency, args.steps_many, bar)
+            out[f"stream_{args.concurrency}"] = await streams(client, scene, args.concurrency, args.steps_many, bar,
+                                                              args.guide)
     return out
 
 
@@ -165,6 +173,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--steps", type=int, default=2000, help="steps of the single stream")
     ap.add_argument("--concurrency", type=int, default=64, help="streams at once")
     ap.add_argument("--steps-many", type=int, default=100, help="steps of each concurrent stream")
+    ap.add_argument("--guide", choices=("grid", "none"), default=None,
+                    help="the Plan streams' guide (default: the server's, grid); a guided stream plans its path "
+                         "when it opens, before the clock starts, and then pays a pure-pursuit lookup per tick")
     ap.add_argument("--out", type=Path, default=None, help="also write the figures as JSON here")
     ap.add_argument("--serve-arg", action="append", default=[], help="extra `nerfgrad serve` argument (repeat)")
     args = ap.parse_args(argv)

@@ -107,6 +107,7 @@ def test_the_bake_writes_a_scene_the_service_loads(baked) -> None:
     assert scene.k == 2 and scene.distance.method == rec["distance_choice"]["method"]
     assert scene.metrics["distance_method"] == rec["distance_choice"]["method"]
     assert scene.provenance["trunk"]["encoding_sigma"] == rec["metrics"]["served"]["encoding_sigma"]
+    assert rec["metrics"]["served"]["k"] == scene.k  # the record names the served depth, not a head's name
     assert scene.bounds.lo == (-1.5, -1.5, -1.5) and scene.bounds.hi == (1.5, 1.5, 1.5)
     assert scene.distance.logit_calibration.scale > 0
     # the IoU choice found the ball the masks show (level 40/3 <-> radius 0.4), roughly at this size

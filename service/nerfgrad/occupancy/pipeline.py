@@ -496,8 +496,8 @@ def run_bake(name: str, nerf_dir: Path, out: Path, work: Path, cfg: PipelineConf
     served, s_sum = trained["served"]
     served_acc = accuracy_on(served, acc_set)
     paper_acc = accuracy_on(nets["paper"], acc_set) if "paper" in nets else None
-    for k, (net_, summ_) in trained.items():
-        save_head(net_, summ_, work / "heads" / f"{k}.safetensors")
+    for key, (net_, summ_) in trained.items():  # not `k`: that is the served depth, used below
+        save_head(net_, summ_, work / "heads" / f"{key}.safetensors")
     timings["served_and_baselines_s"] = round(time.time() - t, 1)
     log(f"served head k={k}: held-out accuracy {served_acc:.4f} ({s_sum['wall_s']} s)"
         + (f"; paper head (sigma 0): {paper_acc:.4f}" if paper_acc is not None else ""))
