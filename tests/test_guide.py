@@ -70,7 +70,7 @@ def test_follower_targets_run_ahead_and_progress_never_goes_back() -> None:
     target, _ = f(idx, torch.tensor([[0.95, 0.0, 0.0]]))  # the target turns the corner
     np.testing.assert_allclose(target[0].numpy(), [1.0, 0.25, 0.0], atol=1e-6)
     f(idx, torch.tensor([[0.1, 0.0, 0.0]]))  # pushed back: progress stays
-    assert float(f.progress[0]) == pytest.approx(0.95)
+    assert float(f.progress[0]) == pytest.approx(0.95)  # numpy progress
     for y in (0.3, 0.6):
         f(idx, torch.tensor([[1.0, y, 0.0]]))
     target, _ = f(idx, torch.tensor([[1.0, 0.9, 0.0]]))  # near the end the target is the goal

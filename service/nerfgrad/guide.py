@@ -173,52 +173,55 @@ class PathFollower:
         self.paths = list(paths)
         polys = [p if p is not None and len(p) >= 2 else np.stack([g, g]) for p, g in zip(paths, goals)]
         K = max(len(p) for p in polys)
-        padded = np.stack([np.concatenate([p, np.repeat(p[-1:], K - len(p), 0)]) for p in polys])
-        self.vertices = torch.as_tensor(padded, dtype=torch.float64)  # (B, K, 3)
-        seg = self.vertices[:, 1:] - self.vertices[:, :-1]
-        self.seg_len = torch.linalg.vector_norm(seg, dim=-1)  # (B, K-1)
-        self.arc = torch.cat((torch.zeros(len(polys), 1, dtype=torch.float64), self.seg_len.cumsum(1)), 1)  # (B, K)
+        # numpy, float64: a stream asks for one robot per tick, where numpy's per-op cost is a
+        # fraction of torch's; a rollout's few hundred robots vectorise as well either way
+        self.vertices = np.stack([np.concatenate([p, np.repeat(p[-1:], K - len(p), 0)]) for p in polys])  # (B, K, 3)
+        self.seg_len = np.linalg.norm(self.vertices[:, 1:] - self.vertices[:, :-1], axis=-1)  # (B, K-1)
+        self.arc = np.concatenate((np.zeros((len(polys), 1)), np.cumsum(self.seg_len, 1)), 1)  # (B, K)
         self.total = self.arc[:, -1]
-        self.progress = torch.zeros(len(polys), dtype=torch.float64)
+        self.progress = np.zeros(len(polys))
         self.lookahead, self.dtype = float(lookahead), dtype
 
-    def _point_at(self, idx: torch.Tensor, s: torch.Tensor) -> torch.Tensor:
+    def _point_at(self, idx: np.ndarray, s: np.ndarray) -> np.ndarray:
         arc, v = self.arc[idx], self.vertices[idx]
-        s = torch.minimum(s, self.total[idx])
-        k = torch.clamp(torch.searchsorted(arc, s[:, None], right=True).squeeze(1) - 1, 0, arc.shape[1] - 2)
-        a0 = arc.gather(1, k[:, None]).squeeze(1)
-        L = self.seg_len[idx].gather(1, k[:, None]).squeeze(1)
-        u = torch.where(L > 0, (s - a0) / torch.where(L > 0, L, torch.ones_like(L)), torch.zeros_like(L)).clamp(0, 1)
-        p0 = v.gather(1, k[:, None, None].expand(-1, 1, 3)).squeeze(1)
-        p1 = v.gather(1, (k + 1)[:, None, None].expand(-1, 1, 3)).squeeze(1)
+        s = np.minimum(s, self.total[idx])
+        k = np.clip((arc <= s[:, None]).sum(1) - 1, 0, arc.shape[1] - 2)  # the segment holding s
+        rows = np.arange(len(idx))
+        a0, L = arc[rows, k], self.seg_len[idx][rows, k]
+        u = np.clip(np.divide(s - a0, L, out=np.zeros_like(L), where=L > 0), 0, 1)
+        p0, p1 = v[rows, k], v[rows, k + 1]
         return p0 + u[:, None] * (p1 - p0)
 
-    def __call__(self, idx: torch.Tensor, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(targets (n,3), remaining (n,)) for robots ``idx`` at positions x (n,3)."""
-        xd = x.to(torch.float64)
+    def step(self, idx: np.ndarray, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(targets (n,3), remaining (n,)), float64, for robots ``idx`` at positions x (n,3)."""
+        x = np.asarray(x, dtype=np.float64)
         v = self.vertices[idx]
         p0, d = v[:, :-1], v[:, 1:] - v[:, :-1]
         L, a0 = self.seg_len[idx], self.arc[idx, :-1]
         s_now = self.progress[idx][:, None]
+        far = s_now + 2 * self.lookahead
         # the part of each segment inside the search window [progress, progress + 2 lookahead]
-        u_lo = ((s_now - a0) / torch.where(L > 0, L, torch.ones_like(L))).clamp(0, 1)
-        u_hi = ((s_now + 2 * self.lookahead - a0) / torch.where(L > 0, L, torch.ones_like(L))).clamp(0, 1)
-        inside = (a0 + L >= s_now - 1e-9) & (a0 <= s_now + 2 * self.lookahead)
+        safe_L = np.where(L > 0, L, 1.0)
+        u_lo, u_hi = np.clip((s_now - a0) / safe_L, 0, 1), np.clip((far - a0) / safe_L, 0, 1)
+        inside = (a0 + L >= s_now - 1e-9) & (a0 <= far)
         L2 = (d * d).sum(-1)
-        u = torch.where(L2 > 0, ((xd[:, None] - p0) * d).sum(-1) / torch.where(L2 > 0, L2, torch.ones_like(L2)),
-                        torch.zeros_like(L2))
-        u = torch.minimum(torch.maximum(u, u_lo), u_hi)
-        off = torch.linalg.vector_norm(xd[:, None] - (p0 + u[..., None] * d), dim=-1)  # (n, K-1)
-        off = torch.where(inside, off, torch.full_like(off, math.inf))
+        u = np.divide(((x[:, None] - p0) * d).sum(-1), L2, out=np.zeros_like(L2), where=L2 > 0)
+        u = np.minimum(np.maximum(u, u_lo), u_hi)
+        off = np.where(inside, np.linalg.norm(x[:, None] - (p0 + u[..., None] * d), axis=-1), np.inf)  # (n, K-1)
+        rows = np.arange(len(idx))
         best = off.argmin(1)
-        has = torch.isfinite(off.gather(1, best[:, None]).squeeze(1))
-        s_best = (a0 + u * L).gather(1, best[:, None]).squeeze(1)
-        s_new = torch.where(has, torch.maximum(s_now[:, 0], s_best), s_now[:, 0])
+        off_best = off[rows, best]
+        has = np.isfinite(off_best)
+        s_new = np.where(has, np.maximum(s_now[:, 0], (a0 + u * L)[rows, best]), s_now[:, 0])
         self.progress[idx] = s_new
         target = self._point_at(idx, s_new + self.lookahead)
-        offset = torch.where(has, off.gather(1, best[:, None]).squeeze(1), torch.linalg.vector_norm(xd - target, dim=-1))
-        remaining = (self.total[idx] - s_new) + offset
-        return target.to(self.dtype), remaining.to(self.dtype)
+        offset = np.where(has, off_best, np.linalg.norm(x - target, axis=-1))
+        return target, (self.total[idx] - s_new) + offset
+
+    def __call__(self, idx: torch.Tensor, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`step` for :func:`nerfgrad.rmp.rollout` (its ``guide``): torch in and out."""
+        target, remaining = self.step(np.asarray(idx, dtype=np.int64), x.detach().double().numpy())
+        return torch.from_numpy(target).to(self.dtype), torch.from_numpy(remaining).to(self.dtype)
 
 
 def follower(grid: FreeSpaceGrid | None, starts: np.ndarray, goals: np.ndarray,

@@ -175,6 +175,9 @@ def check_guide(guide: str | None) -> str:
     return guide
 
 
+_ROBOT_0 = np.zeros(1, dtype=np.int64)  # a stream's follower holds one robot
+
+
 class StreamGuide:
     """One Plan stream's guide: where its goal attractor pulls at each tick.
 
@@ -201,7 +204,7 @@ class StreamGuide:
         assert self._goal is not None, "set_goal first"
         if self._follow is None:
             return self._goal
-        t, _ = self._follow(torch.zeros(1, dtype=torch.long), torch.tensor([position], dtype=torch.float32))
+        t, _ = self._follow.step(_ROBOT_0, np.asarray([position], dtype=np.float64))
         return t[0].tolist()
 
 
