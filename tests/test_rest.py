@@ -18,9 +18,9 @@ from nerfgrad.engine import Engine
 from nerfgrad.scene import Scene
 from nerfgrad.validation import Limits
 
+from _problem import problem as _problem
 from conftest import SCENE
 
-PROBLEM = "application/problem+json"
 BIN = "application/octet-stream"
 PTS = [[0.0, 0.0, 0.6], [0.9, -0.2, 0.1], [2.0, 0.1, -0.3]]  # the last one outside the bounds
 
@@ -30,16 +30,6 @@ def client(scene: Scene):
     service = GeometryService([scene], BatchConfig(), Limits(max_points=1000, max_body_bytes=200_000))
     with TestClient(create_app(service)) as c:
         yield c
-
-
-def _problem(r: httpx.Response, status: int, *fragments: str) -> dict:
-    assert r.status_code == status, r.text
-    assert r.headers["content-type"].startswith(PROBLEM)
-    body = r.json()
-    assert body["status"] == status and body["type"] == "about:blank" and body["title"] and body["code"]
-    for f in fragments:
-        assert f in body["detail"], body["detail"]
-    return body
 
 
 def _bin(a: np.ndarray) -> bytes:

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import json
 
-import httpx
 import numpy as np
 import pytest
 import torch
@@ -29,9 +28,9 @@ from nerfgrad.rmp import RmpParams, rmp_step, rollout
 from nerfgrad.scene import Scene
 from nerfgrad.validation import Limits
 
+from _problem import problem as _problem
 from conftest import SCENE
 
-PROBLEM = "application/problem+json"
 RMP, PLAN = f"/scenes/{SCENE}/rmp", f"/scenes/{SCENE}/plan"
 FREE_START, FREE_GOAL = [1.2, 1.2, 1.2], [0.2, 1.2, 1.2]  # > 0.8 units from every demo obstacle
 THROUGH_START, THROUGH_GOAL = [1.2, 0.0, 0.0], [-1.2, 0.0, 0.0]  # straight through the sphere at x = 0.5
@@ -47,16 +46,6 @@ def service(scene: Scene) -> GeometryService:
 def client(service: GeometryService):
     with TestClient(create_app(service)) as c:
         yield c
-
-
-def _problem(r: httpx.Response, status: int, *fragments: str) -> dict:
-    assert r.status_code == status, r.text
-    assert r.headers["content-type"].startswith(PROBLEM)
-    body = r.json()
-    assert body["status"] == status and body["type"] == "about:blank" and body["title"] and body["code"]
-    for f in fragments:
-        assert f in body["detail"], body["detail"]
-    return body
 
 
 def _f32(v) -> torch.Tensor:

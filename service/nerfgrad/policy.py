@@ -194,6 +194,8 @@ class StreamGuide:
         self._follow = None
 
     async def set_goal(self, position: list[float], goal: list[float]) -> None:
+        for name, v in (("position", position), ("goal", goal)):  # finite before any planning
+            check_points([v], self.service.limits, name)
         self._goal = list(goal)
         if self.kind == "grid":
             grid = await asyncio.to_thread(self.service.guide_grid, self.scene)

@@ -37,7 +37,7 @@ from nerfgrad_client._wire import WireError, decode_f32, encode_f32, params_dict
 
 from .. import metrics, policy
 from ..dataplane import GeometryService
-from ..validation import InvalidArgument, Overloaded, ServiceError, check_points
+from ..validation import InvalidArgument, Overloaded, ServiceError
 
 log = logging.getLogger("nerfgrad.grpc")
 
@@ -242,8 +242,6 @@ class GeometryServicer(pb_grpc.GeometryServicer):
                 assert guide is not None
                 if req.HasField("goal"):
                     goal = _vec(req.goal)
-                    for name, v in (("position", position), ("goal", goal)):  # finite before planning
-                        check_points([v], self.service.limits, name)
                     await guide.set_goal(position, goal)
                 target = guide.target(position)
                 a = await policy.rmp(self.service, scene, [position], [_vec(req.velocity)], [target], params)
