@@ -15,7 +15,11 @@ own subprocess, one at a time, and drives it from this process with the asyncio 
 - stream x64: 64 such streams at once -> per-step round trip p50/p99 and total steps/s.
 Batching off is `--no-batching` (one request per engine call, same queue and worker thread).
 Targets (issue 6): one stream >= 1,000 steps/s with p99 < 2 ms; 64 streams >= 4x the
-throughput without batching. Not run in CI. Timings depend on the machine: say which, and what
+throughput without batching.
+
+- transport floor: the same lock-step loop on a zero-work grpc.aio echo stream (raw 64-byte
+  messages, no protobuf, no engine; server in its own process): the most any grpc.aio Plan
+  stream could reach on this machine, to read the single-stream figures against. Not run in CI. Timings depend on the machine: say which, and what
 else ran on it.
 """
 
@@ -156,6 +160,69 @@ async def measure(target: str, scene: str, args: argparse.Namespace, label: str)
     return out
 
 
+ECHO = "/nerfgrad.bench.Echo/Echo"
+
+
+async def _echo_server(port: int) -> None:
+    """A zero-work grpc.aio bidirectional stream (raw bytes, no protobuf): every message is
+    answered with itself. What any grpc.aio service on this machine pays per step, at least."""
+    import grpc
+    from grpc import aio
+
+    async def echo(requests, context):
+        async for m in requests:
+            yield m
+
+    server = aio.server()
+    server.add_generic_rpc_handlers((grpc.method_handlers_generic_handler(
+        "nerfgrad.bench.Echo", {"Echo": grpc.stream_stream_rpc_method_handler(echo)}),))
+    server.add_insecure_port(f"127.0.0.1:{port}")
+    await server.start()
+    await server.wait_for_termination()
+
+
+async def _echo_stream(port: int, steps: int, size: int) -> dict[str, float]:
+    from grpc import aio
+
+    async with aio.insecure_channel(f"127.0.0.1:{port}") as ch:
+        call = ch.stream_stream(ECHO)()
+        msg = b"x" * size
+        for _ in range(50):
+            await call.write(msg)
+            await call.read()
+        ts = []
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            t = time.perf_counter()
+            await call.write(msg)
+            await call.read()
+            ts.append(time.perf_counter() - t)
+        wall = time.perf_counter() - t0
+        await call.done_writing()
+    return {**_pct(ts), "steps_per_s": steps / wall, "message_bytes": size}
+
+
+def transport_floor(steps: int) -> dict[str, float]:
+    """The echo stream's lock-step round trip: server in a subprocess, client here, as for nerfgrad."""
+    port = _free_port()
+    proc = subprocess.Popen([sys.executable, __file__, "--echo-server", str(port)])
+    try:
+        deadline = time.monotonic() + 60
+        while True:
+            try:
+                socket.create_connection(("127.0.0.1", port), timeout=0.5).close()
+                break
+            except OSError:
+                if time.monotonic() > deadline or proc.poll() is not None:
+                    raise RuntimeError("echo server did not start")
+                time.sleep(0.1)
+        # a Plan step's messages are about this size (position, velocity, goal; acceleration, distance, gradient)
+        return asyncio.run(_echo_stream(port, steps, 64))
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
+
+
 def _demo_scene() -> tuple[Path, str]:
     from nerfgrad.demo import build_demo_scene
     d = Path(tempfile.mkdtemp(prefix="nerfgrad-bench-"))
@@ -178,7 +245,11 @@ def main(argv: list[str] | None = None) -> int:
                          "when it opens, before the clock starts, and then pays a pure-pursuit lookup per tick")
     ap.add_argument("--out", type=Path, default=None, help="also write the figures as JSON here")
     ap.add_argument("--serve-arg", action="append", default=[], help="extra `nerfgrad serve` argument (repeat)")
+    ap.add_argument("--echo-server", type=int, default=None, help=argparse.SUPPRESS)  # the floor's server process
     args = ap.parse_args(argv)
+    if args.echo_server is not None:
+        asyncio.run(_echo_server(args.echo_server))
+        return 0
 
     scenes, scene = _demo_scene() if args.demo else (args.scenes, args.scene)
     common = [*args.serve_arg] + (["--threads", str(args.threads)] if args.threads else [])
@@ -187,12 +258,13 @@ def main(argv: list[str] | None = None) -> int:
         with Server(scenes, common + extra) as srv:
             results[label] = asyncio.run(measure(f"127.0.0.1:{srv.grpc}", scene, args, label))
 
+    floor = transport_floor(args.steps)
     on, off = results["batching on"], results["batching off"]
     many = f"stream_{args.concurrency}"
     ratio = on[many]["steps_per_s"] / off[many]["steps_per_s"]  # type: ignore[index]
     report = {"scene": scene, "machine": f"{platform.node()} {platform.machine()}, {os.cpu_count()} CPUs",
               "command": " ".join([Path(sys.executable).name, "bench/grpc.py", *(argv or sys.argv[1:])]),
-              "results": results, f"stream_{args.concurrency}_batching_ratio": ratio}
+              "results": results, f"stream_{args.concurrency}_batching_ratio": ratio, "transport_floor": floor}
     print(f"\nnerfgrad gRPC bench, scene {scene!r}, {report['machine']}")
     print(f"{'':14} {'unary p50/p99 ms':>18} {'1 stream p50/p99 ms':>21} {'steps/s':>9} "
           f"{f'{args.concurrency} streams p50/p99 ms':>23} {'steps/s':>9}")
@@ -201,6 +273,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{label:14} {u['p50_ms']:8.2f} /{u['p99_ms']:7.2f}   {s1['p50_ms']:9.2f} /{s1['p99_ms']:7.2f}   "
               f"{s1['steps_per_s']:9.0f} {sk['p50_ms']:11.2f} /{sk['p99_ms']:7.2f}   {sk['steps_per_s']:9.0f}")
     print(f"{args.concurrency} streams, batching on / off: {ratio:.2f}x the steps/s")
+    print(f"transport floor (a zero-work grpc.aio echo stream, {floor['message_bytes']}-byte messages, same "
+          f"lock step): p50 {floor['p50_ms']:.2f} ms, p99 {floor['p99_ms']:.2f} ms, {floor['steps_per_s']:.0f} steps/s")
     if args.out:
         args.out.write_text(json.dumps(report, indent=2) + "\n")
     return 0

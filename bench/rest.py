@@ -1,6 +1,10 @@
 """REST benchmark, in one run: single-point gradient requests/s and p50/p99 latency at 1 and 32
 concurrent clients with dynamic batching on and off (the ratio), and JSON against raw float32
-bodies for one 50,000-point gradient request.
+bodies for one 50,000-point gradient request; at 1 client also the paper's distance
+(``method=logit``: one forward and one backward pass, where the Lego scene's default bisection
+runs the head 16 more times), and the latency floor: the same load against a zero-work ASGI app
+under uvicorn and a zero-work FastAPI route that parses nerfgrad's request model, each in its own
+process. What the floor costs no service can save.
 
     .venv/bin/python bench/rest.py                  # scenes/lego if it has a scene.json, else --demo
     .venv/bin/python bench/rest.py --demo           # the synthetic demo scene, built in seconds
@@ -139,6 +143,52 @@ async def _big(port: int, reqs: dict[str, bytes], reps: int) -> dict:
     return out
 
 
+#: The answer the floor servers return: a one-point gradient response of the usual size.
+FLOOR_BODY = b'{"distance":[0.12345679],"gradient":[[0.12345679,-0.9876543,0.01234568]]}'
+
+
+def _floor_app(kind: str):
+    """A zero-work HTTP server for the latency floor: ``asgi`` answers every request with
+    FLOOR_BODY from a bare ASGI callable; ``fastapi`` routes POST /scenes/{scene}/gradient in
+    FastAPI and parses the body with nerfgrad's own GradientRequest model, then answers the same."""
+    if kind == "asgi":
+        async def app(scope, receive, send):
+            if scope["type"] != "http":
+                return
+            more = True
+            while more:
+                more = (await receive()).get("more_body", False)
+            await send({"type": "http.response.start", "status": 200,
+                        "headers": [(b"content-type", b"application/json"),
+                                    (b"content-length", str(len(FLOOR_BODY)).encode())]})
+            await send({"type": "http.response.body", "body": FLOOR_BODY})
+        return app
+    from fastapi import FastAPI, Request
+    from starlette.responses import Response
+
+    from nerfgrad.api.schemas import GradientRequest
+
+    api = FastAPI()
+
+    @api.post("/scenes/{scene}/gradient")
+    async def gradient(scene: str, request: Request) -> Response:
+        GradientRequest.model_validate_json(await request.body())
+        return Response(FLOOR_BODY, media_type="application/json")
+
+    @api.get("/readyz")
+    async def readyz() -> dict:
+        return {"status": "ready"}
+    return api
+
+
+class FloorServer(Server):
+    """uvicorn serving :func:`_floor_app` in a subprocess, started and stopped like :class:`Server`."""
+
+    def __init__(self, kind: str) -> None:
+        self.port = _free_port()
+        self.cmd = [sys.executable, __file__, "--floor-server", kind, str(self.port)]
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenes", type=Path, default=None)
@@ -151,7 +201,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--server-args", default="", help="more `nerfgrad serve` flags for the batching-on server, "
                                                       "e.g. '--max-wait-us 0'")
     ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument("--floor-server", nargs=2, metavar=("KIND", "PORT"), default=None, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
+    if a.floor_server:
+        import uvicorn
+
+        uvicorn.run(_floor_app(a.floor_server[0]), host="127.0.0.1", port=int(a.floor_server[1]), log_level="warning",
+                    access_log=False)
+        return 0
 
     tmp = None
     if a.demo or (a.scenes is None and not list_scenes(default_scenes_dir())):
@@ -169,6 +226,8 @@ def main(argv: list[str] | None = None) -> int:
 
     one = json.dumps({"points": [[0.1, 0.2, 0.3]]}).encode()
     single = _request("POST", f"/scenes/{name}/gradient", one, {"Content-Type": "application/json"})
+    one_logit = json.dumps({"points": [[0.1, 0.2, 0.3]], "method": "logit"}).encode()
+    single_logit = _request("POST", f"/scenes/{name}/gradient", one_logit, {"Content-Type": "application/json"})
     x = np.random.default_rng(0).uniform(-1, 1, size=(a.big, 3)).astype(np.float32)
     big = {"json": _request("POST", f"/scenes/{name}/gradient", json.dumps({"points": x.tolist()}).encode(),
                             {"Content-Type": "application/json"}),
@@ -184,7 +243,19 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"batching {mode:3} clients {clients:2}: {r['rps']:8.1f} req/s  p50 {r['p50_ms']:.2f} ms  "
                       f"p99 {r['p99_ms']:.2f} ms  ({r['requests']} requests, {r['errors']} errors)", flush=True)
             if mode == "on":
+                r = asyncio.run(_load(srv.port, single_logit, 1, a.seconds))
+                results["load"]["on/1/logit"] = r
+                print(f"batching on  clients  1, method=logit: {r['rps']:8.1f} req/s  p50 {r['p50_ms']:.2f} ms  "
+                      f"p99 {r['p99_ms']:.2f} ms", flush=True)
                 results["big"] = asyncio.run(_big(srv.port, big, a.reps))
+    results["floor"] = {}
+    for kind in ("asgi", "fastapi"):
+        # the readiness probe of Server asks GET /readyz: both floor apps answer it with 200
+        with FloorServer(kind) as srv:
+            r = asyncio.run(_load(srv.port, single, 1, a.seconds))
+            results["floor"][kind] = r
+            print(f"floor {kind:7} clients  1: {r['rps']:8.1f} req/s  p50 {r['p50_ms']:.2f} ms  "
+                  f"p99 {r['p99_ms']:.2f} ms", flush=True)
     # the same 50k-point gradient in this process, engine alone: what the transport adds is the rest
     import torch
 
@@ -209,6 +280,12 @@ def main(argv: list[str] | None = None) -> int:
         on, off = load[f"on/{c}"], load[f"off/{c}"]
         print(f"| {c} | {on['rps']:.0f} | {on['p50_ms']:.2f} | {on['p99_ms']:.2f} | {off['rps']:.0f} | "
               f"{off['p50_ms']:.2f} | {off['p99_ms']:.2f} | {on['rps'] / off['rps']:.2f}x |")
+    fl = results["floor"]
+    print(f"\nOne client, one point, p50 / p99 ms: zero-work ASGI app under uvicorn "
+          f"{fl['asgi']['p50_ms']:.2f} / {fl['asgi']['p99_ms']:.2f}; zero-work FastAPI route (nerfgrad's request "
+          f"model) {fl['fastapi']['p50_ms']:.2f} / {fl['fastapi']['p99_ms']:.2f}; nerfgrad, method=logit "
+          f"{load['on/1/logit']['p50_ms']:.2f} / {load['on/1/logit']['p99_ms']:.2f}; nerfgrad, the scene's default "
+          f"method {load['on/1']['p50_ms']:.2f} / {load['on/1']['p99_ms']:.2f}")
     print(f"\n| {a.big:,}-point gradient | request bytes | response bytes | ms (best of {a.reps}) |")
     print("|---|---:|---:|---:|")
     for k, v in bg.items():

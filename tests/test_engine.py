@@ -253,3 +253,29 @@ def test_clamped_distances_get_a_unit_gradient_away_from_the_obstacle(engine: En
         assert torch.allclose(torch.linalg.vector_norm(g, dim=1), torch.ones(2), atol=1e-5)
     _, g = engine.gradient(far, "bisection")
     assert (g[:, 2] > 0.5).sum() >= 1 or (g[:, 1] > 0.5).sum() >= 1  # pointing away from the sphere below / beside
+
+
+@pytest.mark.parametrize("k, add_hidden", [(1, (48, 32)), (6, (96,)), (2, (32, 80, 16))])
+def test_hand_written_derivatives_for_any_head_and_trunk_widths(k: int, add_hidden: tuple[int, ...]) -> None:
+    """Head widths that differ from the trunk's, and skip layers (k=6 reads gamma again at layer 6):
+    the hand-written backward must shape every gradient by its own layer, not by a coincidence of
+    widths (the served Lego head is 128 wide on a 128-wide trunk)."""
+    from nerfgrad.engine import batch_invariant
+    from nerfgrad.nerf.model import NerfConfig
+    from nerfgrad.occupancy.head import GeometryNet, HeadConfig
+
+    torch.manual_seed(0)
+    net = GeometryNet(NerfConfig(depth=8, width=64, pos_freqs=4, dir_freqs=2, skips=(4,)), k,
+                      HeadConfig(radius_width=8, add_hidden=add_hidden), radius_scale=2.0).eval()
+    fast = batch_invariant(net)
+    x = torch.rand(37, 3) * 2 - 1
+    r = torch.rand(37) * 0.3 + 0.01
+    ft, tape = fast.feature_term_with_tape(x)
+    lam, gx, gr = fast.logit_and_grads(tape, r)
+    ref_ft, ref_tape = net.feature_term_with_tape(x)
+    ref_lam, ref_gx, ref_gr = net.logit_and_grads(ref_tape, r)
+    assert torch.allclose(ft, ref_ft, atol=1e-5)
+    assert torch.allclose(lam, ref_lam, atol=1e-5)
+    assert torch.allclose(gx, ref_gx, atol=1e-5, rtol=1e-4)
+    assert torch.allclose(gr, ref_gr, atol=1e-5, rtol=1e-4)
+    assert gx.abs().max() > 1e-4 and gr.abs().max() > 1e-4

@@ -244,15 +244,18 @@ class _InvariantNet(GeometryNet):
     def _head(self, ft: torch.Tensor, rs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, list[torch.Tensor]]:
         """(lambda (m,), l_ir's output (M, width), l_add's hidden outputs as (M/TILE, TILE, width)
         tiles) for feature terms (m, H) and scaled radii (m,); M is m padded to whole tiles."""
-        m = ft.shape[0]
+        m = rs.shape[0]
+        one = ft.shape[0] == 1 and m > 1  # one point's feature term, broadcast over m radii
         if m % TILE:
             pad = -m % TILE
-            ft = torch.cat((ft, ft.new_zeros(pad, ft.shape[1])), 0)
+            if not one:
+                ft = torch.cat((ft, ft.new_zeros(pad, ft.shape[1])), 0)
             rs = torch.cat((rs, rs.new_zeros(pad)), 0)
-        t = ft.shape[0] // TILE
+        t = rs.shape[0] // TILE
         a0 = torch.relu(rs[:, None] * self._w_ir + self._b_ir)
         wb_t = self._first.wb_t
-        h = torch.baddbmm(ft.view(t, TILE, -1), a0.view(t, TILE, -1), wb_t.expand(t, *wb_t.shape)).relu_()
+        h = torch.baddbmm(ft.view(1, 1, -1) if one else ft.view(t, TILE, -1), a0.view(t, TILE, -1),
+                          wb_t.expand(t, *wb_t.shape)).relu_()
         hs = [h]
         for wt, _, b in self._hidden:  # bmm, then the bias in place: baddbmm would first copy it out
             h = torch.bmm(h, wt.expand(t, *wt.shape)).add_(b).relu_()
@@ -268,7 +271,7 @@ class _InvariantNet(GeometryNet):
         return self.logit_from_feature_term(self.feature_term(feats), r)
 
     def logit_from_feature_term(self, ft: torch.Tensor, r: torch.Tensor) -> torch.Tensor:
-        if self._tracked(ft, r) or ft.dim() != 2 or r.shape != ft.shape[:1]:
+        if self._tracked(ft, r) or ft.dim() != 2 or r.dim() != 1 or ft.shape[0] not in (1, r.shape[0]):
             return super().logit_from_feature_term(ft, r)
         return self._head(ft, r * self.radius_scale)[0]
 
@@ -299,7 +302,7 @@ class _InvariantNet(GeometryNet):
             for (_, w, _), a in zip(reversed(self._hidden), reversed(hs[:-1])):
                 g = relu_back(back(g, w), a, 0.0)
             g_r = (relu_back(back(g, self._first.wb).view(-1, a0.shape[1]), a0, 0.0) * self._w_ir).sum(-1)[:m]
-            g_h = back(g, self._first.wa).view(-1, ft.shape[1])[:m]
+            g_h = back(g, self._first.wa).view(-1, self._first.wa.shape[1])[:m]  # trunk width
             g_enc = None
             for i in reversed(range(len(acts))):
                 g_in = back(_tile_rows(relu_back(g_h, acts[i], 0.0)), self._trunk_layers[i][1])
@@ -372,7 +375,10 @@ class Engine:
         return m
 
     def _project(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, bool]:
-        """(p, e = x - p, free-axis mask, any outside) with p the nearest point of the bounds box."""
+        """(p, e = x - p, free-axis mask, any outside) with p the nearest point of the bounds box;
+        (x, None, None, False) when every point is inside (no projection to compute)."""
+        if not bool(((x < self._lo) | (x > self._hi)).any()):
+            return x, None, None, False  # type: ignore[return-value]
         p = torch.minimum(torch.maximum(x, self._lo), self._hi)
         e = x - p
         free = e == 0

@@ -13,6 +13,7 @@ head was trained in is a fixed scale stored in the network (``radius_scale``).
 
 from __future__ import annotations
 
+import functools
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -265,55 +266,81 @@ def bisection_radius(net: GeometryNet, ft: torch.Tensor, r_lo: float, r_hi: floa
 
     Few points: a call of a few points costs per torch op, not per row, so b levels of the
     bisection tree run in one head pass (all 2^b - 1 midpoints the next b steps could visit,
-    :func:`bisection_levels` picks b), and the path is then walked through their signs. Every
-    midpoint is computed exactly as the step-by-step bisection computes it (0.5 (lo + hi) of the
-    same two floats) and each row's logit does not depend on its batch, so the result is the
-    step-by-step bisection's, bit for bit, whatever b is: a point gets the same answer alone
-    (b = 5 or 6) as in a batch of 4096 (b = 1), which is what lets the batcher merge requests.
+    :func:`bisection_levels` picks b), and the path is then walked through their signs. The
+    midpoints come from :func:`_dyadic_tree`, computed once per (r_lo, r_hi, steps) exactly as
+    the step-by-step bisection computes them (0.5 (lo + hi) of the same two floats), and each
+    row's logit does not depend on its batch, so the result is the step-by-step bisection's, bit
+    for bit, whatever b is: a point gets the same answer alone (b = 5 or 6) as in a batch of
+    4096 (b = 1), which is what lets the batcher merge requests.
     """
+    levels = bisection_levels(ft.shape[0], steps, max_rows)
     with torch.no_grad():
-        n = ft.shape[0]
-        lo = torch.full((n,), r_lo, dtype=ft.dtype)
+        if max(levels) > 1:
+            return _bisection_by_tree(net, ft, _dyadic_tree(float(r_lo), float(r_hi), steps), levels)
+        lo = torch.full((ft.shape[0],), r_lo, dtype=ft.dtype)
         hi = torch.full_like(lo, r_hi)
-        for b in bisection_levels(n, steps, max_rows):
-            if b == 1:
-                mid = 0.5 * (lo + hi)
-                pos = net.logit_from_feature_term(ft, mid) >= 0
-                hi = torch.where(pos, mid, hi)
-                lo = torch.where(pos, lo, mid)
-            else:
-                lo, hi = _bisection_levels_at_once(net, ft, lo, hi, b)
+        for _ in levels:
+            mid = 0.5 * (lo + hi)
+            pos = net.logit_from_feature_term(ft, mid) >= 0
+            hi = torch.where(pos, mid, hi)
+            lo = torch.where(pos, lo, mid)
         return 0.5 * (lo + hi)
 
 
-def _bisection_levels_at_once(net: GeometryNet, ft: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor,
-                              b: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """b bisection steps from [lo, hi] with one head pass over the 2^b - 1 tree midpoints.
-
-    The bookkeeping is numpy: it runs only for a few points, where each torch op's fixed cost
-    would dominate. float32 sums and halvings are exact IEEE operations in numpy as in torch, so
-    every midpoint has the bits the step-by-step bisection gives it.
-    """
-    n = ft.shape[0]
-    bounds = np.stack((lo.numpy(), hi.numpy()), 1)  # level l: the 2^l + 1 sorted interval ends
+@functools.lru_cache(maxsize=16)
+def _dyadic_tree(r_lo: float, r_hi: float, steps: int) -> tuple[np.ndarray, ...]:
+    """Every interval end a bisection of [r_lo, r_hi] can reach: level l holds the 2^l + 1 sorted
+    float32 ends after l steps, each new one 0.5 (a + b) of its neighbours one level up, which is
+    the step-by-step bisection's own arithmetic (IEEE float32 halving and sums are the same in
+    numpy and torch). Level l's interval j is [T[l][j], T[l][j + 1]], its midpoint T[l+1][2j+1].
+    For 16 steps: 0.5 MB, built once per scene (a few ms). Read-only, shared by threads."""
     half = np.float32(0.5)
-    mids = []
-    for _ in range(b):
-        m = half * (bounds[:, :-1] + bounds[:, 1:])
-        mids.append(m)
-        nxt = np.empty((n, 2 * bounds.shape[1] - 1), dtype=np.float32)
-        nxt[:, 0::2], nxt[:, 1::2] = bounds, m
-        bounds = nxt
-    nodes = np.concatenate(mids, 1)  # (n, 2^b - 1), level by level
-    k = nodes.shape[1]
-    pos = (net.logit_from_feature_term(ft.repeat_interleave(k, 0), torch.from_numpy(nodes.reshape(-1)))
-           >= 0).view(n, k).numpy()
+    tree = [np.array([r_lo, r_hi], dtype=np.float32)]
+    for _ in range(steps):
+        b = tree[-1]
+        nxt = np.empty(2 * b.size - 1, dtype=np.float32)
+        nxt[0::2], nxt[1::2] = b, half * (b[:-1] + b[1:])
+        nxt.setflags(write=False)
+        tree.append(nxt)
+    return tuple(tree)
+
+
+def _bisection_by_tree(net: GeometryNet, ft: torch.Tensor, tree: tuple[np.ndarray, ...],
+                       levels: list[int]) -> torch.Tensor:
+    """The bisection with b levels per head pass: each pass evaluates the 2^b - 1 midpoints of
+    the subtree below each point's current interval (level by level) and walks it by their signs.
+    The bookkeeping is index arithmetic on the precomputed tree (Python ints for one point, numpy
+    for a few): it runs only for a few points, where each torch op's fixed cost would dominate."""
+    n = ft.shape[0]
+    level = 0
+    if n == 1:  # slices of the tree, and the feature term broadcasts over the radii (no copies)
+        j = 0  # the interval: tree[level][j .. j + 1]
+        for b in levels:
+            # sublevel s (1..b): the midpoints of the 2^(s-1) intervals below j at level + s - 1,
+            # i.e. tree[level + s][j 2^s + 1 + 2i] for i < 2^(s-1)
+            nodes = np.concatenate([tree[level + s][(j << s) + 1:(j + 1) << s:2] for s in range(1, b + 1)])
+            pos = (net.logit_from_feature_term(ft, torch.from_numpy(nodes)) >= 0).tolist()
+            sub = 0  # the interval's index within the subtree's level
+            for s in range(b):
+                # obstacle within the midpoint: keep [lo, mid] (index 2 sub one level down), else [mid, hi]
+                sub = 2 * sub + (0 if pos[(1 << s) - 1 + sub] else 1)
+            j, level = (j << b) + sub, level + b
+        last = tree[level]
+        return torch.from_numpy(np.float32(0.5) * (last[j:j + 1] + last[j + 1:j + 2]))
+    jv = np.zeros(n, dtype=np.int64)
     rows = np.arange(n)
-    j = np.zeros(n, dtype=np.int64)  # the interval's index within its level
-    for level in range(b):
-        # obstacle within the midpoint: keep [lo, mid] (index 2j one level down), else [mid, hi]
-        j = 2 * j + (~pos[rows, (1 << level) - 1 + j])
-    return torch.from_numpy(bounds[rows, j].copy()), torch.from_numpy(bounds[rows, j + 1].copy())
+    for b in levels:
+        k = (1 << b) - 1
+        nodes = np.concatenate([tree[level + s][(jv[:, None] << s) + 1 + 2 * np.arange(1 << (s - 1))]
+                                for s in range(1, b + 1)], 1)
+        pos = (net.logit_from_feature_term(ft.repeat_interleave(k, 0), torch.from_numpy(nodes.reshape(-1)))
+               >= 0).view(n, k).numpy()
+        sub = np.zeros(n, dtype=np.int64)
+        for s in range(b):
+            sub = 2 * sub + (~pos[rows, (1 << s) - 1 + sub])
+        jv, level = (jv << b) + sub, level + b
+    last = tree[level]
+    return torch.from_numpy(np.float32(0.5) * (last[jv] + last[jv + 1]))
 
 
 def bisection_distance_and_gradient(net: GeometryNet, x: torch.Tensor, r_lo: float, r_hi: float, steps: int,
@@ -346,12 +373,14 @@ def bisection_distance_and_gradient(net: GeometryNet, x: torch.Tensor, r_lo: flo
     ft, tape = net.feature_term_with_tape(x)
     r = radius(ft)
     _, gx, gr = net.logit_and_grads(tape, r)
-    # dlambda/dr is positive where the head is monotone in r; keep the sign and bound it away from 0
-    gr = torch.where(gr.abs() < 1e-6, torch.full_like(gr, 1e-6), gr).clamp(min=1e-6)
-    g = -gx / gr[..., None]
+    # dlambda/dr is positive where the head is monotone in r: bound it below by 1e-6 (a non-positive
+    # or tiny dlambda/dr, where the head is not monotone, would flip or blow up the gradient)
+    g = -gx / gr.clamp(min=1e-6)[..., None]
     # clamped: every step went the same way, so r* is the midpoint of the first or last interval
     last = (r_hi - r_lo) / 2 ** steps
     clamped = (r <= r_lo + last) | (r >= r_hi - last)
+    if not bool(clamped.any()):  # the common case for a few points: nothing to normalise
+        return r, g
     norm = torch.linalg.vector_norm(g, dim=-1, keepdim=True)
     unit = torch.where(norm > 0, g / torch.where(norm > 0, norm, torch.ones_like(norm)), g)
     return r, torch.where(clamped[..., None], unit, g)
