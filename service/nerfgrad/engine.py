@@ -217,9 +217,17 @@ class _InvariantNet(GeometryNet):
         t = self.trunk
         self._trunk_layers = [(m.weight_t, m.weight, m.bias) for m in t.pts_linears]
         self._skips, self._cin, self._freqs = set(t.nerf_config.skips), t.embed_pos.out_dims, t.embed_pos.freqs
+        self._freqs_col = self._freqs[:, None].contiguous()
+        # d gamma / dx from gamma itself, per frequency l: d sin(f x) = f cos(f x), d cos(f x) = -f sin(f x):
+        # the (sin, cos) pair swapped, times (f, -f)
+        self._d_sc = torch.stack((self._freqs, -self._freqs), 1)[:, :, None].contiguous()  # (L, 2, 1)
         first, *rest = [m for m in self.head.l_add if isinstance(m, nn.Linear)]
         assert isinstance(first, _TiledConcatLinear) and isinstance(rest[-1], _RowLinear)
-        self._first = first
+        # plain attributes, not module lookups: every access to a submodule or a buffer goes
+        # through nn.Module.__getattr__, which a bisection would pay dozens of times per query
+        self.__dict__["_first"] = first
+        self._wa, self._wb, self._wb_t = first.wa, first.wb, first.wb_t
+        self._rscale = self.radius_scale.clone()
         self._w_ir, self._b_ir = self.head.l_ir.weight[:, 0].contiguous(), self.head.l_ir.bias
         self._hidden = [(m.weight_t, m.weight, m.bias) for m in rest[:-1]]
         self._w_out, self._b_out = rest[-1].weight[0].contiguous(), rest[-1].bias
@@ -232,7 +240,8 @@ class _InvariantNet(GeometryNet):
 
     def _trunk(self, x: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]]:
         """(gamma(x), the k layers' outputs), as :class:`~nerfgrad.occupancy.head.Trunk` computes them."""
-        enc = self.trunk.embed_pos(x)
+        xf = x[..., None, :] * self._freqs_col  # PositionalEncoding.forward, without the module call
+        enc = torch.cat((x, torch.stack((torch.sin(xf), torch.cos(xf)), dim=-2).flatten(-3)), dim=-1)
         h, acts = enc, []
         for i, (wt, w, b) in enumerate(self._trunk_layers):
             if i > 0 and (i - 1) in self._skips:
@@ -253,7 +262,7 @@ class _InvariantNet(GeometryNet):
             rs = torch.cat((rs, rs.new_zeros(pad)), 0)
         t = rs.shape[0] // TILE
         a0 = torch.relu(rs[:, None] * self._w_ir + self._b_ir)
-        wb_t = self._first.wb_t
+        wb_t = self._wb_t
         h = torch.baddbmm(ft.view(1, 1, -1) if one else ft.view(t, TILE, -1), a0.view(t, TILE, -1),
                           wb_t.expand(t, *wb_t.shape)).relu_()
         hs = [h]
@@ -273,7 +282,7 @@ class _InvariantNet(GeometryNet):
     def logit_from_feature_term(self, ft: torch.Tensor, r: torch.Tensor) -> torch.Tensor:
         if self._tracked(ft, r) or ft.dim() != 2 or r.dim() != 1 or ft.shape[0] not in (1, r.shape[0]):
             return super().logit_from_feature_term(ft, r)
-        return self._head(ft, r * self.radius_scale)[0]
+        return self._head(ft, r * self._rscale)[0]
 
     # --- derivatives -----------------------------------------------------------------------
 
@@ -282,17 +291,20 @@ class _InvariantNet(GeometryNet):
             return super().feature_term_with_tape(x)
         with torch.no_grad():
             enc, acts = self._trunk(x)
-            ft = self.feature_term(acts[-1])
-        return ft, (enc, acts, ft)
+            ft = self._first.left(acts[-1])
+            # d gamma / dx for the backward pass (see __init__): 2 ops here instead of a dozen there
+            m = x.shape[0]
+            d_sc = enc[:, 3:].view(m, -1, 2, 3).flip(2).mul_(self._d_sc).view(m, -1, 3)
+        return ft, (enc, acts, ft, d_sc)
 
     def logit_and_grads(self, tape: object, r: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        if len(tape) != 3:  # a tape from the autograd path
+        if len(tape) != 4:  # a tape from the autograd path
             return super().logit_and_grads(tape, r)
-        enc, acts, ft = tape
+        enc, acts, ft, d_sc = tape
         relu_back = torch.ops.aten.threshold_backward  # g where the ReLU's output > 0, else 0: one op
         with torch.no_grad():
             m = enc.shape[0]
-            lam, a0, hs = self._head(ft, r * self.radius_scale)
+            lam, a0, hs = self._head(ft, r * self._rscale)
             t = hs[0].shape[0]
 
             def back(g: torch.Tensor, w: torch.Tensor) -> torch.Tensor:  # g @ W per tile: input gradient
@@ -301,8 +313,8 @@ class _InvariantNet(GeometryNet):
             g = relu_back(self._w_out.expand_as(hs[-1]), hs[-1], 0.0)  # dlambda / d(pre-activation), downwards
             for (_, w, _), a in zip(reversed(self._hidden), reversed(hs[:-1])):
                 g = relu_back(back(g, w), a, 0.0)
-            g_r = (relu_back(back(g, self._first.wb).view(-1, a0.shape[1]), a0, 0.0) * self._w_ir).sum(-1)[:m]
-            g_h = back(g, self._first.wa).view(-1, self._first.wa.shape[1])[:m]  # trunk width
+            g_r = (relu_back(back(g, self._wb).view(-1, a0.shape[1]), a0, 0.0) * self._w_ir).sum(-1)[:m]
+            g_h = back(g, self._wa).view(-1, self._wa.shape[1])[:m]  # trunk width
             g_enc = None
             for i in reversed(range(len(acts))):
                 g_in = back(_tile_rows(relu_back(g_h, acts[i], 0.0)), self._trunk_layers[i][1])
@@ -314,14 +326,10 @@ class _InvariantNet(GeometryNet):
                     g_h = g_in[:, self._cin:]
                 else:
                     g_h = g_in
-            # gamma(x) = [x, sin(f_l x), cos(f_l x) per frequency f_l]: d sin = f cos, d cos = -f sin,
-            # with the sines and cosines the forward pass already computed
-            freqs = self._freqs
-            ge = g_enc[:, 3:].reshape(m, freqs.numel(), 2, 3)
-            sc = enc[:, 3:].reshape(m, freqs.numel(), 2, 3)
-            terms = freqs[:, None] * (sc[:, :, 1] * ge[:, :, 0] - sc[:, :, 0] * ge[:, :, 1])
-            g_x = g_enc[:, :3] + terms.transpose(1, 2).contiguous().sum(-1)
-        return lam, g_x, g_r * self.radius_scale
+            # gamma(x) = [x, sin(f_l x), cos(f_l x) per frequency f_l]: each entry's derivative by
+            # its own coordinate is in the tape (d_sc), so the chain rule is one product and a sum
+            g_x = g_enc[:, :3] + (g_enc[:, 3:].reshape(m, -1, 3) * d_sc).sum(1)
+        return lam, g_x, g_r * self._rscale
 
 
 def _tile_rows(x: torch.Tensor) -> torch.Tensor:
