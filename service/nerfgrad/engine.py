@@ -80,6 +80,23 @@ PAD_ROWS = 32
 CHUNK_ROWS = 2048
 
 
+class _Stack:
+    """A (k, n) matrix as the (t, k, n) batch operand of a tiled product, one expanded view per
+    tile count t, made on first use. Why: ``expand`` is a dispatched op, and a bisection asks
+    for the same few shapes dozens of times per query. Views only (no copies); read-only."""
+
+    __slots__ = ("w", "_views")
+
+    def __init__(self, w: torch.Tensor) -> None:
+        self.w, self._views = w, {}
+
+    def __call__(self, t: int) -> torch.Tensor:
+        v = self._views.get(t)
+        if v is None:
+            v = self._views[t] = self.w.expand(t, *self.w.shape)
+        return v
+
+
 class _TiledProduct(torch.autograd.Function):
     """bias + x @ W per fixed-shape tile, and its input gradient g @ W^T the same way.
 
@@ -101,7 +118,8 @@ class _TiledProduct(torch.autograd.Function):
         return torch.bmm(g.contiguous(), w.expand(g.shape[0], n, k)), None, None, None
 
 
-def _tiled(x: torch.Tensor, wt: torch.Tensor, w: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
+def _tiled(x: torch.Tensor, wt: torch.Tensor, w: torch.Tensor, bias: torch.Tensor | None,
+           stack: _Stack | None = None) -> torch.Tensor:
     """bias + x @ wt for a 2-D batch x, as fixed-shape TILE-row products (any row count: a
     ragged batch is padded here, each row's result is the same either way). ``wt`` is the
     contiguous (in, out) weight and ``w`` its (out, in) transpose for the backward pass; ``bias``
@@ -113,7 +131,7 @@ def _tiled(x: torch.Tensor, wt: torch.Tensor, w: torch.Tensor, bias: torch.Tenso
         x = torch.cat((x, x.new_zeros(pad, k)), 0)
         if bias is not None and bias.dim() == 2:
             bias = torch.cat((bias, bias.new_zeros(pad, n_out)), 0)
-        return _tiled(x, wt, w, bias)[:m]
+        return _tiled(x, wt, w, bias, stack)[:m]
     x3 = x.view(m // TILE, TILE, k)
     b3 = bias.view(m // TILE, TILE, n_out) if bias is not None and bias.dim() == 2 else bias
     if torch.is_grad_enabled() and x.requires_grad:
@@ -121,7 +139,7 @@ def _tiled(x: torch.Tensor, wt: torch.Tensor, w: torch.Tensor, bias: torch.Tenso
             return _TiledProduct.apply(x3, None, wt, w).view(m, n_out) + bias
         return _TiledProduct.apply(x3, b3, wt, w).view(m, n_out)
     # the same forward product, without autograd.Function's per-call cost (bisection steps)
-    wb = wt.expand(x3.shape[0], k, n_out)
+    wb = wt.expand(x3.shape[0], k, n_out) if stack is None else stack(x3.shape[0])
     y = torch.bmm(x3, wb) if b3 is None else torch.baddbmm(b3, x3, wb)
     return y.view(m, n_out)
 
@@ -215,7 +233,9 @@ class _InvariantNet(GeometryNet):
                     setattr(module, name, new.freeze() if isinstance(new, _TiledLinear) else new)
         self.eval().requires_grad_(False)
         t = self.trunk
-        self._trunk_layers = [(m.weight_t, m.weight, m.bias) for m in t.pts_linears]
+        # (weight_t, weight, bias, forward stack of weight_t, backward stack of weight) per layer
+        self._trunk_layers = [(m.weight_t, m.weight, m.bias, _Stack(m.weight_t), _Stack(m.weight))
+                              for m in t.pts_linears]
         self._skips, self._cin, self._freqs = set(t.nerf_config.skips), t.embed_pos.out_dims, t.embed_pos.freqs
         self._freqs_col = self._freqs[:, None].contiguous()
         # d gamma / dx from gamma itself, per frequency l: d sin(f x) = f cos(f x), d cos(f x) = -f sin(f x):
@@ -227,9 +247,11 @@ class _InvariantNet(GeometryNet):
         # through nn.Module.__getattr__, which a bisection would pay dozens of times per query
         self.__dict__["_first"] = first
         self._wa, self._wb, self._wb_t = first.wa, first.wb, first.wb_t
+        self._s_wa_t, self._s_wb_t, self._s_wa, self._s_wb = (_Stack(first.wa_t), _Stack(first.wb_t), _Stack(first.wa),
+                                                              _Stack(first.wb))
         self._rscale = self.radius_scale.clone()
         self._w_ir, self._b_ir = self.head.l_ir.weight[:, 0].contiguous(), self.head.l_ir.bias
-        self._hidden = [(m.weight_t, m.weight, m.bias) for m in rest[:-1]]
+        self._hidden = [(m.weight_t, m.weight, m.bias, _Stack(m.weight_t), _Stack(m.weight)) for m in rest[:-1]]
         self._w_out, self._b_out = rest[-1].weight[0].contiguous(), rest[-1].bias
 
     @staticmethod
@@ -243,10 +265,10 @@ class _InvariantNet(GeometryNet):
         xf = x[..., None, :] * self._freqs_col  # PositionalEncoding.forward, without the module call
         enc = torch.cat((x, torch.stack((torch.sin(xf), torch.cos(xf)), dim=-2).flatten(-3)), dim=-1)
         h, acts = enc, []
-        for i, (wt, w, b) in enumerate(self._trunk_layers):
+        for i, (wt, w, b, s_wt, _) in enumerate(self._trunk_layers):
             if i > 0 and (i - 1) in self._skips:
                 h = torch.cat((enc, h), dim=-1)
-            h = torch.relu(_tiled(h, wt, w, b))
+            h = torch.relu(_tiled(h, wt, w, b, s_wt))
             acts.append(h)
         return enc, acts
 
@@ -262,12 +284,11 @@ class _InvariantNet(GeometryNet):
             rs = torch.cat((rs, rs.new_zeros(pad)), 0)
         t = rs.shape[0] // TILE
         a0 = torch.relu(rs[:, None] * self._w_ir + self._b_ir)
-        wb_t = self._wb_t
         h = torch.baddbmm(ft.view(1, 1, -1) if one else ft.view(t, TILE, -1), a0.view(t, TILE, -1),
-                          wb_t.expand(t, *wb_t.shape)).relu_()
+                          self._s_wb_t(t)).relu_()
         hs = [h]
-        for wt, _, b in self._hidden:  # bmm, then the bias in place: baddbmm would first copy it out
-            h = torch.bmm(h, wt.expand(t, *wt.shape)).add_(b).relu_()
+        for _, _, b, s_wt, _ in self._hidden:  # bmm, then the bias in place: baddbmm would first copy it out
+            h = torch.bmm(h, s_wt(t)).add_(b).relu_()
             hs.append(h)
         return ((h * self._w_out).sum(-1).view(-1) + self._b_out)[:m], a0, hs
 
@@ -291,7 +312,7 @@ class _InvariantNet(GeometryNet):
             return super().feature_term_with_tape(x)
         with torch.no_grad():
             enc, acts = self._trunk(x)
-            ft = self._first.left(acts[-1])
+            ft = _tiled(acts[-1], self._first.wa_t, self._wa, self._first.bias, self._s_wa_t)  # _first.left
             # d gamma / dx for the backward pass (see __init__): 2 ops here instead of a dozen there
             m = x.shape[0]
             d_sc = enc[:, 3:].view(m, -1, 2, 3).flip(2).mul_(self._d_sc).view(m, -1, 3)
@@ -307,17 +328,17 @@ class _InvariantNet(GeometryNet):
             lam, a0, hs = self._head(ft, r * self._rscale)
             t = hs[0].shape[0]
 
-            def back(g: torch.Tensor, w: torch.Tensor) -> torch.Tensor:  # g @ W per tile: input gradient
-                return torch.bmm(g, w.expand(t, *w.shape))
+            def back(g: torch.Tensor, w: _Stack) -> torch.Tensor:  # g @ W per tile: input gradient
+                return torch.bmm(g, w(t))
 
             g = relu_back(self._w_out.expand_as(hs[-1]), hs[-1], 0.0)  # dlambda / d(pre-activation), downwards
-            for (_, w, _), a in zip(reversed(self._hidden), reversed(hs[:-1])):
-                g = relu_back(back(g, w), a, 0.0)
-            g_r = (relu_back(back(g, self._wb).view(-1, a0.shape[1]), a0, 0.0) * self._w_ir).sum(-1)[:m]
-            g_h = back(g, self._wa).view(-1, self._wa.shape[1])[:m]  # trunk width
+            for (_, _, _, _, s_w), a in zip(reversed(self._hidden), reversed(hs[:-1])):
+                g = relu_back(back(g, s_w), a, 0.0)
+            g_r = (relu_back(back(g, self._s_wb).view(-1, a0.shape[1]), a0, 0.0) * self._w_ir).sum(-1)[:m]
+            g_h = back(g, self._s_wa).view(-1, self._wa.shape[1])[:m]  # trunk width
             g_enc = None
             for i in reversed(range(len(acts))):
-                g_in = back(_tile_rows(relu_back(g_h, acts[i], 0.0)), self._trunk_layers[i][1])
+                g_in = back(_tile_rows(relu_back(g_h, acts[i], 0.0)), self._trunk_layers[i][4])
                 g_in = g_in.view(-1, g_in.shape[-1])[:m]
                 if i == 0:
                     g_enc = g_in if g_enc is None else g_enc + g_in
