@@ -199,3 +199,37 @@ def test_small_batches_run_on_the_loop_thread_and_big_ones_in_the_worker(engine:
         np.testing.assert_array_equal(got[0][1], real(big)[1].numpy())
     finally:
         del engine.gradient
+
+
+def test_lone_callers_run_on_the_event_loop_under_uvloop(engine: Engine, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The server's loop is uvloop, whose clock ticks in whole milliseconds: the batcher's
+    "lone caller, idle for inline_idle_us" test must use a finer clock, or callers a fraction of
+    a millisecond apart read as concurrent and each takes the worker-thread hop."""
+    import threading
+    import time
+
+    import uvloop
+
+    where: list[str] = []
+    real = engine.gradient
+
+    def spy(points, method=None):  # noqa: ANN001, ANN202
+        where.append(threading.current_thread().name)
+        return real(points, method)
+
+    monkeypatch.setattr(engine, "gradient", spy)
+    x = np.array([[0.2, 0.1, 0.3]], np.float32)
+
+    async def main() -> None:
+        b = Batcher(engine, BatchConfig(inline_idle_us=100))
+        await b.start(warm_up=False)
+        try:
+            for _ in range(12):
+                time.sleep(0.0004)  # a client's turnaround: 400 us, within one uvloop clock tick
+                await b.gradient(x)
+        finally:
+            await b.stop()
+
+    with asyncio.Runner(loop_factory=uvloop.new_event_loop) as runner:
+        runner.run(main())
+    assert where == [threading.main_thread().name] * 12

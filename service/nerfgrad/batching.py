@@ -118,7 +118,10 @@ class Batcher:
         self._queue: collections.deque[_Item] = collections.deque()
         self._pending = 0
         self._last_merged = 1  # requests in the previous batch: >1 means callers arrive concurrently
-        self._t_answered = -1.0  # loop time the previous batch was answered (see BatchConfig.inline_max_points)
+        # when the previous batch was answered (see BatchConfig.inline_max_points). time.perf_counter
+        # throughout, not loop.time(): uvloop's clock ticks in whole milliseconds, which made
+        # sub-millisecond gaps read 0 (lone callers then took the thread hop) and mistimed max_wait_us
+        self._t_answered = -1.0
         self._wake = asyncio.Event()
         self._closing = False
         self._task: asyncio.Task | None = None
@@ -178,7 +181,7 @@ class Batcher:
                              f"{self.config.queue_size}); retry later", retry_after_s=self.config.retry_after_s)
         assert self._loop is not None
         fut = self._loop.create_future()
-        self._queue.append(_Item(kind, method, points, radii, fut, self._loop.time()))
+        self._queue.append(_Item(kind, method, points, radii, fut, time.perf_counter()))
         self._pending += 1
         self._m_depth.set(self._pending)
         self._wake.set()
@@ -220,7 +223,7 @@ class Batcher:
                 batch.append(item)
                 npts += item.n
                 continue
-            remaining = deadline - self._loop.time()
+            remaining = deadline - time.perf_counter()
             if remaining <= 0 or self._closing:
                 break
             self._wake.clear()
@@ -241,7 +244,7 @@ class Batcher:
             live = [it for it in batch if not it.future.done()]  # drop callers that went away
             self._pending -= len(batch) - len(live)
             if live:
-                t0 = self._loop.time()
+                t0 = time.perf_counter()
                 for it in live:
                     self._m_delay.observe(t0 - it.t_admit)
                 cfg = self.config
@@ -260,7 +263,7 @@ class Batcher:
                         it.future.set_result(res)
                 self._pending -= len(live)
                 self.requests_done += len(live)
-                self._t_answered = self._loop.time()
+                self._t_answered = time.perf_counter()
             self._m_depth.set(self._pending)
 
     def _compute(self, items: list[_Item]) -> list[tuple[np.ndarray, ...] | BaseException]:
