@@ -246,7 +246,7 @@ class _InvariantNet(GeometryNet):
         # plain attributes, not module lookups: every access to a submodule or a buffer goes
         # through nn.Module.__getattr__, which a bisection would pay dozens of times per query
         self.__dict__["_first"] = first
-        self._wa, self._wb, self._wb_t = first.wa, first.wb, first.wb_t
+        self._wa = first.wa
         self._s_wa_t, self._s_wb_t, self._s_wa, self._s_wb = (_Stack(first.wa_t), _Stack(first.wb_t), _Stack(first.wa),
                                                               _Stack(first.wb))
         self._rscale = self.radius_scale.clone()
