@@ -2,8 +2,8 @@
 client sends single-point REST gradients back to back, or one gRPC Plan stream steps in lock step.
 
     .venv/bin/pip install py-spy                  # a sampling profiler; not a project dependency
-    .venv/bin/python bench/profile.py rest        # or: plan, plan --guide none
-    .venv/bin/python bench/profile.py rest --seconds 10 --top 40
+    .venv/bin/python bench/hotspots.py rest        # or: plan, plan --guide none
+    .venv/bin/python bench/hotspots.py rest --seconds 10 --top 40
 
 Prints, for the functions that hold most of the server's samples, the share of samples whose stack
 contains them (inclusive), and the per-request (per-step) wall time the samples imply. Why: the
