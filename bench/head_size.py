@@ -23,11 +23,13 @@ reports/head-size.md and head-size.json. Not run in CI.
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import sys
 import time
 from dataclasses import replace
 from pathlib import Path
+from typing import Callable
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
@@ -56,22 +58,21 @@ def served_config(work: Path) -> HeadTrainConfig:
     return HeadTrainConfig(**cfg)
 
 
-def train_or_load(width: int, base: HeadTrainConfig, epochs: int, work: Path, nerf_dir: Path, norm,
-                  threads: int) -> tuple[GeometryNet, dict]:
-    from nerfgrad.nerf.artifact import load_nerf
-    from nerfgrad.occupancy.pipeline import load_truth, save_head
+def train_or_load(width: int, base: HeadTrainConfig, epochs: int, work: Path, nerf: Callable[[], object],
+                  truth: object, norm: object, threads: int) -> tuple[GeometryNet, dict]:
+    """The head of this width from the work dir, else trained and kept there. ``nerf`` loads the
+    NeRF (once, on first need: a rerun that finds every head trains nothing)."""
+    from nerfgrad.occupancy.pipeline import save_head
     from nerfgrad.occupancy.training import build_net, train_head
 
     cfg = replace(base, head=replace(base.head, add_hidden=(width,) * len(base.head.add_hidden)), epochs=epochs,
                   threads=threads)
     path = work / "heads" / f"width-{width}-e{epochs}.safetensors"
-    nerf, _, _, _ = load_nerf(nerf_dir)
     if path.is_file():
-        net = build_net(nerf, cfg, norm)
+        net = build_net(nerf(), cfg, norm)
         net.load_state_dict(load_file(str(path)))
         return net.eval(), json.loads(path.with_suffix(".json").read_text())
-    truth, _ = load_truth(work, workers=threads)
-    net, summary = train_head(nerf, truth, norm, cfg, desc=f"head width {width}")
+    net, summary = train_head(nerf(), truth, norm, cfg, desc=f"head width {width}")
     save_head(net, summary, path)
     return net.eval(), summary
 
@@ -108,13 +109,19 @@ def main(argv: list[str] | None = None) -> int:
     scene = load_scene(args.scenes, args.scene)
     base = served_config(work)
     epochs = args.epochs or base.epochs
+    truth, th = load_truth(work, workers=args.threads)
+
+    @functools.lru_cache(maxsize=1)
+    def nerf():  # noqa: ANN202
+        from nerfgrad.nerf.artifact import load_nerf
+
+        return load_nerf(args.scenes / args.scene / "nerf")[0]
+
     heads: list[tuple[str, GeometryNet, dict]] = [("served", scene.net, {"wall_s": None})]
     for w in (int(v) for v in args.widths.split(",") if v):
-        net, summary = train_or_load(w, base, epochs, work, args.scenes / args.scene / "nerf", scene.normalisation,
-                                     args.threads)
+        net, summary = train_or_load(w, base, epochs, work, nerf, truth, scene.normalisation, args.threads)
         heads.append((f"width {w}", net, summary))
 
-    truth, th = load_truth(work, workers=args.threads)
     cfg = peers.Config()
     qs = peers.QuerySet.draw(truth, scene.normalisation, cfg.n_uniform, cfg.n_near, cfg.near, cfg.seed)
     rr = RadiusRange(*scene.radius_range.world)

@@ -127,10 +127,9 @@ def _tiled(x: torch.Tensor, wt: torch.Tensor, w: torch.Tensor, bias: torch.Tenso
     m, k = x.shape
     n_out = wt.shape[1]
     if m % TILE:
-        pad = -m % TILE
-        x = torch.cat((x, x.new_zeros(pad, k)), 0)
+        x = _zero_pad_rows(x)
         if bias is not None and bias.dim() == 2:
-            bias = torch.cat((bias, bias.new_zeros(pad, n_out)), 0)
+            bias = _zero_pad_rows(bias)
         return _tiled(x, wt, w, bias, stack)[:m]
     x3 = x.view(m // TILE, TILE, k)
     b3 = bias.view(m // TILE, TILE, n_out) if bias is not None and bias.dim() == 2 else bias
@@ -278,10 +277,9 @@ class _InvariantNet(GeometryNet):
         m = rs.shape[0]
         one = ft.shape[0] == 1 and m > 1  # one point's feature term, broadcast over m radii
         if m % TILE:
-            pad = -m % TILE
             if not one:
-                ft = torch.cat((ft, ft.new_zeros(pad, ft.shape[1])), 0)
-            rs = torch.cat((rs, rs.new_zeros(pad)), 0)
+                ft = _zero_pad_rows(ft)
+            rs = _zero_pad_rows(rs)
         t = rs.shape[0] // TILE
         a0 = torch.relu(rs[:, None] * self._w_ir + self._b_ir)
         h = torch.baddbmm(ft.view(1, 1, -1) if one else ft.view(t, TILE, -1), a0.view(t, TILE, -1),
@@ -353,12 +351,15 @@ class _InvariantNet(GeometryNet):
         return lam, g_x, g_r * self._rscale
 
 
+def _zero_pad_rows(x: torch.Tensor) -> torch.Tensor:
+    """x (m, ...) with zero rows appended up to a whole number of TILE-row tiles."""
+    pad = -x.shape[0] % TILE
+    return torch.cat((x, x.new_zeros(pad, *x.shape[1:])), 0) if pad else x
+
+
 def _tile_rows(x: torch.Tensor) -> torch.Tensor:
     """(m, w) -> (ceil(m / TILE), TILE, w), zero-padded."""
-    pad = -x.shape[0] % TILE
-    if pad:
-        x = torch.cat((x, x.new_zeros(pad, x.shape[1])), 0)
-    return x.view(-1, TILE, x.shape[1])
+    return _zero_pad_rows(x).view(-1, TILE, x.shape[1])
 
 
 def batch_invariant(net: GeometryNet) -> GeometryNet:
@@ -403,15 +404,14 @@ class Engine:
             raise ValueError(f"unknown distance method {m!r}; expected one of {list(METHODS)}")
         return m
 
-    def _project(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, bool]:
+    def _project(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None, bool]:
         """(p, e = x - p, free-axis mask, any outside) with p the nearest point of the bounds box;
         (x, None, None, False) when every point is inside (no projection to compute)."""
         if not bool(((x < self._lo) | (x > self._hi)).any()):
-            return x, None, None, False  # type: ignore[return-value]
+            return x, None, None, False
         p = torch.minimum(torch.maximum(x, self._lo), self._hi)
         e = x - p
-        free = e == 0
-        return p, e, free, bool((~free).any())
+        return p, e, e == 0, True
 
     @staticmethod
     def _pad(x: torch.Tensor, *more: torch.Tensor) -> tuple[int, tuple[torch.Tensor, ...]]:
@@ -505,7 +505,7 @@ class Engine:
     def _esdf(self, x: torch.Tensor, m: str) -> torch.Tensor:
         n, (x,) = self._pad(x)
         p, e, free, outside = self._project(x)
-        d, _ = self._distance_at(p if outside else x, m, need_grad=False, rows=n)
+        d, _ = self._distance_at(p, m, need_grad=False, rows=n)
         if outside:
             d, _ = self._beyond_bounds(d, None, e, free)
         return d[:n]
@@ -519,7 +519,7 @@ class Engine:
     def _gradient(self, x: torch.Tensor, m: str) -> tuple[torch.Tensor, torch.Tensor]:
         n, (x,) = self._pad(x)
         p, e, free, outside = self._project(x)
-        d, g = self._distance_at(p if outside else x, m, need_grad=True, rows=n)
+        d, g = self._distance_at(p, m, need_grad=True, rows=n)
         assert g is not None
         if outside:
             d, g = self._beyond_bounds(d, g, e, free)
