@@ -61,7 +61,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from .occupancy.head import ConcatLinear, GeometryNet, bisection_distance_and_gradient, logit_distance
+from .occupancy.head import (ConcatLinear, GeometryNet, bisection_distance_and_gradient, logit_distance,
+                             repeat_last_row)
 from .scene import METHODS, Scene
 
 #: ``points (N,3) -> (distance (N,), gradient (N,3))``, torch float32 in and out (numpy accepted in).
@@ -250,6 +251,9 @@ class _InvariantNet(GeometryNet):
                                                               _Stack(first.wb))
         self._rscale = self.radius_scale.clone()
         self._w_ir, self._b_ir = self.head.l_ir.weight[:, 0].contiguous(), self.head.l_ir.bias
+        # the same three parameters as numpy float32, for :meth:`_radius_features`
+        self._rscale_np = self._rscale.numpy().astype(np.float32)
+        self._w_ir_np, self._b_ir_np = self._w_ir.numpy(), self._b_ir.numpy()
         self._hidden = [(m.weight_t, m.weight, m.bias, _Stack(m.weight_t), _Stack(m.weight)) for m in rest[:-1]]
         self._w_out, self._b_out = rest[-1].weight[0].contiguous(), rest[-1].bias
 
@@ -271,17 +275,29 @@ class _InvariantNet(GeometryNet):
             acts.append(h)
         return enc, acts
 
-    def _head(self, ft: torch.Tensor, rs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, list[torch.Tensor]]:
+    def _radius_features(self, r: torch.Tensor) -> torch.Tensor:
+        """l_ir's output relu(w_ir (r s) + b_ir) for world radii r (m,), s the radius scale, as an
+        (M, width) tensor with M = m padded to whole tiles (padding rows are r s = 0).
+
+        Computed in numpy: it is three exactly rounded float32 steps per element (a product, a
+        product and a sum, a max), so the bits are torch's; but a head pass of a few rows pays
+        per dispatched op, and this is 7 torch ops (scale, pad, product, sum, ReLU) against a few
+        microseconds of numpy."""
+        rn = r.numpy()
+        m = rn.shape[0]
+        rs = np.zeros(m + (-m % TILE), dtype=np.float32)
+        np.multiply(rn, self._rscale_np, out=rs[:m])
+        return torch.from_numpy(np.maximum(rs[:, None] * self._w_ir_np + self._b_ir_np, np.float32(0)))
+
+    def _head(self, ft: torch.Tensor, r: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, list[torch.Tensor]]:
         """(lambda (m,), l_ir's output (M, width), l_add's hidden outputs as (M/TILE, TILE, width)
-        tiles) for feature terms (m, H) and scaled radii (m,); M is m padded to whole tiles."""
-        m = rs.shape[0]
+        tiles) for feature terms (m, H) and world radii (m,); M is m padded to whole tiles."""
+        m = r.shape[0]
         one = ft.shape[0] == 1 and m > 1  # one point's feature term, broadcast over m radii
-        if m % TILE:
-            if not one:
-                ft = _zero_pad_rows(ft)
-            rs = _zero_pad_rows(rs)
-        t = rs.shape[0] // TILE
-        a0 = torch.relu(rs[:, None] * self._w_ir + self._b_ir)
+        if m % TILE and not one:
+            ft = _zero_pad_rows(ft)
+        a0 = self._radius_features(r)
+        t = a0.shape[0] // TILE
         h = torch.baddbmm(ft.view(1, 1, -1) if one else ft.view(t, TILE, -1), a0.view(t, TILE, -1),
                           self._s_wb_t(t)).relu_()
         hs = [h]
@@ -301,7 +317,7 @@ class _InvariantNet(GeometryNet):
     def logit_from_feature_term(self, ft: torch.Tensor, r: torch.Tensor) -> torch.Tensor:
         if self._tracked(ft, r) or ft.dim() != 2 or r.dim() != 1 or ft.shape[0] not in (1, r.shape[0]):
             return super().logit_from_feature_term(ft, r)
-        return self._head(ft, r * self._rscale)[0]
+        return self._head(ft, r)[0]
 
     # --- derivatives -----------------------------------------------------------------------
 
@@ -323,7 +339,7 @@ class _InvariantNet(GeometryNet):
         relu_back = torch.ops.aten.threshold_backward  # g where the ReLU's output > 0, else 0: one op
         with torch.no_grad():
             m = enc.shape[0]
-            lam, a0, hs = self._head(ft, r * self._rscale)
+            lam, a0, hs = self._head(ft, r)
             t = hs[0].shape[0]
 
             def back(g: torch.Tensor, w: _Stack) -> torch.Tensor:  # g @ W per tile: input gradient
@@ -394,6 +410,7 @@ class Engine:
         self.net = batch_invariant(scene.net)  # the scene's net, made batch-invariant
         self._lo = torch.tensor(scene.bounds.lo, dtype=torch.float32)
         self._hi = torch.tensor(scene.bounds.hi, dtype=torch.float32)
+        self._lo_np, self._hi_np = self._lo.numpy(), self._hi.numpy()
         self.r_min, self.r_max = scene.radius_range.world
 
     # --- helpers ---------------------------------------------------------------------------
@@ -406,8 +423,10 @@ class Engine:
 
     def _project(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None, bool]:
         """(p, e = x - p, free-axis mask, any outside) with p the nearest point of the bounds box;
-        (x, None, None, False) when every point is inside (no projection to compute)."""
-        if not bool(((x < self._lo) | (x > self._hi)).any()):
+        (x, None, None, False) when every point is inside (no projection to compute; the test runs
+        in numpy: four calls of a microsecond, where the same four torch ops cost a few each)."""
+        xn = x.numpy()
+        if not ((xn < self._lo_np) | (xn > self._hi_np)).any():
             return x, None, None, False
         p = torch.minimum(torch.maximum(x, self._lo), self._hi)
         e = x - p
@@ -422,14 +441,14 @@ class Engine:
         of the tensor; with every tensor a whole number of 32-row blocks per thread, no element
         of a real row falls into a remainder, whatever the batch size. Costs little: a call of
         a few points is bound by per-op overhead, not by rows. Returns the real row count and
-        the padded tensors.
+        the padded tensors (the copies made in numpy, which costs less than torch's three ops).
         """
         n = x.shape[0]
         q = PAD_ROWS * torch.get_num_threads()
         m = -(-n // q) * q
         if m == n:
             return n, (x, *more)
-        return n, tuple(torch.cat((t, t[-1:].expand(m - n, *t.shape[1:])), 0) for t in (x, *more))
+        return n, tuple(repeat_last_row(t, m - n) for t in (x, *more))
 
     def _distance_at(self, p: torch.Tensor, method: str, need_grad: bool,
                      rows: int) -> tuple[torch.Tensor, torch.Tensor | None]:

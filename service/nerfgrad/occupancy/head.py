@@ -343,6 +343,13 @@ def _bisection_by_tree(net: GeometryNet, ft: torch.Tensor, tree: tuple[np.ndarra
     return torch.from_numpy(np.float32(0.5) * (last[jv] + last[jv + 1]))
 
 
+def repeat_last_row(x: torch.Tensor, k: int) -> torch.Tensor:
+    """x (m, ...) with k copies of its last row appended. A copy made in numpy (one call, not
+    torch's slice, expand and cat: a few-point query pays per dispatched op). No autograd."""
+    a = x.numpy()
+    return torch.from_numpy(np.concatenate((a, np.repeat(a[-1:], k, 0))))
+
+
 def bisection_distance_and_gradient(net: GeometryNet, x: torch.Tensor, r_lo: float, r_hi: float, steps: int,
                                     need_grad: bool, rows: int | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
     """Distance r*(x) and, by the implicit function theorem, grad r* = -(dlambda/dx) / (dlambda/dr).
@@ -363,8 +370,7 @@ def bisection_distance_and_gradient(net: GeometryNet, x: torch.Tensor, r_lo: flo
     def radius(ft: torch.Tensor) -> torch.Tensor:
         if rows is None or rows >= ft.shape[0]:
             return bisection_radius(net, ft, r_lo, r_hi, steps)
-        r = bisection_radius(net, ft[:rows], r_lo, r_hi, steps)
-        return torch.cat((r, r[-1:].expand(ft.shape[0] - rows)))
+        return repeat_last_row(bisection_radius(net, ft[:rows], r_lo, r_hi, steps), ft.shape[0] - rows)
 
     if not need_grad:
         with torch.no_grad():
@@ -374,13 +380,16 @@ def bisection_distance_and_gradient(net: GeometryNet, x: torch.Tensor, r_lo: flo
     r = radius(ft)
     _, gx, gr = net.logit_and_grads(tape, r)
     # dlambda/dr is positive where the head is monotone in r: bound it below by 1e-6 (a non-positive
-    # or tiny dlambda/dr, where the head is not monotone, would flip or blow up the gradient)
-    g = -gx / gr.clamp(min=1e-6)[..., None]
+    # or tiny dlambda/dr, where the head is not monotone, would flip or blow up the gradient).
+    # In numpy: exactly rounded float32 steps (torch's bits), without 9 dispatched ops per query.
+    gr_n, r_n = gr.numpy(), r.numpy()
+    g = torch.from_numpy(-gx.numpy() / np.maximum(gr_n, np.float32(1e-6))[..., None])
     # clamped: every step went the same way, so r* is the midpoint of the first or last interval
     last = (r_hi - r_lo) / 2 ** steps
-    clamped = (r <= r_lo + last) | (r >= r_hi - last)
-    if not bool(clamped.any()):  # the common case for a few points: nothing to normalise
+    clamped = (r_n <= np.float32(r_lo + last)) | (r_n >= np.float32(r_hi - last))
+    if not clamped.any():  # the common case for a few points: nothing to normalise
         return r, g
+    clamped = torch.from_numpy(clamped)
     norm = torch.linalg.vector_norm(g, dim=-1, keepdim=True)
     unit = torch.where(norm > 0, g / torch.where(norm > 0, norm, torch.ones_like(norm)), g)
     return r, torch.where(clamped[..., None], unit, g)
