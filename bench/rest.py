@@ -2,9 +2,10 @@
 concurrent clients with dynamic batching on and off (the ratio), and JSON against raw float32
 bodies for one 50,000-point gradient request; at 1 client also the paper's distance
 (``method=logit``: one forward and one backward pass, where the Lego scene's default bisection
-runs the head 16 more times), and the latency floor: the same load against a zero-work ASGI app
-under uvicorn and a zero-work FastAPI route that parses nerfgrad's request model, each in its own
-process. What the floor costs no service can save.
+runs the head 16 more times) and the default with the loop's spinning off (``--spin-us 0``, see
+nerfgrad.batching.Spinner: the ratio is what spinning buys one caller), and the latency floor:
+the same load against a zero-work ASGI app under uvicorn and a zero-work FastAPI route that
+parses nerfgrad's request model, each in its own process. What the floor costs no service can save.
 
     .venv/bin/python bench/rest.py                  # scenes/lego if it has a scene.json, else --demo
     .venv/bin/python bench/rest.py --demo           # the synthetic demo scene, built in seconds
@@ -248,6 +249,11 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"batching on  clients  1, method=logit: {r['rps']:8.1f} req/s  p50 {r['p50_ms']:.2f} ms  "
                       f"p99 {r['p99_ms']:.2f} ms", flush=True)
                 results["big"] = asyncio.run(_big(srv.port, big, a.reps))
+    with Server(scenes, ["--threads", str(a.threads), *a.server_args.split(), "--spin-us", "0"]) as srv:
+        r = asyncio.run(_load(srv.port, single, 1, a.seconds))
+        results["load"]["on/1/no-spin"] = r
+        print(f"batching on  clients  1, --spin-us 0:   {r['rps']:8.1f} req/s  p50 {r['p50_ms']:.2f} ms  "
+              f"p99 {r['p99_ms']:.2f} ms", flush=True)
     results["floor"] = {}
     for kind in ("asgi", "fastapi"):
         # the readiness probe of Server asks GET /readyz: both floor apps answer it with 200
@@ -285,7 +291,9 @@ def main(argv: list[str] | None = None) -> int:
           f"{fl['asgi']['p50_ms']:.2f} / {fl['asgi']['p99_ms']:.2f}; zero-work FastAPI route (nerfgrad's request "
           f"model) {fl['fastapi']['p50_ms']:.2f} / {fl['fastapi']['p99_ms']:.2f}; nerfgrad, method=logit "
           f"{load['on/1/logit']['p50_ms']:.2f} / {load['on/1/logit']['p99_ms']:.2f}; nerfgrad, the scene's default "
-          f"method {load['on/1']['p50_ms']:.2f} / {load['on/1']['p99_ms']:.2f}")
+          f"method {load['on/1']['p50_ms']:.2f} / {load['on/1']['p99_ms']:.2f}; the same with spinning off "
+          f"(--spin-us 0) {load['on/1/no-spin']['p50_ms']:.2f} / {load['on/1/no-spin']['p99_ms']:.2f} "
+          f"(p50 {load['on/1/no-spin']['p50_ms'] / load['on/1']['p50_ms']:.2f}x)")
     print(f"\n| {a.big:,}-point gradient | request bytes | response bytes | ms (best of {a.reps}) |")
     print("|---|---:|---:|---:|")
     for k, v in bg.items():

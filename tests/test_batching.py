@@ -144,7 +144,7 @@ def test_stop_answers_what_was_admitted_then_refuses(engine: Engine) -> None:
 
 
 @pytest.mark.parametrize("bad", [dict(max_batch_points=0), dict(max_wait_us=-1), dict(queue_size=0),
-                                 dict(max_batch_requests=-1), dict(threads=0)])
+                                 dict(max_batch_requests=-1), dict(threads=0), dict(spin_us=-1)])
 def test_invalid_config(bad: dict) -> None:
     with pytest.raises(ValueError):
         BatchConfig(**bad)
@@ -233,3 +233,81 @@ def test_lone_callers_run_on_the_event_loop_under_uvloop(engine: Engine, monkeyp
     with asyncio.Runner(loop_factory=uvloop.new_event_loop) as runner:
         runner.run(main())
     assert where == [threading.main_thread().name] * 12
+
+
+def test_the_loop_spins_for_spin_us_after_an_answer_then_sleeps(engine: Engine) -> None:
+    """Spinner: busy-polling starts with an answer, stops spin_us later, and never runs while a
+    worker thread computes (it would hold the GIL the thread needs)."""
+    async def main() -> None:
+        b = Batcher(engine, BatchConfig(spin_us=300_000, inline_max_points=0))  # every call in the worker
+        sp = b.spinner
+        await b.start(warm_up=False)
+        try:
+            await asyncio.sleep(0.05)
+            assert sp.rounds == 0  # nothing answered yet: the loop sleeps
+            seen: list[tuple[bool, int]] = []
+            real = engine.esdf
+
+            def spy(points, method=None):  # noqa: ANN001, ANN202 - runs in the worker thread
+                r0 = sp.rounds
+                import time
+                time.sleep(0.05)  # while the worker computes the loop is idle: no rounds
+                seen.append((sp.held, sp.rounds - r0))
+                return real(points, method)
+
+            await b.esdf(np.zeros((1, 3), np.float32), "bisection")  # an answer opens the window
+            engine.esdf = spy  # type: ignore[method-assign]
+            try:
+                await b.esdf(np.zeros((1, 3), np.float32), "bisection")  # computed inside it
+            finally:
+                del engine.esdf
+            assert seen == [(True, 0)]
+            r0 = sp.rounds
+            await asyncio.sleep(0.05)  # inside the window: the loop spins
+            assert sp.rounds > r0
+            await asyncio.sleep(0.4)  # past the window: it sleeps again
+            r1 = sp.rounds
+            await asyncio.sleep(0.1)
+            assert sp.rounds == r1
+        finally:
+            await b.stop()
+        assert sp._task is None
+
+    asyncio.run(main())
+
+
+def test_no_spinning_when_spin_us_is_zero(engine: Engine) -> None:
+    async def main() -> None:
+        b = Batcher(engine, BatchConfig(spin_us=0))
+        await b.start(warm_up=False)
+        try:
+            for _ in range(3):
+                await b.esdf(np.zeros((1, 3), np.float32), "bisection")
+            await asyncio.sleep(0.02)
+            assert b.spinner.rounds == 0 and b.spinner._task is None
+        finally:
+            await b.stop()
+
+    asyncio.run(main())
+
+
+def test_work_handed_to_a_thread_holds_the_services_spinner(scenes_dir) -> None:  # noqa: ANN001
+    """Rollouts and path planning run Python in a worker thread: the loop must not spin meanwhile."""
+    from nerfgrad.dataplane import GeometryService
+
+    service = GeometryService.from_dir(scenes_dir, BatchConfig(threads=1))
+    assert all(b.spinner is service.spinner for b in service._batchers.values())  # one per loop
+
+    async def main() -> None:
+        await service.start()
+        try:
+            assert not service.spinner.held
+            assert await service.in_thread(lambda: service.spinner.held) is True
+            assert not service.spinner.held
+            with pytest.raises(ZeroDivisionError):  # released on errors too
+                await service.in_thread(lambda: 1 / 0)
+            assert not service.spinner.held
+        finally:
+            await service.stop()
+
+    asyncio.run(main())

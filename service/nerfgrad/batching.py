@@ -69,6 +69,9 @@ class BatchConfig:
         they merge (gRPC delivers calls to the loop only while it runs), so such batches, and
         every bigger batch, go to the worker thread.
     inline_idle_us: see inline_max_points.
+    spin_us: after each answer the event loop keeps polling, without sleeping, for this long
+        (see :class:`Spinner`); 0 lets it sleep at once. Costs up to a core while callers come
+        back within spin_us of their last answer; lowers the latency of each of their calls.
     """
 
     max_batch_points: int = 65536
@@ -79,10 +82,11 @@ class BatchConfig:
     retry_after_s: int = 1
     inline_max_points: int = 64
     inline_idle_us: int = 100
+    spin_us: int = 2000
 
     def __post_init__(self) -> None:
         if self.max_batch_points < 1 or self.max_wait_us < 0 or self.queue_size < 1 or self.max_batch_requests < 0 \
-                or self.inline_max_points < 0 or self.inline_idle_us < 0:
+                or self.inline_max_points < 0 or self.inline_idle_us < 0 or self.spin_us < 0:
             raise ValueError(f"invalid batching config {self}")
         if self.threads is not None and self.threads < 1:
             raise ValueError(f"threads must be >= 1, got {self.threads}")
@@ -90,6 +94,83 @@ class BatchConfig:
     def unbatched(self) -> "BatchConfig":
         """The same config with merging off: every request is its own engine call."""
         return replace(self, max_wait_us=0, max_batch_requests=1)
+
+
+class Spinner:
+    """Keeps an event loop busy-polling for a while after each answer, so that a caller who comes
+    straight back finds the core awake.
+
+    Why: on this kind of machine (a small VM) a thread that sleeps, even for 0.1 ms, comes back to
+    a core whose caches and branch predictors something else has used: a one-point gradient costs
+    the engine 0.6 ms back to back and about 1.1 ms right after a sleep (measured in-process), and
+    an idle event loop sleeps in epoll between every two requests of a single caller. Spinning
+    is the answer low-latency runtimes give (OpenMP's active wait policy, ONNX Runtime's spinning
+    thread pool, busy-polling network stacks); here it is bounded: ``spin_us`` after the last
+    answer, then the loop sleeps as before, so an idle server costs nothing.
+
+    One spinner per event loop, shared by the loop's batchers. It must not spin while another
+    thread runs Python: the spinning loop holds the GIL, and the thread would wait for the
+    interpreter's switch interval at every torch op (a server-side rollout ran 40% slower). So
+    whatever hands work to a thread holds the spinner meanwhile (:meth:`hold`): the batchers
+    around their worker thread, :meth:`nerfgrad.dataplane.GeometryService.in_thread` around
+    rollouts and path planning. Giving the GIL away each round instead (``time.sleep(0)``) made
+    single requests slower than no spinning at all: a system call per round.
+    """
+
+    def __init__(self, spin_us: int) -> None:
+        self.spin_s = spin_us * 1e-6
+        self._until = 0.0
+        self._held = 0
+        self._event: asyncio.Event | None = None
+        self._task: asyncio.Task | None = None
+        self._users = 0
+        self.rounds = 0  # loop rounds spun so far: for tests and benchmarks
+
+    @property
+    def held(self) -> bool:
+        return self._held > 0
+
+    async def start(self) -> None:
+        """Start spinning on the running loop (once; every batcher that shares it calls this)."""
+        self._users += 1
+        if self._task is None and self.spin_s > 0:
+            self._event = asyncio.Event()
+            self._task = asyncio.create_task(self._run(), name="spinner")
+
+    async def stop(self) -> None:
+        self._users -= 1
+        if self._users <= 0 and self._task is not None:
+            self._task.cancel()
+            try:
+                await self._task
+            except asyncio.CancelledError:
+                pass
+            self._task = None
+
+    def poke(self) -> None:
+        """A caller was answered: keep polling for spin_us from now."""
+        self._until = time.perf_counter() + self.spin_s
+        if self._event is not None:
+            self._event.set()
+
+    def hold(self) -> None:
+        """A worker thread starts computing: no spinning until :meth:`release`."""
+        self._held += 1
+
+    def release(self) -> None:
+        self._held -= 1
+        if self._event is not None:
+            self._event.set()
+
+    async def _run(self) -> None:
+        assert self._event is not None
+        while True:
+            if self._held == 0 and time.perf_counter() < self._until:
+                self.rounds += 1
+                await asyncio.sleep(0)  # one loop round: sockets are polled with a zero timeout
+            else:
+                self._event.clear()
+                await self._event.wait()
 
 
 @dataclass(eq=False)
@@ -109,9 +190,12 @@ class _Item:
 class Batcher:
     """Merges concurrent requests for one scene. Create, ``await start()``, submit, ``await stop()``."""
 
-    def __init__(self, engine: Engine, config: BatchConfig = BatchConfig()) -> None:
+    def __init__(self, engine: Engine, config: BatchConfig = BatchConfig(), spinner: Spinner | None = None) -> None:
+        """``spinner``: the loop's :class:`Spinner` when several batchers share a loop (the
+        service's); by default the batcher makes its own from ``config.spin_us``."""
         self.engine = engine
         self.config = config
+        self.spinner = spinner if spinner is not None else Spinner(config.spin_us)
         self.scene = engine.scene.name
         self.engine_calls = 0  # plain counters for tests and benchmarks; Prometheus has the rest
         self.requests_done = 0
@@ -146,6 +230,7 @@ class Batcher:
             initializer=(lambda: torch.set_num_threads(threads)) if threads else None)
         if warm_up:
             await self._loop.run_in_executor(self._executor, self.engine.warm_up)
+        await self.spinner.start()
         self._task = asyncio.create_task(self._run(), name=f"batcher-{self.scene}")
 
     async def stop(self) -> None:
@@ -155,6 +240,7 @@ class Batcher:
         if self._task is not None:
             await self._task
             self._task = None
+            await self.spinner.stop()
         if self._executor is not None:
             self._executor.shutdown(wait=True)
             self._executor = None
@@ -253,7 +339,11 @@ class Batcher:
                 if lone and live[0].n <= cfg.inline_max_points:
                     results = self._compute(live)  # cheaper than the thread hop (see BatchConfig)
                 else:
-                    results = await self._loop.run_in_executor(self._executor, self._compute, live)
+                    self.spinner.hold()
+                    try:
+                        results = await self._loop.run_in_executor(self._executor, self._compute, live)
+                    finally:
+                        self.spinner.release()
                 for it, res in zip(live, results):
                     if it.future.done():
                         continue
@@ -264,6 +354,7 @@ class Batcher:
                 self._pending -= len(live)
                 self.requests_done += len(live)
                 self._t_answered = time.perf_counter()
+                self.spinner.poke()
             self._m_depth.set(self._pending)
 
     def _compute(self, items: list[_Item]) -> list[tuple[np.ndarray, ...] | BaseException]:

@@ -96,6 +96,10 @@ def main_serve(argv: list[str] | None = None) -> int:
     ap.add_argument("--inline-max-points", type=int, default=_env("INLINE_MAX_POINTS", b.inline_max_points, int),
                     help="engine calls of at most this many points run on the event loop, not the worker thread "
                          f"(0: never; default {b.inline_max_points})")
+    ap.add_argument("--spin-us", type=int, default=_env("SPIN_US", b.spin_us, int),
+                    help="after each answer the event loop polls without sleeping for this long, so a caller "
+                         "that comes straight back is answered sooner, at the cost of a busy core meanwhile "
+                         f"(0: sleep at once; default {b.spin_us})")
     ap.add_argument("--no-batching", action="store_true", default=_env("NO_BATCHING", False, lambda v: v == "1"),
                     help="one request per engine call (for comparisons)")
     ap.add_argument("--max-points", type=int, default=_env("MAX_POINTS", lim.max_points, int),
@@ -109,7 +113,7 @@ def main_serve(argv: list[str] | None = None) -> int:
 
     logging.basicConfig(level=a.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     batch = BatchConfig(max_batch_points=a.max_batch_points, max_wait_us=a.max_wait_us, queue_size=a.queue_size,
-                        threads=a.threads, inline_max_points=a.inline_max_points)
+                        threads=a.threads, inline_max_points=a.inline_max_points, spin_us=a.spin_us)
     if a.no_batching:
         batch = batch.unbatched()
     serve(ServeConfig(scenes_dir=a.scenes or default_scenes_dir(), host=a.host, http_port=a.http_port,

@@ -8,20 +8,23 @@ Results are float32 numpy arrays in world units; gradients point away from obsta
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import threading
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any, Callable, Mapping, Sequence, TypeVar
 
 import numpy as np
 
-from .batching import BatchConfig, Batcher
+from .batching import BatchConfig, Batcher, Spinner
 from .engine import Engine
 from .guide import FreeSpaceGrid, GuideConfig
 from .scene import Scene, SceneError, list_scenes, load_scene
 from .validation import Limits, NotFound, check_method, check_points, check_radii, check_scene_name
 
 log = logging.getLogger("nerfgrad")
+
+T = TypeVar("T")
 
 
 class GeometryService:
@@ -35,7 +38,8 @@ class GeometryService:
             if s.name in self._scenes:
                 raise SceneError(f"scene '{s.name}' given twice")
             self._scenes[s.name] = s
-        self._batchers = {name: Batcher(Engine(s), batch) for name, s in self._scenes.items()}
+        self.spinner = Spinner(batch.spin_us)  # one per service (its loop), shared by the scenes' batchers
+        self._batchers = {name: Batcher(Engine(s), batch, self.spinner) for name, s in self._scenes.items()}
         self.ready = False
         self._started = False
         self._grids: dict[str, FreeSpaceGrid] = {}
@@ -120,6 +124,15 @@ class GeometryService:
         s = self.scene(name)
         pts = check_points(points, self.limits)
         return await self._batchers[s.name].gradient(pts, check_method(s, method))
+
+    async def in_thread(self, fn: Callable[..., T], *args: Any) -> T:
+        """``fn(*args)`` in a worker thread (rollouts, path planning), with the loop's spinner held
+        meanwhile: a spinning loop would compete with the thread for the GIL (see :class:`Spinner`)."""
+        self.spinner.hold()
+        try:
+            return await asyncio.to_thread(fn, *args)
+        finally:
+            self.spinner.release()
 
     def guide_grid(self, name: str) -> FreeSpaceGrid:
         """The scene's free-space grid for guided rollouts (:mod:`nerfgrad.guide`), built on first

@@ -198,8 +198,8 @@ class StreamGuide:
             check_points([v], self.service.limits, name)
         self._goal = list(goal)
         if self.kind == "grid":
-            grid = await asyncio.to_thread(self.service.guide_grid, self.scene)
-            self._follow = await asyncio.to_thread(follower, grid, [position], [goal])
+            grid = await self.service.in_thread(self.service.guide_grid, self.scene)
+            self._follow = await self.service.in_thread(follower, grid, [position], [goal])
 
     def target(self, position: list[float]) -> list[float]:
         """The attractor's target for the robot at ``position`` (world units)."""
@@ -273,7 +273,7 @@ async def plan(service: GeometryService, scene: str, start: Any, goal: Any, *, d
                 _running -= 1
 
     try:
-        return await asyncio.to_thread(run)
+        return await service.in_thread(run)
     except BaseException:
         cancelled.set()  # the thread stops at its next step; nothing else holds resources
         raise
