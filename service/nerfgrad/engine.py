@@ -71,6 +71,9 @@ DistanceAndGradient = Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]
 
 #: Rows per tile of the batch-invariant layers (see :func:`batch_invariant`).
 TILE = 32
+#: Elementwise steps of at most this many rows run in numpy, more in torch (see
+#: :meth:`_InvariantNet._radius_features`).
+NUMPY_ROWS = 256
 #: Batches are padded to a multiple of this many rows per torch thread (see :meth:`Engine._pad`).
 PAD_ROWS = 32
 #: Rows per engine pass: a bigger query runs as consecutive chunks of this many rows (the same
@@ -279,12 +282,17 @@ class _InvariantNet(GeometryNet):
         """l_ir's output relu(w_ir (r s) + b_ir) for world radii r (m,), s the radius scale, as an
         (M, width) tensor with M = m padded to whole tiles (padding rows are r s = 0).
 
-        Computed in numpy: it is three exactly rounded float32 steps per element (a product, a
-        product and a sum, a max), so the bits are torch's; but a head pass of a few rows pays
-        per dispatched op, and this is 7 torch ops (scale, pad, product, sum, ReLU) against a few
-        microseconds of numpy."""
+        Few rows are computed in numpy: it is three exactly rounded float32 steps per element (a
+        product, a product and a sum, a max), so the bits are torch's; but a head pass of a few
+        rows pays per dispatched op, and this is 7 torch ops (scale, pad, product, sum, ReLU)
+        against a few microseconds of numpy. Many rows in torch: numpy's broadcast over 16-wide
+        rows is 3x slower than torch at 2048 rows. The bisection tests compare the two paths bit
+        for bit (few-point tree passes against step-by-step passes over a big batch)."""
+        m = r.shape[0]
+        if m > NUMPY_ROWS:
+            rs = _zero_pad_rows(r * self._rscale)
+            return torch.relu(rs[:, None] * self._w_ir + self._b_ir)
         rn = r.numpy()
-        m = rn.shape[0]
         rs = np.zeros(m + (-m % TILE), dtype=np.float32)
         np.multiply(rn, self._rscale_np, out=rs[:m])
         return torch.from_numpy(np.maximum(rs[:, None] * self._w_ir_np + self._b_ir_np, np.float32(0)))
