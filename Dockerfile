@@ -121,7 +121,8 @@ COPY --from=build /opt/nerfgrad/scenes /opt/nerfgrad/scenes
 
 # Configuration, all by environment: `nerfgrad serve` reads NERFGRAD_<FLAG> for each of its flags
 # (cli.py), e.g. NERFGRAD_SCENES, NERFGRAD_HOST, NERFGRAD_HTTP_PORT, NERFGRAD_GRPC_PORT,
-# NERFGRAD_THREADS, NERFGRAD_MAX_BATCH_POINTS, NERFGRAD_MAX_WAIT_US, NERFGRAD_QUEUE_SIZE.
+# NERFGRAD_THREADS, NERFGRAD_MAX_BATCH_POINTS, NERFGRAD_MAX_WAIT_US, NERFGRAD_QUEUE_SIZE,
+# NERFGRAD_SPIN_US (busy-polling after answers, 2000 us; 0 off).
 # Set NERFGRAD_THREADS to the container's CPU limit: torch otherwise sizes its pool to the
 # host's cores, which oversubscribes a limited container.
 ENV PATH=/opt/venv/bin:$PATH \

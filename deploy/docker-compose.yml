@@ -22,6 +22,7 @@ services:
       NERFGRAD_MAX_WAIT_US: "500"     # batching: how long a batch waits for company (µs)
       # NERFGRAD_MAX_BATCH_POINTS: "65536"
       # NERFGRAD_QUEUE_SIZE: "1024"
+      # NERFGRAD_SPIN_US: "0"         # no busy-polling after answers (default 2000 µs: lower latency, a busy core)
     cpus: 2
     ports:
       - "127.0.0.1:8000:8000"     # REST
