@@ -8,6 +8,7 @@ import asyncio
 import numpy as np
 import pytest
 
+from nerfgrad import metrics
 from nerfgrad.batching import BatchConfig, Batcher
 from nerfgrad.engine import Engine
 from nerfgrad.validation import Overloaded
@@ -262,13 +263,15 @@ def test_the_loop_spins_for_spin_us_after_an_answer_then_sleeps(engine: Engine) 
             finally:
                 del engine.esdf
             assert seen == [(True, 0)]
-            r0 = sp.rounds
+            r0, spun0 = sp.rounds, metrics.SPIN_SECONDS._value.get()
             await asyncio.sleep(0.05)  # inside the window: the loop spins
             assert sp.rounds > r0
             await asyncio.sleep(0.4)  # past the window: it sleeps again
             r1 = sp.rounds
             await asyncio.sleep(0.1)
             assert sp.rounds == r1
+            spun = metrics.SPIN_SECONDS._value.get() - spun0  # the empty rounds, counted for /metrics
+            assert 0.02 < spun <= 0.3 + 0.05
         finally:
             await b.stop()
         assert sp._task is None

@@ -96,6 +96,10 @@ class BatchConfig:
         return replace(self, max_wait_us=0, max_batch_requests=1)
 
 
+#: A spin round shorter than this handled nothing but the poll itself (a request takes longer).
+_EMPTY_ROUND_S = 20e-6
+
+
 class Spinner:
     """Keeps an event loop busy-polling for a while after each answer, so that a caller who comes
     straight back finds the core awake.
@@ -164,11 +168,22 @@ class Spinner:
 
     async def _run(self) -> None:
         assert self._event is not None
+        idle = 0.0  # seconds of empty rounds not yet counted in metrics.SPIN_SECONDS
         while True:
             if self._held == 0 and time.perf_counter() < self._until:
                 self.rounds += 1
+                t0 = time.perf_counter()
                 await asyncio.sleep(0)  # one loop round: sockets are polled with a zero timeout
+                dt = time.perf_counter() - t0
+                if dt < _EMPTY_ROUND_S:  # nothing else ran in it: pure spinning
+                    idle += dt
+                    if idle > 0.01:
+                        metrics.SPIN_SECONDS.inc(idle)
+                        idle = 0.0
             else:
+                if idle:
+                    metrics.SPIN_SECONDS.inc(idle)
+                    idle = 0.0
                 self._event.clear()
                 await self._event.wait()
 

@@ -26,3 +26,6 @@ ENGINE_SECONDS = Histogram("nerfgrad_engine_seconds", "Duration of one engine ca
                            buckets=_LATENCY_BUCKETS)
 QUEUE_DEPTH = Gauge("nerfgrad_queue_requests", "Requests admitted and not yet computed", ["scene"])
 REJECTED = Counter("nerfgrad_rejected_total", "Requests refused because the scene's queue was full", ["scene"])
+SPIN_SECONDS = Counter("nerfgrad_spin_seconds_total",
+                       "Event-loop time spent busy-polling with nothing else to do (--spin-us): the CPU that "
+                       "spinning costs, i.e. rounds of the spin loop in which no request was handled")
