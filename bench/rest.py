@@ -190,6 +190,60 @@ class FloorServer(Server):
         self.cmd = [sys.executable, __file__, "--floor-server", kind, str(self.port)]
 
 
+def _gc_metrics(port: int) -> dict[str, float]:
+    """The server's nerfgrad_gc_pause_seconds totals (count, seconds), all generations."""
+    _, _, body = asyncio.run(_once(port, _request("GET", "/metrics", b"")))
+    out = {"count": 0.0, "sum": 0.0, "over_10ms": 0.0}
+    for line in body.decode().splitlines():
+        if line.startswith("nerfgrad_gc_pause_seconds_count"):
+            out["count"] += float(line.split()[-1])
+        elif line.startswith("nerfgrad_gc_pause_seconds_sum"):
+            out["sum"] += float(line.split()[-1])
+        elif line.startswith("nerfgrad_gc_pause_seconds_bucket") and 'le="0.01"' in line:
+            out["over_10ms"] -= float(line.split()[-1])
+    out["over_10ms"] += out["count"]
+    return out
+
+
+def _gc_pauses(scenes: Path) -> dict[str, float]:
+    """A full garbage collection of a server-like heap (the service with its scenes started, the
+    REST app and the gRPC servicer built, in this process), timed before and after
+    nerfgrad.server.freeze_heap, which the server calls once it has started."""
+    import gc
+
+    # run as a script, this folder is sys.path[0], where bench/grpc.py would shadow grpcio
+    here = Path(__file__).resolve().parent
+    sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != here]
+    from nerfgrad.api.grpc import side_server
+    from nerfgrad.api.rest import create_app
+    from nerfgrad.dataplane import GeometryService
+    from nerfgrad.server import ServeConfig, freeze_heap
+
+    async def build() -> GeometryService:
+        service = GeometryService.from_dir(scenes)
+        await service.start()
+        create_app(service, own_lifecycle=False)
+        side_server(service, ServeConfig(scenes_dir=scenes))
+        return service
+
+    service = asyncio.run(build())
+
+    def full() -> float:
+        ts = []
+        for _ in range(3):
+            t0 = time.perf_counter()
+            gc.collect()
+            ts.append(time.perf_counter() - t0)
+        return 1e3 * min(ts)
+
+    before = full()
+    frozen = freeze_heap()
+    after = full()
+    gc.unfreeze()
+    del service
+    return {"objects": len(gc.get_objects()), "frozen": frozen, "full_ms": before, "full_ms_frozen": after}
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenes", type=Path, default=None)
@@ -249,6 +303,7 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"batching on  clients  1, method=logit: {r['rps']:8.1f} req/s  p50 {r['p50_ms']:.2f} ms  "
                       f"p99 {r['p99_ms']:.2f} ms", flush=True)
                 results["big"] = asyncio.run(_big(srv.port, big, a.reps))
+                results["gc_in_server"] = _gc_metrics(srv.port)
     with Server(scenes, ["--threads", str(a.threads), *a.server_args.split(), "--spin-us", "0"]) as srv:
         r = asyncio.run(_load(srv.port, single, 1, a.seconds))
         results["load"]["on/1/no-spin"] = r
@@ -277,6 +332,7 @@ def main(argv: list[str] | None = None) -> int:
         engine.gradient(x)
         t_engine.append(time.perf_counter() - t0)
     results["big"]["engine_alone"] = {"ms": 1e3 * min(t_engine), "request_bytes": 0, "response_bytes": 0}
+    results["gc"] = _gc_pauses(scenes)
     load, bg = results["load"], results["big"]
     env = f"{platform.machine()}, server torch threads {a.threads}, scene '{name}'"
     print(f"\n{env}\n")
@@ -305,6 +361,12 @@ def main(argv: list[str] | None = None) -> int:
     ratio = f"{over_j / over_b:.0f}x less" if over_b > 0 else "within the run-to-run noise of the engine time"
     print(f"\nbinary is {bg['json']['ms'] / bg['binary']['ms']:.1f}x faster than JSON end to end; beyond the engine's "
           f"{e:.0f} ms, JSON adds {over_j:.0f} ms and binary {over_b:.0f} ms ({ratio})")
+    g, gs = results["gc"], results["gc_in_server"]
+    print(f"\nGarbage collection: a full collection of a server-like heap ({g['objects']:,} objects) takes "
+          f"{g['full_ms']:.1f} ms, {g['full_ms_frozen']:.2f} ms once start-up's {g['frozen']:,} objects are frozen "
+          f"(nerfgrad.server.freeze_heap, which the server runs); the batching-on server above paused "
+          f"{gs['count']:.0f} times for {1e3 * gs['sum']:.1f} ms in all, {gs['over_10ms']:.0f} pauses over 10 ms "
+          f"(nerfgrad_gc_pause_seconds)")
     if a.out:
         a.out.write_text(json.dumps({"environment": env, **results}, indent=2) + "\n")
     if tmp is not None:

@@ -4,6 +4,7 @@ over real HTTP, stopped by SIGTERM; and the CLI's command registry."""
 from __future__ import annotations
 
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -64,6 +65,8 @@ def test_serve_end_to_end_and_graceful_sigterm(scenes_dir: Path, engine: Engine)
         out, _ = proc.communicate(timeout=60)
         assert proc.returncode == 0, out
         assert "received SIGTERM: shutting down" in out and "stopped" in out
+        frozen = re.search(r"froze (\d+) objects", out)  # start-up's heap is out of the collector's reach
+        assert frozen and int(frozen.group(1)) > 10_000, out
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -88,3 +91,49 @@ def test_cli_dispatch(capsys: pytest.CaptureFixture) -> None:
     assert e.value.code == 0 and "--grpc-port" in out and "--max-wait-us" in out and "NERFGRAD_" in out
     assert cli.main(["teleport"]) == 2 and "unknown command 'teleport'" in capsys.readouterr().err
     assert cli.main(["nerf"]) == 2
+
+
+def test_freeze_heap_takes_start_up_out_of_full_collections() -> None:
+    """server.freeze_heap: what is alive at start-up is never walked again, so a full collection
+    costs what was made since (see its docstring: 100 ms per full collection otherwise)."""
+    import gc
+
+    from nerfgrad.server import freeze_heap
+
+    import weakref
+
+    class Node:
+        pass
+
+    def cycle() -> weakref.ref:
+        a, b = Node(), Node()
+        a.other, b.other = b, a  # unreachable once this returns, freed only by the collector
+        return weakref.ref(a)
+
+    before = cycle()
+    try:
+        frozen = freeze_heap()
+        assert frozen == gc.get_freeze_count() > 10_000
+        assert before() is None  # garbage is collected first, never frozen
+        after = cycle()
+        assert after() is not None
+        gc.collect()
+        assert after() is None and gc.get_freeze_count() == frozen  # later garbage: collected as usual
+    finally:
+        gc.unfreeze()
+    assert gc.get_freeze_count() == 0
+
+
+def test_gc_pauses_are_observed_for_metrics() -> None:
+    import gc
+
+    from nerfgrad import metrics
+
+    metrics.watch_gc()
+    metrics.watch_gc()  # idempotent: one callback
+    assert gc.callbacks.count(metrics._on_gc) == 1
+    h = metrics.GC_PAUSE.labels("2")
+    before = h._sum.get()
+    count = sum(b.get() for b in h._buckets)
+    gc.collect()
+    assert sum(b.get() for b in h._buckets) == count + 1 and h._sum.get() > before

@@ -7,6 +7,9 @@ series without bound. Durations are seconds, sizes are points or requests.
 
 from __future__ import annotations
 
+import gc
+import time
+
 from prometheus_client import Counter, Gauge, Histogram
 
 _LATENCY_BUCKETS = (1e-4, 2.5e-4, 5e-4, 1e-3, 2e-3, 5e-3, 1e-2, 2.5e-2, 5e-2, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0)
@@ -29,3 +32,21 @@ REJECTED = Counter("nerfgrad_rejected_total", "Requests refused because the scen
 SPIN_SECONDS = Counter("nerfgrad_spin_seconds_total",
                        "Event-loop time spent busy-polling with nothing else to do (--spin-us): the CPU that "
                        "spinning costs, i.e. rounds of the spin loop in which no request was handled")
+GC_PAUSE = Histogram("nerfgrad_gc_pause_seconds",
+                     "Python garbage-collector pauses, by generation: every thread of the process waits them out, "
+                     "so each one is latency some request pays", ["generation"], buckets=_LATENCY_BUCKETS)
+
+_gc_started: list[float] = []
+
+
+def _on_gc(phase: str, info: dict) -> None:
+    if phase == "start":
+        _gc_started.append(time.perf_counter())
+    elif _gc_started:
+        GC_PAUSE.labels(str(info["generation"])).observe(time.perf_counter() - _gc_started.pop())
+
+
+def watch_gc() -> None:
+    """Time every garbage collection into GC_PAUSE (idempotent)."""
+    if _on_gc not in gc.callbacks:
+        gc.callbacks.append(_on_gc)

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import importlib
 import logging
 import signal
@@ -24,6 +25,7 @@ from typing import Protocol
 import torch
 import uvicorn
 
+from . import metrics
 from .api.rest import create_app
 from .batching import BatchConfig
 from .dataplane import GeometryService
@@ -74,6 +76,8 @@ async def run(cfg: ServeConfig) -> None:
         torch.set_num_threads(cfg.batch.threads)
     service = GeometryService.from_dir(cfg.scenes_dir, cfg.batch, cfg.limits)
     await service.start()
+    metrics.watch_gc()
+    log.info("froze %d objects out of the garbage collector's reach", freeze_heap())
     http = _Uvicorn(uvicorn.Config(create_app(service, own_lifecycle=False), host=cfg.host, port=cfg.http_port,
                                    log_level=cfg.log_level, access_log=cfg.access_log, lifespan="on",
                                    timeout_graceful_shutdown=cfg.shutdown_grace_s))
@@ -108,6 +112,23 @@ async def run(cfg: ServeConfig) -> None:
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.remove_signal_handler(sig)
         log.info("stopped")
+
+
+def freeze_heap() -> int:
+    """Collect once, then move every object alive into the collector's permanent generation
+    (``gc.freeze``); returns how many objects that froze.
+
+    Why: a full (generation 2) collection walks every container object the process holds, and a
+    server with torch, FastAPI, grpcio and its scenes loaded holds hundreds of thousands of them
+    that live as long as the process: one full collection took 100 ms here, and the request (or
+    gRPC stream step) that happened to trigger it waited that long, with every other caller. Called
+    once start-up is done (scenes loaded, engines warmed up): later full collections walk only
+    what was made since. The frozen objects were all reachable (a collection ran first), so
+    nothing that could be freed is kept. ``nerfgrad_gc_pause_seconds`` on /metrics shows the pauses.
+    """
+    gc.collect()
+    gc.freeze()
+    return gc.get_freeze_count()
 
 
 def _loop_factory():
