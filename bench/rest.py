@@ -293,7 +293,11 @@ def main(argv: list[str] | None = None) -> int:
     for mode, extra in (("on", a.server_args.split()), ("off", ["--no-batching"])):
         with Server(scenes, ["--threads", str(a.threads), *extra]) as srv:
             for clients in (1, 32):
+                gc0 = _gc_metrics(srv.port)
                 r = asyncio.run(_load(srv.port, single, clients, a.seconds))
+                if mode == "on" and clients == 1:  # the pauses one caller of one-point requests meets
+                    gc1 = _gc_metrics(srv.port)
+                    results["gc_in_server"] = {k: gc1[k] - gc0[k] for k in gc1} | {"requests": r["requests"]}
                 results["load"][f"{mode}/{clients}"] = r
                 print(f"batching {mode:3} clients {clients:2}: {r['rps']:8.1f} req/s  p50 {r['p50_ms']:.2f} ms  "
                       f"p99 {r['p99_ms']:.2f} ms  ({r['requests']} requests, {r['errors']} errors)", flush=True)
@@ -303,7 +307,6 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"batching on  clients  1, method=logit: {r['rps']:8.1f} req/s  p50 {r['p50_ms']:.2f} ms  "
                       f"p99 {r['p99_ms']:.2f} ms", flush=True)
                 results["big"] = asyncio.run(_big(srv.port, big, a.reps))
-                results["gc_in_server"] = _gc_metrics(srv.port)
     with Server(scenes, ["--threads", str(a.threads), *a.server_args.split(), "--spin-us", "0"]) as srv:
         r = asyncio.run(_load(srv.port, single, 1, a.seconds))
         results["load"]["on/1/no-spin"] = r
@@ -363,10 +366,10 @@ def main(argv: list[str] | None = None) -> int:
           f"{e:.0f} ms, JSON adds {over_j:.0f} ms and binary {over_b:.0f} ms ({ratio})")
     g, gs = results["gc"], results["gc_in_server"]
     print(f"\nGarbage collection: a full collection of a server-like heap ({g['objects']:,} objects) takes "
-          f"{g['full_ms']:.1f} ms, {g['full_ms_frozen']:.2f} ms once start-up's {g['frozen']:,} objects are frozen "
-          f"(nerfgrad.server.freeze_heap, which the server runs); the batching-on server above paused "
-          f"{gs['count']:.0f} times for {1e3 * gs['sum']:.1f} ms in all, {gs['over_10ms']:.0f} pauses over 10 ms "
-          f"(nerfgrad_gc_pause_seconds)")
+          f"{g['full_ms']:.1f} ms, {1e3 * g['full_ms_frozen']:.1f} us once start-up's {g['frozen']:,} objects are frozen "
+          f"(nerfgrad.server.freeze_heap, which the server runs); under one client's {gs['requests']:,} one-point "
+          f"requests the server paused {gs['count']:.0f} times for {1e3 * gs['sum']:.1f} ms in all, "
+          f"{gs['over_10ms']:.0f} pauses over 10 ms (nerfgrad_gc_pause_seconds)")
     if a.out:
         a.out.write_text(json.dumps({"environment": env, **results}, indent=2) + "\n")
     if tmp is not None:
