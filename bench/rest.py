@@ -96,11 +96,14 @@ async def _once(port: int, req: bytes) -> tuple[int, dict, bytes]:
         writer.close()
 
 
-async def _load(port: int, req: bytes, clients: int, seconds: float) -> dict:
-    """``clients`` connections, each sending ``req`` back to back for ``seconds``."""
+async def _load(port: int, req: bytes, clients: int, seconds: float, warmup: float = 1.0) -> dict:
+    """``clients`` connections, each sending ``req`` back to back for ``warmup`` seconds (not
+    measured: the first second after a server starts was sometimes 20% slower here) and then for
+    ``seconds`` (measured)."""
     lat: list[float] = []
     errors = 0
-    t_end = time.perf_counter() + seconds
+    t_start = time.perf_counter() + warmup
+    t_end = t_start + seconds
 
     async def client() -> None:
         nonlocal errors
@@ -110,14 +113,14 @@ async def _load(port: int, req: bytes, clients: int, seconds: float) -> dict:
             while time.perf_counter() < t_end:
                 t0 = time.perf_counter()
                 status, _, _ = await _roundtrip(reader, writer, req)
-                lat.append(time.perf_counter() - t0)
-                errors += status != 200
+                if t0 >= t_start:
+                    lat.append(time.perf_counter() - t0)
+                    errors += status != 200
         finally:
             writer.close()
 
-    t0 = time.perf_counter()
     await asyncio.gather(*(client() for _ in range(clients)))
-    wall = time.perf_counter() - t0
+    wall = max(time.perf_counter() - t_start, 1e-9)
     a = np.sort(np.array(lat))
     return {"clients": clients, "requests": len(a), "errors": errors, "rps": len(a) / wall,
             "p50_ms": 1e3 * float(a[len(a) // 2]), "p99_ms": 1e3 * float(a[min(len(a) - 1, int(0.99 * len(a)))])}
@@ -297,7 +300,7 @@ def main(argv: list[str] | None = None) -> int:
                 r = asyncio.run(_load(srv.port, single, clients, a.seconds))
                 if mode == "on" and clients == 1:  # the pauses one caller of one-point requests meets
                     gc1 = _gc_metrics(srv.port)
-                    results["gc_in_server"] = {k: gc1[k] - gc0[k] for k in gc1} | {"requests": r["requests"]}
+                    results["gc_in_server"] = {k: gc1[k] - gc0[k] for k in gc1} | {"seconds": 1.0 + a.seconds}
                 results["load"][f"{mode}/{clients}"] = r
                 print(f"batching {mode:3} clients {clients:2}: {r['rps']:8.1f} req/s  p50 {r['p50_ms']:.2f} ms  "
                       f"p99 {r['p99_ms']:.2f} ms  ({r['requests']} requests, {r['errors']} errors)", flush=True)
@@ -367,8 +370,9 @@ def main(argv: list[str] | None = None) -> int:
     g, gs = results["gc"], results["gc_in_server"]
     print(f"\nGarbage collection: a full collection of a server-like heap ({g['objects']:,} objects) takes "
           f"{g['full_ms']:.1f} ms, {1e3 * g['full_ms_frozen']:.1f} us once start-up's {g['frozen']:,} objects are frozen "
-          f"(nerfgrad.server.freeze_heap, which the server runs); under one client's {gs['requests']:,} one-point "
-          f"requests the server paused {gs['count']:.0f} times for {1e3 * gs['sum']:.1f} ms in all, "
+          f"(nerfgrad.server.freeze_heap, which the server runs); in the {gs['seconds']:.0f} s of one client's "
+          f"one-point requests (warm-up included) the server paused {gs['count']:.0f} times for "
+          f"{1e3 * gs['sum']:.1f} ms in all, "
           f"{gs['over_10ms']:.0f} pauses over 10 ms (nerfgrad_gc_pause_seconds)")
     if a.out:
         a.out.write_text(json.dumps({"environment": env, **results}, indent=2) + "\n")
