@@ -3,7 +3,9 @@ concurrent clients with dynamic batching on and off (the ratio), and JSON agains
 bodies for one 50,000-point gradient request; at 1 client also the paper's distance
 (``method=logit``: one forward and one backward pass, where the Lego scene's default bisection
 runs the head 16 more times) and the default with the loop's spinning off (``--spin-us 0``, see
-nerfgrad.batching.Spinner: the ratio is what spinning buys one caller), and the latency floor:
+nerfgrad.batching.Spinner: the ratio is what spinning buys one caller); one client at
+``--paced-hz`` (100: a planner's control loop) with the default spin window and one of twice the
+period; and the latency floor:
 the same load against a zero-work ASGI app under uvicorn and a zero-work FastAPI route that
 parses nerfgrad's request model, each in its own process. What the floor costs no service can save.
 
@@ -124,6 +126,28 @@ async def _load(port: int, req: bytes, clients: int, seconds: float, warmup: flo
     a = np.sort(np.array(lat))
     return {"clients": clients, "requests": len(a), "errors": errors, "rps": len(a) / wall,
             "p50_ms": 1e3 * float(a[len(a) // 2]), "p99_ms": 1e3 * float(a[min(len(a) - 1, int(0.99 * len(a)))])}
+
+
+async def _paced(port: int, req: bytes, hz: float, seconds: float) -> dict:
+    """One client sending ``req`` at ``hz`` (a control loop: wait for the answer, then sleep
+    until the next tick), after 1 s of unmeasured warm-up; p50/p99 of the round trip."""
+    reader, writer = await asyncio.open_connection("127.0.0.1", port)
+    lat: list[float] = []
+    try:
+        t_start = time.perf_counter() + 1.0
+        t_next = time.perf_counter()
+        while t_next < t_start + seconds:
+            t0 = time.perf_counter()
+            await _roundtrip(reader, writer, req)
+            if t0 >= t_start:
+                lat.append(time.perf_counter() - t0)
+            t_next += 1.0 / hz
+            await asyncio.sleep(max(0.0, t_next - time.perf_counter()))
+    finally:
+        writer.close()
+    a = np.sort(np.array(lat))
+    return {"hz": hz, "requests": len(a), "p50_ms": 1e3 * float(a[len(a) // 2]),
+            "p99_ms": 1e3 * float(a[min(len(a) - 1, int(0.99 * len(a)))])}
 
 
 async def _big(port: int, reqs: dict[str, bytes], reps: int) -> dict:
@@ -256,6 +280,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--big", type=int, default=50_000, help="points in the JSON-vs-binary request")
     ap.add_argument("--reps", type=int, default=5)
     ap.add_argument("--threads", type=int, default=1, help="server torch threads")
+    ap.add_argument("--paced-hz", type=float, default=100.0, help="the control-loop client's rate")
     ap.add_argument("--server-args", default="", help="more `nerfgrad serve` flags for the batching-on server, "
                                                       "e.g. '--max-wait-us 0'")
     ap.add_argument("--out", type=Path, default=None)
@@ -315,6 +340,16 @@ def main(argv: list[str] | None = None) -> int:
         results["load"]["on/1/no-spin"] = r
         print(f"batching on  clients  1, --spin-us 0:   {r['rps']:8.1f} req/s  p50 {r['p50_ms']:.2f} ms  "
               f"p99 {r['p99_ms']:.2f} ms", flush=True)
+    # a planner's control loop: one client at --paced-hz, with the default spin window (shorter than
+    # the period: the loop sleeps between ticks) and with a window longer than the period
+    results["paced"] = {}
+    for spin in (None, str(int(2e6 / a.paced_hz))):
+        extra = [] if spin is None else ["--spin-us", spin]
+        with Server(scenes, ["--threads", str(a.threads), *a.server_args.split(), *extra]) as srv:
+            r = asyncio.run(_paced(srv.port, single, a.paced_hz, a.seconds))
+            results["paced"]["default" if spin is None else f"spin-us {spin}"] = r
+            print(f"paced {a.paced_hz:.0f} Hz, {'default spin' if spin is None else '--spin-us ' + spin}: "
+                  f"p50 {r['p50_ms']:.2f} ms  p99 {r['p99_ms']:.2f} ms  ({r['requests']} requests)", flush=True)
     results["floor"] = {}
     for kind in ("asgi", "fastapi"):
         # the readiness probe of Server asks GET /readyz: both floor apps answer it with 200
@@ -367,6 +402,10 @@ def main(argv: list[str] | None = None) -> int:
     ratio = f"{over_j / over_b:.0f}x less" if over_b > 0 else "within the run-to-run noise of the engine time"
     print(f"\nbinary is {bg['json']['ms'] / bg['binary']['ms']:.1f}x faster than JSON end to end; beyond the engine's "
           f"{e:.0f} ms, JSON adds {over_j:.0f} ms and binary {over_b:.0f} ms ({ratio})")
+    pd, pl = results["paced"]["default"], [v for k, v in results["paced"].items() if k != "default"][0]
+    print(f"\nOne client at {a.paced_hz:.0f} Hz (a control loop), p50 / p99 ms: the default spin window "
+          f"{pd['p50_ms']:.2f} / {pd['p99_ms']:.2f}; --spin-us {int(2e6 / a.paced_hz)} (twice the period) "
+          f"{pl['p50_ms']:.2f} / {pl['p99_ms']:.2f}")
     g, gs = results["gc"], results["gc_in_server"]
     print(f"\nGarbage collection: a full collection of a server-like heap ({g['objects']:,} objects) takes "
           f"{g['full_ms']:.1f} ms, {1e3 * g['full_ms_frozen']:.1f} us once start-up's {g['frozen']:,} objects are frozen "
