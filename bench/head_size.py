@@ -33,7 +33,6 @@ from typing import Callable
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != HERE]  # bench/grpc.py shadows grpc
 sys.path.insert(0, str(HERE))
 
 import numpy as np  # noqa: E402

@@ -29,7 +29,6 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != HERE]  # bench/grpc.py shadows grpc
 
 
 def _bench(name: str):
@@ -73,7 +72,7 @@ def main(argv: list[str] | None = None) -> int:
     if not Path(spy).exists():
         raise SystemExit("py-spy is not installed: .venv/bin/pip install py-spy")
     raw = Path(tempfile.mkdtemp()) / "spy.txt"
-    rest, grpc_bench = _bench("rest"), _bench("grpc")
+    rest, grpc_bench = _bench("rest"), _bench("grpc_api")
 
     def record(pid: int) -> subprocess.Popen:
         return subprocess.Popen([spy, "record", "-p", str(pid), "-d", str(int(a.seconds)), "-r", str(RATE_HZ),

@@ -61,7 +61,7 @@ Metrics (world units; the scene's trained radius range [r_lo, r_hi] is what nerf
 - gradient: median cosine between the method's gradient and the true unit ESDF gradient on the
   near queries (0 < ESDF <= near); a zero gradient counts as cosine 0 (evaluate.cosine_stats).
 
-The service part reuses bench/grpc.py's `Server` (`nerfgrad serve` in a subprocess, REST and
+The service part reuses bench/grpc_api.py's `Server` (`nerfgrad serve` in a subprocess, REST and
 gRPC in one process) and bench/rest.py's REST load generator, and drives gRPC with the asyncio
 client: C closed-loop clients, each sending one gradient request of ``--service-points`` points
 at a time, batching on and off. Client and server share the machine's cores.
@@ -86,8 +86,6 @@ from typing import Callable
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
-# bench/grpc.py would shadow the grpc package when this file runs as a script (sys.path[0] = bench/)
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != HERE]
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
@@ -442,10 +440,10 @@ def service_bench(scenes: Path, scene: str, qs: QuerySet, levels: list[int], sec
                   threads: int) -> dict:
     """points/s against concurrent clients: REST (bench/rest.py's load generator) and gRPC (unary
     Gradient through nerfgrad_client.AsyncGrpcClient), batching on and off, one server each
-    (bench/grpc.py's Server, which serves both protocols)."""
+    (bench/grpc_api.py's Server, which serves both protocols)."""
     from nerfgrad_client import AsyncGrpcClient
 
-    rest, grpc_bench = _bench_module("rest"), _bench_module("grpc")
+    rest, grpc_bench = _bench_module("rest"), _bench_module("grpc_api")
     pts = qs.near_x[np.random.default_rng(99).integers(0, len(qs.near_x), points)].astype(np.float64)
     req = rest._request("POST", f"/scenes/{scene}/gradient", json.dumps({"points": pts.tolist()}).encode(),
                         {"Content-Type": "application/json"})

@@ -238,9 +238,6 @@ def _gc_pauses(scenes: Path) -> dict[str, float]:
     nerfgrad.server.freeze_heap, which the server calls once it has started."""
     import gc
 
-    # run as a script, this folder is sys.path[0], where bench/grpc.py would shadow grpcio
-    here = Path(__file__).resolve().parent
-    sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != here]
     from nerfgrad.api.grpc import side_server
     from nerfgrad.api.rest import create_app
     from nerfgrad.dataplane import GeometryService

@@ -1,9 +1,9 @@
 """gRPC benchmark: unary gradient latency, and Plan-stream step round trips for 1 and 64 streams,
 with dynamic batching on against off, in one run.
 
-    .venv/bin/python bench/grpc.py                        # scenes/lego if it exists
-    .venv/bin/python bench/grpc.py --demo                 # a synthetic scene built in seconds
-    .venv/bin/python bench/grpc.py --scenes DIR --scene NAME --steps 2000 --out bench/grpc.json
+    .venv/bin/python bench/grpc_api.py                        # scenes/lego if it exists
+    .venv/bin/python bench/grpc_api.py --demo                 # a synthetic scene built in seconds
+    .venv/bin/python bench/grpc_api.py --scenes DIR --scene NAME --steps 2000 --out bench/grpc.json
 
 Each configuration runs the real server (`nerfgrad serve`, REST and gRPC in one process) in its
 own subprocess, one at a time, and drives it from this process with the asyncio client
@@ -25,29 +25,23 @@ else ran on it.
 
 from __future__ import annotations
 
+import argparse
+import asyncio
+import json
 import os
+import platform
+import signal
+import socket
+import subprocess
 import sys
+import tempfile
+import time
+from pathlib import Path
 
-# This file is bench/grpc.py, and Python puts the script's folder first on sys.path, where
-# "grpc" would then be this file instead of grpcio: drop that entry before importing anything.
-_HERE = os.path.dirname(os.path.abspath(__file__))
-sys.path[:] = [p for p in sys.path if os.path.abspath(p or os.curdir) != _HERE]
+import numpy as np
+from tqdm import tqdm
 
-import argparse  # noqa: E402
-import asyncio  # noqa: E402
-import json  # noqa: E402
-import platform  # noqa: E402
-import signal  # noqa: E402
-import socket  # noqa: E402
-import subprocess  # noqa: E402
-import tempfile  # noqa: E402
-import time  # noqa: E402
-from pathlib import Path  # noqa: E402
-
-import numpy as np  # noqa: E402
-from tqdm import tqdm  # noqa: E402
-
-from nerfgrad_client import AsyncGrpcClient  # noqa: E402
+from nerfgrad_client import AsyncGrpcClient
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -263,7 +257,7 @@ def main(argv: list[str] | None = None) -> int:
     many = f"stream_{args.concurrency}"
     ratio = on[many]["steps_per_s"] / off[many]["steps_per_s"]  # type: ignore[index]
     report = {"scene": scene, "machine": f"{platform.node()} {platform.machine()}, {os.cpu_count()} CPUs",
-              "command": " ".join([Path(sys.executable).name, "bench/grpc.py", *(argv or sys.argv[1:])]),
+              "command": " ".join([Path(sys.executable).name, "bench/grpc_api.py", *(argv or sys.argv[1:])]),
               "results": results, f"stream_{args.concurrency}_batching_ratio": ratio, "transport_floor": floor}
     print(f"\nnerfgrad gRPC bench, scene {scene!r}, {report['machine']}")
     print(f"{'':14} {'unary p50/p99 ms':>18} {'1 stream p50/p99 ms':>21} {'steps/s':>9} "
