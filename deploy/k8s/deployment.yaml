@@ -74,6 +74,12 @@ spec:
                   containerName: nerfgrad
                   resource: limits.cpu
                   divisor: "1"
+            # No busy-polling after answers (the CLI's default is 2000 us): the HPA scales on CPU
+            # utilisation, and a spinning event loop would count as load (up to one core of the
+            # two while callers keep coming back). Next to a single planner, where latency matters
+            # more than the CPU signal, leave it unset (docker-compose.yml does).
+            - name: NERFGRAD_SPIN_US
+              value: "0"
             # Batching: unset keeps the CLI's defaults. Uncomment to tune per deployment.
             # - name: NERFGRAD_MAX_BATCH_POINTS
             #   value: "65536"
