@@ -113,9 +113,9 @@ class Spinner:
     answer, then the loop sleeps as before, so an idle server costs nothing.
 
     One spinner per event loop, shared by the loop's batchers. It must not spin while another
-    thread runs Python: the spinning loop holds the GIL, and the thread would wait for the
-    interpreter's switch interval at every torch op (a server-side rollout ran 40% slower). So
-    whatever hands work to a thread holds the spinner meanwhile (:meth:`hold`): the batchers
+    thread runs Python: the spinning loop holds the GIL, and the thread would wait for it at
+    every torch op (a server-side rollout ran 30-55% slower per step). So whatever hands work
+    to a thread holds the spinner meanwhile (:meth:`hold`): the batchers
     around their worker thread, :meth:`nerfgrad.dataplane.GeometryService.in_thread` around
     rollouts and path planning. Giving the GIL away each round instead (``time.sleep(0)``) made
     single requests slower than no spinning at all: a system call per round.
