@@ -93,6 +93,24 @@ def test_cli_dispatch(capsys: pytest.CaptureFixture) -> None:
     assert cli.main(["nerf"]) == 2
 
 
+@pytest.mark.parametrize("argv, env, says", [
+    (["--spin-us", "-5"], {}, "spin_us must be >= 0, got -5 (flag --spin-us"),
+    ([], {"NERFGRAD_QUEUE_SIZE": "0"}, "queue_size must be >= 1, got 0 (flag --queue-size"),
+    (["--max-points", "0"], {}, "max_points must be >= 1, got 0 (flag --max-points"),
+    (["--threads", "0"], {}, "threads must be >= 1, got 0 (flag --threads"),
+])
+def test_serve_refuses_bad_settings_as_usage_errors(argv: list[str], env: dict, says: str,
+                                                    capsys: pytest.CaptureFixture,
+                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    """A bad flag or NERFGRAD_* value stops `nerfgrad serve` before anything loads, with exit 2 and
+    a message naming the setting, not a traceback."""
+    for k, v in env.items():
+        monkeypatch.setenv(k, v)
+    with pytest.raises(SystemExit) as e:
+        cli.main(["serve", *argv])
+    assert e.value.code == 2 and says in capsys.readouterr().err
+
+
 def test_freeze_heap_takes_start_up_out_of_full_collections() -> None:
     """server.freeze_heap: what is alive at start-up is never walked again, so a full collection
     costs what was made since (see its docstring: 100 ms per full collection otherwise)."""

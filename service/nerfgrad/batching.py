@@ -85,9 +85,11 @@ class BatchConfig:
     spin_us: int = 2000
 
     def __post_init__(self) -> None:
-        if self.max_batch_points < 1 or self.max_wait_us < 0 or self.queue_size < 1 or self.max_batch_requests < 0 \
-                or self.inline_max_points < 0 or self.inline_idle_us < 0 or self.spin_us < 0:
-            raise ValueError(f"invalid batching config {self}")
+        least = {"max_batch_points": 1, "max_wait_us": 0, "queue_size": 1, "max_batch_requests": 0,
+                 "inline_max_points": 0, "inline_idle_us": 0, "spin_us": 0, "retry_after_s": 0}
+        for name, lo in least.items():
+            if getattr(self, name) < lo:
+                raise ValueError(f"{name} must be >= {lo}, got {getattr(self, name)}")
         if self.threads is not None and self.threads < 1:
             raise ValueError(f"threads must be >= 1, got {self.threads}")
 

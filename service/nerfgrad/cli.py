@@ -112,12 +112,16 @@ def main_serve(argv: list[str] | None = None) -> int:
     from .server import ServeConfig, serve
 
     logging.basicConfig(level=a.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    batch = BatchConfig(max_batch_points=a.max_batch_points, max_wait_us=a.max_wait_us, queue_size=a.queue_size,
-                        threads=a.threads, inline_max_points=a.inline_max_points, spin_us=a.spin_us)
+    try:  # a bad value is a usage error (flag or NERFGRAD_* variable), not a traceback
+        batch = BatchConfig(max_batch_points=a.max_batch_points, max_wait_us=a.max_wait_us, queue_size=a.queue_size,
+                            threads=a.threads, inline_max_points=a.inline_max_points, spin_us=a.spin_us)
+        limits = Limits(a.max_points, a.max_body_bytes)
+    except ValueError as e:
+        ap.error(f"{e} (flag --{str(e).split()[0].replace('_', '-')} or its NERFGRAD_ variable)")
     if a.no_batching:
         batch = batch.unbatched()
     serve(ServeConfig(scenes_dir=a.scenes or default_scenes_dir(), host=a.host, http_port=a.http_port,
-                      grpc_port=a.grpc_port, batch=batch, limits=Limits(a.max_points, a.max_body_bytes),
+                      grpc_port=a.grpc_port, batch=batch, limits=limits,
                       access_log=a.access_log, log_level=a.log_level))
     return 0
 

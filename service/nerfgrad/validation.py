@@ -74,8 +74,9 @@ class Limits:
     max_body_bytes: int = 16 * 1024 * 1024
 
     def __post_init__(self) -> None:
-        if self.max_points < 1 or self.max_body_bytes < 1:
-            raise ValueError(f"limits must be positive, got {self}")
+        for name in ("max_points", "max_body_bytes"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
 
 
 def check_scene_name(name: str) -> str:
