@@ -76,8 +76,8 @@ async def run(cfg: ServeConfig) -> None:
         torch.set_num_threads(cfg.batch.threads)
     service = GeometryService.from_dir(cfg.scenes_dir, cfg.batch, cfg.limits)
     await service.start()
-    metrics.watch_gc()
     log.info("froze %d objects out of the garbage collector's reach", freeze_heap())
+    metrics.watch_gc()  # after the freeze: /metrics shows the pauses of serving, not start-up's one
     http = _Uvicorn(uvicorn.Config(create_app(service, own_lifecycle=False), host=cfg.host, port=cfg.http_port,
                                    log_level=cfg.log_level, access_log=cfg.access_log, lifespan="on",
                                    timeout_graceful_shutdown=cfg.shutdown_grace_s))
