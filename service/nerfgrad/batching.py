@@ -117,10 +117,11 @@ class Spinner:
     One spinner per event loop, shared by the loop's batchers. It must not spin while another
     thread runs Python: the spinning loop holds the GIL, and the thread would wait for it at
     every torch op (a server-side rollout ran 30-55% slower per step). So whatever hands work
-    to a thread holds the spinner meanwhile (:meth:`hold`): the batchers
-    around their worker thread, :meth:`nerfgrad.dataplane.GeometryService.in_thread` around
-    rollouts and path planning. Giving the GIL away each round instead (``time.sleep(0)``) made
-    single requests slower than no spinning at all: a system call per round.
+    to a thread holds the spinner meanwhile (:meth:`hold`): the batchers around their worker
+    thread, :meth:`nerfgrad.dataplane.GeometryService.in_thread` around rollouts and path
+    planning. Giving the GIL away each round instead (``time.sleep(0)``) made single requests
+    slower than no spinning at all: a system call per round. Every method is called from the
+    loop's own thread (no locks needed).
     """
 
     def __init__(self, spin_us: int) -> None:
