@@ -30,7 +30,6 @@ import asyncio
 import json
 import os
 import platform
-import signal
 import socket
 import subprocess
 import sys
@@ -42,46 +41,9 @@ import numpy as np
 from tqdm import tqdm
 
 from nerfgrad_client import AsyncGrpcClient
+from rest import Server, _free_port  # bench/rest.py (this folder is sys.path[0] when run as a script)
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-class Server:
-    """`nerfgrad serve` in a subprocess, on free ports, until the context ends (SIGTERM)."""
-
-    def __init__(self, scenes: Path, extra: list[str]) -> None:
-        self.http, self.grpc = _free_port(), _free_port()
-        self.cmd = [sys.executable, "-m", "nerfgrad", "serve", "--scenes", str(scenes), "--http-port", str(self.http),
-                    "--grpc-port", str(self.grpc), "--log-level", "warning", *extra]
-
-    def __enter__(self) -> "Server":
-        import httpx
-        self.proc = subprocess.Popen(self.cmd, env={**os.environ, "PYTHONUNBUFFERED": "1"})
-        deadline = time.monotonic() + 300
-        while True:
-            if self.proc.poll() is not None:
-                raise RuntimeError(f"server exited with {self.proc.returncode}: {' '.join(self.cmd)}")
-            try:
-                if httpx.get(f"http://127.0.0.1:{self.http}/readyz", timeout=1).status_code == 200:
-                    return self
-            except httpx.HTTPError:
-                pass
-            if time.monotonic() > deadline:
-                raise RuntimeError("server did not become ready")
-            time.sleep(0.2)
-
-    def __exit__(self, *exc: object) -> None:
-        self.proc.send_signal(signal.SIGTERM)
-        try:
-            self.proc.wait(timeout=60)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
 
 
 def _pct(ts: list[float]) -> dict[str, float]:

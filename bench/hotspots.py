@@ -31,16 +31,6 @@ HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 
 
-def _bench(name: str):
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location(f"bench_{name}", HERE / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    assert spec.loader is not None
-    spec.loader.exec_module(mod)
-    return mod
-
-
 RATE_HZ = 500
 
 
@@ -72,7 +62,8 @@ def main(argv: list[str] | None = None) -> int:
     if not Path(spy).exists():
         raise SystemExit("py-spy is not installed: .venv/bin/pip install py-spy")
     raw = Path(tempfile.mkdtemp()) / "spy.txt"
-    rest, grpc_bench = _bench("rest"), _bench("grpc_api")
+    import grpc_api  # bench/grpc_api.py and bench/rest.py: this folder is sys.path[0] for a script
+    import rest
 
     def record(pid: int) -> subprocess.Popen:
         return subprocess.Popen([spy, "record", "-p", str(pid), "-d", str(int(a.seconds)), "-r", str(RATE_HZ),
@@ -86,23 +77,23 @@ def main(argv: list[str] | None = None) -> int:
             asyncio.run(rest._load(srv.port, req, 1, 2.0))  # warm up
             p = record(srv.proc.pid)
             time.sleep(0.5)
-            r = asyncio.run(rest._load(srv.port, req, 1, a.seconds - 1.0))
+            r = asyncio.run(rest._load(srv.port, req, 1, a.seconds - 1.0, warmup=0.0))  # warmed up above
             p.wait()
         calls, what = r["requests"], f"single-point REST gradients: p50 {r['p50_ms']:.2f} ms"
     else:
         from nerfgrad_client import AsyncGrpcClient
         from tqdm import tqdm
 
-        with grpc_bench.Server(a.scenes, ["--threads", "1"]) as srv:
+        with rest.Server(a.scenes, ["--threads", "1"]) as srv:
             async def go() -> dict:
                 async with AsyncGrpcClient(f"127.0.0.1:{srv.grpc}", timeout=120) as c:
                     bar = tqdm(disable=True)
-                    await grpc_bench.streams(c, a.scene, 1, 500, bar, a.guide)  # warm up
+                    await grpc_api.streams(c, a.scene, 1, 500, bar, a.guide)  # warm up
                     p = record(srv.proc.pid)
                     await asyncio.sleep(0.5)
                     t_end, steps, out = time.perf_counter() + a.seconds - 1.0, 0, {}
                     while time.perf_counter() < t_end:
-                        out = await grpc_bench.streams(c, a.scene, 1, 300, bar, a.guide)
+                        out = await grpc_api.streams(c, a.scene, 1, 300, bar, a.guide)
                         steps += 300
                     await asyncio.to_thread(p.wait)
                     return {**out, "steps": steps}

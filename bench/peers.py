@@ -61,7 +61,7 @@ Metrics (world units; the scene's trained radius range [r_lo, r_hi] is what nerf
 - gradient: median cosine between the method's gradient and the true unit ESDF gradient on the
   near queries (0 < ESDF <= near); a zero gradient counts as cosine 0 (evaluate.cosine_stats).
 
-The service part reuses bench/grpc_api.py's `Server` (`nerfgrad serve` in a subprocess, REST and
+The service part reuses bench/rest.py's `Server` (`nerfgrad serve` in a subprocess, REST and
 gRPC in one process) and bench/rest.py's REST load generator, and drives gRPC with the asyncio
 client: C closed-loop clients, each sending one gradient request of ``--service-points`` points
 at a time, batching on and off. Client and server share the machine's cores.
@@ -71,7 +71,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import importlib.util
 import json
 import os
 import platform
@@ -403,18 +402,6 @@ def throughput(m: Method, qs: QuerySet, batches: list[int], min_time: float, max
 
 # --- service ----------------------------------------------------------------------------------
 
-def _bench_module(name: str):
-    """bench/<name>.py loaded as module bench_<name> (the file names shadow packages when imported plainly)."""
-    path = HERE / f"{name}.py"
-    if not path.is_file():
-        raise SystemExit(f"{path} is missing: the service part reuses its server launcher (or pass --no-service)")
-    spec = importlib.util.spec_from_file_location(f"bench_{name}", path)
-    mod = importlib.util.module_from_spec(spec)
-    assert spec.loader is not None
-    spec.loader.exec_module(mod)
-    return mod
-
-
 async def closed_loop(call: Callable[[int], object], clients: int, seconds: float) -> dict:
     """``clients`` tasks, each awaiting ``call(i)`` back to back for ``seconds``; the same record as
     bench/rest.py's ``_load`` (which drives REST here: raw HTTP/1.1, cheaper than any client library)."""
@@ -440,10 +427,11 @@ def service_bench(scenes: Path, scene: str, qs: QuerySet, levels: list[int], sec
                   threads: int) -> dict:
     """points/s against concurrent clients: REST (bench/rest.py's load generator) and gRPC (unary
     Gradient through nerfgrad_client.AsyncGrpcClient), batching on and off, one server each
-    (bench/grpc_api.py's Server, which serves both protocols)."""
+    (bench/rest.py's Server, which serves both protocols)."""
+    import rest  # bench/rest.py: this folder is sys.path[0] when peers.py runs as a script
+
     from nerfgrad_client import AsyncGrpcClient
 
-    rest, grpc_bench = _bench_module("rest"), _bench_module("grpc_api")
     pts = qs.near_x[np.random.default_rng(99).integers(0, len(qs.near_x), points)].astype(np.float64)
     req = rest._request("POST", f"/scenes/{scene}/gradient", json.dumps({"points": pts.tolist()}).encode(),
                         {"Content-Type": "application/json"})
@@ -459,10 +447,10 @@ def service_bench(scenes: Path, scene: str, qs: QuerySet, levels: list[int], sec
     res: dict = {"points_per_request": points, "duration_s": seconds, "server_threads": threads}
     with tqdm(total=4 * len(levels), desc="service (REST + gRPC, batching on/off)") as bar:
         for label, extra in (("batching on", []), ("batching off", ["--no-batching"])):
-            with grpc_bench.Server(scenes, ["--threads", str(threads), *extra]) as srv:
+            with rest.Server(scenes, ["--threads", str(threads), *extra]) as srv:
                 res[label] = {"REST": {}, "gRPC": asyncio.run(grpc_levels(f"127.0.0.1:{srv.grpc}", bar))}
                 for c in levels:
-                    res[label]["REST"][c] = asyncio.run(rest._load(srv.http, req, c, seconds))
+                    res[label]["REST"][c] = asyncio.run(rest._load(srv.port, req, c, seconds))
                     bar.update()
                 for proto in ("REST", "gRPC"):
                     for r in res[label][proto].values():

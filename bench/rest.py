@@ -26,6 +26,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
+import os
 import platform
 import signal
 import socket
@@ -47,15 +48,16 @@ def _free_port() -> int:
 
 
 class Server:
-    """`nerfgrad serve` in a subprocess until the context ends (SIGTERM, graceful)."""
+    """`nerfgrad serve` in a subprocess on free ports (REST ``port``, gRPC ``grpc``) until the
+    context ends (SIGTERM, graceful). The one server launcher of bench/."""
 
     def __init__(self, scenes: Path, extra: list[str]) -> None:
-        self.port = _free_port()
+        self.port, self.grpc = _free_port(), _free_port()
         self.cmd = [sys.executable, "-m", "nerfgrad", "serve", "--scenes", str(scenes), "--http-port", str(self.port),
-                    "--grpc-port", str(_free_port()), "--log-level", "warning", *extra]
+                    "--grpc-port", str(self.grpc), "--log-level", "warning", *extra]
 
     def __enter__(self) -> "Server":
-        self.proc = subprocess.Popen(self.cmd)
+        self.proc = subprocess.Popen(self.cmd, env={**os.environ, "PYTHONUNBUFFERED": "1"})
         deadline = time.monotonic() + 180
         while time.monotonic() < deadline:
             if self.proc.poll() is not None:
@@ -71,7 +73,10 @@ class Server:
 
     def __exit__(self, *exc) -> None:
         self.proc.send_signal(signal.SIGTERM)
-        self.proc.wait(timeout=60)
+        try:
+            self.proc.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
 
 
 def _request(method: str, path: str, body: bytes, headers: dict[str, str] | None = None) -> bytes:

@@ -31,9 +31,9 @@ from __future__ import annotations
 import asyncio
 import collections
 import time
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Executor, ThreadPoolExecutor
 from dataclasses import dataclass, replace
-from typing import Literal
+from typing import Any, Callable, Literal, TypeVar
 
 import numpy as np
 import torch
@@ -42,6 +42,7 @@ from . import metrics
 from .engine import Engine
 from .validation import Overloaded
 
+T = TypeVar("T")
 Kind = Literal["occupancy", "esdf", "gradient"]
 KINDS: tuple[Kind, ...] = ("occupancy", "esdf", "gradient")
 
@@ -117,9 +118,9 @@ class Spinner:
     One spinner per event loop, shared by the loop's batchers. It must not spin while another
     thread runs Python: the spinning loop holds the GIL, and the thread would wait for it at
     every torch op (a server-side rollout ran 30-55% slower per step). So whatever hands work
-    to a thread holds the spinner meanwhile (:meth:`hold`): the batchers around their worker
-    thread, :meth:`nerfgrad.dataplane.GeometryService.in_thread` around rollouts and path
-    planning. Giving the GIL away each round instead (``time.sleep(0)``) made single requests
+    to a thread goes through :meth:`in_thread`, which holds the spinner meanwhile: the batchers'
+    engine calls, and (through :meth:`nerfgrad.dataplane.GeometryService.in_thread`) rollouts
+    and path planning. Giving the GIL away each round instead (``time.sleep(0)``) made single requests
     slower than no spinning at all: a system call per round. Every method is called from the
     loop's own thread (no locks needed).
     """
@@ -160,14 +161,18 @@ class Spinner:
         if self._event is not None:
             self._event.set()
 
-    def hold(self) -> None:
-        """A worker thread starts computing: no spinning until :meth:`release`."""
+    async def in_thread(self, fn: Callable[..., T], *args: Any, executor: Executor | None = None) -> T:
+        """``fn(*args)`` in a worker thread (``executor``'s, else asyncio's default one), with no
+        spinning until it returns."""
         self._held += 1
-
-    def release(self) -> None:
-        self._held -= 1
-        if self._event is not None:
-            self._event.set()
+        try:
+            if executor is None:
+                return await asyncio.to_thread(fn, *args)
+            return await asyncio.get_running_loop().run_in_executor(executor, fn, *args)
+        finally:
+            self._held -= 1
+            if self._event is not None:
+                self._event.set()
 
     async def _run(self) -> None:
         assert self._event is not None
@@ -357,11 +362,7 @@ class Batcher:
                 if lone and live[0].n <= cfg.inline_max_points:
                     results = self._compute(live)  # cheaper than the thread hop (see BatchConfig)
                 else:
-                    self.spinner.hold()
-                    try:
-                        results = await self._loop.run_in_executor(self._executor, self._compute, live)
-                    finally:
-                        self.spinner.release()
+                    results = await self.spinner.in_thread(self._compute, live, executor=self._executor)
                 for it, res in zip(live, results):
                     if it.future.done():
                         continue

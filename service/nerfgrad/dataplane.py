@@ -8,7 +8,6 @@ Results are float32 numpy arrays in world units; gradients point away from obsta
 
 from __future__ import annotations
 
-import asyncio
 import logging
 import threading
 from pathlib import Path
@@ -128,11 +127,7 @@ class GeometryService:
     async def in_thread(self, fn: Callable[..., T], *args: Any) -> T:
         """``fn(*args)`` in a worker thread (rollouts, path planning), with the loop's spinner held
         meanwhile: a spinning loop would compete with the thread for the GIL (see :class:`Spinner`)."""
-        self.spinner.hold()
-        try:
-            return await asyncio.to_thread(fn, *args)
-        finally:
-            self.spinner.release()
+        return await self.spinner.in_thread(fn, *args)
 
     def guide_grid(self, name: str) -> FreeSpaceGrid:
         """The scene's free-space grid for guided rollouts (:mod:`nerfgrad.guide`), built on first

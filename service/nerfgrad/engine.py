@@ -255,7 +255,7 @@ class _InvariantNet(GeometryNet):
         self._rscale = self.radius_scale.clone()
         self._w_ir, self._b_ir = self.head.l_ir.weight[:, 0].contiguous(), self.head.l_ir.bias
         # the same three parameters as numpy float32, for :meth:`_radius_features`
-        self._rscale_np = self._rscale.numpy().astype(np.float32)
+        self._rscale_np = np.float32(self._rscale)
         self._w_ir_np, self._b_ir_np = self._w_ir.numpy(), self._b_ir.numpy()
         self._hidden = [(m.weight_t, m.weight, m.bias, _Stack(m.weight_t), _Stack(m.weight)) for m in rest[:-1]]
         self._w_out, self._b_out = rest[-1].weight[0].contiguous(), rest[-1].bias
