@@ -12,6 +12,7 @@ parses nerfgrad's request model, each in its own process. What the floor costs n
     .venv/bin/python bench/rest.py                  # scenes/lego if it has a scene.json, else --demo
     .venv/bin/python bench/rest.py --demo           # the synthetic demo scene, built in seconds
     .venv/bin/python bench/rest.py --seconds 5 --out bench/rest.json
+    .venv/bin/python bench/rest.py --ab-a='--spin-us 0' --ab-b='' --seconds 2   # A/B, alternating windows
 
 Each configuration runs the real server (`python -m nerfgrad serve`, a subprocess on free ports)
 and drives it from this process over keep-alive HTTP/1.1 connections with a minimal asyncio
@@ -273,6 +274,25 @@ def _gc_pauses(scenes: Path) -> dict[str, float]:
     return {"objects": len(gc.get_objects()), "frozen": frozen, "full_ms": before, "full_ms_frozen": after}
 
 
+def _ab(scenes: Path, req: bytes, a: argparse.Namespace) -> int:
+    """--ab: both servers up at once, measured in turns, so slow drift of the machine hits both."""
+    import contextlib
+
+    given = [a.ab_a or "", a.ab_b or ""]
+    flags = [f.split() for f in given]
+    p50: list[list[float]] = [[], []]
+    with contextlib.ExitStack() as stack:
+        servers = [stack.enter_context(Server(scenes, ["--threads", str(a.threads), *f])) for f in flags]
+        for _ in range(a.rounds):
+            for i, srv in enumerate(servers):
+                p50[i].append(asyncio.run(_load(srv.port, req, 1, a.seconds))["p50_ms"])
+    for f, v in zip(given, p50):
+        print(f"{f or '(defaults)'!r:40} p50 per round {' '.join(f'{x:.2f}' for x in v)} ms; median {np.median(v):.2f}")
+    wins = sum(b < x for x, b in zip(*p50))
+    print(f"B / A median p50: {np.median(p50[1]) / np.median(p50[0]):.3f}; B faster in {wins} of {a.rounds} rounds")
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenes", type=Path, default=None)
@@ -283,6 +303,12 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--reps", type=int, default=5)
     ap.add_argument("--threads", type=int, default=1, help="server torch threads")
     ap.add_argument("--paced-hz", type=float, default=100.0, help="the control-loop client's rate")
+    ap.add_argument("--ab-a", default=None, metavar="FLAGS",
+                    help="with --ab-b, instead of the full run: two servers at once with these `nerfgrad serve` "
+                         "flags (write --ab-a='--spin-us 0'; '' for the defaults), one client's single-point p50 in "
+                         "alternating windows of --seconds, --rounds times: an A/B the machine's drift cancels from")
+    ap.add_argument("--ab-b", default=None, metavar="FLAGS")
+    ap.add_argument("--rounds", type=int, default=8, help="rounds of the A/B")
     ap.add_argument("--server-args", default="", help="more `nerfgrad serve` flags for the batching-on server, "
                                                       "e.g. '--max-wait-us 0'")
     ap.add_argument("--out", type=Path, default=None)
@@ -319,6 +345,8 @@ def main(argv: list[str] | None = None) -> int:
            "binary": _request("POST", f"/scenes/{name}/gradient", x.astype("<f4").tobytes(),
                               {"Content-Type": "application/octet-stream", "Accept": "application/octet-stream",
                                "X-Shape": f"{a.big},3"})}
+    if a.ab_a is not None or a.ab_b is not None:
+        return _ab(scenes, single, a)
     results: dict = {"load": {}, "big": {}}
     for mode, extra in (("on", a.server_args.split()), ("off", ["--no-batching"])):
         with Server(scenes, ["--threads", str(a.threads), *extra]) as srv:

@@ -113,7 +113,7 @@ def test_serve_refuses_bad_settings_as_usage_errors(argv: list[str], env: dict, 
 
 def test_freeze_heap_takes_start_up_out_of_full_collections() -> None:
     """server.freeze_heap: what is alive at start-up is never walked again, so a full collection
-    costs what was made since (see its docstring: 100 ms per full collection otherwise)."""
+    costs what was made since (see its docstring: 72-136 ms per full collection otherwise)."""
     import gc
 
     from nerfgrad.server import freeze_heap

@@ -108,9 +108,10 @@ class Spinner:
     straight back finds the core awake.
 
     Why: on this kind of machine (a small VM) a thread that sleeps, even for 0.1 ms, comes back to
-    a core whose caches and branch predictors something else has used: a one-point gradient costs
-    the engine 0.6 ms back to back and about 1.1 ms right after a sleep (measured in-process), and
-    an idle event loop sleeps in epoll between every two requests of a single caller. Spinning
+    a core whose caches and branch predictors something else has used: the engine call right after
+    such a sleep takes about 1.7x its back-to-back time, while busy-waiting instead costs nothing
+    (bench/wakeup.py), and an idle event loop sleeps in epoll between every two requests of a
+    single caller. Spinning
     is the answer low-latency runtimes give (OpenMP's active wait policy, ONNX Runtime's spinning
     thread pool, busy-polling network stacks); here it is bounded: ``spin_us`` after the last
     answer, then the loop sleeps as before, so an idle server costs nothing.

@@ -120,10 +120,10 @@ def freeze_heap() -> int:
 
     Why: a full (generation 2) collection walks every container object the process holds, and a
     server with torch, FastAPI, grpcio and its scenes loaded holds hundreds of thousands of them
-    that live as long as the process: one full collection took 100 ms here, and the request (or
-    gRPC stream step) that happened to trigger it waited that long, with every other caller. Called
-    once start-up is done (scenes loaded, engines warmed up): later full collections walk only
-    what was made since. The frozen objects were all reachable (a collection ran first), so
+    that live as long as the process: one full collection took 72-136 ms here (bench/rest.py prints
+    it), and the request (or gRPC stream step) that happened to trigger it waited that long, with
+    every other caller. Called once start-up is done (scenes loaded, engines warmed up): later
+    full collections walk only what was made since. The frozen objects were all reachable (a collection ran first), so
     nothing that could be freed is kept. ``nerfgrad_gc_pause_seconds`` on /metrics shows the pauses.
     """
     gc.collect()
