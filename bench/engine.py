@@ -122,11 +122,11 @@ def main(argv: list[str] | None = None) -> int:
 
     tmp = None
     if a.demo or (a.scenes is None and not list_scenes(default_scenes_dir())):
-        from nerfgrad.demo import build_demo_scene
+        from nerfgrad.build.demo import build_demo_scene
 
         tmp = tempfile.TemporaryDirectory()
         scenes_dir, name = Path(tmp.name), "demo"
-        from nerfgrad.occupancy.head import HeadConfig
+        from nerfgrad.model.head import HeadConfig
 
         shape = (dict(width=128, pos_freqs=10, head=HeadConfig(radius_width=16, add_hidden=(128, 128)))
                  if a.demo_shape == "paper" else {})

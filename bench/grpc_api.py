@@ -38,10 +38,10 @@ import time
 from pathlib import Path
 
 import numpy as np
+from rest import Server, _free_port  # bench/rest.py (this folder is sys.path[0] when run as a script)
 from tqdm import tqdm
 
 from nerfgrad_client import AsyncGrpcClient
-from rest import Server, _free_port  # bench/rest.py (this folder is sys.path[0] when run as a script)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -180,7 +180,7 @@ def transport_floor(steps: int) -> dict[str, float]:
 
 
 def _demo_scene() -> tuple[Path, str]:
-    from nerfgrad.demo import build_demo_scene
+    from nerfgrad.build.demo import build_demo_scene
     d = Path(tempfile.mkdtemp(prefix="nerfgrad-bench-"))
     build_demo_scene(d, "demo", progress=True)
     return d, "demo"

@@ -36,14 +36,13 @@ ROOT = HERE.parent
 sys.path.insert(0, str(HERE))
 
 import numpy as np  # noqa: E402
+import peers  # noqa: E402  (bench/peers.py: the query set, the metrics, the grids)
 import torch  # noqa: E402
 from safetensors.torch import load_file  # noqa: E402
 
-import peers  # noqa: E402  (bench/peers.py: the query set, the metrics, the grids)
 from nerfgrad.engine import Engine  # noqa: E402
-from nerfgrad.occupancy.config import HeadTrainConfig  # noqa: E402
-from nerfgrad.occupancy.evaluate import RadiusRange  # noqa: E402
-from nerfgrad.occupancy.head import GeometryNet, HeadConfig  # noqa: E402
+from nerfgrad.model.config import HeadTrainConfig  # noqa: E402
+from nerfgrad.model.head import GeometryNet, HeadConfig  # noqa: E402
 
 
 def state_bytes(net: GeometryNet) -> int:
@@ -61,8 +60,8 @@ def train_or_load(width: int, base: HeadTrainConfig, epochs: int, work: Path, ne
                   truth: object, norm: object, threads: int) -> tuple[GeometryNet, dict]:
     """The head of this width from the work dir, else trained and kept there. ``nerf`` loads the
     NeRF (once, on first need: a rerun that finds every head trains nothing)."""
-    from nerfgrad.occupancy.pipeline import save_head
-    from nerfgrad.occupancy.training import build_net, train_head
+    from nerfgrad.build.pipeline import save_head
+    from nerfgrad.build.training import build_net, train_head
 
     cfg = replace(base, head=replace(base.head, add_hidden=(width,) * len(base.head.add_hidden)), epochs=epochs,
                   threads=threads)
@@ -100,8 +99,8 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     t_all = time.time()
     torch.set_num_threads(args.threads)
-    from nerfgrad.occupancy.bake import BAKE_FILE, BakedDensity
-    from nerfgrad.occupancy.pipeline import load_truth
+    from nerfgrad.build.bake import BAKE_FILE, BakedDensity
+    from nerfgrad.build.pipeline import load_truth
     from nerfgrad.scene import load_scene
 
     work = args.work or ROOT / "runs" / f"bake-{args.scene}"
@@ -112,7 +111,7 @@ def main(argv: list[str] | None = None) -> int:
 
     @functools.lru_cache(maxsize=1)
     def nerf():  # noqa: ANN202
-        from nerfgrad.nerf.artifact import load_nerf
+        from nerfgrad.build.nerf.artifact import load_nerf
 
         return load_nerf(args.scenes / args.scene / "nerf")[0]
 
@@ -123,7 +122,7 @@ def main(argv: list[str] | None = None) -> int:
 
     cfg = peers.Config()
     qs = peers.QuerySet.draw(truth, scene.normalisation, cfg.n_uniform, cfg.n_near, cfg.near, cfg.seed)
-    rr = RadiusRange(*scene.radius_range.world)
+    rr = scene.radius_range
     rows = []
     for label, net, summary in heads:
         eng = Engine(replace(scene, net=net, head_config=net.head.config))

@@ -81,8 +81,9 @@ def main(argv: list[str] | None = None) -> int:
             p.wait()
         calls, what = r["requests"], f"single-point REST gradients: p50 {r['p50_ms']:.2f} ms"
     else:
-        from nerfgrad_client import AsyncGrpcClient
         from tqdm import tqdm
+
+        from nerfgrad_client import AsyncGrpcClient
 
         with rest.Server(a.scenes, ["--threads", "1"]) as srv:
             async def go() -> dict:

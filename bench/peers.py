@@ -92,12 +92,15 @@ from scipy import ndimage  # noqa: E402
 from scipy.spatial import cKDTree  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
+from nerfgrad.build.evaluate import cosine_stats, distance_metrics, near_points, uniform_points  # noqa: E402
+from nerfgrad.build.groundtruth import GroundTruth  # noqa: E402
+from nerfgrad.build.nerf.render import OccupancyGrid  # noqa: E402
 from nerfgrad.engine import Engine  # noqa: E402
-from nerfgrad.nerf.model import NeRF  # noqa: E402
-from nerfgrad.nerf.render import OccupancyGrid  # noqa: E402
-from nerfgrad.occupancy.evaluate import RadiusRange, cosine_stats, distance_metrics, near_points, uniform_points  # noqa: E402
-from nerfgrad.occupancy.groundtruth import GroundTruth  # noqa: E402
-from nerfgrad.occupancy.training import Normalisation  # noqa: E402
+from nerfgrad.model.config import (
+    Normalisation,  # noqa: E402
+    RadiusRange,  # noqa: E402
+)
+from nerfgrad.model.nerf import NeRF  # noqa: E402
 
 #: ``points (N,3) float32 -> (distance or cost (N,), gradient (N,3))``, numpy float32 out.
 Query = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
@@ -780,7 +783,7 @@ def run(cfg: Config, engine: Engine, density: Callable[[torch.Tensor], torch.Ten
     sigma (world points in), ``service`` (scenes dir, scene, points per request, server threads) or None.
     """
     before = _others()
-    rr = RadiusRange(*engine.scene.radius_range.world)
+    rr = engine.scene.radius_range
     served = engine.scene.distance.method
     methods = [nerfgrad_method(engine, m, m == served) for m in ("logit", "bisection")]
     methods += [sampling_method(density, density_bytes, s, cfg.stencil_radius, cfg.seed) for s in STENCILS]
@@ -908,10 +911,10 @@ def main(argv: list[str] | None = None) -> int:
         cfg = replace(cfg, stencil_radius=args.stencil_radius)
     torch.set_num_threads(args.threads)
 
-    from nerfgrad.nerf.artifact import WEIGHTS as NERF_WEIGHTS
-    from nerfgrad.nerf.artifact import load_nerf
-    from nerfgrad.occupancy.bake import BAKE_FILE, BakedDensity
-    from nerfgrad.occupancy.pipeline import load_truth, sha256
+    from nerfgrad.build.bake import BAKE_FILE, BakedDensity
+    from nerfgrad.build.nerf.artifact import WEIGHTS as NERF_WEIGHTS
+    from nerfgrad.build.nerf.artifact import load_nerf
+    from nerfgrad.build.pipeline import load_truth, sha256
     from nerfgrad.scene import load_scene
 
     scene = load_scene(args.scenes, args.scene)

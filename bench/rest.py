@@ -323,9 +323,8 @@ def main(argv: list[str] | None = None) -> int:
 
     tmp = None
     if a.demo or (a.scenes is None and not list_scenes(default_scenes_dir())):
-        from nerfgrad.demo import build_demo_scene
-
-        from nerfgrad.occupancy.head import HeadConfig
+        from nerfgrad.build.demo import build_demo_scene
+        from nerfgrad.model.head import HeadConfig
 
         tmp = tempfile.TemporaryDirectory()
         scenes, name = Path(tmp.name), "demo"

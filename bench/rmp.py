@@ -33,8 +33,8 @@ import numpy as np
 import torch
 
 from nerfgrad.engine import Engine
-from nerfgrad.planning_eval import control_rate
-from nerfgrad.rmp import RmpParams, rmp_step
+from nerfgrad.evaluation.planning import control_rate
+from nerfgrad.motion.rmp import RmpParams, rmp_step
 from nerfgrad.scene import default_scenes_dir, list_scenes, load_scene
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -119,7 +119,7 @@ def main(argv: list[str] | None = None) -> int:
 
     tmp = None
     if a.demo or (a.scenes is None and not list_scenes(default_scenes_dir())):
-        from nerfgrad.demo import build_demo_scene
+        from nerfgrad.build.demo import build_demo_scene
 
         tmp = tempfile.TemporaryDirectory()
         scenes, name = Path(tmp.name), "demo"

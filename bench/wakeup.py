@@ -29,12 +29,11 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
+import rest  # bench/rest.py (this folder is sys.path[0] when run as a script): the floor app
 import torch
 
 from nerfgrad.engine import Engine
 from nerfgrad.scene import default_scenes_dir, load_scene
-
-import rest  # bench/rest.py (this folder is sys.path[0] when run as a script): the floor app
 
 
 def _busy(seconds: float) -> None:

@@ -16,8 +16,7 @@ import nerfgrad_client
 from nerfgrad_client import errors
 from nerfgrad_client._proto import geometry_pb2 as pb
 from nerfgrad_client._retry import RetryPolicy
-from nerfgrad_client._wire import (RMP_PARAM_NAMES, WireError, decode_f32, encode_f32, params_dict,
-                                   params_message)
+from nerfgrad_client._wire import RMP_PARAM_NAMES, WireError, decode_f32, encode_f32, params_dict, params_message
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -55,7 +54,7 @@ def test_client_does_not_import_torch():
 
 
 def test_rmp_params_message_matches_the_dataclass():
-    from nerfgrad.rmp import RmpParams
+    from nerfgrad.motion.rmp import RmpParams
     assert set(RMP_PARAM_NAMES) == set(RmpParams.names())
 
 
@@ -162,9 +161,9 @@ def test_retry_policy_retries_only_transient_errors():
 import asyncio  # noqa: E402
 
 import torch  # noqa: E402
-
 from _live import LiveServer, free_port  # noqa: E402
 from conftest import SCENE  # noqa: E402
+
 from nerfgrad.batching import BatchConfig  # noqa: E402
 from nerfgrad_client import AsyncClient, AsyncGrpcClient, Client, GrpcClient  # noqa: E402
 
@@ -236,7 +235,7 @@ def test_typed_errors(client, call, exc, words):
 
 
 def test_grpc_policy_calls(live, engine):
-    from nerfgrad.rmp import RmpParams, rmp_step, rollout
+    from nerfgrad.motion.rmp import RmpParams, rmp_step, rollout
     params = RmpParams.for_scene(live.service.scene(SCENE).rmp)
     x, v, g = _pts(3, 1), _pts(3, 2) * 0.1, _pts(3, 3)
     with GrpcClient(live.grpc_target, timeout=60) as c:
@@ -251,7 +250,7 @@ def test_grpc_policy_calls(live, engine):
         got = c.rollout(SCENE, start, goal, max_steps=400, guide="none")
         with pytest.raises(errors.InvalidArgumentError, match="guide"):
             c.rollout(SCENE, start, goal, max_steps=10, guide="astar")
-    from nerfgrad.policy import collision_distance
+    from nerfgrad.motion.policy import collision_distance
     ref = rollout(engine.distance_and_gradient, start, goal, params, max_steps=400,
                   collision_distance=collision_distance(live.service.scene(SCENE)))
     assert got.status == ref.status[0] and got.steps == int(ref.steps[0])

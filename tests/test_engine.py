@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 import torch
 
-from nerfgrad.demo import DEMO_TRUTH
+from nerfgrad.build.demo import DEMO_TRUTH
 from nerfgrad.engine import Engine
-from nerfgrad.occupancy.head import logit_distance
+from nerfgrad.model.head import logit_distance
 
 METHODS = ("bisection", "logit")
 
@@ -228,7 +228,7 @@ def test_hand_written_derivatives_equal_autograd(engine: Engine, n: int) -> None
 @pytest.mark.parametrize("n", [1, 3, 40, 700])
 def test_few_point_bisection_is_the_step_by_step_bisection(engine: Engine, n: int) -> None:
     """Several bisection levels per head pass (few points) give the one-level-per-pass bits."""
-    from nerfgrad.occupancy.head import bisection_levels, bisection_radius
+    from nerfgrad.model.head import bisection_levels, bisection_radius
 
     x = torch.rand(n, 3) * 2.8 - 1.4
     with torch.no_grad():
@@ -261,8 +261,8 @@ def test_hand_written_derivatives_for_any_head_and_trunk_widths(k: int, add_hidd
     the hand-written backward must shape every gradient by its own layer, not by a coincidence of
     widths (the served Lego head is 128 wide on a 128-wide trunk)."""
     from nerfgrad.engine import batch_invariant
-    from nerfgrad.nerf.model import NerfConfig
-    from nerfgrad.occupancy.head import GeometryNet, HeadConfig
+    from nerfgrad.model.head import GeometryNet, HeadConfig
+    from nerfgrad.model.nerf import NerfConfig
 
     torch.manual_seed(0)
     net = GeometryNet(NerfConfig(depth=8, width=64, pos_freqs=4, dir_freqs=2, skips=(4,)), k,

@@ -10,8 +10,16 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from nerfgrad.occupancy.groundtruth import (AnalyticTruth, Box, CoarseDistanceBounds, PointCloudTruth, Sphere,
-                                            boundary_free, surface_voxels, voxel_centres)
+from nerfgrad.build.groundtruth import (
+    AnalyticTruth,
+    Box,
+    CoarseDistanceBounds,
+    PointCloudTruth,
+    Sphere,
+    boundary_free,
+    surface_voxels,
+    voxel_centres,
+)
 
 LO, HI = np.full(3, -1.5), np.full(3, 1.5)
 

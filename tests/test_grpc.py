@@ -23,14 +23,14 @@ import grpc
 import numpy as np
 import pytest
 import torch
+from _live import LiveServer, free_port
+from conftest import SCENE
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 
-from _live import LiveServer, free_port
-from conftest import SCENE
-from nerfgrad import policy
 from nerfgrad.batching import BatchConfig
-from nerfgrad.rmp import RmpParams, rmp_step
+from nerfgrad.motion import policy
+from nerfgrad.motion.rmp import RmpParams, rmp_step
 from nerfgrad_client._proto import geometry_pb2 as pb
 from nerfgrad_client._proto import geometry_pb2_grpc as pb_grpc
 from nerfgrad_client._wire import decode_f32, encode_f32, vec3

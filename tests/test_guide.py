@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 import torch
 
-from nerfgrad.guide import FreeSpaceGrid, GuideConfig, PathFollower, follower
-from nerfgrad.occupancy.groundtruth import AnalyticTruth, Box
-from nerfgrad.planning_eval import analytic_distance_and_gradient
-from nerfgrad.rmp import RmpParams, rollout
+from nerfgrad.build.groundtruth import AnalyticTruth, Box
+from nerfgrad.evaluation.planning import analytic_distance_and_gradient
+from nerfgrad.motion.guide import FreeSpaceGrid, GuideConfig, PathFollower, follower
+from nerfgrad.motion.rmp import RmpParams, rollout
 
 WALL = AnalyticTruth([Box((0.0, 0.0, 0.0), (0.05, 1.0, 1.0))])  # a wall across x = 0, 0.1 thick
 # a closed shell around the origin: nothing gets in or out

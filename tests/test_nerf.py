@@ -11,11 +11,11 @@ import pytest
 import torch
 from PIL import Image
 
-from nerfgrad.nerf.artifact import import_nerf_pytorch, load_nerf, save_nerf
-from nerfgrad.nerf.data import area_downsample, camera_rays, load_split
-from nerfgrad.nerf.model import NeRF, NerfConfig, PositionalEncoding
-from nerfgrad.nerf.render import OccupancyGrid, RenderConfig, composite, ray_box, render_rays, visual_hull
-from nerfgrad.nerf.train import TrainConfig, train
+from nerfgrad.build.nerf.artifact import import_nerf_pytorch, load_nerf, save_nerf
+from nerfgrad.build.nerf.data import area_downsample, camera_rays, load_split
+from nerfgrad.build.nerf.render import OccupancyGrid, RenderConfig, composite, ray_box, render_rays, visual_hull
+from nerfgrad.build.nerf.train import TrainConfig, train
+from nerfgrad.model.nerf import NeRF, NerfConfig, PositionalEncoding
 
 torch.set_num_threads(1)
 

@@ -7,12 +7,11 @@ import math
 import numpy as np
 import torch
 
-from nerfgrad.nerf.data import camera_rays
-from nerfgrad.nerf.model import NeRF, NerfConfig
-from nerfgrad.nerf.render import OccupancyGrid
-from nerfgrad.occupancy.bake import (BakeConfig, BakedDensity, bake_density, choose_threshold, project,
-                                     silhouette_iou)
-from nerfgrad.occupancy.groundtruth import voxel_centres
+from nerfgrad.build.bake import BakeConfig, BakedDensity, bake_density, choose_threshold, project, silhouette_iou
+from nerfgrad.build.groundtruth import voxel_centres
+from nerfgrad.build.nerf.data import camera_rays
+from nerfgrad.build.nerf.render import OccupancyGrid
+from nerfgrad.model.nerf import NeRF, NerfConfig
 
 
 class BallDensity(NeRF):

@@ -7,13 +7,12 @@ import numpy as np
 import pytest
 import torch
 
-from nerfgrad.nerf.model import NeRF, NerfConfig
-from nerfgrad.occupancy.evaluate import RadiusRange, fit_logit_calibration, logit_method
-from nerfgrad.occupancy.groundtruth import AnalyticTruth, Sphere
-from nerfgrad.occupancy.head import (HeadConfig, Trunk, bisection_distance_and_gradient, encoding_attenuation,
-                                     fit_affine)
-from nerfgrad.occupancy.config import HeadTrainConfig, Normalisation
-from nerfgrad.occupancy.training import train_head
+from nerfgrad.build.evaluate import fit_logit_calibration, logit_method
+from nerfgrad.build.groundtruth import AnalyticTruth, Sphere
+from nerfgrad.build.training import train_head
+from nerfgrad.model.config import HeadTrainConfig, Normalisation, RadiusRange
+from nerfgrad.model.head import HeadConfig, Trunk, bisection_distance_and_gradient, encoding_attenuation, fit_affine
+from nerfgrad.model.nerf import NeRF, NerfConfig
 
 SPHERE_R = 0.6
 

@@ -19,15 +19,15 @@ import pytest
 import torch
 from PIL import Image
 
+from nerfgrad.build.bake import BakeConfig
+from nerfgrad.build.evaluate import distance_metrics, slice_points
+from nerfgrad.build.nerf.artifact import save_nerf
+from nerfgrad.build.nerf.data import camera_rays
+from nerfgrad.build.nerf.render import OccupancyGrid, RenderConfig
+from nerfgrad.build.pipeline import PipelineConfig, load_truth, main_report, run_bake
 from nerfgrad.engine import Engine
-from nerfgrad.nerf.artifact import save_nerf
-from nerfgrad.nerf.data import camera_rays
-from nerfgrad.nerf.model import NeRF, NerfConfig
-from nerfgrad.nerf.render import OccupancyGrid, RenderConfig
-from nerfgrad.occupancy.bake import BakeConfig
-from nerfgrad.occupancy.evaluate import distance_metrics, slice_points
-from nerfgrad.occupancy.pipeline import PipelineConfig, load_truth, main_report, run_bake
-from nerfgrad.occupancy.training import HeadTrainConfig
+from nerfgrad.model.config import HeadTrainConfig
+from nerfgrad.model.nerf import NeRF, NerfConfig
 from nerfgrad.scene import load_scene
 
 BALL = 0.6  # density 40 (1 - |x| / BALL): the level t is the ball of radius BALL (1 - t / 40)
@@ -154,15 +154,15 @@ def test_a_second_bake_reuses_the_density_bake(baked, capsys) -> None:
 
 
 def _rr(rec: dict):
-    from nerfgrad.occupancy.evaluate import RadiusRange
+    from nerfgrad.model.config import RadiusRange
 
-    return RadiusRange(*rec["radius_range_world"])
+    return RadiusRange.from_world(*rec["radius_range_world"], scale=1.0)
 
 
 def test_heads_trained_in_threads_equal_heads_trained_one_by_one() -> None:
-    from nerfgrad.occupancy.groundtruth import AnalyticTruth, Sphere
-    from nerfgrad.occupancy.pipeline import HeadJob, train_many
-    from nerfgrad.occupancy.training import Normalisation
+    from nerfgrad.build.groundtruth import AnalyticTruth, Sphere
+    from nerfgrad.build.pipeline import HeadJob, train_many
+    from nerfgrad.model.config import Normalisation
 
     torch.manual_seed(0)
     nerf = NeRF(NerfConfig(width=32))

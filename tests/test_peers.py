@@ -16,10 +16,10 @@ import numpy as np
 import pytest
 import torch
 
-from nerfgrad.demo import DEMO_TRUTH
+from nerfgrad.build.demo import DEMO_TRUTH
+from nerfgrad.build.evaluate import cosine_stats
+from nerfgrad.build.groundtruth import PointCloudTruth, Sphere, voxel_centres
 from nerfgrad.engine import Engine
-from nerfgrad.occupancy.evaluate import cosine_stats
-from nerfgrad.occupancy.groundtruth import PointCloudTruth, Sphere, voxel_centres
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -9,6 +9,8 @@ import json
 import httpx
 import numpy as np
 import pytest
+from _problem import problem as _problem
+from conftest import SCENE
 from fastapi.testclient import TestClient
 
 from nerfgrad.api.rest import create_app
@@ -17,9 +19,6 @@ from nerfgrad.dataplane import GeometryService
 from nerfgrad.engine import Engine
 from nerfgrad.scene import Scene
 from nerfgrad.validation import Limits
-
-from _problem import problem as _problem
-from conftest import SCENE
 
 BIN = "application/octet-stream"
 PTS = [[0.0, 0.0, 0.6], [0.9, -0.2, 0.1], [2.0, 0.1, -0.3]]  # the last one outside the bounds

@@ -14,22 +14,21 @@ import json
 import numpy as np
 import pytest
 import torch
+from _problem import problem as _problem
+from conftest import SCENE
 from fastapi.testclient import TestClient
 
 from nerfgrad.api.rest import create_app
 from nerfgrad.api.schemas import RMP_PARAM_DOCS
 from nerfgrad.batching import BatchConfig
+from nerfgrad.build.demo import DEMO_TRUTH
 from nerfgrad.dataplane import GeometryService
-from nerfgrad.demo import DEMO_TRUTH
 from nerfgrad.engine import Engine
-from nerfgrad.policy import MAX_ROLLOUT_STEPS, collision_distance
-from nerfgrad.guide import FreeSpaceGrid, GuideConfig, follower
-from nerfgrad.rmp import RmpParams, rmp_step, rollout
+from nerfgrad.motion.guide import FreeSpaceGrid, GuideConfig, follower
+from nerfgrad.motion.policy import MAX_ROLLOUT_STEPS, collision_distance
+from nerfgrad.motion.rmp import RmpParams, rmp_step, rollout
 from nerfgrad.scene import Scene
 from nerfgrad.validation import Limits
-
-from _problem import problem as _problem
-from conftest import SCENE
 
 RMP, PLAN = f"/scenes/{SCENE}/rmp", f"/scenes/{SCENE}/plan"
 FREE_START, FREE_GOAL = [1.2, 1.2, 1.2], [0.2, 1.2, 1.2]  # > 0.8 units from every demo obstacle
@@ -306,6 +305,7 @@ def test_openapi_documents_units_signs_params_and_examples(client: TestClient) -
 
 def test_http_client_rmp_step_and_rollout_live(scenes_dir, engine: Engine, scene: Scene) -> None:
     from _live import LiveServer
+
     from nerfgrad_client import Client, errors
 
     rng = np.random.default_rng(3)
@@ -345,7 +345,7 @@ def test_http_client_rmp_step_and_rollout_live(scenes_dir, engine: Engine, scene
 
 def _voxel_bake(work, res: int = 64) -> None:
     """A bake work dir (baked.npz + threshold.json) whose kd-tree truth is the demo obstacles."""
-    from nerfgrad.occupancy.bake import BakedDensity
+    from nerfgrad.build.bake import BakedDensity
 
     c = -1.5 + (np.arange(res) + 0.5) * 3.0 / res
     cells = np.stack(np.meshgrid(c, c, c, indexing="ij"), -1).reshape(-1, 3)
@@ -358,7 +358,7 @@ def _voxel_bake(work, res: int = 64) -> None:
 def test_eval_planning_command_on_the_served_scene(tmp_path, scenes_dir, scene: Scene, capsys) -> None:
     from nerfgrad.cli import COMMANDS, main
 
-    assert COMMANDS["eval-planning"][0] == "nerfgrad.planning_eval:main_eval_planning"
+    assert COMMANDS["eval-planning"][0] == "nerfgrad.evaluation.planning:main_eval_planning"
     work, out = tmp_path / "work", tmp_path / "reports"
     work.mkdir()
     _voxel_bake(work)

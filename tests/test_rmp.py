@@ -7,8 +7,18 @@ import math
 import pytest
 import torch
 
-from nerfgrad.rmp import (RmpInputError, RmpParams, goal_policy, obstacle_policy, obstacle_weight, resolve,
-                          rmp_step, soft_h, soft_normalize, unit_normal)
+from nerfgrad.motion.rmp import (
+    RmpInputError,
+    RmpParams,
+    goal_policy,
+    obstacle_policy,
+    obstacle_weight,
+    resolve,
+    rmp_step,
+    soft_h,
+    soft_normalize,
+    unit_normal,
+)
 
 
 @pytest.fixture(autouse=True)

@@ -10,11 +10,19 @@ import numpy as np
 import pytest
 import torch
 
-from nerfgrad.guide import FreeSpaceGrid
-from nerfgrad.occupancy.groundtruth import AnalyticTruth, Box, Sphere
-from nerfgrad.planning_eval import (EvalConfig, analytic_distance_and_gradient, demo_scene, evaluate_planning,
-                                    ground_truth_check, main_eval_planning, sample_pairs, straight_line_clearance)
-from nerfgrad.rmp import RmpInputError, RmpParams, rollout
+from nerfgrad.build.groundtruth import AnalyticTruth, Box, Sphere
+from nerfgrad.evaluation.planning import (
+    EvalConfig,
+    analytic_distance_and_gradient,
+    demo_scene,
+    evaluate_planning,
+    ground_truth_check,
+    main_eval_planning,
+    sample_pairs,
+    straight_line_clearance,
+)
+from nerfgrad.motion.guide import FreeSpaceGrid
+from nerfgrad.motion.rmp import RmpInputError, RmpParams, rollout
 
 
 @pytest.fixture(autouse=True)

@@ -9,15 +9,22 @@ from pathlib import Path
 
 import pytest
 import torch
+from conftest import SCENE
 from safetensors.torch import load_file, save_file
 
-from nerfgrad.occupancy.head import HeadConfig, LogitCalibration
-from nerfgrad.occupancy.training import HeadTrainConfig, Normalisation
-from nerfgrad.rmp import RmpParams
-from nerfgrad.scene import (SCENE_JSON, WEIGHTS, DistanceSettings, Scene, SceneError, list_scenes, load_scene,
-                            write_scene)
-
-from conftest import SCENE
+from nerfgrad.model.config import HeadTrainConfig, Normalisation
+from nerfgrad.model.head import HeadConfig, LogitCalibration
+from nerfgrad.motion.rmp import RmpParams
+from nerfgrad.scene import (
+    SCENE_JSON,
+    WEIGHTS,
+    DistanceSettings,
+    Scene,
+    SceneError,
+    list_scenes,
+    load_scene,
+    write_scene,
+)
 
 
 def _train_config(scene: Scene) -> HeadTrainConfig:

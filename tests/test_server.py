@@ -15,11 +15,10 @@ from pathlib import Path
 import httpx
 import numpy as np
 import pytest
+from conftest import SCENE
 
 from nerfgrad import cli
 from nerfgrad.engine import Engine
-
-from conftest import SCENE
 
 
 def _free_port() -> int:
@@ -115,10 +114,9 @@ def test_freeze_heap_takes_start_up_out_of_full_collections() -> None:
     """server.freeze_heap: what is alive at start-up is never walked again, so a full collection
     costs what was made since (see its docstring: 72-136 ms per full collection otherwise)."""
     import gc
+    import weakref
 
     from nerfgrad.server import freeze_heap
-
-    import weakref
 
     class Node:
         pass

@@ -6,8 +6,17 @@ import numpy as np
 import pytest
 
 from nerfgrad.scene import Scene
-from nerfgrad.validation import (InvalidArgument, Limits, NotFound, Overloaded, TooLarge, check_method, check_points,
-                                 check_radii, check_scene_name)
+from nerfgrad.validation import (
+    InvalidArgument,
+    Limits,
+    NotFound,
+    Overloaded,
+    TooLarge,
+    check_method,
+    check_points,
+    check_radii,
+    check_scene_name,
+)
 
 
 def test_error_classes_carry_both_protocols_codes() -> None:

@@ -1,6 +1,6 @@
 """`python -m nerfgrad` is the `nerfgrad` command."""
 import sys
 
-from .cli import main
+from nerfgrad.cli import main
 
 sys.exit(main())

@@ -38,9 +38,9 @@ from typing import Any, Callable, Literal, TypeVar
 import numpy as np
 import torch
 
-from . import metrics
-from .engine import Engine
-from .validation import Overloaded
+from nerfgrad import metrics
+from nerfgrad.engine import Engine
+from nerfgrad.validation import Overloaded
 
 T = TypeVar("T")
 Kind = Literal["occupancy", "esdf", "gradient"]

@@ -17,18 +17,18 @@ import sys
 from pathlib import Path
 from typing import Callable
 
-from . import __version__
+from nerfgrad import __version__
 
 #: words -> ("module:function", description). Multi-word commands ("nerf train") are fine.
 COMMANDS: dict[str, tuple[str, str]] = {
     "serve": ("nerfgrad.cli:main_serve", "serve the scenes over REST (and gRPC) with dynamic batching"),
-    "nerf train": ("nerfgrad.nerf.train:main_train", "train a NeRF on NeRF-synthetic images (resumable)"),
-    "nerf eval": ("nerfgrad.nerf.evaluate:main_eval", "PSNR of a scene's NeRF on the test views, with a picture"),
-    "nerf import": ("nerfgrad.nerf.evaluate:main_import", "convert a nerf-pytorch .tar checkpoint to safetensors"),
-    "demo-scene": ("nerfgrad.demo:main_demo_scene", "write a small synthetic scene to try the server with"),
-    "bake": ("nerfgrad.occupancy.pipeline:main_bake", "turn a NeRF into a served scene: bake, heads, evaluation, report"),
-    "report": ("nerfgrad.occupancy.pipeline:main_report", "regenerate reports/<scene>.md from the bake's work dir"),
-    "eval-planning": ("nerfgrad.planning_eval:main_eval_planning",
+    "nerf train": ("nerfgrad.build.nerf.train:main_train", "train a NeRF on NeRF-synthetic images (resumable)"),
+    "nerf eval": ("nerfgrad.build.nerf.evaluate:main_eval", "PSNR of a scene's NeRF on the test views, with a picture"),
+    "nerf import": ("nerfgrad.build.nerf.evaluate:main_import", "convert a nerf-pytorch .tar checkpoint to safetensors"),
+    "demo-scene": ("nerfgrad.build.demo:main_demo_scene", "write a small synthetic scene to try the server with"),
+    "bake": ("nerfgrad.build.pipeline:main_bake", "turn a NeRF into a served scene: bake, heads, evaluation, report"),
+    "report": ("nerfgrad.build.pipeline:main_report", "regenerate reports/<scene>.md from the bake's work dir"),
+    "eval-planning": ("nerfgrad.evaluation.planning:main_eval_planning",
                       "reactive planning on a scene: seeded pairs, ground-truth collisions, pictures in reports/"),
 }
 
@@ -72,9 +72,9 @@ def _env(name: str, default, cast=str):
 
 def main_serve(argv: list[str] | None = None) -> int:
     """`nerfgrad serve`: load every scene under --scenes and serve it until SIGINT/SIGTERM."""
-    from .batching import BatchConfig
-    from .scene import default_scenes_dir
-    from .validation import Limits
+    from nerfgrad.batching import BatchConfig
+    from nerfgrad.scene import default_scenes_dir
+    from nerfgrad.validation import Limits
 
     b, lim = BatchConfig(), Limits()
     ap = argparse.ArgumentParser(prog="nerfgrad serve", description=main_serve.__doc__,
@@ -109,7 +109,7 @@ def main_serve(argv: list[str] | None = None) -> int:
     ap.add_argument("--log-level", default=_env("LOG_LEVEL", "info"))
     a = ap.parse_args(argv)
 
-    from .server import ServeConfig, serve
+    from nerfgrad.server import ServeConfig, serve
 
     logging.basicConfig(level=a.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:  # a bad value is a usage error (flag or NERFGRAD_* variable), not a traceback

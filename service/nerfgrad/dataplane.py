@@ -15,11 +15,11 @@ from typing import Any, Callable, Mapping, Sequence, TypeVar
 
 import numpy as np
 
-from .batching import BatchConfig, Batcher, Spinner
-from .engine import Engine
-from .guide import FreeSpaceGrid, GuideConfig
-from .scene import Scene, SceneError, list_scenes, load_scene
-from .validation import Limits, NotFound, check_method, check_points, check_radii, check_scene_name
+from nerfgrad.batching import BatchConfig, Batcher, Spinner
+from nerfgrad.engine import Engine
+from nerfgrad.motion.guide import FreeSpaceGrid, GuideConfig
+from nerfgrad.scene import Scene, SceneError, list_scenes, load_scene
+from nerfgrad.validation import Limits, NotFound, check_method, check_points, check_radii, check_scene_name
 
 log = logging.getLogger("nerfgrad")
 
@@ -130,7 +130,7 @@ class GeometryService:
         return await self.spinner.in_thread(fn, *args)
 
     def guide_grid(self, name: str) -> FreeSpaceGrid:
-        """The scene's free-space grid for guided rollouts (:mod:`nerfgrad.guide`), built on first
+        """The scene's free-space grid for guided rollouts (:mod:`nerfgrad.motion.guide`), built on first
         use from the engine's own distance (resolution^3 points, about a second here) and kept.
         It is a pure function of the read-only scene, so replicas stay interchangeable. Called
         from worker threads (rollouts run in one); the engine is safe to share between threads."""

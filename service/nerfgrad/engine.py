@@ -5,7 +5,7 @@ one batch, float32, with no Python loop over points, for batches of 1 to 100,000
 occupancy is one forward pass; the logit distance one forward pass (plus one backward pass for
 the gradient); the bisection distance one trunk pass and ``steps`` head-only passes, plus one
 forward and one backward pass for the gradient (both as
-:func:`~nerfgrad.occupancy.head.bisection_distance_and_gradient` does them). Input validation
+:func:`~nerfgrad.model.head.bisection_distance_and_gradient` does them). Input validation
 (finiteness, radius range, batch size) is :mod:`nerfgrad.validation`'s job and happens before
 the engine; the engine only checks shapes, which are programming errors here.
 
@@ -55,18 +55,25 @@ sqrt(r^2 - |e|^2) of p, so P(x, r) = P(p, max(sqrt(r^2 - |e|^2), r_min)), and 0 
 from __future__ import annotations
 
 import copy
+from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
 import torch
 from torch import nn
 
-from .occupancy.head import (ConcatLinear, GeometryNet, bisection_distance_and_gradient, logit_distance,
-                             repeat_last_row)
-from .scene import METHODS, Scene
+from nerfgrad.model.fields import DistanceAndGradient
+from nerfgrad.model.head import (
+    ConcatLinear,
+    GeometryNet,
+    Tape,
+    bisection_distance_and_gradient,
+    logit_distance,
+    repeat_last_row,
+)
+from nerfgrad.scene import METHODS, Scene
 
 #: ``points (N,3) -> (distance (N,), gradient (N,3))``, torch float32 in and out (numpy accepted in).
-DistanceAndGradient = Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
 
 
 #: Rows per tile of the batch-invariant layers (see :func:`batch_invariant`).
@@ -164,7 +171,7 @@ class _TiledLinear(nn.Linear):
 
 
 class _TiledConcatLinear(ConcatLinear):
-    """:class:`~nerfgrad.occupancy.head.ConcatLinear` with both halves as tiled products; the
+    """:class:`~nerfgrad.model.head.ConcatLinear` with both halves as tiled products; the
     half that reads b adds ``left`` inside its product (baddbmm) when no gradient is tracked."""
 
     def freeze(self) -> "_TiledConcatLinear":
@@ -200,6 +207,16 @@ class _ColLinear(nn.Linear):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         y = x * self.weight[:, 0]
         return y if self.bias is None else y + self.bias
+
+
+@dataclass(frozen=True, slots=True)
+class ManualTape(Tape):
+    """The hand-written backward pass's tape: what one trunk pass keeps for it."""
+
+    encoding: torch.Tensor          # (m, enc_dim): gamma(x)
+    activations: list[torch.Tensor]  # the trunk layers' outputs, tiled
+    feature_term: torch.Tensor      # (m, width): l_add's first layer, trunk half
+    d_encoding: torch.Tensor        # (m, n_freq * 2, 3): each encoding entry's derivative by its coordinate
 
 
 class _InvariantNet(GeometryNet):
@@ -267,7 +284,7 @@ class _InvariantNet(GeometryNet):
     # --- forward ---------------------------------------------------------------------------
 
     def _trunk(self, x: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]]:
-        """(gamma(x), the k layers' outputs), as :class:`~nerfgrad.occupancy.head.Trunk` computes them."""
+        """(gamma(x), the k layers' outputs), as :class:`~nerfgrad.model.head.Trunk` computes them."""
         xf = x[..., None, :] * self._freqs_col  # PositionalEncoding.forward, without the module call
         enc = torch.cat((x, torch.stack((torch.sin(xf), torch.cos(xf)), dim=-2).flatten(-3)), dim=-1)
         h, acts = enc, []
@@ -329,7 +346,7 @@ class _InvariantNet(GeometryNet):
 
     # --- derivatives -----------------------------------------------------------------------
 
-    def feature_term_with_tape(self, x: torch.Tensor) -> tuple[torch.Tensor, object]:
+    def feature_term_with_tape(self, x: torch.Tensor) -> tuple[torch.Tensor, Tape]:
         if x.dim() != 2:
             return super().feature_term_with_tape(x)
         with torch.no_grad():
@@ -338,12 +355,12 @@ class _InvariantNet(GeometryNet):
             # d gamma / dx for the backward pass (see __init__): 2 ops here instead of a dozen there
             m = x.shape[0]
             d_sc = enc[:, 3:].view(m, -1, 2, 3).flip(2).mul_(self._d_sc).view(m, -1, 3)
-        return ft, (enc, acts, ft, d_sc)
+        return ft, ManualTape(enc, acts, ft, d_sc)
 
-    def logit_and_grads(self, tape: object, r: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        if len(tape) != 4:  # a tape from the autograd path
+    def logit_and_grads(self, tape: Tape, r: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        if not isinstance(tape, ManualTape):  # a tape from the autograd path (inputs that are not (N, 3))
             return super().logit_and_grads(tape, r)
-        enc, acts, ft, d_sc = tape
+        enc, acts, ft, d_sc = tape.encoding, tape.activations, tape.feature_term, tape.d_encoding
         relu_back = torch.ops.aten.threshold_backward  # g where the ReLU's output > 0, else 0: one op
         with torch.no_grad():
             m = enc.shape[0]

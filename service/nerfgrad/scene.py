@@ -6,7 +6,7 @@ A scene is a read-only directory ``<scenes_dir>/<name>/`` holding
   world-to-unit-cube normalisation, trunk architecture and attachment depth k, head
   architecture, trained radius range, distance settings, default motion-policy parameters,
   provenance and metrics);
-- ``geometry.safetensors``: the :class:`~nerfgrad.occupancy.head.GeometryNet` weights, keys
+- ``geometry.safetensors``: the :class:`~nerfgrad.model.head.GeometryNet` weights, keys
   ``trunk.*`` (NeRF point layers 1..k) and ``head.*`` (l_ir and l_add).
 
 Why this shape: the server must load only JSON and safetensors (nothing that unpickles), every
@@ -35,10 +35,10 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
-from . import __version__
-from .nerf.model import NerfConfig
-from .occupancy.config import HeadTrainConfig, Normalisation
-from .occupancy.head import GeometryNet, HeadConfig, LogitCalibration
+from nerfgrad import __version__
+from nerfgrad.model.config import HeadTrainConfig, Normalisation, RadiusRange
+from nerfgrad.model.head import GeometryNet, HeadConfig, LogitCalibration
+from nerfgrad.model.nerf import NerfConfig
 
 FORMAT_VERSION = 1
 SCENE_JSON = "scene.json"
@@ -95,20 +95,6 @@ class Bounds:
 
     def to_dict(self) -> dict:
         return {"lo": list(self.lo), "hi": list(self.hi)}
-
-
-@dataclass(frozen=True)
-class RadiusRange:
-    """The radius range the head was trained on: normalised (as in the paper) and in world units.
-
-    Occupancy queries must use radii inside ``world``; bisection distances are clamped to it.
-    """
-
-    normalised: tuple[float, float]
-    world: tuple[float, float]
-
-    def to_dict(self) -> dict:
-        return {"normalised": list(self.normalised), "world": list(self.world)}
 
 
 @dataclass(frozen=True)
@@ -320,7 +306,7 @@ def _parse_meta(meta: Any, path: Path) -> _Meta:
     for key in ("rmp", "provenance", "metrics"):
         extras[key] = rd.obj(meta, key)
     if extras["rmp"]:  # the defaults every policy request starts from: checked now, not on first use
-        from .rmp import RmpInputError, RmpParams
+        from nerfgrad.motion.rmp import RmpInputError, RmpParams
 
         try:
             params = RmpParams.from_dict(extras["rmp"])
@@ -421,8 +407,7 @@ def write_scene(scenes_dir: str | Path, name: str, net: GeometryNet, train_confi
         raise SceneError(f"net head {net.head.config} differs from train_config.head {train_config.head}")
     norm = Normalisation(centre=tuple(float(c) for c in normalisation.centre),  # type: ignore[arg-type]
                          scale=float(normalisation.scale))
-    rr = RadiusRange((float(train_config.r_min), float(train_config.r_max)),
-                     (float(train_config.r_min * norm.scale), float(train_config.r_max * norm.scale)))
+    rr = RadiusRange.of(norm, train_config)
     want_scale = 1.0 / rr.world[1]
     if abs(float(net.radius_scale) - want_scale) > 1e-5 * want_scale:
         raise SceneError(f"net.radius_scale {float(net.radius_scale)} != 1 / (normalisation.scale * r_max) "

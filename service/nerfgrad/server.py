@@ -25,11 +25,11 @@ from typing import Protocol
 import torch
 import uvicorn
 
-from . import metrics
-from .api.rest import create_app
-from .batching import BatchConfig
-from .dataplane import GeometryService
-from .validation import Limits
+from nerfgrad import metrics
+from nerfgrad.api.rest import create_app
+from nerfgrad.batching import BatchConfig
+from nerfgrad.dataplane import GeometryService
+from nerfgrad.validation import Limits
 
 log = logging.getLogger("nerfgrad")
 

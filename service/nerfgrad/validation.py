@@ -26,8 +26,8 @@ from typing import Any, ClassVar, Sequence
 
 import numpy as np
 
-from .scene import METHODS, SCENE_NAME_RE, Scene, SceneError
-from .scene import check_scene_name as scene_name_rule
+from nerfgrad.scene import METHODS, SCENE_NAME_RE, Scene, SceneError
+from nerfgrad.scene import check_scene_name as scene_name_rule
 
 
 class ServiceError(Exception):

@@ -19,7 +19,7 @@ from pydantic import ValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.responses import Response
 
-from ..validation import Overloaded, ServiceError
+from nerfgrad.validation import Overloaded, ServiceError
 
 PROBLEM_JSON = "application/problem+json"
 log = logging.getLogger("nerfgrad")

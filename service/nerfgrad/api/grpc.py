@@ -31,13 +31,13 @@ import numpy as np
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
+from nerfgrad import metrics
+from nerfgrad.dataplane import GeometryService
+from nerfgrad.motion import policy
+from nerfgrad.validation import InvalidArgument, Overloaded, ServiceError
 from nerfgrad_client._proto import geometry_pb2 as pb
 from nerfgrad_client._proto import geometry_pb2_grpc as pb_grpc
 from nerfgrad_client._wire import WireError, decode_f32, encode_f32, params_dict, vec3
-
-from .. import metrics, policy
-from ..dataplane import GeometryService
-from ..validation import InvalidArgument, Overloaded, ServiceError
 
 log = logging.getLogger("nerfgrad.grpc")
 

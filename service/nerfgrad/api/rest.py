@@ -30,13 +30,31 @@ from pydantic import BaseModel
 from starlette.exceptions import HTTPException
 from starlette.responses import Response
 
-from .. import __version__, metrics, policy
-from ..dataplane import GeometryService
-from ..validation import InvalidArgument
-from . import errors
-from .schemas import (METHOD_DOC, MOTION_SIGN, MOTION_UNITS, SIGN, UNITS, EsdfRequest, EsdfResponse, GradientRequest,
-                      GradientResponse, OccupancyRequest, OccupancyResponse, PlanRequest, PlanResponse, Problem,
-                      RmpRequest, RmpResponse, SceneMetadata, SceneSummary)
+from nerfgrad import __version__, metrics
+from nerfgrad.api import errors
+from nerfgrad.api.schemas import (
+    METHOD_DOC,
+    MOTION_SIGN,
+    MOTION_UNITS,
+    SIGN,
+    UNITS,
+    EsdfRequest,
+    EsdfResponse,
+    GradientRequest,
+    GradientResponse,
+    OccupancyRequest,
+    OccupancyResponse,
+    PlanRequest,
+    PlanResponse,
+    Problem,
+    RmpRequest,
+    RmpResponse,
+    SceneMetadata,
+    SceneSummary,
+)
+from nerfgrad.dataplane import GeometryService
+from nerfgrad.motion import policy
+from nerfgrad.validation import InvalidArgument
 
 BINARY = "application/octet-stream"
 SHAPE_HEADER = "X-Shape"
@@ -349,7 +367,7 @@ def create_app(service: GeometryService, *, own_lifecycle: bool = True) -> FastA
                        method: str | None = Query(None, description="Binary bodies only. " + METHOD_DOC)) -> Response:
         return await _distance(scene, request, GradientRequest, method, with_gradient=True)
 
-    # --- motion policies (nerfgrad.policy: the same rules and batching as gRPC RmpStep/Rollout) ---
+    # --- motion policies (nerfgrad.motion.policy: the same rules and batching as gRPC RmpStep/Rollout) ---
 
     async def _json_only(request: Request) -> bytes:
         ct = _content_type(request)

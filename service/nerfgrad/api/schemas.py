@@ -124,7 +124,7 @@ MOTION_SIGN = ("'gradient' is the gradient of the obstacle distance at the robot
                "nearest obstacle; the obstacle policy pushes along it. A zero gradient means no obstacle direction "
                "(the obstacle policy is then silent).")
 
-#: Every RMP parameter with its unit and role (the fields of nerfgrad.rmp.RmpParams; a test keeps them equal).
+#: Every RMP parameter with its unit and role (the fields of nerfgrad.motion.rmp.RmpParams; a test keeps them equal).
 RMP_PARAM_DOCS: dict[str, str] = {
     "goal_alpha": "units/s^2, >= 0: the goal attractor's acceleration far from the goal "
                   "(f_goal = goal_alpha s(goal - x) - goal_beta xd).",
@@ -150,7 +150,7 @@ PARAMS_DOC = ("Overrides of the scene's default RMP parameters (GET /scenes/{sce
               "scene's values. Unknown keys, non-numbers, NaN/inf and out-of-range values are rejected with 422 "
               "(field 'params' or 'params.<name>').")
 
-#: Decoded as a plain JSON object so that nerfgrad.rmp.RmpParams judges it (the rules gRPC applies too);
+#: Decoded as a plain JSON object so that nerfgrad.motion.rmp.RmpParams judges it (the rules gRPC applies too);
 #: documented in OpenAPI with every key.
 RmpParamsOverrides = Annotated[dict[str, Any] | None, WithJsonSchema({
     "type": "object", "additionalProperties": False, "description": PARAMS_DOC,

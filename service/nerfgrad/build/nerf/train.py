@@ -2,7 +2,7 @@
 resumable checkpoints that carry their config.
 
 The trainer's own checkpoint (``ckpt.pt``) is a torch pickle that only this trainer reads; what
-is shipped is exported with :func:`nerfgrad.nerf.artifact.save_nerf` (safetensors + JSON).
+is shipped is exported with :func:`nerfgrad.build.nerf.artifact.save_nerf` (safetensors + JSON).
 """
 
 from __future__ import annotations
@@ -16,10 +16,10 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
-from .artifact import save_nerf
-from .data import camera_rays, load_split
-from .model import NeRF, NerfConfig
-from .render import OccupancyGrid, RenderConfig, render_rays, visual_hull
+from nerfgrad.build.nerf.artifact import save_nerf
+from nerfgrad.build.nerf.data import camera_rays, load_split
+from nerfgrad.build.nerf.render import OccupancyGrid, RenderConfig, render_rays, visual_hull
+from nerfgrad.model.nerf import NeRF, NerfConfig
 
 
 @dataclass
@@ -50,7 +50,7 @@ class TrainConfig:
 
 def _hitting_rays(grid: OccupancyGrid, o: torch.Tensor, d: torch.Tensor, cfg: RenderConfig, chunk: int = 32768) -> torch.Tensor:
     """Indices of rays that cross at least one occupied cell; the rest always render white."""
-    from .render import ray_box
+    from nerfgrad.build.nerf.render import ray_box
 
     keep = []
     for i in range(0, o.shape[0], chunk):

@@ -21,14 +21,16 @@ from __future__ import annotations
 
 import math
 import numbers
-from dataclasses import asdict, dataclass, fields, replace as dc_replace
+from dataclasses import asdict, dataclass, fields
+from dataclasses import replace as dc_replace
 from typing import Callable, ClassVar, Mapping, Sequence
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .validation import InvalidArgument
+from nerfgrad.model.fields import DistanceAndGradient
+from nerfgrad.validation import InvalidArgument
 
 
 class RmpInputError(InvalidArgument, ValueError):
@@ -75,7 +77,7 @@ class RmpParams:
       distance errors of a few hundredths.
     - The damper (up to eta_damp/eps_damp = 400 /unit at contact) brakes only approach speed.
     - goal_weight_near = 20 within goal_sigma = 0.1 of the goal: with the rollout guide
-      (nerfgrad.guide) every remaining failure was a robot settling short of a goal that sits
+      (nerfgrad.motion.guide) every remaining failure was a robot settling short of a goal that sits
       0.10-0.14 units from a surface, where alpha_rep (8.6 at d = 0.1) outweighs the attractor;
       seed 1 of eval-planning went from 94.5% to 100% reached, with no ground-truth collision.
     """
@@ -284,7 +286,6 @@ def rmp_step(x: torch.Tensor, xd: torch.Tensor, goal: torch.Tensor, d: torch.Ten
 # Rollouts.
 
 #: points (N,3) float32 world units -> (d (N,) world units, grad_d (N,3) pointing away from obstacles)
-DistanceAndGradient = Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor]]
 #: (segment starts (N,3), segment ends (N,3)) -> bool (N,): True where the segment hits an obstacle
 SegmentCheck = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
@@ -370,7 +371,7 @@ def rollout(distance_and_gradient: DistanceAndGradient, start: object, goal: obj
     A stopped robot is no longer integrated nor queried. ``on_step(t, robots_moving)`` is called
     after each step (e.g. to drive a progress bar: this module does no I/O itself).
 
-    ``guide`` (e.g. :class:`nerfgrad.guide.PathFollower`): per step, the goal attractor pulls at
+    ``guide`` (e.g. :class:`nerfgrad.motion.guide.PathFollower`): per step, the goal attractor pulls at
     the guide's target instead of the goal, and "stalled" watches the guide's remaining path
     length instead of the straight distance to the goal. "reached" is always about the goal.
     """

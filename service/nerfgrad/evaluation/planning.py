@@ -28,9 +28,10 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from .occupancy.groundtruth import AnalyticTruth, Box, Sphere
-from .guide import GUIDES, FreeSpaceGrid, GuideConfig, follower
-from .rmp import DistanceAndGradient, RmpParams, RolloutResult, rollout
+from nerfgrad.build.groundtruth import AnalyticTruth, Box, Sphere
+from nerfgrad.model.fields import DistanceAndGradient
+from nerfgrad.motion.guide import GUIDES, FreeSpaceGrid, GuideConfig, follower
+from nerfgrad.motion.rmp import RmpParams, RolloutResult, rollout
 
 #: points (N,3) float64 world units -> ground-truth ESDF (N,), positive outside obstacles
 SignedDistance = Callable[[np.ndarray], np.ndarray]
@@ -58,7 +59,7 @@ class EvalConfig:
     bench_robots: tuple[int, ...] = (1, 1024)
     bench_steps: int = 100
     plots: int = 6
-    guide: str = "grid"  # "grid": follow a path on the served distance's grid (nerfgrad.guide); "none": pure RMP
+    guide: str = "grid"  # "grid": follow a path on the served distance's grid (nerfgrad.motion.guide); "none": pure RMP
 
 
 # ----------------------------------------------------------------------------------------------
@@ -377,7 +378,7 @@ def write_report(report: PlanningReport, out: Path) -> tuple[Path, Path]:
              "ground-truth ESDF along sub-sampled segments. Units: world units and seconds.", "",
              (f"Guide: `grid` ({s['guide_paths_found']} of {s['pairs']} pairs got a path, "
               f"{1e3 * s['guide_seconds_per_pair']:.0f} ms per pair): the goal attractor follows a shortest clear "
-              "path on a grid of the served distance (nerfgrad/guide.py; dashed green in the pictures), the "
+              "path on a grid of the served distance (nerfgrad/motion/guide.py; dashed green in the pictures), the "
               "obstacle policy reacts to the served distance and gradient at every step as without it."
               if s.get("guide") == "grid" else
               "Guide: `none`: the pure reactive RMP of docs/rmp.md, the goal attractor pulling straight at the goal."), "",
@@ -463,10 +464,10 @@ def main_eval_planning(argv: Sequence[str] | None = None) -> int:
         bounds = ((-1.5,) * 3, (1.5,) * 3)
         esdf = lambda p: truth.signed_distance(p.astype(np.float64))  # noqa: E731
     else:
-        from .engine import Engine
-        from .occupancy.pipeline import load_truth
-        from .policy import collision_distance
-        from .scene import default_scenes_dir, load_scene
+        from nerfgrad.build.pipeline import load_truth
+        from nerfgrad.engine import Engine
+        from nerfgrad.motion.policy import collision_distance
+        from nerfgrad.scene import default_scenes_dir, load_scene
 
         scene = load_scene(args.scenes or default_scenes_dir(), args.scene)
         name = scene.name

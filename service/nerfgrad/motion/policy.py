@@ -6,10 +6,10 @@ two policy queries on top of it, protocol-free, so that gRPC (RmpStep, Plan, Rol
 
 - states are validated by :func:`nerfgrad.validation.check_points` (shape (B, 3), finite, at most
   ``limits.max_points`` robots); parameters are the scene's scene.json defaults with the request's
-  overrides (:meth:`nerfgrad.rmp.RmpParams.for_scene`), whose errors are INVALID_ARGUMENT;
+  overrides (:meth:`nerfgrad.motion.rmp.RmpParams.for_scene`), whose errors are INVALID_ARGUMENT;
 - every distance and gradient goes through the scene's batcher, so many robots, streams and
   rollouts share engine calls: one forward and one backward pass per control step;
-- the policy math is :func:`nerfgrad.rmp.rmp_step` / :func:`nerfgrad.rmp.rollout`, unchanged.
+- the policy math is :func:`nerfgrad.motion.rmp.rmp_step` / :func:`nerfgrad.motion.rmp.rollout`, unchanged.
 
 Units: positions and distances in world units, velocities units/s, accelerations units/s^2,
 dt in seconds; gradients point away from obstacles.
@@ -26,11 +26,11 @@ from typing import Any, Mapping
 import numpy as np
 import torch
 
-from .dataplane import GeometryService
-from .guide import GUIDES, follower
-from .rmp import RmpParams, RolloutResult, rmp_step, rollout
-from .scene import Scene
-from .validation import InvalidArgument, check_points
+from nerfgrad.dataplane import GeometryService
+from nerfgrad.motion.guide import GUIDES, follower
+from nerfgrad.motion.rmp import RmpParams, RolloutResult, rmp_step, rollout
+from nerfgrad.scene import Scene
+from nerfgrad.validation import InvalidArgument, check_points
 
 #: The most control steps one rollout may take (a 100 Hz robot for 16 minutes).
 MAX_ROLLOUT_STEPS = 100_000
@@ -183,7 +183,7 @@ class StreamGuide:
 
     With "grid", a shortest clear path on the scene's guide grid from the robot's position when
     the goal was set (or changed) to the goal, followed by pure pursuit
-    (:class:`nerfgrad.guide.PathFollower`): what /plan does, one client tick at a time. With
+    (:class:`nerfgrad.motion.guide.PathFollower`): what /plan does, one client tick at a time. With
     "none", the goal itself. Planning a path takes tens of milliseconds, so it runs in a worker
     thread, once per goal; a tick costs a few small tensor operations.
     """
@@ -235,7 +235,7 @@ async def plan(service: GeometryService, scene: str, start: Any, goal: Any, *, d
     the smallest trained radius), so reaching that value counts as a collision.
 
     ``guide``: "grid" (the default) lets the goal attractor follow a shortest clear path on the
-    scene's guide grid (:mod:`nerfgrad.guide`), which takes the robot around faces where the
+    scene's guide grid (:mod:`nerfgrad.motion.guide`), which takes the robot around faces where the
     pure RMP stalls; "none" is the pure reactive RMP of docs/rmp.md.
     """
     s = service.scene(scene)

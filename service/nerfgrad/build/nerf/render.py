@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
-from .model import NeRF
+from nerfgrad.model.nerf import NeRF
 
 
 @dataclass
@@ -143,7 +143,7 @@ def composite(sigma: torch.Tensor, rgb: torch.Tensor, t: torch.Tensor, delta: to
 def render_image(model: NeRF, grid: OccupancyGrid, c2w: torch.Tensor, h: int, w: int, focal: float,
                  cfg: RenderConfig, chunk: int = 8192) -> torch.Tensor:
     """(H, W, 3) render of one view, deterministic (mid-point samples)."""
-    from .data import camera_rays
+    from nerfgrad.build.nerf.data import camera_rays
 
     o, d = camera_rays(c2w, h, w, focal)
     o, d = o.reshape(-1, 3), d.reshape(-1, 3)

@@ -15,8 +15,8 @@ import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 
-from .model import NeRF, NerfConfig
-from .render import OccupancyGrid, RenderConfig
+from nerfgrad.build.nerf.render import OccupancyGrid, RenderConfig
+from nerfgrad.model.nerf import NeRF, NerfConfig
 
 WEIGHTS = "nerf.safetensors"
 META = "nerf.json"

@@ -15,9 +15,9 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from .artifact import load_nerf
-from .data import load_split
-from .render import render_image
+from nerfgrad.build.nerf.artifact import load_nerf
+from nerfgrad.build.nerf.data import load_split
+from nerfgrad.build.nerf.render import render_image
 
 
 def psnr(a: torch.Tensor, b: torch.Tensor) -> float:
@@ -85,7 +85,7 @@ def main_eval(argv: list[str] | None = None) -> None:
 
 
 def main_import(argv: list[str] | None = None) -> None:
-    from .artifact import import_nerf_pytorch
+    from nerfgrad.build.nerf.artifact import import_nerf_pytorch
 
     ap = argparse.ArgumentParser(prog="nerfgrad nerf import", description="Convert a nerf-pytorch .tar checkpoint to safetensors.")
     ap.add_argument("checkpoint")

@@ -21,7 +21,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-from ..nerf.model import NeRF, NerfConfig, PositionalEncoding
+from nerfgrad.model.nerf import NeRF, NerfConfig, PositionalEncoding
 
 
 @dataclass(frozen=True)
@@ -195,24 +195,45 @@ class GeometryNet(nn.Module):
     def forward(self, x: torch.Tensor, r: torch.Tensor) -> torch.Tensor:
         return self.logit_from_features(self.features(x), r)
 
-    def feature_term_with_tape(self, x: torch.Tensor) -> tuple[torch.Tensor, object]:
+    def feature_term_with_tape(self, x: torch.Tensor) -> tuple[torch.Tensor, "Tape"]:
         """(feature term at x, detached; a tape for :meth:`logit_and_grads`): one trunk pass that
         serves both a bisection on r and the derivatives at its result."""
         xg = x.detach().requires_grad_(True)
         with torch.enable_grad():
             ft = self.feature_term(self.features(xg))
-        return ft.detach(), (xg, ft)
+        return ft.detach(), AutogradTape(xg, ft)
 
-    def logit_and_grads(self, tape: object, r: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def logit_and_grads(self, tape: "Tape", r: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """(lambda, dlambda/dx (N, 3), dlambda/dr (N,)) at the tape's points and world radii r,
         by autograd. This is the reference; the engine's batch-invariant net computes the same
         derivatives by hand (tests/test_engine.py compares them)."""
-        xg, ft = tape
+        if not isinstance(tape, AutogradTape):
+            raise TypeError(f"GeometryNet.logit_and_grads takes an AutogradTape, got {type(tape).__name__}")
         rg = r.detach().requires_grad_(True)
         with torch.enable_grad():
-            lam = self.logit_from_feature_term(ft, rg)
-            gx, gr = torch.autograd.grad(lam.sum(), (xg, rg))
+            lam = self.logit_from_feature_term(tape.feature_term, rg)
+            gx, gr = torch.autograd.grad(lam.sum(), (tape.points, rg))
         return lam.detach(), gx, gr
+
+
+class Tape:
+    """What one trunk pass keeps for the derivatives at the radius a bisection then finds.
+
+    Two kinds, because there are two ways of taking the derivatives: :class:`AutogradTape` (the
+    reference, by autograd) and the engine's hand-written backward pass, whose tape holds the
+    activations it needs (nerfgrad.engine.ManualTape). Each net's ``logit_and_grads`` dispatches
+    on the kind, never on the tape's length.
+    """
+
+    __slots__ = ()
+
+
+@dataclass(frozen=True, slots=True)
+class AutogradTape(Tape):
+    """The autograd path's tape: the points, tracked, and the feature term built from them."""
+
+    points: torch.Tensor        # (N, 3), requires_grad
+    feature_term: torch.Tensor  # (N, width): l_add's first layer, trunk half, on the graph
 
 
 # --- distance ---------------------------------------------------------------------------------

@@ -17,10 +17,10 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from ..nerf.model import NeRF
-from .config import HeadTrainConfig, Normalisation
-from .groundtruth import GroundTruth
-from .head import GeometryNet, Trunk
+from nerfgrad.build.groundtruth import GroundTruth
+from nerfgrad.model.config import HeadTrainConfig, Normalisation
+from nerfgrad.model.head import GeometryNet, Trunk
+from nerfgrad.model.nerf import NeRF
 
 
 def sample_batch(rng: np.random.Generator, n: int, norm: Normalisation, r_min: float, r_max: float,

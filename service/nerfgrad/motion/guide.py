@@ -31,8 +31,9 @@ import torch
 from scipy import ndimage, sparse
 from scipy.sparse import csgraph
 
+from nerfgrad.model.fields import DistanceField
+
 #: ``points (N,3) float32 numpy -> distance (N,)``, world units: the served esdf.
-DistanceFn = Callable[[np.ndarray], np.ndarray]
 
 GUIDES = ("grid", "none")
 
@@ -81,7 +82,7 @@ class FreeSpaceGrid:
         self._free_ids = np.flatnonzero(self.free.reshape(-1))
 
     @staticmethod
-    def build(esdf: DistanceFn, lo: Sequence[float], hi: Sequence[float],
+    def build(esdf: DistanceField, lo: Sequence[float], hi: Sequence[float],
               config: GuideConfig = GuideConfig()) -> "FreeSpaceGrid":
         """Sample ``esdf`` at every node (one call of resolution^3 points)."""
         n = config.resolution
@@ -219,7 +220,7 @@ class PathFollower:
         return target, (self.total[idx] - s_new) + offset
 
     def __call__(self, idx: torch.Tensor, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """:meth:`step` for :func:`nerfgrad.rmp.rollout` (its ``guide``): torch in and out."""
+        """:meth:`step` for :func:`nerfgrad.motion.rmp.rollout` (its ``guide``): torch in and out."""
         target, remaining = self.step(np.asarray(idx, dtype=np.int64), x.detach().double().numpy())
         return torch.from_numpy(target).to(self.dtype), torch.from_numpy(remaining).to(self.dtype)
 

@@ -42,17 +42,37 @@ import numpy as np
 import torch
 from safetensors.torch import save_file
 
-from ..nerf.artifact import WEIGHTS as NERF_WEIGHTS
-from ..nerf.artifact import load_nerf
-from ..nerf.model import NeRF
-from .bake import BAKE_FILE, BakeConfig, BakedDensity, ThresholdChoice, bake_density, choose_threshold, held_out_iou
-from .evaluate import (RadiusRange, ValidationSet, accuracy_on, batched, bisection_method, cosine_stats,
-                       distance_metrics, fit_logit_calibration, logit_method, near_points, paper_protocol_mae,
-                       regression_method, slice_points, uniform_points)
-from .groundtruth import GroundTruth, PointCloudTruth
-from .head import GeometryNet, LogitCalibration
-from .config import HeadTrainConfig, Normalisation
-from .training import train_head
+from nerfgrad.build.bake import (
+    BAKE_FILE,
+    BakeConfig,
+    BakedDensity,
+    ThresholdChoice,
+    bake_density,
+    choose_threshold,
+    held_out_iou,
+)
+from nerfgrad.build.evaluate import (
+    ValidationSet,
+    accuracy_on,
+    batched,
+    bisection_method,
+    cosine_stats,
+    distance_metrics,
+    fit_logit_calibration,
+    logit_method,
+    near_points,
+    paper_protocol_mae,
+    regression_method,
+    slice_points,
+    uniform_points,
+)
+from nerfgrad.build.groundtruth import GroundTruth, PointCloudTruth
+from nerfgrad.build.nerf.artifact import WEIGHTS as NERF_WEIGHTS
+from nerfgrad.build.nerf.artifact import load_nerf
+from nerfgrad.build.training import train_head
+from nerfgrad.model.config import HeadTrainConfig, Normalisation, RadiusRange
+from nerfgrad.model.head import GeometryNet, LogitCalibration
+from nerfgrad.model.nerf import NeRF
 
 THRESHOLD_FILE = "threshold.json"
 METRICS_FILE = "metrics.json"
@@ -187,7 +207,7 @@ def stage_threshold(baked: BakedDensity, data: str | None, fixed: float | None, 
     if fixed is not None:
         th = {"chosen": float(fixed), "rule": "given on the command line (--threshold)", "kept": int((baked.sigma >= fixed).sum())}
     else:
-        from ..nerf.data import load_split
+        from nerfgrad.build.nerf.data import load_split
 
         root = Path(data)
         if not (root / "transforms_train.json").is_file():
@@ -418,7 +438,7 @@ def choose_method(served: GeometryNet, cal: LogitCalibration, probe: ValidationP
 
 def run_bake(name: str, nerf_dir: Path, out: Path, work: Path, cfg: PipelineConfig, data: str | None,
              threshold: float | None, reuse: bool, argv: list[str], report_dir: Path | None) -> dict:
-    from ..scene import DistanceSettings, write_scene
+    from nerfgrad.scene import DistanceSettings, write_scene
 
     t_all = time.time()
     load_start = round(os.getloadavg()[0], 2)
@@ -579,7 +599,7 @@ def run_bake(name: str, nerf_dir: Path, out: Path, work: Path, cfg: PipelineConf
     (work / METRICS_FILE).write_text(json.dumps(full, indent=2) + "\n")
     log(f"wrote {scene_dir} and {work / METRICS_FILE}; total {timings['total_s']} s")
     if report_dir is not None:
-        from .report import write_report
+        from nerfgrad.build.report import write_report
 
         write_report(name, work, report_dir)
     return full
@@ -588,7 +608,7 @@ def run_bake(name: str, nerf_dir: Path, out: Path, work: Path, cfg: PipelineConf
 def _rmp_defaults() -> dict:
     """The planning engineer's defaults, if rmp.py provides them (else empty: the planner fills it)."""
     try:
-        from ..rmp import RmpParams
+        from nerfgrad.motion.rmp import RmpParams
     except ImportError:
         return {}
     return RmpParams().to_dict()
@@ -626,7 +646,7 @@ def main_bake(argv: list[str] | None = None) -> int:
     """`nerfgrad bake NAME [--quick] [--nerf DIR] [--out DIR] [--work DIR]`."""
     argv = list(sys.argv[1:] if argv is None else argv)
     a = _bake_parser().parse_args(argv)
-    from ..scene import check_scene_name
+    from nerfgrad.scene import check_scene_name
 
     name = check_scene_name(a.name)
     cfg = (PipelineConfig.quick() if a.quick else PipelineConfig.full()).with_threads(a.threads, a.head_threads)
@@ -658,8 +678,8 @@ def main_report(argv: list[str] | None = None) -> int:
     p.add_argument("--work", default=None, help="work dir of the bake (default runs/bake-<name>)")
     p.add_argument("--out", default="reports", help="where <name>.md and its figures go")
     a = p.parse_args(argv)
-    from ..scene import check_scene_name
-    from .report import write_report
+    from nerfgrad.build.report import write_report
+    from nerfgrad.scene import check_scene_name
 
     name = check_scene_name(a.name)
     path = write_report(name, Path(a.work or f"runs/bake-{name}"), Path(a.out))

@@ -11,8 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .evaluate import minmax
-from .figures import plot_attachment, plot_quiver, plot_slices, plot_threshold
+from nerfgrad.build.evaluate import minmax
+from nerfgrad.build.figures import plot_attachment, plot_quiver, plot_slices, plot_threshold
 
 TARGETS = {"accuracy_k2": 0.97, "mae_norm": 0.039, "mae_norm_aim": 0.02, "cos_median": 0.9}
 

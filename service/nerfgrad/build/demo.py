@@ -2,9 +2,9 @@
 trying the server before a NeRF-derived scene exists.
 
 A randomly initialised (seeded) NeRF provides the frozen trunk, a head is trained on it with the
-real :func:`~nerfgrad.occupancy.training.train_head` against exact analytic ground truth (two
+real :func:`~nerfgrad.build.training.train_head` against exact analytic ground truth (two
 spheres and a box), the logit calibration is fitted with the real
-:func:`~nerfgrad.occupancy.head.fit_affine`, and the result goes through the one
+:func:`~nerfgrad.model.head.fit_affine`, and the result goes through the one
 :func:`~nerfgrad.scene.write_scene`. Nothing here is mocked; the scene is just small and its
 trunk has not seen images. This is a producer: serving code never imports it.
 """
@@ -16,12 +16,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .nerf.model import NeRF, NerfConfig
-from .occupancy.groundtruth import AnalyticTruth, Box, Sphere
-from .occupancy.head import HeadConfig, LogitCalibration, fit_affine
-from .occupancy.config import HeadTrainConfig, Normalisation
-from .occupancy.training import accuracy, train_head
-from .scene import DistanceSettings, write_scene
+from nerfgrad.build.groundtruth import AnalyticTruth, Box, Sphere
+from nerfgrad.build.training import accuracy, train_head
+from nerfgrad.model.config import HeadTrainConfig, Normalisation
+from nerfgrad.model.head import HeadConfig, LogitCalibration, fit_affine
+from nerfgrad.model.nerf import NeRF, NerfConfig
+from nerfgrad.scene import DistanceSettings, write_scene
 
 #: The demo obstacles, world units, all inside the default [-1.5, 1.5]^3 box.
 DEMO_TRUTH = AnalyticTruth([Sphere((0.5, 0.0, 0.0), 0.4), Sphere((-0.6, 0.5, 0.3), 0.3),
@@ -53,7 +53,7 @@ def build_demo_scene(scenes_dir: str | Path, name: str = "demo", *, seed: int = 
     metrics = {"accuracy": accuracy(net, DEMO_TRUTH, norm, cfg, n=20000), "train_wall_s": summary["wall_s"]}
     return write_scene(scenes_dir, name, net, cfg, norm, DistanceSettings("bisection", cal, bisection_steps),
                        units="demo units (a synthetic scene, no images)",
-                       provenance={"source": "nerfgrad.demo: random NeRF trunk, analytic spheres and a box",
+                       provenance={"source": "nerfgrad.build.demo: random NeRF trunk, analytic spheres and a box",
                                    "seed": seed},
                        metrics=metrics)
 
@@ -62,7 +62,7 @@ def main_demo_scene(argv: list[str] | None = None) -> None:
     """`nerfgrad demo-scene`: write the synthetic demo scene (e.g. to try `nerfgrad serve`)."""
     import argparse
 
-    from .scene import default_scenes_dir
+    from nerfgrad.scene import default_scenes_dir
 
     ap = argparse.ArgumentParser(prog="nerfgrad demo-scene", description=main_demo_scene.__doc__)
     ap.add_argument("--scenes", type=Path, default=None, help="scenes directory (default: the repo's scenes/)")

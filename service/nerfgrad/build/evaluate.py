@@ -25,25 +25,17 @@ from typing import Callable
 import numpy as np
 import torch
 
-from .groundtruth import GroundTruth
-from .head import GeometryNet, LogitCalibration, bisection_distance_and_gradient, fit_affine, logit_distance
-from .config import HeadTrainConfig, Normalisation
-from .training import sample_batch
-
-DistanceFn = Callable[[torch.Tensor, bool], tuple[torch.Tensor, "torch.Tensor | None"]]
-
-
-@dataclass(frozen=True)
-class RadiusRange:
-    """The trained radius range in world units: what the head can resolve."""
-
-    lo: float
-    hi: float
-
-    @staticmethod
-    def of(norm: Normalisation, cfg: HeadTrainConfig) -> "RadiusRange":
-        return RadiusRange(norm.scale * cfg.r_min, norm.scale * cfg.r_max)
-
+from nerfgrad.build.groundtruth import GroundTruth
+from nerfgrad.build.training import sample_batch
+from nerfgrad.model.config import HeadTrainConfig, Normalisation, RadiusRange
+from nerfgrad.model.fields import DistanceMethod
+from nerfgrad.model.head import (
+    GeometryNet,
+    LogitCalibration,
+    bisection_distance_and_gradient,
+    fit_affine,
+    logit_distance,
+)
 
 # --- accuracy ---------------------------------------------------------------------------------
 
@@ -70,13 +62,13 @@ def accuracy_on(net: GeometryNet, vs: ValidationSet, chunk: int = 65536) -> floa
 
 # --- distance methods -------------------------------------------------------------------------
 
-def bisection_method(net: GeometryNet, rr: RadiusRange, steps: int) -> DistanceFn:
+def bisection_method(net: GeometryNet, rr: RadiusRange, steps: int) -> DistanceMethod:
     def fn(x: torch.Tensor, need_grad: bool):
         return bisection_distance_and_gradient(net, x, rr.lo, rr.hi, steps, need_grad)
     return fn
 
 
-def _autograd_method(value: Callable[[torch.Tensor], torch.Tensor]) -> DistanceFn:
+def _autograd_method(value: Callable[[torch.Tensor], torch.Tensor]) -> DistanceMethod:
     def fn(x: torch.Tensor, need_grad: bool):
         if not need_grad:
             with torch.no_grad():
@@ -89,16 +81,16 @@ def _autograd_method(value: Callable[[torch.Tensor], torch.Tensor]) -> DistanceF
     return fn
 
 
-def logit_method(net: GeometryNet, cal: LogitCalibration) -> DistanceFn:
+def logit_method(net: GeometryNet, cal: LogitCalibration) -> DistanceMethod:
     return _autograd_method(lambda x: logit_distance(net, x, cal))
 
 
-def regression_method(net: GeometryNet, r_query: float) -> DistanceFn:
+def regression_method(net: GeometryNet, r_query: float) -> DistanceMethod:
     """The MSE head ignores r in its targets; it is queried at one fixed r (the range's middle)."""
     return _autograd_method(lambda x: net(x, torch.full(x.shape[:-1], r_query, dtype=x.dtype)))
 
 
-def batched(fn: DistanceFn, x: np.ndarray, need_grad: bool, chunk: int = 32768) -> tuple[np.ndarray, np.ndarray | None]:
+def batched(fn: DistanceMethod, x: np.ndarray, need_grad: bool, chunk: int = 32768) -> tuple[np.ndarray, np.ndarray | None]:
     xt = torch.from_numpy(np.asarray(x, dtype=np.float32))
     ds, gs = [], []
     for i in range(0, len(xt), chunk):

@@ -27,9 +27,9 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from ..nerf.model import NeRF
-from ..nerf.render import OccupancyGrid
-from .groundtruth import PointCloudTruth
+from nerfgrad.build.groundtruth import PointCloudTruth
+from nerfgrad.build.nerf.render import OccupancyGrid
+from nerfgrad.model.nerf import NeRF
 
 BAKE_FILE = "baked.npz"
 
