@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: serve test venv bench clean proto
+.PHONY: serve test test-unit venv bench clean proto
 
 venv: $(STAMP)
 
@@ -25,6 +25,23 @@ serve: $(STAMP)
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
+
+# Without the tests marked e2e (they start servers) or slow (they train, bake, evaluate or start an
+# interpreter): for the edit-test loop.
+test-unit: $(STAMP)
+	$(BIN)/python -m pytest -q -m "not e2e and not slow"
+
+# The quick service benchmarks, at short settings: the engine, REST, gRPC and the motion policy on
+# the shipped scene (no data set, no runs/ work dir), each writing its figures as JSON stamped with
+# the command, commit and machine under $(BENCH_OUT). A few minutes, and it keeps both cores busy:
+# run it on a quiet machine. docs/benchmarks.md has the full-length commands.
+BENCH_OUT ?= reports/bench
+bench: $(STAMP)
+	mkdir -p $(BENCH_OUT)
+	$(BIN)/python -m bench.engine --seconds 0.2 --json $(BENCH_OUT)/engine.json
+	$(BIN)/python -m bench.rest --seconds 1 --reps 3 --json $(BENCH_OUT)/rest.json
+	$(BIN)/python -m bench.grpc_api --unary 300 --steps 500 --concurrency 16 --steps-many 50 --json $(BENCH_OUT)/grpc.json
+	$(BIN)/python -m bench.rmp --steps 30 --reps 5 --json $(BENCH_OUT)/rmp.json
 
 clean:
 	rm -rf $(VENV)

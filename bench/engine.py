@@ -1,9 +1,9 @@
 """Engine throughput (points/s) for occupancy, esdf and gradient at batch 1, 64, 4096 and 65536,
 against a roofline of plain torch.matmul over the same layer shapes, as a ratio, in one run.
 
-    .venv/bin/python bench/engine.py                       # scenes/lego if it has a scene.json
-    .venv/bin/python bench/engine.py --demo                # a synthetic scene of the paper's layer widths
-    .venv/bin/python bench/engine.py --scenes DIR --scene NAME --threads 1 --seconds 1 --out bench/engine.json
+    .venv/bin/python -m bench.engine                       # scenes/lego if it has a scene.json
+    .venv/bin/python -m bench.engine --demo                # a synthetic scene of the paper's layer widths
+    .venv/bin/python -m bench.engine --scenes DIR --scene NAME --threads 1 --seconds 1 --json reports/bench/engine.json
 
 Roofline: for each query, the matrix products it cannot avoid, each timed alone as
 ``torch.matmul`` of a random (batch x in) by (in x out) matrix, summed with their multiplicity:
@@ -29,36 +29,24 @@ depend on the machine and what else runs on it: say which.
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import sys
-import tempfile
-import time
-from pathlib import Path
 
 import torch
 from tqdm import tqdm
 
+from bench.harness import add_json_option, add_scene_options, bench_scene, paper_shape, time_calls, write_json
 from nerfgrad.engine import Engine
-from nerfgrad.scene import Scene, default_scenes_dir, list_scenes, load_scene
+from nerfgrad.scene import Scene, load_scene
 
 BATCHES = (1, 64, 4096, 65536)
 
 
-def _timeit(fn, seconds: float, min_reps: int = 3) -> float:
-    """Best (minimum) seconds per call over at least ``min_reps`` calls or ``seconds``, after one
-    warm-up call. The minimum, not the median: on a shared machine other jobs only ever add time,
-    and engine and roofline are then compared at their best."""
-    fn()
-    best = float("inf")
-    t_end = time.perf_counter() + seconds
-    reps = 0
-    while reps < min_reps or time.perf_counter() < t_end:
-        t0 = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t0)
-        reps += 1
-    return best
+def _timeit(fn, seconds: float) -> float:
+    """Best (minimum) seconds per call over at least 3 calls or ``seconds``, after one warm-up
+    call. The minimum, not the median: on a shared machine other jobs only ever add time, and
+    engine and roofline are then compared at their best."""
+    return float(time_calls(fn, min_calls=3, seconds=seconds).min())
 
 
 def layer_shapes(scene: Scene) -> tuple[list[tuple[int, int]], tuple[int, int], list[tuple[int, int]]]:
@@ -107,34 +95,22 @@ def roofline_products(scene: Scene, kind: str, method: str, split: bool = True) 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--scenes", type=Path, default=None)
-    ap.add_argument("--scene", default=None)
-    ap.add_argument("--demo", action="store_true", help="benchmark the synthetic demo scene")
+    add_scene_options(ap)
     ap.add_argument("--demo-shape", choices=("small", "paper"), default="paper",
                     help="demo layer widths: 'paper' = NeRF W=128, L=10, head l_ir 16 + l_add (128, 128) as the "
                          "Lego scene; 'small' = the test fixture's (W=64, L=4, head 8 + (64, 64))")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--seconds", type=float, default=1.0, help="time budget per measurement")
     ap.add_argument("--batches", default=",".join(map(str, BATCHES)))
-    ap.add_argument("--out", type=Path, default=None, help="also write the results as JSON")
+    add_json_option(ap)
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
+    shape = paper_shape() if a.demo_shape == "paper" else {}
+    with bench_scene(a.scenes, a.scene, a.demo, threads=a.threads, **shape) as (scenes_dir, name):
+        return _run(a, load_scene(scenes_dir, name), name, argv)
 
-    tmp = None
-    if a.demo or (a.scenes is None and not list_scenes(default_scenes_dir())):
-        from nerfgrad.build.demo import build_demo_scene
 
-        tmp = tempfile.TemporaryDirectory()
-        scenes_dir, name = Path(tmp.name), "demo"
-        from nerfgrad.model.head import HeadConfig
-
-        shape = (dict(width=128, pos_freqs=10, head=HeadConfig(radius_width=16, add_hidden=(128, 128)))
-                 if a.demo_shape == "paper" else {})
-        build_demo_scene(scenes_dir, name, threads=a.threads, **shape)
-    else:
-        scenes_dir = a.scenes or default_scenes_dir()
-        name = a.scene or list_scenes(scenes_dir)[0]
-    scene = load_scene(scenes_dir, name)
+def _run(a: argparse.Namespace, scene: Scene, name: str, argv: list[str] | None) -> int:
     engine = Engine(scene)
     method = scene.distance.method
     batches = [int(b) for b in a.batches.split(",")]
@@ -175,10 +151,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"| {r['kind']} | {r['batch']} | {r['ms']:.3f} | {r['points_per_s']:,.0f} | "
               f"{r['layer_roofline_points_per_s']:,.0f} | {r['layer_ratio']:.2f} | "
               f"{r['roofline_points_per_s']:,.0f} | {r['ratio']:.2f} |")
-    if a.out:
-        a.out.write_text(json.dumps({"environment": env, "rows": rows}, indent=2) + "\n")
-    if tmp is not None:
-        tmp.cleanup()
+    if a.json:
+        write_json(a.json, {"environment": env, "rows": rows}, "bench.engine", argv)
     return 0
 
 

@@ -1,13 +1,14 @@
 """gRPC benchmark: unary gradient latency, and Plan-stream step round trips for 1 and 64 streams,
 with dynamic batching on against off, in one run.
 
-    .venv/bin/python bench/grpc_api.py                        # scenes/lego if it exists
-    .venv/bin/python bench/grpc_api.py --demo                 # a synthetic scene built in seconds
-    .venv/bin/python bench/grpc_api.py --scenes DIR --scene NAME --steps 2000 --out bench/grpc.json
+    .venv/bin/python -m bench.grpc_api                        # scenes/lego if it has a scene.json, else --demo
+    .venv/bin/python -m bench.grpc_api --demo                 # a synthetic scene built in seconds
+    .venv/bin/python -m bench.grpc_api --scenes DIR --scene NAME --steps 2000 --json reports/bench/grpc.json
 
 Each configuration runs the real server (`nerfgrad serve`, REST and gRPC in one process) in its
-own subprocess, one at a time, and drives it from this process with the asyncio client
-(nerfgrad_client.AsyncGrpcClient): what a planner would see, client overhead included.
+own subprocess (nerfgrad.testing.serve_process), one at a time, and drives it from this process
+with the asyncio client (nerfgrad_client.AsyncGrpcClient): what a planner would see, client
+overhead included.
 
 - unary: sequential single-point Gradient calls -> p50/p99 round trip.
 - stream x1: one Plan stream in lock step (send a state, wait for its acceleration, integrate,
@@ -27,41 +28,36 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import json
 import os
 import platform
-import socket
-import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
-from rest import Server, _free_port  # bench/rest.py (this folder is sys.path[0] when run as a script)
 from tqdm import tqdm
 
+from bench.harness import (
+    ROOT,
+    add_json_option,
+    add_scene_options,
+    atime_calls,
+    bench_scene,
+    command,
+    percentiles_ms,
+    write_json,
+)
+from nerfgrad.testing import ServerProcess, free_port, serve_process
 from nerfgrad_client import AsyncGrpcClient
 
-ROOT = Path(__file__).resolve().parents[1]
 
-
-def _pct(ts: list[float]) -> dict[str, float]:
-    a = np.asarray(ts) * 1e3
-    return {"p50_ms": float(np.percentile(a, 50)), "p99_ms": float(np.percentile(a, 99)), "n": int(a.size)}
+def _pct(ts: list[float] | np.ndarray) -> dict[str, float]:
+    return {**percentiles_ms(ts), "n": len(ts)}
 
 
 async def unary(client: AsyncGrpcClient, scene: str, n: int, bar: tqdm) -> dict[str, float]:
     x = np.array([[0.3, -0.2, 0.5]])
-    for _ in range(20):
-        await client.gradient(scene, x)
-    ts = []
-    for i in range(n):
-        t = time.perf_counter()
-        await client.gradient(scene, x)
-        ts.append(time.perf_counter() - t)
-        bar.update()
-    return _pct(ts)
+    return _pct(await atime_calls(lambda: client.gradient(scene, x), n, warmup=20, each=bar.update))
 
 
 async def _robot(client: AsyncGrpcClient, scene: str, steps: int, seed: int, ts: list[float], bar: tqdm,
@@ -143,54 +139,32 @@ async def _echo_stream(port: int, steps: int, size: int) -> dict[str, float]:
     async with aio.insecure_channel(f"127.0.0.1:{port}") as ch:
         call = ch.stream_stream(ECHO)()
         msg = b"x" * size
-        for _ in range(50):
+
+        async def step() -> None:
             await call.write(msg)
             await call.read()
-        ts = []
+        for _ in range(50):  # warm-up, outside the wall time
+            await step()
         t0 = time.perf_counter()
-        for _ in range(steps):
-            t = time.perf_counter()
-            await call.write(msg)
-            await call.read()
-            ts.append(time.perf_counter() - t)
+        ts = await atime_calls(step, steps)
         wall = time.perf_counter() - t0
         await call.done_writing()
     return {**_pct(ts), "steps_per_s": steps / wall, "message_bytes": size}
 
 
 def transport_floor(steps: int) -> dict[str, float]:
-    """The echo stream's lock-step round trip: server in a subprocess, client here, as for nerfgrad."""
-    port = _free_port()
-    proc = subprocess.Popen([sys.executable, __file__, "--echo-server", str(port)])
-    try:
-        deadline = time.monotonic() + 60
-        while True:
-            try:
-                socket.create_connection(("127.0.0.1", port), timeout=0.5).close()
-                break
-            except OSError:
-                if time.monotonic() > deadline or proc.poll() is not None:
-                    raise RuntimeError("echo server did not start")
-                time.sleep(0.1)
+    """The echo stream's lock-step round trip: server in a subprocess (this module's hidden
+    --echo-server; ready once its port accepts connections), client here, as for nerfgrad."""
+    port = free_port()
+    with ServerProcess([sys.executable, "-m", "bench.grpc_api", "--echo-server", str(port)], port, cwd=ROOT,
+                       ready_path=None, ready_timeout=60, stop_timeout=30):
         # a Plan step's messages are about this size (position, velocity, goal; acceleration, distance, gradient)
         return asyncio.run(_echo_stream(port, steps, 64))
-    finally:
-        proc.terminate()
-        proc.wait(timeout=30)
-
-
-def _demo_scene() -> tuple[Path, str]:
-    from nerfgrad.build.demo import build_demo_scene
-    d = Path(tempfile.mkdtemp(prefix="nerfgrad-bench-"))
-    build_demo_scene(d, "demo", progress=True)
-    return d, "demo"
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--scenes", type=Path, default=ROOT / "scenes")
-    ap.add_argument("--scene", default="lego")
-    ap.add_argument("--demo", action="store_true", help="benchmark a freshly built synthetic scene instead")
+    add_scene_options(ap)
     ap.add_argument("--threads", type=int, default=None, help="torch threads of the server (default: its own)")
     ap.add_argument("--unary", type=int, default=1000, help="unary calls")
     ap.add_argument("--steps", type=int, default=2000, help="steps of the single stream")
@@ -199,27 +173,30 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--guide", choices=("grid", "none"), default=None,
                     help="the Plan streams' guide (default: the server's, grid); a guided stream plans its path "
                          "when it opens, before the clock starts, and then pays a pure-pursuit lookup per tick")
-    ap.add_argument("--out", type=Path, default=None, help="also write the figures as JSON here")
+    add_json_option(ap)
     ap.add_argument("--serve-arg", action="append", default=[], help="extra `nerfgrad serve` argument (repeat)")
     ap.add_argument("--echo-server", type=int, default=None, help=argparse.SUPPRESS)  # the floor's server process
     args = ap.parse_args(argv)
     if args.echo_server is not None:
         asyncio.run(_echo_server(args.echo_server))
         return 0
+    with bench_scene(args.scenes, args.scene, args.demo, progress=True) as (scenes, scene):
+        return _run(args, scenes, scene, argv)
 
-    scenes, scene = _demo_scene() if args.demo else (args.scenes, args.scene)
+
+def _run(args: argparse.Namespace, scenes: Path, scene: str, argv: list[str] | None) -> int:
     common = [*args.serve_arg] + (["--threads", str(args.threads)] if args.threads else [])
     results: dict[str, object] = {}
     for label, extra in (("batching on", []), ("batching off", ["--no-batching"])):
-        with Server(scenes, common + extra) as srv:
-            results[label] = asyncio.run(measure(f"127.0.0.1:{srv.grpc}", scene, args, label))
+        with serve_process(scenes, common + extra) as srv:
+            results[label] = asyncio.run(measure(srv.grpc_target, scene, args, label))
 
     floor = transport_floor(args.steps)
     on, off = results["batching on"], results["batching off"]
     many = f"stream_{args.concurrency}"
     ratio = on[many]["steps_per_s"] / off[many]["steps_per_s"]  # type: ignore[index]
     report = {"scene": scene, "machine": f"{platform.node()} {platform.machine()}, {os.cpu_count()} CPUs",
-              "command": " ".join([Path(sys.executable).name, "bench/grpc_api.py", *(argv or sys.argv[1:])]),
+              "command": command("bench.grpc_api", argv),
               "results": results, f"stream_{args.concurrency}_batching_ratio": ratio, "transport_floor": floor}
     print(f"\nnerfgrad gRPC bench, scene {scene!r}, {report['machine']}")
     print(f"{'':14} {'unary p50/p99 ms':>18} {'1 stream p50/p99 ms':>21} {'steps/s':>9} "
@@ -231,8 +208,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{args.concurrency} streams, batching on / off: {ratio:.2f}x the steps/s")
     print(f"transport floor (a zero-work grpc.aio echo stream, {floor['message_bytes']}-byte messages, same "
           f"lock step): p50 {floor['p50_ms']:.2f} ms, p99 {floor['p99_ms']:.2f} ms, {floor['steps_per_s']:.0f} steps/s")
-    if args.out:
-        args.out.write_text(json.dumps(report, indent=2) + "\n")
+    if args.json:
+        write_json(args.json, report, "bench.grpc_api", argv)
     return 0
 
 

@@ -5,14 +5,14 @@ matches its accuracy. The served Lego head (k=1, l_add 144-128-128-1) is 174 kB 
 as a grid between 64^3 and 128^3 (reports/peers.md). This script asks whether a narrower head
 closes the gap: it trains heads of other l_add widths with exactly the served head's recipe
 (trunk, depth k, encoding sigma, epochs, learning-rate schedule, seed; only the widths differ),
-measures each one's bisection distance (the served method) on bench/peers.py's seeded query set
+measures each one's bisection distance (the served method) on bench.peers' seeded query set
 with peers' own metrics, builds the dense grids the same way peers does, and reports for each
 head the coarsest grid at least as accurate (clipped MAE and median gradient cosine) and the
 memory ratio, plus the grid resolution that matches its MAE exactly (log-log interpolation
 between the measured grids), which the issue's ladder of grid sizes would otherwise hide.
 
-    .venv/bin/python bench/head_size.py --work runs/bake-lego            # widths 96, 64, 48
-    .venv/bin/python bench/head_size.py --work runs/bake-lego --widths 64 --epochs 50
+    .venv/bin/python -m bench.head_size --work runs/bake-lego            # widths 96, 64, 48
+    .venv/bin/python -m bench.head_size --work runs/bake-lego --widths 64 --epochs 50
 
 Trained heads are kept in <work>/heads/width-<w>-e<epochs>.safetensors: a rerun evaluates them
 again without training. Training uses ``--threads`` torch threads (1 by default, so a second core
@@ -31,18 +31,16 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Callable
 
-HERE = Path(__file__).resolve().parent
-ROOT = HERE.parent
-sys.path.insert(0, str(HERE))
+import numpy as np
+import torch
+from safetensors.torch import load_file
 
-import numpy as np  # noqa: E402
-import peers  # noqa: E402  (bench/peers.py: the query set, the metrics, the grids)
-import torch  # noqa: E402
-from safetensors.torch import load_file  # noqa: E402
-
-from nerfgrad.engine import Engine  # noqa: E402
-from nerfgrad.model.config import HeadTrainConfig  # noqa: E402
-from nerfgrad.model.head import GeometryNet, HeadConfig  # noqa: E402
+from bench.harness import ROOT, add_bake_options, bake_work_dir, command, machine_line, stamp, write_json
+from bench.peers import Config
+from nerfgrad.engine import Engine
+from nerfgrad.evaluation import peers
+from nerfgrad.model.config import HeadTrainConfig
+from nerfgrad.model.head import GeometryNet, HeadConfig
 
 
 def state_bytes(net: GeometryNet) -> int:
@@ -88,9 +86,7 @@ def matching_resolution(grids: list[dict], mae: float) -> float | None:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--scenes", type=Path, default=ROOT / "scenes")
-    ap.add_argument("--scene", default="lego")
-    ap.add_argument("--work", type=Path, default=None, help="the bake's work dir (default runs/bake-<scene>)")
+    add_bake_options(ap)
     ap.add_argument("--widths", default="96,64,48", help="l_add hidden widths to train (every hidden layer)")
     ap.add_argument("--epochs", type=int, default=None, help="default: the served head's")
     ap.add_argument("--threads", type=int, default=1)
@@ -103,7 +99,7 @@ def main(argv: list[str] | None = None) -> int:
     from nerfgrad.build.pipeline import load_truth
     from nerfgrad.scene import load_scene
 
-    work = args.work or ROOT / "runs" / f"bake-{args.scene}"
+    work = bake_work_dir(args)
     scene = load_scene(args.scenes, args.scene)
     base = served_config(work)
     epochs = args.epochs or base.epochs
@@ -120,7 +116,7 @@ def main(argv: list[str] | None = None) -> int:
         net, summary = train_or_load(w, base, epochs, work, nerf, truth, scene.normalisation, args.threads)
         heads.append((f"width {w}", net, summary))
 
-    cfg = peers.Config()
+    cfg = Config()
     qs = peers.QuerySet.draw(truth, scene.normalisation, cfg.n_uniform, cfg.n_near, cfg.near, cfg.seed)
     rr = scene.radius_range
     rows = []
@@ -150,11 +146,10 @@ def main(argv: list[str] | None = None) -> int:
         res_eq = matching_resolution(grids, r["mae_clipped"])
         r["mae_equal_grid"] = None if res_eq is None else {"res": res_eq, "bytes": 4 * res_eq ** 3,
                                                           "ratio": 4 * res_eq ** 3 / r["bytes"]}
-    out = {"command": ".venv/bin/python bench/head_size.py " + " ".join(argv or sys.argv[1:]), "work": str(work),
+    out = {"command": command("bench.head_size", argv), "work": str(work),
            "epochs": epochs, "rows": rows, "grids": grids, "wall_s": time.time() - t_all,
-           "queries": len(qs.x), "machine": peers._machine()}
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "head-size.json").write_text(json.dumps(out, indent=2) + "\n")
+           "queries": len(qs.x), "machine": machine_line(), "stamp": stamp("bench.head_size", argv)}
+    write_json(args.out / "head-size.json", out)
     (args.out / "head-size.md").write_text(report(out))
     print(f"[head-size] wrote {args.out / 'head-size.md'} ({out['wall_s']:.0f} s)")
     return 0
@@ -165,7 +160,7 @@ def report(o: dict) -> str:
              f"Reproduce: `{o['command'].strip()}` (work dir {o['work']}; {o['wall_s']:.0f} s, {o['machine']}).", "",
              "Every head: the served recipe (trunk, k, encoding sigma, schedule, seed) with only l_add's hidden "
              f"widths changed, {o['epochs']} epochs; distance = bisection (the served method). Accuracy on "
-             f"bench/peers.py's {o['queries']:,} seeded queries: clipped MAE (world units) and the median "
+             f"bench.peers' {o['queries']:,} seeded queries: clipped MAE (world units) and the median "
              "gradient cosine near obstacles, peers' definitions. Memory: float32 parameters (trunk layers 1..k "
              "and head), as peers counts the served weights; a grid as peers counts it (res^3 float32 distances).", "",
              "| head | l_add hidden | parameters | memory | MAE clipped | median cos | coarsest grid as accurate | "
@@ -184,7 +179,7 @@ def report(o: dict) -> str:
     best = max(o["rows"], key=lambda r: (r["mae_equal_grid"] or {}).get("ratio", 0))
     met = [r["head"] for r in o["rows"] if (r["mae_equal_grid"] or {}).get("ratio", 0) >= 100]
     lines += ["", "## Findings", "",
-              f"- Issue 8's memory target (1/100 of the grid that matches the head's accuracy): "
+              "- Issue 8's memory target (1/100 of the grid that matches the head's accuracy): "
               + (f"met by {', '.join(met)} against the grid of equal MAE." if met else
                  f"met by no head here. The best ratio against the grid of equal MAE is {best['head']}'s "
                  f"{(best['mae_equal_grid'] or {}).get('ratio', 0):.0f}x."),

@@ -1,68 +1,19 @@
 """Peers benchmark (issue 8): nerfgrad's served head against what a planner would use instead,
 side by side in one run, on one seeded query set, with the command that reproduces it.
 
-    .venv/bin/python bench/peers.py                 # scenes/lego + runs/bake-lego -> reports/peers.md
-    .venv/bin/python bench/peers.py --quick         # smoke run: small sets, coarse grids, short service run
-    .venv/bin/python bench/peers.py --scenes DIR --scene NAME --nerf DIR --work DIR --out DIR
+    .venv/bin/python -m bench.peers                 # scenes/lego + runs/bake-lego -> reports/peers.md
+    .venv/bin/python -m bench.peers --quick         # smoke run: small sets, coarse grids, short service run
+    .venv/bin/python -m bench.peers --scenes DIR --scene NAME --nerf DIR --work DIR --out DIR
 
 Needs a finished `nerfgrad bake` (the scene and its work dir: the baked densities, the chosen
 threshold, the kd-tree ground truth) and the NeRF artifact the scene was baked from.
 
-The methods, every one answering "distance (or cost) and its gradient at these points":
+The methods, the query set and the accuracy metrics are nerfgrad.evaluation.peers' (its
+docstring says how each is made); this module times them, runs the service part and writes the
+report (reports/peers.md, peers.json and the figures).
 
-1. ``nerfgrad``: the scene's Engine (what the service runs), ``Engine.gradient``. The ``logit``
-   method is the paper's one forward + one backward pass at the scene's depth k; ``bisection``
-   is one trunk pass, ``steps`` head-only passes, one forward and one backward. Both are run;
-   the one scene.json serves is marked.
-2. ``NeRF sampling S=...``: as NeRF-Navigation does it, the full NeRF density sigma at S points
-   x + o_s around each query x (sigma = relu(nerf.density) inside the NeRF's occupancy grid and 0
-   outside it, the definition the bake and the renderer use), the obstacle *cost*
-   c(x) = mean_s sigma(x + o_s), and the gradient of the linear least-squares fit of sigma over the
-   stencil, grad sigma ~ (sum_s o_s o_s^T)^-1 sum_s (sigma_s - mean sigma) o_s; the distance
-   gradient is -grad sigma (cost grows towards obstacles). For S=6 this is exactly central
-   differences with step rho. Stencils (rho the stencil radius, world units):
-   6 = +-rho on each axis; 26 = rho * {-1,0,1}^3 minus the centre; 125 = rho * {-1,-1/2,0,1/2,1}^3
-   (centre included); 500 = uniform in the ball of radius rho (seeded, the same offsets for every
-   query). The cost is a density, not a length: there is no map from it to a metric distance
-   (sigma is 0 in all free space beyond rho), so distance MAE is *not applicable* and is reported
-   as such.
-3. ``kd-tree``: exact Euclidean nearest neighbour over the baked occupied cell centres
-   (scipy cKDTree), gradient = direction from the nearest point to the query. Unsigned. Two
-   variants: all occupied cells (what the paper stores), and only surface cells (exactly the same
-   distances outside obstacles, see groundtruth.PointCloudTruth). The ground truth *is* such a
-   tree, so outside obstacles this method is exact by construction: it is here for its cost.
-4. ``ESDF grid R^3``: a dense signed distance grid over the scene box, as voxblox/nvblox keep one.
-   A voxel is occupied when a baked occupied cell centre falls in it (R below the bake's
-   resolution) or when the bake cell under its centre is occupied (R at or above it); values at
-   voxel centres are scipy.ndimage.distance_transform_edt of the free voxels minus that of the
-   occupied ones (signed: negative inside), float32. Queried by trilinear interpolation of the
-   voxel-centre values; the gradient is the exact derivative of that trilinear interpolant (not
-   central differences), zero along an axis beyond the outermost voxel centres. 128, 256 and
-   500 as the issue asks; 32 and 64 as extra rows to find the grid that matches nerfgrad.
-
-Metrics (world units; the scene's trained radius range [r_lo, r_hi] is what nerfgrad resolves):
-
-- throughput: distance + gradient, points/s, from the best wall time of repeated calls (as
-  bench/engine.py times; the median is in peers.json) on the first B points of the shuffled
-  query set (B = 4096 and 65536 in the table, more in the figure); the representation is built
-  before timing. torch methods (nerfgrad, NeRF sampling, the grid's trilinear lookup) use
-  ``--threads`` threads; cKDTree.query as many workers. A (method, B) whose single call is
-  estimated (from its rate at the next smaller B) above a cap (60 s; 5 s with --quick) is not
-  run, and the table says so with the estimate.
-- memory of the representation, bytes: nerfgrad = the tensors of geometry.safetensors; NeRF
-  sampling = the density path's parameters (point layers + alpha layer, float32) + the packed
-  occupancy grid bits (colour layers not counted); kd-tree = points (float64) + index
-  permutation (int64) + 72 bytes per tree node (scipy's ckdtreenode; matches pickle within 0.1%);
-  ESDF grid = R^3 float32 distances (no weights, colours or block hashing counted).
-- distance MAE against the ground-truth ESDF (PointCloudTruth.signed_distance) on all queries:
-  *clipped* = both clipped to [r_lo, r_hi] (occupancy/evaluate.distance_metrics, the headline,
-  comparable across methods), *band* = only points whose true ESDF lies in [r_lo, r_hi], no
-  clipping, and *unclipped* = all points, raw values.
-- gradient: median cosine between the method's gradient and the true unit ESDF gradient on the
-  near queries (0 < ESDF <= near); a zero gradient counts as cosine 0 (evaluate.cosine_stats).
-
-The service part reuses bench/rest.py's `Server` (`nerfgrad serve` in a subprocess, REST and
-gRPC in one process) and bench/rest.py's REST load generator, and drives gRPC with the asyncio
+The service part runs `nerfgrad serve` in a subprocess (nerfgrad.testing.serve_process, REST and
+gRPC in one process), drives REST with bench.http1's load generator and gRPC with the asyncio
 client: C closed-loop clients, each sending one gradient request of ``--service-points`` points
 at a time, batching on and off. Client and server share the machine's cores.
 """
@@ -72,314 +23,52 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
-import os
-import platform
-import shlex
-import subprocess
 import sys
 import tempfile
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable
 
-HERE = Path(__file__).resolve().parent
-ROOT = HERE.parent
+import numpy as np
+import torch
+from tqdm import tqdm
 
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-from scipy import ndimage  # noqa: E402
-from scipy.spatial import cKDTree  # noqa: E402
-from tqdm import tqdm  # noqa: E402
-
-from nerfgrad.build.evaluate import cosine_stats, distance_metrics, near_points, uniform_points  # noqa: E402
-from nerfgrad.build.groundtruth import GroundTruth  # noqa: E402
-from nerfgrad.build.nerf.render import OccupancyGrid  # noqa: E402
-from nerfgrad.engine import Engine  # noqa: E402
-from nerfgrad.model.config import (
-    Normalisation,  # noqa: E402
-    RadiusRange,  # noqa: E402
+from bench import http1
+from bench.harness import (
+    ROOT,
+    add_bake_options,
+    bake_work_dir,
+    closed_loop,
+    command,
+    git_commit,
+    load_snapshot,
+    machine_line,
+    stamp,
+    time_calls,
+    write_json,
 )
-from nerfgrad.model.nerf import NeRF  # noqa: E402
-
-#: ``points (N,3) float32 -> (distance or cost (N,), gradient (N,3))``, numpy float32 out.
-Query = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
-
-STENCILS = (6, 26, 125, 500)
-KDTREE_NODE_BYTES = 72  # sizeof(ckdtreenode): 9 x 8-byte fields
-
-
-@dataclass
-class Method:
-    """One peer: a query function, whether its first output is a metric distance, its memory."""
-
-    name: str
-    family: str  # nerfgrad | sampling | kdtree | grid
-    query: Query
-    memory_bytes: int
-    memory_note: str
-    has_distance: bool = True
-    build_s: float = 0.0
-    note: str = ""
-    extra: dict = field(default_factory=dict)
-
-
-# --- 1. nerfgrad ------------------------------------------------------------------------------
-
-def nerfgrad_method(engine: Engine, method: str, served: bool) -> Method:
-    from safetensors.torch import load_file
-
-    from nerfgrad.scene import WEIGHTS
-
-    tensors = load_file(str(engine.scene.path / WEIGHTS))
-    mem = sum(t.numel() * t.element_size() for t in tensors.values())
-
-    def q(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        d, g = engine.gradient(x, method)
-        return d.numpy(), g.numpy()
-
-    s = engine.scene
-    how = ("1 forward + 1 backward" if method == "logit"
-           else f"trunk + {s.distance.bisection_steps} head passes + 1 forward + 1 backward")
-    return Method(f"nerfgrad {method}" + (" (served)" if served else ""), "nerfgrad", q, mem,
-                  f"{len(tensors)} tensors of {WEIGHTS} (float32)", note=f"k={s.k}, {how}",
-                  extra={"method": method, "served": served})
-
-
-# --- 2. NeRF sampling -------------------------------------------------------------------------
-
-def nerf_density(model: NeRF, grid: OccupancyGrid) -> Callable[[torch.Tensor], torch.Tensor]:
-    """sigma(x) = relu(model.density(x)) inside the occupancy grid, 0 outside (the NeRF's definition)."""
-
-    @torch.no_grad()
-    def sigma(p: torch.Tensor) -> torch.Tensor:
-        out = torch.zeros(p.shape[0], dtype=torch.float32)
-        live = grid.lookup(p).nonzero().squeeze(-1)
-        sigma.asked += p.shape[0]  # type: ignore[attr-defined]
-        sigma.live += live.numel()  # type: ignore[attr-defined]
-        if live.numel():
-            out[live] = torch.relu(model.density(p[live]))
-        return out
-    sigma.asked = sigma.live = 0  # type: ignore[attr-defined]  # how many stencil points reach the MLP
-    return sigma
-
-
-def nerf_density_bytes(model: NeRF, grid: OccupancyGrid) -> int:
-    params = [p for n, p in model.named_parameters() if n.startswith(("pts_linears.", "alpha_linear."))]
-    return sum(p.numel() * p.element_size() for p in params) + (grid.res ** 3 + 7) // 8
-
-
-def stencil(s: int, radius: float, seed: int = 0) -> np.ndarray:
-    """(S,3) offsets, world units: 6 = +-axes, 26 = 3^3 minus centre, 125 = 5^3, 500 = random ball."""
-    if s == 6:
-        o = np.concatenate((np.eye(3), -np.eye(3)))
-    elif s in (26, 125):
-        t = np.linspace(-1.0, 1.0, 3 if s == 26 else 5)
-        o = np.stack(np.meshgrid(t, t, t, indexing="ij"), -1).reshape(-1, 3)
-        if s == 26:
-            o = o[np.abs(o).sum(-1) > 0]
-    elif s == 500:
-        rng = np.random.default_rng(seed)
-        v = rng.normal(size=(s, 3))
-        o = v / np.linalg.norm(v, axis=-1, keepdims=True) * rng.uniform(0, 1, (s, 1)) ** (1 / 3)
-    else:
-        raise ValueError(f"no stencil with {s} points (have {STENCILS})")
-    assert len(o) == s
-    return radius * o
-
-
-def sampling_query(density: Callable[[torch.Tensor], torch.Tensor], offsets: np.ndarray,
-                   chunk_points: int = 65536) -> Query:
-    """Cost mean_s sigma(x + o_s) and the least-squares distance gradient -grad sigma (see the module doc)."""
-    o = torch.as_tensor(offsets, dtype=torch.float32)
-    s = o.shape[0]
-    solve = torch.linalg.inv(o.T @ o)  # (3,3); the stencils are full rank
-    per = max(1, chunk_points // s)
-
-    def q(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        xt = torch.as_tensor(x, dtype=torch.float32)
-        cost = torch.empty(xt.shape[0])
-        grad = torch.empty(xt.shape[0], 3)
-        for i in range(0, xt.shape[0], per):
-            xc = xt[i:i + per]
-            sig = density((xc[:, None, :] + o).reshape(-1, 3)).view(-1, s)
-            cost[i:i + per] = sig.mean(1)
-            grad[i:i + per] = -((sig - sig.mean(1, keepdim=True)) @ o) @ solve
-        return cost.numpy(), grad.numpy()
-    return q
-
-
-def sampling_method(density, model_bytes: int, s: int, radius: float, seed: int) -> Method:
-    return Method(f"NeRF sampling S={s}", "sampling", sampling_query(density, stencil(s, radius, seed)), model_bytes,
-                  "NeRF density layers (float32) + occupancy grid bits", has_distance=False,
-                  note=f"rho={radius:g}; cost, not a distance", extra={"S": s, "rho": radius})
-
-
-# --- 3. kd-tree -------------------------------------------------------------------------------
-
-def kdtree_bytes(tree: cKDTree) -> int:
-    return int(tree.data.nbytes + tree.indices.nbytes + tree.size * KDTREE_NODE_BYTES)
-
-
-def kdtree_method(points: np.ndarray, name: str, workers: int) -> Method:
-    t = time.perf_counter()
-    tree = cKDTree(np.asarray(points, dtype=np.float64))
-    build = time.perf_counter() - t
-
-    def q(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        d, i = tree.query(np.asarray(x, dtype=np.float64), workers=workers)
-        g = (x - tree.data[i]) / np.maximum(d, 1e-12)[:, None]
-        return d.astype(np.float32), g.astype(np.float32)
-
-    return Method(name, "kdtree", q, kdtree_bytes(tree), f"{len(points)} points float64 + index int64 + "
-                  f"{tree.size} nodes x {KDTREE_NODE_BYTES} B", build_s=build, note="unsigned",
-                  extra={"points": int(len(points))})
-
-
-# --- 4. dense ESDF grid -----------------------------------------------------------------------
-
-def occupancy_at(index: np.ndarray, src_res: int, res: int) -> np.ndarray:
-    """A (res,)^3 boolean grid from occupied cells ``index`` (M,3) of a src_res^3 grid over the same box.
-
-    res < src_res: a voxel is occupied if an occupied source cell centre falls in it (how a
-    voxel map integrates points). res >= src_res: if the source cell under its centre is occupied.
-    """
-    occ = np.zeros((res,) * 3, dtype=bool)
-    if res < src_res:
-        j = ((2 * index.astype(np.int64) + 1) * res) // (2 * src_res)
-        occ[j[:, 0], j[:, 1], j[:, 2]] = True
-        return occ
-    src = np.zeros((src_res,) * 3, dtype=bool)
-    src[index[:, 0], index[:, 1], index[:, 2]] = True
-    m = ((2 * np.arange(res) + 1) * src_res) // (2 * res)
-    return src[np.ix_(m, m, m)]
-
-
-def signed_edt(occ: np.ndarray, voxel: float) -> np.ndarray:
-    """Signed Euclidean distance at voxel centres, float32: + to the nearest occupied centre outside,
-    - to the nearest free centre inside (the ground truth's convention)."""
-    if not occ.any() or occ.all():
-        raise ValueError("the grid needs both occupied and free voxels")
-    out = ndimage.distance_transform_edt(~occ, sampling=voxel).astype(np.float32)
-    # inside distances only exist within the occupied bounding box (+1 voxel of free border)
-    sl = []
-    for ax in range(3):
-        hit = np.flatnonzero(occ.any(axis=tuple(a for a in range(3) if a != ax)))
-        sl.append(slice(max(hit[0] - 1, 0), min(hit[-1] + 2, occ.shape[ax])))
-    sub = tuple(sl)
-    out[sub] -= ndimage.distance_transform_edt(occ[sub], sampling=voxel).astype(np.float32)
-    return out
-
-
-class VoxelEsdf:
-    """Trilinear interpolation of voxel-centre values over [lo, hi]^3 and its exact gradient (torch)."""
-
-    def __init__(self, values: np.ndarray, lo: float, hi: float) -> None:
-        self.res = int(values.shape[0])
-        if values.shape != (self.res,) * 3 or self.res < 2:
-            raise ValueError(f"need a cubic grid of at least 2^3, got {values.shape}")
-        self.lo, self.voxel = float(lo), (float(hi) - float(lo)) / self.res
-        self.flat = torch.from_numpy(np.ascontiguousarray(values, dtype=np.float32).reshape(-1))
-
-    @property
-    def nbytes(self) -> int:
-        return self.flat.numel() * self.flat.element_size()
-
-    def __call__(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        r = self.res
-        u = torch.as_tensor(x, dtype=torch.float32) / self.voxel - (self.lo / self.voxel + 0.5)
-        uc = u.clamp(0, r - 1)
-        i0 = uc.floor().clamp(max=r - 2)
-        t = uc - i0
-        i0 = i0.long()
-        base = (i0[:, 0] * r + i0[:, 1]) * r + i0[:, 2]
-        sx, sy = r * r, r
-        f = self.flat
-        c000, c100, c010, c001 = f[base], f[base + sx], f[base + sy], f[base + 1]
-        c110, c101, c011, c111 = f[base + sx + sy], f[base + sx + 1], f[base + sy + 1], f[base + sx + sy + 1]
-        tx, ty, tz = t[:, 0], t[:, 1], t[:, 2]
-        d00, d10, d01, d11 = c100 - c000, c110 - c010, c101 - c001, c111 - c011  # along x
-        c00, c10, c01, c11 = c000 + tx * d00, c010 + tx * d10, c001 + tx * d01, c011 + tx * d11
-        c0, c1 = c00 + ty * (c10 - c00), c01 + ty * (c11 - c01)
-        d = c0 + tz * (c1 - c0)
-        gx = (1 - tz) * ((1 - ty) * d00 + ty * d10) + tz * ((1 - ty) * d01 + ty * d11)
-        gy = (1 - tz) * (c10 - c00) + tz * (c11 - c01)
-        gz = c1 - c0
-        g = torch.stack((gx, gy, gz), -1) / self.voxel
-        g = torch.where(u == uc, g, torch.zeros_like(g))  # held constant beyond the outer centres
-        return d.numpy(), g.numpy()
-
-
-def grid_method(index: np.ndarray, src_res: int, lo: float, hi: float, res: int, extra_row: bool) -> Method:
-    t = time.perf_counter()
-    field_ = VoxelEsdf(signed_edt(occupancy_at(index, src_res, res), (hi - lo) / res), lo, hi)
-    build = time.perf_counter() - t
-    return Method(f"ESDF grid {res}^3", "grid", field_, field_.nbytes, f"{res}^3 float32", build_s=build,
-                  note=f"voxel {field_.voxel:.4f}; trilinear" + ("; extra row" if extra_row else ""),
-                  extra={"res": res})
-
+from nerfgrad.build.evaluate import cosine_stats
+from nerfgrad.engine import Engine
+from nerfgrad.evaluation import peers as baselines
+from nerfgrad.evaluation.peers import (
+    STENCILS,
+    Method,
+    QuerySet,
+    accuracy,
+    chunked,
+    grid_method,
+    kdtree_method,
+    nerf_density,
+    nerf_density_bytes,
+    nerfgrad_method,
+    sampling_method,
+    sampling_query,
+    stencil,
+)
+from nerfgrad.testing import serve_process
 
 # --- measurement ------------------------------------------------------------------------------
-
-@dataclass(frozen=True)
-class QuerySet:
-    """The seeded queries: ``uniform`` in the box, then ``near`` (0 < ESDF <= near), with their truth."""
-
-    x: np.ndarray  # (U + N, 3) float32
-    esdf: np.ndarray  # (U + N,)
-    n_uniform: int
-    near_grad: np.ndarray  # (N, 3) unit ESDF gradient at the near points
-    order: np.ndarray  # a fixed shuffle of all points: batches for timing are x[order[:B]]
-
-    @property
-    def near_x(self) -> np.ndarray:
-        return self.x[self.n_uniform:]
-
-    @staticmethod
-    def draw(truth: GroundTruth, norm: Normalisation, n_uniform: int, n_near: int, near: float, seed: int) -> "QuerySet":
-        xu = uniform_points(norm, n_uniform, seed=seed)
-        xn = near_points(truth, norm, n_near, near, seed=seed + 1)
-        x = np.concatenate((xu, xn)).astype(np.float32)
-        x64 = x.astype(np.float64)  # the truth of exactly the float32 points the methods see
-        return QuerySet(x=x, esdf=truth.signed_distance(x64), n_uniform=n_uniform,
-                        near_grad=truth.signed_distance_gradient(x64[n_uniform:]),
-                        order=np.random.default_rng(seed + 2).permutation(len(x)))
-
-    def batch(self, b: int) -> np.ndarray:
-        return np.ascontiguousarray(self.x[self.order[:b]])
-
-
-def chunked(q: Query, x: np.ndarray, chunk: int = 65536) -> tuple[np.ndarray, np.ndarray]:
-    ds, gs = zip(*(q(x[i:i + chunk]) for i in range(0, len(x), chunk)))
-    return np.concatenate(ds).astype(np.float64), np.concatenate(gs).astype(np.float64)
-
-
-def accuracy(m: Method, qs: QuerySet, rr: RadiusRange, grad_n: int | None) -> dict:
-    """Distance MAE (clipped / band / unclipped, all queries) and gradient cosine (near queries)."""
-    out: dict = {}
-    if m.has_distance:
-        d, _ = chunked(m.query, qs.x)
-        dm = distance_metrics(d, qs.esdf, rr)
-        out["mae_clipped"], out["mae_band"], out["band_fraction"] = dm["mae_world_clipped"], dm["mae_world_band"], dm["band_fraction"]
-        out["mae_unclipped"] = float(np.abs(d - qs.esdf).mean())
-        u = qs.n_uniform
-        out["mae_clipped_uniform"] = distance_metrics(d[:u], qs.esdf[:u], rr)["mae_world_clipped"]
-        out["mae_clipped_near"] = distance_metrics(d[u:], qs.esdf[u:], rr)["mae_world_clipped"]
-    n = len(qs.near_x) if grad_n is None else min(grad_n, len(qs.near_x))
-    _, g = chunked(m.query, qs.near_x[:n])
-    out["cosine"] = cosine_stats(g, qs.near_grad[:n])
-    out["zero_gradient_fraction"] = float((np.abs(g).sum(-1) == 0).mean())
-    return out
-
-
-def time_calls(q: Query, x: np.ndarray, min_time: float, max_calls: int) -> list[float]:
-    ts: list[float] = []
-    while not ts or (sum(ts) < min_time and len(ts) < max_calls):
-        t = time.perf_counter()
-        q(x)
-        ts.append(time.perf_counter() - t)
-    return ts
-
 
 def throughput(m: Method, qs: QuerySet, batches: list[int], min_time: float, max_calls: int, cap_s: float,
                bar: tqdm) -> dict[int, dict]:
@@ -396,47 +85,26 @@ def throughput(m: Method, qs: QuerySet, batches: list[int], min_time: float, max
             continue
         if est < 2.0:
             m.query(x)  # warm at this size (allocator growth); too dear for the slow ones
-        ts = time_calls(m.query, x, min_time, max_calls)
+        ts = time_calls(lambda: m.query(x), seconds=min_time, max_calls=max_calls, warmup=0)
         rate = b / min(ts)  # best of the calls: other jobs on a shared machine only ever add time
-        out[b] = {"points_per_s": rate, "best_call_s": min(ts), "median_call_s": float(np.median(ts)), "calls": len(ts)}
+        out[b] = {"points_per_s": rate, "best_call_s": float(min(ts)), "median_call_s": float(np.median(ts)),
+                  "calls": len(ts)}
         bar.update()
     return out
 
 
 # --- service ----------------------------------------------------------------------------------
 
-async def closed_loop(call: Callable[[int], object], clients: int, seconds: float) -> dict:
-    """``clients`` tasks, each awaiting ``call(i)`` back to back for ``seconds``; the same record as
-    bench/rest.py's ``_load`` (which drives REST here: raw HTTP/1.1, cheaper than any client library)."""
-    lat: list[float] = []
-    t_end = time.perf_counter() + seconds
-
-    async def worker(i: int) -> None:
-        await call(i)  # warm the channel
-        while time.perf_counter() < t_end:
-            t0 = time.perf_counter()
-            await call(i)
-            lat.append(time.perf_counter() - t0)
-
-    t0 = time.perf_counter()
-    await asyncio.gather(*(worker(i) for i in range(clients)))
-    wall = time.perf_counter() - t0
-    a = np.sort(np.array(lat))
-    return {"clients": clients, "requests": len(a), "errors": 0, "rps": len(a) / wall,
-            "p50_ms": 1e3 * float(a[len(a) // 2]), "p99_ms": 1e3 * float(a[min(len(a) - 1, int(0.99 * len(a)))])}
-
-
 def service_bench(scenes: Path, scene: str, qs: QuerySet, levels: list[int], seconds: float, points: int,
                   threads: int) -> dict:
-    """points/s against concurrent clients: REST (bench/rest.py's load generator) and gRPC (unary
-    Gradient through nerfgrad_client.AsyncGrpcClient), batching on and off, one server each
-    (bench/rest.py's Server, which serves both protocols)."""
-    import rest  # bench/rest.py: this folder is sys.path[0] when peers.py runs as a script
-
+    """points/s against concurrent clients: REST (bench.http1's load generator: raw HTTP/1.1,
+    cheaper than any client library) and gRPC (unary Gradient through
+    nerfgrad_client.AsyncGrpcClient, harness.closed_loop), batching on and off, one server each
+    (`nerfgrad serve`, which serves both protocols)."""
     from nerfgrad_client import AsyncGrpcClient
 
     pts = qs.near_x[np.random.default_rng(99).integers(0, len(qs.near_x), points)].astype(np.float64)
-    req = rest._request("POST", f"/scenes/{scene}/gradient", json.dumps({"points": pts.tolist()}).encode(),
+    req = http1.request("POST", f"/scenes/{scene}/gradient", json.dumps({"points": pts.tolist()}).encode(),
                         {"Content-Type": "application/json"})
 
     async def grpc_levels(target: str, bar: tqdm) -> dict:
@@ -450,10 +118,10 @@ def service_bench(scenes: Path, scene: str, qs: QuerySet, levels: list[int], sec
     res: dict = {"points_per_request": points, "duration_s": seconds, "server_threads": threads}
     with tqdm(total=4 * len(levels), desc="service (REST + gRPC, batching on/off)") as bar:
         for label, extra in (("batching on", []), ("batching off", ["--no-batching"])):
-            with rest.Server(scenes, ["--threads", str(threads), *extra]) as srv:
-                res[label] = {"REST": {}, "gRPC": asyncio.run(grpc_levels(f"127.0.0.1:{srv.grpc}", bar))}
+            with serve_process(scenes, ["--threads", str(threads), *extra]) as srv:
+                res[label] = {"REST": {}, "gRPC": asyncio.run(grpc_levels(srv.grpc_target, bar))}
                 for c in levels:
-                    res[label]["REST"][c] = asyncio.run(rest._load(srv.port, req, c, seconds))
+                    res[label]["REST"][c] = asyncio.run(http1.load(srv.port, req, c, seconds))
                     bar.update()
                 for proto in ("REST", "gRPC"):
                     for r in res[label][proto].values():
@@ -654,7 +322,7 @@ def write_figures(res: dict, out: Path) -> list[str]:
 
 def write_report(res: dict, out: Path) -> Path:
     out.mkdir(parents=True, exist_ok=True)
-    figs = write_figures(res, out)
+    write_figures(res, out)
     b_lo, b_hi = sorted(res["table_batches"])[:2] if len(res["table_batches"]) > 1 else (res["table_batches"][0],) * 2
     rr = res["radius_range_world"]
     lines = [
@@ -724,7 +392,7 @@ def write_report(res: dict, out: Path) -> Path:
                   f"Through the service: `nerfgrad serve` (REST and gRPC in one process, {svc['server_threads']} torch "
                   f"thread(s)), C closed-loop clients in this process, each sending one `gradient` request of "
                   f"{svc['points_per_request']} point(s) at a time for {svc['duration_s']:g} s per level, the scene's "
-                  "default method. REST: bench/rest.py's raw HTTP/1.1 load generator (JSON bodies); gRPC: unary "
+                  "default method. REST: bench.http1's raw HTTP/1.1 load generator (JSON bodies); gRPC: unary "
                   "Gradient through nerfgrad_client.AsyncGrpcClient on one channel. Client and server share the "
                   "machine's cores.", "",
                   "| protocol | batching | " + " | ".join(f"C={c}" for c in svc["levels"]) + " |",
@@ -735,12 +403,14 @@ def write_report(res: dict, out: Path) -> Path:
                 lines.append(f"| {proto} | {label.split()[1]} | " + " | ".join(
                     f"{lv[str(c)]['points_per_s']:,.0f} pts/s, p50 {lv[str(c)]['p50_ms']:.1f} ms" for c in svc["levels"]) + " |")
         lines.append("")
-    how = "The methods," + (__doc__ or "").split("The methods,", 1)[-1]
-    lines += ["## How each number is made", "", "(bench/peers.py's docstring.)", "", how.strip(), "",
+    how = "The methods," + (baselines.__doc__ or "").split("The methods,", 1)[-1]
+    service = "The service part" + (__doc__ or "").split("The service part", 1)[-1]
+    lines += ["## How each number is made", "", "(nerfgrad.evaluation.peers' and bench.peers' docstrings.)", "",
+              how.strip(), "", service.strip(), "",
               "## Left out", ""] + [f"- {s}" for s in res["left_out"]] + [""]
     path = out / "peers.md"
     path.write_text("\n".join(lines))
-    (out / "peers.json").write_text(json.dumps(res, indent=2) + "\n")
+    write_json(out / "peers.json", res)
     return path
 
 
@@ -782,7 +452,7 @@ def run(cfg: Config, engine: Engine, density: Callable[[torch.Tensor], torch.Ten
     occupied cells (M,3) of the bake's ``bake_res``^3 grid over [lo, hi]^3, ``density`` the NeRF's
     sigma (world points in), ``service`` (scenes dir, scene, points per request, server threads) or None.
     """
-    before = _others()
+    before = load_snapshot()
     rr = engine.scene.radius_range
     served = engine.scene.distance.method
     methods = [nerfgrad_method(engine, m, m == served) for m in ("logit", "bisection")]
@@ -839,14 +509,15 @@ def run(cfg: Config, engine: Engine, density: Callable[[torch.Tensor], torch.Ten
         left_out.append(f"(method, batch) pairs whose single call was estimated above {cfg.cap_s:g} s "
                         "(from the method's rate at the next smaller batch) were not timed; the table says so.")
     res = {
-        "machine": _machine(), "threads": threads, "seed": cfg.seed, "load": {"start": before, "end": _others()},
+        "machine": machine_line(), "threads": threads, "seed": cfg.seed,
+        "load": {"start": before, "end": load_snapshot()},
         "config": {k: list(v) if isinstance(v, tuple) else v for k, v in cfg.__dict__.items()},
         "n_uniform": qs.n_uniform, "n_near": len(qs.near_x), "near": cfg.near,
         "radius_range_world": [rr.lo, rr.hi], "band_fraction": float(((qs.esdf >= rr.lo) & (qs.esdf <= rr.hi)).mean()),
         "truth_points": int(len(truth.points)), "stencil_radius": cfg.stencil_radius,
         "stencil_radius_sweep": sweep, "sweep_n": n_sw, "table_batches": list(cfg.table_batches),
         "methods": rows, "service": svc, "left_out": left_out, "wall_s": 0.0,
-        "git_commit": subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, cwd=ROOT).stdout.strip(),
+        "git_commit": git_commit(),
         **info,
     }
     res = json.loads(json.dumps(res))  # exactly what peers.json holds (int keys become strings)
@@ -855,46 +526,17 @@ def run(cfg: Config, engine: Engine, density: Callable[[torch.Tensor], torch.Ten
     return res
 
 
-def _others() -> dict:
-    """Load average and the other processes using CPU right now: timings on a shared machine need them."""
-    busy = []
-    try:
-        ps = subprocess.run(["ps", "-eo", "pid=,pcpu=,args=", "--sort=-pcpu"], capture_output=True, text=True,
-                            timeout=5).stdout.splitlines()
-        for line in ps[:12]:
-            pid, cpu, cmd = line.split(None, 2)
-            if int(pid) != os.getpid() and float(cpu) >= 10:
-                busy.append(f"{' '.join(cmd.split()[:6])[:90]} ({float(cpu):.0f}% CPU)")
-    except (OSError, ValueError, subprocess.SubprocessError):
-        pass
-    return {"loadavg_1m": round(os.getloadavg()[0], 2), "busy": busy[:4]}
-
-
-def _machine() -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return f"{platform.node()}, {cpu}, {os.cpu_count()} CPUs, Python {platform.python_version()}, torch {torch.__version__}"
-
-
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--scenes", type=Path, default=ROOT / "scenes")
-    ap.add_argument("--scene", default="lego")
+    add_bake_options(ap)
     ap.add_argument("--nerf", type=Path, default=None, help="NeRF artifact (default <scenes>/<scene>/nerf)")
-    ap.add_argument("--work", type=Path, default=None, help="the bake's work dir (default runs/bake-<scene>)")
     ap.add_argument("--out", type=Path, default=None, help="report dir (default reports/; --quick: a temp dir)")
     ap.add_argument("--quick", action="store_true", help="smoke run: small sets, coarse grids, short service run")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--stencil-radius", type=float, default=None, help="rho of the sampling stencils, world units")
     ap.add_argument("--service-points", type=int, default=1, help="points per gradient request through the service")
     ap.add_argument("--service-threads", type=int, default=1,
-                    help="server torch threads (default 1, as bench/rest.py: the clients need the other core)")
+                    help="server torch threads (default 1, as bench.rest: the clients need the other core)")
     ap.add_argument("--no-service", action="store_true", help="skip the REST/gRPC part")
     ap.add_argument("--from-json", type=Path, default=None,
                     help="only rewrite the report and figures from a previous run's peers.json")
@@ -919,7 +561,7 @@ def main(argv: list[str] | None = None) -> int:
 
     scene = load_scene(args.scenes, args.scene)
     nerf_dir = args.nerf or args.scenes / args.scene / "nerf"
-    work = args.work or ROOT / "runs" / f"bake-{args.scene}"
+    work = bake_work_dir(args)
     out = args.out or (Path(tempfile.gettempdir()) / "nerfgrad-peers-quick" if args.quick else ROOT / "reports")
     if not (work / BAKE_FILE).is_file():
         raise SystemExit(f"{work}: no finished bake here ({BAKE_FILE} missing); pass --work, the work dir of the bake "
@@ -940,11 +582,12 @@ def main(argv: list[str] | None = None) -> int:
     engine = Engine(scene)
     engine.warm_up()
     model, grid, _, _ = load_nerf(nerf_dir)
-    cmd = ".venv/bin/python bench/peers.py" + ("" if not (argv or sys.argv[1:]) else " " + shlex.join(argv or sys.argv[1:]))
+    cmd = command("bench.peers", argv)
     res = run(cfg, engine, nerf_density(model, grid), nerf_density_bytes(model, grid), truth, qs, occ_index,
               baked.res, baked.lo, baked.hi, args.threads,
               service=None if args.no_service else (args.scenes, args.scene, args.service_points, args.service_threads),
-              info={"scene": args.scene, "command": cmd, "quick": args.quick, "work": str(work), "threshold": float(th["chosen"]), "bake_res": baked.res})
+              info={"scene": args.scene, "command": cmd, "quick": args.quick, "work": str(work),
+                    "threshold": float(th["chosen"]), "bake_res": baked.res, "stamp": stamp("bench.peers", argv)})
     res["wall_s"] = time.time() - t_all
     path = write_report(res, out)
     print(f"[peers] wrote {path} ({res['wall_s']:.0f} s)")

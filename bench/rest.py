@@ -9,14 +9,15 @@ period; and the latency floor:
 the same load against a zero-work ASGI app under uvicorn and a zero-work FastAPI route that
 parses nerfgrad's request model, each in its own process. What the floor costs no service can save.
 
-    .venv/bin/python bench/rest.py                  # scenes/lego if it has a scene.json, else --demo
-    .venv/bin/python bench/rest.py --demo           # the synthetic demo scene, built in seconds
-    .venv/bin/python bench/rest.py --seconds 5 --out bench/rest.json
-    .venv/bin/python bench/rest.py --ab-a='--spin-us 0' --ab-b='' --seconds 2   # A/B, alternating windows
+    .venv/bin/python -m bench.rest                  # scenes/lego if it has a scene.json, else --demo
+    .venv/bin/python -m bench.rest --demo           # the synthetic demo scene, built in seconds
+    .venv/bin/python -m bench.rest --seconds 5 --json reports/bench/rest.json
+    .venv/bin/python -m bench.rest --ab-a='--spin-us 0' --ab-b='' --seconds 2   # A/B, alternating windows
 
-Each configuration runs the real server (`python -m nerfgrad serve`, a subprocess on free ports)
-and drives it from this process over keep-alive HTTP/1.1 connections with a minimal asyncio
-client (pre-encoded requests, no HTTP library), so that the client costs the server's 2 cores as
+Each configuration runs the real server (`python -m nerfgrad serve`, a subprocess on free ports:
+nerfgrad.testing.serve_process, the tests' launcher) and drives it from this process over
+keep-alive HTTP/1.1 connections with bench.http1's minimal asyncio client (pre-encoded requests,
+no HTTP library), so that the client costs the server's 2 cores as
 little as possible. Batching off is `--no-batching`: one request per engine call, through the
 same queue and worker thread. Targets (issue 2): single-point p50 < 2 ms; at 32 clients batching
 on >= 3x the requests/s of batching off. Not run in CI; say which machine and what else ran.
@@ -26,154 +27,55 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import json
-import os
 import platform
-import signal
-import socket
-import subprocess
 import sys
-import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
 
-from nerfgrad.scene import default_scenes_dir, list_scenes
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-class Server:
-    """`nerfgrad serve` in a subprocess on free ports (REST ``port``, gRPC ``grpc``) until the
-    context ends (SIGTERM, graceful). The one server launcher of bench/."""
-
-    def __init__(self, scenes: Path, extra: list[str]) -> None:
-        self.port, self.grpc = _free_port(), _free_port()
-        self.cmd = [sys.executable, "-m", "nerfgrad", "serve", "--scenes", str(scenes), "--http-port", str(self.port),
-                    "--grpc-port", str(self.grpc), "--log-level", "warning", *extra]
-
-    def __enter__(self) -> "Server":
-        self.proc = subprocess.Popen(self.cmd, env={**os.environ, "PYTHONUNBUFFERED": "1"})
-        deadline = time.monotonic() + 180
-        while time.monotonic() < deadline:
-            if self.proc.poll() is not None:
-                raise SystemExit(f"server exited with {self.proc.returncode}")
-            try:
-                status, _, _ = asyncio.run(_once(self.port, _request("GET", "/readyz", b"")))
-                if status == 200:
-                    return self
-            except OSError:
-                pass
-            time.sleep(0.3)
-        raise SystemExit("server not ready")
-
-    def __exit__(self, *exc) -> None:
-        self.proc.send_signal(signal.SIGTERM)
-        try:
-            self.proc.wait(timeout=60)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-
-
-def _request(method: str, path: str, body: bytes, headers: dict[str, str] | None = None) -> bytes:
-    head = [f"{method} {path} HTTP/1.1", "Host: 127.0.0.1", f"Content-Length: {len(body)}"]
-    head += [f"{k}: {v}" for k, v in (headers or {}).items()]
-    return ("\r\n".join(head) + "\r\n\r\n").encode() + body
-
-
-async def _roundtrip(reader: asyncio.StreamReader, writer: asyncio.StreamWriter, req: bytes) -> tuple[int, dict, bytes]:
-    writer.write(req)
-    head = await reader.readuntil(b"\r\n\r\n")
-    lines = head.decode("latin-1").split("\r\n")
-    status = int(lines[0].split()[1])
-    headers = {k.lower(): v.strip() for k, _, v in (ln.partition(":") for ln in lines[1:] if ln)}
-    body = await reader.readexactly(int(headers.get("content-length", 0)))
-    return status, headers, body
-
-
-async def _once(port: int, req: bytes) -> tuple[int, dict, bytes]:
-    reader, writer = await asyncio.open_connection("127.0.0.1", port)
-    try:
-        return await _roundtrip(reader, writer, req)
-    finally:
-        writer.close()
-
-
-async def _load(port: int, req: bytes, clients: int, seconds: float, warmup: float = 1.0) -> dict:
-    """``clients`` connections, each sending ``req`` back to back for ``warmup`` seconds (not
-    measured: the first second after a server starts was sometimes 20% slower here) and then for
-    ``seconds`` (measured)."""
-    lat: list[float] = []
-    errors = 0
-    t_start = time.perf_counter() + warmup
-    t_end = t_start + seconds
-
-    async def client() -> None:
-        nonlocal errors
-        reader, writer = await asyncio.open_connection("127.0.0.1", port)
-        try:
-            await _roundtrip(reader, writer, req)  # warm the connection
-            while time.perf_counter() < t_end:
-                t0 = time.perf_counter()
-                status, _, _ = await _roundtrip(reader, writer, req)
-                if t0 >= t_start:
-                    lat.append(time.perf_counter() - t0)
-                    errors += status != 200
-        finally:
-            writer.close()
-
-    await asyncio.gather(*(client() for _ in range(clients)))
-    wall = max(time.perf_counter() - t_start, 1e-9)
-    a = np.sort(np.array(lat))
-    return {"clients": clients, "requests": len(a), "errors": errors, "rps": len(a) / wall,
-            "p50_ms": 1e3 * float(a[len(a) // 2]), "p99_ms": 1e3 * float(a[min(len(a) - 1, int(0.99 * len(a)))])}
+from bench import http1
+from bench.harness import (
+    ROOT,
+    add_json_option,
+    add_scene_options,
+    atime_calls,
+    bench_scene,
+    paced,
+    paper_shape,
+    time_calls,
+    write_json,
+)
+from nerfgrad.testing import ServerProcess, free_port, serve_process
 
 
 async def _paced(port: int, req: bytes, hz: float, seconds: float) -> dict:
-    """One client sending ``req`` at ``hz`` (a control loop: wait for the answer, then sleep
-    until the next tick), after 1 s of unmeasured warm-up; p50/p99 of the round trip."""
-    reader, writer = await asyncio.open_connection("127.0.0.1", port)
-    lat: list[float] = []
+    """One client sending ``req`` at ``hz`` on one keep-alive connection (harness.paced)."""
+    conn = await http1.connect(port)
     try:
-        t_start = time.perf_counter() + 1.0
-        t_next = time.perf_counter()
-        while t_next < t_start + seconds:
-            t0 = time.perf_counter()
-            await _roundtrip(reader, writer, req)
-            if t0 >= t_start:
-                lat.append(time.perf_counter() - t0)
-            t_next += 1.0 / hz
-            await asyncio.sleep(max(0.0, t_next - time.perf_counter()))
+        return await paced(lambda: http1.roundtrip(conn, req), hz, seconds)
     finally:
-        writer.close()
-    a = np.sort(np.array(lat))
-    return {"hz": hz, "requests": len(a), "p50_ms": 1e3 * float(a[len(a) // 2]),
-            "p99_ms": 1e3 * float(a[min(len(a) - 1, int(0.99 * len(a)))])}
+        conn[1].close()
 
 
 async def _big(port: int, reqs: dict[str, bytes], reps: int) -> dict:
+    """Each request ``reps`` times after one untimed: the best time, and the bytes each way."""
     out = {}
-    reader, writer = await asyncio.open_connection("127.0.0.1", port)
+    conn = await http1.connect(port)
     try:
         for name, req in reqs.items():
-            await _roundtrip(reader, writer, req)
-            ts, size = [], 0
-            for _ in range(reps):
-                t0 = time.perf_counter()
-                status, _, body = await _roundtrip(reader, writer, req)
-                ts.append(time.perf_counter() - t0)
-                assert status == 200, body[:300]
-                size = len(body)
+            size = [0]
+
+            def check(r: tuple[int, dict, bytes]) -> None:
+                assert r[0] == 200, r[2][:300]
+                size[0] = len(r[2])
+            ts = await atime_calls(lambda: http1.roundtrip(conn, req), reps, warmup=1, check=check)
             # the best of the repetitions: the engine's share is the same for both encodings, and
             # other jobs on a shared machine only ever add time
-            out[name] = {"ms": 1e3 * float(np.min(ts)), "request_bytes": len(req), "response_bytes": size}
+            out[name] = {"ms": 1e3 * float(np.min(ts)), "request_bytes": len(req), "response_bytes": size[0]}
     finally:
-        writer.close()
+        conn[1].close()
     return out
 
 
@@ -181,7 +83,7 @@ async def _big(port: int, reqs: dict[str, bytes], reps: int) -> dict:
 FLOOR_BODY = b'{"distance":[0.12345679],"gradient":[[0.12345679,-0.9876543,0.01234568]]}'
 
 
-def _floor_app(kind: str):
+def floor_app(kind: str):
     """A zero-work HTTP server for the latency floor: ``asgi`` answers every request with
     FLOOR_BODY from a bare ASGI callable; ``fastapi`` routes POST /scenes/{scene}/gradient in
     FastAPI and parses the body with nerfgrad's own GradientRequest model, then answers the same."""
@@ -215,17 +117,16 @@ def _floor_app(kind: str):
     return api
 
 
-class FloorServer(Server):
-    """uvicorn serving :func:`_floor_app` in a subprocess, started and stopped like :class:`Server`."""
-
-    def __init__(self, kind: str) -> None:
-        self.port = _free_port()
-        self.cmd = [sys.executable, __file__, "--floor-server", kind, str(self.port)]
+def floor_server(kind: str) -> ServerProcess:
+    """uvicorn serving :func:`floor_app` in a subprocess (this module's hidden --floor-server),
+    started and stopped as `nerfgrad serve` is; both floor apps answer the GET /readyz probe."""
+    port = free_port()
+    return ServerProcess([sys.executable, "-m", "bench.rest", "--floor-server", kind, str(port)], port, cwd=ROOT)
 
 
 def _gc_metrics(port: int) -> dict[str, float]:
     """The server's nerfgrad_gc_pause_seconds totals (count, seconds), all generations."""
-    _, _, body = asyncio.run(_once(port, _request("GET", "/metrics", b"")))
+    _, _, body = asyncio.run(http1.once(port, http1.request("GET", "/metrics")))
     out = {"count": 0.0, "sum": 0.0, "over_10ms": 0.0}
     for line in body.decode().splitlines():
         if line.startswith("nerfgrad_gc_pause_seconds_count"):
@@ -259,12 +160,7 @@ def _gc_pauses(scenes: Path) -> dict[str, float]:
     service = asyncio.run(build())
 
     def full() -> float:
-        ts = []
-        for _ in range(3):
-            t0 = time.perf_counter()
-            gc.collect()
-            ts.append(time.perf_counter() - t0)
-        return 1e3 * min(ts)
+        return 1e3 * float(time_calls(gc.collect, min_calls=3, warmup=0).min())
 
     before = full()
     frozen = freeze_heap()
@@ -276,16 +172,14 @@ def _gc_pauses(scenes: Path) -> dict[str, float]:
 
 def _ab(scenes: Path, req: bytes, a: argparse.Namespace) -> int:
     """--ab: both servers up at once, measured in turns, so slow drift of the machine hits both."""
-    import contextlib
-
     given = [a.ab_a or "", a.ab_b or ""]
     flags = [f.split() for f in given]
     p50: list[list[float]] = [[], []]
     with contextlib.ExitStack() as stack:
-        servers = [stack.enter_context(Server(scenes, ["--threads", str(a.threads), *f])) for f in flags]
+        servers = [stack.enter_context(serve_process(scenes, ["--threads", str(a.threads), *f])) for f in flags]
         for _ in range(a.rounds):
             for i, srv in enumerate(servers):
-                p50[i].append(asyncio.run(_load(srv.port, req, 1, a.seconds))["p50_ms"])
+                p50[i].append(asyncio.run(http1.load(srv.port, req, 1, a.seconds))["p50_ms"])
     for f, v in zip(given, p50):
         print(f"{f or '(defaults)'!r:40} p50 per round {' '.join(f'{x:.2f}' for x in v)} ms; median {np.median(v):.2f}")
     wins = sum(b < x for x, b in zip(*p50))
@@ -295,9 +189,7 @@ def _ab(scenes: Path, req: bytes, a: argparse.Namespace) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--scenes", type=Path, default=None)
-    ap.add_argument("--scene", default=None)
-    ap.add_argument("--demo", action="store_true")
+    add_scene_options(ap)
     ap.add_argument("--seconds", type=float, default=3.0, help="per load configuration")
     ap.add_argument("--big", type=int, default=50_000, help="points in the JSON-vs-binary request")
     ap.add_argument("--reps", type=int, default=5)
@@ -311,47 +203,38 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rounds", type=int, default=8, help="rounds of the A/B")
     ap.add_argument("--server-args", default="", help="more `nerfgrad serve` flags for the batching-on server, "
                                                       "e.g. '--max-wait-us 0'")
-    ap.add_argument("--out", type=Path, default=None)
+    add_json_option(ap)
     ap.add_argument("--floor-server", nargs=2, metavar=("KIND", "PORT"), default=None, help=argparse.SUPPRESS)
     a = ap.parse_args(argv)
     if a.floor_server:
         import uvicorn
 
-        uvicorn.run(_floor_app(a.floor_server[0]), host="127.0.0.1", port=int(a.floor_server[1]), log_level="warning",
+        uvicorn.run(floor_app(a.floor_server[0]), host="127.0.0.1", port=int(a.floor_server[1]), log_level="warning",
                     access_log=False)
         return 0
+    with bench_scene(a.scenes, a.scene, a.demo, **paper_shape()) as (scenes, name):
+        return _run(a, scenes, name, argv)
 
-    tmp = None
-    if a.demo or (a.scenes is None and not list_scenes(default_scenes_dir())):
-        from nerfgrad.build.demo import build_demo_scene
-        from nerfgrad.model.head import HeadConfig
 
-        tmp = tempfile.TemporaryDirectory()
-        scenes, name = Path(tmp.name), "demo"
-        # the paper's layer widths (as the Lego scene): NeRF W=128, L=10, head 16 + (128, 128)
-        build_demo_scene(scenes, name, width=128, pos_freqs=10, head=HeadConfig(radius_width=16, add_hidden=(128, 128)))
-    else:
-        scenes = a.scenes or default_scenes_dir()
-        name = a.scene or list_scenes(scenes)[0]
-
+def _run(a: argparse.Namespace, scenes: Path, name: str, argv: list[str] | None) -> int:
     one = json.dumps({"points": [[0.1, 0.2, 0.3]]}).encode()
-    single = _request("POST", f"/scenes/{name}/gradient", one, {"Content-Type": "application/json"})
+    single = http1.request("POST", f"/scenes/{name}/gradient", one, {"Content-Type": "application/json"})
     one_logit = json.dumps({"points": [[0.1, 0.2, 0.3]], "method": "logit"}).encode()
-    single_logit = _request("POST", f"/scenes/{name}/gradient", one_logit, {"Content-Type": "application/json"})
+    single_logit = http1.request("POST", f"/scenes/{name}/gradient", one_logit, {"Content-Type": "application/json"})
     x = np.random.default_rng(0).uniform(-1, 1, size=(a.big, 3)).astype(np.float32)
-    big = {"json": _request("POST", f"/scenes/{name}/gradient", json.dumps({"points": x.tolist()}).encode(),
-                            {"Content-Type": "application/json"}),
-           "binary": _request("POST", f"/scenes/{name}/gradient", x.astype("<f4").tobytes(),
-                              {"Content-Type": "application/octet-stream", "Accept": "application/octet-stream",
-                               "X-Shape": f"{a.big},3"})}
+    big = {"json": http1.request("POST", f"/scenes/{name}/gradient", json.dumps({"points": x.tolist()}).encode(),
+                                 {"Content-Type": "application/json"}),
+           "binary": http1.request("POST", f"/scenes/{name}/gradient", x.astype("<f4").tobytes(),
+                                   {"Content-Type": "application/octet-stream", "Accept": "application/octet-stream",
+                                    "X-Shape": f"{a.big},3"})}
     if a.ab_a is not None or a.ab_b is not None:
         return _ab(scenes, single, a)
     results: dict = {"load": {}, "big": {}}
     for mode, extra in (("on", a.server_args.split()), ("off", ["--no-batching"])):
-        with Server(scenes, ["--threads", str(a.threads), *extra]) as srv:
+        with serve_process(scenes, ["--threads", str(a.threads), *extra]) as srv:
             for clients in (1, 32):
                 gc0 = _gc_metrics(srv.port)
-                r = asyncio.run(_load(srv.port, single, clients, a.seconds))
+                r = asyncio.run(http1.load(srv.port, single, clients, a.seconds))
                 if mode == "on" and clients == 1:  # the pauses one caller of one-point requests meets
                     gc1 = _gc_metrics(srv.port)
                     results["gc_in_server"] = {k: gc1[k] - gc0[k] for k in gc1} | {"seconds": 1.0 + a.seconds}
@@ -359,13 +242,13 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"batching {mode:3} clients {clients:2}: {r['rps']:8.1f} req/s  p50 {r['p50_ms']:.2f} ms  "
                       f"p99 {r['p99_ms']:.2f} ms  ({r['requests']} requests, {r['errors']} errors)", flush=True)
             if mode == "on":
-                r = asyncio.run(_load(srv.port, single_logit, 1, a.seconds))
+                r = asyncio.run(http1.load(srv.port, single_logit, 1, a.seconds))
                 results["load"]["on/1/logit"] = r
                 print(f"batching on  clients  1, method=logit: {r['rps']:8.1f} req/s  p50 {r['p50_ms']:.2f} ms  "
                       f"p99 {r['p99_ms']:.2f} ms", flush=True)
                 results["big"] = asyncio.run(_big(srv.port, big, a.reps))
-    with Server(scenes, ["--threads", str(a.threads), *a.server_args.split(), "--spin-us", "0"]) as srv:
-        r = asyncio.run(_load(srv.port, single, 1, a.seconds))
+    with serve_process(scenes, ["--threads", str(a.threads), *a.server_args.split(), "--spin-us", "0"]) as srv:
+        r = asyncio.run(http1.load(srv.port, single, 1, a.seconds))
         results["load"]["on/1/no-spin"] = r
         print(f"batching on  clients  1, --spin-us 0:   {r['rps']:8.1f} req/s  p50 {r['p50_ms']:.2f} ms  "
               f"p99 {r['p99_ms']:.2f} ms", flush=True)
@@ -374,16 +257,15 @@ def main(argv: list[str] | None = None) -> int:
     results["paced"] = {}
     for spin in (None, str(int(2e6 / a.paced_hz))):
         extra = [] if spin is None else ["--spin-us", spin]
-        with Server(scenes, ["--threads", str(a.threads), *a.server_args.split(), *extra]) as srv:
+        with serve_process(scenes, ["--threads", str(a.threads), *a.server_args.split(), *extra]) as srv:
             r = asyncio.run(_paced(srv.port, single, a.paced_hz, a.seconds))
             results["paced"]["default" if spin is None else f"spin-us {spin}"] = r
             print(f"paced {a.paced_hz:.0f} Hz, {'default spin' if spin is None else '--spin-us ' + spin}: "
                   f"p50 {r['p50_ms']:.2f} ms  p99 {r['p99_ms']:.2f} ms  ({r['requests']} requests)", flush=True)
     results["floor"] = {}
     for kind in ("asgi", "fastapi"):
-        # the readiness probe of Server asks GET /readyz: both floor apps answer it with 200
-        with FloorServer(kind) as srv:
-            r = asyncio.run(_load(srv.port, single, 1, a.seconds))
+        with floor_server(kind) as srv:
+            r = asyncio.run(http1.load(srv.port, single, 1, a.seconds))
             results["floor"][kind] = r
             print(f"floor {kind:7} clients  1: {r['rps']:8.1f} req/s  p50 {r['p50_ms']:.2f} ms  "
                   f"p99 {r['p99_ms']:.2f} ms", flush=True)
@@ -395,13 +277,8 @@ def main(argv: list[str] | None = None) -> int:
 
     torch.set_num_threads(a.threads)
     engine = Engine(load_scene(scenes, name))
-    engine.gradient(x)
-    t_engine = []
-    for _ in range(a.reps):
-        t0 = time.perf_counter()
-        engine.gradient(x)
-        t_engine.append(time.perf_counter() - t0)
-    results["big"]["engine_alone"] = {"ms": 1e3 * min(t_engine), "request_bytes": 0, "response_bytes": 0}
+    t_engine = time_calls(lambda: engine.gradient(x), min_calls=a.reps)
+    results["big"]["engine_alone"] = {"ms": 1e3 * float(t_engine.min()), "request_bytes": 0, "response_bytes": 0}
     results["gc"] = _gc_pauses(scenes)
     load, bg = results["load"], results["big"]
     env = f"{platform.machine()}, server torch threads {a.threads}, scene '{name}'"
@@ -442,10 +319,8 @@ def main(argv: list[str] | None = None) -> int:
           f"one-point requests (warm-up included) the server paused {gs['count']:.0f} times for "
           f"{1e3 * gs['sum']:.1f} ms in all, "
           f"{gs['over_10ms']:.0f} pauses over 10 ms (nerfgrad_gc_pause_seconds)")
-    if a.out:
-        a.out.write_text(json.dumps({"environment": env, **results}, indent=2) + "\n")
-    if tmp is not None:
-        tmp.cleanup()
+    if a.json:
+        write_json(a.json, {"environment": env, **results}, "bench.rest", argv)
     return 0
 
 

@@ -2,16 +2,16 @@
 gradient, one forward + one backward pass, then rmp_step and the Euler update) for 1 and 1024
 robots, in-process and over REST (POST /scenes/{scene}/rmp), and the REST/in-process ratios.
 
-    .venv/bin/python bench/rmp.py                  # scenes/lego if it has a scene.json, else --demo
-    .venv/bin/python bench/rmp.py --demo           # the synthetic demo scene, built in seconds
-    .venv/bin/python bench/rmp.py --steps 200 --threads 2 --out bench/rmp.json
+    .venv/bin/python -m bench.rmp                  # scenes/lego if it has a scene.json, else --demo
+    .venv/bin/python -m bench.rmp --demo           # the synthetic demo scene, built in seconds
+    .venv/bin/python -m bench.rmp --steps 200 --threads 2 --json reports/bench/rmp.json
 
 - in-process: planning_eval.control_rate, i.e. rmp.rollout on Engine.distance_and_gradient with
   every robot kept moving; plus the split of one step into the engine call and rmp_step alone.
-- REST: the real server (`nerfgrad serve`, a subprocess on free ports, bench/rest.py's Server and
-  keep-alive HTTP/1.1 client), one /rmp request per control step carrying every robot's state
-  ({"states": [...]}), closed loop: the client integrates the answer before it sends the next
-  step. JSON encoding and decoding on the client are part of the time, as for a real planner.
+- REST: the real server (`nerfgrad serve`, a subprocess on free ports: nerfgrad.testing's
+  serve_process; bench.http1's keep-alive HTTP/1.1 client), one /rmp request per control step
+  carrying every robot's state ({"states": [...]}), closed loop: the client integrates the answer
+  before it sends the next step. JSON encoding and decoding on the client are part of the time, as for a real planner.
 
 A "step" is one control period for all B robots at once; robot-steps/s = B * steps/s. The
 in-process and server runs use the same torch thread count (--threads). Not run in CI; timings
@@ -25,20 +25,19 @@ import asyncio
 import json
 import platform
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from bench import http1
+from bench.harness import add_json_option, add_scene_options, bench_scene, time_calls, write_json
 from nerfgrad.engine import Engine
 from nerfgrad.evaluation.planning import control_rate
 from nerfgrad.motion.rmp import RmpParams, rmp_step
-from nerfgrad.scene import default_scenes_dir, list_scenes, load_scene
-
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from rest import Server, _request, _roundtrip  # noqa: E402  (bench/rest.py: the server and raw HTTP client)
+from nerfgrad.scene import load_scene
+from nerfgrad.testing import serve_process
 
 
 def _states(robots: int, seed: int, lo: float = -1.2, hi: float = 1.2) -> tuple[np.ndarray, np.ndarray]:
@@ -47,14 +46,8 @@ def _states(robots: int, seed: int, lo: float = -1.2, hi: float = 1.2) -> tuple[
 
 
 def _best(fn, reps: int) -> float:
-    """Best wall time of ``reps`` calls (other jobs on a shared machine only ever add time)."""
-    fn()
-    ts = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t0)
-    return min(ts)
+    """Best wall time of ``reps`` calls after one untimed (other jobs on a shared machine only ever add time)."""
+    return float(time_calls(fn, min_calls=reps).min())
 
 
 def in_process(engine: Engine, params: RmpParams, robots: int, steps: int, reps: int) -> dict:
@@ -75,14 +68,14 @@ async def over_rest(port: int, scene: str, params: RmpParams, robots: int, steps
     starts, goals = _states(robots, 0)
     x, v = starts.copy(), np.zeros_like(starts)
     goal_rows = goals.tolist()
-    reader, writer = await asyncio.open_connection("127.0.0.1", port)
+    conn = await http1.connect(port)
     path = f"/scenes/{scene}/rmp"
 
     async def step() -> None:
         nonlocal x, v
         body = json.dumps({"states": [{"position": p, "velocity": q, "goal": r}
                                       for p, q, r in zip(x.tolist(), v.tolist(), goal_rows)]}).encode()
-        status, _, out = await _roundtrip(reader, writer, _request("POST", path, body,
+        status, _, out = await http1.roundtrip(conn, http1.request("POST", path, body,
                                                                    {"Content-Type": "application/json"}))
         if status != 200:
             raise SystemExit(f"/rmp answered {status}: {out[:300]!r}")
@@ -98,35 +91,27 @@ async def over_rest(port: int, scene: str, params: RmpParams, robots: int, steps
             await step()
         wall = time.perf_counter() - t0
     finally:
-        writer.close()
+        conn[1].close()
     return {"robots": robots, "steps": steps, "steps_per_s": steps / wall, "robot_steps_per_s": robots * steps / wall,
             "ms_per_step": 1e3 * wall / steps}
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--scenes", type=Path, default=None)
-    ap.add_argument("--scene", default=None)
-    ap.add_argument("--demo", action="store_true")
+    add_scene_options(ap)
     ap.add_argument("--robots", default="1,1024", help="comma-separated batch sizes")
     ap.add_argument("--steps", type=int, default=100, help="control steps timed per configuration")
     ap.add_argument("--reps", type=int, default=10, help="repetitions of the engine/rmp_step split (best of)")
     ap.add_argument("--threads", type=int, default=1, help="torch threads, in-process and in the server")
-    ap.add_argument("--out", type=Path, default=None)
+    add_json_option(ap)
     a = ap.parse_args(argv)
-    robots = [int(r) for r in a.robots.split(",")]
     torch.set_num_threads(a.threads)
+    with bench_scene(a.scenes, a.scene, a.demo) as (scenes, name):
+        return _run(a, scenes, name, argv)
 
-    tmp = None
-    if a.demo or (a.scenes is None and not list_scenes(default_scenes_dir())):
-        from nerfgrad.build.demo import build_demo_scene
 
-        tmp = tempfile.TemporaryDirectory()
-        scenes, name = Path(tmp.name), "demo"
-        build_demo_scene(scenes, name)
-    else:
-        scenes = a.scenes or default_scenes_dir()
-        name = a.scene or list_scenes(scenes)[0]
+def _run(a: argparse.Namespace, scenes: Path, name: str, argv: list[str] | None) -> int:
+    robots = [int(r) for r in a.robots.split(",")]
     scene = load_scene(scenes, name)
     engine = Engine(scene)
     engine.warm_up()
@@ -139,7 +124,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"in-process {b:5} robots: {r['steps_per_s']:8.1f} steps/s ({r['robot_steps_per_s']:,.0f} robot-steps/s); "
               f"engine {r['engine_ms']:.2f} ms + rmp_step {r['rmp_step_ms']:.2f} ms", flush=True)
     remote = {}
-    with Server(scenes, ["--threads", str(a.threads)]) as srv:
+    with serve_process(scenes, ["--threads", str(a.threads)]) as srv:
         for b in robots:
             remote[b] = asyncio.run(over_rest(srv.port, name, params, b, a.steps))
             r = remote[b]
@@ -161,10 +146,8 @@ def main(argv: list[str] | None = None) -> int:
         for label, res in (("in-process", local), ("REST", remote)):
             gain = res[b1]["robot_steps_per_s"] / res[b0]["robot_steps_per_s"]
             print(f"{label}: {b1} robots give {gain:.0f}x the robot-steps/s of {b0}")
-    if a.out:
-        a.out.write_text(json.dumps({"environment": env, "in_process": local, "rest": remote}, indent=2) + "\n")
-    if tmp is not None:
-        tmp.cleanup()
+    if a.json:
+        write_json(a.json, {"environment": env, "in_process": local, "rest": remote}, "bench.rmp", argv)
     return 0
 
 

@@ -1,16 +1,16 @@
 """What a short sleep costs the next engine call, in one process: why the server spins.
 
-    .venv/bin/python bench/wakeup.py                 # scenes/lego
-    .venv/bin/python bench/wakeup.py --calls 3000
+    .venv/bin/python -m bench.wakeup                 # scenes/lego
+    .venv/bin/python -m bench.wakeup --calls 3000 --json reports/bench/wakeup.json
 
 Times one single-point gradient (the scene's default method, 1 torch thread) after each of:
 
-- nothing (back to back: the hot-loop figure bench/engine.py reports);
+- nothing (back to back: the hot-loop figure bench.engine reports);
 - a 0.1 ms ``time.sleep`` (what an event loop waiting for the next request does);
 - the same sleep, then 1 ms of busy-waiting (if the cost were the core's wake-up or clock ramp,
   this would bring the speed back);
 - 1.5 ms of busy-waiting instead of any sleep (what ``nerfgrad serve --spin-us`` does);
-- one zero-work FastAPI request handled in the same thread (bench/rest.py's floor app: the
+- one zero-work FastAPI request handled in the same thread (bench.rest's floor app: the
   request code that runs between two engine calls in the server).
 
 Prints the median per case and its ratio to back to back. Not run in CI; on a busy or different
@@ -29,9 +29,10 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
-import rest  # bench/rest.py (this folder is sys.path[0] when run as a script): the floor app
 import torch
 
+from bench.harness import add_json_option, percentiles_ms, time_calls, write_json
+from bench.rest import floor_app
 from nerfgrad.engine import Engine
 from nerfgrad.scene import default_scenes_dir, load_scene
 
@@ -43,8 +44,8 @@ def _busy(seconds: float) -> None:
 
 
 def _fastapi_call() -> Callable[[], None]:
-    """One POST to bench/rest.py's zero-work FastAPI route, driven through ASGI in this thread."""
-    app = rest._floor_app("fastapi")
+    """One POST to bench.rest's zero-work FastAPI route, driven through ASGI in this thread."""
+    app = floor_app("fastapi")
     body = json.dumps({"points": [[0.1, 0.2, 0.3]]}).encode()
     scope = {"type": "http", "asgi": {"version": "3.0"}, "http_version": "1.1", "method": "POST",
              "scheme": "http", "path": "/scenes/lego/gradient", "raw_path": b"/scenes/lego/gradient",
@@ -66,6 +67,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--scenes", type=Path, default=default_scenes_dir())
     ap.add_argument("--scene", default="lego")
     ap.add_argument("--calls", type=int, default=1500, help="timed engine calls per case")
+    add_json_option(ap)
     a = ap.parse_args(argv)
     torch.set_num_threads(1)
     engine = Engine(load_scene(a.scenes, a.scene))
@@ -80,18 +82,17 @@ def main(argv: list[str] | None = None) -> int:
     }
     med = {}
     for name, before in cases.items():
-        ts = []
-        for _ in range(a.calls):
-            before()
-            t0 = time.perf_counter()
-            engine.gradient(x)
-            ts.append(time.perf_counter() - t0)
-        med[name] = 1e3 * float(np.median(ts))
-    print(f"{platform.machine()}, 1 torch thread, scene '{a.scene}', one-point gradient, {a.calls} calls per case\n")
+        ts = time_calls(lambda: engine.gradient(x), min_calls=a.calls, warmup=0, before=before)
+        med[name] = percentiles_ms(ts, (50,))["p50_ms"]
+    env = f"{platform.machine()}, 1 torch thread, scene '{a.scene}', one-point gradient, {a.calls} calls per case"
+    print(f"{env}\n")
     print("| before each call | engine ms (median) | x back to back |")
     print("|---|---:|---:|")
     for name, ms in med.items():
         print(f"| {name} | {ms:.3f} | {ms / med['back to back']:.2f} |")
+    if a.json:
+        write_json(a.json, {"environment": env, "median_ms": med,
+                            "ratio": {k: v / med["back to back"] for k, v in med.items()}}, "bench.wakeup", argv)
     return 0
 
 

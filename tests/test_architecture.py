@@ -1,16 +1,193 @@
-"""docs/architecture.md's rule, checked: serving never imports a trainer."""
+"""The package's import graph, checked: it points one way, with no cycle, and serving never
+imports a trainer (docs/architecture.md).
+
+The graph is read from the source with ``ast``, every ``import`` and ``from ... import`` of every
+module under service/nerfgrad, those inside functions included (a lazy import is still a
+dependency; hiding one in a function is how a cycle gets dodged rather than removed). Importing
+``a.b.c`` also runs the ``__init__`` of ``a`` and ``a.b``, so those count as imported too.
+Imports by string (cli's command table, server's side servers, resolved with importlib) are not
+in the graph: they are late bindings chosen at run time, not a module's dependencies.
+"""
 
 from __future__ import annotations
 
+import ast
 import subprocess
 import sys
+from functools import lru_cache
+from pathlib import Path
 
+import pytest
+
+SOURCE = Path(__file__).resolve().parents[1] / "service"
+PACKAGE = "nerfgrad"
+
+#: What serving loads: the scene loader, the engine, validation, batching, the data plane,
+#: metrics, the server, both adapters and the motion requests.
+SERVING = ("nerfgrad.scene", "nerfgrad.engine", "nerfgrad.validation", "nerfgrad.batching", "nerfgrad.dataplane",
+           "nerfgrad.metrics", "nerfgrad.server", "nerfgrad.api", "nerfgrad.motion")
 TRAINERS = ("nerfgrad.build.training", "nerfgrad.build.pipeline", "nerfgrad.build.bake",
             "nerfgrad.build.nerf.train")
 
 
+def _within(module: str, prefixes: tuple[str, ...] | str) -> bool:
+    """``module`` is one of ``prefixes`` or inside one of them (a package prefix covers its modules)."""
+    prefixes = (prefixes,) if isinstance(prefixes, str) else prefixes
+    return any(module == p or module.startswith(p + ".") for p in prefixes)
+
+
+@lru_cache(maxsize=1)
+def _modules() -> dict[str, tuple[Path, bool]]:
+    """Every module of the package: dotted name -> (file, is a package __init__)."""
+    out = {}
+    for path in sorted((SOURCE / PACKAGE).rglob("*.py")):
+        parts = list(path.relative_to(SOURCE).with_suffix("").parts)
+        is_pkg = parts[-1] == "__init__"
+        out[".".join(parts[:-1] if is_pkg else parts)] = (path, is_pkg)
+    return out
+
+
+def _imports_of(name: str) -> set[str]:
+    """The package's modules that ``name`` imports as written (anywhere in its body)."""
+    mods = _modules()
+    path, is_pkg = mods[name]
+    found: set[str] = set()
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.Import):
+            found.update(a.name for a in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:  # relative: from the module's own package upwards
+                base = name.split(".") if is_pkg else name.split(".")[:-1]
+                base = base[: len(base) - (node.level - 1)]
+                module = ".".join(base + ([node.module] if node.module else []))
+            else:
+                module = node.module or ""
+            # "from a import b" imports the module a.b where there is one, else the name b of a
+            found.update(f"{module}.{a.name}" if f"{module}.{a.name}" in mods else module for a in node.names)
+    return {m for m in found if _within(m, PACKAGE)}
+
+
+@lru_cache(maxsize=1)
+def _direct() -> dict[str, frozenset[str]]:
+    """module -> the package's modules it imports as written (the layering rules read these)."""
+    return {name: frozenset(_imports_of(name) - {name}) for name in _modules()}
+
+
+@lru_cache(maxsize=1)
+def _graph() -> dict[str, frozenset[str]]:
+    """module -> everything its imports execute: what it names, plus the packages around what it
+    names (except its own, which are running already when it runs)."""
+    graph = {}
+    for name, targets in _direct().items():
+        own = {".".join(name.split(".")[:i]) for i in range(1, name.count(".") + 1)}
+        edges = set(targets)
+        for t in targets:
+            edges.update(".".join(t.split(".")[:i]) for i in range(1, t.count(".") + 1))
+        graph[name] = frozenset(edges - own - {name})
+    return graph
+
+
+def _cycle(graph: dict[str, frozenset[str]]) -> list[str] | None:
+    """One import cycle of ``graph`` as [a, b, ..., a], or None (depth-first, colouring the nodes)."""
+    state: dict[str, int] = {}  # 1: on the current path, 2: done
+    path: list[str] = []
+
+    def visit(node: str) -> list[str] | None:
+        state[node] = 1
+        path.append(node)
+        for nxt in sorted(graph.get(node, ())):
+            if state.get(nxt) == 1:
+                return path[path.index(nxt):] + [nxt]
+            if nxt not in state and (found := visit(nxt)) is not None:
+                return found
+        path.pop()
+        state[node] = 2
+        return None
+
+    for start in sorted(graph):
+        if start not in state and (found := visit(start)) is not None:
+            return found
+    return None
+
+
+def _closure(name: str) -> dict[str, list[str]]:
+    """Every module that importing ``name`` loads, each with the import chain that loads it."""
+    graph = _graph()
+    chains = {name: [name]}
+    todo = [name]
+    while todo:
+        node = todo.pop()
+        for nxt in graph.get(node, ()):
+            if nxt not in chains:
+                chains[nxt] = chains[node] + [nxt]
+                todo.append(nxt)
+    return chains
+
+
+def _violations(who: tuple[str, ...] | str, allowed, transitive: bool = False) -> list[str]:
+    """Imports of the modules in ``who`` that ``allowed(target)`` refuses (with their chains when
+    ``transitive``). No module is exempt: the cli, the one module that reaches every layer, does
+    so by string (its command table), which the graph leaves out on purpose."""
+    bad = []
+    for name in sorted(m for m in _modules() if _within(m, who)):
+        if transitive:
+            bad += [" -> ".join(chain) for t, chain in sorted(_closure(name).items()) if not allowed(t)]
+        else:
+            bad += [f"{name} -> {t}" for t in sorted(_direct()[name]) if not allowed(t)]
+    return bad
+
+
+# --- the graph itself --------------------------------------------------------------------------
+
+def test_the_graph_is_read_from_every_module() -> None:
+    """A guard for the checks below: they see the modules and the imports that are really there,
+    lazy ones included."""
+    mods, direct = _modules(), _direct()
+    assert {"nerfgrad.server", "nerfgrad.motion.rmp", "nerfgrad.model.head", "nerfgrad.build.pipeline"} <= set(mods)
+    assert "nerfgrad.motion.service" in direct["nerfgrad.dataplane"]
+    assert "nerfgrad.model.nerf" in direct["nerfgrad.model.head"]
+    assert "nerfgrad.build.pipeline" in direct["nerfgrad.evaluation.planning"]  # imported inside a function
+    assert "nerfgrad.motion" in _graph()["nerfgrad.scene"]  # the package around motion.rmp
+    assert _cycle({"a": frozenset({"b"}), "b": frozenset({"c"}), "c": frozenset({"a"})}) == ["a", "b", "c", "a"]
+    assert _cycle({"a": frozenset({"b"}), "b": frozenset()}) is None
+
+
+def test_the_import_graph_has_no_cycle() -> None:
+    cycle = _cycle(_graph())
+    assert cycle is None, "import cycle: " + " -> ".join(cycle or [])
+
+
+# --- layering ------------------------------------------------------------------------------------
+
+def test_the_model_imports_nothing_else_of_the_package() -> None:
+    """nerfgrad.model is what every other layer builds on: it depends on none of them."""
+    assert _violations("nerfgrad.model", lambda t: _within(t, "nerfgrad.model")) == []
+
+
+def test_the_motion_math_imports_only_the_model() -> None:
+    """rmp (the policy math) and guide (the path follower) know nothing of a service: the data
+    plane maps their ValueErrors to request errors, never the other way round."""
+    assert _violations(("nerfgrad.motion.rmp", "nerfgrad.motion.guide"), lambda t: _within(t, "nerfgrad.model")) == []
+
+
+def test_serving_never_loads_build_evaluation_or_test_support() -> None:
+    """Transitively: nothing a served request can reach trains, evaluates or launches test servers
+    (nerfgrad.testing is the tests' and benchmarks' launcher)."""
+    forbidden = ("nerfgrad.build", "nerfgrad.evaluation", "nerfgrad.testing")
+    assert _violations(SERVING, lambda t: not _within(t, forbidden), transitive=True) == []
+
+
+def test_build_never_imports_evaluation_or_serving_front_ends() -> None:
+    """Building a scene needs the model and the scene format, never a server, a batcher or an evaluation."""
+    forbidden = ("nerfgrad.evaluation", "nerfgrad.api", "nerfgrad.server", "nerfgrad.dataplane", "nerfgrad.batching")
+    assert _violations("nerfgrad.build", lambda t: not _within(t, forbidden)) == []
+
+
+# --- what really gets loaded ------------------------------------------------------------------
+
+@pytest.mark.slow  # a fresh interpreter that imports the server
 def test_the_server_imports_no_trainer() -> None:
-    code = ("import sys, nerfgrad.server, nerfgrad.api.rest, nerfgrad.api.grpc, nerfgrad.motion.policy; "
+    code = ("import sys, nerfgrad.server, nerfgrad.api.rest, nerfgrad.api.grpc, nerfgrad.motion.service; "
             f"print(sorted(m for m in {TRAINERS!r} if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr

@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 import grpc
+import httpx
 import numpy as np
 import pytest
 
@@ -161,10 +162,10 @@ def test_retry_policy_retries_only_transient_errors():
 import asyncio  # noqa: E402
 
 import torch  # noqa: E402
-from _live import LiveServer, free_port  # noqa: E402
 from conftest import SCENE  # noqa: E402
 
 from nerfgrad.batching import BatchConfig  # noqa: E402
+from nerfgrad.testing import LiveServer, free_port  # noqa: E402
 from nerfgrad_client import AsyncClient, AsyncGrpcClient, Client, GrpcClient  # noqa: E402
 
 
@@ -189,17 +190,52 @@ def _pts(n, seed=0):
     return np.random.default_rng(seed).uniform(-1.4, 1.4, size=(n, 3))
 
 
+def _same_scene_info(a, b):
+    """Field by field, every field of SceneInfo set, equal values and types (arrays exactly)."""
+    import dataclasses
+    for f in dataclasses.fields(a):
+        x, y = getattr(a, f.name), getattr(b, f.name)
+        assert type(x) is type(y), f.name
+        if isinstance(x, np.ndarray):
+            assert x.dtype == y.dtype and np.array_equal(x, y), f.name
+        else:
+            assert x == y, f.name
+
+
+@pytest.mark.e2e
 def test_scene_info_is_the_same_on_both_transports(live):
-    with Client(live.http_url) as h, GrpcClient(live.grpc_target) as g:
+    from nerfgrad.motion.rmp import RmpParams
+    sent = []
+    http = httpx.Client(base_url=live.http_url, event_hooks={"request": [sent.append]})
+    with Client(live.http_url, http=http) as h, GrpcClient(live.grpc_target) as g:
+        listed = h.list_scenes()
+        assert len(sent) == 1  # one request, not one per scene
         a, b = h.scene(SCENE), g.scene(SCENE)
-        assert [s.name for s in h.list_scenes()] == [s.name for s in g.list_scenes()] == [SCENE]
-    for s in (a, b):
-        assert s.name == SCENE and s.distance_method == "bisection"
-        assert s.radius_range == pytest.approx(live.service.scene(SCENE).radius_range.world)
-        np.testing.assert_allclose(s.bounds_min, live.service.scene(SCENE).bounds.lo)
-    assert a.metadata == b.metadata
+        assert len(sent) == 2
+        (la,), (lb,) = listed, g.list_scenes()
+        with pytest.raises(errors.NotFoundError, match="nope"):
+            h.scene("nope")
+        with pytest.raises(errors.NotFoundError, match="nope"):
+            g.scene("nope")
+
+    async def twins():
+        async with AsyncClient(live.http_url) as ah, AsyncGrpcClient(live.grpc_target) as ag:
+            return (await ah.scene(SCENE), await ag.scene(SCENE), await ah.list_scenes(), await ag.list_scenes())
+
+    c, d, (lc,), (ld,) = asyncio.run(twins())
+    for other in (b, la, lb, c, d, lc, ld):
+        _same_scene_info(a, other)
+    s = live.service.scene(SCENE)
+    assert a.name == SCENE and a.units == s.units and a.distance_method == s.distance.method
+    assert a.radius_range == tuple(s.radius_range.world)
+    np.testing.assert_array_equal(a.bounds_min, s.bounds.lo)
+    np.testing.assert_array_equal(a.bounds_max, s.bounds.hi)
+    assert a.max_points == live.service.limits.max_points
+    assert a.default_params == RmpParams.for_scene(s.rmp).to_dict()
+    assert a.metadata == s.metadata()
 
 
+@pytest.mark.e2e
 def test_queries_answer_what_the_engine_answers(client, engine):
     x = _pts(40)
     xf = torch.from_numpy(x.astype(np.float32))
@@ -220,6 +256,7 @@ def test_queries_answer_what_the_engine_answers(client, engine):
     assert d1.shape == (1,) and g1.shape == (1, 3)
 
 
+@pytest.mark.e2e
 @pytest.mark.parametrize("call,exc,words", [
     (lambda c: c.esdf("nope", np.zeros((1, 3))), errors.NotFoundError, "nope"),
     (lambda c: c.esdf(SCENE, [[0.0, float("nan"), 0.0]]), errors.InvalidArgumentError, "not finite"),
@@ -234,6 +271,7 @@ def test_typed_errors(client, call, exc, words):
     assert words in str(e.value)
 
 
+@pytest.mark.e2e
 def test_grpc_policy_calls(live, engine):
     from nerfgrad.motion.rmp import RmpParams, rmp_step, rollout
     params = RmpParams.for_scene(live.service.scene(SCENE).rmp)
@@ -250,7 +288,7 @@ def test_grpc_policy_calls(live, engine):
         got = c.rollout(SCENE, start, goal, max_steps=400, guide="none")
         with pytest.raises(errors.InvalidArgumentError, match="guide"):
             c.rollout(SCENE, start, goal, max_steps=10, guide="astar")
-    from nerfgrad.motion.policy import collision_distance
+    from nerfgrad.motion.service import collision_distance
     ref = rollout(engine.distance_and_gradient, start, goal, params, max_steps=400,
                   collision_distance=collision_distance(live.service.scene(SCENE)))
     assert got.status == ref.status[0] and got.steps == int(ref.steps[0])
@@ -272,6 +310,7 @@ def _robot(goal, n, dt=0.01):
     return states, last
 
 
+@pytest.mark.e2e
 def test_plan_stream_in_lock_step_sync(live):
     goal = np.array([-1.2, -1.2, 1.2])
     states, last = _robot(goal, 150)
@@ -299,6 +338,7 @@ def _eventually(cond, limit_s=20.0):
     return True
 
 
+@pytest.mark.e2e
 def test_async_twins(live, engine):
     async def main():
         x = _pts(10, 5)
@@ -323,6 +363,7 @@ def test_async_twins(live, engine):
     asyncio.run(main())
 
 
+@pytest.mark.e2e
 def test_timeouts_raise_deadline_exceeded(live):
     with GrpcClient(live.grpc_target, retries=0) as c:
         with pytest.raises(errors.DeadlineExceededError):
@@ -342,6 +383,7 @@ def test_unreachable_server_is_a_transport_error_after_retries():
             h.esdf(SCENE, np.zeros((1, 3)))
 
 
+@pytest.mark.e2e
 def test_overload_is_retried_until_answered(scenes_dir):
     """A queue of one and 12 concurrent callers: some are refused (503 / UNAVAILABLE) and the
     client's retries get every one of them answered."""

@@ -12,11 +12,10 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
-import pytest
-
 from nerfgrad.api.rest import create_app
-from nerfgrad.cli import main_serve
 from nerfgrad.dataplane import GeometryService
+from nerfgrad.server import ServeConfig
+from nerfgrad.settings import Table
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCKERFILE = ROOT / "Dockerfile"
@@ -26,21 +25,14 @@ DEPLOY_FILES = [DOCKERFILE, COMPOSE, *sorted(K8S.glob("*.yaml"))]
 VAR = re.compile(r"\bNERFGRAD_[A-Z][A-Z0-9_]*")
 
 
-def _serve_flags(capsys: pytest.CaptureFixture[str]) -> set[str]:
-    with pytest.raises(SystemExit) as done:
-        main_serve(["--help"])
-    assert done.value.code == 0
-    return set(re.findall(r"--([a-z][a-z0-9-]*)", capsys.readouterr().out)) - {"help"}
-
-
 def _dockerfile_env() -> dict[str, str]:
     """NERFGRAD_X=value pairs of the Dockerfile's ENV instructions."""
     return dict(re.findall(r"\b(NERFGRAD_[A-Z0-9_]+)=(\S+)", DOCKERFILE.read_text()))
 
 
-def test_every_nerfgrad_variable_in_the_deploy_files_is_a_serve_flag(capsys: pytest.CaptureFixture[str]) -> None:
-    # `nerfgrad serve` reads NERFGRAD_<FLAG> for each flag (cli.py); commented examples count too.
-    known = {"NERFGRAD_" + f.upper().replace("-", "_") for f in _serve_flags(capsys)}
+def test_every_nerfgrad_variable_in_the_deploy_files_is_a_serve_flag() -> None:
+    # the variables `nerfgrad serve` reads: its settings table's (nerfgrad.settings); commented examples count too
+    known = {env for o in Table.of(ServeConfig).options for env in o.envs}
     used = {(p.relative_to(ROOT).as_posix(), v) for p in DEPLOY_FILES for v in VAR.findall(p.read_text())}
     assert used, "no NERFGRAD_* variables found: the files moved?"
     unknown = sorted((path, v) for path, v in used if v not in known)

@@ -52,6 +52,7 @@ def test_point_cloud_labels_match_brute_force() -> None:
     assert 0.05 < truth.label(x, r).mean() < 0.95  # both classes present: the comparison means something
 
 
+@pytest.mark.slow
 def test_voxel_truth_is_exact_with_surface_only_trees_and_coarse_bounds() -> None:
     occ = blob_grid()
     res = occ.shape[0]

@@ -1,8 +1,9 @@
 """The gRPC API end to end over real ports: every RPC, status codes, streams, cancellation,
-deadlines, health, reflection, and `nerfgrad serve` draining on SIGTERM.
+deadlines, health, reflection, the rollout pool (over REST too: full is 503 / UNAVAILABLE, a
+client that goes stops its rollout), and `nerfgrad serve` draining on SIGTERM.
 
-The server is the real one (tests/_live.py: GeometryService + GrpcServer + uvicorn on free
-ports) over the session's trained test scene (conftest.py); the scene is also served as a copy
+The server is the real one (nerfgrad.testing.LiveServer: GeometryService + GrpcServer + uvicorn
+on free ports) over the session's trained test scene (conftest.py); the scene is also served as a copy
 that uses the logit distance, which is several times cheaper per call, for the long stream.
 """
 
@@ -11,11 +12,8 @@ from __future__ import annotations
 import asyncio
 import dataclasses
 import json
-import os
 import shutil
 import signal
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -23,20 +21,23 @@ import grpc
 import numpy as np
 import pytest
 import torch
-from _live import LiveServer, free_port
+from _problem import problem as _problem
 from conftest import SCENE
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 
 from nerfgrad.batching import BatchConfig
-from nerfgrad.motion import policy
+from nerfgrad.motion.service import MAX_ROLLOUT_STEPS, MotionConfig
 from nerfgrad.motion.rmp import RmpParams, rmp_step
+from nerfgrad.testing import LiveServer, http_ready, serve_process
 from nerfgrad_client._proto import geometry_pb2 as pb
 from nerfgrad_client._proto import geometry_pb2_grpc as pb_grpc
 from nerfgrad_client._wire import decode_f32, encode_f32, vec3
 from nerfgrad_client.grpc_client import channel_options
 
 FAST = "spheres-logit"
+
+pytestmark = pytest.mark.e2e  # every test here talks to a live server over real ports
 
 
 @pytest.fixture(scope="module")
@@ -251,12 +252,90 @@ def test_cancelled_stream_frees_what_it_held(stub, server):
 def test_rollout_deadline_is_honoured_and_stops_the_work(stub, server):
     # dt = 0.1 ms: tens of thousands of steps before it could reach, stall or time out
     req = pb.RolloutRequest(scene=SCENE, start=vec3([1.2, 1.2, 1.2]), goal=vec3([-1.2, -1.2, 1.2]), dt=1e-4,
-                            max_steps=policy.MAX_ROLLOUT_STEPS)
+                            max_steps=MAX_ROLLOUT_STEPS)
     with pytest.raises(grpc.RpcError) as e:
         list(stub.Rollout(req, timeout=0.5))
     assert _code(e) == grpc.StatusCode.DEADLINE_EXCEEDED
-    _wait_for(lambda: policy.running_rollouts() == 0 and server.grpc.servicer.open_streams == 0,
+    _wait_for(lambda: server.service.motion.running_rollouts == 0 and server.grpc.servicer.open_streams == 0,
               "the rollout thread to stop")
+
+
+# --- the rollout pool, over both protocols -------------------------------------------------------
+
+# dt = 0.1 ms: tens of thousands of steps before it could reach, stall or run out: it runs until stopped
+_ENDLESS = {"start": [1.2, 1.2, 1.2], "goal": [-1.2, -1.2, 1.2], "dt": 1e-4, "max_steps": MAX_ROLLOUT_STEPS,
+            "guide": "none"}
+_SHORT = {"start": [1.2, 1.2, 1.2], "goal": [-1.2, -1.2, 1.2], "max_steps": 5, "guide": "none"}
+
+
+def _rollout_request(scene: str, body: dict) -> pb.RolloutRequest:
+    return pb.RolloutRequest(scene=scene, **{k: vec3(v) if k in ("start", "goal") else v for k, v in body.items()})
+
+
+@pytest.fixture(scope="module")
+def tight(served_dir: Path):
+    """A server (REST and gRPC) whose rollout pool runs one rollout and queues none."""
+    with LiveServer(served_dir, batch=BatchConfig(threads=1, max_wait_us=0), http=True,
+                    motion=MotionConfig(rollout_workers=1, rollout_queue=0)) as srv:
+        yield srv
+
+
+def _rollouts(srv: LiveServer) -> tuple[int, int]:
+    """(running, admitted) rollouts of the server's pool."""
+    return srv.service.motion.running_rollouts, srv.service.motion.admitted_rollouts
+
+
+def test_a_full_rollout_pool_refuses_at_once_and_plan_streams_still_plan(tight):
+    """While one rollout holds the only worker: REST /plan is 503 with Retry-After and a problem
+    body, gRPC Rollout UNAVAILABLE with retry-after-ms (Overloaded, the mapping of every full
+    queue here; both clients retry it); a guided Plan stream still gets its path (the guide lane
+    is not the rollout pool); once the rollout's client cancels, its slot is free again."""
+    import httpx
+    from prometheus_client import REGISTRY
+    channel = grpc.insecure_channel(tight.grpc_target)
+    stub = pb_grpc.GeometryStub(channel)
+    holder = stub.Rollout(_rollout_request(FAST, _ENDLESS), timeout=120)
+    try:
+        _wait_for(lambda: _rollouts(tight) == (1, 1), "the first rollout to run")
+        r = httpx.post(f"{tight.http_url}/scenes/{FAST}/plan", json=_SHORT, timeout=30)
+        p = _problem(r, 503, "1 rollouts are running or queued")
+        assert r.headers["retry-after"] == "1" and p["code"] == "UNAVAILABLE"
+        with pytest.raises(grpc.RpcError) as e:
+            list(stub.Rollout(_rollout_request(FAST, _SHORT), timeout=30))
+        assert _code(e) == grpc.StatusCode.UNAVAILABLE and "1 rollouts are running or queued" in e.value.details()
+        assert dict(e.value.trailing_metadata())["retry-after-ms"] == "1000"
+        start, goal = [1.3, 0.0, 0.0], [-0.3, 0.0, 0.0]  # head-on at a sphere: the path bends round it
+        (m,) = stub.Plan(iter([pb.PlanRequest(scene=SCENE, position=vec3(start), goal=vec3(goal), guide="grid")]),
+                         timeout=60)
+        assert m.seq == 0 and not np.allclose([m.target.x, m.target.y, m.target.z], goal)  # ahead on its path
+        assert _rollouts(tight) == (1, 1)  # the rollout held the pool all along
+        assert REGISTRY.get_sample_value("nerfgrad_rollouts", {"state": "running"}) == 1.0
+        assert REGISTRY.get_sample_value("nerfgrad_rollouts", {"state": "queued"}) == 0.0
+    finally:
+        holder.cancel()
+        channel.close()
+    _wait_for(lambda: _rollouts(tight) == (0, 0), "the cancelled rollout to free its slot")
+
+
+def test_a_plan_whose_client_disconnects_stops_its_rollout(tight):
+    """The connection closes mid-rollout: the server cancels the request (recorded as 499) and
+    the rollout leaves its thread at its next step."""
+    import socket
+    from urllib.parse import urlsplit
+
+    from prometheus_client import REGISTRY
+    url = urlsplit(tight.http_url)
+    labels = {"protocol": "rest", "endpoint": "/scenes/{scene}/plan", "status": "499"}
+    before = REGISTRY.get_sample_value("nerfgrad_requests_total", labels) or 0.0
+    body = json.dumps(_ENDLESS).encode()
+    head = (f"POST /scenes/{FAST}/plan HTTP/1.1\r\nHost: {url.netloc}\r\nContent-Type: application/json\r\n"
+            f"Content-Length: {len(body)}\r\n\r\n").encode()
+    with socket.create_connection((url.hostname, url.port), timeout=30) as sock:
+        sock.sendall(head + body)
+        _wait_for(lambda: _rollouts(tight) == (1, 1), "the rollout to run")
+    _wait_for(lambda: _rollouts(tight) == (0, 0), "the rollout of the client that went to stop")
+    _wait_for(lambda: (REGISTRY.get_sample_value("nerfgrad_requests_total", labels) or 0.0) == before + 1,
+              "the request to be counted as closed by its client")
 
 
 # --- errors ------------------------------------------------------------------------------------
@@ -385,24 +464,16 @@ def test_message_limits_are_explicit(server):
 # --- the real command: both servers in one process, SIGTERM drains -----------------------------
 
 def test_serve_runs_both_protocols_and_drains_streams_on_sigterm(served_dir):
-    import httpx
-    http_port, grpc_port = free_port(), free_port()
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    proc = subprocess.Popen([sys.executable, "-m", "nerfgrad", "serve", "--scenes", str(served_dir), "--threads", "1",
-                             "--http-port", str(http_port), "--grpc-port", str(grpc_port), "--log-level", "warning"],
-                            env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    try:
-        _wait_for(lambda: proc.poll() is not None or _ready(http_port), "the server to be ready", 180)
-        assert proc.poll() is None, proc.stdout.read()
-        channel = grpc.insecure_channel(f"127.0.0.1:{grpc_port}")
+    with serve_process(served_dir, ["--threads", "1"], capture=True) as srv:
+        channel = grpc.insecure_channel(srv.grpc_target)
         grpc.channel_ready_future(channel).result(timeout=30)
         import queue
         q: queue.SimpleQueue = queue.SimpleQueue()
         call = pb_grpc.GeometryStub(channel).Plan(iter(q.get, None), timeout=120)
         q.put(pb.PlanRequest(scene=FAST, position=vec3([1.0, 1.0, 1.0]), goal=vec3([-1.0, -1.0, -1.0])))
         assert next(call).seq == 0
-        assert httpx.get(f"http://127.0.0.1:{http_port}/readyz").status_code == 200
-        proc.send_signal(signal.SIGTERM)
+        assert http_ready(srv.port)
+        srv.proc.send_signal(signal.SIGTERM)
         # the open stream answers its tick, then ends with UNAVAILABLE: reconnect elsewhere
         statuses = []
         for i in range(1, 1000):
@@ -414,20 +485,8 @@ def test_serve_runs_both_protocols_and_drains_streams_on_sigterm(served_dir):
                 break
         q.put(None)
         assert statuses == [grpc.StatusCode.UNAVAILABLE]
-        assert proc.wait(timeout=60) == 0
+        assert srv.proc.wait(timeout=60) == 0, srv.output()
         channel.close()
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-
-
-def _ready(port: int) -> bool:
-    import httpx
-    try:
-        return httpx.get(f"http://127.0.0.1:{port}/readyz", timeout=1).status_code == 200
-    except httpx.HTTPError:
-        return False
 
 
 def test_drain_ends_an_idle_stream_at_once(served_dir):

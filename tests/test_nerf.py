@@ -12,9 +12,10 @@ import torch
 from PIL import Image
 
 from nerfgrad.build.nerf.artifact import import_nerf_pytorch, load_nerf, save_nerf
-from nerfgrad.build.nerf.data import area_downsample, camera_rays, load_split
+from nerfgrad.build.nerf.data import DATA_ENV, DATASET_SOURCE, area_downsample, camera_rays, load_split
+from nerfgrad.build.nerf.evaluate import main_eval
 from nerfgrad.build.nerf.render import OccupancyGrid, RenderConfig, composite, ray_box, render_rays, visual_hull
-from nerfgrad.build.nerf.train import TrainConfig, train
+from nerfgrad.build.nerf.train import TrainConfig, main_train, train
 from nerfgrad.model.nerf import NeRF, NerfConfig, PositionalEncoding
 
 torch.set_num_threads(1)
@@ -168,6 +169,7 @@ def test_visual_hull_keeps_the_ball(tmp_path: Path) -> None:
     assert not bool(grid.lookup(torch.tensor([[1.3, 1.3, 1.3]])).any())
 
 
+@pytest.mark.slow
 def test_a_few_training_steps_lower_the_loss_and_resume(tmp_path: Path) -> None:
     make_ball_dataset(tmp_path / "data", n_views=8, size=32)
     cfg = TrainConfig(data=str(tmp_path / "data"), run_dir=str(tmp_path / "run"), resolution=16, steps=60,
@@ -189,3 +191,72 @@ def test_a_few_training_steps_lower_the_loss_and_resume(tmp_path: Path) -> None:
     # a rerun with a longer schedule resumes from the checkpoint instead of starting over
     cont = train(TrainConfig(**{**cfg.__dict__, "steps": 70}))
     assert cont["steps"] == 70
+
+
+# --- `nerfgrad nerf eval` and `nerf train` on the command line ---
+
+def _tiny_scene(root: Path) -> tuple[Path, Path]:
+    """A scene directory as shipped (an untrained tiny NeRF with its own test_metrics.json and
+    strip), and a two-view data set for it."""
+    make_ball_dataset(root / "data", n_views=2, size=16)
+    scene = root / "scenes" / "tiny"
+    save_nerf(scene / "nerf", NeRF(NerfConfig(width=32)), OccupancyGrid.full(), RenderConfig(samples=8))
+    (scene / "nerf" / "test_metrics.json").write_text('{"psnr_db": 31.0, "views": 200}\n')
+    (scene / "nerf" / "test_strip.png").write_bytes(b"\x89PNG the shipped picture")
+    return scene, root / "data"
+
+
+def _snapshot(d: Path) -> dict[Path, bytes]:
+    return {p.relative_to(d): p.read_bytes() for p in sorted(d.rglob("*")) if p.is_file()}
+
+
+def _exit_2(run, argv: list[str], capsys: pytest.CaptureFixture[str]) -> str:
+    with pytest.raises(SystemExit) as e:
+        run(argv)
+    err = capsys.readouterr().err
+    assert e.value.code == 2, err
+    return err
+
+
+def test_nerf_eval_writes_a_report_dir_and_leaves_the_scene_byte_for_byte(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
+    scene, data = _tiny_scene(tmp_path)
+    before = _snapshot(scene)
+    monkeypatch.chdir(tmp_path)
+    main_eval([str(scene), "--data", str(data), "--views", "2", "--resolution", "16", "--threads", "1"])
+    out = tmp_path / "reports" / "tiny" / "nerf-eval"  # the default report dir: reports/<scene>/nerf-eval
+    res = json.loads((out / "test_metrics.json").read_text())
+    assert res["views"] == 2 and res["resolution"] == 16 and len(res["per_view_db"]) == 2
+    assert math.isfinite(res["psnr_db"]) and (out / "test_strip.png").read_bytes()[:4] == b"\x89PNG"
+    assert "PSNR" in capsys.readouterr().out
+    # the nerf/ directory itself, with --out elsewhere: the scene is still untouched
+    main_eval([str(scene / "nerf"), "--data", str(data), "--views", "1", "--resolution", "16", "--threads", "1",
+               "--out", str(tmp_path / "elsewhere")])
+    assert json.loads((tmp_path / "elsewhere" / "test_metrics.json").read_text())["views"] == 1
+    assert _snapshot(scene) == before
+
+
+def test_nerf_eval_refuses_to_write_into_the_scene(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    scene, data = _tiny_scene(tmp_path)
+    before = _snapshot(scene)
+    for flag, target in (("--out", scene / "nerf"), ("--out", scene), ("--strip", scene / "nerf" / "test_strip.png")):
+        err = _exit_2(main_eval, [str(scene), "--data", str(data), "--resolution", "16", flag, str(target)], capsys)
+        assert f"{flag} {target}" in err and "never into a shipped artifact" in err
+    assert _snapshot(scene) == before
+
+
+def test_commands_that_read_the_data_set_say_where_to_get_it(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
+    scene, _ = _tiny_scene(tmp_path)
+    missing = tmp_path / "no-data"
+    monkeypatch.delenv(DATA_ENV, raising=False)
+    err = _exit_2(main_train, ["--run-dir", str(tmp_path / "run")], capsys)
+    assert "--data is required" in err and DATA_ENV in err
+    err = _exit_2(main_eval, [str(scene)], capsys)
+    assert "--data is required" in err and DATA_ENV in err
+    for run, argv in ((main_train, ["--data", str(missing)]), (main_eval, [str(scene), "--data", str(missing)])):
+        err = " ".join(_exit_2(run, argv, capsys).split())
+        assert f"{missing}" in err and DATASET_SOURCE in err
+    monkeypatch.setenv(DATA_ENV, str(missing))  # the variable stands in for --data
+    assert f"{missing}" in _exit_2(main_eval, [str(scene)], capsys)
+    assert not (tmp_path / "run").exists()

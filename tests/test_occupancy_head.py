@@ -76,6 +76,7 @@ def _shell_points(n: int, seed: int) -> tuple[torch.Tensor, np.ndarray, np.ndarr
     return torch.from_numpy(u * (SPHERE_R + d[:, None])).float(), d, u
 
 
+@pytest.mark.slow
 def test_bisection_recovers_the_analytic_distance_and_its_gradient(sphere_head) -> None:
     net, _, norm, cfg = sphere_head
     rr = RadiusRange.of(norm, cfg)
@@ -89,6 +90,7 @@ def test_bisection_recovers_the_analytic_distance_and_its_gradient(sphere_head) 
     assert np.median(cos) > 0.85  # the IFT gradient points away from the sphere
 
 
+@pytest.mark.slow
 def test_bisection_clamps_to_the_trained_range(sphere_head) -> None:
     net, _, norm, cfg = sphere_head
     rr = RadiusRange.of(norm, cfg)
@@ -97,6 +99,7 @@ def test_bisection_clamps_to_the_trained_range(sphere_head) -> None:
     assert d[0] == pytest.approx(rr.lo, abs=1e-5) and d[1] == pytest.approx(rr.hi, abs=1e-5)
 
 
+@pytest.mark.slow
 def test_logit_calibration_is_positive_and_metric_on_the_sphere(sphere_head) -> None:
     net, truth, norm, cfg = sphere_head
     rr = RadiusRange.of(norm, cfg)

@@ -30,6 +30,8 @@ from nerfgrad.model.config import HeadTrainConfig
 from nerfgrad.model.nerf import NeRF, NerfConfig
 from nerfgrad.scene import load_scene
 
+pytestmark = pytest.mark.slow  # every test here bakes or trains
+
 BALL = 0.6  # density 40 (1 - |x| / BALL): the level t is the ball of radius BALL (1 - t / 40)
 MASK_R = 0.4  # the masks show level t = 40/3
 HW, FOCAL = 40, 60.0

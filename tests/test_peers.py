@@ -1,4 +1,5 @@
-"""bench/peers.py's method implementations on analytic scenes with known answers.
+"""The peer baselines (nerfgrad.evaluation.peers) on analytic scenes with known answers, and the
+peers benchmark (bench.peers) end to end.
 
 The voxel ESDF and the kd-tree must give near-exact distances and gradients on a sphere, the
 trilinear interpolant must be exact on a linear field, the finite-difference sampling gradient
@@ -8,8 +9,6 @@ must be central differences at S=6 and point away from a density blob, and the w
 
 from __future__ import annotations
 
-import importlib.util
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -20,18 +19,7 @@ from nerfgrad.build.demo import DEMO_TRUTH
 from nerfgrad.build.evaluate import cosine_stats
 from nerfgrad.build.groundtruth import PointCloudTruth, Sphere, voxel_centres
 from nerfgrad.engine import Engine
-
-ROOT = Path(__file__).resolve().parents[1]
-
-
-@pytest.fixture(scope="module")
-def peers():
-    spec = importlib.util.spec_from_file_location("bench_peers", ROOT / "bench" / "peers.py")
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules["bench_peers"] = mod  # dataclasses resolve their module by name
-    spec.loader.exec_module(mod)
-    return mod
-
+from nerfgrad.evaluation import peers
 
 LO, HI, RES = -1.0, 1.0, 40
 SPHERE = Sphere((0.1, -0.05, 0.0), 0.45)
@@ -51,7 +39,7 @@ def _shell_points(n: int, lo: float, hi: float, seed: int = 0) -> np.ndarray:
     return (np.asarray(SPHERE.centre) + v * (SPHERE.radius + rng.uniform(lo, hi, (n, 1)))).astype(np.float32)
 
 
-def test_voxel_esdf_and_kdtree_near_exact_on_a_sphere(peers) -> None:
+def test_voxel_esdf_and_kdtree_near_exact_on_a_sphere() -> None:
     occ = _sphere_occupancy()
     index = np.argwhere(occ)
     voxel = (HI - LO) / RES
@@ -77,7 +65,7 @@ def test_voxel_esdf_and_kdtree_near_exact_on_a_sphere(peers) -> None:
     assert kd.memory_bytes >= len(index) * (3 * 8 + 8)
 
 
-def test_signed_edt_is_the_ground_truth_at_voxel_centres(peers) -> None:
+def test_signed_edt_is_the_ground_truth_at_voxel_centres() -> None:
     occ = _sphere_occupancy()
     voxel = (HI - LO) / RES
     sdf = peers.signed_edt(occ, voxel)
@@ -88,7 +76,7 @@ def test_signed_edt_is_the_ground_truth_at_voxel_centres(peers) -> None:
     assert (sdf[occ] < 0).all() and (sdf[~occ] > 0).all()
 
 
-def test_trilinear_is_exact_on_a_linear_field(peers) -> None:
+def test_trilinear_is_exact_on_a_linear_field() -> None:
     res, lo, hi = 9, -1.5, 1.5
     a, b = np.array([0.3, -1.2, 2.0]), 0.7
     idx = np.stack(np.meshgrid(*[np.arange(res)] * 3, indexing="ij"), -1).reshape(-1, 3)
@@ -104,7 +92,7 @@ def test_trilinear_is_exact_on_a_linear_field(peers) -> None:
     assert g_out[0, 0] == 0 and abs(g_out[0, 1] - a[1]) < 1e-3
 
 
-def test_stencils(peers) -> None:
+def test_stencils() -> None:
     for s in peers.STENCILS:
         o = peers.stencil(s, 0.2, seed=3)
         assert o.shape == (s, 3)
@@ -122,7 +110,7 @@ def _blob_density(p: torch.Tensor) -> torch.Tensor:
     return 10 * torch.sigmoid((SPHERE.radius - r) / 0.1)
 
 
-def test_sampling_gradient_is_central_differences_and_points_away(peers) -> None:
+def test_sampling_gradient_is_central_differences_and_points_away() -> None:
     rho = 0.05
     x = _shell_points(300, 0.05, 0.3, seed=2)
     cost, g = peers.sampling_query(_blob_density, peers.stencil(6, rho))(x)
@@ -138,7 +126,7 @@ def test_sampling_gradient_is_central_differences_and_points_away(peers) -> None
         assert cosine_stats(g, outward)["median"] > 0.98, s
 
 
-def test_occupancy_at_other_resolutions(peers) -> None:
+def test_occupancy_at_other_resolutions() -> None:
     occ = _sphere_occupancy()
     index = np.argwhere(occ)
     np.testing.assert_array_equal(peers.occupancy_at(index, RES, RES), occ)
@@ -149,8 +137,13 @@ def test_occupancy_at_other_resolutions(peers) -> None:
     assert double.sum() == 8 * occ.sum()
 
 
-def test_run_writes_the_report_on_the_demo_scene(peers, engine: Engine, tmp_path: Path) -> None:
-    """Every method measured on the demo scene (analytic truth voxelised at 32^3), then the report."""
+@pytest.mark.slow
+def test_run_writes_the_report_on_the_demo_scene(engine: Engine, tmp_path: Path) -> None:
+    """bench.peers' run on the demo scene (analytic truth voxelised at 32^3): every method
+    measured, then the report. The one test of bench/: the benchmark's own run and report
+    writer, which no other test reaches."""
+    from bench import peers as bench_peers
+
     res_, lo, hi = 32, -1.5, 1.5
     idx = np.stack(np.meshgrid(*[np.arange(res_)] * 3, indexing="ij"), -1).reshape(-1, 3)
     occ = (DEMO_TRUTH.signed_distance(voxel_centres(idx, np.full(3, lo), np.full(3, hi), res_)) <= 0).reshape((res_,) * 3)
@@ -159,12 +152,12 @@ def test_run_writes_the_report_on_the_demo_scene(peers, engine: Engine, tmp_path
     def density(p: torch.Tensor) -> torch.Tensor:
         return 10 * torch.sigmoid(-torch.from_numpy(DEMO_TRUTH.signed_distance(p.double().numpy())).float() / 0.05)
 
-    cfg = peers.Config(n_uniform=200, n_near=200, grad_n_sampling=50, sweep_n=30, sweep_radii=(0.1, 0.3),
-                       grids=(16, 32), issue_grids=(32,), batches=(1, 64), table_batches=(64, 256), min_time=0.0,
-                       max_calls=1, cap_s=30.0)
+    cfg = bench_peers.Config(n_uniform=200, n_near=200, grad_n_sampling=50, sweep_n=30, sweep_radii=(0.1, 0.3),
+                             grids=(16, 32), issue_grids=(32,), batches=(1, 64), table_batches=(64, 256), min_time=0.0,
+                             max_calls=1, cap_s=30.0)
     qs = peers.QuerySet.draw(truth, engine.scene.normalisation, cfg.n_uniform, cfg.n_near, cfg.near, cfg.seed)
-    res = peers.run(cfg, engine, density, 1234, truth, qs, np.argwhere(occ), res_, lo, hi, threads=1, service=None,
-                    info={"scene": "spheres", "command": "pytest", "threshold": 0.0, "bake_res": res_})
+    res = bench_peers.run(cfg, engine, density, 1234, truth, qs, np.argwhere(occ), res_, lo, hi, threads=1,
+                          service=None, info={"scene": "spheres", "command": "pytest", "threshold": 0.0, "bake_res": res_})
     names = [r["name"] for r in res["methods"]]
     assert len(names) == 2 + 4 + 2 + 2 and sum("(served)" in n for n in names) == 1
     by = {r["name"]: r for r in res["methods"]}
@@ -175,7 +168,7 @@ def test_run_writes_the_report_on_the_demo_scene(peers, engine: Engine, tmp_path
         assert set(r["throughput"]) == {1, 64, 256}
         assert all(v["points_per_s"] > 0 for v in r["throughput"].values())
         assert r["has_distance"] == (r["family"] != "sampling")
-    path = peers.write_report(res, tmp_path)
+    path = bench_peers.write_report(res, tmp_path)
     text = path.read_text()
     for n in names:
         assert f"| {n} |" in text

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import socket
 
 import httpx
 import numpy as np
@@ -17,7 +18,9 @@ from nerfgrad.api.rest import create_app
 from nerfgrad.batching import BatchConfig
 from nerfgrad.dataplane import GeometryService
 from nerfgrad.engine import Engine
+from nerfgrad.motion.rmp import RmpParams
 from nerfgrad.scene import Scene
+from nerfgrad.testing import LiveServer
 from nerfgrad.validation import Limits
 
 BIN = "application/octet-stream"
@@ -41,9 +44,15 @@ def test_health_ready_and_scenes(client: TestClient, scene: Scene) -> None:
     assert client.get("/healthz").json() == {"status": "ok"}
     assert client.get("/readyz").json() == {"status": "ready", "scenes": [SCENE]}
     (s,) = client.get("/scenes").json()
+    # everything a client's SceneInfo holds, so that listing the scenes is one request
     assert s == {"name": SCENE, "units": scene.units, "bounds": {"lo": [-1.5] * 3, "hi": [1.5] * 3},
-                 "radius_range": list(scene.radius_range.world), "distance_method": "bisection", "k": 2}
+                 "radius_range": list(scene.radius_range.world), "distance_method": "bisection", "k": 2,
+                 "max_points": 1000, "default_params": RmpParams.for_scene(scene.rmp).to_dict(),
+                 "metadata": scene.metadata()}
+    assert set(s["default_params"]) == set(RmpParams.names())
     assert client.get(f"/scenes/{SCENE}").json() == scene.metadata()
+    assert client.get("/scenes", params={"name": SCENE}).json() == [s]  # one scene, the same entry
+    _problem(client.get("/scenes", params={"name": "nowhere"}), 404, "no scene named 'nowhere'")
 
 
 def test_not_ready_without_scenes() -> None:
@@ -119,6 +128,122 @@ def test_binary_in_and_out(client: TestClient, engine: Engine) -> None:
     r = client.post(f"/scenes/{SCENE}/occupancy", content=_bin(np.column_stack((x, rr))), headers={**h, "x-shape": "500,4"})
     assert r.headers["x-fields"] == "probability"
     assert np.array_equal(np.frombuffer(r.content, "<f4"), engine.occupancy(x, rr).numpy())
+
+
+@pytest.mark.parametrize("accept,want", [
+    (None, "json"),
+    ("", "json"),
+    ("*/*", "json"),  # equal preference: JSON, the default
+    ("application/*", "json"),
+    ("application/json", "json"),
+    ("application/json; charset=utf-8", "json"),
+    (BIN, "binary"),
+    ("Application/Octet-Stream", "binary"),  # media types are case-insensitive
+    (f"{BIN}, */*;q=0.1", "binary"),
+    (f"{BIN}, */*", "binary"),  # equal q: the more specific range wins
+    (f"{BIN}, application/json", "json"),  # an exact tie: JSON
+    (f"{BIN};q=0.5, application/json", "json"),
+    (f"application/json;q=0.2, {BIN};q=0.9", "binary"),
+    (f"{BIN};q=0", 406),  # q=0 is "not acceptable", and JSON is not named
+    (f"{BIN};q=0, */*", "json"),
+    (f"application/json;q=0, {BIN};q=0.001", "binary"),
+    (f"*/*;q=0, {BIN}", "binary"),
+    ("application/json;q=0", 406),
+    (f"application/json;q=0, {BIN};q=0", 406),
+    ("text/html", 406),
+    ("image/*", 406),
+    ("*/*;q=0", 406),
+    (f"{BIN};q=high, application/json;q=0.5", "json"),  # an unreadable range is dropped, not trusted
+    (f"{BIN};q=1.5", 406),  # q out of [0, 1]: dropped too
+    ("*/json, ,;;, /", 406),  # nothing readable names JSON or binary
+])
+def test_accept_is_negotiated_by_preference(client: TestClient, accept: str | None, want: str | int) -> None:
+    url = f"/scenes/{SCENE}/esdf"
+    headers = {} if accept is None else {"accept": accept}
+    service = client.app.state.service
+    before = service.stats()[SCENE]["requests"]
+    r = client.post(url, json={"points": PTS}, headers=headers)
+    if want == 406:
+        p = _problem(r, 406, "admits neither application/json nor application/octet-stream")
+        assert p["code"] == "INVALID_ARGUMENT" and p["instance"] == url
+        assert service.stats()[SCENE]["requests"] == before  # refused before the query ran
+        return
+    assert r.status_code == 200, r.text
+    if want == "binary":
+        assert r.headers["content-type"] == BIN and r.headers["x-shape"] == "3"
+        assert np.frombuffer(r.content, "<f4").shape == (3,)
+    else:
+        assert r.headers["content-type"] == "application/json" and len(r.json()["distance"]) == 3
+
+
+def test_accept_applies_to_every_query_and_repeated_headers_combine(client: TestClient) -> None:
+    x = np.zeros((2, 3), np.float32)
+    h = {"content-type": BIN, "x-shape": "2,3", "accept": f"{BIN};q=0"}
+    for path in ("occupancy?radius=0.05", "esdf", "gradient"):
+        _problem(client.post(f"/scenes/{SCENE}/{path}", content=_bin(x), headers=h), 406, "admits neither")
+    # two Accept fields are one list (RFC 9110 §5.3): the second one's JSON preference counts
+    r = client.post(f"/scenes/{SCENE}/esdf", json={"points": PTS},
+                    headers=[("accept", f"{BIN};q=0.3"), ("accept", "application/json")])
+    assert r.headers["content-type"] == "application/json"
+
+
+def test_openapi_lists_406_for_the_queries(client: TestClient) -> None:
+    spec = client.get("/openapi.json").json()
+    for kind in ("occupancy", "esdf", "gradient"):
+        assert "406" in spec["paths"][f"/scenes/{{scene}}/{kind}"]["post"]["responses"]
+
+
+async def _asgi(app, headers: list[tuple[bytes, bytes]], chunks: list[bytes]) -> tuple[int, bytes]:
+    """One POST straight into the ASGI app with exactly these headers, as an ASGI server that passes
+    Content-Length through unparsed would deliver it; (status, body)."""
+    scope = {"type": "http", "asgi": {"version": "3.0"}, "http_version": "1.1", "method": "POST", "scheme": "http",
+             "path": f"/scenes/{SCENE}/esdf", "raw_path": f"/scenes/{SCENE}/esdf".encode(), "query_string": b"",
+             "root_path": "", "headers": [(b"content-type", b"application/json"), *headers],
+             "client": ("127.0.0.1", 1), "server": ("127.0.0.1", 80)}
+    messages = [{"type": "http.request", "body": c, "more_body": i < len(chunks) - 1} for i, c in enumerate(chunks)]
+    out: list[dict] = []
+
+    async def receive() -> dict:
+        return messages.pop(0) if messages else {"type": "http.disconnect"}
+
+    async def send(msg: dict) -> None:
+        out.append(msg)
+
+    await app(scope, receive, send)
+    return out[0]["status"], b"".join(m.get("body", b"") for m in out[1:])
+
+
+BODY = json.dumps({"points": PTS}).encode()
+
+
+@pytest.mark.parametrize("values,status,fragment", [
+    ([b"abc"], 400, "'abc' is not a non-negative integer"),
+    ([b"-5"], 400, "'-5' is not a non-negative integer"),
+    ([b"+5"], 400, "is not a non-negative integer"),
+    ([b"0x10"], 400, "is not a non-negative integer"),
+    ([b""], 400, "is not a non-negative integer"),
+    (["\u0663".encode()], 400, "is not a non-negative integer"),  # a non-ASCII digit (Arabic-Indic three)
+    ([b"10", b"20"], 400, "'10, 20' states different lengths"),
+    ([b"10, 20"], 400, "states different lengths"),
+    ([b"9" * 5000], 413, "(5000 digits) bytes exceeds the limit of 200000 bytes"),  # compared, not converted
+    ([b"200001"], 413, "body of 200001 bytes exceeds the limit of 200000 bytes"),
+    ([str(len(BODY)).encode()] * 2, 200, ""),  # the same value twice is that value (RFC 9110 §8.6)
+    ([f"{len(BODY)}, 0{len(BODY)}".encode()], 200, ""),
+])
+def test_a_malformed_content_length_is_400_and_a_large_one_413(client: TestClient, values: list[bytes], status: int,
+                                                               fragment: str) -> None:
+    got, body = client.portal.call(_asgi, client.app, [(b"content-length", v) for v in values], [BODY])
+    assert got == status, body
+    if status != 200:
+        p = json.loads(body)
+        assert p["status"] == status and fragment in p["detail"], p
+        assert p["code"] == ("INVALID_ARGUMENT" if status == 400 else "RESOURCE_EXHAUSTED")
+
+
+def test_a_body_longer_than_its_content_length_is_still_bounded(client: TestClient) -> None:
+    """The limit counts the bytes that arrive, not the ones the header claims."""
+    got, body = client.portal.call(_asgi, client.app, [(b"content-length", b"10")], [b" " * 150_000] * 2)
+    assert got == 413 and b"body exceeds the limit of 200000 bytes" in body
 
 
 def test_concurrent_http_requests_get_exactly_the_numbers_of_separate_calls(scene: Scene, engine: Engine) -> None:
@@ -260,3 +385,87 @@ def test_a_full_queue_is_503_with_retry_after(scene: Scene) -> None:
     for r in busy:
         assert r.headers["retry-after"] == "3"
         assert _problem(r, 503, "queued")["code"] == "UNAVAILABLE"
+
+
+# --- over a real uvicorn server (raw sockets: an HTTP client library would fix the headers) -----
+
+@pytest.fixture(scope="module")
+def live(scenes_dir):
+    with LiveServer(scenes_dir, limits=Limits(max_points=1000, max_body_bytes=200_000)) as srv:
+        yield srv
+
+
+def _connect(live: LiveServer) -> socket.socket:
+    host, port = live.http_url.removeprefix("http://").split(":")
+    return socket.create_connection((host, int(port)), timeout=20)
+
+
+def _head(path: str, headers: str) -> bytes:
+    return f"POST {path} HTTP/1.1\r\nHost: t\r\nContent-Type: application/json\r\n{headers}\r\n".encode()
+
+
+def _responses_on(s: socket.socket) -> list[tuple[int, bytes]]:
+    """Every (status, body) the server writes on ``s`` until it closes the connection or goes quiet."""
+    data = b""
+    s.settimeout(5)
+    try:
+        while chunk := s.recv(65536):
+            data += chunk
+    except (TimeoutError, ConnectionResetError):
+        pass
+    out = []
+    while data.startswith(b"HTTP/1.1 "):
+        head, _, rest = data.partition(b"\r\n\r\n")
+        n = int(next(line.split(b":")[1] for line in head.split(b"\r\n") if line.lower().startswith(b"content-length")))
+        out.append((int(head[9:12]), rest[:n]))
+        data = rest[n:]
+    return out
+
+
+@pytest.mark.e2e
+@pytest.mark.parametrize("header", ["Content-Length: abc", "Content-Length: -5", "Content-Length: 3, 4",
+                                    "Content-Length: 3\r\nContent-Length: 4"])
+def test_live_malformed_content_length_is_400(live: LiveServer, header: str) -> None:
+    """uvicorn refuses these itself (a plain-text 400, before the app); never a 413 or a hang."""
+    with _connect(live) as s:
+        s.sendall(_head(f"/scenes/{SCENE}/esdf", header + "\r\n") + b"{}")
+        ((status, _),) = _responses_on(s)
+    assert status == 400
+
+
+@pytest.mark.e2e
+def test_live_over_limit_content_length_is_413_unread(live: LiveServer) -> None:
+    with _connect(live) as s:
+        s.sendall(_head(f"/scenes/{SCENE}/esdf", "Content-Length: 900000000\r\n"))  # 900 MB announced, none sent
+        ((status, body),) = _responses_on(s)
+    assert status == 413 and b"body of 900000000 bytes exceeds the limit of 200000 bytes" in body
+
+
+@pytest.mark.e2e
+def test_live_unending_chunked_body_is_refused_at_the_limit(live: LiveServer) -> None:
+    """A chunked body that has not ended (no last chunk, ever): the server answers 413 as soon as
+    the bytes passed the limit, instead of waiting for the end with the body buffered."""
+    chunk = b"4000\r\n" + b" " * 0x4000 + b"\r\n"  # 16 KiB of data each
+    with _connect(live) as s:
+        # just past the limit and no further, so that the server reads all we sent and closes cleanly
+        s.sendall(_head(f"/scenes/{SCENE}/esdf", "Transfer-Encoding: chunked\r\n") + chunk * (200_000 // 0x4000 + 1))
+        ((status, body),) = _responses_on(s)
+    assert status == 413 and b"body exceeds the limit of 200000 bytes" in body
+
+
+@pytest.mark.e2e
+def test_live_bytes_beyond_the_content_length_are_not_this_body(live: LiveServer) -> None:
+    """The body is what Content-Length says. The bytes after it are the next request: answered as
+    such when they are one, 400 (from uvicorn, which then closes) when they are not; never read
+    into this body."""
+    body = json.dumps({"points": PTS}).encode()
+    head = _head(f"/scenes/{SCENE}/esdf", f"Content-Length: {len(body)}\r\n")
+    with _connect(live) as s:
+        s.sendall(head + body + b"GET /healthz HTTP/1.1\r\nHost: t\r\nConnection: close\r\n\r\n")
+        (first, distances), (second, health) = _responses_on(s)
+    assert first == 200 and len(json.loads(distances)["distance"]) == 3
+    assert second == 200 and json.loads(health) == {"status": "ok"}
+    with _connect(live) as s:
+        s.sendall(head + body + b"x" * 5000)
+        assert [st for st, _ in _responses_on(s)][-1:] == [400]
+    assert httpx.get(live.http_url + "/healthz").status_code == 200

@@ -2,13 +2,15 @@
 
 The answers must be exactly the policy (rmp.rmp_step / rmp.rollout) on the engine's own distance
 and gradient, through one batched engine call per /rmp request; /plan must stop where the
-bisection distance bottoms out (policy.collision_distance) and reach goals in free space; every
-bad input is RFC 9457 problem+json. The HTTP client's rmp_step/rollout run against a live server,
+bisection distance bottoms out (collision_distance) and reach goals in free space; every
+bad input is RFC 9457 problem+json; a full rollout pool is 503 with Retry-After, and a /plan whose
+client disconnects stops its rollout. The HTTP client's rmp_step/rollout run against a live server,
 and ``nerfgrad eval-planning`` runs on the served test scene with a small voxel ground truth.
 """
 
 from __future__ import annotations
 
+import asyncio
 import json
 
 import numpy as np
@@ -25,8 +27,8 @@ from nerfgrad.build.demo import DEMO_TRUTH
 from nerfgrad.dataplane import GeometryService
 from nerfgrad.engine import Engine
 from nerfgrad.motion.guide import FreeSpaceGrid, GuideConfig, follower
-from nerfgrad.motion.policy import MAX_ROLLOUT_STEPS, collision_distance
 from nerfgrad.motion.rmp import RmpParams, rmp_step, rollout
+from nerfgrad.motion.service import MAX_ROLLOUT_STEPS, MotionConfig, collision_distance
 from nerfgrad.scene import Scene
 from nerfgrad.validation import Limits
 
@@ -111,6 +113,7 @@ def test_collision_distance_is_the_bisection_floor(engine: Engine, scene: Scene)
     assert float(d[0]) == floor
 
 
+@pytest.mark.slow
 def test_plan_reaches_in_free_space_and_is_the_rollout(client: TestClient, engine: Engine, scene: Scene) -> None:
     r = client.post(PLAN, json={"start": FREE_START, "goal": FREE_GOAL, "max_steps": 1500, "tolerance": 0.05})
     assert r.status_code == 200, r.text
@@ -140,6 +143,7 @@ def test_plan_reaches_in_free_space_and_is_the_rollout(client: TestClient, engin
     np.testing.assert_allclose(r.json()["positions"], pure.trajectory(0)["positions"].numpy(), rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_plan_guide_goes_around_the_sphere_where_the_pure_rmp_stalls(client: TestClient) -> None:
     """Head-on at the demo's first sphere (centre [0.5, 0, 0], radius 0.4): a local minimum."""
     body = {"start": [1.3, 0.0, 0.0], "goal": [-0.3, 0.0, 0.0], "max_steps": 3000}
@@ -202,7 +206,7 @@ def test_unknown_scene_is_404(client: TestClient, path: str, body: dict) -> None
     ('{"position": [0, 0, 0]}', "give 'goal'", "goal"),
     ('{"goal": [0, 0, 0]}', "give 'position'", "position"),
     ('{}', "give 'position'", "position"),
-    ('{"states": []}', "'states.position' is empty", "states.position"),
+    ('{"states": []}', "'states' is empty", "states"),
     ('{"states": [{"position": [0, 0, 0], "goal": [1, 0]}]}', "'states.goal' must have shape (N, 3)", "states.goal"),
     ('{"states": [{"position": [0, 0, 0], "goal": [1, 1, 1]}, {"position": [0, 0], "goal": [1, 1, 1]}]}',
      "'states.position' must be a list of [x, y, z] triples", "states.position"),
@@ -276,6 +280,65 @@ def test_too_many_states_is_413_and_json_only_is_415(client: TestClient) -> None
     _problem(client.get(RMP), 405, "Method Not Allowed")
 
 
+@pytest.mark.parametrize("field,value", [("rollout_workers", 0), ("rollout_queue", -1), ("guide_workers", 0),
+                                         ("retry_after_s", -1), ("rollout_workers", 1.5), ("rollout_queue", True)])
+def test_motion_config_names_the_field_it_rejects(field: str, value: object) -> None:
+    with pytest.raises(ValueError, match=f"^{field} must be an integer >= "):
+        MotionConfig(**{field: value})
+
+
+def test_rules_come_before_the_rollout_pool(scene: Scene) -> None:
+    """A pool with no room still tells a bad request what is wrong with it (422, not 503), and a
+    good one gets 503 with Retry-After at once; /rmp never uses the pool."""
+    service = GeometryService([scene], BatchConfig(threads=1, max_wait_us=0),
+                              motion=MotionConfig(rollout_workers=1, rollout_queue=0, retry_after_s=3))
+    with TestClient(create_app(service)) as c:
+        endless = c.portal.start_task_soon(lambda: service.motion.rollout(
+            SCENE, FREE_START, FREE_GOAL, dt=1e-4, max_steps=MAX_ROLLOUT_STEPS, guide="none"))
+        try:
+            c.portal.call(_until, lambda: service.motion.running_rollouts == 1)
+            p = _problem(c.post(PLAN, json={"start": FREE_START, "goal": FREE_GOAL, "dt": -1.0}), 422, "dt must be")
+            assert p["field"] == "dt"
+            r = c.post(PLAN, json={"start": FREE_START, "goal": FREE_GOAL, "max_steps": 5})
+            p = _problem(r, 503, "1 rollouts are running or queued", "1 workers + a queue of 0")
+            assert r.headers["retry-after"] == "3" and p["code"] == "UNAVAILABLE"
+            assert c.post(RMP, json={"position": FREE_START, "goal": FREE_GOAL}).status_code == 200
+        finally:
+            endless.cancel()  # its caller goes: the rollout stops at its next step and frees the slot
+        c.portal.call(_until, lambda: service.motion.admitted_rollouts == 0 and service.motion.running_rollouts == 0)
+        r = c.post(PLAN, json={"start": FREE_START, "goal": FREE_GOAL, "max_steps": 5, "guide": "none"})
+        assert r.status_code == 200 and r.json()["steps"] == 5
+
+
+def test_stopping_the_service_stops_its_rollouts(scene: Scene) -> None:
+    """A rollout running when the service stops ends at its next step; its caller is told to
+    retry elsewhere (Overloaded: 503 / UNAVAILABLE), and the pool's threads are free."""
+    from nerfgrad.validation import Overloaded
+
+    service = GeometryService([scene], BatchConfig(threads=1, max_wait_us=0),
+                              motion=MotionConfig(rollout_workers=1, rollout_queue=0))
+    with TestClient(create_app(service)) as c:
+        endless = c.portal.start_task_soon(lambda: service.motion.rollout(
+            SCENE, FREE_START, FREE_GOAL, dt=1e-4, max_steps=MAX_ROLLOUT_STEPS, guide="none"))
+        c.portal.call(_until, lambda: service.motion.running_rollouts == 1)
+        c.portal.call(service.motion.stop)
+        with pytest.raises(Overloaded, match="shutting down"):
+            endless.result(timeout=30)
+        assert (service.motion.running_rollouts, service.motion.admitted_rollouts) == (0, 0)
+        p = _problem(c.post(PLAN, json={"start": FREE_START, "goal": FREE_GOAL, "max_steps": 5}), 503,
+                     "not accepted now")
+        assert p["code"] == "UNAVAILABLE"
+
+
+async def _until(cond, limit_s: float = 20.0) -> None:
+    """Poll ``cond()`` on the app's loop; the limit only bounds a hang, nothing asserts a duration."""
+    for _ in range(int(limit_s / 0.01)):
+        if cond():
+            return
+        await asyncio.sleep(0.01)
+    raise AssertionError("the condition never held")
+
+
 # --- documentation ---------------------------------------------------------------------------------
 
 def test_openapi_documents_units_signs_params_and_examples(client: TestClient) -> None:
@@ -303,8 +366,9 @@ def test_openapi_documents_units_signs_params_and_examples(client: TestClient) -
 
 # --- the HTTP client against a live server ---------------------------------------------------------
 
+@pytest.mark.e2e
 def test_http_client_rmp_step_and_rollout_live(scenes_dir, engine: Engine, scene: Scene) -> None:
-    from _live import LiveServer
+    from nerfgrad.testing import LiveServer
 
     from nerfgrad_client import Client, errors
 
@@ -355,6 +419,7 @@ def _voxel_bake(work, res: int = 64) -> None:
     (work / "threshold.json").write_text(json.dumps({"chosen": 1.0}))
 
 
+@pytest.mark.slow
 def test_eval_planning_command_on_the_served_scene(tmp_path, scenes_dir, scene: Scene, capsys) -> None:
     from nerfgrad.cli import COMMANDS, main
 

@@ -21,14 +21,6 @@ from nerfgrad.motion.rmp import (
 )
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 P = RmpParams()
 T = lambda *v: torch.tensor(v, dtype=torch.float64)  # noqa: E731
 
@@ -172,7 +164,19 @@ def test_params_round_trip_and_overrides():
 def test_params_reject_bad_values(bad, words):
     with pytest.raises(RmpInputError, match=words) as e:
         P.replace(bad)
-    assert isinstance(e.value, ValueError)  # the API layer maps ValueErrors to 422 / INVALID_ARGUMENT
+    assert e.value.field == f"params.{next(iter(bad))}" or e.value.field == "params"
+
+
+def test_input_errors_are_plain_value_errors_that_name_their_field():
+    """The math raises its own ValueError, no service error: the data plane maps it to 422 /
+    INVALID_ARGUMENT (tests/test_rest_rmp.py, tests/test_grpc.py check what clients see)."""
+    from nerfgrad.validation import ServiceError
+
+    with pytest.raises(RmpInputError) as e:
+        P.replace({"goal_c": -1.0})
+    assert isinstance(e.value, ValueError) and not isinstance(e.value, ServiceError)
+    assert e.value.field == "params.goal_c" and str(e.value) == "RMP parameter 'goal_c' must be > 0, got -1.0"
+    assert RmpInputError("x").field is None
 
 
 def test_params_from_dict_requires_every_key_and_an_object():

@@ -25,14 +25,6 @@ from nerfgrad.motion.guide import FreeSpaceGrid
 from nerfgrad.motion.rmp import RmpInputError, RmpParams, rollout
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 P = RmpParams()
 WALL = AnalyticTruth([Box((0.0, 0.0, 0.0), (0.05, 1.0, 1.0))])  # a wall across x = 0, 0.1 thick
 
@@ -190,6 +182,7 @@ def test_pairs_are_seeded_free_and_many_cross_the_model():
     assert (straight_line_clearance(SMALL.signed_distance, s[crossing], g[crossing]) <= cfg.collision_margin).all()
 
 
+@pytest.mark.slow
 def test_evaluate_planning_on_an_analytic_scene(tmp_path):
     cfg = EvalConfig(pairs=24, seed=0, lo=(-1.0, -1.0, -1.0), hi=(1.0, 1.0, 1.0), max_steps=1500,
                      bench_robots=(1, 16), bench_steps=10, plots=3)
@@ -221,6 +214,7 @@ def test_ground_truth_judge_counts_collisions_of_a_blind_policy():
     assert rep.summary["status"]["collided"] == 12
 
 
+@pytest.mark.slow
 def test_main_eval_planning_analytic(tmp_path, capsys):
     argv = ["--analytic", "--pairs", "8", "--max-steps", "1500", "--out", str(tmp_path), "--threads", "1",
             "--no-progress", "--bench-steps", "3", "--plots", "1", "--params", '{"obstacle_r": 0.25}']

@@ -3,13 +3,7 @@ over real HTTP, stopped by SIGTERM; and the CLI's command registry."""
 
 from __future__ import annotations
 
-import os
 import re
-import signal
-import socket
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import httpx
@@ -19,57 +13,33 @@ from conftest import SCENE
 
 from nerfgrad import cli
 from nerfgrad.engine import Engine
+from nerfgrad.testing import serve_process
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
+@pytest.mark.e2e
 def test_serve_end_to_end_and_graceful_sigterm(scenes_dir: Path, engine: Engine) -> None:
-    http, grpc = _free_port(), _free_port()
-    env = {**os.environ, "NERFGRAD_SCENES": str(scenes_dir)}  # the scenes dir comes from the environment
-    proc = subprocess.Popen([sys.executable, "-m", "nerfgrad", "serve", "--http-port", str(http),
-                             "--grpc-port", str(grpc), "--threads", "1"],
-                            env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    base = f"http://127.0.0.1:{http}"
-    try:
-        deadline = time.monotonic() + 120
-        while True:
-            assert proc.poll() is None, proc.stdout.read() if proc.stdout else ""
-            try:
-                if httpx.get(f"{base}/readyz", timeout=2).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
-            assert time.monotonic() < deadline, "server did not become ready"
-            time.sleep(0.3)
-        with httpx.Client(base_url=base, timeout=30) as c:
-            assert [s["name"] for s in c.get("/scenes").json()] == [SCENE]
-            x = np.random.default_rng(0).uniform(-1.7, 1.7, size=(64, 3)).astype(np.float32)
-            d, g = engine.gradient(x)
-            r = c.post(f"/scenes/{SCENE}/gradient", json={"points": x.tolist()})
-            assert np.array_equal(np.array(r.json()["distance"], np.float32), d.numpy())
-            assert np.array_equal(np.array(r.json()["gradient"], np.float32), g.numpy())
-            r = c.post(f"/scenes/{SCENE}/gradient", content=x.astype("<f4").tobytes(),
-                       headers={"content-type": "application/octet-stream", "accept": "application/octet-stream",
-                                "x-shape": "64,3"})
-            out = np.frombuffer(r.content, "<f4").reshape(64, 4)
-            assert np.array_equal(out[:, 0], d.numpy()) and np.array_equal(out[:, 1:], g.numpy())
-            r = c.post("/scenes/nowhere/esdf", json={"points": x.tolist()})
-            assert r.status_code == 404 and r.headers["content-type"] == "application/problem+json"
-            assert "nerfgrad_batch_points" in c.get("/metrics").text
-        proc.send_signal(signal.SIGTERM)
-        out, _ = proc.communicate(timeout=60)
-        assert proc.returncode == 0, out
-        assert "received SIGTERM: shutting down" in out and "stopped" in out
-        frozen = re.search(r"froze (\d+) objects", out)  # start-up's heap is out of the collector's reach
-        assert frozen and int(frozen.group(1)) > 10_000, out
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+    # the scenes dir comes from the environment; the default log level, whose start-up lines are checked
+    with serve_process(None, ["--threads", "1"], log_level=None, env={"NERFGRAD_SCENES": str(scenes_dir)},
+                       capture=True) as srv, httpx.Client(base_url=srv.http_url, timeout=30) as c:
+        assert [s["name"] for s in c.get("/scenes").json()] == [SCENE]
+        x = np.random.default_rng(0).uniform(-1.7, 1.7, size=(64, 3)).astype(np.float32)
+        d, g = engine.gradient(x)
+        r = c.post(f"/scenes/{SCENE}/gradient", json={"points": x.tolist()})
+        assert np.array_equal(np.array(r.json()["distance"], np.float32), d.numpy())
+        assert np.array_equal(np.array(r.json()["gradient"], np.float32), g.numpy())
+        r = c.post(f"/scenes/{SCENE}/gradient", content=x.astype("<f4").tobytes(),
+                   headers={"content-type": "application/octet-stream", "accept": "application/octet-stream",
+                            "x-shape": "64,3"})
+        out = np.frombuffer(r.content, "<f4").reshape(64, 4)
+        assert np.array_equal(out[:, 0], d.numpy()) and np.array_equal(out[:, 1:], g.numpy())
+        r = c.post("/scenes/nowhere/esdf", json={"points": x.tolist()})
+        assert r.status_code == 404 and r.headers["content-type"] == "application/problem+json"
+        assert "nerfgrad_batch_points" in c.get("/metrics").text
+        assert srv.stop() == 0, srv.output()  # SIGTERM
+        log = srv.output()
+    assert "received SIGTERM: shutting down" in log and "stopped" in log
+    frozen = re.search(r"froze (\d+) objects", log)  # start-up's heap is out of the collector's reach
+    assert frozen and int(frozen.group(1)) > 10_000, log
 
 
 def test_cli_lists_every_command_and_each_resolves(capsys: pytest.CaptureFixture) -> None:
@@ -93,10 +63,12 @@ def test_cli_dispatch(capsys: pytest.CaptureFixture) -> None:
 
 
 @pytest.mark.parametrize("argv, env, says", [
-    (["--spin-us", "-5"], {}, "spin_us must be >= 0, got -5 (flag --spin-us"),
-    ([], {"NERFGRAD_QUEUE_SIZE": "0"}, "queue_size must be >= 1, got 0 (flag --queue-size"),
-    (["--max-points", "0"], {}, "max_points must be >= 1, got 0 (flag --max-points"),
-    (["--threads", "0"], {}, "threads must be >= 1, got 0 (flag --threads"),
+    (["--spin-us", "-5"], {}, "spin_us must be an integer >= 0, got -5 (from --spin-us; variable NERFGRAD_SPIN_US)"),
+    ([], {"NERFGRAD_QUEUE_SIZE": "0"},
+     "queue_size must be an integer >= 1, got 0 (from NERFGRAD_QUEUE_SIZE='0'; flag --queue-size)"),
+    (["--max-points", "0"], {},
+     "max_points must be an integer >= 1, got 0 (from --max-points; variable NERFGRAD_MAX_POINTS)"),
+    (["--threads", "0"], {}, "threads must be an integer >= 1, got 0 (from --threads; variable NERFGRAD_THREADS)"),
 ])
 def test_serve_refuses_bad_settings_as_usage_errors(argv: list[str], env: dict, says: str,
                                                     capsys: pytest.CaptureFixture,

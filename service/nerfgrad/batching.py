@@ -40,6 +40,7 @@ import torch
 
 from nerfgrad import metrics
 from nerfgrad.engine import Engine
+from nerfgrad.settings import check, setting
 from nerfgrad.validation import Overloaded
 
 T = TypeVar("T")
@@ -49,50 +50,50 @@ KINDS: tuple[Kind, ...] = ("occupancy", "esdf", "gradient")
 
 @dataclass(frozen=True)
 class BatchConfig:
-    """Batching knobs for every scene of a server.
+    """Batching knobs for every scene of a server (each field's help says what it does).
 
-    max_batch_points: the most points one engine call takes from merged requests.
-    max_wait_us: how long a batch may wait for more requests after its first was admitted (only
-        while callers arrive concurrently, i.e. the previous batch merged several requests).
-    queue_size: the most requests admitted and not yet answered, per scene.
-    max_batch_requests: the most requests merged into one call; 0 = no limit, 1 = batching off.
-    threads: torch intra-op threads of the scene's worker thread (None: torch's default). 1 by
-        default: on a small shared machine a second thread mostly waits for a core (and the
-        event loop needs one); raise it for throughput on large batches.
-    retry_after_s: what Overloaded tells callers to wait.
-    inline_max_points: a lone caller's batch of at most this many points runs on the event-loop
-        thread itself instead of the worker thread (0: never). Why: a single point costs the
-        engine ~1 ms, and handing it to a thread and back costs about as much again here (the
-        hop's wake-ups, and torch ops run slower in a freshly woken thread), while the loop is
-        blocked for no longer than that. "Lone": the previous batch held one request and this
-        one arrived at least ``inline_idle_us`` after it was answered. Under concurrent load
-        requests arrive while a batch computes, and the loop must stay free to admit them so
-        they merge (gRPC delivers calls to the loop only while it runs), so such batches, and
-        every bigger batch, go to the worker thread.
-    inline_idle_us: see inline_max_points.
-    spin_us: after each answer the event loop keeps polling, without sleeping, for this long
-        (see :class:`Spinner`); 0 lets it sleep at once. Costs up to a core while callers come
-        back within spin_us of their last answer; lowers the latency of each of their calls.
+    threads is 1 by default: on a small shared machine a second thread mostly waits for a core
+    (and the event loop needs one); raise it for throughput on large batches.
+
+    inline_max_points: why run a lone caller's small batch on the event loop? A single point costs
+    the engine ~1 ms, and handing it to a thread and back costs about as much again here (the
+    hop's wake-ups, and torch ops run slower in a freshly woken thread), while the loop is blocked
+    for no longer than that. "Lone": the previous batch held one request and this one arrived at
+    least ``inline_idle_us`` after it was answered. Under concurrent load requests arrive while a
+    batch computes, and the loop must stay free to admit them so they merge (gRPC delivers calls
+    to the loop only while it runs), so such batches, and every bigger batch, go to the worker
+    thread.
+
+    spin_us costs up to a core while callers come back within spin_us of their last answer, and
+    lowers the latency of each of their calls (see :class:`Spinner`).
     """
 
-    max_batch_points: int = 65536
-    max_wait_us: int = 200
-    queue_size: int = 1024
-    max_batch_requests: int = 0
-    threads: int | None = 1
-    retry_after_s: int = 1
-    inline_max_points: int = 64
-    inline_idle_us: int = 100
-    spin_us: int = 2000
+    max_batch_points: int = setting(65536, min=1, unit="points",
+                                    help="the most points one engine call takes from merged requests")
+    max_wait_us: int = setting(200, min=0, unit="µs",
+                               help="how long a batch waits for more requests after its first was admitted, "
+                                    "only while callers arrive concurrently (the previous batch merged several)")
+    queue_size: int = setting(1024, min=1, unit="requests",
+                              help="requests admitted per scene and not yet answered; beyond that 503 / UNAVAILABLE")
+    max_batch_requests: int = setting(0, min=0,
+                                      help="the most requests merged into one engine call "
+                                           "(0: no limit, 1: batching off)")
+    threads: int | None = setting(1, min=1, help="torch intra-op threads of each scene's worker thread "
+                                                 "(none: torch's default, one per core)")
+    retry_after_s: int = setting(1, min=0, unit="s", help="the Retry-After an overloaded scene tells callers")
+    inline_max_points: int = setting(64, min=0, unit="points",
+                                     help="a lone caller's batch of at most this many points runs on the event loop "
+                                          "instead of the worker thread, saving the thread hop (0: never)")
+    inline_idle_us: int = setting(100, min=0, unit="µs",
+                                  help="a caller counts as lone for --inline-max-points when its request arrives at "
+                                       "least this long after the previous (single-request) batch was answered")
+    spin_us: int = setting(2000, min=0, unit="µs",
+                           help="after each answer the event loop polls without sleeping for this long, so a caller "
+                                "that comes straight back is answered sooner, at the cost of a busy core meanwhile "
+                                "(0: sleep at once)")
 
     def __post_init__(self) -> None:
-        least = {"max_batch_points": 1, "max_wait_us": 0, "queue_size": 1, "max_batch_requests": 0,
-                 "inline_max_points": 0, "inline_idle_us": 0, "spin_us": 0, "retry_after_s": 0}
-        for name, lo in least.items():
-            if getattr(self, name) < lo:
-                raise ValueError(f"{name} must be >= {lo}, got {getattr(self, name)}")
-        if self.threads is not None and self.threads < 1:
-            raise ValueError(f"threads must be >= 1, got {self.threads}")
+        check(self)
 
     def unbatched(self) -> "BatchConfig":
         """The same config with merging off: every request is its own engine call."""

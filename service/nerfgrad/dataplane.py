@@ -1,15 +1,15 @@
 """The one data plane behind both protocols (KServe's pattern): scenes, validation, batching.
 
 REST and gRPC are thin adapters: they decode their wire format into plain values and numpy
-arrays, call a :class:`GeometryService` method, and encode what comes back. Every rule of
-:mod:`nerfgrad.validation` is applied here, once, so the two protocols cannot drift apart.
-Results are float32 numpy arrays in world units; gradients point away from obstacles.
+arrays, call a :class:`GeometryService` method (or, for motion requests, one of its
+:class:`~nerfgrad.motion.service.MotionService`, ``service.motion``), and encode what comes back.
+Every rule of :mod:`nerfgrad.validation` is applied here, once, so the two protocols cannot drift
+apart. Results are float32 numpy arrays in world units; gradients point away from obstacles.
 """
 
 from __future__ import annotations
 
 import logging
-import threading
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence, TypeVar
 
@@ -17,7 +17,8 @@ import numpy as np
 
 from nerfgrad.batching import BatchConfig, Batcher, Spinner
 from nerfgrad.engine import Engine
-from nerfgrad.motion.guide import FreeSpaceGrid, GuideConfig
+from nerfgrad.motion.rmp import RmpParams
+from nerfgrad.motion.service import MotionConfig, MotionService
 from nerfgrad.scene import Scene, SceneError, list_scenes, load_scene
 from nerfgrad.validation import Limits, NotFound, check_method, check_points, check_radii, check_scene_name
 
@@ -29,7 +30,8 @@ T = TypeVar("T")
 class GeometryService:
     """Loaded scenes with one engine and one batcher each. ``await start()`` before use."""
 
-    def __init__(self, scenes: Sequence[Scene], batch: BatchConfig = BatchConfig(), limits: Limits = Limits()) -> None:
+    def __init__(self, scenes: Sequence[Scene], batch: BatchConfig = BatchConfig(), limits: Limits = Limits(),
+                 motion: MotionConfig = MotionConfig()) -> None:
         self.batch_config = batch
         self.limits = limits
         self._scenes: dict[str, Scene] = {}
@@ -41,12 +43,12 @@ class GeometryService:
         self._batchers = {name: Batcher(Engine(s), batch, self.spinner) for name, s in self._scenes.items()}
         self.ready = False
         self._started = False
-        self._grids: dict[str, FreeSpaceGrid] = {}
-        self._grid_lock = threading.Lock()
+        #: the motion requests (RMP steps, Plan streams, rollouts) over this service's scenes and batchers
+        self.motion = MotionService(self, motion)
 
     @classmethod
     def from_dir(cls, scenes_dir: str | Path, batch: BatchConfig = BatchConfig(), limits: Limits = Limits(),
-                 names: Sequence[str] | None = None) -> "GeometryService":
+                 names: Sequence[str] | None = None, motion: MotionConfig = MotionConfig()) -> "GeometryService":
         """Load every scene under ``scenes_dir`` (or just ``names``). A scene that fails to load
         fails the whole start-up with the loader's message: a replica that silently serves less
         than it was given is worse than one that does not start."""
@@ -57,20 +59,24 @@ class GeometryService:
             log.info("loaded scene %s from %s", n, Path(scenes_dir) / n)
         if not scenes:
             log.warning("no scenes under %s: the server will report not ready", scenes_dir)
-        return cls(scenes, batch, limits)
+        return cls(scenes, batch, limits, motion)
 
     async def start(self) -> None:
-        """Start every scene's batcher and warm its engine up; then the service is ready."""
+        """Start every scene's batcher and warm its engine up, and the motion requests' threads;
+        then the service is ready."""
         if self._started:
             return
         self._started = True
         for b in self._batchers.values():
             await b.start()
+        self.motion.start()
         self.ready = bool(self._batchers)
 
     async def stop(self) -> None:
-        """Answer what is admitted, then stop (graceful shutdown)."""
+        """Answer what is admitted, then stop (graceful shutdown). Rollouts stop first, at their
+        next step, while the batchers still answer the step each one has in flight."""
         self.ready = False
+        await self.motion.stop()
         for b in self._batchers.values():
             await b.stop()
         self._started = False
@@ -93,10 +99,16 @@ class GeometryService:
         return self._batchers[self.scene(name).name]
 
     def summary(self, name: str) -> dict[str, Any]:
-        """The short description that ``GET /scenes`` lists."""
+        """What a client needs to know of a scene, in one answer: ``GET /scenes`` lists it and the
+        gRPC ``Scene`` message carries the same values, so both clients build the same SceneInfo
+        from one call. ``max_points`` is this server's limit; ``default_params`` every RMP
+        parameter a policy request starts from (scene.json ``rmp``, else the class defaults);
+        ``metadata`` the scene.json content (:meth:`describe`). Lengths in world units."""
         s = self.scene(name)
         return {"name": s.name, "units": s.units, "bounds": s.bounds.to_dict(),
-                "radius_range": list(s.radius_range.world), "distance_method": s.distance.method, "k": s.k}
+                "radius_range": list(s.radius_range.world), "distance_method": s.distance.method, "k": s.k,
+                "max_points": self.limits.max_points, "default_params": RmpParams.for_scene(s.rmp).to_dict(),
+                "metadata": s.metadata()}
 
     def describe(self, name: str) -> dict[str, Any]:
         """Everything in the scene's scene.json."""
@@ -125,24 +137,11 @@ class GeometryService:
         return await self._batchers[s.name].gradient(pts, check_method(s, method))
 
     async def in_thread(self, fn: Callable[..., T], *args: Any) -> T:
-        """``fn(*args)`` in a worker thread (rollouts, path planning), with the loop's spinner held
-        meanwhile: a spinning loop would compete with the thread for the GIL (see :class:`Spinner`)."""
+        """``fn(*args)`` in a worker thread of asyncio's default pool, with the loop's spinner held
+        meanwhile: a spinning loop would compete with the thread for the GIL (see :class:`Spinner`).
+        Rollouts and guide paths do not come here: :class:`~nerfgrad.motion.service.MotionService`
+        runs them in bounded pools of its own."""
         return await self.spinner.in_thread(fn, *args)
-
-    def guide_grid(self, name: str) -> FreeSpaceGrid:
-        """The scene's free-space grid for guided rollouts (:mod:`nerfgrad.motion.guide`), built on first
-        use from the engine's own distance (resolution^3 points, about a second here) and kept.
-        It is a pure function of the read-only scene, so replicas stay interchangeable. Called
-        from worker threads (rollouts run in one); the engine is safe to share between threads."""
-        s = self.scene(name)
-        with self._grid_lock:
-            grid = self._grids.get(s.name)
-            if grid is None:
-                engine = self._batchers[s.name].engine
-                grid = FreeSpaceGrid.build(lambda p: engine.esdf(p).numpy(), s.bounds.lo, s.bounds.hi, GuideConfig())
-                self._grids[s.name] = grid
-                log.info("built the guide grid of scene %s (%d^3 nodes)", s.name, grid.config.resolution)
-        return grid
 
     def stats(self) -> Mapping[str, dict[str, int]]:
         return {n: {"engine_calls": b.engine_calls, "requests": b.requests_done, "pending": b.pending}

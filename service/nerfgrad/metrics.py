@@ -29,6 +29,10 @@ ENGINE_SECONDS = Histogram("nerfgrad_engine_seconds", "Duration of one engine ca
                            buckets=_LATENCY_BUCKETS)
 QUEUE_DEPTH = Gauge("nerfgrad_queue_requests", "Requests admitted and not yet computed", ["scene"])
 REJECTED = Counter("nerfgrad_rejected_total", "Requests refused because the scene's queue was full", ["scene"])
+ROLLOUTS = Gauge("nerfgrad_rollouts", "Server-side rollouts (REST /plan, gRPC Rollout) admitted to the rollout pool, "
+                 "by state: running in a worker thread, or queued for one", ["state"])
+ROLLOUTS_REJECTED = Counter("nerfgrad_rollouts_rejected_total",
+                            "Rollouts refused because the rollout pool's workers and queue were full")
 SPIN_SECONDS = Counter("nerfgrad_spin_seconds_total",
                        "Event-loop time spent busy-polling with nothing else to do (--spin-us): the CPU that "
                        "spinning costs, i.e. rounds of the spin loop in which no request was handled")

@@ -39,6 +39,7 @@ from nerfgrad import __version__
 from nerfgrad.model.config import HeadTrainConfig, Normalisation, RadiusRange
 from nerfgrad.model.head import GeometryNet, HeadConfig, LogitCalibration
 from nerfgrad.model.nerf import NerfConfig
+from nerfgrad.motion.rmp import RmpInputError, RmpParams
 
 FORMAT_VERSION = 1
 SCENE_JSON = "scene.json"
@@ -306,15 +307,13 @@ def _parse_meta(meta: Any, path: Path) -> _Meta:
     for key in ("rmp", "provenance", "metrics"):
         extras[key] = rd.obj(meta, key)
     if extras["rmp"]:  # the defaults every policy request starts from: checked now, not on first use
-        from nerfgrad.motion.rmp import RmpInputError, RmpParams
-
         try:
             params = RmpParams.from_dict(extras["rmp"])
             if method == "bisection":
                 params.check_influence_radius(rw_[1])
         except RmpInputError as e:
             where = (e.field or "params").replace("params", "rmp", 1)
-            raise rd.fail(where, e.detail) from None
+            raise rd.fail(where, str(e)) from None
     return _Meta(name=name, units=units, bounds=bounds, normalisation=norm, nerf_config=nerf_config, k=k,
                  head_config=head_config, radius_range=radius_range, distance=distance, **extras)
 

@@ -18,7 +18,7 @@ import gc
 import importlib
 import logging
 import signal
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
 
@@ -26,25 +26,51 @@ import torch
 import uvicorn
 
 from nerfgrad import metrics
+from nerfgrad.api.grpc import GrpcConfig
 from nerfgrad.api.rest import create_app
 from nerfgrad.batching import BatchConfig
 from nerfgrad.dataplane import GeometryService
+from nerfgrad.motion.service import MotionConfig
+from nerfgrad.scene import default_scenes_dir
+from nerfgrad.settings import check, group, setting
 from nerfgrad.validation import Limits
 
 log = logging.getLogger("nerfgrad")
 
 
+#: uvicorn's log levels (it adds "trace" to logging's when imported).
+LOG_LEVELS = ("critical", "error", "warning", "info", "debug", "trace")
+
+
 @dataclass(frozen=True)
 class ServeConfig:
-    scenes_dir: Path
-    host: str = "127.0.0.1"
-    http_port: int = 8000
-    grpc_port: int | None = 50051  # used by the servers in SIDE_SERVERS
-    batch: BatchConfig = field(default_factory=BatchConfig)
-    limits: Limits = field(default_factory=Limits)
-    access_log: bool = False  # one log line per request costs latency at control rates
-    log_level: str = "info"
-    shutdown_grace_s: float = 10.0
+    """Everything ``nerfgrad serve`` runs with. Each field is a flag and a NERFGRAD_* variable
+    (:mod:`nerfgrad.settings` makes them from this dataclass and the groups it holds)."""
+
+    scenes_dir: Path = setting(default_factory=default_scenes_dir, flag="scenes", metavar="DIR",
+                               help="the scenes to serve: one subdirectory per scene",
+                               default_text="the repository's scenes/ when run from a checkout, else ./scenes")
+    host: str = setting("127.0.0.1", metavar="ADDR",
+                        help="address REST and gRPC listen on (0.0.0.0: every interface, as in a container)")
+    http_port: int = setting(8000, min=0, max=65535, metavar="PORT", help="REST port (0: any free port)")
+    grpc_port: int | None = setting(50051, min=0, max=65535, metavar="PORT", none="off",
+                                    help="gRPC port (0: any free port; off: no gRPC server)")
+    batching: bool = setting(True, help="merge concurrent requests into one engine call; --no-batching: one "
+                                        "request per engine call, through the same queue (for comparisons)")
+    batch: BatchConfig = group(BatchConfig, title="batching (per scene)")
+    limits: Limits = group(Limits, title="request limits")
+    motion: MotionConfig = group(MotionConfig, title="motion (rollouts and Plan streams)", prefix="motion-")
+    # the gRPC server listens where ServeConfig says, and drains within the one shutdown grace
+    grpc: GrpcConfig = group(GrpcConfig, title="gRPC", prefix="grpc-",
+                             bound={"host": "host", "port": "grpc_port", "drain_grace_s": "shutdown_grace_s"})
+    access_log: bool = setting(False, help="one log line per request (costs latency at control rates)")
+    log_level: str = setting("info", choices=LOG_LEVELS, help="log level of the server and uvicorn")
+    shutdown_grace_s: float = setting(10.0, min=0, unit="s",
+                                      help="on SIGTERM or SIGINT, how long in-flight HTTP requests, gRPC calls and "
+                                           "streams get to finish before they are cancelled")
+
+    def __post_init__(self) -> None:
+        check(self)
 
 
 class SideServer(Protocol):
@@ -74,7 +100,8 @@ async def run(cfg: ServeConfig) -> None:
     """Load the scenes, warm them up, serve until SIGINT/SIGTERM, then shut down gracefully."""
     if cfg.batch.threads:
         torch.set_num_threads(cfg.batch.threads)
-    service = GeometryService.from_dir(cfg.scenes_dir, cfg.batch, cfg.limits)
+    batch = cfg.batch if cfg.batching else cfg.batch.unbatched()
+    service = GeometryService.from_dir(cfg.scenes_dir, batch, cfg.limits, motion=cfg.motion)
     await service.start()
     log.info("froze %d objects out of the garbage collector's reach", freeze_heap())
     metrics.watch_gc()  # after the freeze: /metrics shows the pauses of serving, not start-up's one

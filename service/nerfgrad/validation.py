@@ -28,6 +28,7 @@ import numpy as np
 
 from nerfgrad.scene import METHODS, SCENE_NAME_RE, Scene, SceneError
 from nerfgrad.scene import check_scene_name as scene_name_rule
+from nerfgrad.settings import check, setting
 
 
 class ServiceError(Exception):
@@ -70,13 +71,13 @@ class Limits:
     100,000); ``max_body_bytes`` bounds what a transport reads before parsing (16 MiB fits
     100,000 points as JSON)."""
 
-    max_points: int = 100_000
-    max_body_bytes: int = 16 * 1024 * 1024
+    max_points: int = setting(100_000, min=1, unit="points",
+                              help="most points in one request (413 / RESOURCE_EXHAUSTED beyond)")
+    max_body_bytes: int = setting(16 * 1024 * 1024, min=1, unit="bytes",
+                                  help="largest HTTP request body read before parsing (413 beyond)")
 
     def __post_init__(self) -> None:
-        for name in ("max_points", "max_body_bytes"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        check(self)
 
 
 def check_scene_name(name: str) -> str:

@@ -5,17 +5,17 @@ differently from "the service is busy or unreachable" (OverloadedError, Transpor
 DeadlineExceededError), so each case has its own class, whichever transport raised it. HTTP
 statuses and gRPC codes map onto them one to one:
 
-=========================  ==========  ==================  ===========
-error                      HTTP        gRPC                retried
-=========================  ==========  ==================  ===========
-InvalidArgumentError       400, 422    INVALID_ARGUMENT    no
-NotFoundError              404         NOT_FOUND           no
-TooLargeError              413         RESOURCE_EXHAUSTED  no
-OverloadedError            503         UNAVAILABLE         yes
-TransportError             (no reply)  UNAVAILABLE, ...    yes
-DeadlineExceededError      (timeout)   DEADLINE_EXCEEDED   no
-ServerError                other 5xx   INTERNAL, ...       no
-=========================  ==========  ==================  ===========
+=========================  ==================  ==================  ===========
+error                      HTTP                gRPC                retried
+=========================  ==================  ==================  ===========
+InvalidArgumentError       400, 406, 415, 422  INVALID_ARGUMENT    no
+NotFoundError              404                 NOT_FOUND           no
+TooLargeError              413                 RESOURCE_EXHAUSTED  no
+OverloadedError            503                 UNAVAILABLE         yes
+TransportError             (no reply)          UNAVAILABLE, ...    yes
+DeadlineExceededError      (timeout)           DEADLINE_EXCEEDED   no
+ServerError                other 5xx           INTERNAL, ...       no
+=========================  ==================  ==================  ===========
 """
 
 from __future__ import annotations
@@ -80,7 +80,7 @@ def http_error(status: int, problem: Mapping[str, Any] | None, text: str = "",
     problem = dict(problem or {})
     detail = problem.get("detail") or problem.get("title") or text or f"HTTP {status}"
     message = f"HTTP {status}: {detail}"
-    if status in (400, 422):
+    if status in (400, 406, 415, 422):
         return InvalidArgumentError(message, status=status, problem=problem)
     if status == 404:
         return NotFoundError(message, status=status, problem=problem)

@@ -64,16 +64,15 @@ def _check(r: httpx.Response) -> httpx.Response:
 
 
 def _scene_info(d: Mapping[str, Any]) -> SceneInfo:
-    """SceneInfo from GET /scenes/{scene} (the scene.json metadata)."""
-    b = d.get("bounds", {})
-    rr = d.get("radius_range", {}).get("world", (float("nan"), float("nan")))
-    return SceneInfo(name=d["name"], units=d.get("units", ""),
-                     bounds_min=np.asarray(b.get("lo", (np.nan,) * 3), dtype=np.float64),
-                     bounds_max=np.asarray(b.get("hi", (np.nan,) * 3), dtype=np.float64),
-                     radius_range=(float(rr[0]), float(rr[1])),
-                     distance_method=d.get("distance", {}).get("method", ""),
-                     default_params={k: float(v) for k, v in (d.get("rmp") or {}).items()},
-                     max_points=d.get("max_points"), metadata=dict(d))
+    """SceneInfo from one entry of GET /scenes: the fields of gRPC's Scene message, so that both
+    transports give the same SceneInfo."""
+    return SceneInfo(name=d["name"], units=d["units"],
+                     bounds_min=np.asarray(d["bounds"]["lo"], dtype=np.float64),
+                     bounds_max=np.asarray(d["bounds"]["hi"], dtype=np.float64),
+                     radius_range=(float(d["radius_range"][0]), float(d["radius_range"][1])),
+                     distance_method=d["distance_method"],
+                     default_params={k: float(v) for k, v in d["default_params"].items()},
+                     max_points=int(d["max_points"]), metadata=dict(d["metadata"]))
 
 
 class _Rest:
@@ -120,10 +119,17 @@ class _Rest:
                        min_clearance=float(d["min_clearance"]), path_length=float(d["path_length"]),
                        steps=int(d["steps"]))
 
+    #: GET /scenes lists every scene with all a SceneInfo holds; ``?name=`` narrows it to one
+    #: (404 when there is none), so either call is one request.
+    SCENES = "/scenes"
+
     @staticmethod
-    def scenes(d: Any) -> list[str]:
-        items = d["scenes"] if isinstance(d, dict) else d
-        return [s["name"] if isinstance(s, dict) else str(s) for s in items]
+    def scene_params(scene: str) -> dict[str, str]:
+        return {"name": scene}
+
+    @staticmethod
+    def scenes(d: Any) -> list[SceneInfo]:
+        return [_scene_info(s) for s in d]
 
 
 def _f32(v: Any) -> np.ndarray:
@@ -234,10 +240,12 @@ class Client:
         return q.parse(r, fields)
 
     def list_scenes(self, *, timeout: float | None = None) -> list[SceneInfo]:
-        return [self.scene(n, timeout=timeout) for n in _Rest.scenes(self._call("GET", "/scenes", timeout=timeout))]
+        """Every scene the server has loaded (one request)."""
+        return _Rest.scenes(self._send("GET", _Rest.SCENES, timeout).json())
 
     def scene(self, scene: str, *, timeout: float | None = None) -> SceneInfo:
-        return _scene_info(self._call("GET", f"/scenes/{scene}", timeout=timeout))
+        """One scene (one request); NotFoundError when the server has none of that name."""
+        return _Rest.scenes(self._send("GET", _Rest.SCENES, timeout, params=_Rest.scene_params(scene)).json())[0]
 
     def occupancy(self, scene: str, points: Any, radius: float | None = None, *, radii: Any = None,
                   timeout: float | None = None) -> np.ndarray:
@@ -313,11 +321,11 @@ class AsyncClient:
         return q.parse(r, fields)
 
     async def list_scenes(self, *, timeout: float | None = None) -> list[SceneInfo]:
-        names = _Rest.scenes(await self._call("GET", "/scenes", timeout=timeout))
-        return [await self.scene(n, timeout=timeout) for n in names]
+        return _Rest.scenes((await self._send("GET", _Rest.SCENES, timeout)).json())
 
     async def scene(self, scene: str, *, timeout: float | None = None) -> SceneInfo:
-        return _scene_info(await self._call("GET", f"/scenes/{scene}", timeout=timeout))
+        r = await self._send("GET", _Rest.SCENES, timeout, params=_Rest.scene_params(scene))
+        return _Rest.scenes(r.json())[0]
 
     async def occupancy(self, scene: str, points: Any, radius: float | None = None, *, radii: Any = None,
                         timeout: float | None = None) -> np.ndarray:

@@ -15,7 +15,8 @@ import numpy as np
 
 @dataclass(frozen=True)
 class SceneInfo:
-    """A scene's metadata. ``metadata`` is the full scene.json content the server exposes."""
+    """A scene's metadata, the same from both transports (REST GET /scenes, gRPC ListScenes and
+    GetScene carry the same fields). ``metadata`` is the full scene.json content the server exposes."""
 
     name: str
     units: str
@@ -23,8 +24,8 @@ class SceneInfo:
     bounds_max: np.ndarray          # (3,)
     radius_range: tuple[float, float]  # world units: valid occupancy radii
     distance_method: str
-    default_params: dict[str, float] = field(default_factory=dict)
-    max_points: int | None = None   # the most points one request may carry, where the server says
+    default_params: dict[str, float] = field(default_factory=dict)  # every RMP parameter a motion call starts from
+    max_points: int | None = None   # the most points (robot states) one request may carry on this server
     metadata: dict[str, Any] = field(default_factory=dict)
 
 

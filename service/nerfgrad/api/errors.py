@@ -24,8 +24,8 @@ from nerfgrad.validation import Overloaded, ServiceError
 PROBLEM_JSON = "application/problem+json"
 log = logging.getLogger("nerfgrad")
 
-_CODES = {400: "INVALID_ARGUMENT", 404: "NOT_FOUND", 405: "UNIMPLEMENTED", 413: "RESOURCE_EXHAUSTED",
-          415: "INVALID_ARGUMENT", 422: "INVALID_ARGUMENT", 503: "UNAVAILABLE"}
+_CODES = {400: "INVALID_ARGUMENT", 404: "NOT_FOUND", 405: "UNIMPLEMENTED", 406: "INVALID_ARGUMENT",
+          413: "RESOURCE_EXHAUSTED", 415: "INVALID_ARGUMENT", 422: "INVALID_ARGUMENT", 503: "UNAVAILABLE"}
 
 
 def problem_body(status: int, detail: str, *, instance: str | None = None, code: str | None = None,

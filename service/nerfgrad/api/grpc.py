@@ -18,10 +18,11 @@ Units: world (scene) units in and out; gradients point away from obstacles.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import logging
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import wraps
 from typing import Any, AsyncIterator, Awaitable, Callable
 
@@ -33,11 +34,12 @@ from grpc_reflection.v1alpha import reflection
 
 from nerfgrad import metrics
 from nerfgrad.dataplane import GeometryService
-from nerfgrad.motion import policy
+from nerfgrad.motion.service import Robot, Tick
+from nerfgrad.settings import check, setting
 from nerfgrad.validation import InvalidArgument, Overloaded, ServiceError
 from nerfgrad_client._proto import geometry_pb2 as pb
 from nerfgrad_client._proto import geometry_pb2_grpc as pb_grpc
-from nerfgrad_client._wire import WireError, decode_f32, encode_f32, params_dict, vec3
+from nerfgrad_client._wire import WireError, decode_f32, encode_f32, params_dict, params_message, vec3
 
 log = logging.getLogger("nerfgrad.grpc")
 
@@ -72,23 +74,32 @@ def _observe(method: str, t0: float, context: grpc.aio.ServicerContext) -> None:
     metrics.LATENCY.labels("grpc", method).observe(time.perf_counter() - t0)
 
 
+@contextlib.asynccontextmanager
+async def _call(method: str, context: grpc.aio.ServicerContext) -> AsyncIterator[None]:
+    """One call's error mapping and metrics, unary or streaming: a ServiceError or WireError aborts
+    with its status, anything unexpected with INTERNAL (logged); cancellation (client gone,
+    deadline) and aborts pass through."""
+    t0 = time.perf_counter()
+    try:
+        yield
+    except (ServiceError, WireError) as e:
+        await _abort(context, e)
+    except (asyncio.CancelledError, grpc.aio.AbortError):
+        raise
+    except Exception as e:  # noqa: BLE001 - reported as INTERNAL, logged
+        await _abort(context, e)
+    finally:
+        _observe(method, t0, context)
+
+
 def _unary(fn: Callable[..., Awaitable[Any]]) -> Callable[..., Awaitable[Any]]:
     """Error mapping and metrics for a unary handler."""
     method = fn.__name__
 
     @wraps(fn)
     async def handler(self: "GeometryServicer", request: Any, context: grpc.aio.ServicerContext) -> Any:
-        t0 = time.perf_counter()
-        try:
+        async with _call(method, context):
             return await fn(self, request, context)
-        except (ServiceError, WireError) as e:
-            await _abort(context, e)
-        except (asyncio.CancelledError, grpc.aio.AbortError):
-            raise
-        except Exception as e:  # noqa: BLE001 - reported as INTERNAL, logged
-            await _abort(context, e)
-        finally:
-            _observe(method, t0, context)
 
     return handler
 
@@ -129,6 +140,16 @@ def _vec(m: pb.Vec3) -> list[float]:
     return [m.x, m.y, m.z]
 
 
+def _opt_vec(msg: Any, name: str) -> list[float] | None:
+    """The message's Vec3 field ``name``, None when it is not set (proto3 presence)."""
+    return _vec(getattr(msg, name)) if msg.HasField(name) else None
+
+
+def _opt_params(msg: Any) -> dict[str, float] | None:
+    """The message's RMP parameter overrides, None when it carries none."""
+    return params_dict(msg.params) if msg.HasField("params") else None
+
+
 class GeometryServicer(pb_grpc.GeometryServicer):
     """nerfgrad.v1.Geometry over a :class:`GeometryService`."""
 
@@ -138,14 +159,13 @@ class GeometryServicer(pb_grpc.GeometryServicer):
         self.open_streams = 0  # Plan and Rollout calls in progress
 
     def _scene_message(self, name: str) -> pb.Scene:
-        meta = self.service.describe(name)
-        s = self.service.scene(name)
-        defaults = policy.params_for(self.service, name, None).to_dict()
-        return pb.Scene(name=s.name, units=s.units, bounds_min=vec3(s.bounds.lo), bounds_max=vec3(s.bounds.hi),
-                        radius_min=s.radius_range.world[0], radius_max=s.radius_range.world[1],
-                        distance_method=s.distance.method, max_points=self.service.limits.max_points,
-                        default_params=pb.RmpParams(**{k: float(v) for k, v in defaults.items()}),
-                        metadata_json=json.dumps(meta, sort_keys=True))
+        """The data plane's scene summary, the one REST's GET /scenes lists, as a Scene message."""
+        s = self.service.summary(name)
+        return pb.Scene(name=s["name"], units=s["units"], bounds_min=vec3(s["bounds"]["lo"]),
+                        bounds_max=vec3(s["bounds"]["hi"]), radius_min=s["radius_range"][0],
+                        radius_max=s["radius_range"][1], distance_method=s["distance_method"],
+                        max_points=s["max_points"], default_params=params_message(s["default_params"]),
+                        metadata_json=json.dumps(s["metadata"], sort_keys=True))
 
     @_unary
     async def ListScenes(self, request: pb.ListScenesRequest, context: grpc.aio.ServicerContext) -> pb.ListScenesResponse:
@@ -176,105 +196,68 @@ class GeometryServicer(pb_grpc.GeometryServicer):
         d, g = await self.service.gradient(request.scene, _points(request.points), request.method or None)
         return pb.GradientResponse(distance=encode_f32(d), gradient=encode_f32(g))
 
-    # --- motion policies ---------------------------------------------------------------------
+    # --- motion policies (service.motion: the same rules, batching and rollout pool as REST) ----
 
     @_unary
     async def RmpStep(self, request: pb.RmpStepRequest, context: grpc.aio.ServicerContext) -> pb.RmpStepResponse:
-        self.service.scene(request.scene)
-        if not request.states:
-            raise InvalidArgument("'states' is empty: give at least one robot state", field="states")
-        for i, st in enumerate(request.states):
-            for name in ("position", "goal"):
-                if not st.HasField(name):
-                    raise InvalidArgument(f"states[{i}] has no '{name}'", field=f"states.{name}")
-        cols = [[_vec(st.position) for st in request.states], [_vec(st.velocity) for st in request.states],
-                [_vec(st.goal) for st in request.states]]
-        params = params_dict(request.params) if request.HasField("params") else None
-        a = await policy.rmp(self.service, request.scene, *cols, params=params)
+        states = [Robot(_opt_vec(st, "position"), _vec(st.velocity), _opt_vec(st, "goal")) for st in request.states]
+        a = await self.service.motion.rmp(request.scene, states=states, params=_opt_params(request))
         return pb.RmpStepResponse(results=[
             pb.RmpResult(acceleration=vec3(acc), distance=float(d), gradient=vec3(g))
             for acc, d, g in zip(a.acceleration, a.distance, a.gradient)])
+
+    @contextlib.asynccontextmanager
+    async def _stream(self, method: str, context: grpc.aio.ServicerContext) -> AsyncIterator[None]:
+        """A streaming call (Plan, Rollout): counted in ``open_streams``, errors and metrics as
+        :func:`_call`. The handler's task is cancelled when the client goes or the deadline
+        passes, which stops its work (a rollout at its next step)."""
+        self.open_streams += 1
+        try:
+            async with _call(method, context):
+                yield
+        finally:
+            self.open_streams -= 1
 
     async def Plan(self, requests: AsyncIterator[pb.PlanRequest],
                    context: grpc.aio.ServicerContext) -> AsyncIterator[pb.PlanResponse]:
         """Closed loop: answer each state, in order, until the client half-closes.
 
-        The stream holds nothing but its scene name, goal and parameters between ticks; a
-        cancelled stream (client gone, deadline) cancels its one pending batcher request.
+        The stream (:class:`~nerfgrad.motion.service.PlanStream`) holds nothing but its scene,
+        goal, parameters and guide between ticks; a cancelled stream (client gone, deadline)
+        cancels its one pending batcher request.
         """
-        t0 = time.perf_counter()
-        self.open_streams += 1
-        seq = 0
-        scene: str | None = None
-        goal: list[float] | None = None
-        params = None
-        guide: policy.StreamGuide | None = None
+        stream = self.service.motion.stream()
         requests = aiter(requests)
         drained = asyncio.ensure_future(self.draining.wait())
-        try:
-            while True:
-                req = await _next_unless(requests, drained)
-                if req is _DONE:
-                    break
-                if req is _DRAINED:  # an idle stream when the server drains: end it now, not at the grace
-                    await context.abort(grpc.StatusCode.UNAVAILABLE, _DRAIN_MESSAGE)
-                if seq == 0:
-                    if not req.scene:
-                        raise InvalidArgument("the first Plan message must name the 'scene'", field="scene")
-                    scene = self.service.scene(req.scene).name
-                    if not req.HasField("goal"):
-                        raise InvalidArgument("the first Plan message must give the 'goal'", field="goal")
-                elif req.scene and req.scene != scene:
-                    raise InvalidArgument(f"a Plan stream stays on one scene: opened on '{scene}', got "
-                                          f"'{req.scene}'", field="scene")
-                assert scene is not None
-                if seq == 0:
-                    guide = policy.StreamGuide(self.service, scene, req.guide or None)
-                elif req.guide and guide is not None and req.guide != guide.kind:
-                    raise InvalidArgument(f"a Plan stream keeps its guide: opened with '{guide.kind}', got "
-                                          f"'{req.guide}'", field="guide")
-                if seq == 0 or req.HasField("params"):
-                    params = policy.params_for(self.service, scene,
-                                               params_dict(req.params) if req.HasField("params") else None)
-                if not req.HasField("position"):
-                    raise InvalidArgument(f"Plan message {seq} has no 'position'", field="position")
-                position = _vec(req.position)
-                assert guide is not None
-                if req.HasField("goal"):
-                    goal = _vec(req.goal)
-                    await guide.set_goal(position, goal)
-                target = guide.target(position)
-                a = await policy.rmp(self.service, scene, [position], [_vec(req.velocity)], [target], params)
-                yield pb.PlanResponse(acceleration=vec3(a.acceleration[0]), distance=float(a.distance[0]),
-                                      gradient=vec3(a.gradient[0]), seq=seq, target=vec3(target))
-                seq += 1
-                if self.draining.is_set():
-                    await context.abort(grpc.StatusCode.UNAVAILABLE, _DRAIN_MESSAGE)
-        except (ServiceError, WireError) as e:
-            await _abort(context, e)
-        except (asyncio.CancelledError, grpc.aio.AbortError):
-            raise
-        except Exception as e:  # noqa: BLE001
-            await _abort(context, e)
-        finally:
-            drained.cancel()
-            self.open_streams -= 1
-            _observe("Plan", t0, context)
+        async with self._stream("Plan", context):
+            try:
+                while True:
+                    req = await _next_unless(requests, drained)
+                    if req is _DONE:
+                        break
+                    if req is _DRAINED:  # an idle stream when the server drains: end it now, not at the grace
+                        await context.abort(grpc.StatusCode.UNAVAILABLE, _DRAIN_MESSAGE)
+                    a = await stream.step(Tick(position=_opt_vec(req, "position"), velocity=_vec(req.velocity),
+                                               goal=_opt_vec(req, "goal"), scene=req.scene or None,
+                                               params=_opt_params(req), guide=req.guide or None))
+                    yield pb.PlanResponse(acceleration=vec3(a.acceleration), distance=a.distance,
+                                          gradient=vec3(a.gradient), seq=a.seq, target=vec3(a.target))
+                    if self.draining.is_set():
+                        await context.abort(grpc.StatusCode.UNAVAILABLE, _DRAIN_MESSAGE)
+            finally:
+                drained.cancel()
 
     async def Rollout(self, request: pb.RolloutRequest,
                       context: grpc.aio.ServicerContext) -> AsyncIterator[pb.RolloutResponse]:
-        """REST /plan's rollout, streamed as chunks of states and then the summary."""
-        t0 = time.perf_counter()
-        self.open_streams += 1
-        try:
-            self.service.scene(request.scene)
-            r = await policy.plan(
-                self.service, request.scene, [_vec(request.start)], [_vec(request.goal)],
+        """REST /plan's rollout, streamed as chunks of states and then the summary. A full
+        rollout pool is Overloaded: UNAVAILABLE with retry-after-ms, like a full batcher queue."""
+        async with self._stream("Rollout", context):
+            r = await self.service.motion.rollout(
+                request.scene, _vec(request.start), _vec(request.goal),
                 dt=request.dt if request.HasField("dt") else None,
                 max_steps=request.max_steps if request.HasField("max_steps") else None,
                 tolerance=request.tolerance if request.HasField("tolerance") else None,
-                params=params_dict(request.params) if request.HasField("params") else None,
-                guide=request.guide or None)
+                params=_opt_params(request), guide=request.guide or None)
             tr = r.trajectory(0)
             n = tr["positions"].shape[0]
             for a in range(0, n, ROLLOUT_CHUNK):
@@ -287,15 +270,6 @@ class GeometryServicer(pb_grpc.GeometryServicer):
             yield pb.RolloutResponse(summary=pb.RolloutSummary(
                 status=r.status[0], steps=int(r.steps[0]), min_clearance=float(r.min_clearance[0]),
                 path_length=float(r.path_length[0])))
-        except (ServiceError, WireError) as e:
-            await _abort(context, e)
-        except (asyncio.CancelledError, grpc.aio.AbortError):
-            raise
-        except Exception as e:  # noqa: BLE001
-            await _abort(context, e)
-        finally:
-            self.open_streams -= 1
-            _observe("Rollout", t0, context)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -304,11 +278,20 @@ class GeometryServicer(pb_grpc.GeometryServicer):
 
 @dataclass(frozen=True)
 class GrpcConfig:
-    host: str = "127.0.0.1"
-    port: int = 50051  # 0: any free port (tests)
-    max_message_bytes: int = MAX_MESSAGE_BYTES
-    max_concurrent_streams: int = 1024  # HTTP/2 streams per connection
-    drain_grace_s: float = 5.0  # how long stop() lets in-flight calls finish before cancelling them
+    """The gRPC server's settings. Under ``nerfgrad serve``, host, port and drain_grace_s come from
+    ServeConfig's host, grpc_port and shutdown_grace_s (see :func:`side_server`)."""
+
+    host: str = setting("127.0.0.1", help="address to listen on")
+    port: int = setting(50051, min=0, max=65535, help="port to listen on (0: any free port, as tests use)")
+    max_message_bytes: int = setting(MAX_MESSAGE_BYTES, min=1, unit="bytes",
+                                     help="largest gRPC message, each direction (RESOURCE_EXHAUSTED beyond)")
+    max_concurrent_streams: int = setting(1024, min=1, unit="streams",
+                                          help="HTTP/2 streams (calls in progress) per client connection")
+    drain_grace_s: float = setting(5.0, min=0, unit="s",
+                                   help="how long stop() lets in-flight calls finish before cancelling them")
+
+    def __post_init__(self) -> None:
+        check(self)
 
 
 class GrpcServer:
@@ -365,7 +348,7 @@ class GrpcServer:
 
 
 class _Disabled:
-    """What :func:`side_server` gives when ``--grpc-port`` is not set: nothing to run."""
+    """What :func:`side_server` gives when gRPC is off (``--grpc-port off``): nothing to run."""
 
     async def start(self) -> None:
         return None
@@ -379,5 +362,5 @@ def side_server(service: GeometryService, cfg: Any) -> GrpcServer | _Disabled:
     over the same data plane (``cfg`` is a :class:`nerfgrad.server.ServeConfig`)."""
     if cfg.grpc_port is None:
         return _Disabled()
-    return GrpcServer(service, GrpcConfig(host=cfg.host, port=cfg.grpc_port,
-                                          drain_grace_s=getattr(cfg, "shutdown_grace_s", GrpcConfig.drain_grace_s)))
+    # the fields ServeConfig.grpc declares bound: one host, and one grace for every server's drain
+    return GrpcServer(service, replace(cfg.grpc, host=cfg.host, port=cfg.grpc_port, drain_grace_s=cfg.shutdown_grace_s))

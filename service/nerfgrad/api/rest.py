@@ -10,17 +10,22 @@ of little-endian IEEE-754 float32 and the ``X-Shape: N,C`` header states its sha
 
 - Requests: C = 3 (x, y, z) for every query; occupancy also takes C = 4 (x, y, z, radius) for
   per-point radii, else the ``radius`` query parameter. ``method`` is a query parameter.
-- Responses, when the request's ``Accept`` header names ``application/octet-stream``: the same
-  encoding, with ``X-Shape`` and ``X-Fields`` (column names) headers. occupancy: ``N`` /
+- Responses, when the request's ``Accept`` header prefers ``application/octet-stream`` to JSON: the
+  same encoding, with ``X-Shape`` and ``X-Fields`` (column names) headers. occupancy: ``N`` /
   ``probability``; esdf: ``N`` / ``distance``; gradient: ``N,4`` / ``distance,gx,gy,gz``.
+
+Content negotiation (:func:`_negotiate`) follows RFC 9110 §12.5.1: media ranges with q-values,
+``application/*`` and ``*/*``; q=0 means "not acceptable". No Accept header, or one that ranks
+both equally (``*/*``), gets JSON; one that admits neither gets 406 before any work is done.
 """
 
 from __future__ import annotations
 
+import asyncio
 import json
 import time
 from contextlib import asynccontextmanager
-from typing import Any, Callable
+from typing import Any, Awaitable, Callable, TypeVar
 
 import numpy as np
 from fastapi import FastAPI, Query, Request
@@ -53,7 +58,7 @@ from nerfgrad.api.schemas import (
     SceneSummary,
 )
 from nerfgrad.dataplane import GeometryService
-from nerfgrad.motion import policy
+from nerfgrad.motion.service import Robot
 from nerfgrad.validation import InvalidArgument
 
 BINARY = "application/octet-stream"
@@ -69,16 +74,19 @@ API_DOC = f"""Sampling-free obstacle distance and gradient queries on NeRF scene
 **Binary bodies.** Large batches may use `application/octet-stream`: row-major little-endian float32 with
 the shape in the `X-Shape: N,C` header (C = 3: x,y,z; occupancy also C = 4: x,y,z,radius). Send
 `Accept: application/octet-stream` to get the answer in the same encoding, described by the `X-Shape`
-and `X-Fields` response headers. In binary requests `radius` and `method` are query parameters.
+and `X-Fields` response headers (q-values are honoured; equal preference, or no Accept header, gets JSON).
+In binary requests `radius` and `method` are query parameters.
 
 **Motion policies.** `POST /scenes/{{scene}}/rmp` returns the next acceleration of the scene's Riemannian
 Motion Policy (goal attractor + obstacle avoidance) for one or many robots, from one batched distance and
 gradient evaluation; `POST /scenes/{{scene}}/plan` runs a whole rollout on the server. {MOTION_UNITS}
 Parameters default to the scene's `rmp` (GET /scenes/{{scene}}) and may be overridden per request. JSON only.
 
-**Errors** are RFC 9457 `application/problem+json`: 404 unknown scene, 413 too many points or too large a
-body, 415 unsupported content type, 422 wrong shape, NaN/inf (also JSON's literal NaN) or a radius outside
-the scene's trained range, 503 (with `Retry-After`) when the scene's queue is full.
+**Errors** are RFC 9457 `application/problem+json`: 400 a malformed Content-Length, 404 unknown scene, 406 an
+Accept header that admits neither JSON nor octet-stream, 413 too many points or too large a body, 415
+unsupported content type, 422 wrong shape, NaN/inf (also JSON's literal NaN) or a radius outside
+the scene's trained range, 503 (with `Retry-After`) when the scene's queue (or, for /plan, the rollout pool) is
+full.
 """
 
 _PROBLEM = {"content": {errors.PROBLEM_JSON: {"schema": Problem.model_json_schema()}}}
@@ -128,24 +136,48 @@ def _json_object(fields: dict[str, Any]) -> Response:
 def _responses(model: type[BaseModel], binary_doc: str) -> dict[int | str, Any]:
     return {200: {"model": model, "description": "Per point, in request order.",
                   "content": {BINARY: {"schema": {"type": "string", "format": "binary", "description": binary_doc}}}},
+            406: {"description": f"The Accept header admits neither application/json nor {BINARY}.", **_PROBLEM},
             **_ERRORS}
 
 
 # --- ASGI middleware ---------------------------------------------------------------------------
 
+def _content_length(headers: list[tuple[bytes, bytes]]) -> bytes | None:
+    """The declared Content-Length as its digits without leading zeros, None when there is none.
+
+    RFC 9110 §8.6: the value is 1*DIGIT; repeated values (several fields, or a list in one) are
+    acceptable only when they are all the same number. Anything else is malformed (ValueError):
+    the body's framing is unknown, so that is the client's error (400), not a size (413). The
+    digits stay bytes so that a 5000-digit value is compared, not converted (``int`` refuses
+    more than 4300 digits).
+    """
+    values = [v.strip() for k, field in headers if k == b"content-length" for v in field.split(b",")]
+    if not values:
+        return None
+    if not all(v.isdigit() for v in values):  # bytes.isdigit: ASCII 0-9 only; no sign, no space
+        raise ValueError("is not a non-negative integer")
+    digits = {v.lstrip(b"0") or b"0" for v in values}
+    if len(digits) > 1:
+        raise ValueError("states different lengths")
+    return digits.pop()
+
+
 class BodyLimit:
     """Read at most ``max_bytes`` of a request body, else answer 413 before the app parses anything.
 
     The body is buffered (bounded) and replayed to the app, which covers both a declared
-    Content-Length and chunked uploads.
+    Content-Length and chunked uploads: the count is of the bytes that arrive, whatever the
+    header claims. A malformed Content-Length is 400. (uvicorn's parser refuses one itself with
+    a plain-text 400 before the app sees it; this covers ASGI servers and test transports that
+    pass it through.)
     """
 
     def __init__(self, app: Callable, max_bytes: int) -> None:
         self.app, self.max_bytes = app, max_bytes
 
-    async def _reject(self, scope: dict, send: Callable, detail: str) -> None:
-        body = errors.problem_body(413, detail, instance=scope.get("path"))
-        await send({"type": "http.response.start", "status": 413,
+    async def _reject(self, scope: dict, send: Callable, status: int, detail: str) -> None:
+        body = errors.problem_body(status, detail, instance=scope.get("path"))
+        await send({"type": "http.response.start", "status": status,
                     "headers": [(b"content-type", errors.PROBLEM_JSON.encode()),
                                 (b"content-length", str(len(body)).encode()), (b"connection", b"close")]})
         await send({"type": "http.response.body", "body": body})
@@ -154,9 +186,14 @@ class BodyLimit:
         if scope["type"] != "http":
             return await self.app(scope, receive, send)
         limit = f"the limit of {self.max_bytes} bytes"
-        for k, v in scope["headers"]:
-            if k == b"content-length" and (not v.isdigit() or int(v) > self.max_bytes):
-                return await self._reject(scope, send, f"body of {v.decode(errors='replace')} bytes exceeds {limit}")
+        try:
+            declared = _content_length(scope["headers"])
+        except ValueError as e:
+            shown = b", ".join(v for k, v in scope["headers"] if k == b"content-length")[:100]
+            return await self._reject(scope, send, 400, f"Content-Length {shown.decode(errors='replace')!r} {e}")
+        if declared is not None and (len(declared) > len(str(self.max_bytes)) or int(declared) > self.max_bytes):
+            shown = declared.decode() if len(declared) <= 30 else f"{declared[:30].decode()}... ({len(declared)} digits)"
+            return await self._reject(scope, send, 413, f"body of {shown} bytes exceeds {limit}")
         chunks, size = [], 0
         while True:
             msg = await receive()
@@ -165,7 +202,7 @@ class BodyLimit:
             part = msg.get("body", b"")
             size += len(part)
             if size > self.max_bytes:
-                return await self._reject(scope, send, f"body exceeds {limit}")
+                return await self._reject(scope, send, 413, f"body exceeds {limit}")
             chunks.append(part)
             if not msg.get("more_body", False):
                 break
@@ -217,12 +254,63 @@ def _is_binary(request: Request) -> bool:
         return True
     if ct == "application/json" or ct.endswith("+json"):
         return False
-    raise _Unsupported(ct)
+    raise HTTPException(415, f"unsupported content type {ct!r}: use application/json or {BINARY}")
 
 
-class _Unsupported(Exception):
-    def __init__(self, ct: str) -> None:
-        self.ct = ct
+def _media_ranges(accept: str) -> list[tuple[str, str, float]]:
+    """(type, subtype, q) for each media range of an Accept value, lower-cased (RFC 9110 §12.5.1).
+
+    Parameters other than q are ignored (``application/json; charset=utf-8`` is JSON). A range
+    that is not ``type/subtype``, or whose q is not a number in [0, 1], is dropped: a preference
+    that cannot be read states none, and the rest of the header still counts.
+    """
+    ranges = []
+    for item in accept.split(","):
+        media, *params = item.split(";")
+        t, slash, sub = media.strip().lower().partition("/")
+        if not (slash and t and sub) or (t == "*" and sub != "*"):
+            continue
+        q = 1.0
+        for param in params:
+            key, _, value = param.partition("=")
+            if key.strip().lower() == "q":
+                try:
+                    q = float(value.strip())
+                except ValueError:
+                    q = float("nan")
+        if 0.0 <= q <= 1.0:  # False for NaN
+            ranges.append((t, sub, q))
+    return ranges
+
+
+def _quality(ranges: list[tuple[str, str, float]], media_type: str) -> tuple[float, int]:
+    """(q, specificity) of the most specific range that matches ``media_type``: specificity 2 for
+    ``type/subtype``, 1 for ``type/*``, 0 for ``*/*``; (0, -1) when none matches (not acceptable)."""
+    t, sub = media_type.split("/")
+    best = (0.0, -1)
+    for rt, rs, q in ranges:
+        spec = 2 if (rt, rs) == (t, sub) else 1 if (rt, rs) == (t, "*") else 0 if (rt, rs) == ("*", "*") else -1
+        if spec > best[1]:
+            best = (q, spec)
+    return best
+
+
+def _negotiate(request: Request) -> bool:
+    """True to answer in raw float32, False for JSON, from the request's Accept header(s).
+
+    The higher q wins, then the more specific range (``application/octet-stream, */*`` is binary);
+    a tie, no header or an empty one is JSON, the default. Neither acceptable (q=0 or not named):
+    406, raised before the query runs so that no work is done for an answer nobody can read.
+    """
+    accept = ",".join(request.headers.getlist("accept"))
+    if not accept.strip():
+        return False
+    ranges = _media_ranges(accept)
+    as_json, as_binary = _quality(ranges, "application/json"), _quality(ranges, BINARY)
+    if as_json[0] <= 0.0 and as_binary[0] <= 0.0:
+        shown = accept if len(accept) <= 200 else accept[:200] + "..."
+        raise HTTPException(406, f"Accept {shown!r} admits neither application/json nor {BINARY}")
+    return as_binary > as_json
 
 
 def _binary_array(request: Request, body: bytes, cols: tuple[int, ...]) -> np.ndarray:
@@ -253,13 +341,49 @@ def _dumps(a: np.ndarray) -> str:
     return json.dumps(a.tolist(), allow_nan=False)
 
 
-def _answer(request: Request, json_fields: dict[str, np.ndarray], columns: np.ndarray, names: str) -> Response:
-    if BINARY in request.headers.get("accept", ""):
+def _answer(binary: bool, json_fields: dict[str, np.ndarray], columns: np.ndarray, names: str) -> Response:
+    """The answer as raw float32 columns (``binary``, from :func:`_negotiate`) or as JSON."""
+    if binary:
         data = np.ascontiguousarray(columns, dtype="<f4")
         return Response(data.tobytes(), media_type=BINARY,
                         headers={SHAPE_HEADER: ",".join(str(s) for s in data.shape), FIELDS_HEADER: names})
     body = "{" + ",".join(f'"{k}":{_dumps(v)}' for k, v in json_fields.items()) + "}"
     return Response(body, media_type="application/json")
+
+
+#: The status recorded for a request whose client went away before its answer (nginx's convention).
+CLIENT_CLOSED = 499
+T = TypeVar("T")
+
+
+async def _unless_disconnected(request: Request, work: Awaitable[T]) -> T | None:
+    """``work``'s result, or None when the client disconnects first: ``work`` is then cancelled
+    (a rollout stops at its next control step and frees its place in the pool).
+
+    ASGI tells an app of a disconnect by answering ``receive()`` with ``http.disconnect``; the
+    body has been read by now, so nothing else waits for a message (the same watch as
+    Starlette's StreamingResponse)."""
+    task = asyncio.ensure_future(work)
+
+    async def disconnected() -> None:
+        while (await request.receive())["type"] != "http.disconnect":
+            pass
+
+    watch = asyncio.ensure_future(disconnected())
+    try:
+        await asyncio.wait((task, watch), return_when=asyncio.FIRST_COMPLETED)
+    except asyncio.CancelledError:
+        task.cancel()
+        raise
+    finally:
+        watch.cancel()
+    if task.done():
+        return task.result()
+    task.cancel()
+    await asyncio.wait((task,))  # let it see the cancellation (a rollout sets its thread's stop flag)
+    if not task.cancelled():
+        task.exception()  # it ended on its own meanwhile; nobody is left to tell
+    return None
 
 
 # --- the app -----------------------------------------------------------------------------------
@@ -285,11 +409,6 @@ def create_app(service: GeometryService, *, own_lifecycle: bool = True) -> FastA
     app.add_middleware(BodyLimit, max_bytes=service.limits.max_body_bytes)
     app.add_middleware(Observe)  # outermost: also counts the 413s of BodyLimit
 
-    @app.exception_handler(_Unsupported)
-    async def _unsupported(request: Request, exc: _Unsupported) -> Response:
-        return errors.problem(415, f"unsupported content type {exc.ct!r}: use application/json or {BINARY}",
-                              instance=request.url.path)
-
     @app.get("/healthz", tags=["health"], summary="Liveness: the process answers.")
     async def healthz() -> dict:
         return {"status": "ok"}
@@ -307,9 +426,13 @@ def create_app(service: GeometryService, *, own_lifecycle: bool = True) -> FastA
     async def prometheus() -> Response:
         return Response(generate_latest(), media_type=CONTENT_TYPE_LATEST)
 
-    @app.get("/scenes", tags=["scenes"], summary="The loaded scenes.", response_model=list[SceneSummary])
-    async def list_scenes() -> list[dict]:
-        return [service.summary(n) for n in service.scene_names]
+    @app.get("/scenes", tags=["scenes"], summary="The loaded scenes, each with what a client needs to use it.",
+             description="Every field of gRPC's Scene message: a client builds its scene list from this one "
+                         "request. With 'name', the list holds that scene alone (404 if there is none), which "
+                         "is how a client describes one scene; GET /scenes/{scene} is its scene.json.",
+             response_model=list[SceneSummary], responses={404: _ERRORS[404]})
+    async def list_scenes(name: str | None = Query(None, description="Only this scene.")) -> list[dict]:
+        return [service.summary(n) for n in ([name] if name is not None else service.scene_names)]
 
     @app.get("/scenes/{scene}", tags=["scenes"], summary="A scene's metadata (its scene.json).",
              responses={200: {"model": SceneMetadata}, 404: _ERRORS[404]})
@@ -323,6 +446,7 @@ def create_app(service: GeometryService, *, own_lifecycle: bool = True) -> FastA
     async def occupancy(scene: str, request: Request,
                         radius: float | None = Query(None, description="Binary bodies only: one radius for all "
                                                                         "points, world units.")) -> Response:
+        binary_out = _negotiate(request)
         body = await request.body()
         if _is_binary(request):
             a = _binary_array(request, body, (3, 4))
@@ -335,10 +459,11 @@ def create_app(service: GeometryService, *, own_lifecycle: bool = True) -> FastA
             _no_query(request, "radius")
             req = OccupancyRequest.model_validate_json(body)
             p = await service.occupancy(scene, req.points, radius=req.radius, radii=req.radii)
-        return _answer(request, {"probability": p}, p, "probability")
+        return _answer(binary_out, {"probability": p}, p, "probability")
 
     async def _distance(scene: str, request: Request, model: type[EsdfRequest], method: str | None,
                         with_gradient: bool) -> Response:
+        binary_out = _negotiate(request)
         body = await request.body()
         if _is_binary(request):
             pts: Any = _binary_array(request, body, (3,))
@@ -348,9 +473,9 @@ def create_app(service: GeometryService, *, own_lifecycle: bool = True) -> FastA
             pts, method = req.points, req.method
         if not with_gradient:
             d = await service.esdf(scene, pts, method=method)
-            return _answer(request, {"distance": d}, d, "distance")
+            return _answer(binary_out, {"distance": d}, d, "distance")
         d, g = await service.gradient(scene, pts, method=method)
-        return _answer(request, {"distance": d, "gradient": g}, np.column_stack((d, g)), "distance,gx,gy,gz")
+        return _answer(binary_out, {"distance": d, "gradient": g}, np.column_stack((d, g)), "distance,gx,gy,gz")
 
     @app.post("/scenes/{scene}/esdf", tags=["queries"], summary="Distance to the nearest obstacle (world units).",
               openapi_extra=_openapi_body(EsdfRequest, "X-Shape: N,3 (x,y,z)."),
@@ -367,7 +492,7 @@ def create_app(service: GeometryService, *, own_lifecycle: bool = True) -> FastA
                        method: str | None = Query(None, description="Binary bodies only. " + METHOD_DOC)) -> Response:
         return await _distance(scene, request, GradientRequest, method, with_gradient=True)
 
-    # --- motion policies (nerfgrad.motion.policy: the same rules and batching as gRPC RmpStep/Rollout) ---
+    # --- motion policies (service.motion: the same rules, batching and rollout pool as gRPC RmpStep/Rollout) ---
 
     async def _json_only(request: Request) -> bytes:
         ct = _content_type(request)
@@ -380,6 +505,8 @@ def create_app(service: GeometryService, *, own_lifecycle: bool = True) -> FastA
     motion_errors[415] = {"description": "Not JSON: the motion endpoints take application/json only.", **_PROBLEM}
     motion_errors[422] = {"description": "Wrong shape, NaN/inf, an unknown or out-of-range RMP parameter, a bad dt, "
                                          "tolerance or max_steps.", **_PROBLEM}
+    plan_errors = {**motion_errors, 503: {"description": "The scene's queue or the server's rollout pool is full; "
+                                                         "retry after Retry-After seconds.", **_PROBLEM}}
 
     @app.post("/scenes/{scene}/rmp", tags=["motion"],
               summary="The next RMP acceleration for one or many robots (one batched forward + backward pass).",
@@ -389,33 +516,30 @@ def create_app(service: GeometryService, *, own_lifecycle: bool = True) -> FastA
               responses={200: {"model": RmpResponse, "description": "Per robot, in request order."}, **motion_errors})
     async def rmp(scene: str, request: Request) -> Response:
         req = RmpRequest.model_validate_json(await _json_only(request))
-        if req.states is not None:
-            if req.position is not None or req.velocity is not None or req.goal is not None:
-                raise InvalidArgument("give one robot ('position', 'velocity', 'goal') or many ('states'), not both",
-                                      field="states")
-            a = await policy.rmp(service, scene, [st.position for st in req.states],
-                                 [st.velocity if st.velocity is not None else [0.0, 0.0, 0.0] for st in req.states],
-                                 [st.goal for st in req.states], req.params, field_prefix="states.")
-            return _json_object({"acceleration": a.acceleration, "distance": a.distance, "gradient": a.gradient})
-        for name in ("position", "goal"):
-            if getattr(req, name) is None:
-                raise InvalidArgument(f"give '{name}' (one robot), or 'states' (many)", field=name)
-        a = await policy.rmp(service, scene, [req.position], None if req.velocity is None else [req.velocity],
-                             [req.goal], req.params)
-        return _json_object({"acceleration": a.acceleration[0], "distance": a.distance[0], "gradient": a.gradient[0]})
+        states = None if req.states is None else [Robot(st.position, st.velocity, st.goal) for st in req.states]
+        a = await service.motion.rmp(scene, states=states, robot=Robot(req.position, req.velocity, req.goal),
+                                     params=req.params)
+        if states is None:  # one robot: a vector, a number and a vector
+            return _json_object({"acceleration": a.acceleration[0], "distance": a.distance[0], "gradient": a.gradient[0]})
+        return _json_object({"acceleration": a.acceleration, "distance": a.distance, "gradient": a.gradient})
 
     @app.post("/scenes/{scene}/plan", tags=["motion"], summary="A server-side rollout from start to goal.",
               description=f"{MOTION_UNITS} The robot starts at rest and integrates the scene's RMP (semi-implicit "
                           "Euler), one batched distance and gradient per control step, until it reaches the goal, "
                           "collides, stalls or runs out of steps (see 'status'). gRPC Rollout streams the same "
-                          "rollout in chunks.",
+                          "rollout in chunks. Rollouts run in a bounded pool: when it is full the answer is 503 "
+                          "with Retry-After. A client that disconnects stops its rollout.",
               openapi_extra=_openapi_json_body(PlanRequest),
               responses={200: {"model": PlanResponse, "description": "The trajectory and its summary."},
-                         **motion_errors})
+                         **plan_errors})
     async def plan(scene: str, request: Request) -> Response:
         req = PlanRequest.model_validate_json(await _json_only(request))
-        r = await policy.plan(service, scene, [req.start], [req.goal], dt=req.dt, max_steps=req.max_steps,
-                              tolerance=req.tolerance, params=req.params, guide=req.guide)
+        r = await _unless_disconnected(request, service.motion.rollout(
+            scene, req.start, req.goal, dt=req.dt, max_steps=req.max_steps, tolerance=req.tolerance,
+            params=req.params, guide=req.guide))
+        if r is None:  # nobody to answer; the status is for the request metrics and the access log
+            return errors.problem(CLIENT_CLOSED, "the client disconnected before the rollout ended",
+                                  instance=request.url.path, title="Client Closed Request", code="CANCELLED")
         tr = r.trajectory(0)
         return _json_object({"status": r.status[0], "positions": tr["positions"], "velocities": tr["velocities"],
                              "accelerations": tr["accelerations"], "distance": tr["distance"],

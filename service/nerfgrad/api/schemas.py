@@ -90,6 +90,15 @@ class SceneSummary(BaseModel):
                                                   "occupancy radii must lie inside it.", examples=[[0.0075, 0.375]])
     distance_method: str = Field(description="The default distance method ('bisection' or 'logit').")
     k: int = Field(description="NeRF layers in the frozen trunk (attachment depth).")
+    # Added after 'k' (older clients ignore them): everything a client's SceneInfo holds, so that
+    # listing the scenes is one request. gRPC's Scene message carries the same values.
+    max_points: int = Field(description="The most points (or robot states) one request may carry on this server.",
+                            examples=[100_000])
+    default_params: dict[str, float] = Field(
+        description="Every RMP parameter a motion request starts from (the scene's 'rmp', else the built-in "
+                    "defaults), before its own 'params' overrides; units as in the /rmp 'params' schema.",
+        examples=[{"goal_alpha": 1.5, "obstacle_r": 0.3, "dt": 0.02}])
+    metadata: dict[str, Any] = Field(description="The scene's scene.json, exactly as GET /scenes/{scene} answers it.")
 
 
 class SceneMetadata(BaseModel):

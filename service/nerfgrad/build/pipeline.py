@@ -69,6 +69,7 @@ from nerfgrad.build.evaluate import (
 from nerfgrad.build.groundtruth import GroundTruth, PointCloudTruth
 from nerfgrad.build.nerf.artifact import WEIGHTS as NERF_WEIGHTS
 from nerfgrad.build.nerf.artifact import load_nerf
+from nerfgrad.build.nerf.data import DATA_ENV, DATASET_SOURCE
 from nerfgrad.build.training import train_head
 from nerfgrad.model.config import HeadTrainConfig, Normalisation, RadiusRange
 from nerfgrad.model.head import GeometryNet, LogitCalibration
@@ -209,10 +210,11 @@ def stage_threshold(baked: BakedDensity, data: str | None, fixed: float | None, 
     else:
         from nerfgrad.build.nerf.data import load_split
 
+        if data is None or not (Path(data) / "transforms_train.json").is_file():
+            raise SystemExit(f"{data or 'no --data given'}: no NeRF-synthetic data set here to choose the density "
+                             f"threshold from the training masks; pass --data DIR (or set {DATA_ENV}), or "
+                             f"--threshold SIGMA to fix it. Download {DATASET_SOURCE}")
         root = Path(data)
-        if not (root / "transforms_train.json").is_file():
-            raise SystemExit(f"{root}: no NeRF-synthetic data set here to choose the density threshold from the "
-                             "training masks; pass --data DIR, or --threshold SIGMA to fix it")
         tr = load_split(root, "train", cfg.iou_resolution)
         sel = np.linspace(0, len(tr.names) - 1, min(cfg.iou_views, len(tr.names))).round().astype(int)
         choice: ThresholdChoice = choose_threshold(baked, tr.alpha[sel], tr.c2w[sel], tr.focal)
@@ -452,8 +454,6 @@ def run_bake(name: str, nerf_dir: Path, out: Path, work: Path, cfg: PipelineConf
     model, grid, _, nerf_meta = load_nerf(nerf_dir)
     nerf_sha = sha256(nerf_dir / NERF_WEIGHTS)
     norm = Normalisation(centre=(0.0, 0.0, 0.0), scale=0.5 * (cfg.bake.hi - cfg.bake.lo))
-    if data is None:
-        data = nerf_meta.get("training", {}).get("config", {}).get("data", "../shared/data/lego")
     baked = stage_bake(model, grid, nerf_sha, cfg.bake, work, reuse)
     timings["bake_s"] = round(time.time() - t, 1)
     bake_reused = timings["bake_s"] < 0.5 * baked.wall_s  # loaded from the work dir, baked by an earlier run
@@ -617,28 +617,42 @@ def _rmp_defaults() -> dict:
 def _bake_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="nerfgrad bake", description="Turn a NeRF artifact into a served scene "
                                 "(density bake, threshold, ground truth, heads, evaluation, scene.json, report).")
-    p.add_argument("name", help="scene name, e.g. lego")
+    p.add_argument("name", help="scene name, e.g. lego (letters, digits, - and _)")
     p.add_argument("--quick", action="store_true", help="smoke mode: 160^3 bake, short heads, writes under runs/")
-    p.add_argument("--nerf", default=None, help="NeRF artifact dir (default scenes/<name>/nerf)")
-    p.add_argument("--out", default=None, help="scene dir to write (default scenes/<name>; with --quick runs/bake-<name>-quick/scenes/<name>)")
-    p.add_argument("--work", default=None, help="work dir for the bake and metrics (default runs/bake-<name>[-quick])")
-    p.add_argument("--report", default=None, help="report dir (default reports/; with --quick <work>/report)")
-    p.add_argument("--no-report", action="store_true")
-    p.add_argument("--data", default=None, help="NeRF-synthetic data set for the masks (default: the NeRF's training data)")
-    p.add_argument("--threshold", type=float, default=None, help="fix the density threshold instead of choosing it")
-    p.add_argument("--res", type=int, default=None, help="bake grid resolution (default 500, quick 160)")
+    p.add_argument("--nerf", default=None, metavar="DIR", help="NeRF artifact dir [default scenes/<name>/nerf]")
+    p.add_argument("--out", default=None, metavar="DIR",
+                   help="scene dir to write [default scenes/<name>; with --quick runs/bake-<name>-quick/scenes/<name>]")
+    p.add_argument("--work", default=None, metavar="DIR",
+                   help="work dir for the bake and metrics; a rerun reuses a matching bake from it "
+                        "[default runs/bake-<name>[-quick]]")
+    p.add_argument("--report", default=None, metavar="DIR",
+                   help="where <name>.md and its figures go [default reports/; with --quick <work>/report]")
+    p.add_argument("--no-report", action="store_true", help="write no report (the scene and the work dir only)")
+    p.add_argument("--data", default=None, metavar="DIR",
+                   help="NeRF-synthetic scene folder whose training masks choose the density threshold (not needed "
+                        f"with --threshold) [default ${DATA_ENV}; the data path a NeRF artifact records is "
+                        "provenance from another machine and is never used]")
+    p.add_argument("--threshold", type=float, default=None, metavar="SIGMA",
+                   help="fix the density threshold (NeRF density units, 1/world unit) instead of choosing it "
+                        "from the masks")
+    p.add_argument("--res", type=int, default=None, metavar="N",
+                   help="bake grid resolution, cells per axis [default 500; quick 160]")
     p.add_argument("--k", type=int, default=None,
-                   help="attachment depth of the served head (default: chosen from the attachment study)")
+                   help="attachment depth of the served head, a trunk layer 1-8 "
+                        "[default: chosen from the attachment study]")
     p.add_argument("--sigma", type=float, default=None,
-                   help="encoding low-pass sigma of the served head, world units (default: chosen by a validation sweep)")
+                   help="encoding low-pass sigma of the served head, world units "
+                        "[default: chosen by a validation sweep]")
     p.add_argument("--rebake", action="store_true", help="bake again even if the work dir has a matching bake")
-    p.add_argument("--threads", type=int, default=2, help="torch threads of the bake")
-    p.add_argument("--head-threads", type=int, default=1, help="torch threads of head training")
-    p.add_argument("--parallel-heads", type=int, default=2, help="independent heads trained at a time (threads)")
-    p.add_argument("--epochs", type=int, default=None,
-                   help="epochs of the served head, the MSE baseline and their sigma-0 twins (default 300; quick 20)")
-    p.add_argument("--study-epochs", type=int, default=None,
-                   help="epochs of each sigma-sweep, control and attachment-study head (default 50; quick 4)")
+    p.add_argument("--threads", type=int, default=2, metavar="N", help="torch threads of the bake [default 2]")
+    p.add_argument("--head-threads", type=int, default=1, metavar="N",
+                   help="torch threads of each head's training [default 1]")
+    p.add_argument("--parallel-heads", type=int, default=2, metavar="N",
+                   help="independent heads trained at a time, in threads [default 2]")
+    p.add_argument("--epochs", type=int, default=None, metavar="N",
+                   help="epochs of the served head, the MSE baseline and their sigma-0 twins [default 300; quick 20]")
+    p.add_argument("--study-epochs", type=int, default=None, metavar="N",
+                   help="epochs of each sigma-sweep, control and attachment-study head [default 50; quick 4]")
     return p
 
 
@@ -666,7 +680,7 @@ def main_bake(argv: list[str] | None = None) -> int:
     out = Path(a.out or (work / "scenes" / name if a.quick else Path("scenes") / name))
     nerf = Path(a.nerf or Path("scenes") / name / "nerf")
     report = None if a.no_report else Path(a.report or (work / "report" if a.quick else "reports"))
-    run_bake(name, nerf, out, work, cfg, a.data, a.threshold, reuse=not a.rebake,
+    run_bake(name, nerf, out, work, cfg, a.data or os.environ.get(DATA_ENV) or None, a.threshold, reuse=not a.rebake,
              argv=["bake", *argv], report_dir=report)
     return 0
 
@@ -674,9 +688,10 @@ def main_bake(argv: list[str] | None = None) -> int:
 def main_report(argv: list[str] | None = None) -> int:
     """`nerfgrad report NAME [--work DIR] [--out DIR]`: regenerate reports/NAME.md and its pictures."""
     p = argparse.ArgumentParser(prog="nerfgrad report", description="Regenerate the scene's report from its bake's work dir.")
-    p.add_argument("name")
-    p.add_argument("--work", default=None, help="work dir of the bake (default runs/bake-<name>)")
-    p.add_argument("--out", default="reports", help="where <name>.md and its figures go")
+    p.add_argument("name", help="scene name, e.g. lego")
+    p.add_argument("--work", default=None, metavar="DIR", help="work dir of the bake [default runs/bake-<name>]")
+    p.add_argument("--out", default="reports", metavar="DIR",
+                   help="where <name>.md and its figures go [default reports]")
     a = p.parse_args(argv)
     from nerfgrad.build.report import write_report
     from nerfgrad.scene import check_scene_name

@@ -423,21 +423,30 @@ def _parser() -> argparse.ArgumentParser:
                    "judge: the kd-tree ground truth of its bake)")
     p.add_argument("--analytic", action="store_true",
                    help="the built-in analytic toy scene instead (exact SDF for policy and judge, no network)")
-    p.add_argument("--scenes", default=None, help="scenes directory (default: the repository's scenes/)")
-    p.add_argument("--work", default=None, help="the scene's bake work dir holding its ground truth (default runs/bake-<scene>)")
-    p.add_argument("--pairs", type=int, default=EvalConfig.pairs)
-    p.add_argument("--seed", type=int, default=EvalConfig.seed)
-    p.add_argument("--max-steps", type=int, default=EvalConfig.max_steps)
-    p.add_argument("--bench-steps", type=int, default=EvalConfig.bench_steps,
-                   help="control steps timed for each of 1 and 1024 robots")
-    p.add_argument("--params", default=None, help="JSON object of RMP parameter overrides, e.g. '{\"obstacle_r\": 0.25}'")
-    p.add_argument("--plots", type=int, default=EvalConfig.plots, help="trajectory pictures to write")
+    p.add_argument("--scenes", default=None, metavar="DIR",
+                   help="scenes directory [default: $NERFGRAD_SCENES, else the repository's scenes/]")
+    p.add_argument("--work", default=None, metavar="DIR",
+                   help="the scene's bake work dir holding its ground truth [default runs/bake-<scene>]")
+    p.add_argument("--pairs", type=int, default=EvalConfig.pairs, metavar="N",
+                   help=f"start-goal pairs to plan between [default {EvalConfig.pairs}]")
+    p.add_argument("--seed", type=int, default=EvalConfig.seed, metavar="N",
+                   help=f"seed of the start-goal pairs and of the rollout [default {EvalConfig.seed}]")
+    p.add_argument("--max-steps", type=int, default=EvalConfig.max_steps, metavar="N",
+                   help=f"control steps a pair may take; one still going then ends with status max_steps "
+                        f"[default {EvalConfig.max_steps}]")
+    p.add_argument("--bench-steps", type=int, default=EvalConfig.bench_steps, metavar="N",
+                   help=f"control steps timed for each of 1 and 1024 robots [default {EvalConfig.bench_steps}]")
+    p.add_argument("--params", default=None, metavar="JSON",
+                   help="JSON object of RMP parameter overrides (world units, seconds), e.g. '{\"obstacle_r\": 0.25}'")
+    p.add_argument("--plots", type=int, default=EvalConfig.plots, metavar="N",
+                   help=f"trajectory pictures to write [default {EvalConfig.plots}]")
     p.add_argument("--guide", choices=GUIDES, default=EvalConfig.guide,
                    help="grid: follow a shortest clear path on a grid of the served distance (default); "
                         "none: the pure reactive RMP (report planning-<scene>-rmp-only.md)")
-    p.add_argument("--out", default="reports", help="directory for the summary and pictures")
-    p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--out", default="reports", metavar="DIR",
+                   help="directory for the summary (planning-<scene>.md and .json) and pictures [default reports]")
+    p.add_argument("--threads", type=int, default=2, metavar="N", help="torch threads [default 2]")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
 
 
@@ -466,7 +475,7 @@ def main_eval_planning(argv: Sequence[str] | None = None) -> int:
     else:
         from nerfgrad.build.pipeline import load_truth
         from nerfgrad.engine import Engine
-        from nerfgrad.motion.policy import collision_distance
+        from nerfgrad.motion.service import collision_distance
         from nerfgrad.scene import default_scenes_dir, load_scene
 
         scene = load_scene(args.scenes or default_scenes_dir(), args.scene)

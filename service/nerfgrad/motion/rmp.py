@@ -1,6 +1,6 @@
 """Riemannian Motion Policies for a point robot, and batched rollouts: pure torch, no I/O.
 
-The paper's planner (../shared/docs/rmp.md): a goal attractor plus the obstacle-avoidance
+The paper's planner (docs/rmp.md): a goal attractor plus the obstacle-avoidance
 policy of Ratliff et al. (arXiv 1801.02854, App. J), combined by ``resolve``. One policy
 evaluation needs only the obstacle distance d(x) and its gradient at the robot's position,
 i.e. one forward and one backward pass of the scene's network; everything here is batched
@@ -30,14 +30,21 @@ import torch
 import torch.nn.functional as F
 
 from nerfgrad.model.fields import DistanceAndGradient
-from nerfgrad.validation import InvalidArgument
 
 
-class RmpInputError(InvalidArgument, ValueError):
+class RmpInputError(ValueError):
     """Bad motion-policy input: an unknown parameter, a wrong type, shape, non-finite or
-    out-of-range value. The service's InvalidArgument (REST 422 / gRPC INVALID_ARGUMENT, with
-    ``field`` naming the offender) and a ValueError for callers outside the service.
+    out-of-range value; ``field`` names the offender (e.g. "params.goal_c", "dt").
+
+    A plain ValueError: this module is the math and knows nothing of a service. The data plane
+    (:class:`nerfgrad.motion.service.MotionService`) turns it into the service's InvalidArgument
+    (REST 422 / gRPC INVALID_ARGUMENT) with the same message and field; the scene loader into a
+    SceneError.
     """
+
+    def __init__(self, message: str, *, field: str | None = None) -> None:
+        super().__init__(message)
+        self.field = field
 
 
 #: How each parameter must be constrained; the strings are used in the error messages.
@@ -346,6 +353,24 @@ def _broadcast(name: str, t: torch.Tensor, B: int) -> torch.Tensor:
     return t.expand(B, 3)
 
 
+def check_rollout_settings(*, dt: object, max_steps: object = 2000, tolerance: object = 0.05,
+                           speed_tolerance: object = 0.1, stall_time: object = 5.0, stall_progress: object = 0.01,
+                           collision_distance: object = 0.0) -> None:
+    """:func:`rollout`'s rules for its settings (RmpInputError naming the setting), on their own so
+    that a caller can reject a bad request before it spends anything on it: dt, tolerance,
+    speed_tolerance and stall_time finite and > 0, stall_progress finite and >= 0,
+    collision_distance finite, max_steps an integer >= 0."""
+    for name, v in (("dt", dt), ("tolerance", tolerance), ("speed_tolerance", speed_tolerance),
+                    ("stall_time", stall_time), ("stall_progress", stall_progress),
+                    ("collision_distance", collision_distance)):
+        kind = {"stall_progress": "non-negative ", "collision_distance": ""}.get(name, "positive ")
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or \
+                (kind == "positive " and not v > 0) or (kind == "non-negative " and not v >= 0):
+            raise RmpInputError(f"{name} must be a finite {kind}number, got {v!r}", field=name)
+    if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 0:
+        raise RmpInputError(f"max_steps must be an integer >= 0, got {max_steps!r}", field="max_steps")
+
+
 def rollout(distance_and_gradient: DistanceAndGradient, start: object, goal: object,
             params: RmpParams = RmpParams(), *, dt: float | None = None, max_steps: int = 2000,
             tolerance: float = 0.05, speed_tolerance: float = 0.1, stall_time: float = 5.0,
@@ -376,16 +401,8 @@ def rollout(distance_and_gradient: DistanceAndGradient, start: object, goal: obj
     length instead of the straight distance to the goal. "reached" is always about the goal.
     """
     dt = params.dt if dt is None else dt
-    for name, v, ok in (("dt", dt, dt is not None and dt > 0), ("tolerance", tolerance, tolerance > 0),
-                        ("speed_tolerance", speed_tolerance, speed_tolerance > 0),
-                        ("stall_time", stall_time, stall_time > 0), ("stall_progress", stall_progress, stall_progress >= 0),
-                        ("collision_distance", collision_distance, True)):
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or not ok:
-            kind = {"stall_progress": "non-negative ", "collision_distance": ""}.get(name, "positive ")
-            raise RmpInputError(f"{name} must be a finite {kind}number, got {v!r}",
-                                field=name)
-    if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 0:
-        raise RmpInputError(f"max_steps must be an integer >= 0, got {max_steps!r}", field="max_steps")
+    check_rollout_settings(dt=dt, max_steps=max_steps, tolerance=tolerance, speed_tolerance=speed_tolerance,
+                           stall_time=stall_time, stall_progress=stall_progress, collision_distance=collision_distance)
     x = _as_states("start", start, dtype).clone()
     B = x.shape[0]
     g_all = _broadcast("goal", _as_states("goal", goal, dtype), B)

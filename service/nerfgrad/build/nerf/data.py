@@ -6,10 +6,38 @@ import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 from PIL import Image
+
+from nerfgrad.settings import setting
+
+
+#: Where the NeRF-synthetic scenes come from: the NeRF authors' release (each scene, e.g. lego/,
+#: is a folder of transforms_{train,val,test}.json and PNGs; no copy ships with this repository).
+DATASET_SOURCE = ("nerf_synthetic.zip from the NeRF authors' data release, "
+                  "https://drive.google.com/drive/folders/128yBriW1IG_3NJ5Rp7APSTZsJqdJdfc1 "
+                  "(unzip it, e.g. into data/, and pass the scene's folder: --data data/nerf_synthetic/lego)")
+#: The variable the commands that read a data set take ``--data`` from when the flag is not given.
+DATA_ENV = "NERFGRAD_DATA"
+
+
+def data_setting() -> Any:
+    """The ``data`` field of a command's config dataclass: ``--data DIR``, required, or $NERFGRAD_DATA."""
+    return setting(help="NeRF-synthetic scene folder (holds transforms_train.json and transforms_test.json), "
+                        "e.g. data/nerf_synthetic/lego", env=DATA_ENV, metavar="DIR")
+
+
+def check_dataset(root: str | Path, split: str = "train") -> Path:
+    """``root`` if it holds ``split`` of a NeRF-synthetic scene; else FileNotFoundError saying
+    where to download one."""
+    meta_path = Path(root) / f"transforms_{split}.json"
+    if not meta_path.is_file():
+        raise FileNotFoundError(f"{meta_path}: not found (expected a NeRF-synthetic scene folder). "
+                                f"Download {DATASET_SOURCE}")
+    return Path(root)
 
 
 @dataclass
@@ -39,11 +67,8 @@ def area_downsample(img: np.ndarray, factor: int) -> np.ndarray:
 
 def load_split(root: str | Path, split: str, resolution: int, limit: int | None = None) -> Views:
     """Load a split, downsampled by area averaging to ``resolution`` x ``resolution`` pixels."""
-    root = Path(root)
-    meta_path = root / f"transforms_{split}.json"
-    if not meta_path.is_file():
-        raise FileNotFoundError(f"{meta_path}: not found (expected a NeRF-synthetic data set)")
-    meta = json.loads(meta_path.read_text())
+    root = check_dataset(root, split)
+    meta = json.loads((root / f"transforms_{split}.json").read_text())
     frames = meta["frames"][:limit] if limit else meta["frames"]
     rgbs, alphas, poses, names = [], [], [], []
     full_w = None

@@ -17,31 +17,39 @@ import torch
 from tqdm import tqdm
 
 from nerfgrad.build.nerf.artifact import save_nerf
-from nerfgrad.build.nerf.data import camera_rays, load_split
+from nerfgrad.build.nerf.data import DATASET_SOURCE, camera_rays, check_dataset, data_setting, load_split
 from nerfgrad.build.nerf.render import OccupancyGrid, RenderConfig, render_rays, visual_hull
 from nerfgrad.model.nerf import NeRF, NerfConfig
+from nerfgrad.settings import Table, setting
 
 
 @dataclass
 class TrainConfig:
-    data: str = "../shared/data/lego"
-    run_dir: str = "runs/lego-nerf"
-    resolution: int = 100  # training images are area-downsampled to this many pixels square
-    steps: int = 4000
-    batch_rays: int = 4096
-    lr: float = 5e-4
-    lr_final: float = 5e-5
-    seed: int = 0
-    width: int = 128
-    depth: int = 8
-    samples: int = 128
-    grid_res: int = 128
-    box: float = 1.5  # the grid and sampling box is [-box, box]^3; the cameras look at it
-    grid_update_every: int = 500  # refine the grid from the network's own density (after the first update step)
-    grid_update_start: int = 1000
-    grid_sigma_min: float = 0.5  # cells whose sampled density never reaches this are skipped (alpha ~1.5% per sample)
-    checkpoint_every_s: float = 180.0
-    threads: int = 2
+    """Every knob of one NeRF training run; each field is a ``nerfgrad nerf train`` flag."""
+
+    data: str = data_setting()
+    run_dir: str = setting("runs/lego-nerf", metavar="DIR",
+                           help="checkpoints, config.json and summary.json; a rerun with the same dir resumes")
+    resolution: int = setting(100, unit="px", help="training images are area-downsampled to this many pixels square")
+    steps: int = setting(4000, help="optimiser steps in all (a resumed run continues to this many)")
+    batch_rays: int = setting(4096, unit="rays", help="rays per step, drawn from every training view")
+    lr: float = setting(5e-4, help="Adam learning rate at step 0")
+    lr_final: float = setting(5e-5, help="learning rate at the last step (exponential decay from --lr)")
+    seed: int = setting(0, help="seed of the network init and the ray draws")
+    width: int = setting(128, help="units per layer of the NeRF MLP (the NeRF paper's: 256)")
+    depth: int = setting(8, help="layers of the NeRF trunk (the position MLP)")
+    samples: int = setting(128, help="stratified samples per ray over its segment inside the grid box")
+    grid_res: int = setting(128, unit="cells", help="occupancy grid resolution per axis")
+    box: float = setting(1.5, unit="world units",
+                         help="the grid and sampling box is [-box, box]^3; the cameras look at it")
+    grid_update_every: int = setting(500, unit="steps",
+                                     help="refine the grid from the network's own density this often "
+                                          "(after the first update step)")
+    grid_update_start: int = setting(1000, unit="steps", help="the first grid refinement's step")
+    grid_sigma_min: float = setting(0.5, help="cells whose sampled density never reaches this are skipped "
+                                              "(alpha ~1.5% per sample)")
+    checkpoint_every_s: float = setting(180.0, unit="s", help="wall time between checkpoints")
+    threads: int = setting(2, help="torch threads")
 
     @staticmethod
     def from_dict(d: dict) -> "TrainConfig":
@@ -167,13 +175,18 @@ def train(cfg: TrainConfig, export_dir: str | None = None) -> dict:
 
 
 def main_train(argv: list[str] | None = None) -> None:
-    """`nerfgrad nerf train`: every TrainConfig field is a flag; rerunning resumes from run_dir."""
+    """`nerfgrad nerf train`: every TrainConfig field is a flag; rerunning resumes from --run-dir."""
     import argparse
 
-    ap = argparse.ArgumentParser(prog="nerfgrad nerf train")
-    for name, f in TrainConfig.__dataclass_fields__.items():
-        ap.add_argument(f"--{name.replace('_', '-')}", type=type(f.default), default=f.default)
-    ap.add_argument("--export", default=None, help="write the trained NeRF artifact here (e.g. scenes/lego/nerf)")
-    ns = vars(ap.parse_args(argv))
-    export = ns.pop("export")
-    print(json.dumps(train(TrainConfig(**ns), export_dir=export), indent=2))
+    table = Table.of(TrainConfig, env_prefix=None)
+    ap = argparse.ArgumentParser(prog="nerfgrad nerf train", description=main_train.__doc__,
+                                 epilog=f"The data: {DATASET_SOURCE}.")
+    table.add_to(ap)
+    ap.add_argument("--export", default=None, metavar="DIR",
+                    help="write the trained NeRF artifact here (e.g. scenes/lego/nerf) [default: no export]")
+    cfg, rest = table.parse_args(ap, argv)
+    try:
+        check_dataset(cfg.data, "train")
+    except FileNotFoundError as e:
+        ap.error(str(e))
+    print(json.dumps(train(cfg, export_dir=rest.export), indent=2))

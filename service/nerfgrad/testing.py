@@ -1,0 +1,219 @@
+"""Servers on free loopback ports, for the tests and the benchmarks: the one launcher both use.
+
+Why here and not in tests/ or bench/: the tests must not depend on bench/, and bench/ must not
+copy test code, so the launcher lives in the package, as a development-support module. Serving
+never imports it (nothing under nerfgrad.server, nerfgrad.api or nerfgrad.cli does).
+
+- :func:`free_port`: a free TCP port on 127.0.0.1.
+- :class:`LiveServer`: REST (uvicorn) and gRPC over one GeometryService in a background thread's
+  event loop of this process (the wiring of nerfgrad.server minus its signal handling, which only
+  a main thread may own), so that a test can look at the service while it serves.
+- :class:`ServerProcess` and :func:`serve_process`: a server command (`python -m nerfgrad serve`,
+  or a benchmark's zero-work floor server) in a subprocess, ready once GET /readyz answers 200,
+  stopped by SIGTERM: the real process, signals and start-up included.
+
+Every server binds 127.0.0.1 only.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import http.client
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from concurrent.futures import Future
+from pathlib import Path
+from typing import Any, Coroutine, Sequence
+
+import uvicorn
+
+from nerfgrad.api.grpc import GrpcConfig, GrpcServer
+from nerfgrad.api.rest import create_app
+from nerfgrad.batching import BatchConfig
+from nerfgrad.dataplane import GeometryService
+from nerfgrad.motion.service import MotionConfig
+from nerfgrad.validation import Limits
+
+HOST = "127.0.0.1"
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing listens on now (the OS picks it)."""
+    with socket.socket() as s:
+        s.bind((HOST, 0))
+        return s.getsockname()[1]
+
+
+class LiveServer:
+    """``with LiveServer(dir) as srv:`` srv.grpc_target, srv.http_url, srv.service, srv.run(coro).
+
+    ``http=False`` serves gRPC only (no uvicorn).
+    """
+
+    def __init__(self, scenes_dir: Path, batch: BatchConfig = BatchConfig(threads=1), limits: Limits = Limits(),
+                 http: bool = True, motion: MotionConfig = MotionConfig()) -> None:
+        self.scenes_dir, self.batch, self.limits, self.with_http = scenes_dir, batch, limits, http
+        self.motion = motion
+        self._ready: Future = Future()
+        self._stop: asyncio.Event | None = None
+        self._thread = threading.Thread(target=lambda: asyncio.run(self._main()), daemon=True, name="live-server")
+
+    async def _main(self) -> None:
+        try:
+            self.loop = asyncio.get_running_loop()
+            self._stop = asyncio.Event()
+            self.service = GeometryService.from_dir(self.scenes_dir, self.batch, self.limits, motion=self.motion)
+            await self.service.start()
+            self.grpc = GrpcServer(self.service, GrpcConfig(port=0, drain_grace_s=1.0))
+            self.grpc_target = f"{HOST}:{await self.grpc.start()}"
+            http = None
+            if self.with_http:
+                port = free_port()
+                http = uvicorn.Server(uvicorn.Config(create_app(self.service, own_lifecycle=False), host=HOST,
+                                                     port=port, log_level="warning", lifespan="on"))
+                http_task = asyncio.create_task(http.serve())
+                while not http.started:
+                    if http_task.done():
+                        http_task.result()
+                    await asyncio.sleep(0.01)
+                self.http_url = f"http://{HOST}:{port}"
+        except BaseException as e:  # noqa: BLE001 - surfaced in the caller's thread
+            self._ready.set_exception(e)
+            raise
+        self._ready.set_result(None)
+        await self._stop.wait()
+        if http is not None:
+            http.should_exit = True
+            await http_task
+        await self.grpc.stop(1.0)
+        await self.service.stop()
+
+    def run(self, coro: Coroutine[Any, Any, Any], timeout: float = 30.0) -> Any:
+        """Run a coroutine on the server's loop (to look at the service from the caller's thread)."""
+        return asyncio.run_coroutine_threadsafe(coro, self.loop).result(timeout)
+
+    def __enter__(self) -> "LiveServer":
+        self._thread.start()
+        self._ready.result(timeout=120)
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        if self._stop is not None:
+            self.loop.call_soon_threadsafe(self._stop.set)
+        self._thread.join(timeout=30)
+
+
+class ServerStartError(RuntimeError):
+    """The server process exited, or was not ready in time; the message carries its output when captured."""
+
+
+def http_ready(port: int, path: str = "/readyz", timeout: float = 2.0) -> bool:
+    """Whether GET ``path`` on 127.0.0.1:``port`` answers 200 now (False when nothing listens)."""
+    conn = http.client.HTTPConnection(HOST, port, timeout=timeout)
+    try:
+        conn.request("GET", path)
+        return conn.getresponse().status == 200
+    except (OSError, http.client.HTTPException):
+        return False
+    finally:
+        conn.close()
+
+
+def tcp_ready(port: int, timeout: float = 0.5) -> bool:
+    """Whether 127.0.0.1:``port`` accepts a TCP connection now."""
+    try:
+        socket.create_connection((HOST, port), timeout=timeout).close()
+        return True
+    except OSError:
+        return False
+
+
+class ServerProcess:
+    """``cmd`` in a subprocess, serving HTTP on ``port`` (and gRPC on ``grpc_port``, when given),
+    from ``with`` until the context ends (SIGTERM, graceful; killed after ``stop_timeout`` s).
+
+    Ready when GET ``ready_path`` answers 200, or, with ``ready_path=None``, when ``port`` accepts
+    a TCP connection (a server with no HTTP). ``capture=True`` keeps the process's stdout and
+    stderr in a temporary file (never a pipe, which a chatty server could fill and block on) for
+    :meth:`output`; otherwise they go to this process's. ``env`` is added to this environment.
+    """
+
+    def __init__(self, cmd: Sequence[str], port: int, *, grpc_port: int | None = None,
+                 env: dict[str, str] | None = None, cwd: Path | None = None, capture: bool = False,
+                 ready_path: str | None = "/readyz", ready_timeout: float = 180.0, stop_timeout: float = 60.0) -> None:
+        self.cmd, self.port, self.grpc_port = list(cmd), port, grpc_port
+        self.env = {**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})}
+        self.cwd, self.ready_path = cwd, ready_path
+        self.ready_timeout, self.stop_timeout = ready_timeout, stop_timeout
+        self._log = tempfile.TemporaryFile(mode="w+b") if capture else None
+
+    @property
+    def http_url(self) -> str:
+        return f"http://{HOST}:{self.port}"
+
+    @property
+    def grpc_target(self) -> str:
+        if self.grpc_port is None:
+            raise AttributeError("this server has no gRPC port")
+        return f"{HOST}:{self.grpc_port}"
+
+    def output(self) -> str:
+        """What the process has written to stdout and stderr so far ('' unless ``capture``)."""
+        if self._log is None:
+            return ""
+        self._log.flush()
+        self._log.seek(0)
+        return self._log.read().decode(errors="replace")
+
+    def _ready(self) -> bool:
+        return tcp_ready(self.port) if self.ready_path is None else http_ready(self.port, self.ready_path)
+
+    def __enter__(self) -> "ServerProcess":
+        self.proc = subprocess.Popen(self.cmd, env=self.env, cwd=self.cwd, stdout=self._log,
+                                     stderr=None if self._log is None else subprocess.STDOUT)
+        deadline = time.monotonic() + self.ready_timeout
+        what = " ".join(self.cmd[:4])
+        while not self._ready():
+            if self.proc.poll() is not None:
+                raise ServerStartError(f"{what} exited with {self.proc.returncode}\n{self.output()}")
+            if time.monotonic() > deadline:
+                self.stop()
+                raise ServerStartError(f"{what} not ready in {self.ready_timeout:g} s\n{self.output()}")
+            time.sleep(0.1)
+        return self
+
+    def stop(self, sig: int = signal.SIGTERM) -> int:
+        """Send ``sig`` and wait for the exit (kill after ``stop_timeout`` s); the exit status."""
+        if self.proc.poll() is None:
+            self.proc.send_signal(sig)
+            try:
+                self.proc.wait(timeout=self.stop_timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        return self.proc.returncode
+
+    def __exit__(self, *exc: Any) -> None:
+        self.stop()
+        if self._log is not None:
+            self._log.close()
+
+
+def serve_process(scenes: Path | None, args: Sequence[str] = (), *, log_level: str | None = "warning",
+                  env: dict[str, str] | None = None, capture: bool = False) -> ServerProcess:
+    """`python -m nerfgrad serve` on 127.0.0.1 (whatever NERFGRAD_HOST says) and two free ports
+    (REST ``port``, gRPC ``grpc_port``), with ``args`` after them; ``scenes=None`` passes no
+    --scenes (the server reads NERFGRAD_SCENES or its default), ``log_level=None`` no --log-level
+    (the server's default, info)."""
+    http_port, grpc_port = free_port(), free_port()
+    cmd = [sys.executable, "-m", "nerfgrad", "serve", "--host", HOST, "--http-port", str(http_port),
+           "--grpc-port", str(grpc_port)]
+    cmd += [] if scenes is None else ["--scenes", str(scenes)]
+    cmd += [] if log_level is None else ["--log-level", log_level]
+    return ServerProcess([*cmd, *args], http_port, grpc_port=grpc_port, env=env, capture=capture)
