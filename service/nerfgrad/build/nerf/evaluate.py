@@ -18,6 +18,7 @@ from tqdm import tqdm
 
 from nerfgrad.build.nerf.artifact import load_nerf
 from nerfgrad.build.nerf.data import DATASET_SOURCE, check_dataset, data_setting, load_split
+from nerfgrad.build.nerf.datasets import exit_on_dataset_error
 from nerfgrad.build.nerf.render import render_image
 from nerfgrad.settings import Table, check, setting
 
@@ -108,11 +109,9 @@ def main_eval(argv: list[str] | None = None) -> None:
         if path.resolve().is_relative_to(artifact):
             ap.error(f"{flag} {path}: inside the scene {artifact}; evaluation writes to a report directory, "
                      "never into a shipped artifact")
-    try:
+    with exit_on_dataset_error(ap.prog):  # bad data: one line naming the file and field, exit status 2
         check_dataset(cfg.data, "test")
-    except FileNotFoundError as e:
-        ap.error(str(e))
-    res = evaluate(nerf_dir, cfg.data, cfg.views, cfg.resolution, strip, cfg.threads)
+        res = evaluate(nerf_dir, cfg.data, cfg.views, cfg.resolution, strip, cfg.threads)
     out.mkdir(parents=True, exist_ok=True)
     (out / "test_metrics.json").write_text(json.dumps(res, indent=2) + "\n")
     print(json.dumps({k: v for k, v in res.items() if k != "per_view_db"}))

@@ -17,7 +17,8 @@ import torch
 from tqdm import tqdm
 
 from nerfgrad.build.nerf.artifact import save_nerf
-from nerfgrad.build.nerf.data import DATASET_SOURCE, camera_rays, check_dataset, data_setting, load_split
+from nerfgrad.build.nerf.data import DATASET_SOURCE, check_dataset, data_setting
+from nerfgrad.build.nerf.datasets import exit_on_dataset_error, read_dataset
 from nerfgrad.build.nerf.render import OccupancyGrid, RenderConfig, render_rays, visual_hull
 from nerfgrad.model.nerf import NeRF, NerfConfig
 from nerfgrad.settings import Table, setting
@@ -96,16 +97,22 @@ def refine_grid(model: NeRF, hull: OccupancyGrid, sigma_min: float, gen: torch.G
 
 def train(cfg: TrainConfig, export_dir: str | None = None) -> dict:
     torch.set_num_threads(cfg.threads)
+    # first, so that bad data leaves no run dir behind; the box is the trainer's --box cube, checked against the cameras
+    views = read_dataset(cfg.data, cfg.resolution, ("train",), box=cfg.box).train
     run = Path(cfg.run_dir)
     run.mkdir(parents=True, exist_ok=True)
     ckpt_path = run / "ckpt.pt"
     torch.manual_seed(cfg.seed)
-    views = load_split(cfg.data, "train", cfg.resolution)
     h, w = views.hw
     rcfg = RenderConfig(samples=cfg.samples)
-    hull = visual_hull(views.alpha, views.c2w, views.focal, res=cfg.grid_res, lo=-cfg.box, hi=cfg.box)
+    if views.alpha is not None and views.shared_pinhole:
+        hull = visual_hull(views.alpha, views.c2w, views.focal, res=cfg.grid_res, lo=-cfg.box, hi=cfg.box)
+    else:  # no masks, or per-frame intrinsics the hull does not take: the whole box is live until refined
+        hull = OccupancyGrid.full(-cfg.box, cfg.box, res=cfg.grid_res)
+        print(f"[nerf] no visual hull ({'no alpha in the images' if views.alpha is None else 'not one centred pinhole camera'}): "
+              "the occupancy grid starts full", flush=True)
     grid = hull
-    o, d = camera_rays(views.c2w, h, w, views.focal)
+    o, d = views.rays()
     o, d, target = o.reshape(-1, 3), d.reshape(-1, 3), views.rgb.reshape(-1, 3)
     hit = _hitting_rays(grid, o, d, rcfg)
     print(f"[nerf] {len(views.names)} views at {w}x{h}; occupancy grid {grid.res}^3 keeps "
@@ -185,8 +192,7 @@ def main_train(argv: list[str] | None = None) -> None:
     ap.add_argument("--export", default=None, metavar="DIR",
                     help="write the trained NeRF artifact here (e.g. scenes/lego/nerf) [default: no export]")
     cfg, rest = table.parse_args(ap, argv)
-    try:
+    with exit_on_dataset_error(ap.prog):  # bad data: one line naming the file and field, exit status 2
         check_dataset(cfg.data, "train")
-    except FileNotFoundError as e:
-        ap.error(str(e))
-    print(json.dumps(train(cfg, export_dir=rest.export), indent=2))
+        summary = train(cfg, export_dir=rest.export)
+    print(json.dumps(summary, indent=2))
