@@ -187,6 +187,52 @@ def test_accept_applies_to_every_query_and_repeated_headers_combine(client: Test
     assert r.headers["content-type"] == "application/json"
 
 
+def test_openapi_states_what_the_server_enforces(client: TestClient) -> None:
+    """The document agrees with the server (tests/test_contract.py checks it by generated
+    requests): X-Shape with binary bodies, three numbers per vector, this server's point limit and
+    its scene's ranges, one robot or many, and a null 'params'."""
+    spec = client.get("/openapi.json").json()
+
+    def body(kind: str) -> dict:
+        return spec["paths"][f"/scenes/{{scene}}/{kind}"]["post"]["requestBody"]["content"]["application/json"]["schema"]
+
+    for kind in ("occupancy", "esdf", "gradient"):
+        op = spec["paths"][f"/scenes/{{scene}}/{kind}"]["post"]
+        (shape,) = [p for p in op["parameters"] if p["name"] == "X-Shape"]
+        assert shape["in"] == "header" and f"Required with {BIN} bodies" in shape["description"]
+        assert "X-Shape" in op["requestBody"]["content"][BIN]["schema"]["description"]
+        points = body(kind)["properties"]["points"]
+        assert (points["minItems"], points["maxItems"]) == (1, 1000)  # this client's Limits(max_points=1000)
+        assert (points["items"]["minItems"], points["items"]["maxItems"]) == (3, 3)
+    radius = body("occupancy")["properties"]["radius"]["anyOf"][0]
+    assert (radius["minimum"], radius["maximum"]) == (0.0075, 0.375)  # the scene's trained range
+    assert {tuple(b["required"]) for b in body("occupancy")["oneOf"]} == {("radius",), ("radii",)}
+    rmp, plan = body("rmp"), body("plan")
+    assert {tuple(b["required"]) for b in rmp["oneOf"]} == {("position", "goal"), ("states",)}
+    for schema in (rmp, plan):
+        assert "null" in schema["properties"]["params"]["type"]
+    start = plan["properties"]["start"]
+    assert (start["minItems"], start["maxItems"]) == (3, 3)
+    assert (start["items"]["minimum"], start["items"]["maximum"]) == (-4.5, 4.5)  # bounds [-1.5, 1.5] + 1 box
+
+
+def test_params_null_is_no_overrides(client: TestClient) -> None:
+    robot = {"position": [1.2, 1.2, 1.2], "goal": [-1.2, -1.2, 1.2]}
+    plain = client.post(f"/scenes/{SCENE}/rmp", json=robot)
+    assert plain.status_code == 200
+    assert client.post(f"/scenes/{SCENE}/rmp", json={**robot, "params": None}).json() == plain.json()
+    r = client.post(f"/scenes/{SCENE}/plan", json={"start": robot["position"], "goal": robot["goal"], "max_steps": 3,
+                                                   "params": None})
+    assert r.status_code == 200 and r.json()["steps"] <= 3
+
+
+@pytest.mark.parametrize("path", ["occupancy", "esdf", "gradient", "rmp", "plan"])
+def test_a_body_without_content_type_is_415(client: TestClient, path: str) -> None:
+    r = client.post(f"/scenes/{SCENE}/{path}", content=json.dumps({"points": PTS, "radius": 0.1}))
+    assert "content-type" not in r.request.headers
+    _problem(r, 415, "the request has no Content-Type")
+
+
 def test_openapi_lists_406_for_the_queries(client: TestClient) -> None:
     spec = client.get("/openapi.json").json()
     for kind in ("occupancy", "esdf", "gradient"):
@@ -285,7 +331,7 @@ def test_unknown_scene_is_404(client: TestClient, kind: str) -> None:
     ('{"points": [[NaN, 0, 0]]}', "points[0][0] is not finite"),
     ('{"points": [[0, Infinity, 0]]}', "points[0][1] is not finite"),
     ('{"points": [[0, 0, 0], [0, 0, -Infinity]]}', "points[1][2] is not finite"),
-    ('{"points": [[1e39, 0, 0]]}', "beyond float32 range"),
+    ('{"points": [[1e39, 0, 0]]}', "points[0][0] = 1e+39 is beyond the bound of +-1e+06 world units"),
     ('{"points": [[0, 0]]}', "shape (N, 3)"),
     ('{"points": [[0, 0, 0], [1, 1]]}', "[x, y, z] triples"),
     ('{"points": []}', "empty"),
@@ -426,11 +472,24 @@ def _responses_on(s: socket.socket) -> list[tuple[int, bytes]]:
 @pytest.mark.parametrize("header", ["Content-Length: abc", "Content-Length: -5", "Content-Length: 3, 4",
                                     "Content-Length: 3\r\nContent-Length: 4"])
 def test_live_malformed_content_length_is_400(live: LiveServer, header: str) -> None:
-    """uvicorn refuses these itself (a plain-text 400, before the app); never a 413 or a hang."""
+    """uvicorn's parser refuses these before the app; the connection layer (api/http.py) answers a
+    problem body, never a 413, plain text or a hang."""
     with _connect(live) as s:
         s.sendall(_head(f"/scenes/{SCENE}/esdf", header + "\r\n") + b"{}")
-        ((status, _),) = _responses_on(s)
+        ((status, body),) = _responses_on(s)
     assert status == 400
+    p = json.loads(body)
+    assert p["status"] == 400 and p["code"] == "INVALID_ARGUMENT" and "Content-Length" in p["detail"]
+
+
+@pytest.mark.e2e
+@pytest.mark.parametrize("path", ["/scenes/%2e%2e%2f", "/scenes/%2e%2e", "/scenes/../", f"/scenes/{SCENE}/"])
+def test_live_dot_segments_and_trailing_slashes_are_404_problems(live: LiveServer, path: str) -> None:
+    """Never a 307 redirect (to "/scenes/..", say): a path either names a route or is not found."""
+    with _connect(live) as s:
+        s.sendall(f"GET {path} HTTP/1.1\r\nHost: t\r\nConnection: close\r\n\r\n".encode())
+        ((status, body),) = _responses_on(s)
+    assert status == 404 and json.loads(body)["code"] == "NOT_FOUND"
 
 
 @pytest.mark.e2e

@@ -201,7 +201,7 @@ def test_unknown_scene_is_404(client: TestClient, path: str, body: dict) -> None
     ('{"position": [NaN, 0, 0], "goal": [0, 0, 0]}', "position[0][0] is not finite", "position"),
     ('{"position": [0, 0, 0], "velocity": [0, Infinity, 0], "goal": [0, 0, 0]}', "velocity[0][1] is not finite",
      "velocity"),
-    ('{"position": [0, 0, 0], "goal": [0, 0, 1e39]}', "beyond float32 range", "goal"),
+    ('{"position": [0, 0, 0], "goal": [0, 0, 1e39]}', "goal[0][2] = 1e+39 is beyond the bound", "goal"),
     ('{"position": [0, 0], "goal": [0, 0, 0]}', "shape (N, 3)", "position"),
     ('{"position": [0, 0, 0]}', "give 'goal'", "goal"),
     ('{"goal": [0, 0, 0]}', "give 'position'", "position"),
@@ -216,7 +216,7 @@ def test_unknown_scene_is_404(client: TestClient, path: str, body: dict) -> None
     ('{"states": [{"position": [0, 0, 0]}]}', "states.0.goal", None),
     ('{"position": [0, 0, 0], "goal": [0, 0, 0], "params": {"speed": 1}}', "unknown RMP parameter(s) ['speed']",
      "params"),
-    ('{"position": [0, 0, 0], "goal": [0, 0, 0], "params": {"goal_c": -1}}', "'goal_c' must be > 0", "params.goal_c"),
+    ('{"position": [0, 0, 0], "goal": [0, 0, 0], "params": {"goal_c": -1}}', "'goal_c' must be in [1e-06, 1e+06] world units", "params.goal_c"),
     ('{"position": [0, 0, 0], "goal": [0, 0, 0], "params": {"goal_alpha": NaN}}', "must be finite",
      "params.goal_alpha"),
     ('{"position": [0, 0, 0], "goal": [0, 0, 0], "params": {"goal_alpha": true}}', "must be a number",
@@ -242,10 +242,10 @@ def test_bad_rmp_requests_are_422(client: TestClient, body: str, fragment: str, 
     ({"max_steps": MAX_ROLLOUT_STEPS + 1}, f"'max_steps' must be an integer in 0..{MAX_ROLLOUT_STEPS}", "max_steps"),
     ({"max_steps": -1}, "'max_steps' must be an integer", "max_steps"),
     ({"max_steps": 2.5}, "max_steps", None),
-    ({"dt": 0.0}, "dt must be a finite positive number", "dt"),
-    ({"dt": -0.01}, "dt must be a finite positive number", "dt"),
-    ({"tolerance": 0.0}, "tolerance must be a finite positive number", "tolerance"),
-    ({"params": {"dt": -1.0}}, "'dt' must be > 0", "params.dt"),
+    ({"dt": 0.0}, "dt must be in [0.0001, 1] s", "dt"),
+    ({"dt": -0.01}, "dt must be in [0.0001, 1] s", "dt"),
+    ({"tolerance": 0.0}, "tolerance must be in (0, 1e+06] world units", "tolerance"),
+    ({"params": {"dt": -1.0}}, "'dt' must be in [0.0001, 1] s", "params.dt"),
     ({"params": {"obstacle_r": 0.4}}, "exceeds the largest distance", "params.obstacle_r"),
     ({"start": [[0.0, 0.0, 0.0]]}, "start.0", None),
     ({"start": [0.0, 0.0]}, "shape (N, 3)", "start"),
@@ -262,8 +262,8 @@ def test_bad_plan_requests_are_422(client: TestClient, extra: dict, fragment: st
 
 def test_plan_nan_literals_are_422(client: TestClient) -> None:
     for body, fragment in (('{"start": [NaN, 0, 0], "goal": [0, 0, 0]}', "start[0][0] is not finite"),
-                           ('{"start": [1, 1, 1], "goal": [0, 0, 0], "dt": NaN}', "dt must be a finite"),
-                           ('{"start": [1, 1, 1], "goal": [0, 0, 0], "tolerance": Infinity}', "tolerance must be a finite")):
+                           ('{"start": [1, 1, 1], "goal": [0, 0, 0], "dt": NaN}', "dt must be finite"),
+                           ('{"start": [1, 1, 1], "goal": [0, 0, 0], "tolerance": Infinity}', "tolerance must be finite")):
         _problem(client.post(PLAN, content=body, headers={"content-type": "application/json"}), 422, fragment)
 
 

@@ -156,8 +156,12 @@ def test_params_round_trip_and_overrides():
     ({"obstacle_radius": 0.3}, "unknown RMP parameter"),
     ({"goal_alpha": float("nan")}, "finite"),
     ({"obstacle_r": float("inf")}, "finite"),
-    ({"obstacle_r": 0.0}, "> 0"),
-    ({"goal_beta": -1.0}, ">= 0"),
+    ({"obstacle_r": 0.0}, r"in \[1e-06, 1e\+06\] world units"),
+    ({"goal_beta": -1.0}, r"in \[0, 1e\+06\] 1/s"),
+    ({"goal_alpha": 1e39}, r"in \[0, 1e\+06\] units/s\^2, got 1e\+39"),  # issue 17: was NaN after the resolve
+    ({"obstacle_eps_damp": 1e-9}, "obstacle_eps_damp"),
+    ({"dt": 1e-300}, r"in \[0.0001, 1\] s"),
+    ({"dt": 1e9}, r"in \[0.0001, 1\] s"),
     ({"dt": "0.02"}, "number"),
     ({"goal_c": True}, "number"),
 ])
@@ -175,7 +179,8 @@ def test_input_errors_are_plain_value_errors_that_name_their_field():
     with pytest.raises(RmpInputError) as e:
         P.replace({"goal_c": -1.0})
     assert isinstance(e.value, ValueError) and not isinstance(e.value, ServiceError)
-    assert e.value.field == "params.goal_c" and str(e.value) == "RMP parameter 'goal_c' must be > 0, got -1.0"
+    assert e.value.field == "params.goal_c"
+    assert str(e.value) == "RMP parameter 'goal_c' must be in [1e-06, 1e+06] world units, got -1.0"
     assert RmpInputError("x").field is None
 
 

@@ -1,16 +1,23 @@
 """The scene artifact: write_scene -> load_scene round trip, list_scenes, and every loader error
-naming the file and the field."""
+naming the file and the field; damaged scene directories stop `nerfgrad serve` with one line and
+exit 2, entries that are no scene are skipped with a log line (issue 17, item 7)."""
 
 from __future__ import annotations
 
 import json
+import logging
+import os
+import pickle
 import shutil
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import pytest
 import torch
 from conftest import SCENE
 from safetensors.torch import load_file, save_file
+
+from nerfgrad import cli
 
 from nerfgrad.model.config import HeadTrainConfig, Normalisation
 from nerfgrad.model.head import HeadConfig, LogitCalibration
@@ -25,6 +32,7 @@ from nerfgrad.scene import (
     load_scene,
     write_scene,
 )
+from nerfgrad.testing import ServerStartError, http_ready, serve_process
 
 
 def _train_config(scene: Scene) -> HeadTrainConfig:
@@ -59,13 +67,35 @@ def test_metadata_is_a_copy(scene: Scene) -> None:
     assert scene.metadata()["metrics"]["accuracy"] > 0
 
 
-def test_list_scenes_skips_what_is_not_a_scene(scene_copy: Path) -> None:
-    (scene_copy / "README.md").write_text("not a scene")
-    (scene_copy / "Bad Name").mkdir()
-    (scene_copy / "Bad Name" / SCENE_JSON).write_text("{}")
-    (scene_copy / "no-json").mkdir()
-    assert list_scenes(scene_copy) == [SCENE]
-    assert list_scenes(scene_copy / "absent") == []
+def _non_scenes(d: Path) -> dict[str, str]:
+    """Put one of each kind of entry that is no scene into ``d``; name -> the reason list_scenes logs."""
+    (d / "README.md").write_text("not a scene")
+    (d / ".cache").mkdir()
+    (d / "Bad Name").mkdir()
+    (d / "Bad Name" / SCENE_JSON).write_text("{}")
+    (d / "no-json").mkdir()
+    (d / "dangling").symlink_to(d / "nowhere")
+    os.mkfifo(d / "fifo")
+    (d / "to-readme").symlink_to(d / "README.md")
+    return {"README.md": "a file, not a scene directory", ".cache": "hidden", "Bad Name": "not a scene name",
+            "no-json": "no scene.json", "dangling": f"a symbolic link to {d / 'nowhere'}, which does not exist",
+            "fifo": "a FIFO, not a scene directory", "to-readme": "a file (through a symbolic link), not a scene directory"}
+
+
+def test_list_scenes_skips_and_logs_what_is_not_a_scene(scene_copy: Path, caplog: pytest.LogCaptureFixture) -> None:
+    why = _non_scenes(scene_copy)
+    with caplog.at_level(logging.INFO, logger="nerfgrad.scene"):
+        assert list_scenes(scene_copy) == [SCENE]
+    logged = {r.getMessage(): r.levelno for r in caplog.records}
+    for name, reason in why.items():
+        line = f"skipped {scene_copy / name}: {reason}"
+        assert any(m.startswith(line) for m in logged), (line, logged)
+    quiet = {m: lvl for m, lvl in logged.items() if lvl == logging.INFO}  # plainly no scene: info, the rest warns
+    assert sorted(quiet) == sorted(f"skipped {scene_copy / n}: {why[n]}" for n in ("README.md", ".cache"))
+    caplog.clear()
+    with caplog.at_level(logging.INFO, logger="nerfgrad.scene"):
+        assert list_scenes(scene_copy / "absent") == []
+    assert f"scenes directory {scene_copy / 'absent'} does not exist" in caplog.text
 
 
 @pytest.mark.parametrize("name", ["../spheres", "Spheres", "", "a/b", "-x", "x" * 65, "sp heres", "spheres/..", "/etc"])
@@ -99,7 +129,7 @@ _DELETE = object()
     ("units", _DELETE, "field 'units': missing"),
     ("units", "", "field 'units'"),
     ("bounds.lo", [0, 0], "field 'bounds.lo': expected 3 finite numbers"),
-    ("bounds.lo", [float("nan"), 0, 0], "field 'bounds.lo'"),
+    ("bounds.lo", [float("nan"), 0, 0], "field 'bounds.lo[0]': NaN is not a finite number"),
     ("bounds.hi", [2.0, 1.5, 1.5], "field 'bounds'"),
     ("bounds.hi", [-1.5, 1.5, 1.5], "field 'bounds': lo must be below hi"),
     ("normalisation.scale", -1, "field 'normalisation.scale': must be > 0"),
@@ -150,6 +180,79 @@ def test_loader_missing_files_and_bad_json(scene_copy: Path) -> None:
         load_scene(scene_copy, "absent")
 
 
+def test_loader_refuses_numbers_no_field_can_hold(scene_copy: Path) -> None:
+    """A 10^6-digit integer (beyond Python's int-from-string limit, a bare ValueError inside
+    json.loads), NaN, Infinity and floats beyond float64 are refused naming the file and the
+    field, wherever they sit (metrics would otherwise be served as invalid JSON)."""
+    path = scene_copy / SCENE / SCENE_JSON
+    text = path.read_text()
+    for old, new, message in [
+        ('"format_version": 1', '"format_version": 1' + "0" * 1_000_000,
+         "field 'format_version': an integer of 1000001 digits (at most 19)"),
+        ('"metrics": {', '"metrics": {"bad": [1, NaN], ', "field 'metrics.bad[1]': NaN is not a finite number"),
+        ('"metrics": {', '"metrics": {"bad": -Infinity, ', "field 'metrics.bad': -Infinity is not a finite number"),
+        ('"metrics": {', '"metrics": {"bad": {"x": 1e400}, ', "field 'metrics.bad.x': 1e400 is beyond float64"),
+    ]:
+        assert old in text
+        path.write_text(text.replace(old, new, 1))
+        with pytest.raises(SceneError) as e:
+            load_scene(scene_copy, SCENE)
+        assert str(e.value) == f"{path}: {message}"
+
+
+def test_loader_refuses_unreadable_scene_json(scene_copy: Path) -> None:
+    path = scene_copy / SCENE / SCENE_JSON
+    path.write_text("[" * 100_000)
+    with pytest.raises(SceneError, match=rf"{path}: not valid JSON \(nested too deeply\)"):
+        load_scene(scene_copy, SCENE)
+    path.write_bytes(b'{"name": "\xff"}')
+    with pytest.raises(SceneError, match=rf"{path}: not valid JSON \(not UTF-8"):
+        load_scene(scene_copy, SCENE)
+    path.write_text(" " * (4 << 20) + "{}")
+    with pytest.raises(SceneError, match=rf"{path}: 4194306 bytes, more than a scene.json may hold"):
+        load_scene(scene_copy, SCENE)
+    path.unlink()
+    os.mkfifo(path)  # reading it would block the start for ever
+    with pytest.raises(SceneError, match=rf"{path}: a FIFO, not a regular file"):
+        load_scene(scene_copy, SCENE)
+
+
+def test_write_scene_refuses_what_the_loader_would(scene: Scene, tmp_path: Path) -> None:
+    cfg = _train_config(scene)
+    with pytest.raises(SceneError, match=r"field 'metrics.loss': NaN is not a finite number"):
+        write_scene(tmp_path, "x", scene.net, cfg, scene.normalisation, scene.distance, metrics={"loss": float("nan")})
+    assert not (tmp_path / "x").exists()
+
+
+def test_symlinks_out_of_the_scenes_dir_are_refused_unless_followed(scene_copy: Path, tmp_path_factory) -> None:
+    """A scene directory, or one of its files, that is a link out of the scenes directory stops
+    the start (a scenes volume must not point the server at other files of the host) unless
+    follow_symlinks; links that stay inside, and a scenes directory that is itself a link, are fine."""
+    elsewhere = tmp_path_factory.mktemp("elsewhere")
+    shutil.move(scene_copy / SCENE, elsewhere / SCENE)
+    (scene_copy / SCENE).symlink_to(elsewhere / SCENE)
+    assert list_scenes(scene_copy) == [SCENE]  # listed: that it cannot be served stops the start, not a silent skip
+    with pytest.raises(SceneError) as e:
+        load_scene(scene_copy, SCENE)
+    assert str(e.value) == (f"{scene_copy / SCENE}: a symbolic link out of the scenes directory (to "
+                            f"{elsewhere / SCENE}): refused (nerfgrad serve --follow-symlinks serves it)")
+    assert load_scene(scene_copy, SCENE, follow_symlinks=True).name == SCENE
+    # a file of the scene that leads out
+    (scene_copy / SCENE).unlink()
+    shutil.copytree(elsewhere / SCENE, scene_copy / SCENE)
+    (scene_copy / SCENE / WEIGHTS).unlink()
+    (scene_copy / SCENE / WEIGHTS).symlink_to(elsewhere / SCENE / WEIGHTS)
+    with pytest.raises(SceneError, match=rf"{scene_copy / SCENE / WEIGHTS}: a symbolic link out of the scenes"):
+        load_scene(scene_copy, SCENE)
+    # links inside the scenes directory, and a scenes directory reached through a link
+    (scene_copy / SCENE / WEIGHTS).unlink()
+    shutil.copy(elsewhere / SCENE / WEIGHTS, scene_copy / "weights.bin")
+    (scene_copy / SCENE / WEIGHTS).symlink_to(scene_copy / "weights.bin")
+    assert load_scene(scene_copy, SCENE).name == SCENE
+    (elsewhere / "via").symlink_to(scene_copy)
+    assert load_scene(elsewhere / "via", SCENE).name == SCENE
+
+
 def _rewrite_weights(d: Path, change) -> None:
     t = load_file(str(d / WEIGHTS))
     change(t)
@@ -180,6 +283,89 @@ def test_loader_weights_that_contradict_the_metadata(scene_copy: Path) -> None:
     (d / WEIGHTS).write_bytes(b"garbage")
     with pytest.raises(SceneError, match=rf"{d / WEIGHTS}: not a readable safetensors file"):
         load_scene(scene_copy, SCENE)
+
+
+# --- damaged scenes stop `nerfgrad serve`: one line, exit 2 --------------------------------------
+
+def _damage(d: Path, case: str) -> str:
+    """Damage the scene ``d`` (one of DAMAGED); the start of the line `nerfgrad serve` then prints."""
+    meta, weights = d / SCENE_JSON, d / WEIGHTS
+    if case == "truncated safetensors":
+        data = weights.read_bytes()
+        weights.write_bytes(data[: len(data) // 2])
+        return f"{weights}: not a readable safetensors file (Error while deserializing header: incomplete metadata"
+    if case == "wrong tensor shapes":
+        _rewrite_weights(d, lambda t: t.__setitem__("head.l_ir.bias", torch.zeros(3)))
+        return f"{weights}: tensor 'head.l_ir.bias': shape [3] does not match scene.json"
+    if case == "pickle instead of safetensors":
+        weights.write_bytes(pickle.dumps({k: v.numpy() for k, v in load_file(str(weights)).items()}))
+        return f"{weights}: not a readable safetensors file (Error while deserializing header: header too large)"
+    if case == "bad JSON":
+        meta.write_text(meta.read_text().replace('"units":', '"units"', 1))
+        return f"{meta}: not valid JSON (Expecting ':' delimiter: line"
+    if case == "huge integer":
+        meta.write_text(meta.read_text().replace('"format_version": 1', '"format_version": 1' + "0" * 1_000_000))
+        return f"{meta}: field 'format_version': an integer of 1000001 digits (at most 19)"
+    if case == "symlink out of the dir":
+        out = d.parent.parent / "elsewhere"
+        out.mkdir()
+        shutil.move(d, out / SCENE)
+        d.symlink_to(out / SCENE)
+        return f"{d}: a symbolic link out of the scenes directory (to {out / SCENE}): refused"
+    raise AssertionError(case)
+
+
+DAMAGED = ("truncated safetensors", "wrong tensor shapes", "pickle instead of safetensors", "bad JSON", "huge integer",
+           "symlink out of the dir")
+
+
+@pytest.mark.parametrize("case", DAMAGED)
+def test_serve_stops_on_a_damaged_scene_with_one_line(case: str, scenes_dir: Path, tmp_path: Path,
+                                                      capsys: pytest.CaptureFixture) -> None:
+    """`nerfgrad serve`'s own code path, in this process: exit 2, one line naming the file and field."""
+    shutil.copytree(scenes_dir / SCENE, tmp_path / "scenes" / SCENE)
+    says = _damage(tmp_path / "scenes" / SCENE, case)
+    rc = cli.main(["serve", "--scenes", str(tmp_path / "scenes"), "--http-port", "0", "--grpc-port", "off"])
+    err = capsys.readouterr().err
+    assert rc == 2 and err.count("\n") == 1 and err.startswith(f"nerfgrad serve: {says}"), err
+
+
+@pytest.mark.e2e
+@pytest.mark.slow
+def test_serve_process_damaged_scenes_and_skipped_entries(scenes_dir: Path, tmp_path: Path) -> None:
+    """The real process: damaged scenes exit 2 with the one line and no traceback; entries that
+    are no scene are skipped with a log line, and --follow-symlinks serves a scene that is a
+    link out of the scenes directory. The processes start side by side (each imports torch)."""
+    cases = ("huge integer", "symlink out of the dir")
+    says = {}
+    for i, case in enumerate(cases):
+        shutil.copytree(scenes_dir / SCENE, tmp_path / f"c{i}" / "scenes" / SCENE)
+        says[case] = _damage(tmp_path / f"c{i}" / "scenes" / SCENE, case)
+    ok = tmp_path / "ok" / "scenes"
+    ok.mkdir(parents=True)
+    why = _non_scenes(ok)
+    (ok / SCENE).symlink_to(scenes_dir / SCENE)
+
+    def fails(i: int) -> str:
+        with pytest.raises(ServerStartError) as e, serve_process(tmp_path / f"c{i}" / "scenes", capture=True):
+            pass
+        return str(e.value)
+
+    def serves() -> str:
+        with serve_process(ok, ["--follow-symlinks", "--grpc-port", "off"], log_level="info", capture=True) as srv:
+            assert http_ready(srv.port)
+            srv.stop()
+            return srv.output()
+
+    with ThreadPoolExecutor(len(cases) + 1) as pool:
+        failed = list(pool.map(fails, range(len(cases))))
+        log = pool.submit(serves).result(timeout=300)
+    for case, out in zip(cases, failed):
+        assert "exited with 2" in out and "Traceback" not in out, out
+        assert out.strip().splitlines()[-1].startswith(f"nerfgrad serve: {says[case]}"), out
+    for name, reason in why.items():
+        assert f"skipped {ok / name}: {reason}" in log, log
+    assert f"loaded scene {SCENE}" in log and "Traceback" not in log, log
 
 
 def test_write_scene_checks_what_it_writes(scene: Scene, tmp_path: Path) -> None:

@@ -19,6 +19,7 @@ import pytest
 
 from nerfgrad import cli
 from nerfgrad.api.grpc import GrpcConfig, GrpcServer, side_server
+from nerfgrad.api.http import HttpConfig
 from nerfgrad.batching import BatchConfig
 from nerfgrad.dataplane import GeometryService
 from nerfgrad.motion.service import MotionConfig
@@ -56,7 +57,8 @@ def _usage_error(argv: list[str], capsys: pytest.CaptureFixture[str], monkeypatc
 
 def test_the_serve_table_reaches_every_field_of_every_config_dataclass() -> None:
     table = Table.of(ServeConfig)
-    assert {ServeConfig, *table.groups.values()} == {ServeConfig, BatchConfig, Limits, GrpcConfig, MotionConfig}
+    assert {ServeConfig, *table.groups.values()} == {ServeConfig, BatchConfig, Limits, GrpcConfig, MotionConfig,
+                                                      HttpConfig}
     for cls in table.groups.values():  # each group's dataclass lists all its fields, none missed by the walk
         assert {f.name for f in dataclasses.fields(cls)} == {p[-1] for p in leaf_fields(ServeConfig)
                                                              if table.groups.get(p[:-1]) is cls}

@@ -44,7 +44,9 @@ def test_points_accepted_forms() -> None:
     ("0,0,0", InvalidArgument, "list of [x, y, z] triples"),
     ([[0, 0, float("nan")]], InvalidArgument, "points[0][2] is not finite"),
     ([[0, 0, 0], [float("-inf"), 0, 0]], InvalidArgument, "points[1][0] is not finite"),
-    ([[1e39, 0, 0]], InvalidArgument, "beyond float32 range"),
+    ([[1e39, 0, 0]], InvalidArgument, "points[0][0] = 1e+39 is beyond the bound of +-1e+06 world units"),
+    ([[0, 1e6 + 0.01, 0]], InvalidArgument, "points[0][1] = 1e+06 is beyond the bound"),  # before float32 rounds it
+    (np.array([[0, 0, -2e6]], np.float32), InvalidArgument, "points[0][2] = -2e+06 is beyond the bound"),
     ([[0, 0, 0]] * 11, TooLarge, "11 points in 'points', more than the limit of 10"),
     (np.zeros((11, 3)), TooLarge, "more than the limit of 10"),
 ])

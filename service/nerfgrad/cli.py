@@ -65,6 +65,7 @@ def main(argv: list[str] | None = None) -> int:
 def main_serve(argv: list[str] | None = None) -> int:
     """`nerfgrad serve`: load every scene under --scenes and serve it over REST and gRPC until
     SIGINT or SIGTERM."""
+    from nerfgrad.scene import SceneError
     from nerfgrad.server import ServeConfig, serve
     from nerfgrad.settings import ENV_PREFIX, Table
 
@@ -74,11 +75,16 @@ def main_serve(argv: list[str] | None = None) -> int:
         epilog=f"Every flag --x-y also reads the environment variable {ENV_PREFIX}X_Y when the flag is not given "
                f"(a container configures the server that way: {ENV_PREFIX}HTTP_PORT=8000); a flag beats its "
                f"variable. Booleans take 1/0, true/false, yes/no, on/off; --no-x reads {ENV_PREFIX}NO_X. "
-               "A bad value stops the server before anything loads, with exit status 2.")
+               "A bad value stops the server before anything loads, and a scene that cannot be served stops it "
+               "with one line naming the file and the field: both with exit status 2.")
     table.add_to(ap)
     cfg, _ = table.parse_args(ap, argv)
     logging.basicConfig(level=cfg.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    serve(cfg)
+    try:
+        serve(cfg)
+    except SceneError as e:  # a damaged scene: the loader's message names the file and field; no traceback
+        print(f"nerfgrad serve: {' '.join(str(e).splitlines())}", file=sys.stderr)
+        return 2
     return 0
 
 

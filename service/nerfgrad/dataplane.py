@@ -20,7 +20,17 @@ from nerfgrad.engine import Engine
 from nerfgrad.motion.rmp import RmpParams
 from nerfgrad.motion.service import MotionConfig, MotionService
 from nerfgrad.scene import Scene, SceneError, list_scenes, load_scene
-from nerfgrad.validation import Limits, NotFound, check_method, check_points, check_radii, check_scene_name
+from nerfgrad.validation import (
+    Limits,
+    NotFound,
+    check_answer,
+    check_cost,
+    check_method,
+    check_points,
+    check_radii,
+    check_scene_name,
+    query_cost,
+)
 
 log = logging.getLogger("nerfgrad")
 
@@ -48,28 +58,32 @@ class GeometryService:
 
     @classmethod
     def from_dir(cls, scenes_dir: str | Path, batch: BatchConfig = BatchConfig(), limits: Limits = Limits(),
-                 names: Sequence[str] | None = None, motion: MotionConfig = MotionConfig()) -> "GeometryService":
+                 names: Sequence[str] | None = None, motion: MotionConfig = MotionConfig(),
+                 follow_symlinks: bool = False) -> "GeometryService":
         """Load every scene under ``scenes_dir`` (or just ``names``). A scene that fails to load
-        fails the whole start-up with the loader's message: a replica that silently serves less
-        than it was given is worse than one that does not start."""
+        fails the whole start-up with the loader's message (a SceneError): a replica that silently
+        serves less than it was given is worse than one that does not start. Entries that are no
+        scene are skipped and logged (:func:`~nerfgrad.scene.list_scenes`); ``follow_symlinks``
+        lets scenes be symbolic links out of ``scenes_dir`` (:func:`~nerfgrad.scene.load_scene`)."""
         names = list(names) if names is not None else list_scenes(scenes_dir)
         scenes = []
         for n in names:
-            scenes.append(load_scene(scenes_dir, n))
+            scenes.append(load_scene(scenes_dir, n, follow_symlinks=follow_symlinks))
             log.info("loaded scene %s from %s", n, Path(scenes_dir) / n)
         if not scenes:
             log.warning("no scenes under %s: the server will report not ready", scenes_dir)
         return cls(scenes, batch, limits, motion)
 
     async def start(self) -> None:
-        """Start every scene's batcher and warm its engine up, and the motion requests' threads;
-        then the service is ready."""
+        """Start every scene's batcher and warm its engine up, then the motion requests' threads and
+        every scene's guide grid (:meth:`MotionService.start`); then the service is ready, so
+        that the first request of any kind finds everything built."""
         if self._started:
             return
         self._started = True
         for b in self._batchers.values():
             await b.start()
-        self.motion.start()
+        await self.motion.start()
         self.ready = bool(self._batchers)
 
     async def stop(self) -> None:
@@ -122,19 +136,31 @@ class GeometryService:
         s = self.scene(name)
         pts = check_points(points, self.limits)
         r = check_radii(s, len(pts), radius, radii)
-        return await self._batchers[s.name].occupancy(pts, r)
+        check_cost(query_cost(s, "occupancy", len(pts)), self.limits, "points", f"an occupancy query of {len(pts)} points")
+        p = await self._batchers[s.name].occupancy(pts, r)
+        check_answer(f"occupancy on {s.name}", probability=p)
+        return p
 
     async def esdf(self, name: str, points: Any, method: str | None = None) -> np.ndarray:
         """Distance to the nearest obstacle (N,) float32, world units."""
         s = self.scene(name)
         pts = check_points(points, self.limits)
-        return await self._batchers[s.name].esdf(pts, check_method(s, method))
+        m = check_method(s, method)
+        check_cost(query_cost(s, "esdf", len(pts), m), self.limits, "points", f"an esdf query of {len(pts)} points")
+        d = await self._batchers[s.name].esdf(pts, m)
+        check_answer(f"esdf on {s.name}", distance=d)
+        return d
 
     async def gradient(self, name: str, points: Any, method: str | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(distance (N,), gradient (N,3)) float32; the gradient points away from obstacles."""
         s = self.scene(name)
         pts = check_points(points, self.limits)
-        return await self._batchers[s.name].gradient(pts, check_method(s, method))
+        m = check_method(s, method)
+        check_cost(query_cost(s, "gradient", len(pts), m), self.limits, "points",
+                   f"a gradient query of {len(pts)} points")
+        d, g = await self._batchers[s.name].gradient(pts, m)
+        check_answer(f"gradient on {s.name}", distance=d, gradient=g)
+        return d, g
 
     async def in_thread(self, fn: Callable[..., T], *args: Any) -> T:
         """``fn(*args)`` in a worker thread of asyncio's default pool, with the loop's spinner held

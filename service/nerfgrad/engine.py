@@ -493,17 +493,23 @@ class Engine:
     @staticmethod
     def _beyond_bounds(d: torch.Tensor, g: torch.Tensor | None, e: torch.Tensor,
                        free: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """D = sqrt(max(d,0)^2 + |e|^2) + min(d,0) and its exact gradient (see the module doc)."""
-        e2 = (e * e).sum(-1)
+        """D = sqrt(max(d,0)^2 + |e|^2) + min(d,0) and its exact gradient (see the module doc).
+
+        Computed in float64 and rounded once to float32: |e|^2 overflows float32 from |e| ~ 1.8e19
+        (a finite point would get an infinite distance). With every coordinate within
+        :data:`nerfgrad.validation.MAX_COORDINATE` the float32 answer is at most a few times
+        that, far inside float32's range."""
+        e64, d64 = e.double(), d.double()
+        e2 = (e64 * e64).sum(-1)
         out = e2 > 0
-        dpos, dneg = d.clamp(min=0), d.clamp(max=0)
+        dpos, dneg = d64.clamp(min=0), d64.clamp(max=0)
         s = torch.sqrt(dpos * dpos + e2)
-        dist = torch.where(out, s + dneg, d)
+        dist = torch.where(out, (s + dneg).float(), d)
         if g is None:
             return dist, None
         s_safe = torch.where(s > 0, s, torch.ones_like(s))
-        a = torch.where(d > 0, dpos / s_safe, torch.ones_like(d))
-        grad = a[:, None] * torch.where(free, g, torch.zeros_like(g)) + e / s_safe[:, None]
+        a = torch.where(d64 > 0, dpos / s_safe, torch.ones_like(d64))
+        grad = (a[:, None] * torch.where(free, g, torch.zeros_like(g)).double() + e64 / s_safe[:, None]).float()
         return dist, torch.where(out[:, None], grad, g)
 
     # --- queries ---------------------------------------------------------------------------

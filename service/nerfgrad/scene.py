@@ -17,23 +17,30 @@ one :func:`write_scene`, and it validates what it writes with the same parser th
 
 Scene names match :data:`SCENE_NAME_RE` and are checked before any path is built from them.
 Units: every length in scene.json except ``radius_range.normalised`` is in world (scene) units.
+
+A damaged scene must never crash the server or hang its start: every way a scene directory can
+be wrong (unreadable or oversized JSON, numbers no field can hold, a truncated or foreign weights
+file, a FIFO, a link out of the scenes directory) is a :class:`SceneError` whose message names
+the file and the field, which ``nerfgrad serve`` prints as one line before it exits 2.
 """
 
 from __future__ import annotations
 
 import copy
 import json
+import logging
 import math
 import os
 import re
+import stat
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
 import torch
-from safetensors import SafetensorError
-from safetensors.torch import load_file, save_file
+from safetensors import SafetensorError, safe_open
+from safetensors.torch import save_file
 
 from nerfgrad import __version__
 from nerfgrad.model.config import HeadTrainConfig, Normalisation, RadiusRange
@@ -41,12 +48,19 @@ from nerfgrad.model.head import GeometryNet, HeadConfig, LogitCalibration
 from nerfgrad.model.nerf import NerfConfig
 from nerfgrad.motion.rmp import RmpInputError, RmpParams
 
+log = logging.getLogger("nerfgrad.scene")
+
 FORMAT_VERSION = 1
 SCENE_JSON = "scene.json"
 WEIGHTS = "geometry.safetensors"
 SCENE_NAME_RE = re.compile(r"^[a-z0-9][a-z0-9_-]{0,63}$")
 METHODS = ("bisection", "logit")
 MAX_BISECTION_STEPS = 40  # float32 radii stop changing long before this
+#: The largest scene.json read (Lego's is 11 KB); a bigger one is refused before it is read.
+MAX_SCENE_JSON_BYTES = 4 << 20
+#: The most digits of an integer in scene.json: every int64 fits. Python's own limit (4300
+#: digits, sys.int_info) would raise a bare ValueError inside json.loads, naming no file.
+MAX_INT_DIGITS = 19
 _TOP_LEVEL = ("format_version", "name", "units", "bounds", "normalisation", "trunk", "head", "radius_range",
               "distance", "rmp", "provenance", "metrics")
 
@@ -154,6 +168,92 @@ class Scene:
             "provenance": copy.deepcopy(dict(self.provenance)),
             "metrics": copy.deepcopy(dict(self.metrics)),
         }
+
+
+# --- scene.json reading ------------------------------------------------------------------------
+
+class _Unreadable:
+    """A scene.json value that JSON text can hold but no field may: a NaN or infinity, a float
+    beyond float64, an integer of more than MAX_INT_DIGITS digits. json.loads makes one in place
+    of the value, so that :func:`_reject_unreadable` can name the field it sits in."""
+
+    __slots__ = ("what",)
+
+    def __init__(self, what: str) -> None:
+        self.what = what
+
+
+def _parse_int(text: str) -> int | _Unreadable:
+    digits = len(text.lstrip("-"))
+    return int(text) if digits <= MAX_INT_DIGITS else _Unreadable(f"an integer of {digits} digits (at most "
+                                                                   f"{MAX_INT_DIGITS})")
+
+
+def _parse_float(text: str) -> float | _Unreadable:
+    v = float(text)
+    return v if math.isfinite(v) else _Unreadable(f"{text[:32]} is beyond float64")
+
+
+def _parse_constant(text: str) -> _Unreadable:
+    return _Unreadable(f"{text} is not a finite number")
+
+
+def _reject_unreadable(meta: Any, path: Path) -> None:
+    """SceneError naming a field that holds an :class:`_Unreadable`, if any does (iteratively: the
+    tree may be as deep as json.loads allows)."""
+    todo: list[tuple[str, Any]] = [("", meta)]
+    while todo:
+        where, v = todo.pop()
+        if isinstance(v, _Unreadable):
+            raise SceneError(f"{path}: field '{where or '(top level)'}': {v.what}")
+        if isinstance(v, dict):
+            todo.extend((f"{where}.{k}".lstrip("."), x) for k, x in v.items())
+        elif isinstance(v, list):
+            todo.extend((f"{where}[{i}]", x) for i, x in enumerate(v))
+
+
+def _loads(text: str, path: Path) -> Any:
+    """scene.json's text as plain JSON values, or SceneError naming ``path`` (and the field,
+    where one is at fault). The one JSON reader of the scene format (the loader's and the writer's)."""
+    try:
+        meta = json.loads(text, parse_int=_parse_int, parse_float=_parse_float, parse_constant=_parse_constant)
+    except ValueError as e:  # json.JSONDecodeError is one
+        raise SceneError(f"{path}: not valid JSON ({e})") from None
+    except RecursionError:
+        raise SceneError(f"{path}: not valid JSON (nested too deeply)") from None
+    _reject_unreadable(meta, path)
+    return meta
+
+
+def _kind(mode: int) -> str:
+    """What a directory entry that is no directory is, in words."""
+    for test, word in ((stat.S_ISFIFO, "a FIFO"), (stat.S_ISSOCK, "a socket"), (stat.S_ISCHR, "a character device"),
+                       (stat.S_ISBLK, "a block device"), (stat.S_ISREG, "a file")):
+        if test(mode):
+            return word
+    return "not a file or directory"
+
+
+def _regular_file(p: Path) -> None:
+    """SceneError unless ``p`` is a regular file (or a link to one): a FIFO would block the read forever."""
+    try:
+        st = p.stat()
+    except FileNotFoundError:
+        raise SceneError(f"{p}: missing" + (" (a symbolic link to nothing)" if p.is_symlink() else "")) from None
+    except OSError as e:
+        raise SceneError(f"{p}: cannot be read ({e.strerror})") from None
+    if not stat.S_ISREG(st.st_mode):
+        what = "a directory" if stat.S_ISDIR(st.st_mode) else _kind(st.st_mode)
+        raise SceneError(f"{p}: {what}, not a regular file")
+
+
+def _inside(root: Path, p: Path) -> None:
+    """SceneError if ``p`` leads (through symbolic links) out of the scenes directory ``root``
+    (already resolved)."""
+    real = p.resolve()
+    if real != root and not real.is_relative_to(root):
+        raise SceneError(f"{p}: a symbolic link out of the scenes directory (to {real}): refused "
+                         "(nerfgrad serve --follow-symlinks serves it)")
 
 
 # --- scene.json parsing ------------------------------------------------------------------------
@@ -328,53 +428,114 @@ def _build_net(m: _Meta) -> GeometryNet:
 
 # --- public API --------------------------------------------------------------------------------
 
-def list_scenes(scenes_dir: str | Path) -> list[str]:
-    """Sorted names of the directories under ``scenes_dir`` that have a valid name and a scene.json.
+def _skip(entry: Path, why: str, *, quiet: bool = False) -> None:
+    """Log an entry of the scenes directory that is not served, with the reason: at info for what
+    is plainly no scene (a README, a hidden entry), else at warning (it may have been meant as one)."""
+    log.log(logging.INFO if quiet else logging.WARNING, "skipped %s: %s", entry, why)
 
-    Other entries (README files, hidden directories, a NeRF's working directory) are skipped.
+
+def list_scenes(scenes_dir: str | Path) -> list[str]:
+    """Sorted names of the entries under ``scenes_dir`` that have a scene's name and are a
+    directory (or a link to one) holding a scene.json.
+
+    Every other entry is skipped, and logged with the reason (:func:`_skip`): hidden entries and
+    plain files (a README) at info; a directory or link with an invalid name, a dangling link, a
+    FIFO, socket or device, a directory without scene.json at warning. Whether a link may lead out
+    of the scenes directory is :func:`load_scene`'s rule, so that a scene it lists and cannot
+    serve stops the start instead of vanishing. Raises SceneError if the directory cannot be read.
     """
     d = Path(scenes_dir)
     if not d.is_dir():
+        log.warning("scenes directory %s %s", d, "is not a directory" if d.exists() else "does not exist")
         return []
-    return sorted(p.name for p in d.iterdir()
-                  if SCENE_NAME_RE.fullmatch(p.name) and (p / SCENE_JSON).is_file())
+    try:
+        entries = sorted(d.iterdir())
+    except OSError as e:
+        raise SceneError(f"{d}: the scenes directory cannot be listed ({e.strerror})") from None
+    names = []
+    for p in entries:
+        try:
+            link = p.is_symlink()
+            st = p.stat()
+        except FileNotFoundError:
+            _skip(p, f"a symbolic link to {os.readlink(p)}, which does not exist" if link else "gone while listed")
+            continue
+        except OSError as e:
+            _skip(p, f"cannot be read ({e.strerror})")
+            continue
+        if p.name.startswith("."):
+            _skip(p, "hidden", quiet=True)
+        elif not stat.S_ISDIR(st.st_mode):
+            _skip(p, f"{_kind(st.st_mode)}{' (through a symbolic link)' if link else ''}, not a scene directory",
+                  quiet=stat.S_ISREG(st.st_mode) and not link)
+        elif not SCENE_NAME_RE.fullmatch(p.name):
+            _skip(p, f"not a scene name (scene names match {SCENE_NAME_RE.pattern})")
+        elif not (p / SCENE_JSON).exists():
+            _skip(p, f"no {SCENE_JSON}")
+        else:
+            names.append(p.name)
+    return names
 
 
-def load_scene(scenes_dir: str | Path, name: str) -> Scene:
+def load_scene(scenes_dir: str | Path, name: str, *, follow_symlinks: bool = False) -> Scene:
     """Load and validate ``<scenes_dir>/<name>``; every failure is a :class:`SceneError` naming the
-    file and the field (or tensor) at fault."""
+    file and the field (or tensor) at fault.
+
+    Nothing is read until it is known to be a regular file inside ``scenes_dir``: a symbolic link
+    (of the scene directory or of its files) that leads out of it is refused unless
+    ``follow_symlinks`` (``nerfgrad serve --follow-symlinks``), so that a scenes volume cannot
+    point the server at files elsewhere on the host. Links that stay inside are followed. The
+    weights' names, dtypes and shapes are checked from the safetensors header before any tensor
+    is read, so a wrong or oversized file costs no memory."""
     check_scene_name(name)
+    root = Path(scenes_dir).resolve()  # the scenes directory may itself be a link (a mounted volume)
     d = Path(scenes_dir) / name
     meta_path, w_path = d / SCENE_JSON, d / WEIGHTS
-    for p in (meta_path, w_path):
-        if not p.is_file():
-            raise SceneError(f"{p}: missing")
+    if not d.is_dir():
+        raise SceneError(f"{d}: missing" if not d.exists() else f"{d}: not a directory")
+    for p in (d, meta_path, w_path):
+        if p is not d:
+            _regular_file(p)
+        if not follow_symlinks:
+            _inside(root, p)
+    size = meta_path.stat().st_size
+    if size > MAX_SCENE_JSON_BYTES:
+        raise SceneError(f"{meta_path}: {size} bytes, more than a scene.json may hold ({MAX_SCENE_JSON_BYTES})")
     try:
-        raw = json.loads(meta_path.read_text(encoding="utf-8"))
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise SceneError(f"{meta_path}: not valid JSON ({e})") from e
-    m = _parse_meta(raw, meta_path)
+        text = meta_path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as e:
+        raise SceneError(f"{meta_path}: not valid JSON (not UTF-8: {e.reason} at byte {e.start})") from None
+    except OSError as e:
+        raise SceneError(f"{meta_path}: cannot be read ({e.strerror})") from None
+    m = _parse_meta(_loads(text, meta_path), meta_path)
     if m.name != name:
         raise SceneError(f"{meta_path}: field 'name': {m.name!r} does not match its directory {name!r}")
 
-    try:
-        tensors = load_file(str(w_path))
-    except (SafetensorError, OSError, ValueError) as e:
-        raise SceneError(f"{w_path}: not a readable safetensors file ({e})") from e
     net = _build_net(m)
     expected = _expected_tensors(net)
-    missing = sorted(set(expected) - set(tensors))
-    unexpected = sorted(set(tensors) - set(expected))
+    try:
+        with safe_open(str(w_path), "pt") as f:
+            header = {k: (f.get_slice(k).get_dtype(), list(f.get_slice(k).get_shape())) for k in f.keys()}
+    except (SafetensorError, OSError, ValueError) as e:
+        raise SceneError(f"{w_path}: not a readable safetensors file ({e})") from None
+    missing = sorted(set(expected) - set(header))
+    unexpected = sorted(set(header) - set(expected))
     if missing or unexpected:
         raise SceneError(f"{w_path}: tensors do not match {meta_path.name} fields 'trunk' and 'head' "
                          f"(missing {missing[:4]}, unexpected {unexpected[:4]})")
     for key, ref in expected.items():
-        t = tensors[key]
-        if t.dtype != torch.float32:
-            raise SceneError(f"{w_path}: tensor '{key}': dtype {t.dtype}, expected float32")
-        if tuple(t.shape) != tuple(ref.shape):
-            raise SceneError(f"{w_path}: tensor '{key}': shape {list(t.shape)} does not match "
+        dtype, shape = header[key]
+        if dtype != "F32":
+            raise SceneError(f"{w_path}: tensor '{key}': dtype {dtype}, expected F32 (float32)")
+        if shape != list(ref.shape):
+            raise SceneError(f"{w_path}: tensor '{key}': shape {shape} does not match "
                              f"{meta_path.name} ({list(ref.shape)} from fields 'trunk' and 'head')")
+    try:
+        with safe_open(str(w_path), "pt") as f:
+            tensors = {k: f.get_tensor(k) for k in expected}
+    except (SafetensorError, OSError, ValueError) as e:
+        raise SceneError(f"{w_path}: not a readable safetensors file ({e})") from None
+    for key, t in tensors.items():
         if not torch.isfinite(t).all():
             raise SceneError(f"{w_path}: tensor '{key}': contains NaN or inf")
     net.load_state_dict(tensors, strict=False)  # radius_scale comes from scene.json, checked above
@@ -427,7 +588,7 @@ def write_scene(scenes_dir: str | Path, name: str, net: GeometryNet, train_confi
         "metrics": dict(metrics or {}),
     }
     out = Path(scenes_dir) / name
-    meta = json.loads(json.dumps(meta))  # exactly what will be read back (tuples -> lists); fails on non-JSON
+    meta = _loads(json.dumps(meta), out / SCENE_JSON)  # exactly what will be read back (tuples -> lists)
     _parse_meta(meta, out / SCENE_JSON)
     out.mkdir(parents=True, exist_ok=True)
     tensors = {k: v.detach().to(torch.float32).contiguous().clone() for k, v in _expected_tensors(net).items()}

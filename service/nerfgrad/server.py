@@ -27,6 +27,7 @@ import uvicorn
 
 from nerfgrad import metrics
 from nerfgrad.api.grpc import GrpcConfig
+from nerfgrad.api.http import HttpConfig, protocol_class
 from nerfgrad.api.rest import create_app
 from nerfgrad.batching import BatchConfig
 from nerfgrad.dataplane import GeometryService
@@ -50,6 +51,8 @@ class ServeConfig:
     scenes_dir: Path = setting(default_factory=default_scenes_dir, flag="scenes", metavar="DIR",
                                help="the scenes to serve: one subdirectory per scene",
                                default_text="the repository's scenes/ when run from a checkout, else ./scenes")
+    follow_symlinks: bool = setting(False, help="serve scenes that are symbolic links out of the scenes directory "
+                                               "(by default such a scene stops the start, exit 2)")
     host: str = setting("127.0.0.1", metavar="ADDR",
                         help="address REST and gRPC listen on (0.0.0.0: every interface, as in a container)")
     http_port: int = setting(8000, min=0, max=65535, metavar="PORT", help="REST port (0: any free port)")
@@ -63,6 +66,8 @@ class ServeConfig:
     # the gRPC server listens where ServeConfig says, and drains within the one shutdown grace
     grpc: GrpcConfig = group(GrpcConfig, title="gRPC", prefix="grpc-",
                              bound={"host": "host", "port": "grpc_port", "drain_grace_s": "shutdown_grace_s"})
+    # REST's connection layer: read deadlines, the head size cap, connections per client (api/http.py)
+    http: HttpConfig = group(HttpConfig, title="HTTP connections (slow clients)", prefix="http-")
     access_log: bool = setting(False, help="one log line per request (costs latency at control rates)")
     log_level: str = setting("info", choices=LOG_LEVELS, help="log level of the server and uvicorn")
     shutdown_grace_s: float = setting(10.0, min=0, unit="s",
@@ -101,13 +106,14 @@ async def run(cfg: ServeConfig) -> None:
     if cfg.batch.threads:
         torch.set_num_threads(cfg.batch.threads)
     batch = cfg.batch if cfg.batching else cfg.batch.unbatched()
-    service = GeometryService.from_dir(cfg.scenes_dir, batch, cfg.limits, motion=cfg.motion)
+    service = GeometryService.from_dir(cfg.scenes_dir, batch, cfg.limits, motion=cfg.motion,
+                                       follow_symlinks=cfg.follow_symlinks)
     await service.start()
     log.info("froze %d objects out of the garbage collector's reach", freeze_heap())
     metrics.watch_gc()  # after the freeze: /metrics shows the pauses of serving, not start-up's one
     http = _Uvicorn(uvicorn.Config(create_app(service, own_lifecycle=False), host=cfg.host, port=cfg.http_port,
                                    log_level=cfg.log_level, access_log=cfg.access_log, lifespan="on",
-                                   timeout_graceful_shutdown=cfg.shutdown_grace_s))
+                                   timeout_graceful_shutdown=cfg.shutdown_grace_s, http=protocol_class(cfg.http)))
     sides: list[SideServer] = [_resolve(p)(service, cfg) for p in SIDE_SERVERS]
     for s in sides:
         await s.start()

@@ -20,6 +20,7 @@ from __future__ import annotations
 import asyncio
 import http.client
 import os
+import resource
 import signal
 import socket
 import subprocess
@@ -34,6 +35,7 @@ from typing import Any, Coroutine, Sequence
 import uvicorn
 
 from nerfgrad.api.grpc import GrpcConfig, GrpcServer
+from nerfgrad.api.http import HttpConfig, protocol_class
 from nerfgrad.api.rest import create_app
 from nerfgrad.batching import BatchConfig
 from nerfgrad.dataplane import GeometryService
@@ -53,12 +55,15 @@ def free_port() -> int:
 class LiveServer:
     """``with LiveServer(dir) as srv:`` srv.grpc_target, srv.http_url, srv.service, srv.run(coro).
 
-    ``http=False`` serves gRPC only (no uvicorn).
+    ``http=False`` serves gRPC only (no uvicorn); ``http_config`` sets REST's connection limits
+    (read deadlines, connections per client: nerfgrad.api.http).
     """
 
     def __init__(self, scenes_dir: Path, batch: BatchConfig = BatchConfig(threads=1), limits: Limits = Limits(),
-                 http: bool = True, motion: MotionConfig = MotionConfig()) -> None:
+                 http: bool = True, motion: MotionConfig = MotionConfig(),
+                 http_config: HttpConfig = HttpConfig()) -> None:
         self.scenes_dir, self.batch, self.limits, self.with_http = scenes_dir, batch, limits, http
+        self.http_config = http_config
         self.motion = motion
         self._ready: Future = Future()
         self._stop: asyncio.Event | None = None
@@ -76,7 +81,8 @@ class LiveServer:
             if self.with_http:
                 port = free_port()
                 http = uvicorn.Server(uvicorn.Config(create_app(self.service, own_lifecycle=False), host=HOST,
-                                                     port=port, log_level="warning", lifespan="on"))
+                                                     port=port, log_level="warning", lifespan="on",
+                                                     http=protocol_class(self.http_config)))
                 http_task = asyncio.create_task(http.serve())
                 while not http.started:
                     if http_task.done():
@@ -142,12 +148,16 @@ class ServerProcess:
     a TCP connection (a server with no HTTP). ``capture=True`` keeps the process's stdout and
     stderr in a temporary file (never a pipe, which a chatty server could fill and block on) for
     :meth:`output`; otherwise they go to this process's. ``env`` is added to this environment.
+    ``memory_cap_bytes`` caps the process's address space (RLIMIT_AS, set in the child before it
+    runs ``cmd``), so that a request that would exhaust memory fails in the server, not the machine.
     """
 
     def __init__(self, cmd: Sequence[str], port: int, *, grpc_port: int | None = None,
                  env: dict[str, str] | None = None, cwd: Path | None = None, capture: bool = False,
-                 ready_path: str | None = "/readyz", ready_timeout: float = 180.0, stop_timeout: float = 60.0) -> None:
+                 ready_path: str | None = "/readyz", ready_timeout: float = 180.0, stop_timeout: float = 60.0,
+                 memory_cap_bytes: int | None = None) -> None:
         self.cmd, self.port, self.grpc_port = list(cmd), port, grpc_port
+        self.memory_cap_bytes = memory_cap_bytes
         self.env = {**os.environ, "PYTHONUNBUFFERED": "1", **(env or {})}
         self.cwd, self.ready_path = cwd, ready_path
         self.ready_timeout, self.stop_timeout = ready_timeout, stop_timeout
@@ -175,8 +185,11 @@ class ServerProcess:
         return tcp_ready(self.port) if self.ready_path is None else http_ready(self.port, self.ready_path)
 
     def __enter__(self) -> "ServerProcess":
+        cap = self.memory_cap_bytes
         self.proc = subprocess.Popen(self.cmd, env=self.env, cwd=self.cwd, stdout=self._log,
-                                     stderr=None if self._log is None else subprocess.STDOUT)
+                                     stderr=None if self._log is None else subprocess.STDOUT,
+                                     preexec_fn=None if cap is None else lambda: resource.setrlimit(
+                                         resource.RLIMIT_AS, (cap, cap)))
         deadline = time.monotonic() + self.ready_timeout
         what = " ".join(self.cmd[:4])
         while not self._ready():
@@ -206,14 +219,16 @@ class ServerProcess:
 
 
 def serve_process(scenes: Path | None, args: Sequence[str] = (), *, log_level: str | None = "warning",
-                  env: dict[str, str] | None = None, capture: bool = False) -> ServerProcess:
+                  env: dict[str, str] | None = None, capture: bool = False,
+                  memory_cap_bytes: int | None = None) -> ServerProcess:
     """`python -m nerfgrad serve` on 127.0.0.1 (whatever NERFGRAD_HOST says) and two free ports
     (REST ``port``, gRPC ``grpc_port``), with ``args`` after them; ``scenes=None`` passes no
     --scenes (the server reads NERFGRAD_SCENES or its default), ``log_level=None`` no --log-level
-    (the server's default, info)."""
+    (the server's default, info); ``memory_cap_bytes`` as :class:`ServerProcess`."""
     http_port, grpc_port = free_port(), free_port()
     cmd = [sys.executable, "-m", "nerfgrad", "serve", "--host", HOST, "--http-port", str(http_port),
            "--grpc-port", str(grpc_port)]
     cmd += [] if scenes is None else ["--scenes", str(scenes)]
     cmd += [] if log_level is None else ["--log-level", log_level]
-    return ServerProcess([*cmd, *args], http_port, grpc_port=grpc_port, env=env, capture=capture)
+    return ServerProcess([*cmd, *args], http_port, grpc_port=grpc_port, env=env, capture=capture,
+                         memory_cap_bytes=memory_cap_bytes)

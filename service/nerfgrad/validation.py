@@ -8,27 +8,57 @@ so an adapter's error mapping is one attribute lookup:
 =================  ====  ==================  ==========================================
 error              HTTP  gRPC                when
 =================  ====  ==================  ==========================================
-InvalidArgument    422   INVALID_ARGUMENT    wrong shape, NaN/inf, radius out of range
+InvalidArgument    422   INVALID_ARGUMENT    wrong shape, NaN/inf, a number out of range
+NonFiniteAnswer    422   INVALID_ARGUMENT    the answer would hold NaN or inf (not sent)
 NotFound           404   NOT_FOUND           unknown scene
-TooLarge           413   RESOURCE_EXHAUSTED  too many points, body/message too large
+TooLarge           413   RESOURCE_EXHAUSTED  too many points, body/message too large, a
+                                             request whose estimated cost is over budget
 Overloaded         503   UNAVAILABLE         the scene's queue is full: retry later
 =================  ====  ==================  ==========================================
 
 Overloaded maps to UNAVAILABLE (not RESOURCE_EXHAUSTED) because it is transient and clients
 retry UNAVAILABLE and 503 alike. All lengths are world (scene) units.
+
+Every number a request carries has both bounds here (docs/architecture.md, "Bounds", lists
+them with their units): query points and velocities within :data:`MAX_COORDINATE`; motion
+positions, starts and goals within the scene's box grown by :data:`MOTION_MARGIN` box sizes
+(:func:`motion_box`); radii within the scene's trained range; the motion parameters, ``dt``,
+``tolerance`` and ``max_steps`` within the ranges of :mod:`nerfgrad.motion.rmp` (the math's own
+module, which may import nothing of the service: re-exported here, the one source); and a
+request's estimated cost (:func:`query_cost`, :func:`rollout_cost`) within the server's budget
+(:class:`Limits`), checked before anything is allocated for it. An answer is checked too
+(:func:`check_answer`): nothing non-finite is ever sent.
 """
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass
 from typing import Any, ClassVar, Sequence
 
 import numpy as np
 
+# the motion bounds live with the math (which imports nothing of the service); re-exported here,
+# where the REST schema and the docs read every bound
+from nerfgrad.motion.rmp import DT_RANGE, MAX_STEPS, PARAM_RANGES, TOLERANCE_RANGE, Range  # noqa: F401
 from nerfgrad.scene import METHODS, SCENE_NAME_RE, Scene, SceneError
 from nerfgrad.scene import check_scene_name as scene_name_rule
 from nerfgrad.settings import check, setting
+
+log = logging.getLogger("nerfgrad")
+
+#: The largest |coordinate| of a query point (world units) and |component| of a velocity
+#: (units/s). Why a fixed bound, not one relative to the scene: it keeps every answer finite in
+#: float32 whatever the scene (a distance outside the box grows like |x - box|, so points near
+#: float32's limit, ~3e38, would get an infinite one), and no planner asks about a point a
+#: million units away. Scene boxes lie well inside it.
+MAX_COORDINATE = 1e6
+MAX_SPEED = 1e6
+#: Motion requests' positions, starts and goals lie within the scene's box grown on every side by
+#: this many box sizes (the box's largest edge): room to start and end outside the scanned
+#: region, and no room for a goal so far away that following it means nothing.
+MOTION_MARGIN = 1.0
 
 
 class ServiceError(Exception):
@@ -47,6 +77,14 @@ class ServiceError(Exception):
 
 class InvalidArgument(ServiceError):
     http_status, grpc_code, title = 422, "INVALID_ARGUMENT", "Invalid argument"
+
+
+class NonFiniteAnswer(InvalidArgument):
+    """The answer would hold NaN or inf: it is not sent. Every input is bounded so that this
+    cannot happen; should it all the same, the request (not the server) is where the arithmetic
+    broke down, so it is a 4xx naming the answer's field, logged once (:func:`check_answer`)."""
+
+    title = "Answer not finite"
 
 
 class NotFound(ServiceError):
@@ -69,12 +107,24 @@ class Overloaded(ServiceError):
 class Limits:
     """Per-request limits. ``max_points`` bounds one request's batch (the engine is sized for
     100,000); ``max_body_bytes`` bounds what a transport reads before parsing (16 MiB fits
-    100,000 points as JSON)."""
+    100,000 points as JSON). ``max_request_evaluations`` and ``max_request_bytes`` are the budget
+    of :func:`check_cost`; their defaults admit every request the other limits admit on a scene
+    of up to ~60 bisection steps (a 100,000-step rollout: ~1e8 evaluations, ~400 MB), so they
+    bind where an operator lowers them or raises ``max_points``."""
 
     max_points: int = setting(100_000, min=1, unit="points",
                               help="most points in one request (413 / RESOURCE_EXHAUSTED beyond)")
     max_body_bytes: int = setting(16 * 1024 * 1024, min=1, unit="bytes",
                                   help="largest HTTP request body read before parsing (413 beyond)")
+    max_request_evaluations: int = setting(
+        200_000_000, min=1, unit="point evaluations",
+        help="the most work one request may cost by its estimate (one network pass over one point is one "
+             "evaluation; a rollout step also counts its policy overhead): 413 / RESOURCE_EXHAUSTED beyond, "
+             "before any work")
+    max_request_bytes: int = setting(1024 * 1024 * 1024, min=1, unit="bytes",
+                                     help="the most memory one request may hold by its estimate (its arrays, "
+                                          "histories and encoded answer): 413 / RESOURCE_EXHAUSTED beyond, before "
+                                          "any allocation")
 
     def __post_init__(self) -> None:
         check(self)
@@ -94,21 +144,23 @@ def _first_bad(bad: np.ndarray) -> str:
     return "".join(f"[{int(i)}]" for i in idx)
 
 
-def check_points(points: Any, limits: Limits, field: str = "points") -> np.ndarray:
+def check_points(points: Any, limits: Limits, field: str = "points", bound: float = MAX_COORDINATE,
+                 unit: str = "world units") -> np.ndarray:
     """Return the points as a C-contiguous float32 (N,3) array, 1 <= N <= limits.max_points, all
-    finite in float32 (values beyond float32's range count as infinite)."""
+    finite and within +-``bound`` (``unit``: for the message; velocities pass MAX_SPEED, units/s).
+
+    The bound is checked on the values as sent (a JSON list is read as float64), before the
+    float32 rounding that could pull 1000000.01 down to 1e6."""
     if isinstance(points, (list, tuple)):
         n = len(points)
         if n > limits.max_points:
             raise TooLarge(f"{n} points in '{field}', more than the limit of {limits.max_points}", field=field)
         try:
-            with np.errstate(over="ignore"):
-                arr = np.asarray(points, dtype=np.float32)
+            arr = np.asarray(points, dtype=np.float64)
         except (ValueError, TypeError) as e:
             raise InvalidArgument(f"'{field}' must be a list of [x, y, z] triples of numbers ({e})", field=field) from e
     elif isinstance(points, np.ndarray):
-        with np.errstate(over="ignore"):
-            arr = points.astype(np.float32, copy=False)
+        arr = points
     else:
         raise InvalidArgument(f"'{field}' must be a list of [x, y, z] triples, got {type(points).__name__}", field=field)
     if arr.ndim >= 1 and arr.shape[0] == 0:
@@ -118,12 +170,17 @@ def check_points(points: Any, limits: Limits, field: str = "points") -> np.ndarr
     n = arr.shape[0]
     if n > limits.max_points:
         raise TooLarge(f"{n} points in '{field}', more than the limit of {limits.max_points}", field=field)
-    finite = np.isfinite(arr)
-    if not finite.all():
-        raise InvalidArgument(f"{field}{_first_bad(~finite)} is not finite (NaN, inf, or beyond float32 range)",
+    ok = np.abs(arr) <= bound  # False for NaN and inf too: one pass when all is well
+    if not ok.all():
+        finite = np.isfinite(arr)
+        if not finite.all():
+            raise InvalidArgument(f"{field}{_first_bad(~finite)} is not finite (NaN or inf)", field=field)
+        value = float(arr[np.unravel_index(np.argmax(~ok), arr.shape)])
+        raise InvalidArgument(f"{field}{_first_bad(~ok)} = {value:g} is beyond the bound of +-{bound:g} {unit}",
                               field=field)
-    # contiguous, aligned and writeable: torch takes it without a copy or a read-only warning
-    return np.require(arr, np.float32, ["C_CONTIGUOUS", "ALIGNED", "WRITEABLE"])
+    # float32 (exact within the bound), contiguous, aligned and writeable: torch takes it without
+    # a copy or a read-only warning
+    return np.require(arr.astype(np.float32, copy=False), np.float32, ["C_CONTIGUOUS", "ALIGNED", "WRITEABLE"])
 
 
 def check_radii(scene: Scene, n: int, radius: float | None = None,
@@ -164,3 +221,108 @@ def check_method(scene: Scene, method: str | None) -> str:
     if method not in METHODS:
         raise InvalidArgument(f"unknown distance method {method!r}; expected one of {list(METHODS)}", field="method")
     return method
+
+
+# --- motion positions ------------------------------------------------------------------------
+
+def motion_box(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
+    """(lo, hi), world units: where motion positions, starts and goals may lie, the scene's box
+    grown on every side by MOTION_MARGIN times its largest edge (Lego's [-1.5, 1.5]^3: [-4.5, 4.5]^3)."""
+    lo, hi = np.asarray(scene.bounds.lo, dtype=np.float64), np.asarray(scene.bounds.hi, dtype=np.float64)
+    grow = MOTION_MARGIN * float((hi - lo).max())
+    return lo - grow, hi + grow
+
+
+def check_in_motion_box(scene: Scene, points: np.ndarray, field: str) -> np.ndarray:
+    """``points`` (N,3), already through :func:`check_points`, or InvalidArgument naming ``field``
+    when one lies outside :func:`motion_box`."""
+    lo, hi = motion_box(scene)
+    out = (points < lo) | (points > hi)
+    if out.any():
+        i = int(np.argmax(out.any(1)))
+        box = f"[{', '.join(f'{v:g}' for v in lo)}] .. [{', '.join(f'{v:g}' for v in hi)}]"
+        raise InvalidArgument(f"{field}[{i}] = {[round(float(v), 6) for v in points[i]]} is outside the region motion "
+                              f"requests may use: the scene's bounds plus {MOTION_MARGIN:g} box size on every side, "
+                              f"{box} ({scene.units})", field=field)
+    return points
+
+
+# --- cost estimates --------------------------------------------------------------------------
+
+#: Estimated bytes one query point holds at its peak: the decoded request (a JSON list of three
+#: numbers is ~160 B of Python objects), the float32 arrays in and out, the engine's share of a
+#: chunk, and the encoded answer.
+QUERY_BYTES_PER_POINT = 512
+#: Estimated bytes one rollout step holds: the four per-step history tensors (~1.4-3 KB measured,
+#: Python objects included) and the step's share of the encoded trajectory.
+ROLLOUT_BYTES_PER_STEP = 4096
+#: A rollout step's work besides its one distance and gradient: the policy, the integration and
+#: the batcher's round trip (~0.4 ms on the reference 2-vCPU machine, where one point evaluation
+#: costs ~0.5 us: docs/benchmarks.md).
+ROLLOUT_STEP_EVALUATIONS = 1000
+#: Bytes per guide-grid node that a path search holds (Dijkstra's distances and predecessors,
+#: the shortcut's samples); its work is one evaluation per node.
+GUIDE_BYTES_PER_NODE = 64
+
+
+@dataclass(frozen=True)
+class Cost:
+    """What a request is estimated to cost before it runs: ``evaluations`` (network passes over
+    one point; the time estimate) and ``bytes`` (the memory it holds at its peak)."""
+
+    evaluations: int
+    bytes: int
+
+
+def passes_per_point(scene: Scene, kind: str, method: str) -> int:
+    """Network passes one point of a query costs: occupancy 1; esdf 1 (logit) or the bisection's
+    steps; gradient 3 (a forward with its tape, and a backward of about twice its cost) plus, for
+    the bisection distance, its steps."""
+    if kind == "occupancy":
+        return 1
+    steps = scene.distance.bisection_steps if method == "bisection" else 0
+    if kind == "esdf":
+        return max(1, steps)
+    return 3 + steps
+
+
+def query_cost(scene: Scene, kind: str, n: int, method: str | None = None) -> Cost:
+    """A geometry query's cost: ``n`` points of ``kind`` ("occupancy", "esdf", "gradient"), with
+    ``method`` (None: the scene's default)."""
+    m = scene.distance.method if method is None else method
+    return Cost(n * passes_per_point(scene, kind, m), n * QUERY_BYTES_PER_POINT)
+
+
+def rollout_cost(scene: Scene, steps: int, guide: str, guide_nodes: int = 0) -> Cost:
+    """A rollout's cost: ``steps`` + 1 policy evaluations of one robot on the scene's default
+    distance, plus, with ``guide`` "grid", one path search over ``guide_nodes`` grid nodes."""
+    per_step = passes_per_point(scene, "gradient", scene.distance.method) + ROLLOUT_STEP_EVALUATIONS
+    nodes = guide_nodes if guide == "grid" else 0
+    return Cost((steps + 1) * per_step + nodes, (steps + 1) * ROLLOUT_BYTES_PER_STEP + nodes * GUIDE_BYTES_PER_NODE)
+
+
+def check_cost(cost: Cost, limits: Limits, field: str, what: str) -> None:
+    """TooLarge (413 / RESOURCE_EXHAUSTED, naming ``field``) when ``cost`` is over either budget."""
+    for amount, budget, unit, flag in ((cost.evaluations, limits.max_request_evaluations, "point evaluations",
+                                        "--max-request-evaluations"),
+                                       (cost.bytes, limits.max_request_bytes, "bytes", "--max-request-bytes")):
+        if amount > budget:
+            raise TooLarge(f"{what} is estimated to cost {amount:,} {unit}, more than this server's budget of "
+                           f"{budget:,} ({flag}): ask for less", field=field)
+
+
+# --- answers ---------------------------------------------------------------------------------
+
+def check_answer(what: str, **arrays: Any) -> None:
+    """NonFiniteAnswer when any of ``arrays`` (named by their answer field) holds NaN or inf, logged
+    once here; ``what`` says which request (scene and query) for the log."""
+    for name, value in arrays.items():
+        a = np.asarray(value)
+        finite = np.isfinite(a)
+        if not finite.all():
+            where = _first_bad(~finite) if a.ndim else ""
+            log.warning("refused to send a non-finite answer: %s, %s%s = %s", what, name, where,
+                        a[np.unravel_index(np.argmax(~finite), a.shape)] if a.ndim else a)
+            raise NonFiniteAnswer(f"the answer's '{name}'{where} is not finite (NaN or inf), so it was not sent: the "
+                                  "request's values lie where the service's float32 arithmetic breaks down",
+                                  field=name)

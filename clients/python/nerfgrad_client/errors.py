@@ -63,7 +63,11 @@ class OverloadedError(NerfgradError):
 
 
 class TransportError(NerfgradError, ConnectionError):
-    """No answer from the server: connection refused or reset, DNS, TLS, a broken stream."""
+    """No answer from the server: connection refused or reset, DNS, TLS, a broken stream.
+
+    A Plan stream that the server ends because it shuts down is one (status UNAVAILABLE): open a
+    new stream, to another replica, and go on. So is a state written to a stream that had just
+    ended, which gRPC itself would report as INTERNAL."""
 
 
 class DeadlineExceededError(NerfgradError, TimeoutError):

@@ -10,6 +10,7 @@ Units and signs: world units in and out; ``gradient`` points away from obstacles
 
 from __future__ import annotations
 
+import asyncio
 import json
 import queue
 from typing import Any, AsyncIterable, AsyncIterator, Iterable, Iterator, Mapping, Sequence
@@ -413,6 +414,23 @@ async def _final_error(call: Any, fallback: str) -> errors.NerfgradError:
     return map_rpc_error(_CallStatus(code, await call.details(), await call.trailing_metadata()))
 
 
+async def _write_error(call: Any, e: Exception) -> errors.NerfgradError:
+    """The typed error for a state that could not be written to an aio stream: it had ended.
+
+    Whatever ended the stream is the call's status, not the write's: a write after the end raises
+    InvalidStateError, and the call's status is the server's (the UNAVAILABLE of a drain, say). A
+    write that races the end fails inside gRPC, which then reports the call itself as INTERNAL
+    ("Internal error from Core") and drops the server's status; that is a stream the server
+    closed, so it is reported as one: UNAVAILABLE, a TransportError (reconnect and go on)."""
+    if isinstance(e, grpc.RpcError) and e.code() == grpc.StatusCode.INTERNAL:
+        details = e.details() if hasattr(e, "details") else str(e)
+        return errors.TransportError(f"UNAVAILABLE: the stream ended before this state was sent ({details})",
+                                     status=grpc.StatusCode.UNAVAILABLE.name)
+    if isinstance(e, grpc.RpcError):
+        return map_rpc_error(e)
+    return await _final_error(call, "plan stream ended by the server")
+
+
 class AsyncPlanStream:
     """One open Plan stream (asyncio); ``await step(...)`` sends a state and returns its answer."""
 
@@ -434,6 +452,10 @@ class AsyncPlanStream:
                             self._guide if first else None)
         try:
             await self._call.write(req)
+        except (grpc.RpcError, asyncio.InvalidStateError) as e:
+            self._closed = True
+            raise await _write_error(self._call, e) from None
+        try:
             m = await self._call.read()
         except grpc.RpcError as e:
             self._closed = True

@@ -4,12 +4,19 @@ The status comes from the error class (:mod:`nerfgrad.validation` gives each one
 and gRPC code), so this module only renders. Every error, including FastAPI's own decoding
 errors, unknown routes and unexpected failures, leaves as ``application/problem+json`` with
 ``type``, ``title``, ``status``, ``detail``, ``instance`` and the protocol-neutral ``code``.
+
+The last resort (:class:`LastResort`, the outermost middleware) turns any exception that nothing
+else handled into a 500 problem carrying a ``request_id`` (also the ``X-Request-Id`` header), and
+logs it once, traceback and that id together, so that a caller's report finds its log line. A
+500 is a defect, never an answer to bad input. (Starlette's own handler for ``Exception`` would
+re-raise after answering, and uvicorn would log the traceback a second time.)
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import uuid
 from http import HTTPStatus
 from typing import Any
 
@@ -25,17 +32,27 @@ PROBLEM_JSON = "application/problem+json"
 log = logging.getLogger("nerfgrad")
 
 _CODES = {400: "INVALID_ARGUMENT", 404: "NOT_FOUND", 405: "UNIMPLEMENTED", 406: "INVALID_ARGUMENT",
-          413: "RESOURCE_EXHAUSTED", 415: "INVALID_ARGUMENT", 422: "INVALID_ARGUMENT", 503: "UNAVAILABLE"}
+          408: "DEADLINE_EXCEEDED", 413: "RESOURCE_EXHAUSTED", 415: "INVALID_ARGUMENT", 422: "INVALID_ARGUMENT",
+          431: "RESOURCE_EXHAUSTED", 503: "UNAVAILABLE"}
+REQUEST_ID_HEADER = "X-Request-Id"
+
+
+def new_request_id() -> str:
+    """An id for one failed request, shown to its caller and written to the log line (both protocols)."""
+    return uuid.uuid4().hex
 
 
 def problem_body(status: int, detail: str, *, instance: str | None = None, code: str | None = None,
-                 title: str | None = None, field: str | None = None, errors: list[dict[str, Any]] | None = None) -> bytes:
+                 title: str | None = None, field: str | None = None, errors: list[dict[str, Any]] | None = None,
+                 request_id: str | None = None) -> bytes:
     body: dict[str, Any] = {"type": "about:blank", "title": title or HTTPStatus(status).phrase, "status": status,
                             "detail": detail, "instance": instance, "code": code or _CODES.get(status, "INTERNAL")}
     if field is not None:
         body["field"] = field
     if errors:
         body["errors"] = errors
+    if request_id is not None:
+        body["request_id"] = request_id
     return json.dumps(body).encode()
 
 
@@ -81,7 +98,37 @@ def install(app: FastAPI) -> None:
     async def _http(request: Request, exc: StarletteHTTPException) -> Response:
         return problem(exc.status_code, str(exc.detail), instance=request.url.path, headers=exc.headers)
 
-    @app.exception_handler(Exception)
-    async def _unexpected(request: Request, exc: Exception) -> Response:
-        log.exception("unhandled error on %s", request.url.path)
-        return problem(500, "internal error; see the server log", instance=request.url.path, code="INTERNAL")
+
+class LastResort:
+    """ASGI middleware, the outermost: an exception that nothing inside handled becomes a 500
+    problem body with a fresh request id, logged once (with its traceback) under that id.
+
+    When the answer had already started, the exception is logged and the app returns: the
+    server then closes the connection, since a half-sent answer cannot be taken back."""
+
+    def __init__(self, app: Any) -> None:
+        self.app = app
+
+    async def __call__(self, scope: dict, receive: Any, send: Any) -> None:
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        started = False
+
+        async def watch(message: dict) -> None:
+            nonlocal started
+            started = started or message["type"] == "http.response.start"
+            await send(message)
+
+        try:
+            await self.app(scope, receive, watch)
+        except Exception:  # noqa: BLE001 - the last resort: answered and logged here, once
+            rid = new_request_id()
+            log.exception("internal error on %s %s (request id %s)", scope.get("method"), scope.get("path"), rid)
+            if started:
+                return
+            body = problem_body(500, f"internal error (request id {rid}); see the server log",
+                                instance=scope.get("path"), code="INTERNAL", request_id=rid)
+            await send({"type": "http.response.start", "status": 500,
+                        "headers": [(b"content-type", PROBLEM_JSON.encode()), (b"content-length", str(len(body)).encode()),
+                                    (REQUEST_ID_HEADER.lower().encode(), rid.encode())]})
+            await send({"type": "http.response.body", "body": body})

@@ -33,6 +33,7 @@ from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
 from nerfgrad import metrics
+from nerfgrad.api import errors
 from nerfgrad.dataplane import GeometryService
 from nerfgrad.motion.service import Robot, Tick
 from nerfgrad.settings import check, setting
@@ -48,6 +49,8 @@ SERVICE_NAME = pb.DESCRIPTOR.services_by_name["Geometry"].full_name  # "nerfgrad
 #: largest batch the data plane admits (100,000 points = 1.2 MB of float32) many times over.
 MAX_MESSAGE_BYTES = 64 * 1024 * 1024
 RETRY_AFTER_KEY = "retry-after-ms"
+#: The trailing-metadata key of an INTERNAL error's request id (the id in its log line).
+REQUEST_ID_KEY = "request-id"
 #: States per RolloutChunk message: 256 states = 10 KB, so a long rollout streams steadily.
 ROLLOUT_CHUNK = 256
 
@@ -63,8 +66,11 @@ async def _abort(context: grpc.aio.ServicerContext, e: Exception) -> None:
     if isinstance(e, ServiceError):
         trailing = ((RETRY_AFTER_KEY, str(int(1000 * e.retry_after_s))),) if isinstance(e, Overloaded) else ()
         await context.abort(_code(e), e.detail, trailing_metadata=trailing)
-    log.exception("internal error in a gRPC call")
-    await context.abort(grpc.StatusCode.INTERNAL, f"internal error: {type(e).__name__}")
+    # the last resort, as REST's (api/errors.LastResort): logged once, under an id the caller is told
+    rid = errors.new_request_id()
+    log.error("internal error in a gRPC call (request id %s)", rid, exc_info=e)
+    await context.abort(grpc.StatusCode.INTERNAL, f"internal error (request id {rid}); see the server log",
+                        trailing_metadata=((REQUEST_ID_KEY, rid),))
 
 
 def _observe(method: str, t0: float, context: grpc.aio.ServicerContext) -> None:
@@ -114,26 +120,42 @@ def _points(data: bytes, field: str = "points") -> np.ndarray:
 
 _DONE, _DRAINED = object(), object()
 _DRAIN_MESSAGE = "server is shutting down: reconnect (to another replica) and continue"
+#: On a drain, how long a Plan stream waits for its client's next message before it ends anyway
+#: (at most the drain grace): a control loop of 1 Hz or faster sends one within it.
+DRAIN_LAST_READ_S = 1.0
 
 
-async def _next_unless(requests: AsyncIterator[Any], stop: asyncio.Future) -> Any:
-    """The stream's next message; _DONE when the client half-closed; _DRAINED if ``stop`` came
-    first (the pending read is then cancelled: the call is about to be aborted)."""
-    if stop.done():
-        return _DRAINED
-    read = asyncio.ensure_future(anext(requests))
-    try:
-        await asyncio.wait((read, stop), return_when=asyncio.FIRST_COMPLETED)
-    except asyncio.CancelledError:  # the call was cancelled (client gone, deadline): leave nothing behind
-        read.cancel()
-        raise
-    if not read.done():
-        read.cancel()
-        return _DRAINED
-    try:
-        return read.result()
-    except StopAsyncIteration:
-        return _DONE
+class _Messages:
+    """A stream's messages, one at a time, from one pending read that outlives an interrupted
+    wait: the drain may interrupt a wait and then wait for the same message again."""
+
+    def __init__(self, requests: AsyncIterator[Any]) -> None:
+        self._it = aiter(requests)
+        self._read: asyncio.Future | None = None
+
+    async def next(self, until: asyncio.Future | None = None, timeout: float | None = None) -> Any:
+        """The next message; _DONE when the client half-closed; _DRAINED if ``until`` completed
+        or ``timeout`` (s) passed first (the read stays pending, for the next call)."""
+        if self._read is None:
+            self._read = asyncio.ensure_future(anext(self._it))
+        try:
+            done, _ = await asyncio.wait([self._read] + ([until] if until is not None else []), timeout=timeout,
+                                         return_when=asyncio.FIRST_COMPLETED)
+        except asyncio.CancelledError:  # the call was cancelled (client gone, deadline): leave nothing behind
+            self.close()
+            raise
+        if self._read not in done:
+            return _DRAINED
+        read, self._read = self._read, None
+        try:
+            return read.result()
+        except StopAsyncIteration:
+            return _DONE
+
+    def close(self) -> None:
+        if self._read is not None:
+            self._read.cancel()
+            self._read = None
 
 
 def _vec(m: pb.Vec3) -> list[float]:
@@ -156,6 +178,7 @@ class GeometryServicer(pb_grpc.GeometryServicer):
     def __init__(self, service: GeometryService) -> None:
         self.service = service
         self.draining = asyncio.Event()  # set by GrpcServer.stop(): Plan streams end after their tick
+        self.drain_last_read_s = DRAIN_LAST_READ_S  # GrpcServer.stop() caps it at its grace
         self.open_streams = 0  # Plan and Rollout calls in progress
 
     def _scene_message(self, name: str) -> pb.Scene:
@@ -224,28 +247,37 @@ class GeometryServicer(pb_grpc.GeometryServicer):
 
         The stream (:class:`~nerfgrad.motion.service.PlanStream`) holds nothing but its scene,
         goal, parameters and guide between ticks; a cancelled stream (client gone, deadline)
-        cancels its one pending batcher request.
+        cancels its one pending batcher request and its pending read.
+
+        On a drain the stream ends with UNAVAILABLE only once its client has read the last
+        answer, which a lock-step client shows by sending its next state (that state is not
+        answered); one that sends nothing for ``drain_last_read_s`` is ended then. Ending it at
+        once would close the stream under the client's next write, which the gRPC client
+        library reports as INTERNAL ("Internal error from Core"), the UNAVAILABLE lost.
         """
         stream = self.service.motion.stream()
-        requests = aiter(requests)
+        messages = _Messages(requests)
         drained = asyncio.ensure_future(self.draining.wait())
         async with self._stream("Plan", context):
             try:
                 while True:
-                    req = await _next_unless(requests, drained)
+                    if self.draining.is_set():
+                        if await messages.next(timeout=self.drain_last_read_s) is _DONE:
+                            break  # the client ended the stream itself
+                        await context.abort(grpc.StatusCode.UNAVAILABLE, _DRAIN_MESSAGE)
+                    req = await messages.next(until=drained)
+                    if req is _DRAINED:
+                        continue
                     if req is _DONE:
                         break
-                    if req is _DRAINED:  # an idle stream when the server drains: end it now, not at the grace
-                        await context.abort(grpc.StatusCode.UNAVAILABLE, _DRAIN_MESSAGE)
                     a = await stream.step(Tick(position=_opt_vec(req, "position"), velocity=_vec(req.velocity),
                                                goal=_opt_vec(req, "goal"), scene=req.scene or None,
                                                params=_opt_params(req), guide=req.guide or None))
                     yield pb.PlanResponse(acceleration=vec3(a.acceleration), distance=a.distance,
                                           gradient=vec3(a.gradient), seq=a.seq, target=vec3(a.target))
-                    if self.draining.is_set():
-                        await context.abort(grpc.StatusCode.UNAVAILABLE, _DRAIN_MESSAGE)
             finally:
                 drained.cancel()
+                messages.close()
 
     async def Rollout(self, request: pb.RolloutRequest,
                       context: grpc.aio.ServicerContext) -> AsyncIterator[pb.RolloutResponse]:
@@ -299,8 +331,9 @@ class GrpcServer:
 
     ``start()`` binds and returns the port, and reports SERVING on the health service once the
     data plane is ready. ``stop()`` drains: health goes NOT_SERVING (load balancers stop
-    sending), open Plan streams end after their current tick with UNAVAILABLE so their clients
-    reconnect elsewhere, in-flight unary calls and rollouts get ``drain_grace_s`` to finish,
+    sending), open Plan streams end with UNAVAILABLE after their current tick, once the client
+    has read its answer (:meth:`GeometryServicer.Plan`), so their clients reconnect elsewhere;
+    in-flight unary calls and rollouts get ``drain_grace_s`` to finish,
     then the rest is cancelled. Stop the data plane only after this.
     """
 
@@ -340,6 +373,7 @@ class GrpcServer:
     async def stop(self, grace: float | None = None) -> None:
         grace = self.config.drain_grace_s if grace is None else grace
         await self.health.enter_graceful_shutdown()
+        self.servicer.drain_last_read_s = min(DRAIN_LAST_READ_S, grace / 2)  # streams end well within the grace
         self.servicer.draining.set()
         await self.server.stop(grace)
 

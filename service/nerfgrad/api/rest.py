@@ -39,6 +39,7 @@ from nerfgrad import __version__, metrics
 from nerfgrad.api import errors
 from nerfgrad.api.schemas import (
     METHOD_DOC,
+    METHOD_NAMES,
     MOTION_SIGN,
     MOTION_UNITS,
     SIGN,
@@ -59,7 +60,7 @@ from nerfgrad.api.schemas import (
 )
 from nerfgrad.dataplane import GeometryService
 from nerfgrad.motion.service import Robot
-from nerfgrad.validation import InvalidArgument
+from nerfgrad.validation import InvalidArgument, motion_box
 
 BINARY = "application/octet-stream"
 SHAPE_HEADER = "X-Shape"
@@ -82,25 +83,110 @@ Motion Policy (goal attractor + obstacle avoidance) for one or many robots, from
 gradient evaluation; `POST /scenes/{{scene}}/plan` runs a whole rollout on the server. {MOTION_UNITS}
 Parameters default to the scene's `rmp` (GET /scenes/{{scene}}) and may be overridden per request. JSON only.
 
-**Errors** are RFC 9457 `application/problem+json`: 400 a malformed Content-Length, 404 unknown scene, 406 an
-Accept header that admits neither JSON nor octet-stream, 413 too many points or too large a body, 415
-unsupported content type, 422 wrong shape, NaN/inf (also JSON's literal NaN) or a radius outside
-the scene's trained range, 503 (with `Retry-After`) when the scene's queue (or, for /plan, the rollout pool) is
-full.
+**Errors** are RFC 9457 `application/problem+json`: 400 a request HTTP cannot parse (e.g. a malformed
+Content-Length), 404 unknown scene, 406 an Accept header that admits neither JSON nor octet-stream, 408 headers or
+body too slow to arrive, 413 too many points, too large a body or an estimated cost over the server's budget, 415
+no or an unsupported content type, 422 wrong shape, NaN/inf (also JSON's literal NaN), a number out of its bounds
+(stated in the schemas), a radius outside the scene's trained range, or an answer that would not be finite (never
+sent), 431 too large a request
+head, 500 a defect (its `request_id` names the server's log line), 503 (with `Retry-After`) when the scene's queue
+(or, for /plan, the rollout pool) is full or this client holds too many connections.
 """
 
 _PROBLEM = {"content": {errors.PROBLEM_JSON: {"schema": Problem.model_json_schema()}}}
 _ERRORS = {404: {"description": "Unknown scene.", **_PROBLEM},
-           413: {"description": "Too many points or too large a body.", **_PROBLEM},
+           413: {"description": "Too many points, too large a body, or an estimated cost over the server's budget.",
+                 **_PROBLEM},
            415: {"description": "Unsupported content type.", **_PROBLEM},
-           422: {"description": "Wrong shape, NaN/inf, radius outside the trained range, bad method.", **_PROBLEM},
+           422: {"description": "Wrong shape, NaN/inf, a coordinate beyond +-1e6, radius outside the trained range, "
+                                "bad method; an answer that would not be finite.", **_PROBLEM},
            503: {"description": "The scene's queue is full; retry after Retry-After seconds.", **_PROBLEM}}
 
 
 def _openapi_body(model: type[BaseModel], binary_doc: str) -> dict[str, Any]:
-    return {"requestBody": {"required": True, "content": {
-        "application/json": {"schema": model.model_json_schema()},
-        BINARY: {"schema": {"type": "string", "format": "binary", "description": binary_doc}}}}}
+    """A query's two request encodings, and the X-Shape header that the binary one requires.
+
+    OpenAPI cannot make a header required for one media type of a body only, so X-Shape is an
+    optional header parameter whose description (and the binary body's) says that binary bodies
+    must send it (422 without it). It has no pattern in the schema: with a JSON body the server
+    never reads it, so a malformed one there is not an error."""
+    shape_doc = (f"Required with {BINARY} bodies (422 without it, or when it does not match the body's length): "
+                 f"the body's shape, rows and columns, e.g. '1000,3'. {binary_doc} Not read with JSON bodies.")
+    return {"parameters": [{"name": SHAPE_HEADER, "in": "header", "required": False, "description": shape_doc,
+                            "schema": {"type": "string", "examples": ["1000,3"]}}],
+            "requestBody": {"required": True, "content": {
+                "application/json": {"schema": model.model_json_schema()},
+                BINARY: {"schema": {"type": "string", "format": "binary",
+                                    "description": f"Row-major little-endian float32; requires the {SHAPE_HEADER} "
+                                                   f"header: {binary_doc}"}}}}}
+
+
+def _with_server_bounds(spec: dict[str, Any], service: GeometryService) -> dict[str, Any]:
+    """Write the bounds that depend on this server into the OpenAPI document, so that a request
+    the document admits is one the server accepts: how many points, radii or robot states one
+    request may carry (1 to ``--max-points``), and the bounds that depend on the scene, those
+    every scene loaded admits (the intersection). Radii: the trained radius range; motion
+    positions, starts and goals: validation's motion_box (one interval for all three axes); the
+    RMP influence radius ``obstacle_r``: at most the top of the trained range where the scene's
+    distance is the bisection (nerfgrad.motion.service)."""
+    def body(kind: str) -> dict[str, Any]:
+        return spec["paths"][f"/scenes/{{scene}}/{kind}"]["post"]["requestBody"]["content"]["application/json"]["schema"]
+
+    for kind, names in (("occupancy", ("points", "radii")), ("esdf", ("points",)), ("gradient", ("points",)),
+                        ("rmp", ("states",))):
+        props = body(kind)["properties"]
+        for name in names:
+            for alternative in (props[name], *props[name].get("anyOf", ())):
+                if alternative.get("type") == "array":
+                    alternative.update(minItems=1, maxItems=service.limits.max_points)
+    scenes = [service.scene(n) for n in service.scene_names]
+    if not scenes:
+        return spec
+    r_lo = max(s.radius_range.world[0] for s in scenes)
+    r_hi = min(s.radius_range.world[1] for s in scenes)
+    boxes = [motion_box(s) for s in scenes]
+    m_lo, m_hi = max(float(lo.max()) for lo, _ in boxes), min(float(hi.min()) for _, hi in boxes)
+    r_max = [s.radius_range.world[1] for s in scenes if s.distance.method == "bisection"]
+    _bound_properties(body("occupancy"), ("radius", "radii"), r_lo, r_hi)
+    for param in spec["paths"]["/scenes/{scene}/occupancy"]["post"]["parameters"]:
+        if param["name"] == "radius":  # the query parameter of binary bodies
+            _bound_numbers(param["schema"], r_lo, r_hi)
+    for kind in ("rmp", "plan"):  # the top level's and each of 'states'
+        _bound_properties(body(kind), ("position", "goal", "start"), m_lo, m_hi)
+        if r_max:
+            _bound_properties(body(kind), ("obstacle_r",), None, min(r_max))
+    return spec
+
+
+def _bound_properties(node: Any, names: tuple[str, ...], lo: float | None, hi: float | None) -> None:
+    """:func:`_bound_numbers` on every property called one of ``names``, at any depth of ``node``."""
+    if isinstance(node, list):
+        for v in node:
+            _bound_properties(v, names, lo, hi)
+    elif isinstance(node, dict):
+        for key, v in node.items():
+            if key == "properties" and isinstance(v, dict):
+                for name in names:
+                    if name in v:
+                        _bound_numbers(v[name], lo, hi)
+            _bound_properties(v, names, lo, hi)
+
+
+def _bound_numbers(node: Any, lo: float | None, hi: float | None) -> None:
+    """Tighten the bounds of every number schema within ``node`` to [lo, hi] (None: keep that side)."""
+    if isinstance(node, list):
+        for v in node:
+            _bound_numbers(v, lo, hi)
+        return
+    if not isinstance(node, dict):
+        return
+    if node.get("type") == "number":
+        if lo is not None:
+            node["minimum"] = max(lo, node.get("minimum", lo))
+        if hi is not None:
+            node["maximum"] = min(hi, node.get("maximum", hi))
+    for v in node.values():
+        _bound_numbers(v, lo, hi)
 
 
 def _inline_refs(schema: dict[str, Any]) -> dict[str, Any]:
@@ -167,9 +253,9 @@ class BodyLimit:
 
     The body is buffered (bounded) and replayed to the app, which covers both a declared
     Content-Length and chunked uploads: the count is of the bytes that arrive, whatever the
-    header claims. A malformed Content-Length is 400. (uvicorn's parser refuses one itself with
-    a plain-text 400 before the app sees it; this covers ASGI servers and test transports that
-    pass it through.)
+    header claims. A malformed Content-Length is 400. (uvicorn's parser refuses one itself before
+    the app sees it, answered as a problem by nerfgrad.api.http; this covers ASGI servers and test
+    transports that pass it through.)
     """
 
     def __init__(self, app: Callable, max_bytes: int) -> None:
@@ -227,7 +313,9 @@ class Observe:
     async def __call__(self, scope: dict, receive: Callable, send: Callable) -> None:
         if scope["type"] != "http":
             return await self.app(scope, receive, send)
-        t0, status = time.perf_counter(), [500]
+        # unanswered: 500 when the app raised (the last resort answers it), CLIENT_CLOSED when it
+        # returned (the client went away, or the connection layer cut a slow body)
+        t0, status = time.perf_counter(), [CLIENT_CLOSED]
 
         async def send_status(msg: dict) -> None:
             if msg["type"] == "http.response.start":
@@ -236,6 +324,10 @@ class Observe:
 
         try:
             await self.app(scope, receive, send_status)
+        except Exception:
+            if status[0] == CLIENT_CLOSED:
+                status[0] = 500
+            raise
         finally:
             endpoint = getattr(scope.get("route"), "path", "unmatched")
             metrics.REQUESTS.labels("rest", endpoint, str(status[0])).inc()
@@ -244,15 +336,24 @@ class Observe:
 
 # --- encoding ----------------------------------------------------------------------------------
 
-def _content_type(request: Request) -> str:
-    return request.headers.get("content-type", "application/json").split(";")[0].strip().lower()
+def _content_type(request: Request, accepted: str) -> str:
+    """The request's media type, lower-cased; 415 when it states none (a body is never guessed to be
+    JSON: the README says requests send Content-Type)."""
+    ct = request.headers.get("content-type", "").split(";")[0].strip().lower()
+    if not ct:
+        raise HTTPException(415, f"the request has no Content-Type: send {accepted}")
+    return ct
+
+
+def _is_json(ct: str) -> bool:
+    return ct == "application/json" or ct.endswith("+json")
 
 
 def _is_binary(request: Request) -> bool:
-    ct = _content_type(request)
+    ct = _content_type(request, f"application/json or {BINARY}")
     if ct == BINARY:
         return True
-    if ct == "application/json" or ct.endswith("+json"):
+    if _is_json(ct):
         return False
     raise HTTPException(415, f"unsupported content type {ct!r}: use application/json or {BINARY}")
 
@@ -403,11 +504,22 @@ def create_app(service: GeometryService, *, own_lifecycle: bool = True) -> FastA
             if own_lifecycle:
                 await service.stop()
 
-    app = FastAPI(title="nerfgrad", version=__version__, description=API_DOC, lifespan=lifespan)
+    # redirect_slashes off: "/scenes/%2e%2e%2f" (= "/scenes/../") is a 404, not a 307 to "/scenes/.."
+    app = FastAPI(title="nerfgrad", version=__version__, description=API_DOC, lifespan=lifespan,
+                  redirect_slashes=False)
     app.state.service = service
     errors.install(app)
     app.add_middleware(BodyLimit, max_bytes=service.limits.max_body_bytes)
-    app.add_middleware(Observe)  # outermost: also counts the 413s of BodyLimit
+    app.add_middleware(Observe)  # counts the 413s of BodyLimit and the 500s of the last resort
+    app.add_middleware(errors.LastResort)  # outermost: whatever escapes is a 500 problem, logged once
+    generate_openapi = app.openapi
+
+    def openapi() -> dict[str, Any]:  # FastAPI's document, with this server's limits and scenes' bounds
+        if app.openapi_schema is None:
+            app.openapi_schema = _with_server_bounds(generate_openapi(), service)
+        return app.openapi_schema
+
+    app.openapi = openapi  # type: ignore[method-assign]
 
     @app.get("/healthz", tags=["health"], summary="Liveness: the process answers.")
     async def healthz() -> dict:
@@ -481,7 +593,8 @@ def create_app(service: GeometryService, *, own_lifecycle: bool = True) -> FastA
               openapi_extra=_openapi_body(EsdfRequest, "X-Shape: N,3 (x,y,z)."),
               responses=_responses(EsdfResponse, "X-Shape: N, X-Fields: distance"))
     async def esdf(scene: str, request: Request,
-                   method: str | None = Query(None, description="Binary bodies only. " + METHOD_DOC)) -> Response:
+                   method: str | None = Query(None, description="Binary bodies only. " + METHOD_DOC,
+                                              json_schema_extra={"enum": METHOD_NAMES})) -> Response:
         return await _distance(scene, request, EsdfRequest, method, with_gradient=False)
 
     @app.post("/scenes/{scene}/gradient", tags=["queries"],
@@ -489,22 +602,25 @@ def create_app(service: GeometryService, *, own_lifecycle: bool = True) -> FastA
               openapi_extra=_openapi_body(GradientRequest, "X-Shape: N,3 (x,y,z)."),
               responses=_responses(GradientResponse, "X-Shape: N,4, X-Fields: distance,gx,gy,gz"))
     async def gradient(scene: str, request: Request,
-                       method: str | None = Query(None, description="Binary bodies only. " + METHOD_DOC)) -> Response:
+                       method: str | None = Query(None, description="Binary bodies only. " + METHOD_DOC,
+                                              json_schema_extra={"enum": METHOD_NAMES})) -> Response:
         return await _distance(scene, request, GradientRequest, method, with_gradient=True)
 
     # --- motion policies (service.motion: the same rules, batching and rollout pool as gRPC RmpStep/Rollout) ---
 
     async def _json_only(request: Request) -> bytes:
-        ct = _content_type(request)
-        if ct != "application/json" and not ct.endswith("+json"):
+        ct = _content_type(request, "application/json")
+        if not _is_json(ct):
             raise HTTPException(415, f"unsupported content type {ct!r}: the motion endpoints take application/json")
         return await request.body()
 
     motion_errors = dict(_ERRORS)
-    motion_errors[413] = {"description": "Too many states or too large a body.", **_PROBLEM}
+    motion_errors[413] = {"description": "Too many states, too large a body, or an estimated cost over the server's "
+                                         "budget.", **_PROBLEM}
     motion_errors[415] = {"description": "Not JSON: the motion endpoints take application/json only.", **_PROBLEM}
-    motion_errors[422] = {"description": "Wrong shape, NaN/inf, an unknown or out-of-range RMP parameter, a bad dt, "
-                                         "tolerance or max_steps.", **_PROBLEM}
+    motion_errors[422] = {"description": "Wrong shape, NaN/inf, a position or goal outside the scene's bounds plus "
+                                         "one box size, an unknown or out-of-range RMP parameter, a dt, tolerance or "
+                                         "max_steps out of range, a rollout that diverged.", **_PROBLEM}
     plan_errors = {**motion_errors, 503: {"description": "The scene's queue or the server's rollout pool is full; "
                                                          "retry after Retry-After seconds.", **_PROBLEM}}
 

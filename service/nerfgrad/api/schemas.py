@@ -1,8 +1,11 @@
 """The REST JSON contract (pydantic v2). Planners depend on these names; keep them stable.
 
 The models decode JSON types only (a list of lists of numbers, optional fields); every rule about
-the values (shape (N,3), finiteness, the radius range, batch limits) is in
-:mod:`nerfgrad.validation`, shared with gRPC. Units: world (scene) units in and out. Sign: the
+the values (shape (N,3), finiteness, the radius range, batch limits, every number's bounds) is in
+:mod:`nerfgrad.validation`, shared with gRPC. The static bounds are also written into the JSON
+schema (minimum / maximum, minItems / maxItems), from validation's own constants, so that the
+OpenAPI document states what the server enforces; pydantic does not enforce them a second time,
+so that both protocols answer a bad value with the same message and field. Units: world (scene) units in and out. Sign: the
 gradient points away from obstacles (along -dlambda/dx, the direction in which the distance grows).
 """
 
@@ -10,7 +13,19 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, WithJsonSchema
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, WithJsonSchema
+
+from nerfgrad.scene import METHODS
+from nerfgrad.validation import (
+    DT_RANGE,
+    MAX_COORDINATE,
+    MAX_SPEED,
+    MAX_STEPS,
+    MOTION_MARGIN,
+    PARAM_RANGES,
+    TOLERANCE_RANGE,
+    Range,
+)
 
 UNITS = "World (scene) units, the frame and scale of the scene's bounds; see GET /scenes/{scene} 'units'."
 SIGN = ("The gradient of the distance with respect to the query point: it points AWAY from the nearest obstacle "
@@ -19,7 +34,8 @@ SIGN = ("The gradient of the distance with respect to the query point: it points
         "distance is metric), except where the bisection distance is clamped to the trained radius range: "
         "there the distance is flat and the gradient is the unit direction away from the nearest obstacle.")
 POINTS_DOC = ("Query points, shape (N, 3): [[x, y, z], ...], 1 <= N <= the server's max points (100,000 by default). "
-              f"{UNITS} Finite numbers only: NaN or Infinity (also as JSON literals) is rejected with 422.")
+              f"{UNITS} Finite numbers only: NaN or Infinity (also as JSON literals) is rejected with 422, and so is "
+              f"a coordinate beyond +-{MAX_COORDINATE:g}.")
 METHOD_DOC = ("Distance method: 'bisection' (metric: the radius where P(obstacle within r) = 0.5, clamped to the trained "
               "radius range) or 'logit' (the paper's calibrated logit, may be negative inside obstacles). "
               "Default: the scene's distance.method.")
@@ -30,6 +46,41 @@ DISTANCE_DOC = ("Distance to the nearest obstacle per point, in world (scene) un
 _EXAMPLE_POINTS = [[0.0, 0.0, 0.6], [0.9, -0.2, 0.1]]
 
 
+def _bounded(lo: float, hi: float, *, exclusive_lo: bool = False) -> dict[str, Any]:
+    """JSON-schema bounds of a number (the server's, from nerfgrad.validation). No "type": beside an
+    optional field's anyOf [number, null] it would refuse the null the server accepts."""
+    return {"exclusiveMinimum" if exclusive_lo else "minimum": lo, "maximum": hi}
+
+
+def _range_schema(r: Range) -> dict[str, Any]:
+    return _bounded(r.lo, r.hi, exclusive_lo=r.open_lo)
+
+
+#: A coordinate (world units) and a velocity component (units/s), as the schema states them.
+Coordinate = Annotated[float, WithJsonSchema({"type": "number", **_bounded(-MAX_COORDINATE, MAX_COORDINATE)})]
+Speed = Annotated[float, WithJsonSchema({"type": "number", **_bounded(-MAX_SPEED, MAX_SPEED)})]
+_TRIPLE = {"minItems": 3, "maxItems": 3}
+#: [x, y, z]: exactly three numbers (the service checks the count, with the same message over gRPC).
+Vec3 = Annotated[list[Coordinate], Field(json_schema_extra=_TRIPLE)]
+Vel3 = Annotated[list[Speed], Field(json_schema_extra=_TRIPLE)]
+
+
+def _whole(value: Any) -> Any:
+    """1.0 as 1: JSON Schema's "integer" admits a number with a zero fraction, so the server does too
+    (strict decoding still refuses 1.5, "1" and true)."""
+    return int(value) if isinstance(value, float) and value.is_integer() else value
+
+
+#: An integer as JSON Schema counts them (2, 2.0).
+WholeNumber = Annotated[int, BeforeValidator(_whole)]
+
+#: A distance method's name: decoded as a string, judged by nerfgrad.validation.check_method; the
+#: schema lists what it admits ('' and null: the scene's default, as gRPC's unset field).
+METHOD_NAMES = [*METHODS, ""]
+MethodName = Annotated[str | None, WithJsonSchema({"anyOf": [{"type": "string", "enum": METHOD_NAMES},
+                                                             {"type": "null"}]})]
+
+
 class _Request(BaseModel):
     # strict: "1.5" or true is not a coordinate; extra fields are typos, not options
     model_config = ConfigDict(extra="forbid", strict=True)
@@ -38,21 +89,27 @@ class _Request(BaseModel):
 class OccupancyRequest(_Request):
     """P(obstacle within radius r of x). Give exactly one of 'radius' or 'radii'."""
 
-    points: list[list[float]] = Field(description=POINTS_DOC, examples=[_EXAMPLE_POINTS])
+    points: list[Vec3] = Field(description=POINTS_DOC, examples=[_EXAMPLE_POINTS])
     radius: float | None = Field(None, description="One radius for all points, world units, inside the scene's "
                                                    "trained radius_range (GET /scenes/{scene}).", examples=[0.05])
     radii: list[float] | None = Field(None, description="One radius per point (N,), world units, each inside the "
                                                         "scene's trained radius_range.", examples=[[0.05, 0.1]])
 
+    # exactly one of the two, as the service rules (a null counts as absent); that radii has one value
+    # per point is the service's rule alone: JSON Schema cannot compare two arrays' lengths
     model_config = ConfigDict(json_schema_extra={
+        "oneOf": [{"title": "one radius for all points", "required": ["radius"],
+                   "properties": {"radius": {"type": "number"}, "radii": {"type": "null"}}},
+                  {"title": "one radius per point", "required": ["radii"],
+                   "properties": {"radii": {"type": "array"}, "radius": {"type": "null"}}}],
         "examples": [{"points": _EXAMPLE_POINTS, "radius": 0.05}, {"points": _EXAMPLE_POINTS, "radii": [0.05, 0.1]}]})
 
 
 class EsdfRequest(_Request):
     """Distance to the nearest obstacle."""
 
-    points: list[list[float]] = Field(description=POINTS_DOC, examples=[_EXAMPLE_POINTS])
-    method: str | None = Field(None, description=METHOD_DOC, examples=["bisection"])
+    points: list[Vec3] = Field(description=POINTS_DOC, examples=[_EXAMPLE_POINTS])
+    method: MethodName = Field(None, description=METHOD_DOC, examples=["bisection"])
 
     model_config = ConfigDict(json_schema_extra={
         "examples": [{"points": _EXAMPLE_POINTS}, {"points": _EXAMPLE_POINTS, "method": "logit"}]})
@@ -123,6 +180,8 @@ class Problem(BaseModel):
                                   "RESOURCE_EXHAUSTED, UNAVAILABLE, INTERNAL.")
     field: str | None = Field(None, description="The request field at fault, where there is one.")
     errors: list[dict[str, Any]] | None = Field(None, description="Per-field decoding errors, where there are several.")
+    request_id: str | None = Field(None, description="On a 500 (a defect, never an answer to input): the id under which "
+                                                     "the server logged the error; quote it in a report.")
 
 
 # --- motion policies (POST /scenes/{scene}/rmp and /plan) ---------------------------------------
@@ -133,27 +192,29 @@ MOTION_SIGN = ("'gradient' is the gradient of the obstacle distance at the robot
                "nearest obstacle; the obstacle policy pushes along it. A zero gradient means no obstacle direction "
                "(the obstacle policy is then silent).")
 
-#: Every RMP parameter with its unit and role (the fields of nerfgrad.motion.rmp.RmpParams; a test keeps them equal).
-RMP_PARAM_DOCS: dict[str, str] = {
-    "goal_alpha": "units/s^2, >= 0: the goal attractor's acceleration far from the goal "
+_RMP_PARAM_ROLES: dict[str, str] = {
+    "goal_alpha": "the goal attractor's acceleration far from the goal "
                   "(f_goal = goal_alpha s(goal - x) - goal_beta xd).",
-    "goal_beta": "1/s, >= 0: velocity damping of the attractor; cruise speed is goal_alpha/goal_beta.",
-    "goal_c": "units, > 0: soft-normalisation scale of the attractor; its pull fades within ~goal_c ln2 of the goal.",
-    "goal_weight": "dimensionless, >= 0: the attractor's metric A_goal = w I (its say in resolve), w far from the goal.",
-    "goal_weight_near": "dimensionless, >= 0: w at the goal itself; w = goal_weight + (goal_weight_near - "
+    "goal_beta": "velocity damping of the attractor; cruise speed is goal_alpha/goal_beta.",
+    "goal_c": "soft-normalisation scale of the attractor; its pull fades within ~goal_c ln2 of the goal.",
+    "goal_weight": "the attractor's metric A_goal = w I (its say in resolve), w far from the goal.",
+    "goal_weight_near": "w at the goal itself; w = goal_weight + (goal_weight_near - "
                         "goal_weight) exp(-|goal - x|^2 / (2 goal_sigma^2)).",
-    "goal_sigma": "units, > 0: the width of that blend.",
-    "obstacle_eta_rep": "units/s^2, >= 0: repulsion at contact, alpha_rep(d) = eta_rep exp(-d/nu_rep).",
-    "obstacle_nu_rep": "units, > 0: decay length of the repulsion.",
-    "obstacle_eta_damp": "1/units, >= 0: damping gain, alpha_damp(d) = eta_damp / (d/nu_damp + eps_damp); it brakes "
+    "goal_sigma": "the width of that blend.",
+    "obstacle_eta_rep": "repulsion at contact, alpha_rep(d) = eta_rep exp(-d/nu_rep).",
+    "obstacle_nu_rep": "decay length of the repulsion.",
+    "obstacle_eta_damp": "damping gain, alpha_damp(d) = eta_damp / (d/nu_damp + eps_damp); it brakes "
                          "only the velocity component toward the obstacle.",
-    "obstacle_nu_damp": "units, > 0: length scale of the damping.",
-    "obstacle_eps_damp": "dimensionless, > 0: caps the damping gain at eta_damp/eps_damp at contact.",
-    "obstacle_c": "units/s^2, > 0: soft-normalisation scale of the obstacle force inside its metric.",
-    "obstacle_r": "units, > 0: influence radius; the obstacle metric is exactly 0 for d > r. With the bisection "
+    "obstacle_nu_damp": "length scale of the damping.",
+    "obstacle_eps_damp": "caps the damping gain at eta_damp/eps_damp at contact.",
+    "obstacle_c": "soft-normalisation scale of the obstacle force inside its metric.",
+    "obstacle_r": "influence radius; the obstacle metric is exactly 0 for d > r. With the bisection "
                   "distance it may not exceed the top of the scene's trained radius range.",
-    "dt": "s, > 0: control period of rollouts (/plan; ignored by /rmp, which returns an acceleration).",
+    "dt": "control period of rollouts (/plan; ignored by /rmp, which returns an acceleration).",
 }
+#: Every RMP parameter with its range, unit and role (the fields of nerfgrad.motion.rmp.RmpParams, the
+#: ranges its PARAM_RANGES; a test keeps the names equal).
+RMP_PARAM_DOCS: dict[str, str] = {k: f"{PARAM_RANGES[k].describe()}: {role}" for k, role in _RMP_PARAM_ROLES.items()}
 
 PARAMS_DOC = ("Overrides of the scene's default RMP parameters (GET /scenes/{scene} 'rmp'); omitted keys keep the "
               "scene's values. Unknown keys, non-numbers, NaN/inf and out-of-range values are rejected with 422 "
@@ -162,35 +223,47 @@ PARAMS_DOC = ("Overrides of the scene's default RMP parameters (GET /scenes/{sce
 #: Decoded as a plain JSON object so that nerfgrad.motion.rmp.RmpParams judges it (the rules gRPC applies too);
 #: documented in OpenAPI with every key.
 RmpParamsOverrides = Annotated[dict[str, Any] | None, WithJsonSchema({
-    "type": "object", "additionalProperties": False, "description": PARAMS_DOC,
-    "properties": {k: {"type": "number", "description": v} for k, v in RMP_PARAM_DOCS.items()},
+    # null: no overrides, as the server reads it
+    "type": ["object", "null"], "additionalProperties": False, "description": PARAMS_DOC,
+    "properties": {k: {"type": "number", **_range_schema(PARAM_RANGES[k]), "description": v}
+                   for k, v in RMP_PARAM_DOCS.items()},
     "examples": [{"obstacle_r": 0.25, "goal_alpha": 3.0}]})]
 
 _VEC_DOC = "[x, y, z], "
+_WHERE_DOC = (f" Within the scene's bounds grown by {MOTION_MARGIN:g} box size (its largest edge) on every side "
+              "(GET /scenes/{scene} 'bounds'); 422 beyond, naming the field.")
+_SPEED_DOC = f" Each component within +-{MAX_SPEED:g}."
 _EX_POS, _EX_VEL, _EX_GOAL = [1.2, 1.2, 1.2], [0.0, -0.1, 0.0], [-1.2, -1.2, 1.2]
 
 
 class RobotState(_Request):
     """One point robot: where it is, how fast it moves and where it goes."""
 
-    position: list[float] = Field(description=_VEC_DOC + "world units.", examples=[_EX_POS])
-    velocity: list[float] | None = Field(None, description=_VEC_DOC + "units/s. Default: at rest [0, 0, 0].",
-                                         examples=[_EX_VEL])
-    goal: list[float] = Field(description=_VEC_DOC + "world units.", examples=[_EX_GOAL])
+    position: Vec3 = Field(description=_VEC_DOC + "world units." + _WHERE_DOC, examples=[_EX_POS])
+    velocity: Vel3 | None = Field(None, description=_VEC_DOC + "units/s. Default: at rest [0, 0, 0]." + _SPEED_DOC,
+                                  examples=[_EX_VEL])
+    goal: Vec3 = Field(description=_VEC_DOC + "world units." + _WHERE_DOC, examples=[_EX_GOAL])
 
 
 class RmpRequest(_Request):
     """One robot (position, velocity, goal) or many ('states'), never both; optional parameter overrides."""
 
-    position: list[float] | None = Field(None, description=_VEC_DOC + "world units (one robot).", examples=[_EX_POS])
-    velocity: list[float] | None = Field(None, description=_VEC_DOC + "units/s (one robot). Default: at rest.",
-                                         examples=[_EX_VEL])
-    goal: list[float] | None = Field(None, description=_VEC_DOC + "world units (one robot).", examples=[_EX_GOAL])
+    position: Vec3 | None = Field(None, description=_VEC_DOC + "world units (one robot)." + _WHERE_DOC,
+                                  examples=[_EX_POS])
+    velocity: Vel3 | None = Field(None, description=_VEC_DOC + "units/s (one robot). Default: at rest." + _SPEED_DOC,
+                                  examples=[_EX_VEL])
+    goal: Vec3 | None = Field(None, description=_VEC_DOC + "world units (one robot)." + _WHERE_DOC, examples=[_EX_GOAL])
     states: list[RobotState] | None = Field(None, description="Many robots, evaluated in one batched call (at most "
                                                               "the server's max points).")
     params: RmpParamsOverrides = Field(None)
 
-    model_config = ConfigDict(json_schema_extra={"examples": [
+    # one robot or many, never both, as the service rules (a null counts as absent)
+    model_config = ConfigDict(json_schema_extra={"oneOf": [
+        {"title": "one robot", "required": ["position", "goal"],
+         "properties": {"position": {"type": "array"}, "goal": {"type": "array"}, "states": {"type": "null"}}},
+        {"title": "many robots", "required": ["states"],
+         "properties": {"states": {"type": "array", "minItems": 1}, "position": {"type": "null"},
+                        "velocity": {"type": "null"}, "goal": {"type": "null"}}}], "examples": [
         {"position": _EX_POS, "velocity": _EX_VEL, "goal": _EX_GOAL},
         {"states": [{"position": _EX_POS, "goal": _EX_GOAL}, {"position": [0.0, 1.0, 0.8], "velocity": [0.2, 0.0, 0.0],
                                                              "goal": [0.0, -1.0, 0.8]}],
@@ -218,13 +291,16 @@ STATUS_DOC = ("'reached': within 'tolerance' of the goal and slower than 0.1 uni
 class PlanRequest(_Request):
     """A server-side rollout: semi-implicit Euler (v += a dt; x += v dt) from rest at 'start'."""
 
-    start: list[float] = Field(description=_VEC_DOC + "world units.", examples=[_EX_POS])
-    goal: list[float] = Field(description=_VEC_DOC + "world units.", examples=[_EX_GOAL])
-    dt: float | None = Field(None, description="Control period, seconds, > 0. Default: the parameters' 'dt'.",
-                             examples=[0.02])
-    max_steps: int | None = Field(None, description="Most control steps, 0..100000. Default 2000.", examples=[2000])
-    tolerance: float | None = Field(None, description="Goal tolerance, world units, > 0. Default 0.05.",
-                                    examples=[0.05])
+    start: Vec3 = Field(description=_VEC_DOC + "world units." + _WHERE_DOC, examples=[_EX_POS])
+    goal: Vec3 = Field(description=_VEC_DOC + "world units." + _WHERE_DOC, examples=[_EX_GOAL])
+    dt: float | None = Field(None, description=f"Control period, {DT_RANGE.describe()}. Default: the parameters' "
+                                               "'dt'.", examples=[0.02], json_schema_extra=_range_schema(DT_RANGE))
+    max_steps: WholeNumber | None = Field(None, description=f"Most control steps, 0..{MAX_STEPS}. Default 2000. The "
+                                                    "rollout's estimated cost must also fit the server's budget "
+                                                    "(413 beyond).", examples=[2000],
+                                  json_schema_extra=_bounded(0, MAX_STEPS))
+    tolerance: float | None = Field(None, description=f"Goal tolerance, {TOLERANCE_RANGE.describe()}. Default 0.05.",
+                                    examples=[0.05], json_schema_extra=_range_schema(TOLERANCE_RANGE))
     params: RmpParamsOverrides = Field(None)
     guide: Literal["grid", "none"] | None = Field(
         None, description="'grid' (default): the goal attractor follows a shortest clear path on a grid of the "

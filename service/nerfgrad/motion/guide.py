@@ -113,9 +113,34 @@ class FreeSpaceGrid:
         return sparse.csr_matrix((np.concatenate(weights), (np.concatenate(rows), np.concatenate(cols))), shape=(N, N))
 
     def interpolate(self, points: np.ndarray) -> np.ndarray:
-        """Trilinear interpolation of the grid distance at world points (M,3)."""
-        coords = ((np.asarray(points, dtype=np.float64) - self.lo) / self.step).T
-        return ndimage.map_coordinates(self.distance, coords, order=1, mode="nearest")
+        """The grid distance at world points (M,3): trilinear inside the grid's box; outside it the
+        served distance's own bound, sqrt(max(g(p), 0)^2 + |x - p|^2) + min(g(p), 0) with p the
+        nearest box point (docs/architecture.md, "Outside the scene bounds"), computed in float64."""
+        x = np.asarray(points, dtype=np.float64)
+        p = np.clip(x, self.lo, self.hi)
+        g = ndimage.map_coordinates(self.distance, ((p - self.lo) / self.step).T, order=1, mode="nearest")
+        e2 = ((x - p) ** 2).sum(-1)
+        if not e2.any():
+            return g
+        g64 = g.astype(np.float64)
+        return np.where(e2 > 0, np.sqrt(np.maximum(g64, 0) ** 2 + e2) + np.minimum(g64, 0), g64)
+
+    def _clip(self, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """For segments a -> b[c] (a (3,), b (C,3)): the parameters [t0, t1] (C,) of the part that
+        lies within ``clearance`` of the grid's box (Liang-Barsky; t0 > t1 when none does). Only
+        that part can come closer than ``clearance`` to an obstacle: every obstacle is in the box."""
+        lo, hi = self.lo - self.config.clearance, self.hi + self.config.clearance
+        d = b - a
+        t0, t1 = np.zeros(len(b)), np.ones(len(b))
+        for k in range(3):
+            dk = d[:, k]
+            moving = dk != 0
+            safe = np.where(moving, dk, 1.0)
+            ta, tb = (lo[k] - a[k]) / safe, (hi[k] - a[k]) / safe
+            inside = lo[k] <= a[k] <= hi[k]
+            t0 = np.maximum(t0, np.where(moving, np.minimum(ta, tb), -np.inf if inside else np.inf))
+            t1 = np.minimum(t1, np.where(moving, np.maximum(ta, tb), np.inf if inside else -np.inf))
+        return t0, t1
 
     def _nearest_free(self, p: np.ndarray, nodes: np.ndarray, free_ids: np.ndarray) -> int:
         return int(free_ids[np.argmin(((nodes[free_ids] - p) ** 2).sum(-1))])
@@ -138,22 +163,44 @@ class FreeSpaceGrid:
         return self._shortcut(pts)
 
     def _shortcut(self, pts: np.ndarray) -> np.ndarray:
-        """Greedy: from each kept vertex, jump to the farthest later vertex in clear sight."""
+        """Greedy: from each kept vertex, jump to the farthest later vertex in clear sight.
+
+        A segment is sampled every half grid step over its part near the box (:meth:`_clip`),
+        so its samples are bounded by the box's size, never by the distance of a start or goal
+        far outside it; candidates are tried farthest first, in blocks of _SHORTCUT_BLOCK, so
+        memory stays bounded by the grid too. (Inside the box this is the plain sampling of the
+        whole segment, the segment's own two ends excepted: they are the robot's start and goal.)"""
         h = float(self.step.min()) / 2
         out, i = [pts[0]], 0
         while i < len(pts) - 1:
-            cand = np.arange(len(pts) - 1, i, -1)
-            seg = pts[cand] - pts[i]
-            m = max(2, int(np.ceil(np.linalg.norm(seg, axis=1).max() / h)) + 1)
-            t = np.linspace(0, 1, m)
-            samples = pts[i] + t[None, :, None] * seg[:, None, :]  # (C, m, 3)
-            clear = self.interpolate(samples.reshape(-1, 3)).reshape(len(cand), m)
-            # the segment's own ends may sit closer (the start and goal are the robot's own)
-            ok = (clear[:, 1:-1] >= self.config.clearance).all(1) if m > 2 else np.ones(len(cand), bool)
-            j = int(cand[np.argmax(ok)]) if ok.any() else i + 1
+            j = i + 1
+            for first in range(len(pts) - 1, i, -_SHORTCUT_BLOCK):
+                cand = np.arange(first, max(i, first - _SHORTCUT_BLOCK), -1)
+                ok = self._in_sight(pts[i], pts[cand], h)
+                if ok.any():
+                    j = int(cand[np.argmax(ok)])
+                    break
             out.append(pts[j])
             i = j
         return np.asarray(out)
+
+    def _in_sight(self, a: np.ndarray, b: np.ndarray, h: float) -> np.ndarray:
+        """Whether each segment a -> b[c] stays ``clearance`` clear, sampled every ``h`` (C,) bool."""
+        t0, t1 = self._clip(a, b)
+        seg = b - a
+        span = np.clip(t1 - t0, 0, None)
+        m = max(2, int(np.ceil((np.linalg.norm(seg, axis=1) * span).max() / h)) + 1)
+        t = t0[:, None] + span[:, None] * np.linspace(0, 1, m)[None, :]  # (C, m)
+        samples = a + t[..., None] * seg[:, None, :]  # (C, m, 3)
+        clear = self.interpolate(samples.reshape(-1, 3)).reshape(len(b), m) >= self.config.clearance
+        # the segment's own ends may sit closer (the start and goal are the robot's own)
+        clear[:, 0] |= t0 <= 0
+        clear[:, -1] |= t1 >= 1
+        return (clear | (t0 > t1)[:, None]).all(1)
+
+
+#: Shortcut candidates sampled at once: with at most ~4 resolution samples each, a few MB.
+_SHORTCUT_BLOCK = 256
 
 
 class PathFollower:

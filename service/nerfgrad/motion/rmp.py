@@ -23,7 +23,7 @@ import math
 import numbers
 from dataclasses import asdict, dataclass, fields
 from dataclasses import replace as dc_replace
-from typing import Callable, ClassVar, Mapping, Sequence
+from typing import Callable, Mapping, Sequence
 
 import numpy as np
 import torch
@@ -47,9 +47,70 @@ class RmpInputError(ValueError):
         self.field = field
 
 
-#: How each parameter must be constrained; the strings are used in the error messages.
-_POSITIVE = "> 0"
-_NON_NEGATIVE = ">= 0"
+@dataclass(frozen=True)
+class Range:
+    """The interval [lo, hi] (or (lo, hi] with ``open_lo``) that a request's number must lie in, with its unit.
+
+    Why every number has both ends: an unbounded parameter is an overflow waiting (a goal gain
+    of 1e39 is inf in float32 and NaN after the resolve; a dt of 1e-300 makes the stall window a
+    301-digit integer). The ranges are generous for real robots in any unit system (metres or
+    millimetres), and tight enough that the policy's float32 arithmetic stays finite at their
+    ends. These tables are the one source of the motion bounds: :mod:`nerfgrad.validation`
+    re-exports them, the REST schema and docs/architecture.md state them.
+    """
+
+    lo: float
+    hi: float
+    unit: str
+    open_lo: bool = False  # (lo, hi]: lo itself excluded
+
+    def describe(self) -> str:
+        return f"in {'(' if self.open_lo else '['}{self.lo:g}, {self.hi:g}] {self.unit}"
+
+    def contains(self, v: float) -> bool:
+        return (self.lo < v if self.open_lo else self.lo <= v) and v <= self.hi
+
+    def check(self, v: object, name: str, field: str, what: str = "") -> float:
+        """``v`` as a float, or RmpInputError naming ``field``: not a number, not finite, or out of range."""
+        label = f"{what}{name!r}" if what else name
+        if isinstance(v, (bool, np.bool_)) or not isinstance(v, numbers.Real):
+            raise RmpInputError(f"{label} must be a number, got {type(v).__name__} {v!r}", field=field)
+        if not math.isfinite(v):
+            raise RmpInputError(f"{label} must be finite, got {v!r}", field=field)
+        if not self.contains(v):
+            raise RmpInputError(f"{label} must be {self.describe()}, got {v!r}", field=field)
+        return float(v)
+
+
+_LENGTH = Range(1e-6, 1e6, "world units")
+#: Each RmpParams field's range (what a request's ``params`` may set; scene.json's ``rmp`` too).
+PARAM_RANGES: dict[str, Range] = {
+    "goal_alpha": Range(0.0, 1e6, "units/s^2"),
+    "goal_beta": Range(0.0, 1e6, "1/s"),
+    "goal_c": _LENGTH,
+    "goal_weight": Range(0.0, 1e6, "(dimensionless)"),
+    "goal_weight_near": Range(0.0, 1e6, "(dimensionless)"),
+    "goal_sigma": _LENGTH,
+    "obstacle_eta_rep": Range(0.0, 1e6, "units/s^2"),
+    "obstacle_nu_rep": _LENGTH,
+    "obstacle_eta_damp": Range(0.0, 1e6, "1/units"),
+    "obstacle_nu_damp": _LENGTH,
+    "obstacle_eps_damp": Range(1e-6, 1e6, "(dimensionless)"),
+    "obstacle_c": Range(1e-6, 1e6, "units/s^2"),
+    "obstacle_r": _LENGTH,
+    "dt": Range(1e-4, 1.0, "s"),
+}
+#: A rollout's control period (the parameters' ``dt`` or a request's own): 10 kHz to 1 Hz.
+DT_RANGE = PARAM_RANGES["dt"]
+#: A rollout's goal tolerance ("reached" within it): any positive length (nothing overflows with
+#: a tiny one; below float32's resolution it is simply never met).
+TOLERANCE_RANGE = Range(0.0, 1e6, "world units", open_lo=True)
+#: The most control steps one rollout may take (a 100 Hz robot for 16 minutes).
+MAX_STEPS = 100_000
+#: The largest exponent of the repulsion exp(-d/nu_rep): only a distance deep inside an obstacle
+#: (d < -40 nu_rep, which a signed logit distance can reach) meets it, where exp would otherwise
+#: overflow float32 (beyond e^88) and the resolve would turn inf into NaN.
+MAX_REPULSION_EXPONENT = 40.0
 
 
 @dataclass(frozen=True)
@@ -58,7 +119,8 @@ class RmpParams:
 
     Defaults are tuned for the Lego scene (about 2.5 world units across, the network's trained
     radius range about [0.0075, 0.375] units); ``scene.json`` carries each scene's own defaults
-    and a request may override any of them (``replace``). Dimensions are given per field.
+    and a request may override any of them (``replace``). Dimensions are given per field; every
+    field must lie in its :data:`PARAM_RANGES` range (RmpInputError naming ``params.<field>``).
 
     Why these values (the MAV release's are for scenes of tens of metres, see rmp.md):
     - Tuned on the Lego scene with ``nerfgrad eval-planning lego`` (200 seeded pairs, ground-truth
@@ -109,27 +171,10 @@ class RmpParams:
     # Integrator.
     dt: float = 0.02  # s: control period of rollouts (semi-implicit Euler)
 
-    _RULES: ClassVar[dict[str, str]] = {
-        "goal_alpha": _NON_NEGATIVE, "goal_beta": _NON_NEGATIVE, "goal_c": _POSITIVE,
-        "goal_weight": _NON_NEGATIVE, "goal_weight_near": _NON_NEGATIVE, "goal_sigma": _POSITIVE,
-        "obstacle_eta_rep": _NON_NEGATIVE, "obstacle_nu_rep": _POSITIVE,
-        "obstacle_eta_damp": _NON_NEGATIVE, "obstacle_nu_damp": _POSITIVE,
-        "obstacle_eps_damp": _POSITIVE, "obstacle_c": _POSITIVE, "obstacle_r": _POSITIVE,
-        "dt": _POSITIVE,
-    }
-
     def __post_init__(self) -> None:
         for name in self.names():
-            v = getattr(self, name)
-            if isinstance(v, (bool, np.bool_)) or not isinstance(v, numbers.Real):
-                raise RmpInputError(f"RMP parameter {name!r} must be a number, got {type(v).__name__} {v!r}",
-                                    field=f"params.{name}")
-            if not math.isfinite(v):
-                raise RmpInputError(f"RMP parameter {name!r} must be finite, got {v!r}", field=f"params.{name}")
-            rule = self._RULES[name]
-            if (rule == _POSITIVE and not v > 0) or (rule == _NON_NEGATIVE and not v >= 0):
-                raise RmpInputError(f"RMP parameter {name!r} must be {rule}, got {v!r}", field=f"params.{name}")
-            object.__setattr__(self, name, float(v))
+            v = PARAM_RANGES[name].check(getattr(self, name), name, f"params.{name}", what="RMP parameter ")
+            object.__setattr__(self, name, v)
 
     @classmethod
     def names(cls) -> tuple[str, ...]:
@@ -238,8 +283,11 @@ def obstacle_policy(xd: torch.Tensor, d: torch.Tensor, grad_d: torch.Tensor,
     A = w_r(d) s(f) s(f)^T: acts only along the obstacle force and fades to 0 at d = r.
     """
     n = unit_normal(grad_d)
-    alpha_rep = params.obstacle_eta_rep * torch.exp(-d / params.obstacle_nu_rep)
-    alpha_damp = params.obstacle_eta_damp / (d / params.obstacle_nu_damp + params.obstacle_eps_damp)
+    # d < 0 (inside an obstacle, signed distances only): the exponent is capped where exp would
+    # overflow, and the damping gain stays at its contact value (a negative denominator would flip
+    # its sign, a zero one make it inf). For d >= 0 both are the formulas above, bit for bit.
+    alpha_rep = params.obstacle_eta_rep * torch.exp((-d / params.obstacle_nu_rep).clamp(max=MAX_REPULSION_EXPONENT))
+    alpha_damp = params.obstacle_eta_damp / (d.clamp(min=0) / params.obstacle_nu_damp + params.obstacle_eps_damp)
     vn = (xd * n).sum(-1)  # velocity along n; negative means approaching the obstacle
     toward = torch.clamp(-vn, min=0.0)
     # (n n^T) xd = vn n
@@ -260,9 +308,27 @@ def resolve(policies: Sequence[tuple[torch.Tensor, torch.Tensor]], positive_defi
         raise ValueError("resolve needs at least one (f, A) policy")
     A_sum = sum(A for _, A in policies)
     Af_sum = sum((A @ f[..., None])[..., 0] for f, A in policies)
-    if positive_definite:
-        return torch.linalg.solve(A_sum, Af_sum[..., None])[..., 0]
-    return (torch.linalg.pinv(A_sum, hermitian=True) @ Af_sum[..., None])[..., 0]
+    if not positive_definite:
+        return _pinv_solve(A_sum, Af_sum)
+    xdd = torch.linalg.solve_ex(A_sum, Af_sum[..., None])[0][..., 0]
+    # positive definite on paper, but float32 can still find it singular (a goal weight of 1e-6
+    # beside an obstacle metric of 1e6; a zero pivot makes the answer inf or NaN): those robots
+    # get the pseudo-inverse's answer
+    if not bool(torch.isfinite(xdd).all()):
+        xdd = torch.where(torch.isfinite(xdd).all(-1, keepdim=True), xdd, _pinv_solve(A_sum, Af_sum))
+    return xdd
+
+
+def _pinv_solve(A: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """pinv(A) b for symmetric PSD metrics A (..., 3, 3).
+
+    pinv inverts each singular value: a metric of a tiny force (s(f) ~ 1e-21, s s^T below
+    float32's normal range) would give inf, and inf * 0 NaN, where the answer is finite. Both
+    sides are scaled by a power of two near the metric's size first, which is exact in floating
+    point (the same bits wherever nothing was out of range) and brings its entries near 1."""
+    _, exponent = torch.frexp(A.abs().amax(dim=(-2, -1)))  # 0 for an all-zero metric: scale 1
+    scale = torch.ldexp(torch.ones_like(A[..., 0, 0]), (-exponent).clamp(-126, 126))  # a normal float32
+    return (torch.linalg.pinv(A * scale[..., None, None], hermitian=True) @ (b * scale[..., None])[..., None])[..., 0]
 
 
 def rmp_step(x: torch.Tensor, xd: torch.Tensor, goal: torch.Tensor, d: torch.Tensor,
@@ -357,18 +423,20 @@ def check_rollout_settings(*, dt: object, max_steps: object = 2000, tolerance: o
                            speed_tolerance: object = 0.1, stall_time: object = 5.0, stall_progress: object = 0.01,
                            collision_distance: object = 0.0) -> None:
     """:func:`rollout`'s rules for its settings (RmpInputError naming the setting), on their own so
-    that a caller can reject a bad request before it spends anything on it: dt, tolerance,
-    speed_tolerance and stall_time finite and > 0, stall_progress finite and >= 0,
-    collision_distance finite, max_steps an integer >= 0."""
-    for name, v in (("dt", dt), ("tolerance", tolerance), ("speed_tolerance", speed_tolerance),
-                    ("stall_time", stall_time), ("stall_progress", stall_progress),
-                    ("collision_distance", collision_distance)):
+    that a caller can reject a bad request before it spends anything on it: dt in
+    :data:`DT_RANGE`, tolerance in :data:`TOLERANCE_RANGE`, max_steps an integer in
+    0..:data:`MAX_STEPS`; speed_tolerance and stall_time finite and > 0, stall_progress finite
+    and >= 0, collision_distance finite (those four are the caller's own, never a request's)."""
+    DT_RANGE.check(dt, "dt", "dt")
+    TOLERANCE_RANGE.check(tolerance, "tolerance", "tolerance")
+    for name, v in (("speed_tolerance", speed_tolerance), ("stall_time", stall_time),
+                    ("stall_progress", stall_progress), ("collision_distance", collision_distance)):
         kind = {"stall_progress": "non-negative ", "collision_distance": ""}.get(name, "positive ")
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or \
                 (kind == "positive " and not v > 0) or (kind == "non-negative " and not v >= 0):
             raise RmpInputError(f"{name} must be a finite {kind}number, got {v!r}", field=name)
-    if isinstance(max_steps, bool) or not isinstance(max_steps, int) or max_steps < 0:
-        raise RmpInputError(f"max_steps must be an integer >= 0, got {max_steps!r}", field="max_steps")
+    if isinstance(max_steps, bool) or not isinstance(max_steps, int) or not 0 <= max_steps <= MAX_STEPS:
+        raise RmpInputError(f"'max_steps' must be an integer in 0..{MAX_STEPS}, got {max_steps!r}", field="max_steps")
 
 
 def rollout(distance_and_gradient: DistanceAndGradient, start: object, goal: object,
@@ -408,7 +476,8 @@ def rollout(distance_and_gradient: DistanceAndGradient, start: object, goal: obj
     g_all = _broadcast("goal", _as_states("goal", goal, dtype), B)
     v = torch.zeros_like(x) if start_velocity is None else \
         _broadcast("start_velocity", _as_states("start_velocity", start_velocity, dtype), B).clone()
-    window = max(1, math.ceil(stall_time / dt - 1e-9))
+    # never more than the steps there are: a huge stall_time/dt would not fit a tensor comparison
+    window = min(max(1, math.ceil(stall_time / dt - 1e-9)), max_steps + 1)
 
     active = torch.ones(B, dtype=torch.bool)
     steps = torch.zeros(B, dtype=torch.long)

@@ -11,13 +11,18 @@ Rules; every error is a :mod:`nerfgrad.validation` error, which both protocols m
 
 - states are checked by :func:`nerfgrad.validation.check_points` (shape (B, 3), finite, at most
   ``limits.max_points`` robots); each robot gives a position and a goal, its velocity defaults to
-  rest;
+  rest; positions, starts and goals lie in :func:`nerfgrad.validation.motion_box` (the scene's box
+  plus a margin), velocity components within MAX_SPEED units/s;
 - parameters are the scene's scene.json defaults with the request's overrides
   (:meth:`nerfgrad.motion.rmp.RmpParams.for_scene`); with the bisection distance, which is clamped
   at the top of the trained radius range, the influence radius may not go beyond it;
 - a rollout takes 0..MAX_ROLLOUT_STEPS steps, a guide of :data:`nerfgrad.motion.guide.GUIDES`, and
-  settings that :func:`nerfgrad.motion.rmp.check_rollout_settings` accepts; all of it is checked
-  before the rollout is admitted to the pool;
+  settings that :func:`nerfgrad.motion.rmp.check_rollout_settings` accepts (dt, tolerance,
+  max_steps in their ranges); its estimated cost (:func:`nerfgrad.validation.rollout_cost`) must
+  fit the server's budget (TooLarge otherwise); all of it is checked before the rollout is
+  admitted to the pool. A rollout whose robot leaves +-MAX_COORDINATE (the integration diverged:
+  too large a dt for the gains) ends with InvalidArgument, and no answer holding NaN or inf is
+  ever returned (:func:`nerfgrad.validation.check_answer`);
 - a Plan stream names its scene and goal in its first message, stays on that scene and keeps its
   guide; every message gives a position;
 - the math's own errors (:class:`~nerfgrad.motion.rmp.RmpInputError`, a ValueError) become
@@ -61,17 +66,37 @@ import torch
 from nerfgrad import metrics
 from nerfgrad.batching import BatchConfig, Batcher, Spinner
 from nerfgrad.motion.guide import GUIDES, FreeSpaceGrid, GuideConfig, PathFollower, follower
-from nerfgrad.motion.rmp import RmpInputError, RmpParams, RolloutResult, check_rollout_settings, rmp_step, rollout
+from nerfgrad.motion.rmp import (
+    MAX_STEPS,
+    RmpInputError,
+    RmpParams,
+    RolloutResult,
+    check_rollout_settings,
+    rmp_step,
+    rollout,
+)
 from nerfgrad.scene import Scene
 from nerfgrad.settings import check, setting
-from nerfgrad.validation import InvalidArgument, Limits, Overloaded, check_points
+from nerfgrad.validation import (
+    MAX_COORDINATE,
+    MAX_SPEED,
+    InvalidArgument,
+    Limits,
+    Overloaded,
+    check_answer,
+    check_cost,
+    check_in_motion_box,
+    check_points,
+    query_cost,
+    rollout_cost,
+)
 
 log = logging.getLogger("nerfgrad")
 
 T = TypeVar("T")
 
-#: The most control steps one rollout may take (a 100 Hz robot for 16 minutes).
-MAX_ROLLOUT_STEPS = 100_000
+#: The most control steps one rollout may take (a 100 Hz robot for 16 minutes): the math's bound.
+MAX_ROLLOUT_STEPS = MAX_STEPS
 DEFAULT_MAX_STEPS = 2000
 DEFAULT_TOLERANCE = 0.05  # world units
 DEFAULT_GUIDE = "grid"  # rollouts follow the scene's guide grid unless asked for the pure RMP
@@ -118,6 +143,9 @@ class Geometry(Protocol):
     limits: Limits
     batch_config: BatchConfig
     spinner: Spinner
+
+    @property
+    def scene_names(self) -> list[str]: ...
 
     def scene(self, name: str) -> Scene: ...
 
@@ -396,9 +424,9 @@ class StreamGuide:
         self._follow: PathFollower | None = None
 
     async def set_goal(self, position: list[float], goal: list[float]) -> None:
-        limits = self.motion.geometry.limits
-        for name, v in (("position", position), ("goal", goal)):  # finite before any planning
-            check_points([v], limits, name)
+        limits, scene = self.motion.geometry.limits, self.motion.geometry.scene(self.scene)
+        for name, v in (("position", position), ("goal", goal)):  # finite and near the scene before any planning
+            check_in_motion_box(scene, check_points([v], limits, name), name)
         self._goal = list(goal)
         if self.kind == "grid":
             self._follow = await self.motion.plan_path(self.scene, position, goal)
@@ -472,10 +500,17 @@ class MotionService:
         self._grids: dict[str, FreeSpaceGrid] = {}
         self._grid_lock = threading.Lock()
 
-    def start(self) -> None:
+    async def start(self) -> None:
+        """Open the rollout pool and the guide lane, and build every scene's guide grid (in the
+        guide lane, one scene after another), so that the service is ready only once the first
+        guided rollout or Plan stream can start at once: a grid built on first use would make
+        that caller, and every one behind it, wait for it (4.5 s on Lego). Each build's cost is
+        logged (:meth:`guide_grid`)."""
         self._pool.open()
         if self._guide_lane is None:
             self._guide_lane = ThreadPoolExecutor(self.config.guide_workers, thread_name_prefix="nerfgrad-guide")
+        for name in self.geometry.scene_names:
+            await self.geometry.spinner.in_thread(self.guide_grid, name, executor=self._guide_lane)
 
     async def stop(self) -> None:
         """Refuse new rollouts and stop the running ones (their callers get Overloaded); call it
@@ -520,7 +555,7 @@ class MotionService:
 
         One batched distance-and-gradient call (merged with other callers' by the scene's
         batcher), then the policy, merged with the other robots answered by the same engine call."""
-        self.geometry.scene(scene)
+        s = self.geometry.scene(scene)
         if states is not None:
             if robot.given():
                 raise InvalidArgument("give one robot ('position', 'velocity', 'goal') or many ('states'), not both",
@@ -538,19 +573,25 @@ class MotionService:
                     raise InvalidArgument(f"give '{name}' (one robot), or 'states' (many)", field=name)
             robots, prefix = [robot], ""
         limits = self.geometry.limits
-        x = check_points([r.position for r in robots], limits, f"{prefix}position")
+        x = check_in_motion_box(s, check_points([r.position for r in robots], limits, f"{prefix}position"),
+                                f"{prefix}position")
         v = check_points([[0.0, 0.0, 0.0] if r.velocity is None else r.velocity for r in robots], limits,
-                         f"{prefix}velocity")
-        g = check_points([r.goal for r in robots], limits, f"{prefix}goal")
+                         f"{prefix}velocity", bound=MAX_SPEED, unit="units/s")
+        g = check_in_motion_box(s, check_points([r.goal for r in robots], limits, f"{prefix}goal"), f"{prefix}goal")
         p = params if isinstance(params, RmpParams) else self.params(scene, params)
+        check_cost(query_cost(s, "gradient", len(x)), limits, prefix.rstrip(".") or "position",
+                   f"an RMP step of {len(x)} robots")
         d, grad = await self.geometry.gradient(scene, x)
         item = (x, v, g, d, grad)
         if self.geometry.batch_config.max_batch_requests == 1:
-            return PolicyAnswer(_policy([item], p), d, grad)
-        loop = asyncio.get_running_loop()
-        if self._merger is None or self._merger.loop is not loop:
-            self._merger = _Merger(loop)
-        return PolicyAnswer(await self._merger.submit(p, item), d, grad)
+            acc = _policy([item], p)
+        else:
+            loop = asyncio.get_running_loop()
+            if self._merger is None or self._merger.loop is not loop:
+                self._merger = _Merger(loop)
+            acc = await self._merger.submit(p, item)
+        check_answer(f"rmp on {s.name}", acceleration=acc)
+        return PolicyAnswer(acc, d, grad)
 
     def stream(self) -> PlanStream:
         """A new Plan stream: call its ``step`` with each message, in order."""
@@ -559,18 +600,21 @@ class MotionService:
     # --- guides --------------------------------------------------------------------------------
 
     def guide_grid(self, name: str) -> FreeSpaceGrid:
-        """The scene's free-space grid for guided rollouts (:mod:`nerfgrad.motion.guide`), built on first
-        use from the engine's own distance (resolution^3 points, about a second here) and kept.
-        It is a pure function of the read-only scene, so replicas stay interchangeable. Called
-        from worker threads (rollouts, the guide lane); the engine is safe to share between threads."""
+        """The scene's free-space grid for guided rollouts (:mod:`nerfgrad.motion.guide`), built
+        from the engine's own distance (resolution^3 points: 4.5 s on Lego at one thread) and kept;
+        :meth:`start` builds every scene's before the service is ready, so a request never waits
+        for one. It is a pure function of the read-only scene, so replicas stay interchangeable.
+        Called from worker threads (rollouts, the guide lane); the engine is safe to share between threads."""
         s = self.geometry.scene(name)
         with self._grid_lock:
             grid = self._grids.get(s.name)
             if grid is None:
                 engine = self.geometry.batcher(s.name).engine
+                t0 = time.perf_counter()
                 grid = FreeSpaceGrid.build(lambda p: engine.esdf(p).numpy(), s.bounds.lo, s.bounds.hi, GuideConfig())
                 self._grids[s.name] = grid
-                log.info("built the guide grid of scene %s (%d^3 nodes)", s.name, grid.config.resolution)
+                log.info("built the guide grid of scene %s (%d^3 nodes) in %.2f s", s.name, grid.config.resolution,
+                         time.perf_counter() - t0)
         return grid
 
     async def plan_path(self, scene: str, start: Sequence[float], goal: Sequence[float]) -> PathFollower:
@@ -609,12 +653,10 @@ class MotionService:
         the pure RMP stalls; "none" is the pure reactive RMP of docs/rmp.md.
         """
         s = self.geometry.scene(scene)
-        x0 = check_points([start], self.geometry.limits, "start")
-        g0 = check_points([goal], self.geometry.limits, "goal")
+        limits = self.geometry.limits
+        x0 = check_in_motion_box(s, check_points([start], limits, "start"), "start")
+        g0 = check_in_motion_box(s, check_points([goal], limits, "goal"), "goal")
         steps = DEFAULT_MAX_STEPS if max_steps is None else max_steps
-        if isinstance(steps, bool) or not isinstance(steps, int) or not 0 <= steps <= MAX_ROLLOUT_STEPS:
-            raise InvalidArgument(f"'max_steps' must be an integer in 0..{MAX_ROLLOUT_STEPS}, got {steps!r}",
-                                  field="max_steps")
         kind = check_guide(guide)
         p = self.params(scene, params)
         period = p.dt if dt is None else dt
@@ -622,12 +664,18 @@ class MotionService:
         collision = collision_distance(s)
         with _invalid_argument():
             check_rollout_settings(dt=period, max_steps=steps, tolerance=tol, collision_distance=collision)
+        check_cost(rollout_cost(s, steps, kind, GuideConfig().resolution ** 3), limits, "max_steps",
+                   f"a rollout of {steps} steps")
         loop = asyncio.get_running_loop()
         stop = threading.Event()
 
         def distance_and_gradient(points: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
             if stop.is_set():
                 raise _Cancelled()
+            if not bool((points.abs() <= MAX_COORDINATE).all()):  # NaN fails it too
+                raise InvalidArgument(f"the rollout diverged: the robot reached {points[0].tolist()}, beyond "
+                                      f"+-{MAX_COORDINATE:g} world units; lower 'dt' ({period:g} s) or the "
+                                      "parameters' gains", field="dt")
             fut = asyncio.run_coroutine_threadsafe(self.geometry.gradient(scene, points.numpy()), loop)
             while True:  # never blocked for good on a loop that went away: the stop flag is seen
                 try:
@@ -643,4 +691,9 @@ class MotionService:
                            collision_distance=collision, guide=fol)
 
         with _invalid_argument():
-            return await self._pool.run(run, stop)
+            result = await self._pool.run(run, stop)
+        tr = result.trajectory(0)
+        check_answer(f"rollout on {s.name}", positions=tr["positions"].numpy(), velocities=tr["velocities"].numpy(),
+                     accelerations=tr["accelerations"].numpy(), distance=tr["distance"].numpy(),
+                     min_clearance=result.min_clearance.numpy(), path_length=result.path_length.numpy())
+        return result
