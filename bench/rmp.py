@@ -6,7 +6,7 @@ robots, in-process and over REST (POST /scenes/{scene}/rmp), and the REST/in-pro
     .venv/bin/python -m bench.rmp --demo           # the synthetic demo scene, built in seconds
     .venv/bin/python -m bench.rmp --steps 200 --threads 2 --json reports/bench/rmp.json
 
-- in-process: planning_eval.control_rate, i.e. rmp.rollout on Engine.distance_and_gradient with
+- in-process: nerfgrad.evaluation.planning.control_rate, i.e. rmp.rollout on Engine.distance_and_gradient with
   every robot kept moving; plus the split of one step into the engine call and rmp_step alone.
 - REST: the real server (`nerfgrad serve`, a subprocess on free ports: nerfgrad.testing's
   serve_process; bench.http1's keep-alive HTTP/1.1 client), one /rmp request per control step

@@ -305,10 +305,10 @@ def test_work_handed_to_a_thread_holds_the_services_spinner(scenes_dir) -> None:
         await service.start()
         try:
             assert not service.spinner.held
-            assert await service.in_thread(lambda: service.spinner.held) is True
+            assert await service.spinner.in_thread(lambda: service.spinner.held) is True
             assert not service.spinner.held
             with pytest.raises(ZeroDivisionError):  # released on errors too
-                await service.in_thread(lambda: 1 / 0)
+                await service.spinner.in_thread(lambda: 1 / 0)
             assert not service.spinner.held
         finally:
             await service.stop()

@@ -33,14 +33,12 @@ from typing import Any
 import numpy as np
 import pytest
 
-pytest.importorskip("schemathesis", reason="schemathesis is in the test extra (pip install -e '.[test]')")
+import schemathesis  # the test extra (pip install -e '.[test]'): a missing one fails, never skips
+from conftest import SCENE
 
-import schemathesis  # noqa: E402
-from conftest import SCENE  # noqa: E402
-
-from nerfgrad.batching import BatchConfig  # noqa: E402
-from nerfgrad.testing import LiveServer  # noqa: E402
-from nerfgrad.validation import Limits  # noqa: E402
+from nerfgrad.batching import BatchConfig
+from nerfgrad.testing import LiveServer
+from nerfgrad.validation import Limits
 
 pytestmark = [pytest.mark.e2e, pytest.mark.slow]
 

@@ -1,4 +1,4 @@
-"""Rollouts (rmp.rollout) and the planning evaluation (planning_eval) on analytic scenes with an
+"""Rollouts (rmp.rollout) and the planning evaluation (nerfgrad.evaluation.planning) on analytic scenes with an
 exact SDF and gradient: no network, no server, no /work/shared."""
 
 from __future__ import annotations

@@ -10,12 +10,11 @@ returns None or an exit code.
 from __future__ import annotations
 
 import argparse
-import importlib
 import logging
 import sys
-from typing import Callable
 
 from nerfgrad import __version__
+from nerfgrad.settings import resolve as _resolve  # stdlib only: `nerfgrad --help` stays fast
 
 #: words -> ("module:function", description). Multi-word commands ("nerf train") are fine.
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -37,11 +36,6 @@ def _usage() -> str:
     lines += [f"  {c:<{width}}  {d}" for c, (_, d) in sorted(COMMANDS.items())]
     lines += ["", "Run 'nerfgrad <command> --help' for a command's options."]
     return "\n".join(lines)
-
-
-def _resolve(target: str) -> Callable[[list[str]], int | None]:
-    module, _, func = target.partition(":")
-    return getattr(importlib.import_module(module), func)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import logging
 from pathlib import Path
-from typing import Any, Callable, Mapping, Sequence, TypeVar
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
@@ -33,8 +33,6 @@ from nerfgrad.validation import (
 )
 
 log = logging.getLogger("nerfgrad")
-
-T = TypeVar("T")
 
 
 class GeometryService:
@@ -161,13 +159,6 @@ class GeometryService:
         d, g = await self._batchers[s.name].gradient(pts, m)
         check_answer(f"gradient on {s.name}", distance=d, gradient=g)
         return d, g
-
-    async def in_thread(self, fn: Callable[..., T], *args: Any) -> T:
-        """``fn(*args)`` in a worker thread of asyncio's default pool, with the loop's spinner held
-        meanwhile: a spinning loop would compete with the thread for the GIL (see :class:`Spinner`).
-        Rollouts and guide paths do not come here: :class:`~nerfgrad.motion.service.MotionService`
-        runs them in bounded pools of its own."""
-        return await self.spinner.in_thread(fn, *args)
 
     def stats(self) -> Mapping[str, dict[str, int]]:
         return {n: {"engine_calls": b.engine_calls, "requests": b.requests_done, "pending": b.pending}

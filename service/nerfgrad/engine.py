@@ -54,7 +54,6 @@ sqrt(r^2 - |e|^2) of p, so P(x, r) = P(p, max(sqrt(r^2 - |e|^2), r_min)), and 0 
 
 from __future__ import annotations
 
-import copy
 from dataclasses import dataclass
 from typing import Callable
 
@@ -62,7 +61,6 @@ import numpy as np
 import torch
 from torch import nn
 
-from nerfgrad.model.fields import DistanceAndGradient
 from nerfgrad.model.head import (
     ConcatLinear,
     GeometryNet,
@@ -72,8 +70,6 @@ from nerfgrad.model.head import (
     repeat_last_row,
 )
 from nerfgrad.scene import METHODS, Scene
-
-#: ``points (N,3) -> (distance (N,), gradient (N,3))``, torch float32 in and out (numpy accepted in).
 
 
 #: Rows per tile of the batch-invariant layers (see :func:`batch_invariant`).
@@ -577,7 +573,7 @@ class Engine:
         return d[:n], g[:n]
 
     def distance_and_gradient(self, points: torch.Tensor | np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
-        """The scene's default distance and its gradient: the :data:`DistanceAndGradient` callable
+        """The scene's default distance and its gradient: the :data:`~nerfgrad.model.fields.DistanceAndGradient` callable
         that motion policies take (torch float32 tensors out; numpy or torch in)."""
         return self.gradient(points)
 

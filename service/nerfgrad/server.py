@@ -15,7 +15,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import gc
-import importlib
 import logging
 import signal
 from dataclasses import dataclass
@@ -33,7 +32,7 @@ from nerfgrad.batching import BatchConfig
 from nerfgrad.dataplane import GeometryService
 from nerfgrad.motion.service import MotionConfig
 from nerfgrad.scene import default_scenes_dir
-from nerfgrad.settings import check, group, setting
+from nerfgrad.settings import check, group, resolve, setting
 from nerfgrad.validation import Limits
 
 log = logging.getLogger("nerfgrad")
@@ -90,11 +89,6 @@ class SideServer(Protocol):
 SIDE_SERVERS: list[str] = ["nerfgrad.api.grpc:side_server"]
 
 
-def _resolve(path: str):
-    module, _, attr = path.partition(":")
-    return getattr(importlib.import_module(module), attr)
-
-
 class _Uvicorn(uvicorn.Server):
     @contextlib.contextmanager
     def capture_signals(self):  # signals are handled in run()
@@ -114,7 +108,7 @@ async def run(cfg: ServeConfig) -> None:
     http = _Uvicorn(uvicorn.Config(create_app(service, own_lifecycle=False), host=cfg.host, port=cfg.http_port,
                                    log_level=cfg.log_level, access_log=cfg.access_log, lifespan="on",
                                    timeout_graceful_shutdown=cfg.shutdown_grace_s, http=protocol_class(cfg.http)))
-    sides: list[SideServer] = [_resolve(p)(service, cfg) for p in SIDE_SERVERS]
+    sides: list[SideServer] = [resolve(p)(service, cfg) for p in SIDE_SERVERS]
     for s in sides:
         await s.start()
     stopping = asyncio.Event()

@@ -432,7 +432,8 @@ def leaf_fields(root: type) -> list[FieldPath]:
 
 
 def resolve(target: str) -> Any:
-    """``"module:attr"`` -> the attribute."""
+    """``"module:attr"`` -> the attribute, imported now: the one late binding by name (settings roots
+    here, cli's command table, server's side servers)."""
     module, _, attr = target.partition(":")
     return getattr(importlib.import_module(module), attr)
 

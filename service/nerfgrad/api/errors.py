@@ -18,7 +18,7 @@ import json
 import logging
 import uuid
 from http import HTTPStatus
-from typing import Any
+from typing import Any, Awaitable, Callable, Sequence
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
@@ -54,6 +54,16 @@ def problem_body(status: int, detail: str, *, instance: str | None = None, code:
     if request_id is not None:
         body["request_id"] = request_id
     return json.dumps(body).encode()
+
+
+async def send_problem(send: Callable[[dict], Awaitable[None]], status: int, body: bytes,
+                       headers: Sequence[tuple[bytes, bytes]] = ()) -> None:
+    """Answer with a :func:`problem_body` through ASGI ``send``: for what runs below FastAPI (the
+    middleware, the connection layer's refusals), where no Response object is sent for it."""
+    await send({"type": "http.response.start", "status": status,
+                "headers": [(b"content-type", PROBLEM_JSON.encode()), (b"content-length", str(len(body)).encode()),
+                            *headers]})
+    await send({"type": "http.response.body", "body": body})
 
 
 def problem(status: int, detail: str, *, instance: str | None = None, headers: dict[str, str] | None = None,
@@ -128,7 +138,4 @@ class LastResort:
                 return
             body = problem_body(500, f"internal error (request id {rid}); see the server log",
                                 instance=scope.get("path"), code="INTERNAL", request_id=rid)
-            await send({"type": "http.response.start", "status": 500,
-                        "headers": [(b"content-type", PROBLEM_JSON.encode()), (b"content-length", str(len(body)).encode()),
-                                    (REQUEST_ID_HEADER.lower().encode(), rid.encode())]})
-            await send({"type": "http.response.body", "body": body})
+            await send_problem(send, 500, body, [(REQUEST_ID_HEADER.lower().encode(), rid.encode())])

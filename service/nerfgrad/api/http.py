@@ -256,11 +256,8 @@ class GuardedHttpProtocol(HttpToolsProtocol):
         body = errors.problem_body(503, f"too many connections from this client (at most {cap} at once); "
                                         f"retry after {RETRY_AFTER_S} s", instance=scope.get("path"),
                                    code="UNAVAILABLE")
-        await send({"type": "http.response.start", "status": 503,
-                    "headers": [(b"content-type", errors.PROBLEM_JSON.encode()),
-                                (b"content-length", str(len(body)).encode()),
-                                (b"retry-after", str(RETRY_AFTER_S).encode()), (b"connection", b"close")]})
-        await send({"type": "http.response.body", "body": body})
+        await errors.send_problem(send, 503, body, [(b"retry-after", str(RETRY_AFTER_S).encode()),
+                                                    (b"connection", b"close")])
 
     def _who(self) -> str:
         return "%s:%d" % self.client if self.client else "a client"

@@ -262,11 +262,8 @@ class BodyLimit:
         self.app, self.max_bytes = app, max_bytes
 
     async def _reject(self, scope: dict, send: Callable, status: int, detail: str) -> None:
-        body = errors.problem_body(status, detail, instance=scope.get("path"))
-        await send({"type": "http.response.start", "status": status,
-                    "headers": [(b"content-type", errors.PROBLEM_JSON.encode()),
-                                (b"content-length", str(len(body)).encode()), (b"connection", b"close")]})
-        await send({"type": "http.response.body", "body": body})
+        await errors.send_problem(send, status, errors.problem_body(status, detail, instance=scope.get("path")),
+                                  [(b"connection", b"close")])
 
     async def __call__(self, scope: dict, receive: Callable, send: Callable) -> None:
         if scope["type"] != "http":

@@ -8,7 +8,6 @@ work, not a pass over a fixed set.
 
 from __future__ import annotations
 
-import math
 import threading
 import time
 from typing import Callable

@@ -8,7 +8,7 @@ the frozen geometry trunk the occupancy head sits on.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 
 import torch
 from torch import nn

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass
-from typing import Callable, Sequence
+from typing import Sequence
 
 import numpy as np
 import torch
@@ -32,8 +32,6 @@ from scipy import ndimage, sparse
 from scipy.sparse import csgraph
 
 from nerfgrad.model.fields import DistanceField
-
-#: ``points (N,3) float32 numpy -> distance (N,)``, world units: the served esdf.
 
 GUIDES = ("grid", "none")
 
