@@ -334,6 +334,16 @@ def test_bad_requests_of_the_reader(tmp_path: Path) -> None:
         read_dataset(tmp_path / "synthetic", 8, ("test",))
 
 
+def test_near_far_keeps_the_nerf_synthetic_planes_only_where_they_cut_nothing(tmp_path: Path) -> None:
+    make_ball_dataset(tmp_path / "synthetic", n_views=3, size=8)  # cameras 4.27 from the origin, as Lego's 4.03
+    assert read_dataset(tmp_path / "synthetic", 8, ("train",)).near_far == (2.0, 6.0)
+    # a box whose inscribed ball reaches within 2 of a camera: the planes would cut it, so the box alone bounds rays
+    assert read_dataset(tmp_path / "synthetic", 8, ("train",), box=3.0).near_far == (0.0, math.inf)
+    nerfstudio_folder(tmp_path / "ns")
+    data = read_dataset(tmp_path / "ns", 8)
+    assert data.near_far == (0.0, math.inf) and data.summary()["near_far"] == [0.0, None]
+
+
 # --- the trainer's command line -----------------------------------------------------------------
 
 def test_nerf_train_refuses_bad_data_in_one_line_with_exit_2(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -68,14 +68,14 @@ def test_composite_matches_analytic_transmittance_and_depth() -> None:
     t = torch.linspace(0.0, 3.0, n + 1)[:-1] + 1.5 / n
     delta = torch.full((1, n), 3.0 / n)
     sigma = torch.where((t > a) & (t < b), torch.tensor(sigma0), torch.tensor(0.0))[None]
-    out = composite(sigma, torch.ones(1, n, 3), t[None], delta, white_background=False)
+    out = composite(sigma, torch.ones(1, n, 3), t[None], delta, background=0.0)
     L = b - a
     assert out["acc"].item() == pytest.approx(1 - math.exp(-sigma0 * L), abs=1e-3)
     expect_depth = a + 1 / sigma0 - L * math.exp(-sigma0 * L) / (1 - math.exp(-sigma0 * L))
     assert (out["depth"] / out["acc"]).item() == pytest.approx(expect_depth, abs=2e-3)
     i = int(torch.searchsorted(t, torch.tensor(1.5)))
     assert out["transmittance"][0, i].item() == pytest.approx(math.exp(-sigma0 * (t[i].item() - a)), abs=2e-3)
-    white = composite(sigma, torch.zeros(1, n, 3), t[None], delta, white_background=True)
+    white = composite(sigma, torch.zeros(1, n, 3), t[None], delta, background=1.0)
     assert white["rgb"][0, 0].item() == pytest.approx(math.exp(-sigma0 * L), abs=1e-3)
 
 
@@ -187,6 +187,11 @@ def test_a_few_training_steps_lower_the_loss_and_resume(tmp_path: Path) -> None:
     with torch.no_grad():
         after = torch.mean((render_rays(trained, grid2, o, d, rcfg, False)["rgb"] - tgt) ** 2).item()
     assert summary["steps"] == 60 and meta["training"]["config"]["steps"] == 60
+    # NeRF-synthetic: the paper's near/far and white, as the shipped Lego NeRF was trained; the provenance says so
+    assert meta["render"] == {"near": 2.0, "far": 6.0, "samples": 32, "background": 1.0, "white_background": True}
+    prov = meta["provenance"]["data"]
+    assert prov["format"] == "NeRF-synthetic" and prov["has_alpha"] and prov["background_mode"] == "white"
+    assert prov["box"]["lo"] == [-1.5] * 3 and prov["resolution"] == 16 and prov["name"] == "data"
     assert after < 0.5 * before
     # a rerun with a longer schedule resumes from the checkpoint instead of starting over
     cont = train(TrainConfig(**{**cfg.__dict__, "steps": 70}))

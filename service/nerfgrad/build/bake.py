@@ -29,6 +29,8 @@ from tqdm import tqdm
 
 from nerfgrad.build.groundtruth import PointCloudTruth
 from nerfgrad.build.nerf.render import OccupancyGrid
+from nerfgrad.build.nerf.views import Camera, intrinsics_of
+from nerfgrad.build.nerf.views import project as project_view
 from nerfgrad.model.nerf import NeRF
 
 BAKE_FILE = "baked.npz"
@@ -139,23 +141,16 @@ def bake_density(model: NeRF, grid: OccupancyGrid, cfg: BakeConfig = BakeConfig(
 
 # --- threshold choice -------------------------------------------------------------------------
 
-def project(points: torch.Tensor, c2w: torch.Tensor, focal: float, h: int, w: int) -> torch.Tensor:
+def project(points: torch.Tensor, c2w: torch.Tensor, focal: Camera, h: int, w: int) -> torch.Tensor:
     """Flat pixel index (N,) of world points in a pinhole view (OpenGL c2w, camera looks down -z); -1 off-frame.
 
-    The same camera model as the data reader's ``camera_rays`` (pixel centres at +0.5).
+    The data reader's camera model (``views.project``): ``focal`` is one focal length (a centred
+    pinhole) or the view's fx, fy, cx, cy in pixels.
     """
-    w2c = torch.linalg.inv(c2w)
-    pc = points @ w2c[:3, :3].T + w2c[:3, 3]
-    z = -pc[:, 2]
-    zs = torch.where(z > 1e-6, z, torch.ones_like(z))
-    px = focal * pc[:, 0] / zs + 0.5 * w
-    py = -focal * pc[:, 1] / zs + 0.5 * h
-    ix, iy = px.floor().long(), py.floor().long()
-    ok = (z > 1e-6) & (ix >= 0) & (ix < w) & (iy >= 0) & (iy < h)
-    return torch.where(ok, iy * w + ix, torch.full_like(ix, -1))
+    return project_view(points, c2w, intrinsics_of(focal, 1, h, w)[0], h, w)
 
 
-def max_density_images(points: np.ndarray, sigma: np.ndarray, c2w: torch.Tensor, focal: float, h: int, w: int,
+def max_density_images(points: np.ndarray, sigma: np.ndarray, c2w: torch.Tensor, focal: Camera, h: int, w: int,
                        progress: bool = False) -> torch.Tensor:
     """(V, H, W): per pixel, the largest density among the points that project onto it (0: none).
 
@@ -164,9 +159,10 @@ def max_density_images(points: np.ndarray, sigma: np.ndarray, c2w: torch.Tensor,
     """
     pts = torch.from_numpy(np.asarray(points, dtype=np.float32))
     sig = torch.from_numpy(np.asarray(sigma, dtype=np.float32))
+    k = intrinsics_of(focal, c2w.shape[0], h, w)  # one row per view: per-frame intrinsics project as their rays go
     out = torch.zeros(c2w.shape[0], h * w)
     for v in tqdm(range(c2w.shape[0]), desc="silhouettes", disable=not progress, mininterval=5, ncols=100):
-        pix = project(pts, c2w[v], focal, h, w)
+        pix = project_view(pts, c2w[v], k[v], h, w)
         ok = pix >= 0
         out[v].scatter_reduce_(0, pix[ok], sig[ok], reduce="amax", include_self=True)
     return out.reshape(-1, h, w)
@@ -210,7 +206,7 @@ def sweep_thresholds(baked: BakedDensity, n: int = 17) -> list[float]:
     return [float(f"{t:.4g}") for t in np.geomspace(baked.floor, top, n)]
 
 
-def choose_threshold(baked: BakedDensity, alpha: torch.Tensor, c2w: torch.Tensor, focal: float,
+def choose_threshold(baked: BakedDensity, alpha: torch.Tensor, c2w: torch.Tensor, focal: Camera,
                      thresholds: list[float] | None = None, mask_alpha: float = 0.5, tie: float = 0.002,
                      refine: int = 8, progress: bool = True) -> ThresholdChoice:
     """Pick the threshold whose kept cells best reproduce the masks (alpha >= mask_alpha).
@@ -245,7 +241,7 @@ def choose_threshold(baked: BakedDensity, alpha: torch.Tensor, c2w: torch.Tensor
                            views=int(alpha.shape[0]), resolution=int(w), mask_alpha=mask_alpha)
 
 
-def held_out_iou(baked: BakedDensity, threshold: float, alpha: torch.Tensor, c2w: torch.Tensor, focal: float,
+def held_out_iou(baked: BakedDensity, threshold: float, alpha: torch.Tensor, c2w: torch.Tensor, focal: Camera,
                  mask_alpha: float = 0.5) -> float:
     """Pooled silhouette IoU of the kept cells on other views (e.g. the test split): a check, not a choice."""
     _, h, w = alpha.shape

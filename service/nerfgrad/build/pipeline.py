@@ -207,21 +207,31 @@ def stage_threshold(baked: BakedDensity, data: str | None, fixed: float | None, 
                     work: Path) -> dict:
     if fixed is not None:
         th = {"chosen": float(fixed), "rule": "given on the command line (--threshold)", "kept": int((baked.sigma >= fixed).sum())}
-    else:
-        from nerfgrad.build.nerf.data import load_split
+    else:  # any layout read_dataset takes, each view through its own intrinsics; bad data: one line, exit 2
+        from nerfgrad.build.nerf.datasets import exit_on_dataset_error, read_dataset
+        from nerfgrad.build.nerf.frames import DatasetError, DatasetNotFound
 
-        if data is None or not (Path(data) / "transforms_train.json").is_file():
-            raise SystemExit(f"{data or 'no --data given'}: no NeRF-synthetic data set here to choose the density "
-                             f"threshold from the training masks; pass --data DIR (or set {DATA_ENV}), or "
-                             f"--threshold SIGMA to fix it. Download {DATASET_SOURCE}")
-        root = Path(data)
-        tr = load_split(root, "train", cfg.iou_resolution)
-        sel = np.linspace(0, len(tr.names) - 1, min(cfg.iou_views, len(tr.names))).round().astype(int)
-        choice: ThresholdChoice = choose_threshold(baked, tr.alpha[sel], tr.c2w[sel], tr.focal)
-        if cfg.held_out_views and (root / "transforms_test.json").is_file():
-            te = load_split(root, "test", cfg.iou_resolution, limit=cfg.held_out_views)
-            choice.held_out = {"split": "test", "views": len(te.names),
-                               "iou": held_out_iou(baked, choice.chosen, te.alpha, te.c2w, te.focal, choice.mask_alpha)}
+        with exit_on_dataset_error("nerfgrad bake"):
+            if data is None:
+                raise DatasetNotFound(f"no --data given: the density threshold is chosen from the training masks; pass "
+                                      f"--data DIR (or set {DATA_ENV}), or --threshold SIGMA to fix it. For the "
+                                      f"NeRF-synthetic scenes download {DATASET_SOURCE}")
+            tr = read_dataset(data, cfg.iou_resolution, ("train",)).train
+            if tr.alpha is None:
+                raise DatasetError(f"{data}: the training images have no alpha, so there are no masks to choose the "
+                                   "density threshold from; pass --threshold SIGMA (NeRF density units) to fix it")
+            sel = np.linspace(0, len(tr.names) - 1, min(cfg.iou_views, len(tr.names))).round().astype(int)
+            choice: ThresholdChoice = choose_threshold(baked, tr.alpha[sel], tr.c2w[sel], tr.intrinsics[sel])
+            te = None
+            if cfg.held_out_views:
+                try:
+                    te = read_dataset(data, cfg.iou_resolution, ("test",), limit=cfg.held_out_views).test
+                except DatasetNotFound:  # a NeRF-synthetic folder without transforms_test.json: no held-out check
+                    pass
+            if te is not None and te.alpha is not None:
+                choice.held_out = {"split": "test", "views": len(te.names),
+                                   "iou": held_out_iou(baked, choice.chosen, te.alpha, te.c2w, te.intrinsics,
+                                                       choice.mask_alpha)}
         th = choice.to_dict()
     (work / THRESHOLD_FILE).write_text(json.dumps(th, indent=2) + "\n")
     log(f"density threshold {th['chosen']:g} ({th['rule']}); {th['kept']} cells kept"

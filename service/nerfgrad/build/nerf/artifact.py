@@ -8,6 +8,7 @@ Only safetensors and JSON, so the server never unpickles anything. nerf-pytorch 
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 from typing import Any
 
@@ -32,6 +33,25 @@ def unpack_grid(packed: torch.Tensor, res: int, lo: list[float], hi: list[float]
     return OccupancyGrid(torch.from_numpy(bits), torch.tensor(lo, dtype=torch.float32), torch.tensor(hi, dtype=torch.float32))
 
 
+def render_to_dict(render: RenderConfig) -> dict[str, Any]:
+    """``nerf.json``'s ``render`` field. An infinite far plane (the box alone bounds the ray) is
+    written as null, since JSON has no infinity; ``white_background`` stays for readers that
+    predate ``background``."""
+    return {"near": render.near, "far": None if math.isinf(render.far) else render.far, "samples": render.samples,
+            "background": render.background, "white_background": render.background == 1.0}
+
+
+def render_from_dict(r: dict[str, Any], where: str) -> RenderConfig:
+    """The inverse of :func:`render_to_dict`; artifacts without ``background`` (e.g. the shipped
+    Lego NeRF) have ``white_background``: true is white (1.0), false none (0.0)."""
+    try:
+        far = math.inf if r["far"] is None else float(r["far"])
+        bg = float(r["background"]) if "background" in r else (1.0 if r["white_background"] else 0.0)
+        return RenderConfig(near=float(r["near"]), far=far, samples=int(r["samples"]), background=bg)
+    except (KeyError, TypeError, ValueError) as e:
+        raise ValueError(f"{where}: expected near, far, samples and background (or white_background): {e!r}") from None
+
+
 def save_nerf(out_dir: str | Path, model: NeRF, grid: OccupancyGrid, render: RenderConfig,
               extra: dict[str, Any] | None = None) -> Path:
     out = Path(out_dir)
@@ -42,8 +62,7 @@ def save_nerf(out_dir: str | Path, model: NeRF, grid: OccupancyGrid, render: Ren
     meta = {
         "format_version": FORMAT_VERSION,
         "model": model.config.to_dict(),
-        "render": {"near": render.near, "far": render.far, "samples": render.samples,
-                   "white_background": render.white_background},
+        "render": render_to_dict(render),
         "grid": {"res": grid.res, "lo": grid.lo.tolist(), "hi": grid.hi.tolist()},
         **(extra or {}),
     }
@@ -73,9 +92,8 @@ def load_nerf(nerf_dir: str | Path) -> tuple[NeRF, OccupancyGrid, RenderConfig, 
         raise ValueError(f"{w_path}: weights do not match {meta_path} field 'model' "
                          f"(missing {missing[:4]}, unexpected {unexpected[:4]})")
     g = meta["grid"]
-    grid = unpack_grid(packed, g["res"], g["lo"], g["hi"]) if packed is not None else OccupancyGrid.full(g["lo"][0], g["hi"][0])
-    r = meta["render"]
-    render = RenderConfig(near=r["near"], far=r["far"], samples=r["samples"], white_background=r["white_background"])
+    grid = unpack_grid(packed, g["res"], g["lo"], g["hi"]) if packed is not None else OccupancyGrid.full(g["lo"], g["hi"])
+    render = render_from_dict(meta["render"], f"{meta_path}: render")
     model.eval()
     return model, grid, render, meta
 

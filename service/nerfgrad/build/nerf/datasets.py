@@ -29,6 +29,7 @@ Every problem with the data is a :class:`DatasetError` whose message names the f
 
 from __future__ import annotations
 
+import math
 import sys
 from contextlib import contextmanager
 from dataclasses import dataclass, replace
@@ -89,6 +90,8 @@ class Dataset:
     aabb_scale: float | None = None  # Instant-NGP's background extent, in units of its unit cube
     applied_transform: np.ndarray | None = None  # nerfstudio's 3x4 COLMAP -> these poses; already in the poses
     notes: tuple[str, ...] = ()
+    near_far: tuple[float, float] = (0.0, math.inf)  # world units from the camera; see :func:`near_far`
+    near_far_rule: str = ""
 
     def __getitem__(self, split: str) -> Views:
         if split not in self.splits:
@@ -106,13 +109,13 @@ class Dataset:
     @property
     def has_alpha(self) -> bool:
         """Every image read has a (not fully opaque) alpha channel: masks for a visual hull, and a
-        known background (white). Without it the trainer has no hull and should randomise the background."""
+        known background (white). Without it the trainer has no hull and randomises the background."""
         return all(v.alpha is not None for v in self.splits.values())
 
     @property
     def background(self) -> str:
-        """How the background is handled, in a sentence for the report."""
-        return _background(self.has_alpha)
+        """How the trainer handles the background by default (``--background auto``), in a sentence for the report."""
+        return background_plan(self.has_alpha).text
 
     def summary(self) -> dict:
         """What a report or scene.json records about the data."""
@@ -121,14 +124,80 @@ class Dataset:
                 "split_rule": self.split_rule, "has_alpha": self.has_alpha, "background": self.background,
                 "camera_model": self.camera_model, "undistorted": self.undistorted, "box": self.box.to_dict(),
                 "aabb_scale": self.aabb_scale,
+                "near_far": [self.near_far[0], None if math.isinf(self.near_far[1]) else self.near_far[1]],
+                "near_far_rule": self.near_far_rule,
                 "applied_transform": None if self.applied_transform is None else self.applied_transform.tolist(),
                 "notes": list(self.notes)}
 
 
-def _background(has_alpha: bool) -> str:
+#: ``nerfgrad nerf train --background``: auto is white where the images have alpha, random where not.
+BACKGROUND_MODES = ("auto", "white", "random")
+#: The grey level a NeRF trained on random backgrounds is rendered and evaluated on, where the
+#: test images have no alpha: the mean of the uniform random colours it was trained against.
+RANDOM_MEAN = 0.5
+
+
+@dataclass(frozen=True)
+class BackgroundPlan:
+    """How the background is handled: in training (``mode``) and in every deterministic render
+    (``render``, a grey level: what the evaluation compares and the artifact records)."""
+
+    mode: str  # "white": every training ray is composited on white; "random": on its own uniform random colour
+    render: float
+    text: str  # the sentence the report and the artifact's provenance carry
+
+
+def background_plan(has_alpha: bool, mode: str = "auto") -> BackgroundPlan:
+    """The background handling for data with or without alpha.
+
+    Why these: with alpha, the target is known on any background, so white (NeRF-synthetic's
+    convention, the shipped Lego NeRF's) is kept by default and the visual hull carves empty
+    space; ``random`` re-composites each target on the ray's own random colour (Instant-NGP's way
+    with RGBA), which leaves transparency as the only way to match the background. Without alpha
+    the target pixel *is* the captured background, so it is part of the scene: composited on a
+    random colour per ray the render can match a pixel only with opaque matter, never by letting
+    a fixed backdrop colour show through (white would let white-ish walls be learnt as empty
+    space). Such a NeRF is rendered on mid grey, the mean of the colours it was trained against.
+    """
+    if mode not in BACKGROUND_MODES:
+        raise ValueError(f"background {mode!r}: expected one of {', '.join(BACKGROUND_MODES)}")
+    if mode == "auto":
+        mode = "white" if has_alpha else "random"
+    if has_alpha and mode == "white":
+        return BackgroundPlan(mode, 1.0, "alpha in every image: composited on white for training and evaluation "
+                                         "(the NeRF-synthetic convention); the masks seed the visual hull")
     if has_alpha:
-        return "alpha in every image: composited on white, masks available for the visual hull"
-    return "no alpha: the images keep their own background; train with random background colours and no visual hull"
+        return BackgroundPlan(mode, 1.0, "alpha in every image: each training ray composited on its own random "
+                                         "background colour, so empty space must be transparent; evaluated on white; "
+                                         "the masks seed the visual hull")
+    if mode == "white":
+        return BackgroundPlan(mode, 1.0, "no alpha: the images keep their captured background; rendered on white, so "
+                                         "white-ish background may be learnt as empty space (right only for a white "
+                                         "backdrop); no visual hull")
+    return BackgroundPlan(mode, RANDOM_MEAN,
+                          "no alpha: the images keep their captured background, which the NeRF must explain as matter "
+                          "inside the scene box; each training ray is composited on a random background colour, so only "
+                          f"opaque matter matches a pixel; rendered and evaluated on grey {RANDOM_MEAN:g}; no visual hull")
+
+
+#: The NeRF paper's near and far planes for the NeRF-synthetic scenes, world units from the camera.
+NERF_SYNTHETIC_NEAR_FAR = (2.0, 6.0)
+
+
+def near_far(layout: str, box: SceneBox, c2w: np.ndarray) -> tuple[tuple[float, float], str]:
+    """Where along a ray the renderer samples, beyond cutting the ray to the scene box.
+
+    NeRF-synthetic keeps the NeRF paper's 2 to 6 (so the shipped Lego NeRF renders as it was
+    trained; on its cameras, 4.03 from the origin, the planes cut only the box's corners) where
+    they cut nothing of the box's inscribed ball from any camera; everything else takes the box
+    alone: from the camera (near 0) to where the ray leaves the box (far infinite)."""
+    centre, r_in = np.asarray(box.centre), 0.5 * min(box.size)
+    dist = np.linalg.norm(c2w[:, :3, 3] - centre, axis=1)
+    near, far = NERF_SYNTHETIC_NEAR_FAR
+    if layout == "nerf-synthetic" and bool(((dist - r_in >= near) & (dist + r_in <= far)).all()):
+        return (near, far), (f"the NeRF paper's near/far for NeRF-synthetic, {near:g} to {far:g} world units from "
+                             "the camera, within the scene box")
+    return (0.0, math.inf), "the ray's segment inside the scene box, from the camera on (near 0, no far plane)"
 
 
 # --- pixels -------------------------------------------------------------------------------------
@@ -448,10 +517,12 @@ def read_dataset(root: str | Path, resolution: int, splits: Sequence[str] = ("tr
         views[s], split_notes = _load_views(lay.chosen[s][:limit] if limit else lay.chosen[s], resolution, s)
         notes += split_notes
     if not all(v.alpha is not None for v in views.values()):
-        notes.append(_background(False))
+        notes.append(background_plan(False).text)
+    nf, nf_rule = near_far(lay.layout, scene_box, _cameras(lay.frames)[0])
     return Dataset(root=root, layout=lay.layout, flavour=lay.flavour, resolution=resolution, splits=views,
                    box=scene_box, split_rule=lay.rule, camera_model=lay.model, undistorted=undistorted,
-                   aabb_scale=aabb_scale, applied_transform=applied, notes=tuple(notes))
+                   aabb_scale=aabb_scale, applied_transform=applied, notes=tuple(notes), near_far=nf,
+                   near_far_rule=nf_rule)
 
 
 def load_split(root: str | Path, split: str, resolution: int, limit: int | None = None) -> Views:

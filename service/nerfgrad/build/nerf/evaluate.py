@@ -1,7 +1,9 @@
 """`nerfgrad nerf eval`: PSNR on the held-out test views and a picture of renders beside ground truth.
 
-PSNR is computed per view and averaged (the usual NeRF-synthetic convention), on images
-composited on white at the resolution the NeRF was trained at.
+PSNR is computed per view and averaged (the usual NeRF-synthetic convention), at the resolution
+the NeRF was trained at, each view rendered through its own intrinsics (fx, fy, cx, cy). Images
+with alpha are compared composited on white, as the NeRF renders them; images without alpha as
+captured, against renders on the grey level the artifact records (``render.background``).
 """
 
 from __future__ import annotations
@@ -19,7 +21,8 @@ from tqdm import tqdm
 from nerfgrad.build.nerf.artifact import load_nerf
 from nerfgrad.build.nerf.data import DATASET_SOURCE, check_dataset, data_setting, load_split
 from nerfgrad.build.nerf.datasets import exit_on_dataset_error
-from nerfgrad.build.nerf.render import render_image
+from nerfgrad.build.nerf.render import ray_segment, render_image
+from nerfgrad.build.nerf.views import pinhole_rays
 from nerfgrad.settings import Table, check, setting
 
 
@@ -35,12 +38,18 @@ def evaluate(nerf_dir: str | Path, data: str | Path, views: int, resolution: int
     res = resolution or int(meta.get("training", {}).get("config", {}).get("resolution", 100))
     test = load_split(data, "test", res, limit=views)
     h, w = test.hw
-    scores, renders = [], []
+    scores, renders, covered = [], [], 0
     for i in tqdm(range(len(test.names)), desc="render test views", ncols=100):
-        img = render_image(model, grid, test.c2w[i], h, w, test.focal, rcfg)
+        img = render_image(model, grid, test.c2w[i], h, w, test.intrinsics[i], rcfg)
         scores.append(psnr(img, test.rgb[i]))
         renders.append(img)
-    result = {"psnr_db": float(np.mean(scores)), "per_view_db": scores, "views": len(scores), "resolution": res}
+        o, d = pinhole_rays(test.c2w[i], h, w, *(float(v) for v in test.intrinsics[i]))
+        tn, tf = ray_segment(grid, o.reshape(-1, 3), d.reshape(-1, 3), rcfg)
+        covered += int((tf > tn).sum())
+    # pixels whose ray misses the box render the background and are never learnt: with alpha they are
+    # background in the data too; without alpha they are the capture's surroundings, outside the scene box
+    result = {"psnr_db": float(np.mean(scores)), "per_view_db": scores, "views": len(scores), "resolution": res,
+              "box_coverage": covered / (len(scores) * h * w), "background": rcfg.background}
     if strip:
         save_strip(strip, renders[:8], [test.rgb[i] for i in range(min(8, len(renders)))], scores[:8])
         result["strip"] = str(strip)
@@ -73,7 +82,7 @@ class NerfEvalConfig:
     """What ``nerfgrad nerf eval`` measures and where it writes; each field is a flag."""
 
     data: str = data_setting()
-    views: int = setting(200, min=1, help="evaluate the first N of the test views (the data set has 200)")
+    views: int = setting(200, min=1, help="evaluate the first N of the test views (NeRF-synthetic has 200)")
     resolution: int | None = setting(None, min=1, unit="px", default_text="the NeRF's training resolution",
                                      help="render and compare at this many pixels square")
     out: Path | None = setting(None, metavar="DIR", default_text="reports/<scene>/nerf-eval",

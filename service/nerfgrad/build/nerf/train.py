@@ -1,6 +1,12 @@
 """CPU NeRF trainer: random ray batches over all training views, Adam with exponential decay,
 resumable checkpoints that carry their config.
 
+It takes whatever :func:`~nerfgrad.build.nerf.datasets.read_dataset` returns: per-frame
+intrinsics (rays and the visual hull use each view's fx, fy, cx, cy), the data's scene box (the
+occupancy grid and every ray's segment; ``--box`` overrides it), its near/far rule
+(``Dataset.near_far``), and alpha or none (``--background``: white where there is alpha, random
+colours per ray where there is not; :func:`~nerfgrad.build.nerf.datasets.background_plan` says why).
+
 The trainer's own checkpoint (``ckpt.pt``) is a torch pickle that only this trainer reads; what
 is shipped is exported with :func:`nerfgrad.build.nerf.artifact.save_nerf` (safetensors + JSON).
 """
@@ -18,8 +24,15 @@ from tqdm import tqdm
 
 from nerfgrad.build.nerf.artifact import save_nerf
 from nerfgrad.build.nerf.data import DATASET_SOURCE, check_dataset, data_setting
-from nerfgrad.build.nerf.datasets import exit_on_dataset_error, read_dataset
-from nerfgrad.build.nerf.render import OccupancyGrid, RenderConfig, render_rays, visual_hull
+from nerfgrad.build.nerf.datasets import (
+    BACKGROUND_MODES,
+    BackgroundPlan,
+    Dataset,
+    background_plan,
+    exit_on_dataset_error,
+    read_dataset,
+)
+from nerfgrad.build.nerf.render import OccupancyGrid, RenderConfig, ray_segment, render_rays, visual_hull
 from nerfgrad.model.nerf import NeRF, NerfConfig
 from nerfgrad.settings import Table, setting
 
@@ -41,8 +54,12 @@ class TrainConfig:
     depth: int = setting(8, help="layers of the NeRF trunk (the position MLP)")
     samples: int = setting(128, help="stratified samples per ray over its segment inside the grid box")
     grid_res: int = setting(128, unit="cells", help="occupancy grid resolution per axis")
-    box: float = setting(1.5, unit="world units",
-                         help="the grid and sampling box is [-box, box]^3; the cameras look at it")
+    box: str | None = setting(None, metavar="H|x0,y0,z0,x1,y1,z1", default_text="the data's scene box",
+                              help="the grid and sampling box, world units: H for [-H, H]^3, or its low and high "
+                                   "corners; it must be in the cameras' view")
+    background: str = setting("auto", choices=BACKGROUND_MODES,
+                              help="what a training ray is composited on: auto is white where the images have "
+                                   "alpha and a random colour per ray where they have none")
     grid_update_every: int = setting(500, unit="steps",
                                      help="refine the grid from the network's own density this often "
                                           "(after the first update step)")
@@ -58,14 +75,11 @@ class TrainConfig:
 
 
 def _hitting_rays(grid: OccupancyGrid, o: torch.Tensor, d: torch.Tensor, cfg: RenderConfig, chunk: int = 32768) -> torch.Tensor:
-    """Indices of rays that cross at least one occupied cell; the rest always render white."""
-    from nerfgrad.build.nerf.render import ray_box
-
+    """Indices of rays that cross at least one occupied cell; the rest always render the background."""
     keep = []
     for i in range(0, o.shape[0], chunk):
         oo, dd = o[i:i + chunk], d[i:i + chunk]
-        tn, tf = ray_box(oo, dd, grid.lo, grid.hi)
-        tn, tf = tn.clamp(min=cfg.near), tf.clamp(max=cfg.far)
+        tn, tf = ray_segment(grid, oo, dd, cfg)
         u = (torch.arange(cfg.samples * 2, dtype=torch.float32) + 0.5) / (cfg.samples * 2)
         x = oo[:, None] + dd[:, None] * (tn[:, None] + (tf - tn)[:, None] * u)[..., None]
         keep.append((grid.lookup(x).any(-1) & (tf > tn)).nonzero().squeeze(-1) + i)
@@ -95,28 +109,47 @@ def refine_grid(model: NeRF, hull: OccupancyGrid, sigma_min: float, gen: torch.G
     return grown
 
 
+def data_provenance(ds: Dataset, plan: BackgroundPlan) -> dict:
+    """What the exported NeRF records about its data: the dataset's own summary (format, box,
+    has_alpha, split, camera model, resolution, near/far), its name, and how the background was
+    handled in training (which ``--background`` may have changed from the dataset's default)."""
+    summary = ds.summary()
+    prov = {"name": (ds.root.parent if ds.root.is_file() else ds.root).name, "format": summary.pop("flavour"),
+            **{k: v for k, v in summary.items() if k != "root"},
+            "background": plan.text, "background_mode": plan.mode}
+    if ds.layout == "nerf-synthetic" and prov["name"] == "lego":
+        prov["credit"] = "NeRF-synthetic lego (Mildenhall et al. 2020); the Lego model by Heinzelnisse, CC-BY-NC"
+    return prov
+
+
 def train(cfg: TrainConfig, export_dir: str | None = None) -> dict:
     torch.set_num_threads(cfg.threads)
-    # first, so that bad data leaves no run dir behind; the box is the trainer's --box cube, checked against the cameras
-    views = read_dataset(cfg.data, cfg.resolution, ("train",), box=cfg.box).train
+    # first, so that bad data leaves no run dir behind; the box is the data's (or --box), checked against the cameras
+    ds = read_dataset(cfg.data, cfg.resolution, ("train",), box=cfg.box)
+    views = ds.train
+    plan = background_plan(views.alpha is not None, cfg.background)
     run = Path(cfg.run_dir)
     run.mkdir(parents=True, exist_ok=True)
     ckpt_path = run / "ckpt.pt"
     torch.manual_seed(cfg.seed)
     h, w = views.hw
-    rcfg = RenderConfig(samples=cfg.samples)
-    if views.alpha is not None and views.shared_pinhole:
-        hull = visual_hull(views.alpha, views.c2w, views.focal, res=cfg.grid_res, lo=-cfg.box, hi=cfg.box)
-    else:  # no masks, or per-frame intrinsics the hull does not take: the whole box is live until refined
-        hull = OccupancyGrid.full(-cfg.box, cfg.box, res=cfg.grid_res)
-        print(f"[nerf] no visual hull ({'no alpha in the images' if views.alpha is None else 'not one centred pinhole camera'}): "
-              "the occupancy grid starts full", flush=True)
+    lo, hi = ds.box.lo, ds.box.hi
+    rcfg = RenderConfig(near=ds.near_far[0], far=ds.near_far[1], samples=cfg.samples, background=plan.render)
+    if views.alpha is not None:  # each view's own intrinsics: an off-centre principal point carves where its rays go
+        hull = visual_hull(views.alpha, views.c2w, views.intrinsics, res=cfg.grid_res, lo=lo, hi=hi)
+    else:  # no masks: the whole box is live until refined from the network's density
+        hull = OccupancyGrid.full(lo, hi, res=cfg.grid_res)
+        print("[nerf] no visual hull (no alpha in the images): the occupancy grid starts full", flush=True)
     grid = hull
     o, d = views.rays()
     o, d, target = o.reshape(-1, 3), d.reshape(-1, 3), views.rgb.reshape(-1, 3)
+    # random backgrounds on RGBA data re-composite the target: rgb_white + (1 - alpha) (bg - 1) is the image on bg
+    clear = None if views.alpha is None or plan.mode != "random" else (1.0 - views.alpha.reshape(-1, 1))
     hit = _hitting_rays(grid, o, d, rcfg)
-    print(f"[nerf] {len(views.names)} views at {w}x{h}; occupancy grid {grid.res}^3 keeps "
-          f"{grid.occupied.float().mean().item():.1%} of the box; {hit.numel()} of {o.shape[0]} rays cross it", flush=True)
+    print(f"[nerf] {len(views.names)} views at {w}x{h}; box {list(lo)} .. {list(hi)} ({ds.box.source}); "
+          f"occupancy grid {grid.res}^3 keeps {grid.occupied.float().mean().item():.1%} of the box; "
+          f"{hit.numel()} of {o.shape[0]} rays cross it", flush=True)
+    print(f"[nerf] background: {plan.text}", flush=True)
 
     model = NeRF(NerfConfig(depth=cfg.depth, width=cfg.width))
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
@@ -151,8 +184,14 @@ def train(cfg: TrainConfig, export_dir: str | None = None) -> dict:
         for g_ in opt.param_groups:
             g_["lr"] = lr
         idx = hit[torch.randint(hit.numel(), (cfg.batch_rays,), generator=gen)]
-        out = render_rays(model, grid, o[idx], d[idx], rcfg, perturb=True)
-        loss = torch.mean((out["rgb"] - target[idx]) ** 2)
+        if plan.mode == "random":
+            bg = torch.rand(idx.numel(), 3, generator=gen)
+            out = render_rays(model, grid, o[idx], d[idx], rcfg, perturb=True, background=bg)
+            tgt = target[idx] if clear is None else target[idx] + clear[idx] * (bg - 1.0)
+        else:
+            out = render_rays(model, grid, o[idx], d[idx], rcfg, perturb=True)
+            tgt = target[idx]
+        loss = torch.mean((out["rgb"] - tgt) ** 2)
         opt.zero_grad(set_to_none=True)
         if loss.requires_grad:  # False only if no sampled point fell in an occupied cell
             loss.backward()
@@ -171,13 +210,16 @@ def train(cfg: TrainConfig, export_dir: str | None = None) -> dict:
     bar.close()
     summary = {"steps": step, "wall_s": round(elapsed, 1), "final_train_loss_ema": ema,
                "final_train_psnr_ema_db": -10 * math.log10(ema) if ema else None,
-               "hitting_rays": int(hit.numel()), "grid_fill": float(grid.occupied.float().mean())}
+               "hitting_rays": int(hit.numel()), "grid_fill": float(grid.occupied.float().mean()),
+               "background": {"mode": plan.mode, "render": plan.render, "handling": plan.text}}
     (run / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     if export_dir:
+        grid_from = "the visual hull of the masks" if views.alpha is not None else "the full box (no alpha)"
         save_nerf(export_dir, model.eval(), grid, rcfg,
                   extra={"training": {"config": asdict(cfg), "summary": summary},
-                         "provenance": {"data": "NeRF-synthetic lego (Heinzelnisse, CC-BY-NC)",
-                                        "method": "vanilla NeRF, visual-hull occupancy grid, CPU"}})
+                         "provenance": {"data": data_provenance(ds, plan),
+                                        "method": f"vanilla NeRF, occupancy grid from {grid_from} refined from "
+                                                  "the network's density, CPU"}})
     return summary
 
 

@@ -40,8 +40,9 @@ class Views:
 
     @property
     def focal(self) -> float:
-        """The one focal length in pixels, for code that takes a single centred pinhole (the visual
-        hull, ``render_image``); DatasetError where frames differ or the principal point is off-centre."""
+        """The one focal length in pixels, for code that takes a single centred pinhole (``camera_rays``;
+        the hull, the renderer and the bake take ``intrinsics``); DatasetError where frames differ or
+        the principal point is off-centre."""
         if not self.shared_pinhole:
             raise DatasetError("these views have per-frame, non-square or off-centre intrinsics (fx, fy, cx, cy); "
                                "read Views.intrinsics and Views.rays() instead of one focal length")
@@ -73,6 +74,41 @@ def pinhole_rays(c2w: torch.Tensor, h: int, w: int, fx: float | torch.Tensor, fy
     d = d / d.norm(dim=-1, keepdim=True)
     o = c2w[..., None, None, :3, 3].expand_as(d)
     return o, d
+
+
+#: A camera as the renderer, the visual hull and the bake take it: one focal length in pixels (a
+#: centred, square-pixel pinhole, NeRF-synthetic's camera) or fx, fy, cx, cy in pixels, one row
+#: per view ((N, 4), e.g. ``Views.intrinsics``) or a single row ((4,)).
+Camera = float | torch.Tensor
+
+
+def intrinsics_of(camera: Camera, n: int, h: int, w: int) -> torch.Tensor:
+    """(n, 4) float64 fx, fy, cx, cy per view from a :data:`Camera`; a focal length f becomes
+    [f, f, w/2, h/2] in every row, the centred pinhole of ``camera_rays``."""
+    if not isinstance(camera, torch.Tensor):
+        return torch.tensor([[float(camera), float(camera), 0.5 * w, 0.5 * h]], dtype=torch.float64).expand(n, 4)
+    k = camera.to(torch.float64).reshape(-1, 4)
+    if k.shape[0] == 1:
+        return k.expand(n, 4)
+    if k.shape[0] != n:
+        raise ValueError(f"intrinsics for {k.shape[0]} views, but there are {n}")
+    return k
+
+
+def project(points: torch.Tensor, c2w: torch.Tensor, k: torch.Tensor, h: int, w: int) -> torch.Tensor:
+    """Flat pixel index (N,) of world points in one pinhole view, -1 where a point is behind the
+    camera or off-frame; ``k`` is that view's fx, fy, cx, cy in pixels (pixel centres at +0.5, the
+    convention of :func:`pinhole_rays`), ``c2w`` its (4, 4) OpenGL camera-to-world pose."""
+    fx, fy, cx, cy = (float(v) for v in k)
+    w2c = torch.linalg.inv(c2w)
+    pc = points @ w2c[:3, :3].T + w2c[:3, 3]
+    z = -pc[:, 2]
+    zs = torch.where(z > 1e-6, z, torch.ones_like(z))
+    px = fx * pc[:, 0] / zs + cx
+    py = -fy * pc[:, 1] / zs + cy
+    ix, iy = px.floor().long(), py.floor().long()
+    ok = (z > 1e-6) & (ix >= 0) & (ix < w) & (iy >= 0) & (iy < h)
+    return torch.where(ok, iy * w + ix, torch.full_like(ix, -1))
 
 
 def camera_rays(c2w: torch.Tensor, h: int, w: int, focal: float) -> tuple[torch.Tensor, torch.Tensor]:
