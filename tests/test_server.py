@@ -106,7 +106,10 @@ def test_freeze_heap_takes_start_up_out_of_full_collections() -> None:
         after = cycle()
         assert after() is not None
         gc.collect()
-        assert after() is None and gc.get_freeze_count() == frozen  # later garbage: collected as usual
+        assert after() is None  # later garbage: collected as usual
+        # ...and a collection leaves the frozen heap frozen. The count may fall a little: a frozen
+        # object whose last reference another thread of the process drops is freed by refcounting.
+        assert frozen - 1_000 < gc.get_freeze_count() <= frozen
     finally:
         gc.unfreeze()
     assert gc.get_freeze_count() == 0
