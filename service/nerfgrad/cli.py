@@ -23,6 +23,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "nerf eval": ("nerfgrad.build.nerf.evaluate:main_eval", "PSNR of a scene's NeRF on the test views, with a picture"),
     "nerf import": ("nerfgrad.build.nerf.evaluate:main_import", "convert a nerf-pytorch .tar checkpoint to safetensors"),
     "demo-scene": ("nerfgrad.build.demo:main_demo_scene", "write a small synthetic scene to try the server with"),
+    "build": ("nerfgrad.build.build:main_build", "images to a served scene in one command: NeRF, bake, head, report"),
     "bake": ("nerfgrad.build.pipeline:main_bake", "turn a NeRF into a served scene: bake, heads, evaluation, report"),
     "report": ("nerfgrad.build.pipeline:main_report", "regenerate reports/<scene>.md from the bake's work dir"),
     "eval-planning": ("nerfgrad.evaluation.planning:main_eval_planning",

@@ -99,6 +99,7 @@ class PipelineConfig:
     sigma_sweep: tuple[float, ...] = (0.0, 0.03, 0.06, 0.12, 0.24)
     control: bool = True  # also train a head on a *random* (untrained) trunk: what does the NeRF contribute?
     paper_heads: bool = True  # also train the served head and the baseline on the paper's trunk (sigma 0), to compare
+    mse_baseline: bool = True  # also train the MSE-regression baseline (a research extra: `nerfgrad build` skips it)
     baseline_pool: int = 1_000_000  # ESDF samples the MSE baseline draws its batches from
     iou_resolution: int = 100  # masks are compared at this many pixels square
     iou_views: int = 100  # training views used to choose the threshold
@@ -449,9 +450,13 @@ def choose_method(served: GeometryNet, cal: LogitCalibration, probe: ValidationP
 # --- the command ------------------------------------------------------------------------------
 
 def run_bake(name: str, nerf_dir: Path, out: Path, work: Path, cfg: PipelineConfig, data: str | None,
-             threshold: float | None, reuse: bool, argv: list[str], report_dir: Path | None) -> dict:
+             threshold: float | None, reuse: bool, argv: list[str], report_dir: Path | None,
+             on_stage: Callable[[str], None] | None = None) -> dict:
+    """``on_stage(name)`` is called as each stage begins ("bake", "ground truth", "head", "calibration",
+    "evaluation", "scene.json"): `nerfgrad build` times and announces them; `nerfgrad bake` passes none."""
     from nerfgrad.scene import DistanceSettings, write_scene
 
+    stage = on_stage or (lambda _name: None)
     t_all = time.time()
     load_start = round(os.getloadavg()[0], 2)
     timings: dict[str, float] = {}
@@ -461,6 +466,7 @@ def run_bake(name: str, nerf_dir: Path, out: Path, work: Path, cfg: PipelineConf
         raise SystemExit(f"--out {out}: the scene directory's name must be the scene name {name!r}")
 
     t = time.time()
+    stage("bake")
     model, grid, _, nerf_meta = load_nerf(nerf_dir)
     nerf_sha = sha256(nerf_dir / NERF_WEIGHTS)
     norm = Normalisation(centre=(0.0, 0.0, 0.0), scale=0.5 * (cfg.bake.hi - cfg.bake.lo))
@@ -471,6 +477,7 @@ def run_bake(name: str, nerf_dir: Path, out: Path, work: Path, cfg: PipelineConf
         f"at density >= {baked.floor}; {timings['bake_s']} s")
 
     t = time.time()
+    stage("ground truth")
     th = stage_threshold(baked, data, threshold, cfg, work)
     truth = baked.truth(float(th["chosen"]))
     timings["threshold_and_truth_s"] = round(time.time() - t, 1)
@@ -481,6 +488,7 @@ def run_bake(name: str, nerf_dir: Path, out: Path, work: Path, cfg: PipelineConf
     rr = RadiusRange.of(norm, cfg.served)
 
     t = time.time()
+    stage("head")
     workers = cfg.parallel_heads
     probe = ValidationProbe.draw(truth, norm, cfg, curve_set)
     if cfg.sigma is None:
@@ -515,12 +523,14 @@ def run_bake(name: str, nerf_dir: Path, out: Path, work: Path, cfg: PipelineConf
     served_cfg = replace(cfg.served, k=k, encoding_sigma=sigma)
     pk = cfg.served.k  # the paper's configuration: its depth (2) on its own trunk (sigma 0)
     curve = lambda e, n: {"val_acc": accuracy_on(n, curve_set)}  # noqa: E731
-    final = [HeadJob(f"served head k={k} sigma={sigma:g}", model, served_cfg, curve),
-             HeadJob("baseline (MSE regression)", model, cfg.baseline(sigma, k))]
+    named = {"served": HeadJob(f"served head k={k} sigma={sigma:g}", model, served_cfg, curve)}
+    if cfg.mse_baseline:
+        named["baseline"] = HeadJob("baseline (MSE regression)", model, cfg.baseline(sigma, k))
     if cfg.paper_heads and (sigma != 0.0 or k != pk):
-        final += [HeadJob(f"paper head k={pk} sigma=0", model, replace(cfg.served, encoding_sigma=0.0), curve),
-                  HeadJob(f"paper baseline (MSE, k={pk}, sigma=0)", model, cfg.baseline(0.0, pk))]
-    trained = dict(zip(("served", "baseline", "paper", "paper_baseline"), train_many(final, truth, norm, workers)))
+        named["paper"] = HeadJob(f"paper head k={pk} sigma=0", model, replace(cfg.served, encoding_sigma=0.0), curve)
+        if cfg.mse_baseline:
+            named["paper_baseline"] = HeadJob(f"paper baseline (MSE, k={pk}, sigma=0)", model, cfg.baseline(0.0, pk))
+    trained = dict(zip(named, train_many(list(named.values()), truth, norm, workers)))
     nets = {k: v[0] for k, v in trained.items()}
     summaries = {k: v[1] for k, v in trained.items()}
     served, s_sum = trained["served"]
@@ -533,6 +543,7 @@ def run_bake(name: str, nerf_dir: Path, out: Path, work: Path, cfg: PipelineConf
         + (f"; paper head (sigma 0): {paper_acc:.4f}" if paper_acc is not None else ""))
 
     t = time.time()
+    stage("calibration")
     torch.set_num_threads(cfg.threads)  # evaluation batches are large: both cores help again
     radii = [norm.scale * r for r in cfg.logit_radii_normalised]
     cals, cal_tables = {}, {}
@@ -543,6 +554,7 @@ def run_bake(name: str, nerf_dir: Path, out: Path, work: Path, cfg: PipelineConf
     log(f"logit calibration: radius {cal.radius:.4f}, d = {cal.scale:.5f} * (-logit) + {cal.offset:.5f}")
     if cal.scale <= 0:
         raise SystemExit(f"logit calibration has a non-positive scale {cal.scale}: the head is not monotone in distance")
+    stage("evaluation")
     metrics_eval, arrays = evaluate_fields(nets, cals, truth, norm, rr, cfg)
     method, why = choose_method(served, cal, probe, rr, cfg.bisection_steps)
     timings["evaluate_s"] = round(time.time() - t, 1)
@@ -576,7 +588,7 @@ def run_bake(name: str, nerf_dir: Path, out: Path, work: Path, cfg: PipelineConf
                  "wall_s": baked.wall_s, "reused": bake_reused, "surface_voxels": int(len(truth.points))},
         "threshold": th, "studies": studies, "sigma": sigma_rec,
         "served_training": {k: v for k, v in s_sum.items() if k != "history"},
-        "baseline_training": {k: v for k, v in summaries["baseline"].items() if k != "history"},
+        "baseline_training": {k: v for k, v in summaries.get("baseline", {}).items() if k != "history"},
         "head_training": {key: {k: v for k, v in summ_.items() if k != "history"} for key, summ_ in summaries.items()},
         "calibration": {"chosen": cal.to_dict(), "sweep": cal_tables["served"],
                         "paper": ({"chosen": cals["paper"].to_dict(), "sweep": cal_tables["paper"]} if "paper" in cals else None)},
@@ -590,6 +602,7 @@ def run_bake(name: str, nerf_dir: Path, out: Path, work: Path, cfg: PipelineConf
         "git_commit": git_commit(),
     }
 
+    stage("scene.json")
     rmp_defaults = _rmp_defaults()
     provenance = {
         "command": "nerfgrad " + " ".join(argv), "git_commit": full["git_commit"],

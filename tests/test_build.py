@@ -1,0 +1,102 @@
+"""`nerfgrad build`: a tiny scene (a ball, 16 views at 32x32, rendered here) from images to a served
+scene at tiny settings, interrupted and resumed on the way; bad data that leaves the scenes dir
+as it was; and --budget-min turning a measured step time into NeRF steps."""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+
+import httpx
+import pytest
+from test_nerf import _snapshot, make_ball_dataset
+
+from nerfgrad.batching import BatchConfig
+from nerfgrad.build.build import LEDGER, PROBE_STEPS, main_build
+from nerfgrad.testing import LiveServer
+
+#: tiny settings: every stage runs, each in a second or two on one core
+TINY = ["--quick", "--steps", "30", "--resolution", "32", "--batch-rays", "256", "--width", "32", "--samples", "32",
+        "--grid-res", "32", "--eval-views", "4", "--bake-res", "48", "--head-epochs", "3", "--planning-pairs", "4",
+        "--threads", "1"]
+
+
+def _build(tmp: Path, *extra: str) -> int:
+    return main_build(["ball", "--data", str(tmp / "data"), "--out", str(tmp / "scenes"), "--report",
+                       str(tmp / "reports"), "--work", str(tmp / "work"), *TINY, *extra])
+
+
+@pytest.mark.slow
+@pytest.mark.e2e
+def test_build_interrupted_resumed_then_served_and_queried(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    t0 = time.time()
+    make_ball_dataset(tmp_path / "data", n_views=16, size=32)
+    old = tmp_path / "scenes" / "ball"
+    old.mkdir(parents=True)
+    (old / "old-scene.txt").write_text("an earlier build")  # replaced only when the new scene is complete
+    # an interruption after the NeRF: the scenes dir as it was, the ledger holds what finished
+    with pytest.raises(SystemExit) as e:
+        _build(tmp_path, "--stop-after", "nerf eval")
+    assert e.value.code == 0
+    assert sorted(p.name for p in old.iterdir()) == ["old-scene.txt"] and not (tmp_path / "reports").exists()
+    done = json.loads((tmp_path / "work" / LEDGER).read_text())["stages"]
+    assert list(done) == ["data", "budget", "nerf", "nerf eval"]
+    nerf_key = done["nerf"]["key"]
+    capsys.readouterr()
+
+    assert _build(tmp_path, "--resume") == 0
+    out = capsys.readouterr()
+    text = out.out + out.err
+    for s in ("data", "budget", "nerf", "nerf eval"):
+        assert f"stage {s}: done in an earlier run" in text
+    assert "stage bake ..." in text and "resumed: skipped data, budget, nerf, nerf eval (" in text
+    ledger = json.loads((tmp_path / "work" / LEDGER).read_text())["stages"]
+    assert ledger["nerf"]["key"] == nerf_key and "scene.json" in ledger and "report" in ledger
+    for word in ("time per stage", "test PSNR", "held-out accuracy", "distance MAE", "gradient cosine"):
+        assert word in out.out
+    report = (tmp_path / "reports" / "ball.md").read_text()
+    assert "test PSNR" in report and "| nerf |" in report
+    scenes = tmp_path / "scenes"
+    assert sorted(p.name for p in scenes.iterdir()) == ["ball"]  # no staging dir left behind
+    assert (old / "scene.json").is_file() and not (old / "old-scene.txt").exists()
+    assert time.time() - t0 < 90
+
+    with LiveServer(scenes, batch=BatchConfig(threads=1, max_wait_us=0)) as srv:
+        r = httpx.post(f"{srv.http_url}/scenes/ball/gradient", json={"points": [[0.0, 0.0, 0.9], [1.0, -0.5, 0.2]]},
+                       timeout=30)
+    assert r.status_code == 200, r.text
+    body = r.json()
+    nums = [v for g in body["gradient"] for v in g] + [v for k, vs in body.items() if k != "gradient"
+                                                        and isinstance(vs, list) for v in vs if isinstance(v, float)]
+    assert len(body["gradient"]) == 2 and all(math.isfinite(v) for v in nums)
+
+
+def test_bad_data_exits_2_naming_the_file_and_leaves_the_scenes_dir(tmp_path: Path,
+                                                                     capsys: pytest.CaptureFixture[str]) -> None:
+    data = tmp_path / "data"
+    data.mkdir()
+    (data / "transforms_train.json").write_text('{"camera_angle_x": 0.7, "frames": [')
+    scenes = tmp_path / "scenes"
+    (scenes / "ball").mkdir(parents=True)
+    (scenes / "ball" / "scene.json").write_text("{}")  # an existing scene of that name stays as it was
+    before = _snapshot(scenes)
+    with pytest.raises(SystemExit) as e:
+        _build(tmp_path)
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert "nerfgrad build: " in err and "transforms_train.json: not valid JSON" in err and "Traceback" not in err
+    assert _snapshot(scenes) == before and sorted(p.name for p in scenes.iterdir()) == ["ball"]
+    assert not (tmp_path / "work").exists() and not (tmp_path / "reports").exists()
+
+
+@pytest.mark.slow
+def test_budget_turns_a_measured_step_time_into_nerf_steps(tmp_path: Path) -> None:
+    make_ball_dataset(tmp_path / "data", n_views=16, size=32)
+    with pytest.raises(SystemExit):
+        _build(tmp_path, "--budget-min", "0.01", "--stop-after", "budget")
+    rec = json.loads((tmp_path / "work" / LEDGER).read_text())["stages"]["budget"]["result"]
+    # 60% of 0.6 s fits only a few steps at this per-step time, never fewer than the probe's, never more than --steps
+    assert PROBE_STEPS <= rec["steps"] <= 30 and rec["per_step_s"] > 0 and "fit 60% of 0.01 min" in rec["rule"]
+    assert not (tmp_path / "work" / "nerf-probe").exists()
