@@ -306,3 +306,71 @@ def test_sigterm_ends_every_plan_stream_unavailable(scenes_dir: Path) -> None:
     assert not wrong, wrong
     assert all("shutting down" in str(e) for e in streams), [str(e) for e in streams]  # the drain's own answer
     assert all(isinstance(e, (TransportError, OverloadedError)) for e in rest), [repr(e) for e in rest]
+
+
+# --- a client that vanishes without closing TCP ---------------------------------------------------
+
+class _BlackHole:
+    """A loopback TCP relay that, once frozen, stops forwarding either way but keeps both sockets
+    open: what a server sees of a client whose host lost power or whose network partitioned."""
+
+    def __init__(self, target_port: int) -> None:
+        self.target_port = target_port
+        self.frozen = threading.Event()
+        self.loop = asyncio.new_event_loop()
+        self._thread = threading.Thread(target=self.loop.run_forever, daemon=True, name="black-hole")
+
+    async def _pipe(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        while not self.frozen.is_set():
+            try:
+                data = await asyncio.wait_for(reader.read(65536), 0.05)
+            except asyncio.TimeoutError:
+                continue
+            if not data or self.frozen.is_set():
+                break
+            writer.write(data)
+            await writer.drain()
+        await asyncio.sleep(3600)  # frozen: hold the socket open, read and send nothing
+
+    async def _relay(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        up_r, up_w = await asyncio.open_connection("127.0.0.1", self.target_port)
+        await asyncio.gather(self._pipe(reader, up_w), self._pipe(up_r, writer), return_exceptions=True)
+
+    def start(self) -> int:
+        self._thread.start()
+        server = asyncio.run_coroutine_threadsafe(asyncio.start_server(self._relay, "127.0.0.1", 0), self.loop).result(10)
+        return server.sockets[0].getsockname()[1]
+
+    def close(self) -> None:
+        async def cancel_all() -> None:  # end the relays and wait for them, so none is left pending
+            tasks = [t for t in asyncio.all_tasks() if t is not asyncio.current_task()]
+            for t in tasks:
+                t.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)
+        asyncio.run_coroutine_threadsafe(cancel_all(), self.loop).result(5)
+        self.loop.call_soon_threadsafe(self.loop.stop)
+        self._thread.join(timeout=5)
+
+
+@pytest.mark.e2e
+@pytest.mark.slow
+def test_a_vanished_clients_plan_stream_ends_by_keepalive(scenes_dir: Path) -> None:
+    """A Plan stream whose client goes silent without closing TCP ends once the server's keepalive
+    ping goes unanswered (--grpc-keepalive-s 1, --grpc-keepalive-timeout-s 1 here), instead of
+    holding its state until gRPC's default 2-hour keepalive."""
+    with serve_process(scenes_dir, ["--threads", "1", "--grpc-keepalive-s", "1", "--grpc-keepalive-timeout-s", "1"],
+                       capture=True) as srv:
+        hole = _BlackHole(int(srv.grpc_target.rsplit(":", 1)[1]))
+        client = GrpcClient(f"127.0.0.1:{hole.start()}")
+        try:
+            stream = client.open_plan_stream(SCENE, GOAL, guide="none")
+            stream.step(START)  # answered through the relay: the stream is open on the server
+            assert _plan_streams_ended(srv.http_url) == 0
+            hole.frozen.set()
+            end = time.monotonic() + 30
+            while _plan_streams_ended(srv.http_url) < 1 and time.monotonic() < end:
+                time.sleep(0.2)
+            assert _plan_streams_ended(srv.http_url) == 1, srv.output()
+        finally:
+            hole.close()
+            client.close()

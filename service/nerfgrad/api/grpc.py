@@ -321,6 +321,11 @@ class GrpcConfig:
                                           help="HTTP/2 streams (calls in progress) per client connection")
     drain_grace_s: float = setting(5.0, min=0, unit="s",
                                    help="how long stop() lets in-flight calls finish before cancelling them")
+    keepalive_s: float = setting(60.0, min=0, max=86_400, unit="s",
+                                 help="ping a client connection after this long without traffic, so streams of a client "
+                                      "that vanished without closing TCP end (0: gRPC's default, 2 hours)")
+    keepalive_timeout_s: float = setting(20.0, min=0.001, max=3_600, unit="s",
+                                         help="close a connection whose ping is not acknowledged within this long")
 
     def __post_init__(self) -> None:
         check(self)
@@ -347,6 +352,11 @@ class GrpcServer:
                 ("grpc.max_receive_message_length", config.max_message_bytes),
                 ("grpc.max_concurrent_streams", config.max_concurrent_streams),
                 ("grpc.so_reuseport", 0)]
+        if config.keepalive_s > 0:  # a vanished peer's streams end (cancelled) instead of lingering for hours
+            opts += [("grpc.keepalive_time_ms", int(config.keepalive_s * 1000)),
+                     ("grpc.keepalive_timeout_ms", int(config.keepalive_timeout_s * 1000)),
+                     ("grpc.http2.ping_timeout_ms", int(config.keepalive_timeout_s * 1000)),
+                     ("grpc.http2.max_pings_without_data", 0)]  # an idle stream is still pinged
         self.server = grpc.aio.server(options=opts)
         pb_grpc.add_GeometryServicer_to_server(self.servicer, self.server)
         health_pb2_grpc.add_HealthServicer_to_server(self.health, self.server)
