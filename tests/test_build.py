@@ -18,7 +18,7 @@ from nerfgrad.build.build import LEDGER, PROBE_STEPS, main_build
 from nerfgrad.testing import LiveServer
 
 #: tiny settings: every stage runs, each in a second or two on one core
-TINY = ["--quick", "--steps", "30", "--resolution", "32", "--batch-rays", "256", "--width", "32", "--samples", "32",
+TINY = ["--quick", "--steps", "30", "--density-res", "24", "--feature-res", "8", "--resolution", "32", "--batch-rays", "256", "--width", "32", "--samples", "32",
         "--grid-res", "32", "--eval-views", "4", "--bake-res", "48", "--head-epochs", "3", "--planning-pairs", "4",
         "--threads", "1"]
 

@@ -368,7 +368,7 @@ def test_nerf_train_refuses_bad_data_in_one_line_with_exit_2(tmp_path: Path, cap
 def test_nerf_train_takes_a_nerfstudio_folder(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     nerfstudio_folder(tmp_path / "data", n=9, w=8, h=8, suffix=".jpg")
     main_train(["--data", str(tmp_path / "data"), "--run-dir", str(tmp_path / "run"), "--export", str(tmp_path / "nerf"),
-                "--resolution", "4", "--steps", "2", "--batch-rays", "64", "--width", "16", "--samples", "8",
+                "--resolution", "4", "--steps", "2", "--batch-rays", "64", "--density-res", "8", "--feature-res", "4", "--samples", "8",
                 "--grid-res", "8", "--checkpoint-every-s", "0", "--threads", "1"])
     out = capsys.readouterr().out
     assert "no visual hull (no alpha in the images)" in out and '"steps": 2' in out

@@ -173,7 +173,7 @@ def test_visual_hull_keeps_the_ball(tmp_path: Path) -> None:
 def test_a_few_training_steps_lower_the_loss_and_resume(tmp_path: Path) -> None:
     make_ball_dataset(tmp_path / "data", n_views=8, size=32)
     cfg = TrainConfig(data=str(tmp_path / "data"), run_dir=str(tmp_path / "run"), resolution=16, steps=60,
-                      batch_rays=256, width=32, samples=32, grid_res=32, lr=3e-3, lr_final=1e-3,
+                      model="mlp", batch_rays=256, width=32, samples=32, grid_res=32, lr=3e-3, lr_final=1e-3,
                       grid_update_start=1000, checkpoint_every_s=0.0, threads=1)
     model = NeRF(NerfConfig(width=32))
     torch.manual_seed(cfg.seed)

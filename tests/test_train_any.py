@@ -114,7 +114,7 @@ def test_render_image_takes_each_views_intrinsics(capture: tuple[Path, bool]) ->
 
 def _train(root: Path, out: Path, *extra: str) -> dict:
     main_train(["--data", str(root), "--run-dir", str(out / "run"), "--export", str(out / "scene" / "nerf"),
-                "--resolution", str(HW), "--steps", "6", "--batch-rays", "128", "--width", "16", "--samples", "16",
+                "--resolution", str(HW), "--steps", "6", "--batch-rays", "128", "--density-res", "16", "--feature-res", "8", "--samples", "16",
                 "--grid-res", "16", "--grid-update-start", "3", "--grid-update-every", "3",
                 "--checkpoint-every-s", "0", "--threads", "1", *extra])
     return json.loads((out / "scene" / "nerf" / "nerf.json").read_text())
@@ -167,7 +167,7 @@ def test_a_short_training_renders_the_held_out_views_through_their_own_intrinsic
     from nerfgrad.build.nerf.train import TrainConfig, train
 
     cfg = TrainConfig(data=str(tmp_path / "data"), run_dir=str(tmp_path / "run"), resolution=HW, steps=300,
-                      batch_rays=512, width=32, samples=32, grid_res=32, lr=3e-3, lr_final=5e-4, grid_update_start=100,
+                      model="mlp", batch_rays=512, width=32, samples=32, grid_res=32, lr=3e-3, lr_final=5e-4, grid_update_start=100,
                       grid_update_every=100, checkpoint_every_s=1e9, threads=1)
     train(cfg, export_dir=str(tmp_path / "nerf"))
     assert evaluate(tmp_path / "nerf", tmp_path / "data", 2, threads=1)["psnr_db"] > 28.0

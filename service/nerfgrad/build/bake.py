@@ -46,6 +46,7 @@ class BakeConfig:
     floor: float = 0.5  # cells below this density are not stored (it is the lowest swept threshold)
     chunk: int = 131072  # MLP points per forward: bounds memory (~0.2 GB of activations)
     threads: int = 2
+    device: str = "cpu"  # where the density is evaluated (`nerfgrad build --device cuda`); not part of the result
 
     def cell(self) -> float:
         return (self.hi - self.lo) / self.res
@@ -110,6 +111,7 @@ def bake_density(model: NeRF, grid: OccupancyGrid, cfg: BakeConfig = BakeConfig(
     torch.set_num_threads(cfg.threads)
     t0 = time.time()
     res = cfg.res
+    dev = next(iter(model.parameters()), torch.empty(0)).device  # the model's device: `nerfgrad build --device cuda`
     if res > 2 ** 10:
         raise ValueError(f"res={res}: flat cell indices must fit uint32 (res <= 1024)")
     t = cfg.lo + (torch.arange(res, dtype=torch.float32) + 0.5) * cfg.cell()
@@ -125,7 +127,7 @@ def bake_density(model: NeRF, grid: OccupancyGrid, cfg: BakeConfig = BakeConfig(
         evaluated += live.numel()
         for c0 in range(0, live.numel(), cfg.chunk):
             idx = live[c0:c0 + cfg.chunk]
-            s = torch.relu(model.density(pts[idx]))
+            s = torch.relu(model.density(pts[idx].to(dev))).cpu()
             keep = s >= cfg.floor
             cells_out.append((idx[keep] + i0 * res * res).numpy().astype(np.uint32))
             sig_out.append(s[keep].numpy())

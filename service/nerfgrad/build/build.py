@@ -46,6 +46,8 @@ STAGES = ("data", "budget", "nerf", "nerf eval", "bake", "ground truth", "head",
 LEDGER = "ledger.json"
 PROBE_STEPS = 10
 NERF_SHARE = 0.6  # of --budget-min: the rest is the bake, the head, the evaluation and the planning check
+#: NeRF steps by --model when --steps is not given (the grid figure: docs/training.md, "The grid NeRF")
+DEFAULT_STEPS = {"grid": 1000, "mlp": 4000}
 #: the served trunk's encoding low-pass when no study chooses it: the Lego study's choice (0.12 world
 #: units on a half-box of 1.5), scaled by the scene's half-box
 LEGO_SIGMA_PER_HALF_BOX = 0.12 / 1.5
@@ -146,7 +148,8 @@ def _bake_config(a: argparse.Namespace, box: dict):
     hi = max(max(abs(v) for v in box["lo"]), max(abs(v) for v in box["hi"]))
     lo = -hi
     cfg = PipelineConfig.quick() if a.quick else PipelineConfig.full()
-    cfg = replace(cfg.with_threads(a.threads, 1), bake=replace(cfg.bake, res=a.bake_res, lo=lo, hi=hi, threads=a.threads))
+    cfg = replace(cfg.with_threads(a.threads, 1), bake=replace(cfg.bake, res=a.bake_res, lo=lo, hi=hi, threads=a.threads,
+                                                                   device=a.device))
     if a.head_epochs:
         cfg = replace(cfg, served=replace(cfg.served, epochs=a.head_epochs), baseline_epochs=a.head_epochs)
     cfg = replace(cfg, iou_resolution=a.resolution)  # the masks at the training images' width
@@ -222,11 +225,18 @@ def _parser() -> argparse.ArgumentParser:
                    help="fix the density threshold [default: chosen on the masks; "
                         f"{NO_ALPHA_THRESHOLD:g} without alpha]")
     g = p.add_argument_group("NeRF (see nerfgrad nerf train)")
-    g.add_argument("--steps", type=int, default=4000, help="NeRF steps [default 4000]")
+    g.add_argument("--model", choices=("grid", "mlp"), default="grid",
+                   help="the NeRF: grid (voxel tables, fast) or mlp (the vanilla NeRF, the paper's) [default grid]")
+    g.add_argument("--steps", type=int, default=None, help=f"NeRF steps [default {DEFAULT_STEPS['grid']} grid, "
+                                                           f"{DEFAULT_STEPS['mlp']} mlp]")
     g.add_argument("--resolution", type=int, default=100, metavar="PX", help="training image width [default 100]")
     g.add_argument("--batch-rays", type=int, default=4096, metavar="N", help="rays per step [default 4096]")
-    g.add_argument("--width", type=int, default=128, help="NeRF MLP width [default 128]")
-    g.add_argument("--samples", type=int, default=128, help="samples per ray [default 128]")
+    g.add_argument("--width", type=int, default=128, help="mlp: NeRF MLP width [default 128]")
+    g.add_argument("--density-res", type=int, default=160, metavar="N",
+                   help="grid: density table cells per axis [default 160]")
+    g.add_argument("--feature-res", type=int, default=80, metavar="N",
+                   help="grid: colour-feature table cells per axis [default 80]")
+    g.add_argument("--samples", type=int, default=None, help="samples per ray [default 256 grid, 128 mlp]")
     g.add_argument("--grid-res", type=int, default=128, metavar="N", help="occupancy grid cells per axis [default 128]")
     g.add_argument("--eval-views", type=int, default=200, metavar="N", help="test views for the PSNR [default 200]")
     g = p.add_argument_group("bake and head")
@@ -234,6 +244,8 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("--head-epochs", type=int, default=None, metavar="N", help="served head epochs [default 300; quick 20]")
     g.add_argument("--planning-pairs", type=int, default=8, metavar="N", help="smoke-test start/goal pairs [default 8]")
     p.add_argument("--threads", type=int, default=2, metavar="N", help="torch threads [default 2]")
+    p.add_argument("--device", default="cpu", metavar="cpu|cuda",
+                   help="train the NeRF and bake on this device: cpu (the default, the one tested) or cuda [default cpu]")
     return p
 
 
@@ -278,12 +290,15 @@ def main_build(argv: list[str] | None = None) -> int:
         raise
     from nerfgrad.build.nerf.train import TrainConfig, train
 
+    if a.steps is None:
+        a.steps = DEFAULT_STEPS[a.model]
     tcfg = TrainConfig(data=str(data), run_dir=str(work / "nerf-run"), resolution=a.resolution, steps=a.steps,
+                       model=a.model, density_res=a.density_res, feature_res=a.feature_res,
                        batch_rays=a.batch_rays, width=a.width, samples=a.samples, grid_res=a.grid_res,
-                       box=a.box, threads=a.threads, checkpoint_every_s=60.0)
+                       box=a.box, threads=a.threads, checkpoint_every_s=60.0, device=a.device)
     # the issue's floor-scene finding: refining the occupancy grid early is what keeps a step fast
     tcfg = replace(tcfg, grid_update_start=min(300, max(1, a.steps // 4)), grid_update_every=min(500, max(1, a.steps // 4)))
-    key_cfg = {k: v for k, v in asdict(tcfg).items() if k not in ("run_dir", "threads", "checkpoint_every_s")}
+    key_cfg = {k: v for k, v in asdict(tcfg).items() if k not in ("run_dir", "threads", "checkpoint_every_s", "device")}
 
     def budget_stage() -> dict:
         if a.budget_min is None:

@@ -68,12 +68,12 @@ from nerfgrad.build.evaluate import (
 )
 from nerfgrad.build.groundtruth import GroundTruth, PointCloudTruth
 from nerfgrad.build.nerf.artifact import WEIGHTS as NERF_WEIGHTS
-from nerfgrad.build.nerf.artifact import load_nerf
+from nerfgrad.build.nerf.artifact import NerfModel, load_nerf
 from nerfgrad.build.nerf.data import DATA_ENV, DATASET_SOURCE
 from nerfgrad.build.training import train_head
 from nerfgrad.model.config import HeadTrainConfig, Normalisation, RadiusRange
 from nerfgrad.model.head import GeometryNet, LogitCalibration
-from nerfgrad.model.nerf import NeRF
+from nerfgrad.model.nerf import NeRF, NerfConfig
 
 THRESHOLD_FILE = "threshold.json"
 METRICS_FILE = "metrics.json"
@@ -194,11 +194,14 @@ def load_truth(work: str | Path, workers: int = -1) -> tuple[PointCloudTruth, di
 def stage_bake(model: NeRF, grid, nerf_sha: str, cfg: BakeConfig, work: Path, reuse: bool) -> BakedDensity:
     path = work / BAKE_FILE
     key_path = work / "bake_key.json"
-    key = {"nerf_sha256": nerf_sha, **dataclasses.asdict(replace(cfg, threads=0, chunk=0))}
+    key = {"nerf_sha256": nerf_sha, **dataclasses.asdict(replace(cfg, threads=0, chunk=0, device="cpu"))}
     if reuse and path.is_file() and key_path.is_file() and json.loads(key_path.read_text()) == key:
         log(f"reusing {path} (same NeRF and bake config)")
         return BakedDensity.load(path)
-    baked = bake_density(model, grid, cfg)
+    try:
+        baked = bake_density(model.to(cfg.device), grid, cfg)
+    finally:
+        model.cpu()  # the heads train on the CPU
     baked.save(path)
     key_path.write_text(json.dumps(key, indent=2) + "\n")
     return baked
@@ -356,6 +359,33 @@ def choose_k(study: dict) -> tuple[int, str]:
                        "within 0.005 of the study's best validation accuracy and of its best validation distance MAE")
 
 
+#: the served depth on a grid NeRF's random trunk: one layer, as on Lego's trained trunk
+GRID_TRUNK_K = 1
+#: seed of a grid NeRF's random trunk (recorded in scene.json's provenance)
+GRID_TRUNK_SEED = 7
+
+
+def trunk_source(model: NerfModel, seed: int) -> tuple[NeRF, str]:
+    """The MLP whose first k point layers the head attaches to, and a sentence that says which.
+
+    A vanilla NeRF: its own layers (the paper's setting). A grid NeRF has none; its head attaches
+    to the positional encoding through one seeded *random* layer of the vanilla shape (random
+    Fourier features), so the served scene format and the serving engine are unchanged. Why not
+    the grid's own trilinear features: their gradient jumps at every cell face, and the head's
+    gradient is the product. What it costs: Lego's random-trunk control (reports/lego.md,
+    section 2) trailed the trained trunk by 0.003 in accuracy, 0.014 in gradient cosine and 0.002
+    in normalised distance MAE, with the encoding low-passed as served.
+    """
+    if isinstance(model, NeRF):
+        return model, "the trained NeRF's own point layers"
+    gen_state = torch.get_rng_state()
+    torch.manual_seed(GRID_TRUNK_SEED + seed)
+    rand = NeRF(NerfConfig()).eval()
+    torch.set_rng_state(gen_state)
+    return rand, (f"a seeded random layer of the vanilla NeRF's shape (torch seed {GRID_TRUNK_SEED + seed}): "
+                  "the grid NeRF has no point layers, and Lego's random-trunk control showed the trained ones add little")
+
+
 def control_job(model: NeRF, cfg: PipelineConfig, sigma: float) -> HeadJob:
     """The sweep's short head on an untrained NeRF trunk of the same shape (seeded): the NeRF's contribution."""
     torch.manual_seed(cfg.served.seed + 99)
@@ -471,6 +501,9 @@ def run_bake(name: str, nerf_dir: Path, out: Path, work: Path, cfg: PipelineConf
     nerf_sha = sha256(nerf_dir / NERF_WEIGHTS)
     norm = Normalisation(centre=(0.0, 0.0, 0.0), scale=0.5 * (cfg.bake.hi - cfg.bake.lo))
     baked = stage_bake(model, grid, nerf_sha, cfg.bake, work, reuse)
+    trunk_nerf, trunk_note = trunk_source(model, cfg.served.seed)
+    if trunk_nerf is not model:  # no trained layers to attach to or to study: the served depth, no control
+        cfg = replace(cfg, k=cfg.k or GRID_TRUNK_K, control=False, study_ks=(), study_at_served_sigma=False)
     timings["bake_s"] = round(time.time() - t, 1)
     bake_reused = timings["bake_s"] < 0.5 * baked.wall_s  # loaded from the work dir, baked by an earlier run
     log(f"bake: {baked.evaluated} of {cfg.bake.res ** 3} cells inside the NeRF grid evaluated, {len(baked.cells)} "
@@ -492,7 +525,7 @@ def run_bake(name: str, nerf_dir: Path, out: Path, work: Path, cfg: PipelineConf
     workers = cfg.parallel_heads
     probe = ValidationProbe.draw(truth, norm, cfg, curve_set)
     if cfg.sigma is None:
-        sigma, sigma_rec = stage_sigma(model, truth, norm, cfg, probe, rr, workers)
+        sigma, sigma_rec = stage_sigma(trunk_nerf, truth, norm, cfg, probe, rr, workers)
     else:
         sigma, sigma_rec = float(cfg.sigma), {"chosen": float(cfg.sigma), "rule": "given (--sigma)", "sweep": []}
     timings["sigma_sweep_s"] = round(time.time() - t, 1)
@@ -501,8 +534,8 @@ def run_bake(name: str, nerf_dir: Path, out: Path, work: Path, cfg: PipelineConf
     # the control and both attachment studies are independent: one batch of heads
     t = time.time()
     sigmas = [0.0] + ([sigma] if cfg.study_at_served_sigma and sigma != 0.0 else [])
-    groups = [study_jobs(model, cfg, sg, curve_set) for sg in sigmas]
-    jobs = ([control_job(model, cfg, sigma)] if cfg.control else []) + [j for g in groups for j in g]
+    groups = [study_jobs(trunk_nerf, cfg, sg, curve_set) for sg in sigmas]
+    jobs = ([control_job(trunk_nerf, cfg, sigma)] if cfg.control else []) + [j for g in groups for j in g]
     results = train_many(jobs, truth, norm, workers)
     if cfg.control:
         sigma_rec["control_random_trunk"] = control_record(results.pop(0), sigma, probe, rr, cfg.bisection_steps)
@@ -523,13 +556,13 @@ def run_bake(name: str, nerf_dir: Path, out: Path, work: Path, cfg: PipelineConf
     served_cfg = replace(cfg.served, k=k, encoding_sigma=sigma)
     pk = cfg.served.k  # the paper's configuration: its depth (2) on its own trunk (sigma 0)
     curve = lambda e, n: {"val_acc": accuracy_on(n, curve_set)}  # noqa: E731
-    named = {"served": HeadJob(f"served head k={k} sigma={sigma:g}", model, served_cfg, curve)}
+    named = {"served": HeadJob(f"served head k={k} sigma={sigma:g}", trunk_nerf, served_cfg, curve)}
     if cfg.mse_baseline:
-        named["baseline"] = HeadJob("baseline (MSE regression)", model, cfg.baseline(sigma, k))
+        named["baseline"] = HeadJob("baseline (MSE regression)", trunk_nerf, cfg.baseline(sigma, k))
     if cfg.paper_heads and (sigma != 0.0 or k != pk):
-        named["paper"] = HeadJob(f"paper head k={pk} sigma=0", model, replace(cfg.served, encoding_sigma=0.0), curve)
+        named["paper"] = HeadJob(f"paper head k={pk} sigma=0", trunk_nerf, replace(cfg.served, encoding_sigma=0.0), curve)
         if cfg.mse_baseline:
-            named["paper_baseline"] = HeadJob(f"paper baseline (MSE, k={pk}, sigma=0)", model, cfg.baseline(0.0, pk))
+            named["paper_baseline"] = HeadJob(f"paper baseline (MSE, k={pk}, sigma=0)", trunk_nerf, cfg.baseline(0.0, pk))
     trained = dict(zip(named, train_many(list(named.values()), truth, norm, workers)))
     nets = {k: v[0] for k, v in trained.items()}
     summaries = {k: v[1] for k, v in trained.items()}
@@ -612,8 +645,9 @@ def run_bake(name: str, nerf_dir: Path, out: Path, work: Path, cfg: PipelineConf
         "distance_choice": why,
         "timings_s": timings,
     }
-    provenance["trunk"] = {"encoding_sigma": sigma, "note": "the NeRF's layers 1..k with the encoding low-passed by "
-                           "exp(-(2^l sigma)^2/2) folded into the columns that read it (head.Trunk.from_nerf)"}
+    provenance["trunk"] = {"encoding_sigma": sigma, "source": trunk_note,
+                           "note": "layers 1..k with the encoding low-passed by exp(-(2^l sigma)^2/2) folded into "
+                                   "the columns that read it (head.Trunk.from_nerf)"}
     scene_dir = write_scene(out.parent, name, served, served_cfg, norm,
                             DistanceSettings(method=method, logit_calibration=cal, bisection_steps=cfg.bisection_steps),
                             rmp=rmp_defaults, provenance=provenance, metrics=summary_metrics,

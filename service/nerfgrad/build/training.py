@@ -9,6 +9,7 @@ work, not a pass over a fixed set.
 from __future__ import annotations
 
 import threading
+from concurrent.futures import ThreadPoolExecutor
 import time
 from typing import Callable
 
@@ -77,16 +78,38 @@ def train_head(nerf: NeRF, truth: GroundTruth, norm: Normalisation, cfg: HeadTra
     t0 = time.time()
     bar = tqdm(total=total, desc=desc or f"head k={cfg.k} {cfg.loss}", disable=not progress, mininterval=5, ncols=100,
                position=position, leave=position is None)
+    pool = _esdf_pool(rng, cfg.pool, norm, truth, progress) if cfg.loss == "mse" and cfg.pool > 0 else None
+    # the labels (kd-tree queries) of batch i+1 are drawn in a second thread while batch i trains: the
+    # same rng, in the same order, so the batches are the ones a serial loop draws, and a lone head
+    # (`nerfgrad build`'s) keeps the second core busy (Lego's served head: 30,000 steps in 290 s)
+    ahead = ThreadPoolExecutor(1, thread_name_prefix="head-labels") if pool is None else None
+    draw = lambda: sample_batch(rng, cfg.batch_size, norm, cfg.r_min, cfg.r_max, truth, cfg.loss)  # noqa: E731
+    nxt = ahead.submit(draw) if ahead is not None and total > 0 else None
+    try:
+        net, ema, step, history = _fit(net, opt, cfg, pool, rng, norm, bce, bar, on_epoch, ahead, draw, nxt, total)
+    finally:
+        if ahead is not None:
+            ahead.shutdown(wait=True, cancel_futures=True)
+    bar.close()
+    net.eval()
+    out = {"steps": step, "wall_s": round(time.time() - t0, 1), "final_loss_ema": ema, "config": cfg.to_dict()}
+    if history:
+        out["history"] = history
+    return net, out
+
+
+def _fit(net, opt, cfg, pool, rng, norm, bce, bar, on_epoch, ahead, draw, nxt, total):
+    """The epochs of :func:`train_head` (its loop, apart so that the label thread is always shut down)."""
     ema, step = None, 0
     history: list[dict] = []
-    pool = _esdf_pool(rng, cfg.pool, norm, truth, progress) if cfg.loss == "mse" and cfg.pool > 0 else None
     for epoch in range(cfg.epochs):
         for _ in range(cfg.batches_per_epoch):
             lr = cfg.lr * (cfg.lr_final / cfg.lr) ** (step / max(total, 1))
             for g in opt.param_groups:
                 g["lr"] = lr
-            if pool is None:
-                x, r, y = sample_batch(rng, cfg.batch_size, norm, cfg.r_min, cfg.r_max, truth, cfg.loss)
+            if nxt is not None:
+                x, r, y = nxt.result()
+                nxt = ahead.submit(draw) if step + 1 < total else None
             else:
                 idx = torch.from_numpy(rng.integers(0, len(pool[1]), size=cfg.batch_size))
                 x, y = pool[0][idx], pool[1][idx]
@@ -106,12 +129,7 @@ def train_head(nerf: NeRF, truth: GroundTruth, norm: Normalisation, cfg: HeadTra
             rec = on_epoch(epoch + 1, net)
             if rec:
                 history.append({"epoch": epoch + 1, "loss_ema": ema, **rec})
-    bar.close()
-    net.eval()
-    out = {"steps": step, "wall_s": round(time.time() - t0, 1), "final_loss_ema": ema, "config": cfg.to_dict()}
-    if history:
-        out["history"] = history
-    return net, out
+    return net, ema, step, history
 
 
 @torch.no_grad()

@@ -16,8 +16,12 @@ import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 
+from nerfgrad.build.nerf.grid import GridNeRF, GridNerfConfig
 from nerfgrad.build.nerf.render import OccupancyGrid, RenderConfig
 from nerfgrad.model.nerf import NeRF, NerfConfig
+
+#: what an artifact holds: the vanilla MLP (``model.kind`` absent or "mlp") or the voxel grid ("grid")
+NerfModel = NeRF | GridNeRF
 
 WEIGHTS = "nerf.safetensors"
 META = "nerf.json"
@@ -52,7 +56,7 @@ def render_from_dict(r: dict[str, Any], where: str) -> RenderConfig:
         raise ValueError(f"{where}: expected near, far, samples and background (or white_background): {e!r}") from None
 
 
-def save_nerf(out_dir: str | Path, model: NeRF, grid: OccupancyGrid, render: RenderConfig,
+def save_nerf(out_dir: str | Path, model: NerfModel, grid: OccupancyGrid, render: RenderConfig,
               extra: dict[str, Any] | None = None) -> Path:
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -70,7 +74,7 @@ def save_nerf(out_dir: str | Path, model: NeRF, grid: OccupancyGrid, render: Ren
     return out
 
 
-def load_nerf(nerf_dir: str | Path) -> tuple[NeRF, OccupancyGrid, RenderConfig, dict[str, Any]]:
+def load_nerf(nerf_dir: str | Path) -> tuple[NerfModel, OccupancyGrid, RenderConfig, dict[str, Any]]:
     """Load a NeRF artifact; errors name the file and the field at fault."""
     d = Path(nerf_dir)
     meta_path, w_path = d / META, d / WEIGHTS
@@ -84,7 +88,10 @@ def load_nerf(nerf_dir: str | Path) -> tuple[NeRF, OccupancyGrid, RenderConfig, 
     for key in ("model", "render", "grid"):
         if key not in meta:
             raise ValueError(f"{meta_path}: missing field '{key}'")
-    model = NeRF(NerfConfig.from_dict(meta["model"]))
+    kind = meta["model"].get("kind", "mlp") if isinstance(meta["model"], dict) else None
+    if kind not in ("mlp", "grid"):
+        raise ValueError(f"{meta_path}: field 'model.kind' is {kind!r}, expected 'mlp' or 'grid'")
+    model = GridNeRF(GridNerfConfig.from_dict(meta["model"])) if kind == "grid" else NeRF(NerfConfig.from_dict(meta["model"]))
     tensors = load_file(str(w_path))
     packed = tensors.pop("occupancy_grid", None)
     missing, unexpected = model.load_state_dict(tensors, strict=False)

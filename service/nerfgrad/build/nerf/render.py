@@ -70,6 +70,10 @@ class OccupancyGrid:
         occ = self.occupied[idx[..., 0], idx[..., 1], idx[..., 2]]
         return occ & inside
 
+    def to(self, device: torch.device | str) -> "OccupancyGrid":
+        """The same grid with its tensors on ``device`` (``--device cuda`` training)."""
+        return OccupancyGrid(self.occupied.to(device), self.lo.to(device), self.hi.to(device))
+
     def dilate(self, cells: int) -> "OccupancyGrid":
         if cells <= 0:
             return self
@@ -131,6 +135,11 @@ def ray_segment(grid: OccupancyGrid, o: torch.Tensor, d: torch.Tensor, cfg: Rend
     return tn.clamp(min=cfg.near), tf.clamp(max=cfg.far)
 
 
+#: a grid model's sample whose compositing weight is below this is rendered black (its colour is
+#: not decoded): DVGO's "fast colour threshold"; at most this much of a ray's colour per such sample
+COLOUR_WEIGHT_MIN = 1e-4
+
+
 def render_rays(model: NeRF, grid: OccupancyGrid, o: torch.Tensor, d: torch.Tensor, cfg: RenderConfig,
                 perturb: bool, background: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
     """Colour, opacity and expected depth of rays (R,3), evaluating the MLP only in occupied cells.
@@ -141,15 +150,24 @@ def render_rays(model: NeRF, grid: OccupancyGrid, o: torch.Tensor, d: torch.Tens
     tn, tf = ray_segment(grid, o, d, cfg)
     hit = tf > tn
     tf = torch.where(hit, tf, tn + 1e-3)
-    u = torch.arange(s, dtype=torch.float32) / s
-    u = u + (torch.rand(r, s) if perturb else 0.5) / s
+    dev = o.device
+    u = torch.arange(s, dtype=torch.float32, device=dev) / s
+    u = u + (torch.rand(r, s, device=dev) if perturb else 0.5) / s
     t = tn[:, None] + (tf - tn)[:, None] * u  # (R,S)
     delta = (tf - tn)[:, None] / s * torch.ones_like(t)
     x = o[:, None] + d[:, None] * t[..., None]
     mask = grid.lookup(x) & hit[:, None]
-    sigma = torch.zeros(r, s)
-    rgb = torch.zeros(r, s, 3)
-    if mask.any():
+    sigma = torch.zeros(r, s, device=dev)
+    rgb = torch.zeros(r, s, 3, device=dev)
+    if mask.any() and hasattr(model, "colour"):  # density first, colour only where its weight can show
+        sigma = sigma.masked_scatter(mask, model.density(x[mask]))
+        with torch.no_grad():
+            w = composite(sigma.detach(), rgb, t, delta, 0.0)["weights"]
+        live = mask & (w > COLOUR_WEIGHT_MIN)
+        if live.any():
+            c = model.colour(x[live], d[:, None].expand(-1, s, -1)[live])
+            rgb = rgb.masked_scatter(live[..., None].expand(-1, -1, 3), c)
+    elif mask.any():
         raw, c = model(x[mask], d[:, None].expand(-1, s, -1)[mask])
         sigma = sigma.masked_scatter(mask, torch.relu(raw))
         rgb = rgb.masked_scatter(mask[..., None].expand(-1, -1, 3), c)
@@ -173,7 +191,22 @@ def composite(sigma: torch.Tensor, rgb: torch.Tensor, t: torch.Tensor, delta: to
     elif background:
         color = color + (1.0 - acc[:, None]) * float(background)
     depth = (weights * t).sum(-1)
-    return {"rgb": color, "acc": acc, "depth": depth, "weights": weights, "transmittance": trans}
+    return {"rgb": color, "acc": acc, "depth": depth, "weights": weights, "transmittance": trans, "t": t, "delta": delta}
+
+
+def distortion(weights: torch.Tensor, t: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
+    """Mip-NeRF 360's distortion loss per ray (R,), in world units: sum_ij w_i w_j |t_i - t_j| +
+    1/3 sum_i w_i^2 delta_i, in O(S) through cumulative sums (the samples are in order along t).
+
+    Why: it is small only when a ray's weight sits in one short interval, so matter becomes a thin
+    opaque surface instead of a haze that is just dense enough to hide what is behind it. Renders
+    cannot tell the two apart; the distance field can (the floor scene's "ball stayed a haze").
+    """
+    wt = weights * t
+    w_before = torch.cumsum(weights, dim=-1) - weights
+    wt_before = torch.cumsum(wt, dim=-1) - wt
+    cross = 2.0 * (weights * (t * w_before - wt_before)).sum(-1)
+    return cross + (weights.pow(2) * delta).sum(-1) / 3.0
 
 
 @torch.no_grad()

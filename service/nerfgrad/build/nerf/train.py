@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -32,9 +33,14 @@ from nerfgrad.build.nerf.datasets import (
     exit_on_dataset_error,
     read_dataset,
 )
-from nerfgrad.build.nerf.render import OccupancyGrid, RenderConfig, ray_segment, render_rays, visual_hull
+from nerfgrad.build.nerf.grid import GridNeRF, GridNerfConfig
+from nerfgrad.build.nerf.render import OccupancyGrid, RenderConfig, distortion, ray_segment, render_rays, visual_hull
 from nerfgrad.model.nerf import NeRF, NerfConfig
 from nerfgrad.settings import Table, setting
+
+
+#: ``--model`` choices
+MODELS = ("grid", "mlp")
 
 
 @dataclass
@@ -45,14 +51,28 @@ class TrainConfig:
     run_dir: str = setting("runs/lego-nerf", metavar="DIR",
                            help="checkpoints, config.json and summary.json; a rerun with the same dir resumes")
     resolution: int = setting(100, unit="px", help="training images are area-downsampled to this many pixels square")
+    model: str = setting("grid", choices=MODELS,
+                         help="the representation: grid is the voxel-grid NeRF (fast, nerfgrad.build.nerf.grid), "
+                              "mlp the vanilla NeRF MLP (the paper's)")
     steps: int = setting(4000, help="optimiser steps in all (a resumed run continues to this many)")
     batch_rays: int = setting(4096, unit="rays", help="rays per step, drawn from every training view")
-    lr: float = setting(5e-4, help="Adam learning rate at step 0")
-    lr_final: float = setting(5e-5, help="learning rate at the last step (exponential decay from --lr)")
+    lr: float | None = setting(None, default_text="5e-4 mlp, 1e-3 grid",
+                               help="Adam learning rate of the MLP at step 0 (grid: its colour MLP)")
+    lr_final: float | None = setting(None, default_text="--lr / 10",
+                                     help="the MLP's learning rate at the last step (exponential decay from --lr)")
+    grid_lr: float = setting(0.1, help="grid model: Adam learning rate of the voxel tables at step 0, decayed "
+                                       "by the same factor as --lr")
+    density_res: int = setting(160, unit="cells", help="grid model: density table resolution per axis")
+    feature_res: int = setting(80, unit="cells", help="grid model: colour-feature table resolution per axis")
+    distortion_weight: float = setting(1e-2, help="grid model: weight of mip-NeRF 360's distortion loss (world "
+                                                  "units), which makes matter thin opaque surfaces, not haze")
+    tv_weight: float = setting(1e-4, help="grid model: weight of the density table's total variation in the loss "
+                                          "(suppresses haze the colours cannot see)")
     seed: int = setting(0, help="seed of the network init and the ray draws")
     width: int = setting(128, help="units per layer of the NeRF MLP (the NeRF paper's: 256)")
     depth: int = setting(8, help="layers of the NeRF trunk (the position MLP)")
-    samples: int = setting(128, help="stratified samples per ray over its segment inside the grid box")
+    samples: int | None = setting(None, default_text="128 mlp, 256 grid",
+                                  help="stratified samples per ray over its segment inside the grid box")
     grid_res: int = setting(128, unit="cells", help="occupancy grid resolution per axis")
     box: str | None = setting(None, metavar="H|x0,y0,z0,x1,y1,z1", default_text="the data's scene box",
                               help="the grid and sampling box, world units: H for [-H, H]^3, or its low and high "
@@ -68,10 +88,45 @@ class TrainConfig:
                                               "(alpha ~1.5% per sample)")
     checkpoint_every_s: float = setting(180.0, unit="s", help="wall time between checkpoints")
     threads: int = setting(2, help="torch threads")
+    device: str = setting("cpu", help="where to train: cpu (the default, and the one tested) or cuda (a GPU, "
+                                      "where torch sees one); the random draws are the CPU's either way")
 
     @staticmethod
     def from_dict(d: dict) -> "TrainConfig":
         return TrainConfig(**{k: v for k, v in d.items() if k in TrainConfig.__dataclass_fields__})
+
+    @property
+    def mlp_lr(self) -> float:
+        return self.lr if self.lr is not None else (1e-3 if self.model == "grid" else 5e-4)
+
+    @property
+    def mlp_lr_final(self) -> float:
+        return self.lr_final if self.lr_final is not None else self.mlp_lr / 10
+
+    @property
+    def ray_samples(self) -> int:
+        return self.samples if self.samples is not None else (256 if self.model == "grid" else 128)
+
+
+NerfModel = NeRF | GridNeRF
+
+
+def make_model(cfg: TrainConfig, lo: torch.Tensor, hi: torch.Tensor) -> NerfModel:
+    """The untrained representation ``--model`` names, over the data's box (world units)."""
+    if cfg.model == "grid":
+        return GridNeRF(GridNerfConfig(density_res=cfg.density_res, feature_res=cfg.feature_res,
+                                       lo=tuple(float(v) for v in lo), hi=tuple(float(v) for v in hi)))
+    return NeRF(NerfConfig(depth=cfg.depth, width=cfg.width))
+
+
+def make_optimizer(model: NerfModel, cfg: TrainConfig) -> torch.optim.Adam:
+    """Adam; the grid model's tables in their own group at ``--grid-lr`` (each group remembers its base rate)."""
+    if isinstance(model, GridNeRF):
+        groups = [{"params": model.grid_parameters(), "lr": cfg.grid_lr, "base_lr": cfg.grid_lr},
+                  {"params": model.mlp_parameters(), "lr": cfg.mlp_lr, "base_lr": cfg.mlp_lr}]
+    else:
+        groups = [{"params": list(model.parameters()), "lr": cfg.mlp_lr, "base_lr": cfg.mlp_lr}]
+    return torch.optim.Adam(groups)
 
 
 def _hitting_rays(grid: OccupancyGrid, o: torch.Tensor, d: torch.Tensor, cfg: RenderConfig, chunk: int = 32768) -> torch.Tensor:
@@ -80,14 +135,14 @@ def _hitting_rays(grid: OccupancyGrid, o: torch.Tensor, d: torch.Tensor, cfg: Re
     for i in range(0, o.shape[0], chunk):
         oo, dd = o[i:i + chunk], d[i:i + chunk]
         tn, tf = ray_segment(grid, oo, dd, cfg)
-        u = (torch.arange(cfg.samples * 2, dtype=torch.float32) + 0.5) / (cfg.samples * 2)
+        u = (torch.arange(cfg.samples * 2, dtype=torch.float32, device=o.device) + 0.5) / (cfg.samples * 2)
         x = oo[:, None] + dd[:, None] * (tn[:, None] + (tf - tn)[:, None] * u)[..., None]
         keep.append((grid.lookup(x).any(-1) & (tf > tn)).nonzero().squeeze(-1) + i)
     return torch.cat(keep)
 
 
 @torch.no_grad()
-def refine_grid(model: NeRF, hull: OccupancyGrid, sigma_min: float, gen: torch.Generator, jitters: int = 2,
+def refine_grid(model: "NerfModel", hull: OccupancyGrid, sigma_min: float, gen: torch.Generator, jitters: int = 2,
                 chunk: int = 65536) -> OccupancyGrid:
     """Keep the hull cells where the network's density reaches sigma_min at a jittered point, dilated by one cell.
 
@@ -96,9 +151,9 @@ def refine_grid(model: NeRF, hull: OccupancyGrid, sigma_min: float, gen: torch.G
     """
     cells = hull.occupied.nonzero()
     size = (hull.hi - hull.lo) / hull.res
-    best = torch.zeros(cells.shape[0])
+    best = torch.zeros(cells.shape[0], device=cells.device)
     for _ in range(jitters):
-        x = hull.lo + (cells.float() + torch.rand(cells.shape, generator=gen)) * size
+        x = hull.lo + (cells.float() + torch.rand(cells.shape, generator=gen).to(cells.device)) * size
         for i in range(0, x.shape[0], chunk):
             best[i:i + chunk] = torch.maximum(best[i:i + chunk], torch.relu(model.density(x[i:i + chunk])))
     occ = torch.zeros_like(hull.occupied)
@@ -107,6 +162,25 @@ def refine_grid(model: NeRF, hull: OccupancyGrid, sigma_min: float, gen: torch.G
     grown = OccupancyGrid(occ, hull.lo, hull.hi).dilate(1)
     grown.occupied &= hull.occupied
     return grown
+
+
+#: what the artifact's provenance calls each model
+METHOD = {"grid": "voxel-grid NeRF (density and colour-feature tables, DVGO-style)", "mlp": "vanilla NeRF"}
+
+
+def training_device(name: str) -> torch.device:
+    """``--device``: cpu, or cuda where torch sees a GPU (else one line naming the flag, exit status 2)."""
+    try:
+        dev = torch.device(name)
+    except RuntimeError:
+        dev = None
+    why = ("expected cpu or cuda" if dev is None or dev.type not in ("cpu", "cuda") else
+           f"torch {torch.__version__} sees no CUDA device here; use --device cpu"
+           if dev.type == "cuda" and not torch.cuda.is_available() else None)
+    if why:
+        print(f"nerfgrad nerf train: --device {name}: {why}", file=sys.stderr)
+        raise SystemExit(2)
+    return dev
 
 
 def data_provenance(ds: Dataset, plan: BackgroundPlan) -> dict:
@@ -124,6 +198,7 @@ def data_provenance(ds: Dataset, plan: BackgroundPlan) -> dict:
 
 def train(cfg: TrainConfig, export_dir: str | None = None) -> dict:
     torch.set_num_threads(cfg.threads)
+    dev = training_device(cfg.device)  # a flag's error before any data is read
     # first, so that bad data leaves no run dir behind; the box is the data's (or --box), checked against the cameras
     ds = read_dataset(cfg.data, cfg.resolution, ("train",), box=cfg.box)
     views = ds.train
@@ -134,29 +209,30 @@ def train(cfg: TrainConfig, export_dir: str | None = None) -> dict:
     torch.manual_seed(cfg.seed)
     h, w = views.hw
     lo, hi = ds.box.lo, ds.box.hi
-    rcfg = RenderConfig(near=ds.near_far[0], far=ds.near_far[1], samples=cfg.samples, background=plan.render)
+    rcfg = RenderConfig(near=ds.near_far[0], far=ds.near_far[1], samples=cfg.ray_samples, background=plan.render)
     if views.alpha is not None:  # each view's own intrinsics: an off-centre principal point carves where its rays go
         hull = visual_hull(views.alpha, views.c2w, views.intrinsics, res=cfg.grid_res, lo=lo, hi=hi)
     else:  # no masks: the whole box is live until refined from the network's density
         hull = OccupancyGrid.full(lo, hi, res=cfg.grid_res)
         print("[nerf] no visual hull (no alpha in the images): the occupancy grid starts full", flush=True)
+    hull = hull.to(dev)
     grid = hull
     o, d = views.rays()
-    o, d, target = o.reshape(-1, 3), d.reshape(-1, 3), views.rgb.reshape(-1, 3)
+    o, d, target = o.reshape(-1, 3).to(dev), d.reshape(-1, 3).to(dev), views.rgb.reshape(-1, 3).to(dev)
     # random backgrounds on RGBA data re-composite the target: rgb_white + (1 - alpha) (bg - 1) is the image on bg
-    clear = None if views.alpha is None or plan.mode != "random" else (1.0 - views.alpha.reshape(-1, 1))
+    clear = None if views.alpha is None or plan.mode != "random" else (1.0 - views.alpha.reshape(-1, 1)).to(dev)
     hit = _hitting_rays(grid, o, d, rcfg)
     print(f"[nerf] {len(views.names)} views at {w}x{h}; box {list(lo)} .. {list(hi)} ({ds.box.source}); "
           f"occupancy grid {grid.res}^3 keeps {grid.occupied.float().mean().item():.1%} of the box; "
           f"{hit.numel()} of {o.shape[0]} rays cross it", flush=True)
     print(f"[nerf] background: {plan.text}", flush=True)
 
-    model = NeRF(NerfConfig(depth=cfg.depth, width=cfg.width))
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    model = make_model(cfg, lo, hi).to(dev)
+    opt = make_optimizer(model, cfg)
     step, elapsed = 0, 0.0
     gen = torch.Generator().manual_seed(cfg.seed)
     if ckpt_path.exists():
-        ck = torch.load(ckpt_path, weights_only=False)
+        ck = torch.load(ckpt_path, weights_only=False, map_location=dev)
         if ck["config"] != asdict(cfg):
             print(f"[nerf] note: resuming with a config that differs from the checkpoint's", flush=True)
         model.load_state_dict(ck["model"])
@@ -164,8 +240,8 @@ def train(cfg: TrainConfig, export_dir: str | None = None) -> dict:
         step, elapsed = ck["step"], ck.get("elapsed_s", 0.0)
         gen.set_state(ck["rng"])
         if "grid" in ck:
-            grid = OccupancyGrid(ck["grid"], hull.lo, hull.hi)
-        torch.set_rng_state(ck["torch_rng"])
+            grid = OccupancyGrid(ck["grid"].to(dev), hull.lo, hull.hi)
+        torch.set_rng_state(ck["torch_rng"].cpu())
         print(f"[nerf] resumed from {ckpt_path} at step {step}", flush=True)
 
     def save_ckpt() -> None:
@@ -180,18 +256,24 @@ def train(cfg: TrainConfig, export_dir: str | None = None) -> dict:
     bar = tqdm(total=cfg.steps, initial=step, desc="nerf", mininterval=15, dynamic_ncols=False, ncols=100)
     ema = None
     while step < cfg.steps:
-        lr = cfg.lr * (cfg.lr_final / cfg.lr) ** (step / cfg.steps)
+        decay = (cfg.mlp_lr_final / cfg.mlp_lr) ** (step / cfg.steps)
         for g_ in opt.param_groups:
-            g_["lr"] = lr
-        idx = hit[torch.randint(hit.numel(), (cfg.batch_rays,), generator=gen)]
+            g_["lr"] = g_["base_lr"] * decay
+        lr = cfg.mlp_lr * decay
+        idx = hit[torch.randint(hit.numel(), (cfg.batch_rays,), generator=gen).to(dev)]
         if plan.mode == "random":
-            bg = torch.rand(idx.numel(), 3, generator=gen)
+            bg = torch.rand(idx.numel(), 3, generator=gen).to(dev)
             out = render_rays(model, grid, o[idx], d[idx], rcfg, perturb=True, background=bg)
             tgt = target[idx] if clear is None else target[idx] + clear[idx] * (bg - 1.0)
         else:
             out = render_rays(model, grid, o[idx], d[idx], rcfg, perturb=True)
             tgt = target[idx]
         loss = torch.mean((out["rgb"] - tgt) ** 2)
+        mse = loss.detach()
+        if isinstance(model, GridNeRF) and cfg.tv_weight > 0:
+            loss = loss + cfg.tv_weight * model.total_variation()
+        if isinstance(model, GridNeRF) and cfg.distortion_weight > 0:
+            loss = loss + cfg.distortion_weight * distortion(out["weights"], out["t"], out["delta"]).mean()
         opt.zero_grad(set_to_none=True)
         if loss.requires_grad:  # False only if no sampled point fell in an occupied cell
             loss.backward()
@@ -200,7 +282,7 @@ def train(cfg: TrainConfig, export_dir: str | None = None) -> dict:
         if step >= cfg.grid_update_start and (step - cfg.grid_update_start) % cfg.grid_update_every == 0:
             grid = refine_grid(model, hull, cfg.grid_sigma_min, gen)
             tqdm.write(f"[nerf] step {step}: grid refined to {grid.occupied.float().mean().item():.2%} of the box")
-        ema = loss.item() if ema is None else 0.98 * ema + 0.02 * loss.item()
+        ema = mse.item() if ema is None else 0.98 * ema + 0.02 * mse.item()
         bar.set_postfix(loss=f"{ema:.5f}", psnr=f"{-10 * math.log10(ema):.2f}", lr=f"{lr:.1e}", refresh=False)
         bar.update(1)
         elapsed = time.time() - t_start
@@ -215,10 +297,10 @@ def train(cfg: TrainConfig, export_dir: str | None = None) -> dict:
     (run / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     if export_dir:
         grid_from = "the visual hull of the masks" if views.alpha is not None else "the full box (no alpha)"
-        save_nerf(export_dir, model.eval(), grid, rcfg,
+        save_nerf(export_dir, model.cpu().eval(), grid.to("cpu"), rcfg,
                   extra={"training": {"config": asdict(cfg), "summary": summary},
                          "provenance": {"data": data_provenance(ds, plan),
-                                        "method": f"vanilla NeRF, occupancy grid from {grid_from} refined from "
+                                        "method": f"{METHOD[cfg.model]}, occupancy grid from {grid_from} refined from "
                                                   "the network's density, CPU"}})
     return summary
 
