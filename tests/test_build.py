@@ -100,3 +100,16 @@ def test_budget_turns_a_measured_step_time_into_nerf_steps(tmp_path: Path) -> No
     # 60% of 0.6 s fits only a few steps at this per-step time, never fewer than the probe's, never more than --steps
     assert PROBE_STEPS <= rec["steps"] <= 30 and rec["per_step_s"] > 0 and "fit 60% of 0.01 min" in rec["rule"]
     assert not (tmp_path / "work" / "nerf-probe").exists()
+
+
+@pytest.mark.slow
+def test_a_study_build_on_a_grid_nerf_reports_why_there_is_no_attachment_study(tmp_path: Path) -> None:
+    """--study runs the research extras; on a grid NeRF the attachment study and the random-trunk
+    control measure trained layers it does not have: the report says so instead of failing."""
+    make_ball_dataset(tmp_path / "data", n_views=16, size=32)
+    assert _build(tmp_path, "--study") == 0
+    report = (tmp_path / "reports" / "ball.md").read_text()
+    section = report.split("## 3. Attachment study")[1].split("## 4.")[0]
+    assert "Not run: the head's trunk is a seeded random layer of the vanilla NeRF's shape" in section
+    scene = json.loads((tmp_path / "scenes" / "ball" / "scene.json").read_text())
+    assert "random" in scene["provenance"]["trunk"]["source"] and scene["trunk"]["k"] == 1

@@ -619,7 +619,7 @@ def run_bake(name: str, nerf_dir: Path, out: Path, work: Path, cfg: PipelineConf
                  "test_psnr": nerf_meta.get("eval") or nerf_meta.get("test_psnr")},
         "bake": {"res": baked.res, "evaluated": baked.evaluated, "stored": int(len(baked.cells)), "floor": baked.floor,
                  "wall_s": baked.wall_s, "reused": bake_reused, "surface_voxels": int(len(truth.points))},
-        "threshold": th, "studies": studies, "sigma": sigma_rec,
+        "threshold": th, "studies": studies, "sigma": sigma_rec, "trunk_source": trunk_note,
         "served_training": {k: v for k, v in s_sum.items() if k != "history"},
         "baseline_training": {k: v for k, v in summaries.get("baseline", {}).items() if k != "history"},
         "head_training": {key: {k: v for k, v in summ_.items() if k != "history"} for key, summ_ in summaries.items()},

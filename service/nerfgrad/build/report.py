@@ -41,6 +41,8 @@ def _draw(name: str, m: dict, ev: np.lib.npyio.NpzFile, fig_dir: Path) -> dict[s
     if "thresholds" in th:
         figs["threshold"] = plot_threshold(th["thresholds"], th["iou"], th["chosen"], fig_dir / "threshold.png")
     for sg, st in m["studies"].items():
+        if not st:  # no attachment study (a grid NeRF has no trained layers to attach along)
+            continue
         curves = {int(k): (list(np.asarray(ev[f"curve_s{sg}_k{k}"])[:, 0]), list(np.asarray(ev[f"curve_s{sg}_k{k}"])[:, 1]))
                   for k in st}
         figs[f"attachment_{sg}"] = plot_attachment(curves, {int(k): v["val_acc"] for k, v in st.items()},
@@ -192,40 +194,44 @@ def write_report(name: str, work: Path, out_dir: Path) -> Path:
         w(f"sigma = {sigma:g} ({sig['rule']}).\n")
 
     w("## 3. Attachment study (the paper's Figure 2)\n")
-    w(f"Produced by `{bake_cmd}` (stage *study*, {t['study_s']} s). One head per depth k on the frozen trunk "
-      f"(positional encoding + NeRF layers 1..k), head {st['head']}, BCE, Adam lr {st['lr']} -> {st['lr_final']} "
-      f"(exponential), batch {st['batch_size']}. An epoch = {st['batches_per_epoch']} fresh batches "
-      f"({st['batches_per_epoch'] * st['batch_size']:,} samples: x ~ U(box), r ~ U(trained range)); study heads: "
-      f"{st['epochs']} epochs; the served head: {sv['epochs']} epochs of {sv['batches_per_epoch']} batches "
-      "(the study is shorter to fit the time budget, so its accuracies are lower bounds of what each depth reaches). "
-      f"Held-out accuracy: {mt['served']['acc_samples']:,} fresh samples (seed 12345, never trained on). "
-      "The study runs on the paper's trunk (sigma 0) and on the served sigma.\n")
-    sgs = list(m["studies"])
-    w("Accuracy is held-out (test seed); the cosine (median, near obstacles) and the distance MAE (normalised, "
-      "bisection) are on the validation points of section 2.\n")
-    w("| k | " + " | ".join(f"sigma {sg}: accuracy / cosine / MAE" for sg in sgs) + " |\n|---|" + "---|" * len(sgs))
+    if not any(m["studies"].values()):
+        w(f"Not run: the head's trunk is {m.get('trunk_source') or 'without trained layers'}, so there are no "
+          f"trained layers to attach along (served depth k={served_k}).\n")
+    else:
+        w(f"Produced by `{bake_cmd}` (stage *study*, {t['study_s']} s). One head per depth k on the frozen trunk "
+          f"(positional encoding + NeRF layers 1..k), head {st['head']}, BCE, Adam lr {st['lr']} -> {st['lr_final']} "
+          f"(exponential), batch {st['batch_size']}. An epoch = {st['batches_per_epoch']} fresh batches "
+          f"({st['batches_per_epoch'] * st['batch_size']:,} samples: x ~ U(box), r ~ U(trained range)); study heads: "
+          f"{st['epochs']} epochs; the served head: {sv['epochs']} epochs of {sv['batches_per_epoch']} batches "
+          "(the study is shorter to fit the time budget, so its accuracies are lower bounds of what each depth reaches). "
+          f"Held-out accuracy: {mt['served']['acc_samples']:,} fresh samples (seed 12345, never trained on). "
+          "The study runs on the paper's trunk (sigma 0) and on the served sigma.\n")
+        sgs = list(m["studies"])
+        w("Accuracy is held-out (test seed); the cosine (median, near obstacles) and the distance MAE (normalised, "
+          "bisection) are on the validation points of section 2.\n")
+        w("| k | " + " | ".join(f"sigma {sg}: accuracy / cosine / MAE" for sg in sgs) + " |\n|---|" + "---|" * len(sgs))
 
-    def cell(r_: dict | None) -> str:
-        if r_ is None:
-            return ""
-        return f"{r_['val_acc']:.4f} / {_f(r_.get('val_cos_median'), 3)} / {_f(r_.get('val_mae_norm'), 4)}"
+        def cell(r_: dict | None) -> str:
+            if r_ is None:
+                return ""
+            return f"{r_['val_acc']:.4f} / {_f(r_.get('val_cos_median'), 3)} / {_f(r_.get('val_mae_norm'), 4)}"
 
-    for k in m["studies"][sgs[0]]:
-        w(f"| {k} | " + " | ".join(cell(m["studies"][sg].get(k)) for sg in sgs) + " |")
-    w(f"\nServed head: k={served_k}, sigma {sigma:g}, {sv['epochs']} epochs: held-out accuracy **{acc:.4f}** "
-      f"({m['served_training']['wall_s']} s).")
-    at = m["studies"].get(f"{sigma:g}") or m["studies"][sgs[0]]
-    krule = mt["served"].get("k_rule", "fixed")
-    w(f"Served depth k={served_k}: {krule}.")
-    if str(served_k) in at and "2" in at and served_k != 2:
-        a2, ak = at["2"], at[str(served_k)]
-        w(f" The paper serves k=2; in this study k={served_k} beats it on all we measure: accuracy "
-          f"{ak['val_acc']:.4f} vs {a2['val_acc']:.4f}, median gradient cosine {_f(ak.get('val_cos_median'), 3)} vs "
-          f"{_f(a2.get('val_cos_median'), 3)}, distance MAE {_f(ak.get('val_mae_norm'))} vs {_f(a2.get('val_mae_norm'))}. "
-          f"To serve k=2 anyway: `nerfgrad bake {name} --k 2`.")
-    w(f" The sigma sweep and the \"paper\" heads use the paper's k={mt.get('paper_head', {}).get('k', 2)}.\n")
-    for sg in sgs:
-        w(f"![attachment study, sigma {sg}]({rel[f'attachment_{sg}']})\n")
+        for k in m["studies"][sgs[0]]:
+            w(f"| {k} | " + " | ".join(cell(m["studies"][sg].get(k)) for sg in sgs) + " |")
+        w(f"\nServed head: k={served_k}, sigma {sigma:g}, {sv['epochs']} epochs: held-out accuracy **{acc:.4f}** "
+          f"({m['served_training']['wall_s']} s).")
+        at = m["studies"].get(f"{sigma:g}") or m["studies"][sgs[0]]
+        krule = mt["served"].get("k_rule", "fixed")
+        w(f"Served depth k={served_k}: {krule}.")
+        if str(served_k) in at and "2" in at and served_k != 2:
+            a2, ak = at["2"], at[str(served_k)]
+            w(f" The paper serves k=2; in this study k={served_k} beats it on all we measure: accuracy "
+              f"{ak['val_acc']:.4f} vs {a2['val_acc']:.4f}, median gradient cosine {_f(ak.get('val_cos_median'), 3)} vs "
+              f"{_f(a2.get('val_cos_median'), 3)}, distance MAE {_f(ak.get('val_mae_norm'))} vs {_f(a2.get('val_mae_norm'))}. "
+              f"To serve k=2 anyway: `nerfgrad bake {name} --k 2`.")
+        w(f" The sigma sweep and the \"paper\" heads use the paper's k={mt.get('paper_head', {}).get('k', 2)}.\n")
+        for sg in sgs:
+            w(f"![attachment study, sigma {sg}]({rel[f'attachment_{sg}']})\n")
 
     w("## 4. Distance\n")
     cal = m["calibration"]["chosen"]

@@ -4,12 +4,12 @@ Why a grid and not a bigger or longer MLP: on 2 CPU cores the vanilla NeRF spend
 its time in its 8-layer MLP, once per sample and again backwards. Here the density *is* a table,
 read by trilinear interpolation of the raw values and a softplus after it ("post-activation",
 which keeps surfaces sharp inside a cell), and the colour is a small table of features read the
-same way and decoded with the view direction by a 2-layer MLP. Measured on this machine
-(``bench`` numbers in docs/training.md): a step costs a fraction of the MLP's, and far fewer
-steps reach the same PSNR, because a cell's parameters are touched only by the rays through it.
+same way and decoded with the view direction by a 2-layer MLP. Far fewer steps reach the same
+PSNR, because a cell's parameters are touched only by the rays through it (Lego: 31 dB in 1000
+steps against the MLP's 27 dB in 5000; docs/training.md, "The grid NeRF").
 
 The interpolation is a gather of the 8 corners with an ``index_add_`` backward
-(:class:`_Trilinear`): on CPU that is about 10x faster backwards than ``F.grid_sample``.
+(:class:`_Trilinear`), because ``F.grid_sample``'s CPU backward was most of a first version's step.
 
 The interface is the one rendering, refinement and the bake take from the MLP:
 ``density(x)`` (world points -> density per world unit; non-negative already, the renderer's
