@@ -80,7 +80,8 @@ def main(argv: list[str] | None = None) -> int:
                 "distance_mae_norm": m.get("distance_mae_norm"), "gradient_cosine_median": m.get("gradient_cosine_median"),
                 "planning_success": plan["success_rate"] if plan else None,
                 "planning_collisions": plan["collisions"] if plan else None}
-    payload = {"name": a.name, "build_command": "nerfgrad " + " ".join(cmd[3:]), "wall_s": round(wall, 1),
+    shown = [str(Path(c).relative_to(ROOT)) if c.startswith(str(ROOT) + "/") else c for c in cmd[3:]]
+    payload = {"name": a.name, "build_command": "nerfgrad " + " ".join(shown), "wall_s": round(wall, 1),
                "times_s": summary["times_s"], "measured": measured, "nerf_steps": summary.get("nerf_steps"),
                "held_out_accuracy": m.get("held_out_accuracy"), "distance_method": m.get("distance_method"),
                "planning": plan, "planning_wall_s": round(time.time() - t1, 1),
@@ -89,6 +90,14 @@ def main(argv: list[str] | None = None) -> int:
     _write_md(a.report / f"build-{a.name}.md", payload, a.minutes)
     print(f"[bench.build] wrote {a.report / f'build-{a.name}.md'}", flush=True)
     return 0
+
+
+def rewrite(json_path: Path, minutes: float = 20.0) -> Path:
+    """The Markdown of a finished run again from its JSON (e.g. after a change to this layout)."""
+    payload = json.loads(json_path.read_text())
+    md = json_path.with_suffix(".md")
+    _write_md(md, payload, minutes)
+    return md
 
 
 def _write_md(path: Path, p: dict, minutes: float) -> None:
@@ -106,7 +115,8 @@ def _write_md(path: Path, p: dict, minutes: float) -> None:
         shown = "n/a" if v is None else (f"{v:.4f}" if isinstance(v, float) and v < 1 else
                                          f"{v:.2f}" if isinstance(v, float) else str(v))
         lines.append(f"| {label} | {op} {bar:g} | {shown} | {_ok(v, op, bar)} |")
-    lines += ["", f"Held-out occupancy accuracy: {p['held_out_accuracy']}; served distance method: "
+    acc = p["held_out_accuracy"]
+    lines += ["", f"Held-out occupancy accuracy: {acc if acc is None else round(acc, 4)}; served distance method: "
               f"{p['distance_method']}.", "", "| stage | seconds |", "|---|---|"]
     lines += [f"| {k} | {v} |" for k, v in p["times_s"].items()]
     lines += [f"| **all (wall clock)** | **{p['wall_s']}** |", ""]
