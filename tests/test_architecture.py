@@ -192,3 +192,14 @@ def test_the_server_imports_no_trainer() -> None:
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "[]", f"serving imported trainer modules: {out.stdout.strip()}"
+
+
+def test_the_package_never_imports_the_repository_tools_or_benchmarks() -> None:
+    """tools/ (procedural environments) and bench/ sit beside the package: an installed nerfgrad,
+    e.g. in the Docker image, has neither."""
+    for name, (path, _) in _modules().items():
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            names = ([a.name for a in node.names] if isinstance(node, ast.Import) else
+                     [node.module or ""] if isinstance(node, ast.ImportFrom) and not node.level else [])
+            bad = [n for n in names if _within(n, ("tools", "bench"))]
+            assert not bad, f"{name} imports {bad}"

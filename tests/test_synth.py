@@ -1,0 +1,90 @@
+"""tools.synth: the renderer against a known sphere and the NeRF reader's camera convention, the
+shapes' exact distances against trimesh's closest points on their own meshes, and the floor
+environment's determinism and stated dimensions."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+
+from nerfgrad.build.nerf.datasets import read_dataset
+from tools.synth.environments import FLOOR_TOP, Environment, floor
+from tools.synth.primitives import Box, Cylinder, Sphere, mesh_gap, primitive_from_dict, union_sdf, union_sdf_gradient
+from tools.synth.render import CAMERA_ANGLE_X, Renderer, look_at, write_dataset
+
+BALL = Environment("ball", (Sphere("ball", (0.8, 0.4, 0.2), (0.0, 0.0, 0.0), 0.5),), (0.0, 0.0, 0.0), 0)
+
+
+def test_a_sphere_renders_with_its_silhouette_radius_and_its_depth() -> None:
+    size, eye = 64, np.array([0.0, -4.0, 0.0])
+    focal = 0.5 * size / math.tan(0.5 * CAMERA_ANGLE_X)
+    r = Renderer(BALL)
+    img = r.render(look_at(eye, np.zeros(3)), size, focal)
+    # the silhouette of a ball of radius 0.5 seen from 4: a disc of f tan(asin(0.5 / 4)) pixels
+    want = focal * math.tan(math.asin(0.5 / 4.0))
+    assert abs(math.sqrt(img[..., 3].sum() / math.pi) - want) < 0.3
+    assert img[size // 2, size // 2, 3] == 1.0 and img[0, 0, 3] == 0.0
+    # the centre ray meets the ball at distance 4 - 0.5
+    loc, _, _ = r.rays.intersects_location(eye[None], np.array([[0.0, 1.0, 0.0]]), multiple_hits=False)
+    assert abs(np.linalg.norm(loc[0] - eye) - 3.5) < 0.5 * mesh_gap("sphere") + 1e-6
+
+
+def test_what_is_written_is_what_the_nerf_reader_sees(tmp_path: Path) -> None:
+    """Each pixel's alpha against an analytic ray-sphere test through the reader's own rays."""
+    write_dataset(BALL, tmp_path / "ball", size=32, views={"train": 3, "val": 1, "test": 1}, progress=False)
+    ds = read_dataset(tmp_path / "ball", 32, ("train",))
+    o, d = ds.train.rays()
+    b = (o * d).sum(-1)
+    hit = b ** 2 - ((o * o).sum(-1) - 0.25) > 0
+    seen = ds.train.alpha > 0.5
+    assert (hit == seen).float().mean() > 0.98 and hit.any()
+    env = json.loads((tmp_path / "ball" / "environment.json").read_text())
+    assert [primitive_from_dict(p) for p in env["primitives"]] == list(BALL.primitives)
+    assert trimesh.load(tmp_path / "ball" / "mesh.ply").is_watertight
+
+
+@pytest.mark.parametrize("shape", [Box("b", lo=(-0.3, -0.2, -0.1), hi=(0.4, 0.2, 0.5)),
+                                   Sphere("s", centre=(0.1, 0.0, -0.2), radius=0.4),
+                                   Cylinder("c", centre=(0.0, 0.1), radius=0.2, z0=-0.5, z1=0.3)])
+def test_exact_distance_matches_the_mesh_it_is_rendered_from(shape) -> None:
+    rng = np.random.default_rng(3)
+    p = rng.uniform(-1.0, 1.0, (400, 3))
+    mesh = shape.mesh()
+    _, dist, _ = trimesh.proximity.closest_point(mesh, p)
+    inside = mesh.contains(p)
+    sdf = shape.sdf(p)
+    size = getattr(shape, "radius", 0.0)
+    gap = mesh_gap("sphere" if isinstance(shape, Sphere) else "cylinder")
+    tol = 0.5 * gap * (1 + gap) * size + 1e-9  # the mesh straddles the shape: within half the gap either side
+    assert np.abs(np.abs(sdf) - dist).max() <= tol
+    assert (np.sign(sdf) == np.where(inside, -1, 1))[np.abs(sdf) > tol].all()
+
+
+def test_the_floor_environment_is_deterministic_and_as_described() -> None:
+    a, b, c = floor(0), floor(0), floor(1)
+    assert a.to_dict() == b.to_dict() and a.to_dict() != c.to_dict()
+    named = {p.name: p for p in a.primitives}
+    p1, p2 = named["gate post 1"], named["gate post 2"]
+    assert math.isclose(p2.lo[0] - p1.hi[0], 0.30, abs_tol=1e-9)  # the gate's opening
+    assert named["pole 1"].radius == 0.02 and named["floor"].hi[2] == FLOOR_TOP
+    assert named["lamp"].centre[2] - named["lamp"].radius > FLOOR_TOP + 1.0  # hanging, well above the floor
+    # every shape inside NeRF-synthetic's box
+    lo = np.min([p.mesh().bounds[0] for p in a.primitives], axis=0)
+    hi = np.max([p.mesh().bounds[1] for p in a.primitives], axis=0)
+    assert (lo > -1.5).all() and (hi < 1.5).all()
+
+
+def test_the_union_distance_and_its_gradient_point_away_from_obstacles() -> None:
+    env = floor(0)
+    above = np.array([[1.2, -1.2, FLOOR_TOP + 0.1], [-1.2, 1.2, FLOOR_TOP + 0.05]])
+    assert np.allclose(union_sdf(list(env.primitives), above), [0.1, 0.05], atol=1e-9)
+    g = union_sdf_gradient(list(env.primitives), above)
+    assert np.allclose(g, [[0, 0, 1], [0, 0, 1]], atol=1e-6)
+    post = {q.name: q for q in env.primitives}["gate post 1"]
+    mid_gate = np.array([[post.hi[0] + 0.15, -0.7, -0.5]])  # the middle of the gate's opening
+    assert math.isclose(float(union_sdf(list(env.primitives), mid_gate)[0]), 0.15, abs_tol=1e-9)

@@ -1,0 +1,29 @@
+"""`python -m tools.synth NAME --out DIR`: render an environment's data set and write its ground truth."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from tools.synth.environments import ENVIRONMENTS
+from tools.synth.render import write_dataset
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m tools.synth", description=__doc__)
+    ap.add_argument("name", choices=sorted(ENVIRONMENTS))
+    ap.add_argument("--out", type=Path, required=True, metavar="DIR")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--size", type=int, default=200, metavar="PX", help="image width and height [default 200]")
+    ap.add_argument("--train", type=int, default=100)
+    ap.add_argument("--val", type=int, default=10)
+    ap.add_argument("--test", type=int, default=200)
+    a = ap.parse_args(argv)
+    env = ENVIRONMENTS[a.name](a.seed)
+    out = write_dataset(env, a.out, a.size, {"train": a.train, "val": a.val, "test": a.test})
+    print(f"wrote {out}: {a.train} train, {a.val} val, {a.test} test views at {a.size}x{a.size}, mesh.ply, environment.json")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
