@@ -26,6 +26,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "build": ("nerfgrad.build.build:main_build", "images to a served scene in one command: NeRF, bake, head, report"),
     "bake": ("nerfgrad.build.pipeline:main_bake", "turn a NeRF into a served scene: bake, heads, evaluation, report"),
     "report": ("nerfgrad.build.pipeline:main_report", "regenerate reports/<scene>.md from the bake's work dir"),
+    "eval-geometry": ("nerfgrad.evaluation.geometry:main_eval_geometry",
+                      "a served scene against its exact geometry: distance error, false-free rate, gradient"),
     "eval-planning": ("nerfgrad.evaluation.planning:main_eval_planning",
                       "reactive planning on a scene: seeded pairs, ground-truth collisions, pictures in reports/"),
 }

@@ -10,6 +10,9 @@ cylinder's, under 0.0002 units here), and
 tests/test_synth.py checks the analytic distance against trimesh's closest-point distance on
 the mesh itself.
 
+The distances themselves are the package's (:func:`nerfgrad.build.groundtruth.shape_from_dict`):
+one formula per shape, which the evaluation reads back from ``environment.json``.
+
 Conventions: world units of the scene; z is up; the signed distance is positive outside, negative
 inside, and its gradient points away from the shape (the served field's convention).
 """
@@ -21,6 +24,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import trimesh
+
+from nerfgrad.build.groundtruth import AnalyticTruth, shape_from_dict
 
 #: segments around a cylinder and the icosphere subdivision: mesh-to-shape gap <= 0.4% of the radius
 CYLINDER_SECTIONS = 48
@@ -56,9 +61,7 @@ class Box(Primitive):
         return trimesh.creation.box(extents=hi - lo, transform=trimesh.transformations.translation_matrix((lo + hi) / 2))
 
     def sdf(self, p: np.ndarray) -> np.ndarray:
-        lo, hi = np.asarray(self.lo), np.asarray(self.hi)
-        q = np.abs(p - (lo + hi) / 2) - (hi - lo) / 2
-        return np.linalg.norm(np.maximum(q, 0.0), axis=-1) + np.minimum(q.max(axis=-1), 0.0)
+        return shape_from_dict(self.to_dict()).sdf(p)
 
     def to_dict(self) -> dict:
         return {"kind": "box", "name": self.name, "lo": list(self.lo), "hi": list(self.hi), "colour": list(self.colour)}
@@ -78,7 +81,7 @@ class Sphere(Primitive):
         return m
 
     def sdf(self, p: np.ndarray) -> np.ndarray:
-        return np.linalg.norm(p - np.asarray(self.centre), axis=-1) - self.radius
+        return shape_from_dict(self.to_dict()).sdf(p)
 
     def to_dict(self) -> dict:
         return {"kind": "sphere", "name": self.name, "centre": list(self.centre), "radius": self.radius,
@@ -101,10 +104,7 @@ class Cylinder(Primitive):
         return m
 
     def sdf(self, p: np.ndarray) -> np.ndarray:
-        r = np.linalg.norm(p[..., :2] - np.asarray(self.centre), axis=-1) - self.radius
-        h = np.abs(p[..., 2] - (self.z0 + self.z1) / 2) - (self.z1 - self.z0) / 2
-        q = np.stack((r, h), axis=-1)
-        return np.linalg.norm(np.maximum(q, 0.0), axis=-1) + np.minimum(q.max(axis=-1), 0.0)
+        return shape_from_dict(self.to_dict()).sdf(p)
 
     def to_dict(self) -> dict:
         return {"kind": "cylinder", "name": self.name, "centre": list(self.centre), "radius": self.radius,
@@ -120,22 +120,19 @@ def mesh_gap(kind: str) -> float:
     return float(1.0 - np.linalg.norm(m.triangles_center, axis=1).min())
 
 
-def union_sdf(prims: list[Primitive], p: np.ndarray, chunk: int = 65536) -> np.ndarray:
-    """Signed distance of the union (world units, positive outside): min over the shapes. Exact
-    outside every shape; inside an overlap it is minus the deepest single shape's depth, a bound on
-    the union's (which only matters inside matter)."""
-    p = np.asarray(p, dtype=np.float64)
-    out = np.empty(len(p))
-    for i in range(0, len(p), chunk):
-        out[i:i + chunk] = np.min([s.sdf(p[i:i + chunk]) for s in prims], axis=0)
-    return out
+def union_sdf(prims: list[Primitive], p: np.ndarray) -> np.ndarray:
+    """Signed distance of the union (world units, positive outside): the package's
+    :class:`~nerfgrad.build.groundtruth.AnalyticTruth` over the shapes, the one judge of every scene."""
+    return truth_of(prims).signed_distance(p)
 
 
-def union_sdf_gradient(prims: list[Primitive], p: np.ndarray, h: float = 1e-4) -> np.ndarray:
-    """Unit gradient of :func:`union_sdf` (central differences, step h world units): away from obstacles."""
-    p = np.asarray(p, dtype=np.float64)
-    g = np.stack([union_sdf(prims, p + h * e) - union_sdf(prims, p - h * e) for e in np.eye(3)], axis=-1) / (2 * h)
-    return g / np.maximum(np.linalg.norm(g, axis=-1, keepdims=True), 1e-12)
+def union_sdf_gradient(prims: list[Primitive], p: np.ndarray) -> np.ndarray:
+    """Unit gradient of :func:`union_sdf`: away from obstacles."""
+    return truth_of(prims).signed_distance_gradient(p)
+
+
+def truth_of(prims: list[Primitive]) -> AnalyticTruth:
+    return AnalyticTruth([shape_from_dict(p.to_dict()) for p in prims])
 
 
 def primitive_from_dict(d: dict) -> Primitive:

@@ -231,10 +231,57 @@ class Box:
 
 
 @dataclass
+class Cylinder:
+    """A vertical (z-axis) capped cylinder: its axis at ``centre`` (x, y), from z0 to z1."""
+
+    centre: tuple[float, float]
+    radius: float
+    z0: float
+    z1: float
+
+    def sdf(self, x: np.ndarray) -> np.ndarray:
+        r = np.linalg.norm(x[..., :2] - np.asarray(self.centre), axis=-1) - self.radius
+        h = np.abs(x[..., 2] - (self.z0 + self.z1) / 2) - (self.z1 - self.z0) / 2
+        q = np.stack((r, h), axis=-1)
+        return np.linalg.norm(np.maximum(q, 0.0), axis=-1) + np.minimum(q.max(axis=-1), 0.0)
+
+
+def shape_from_dict(d: dict) -> "Sphere | Box | Cylinder":
+    """A shape of an ``environment.json`` (tools/synth): kind box (lo, hi), sphere (centre, radius)
+    or cylinder (centre x, y; radius; z0, z1), world units. Errors name the field."""
+    try:
+        kind = d["kind"]
+        if kind == "box":
+            lo, hi = np.asarray(d["lo"], dtype=np.float64), np.asarray(d["hi"], dtype=np.float64)
+            return Box(tuple((lo + hi) / 2), tuple((hi - lo) / 2))
+        if kind == "sphere":
+            return Sphere(tuple(float(v) for v in d["centre"]), float(d["radius"]))
+        if kind == "cylinder":
+            return Cylinder(tuple(float(v) for v in d["centre"]), float(d["radius"]), float(d["z0"]), float(d["z1"]))
+    except (KeyError, TypeError, ValueError) as e:
+        raise ValueError(f"shape {d.get('name', '?')!r}: {e!r}") from None
+    raise ValueError(f"shape {d.get('name', '?')!r}: unknown kind {kind!r} (box, sphere or cylinder)")
+
+
+@dataclass
 class AnalyticTruth:
-    """A union of spheres and boxes with an exact ESDF (the minimum of the shapes' SDFs)."""
+    """A union of spheres, boxes and cylinders with an exact ESDF (the minimum of the shapes' SDFs:
+    exact outside every shape; inside an overlap, minus the deepest single shape's depth)."""
 
     shapes: list = field(default_factory=list)
+
+    @staticmethod
+    def from_environment(path: "str | Path") -> "AnalyticTruth":
+        """The shapes of an ``environment.json`` written by ``python -m tools.synth``."""
+        import json
+        from pathlib import Path
+
+        f = Path(path)
+        try:
+            prims = json.loads(f.read_text())["primitives"]
+            return AnalyticTruth([shape_from_dict(d) for d in prims])
+        except (OSError, KeyError, TypeError, ValueError) as e:
+            raise ValueError(f"{f}: not an environment's shapes ({e})") from None
 
     def signed_distance(self, x: np.ndarray) -> np.ndarray:
         x = np.asarray(x, dtype=np.float64)

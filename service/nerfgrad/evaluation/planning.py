@@ -427,6 +427,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="scenes directory [default: $NERFGRAD_SCENES, else the repository's scenes/]")
     p.add_argument("--work", default=None, metavar="DIR",
                    help="the scene's bake work dir holding its ground truth [default runs/bake-<scene>]")
+    p.add_argument("--truth", default=None, metavar="FILE",
+                   help="judge collisions against the scene's exact shapes (an environment.json of python -m "
+                        "tools.synth) instead of the bake's kd-tree [default: the bake]")
     p.add_argument("--pairs", type=int, default=EvalConfig.pairs, metavar="N",
                    help=f"start-goal pairs to plan between [default {EvalConfig.pairs}]")
     p.add_argument("--seed", type=int, default=EvalConfig.seed, metavar="N",
@@ -482,8 +485,18 @@ def main_eval_planning(argv: Sequence[str] | None = None) -> int:
         name = scene.name
         engine = Engine(scene)
         work = Path(args.work) if args.work else Path("runs") / f"bake-{name}"
-        gt, _ = load_truth(work)
-        dg, sd, occupied = engine.distance_and_gradient, gt.signed_distance, gt.points
+        if args.truth:  # the world's own geometry judges, not the NeRF's bake of it
+            try:
+                exact = AnalyticTruth.from_environment(args.truth)
+            except ValueError as e:
+                p.error(str(e))
+            sd = exact.signed_distance
+            occupied = surface_points(sd, scene.bounds.lo, scene.bounds.hi, n=20_000)
+            name = f"{scene.name}-exact"
+        else:
+            gt, _ = load_truth(work)
+            sd, occupied = gt.signed_distance, gt.points
+        dg = engine.distance_and_gradient
         params = RmpParams.for_scene(scene.rmp, overrides)
         if scene.distance.method == "bisection":  # clamped to the trained radius range
             params.check_influence_radius(scene.radius_range.world[1])

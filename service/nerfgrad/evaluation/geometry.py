@@ -1,0 +1,229 @@
+"""`nerfgrad eval-geometry NAME --truth environment.json`: a served scene against its exact geometry.
+
+Every other accuracy figure compares the head with the NeRF's own density bake; this one asks
+how far the served distance is from the world. The truth is the scene's shapes
+(``environment.json`` from ``python -m tools.synth``, read by
+:meth:`~nerfgrad.build.groundtruth.AnalyticTruth.from_environment`): an exact signed distance,
+positive outside, its gradient pointing away from obstacles, world units.
+
+Measured on seeded points of the scene's box (``--points`` uniform ones, and as many "near" ones,
+uniform points kept where the true distance is at most 0.25):
+
+- **distance**: |served - true| where the true distance lies inside the trained radius range
+  (the only place the served distance is defined to be metric): mean and median;
+- **false-free rate**: the share of points within the radius range's top of an obstacle (true
+  distance <= r_max, inside matter included) where the service claims more than ``--margin``
+  (0.02) more clearance than there is, both distances clipped to the radius range (inside matter
+  the true one counts as the range's floor, "in contact"). A planner's safety rests on this number;
+- **gradient**: the median cosine between the served gradient and the true one where
+  0 < true distance <= 0.25;
+- **the split**: the same figures for the bake's kd-tree distance against the truth (how well the
+  NeRF got the geometry: ``--work``, the scene's bake work dir) and for the served distance
+  against the bake (how well the head learned what the NeRF gave it);
+- a picture: served distance, true distance and their difference on a vertical slice.
+
+Writes ``reports/geometry-NAME.md`` and ``.json`` (``--out``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import subprocess
+import sys
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from nerfgrad.build.groundtruth import AnalyticTruth
+
+NEAR = 0.25  # world units: "near an obstacle", for the gradient and the near point set
+
+
+def _metrics(est: np.ndarray, true: np.ndarray, r_lo: float, r_hi: float, margin: float,
+             g_est: np.ndarray | None = None, g_true: np.ndarray | None = None) -> dict:
+    """Distance error in range, false-free rate near obstacles, and (given gradients) the median cosine.
+
+    Both fields are clipped to the radius range first (the repository's clipped protocol): the
+    served distance is only defined there, and at its floor it means "in contact", so a point deep
+    inside matter that the service puts at the floor is not false-free, while one it puts 0.1 away is."""
+    est, true_c = np.clip(est, r_lo, r_hi), np.clip(true, r_lo, r_hi)
+    inr = (true >= r_lo) & (true <= r_hi)
+    err = np.abs(est - true)[inr]
+    near = true <= r_hi
+    ff = (est - true_c > margin)[near]
+    out = {"points_in_range": int(inr.sum()), "mae_in_range": float(err.mean()) if err.size else None,
+           "median_abs_in_range": float(np.median(err)) if err.size else None,
+           "p90_abs_in_range": float(np.percentile(err, 90)) if err.size else None,
+           "points_near": int(near.sum()), "false_free_rate": float(ff.mean()) if ff.size else None,
+           "false_free_max_excess": float((est - true_c)[near].max()) if near.any() else None}
+    if g_est is not None and g_true is not None:
+        sel = (true > 0) & (true <= NEAR)
+        ge = g_est[sel] / np.maximum(np.linalg.norm(g_est[sel], axis=-1, keepdims=True), 1e-12)
+        cos = (ge * g_true[sel]).sum(-1)
+        out["gradient_points"] = int(sel.sum())
+        out["gradient_cosine_median"] = float(np.median(cos)) if cos.size else None
+    return out
+
+
+def sample_points(truth: AnalyticTruth, lo: np.ndarray, hi: np.ndarray, n: int, seed: int) -> np.ndarray:
+    """n uniform points of the box and n more within NEAR of an obstacle (rejection), world units."""
+    rng = np.random.default_rng(seed)
+    uni = rng.uniform(lo, hi, size=(n, 3))
+    near: list[np.ndarray] = []
+    got = 0
+    while got < n:
+        c = rng.uniform(lo, hi, size=(max(4 * n, 10_000), 3))
+        c = c[truth.signed_distance(c) <= NEAR]
+        near.append(c)
+        got += len(c)
+    return np.concatenate([uni, np.concatenate(near)[:n]])
+
+
+def evaluate_geometry(served: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]], truth: AnalyticTruth,
+                      lo: np.ndarray, hi: np.ndarray, radius_range: tuple[float, float], n: int = 20_000,
+                      seed: int = 5005, margin: float = 0.02,
+                      bake: Callable[[np.ndarray], np.ndarray] | None = None) -> tuple[dict, dict]:
+    """The figures (see the module doc) and the arrays they came from."""
+    x = sample_points(truth, lo, hi, n, seed)
+    d_true = truth.signed_distance(x)
+    g_true = truth.signed_distance_gradient(x)
+    d_srv, g_srv = served(x)
+    r_lo, r_hi = radius_range
+    res = {"served_vs_truth": _metrics(d_srv, d_true, r_lo, r_hi, margin, g_srv, g_true)}
+    arrays = {"x": x, "true": d_true, "served": d_srv}
+    if bake is not None:
+        d_bake = bake(x)
+        arrays["bake"] = d_bake
+        res["bake_vs_truth"] = _metrics(d_bake, d_true, r_lo, r_hi, margin)
+        res["served_vs_bake"] = _metrics(d_srv, d_bake, r_lo, r_hi, margin)
+    return res, arrays
+
+
+def slice_picture(path: Path, served: Callable[[np.ndarray], np.ndarray], truth: AnalyticTruth, lo: np.ndarray,
+                  hi: np.ndarray, y: float, r_hi: float, n: int = 160) -> Path:
+    """Served distance, true distance (both clipped to the radius range's top) and served - true on the
+    vertical plane at ``y`` (x across, z up), world units."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    xs, zs = np.linspace(lo[0], hi[0], n), np.linspace(lo[2], hi[2], n)
+    X, Z = np.meshgrid(xs, zs)
+    p = np.stack((X.ravel(), np.full(X.size, y), Z.ravel()), axis=-1)
+    ds = np.clip(served(p), None, r_hi).reshape(n, n)
+    dt = np.clip(truth.signed_distance(p), None, r_hi).reshape(n, n)
+    fig, ax = plt.subplots(1, 3, figsize=(13, 4.2), constrained_layout=True)
+    ext = (lo[0], hi[0], lo[2], hi[2])
+    for a, img, title, cmap, lim in ((ax[0], ds, "served distance", "viridis", (None, r_hi)),
+                                     (ax[1], dt, "exact distance (shapes)", "viridis", (None, r_hi)),
+                                     (ax[2], ds - dt, "served - exact (red: claims more clearance)", "RdBu_r",
+                                      (-0.1, 0.1))):
+        im = a.imshow(img, origin="lower", extent=ext, cmap=cmap, vmin=lim[0], vmax=lim[1])
+        a.contour(X, Z, dt, levels=[0.0], colors="k", linewidths=0.8)
+        a.set_title(title)
+        a.set_xlabel("x (world units)")
+        a.set_ylabel("z (world units)")
+        fig.colorbar(im, ax=a, shrink=0.8, label="world units")
+    fig.suptitle(f"vertical slice y = {y:g}; black: the exact surface")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path
+
+
+def _commit() -> str | None:
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
+                              timeout=5).stdout.strip() or None
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
+def _fmt(v: float | None, digits: int = 4) -> str:
+    return "n/a" if v is None else f"{v:.{digits}f}"
+
+
+def write_report(name: str, res: dict, out: Path, command: str, picture: Path | None, margin: float,
+                 radius_range: tuple[float, float]) -> Path:
+    rows = [("served vs exact", res["served_vs_truth"])]
+    if "bake_vs_truth" in res:
+        rows += [("NeRF bake vs exact (the NeRF's share)", res["bake_vs_truth"]),
+                 ("served vs bake (the head's share)", res["served_vs_bake"])]
+    lines = [f"# {name}: the served distance against the exact geometry", "",
+             f"Command: `{command}` · commit {_commit()} · machine: {platform.machine()}, Python "
+             f"{platform.python_version()}", "",
+             f"Radius range (world units): {radius_range[0]:.4f} .. {radius_range[1]:.4f}. False-free: the served "
+             f"distance exceeds the exact one by more than {margin:g} at a point within {radius_range[1]:.3f} of an "
+             "obstacle (inside matter included).", "",
+             "| comparison | median abs error in range | mean abs error in range | p90 | false-free rate | "
+             "median gradient cosine | points in range / near |", "|---|---|---|---|---|---|---|"]
+    for label, m in rows:
+        lines.append(f"| {label} | {_fmt(m['median_abs_in_range'])} | {_fmt(m['mae_in_range'])} | "
+                     f"{_fmt(m['p90_abs_in_range'])} | {_fmt(m['false_free_rate'])} | "
+                     f"{_fmt(m.get('gradient_cosine_median'), 3)} | {m['points_in_range']} / {m['points_near']} |")
+    lines.append("")
+    if picture is not None:
+        lines.append(f"![slice]({picture.name})")
+        lines.append("")
+    out.mkdir(parents=True, exist_ok=True)
+    md = out / f"geometry-{name}.md"
+    md.write_text("\n".join(lines) + "\n")
+    (out / f"geometry-{name}.json").write_text(json.dumps({"name": name, "command": command, "commit": _commit(),
+                                                            "margin": margin, "radius_range": list(radius_range),
+                                                            **res}, indent=2) + "\n")
+    return md
+
+
+def main_eval_geometry(argv: list[str] | None = None) -> int:
+    """`nerfgrad eval-geometry NAME --truth FILE`: see the module docstring."""
+    ap = argparse.ArgumentParser(prog="nerfgrad eval-geometry", description=__doc__.split("\n\n")[0])
+    ap.add_argument("scene")
+    ap.add_argument("--truth", required=True, metavar="FILE", help="the scene's environment.json (python -m tools.synth)")
+    ap.add_argument("--scenes", default=None, metavar="DIR", help="scenes dir [default: $NERFGRAD_SCENES or scenes/]")
+    ap.add_argument("--work", default=None, metavar="DIR", help="the scene's bake work dir, for the split [optional]")
+    ap.add_argument("--points", type=int, default=20_000, help="uniform points, and as many near ones [default 20000]")
+    ap.add_argument("--margin", type=float, default=0.02, help="false-free margin, world units [default 0.02]")
+    ap.add_argument("--slice-y", type=float, default=0.0, help="the picture's vertical plane [default 0]")
+    ap.add_argument("--seed", type=int, default=5005)
+    ap.add_argument("--out", default="reports", metavar="DIR")
+    a = ap.parse_args(argv)
+    try:
+        truth = AnalyticTruth.from_environment(a.truth)
+    except ValueError as e:
+        print(f"nerfgrad eval-geometry: {e}", file=sys.stderr)
+        return 2
+    from nerfgrad.engine import Engine
+    from nerfgrad.scene import SceneError, default_scenes_dir, load_scene
+
+    try:
+        scene = load_scene(a.scenes or default_scenes_dir(), a.scene)
+    except SceneError as e:
+        print(f"nerfgrad eval-geometry: {e}", file=sys.stderr)
+        return 2
+    engine = Engine(scene)
+
+    def served(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        d, g = engine.gradient(p.astype(np.float32))
+        return d.numpy().astype(np.float64), g.numpy().astype(np.float64)
+
+    bake = None
+    if a.work:
+        from nerfgrad.build.pipeline import load_truth
+
+        kd, _ = load_truth(a.work)
+        bake = kd.signed_distance
+    lo, hi = np.asarray(scene.bounds.lo, dtype=np.float64), np.asarray(scene.bounds.hi, dtype=np.float64)
+    rr = (float(scene.radius_range.world[0]), float(scene.radius_range.world[1]))
+    res, _ = evaluate_geometry(served, truth, lo, hi, rr, a.points, a.seed, a.margin, bake)
+    out = Path(a.out)
+    pic = slice_picture(out / f"geometry-{scene.name}-slice.png", lambda p: served(p)[0], truth, lo, hi, a.slice_y, rr[1])
+    command = "nerfgrad eval-geometry " + " ".join(sys.argv[1:] if argv is None else argv)
+    md = write_report(scene.name, res, out, command, pic, a.margin, rr)
+    m = res["served_vs_truth"]
+    print(f"{scene.name}: median |served - exact| in range {_fmt(m['median_abs_in_range'])}, false-free rate "
+          f"{_fmt(m['false_free_rate'])}, median gradient cosine {_fmt(m.get('gradient_cosine_median'), 3)}; {md}")
+    return 0
