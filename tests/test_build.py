@@ -1,6 +1,7 @@
-"""`nerfgrad build`: a tiny scene (a ball, 16 views at 32x32, rendered here) from images to a served
-scene at tiny settings, interrupted and resumed on the way; bad data that leaves the scenes dir
-as it was; and --budget-min turning a measured step time into NeRF steps."""
+"""`nerfgrad build`: a tiny scene (boxes and spheres on a floor, 16 views at 32x32, rendered here by
+tools.synth) from images to a served scene at tiny settings, interrupted and resumed on the way;
+bad data that leaves the scenes dir as it was; and --budget-min turning a measured step time into
+NeRF steps."""
 
 from __future__ import annotations
 
@@ -16,6 +17,16 @@ from test_nerf import _snapshot, make_ball_dataset
 from nerfgrad.batching import BatchConfig
 from nerfgrad.build.build import LEDGER, PROBE_STEPS, main_build
 from nerfgrad.testing import LiveServer
+from tools.synth.environments import Environment
+from tools.synth.primitives import Box, Sphere
+from tools.synth.render import write_dataset
+
+#: the end-to-end build's scene: a floor, two boxes and two spheres (world units)
+BLOCKS = Environment("blocks", (Box("floor", (0.5, 0.45, 0.4), (-1.0, -1.0, -0.8), (1.0, 1.0, -0.7)),
+                                Box("crate", (0.7, 0.3, 0.2), (-0.6, -0.5, -0.7), (-0.1, 0.0, -0.2)),
+                                Box("pillar", (0.3, 0.4, 0.7), (0.3, 0.3, -0.7), (0.5, 0.5, 0.4)),
+                                Sphere("ball", (0.9, 0.8, 0.2), (0.3, -0.4, -0.4), 0.3),
+                                Sphere("lamp", (0.2, 0.7, 0.4), (-0.4, 0.5, 0.3), 0.2)), (0.0, 0.0, -0.2), 0)
 
 #: tiny settings: every stage runs, each in a second or two on one core
 TINY = ["--quick", "--steps", "30", "--density-res", "24", "--feature-res", "8", "--resolution", "32", "--batch-rays", "256", "--width", "32", "--samples", "32",
@@ -23,8 +34,8 @@ TINY = ["--quick", "--steps", "30", "--density-res", "24", "--feature-res", "8",
         "--threads", "1"]
 
 
-def _build(tmp: Path, *extra: str) -> int:
-    return main_build(["ball", "--data", str(tmp / "data"), "--out", str(tmp / "scenes"), "--report",
+def _build(tmp: Path, *extra: str, name: str = "ball") -> int:
+    return main_build([name, "--data", str(tmp / "data"), "--out", str(tmp / "scenes"), "--report",
                        str(tmp / "reports"), "--work", str(tmp / "work"), *TINY, *extra])
 
 
@@ -32,13 +43,14 @@ def _build(tmp: Path, *extra: str) -> int:
 @pytest.mark.e2e
 def test_build_interrupted_resumed_then_served_and_queried(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     t0 = time.time()
-    make_ball_dataset(tmp_path / "data", n_views=16, size=32)
-    old = tmp_path / "scenes" / "ball"
+    # a few boxes and spheres on a floor, rendered here by tools.synth: 16 views at 32x32
+    write_dataset(BLOCKS, tmp_path / "data", size=32, views={"train": 16, "val": 2, "test": 4}, progress=False)
+    old = tmp_path / "scenes" / "blocks"
     old.mkdir(parents=True)
     (old / "old-scene.txt").write_text("an earlier build")  # replaced only when the new scene is complete
     # an interruption after the NeRF: the scenes dir as it was, the ledger holds what finished
     with pytest.raises(SystemExit) as e:
-        _build(tmp_path, "--stop-after", "nerf eval")
+        _build(tmp_path, "--stop-after", "nerf eval", name="blocks")
     assert e.value.code == 0
     assert sorted(p.name for p in old.iterdir()) == ["old-scene.txt"] and not (tmp_path / "reports").exists()
     done = json.loads((tmp_path / "work" / LEDGER).read_text())["stages"]
@@ -46,7 +58,7 @@ def test_build_interrupted_resumed_then_served_and_queried(tmp_path: Path, capsy
     nerf_key = done["nerf"]["key"]
     capsys.readouterr()
 
-    assert _build(tmp_path, "--resume") == 0
+    assert _build(tmp_path, "--resume", name="blocks") == 0
     out = capsys.readouterr()
     text = out.out + out.err
     for s in ("data", "budget", "nerf", "nerf eval"):
@@ -56,15 +68,15 @@ def test_build_interrupted_resumed_then_served_and_queried(tmp_path: Path, capsy
     assert ledger["nerf"]["key"] == nerf_key and "scene.json" in ledger and "report" in ledger
     for word in ("time per stage", "test PSNR", "held-out accuracy", "distance MAE", "gradient cosine"):
         assert word in out.out
-    report = (tmp_path / "reports" / "ball.md").read_text()
+    report = (tmp_path / "reports" / "blocks.md").read_text()
     assert "test PSNR" in report and "| nerf |" in report
     scenes = tmp_path / "scenes"
-    assert sorted(p.name for p in scenes.iterdir()) == ["ball"]  # no staging dir left behind
+    assert sorted(p.name for p in scenes.iterdir()) == ["blocks"]  # no staging dir left behind
     assert (old / "scene.json").is_file() and not (old / "old-scene.txt").exists()
     assert time.time() - t0 < 90
 
     with LiveServer(scenes, batch=BatchConfig(threads=1, max_wait_us=0)) as srv:
-        r = httpx.post(f"{srv.http_url}/scenes/ball/gradient", json={"points": [[0.0, 0.0, 0.9], [1.0, -0.5, 0.2]]},
+        r = httpx.post(f"{srv.http_url}/scenes/blocks/gradient", json={"points": [[0.0, 0.0, 0.9], [1.0, -0.5, 0.2]]},
                        timeout=30)
     assert r.status_code == 200, r.text
     body = r.json()
