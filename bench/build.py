@@ -61,6 +61,7 @@ def main(argv: list[str] | None = None) -> int:
     cmd = [sys.executable, "-m", "nerfgrad.cli", "build", a.name, "--data", a.data, "--out", str(scenes),
            "--report", str(work / "reports"), "--work", str(build_work), *extra]
     print(f"[bench.build] {' '.join(cmd[2:])}", flush=True)
+    started = stamp("bench.build", argv)  # the commit and load the build ran with, not those at its end
     t0 = time.time()
     rc = subprocess.run(cmd).returncode
     wall = time.time() - t0
@@ -85,7 +86,7 @@ def main(argv: list[str] | None = None) -> int:
                "times_s": summary["times_s"], "measured": measured, "nerf_steps": summary.get("nerf_steps"),
                "held_out_accuracy": m.get("held_out_accuracy"), "distance_method": m.get("distance_method"),
                "planning": plan, "planning_wall_s": round(time.time() - t1, 1),
-               "stamp": stamp("bench.build", argv)}
+               "stamp": started, "load_at_end": stamp("bench.build", argv)["load"]}
     write_json(a.report / f"build-{a.name}.json", payload)
     _write_md(a.report / f"build-{a.name}.md", payload, a.minutes)
     print(f"[bench.build] wrote {a.report / f'build-{a.name}.md'}", flush=True)
@@ -104,7 +105,8 @@ def _write_md(path: Path, p: dict, minutes: float) -> None:
     st = p["stamp"]
     lines = [f"# Building `{p['name']}` from images: stage times and the bars", "",
              f"Command: `{st['command']}` · commit {st['commit']}{' (uncommitted changes)' if st['dirty'] else ''} · "
-             f"machine: {machine_line()} · {st['date']}", "",
+             f"machine: {machine_line()} · {st['date']}", ""] + ([f"Note: {p['note']}.", ""] if p.get("note") else []) + [
+
              f"The build: `{p['build_command']}` ({p['nerf_steps']} NeRF steps), then `nerfgrad eval-planning` "
              f"({p['planning']['pairs'] if p['planning'] else '?'} pairs, {p['planning_wall_s']} s, not part of the "
              "build's time).", "",

@@ -98,8 +98,19 @@ def test_planning_is_judged_against_the_exact_shapes_with_truth(scenes_dir: Path
             "--bench-steps", "2", "--plots", "0", "--out", str(tmp_path), "--threads", "1", "--no-progress"]
     assert main_eval_planning(argv) == 0
     out = json.loads((tmp_path / f"planning-{SCENE}-exact.json").read_text())
-    assert out["summary"]["pairs"] == 4
+    assert out["summary"]["pairs"] == 4 and not list(tmp_path.glob("*.png"))  # --plots 0: no pictures
     # no bake work dir is needed: the shapes judge; a bad shapes file is a usage error
     env.write_text("{}")
     with pytest.raises(SystemExit):
         main_eval_planning(argv)
+
+
+def test_a_point_behind_a_wall_is_not_observed_and_one_in_front_is() -> None:
+    from nerfgrad.evaluation.geometry import observed
+    from tools.synth.render import look_at
+
+    wall = AnalyticTruth([Box((0.0, 0.0, 0.0), (1.0, 0.05, 1.0))])  # a wall in the plane y = 0
+    cam = look_at(np.array([0.0, -4.0, 0.0]), np.zeros(3))[None]
+    pts = np.array([[0.0, -0.5, 0.0], [0.0, 0.5, 0.0], [0.2, 0.3, 0.1], [3.0, -0.5, 0.0]])
+    # in front; behind the wall; behind it too; in front but out of the camera's frame (fov 0.69 rad)
+    assert observed(pts, wall, cam, 0.69).tolist() == [True, False, False, False]

@@ -68,6 +68,54 @@ def _metrics(est: np.ndarray, true: np.ndarray, r_lo: float, r_hi: float, margin
     return out
 
 
+def training_cameras(truth_file: Path) -> tuple[np.ndarray, float] | None:
+    """(camera-to-world (V, 4, 4), horizontal field of view in radians) of the
+    ``transforms_train.json`` beside an environment.json (square frames), or None where there is none."""
+    f = truth_file.parent / "transforms_train.json"
+    if not f.is_file():
+        return None
+    meta = json.loads(f.read_text())
+    c2w = np.asarray([fr["transform_matrix"] for fr in meta["frames"]], dtype=np.float64)
+    return c2w, float(meta["camera_angle_x"])
+
+
+def observed(points: np.ndarray, truth: AnalyticTruth, c2w: np.ndarray, fov_x: float, steps: int = 160,
+             eps: float = 1e-4) -> np.ndarray:
+    """True where a point of free space is in view of at least one camera (inside its square frame,
+    nothing of the shapes between): sphere tracing with the exact distance from the point towards
+    each camera in turn, only for the points no earlier camera saw. A point traced for ``steps``
+    steps without reaching the camera counts as not seen (grazing rays; conservative)."""
+    seen = np.zeros(len(points), dtype=bool)
+    half = np.tan(0.5 * fov_x)
+    for cam in c2w:
+        todo = np.flatnonzero(~seen)
+        if todo.size == 0:
+            break
+        q = points[todo]
+        local = (q - cam[:3, 3]) @ cam[:3, :3]  # camera frame: looks down -z
+        depth = -local[:, 2]
+        inframe = (depth > 0) & (np.abs(local[:, 0]) <= half * depth) & (np.abs(local[:, 1]) <= half * depth)
+        todo, q = todo[inframe], q[inframe]
+        to_cam = cam[:3, 3] - q
+        length = np.linalg.norm(to_cam, axis=1)
+        d = to_cam / length[:, None]
+        t = np.zeros(len(q))
+        live = np.ones(len(q), dtype=bool)
+        clear = np.zeros(len(q), dtype=bool)
+        for _ in range(steps):
+            idx = np.flatnonzero(live)
+            if idx.size == 0:
+                break
+            sd = truth.signed_distance(q[idx] + d[idx] * t[idx, None])
+            blocked = (sd < eps) & (t[idx] > 2 * eps)
+            t[idx] += np.maximum(sd, eps)
+            arrived = t[idx] >= length[idx]
+            clear[idx[arrived & ~blocked]] = True
+            live[idx[arrived | blocked]] = False
+        seen[todo[clear]] = True
+    return seen
+
+
 def sample_points(truth: AnalyticTruth, lo: np.ndarray, hi: np.ndarray, n: int, seed: int) -> np.ndarray:
     """n uniform points of the box and n more within NEAR of an obstacle (rejection), world units."""
     rng = np.random.default_rng(seed)
@@ -85,8 +133,11 @@ def sample_points(truth: AnalyticTruth, lo: np.ndarray, hi: np.ndarray, n: int, 
 def evaluate_geometry(served: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]], truth: AnalyticTruth,
                       lo: np.ndarray, hi: np.ndarray, radius_range: tuple[float, float], n: int = 20_000,
                       seed: int = 5005, margin: float = 0.02,
-                      bake: Callable[[np.ndarray], np.ndarray] | None = None) -> tuple[dict, dict]:
-    """The figures (see the module doc) and the arrays they came from."""
+                      bake: Callable[[np.ndarray], np.ndarray] | None = None,
+                      cameras: tuple[np.ndarray, float] | None = None) -> tuple[dict, dict]:
+    """The figures (see the module doc) and the arrays they came from. ``cameras`` (camera-to-world
+    poses and the horizontal field of view) adds the false-free rate by where a point is: inside
+    matter, in free space any training camera saw, and in free space none saw."""
     x = sample_points(truth, lo, hi, n, seed)
     d_true = truth.signed_distance(x)
     g_true = truth.signed_distance_gradient(x)
@@ -99,6 +150,22 @@ def evaluate_geometry(served: Callable[[np.ndarray], tuple[np.ndarray, np.ndarra
         arrays["bake"] = d_bake
         res["bake_vs_truth"] = _metrics(d_bake, d_true, r_lo, r_hi, margin)
         res["served_vs_bake"] = _metrics(d_srv, d_bake, r_lo, r_hi, margin)
+    near = d_true <= r_hi
+    where = {"near obstacles (inside matter included)": near, "inside matter": d_true <= 0,
+             "free space near obstacles": near & (d_true > 0)}
+    if cameras is not None:
+        free = np.flatnonzero(near & (d_true > 0))
+        seen = np.zeros(len(x), dtype=bool)
+        seen[free] = observed(x[free], truth, cameras[0], cameras[1])
+        where["free space a training camera saw"] = seen
+        where["free space no training camera saw"] = near & (d_true > 0) & ~seen
+    t_c = np.clip(d_true, r_lo, r_hi)
+    res["false_free_by_region"] = {
+        k: {"points": int(m.sum()),
+            "served": float(np.mean((np.clip(d_srv, r_lo, r_hi) - t_c > margin)[m])) if m.any() else None,
+            "bake": (float(np.mean((np.clip(arrays["bake"], r_lo, r_hi) - t_c > margin)[m]))
+                     if "bake" in arrays and m.any() else None)}
+        for k, m in where.items()}
     return res, arrays
 
 
@@ -166,6 +233,12 @@ def write_report(name: str, res: dict, out: Path, command: str, picture: Path | 
                      f"{_fmt(m['p90_abs_in_range'])} | {_fmt(m['false_free_rate'])} | "
                      f"{_fmt(m.get('gradient_cosine_median'), 3)} | {m['points_in_range']} / {m['points_near']} |")
     lines.append("")
+    by = res.get("false_free_by_region")
+    if by:
+        lines += ["False-free rate by where the point is (a NeRF can only know what a camera saw):", "",
+                  "| points | count | served | NeRF bake |", "|---|---|---|---|"]
+        lines += [f"| {k} | {v['points']} | {_fmt(v['served'])} | {_fmt(v['bake'])} |" for k, v in by.items()]
+        lines.append("")
     if picture is not None:
         lines.append(f"![slice]({picture.name})")
         lines.append("")
@@ -218,7 +291,9 @@ def main_eval_geometry(argv: list[str] | None = None) -> int:
         bake = kd.signed_distance
     lo, hi = np.asarray(scene.bounds.lo, dtype=np.float64), np.asarray(scene.bounds.hi, dtype=np.float64)
     rr = (float(scene.radius_range.world[0]), float(scene.radius_range.world[1]))
-    res, _ = evaluate_geometry(served, truth, lo, hi, rr, a.points, a.seed, a.margin, bake)
+    cams = training_cameras(Path(a.truth))
+    res, _ = evaluate_geometry(served, truth, lo, hi, rr, a.points, a.seed, a.margin, bake,
+                               cams)
     out = Path(a.out)
     pic = slice_picture(out / f"geometry-{scene.name}-slice.png", lambda p: served(p)[0], truth, lo, hi, a.slice_y, rr[1])
     command = "nerfgrad eval-geometry " + " ".join(sys.argv[1:] if argv is None else argv)

@@ -327,7 +327,10 @@ def plot_trajectories(res: RolloutResult, goals: np.ndarray, occupied_points: np
                       paths: Sequence[np.ndarray | None] | None = None) -> list[str]:
     """3-D pictures of trajectories over the occupied points, coloured from start (purple) to
     goal (yellow) as in the paper's Figure 1: crossing successes first, then any failures
-    (their goal is the star, where they stopped the cross)."""
+    (their goal is the star, where they stopped the cross). ``count`` 0: none (a negative slice
+    bound would otherwise take every failure but one)."""
+    if count <= 0:
+        return []
     import matplotlib
 
     matplotlib.use("Agg")
@@ -336,8 +339,8 @@ def plot_trajectories(res: RolloutResult, goals: np.ndarray, occupied_points: np
     rng = np.random.default_rng(0)
     pts = occupied_points[rng.permutation(len(occupied_points))[:8000]] if len(occupied_points) else occupied_points
     chosen = [i for i in np.flatnonzero(crossing & success)[: max(1, count - 2)]]
-    chosen += [int(i) for i in np.flatnonzero(~success)[: count - len(chosen)]]
-    chosen += [int(i) for i in np.flatnonzero(success & ~crossing)[: count - len(chosen)]]
+    chosen += [int(i) for i in np.flatnonzero(~success)[: max(0, count - len(chosen))]]
+    chosen += [int(i) for i in np.flatnonzero(success & ~crossing)[: max(0, count - len(chosen))]]
     files = []
     for k, i in enumerate(chosen):
         tr = res.trajectory(int(i))["positions"].numpy()
