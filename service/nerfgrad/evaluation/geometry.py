@@ -254,15 +254,16 @@ def write_report(name: str, res: dict, out: Path, command: str, picture: Path | 
 def main_eval_geometry(argv: list[str] | None = None) -> int:
     """`nerfgrad eval-geometry NAME --truth FILE`: see the module docstring."""
     ap = argparse.ArgumentParser(prog="nerfgrad eval-geometry", description=__doc__.split("\n\n")[0])
-    ap.add_argument("scene")
+    ap.add_argument("scene", help="served scene name, e.g. floor")
     ap.add_argument("--truth", required=True, metavar="FILE", help="the scene's environment.json (python -m tools.synth)")
     ap.add_argument("--scenes", default=None, metavar="DIR", help="scenes dir [default: $NERFGRAD_SCENES or scenes/]")
     ap.add_argument("--work", default=None, metavar="DIR", help="the scene's bake work dir, for the split [optional]")
     ap.add_argument("--points", type=int, default=20_000, help="uniform points, and as many near ones [default 20000]")
     ap.add_argument("--margin", type=float, default=0.02, help="false-free margin, world units [default 0.02]")
     ap.add_argument("--slice-y", type=float, default=0.0, help="the picture's vertical plane [default 0]")
-    ap.add_argument("--seed", type=int, default=5005)
-    ap.add_argument("--out", default="reports", metavar="DIR")
+    ap.add_argument("--seed", type=int, default=5005, help="seed of the evaluation points [default 5005]")
+    ap.add_argument("--out", default="reports", metavar="DIR",
+                    help="where geometry-NAME.md, .json and the slice picture go [default reports]")
     a = ap.parse_args(argv)
     try:
         truth = AnalyticTruth.from_environment(a.truth)
