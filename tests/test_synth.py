@@ -88,3 +88,22 @@ def test_the_union_distance_and_its_gradient_point_away_from_obstacles() -> None
     post = {q.name: q for q in env.primitives}["gate post 1"]
     mid_gate = np.array([[post.hi[0] + 0.15, -0.7, -0.5]])  # the middle of the gate's opening
     assert math.isclose(float(union_sdf(list(env.primitives), mid_gate)[0]), 0.15, abs_tol=1e-9)
+
+
+def test_the_room_is_seen_from_inside_and_read_as_images_without_alpha(tmp_path: Path) -> None:
+    """A closed room: every pixel opaque, so the reader finds no alpha (no visual hull, no masks),
+    and with the cameras inside the box the renderer samples from the camera on (near 0)."""
+    from tools.synth.environments import room
+
+    env = room(0)
+    write_dataset(env, tmp_path / "room", size=16, views={"train": 12, "val": 1, "test": 1}, progress=False)
+    ds = read_dataset(tmp_path / "room", 16, ("train",))
+    assert not ds.has_alpha and ds.near_far == (0.0, math.inf)
+    lo, hi = (np.asarray(c) for c in env.camera_region)
+    eyes = ds.train.c2w[:, :3, 3].numpy()
+    assert ((eyes >= lo) & (eyes <= hi)).all()
+    truth = union_sdf(list(env.primitives), eyes)
+    assert (truth >= 0.1).all()  # no camera inside, or within 0.1 of, furniture
+    named = {p.name: p for p in env.primitives}
+    door = named["divider +y"].lo[1] - named["divider -y"].hi[1]
+    assert math.isclose(door, 0.5, abs_tol=1e-9)

@@ -1,5 +1,7 @@
 """Environments a robot moves among, made of primitives, deterministic from a seed.
 
+``room``: a closed room and a doorway into a second space, seen from inside (below).
+
 ``floor``: obstacles standing on a floor, seen from around and above (the outside-in case):
 two pillars carrying a beam with a lamp hanging from it on a thin rod, a table on four thin
 legs, a gate whose opening is 0.30 units wide, and two thin poles (radius 0.02). World units: the
@@ -19,18 +21,27 @@ from tools.synth.primitives import Box, Cylinder, Primitive, Sphere
 FLOOR_TOP = -0.9
 
 
+#: an axis-aligned region, world units: (lo corner, hi corner)
+Region = tuple[tuple[float, float, float], tuple[float, float, float]]
+
+
 @dataclass(frozen=True)
 class Environment:
-    """The shapes, the box cameras frame (world units) and the point the cameras look at."""
+    """The shapes and where the cameras are: around ``look_at`` (outside-in), or, with
+    ``camera_region``, at seeded points of that region each looking at a seeded point of
+    ``look_region`` (inside, e.g. a room)."""
 
     name: str
     primitives: tuple[Primitive, ...]
     look_at: tuple[float, float, float]
     seed: int
+    camera_region: Region | None = None
+    look_region: Region | None = None
 
     def to_dict(self) -> dict:
         return {"name": self.name, "seed": self.seed, "look_at": list(self.look_at), "units": "world units, z up",
-                "sdf_sign": "positive outside, negative inside", "primitives": [p.to_dict() for p in self.primitives]}
+                "sdf_sign": "positive outside, negative inside", "camera_region": self.camera_region,
+                "look_region": self.look_region, "primitives": [p.to_dict() for p in self.primitives]}
 
 
 def floor(seed: int = 0) -> Environment:
@@ -64,4 +75,40 @@ def floor(seed: int = 0) -> Environment:
     return Environment("floor", tuple(prims), (0.0, 0.0, 0.1), seed)
 
 
-ENVIRONMENTS = {"floor": floor}
+def room(seed: int = 0) -> Environment:
+    """A closed room with a doorway into a second space, seen from inside (no background, so the
+    images have no alpha and the NeRF no visual hull). Room A is x in [-1.3, 0.25], room B x in
+    [0.35, 1.3], both y in [-1.1, 1.1], floor top z = -0.9, ceiling z = 0.9; the dividing wall's
+    doorway is 0.5 wide (y in [-0.25, 0.25]) and 1.3 high. Furniture in A: a table on thin legs, a
+    cabinet, a pillar and a lamp hanging from the ceiling on a rod; in B: a crate and a ball."""
+    rng = np.random.default_rng(seed)
+    tint = lambda c: tuple(float(np.clip(v + rng.uniform(-0.05, 0.05), 0, 1)) for v in c)  # noqa: E731
+    z0, z1, t = FLOOR_TOP, 0.9, 0.1  # floor top, ceiling, wall thickness
+    wall = (0.8, 0.78, 0.7)
+    prims: list[Primitive] = [
+        Box("floor", tint((0.5, 0.45, 0.4)), (-1.4, -1.2, z0 - t), (1.4, 1.2, z0)),
+        Box("ceiling", tint((0.9, 0.9, 0.88)), (-1.4, -1.2, z1), (1.4, 1.2, z1 + t)),
+        Box("wall -x", tint(wall), (-1.4, -1.2, z0), (-1.3, 1.2, z1)),
+        Box("wall +x", tint(wall), (1.3, -1.2, z0), (1.4, 1.2, z1)),
+        Box("wall -y", tint((0.7, 0.75, 0.8)), (-1.3, -1.2, z0), (1.3, -1.1, z1)),
+        Box("wall +y", tint((0.75, 0.7, 0.8)), (-1.3, 1.1, z0), (1.3, 1.2, z1)),
+        # the dividing wall at x in [0.25, 0.35], with a doorway y in [-0.25, 0.25], z up to 0.4
+        Box("divider -y", tint((0.65, 0.55, 0.5)), (0.25, -1.1, z0), (0.35, -0.25, z1)),
+        Box("divider +y", tint((0.65, 0.55, 0.5)), (0.25, 0.25, z0), (0.35, 1.1, z1)),
+        Box("divider lintel", tint((0.65, 0.55, 0.5)), (0.25, -0.25, 0.4), (0.35, 0.25, z1)),
+        Box("table top", tint((0.45, 0.65, 0.35)), (-0.9, 0.3, -0.35), (-0.3, 0.8, -0.3)),
+        Box("cabinet", tint((0.35, 0.3, 0.55)), (-1.3, -1.1, z0), (-0.9, -0.6, 0.2)),
+        Cylinder("pillar", tint((0.75, 0.3, 0.25)), (-0.2, -0.5), 0.08, z0, z1),
+        Cylinder("lamp rod", tint((0.2, 0.2, 0.2)), (-0.6, 0.0), 0.012, 0.45, z1),
+        Sphere("lamp", tint((0.9, 0.8, 0.3)), (-0.6, 0.0, 0.35), 0.1),
+        Box("crate", tint((0.7, 0.45, 0.2)), (0.8, -0.9, z0), (1.2, -0.5, -0.5)),
+        Sphere("ball", tint((0.3, 0.6, 0.8)), (0.9, 0.5, -0.65), 0.25),
+    ]
+    for k, (x, y) in enumerate(((-0.85, 0.35), (-0.35, 0.35), (-0.85, 0.75), (-0.35, 0.75))):
+        prims.append(Cylinder(f"table leg {k + 1}", tint((0.3, 0.45, 0.25)), (x, y), 0.02, z0, -0.35))
+    return Environment("room", tuple(prims), (0.0, 0.0, 0.0), seed,
+                       camera_region=((-1.1, -0.9, -0.4), (0.0, 0.9, 0.6)),
+                       look_region=((-1.3, -1.1, z0), (1.3, 1.1, z1)))
+
+
+ENVIRONMENTS = {"floor": floor, "room": room}

@@ -13,7 +13,10 @@ the shape's colour times a 0.1-unit 3D checker (so views can be matched: flat co
 triangulated), then averaged: colour and alpha are the pixel's coverage-weighted mean.
 
 Cameras: on a sphere of radius 4.6 about the environment's look-at point, seeded azimuths and
-elevations between 15 and 65 degrees (around and above), every camera looking at that point.
+elevations between 15 and 65 degrees (around and above), every camera looking at that point; or,
+for an environment seen from inside (``camera_region``), at seeded points of that region, each
+looking at a seeded point of its ``look_region``. A closed environment has no background: every
+pixel is opaque, and the reader treats such RGBA as images without alpha.
 Deterministic from the seed; the images are the user's to make (`python -m tools.synth`), the
 repository ships only the tool and what is trained from its output.
 """
@@ -22,6 +25,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -33,6 +37,7 @@ from trimesh.ray.ray_pyembree import RayMeshIntersector
 
 from nerfgrad.build.nerf.views import pinhole_rays
 from tools.synth.environments import Environment
+from tools.synth.primitives import truth_of
 
 CAMERA_ANGLE_X = 0.6911112070083618  # NeRF-synthetic's (Lego's) horizontal field of view, radians
 LIGHT = np.array([0.4, 0.3, 1.0]) / np.linalg.norm([0.4, 0.3, 1.0])
@@ -58,6 +63,23 @@ def cameras(n: int, rng: np.random.Generator, target: np.ndarray, radius: float 
     el = np.radians(rng.uniform(*elevation_deg, n))
     eyes = target + radius * np.stack((np.cos(az) * np.cos(el), np.sin(az) * np.cos(el), np.sin(el)), axis=-1)
     return [look_at(e, target) for e in eyes]
+
+
+def cameras_inside(n: int, rng: np.random.Generator, region: tuple, look: tuple,
+                   clearance: Callable[[np.ndarray], float], min_gap: float = 0.5,
+                   min_clearance: float = 0.1) -> list[np.ndarray]:
+    """n cameras at seeded points of ``region`` at least ``min_clearance`` from any shape (by the
+    exact distance ``clearance``), each looking at a seeded point of ``look`` at least ``min_gap``
+    away (world units; both regions are (lo, hi) corners)."""
+    out = []
+    while len(out) < n:
+        eye = rng.uniform(region[0], region[1])
+        target = rng.uniform(look[0], look[1])
+        if clearance(eye) < min_clearance:
+            continue
+        if np.linalg.norm(target - eye) >= min_gap and abs((target - eye)[2]) < 0.95 * np.linalg.norm(target - eye):
+            out.append(look_at(eye, target))
+    return out
 
 
 class Renderer:
@@ -97,10 +119,14 @@ def write_dataset(env: Environment, out: Path, size: int = 200, views: dict[str,
     r = Renderer(env)
     out.mkdir(parents=True, exist_ok=True)
     target = np.asarray(env.look_at)
+    exact = truth_of(list(env.primitives))
+    clearance = lambda eye: float(exact.signed_distance(eye[None])[0])  # noqa: E731
     for split, n in views.items():
         (out / split).mkdir(exist_ok=True)
         frames = []
-        for i, c2w in enumerate(tqdm(cameras(n, rng, target), desc=f"render {split}", disable=not progress, ncols=100)):
+        rig = (cameras_inside(n, rng, env.camera_region, env.look_region, clearance) if env.camera_region is not None
+               else cameras(n, rng, target))
+        for i, c2w in enumerate(tqdm(rig, desc=f"render {split}", disable=not progress, ncols=100)):
             img = r.render(c2w, size, focal)
             Image.fromarray((np.clip(img, 0, 1) * 255).round().astype(np.uint8), "RGBA").save(out / split / f"r_{i}.png")
             frames.append({"file_path": f"./{split}/r_{i}", "transform_matrix": c2w.tolist()})
