@@ -17,6 +17,7 @@ from nerfgrad.build.nerf.evaluate import main_eval
 from nerfgrad.build.nerf.render import OccupancyGrid, RenderConfig, composite, ray_box, render_rays, visual_hull
 from nerfgrad.build.nerf.train import TrainConfig, main_train, train
 from nerfgrad.model.nerf import NeRF, NerfConfig, PositionalEncoding
+from tools.synth.render import look_at
 
 torch.set_num_threads(1)
 
@@ -120,13 +121,8 @@ def test_load_nerf_names_the_file_and_field(tmp_path: Path) -> None:
 # --- a tiny synthetic NeRF-synthetic data set: a red ball on white, seen from a ring of cameras ---
 
 def _look_at(eye: np.ndarray) -> np.ndarray:
-    fwd = -eye / np.linalg.norm(eye)
-    right = np.cross(fwd, [0.0, 0.0, 1.0])
-    right /= np.linalg.norm(right)
-    up = np.cross(right, fwd)
-    c2w = np.eye(4)
-    c2w[:3, 0], c2w[:3, 1], c2w[:3, 2], c2w[:3, 3] = right, up, -fwd, eye
-    return c2w
+    """An OpenGL camera-to-world at ``eye`` looking at the origin (tools.synth's camera rig)."""
+    return look_at(np.asarray(eye, dtype=np.float64), np.zeros(3))
 
 
 def make_ball_dataset(root: Path, n_views: int = 12, size: int = 32, radius: float = 0.6) -> None:

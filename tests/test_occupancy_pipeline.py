@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 import torch
 from PIL import Image
+from test_nerf import _look_at
 
 from nerfgrad.build.bake import BakeConfig
 from nerfgrad.build.evaluate import distance_metrics, slice_points
@@ -52,15 +53,6 @@ def _ball_nerf() -> tuple[NeRF, OccupancyGrid]:
     occ = OccupancyGrid.full(-1.5, 1.5, res=12)
     occ.occupied = (occ.cell_centres().norm(dim=-1) < 0.8)  # density is zero outside, by definition
     return model.eval(), occ
-
-
-def _look_at(pos: np.ndarray) -> np.ndarray:
-    f = -pos / np.linalg.norm(pos)
-    right = np.cross(f, [0.0, 0.0, 1.0])
-    right /= np.linalg.norm(right)
-    m = np.eye(4)
-    m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = right, np.cross(right, f), -f, pos
-    return m
 
 
 def _write_dataset(root: Path) -> None:

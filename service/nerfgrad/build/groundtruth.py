@@ -7,7 +7,9 @@ All coordinates and distances are world units.
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Protocol
 
 import numpy as np
@@ -271,11 +273,8 @@ class AnalyticTruth:
     shapes: list = field(default_factory=list)
 
     @staticmethod
-    def from_environment(path: "str | Path") -> "AnalyticTruth":
+    def from_environment(path: str | Path) -> "AnalyticTruth":
         """The shapes of an ``environment.json`` written by ``python -m tools.synth``."""
-        import json
-        from pathlib import Path
-
         f = Path(path)
         try:
             prims = json.loads(f.read_text())["primitives"]

@@ -378,10 +378,9 @@ def trunk_source(model: NerfModel, seed: int) -> tuple[NeRF, str]:
     """
     if isinstance(model, NeRF):
         return model, "the trained NeRF's own point layers"
-    gen_state = torch.get_rng_state()
-    torch.manual_seed(GRID_TRUNK_SEED + seed)
-    rand = NeRF(NerfConfig()).eval()
-    torch.set_rng_state(gen_state)
+    with torch.random.fork_rng(devices=[]):  # the caller's random stream is left as it was
+        torch.manual_seed(GRID_TRUNK_SEED + seed)
+        rand = NeRF(NerfConfig()).eval()
     return rand, (f"a seeded random layer of the vanilla NeRF's shape (torch seed {GRID_TRUNK_SEED + seed}): "
                   "the grid NeRF has no point layers, and Lego's random-trunk control showed the trained ones add little")
 

@@ -85,9 +85,37 @@ def train_head(nerf: NeRF, truth: GroundTruth, norm: Normalisation, cfg: HeadTra
     ahead = ThreadPoolExecutor(1, thread_name_prefix="head-labels") if pool is None else None
     draw = lambda: sample_batch(rng, cfg.batch_size, norm, cfg.r_min, cfg.r_max, truth, cfg.loss)  # noqa: E731
     nxt = ahead.submit(draw) if ahead is not None and total > 0 else None
+    ema, step = None, 0
+    history: list[dict] = []
     try:
-        net, ema, step, history = _fit(net, opt, cfg, pool, rng, norm, bce, bar, on_epoch, ahead, draw, nxt, total)
-    finally:
+        for epoch in range(cfg.epochs):
+            for _ in range(cfg.batches_per_epoch):
+                lr = cfg.lr * (cfg.lr_final / cfg.lr) ** (step / max(total, 1))
+                for g in opt.param_groups:
+                    g["lr"] = lr
+                if ahead is not None:
+                    x, r, y = nxt.result()
+                    nxt = ahead.submit(draw) if step + 1 < total else None
+                else:
+                    idx = torch.from_numpy(rng.integers(0, len(pool[1]), size=cfg.batch_size))
+                    x, y = pool[0][idx], pool[1][idx]
+                    r = torch.from_numpy(norm.scale * rng.uniform(cfg.r_min, cfg.r_max, size=cfg.batch_size)).float()
+                with torch.no_grad():
+                    feats = net.features(x)
+                out = net.logit_from_features(feats, r)
+                loss = bce(out, y) if cfg.loss == "bce" else torch.mean((out - y) ** 2)
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+                step += 1
+                ema = loss.item() if ema is None else 0.98 * ema + 0.02 * loss.item()
+                bar.set_postfix(loss=f"{ema:.4f}", epoch=epoch + 1, refresh=False)
+                bar.update(1)
+            if on_epoch is not None:
+                rec = on_epoch(epoch + 1, net)
+                if rec:
+                    history.append({"epoch": epoch + 1, "loss_ema": ema, **rec})
+    finally:  # the label thread is shut down however the loop ends
         if ahead is not None:
             ahead.shutdown(wait=True, cancel_futures=True)
     bar.close()
@@ -96,40 +124,6 @@ def train_head(nerf: NeRF, truth: GroundTruth, norm: Normalisation, cfg: HeadTra
     if history:
         out["history"] = history
     return net, out
-
-
-def _fit(net, opt, cfg, pool, rng, norm, bce, bar, on_epoch, ahead, draw, nxt, total):
-    """The epochs of :func:`train_head` (its loop, apart so that the label thread is always shut down)."""
-    ema, step = None, 0
-    history: list[dict] = []
-    for epoch in range(cfg.epochs):
-        for _ in range(cfg.batches_per_epoch):
-            lr = cfg.lr * (cfg.lr_final / cfg.lr) ** (step / max(total, 1))
-            for g in opt.param_groups:
-                g["lr"] = lr
-            if nxt is not None:
-                x, r, y = nxt.result()
-                nxt = ahead.submit(draw) if step + 1 < total else None
-            else:
-                idx = torch.from_numpy(rng.integers(0, len(pool[1]), size=cfg.batch_size))
-                x, y = pool[0][idx], pool[1][idx]
-                r = torch.from_numpy(norm.scale * rng.uniform(cfg.r_min, cfg.r_max, size=cfg.batch_size)).float()
-            with torch.no_grad():
-                feats = net.features(x)
-            out = net.logit_from_features(feats, r)
-            loss = bce(out, y) if cfg.loss == "bce" else torch.mean((out - y) ** 2)
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            step += 1
-            ema = loss.item() if ema is None else 0.98 * ema + 0.02 * loss.item()
-            bar.set_postfix(loss=f"{ema:.4f}", epoch=epoch + 1, refresh=False)
-            bar.update(1)
-        if on_epoch is not None:
-            rec = on_epoch(epoch + 1, net)
-            if rec:
-                history.append({"epoch": epoch + 1, "loss_ema": ema, **rec})
-    return net, ema, step, history
 
 
 @torch.no_grad()

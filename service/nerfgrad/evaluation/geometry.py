@@ -30,7 +30,6 @@ from __future__ import annotations
 import argparse
 import json
 import platform
-import subprocess
 import sys
 from pathlib import Path
 from typing import Callable
@@ -38,8 +37,15 @@ from typing import Callable
 import numpy as np
 
 from nerfgrad.build.groundtruth import AnalyticTruth
+from nerfgrad.build.pipeline import git_commit
 
 NEAR = 0.25  # world units: "near an obstacle", for the gradient and the near point set
+
+
+def false_free(est: np.ndarray, true: np.ndarray, r_lo: float, r_hi: float, margin: float) -> np.ndarray:
+    """Per point: the estimate claims more than ``margin`` more clearance than the truth, both
+    clipped to the radius range [r_lo, r_hi] (at its floor the served distance means "in contact")."""
+    return np.clip(est, r_lo, r_hi) - np.clip(true, r_lo, r_hi) > margin
 
 
 def _metrics(est: np.ndarray, true: np.ndarray, r_lo: float, r_hi: float, margin: float,
@@ -53,7 +59,7 @@ def _metrics(est: np.ndarray, true: np.ndarray, r_lo: float, r_hi: float, margin
     inr = (true >= r_lo) & (true <= r_hi)
     err = np.abs(est - true)[inr]
     near = true <= r_hi
-    ff = (est - true_c > margin)[near]
+    ff = false_free(est, true, r_lo, r_hi, margin)[near]
     out = {"points_in_range": int(inr.sum()), "mae_in_range": float(err.mean()) if err.size else None,
            "median_abs_in_range": float(np.median(err)) if err.size else None,
            "p90_abs_in_range": float(np.percentile(err, 90)) if err.size else None,
@@ -159,12 +165,11 @@ def evaluate_geometry(served: Callable[[np.ndarray], tuple[np.ndarray, np.ndarra
         seen[free] = observed(x[free], truth, cameras[0], cameras[1])
         where["free space a training camera saw"] = seen
         where["free space no training camera saw"] = near & (d_true > 0) & ~seen
-    t_c = np.clip(d_true, r_lo, r_hi)
+    ff_served = false_free(d_srv, d_true, r_lo, r_hi, margin)
+    ff_bake = false_free(arrays["bake"], d_true, r_lo, r_hi, margin) if "bake" in arrays else None
     res["false_free_by_region"] = {
-        k: {"points": int(m.sum()),
-            "served": float(np.mean((np.clip(d_srv, r_lo, r_hi) - t_c > margin)[m])) if m.any() else None,
-            "bake": (float(np.mean((np.clip(arrays["bake"], r_lo, r_hi) - t_c > margin)[m]))
-                     if "bake" in arrays and m.any() else None)}
+        k: {"points": int(m.sum()), "served": float(ff_served[m].mean()) if m.any() else None,
+            "bake": float(ff_bake[m].mean()) if ff_bake is not None and m.any() else None}
         for k, m in where.items()}
     return res, arrays
 
@@ -202,14 +207,6 @@ def slice_picture(path: Path, served: Callable[[np.ndarray], np.ndarray], truth:
     return path
 
 
-def _commit() -> str | None:
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True,
-                              timeout=5).stdout.strip() or None
-    except (OSError, subprocess.SubprocessError):
-        return None
-
-
 def _fmt(v: float | None, digits: int = 4) -> str:
     return "n/a" if v is None else f"{v:.{digits}f}"
 
@@ -221,7 +218,7 @@ def write_report(name: str, res: dict, out: Path, command: str, picture: Path | 
         rows += [("NeRF bake vs exact (the NeRF's share)", res["bake_vs_truth"]),
                  ("served vs bake (the head's share)", res["served_vs_bake"])]
     lines = [f"# {name}: the served distance against the exact geometry", "",
-             f"Command: `{command}` · commit {_commit()} · machine: {platform.machine()}, Python "
+             f"Command: `{command}` · commit {git_commit()} · machine: {platform.machine()}, Python "
              f"{platform.python_version()}", "",
              f"Radius range (world units): {radius_range[0]:.4f} .. {radius_range[1]:.4f}. False-free: the served "
              f"distance exceeds the exact one by more than {margin:g} at a point within {radius_range[1]:.3f} of an "
@@ -245,7 +242,7 @@ def write_report(name: str, res: dict, out: Path, command: str, picture: Path | 
     out.mkdir(parents=True, exist_ok=True)
     md = out / f"geometry-{name}.md"
     md.write_text("\n".join(lines) + "\n")
-    (out / f"geometry-{name}.json").write_text(json.dumps({"name": name, "command": command, "commit": _commit(),
+    (out / f"geometry-{name}.json").write_text(json.dumps({"name": name, "command": command, "commit": git_commit(),
                                                             "margin": margin, "radius_range": list(radius_range),
                                                             **res}, indent=2) + "\n")
     return md

@@ -23,7 +23,7 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
-from nerfgrad.build.nerf.artifact import save_nerf
+from nerfgrad.build.nerf.artifact import NerfModel, save_nerf
 from nerfgrad.build.nerf.data import DATASET_SOURCE, check_dataset, data_setting
 from nerfgrad.build.nerf.datasets import (
     BACKGROUND_MODES,
@@ -108,9 +108,6 @@ class TrainConfig:
         return self.samples if self.samples is not None else (256 if self.model == "grid" else 128)
 
 
-NerfModel = NeRF | GridNeRF
-
-
 def make_model(cfg: TrainConfig, lo: torch.Tensor, hi: torch.Tensor) -> NerfModel:
     """The untrained representation ``--model`` names, over the data's box (world units)."""
     if cfg.model == "grid":
@@ -142,7 +139,7 @@ def _hitting_rays(grid: OccupancyGrid, o: torch.Tensor, d: torch.Tensor, cfg: Re
 
 
 @torch.no_grad()
-def refine_grid(model: "NerfModel", hull: OccupancyGrid, sigma_min: float, gen: torch.Generator, jitters: int = 2,
+def refine_grid(model: NerfModel, hull: OccupancyGrid, sigma_min: float, gen: torch.Generator, jitters: int = 2,
                 chunk: int = 65536) -> OccupancyGrid:
     """Keep the hull cells where the network's density reaches sigma_min at a jittered point, dilated by one cell.
 
