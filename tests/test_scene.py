@@ -148,6 +148,10 @@ _DELETE = object()
     ("distance.logit_calibration.radius", 1.0, "field 'distance.logit_calibration.radius'"),
     ("distance.bisection.steps", 0, "field 'distance.bisection.steps'"),
     ("distance.bisection", _DELETE, "field 'distance.bisection': missing"),
+    ("distance.lipschitz", 2.0, "field 'distance.lipschitz': expected an object"),
+    ("distance.lipschitz", {"bound": 0.5}, "field 'distance.lipschitz.bound': 0.5 outside [1, 100]"),
+    ("distance.lipschitz", {"bound": float("inf")}, "field 'distance.lipschitz.bound'"),
+    ("distance.lipschitz", {"max": 2.0}, "field 'distance.lipschitz.bound': missing"),
     ("rmp", [], "field 'rmp': expected an object"),
     ("rmp", {"eta_rep": 1.0}, "field 'rmp': unknown RMP parameter(s) ['eta_rep']"),
     ("rmp", {**RmpParams().to_dict(), "goal_alpha": -1.0}, "field 'rmp.goal_alpha': RMP parameter 'goal_alpha' must be"),
@@ -390,3 +394,25 @@ def test_write_scene_checks_what_it_writes(scene: Scene, tmp_path: Path) -> None
     assert again.rmp["goal_alpha"] == 2.0 and again.provenance["from"] == "test" and again.metrics == {"m": 1}
     x = torch.rand(32, 3) * 2 - 1
     assert torch.equal(again.net(x, torch.full((32,), 0.1)), scene.net(x, torch.full((32,), 0.1)))
+
+
+def test_version_follows_the_content_and_nothing_else(scene_copy: Path) -> None:
+    """The version a client cache keys on: the same files give the same version (a reload, another
+    replica); a measurement added to scene.json or a changed weight gives another."""
+    from nerfgrad.evaluation.lipschitz import stamp
+
+    first = load_scene(scene_copy, SCENE)
+    assert len(first.version) == 16 and load_scene(scene_copy, SCENE).version == first.version
+    assert first.distance.lipschitz_bound is None
+    record = stamp(scene_copy, SCENE, points=2000)
+    stamped = load_scene(scene_copy, SCENE)
+    assert stamped.version != first.version
+    assert stamped.distance.lipschitz_bound == record["bound"] >= 1.0
+    assert record["bound"] >= record["max_gradient_norm"] * record["safety_factor"] - 1e-9
+    assert stamped.metadata()["distance"]["lipschitz"] == record
+    w = scene_copy / SCENE / WEIGHTS
+    tensors = load_file(str(w))
+    key = sorted(tensors)[0]
+    tensors[key] = tensors[key] + 1e-3
+    save_file(tensors, str(w))
+    assert load_scene(scene_copy, SCENE).version not in (first.version, stamped.version)

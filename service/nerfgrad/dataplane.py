@@ -115,12 +115,15 @@ class GeometryService:
         gRPC ``Scene`` message carries the same values, so both clients build the same SceneInfo
         from one call. ``max_points`` is this server's limit; ``default_params`` every RMP
         parameter a policy request starts from (scene.json ``rmp``, else the class defaults);
-        ``metadata`` the scene.json content (:meth:`describe`). Lengths in world units."""
+        ``version`` the scene's content hash (every distance answer carries it too, so a client
+        cache can tell when its answers went stale); ``lipschitz`` the measured bound on the
+        distance's slope (None where never measured); ``metadata`` the scene.json content
+        (:meth:`describe`). Lengths in world units."""
         s = self.scene(name)
         return {"name": s.name, "units": s.units, "bounds": s.bounds.to_dict(),
                 "radius_range": list(s.radius_range.world), "distance_method": s.distance.method, "k": s.k,
                 "max_points": self.limits.max_points, "default_params": RmpParams.for_scene(s.rmp).to_dict(),
-                "metadata": s.metadata()}
+                "version": s.version, "lipschitz": s.distance.lipschitz_bound, "metadata": s.metadata()}
 
     def describe(self, name: str) -> dict[str, Any]:
         """Everything in the scene's scene.json."""

@@ -27,6 +27,7 @@ the file and the field, which ``nerfgrad serve`` prints as one line before it ex
 from __future__ import annotations
 
 import copy
+import hashlib
 import json
 import logging
 import math
@@ -36,7 +37,7 @@ import stat
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping
 
 import torch
 from safetensors import SafetensorError, safe_open
@@ -56,6 +57,10 @@ WEIGHTS = "geometry.safetensors"
 SCENE_NAME_RE = re.compile(r"^[a-z0-9][a-z0-9_-]{0,63}$")
 METHODS = ("bisection", "logit")
 MAX_BISECTION_STEPS = 40  # float32 radii stop changing long before this
+#: The largest Lipschitz bound scene.json may declare: beyond it a cached bound proves nothing.
+MAX_LIPSCHITZ = 100
+#: Hex digits of a scene's version (a SHA-256 of its metadata and weights).
+VERSION_DIGITS = 16
 #: The largest scene.json read (Lego's is 11 KB); a bigger one is refused before it is read.
 MAX_SCENE_JSON_BYTES = 4 << 20
 #: The most digits of an integer in scene.json: every int64 fits. Python's own limit (4300
@@ -126,10 +131,23 @@ class DistanceSettings:
     method: str
     logit_calibration: LogitCalibration
     bisection_steps: int = 16
+    #: The measured Lipschitz bound of the bisection distance (``distance.lipschitz`` in scene.json,
+    #: written by :mod:`nerfgrad.evaluation.lipschitz`): ``bound`` is what a client may assume,
+    #: |d(x) - d(y)| <= bound * |x - y|, and the rest says how it was measured. None: never measured.
+    #: A learned distance is not exactly 1-Lipschitz (Lego's gradient reaches 1.7), so a client that
+    #: proves points free from cached answers needs this figure, not the textbook 1.
+    lipschitz: Mapping[str, Any] | None = None
+
+    @property
+    def lipschitz_bound(self) -> float | None:
+        return None if self.lipschitz is None else float(self.lipschitz["bound"])
 
     def to_dict(self) -> dict:
-        return {"method": self.method, "logit_calibration": self.logit_calibration.to_dict(),
-                "bisection": {"steps": self.bisection_steps}}
+        d = {"method": self.method, "logit_calibration": self.logit_calibration.to_dict(),
+             "bisection": {"steps": self.bisection_steps}}
+        if self.lipschitz is not None:
+            d["lipschitz"] = copy.deepcopy(dict(self.lipschitz))
+        return d
 
 
 @dataclass(frozen=True, eq=False)
@@ -151,6 +169,9 @@ class Scene:
     provenance: Mapping[str, Any] = field(default_factory=dict, repr=False)
     metrics: Mapping[str, Any] = field(default_factory=dict, repr=False)
     format_version: int = FORMAT_VERSION
+    #: What a client ties cached answers to: the SHA-256 (first 16 hex digits) of the metadata and the
+    #: weights as loaded, so any change to either, and nothing else, gives another version.
+    version: str = ""
 
     def metadata(self) -> dict:
         """scene.json's content as a fresh dict (what ``GET /scenes/{scene}`` returns)."""
@@ -401,7 +422,14 @@ def _parse_meta(meta: Any, path: Path) -> _Meta:
                       f"{cal.radius} outside the trained radius range {list(rw_)} (world units)")
     bis = rd.obj(ds, "bisection", "distance")
     steps = rd.int_(bis, "steps", "distance.bisection", 1, MAX_BISECTION_STEPS)
-    distance = DistanceSettings(method=method, logit_calibration=cal, bisection_steps=steps)
+    lip = None
+    if "lipschitz" in ds:
+        lip = rd.obj(ds, "lipschitz", "distance")
+        bound = rd.num(lip, "bound", "distance.lipschitz", positive=True)
+        if not 1.0 <= bound <= MAX_LIPSCHITZ:
+            raise rd.fail("distance.lipschitz.bound", f"{bound} outside [1, {MAX_LIPSCHITZ}]: a distance's "
+                                                      "Lipschitz constant is at least 1")
+    distance = DistanceSettings(method=method, logit_calibration=cal, bisection_steps=steps, lipschitz=lip)
 
     extras = {}
     for key in ("rmp", "provenance", "metrics"):
@@ -542,7 +570,32 @@ def load_scene(scenes_dir: str | Path, name: str, *, follow_symlinks: bool = Fal
     net.eval().requires_grad_(False)
     return Scene(name=m.name, path=d, units=m.units, bounds=m.bounds, normalisation=m.normalisation,
                  nerf_config=m.nerf_config, k=m.k, head_config=m.head_config, radius_range=m.radius_range,
-                 distance=m.distance, net=net, rmp=m.rmp, provenance=m.provenance, metrics=m.metrics)
+                 distance=m.distance, net=net, rmp=m.rmp, provenance=m.provenance, metrics=m.metrics,
+                 version=scene_version(text, tensors))
+
+
+def scene_version(scene_json: str, tensors: Mapping[str, torch.Tensor]) -> str:
+    """The version of a scene: SHA-256 over scene.json's text and every tensor (name, shape, bytes),
+    in name order. Computed from what was loaded, so it cannot disagree with what is served."""
+    h = hashlib.sha256(scene_json.encode("utf-8"))
+    for key in sorted(tensors):
+        t = tensors[key].detach().to(torch.float32).contiguous()
+        h.update(f"\0{key}{list(t.shape)}\0".encode())
+        h.update(t.numpy().tobytes())
+    return h.hexdigest()[:VERSION_DIGITS]
+
+
+def update_scene_json(scenes_dir: str | Path, name: str, change: Callable[[dict], None]) -> Path:
+    """Apply ``change`` to a written scene's scene.json (a measurement added after the scene was
+    written), validate the result with the loader's parser, and replace the file atomically."""
+    check_scene_name(name)
+    path = Path(scenes_dir) / name / SCENE_JSON
+    meta = _loads(path.read_text(encoding="utf-8"), path)
+    change(meta)
+    meta = _loads(json.dumps(meta), path)
+    _parse_meta(meta, path)
+    _atomic(path, lambda p: Path(p).write_text(json.dumps(meta, indent=2) + "\n", encoding="utf-8"))
+    return path
 
 
 def write_scene(scenes_dir: str | Path, name: str, net: GeometryNet, train_config: HeadTrainConfig,

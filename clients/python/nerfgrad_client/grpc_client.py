@@ -24,7 +24,7 @@ from ._proto import geometry_pb2 as pb
 from ._proto.geometry_pb2_grpc import GeometryStub
 from ._retry import RetryPolicy
 from ._wire import WireError, decode_f32, encode_f32, from_vec3, params_dict, params_message, vec3
-from .types import Distances, PlanStep, RmpResult, Rollout, SceneInfo
+from .types import Distances, PlanStep, RmpResult, Rollout, SceneInfo, VersionedDistance
 
 DEFAULT_TARGET = "127.0.0.1:50051"
 #: Explicit message-size limits (the gRPC default of 4 MiB would cap a batch at ~300k points but
@@ -104,7 +104,8 @@ def _scene_info(m: pb.Scene) -> SceneInfo:
                      bounds_max=from_vec3(m.bounds_max), radius_range=(m.radius_min, m.radius_max),
                      distance_method=m.distance_method, default_params=params_dict(m.default_params),
                      max_points=m.max_points or None,
-                     metadata=json.loads(m.metadata_json) if m.metadata_json else {})
+                     metadata=json.loads(m.metadata_json) if m.metadata_json else {},
+                     version=m.version, lipschitz=m.lipschitz or None)
 
 
 def _occupancy_request(scene: str, points: Any, radius: float | None, radii: Any) -> pb.OccupancyRequest:
@@ -317,6 +318,11 @@ class GrpcClient:
         distance method ("bisection" or "logit"; None: the scene's default)."""
         r = self._unary("Esdf", pb.EsdfRequest(scene=scene, points=_points(points), method=method or ""), timeout)
         return decode_f32(r.distance, None, "distance")
+
+    def esdf_versioned(self, scene: str, points: Any, *, timeout: float | None = None) -> VersionedDistance:
+        """The bisection distance at N points, with the version of the scene that answered."""
+        r = self._unary("Esdf", pb.EsdfRequest(scene=scene, points=_points(points), method="bisection"), timeout)
+        return VersionedDistance(decode_f32(r.distance, None, "distance"), r.scene_version)
 
     def gradient(self, scene: str, points: Any, *, method: str | None = None,
                  timeout: float | None = None) -> Distances:
@@ -534,6 +540,11 @@ class AsyncGrpcClient:
         req = pb.EsdfRequest(scene=scene, points=_points(points), method=method or "")
         r = await self._unary("Esdf", req, timeout)
         return decode_f32(r.distance, None, "distance")
+
+    async def esdf_versioned(self, scene: str, points: Any, *, timeout: float | None = None) -> VersionedDistance:
+        req = pb.EsdfRequest(scene=scene, points=_points(points), method="bisection")
+        r = await self._unary("Esdf", req, timeout)
+        return VersionedDistance(decode_f32(r.distance, None, "distance"), r.scene_version)
 
     async def gradient(self, scene: str, points: Any, *, method: str | None = None,
                        timeout: float | None = None) -> Distances:

@@ -17,9 +17,11 @@ import numpy as np
 
 from . import errors
 from ._retry import RetryPolicy
-from .types import Distances, RmpResult, Rollout, SceneInfo
+from .types import Distances, RmpResult, Rollout, SceneInfo, VersionedDistance
 
 DEFAULT_URL = "http://127.0.0.1:8000"
+#: The header on every query answer that names the version of the scene that computed it.
+VERSION_HEADER = "x-scene-version"
 
 
 def _array(value: Any, name: str, cols: int | None = None) -> list:
@@ -72,7 +74,9 @@ def _scene_info(d: Mapping[str, Any]) -> SceneInfo:
                      radius_range=(float(d["radius_range"][0]), float(d["radius_range"][1])),
                      distance_method=d["distance_method"],
                      default_params={k: float(v) for k, v in d["default_params"].items()},
-                     max_points=int(d["max_points"]), metadata=dict(d["metadata"]))
+                     max_points=int(d["max_points"]), metadata=dict(d["metadata"]),
+                     version=str(d.get("version", "")),
+                     lipschitz=float(d["lipschitz"]) if d.get("lipschitz") is not None else None)
 
 
 class _Rest:
@@ -122,6 +126,10 @@ class _Rest:
     #: GET /scenes lists every scene with all a SceneInfo holds; ``?name=`` narrows it to one
     #: (404 when there is none), so either call is one request.
     SCENES = "/scenes"
+
+    @staticmethod
+    def versioned(q: _Query, r: httpx.Response) -> VersionedDistance:
+        return VersionedDistance(q.parse(r, ("distance",))[0], r.headers.get(VERSION_HEADER, ""))
 
     @staticmethod
     def scene_params(scene: str) -> dict[str, str]:
@@ -235,9 +243,11 @@ class Client:
         return self._send(method, path, timeout, json=body).json()
 
     def _query(self, q: _Query, fields: tuple[str, ...], timeout: float | None) -> tuple[np.ndarray, ...]:
-        r = self._send("POST", q.path, timeout, json=q.json, content=q.content, params=q.params or None,
-                       headers=q.headers or None)
-        return q.parse(r, fields)
+        return q.parse(self._post(q, timeout), fields)
+
+    def _post(self, q: _Query, timeout: float | None) -> httpx.Response:
+        return self._send("POST", q.path, timeout, json=q.json, content=q.content, params=q.params or None,
+                          headers=q.headers or None)
 
     def list_scenes(self, *, timeout: float | None = None) -> list[SceneInfo]:
         """Every scene the server has loaded (one request)."""
@@ -258,6 +268,11 @@ class Client:
         """Obstacle distance at each of N points: (N,) float32, world units."""
         q = _Query(f"/scenes/{scene}/esdf", points, method=method, threshold=self.binary_threshold)
         return self._query(q, ("distance",), timeout)[0]
+
+    def esdf_versioned(self, scene: str, points: Any, *, timeout: float | None = None) -> VersionedDistance:
+        """The bisection distance at N points, with the version of the scene that answered."""
+        q = _Query(f"/scenes/{scene}/esdf", points, method="bisection", threshold=self.binary_threshold)
+        return _Rest.versioned(q, self._post(q, timeout))
 
     def gradient(self, scene: str, points: Any, *, method: str | None = None,
                  timeout: float | None = None) -> Distances:
@@ -316,9 +331,11 @@ class AsyncClient:
         return (await self._send(method, path, timeout, json=body)).json()
 
     async def _query(self, q: _Query, fields: tuple[str, ...], timeout: float | None) -> tuple[np.ndarray, ...]:
-        r = await self._send("POST", q.path, timeout, json=q.json, content=q.content, params=q.params or None,
-                             headers=q.headers or None)
-        return q.parse(r, fields)
+        return q.parse(await self._post(q, timeout), fields)
+
+    async def _post(self, q: _Query, timeout: float | None) -> httpx.Response:
+        return await self._send("POST", q.path, timeout, json=q.json, content=q.content, params=q.params or None,
+                                headers=q.headers or None)
 
     async def list_scenes(self, *, timeout: float | None = None) -> list[SceneInfo]:
         return _Rest.scenes((await self._send("GET", _Rest.SCENES, timeout)).json())
@@ -337,6 +354,10 @@ class AsyncClient:
                    timeout: float | None = None) -> np.ndarray:
         q = _Query(f"/scenes/{scene}/esdf", points, method=method, threshold=self.binary_threshold)
         return (await self._query(q, ("distance",), timeout))[0]
+
+    async def esdf_versioned(self, scene: str, points: Any, *, timeout: float | None = None) -> VersionedDistance:
+        q = _Query(f"/scenes/{scene}/esdf", points, method="bisection", threshold=self.binary_threshold)
+        return _Rest.versioned(q, await self._post(q, timeout))
 
     async def gradient(self, scene: str, points: Any, *, method: str | None = None,
                        timeout: float | None = None) -> Distances:

@@ -27,6 +27,8 @@ class SceneInfo:
     default_params: dict[str, float] = field(default_factory=dict)  # every RMP parameter a motion call starts from
     max_points: int | None = None   # the most points (robot states) one request may carry on this server
     metadata: dict[str, Any] = field(default_factory=dict)
+    version: str = ""               # a hash of the scene's scene.json and weights ("" from a server without versions)
+    lipschitz: float | None = None  # measured bound L: |d(x) - d(y)| <= L |x - y| (None: never measured)
 
 
 class Distances(NamedTuple):
@@ -34,6 +36,13 @@ class Distances(NamedTuple):
 
     distance: np.ndarray  # (N,) float32, world units
     gradient: np.ndarray  # (N, 3) float32, grad d, pointing away from obstacles
+
+
+class VersionedDistance(NamedTuple):
+    """Distance at N points, with the version of the scene that computed it (what a cache keys on)."""
+
+    distance: np.ndarray  # (N,) float32, world units
+    scene_version: str    # SceneInfo.version of the scene that answered
 
 
 class RmpResult(NamedTuple):

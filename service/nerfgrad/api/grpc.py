@@ -188,7 +188,8 @@ class GeometryServicer(pb_grpc.GeometryServicer):
                         bounds_max=vec3(s["bounds"]["hi"]), radius_min=s["radius_range"][0],
                         radius_max=s["radius_range"][1], distance_method=s["distance_method"],
                         max_points=s["max_points"], default_params=params_message(s["default_params"]),
-                        metadata_json=json.dumps(s["metadata"], sort_keys=True))
+                        metadata_json=json.dumps(s["metadata"], sort_keys=True), version=s["version"],
+                        lipschitz=s["lipschitz"] or 0.0)
 
     @_unary
     async def ListScenes(self, request: pb.ListScenesRequest, context: grpc.aio.ServicerContext) -> pb.ListScenesResponse:
@@ -200,24 +201,24 @@ class GeometryServicer(pb_grpc.GeometryServicer):
 
     @_unary
     async def Occupancy(self, request: pb.OccupancyRequest, context: grpc.aio.ServicerContext) -> pb.OccupancyResponse:
-        self.service.scene(request.scene)
+        version = self.service.scene(request.scene).version
         pts = _points(request.points)
         radius = request.radius if request.HasField("radius") else None
         radii = decode_f32(request.radii, None, "radii") if request.radii else None
         p = await self.service.occupancy(request.scene, pts, radius=radius, radii=radii)
-        return pb.OccupancyResponse(probability=encode_f32(p))
+        return pb.OccupancyResponse(probability=encode_f32(p), scene_version=version)
 
     @_unary
     async def Esdf(self, request: pb.EsdfRequest, context: grpc.aio.ServicerContext) -> pb.EsdfResponse:
-        self.service.scene(request.scene)
+        version = self.service.scene(request.scene).version
         d = await self.service.esdf(request.scene, _points(request.points), request.method or None)
-        return pb.EsdfResponse(distance=encode_f32(d))
+        return pb.EsdfResponse(distance=encode_f32(d), scene_version=version)
 
     @_unary
     async def Gradient(self, request: pb.GradientRequest, context: grpc.aio.ServicerContext) -> pb.GradientResponse:
-        self.service.scene(request.scene)
+        version = self.service.scene(request.scene).version
         d, g = await self.service.gradient(request.scene, _points(request.points), request.method or None)
-        return pb.GradientResponse(distance=encode_f32(d), gradient=encode_f32(g))
+        return pb.GradientResponse(distance=encode_f32(d), gradient=encode_f32(g), scene_version=version)
 
     # --- motion policies (service.motion: the same rules, batching and rollout pool as REST) ----
 

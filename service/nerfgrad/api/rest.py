@@ -65,6 +65,8 @@ from nerfgrad.validation import InvalidArgument, motion_box
 BINARY = "application/octet-stream"
 SHAPE_HEADER = "X-Shape"
 FIELDS_HEADER = "X-Fields"
+#: On every query answer: the version (GET /scenes "version") of the scene that computed it.
+VERSION_HEADER = "X-Scene-Version"
 
 API_DOC = f"""Sampling-free obstacle distance and gradient queries on NeRF scenes.
 
@@ -77,6 +79,11 @@ the shape in the `X-Shape: N,C` header (C = 3: x,y,z; occupancy also C = 4: x,y,
 `Accept: application/octet-stream` to get the answer in the same encoding, described by the `X-Shape`
 and `X-Fields` response headers (q-values are honoured; equal preference, or no Accept header, gets JSON).
 In binary requests `radius` and `method` are query parameters.
+
+**Versions.** Every query answer carries `X-Scene-Version`, the scene's content hash (GET /scenes `version`):
+answers with the same version came from the same weights and metadata. GET /scenes also gives `lipschitz`, a
+measured bound L with |d(x) - d(y)| <= L |x - y|, which a client cache needs to prove points free from answers
+it already holds.
 
 **Motion policies.** `POST /scenes/{{scene}}/rmp` returns the next acceleration of the scene's Riemannian
 Motion Policy (goal attractor + obstacle avoidance) for one or many robots, from one batched distance and
@@ -221,6 +228,9 @@ def _json_object(fields: dict[str, Any]) -> Response:
 
 def _responses(model: type[BaseModel], binary_doc: str) -> dict[int | str, Any]:
     return {200: {"model": model, "description": "Per point, in request order.",
+                  "headers": {VERSION_HEADER: {"description": "The version of the scene that answered (GET /scenes "
+                                                              "'version'): cached answers of another version are "
+                                                              "stale.", "schema": {"type": "string"}}},
                   "content": {BINARY: {"schema": {"type": "string", "format": "binary", "description": binary_doc}}}},
             406: {"description": f"The Accept header admits neither application/json nor {BINARY}.", **_PROBLEM},
             **_ERRORS}
@@ -439,14 +449,17 @@ def _dumps(a: np.ndarray) -> str:
     return json.dumps(a.tolist(), allow_nan=False)
 
 
-def _answer(binary: bool, json_fields: dict[str, np.ndarray], columns: np.ndarray, names: str) -> Response:
-    """The answer as raw float32 columns (``binary``, from :func:`_negotiate`) or as JSON."""
+def _answer(binary: bool, json_fields: dict[str, np.ndarray], columns: np.ndarray, names: str,
+            version: str) -> Response:
+    """The answer as raw float32 columns (``binary``, from :func:`_negotiate`) or as JSON; either
+    way with the version of the scene that answered (``X-Scene-Version``)."""
     if binary:
         data = np.ascontiguousarray(columns, dtype="<f4")
         return Response(data.tobytes(), media_type=BINARY,
-                        headers={SHAPE_HEADER: ",".join(str(s) for s in data.shape), FIELDS_HEADER: names})
+                        headers={SHAPE_HEADER: ",".join(str(s) for s in data.shape), FIELDS_HEADER: names,
+                                 VERSION_HEADER: version})
     body = "{" + ",".join(f'"{k}":{_dumps(v)}' for k, v in json_fields.items()) + "}"
-    return Response(body, media_type="application/json")
+    return Response(body, media_type="application/json", headers={VERSION_HEADER: version})
 
 
 #: The status recorded for a request whose client went away before its answer (nginx's convention).
@@ -556,6 +569,7 @@ def create_app(service: GeometryService, *, own_lifecycle: bool = True) -> FastA
                         radius: float | None = Query(None, description="Binary bodies only: one radius for all "
                                                                         "points, world units.")) -> Response:
         binary_out = _negotiate(request)
+        version = service.scene(scene).version
         body = await request.body()
         if _is_binary(request):
             a = _binary_array(request, body, (3, 4))
@@ -568,11 +582,12 @@ def create_app(service: GeometryService, *, own_lifecycle: bool = True) -> FastA
             _no_query(request, "radius")
             req = OccupancyRequest.model_validate_json(body)
             p = await service.occupancy(scene, req.points, radius=req.radius, radii=req.radii)
-        return _answer(binary_out, {"probability": p}, p, "probability")
+        return _answer(binary_out, {"probability": p}, p, "probability", version)
 
     async def _distance(scene: str, request: Request, model: type[EsdfRequest], method: str | None,
                         with_gradient: bool) -> Response:
         binary_out = _negotiate(request)
+        version = service.scene(scene).version
         body = await request.body()
         if _is_binary(request):
             pts: Any = _binary_array(request, body, (3,))
@@ -582,9 +597,10 @@ def create_app(service: GeometryService, *, own_lifecycle: bool = True) -> FastA
             pts, method = req.points, req.method
         if not with_gradient:
             d = await service.esdf(scene, pts, method=method)
-            return _answer(binary_out, {"distance": d}, d, "distance")
+            return _answer(binary_out, {"distance": d}, d, "distance", version)
         d, g = await service.gradient(scene, pts, method=method)
-        return _answer(binary_out, {"distance": d, "gradient": g}, np.column_stack((d, g)), "distance,gx,gy,gz")
+        return _answer(binary_out, {"distance": d, "gradient": g}, np.column_stack((d, g)), "distance,gx,gy,gz",
+                       version)
 
     @app.post("/scenes/{scene}/esdf", tags=["queries"], summary="Distance to the nearest obstacle (world units).",
               openapi_extra=_openapi_body(EsdfRequest, "X-Shape: N,3 (x,y,z)."),

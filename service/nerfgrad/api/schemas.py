@@ -155,6 +155,12 @@ class SceneSummary(BaseModel):
         description="Every RMP parameter a motion request starts from (the scene's 'rmp', else the built-in "
                     "defaults), before its own 'params' overrides; units as in the /rmp 'params' schema.",
         examples=[{"goal_alpha": 1.5, "obstacle_r": 0.3, "dt": 0.02}])
+    version: str = Field(description="The scene's version: a hash of its scene.json and weights. Every query answer "
+                                     "carries it in the X-Scene-Version header, so a client cache can tell that its "
+                                     "answers belong to another version.", examples=["3f2a9c0d41b7e6a5"])
+    lipschitz: float | None = Field(description="A measured bound L on the distance's slope: |d(x) - d(y)| <= L |x - y| "
+                                                "(scene.json distance.lipschitz; null where never measured).",
+                                    examples=[3.7])
     metadata: dict[str, Any] = Field(description="The scene's scene.json, exactly as GET /scenes/{scene} answers it.")
 
 

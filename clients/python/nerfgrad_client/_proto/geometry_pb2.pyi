@@ -34,7 +34,7 @@ class GetSceneRequest(_message.Message):
     def __init__(self, scene: _Optional[str] = ...) -> None: ...
 
 class Scene(_message.Message):
-    __slots__ = ("name", "units", "bounds_min", "bounds_max", "radius_min", "radius_max", "distance_method", "max_points", "default_params", "metadata_json")
+    __slots__ = ("name", "units", "bounds_min", "bounds_max", "radius_min", "radius_max", "distance_method", "max_points", "default_params", "metadata_json", "version", "lipschitz")
     NAME_FIELD_NUMBER: _ClassVar[int]
     UNITS_FIELD_NUMBER: _ClassVar[int]
     BOUNDS_MIN_FIELD_NUMBER: _ClassVar[int]
@@ -45,6 +45,8 @@ class Scene(_message.Message):
     MAX_POINTS_FIELD_NUMBER: _ClassVar[int]
     DEFAULT_PARAMS_FIELD_NUMBER: _ClassVar[int]
     METADATA_JSON_FIELD_NUMBER: _ClassVar[int]
+    VERSION_FIELD_NUMBER: _ClassVar[int]
+    LIPSCHITZ_FIELD_NUMBER: _ClassVar[int]
     name: str
     units: str
     bounds_min: Vec3
@@ -55,7 +57,9 @@ class Scene(_message.Message):
     max_points: int
     default_params: RmpParams
     metadata_json: str
-    def __init__(self, name: _Optional[str] = ..., units: _Optional[str] = ..., bounds_min: _Optional[_Union[Vec3, _Mapping]] = ..., bounds_max: _Optional[_Union[Vec3, _Mapping]] = ..., radius_min: _Optional[float] = ..., radius_max: _Optional[float] = ..., distance_method: _Optional[str] = ..., max_points: _Optional[int] = ..., default_params: _Optional[_Union[RmpParams, _Mapping]] = ..., metadata_json: _Optional[str] = ...) -> None: ...
+    version: str
+    lipschitz: float
+    def __init__(self, name: _Optional[str] = ..., units: _Optional[str] = ..., bounds_min: _Optional[_Union[Vec3, _Mapping]] = ..., bounds_max: _Optional[_Union[Vec3, _Mapping]] = ..., radius_min: _Optional[float] = ..., radius_max: _Optional[float] = ..., distance_method: _Optional[str] = ..., max_points: _Optional[int] = ..., default_params: _Optional[_Union[RmpParams, _Mapping]] = ..., metadata_json: _Optional[str] = ..., version: _Optional[str] = ..., lipschitz: _Optional[float] = ...) -> None: ...
 
 class OccupancyRequest(_message.Message):
     __slots__ = ("scene", "points", "radius", "radii")
@@ -70,10 +74,12 @@ class OccupancyRequest(_message.Message):
     def __init__(self, scene: _Optional[str] = ..., points: _Optional[bytes] = ..., radius: _Optional[float] = ..., radii: _Optional[bytes] = ...) -> None: ...
 
 class OccupancyResponse(_message.Message):
-    __slots__ = ("probability",)
+    __slots__ = ("probability", "scene_version")
     PROBABILITY_FIELD_NUMBER: _ClassVar[int]
+    SCENE_VERSION_FIELD_NUMBER: _ClassVar[int]
     probability: bytes
-    def __init__(self, probability: _Optional[bytes] = ...) -> None: ...
+    scene_version: str
+    def __init__(self, probability: _Optional[bytes] = ..., scene_version: _Optional[str] = ...) -> None: ...
 
 class EsdfRequest(_message.Message):
     __slots__ = ("scene", "points", "method")
@@ -86,10 +92,12 @@ class EsdfRequest(_message.Message):
     def __init__(self, scene: _Optional[str] = ..., points: _Optional[bytes] = ..., method: _Optional[str] = ...) -> None: ...
 
 class EsdfResponse(_message.Message):
-    __slots__ = ("distance",)
+    __slots__ = ("distance", "scene_version")
     DISTANCE_FIELD_NUMBER: _ClassVar[int]
+    SCENE_VERSION_FIELD_NUMBER: _ClassVar[int]
     distance: bytes
-    def __init__(self, distance: _Optional[bytes] = ...) -> None: ...
+    scene_version: str
+    def __init__(self, distance: _Optional[bytes] = ..., scene_version: _Optional[str] = ...) -> None: ...
 
 class GradientRequest(_message.Message):
     __slots__ = ("scene", "points", "method")
@@ -102,12 +110,14 @@ class GradientRequest(_message.Message):
     def __init__(self, scene: _Optional[str] = ..., points: _Optional[bytes] = ..., method: _Optional[str] = ...) -> None: ...
 
 class GradientResponse(_message.Message):
-    __slots__ = ("distance", "gradient")
+    __slots__ = ("distance", "gradient", "scene_version")
     DISTANCE_FIELD_NUMBER: _ClassVar[int]
     GRADIENT_FIELD_NUMBER: _ClassVar[int]
+    SCENE_VERSION_FIELD_NUMBER: _ClassVar[int]
     distance: bytes
     gradient: bytes
-    def __init__(self, distance: _Optional[bytes] = ..., gradient: _Optional[bytes] = ...) -> None: ...
+    scene_version: str
+    def __init__(self, distance: _Optional[bytes] = ..., gradient: _Optional[bytes] = ..., scene_version: _Optional[str] = ...) -> None: ...
 
 class RmpParams(_message.Message):
     __slots__ = ("goal_alpha", "goal_beta", "goal_c", "goal_weight", "obstacle_eta_rep", "obstacle_nu_rep", "obstacle_eta_damp", "obstacle_nu_damp", "obstacle_eps_damp", "obstacle_c", "obstacle_r", "dt", "goal_weight_near", "goal_sigma")

@@ -1,0 +1,105 @@
+"""`nerfgrad eval-lipschitz NAME`: how steep a served distance can be, the figure a client cache needs.
+
+A true distance field is 1-Lipschitz, so a client that knows d(c) knows d(x) >= d(c) - |x - c|
+without asking. The served distance is learned: on Lego its gradient reaches 1.7, so that rule
+with 1 would call points free that the server calls occupied. A client-side cache
+(``nerfgrad_client.DistanceCache``) therefore uses the bound each scene declares in scene.json,
+``distance.lipschitz.bound``, measured here:
+
+- |grad d| of the bisection distance (exact, by the implicit function theorem) at ``points``
+  seeded uniform points of the scene's box, and as many more jittered by ``JITTER`` around the
+  uniform points within the trained radius range, where the steepest places are;
+- the bound is the largest norm seen times ``SAFETY`` (1.25), rounded up to 0.05, and at least 1.
+
+For a continuously differentiable field the Lipschitz constant is the supremum of |grad d|, and
+the clamps at the radius range's ends only flatten it; a sample's maximum can still miss a
+steeper spot, which is what the safety factor is for. ``bench/ompl_cache.py`` checks the result
+end to end: every state and motion the cache calls free is asked of the server directly.
+
+``nerfgrad build`` and ``bake`` stamp every scene they write; ``--write`` stamps an existing one.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from nerfgrad.scene import Scene
+
+SAFETY = 1.25
+JITTER = 0.01  # world units: how far from a near point its extra samples lie
+POINTS = 100_000
+SEED = 0
+
+
+def measure(scene: Scene, points: int = POINTS, seed: int = SEED, safety: float = SAFETY) -> dict[str, Any]:
+    """The ``distance.lipschitz`` record of a loaded scene (see the module docstring)."""
+    from nerfgrad.engine import Engine
+
+    engine = Engine(scene)
+    rng = np.random.default_rng(seed)
+    lo, hi = np.asarray(scene.bounds.lo), np.asarray(scene.bounds.hi)
+    r_max = scene.radius_range.world[1]
+
+    def norms(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        d, g = engine.gradient(p.astype(np.float32), "bisection")
+        return np.asarray(d, dtype=np.float64), np.linalg.norm(np.asarray(g, dtype=np.float64), axis=1)
+
+    uniform = rng.uniform(lo, hi, (points, 3))
+    d, n_uniform = norms(uniform)
+    near = uniform[d < r_max]
+    if len(near):
+        near = near[rng.integers(0, len(near), points)] + rng.normal(0.0, JITTER, (points, 3))
+        _, n_near = norms(np.clip(near, lo, hi))
+    else:
+        n_near = np.zeros(0)
+    all_norms = np.concatenate((n_uniform, n_near))
+    top = float(all_norms.max())
+    bound = max(1.0, math.ceil(top * safety / 0.05 - 1e-9) * 0.05)
+    return {"bound": round(bound, 2), "max_gradient_norm": round(top, 4),
+            "p999_gradient_norm": round(float(np.quantile(all_norms, 0.999)), 4),
+            "points": int(len(all_norms)), "seed": seed, "safety_factor": safety,
+            "rule": "max |grad d| (bisection) over uniform and near-surface points, times the safety factor, "
+                    "rounded up to 0.05, at least 1 (nerfgrad.evaluation.lipschitz)"}
+
+
+def stamp(scenes_dir: str | Path, name: str, points: int = POINTS, seed: int = SEED) -> dict[str, Any]:
+    """Measure a written scene and record the result as its scene.json ``distance.lipschitz``.
+
+    The scene's version changes with it (scene.json is part of the version)."""
+    from nerfgrad.scene import load_scene, update_scene_json
+
+    record = measure(load_scene(scenes_dir, name), points, seed)
+    update_scene_json(scenes_dir, name, lambda meta: meta["distance"].__setitem__("lipschitz", record))
+    return record
+
+
+def main_eval_lipschitz(argv: list[str] | None = None) -> int:
+    """`nerfgrad eval-lipschitz NAME [--write]`: see the module docstring."""
+    ap = argparse.ArgumentParser(prog="nerfgrad eval-lipschitz", description=__doc__.split("\n\n")[0])
+    ap.add_argument("scene", help="served scene name, e.g. lego")
+    ap.add_argument("--scenes", default=None, metavar="DIR", help="scenes dir [default: $NERFGRAD_SCENES or scenes/]")
+    ap.add_argument("--points", type=int, default=POINTS,
+                    help=f"uniform points, and as many near-surface ones [default {POINTS}]")
+    ap.add_argument("--seed", type=int, default=SEED, help=f"seed of the points [default {SEED}]")
+    ap.add_argument("--write", action="store_true", help="record the result in the scene's scene.json")
+    a = ap.parse_args(argv)
+    if a.points < 1:
+        ap.error("--points must be at least 1")
+    from nerfgrad.scene import SceneError, default_scenes_dir, load_scene
+
+    scenes = a.scenes or default_scenes_dir()
+    try:
+        record = stamp(scenes, a.scene, a.points, a.seed) if a.write else measure(load_scene(scenes, a.scene),
+                                                                                  a.points, a.seed)
+    except (SceneError, OSError) as e:
+        print(f"nerfgrad eval-lipschitz: {e}", file=sys.stderr)
+        return 2
+    print(json.dumps(record, indent=2))
+    return 0
