@@ -10,21 +10,27 @@ Twins: :class:`Client` / :class:`AsyncClient` (HTTP, httpx) and :class:`GrpcClie
 :class:`AsyncGrpcClient` (gRPC) have the same query methods and raise the same typed errors
 (:mod:`nerfgrad_client.errors`). No torch.
 
+:class:`DistanceCache` (and :class:`AsyncDistanceCache`) wraps any of them for planners that check
+states and motions one at a time: it proves most of them free or occupied from answers it already
+holds (the distance's Lipschitz bound) and asks the server, batched, only where it cannot.
+
 Units and signs: positions, distances and radii in world (scene) units, velocities in units/s,
 accelerations in units/s^2. ``gradient`` is the gradient of the obstacle distance and points
 AWAY from the nearest obstacle.
 """
 
+from .cache import AsyncDistanceCache, CacheStats, DistanceCache, SceneVersionChanged
 from .errors import (DeadlineExceededError, InvalidArgumentError, NerfgradError, NotFoundError, OverloadedError,
                      ServerError, TooLargeError, TransportError)
 from .grpc_client import AsyncGrpcClient, AsyncPlanStream, GrpcClient, PlanStream
 from .http_client import AsyncClient, Client
-from .types import Distances, PlanStep, RmpResult, Rollout, SceneInfo
+from .types import Distances, PlanStep, RmpResult, Rollout, SceneInfo, VersionedDistance
 
 __version__ = "0.1.0"
 
 __all__ = [
-    "AsyncClient", "AsyncGrpcClient", "AsyncPlanStream", "Client", "DeadlineExceededError", "Distances",
-    "GrpcClient", "InvalidArgumentError", "NerfgradError", "NotFoundError", "OverloadedError", "PlanStep",
-    "PlanStream", "RmpResult", "Rollout", "SceneInfo", "ServerError", "TooLargeError", "TransportError",
+    "AsyncClient", "AsyncDistanceCache", "AsyncGrpcClient", "AsyncPlanStream", "CacheStats", "Client",
+    "DeadlineExceededError", "DistanceCache", "Distances", "GrpcClient", "InvalidArgumentError", "NerfgradError",
+    "NotFoundError", "OverloadedError", "PlanStep", "PlanStream", "RmpResult", "Rollout", "SceneInfo",
+    "SceneVersionChanged", "ServerError", "TooLargeError", "TransportError", "VersionedDistance",
 ]

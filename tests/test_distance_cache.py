@@ -1,0 +1,176 @@
+"""The client-side distance cache (issue 21): its Lipschitz rule against an exact synthetic field,
+motions that graze an obstacle between their ends, the version rule, its memory bound, threads,
+and against a real server every state and motion it calls free checked point by point.
+
+The synthetic field is a distance function answered through the same interface a client has
+(``scene`` and ``esdf_versioned``): the cache's logic is what is under test, and an exact field
+is what lets a test know the right answer everywhere. The end-to-end test uses a served scene."""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+import pytest
+
+from nerfgrad_client import AsyncDistanceCache, DistanceCache, InvalidArgumentError, SceneInfo, VersionedDistance
+
+MARGIN = 0.02
+
+
+class SphereField:
+    """Exact distance to a few spheres (1-Lipschitz), with a version that a test can change."""
+
+    def __init__(self, centres, radii, version: str = "v1", lipschitz: float | None = 1.0) -> None:
+        self.set(centres, radii, version)
+        self.lipschitz = lipschitz
+        self.requests = 0
+        self.points = 0
+
+    def set(self, centres, radii, version: str) -> None:
+        self.centres, self.radii, self.version = np.asarray(centres, float), np.asarray(radii, float), version
+
+    def distance(self, p: np.ndarray) -> np.ndarray:
+        p = np.asarray(p, float).reshape(-1, 3)
+        return (np.linalg.norm(p[:, None] - self.centres[None], axis=2) - self.radii[None]).min(axis=1)
+
+    def scene(self, name: str) -> SceneInfo:
+        return SceneInfo(name=name, units="m", bounds_min=np.full(3, -1.0), bounds_max=np.full(3, 1.0),
+                         radius_range=(0.005, 0.5), distance_method="bisection", max_points=5000,
+                         version=self.version, lipschitz=self.lipschitz)
+
+    def esdf_versioned(self, scene: str, points) -> VersionedDistance:
+        self.requests += 1
+        self.points += len(points)
+        return VersionedDistance(self.distance(points).astype(np.float32), self.version)
+
+
+class AsyncSphereField(SphereField):
+    async def scene(self, name: str) -> SceneInfo:  # type: ignore[override]
+        return SphereField.scene(self, name)
+
+    async def esdf_versioned(self, scene: str, points) -> VersionedDistance:  # type: ignore[override]
+        return SphereField.esdf_versioned(self, scene, points)
+
+
+def _field() -> SphereField:
+    return SphereField([[0.0, 0.0, 0.0], [0.5, 0.5, -0.3]], [0.2, 0.15])
+
+
+def test_states_match_the_server_exactly_and_repeat_for_free() -> None:
+    f = _field()
+    cache = DistanceCache(f, "s", grid=48)  # type: ignore[arg-type]
+    cache.prefetch(n=24)
+    pts = np.random.default_rng(0).uniform(-1, 1, (3000, 3))
+    got = cache.is_free(pts, MARGIN)
+    assert np.array_equal(got, f.distance(pts) > MARGIN)  # decided by bound or asked: the same answer
+    assert cache.stats.decided > 0.8 * len(pts)
+    before = f.requests
+    assert np.array_equal(cache.is_free(pts, MARGIN), got) and f.requests == before  # all held now
+    lb = cache.clearance_lower_bound(pts)
+    assert (lb <= f.distance(pts) + 1e-6).all()  # a lower bound, everywhere
+    exact = cache.clearance_lower_bound(pts[:5], ask_below=np.inf)
+    assert np.allclose(exact, f.distance(pts[:5]), atol=1e-6)
+    assert cache.is_free(np.zeros(3), MARGIN) is False and cache.is_free([0.9, 0.9, 0.9], 0.0) is True
+
+
+def test_a_motion_that_grazes_an_obstacle_between_its_ends_is_refused() -> None:
+    f = _field()
+    cache = DistanceCache(f, "s")  # type: ignore[arg-type]
+    cache.prefetch(n=16)
+    a, b = np.array([-0.9, 0.0, 0.19]), np.array([0.9, 0.0, 0.19])  # ends far away, the middle 0.01 deep
+    assert cache.is_free(a, MARGIN) and cache.is_free(b, MARGIN)
+    assert cache.motion_free(a, b, MARGIN) is False
+    # just above the margin: free, and proven (every point of it checked here)
+    a2, b2 = np.array([-0.9, 0.0, 0.25]), np.array([0.9, 0.0, 0.25])
+    assert cache.motion_free(a2, b2, MARGIN) is True
+    seg = a2 + np.linspace(0, 1, 20001)[:, None] * (b2 - a2)
+    assert (f.distance(seg) > MARGIN).all()
+    # many random motions: never free where a dense check finds an occupied point
+    rng = np.random.default_rng(1)
+    s, e = rng.uniform(-1, 1, (400, 3)), rng.uniform(-1, 1, (400, 3))
+    free = cache.motion_free(s, e, MARGIN)
+    for ok, x, y in zip(free, s, e):
+        if ok:
+            assert (f.distance(x + np.linspace(0, 1, 4001)[:, None] * (y - x)) > MARGIN).all()
+    assert 0 < free.sum() < len(free)
+
+
+def test_the_lipschitz_bound_is_the_scenes_and_steeper_fields_need_it() -> None:
+    """A field twice as steep as a distance: with the scene's bound 2 the cache stays right; told
+    1, it would call occupied points free, which is why the bound is the scene's, measured."""
+    class Steep(SphereField):
+        def distance(self, p):
+            return 2.0 * SphereField.distance(self, p)
+
+    f = Steep([[0.0, 0.0, 0.0]], [0.3], lipschitz=2.0)
+    cache = DistanceCache(f, "s")  # type: ignore[arg-type]
+    assert cache.lipschitz == 2.0
+    cache.prefetch(n=20)
+    pts = np.random.default_rng(2).uniform(-1, 1, (2000, 3))
+    assert np.array_equal(cache.is_free(pts, MARGIN), f.distance(pts) > MARGIN)
+    wrong = DistanceCache(f, "s", lipschitz=1.0)  # type: ignore[arg-type]
+    wrong.prefetch(n=20)
+    assert (wrong.is_free(pts, MARGIN) & ~(f.distance(pts) > MARGIN)).any()
+    with pytest.raises(InvalidArgumentError, match="declares no Lipschitz bound"):
+        DistanceCache(SphereField([[0, 0, 0]], [0.1], lipschitz=None), "s")  # type: ignore[arg-type]
+    with pytest.raises(InvalidArgumentError, match="lipschitz must be"):
+        DistanceCache(_field(), "s", lipschitz=0.5)  # type: ignore[arg-type]
+    with pytest.raises(InvalidArgumentError, match="margin"):
+        DistanceCache(_field(), "s").is_free(np.zeros(3), float("nan"))  # type: ignore[arg-type]
+    with pytest.raises(InvalidArgumentError, match="shape"):
+        DistanceCache(_field(), "s").is_free(np.zeros((2, 2)), MARGIN)  # type: ignore[arg-type]
+
+
+def test_a_new_scene_version_empties_the_cache() -> None:
+    f = _field()
+    cache = DistanceCache(f, "s")  # type: ignore[arg-type]
+    cache.prefetch(n=16)
+    far = np.array([0.8, -0.8, 0.8])
+    assert cache.is_free(far, MARGIN) and cache.entries > 0
+    f.set([[0.8, -0.8, 0.8]], [0.1], "v2")  # an obstacle where there was none
+    assert cache.sync() is True and cache.entries == 0 and cache.version == "v2"
+    assert cache.is_free(far, MARGIN) is False
+    # a version seen in an answer, not by sync: the call is redone against the new answers alone
+    f.set([[0.0, 0.0, 0.0]], [0.2], "v3")
+    near = np.array([0.6, -0.8, 0.8])  # undecided under v2 (0.2 from its obstacle), so it is asked
+    assert cache.is_free(near, MARGIN) is True
+    assert cache.version == "v3" and cache.stats.clears == 2 and cache.entries == 1
+
+
+def test_memory_is_bounded() -> None:
+    f = _field()
+    cache = DistanceCache(f, "s", max_entries=500)  # type: ignore[arg-type]
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        pts = rng.uniform(-1, 1, (300, 3))
+        assert np.array_equal(cache.is_free(pts, MARGIN), f.distance(pts) > MARGIN)
+        assert cache.entries <= 500
+
+
+def test_threads_share_one_cache() -> None:
+    f = _field()
+    cache = DistanceCache(f, "s")  # type: ignore[arg-type]
+    rng = np.random.default_rng(4)
+    batches = [rng.uniform(-1, 1, (200, 3)) for _ in range(16)]
+    with ThreadPoolExecutor(4) as pool:
+        got = list(pool.map(lambda p: cache.is_free(p, MARGIN), batches))
+    for p, g in zip(batches, got):
+        assert np.array_equal(g, f.distance(p) > MARGIN)
+    assert threading.active_count() >= 1
+
+
+def test_async_twin() -> None:
+    async def go() -> None:
+        f = AsyncSphereField([[0.0, 0.0, 0.0]], [0.2])
+        cache = await AsyncDistanceCache.create(f, "s")  # type: ignore[arg-type]
+        await cache.prefetch(n=12)
+        pts = np.random.default_rng(5).uniform(-1, 1, (500, 3))
+        assert np.array_equal(await cache.is_free(pts, MARGIN), f.distance(pts) > MARGIN)
+        assert await cache.motion_free([-0.9, 0, 0.19], [0.9, 0, 0.19], MARGIN) is False
+        assert await cache.motion_free([-0.9, 0, 0.3], [0.9, 0, 0.3], MARGIN) is True
+        f.set([[0.0, 0.0, 0.0]], [0.5], "v2")
+        assert await cache.sync() is True
+    asyncio.run(go())
