@@ -399,7 +399,7 @@ def test_write_scene_checks_what_it_writes(scene: Scene, tmp_path: Path) -> None
 def test_version_follows_the_content_and_nothing_else(scene_copy: Path) -> None:
     """The version a client cache keys on: the same files give the same version (a reload, another
     replica); a measurement added to scene.json or a changed weight gives another."""
-    from nerfgrad.evaluation.lipschitz import stamp
+    from nerfgrad.build.lipschitz import stamp
 
     first = load_scene(scene_copy, SCENE)
     assert len(first.version) == 16 and load_scene(scene_copy, SCENE).version == first.version

@@ -28,7 +28,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "report": ("nerfgrad.build.pipeline:main_report", "regenerate reports/<scene>.md from the bake's work dir"),
     "eval-geometry": ("nerfgrad.evaluation.geometry:main_eval_geometry",
                       "a served scene against its exact geometry: distance error, false-free rate, gradient"),
-    "eval-lipschitz": ("nerfgrad.evaluation.lipschitz:main_eval_lipschitz",
+    "eval-lipschitz": ("nerfgrad.build.lipschitz:main_eval_lipschitz",
                        "how steep a served distance can be: the bound a client-side cache relies on"),
     "eval-planning": ("nerfgrad.evaluation.planning:main_eval_planning",
                       "reactive planning on a scene: seeded pairs, ground-truth collisions, pictures in reports/"),

@@ -55,20 +55,32 @@ MAX_ENTRIES = 200_000
 #: Default most requests one motion check may make before it gives up and answers "not free".
 MAX_ROUNDS = 8
 #: Points asked per undecided motion per request: the first undecided point and the next ones, at
-#: most half a grid cell apart, so that most motions are settled by one request (its cost is the
-#: round trip, hardly the points).
-LOOKAHEAD = 32
+#: most a grid cell apart, so that most motions are settled by one request (its cost is the round
+#: trip, hardly the points: 1 and 64 points cost about the same).
+LOOKAHEAD = 64
 #: A sphere-tracing step shorter than this many grid cells asks the server instead (a trace that
 #: grazes a surface would otherwise crawl), and one trace takes at most MAX_TRACE_STEPS steps.
 MIN_STEP = 0.05
 MAX_TRACE_STEPS = 512
+#: The most answers a look-up cell keeps (the newest): a bound from any subset is still true.
+CELL_CAP = 12
+#: How far (in grid cells) one answer raises the grid: its cost grows with the cube of this. A
+#: prefetch raises it far; the answers a motion check asks for, near (they also act as answers).
+RAISE_CELLS = 6
+RAISE_CELLS_NEAR = 2
+#: Stencil cells per vectorised pass when raising the grid (about 100 MB of temporaries at most).
+RAISE_ELEMENTS = 1_000_000
+#: Coarser grid levels for the trace, and how many inserted answers between their rebuilds.
+PYRAMID_LEVELS = 3
+PYRAMID_EVERY = 2048
 #: The most times one call restarts because the scene's version changed under it.
 MAX_RESTARTS = 3
 #: The most points a prefetch lattice may have along one axis.
 MAX_PREFETCH = 256
 
 Decision = Union[bool, None]
-Ask = np.ndarray  # (K, 3) points to ask; the driver sends back their distances (K,)
+Ask = tuple[np.ndarray, int]  # (K, 3) points to ask and how far their answers raise the grid; the
+#                               driver sends back their distances (K,)
 
 
 class SceneVersionChanged(NerfgradError):
@@ -97,8 +109,7 @@ class _Store:
         self.h = float(extent.max()) / grid
         self.shape = tuple(int(v) for v in np.maximum(1, np.ceil(extent / self.h - 1e-9)).astype(int))
         self.max_entries = max_entries
-        #: the most of an answer the grid uses: the served distance saturates at the radius range's
-        #: top inside the box, and larger answers (outside it) would touch the whole grid each
+        #: the most of an answer the grid uses (see _raise_grid)
         self.cap = float(info.radius_range[1])
         self.lock = threading.RLock()
         self.version = info.version
@@ -106,21 +117,45 @@ class _Store:
 
     def clear(self) -> None:
         self.lb = np.full(self.shape, -np.inf, dtype=np.float32)
+        #: coarser copies of lb (cells 2, 4, 8 times larger, each the min of its children): a trace
+        #: crosses a large proven cell in one step. Rebuilt every PYRAMID_EVERY inserted answers; a
+        #: stale level is still true (lb only rises), just weaker.
+        self.levels: list[np.ndarray] = []
+        self.since_rebuild = 0
         self.entries: list[tuple[float, float, float, float]] = []  # (x, y, z, d), oldest first
         self.cells: dict[tuple[int, int, int], list[tuple[float, float, float, float]]] = {}
 
     # --- insertion --------------------------------------------------------------------------
 
-    def insert(self, pts: np.ndarray, d: np.ndarray) -> None:
+    def insert(self, pts: np.ndarray, d: np.ndarray, reach_cells: int = RAISE_CELLS) -> None:
+        """Hold answers d at pts, and raise the grid within ``reach_cells`` cells of each."""
         with self.lock:
             if len(self.entries) + len(pts) > self.max_entries:
                 self._compact(len(pts))
             h, cells = self.h, self.cells
-            for p, v in zip(pts.tolist(), np.asarray(d, dtype=np.float64).tolist()):
+            d = np.asarray(d, dtype=np.float64)
+            for p, v in zip(pts.tolist(), d.tolist()):
                 e = (p[0], p[1], p[2], v)
                 self.entries.append(e)
-                cells.setdefault((math.floor(p[0] / h), math.floor(p[1] / h), math.floor(p[2] / h)), []).append(e)
-                self._raise_grid(np.asarray(p), v)
+                members = cells.setdefault((math.floor(p[0] / h), math.floor(p[1] / h), math.floor(p[2] / h)), [])
+                members.append(e)
+                if len(members) > CELL_CAP:  # the newest answers of a cell: look-ups stay quick
+                    del members[0]
+            self._raise_grid(pts, d, reach_cells)
+            self.since_rebuild += len(pts)
+            if self.since_rebuild >= PYRAMID_EVERY or not self.levels:
+                self._rebuild_levels()
+
+    def _rebuild_levels(self) -> None:
+        self.levels = []
+        cur = self.lb
+        for _ in range(PYRAMID_LEVELS):
+            pad = [(0, (-n) % 2) for n in cur.shape]
+            c = np.pad(cur, pad, constant_values=-np.inf)
+            n0, n1, n2 = c.shape
+            cur = c.reshape(n0 // 2, 2, n1 // 2, 2, n2 // 2, 2).min(axis=(1, 3, 5))
+            self.levels.append(cur)
+        self.since_rebuild = 0
 
     def _compact(self, incoming: int) -> None:
         """Drop the oldest answers so that ``incoming`` more fit in half the capacity: memory stays
@@ -130,28 +165,48 @@ class _Store:
         h = self.h
         self.cells = {}
         for e in self.entries:
-            self.cells.setdefault((math.floor(e[0] / h), math.floor(e[1] / h), math.floor(e[2] / h)), []).append(e)
+            members = self.cells.setdefault((math.floor(e[0] / h), math.floor(e[1] / h), math.floor(e[2] / h)), [])
+            members.append(e)
+            if len(members) > CELL_CAP:
+                del members[0]
 
-    def _raise_grid(self, p: np.ndarray, d: float) -> None:
+    def _raise_grid(self, pts: np.ndarray, d: np.ndarray, reach_cells: int) -> None:
         """lb[cell] = max(lb[cell], d - L * (distance from p to the cell's farthest corner)) for the
-        grid cells near p where that is positive: a bound true at every point of the cell."""
-        d = min(d, self.cap)  # a weaker bound, still true: beyond the radius range it only grows the block
-        if d <= 0.0:
+        grid cells near each answer p where that is positive: a bound true at every point of the
+        (closed) cell. One vectorised pass over a stencil of cells around the points."""
+        # Weaker, still true: the served distance saturates at the radius range's top inside the box, and
+        # a reach of RAISE_CELLS cells is enough for the grid (the answers themselves keep the full bound).
+        d = np.minimum(d, min(self.cap, reach_cells * self.L * self.h))
+        # No cell's farthest corner is nearer than half a cell diagonal: an answer below L times that
+        # proves nothing positive for any cell (the answers themselves still hold it, exactly).
+        keep = d > self.L * self.h * math.sqrt(3) / 2
+        pts, d = pts[keep], d[keep]
+        if not len(pts):
             return
-        reach = d / self.L
-        rel = (p - self.lo) / self.h
-        i0 = np.maximum(0, np.floor(rel - reach / self.h).astype(int))
-        i1 = np.minimum(np.array(self.shape), np.floor(rel + reach / self.h).astype(int) + 1)
-        if np.any(i1 <= i0):
+        order = np.argsort(d)  # chunks of similar reach, each with its own stencil
+        pts, d = pts[order], d[order]
+        i = 0
+        while i < len(pts):
+            R = int(math.ceil(float(d[min(len(d) - 1, i + 255)]) / self.L / self.h)) + 1
+            ax = np.arange(-R, R + 1)
+            off = np.stack(np.meshgrid(ax, ax, ax, indexing="ij"), axis=-1).reshape(-1, 3)
+            off = off[(np.maximum(np.abs(off) - 1, 0) ** 2).sum(axis=1) <= R * R]  # cells this reach can touch
+            chunk = max(1, min(256, RAISE_ELEMENTS // len(off)))  # bounded temporaries, whatever the reach
+            self._raise_block(pts[i:i + chunk], d[i:i + chunk], off)
+            i += chunk
+
+    def _raise_block(self, pts: np.ndarray, d: np.ndarray, off: np.ndarray) -> None:
+        lo, h, L = np.asarray(self.lo), self.h, self.L
+        idx = np.floor((pts - lo) / h).astype(np.int64)[:, None, :] + off[None]  # (K, S, 3)
+        cell_lo = lo + idx * h
+        far2 = np.maximum(np.abs(pts[:, None, :] - cell_lo), np.abs(pts[:, None, :] - cell_lo - h)) ** 2
+        vals = d[:, None] - L * np.sqrt(far2.sum(axis=-1))
+        shape = np.asarray(self.shape)
+        ok = (vals > 0.0) & ((idx >= 0) & (idx < shape)).all(axis=-1)
+        if not ok.any():
             return
-        axes = []
-        for k in range(3):
-            idx = np.arange(i0[k], i1[k])
-            lo_k, hi_k = self.lo[k] + idx * self.h, self.lo[k] + (idx + 1) * self.h
-            axes.append(np.maximum(np.abs(p[k] - lo_k), np.abs(p[k] - hi_k)) ** 2)
-        far = np.sqrt(axes[0][:, None, None] + axes[1][None, :, None] + axes[2][None, None, :])
-        block = self.lb[i0[0]:i1[0], i0[1]:i1[1], i0[2]:i1[2]]
-        np.maximum(block, (d - self.L * far).astype(np.float32), out=block)
+        flat = np.ravel_multi_index(tuple(idx[ok].T), self.shape)
+        np.maximum.at(self.lb.reshape(-1), flat, vals[ok].astype(np.float32))
 
     # --- bounds -----------------------------------------------------------------------------
 
@@ -163,11 +218,14 @@ class _Store:
     def _bounds(self, x: float, y: float, z: float) -> tuple[float, float]:
         L, h = self.L, self.h
         lower, upper = self.grid_bound(x, y, z), math.inf
-        ci, cj, ck = math.floor(x / h), math.floor(y / h), math.floor(z / h)
+        # the 2 x 2 x 2 cells nearest the point: every answer within half a cell of it, and most of the
+        # nearer ones (farther answers give weaker bounds; leaving some out is safe, never wrong)
+        fi, fj, fk = x / h, y / h, z / h
+        ci, cj, ck = math.floor(fi), math.floor(fj), math.floor(fk)
         cells = self.cells
-        for a in (ci - 1, ci, ci + 1):
-            for b in (cj - 1, cj, cj + 1):
-                for c in (ck - 1, ck, ck + 1):
+        for a in (ci, ci - 1 if fi - ci < 0.5 else ci + 1):
+            for b in (cj, cj - 1 if fj - cj < 0.5 else cj + 1):
+                for c in (ck, ck - 1 if fk - ck < 0.5 else ck + 1):
                     members = cells.get((a, b, c))
                     if not members:
                         continue
@@ -199,35 +257,69 @@ class _Store:
         return None
 
     def trace(self, a: np.ndarray, b: np.ndarray, t: float, margin: float) -> tuple[Decision, float]:
-        """Sphere-trace a -> b from parameter length ``t``: (True, len) when the rest is proven free,
-        (False, t) when the point at t is proven occupied, (None, t) at the first point that is
-        neither (the server must be asked there)."""
+        """Sphere-trace a -> b from parameter length ``t`` (every point before t already proven):
+        (True, len) when the rest is proven free, (False, t) when the point at t is proven occupied,
+        (None, t) at the first point that is neither (the server must be asked there).
+
+        Each step proves a stretch [t, t + s] free and moves to its end, s the largest of: the exit
+        of the coarsest grid cell (any level) holding p(t) whose bound exceeds the margin (the
+        closed cell is proven, its faces included), and the ball radius (l - margin) / L around p(t)
+        from the best bound l there."""
+        with self.lock:
+            return self._trace(a, b, t, margin)
+
+    def _trace(self, a: np.ndarray, b: np.ndarray, t: float, margin: float) -> tuple[Decision, float]:
         ab = b - a
         length = math.sqrt(float(ab @ ab))
-        u = ab / length if length > 0 else ab
-        min_step = MIN_STEP * self.h
+        if length == 0.0:
+            r = self.decide(float(a[0]), float(a[1]), float(a[2]), margin)
+            return r, 0.0 if r is not True else length
+        u = (float(ab[0]) / length, float(ab[1]) / length, float(ab[2]) / length)
+        a0, a1, a2 = float(a[0]), float(a[1]), float(a[2])
+        lo, h, shape, L = self.lo, self.h, self.shape, self.L
+        min_step = MIN_STEP * h
+        levels = [(self.lb, 1)] + [(lv, 2 ** (k + 1)) for k, lv in enumerate(self.levels)]
         for _ in range(MAX_TRACE_STEPS):
-            p = a + u * min(t, length)
-            x, y, z = float(p[0]), float(p[1]), float(p[2])
-            lower, upper = self.grid_bound(x, y, z), math.inf
-            if lower <= margin:
-                lower, upper = self.bounds(x, y, z)
-            if lower > margin:
-                step = (lower - margin) / self.L  # every point nearer than this to p is free
-                if t + step > length:
-                    return True, length
-                if step >= min_step:
-                    t += step
-                    continue
-                lower, upper = self.bounds(x, y, z)  # the grid's bound crawls: try the answers near p
-                step = (lower - margin) / self.L
-                if t + step > length:
-                    return True, length
-                if step >= min_step:
-                    t += step
-                    continue
-                return None, t  # grazing: only the server's answer here can move on
-            return (False if upper <= margin else None), t
+            x, y, z = a0 + u[0] * t, a1 + u[1] * t, a2 + u[2] * t
+            rel = ((x - lo[0]) / h, (y - lo[1]) / h, (z - lo[2]) / h)
+            step = 0.0
+            inside = all(0.0 <= rel[k] <= shape[k] for k in range(3))
+            if inside:
+                for grid, size in reversed(levels):  # coarsest first: the first proven cell is the largest
+                    ijk = []
+                    for k in range(3):
+                        q = rel[k] / size
+                        i = math.floor(q)
+                        if u[k] < 0.0 and q == i:  # on a face, moving back: the cell behind it
+                            i -= 1
+                        ijk.append(i)
+                    if not all(0 <= ijk[k] < grid.shape[k] for k in range(3)):
+                        continue
+                    v = float(grid[ijk[0], ijk[1], ijk[2]])
+                    if v > margin:
+                        exit_ = math.inf
+                        for k in range(3):
+                            if u[k] > 0.0:
+                                exit_ = min(exit_, ((ijk[k] + 1) * size * h + lo[k] - (x, y, z)[k]) / u[k])
+                            elif u[k] < 0.0:
+                                exit_ = min(exit_, (ijk[k] * size * h + lo[k] - (x, y, z)[k]) / u[k])
+                        if exit_ >= length - t or (v - margin) / L > length - t:
+                            return True, length  # the closed cell, or the open ball, holds b
+                        step = max(exit_, (v - margin) / L)
+                        break
+            if step >= min_step:
+                t += step
+                continue
+            lower, upper = self.bounds(x, y, z)  # the grid proves too little here: the answers near p
+            step = (lower - margin) / L
+            if step > length - t:
+                return True, length
+            if step >= min_step:
+                t += step
+                continue
+            if upper <= margin:
+                return False, t
+            return None, t  # unknown, or grazing: only the server's answer here can move on
         return None, t
 
 
@@ -267,7 +359,7 @@ def _states_job(store: _Store, pts: np.ndarray, margin: float, stats: CacheStats
     stats.states += len(pts)
     stats.decided += len(pts) - len(todo)
     if todo:
-        d = yield pts[todo]
+        d = yield pts[todo], RAISE_CELLS
         out[todo] = d > margin
     return out
 
@@ -278,7 +370,7 @@ def _lower_bound_job(store: _Store, pts: np.ndarray, ask_below: float | None, st
     todo = np.flatnonzero(out < ask_below) if ask_below is not None else np.zeros(0, dtype=int)
     stats.decided += len(pts) - len(todo)
     if len(todo):
-        out[todo] = yield pts[todo]
+        out[todo] = yield pts[todo], RAISE_CELLS
     return out
 
 
@@ -302,22 +394,40 @@ def _motions_job(store: _Store, a: np.ndarray, b: np.ndarray, margin: float, max
             ab = b[i] - a[i]
             length = float(np.linalg.norm(ab))
             u = ab / length if length > 0 else ab
-            rest = length - t[i]  # ask the rest of the segment, at most half a cell apart
-            ts = t[i] + (np.linspace(0.0, rest, LOOKAHEAD) if rest <= 0.5 * store.h * (LOOKAHEAD - 1)
-                         else 0.5 * store.h * np.arange(LOOKAHEAD))
+            rest = length - t[i]  # ask the rest of the segment, at most a cell apart
+            ts = t[i] + (np.linspace(0.0, rest, LOOKAHEAD) if rest <= store.h * (LOOKAHEAD - 1)
+                         else store.h * np.arange(LOOKAHEAD))
             asks.append(a[i] + ts[:, None] * u)
-            owners.append(i)
+            owners.append((i, ts, length))
         if round_ == 0:
             stats.decided += n - len(still)
         live = still
         if not live or round_ == max_rounds:
             break  # the undecided rest stays False: not proven free
-        d = yield np.concatenate(asks)
-        for i, v in zip(owners, d.reshape(len(owners), LOOKAHEAD).min(axis=1)):
-            if v <= margin:  # the server itself calls a point of the segment occupied
+        d = yield np.concatenate(asks), RAISE_CELLS_NEAR
+        for (i, ts, length), dj in zip(owners, d.reshape(len(owners), LOOKAHEAD)):
+            if dj.min() <= margin:  # the server itself calls a point of the segment occupied
                 out[i] = False
                 live.remove(i)
+                continue
+            t[i] = _covered(ts, dj, t[i], margin, store.L)
+            if t[i] > length:
+                out[i] = True
+                live.remove(i)
     return out
+
+
+def _covered(ts: np.ndarray, d: np.ndarray, t: float, margin: float, L: float) -> float:
+    """How far from t the answers d at parameters ts (ascending, ts[0] = t) prove the segment free:
+    each proves the open stretch (ts - r, ts + r), r = (d - margin) / L. Returns the end of the
+    proven run starting at t (the trace resumes there); past the segment's length means all of it."""
+    r = (d - margin) / L
+    reach = t  # [.., reach) is proven
+    for tj, rj in zip(ts.tolist(), r.tolist()):
+        if tj - rj >= reach:  # a gap: [reach, tj - rj] is not proven
+            break
+        reach = max(reach, tj + rj)
+    return reach
 
 
 def _lattice(lo: np.ndarray, hi: np.ndarray, n: int) -> np.ndarray:
@@ -357,9 +467,10 @@ class _Base:
         """The scene version every answer held belongs to."""
         return self._store.version
 
-    def _accept(self, pts: np.ndarray, answers: list[VersionedDistance]) -> np.ndarray:
+    def _accept(self, ask: Ask, answers: list[VersionedDistance]) -> np.ndarray:
         """Insert answers of the cache's version; on another version, empty the cache, hold the new
         answers, and raise _Restart so the call is redone against them alone."""
+        pts, reach = ask
         d = np.concatenate([np.asarray(r.distance, dtype=np.float64) for r in answers])
         versions = {r.scene_version for r in answers}
         self.stats.asked_points += len(pts)
@@ -371,9 +482,9 @@ class _Base:
                 self.stats.clears += 1
                 store.version = answers[-1].scene_version
                 if len(versions) == 1:
-                    store.insert(pts, d)
+                    store.insert(pts, d, reach)
                 raise _Restart
-            store.insert(pts, d)
+            store.insert(pts, d, reach)
         return d
 
     def _sync(self, info: SceneInfo) -> bool:
@@ -431,16 +542,45 @@ class DistanceCache(_Base):
         for _ in range(MAX_RESTARTS + 1):
             job = make()
             try:
-                pts = next(job)
+                ask = next(job)
                 while True:
-                    answers = [self.client.esdf_versioned(self.scene, c) for c in self._chunks(pts)]
-                    pts = job.send(self._accept(pts, answers))
+                    answers = [self.client.esdf_versioned(self.scene, c) for c in self._chunks(ask[0])]
+                    ask = job.send(self._accept(ask, answers))
             except StopIteration as done:
                 return done.value
             except _Restart:
                 continue
         raise SceneVersionChanged(f"scene '{self.scene}' changed version {MAX_RESTARTS + 1} times during one call",
                                   status="client")
+
+    def state_free(self, x: float, y: float, z: float, margin: float) -> bool:
+        """is_free for one point given as three floats: the planner's per-state call, with no
+        array made where the bound decides (a few microseconds)."""
+        r = self._store.decide(x, y, z, margin)
+        if r is None or not math.isfinite(margin):
+            return bool(self.is_free((x, y, z), margin))
+        self.stats.states += 1
+        self.stats.decided += 1
+        return r
+
+    def segment_free(self, a: tuple[float, float, float], b: tuple[float, float, float], margin: float) -> bool:
+        """motion_free for one segment given as two 3-tuples: the planner's per-motion call, with
+        no request where the held answers prove it either way."""
+        r, _ = self._store.trace(np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64), 0.0, margin)
+        if r is None or not math.isfinite(margin):
+            return bool(self.motion_free(a, b, margin))
+        self.stats.motions += 1
+        self.stats.decided += 1
+        return r
+
+    def grid_lower_bound(self, x: float, y: float, z: float) -> float:
+        """The grid's lower bound on d at one point (-inf outside the box or where nothing is
+        known): one look-up, weaker than :meth:`lower_bound` next to the answers held."""
+        return self._store.grid_bound(x, y, z)
+
+    def lower_bound(self, x: float, y: float, z: float) -> float:
+        """The proven lower bound on d at one point from what is held (-inf if nothing): no request."""
+        return self._store.bounds(x, y, z)[0]
 
     def is_free(self, points: Any, margin: float) -> Any:
         """Whether d > margin at each point: (N,) bool, or a bool for one (3,) point."""
@@ -474,7 +614,7 @@ class DistanceCache(_Base):
         pts = self._prefetch_points(lo, hi, n)
 
         def job() -> Job:
-            yield pts
+            yield pts, RAISE_CELLS
         self._run(job)
         return len(pts)
 
@@ -504,10 +644,10 @@ class AsyncDistanceCache(_Base):
         for _ in range(MAX_RESTARTS + 1):
             job = make()
             try:
-                pts = next(job)
+                ask = next(job)
                 while True:
-                    answers = [await self.client.esdf_versioned(self.scene, c) for c in self._chunks(pts)]
-                    pts = job.send(self._accept(pts, answers))
+                    answers = [await self.client.esdf_versioned(self.scene, c) for c in self._chunks(ask[0])]
+                    ask = job.send(self._accept(ask, answers))
             except StopIteration as done:
                 return done.value
             except _Restart:
@@ -540,7 +680,7 @@ class AsyncDistanceCache(_Base):
         pts = self._prefetch_points(lo, hi, n)
 
         def job() -> Job:
-            yield pts
+            yield pts, RAISE_CELLS
         await self._run(job)
         return len(pts)
 

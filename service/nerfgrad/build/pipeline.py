@@ -651,7 +651,7 @@ def run_bake(name: str, nerf_dir: Path, out: Path, work: Path, cfg: PipelineConf
                             DistanceSettings(method=method, logit_calibration=cal, bisection_steps=cfg.bisection_steps),
                             rmp=rmp_defaults, provenance=provenance, metrics=summary_metrics,
                             units="Lego world units (the data set's camera-pose frame)" if name == "lego" else "scene units")
-    from nerfgrad.evaluation.lipschitz import stamp as stamp_lipschitz
+    from nerfgrad.build.lipschitz import stamp as stamp_lipschitz
 
     full["lipschitz"] = stamp_lipschitz(out.parent, name)  # the bound client caches rely on (scene.json)
     full["scene_dir"] = str(scene_dir)

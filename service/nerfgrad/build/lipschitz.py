@@ -66,7 +66,7 @@ def measure(scene: Scene, points: int = POINTS, seed: int = SEED, safety: float 
             "p999_gradient_norm": round(float(np.quantile(all_norms, 0.999)), 4),
             "points": int(len(all_norms)), "seed": seed, "safety_factor": safety,
             "rule": "max |grad d| (bisection) over uniform and near-surface points, times the safety factor, "
-                    "rounded up to 0.05, at least 1 (nerfgrad.evaluation.lipschitz)"}
+                    "rounded up to 0.05, at least 1 (nerfgrad.build.lipschitz)"}
 
 
 def stamp(scenes_dir: str | Path, name: str, points: int = POINTS, seed: int = SEED) -> dict[str, Any]:

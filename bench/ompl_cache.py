@@ -1,0 +1,376 @@
+"""OMPL planners on a served scene: the client-side DistanceCache against one request per state.
+
+    .venv/bin/python -m bench.ompl_cache --scene lego --data data/nerf_synthetic/lego
+    .venv/bin/python -m bench.ompl_cache --scenes scenes --scene floor --truth data/synth/floor/environment.json
+
+One real server (``nerfgrad serve``, one torch thread, nerfgrad.testing.serve_process), driven from
+this process over gRPC. The same seeded start/goal problems are planned twice per planner
+(RRT* and PRM), for the same wall time each:
+
+- **cache**: nerfgrad_client.ompl, the validators over one DistanceCache for the whole run
+  (prefetched once: a 40^3 lattice, counted apart), motions checked by sphere tracing;
+- **per-state**: one Esdf request per state the planner asks about, and OMPL's own way of
+  checking a motion (states along it at the space's resolution, one request each).
+
+Reported per mode: validity checks per second (the planner's questions, isValid and checkMotion
+calls, each counted once; the per-state mode's motion checks count once too, however many
+states they ask), server requests and points per plan, plans found, path length, and the path's
+clearance by the served distance and by ground truth (``--data``: the visual hull of the data
+set's masks, a superset of the object; ``--truth``: the exact shapes of a tools.synth scene).
+
+The safety check: every state and every motion the cache called free is asked of the server
+again, directly: each state, and each motion at points ``--spacing`` apart (0.005 units). A
+false free is one the server calls occupied (d <= margin). The target is 0, over every plan.
+
+Writes ``--json`` and ``--md`` (default reports/ompl-SCENE.*) and a picture of the paths.
+Timings depend on the machine and what else runs on it: the ratio is what this run measured.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+from tqdm import tqdm
+
+from bench.harness import ROOT, machine_line, stamp, write_json
+from nerfgrad.testing import serve_process
+from nerfgrad_client import DistanceCache, GrpcClient
+from nerfgrad_client import ompl as ng_ompl
+from nerfgrad_client.ompl import Counters, ob, og
+
+PLANNERS = ("rrtstar", "prm")
+SPACING = 0.005  # world units between the points a free motion is re-checked at
+PREFETCH = 40
+
+
+# --- ground truth ------------------------------------------------------------------------------
+
+def hull_truth(data: Path, lo: np.ndarray, hi: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
+    """Distance to the visual hull of the data set's masks (128^3 cells, dilated one cell): a
+    conservative stand-in for an object whose exact surface nobody has. Distance from a point to
+    the nearest occupied cell's centre, less half a cell diagonal; 0 inside."""
+    from scipy.spatial import cKDTree
+
+    from nerfgrad.build.nerf.datasets import read_dataset
+    from nerfgrad.build.nerf.render import visual_hull
+
+    ds = read_dataset(data, 100, ("train",))
+    v = ds.train
+    grid = visual_hull(v.alpha, v.c2w, v.intrinsics, res=128, lo=tuple(lo), hi=tuple(hi))
+    centres = grid.cell_centres().reshape(-1, 3)[grid.occupied.reshape(-1)].numpy().astype(np.float64)
+    half_diag = 0.5 * math.sqrt(3) * float(np.max(hi - lo)) / 128
+    tree = cKDTree(centres)
+    return lambda p: np.maximum(tree.query(np.asarray(p, dtype=np.float64), workers=1)[0] - half_diag, 0.0)
+
+
+def exact_truth(path: Path) -> Callable[[np.ndarray], np.ndarray]:
+    from nerfgrad.build.groundtruth import AnalyticTruth
+
+    t = AnalyticTruth.from_environment(path)
+    return lambda p: t.signed_distance(np.asarray(p, dtype=np.float64))
+
+
+# --- the per-state baseline -----------------------------------------------------------------------
+
+class PerStateChecker(ob.StateValidityChecker):
+    """One Esdf request per state: what a planner gets from the bare client."""
+
+    def __init__(self, si: Any, client: GrpcClient, scene: str, margin: float, counters: Counters,
+                 requests: list[int]) -> None:
+        super().__init__(si)
+        self.client, self.scene, self.margin, self.counters, self.requests = client, scene, margin, counters, requests
+
+    def isValid(self, s: Any) -> bool:
+        t = time.perf_counter()
+        d = float(self.client.esdf(self.scene, [(s[0], s[1], s[2])], method="bisection")[0])
+        self.requests[0] += 1
+        self.counters.states += 1
+        self.counters.seconds += time.perf_counter() - t
+        return bool(d > self.margin)
+
+
+class PerStateMotions(ob.MotionValidator):
+    """OMPL's DiscreteMotionValidator, in Python so that it can be counted: the end state, then the
+    states along the motion at the space's validity resolution, stopping at the first invalid."""
+
+    def __init__(self, si: Any, checker: PerStateChecker, counters: Counters) -> None:
+        super().__init__(si)
+        self.si, self.checker, self.counters = si, checker, counters
+
+    def checkMotion(self, s1: Any, s2: Any, *_: Any) -> bool:
+        self.counters.motions += 1
+        states = self.counters.states
+        try:
+            if not self.checker.isValid(s2):
+                return False
+            n = self.si.getStateSpace().validSegmentCount(s1, s2)
+            a = np.array((s1[0], s1[1], s1[2]))
+            b = np.array((s2[0], s2[1], s2[2]))
+            st = self.si.allocState()
+            for j in range(1, n):
+                p = a + (b - a) * (j / n)
+                st[0], st[1], st[2] = float(p[0]), float(p[1]), float(p[2])
+                if not self.checker.isValid(st):
+                    return False
+            return True
+        finally:
+            self.counters.states = states  # the motion's states are this one check, not more
+
+
+def per_state_problem(client: GrpcClient, scene: str, cache: DistanceCache, margin: float,
+                      requests: list[int]) -> ng_ompl.Problem:
+    p = ng_ompl.problem(cache, margin)  # the same space and bounds; its validators replaced below
+    checker = PerStateChecker(p.si, client, scene, margin, p.counters, requests)
+    p.si.setStateValidityChecker(checker)
+    p.si.setMotionValidator(PerStateMotions(p.si, checker, p.counters))
+    p.si.setup()
+    return p
+
+
+# --- recording what the cache called free ---------------------------------------------------------
+
+@dataclass
+class Record:
+    states: list[tuple[float, float, float]] = field(default_factory=list)
+    motions: list[tuple[tuple[float, ...], tuple[float, ...]]] = field(default_factory=list)
+
+
+def record_frees(p: ng_ompl.Problem, rec: Record) -> None:
+    """Wrap the cache's validators so that every state and motion they call free is kept."""
+    sv, mv = p.si.getStateValidityChecker(), p.si.getMotionValidator()
+
+    class RecChecker(ng_ompl.ValidityChecker):
+        def isValid(self, s: Any) -> bool:
+            ok = ng_ompl.ValidityChecker.isValid(self, s)
+            if ok:
+                rec.states.append((s[0], s[1], s[2]))
+            return ok
+
+    class RecMotions(ng_ompl.MotionValidator):
+        def checkMotion(self, s1: Any, s2: Any, *_: Any) -> bool:
+            ok = ng_ompl.MotionValidator.checkMotion(self, s1, s2)
+            if ok:
+                rec.motions.append(((s1[0], s1[1], s1[2]), (s2[0], s2[1], s2[2])))
+            return ok
+
+    p.si.setStateValidityChecker(RecChecker(p.si, sv.cache, sv.margin, p.counters))
+    p.si.setMotionValidator(RecMotions(p.si, mv.cache, mv.margin, p.counters))
+    p.si.setup()
+
+
+def verify(client: GrpcClient, scene: str, rec: Record, margin: float, spacing: float) -> dict[str, Any]:
+    """Ask the server directly about everything the cache called free; count what it calls occupied."""
+    out: dict[str, Any] = {"states": len(rec.states), "motions": len(rec.motions), "spacing": spacing}
+    bad_states = 0
+    S = np.asarray(rec.states, dtype=np.float64).reshape(-1, 3)
+    for i in range(0, len(S), 50_000):
+        bad_states += int((client.esdf(scene, S[i:i + 50_000], method="bisection") <= margin).sum())
+    bad_motions, points, worst = 0, 0, math.inf
+    batch: list[np.ndarray] = []
+    owners: list[int] = []
+
+    def flush() -> None:
+        nonlocal bad_motions, points, worst
+        if not batch:
+            return
+        pts = np.concatenate(batch)
+        d = np.concatenate([client.esdf(scene, pts[i:i + 50_000], method="bisection")
+                            for i in range(0, len(pts), 50_000)])
+        points += len(pts)
+        worst = min(worst, float(d.min()))
+        own = np.concatenate([np.full(len(b), o) for b, o in zip(batch, owners)])
+        bad_motions += len(np.unique(own[d <= margin]))
+        batch.clear()
+        owners.clear()
+
+    for k, (a, b) in enumerate(rec.motions):
+        a_, b_ = np.asarray(a), np.asarray(b)
+        n = max(2, int(math.ceil(np.linalg.norm(b_ - a_) / spacing)) + 1)
+        batch.append(a_ + np.linspace(0.0, 1.0, n)[:, None] * (b_ - a_))
+        owners.append(k)
+        if sum(len(x) for x in batch) > 200_000:
+            flush()
+    flush()
+    out.update(false_free_states=bad_states, false_free_motions=bad_motions, motion_points=points,
+               min_served_distance_on_free_motions=None if math.isinf(worst) else round(worst, 4))
+    return out
+
+
+# --- problems and the run -----------------------------------------------------------------------
+
+def problems(client: GrpcClient, scene: str, lo: np.ndarray, hi: np.ndarray, n: int, seed: int,
+             truth: Callable[[np.ndarray], np.ndarray] | None, clearance: float) -> list[tuple[np.ndarray, np.ndarray]]:
+    """n seeded start/goal pairs at least half the box apart, each end clear by ``clearance`` by the
+    served distance and by the ground truth."""
+    rng = np.random.default_rng(seed)
+    inner_lo, inner_hi = lo + 0.05 * (hi - lo), hi - 0.05 * (hi - lo)
+    c = rng.uniform(inner_lo, inner_hi, (4000, 3))
+    ok = client.esdf(scene, c, method="bisection") > clearance
+    if truth is not None:
+        ok &= truth(c) > clearance
+    c = c[ok]
+    out = []
+    for i in range(len(c)):
+        for j in range(i + 1, len(c)):
+            if np.linalg.norm(c[i] - c[j]) >= 0.5 * float(np.max(hi - lo)):
+                out.append((c[i], c[j]))
+                break
+        if len(out) == n:
+            break
+    return out
+
+
+def path_stats(path: np.ndarray | None, client: GrpcClient, scene: str,
+               truth: Callable[[np.ndarray], np.ndarray] | None) -> dict[str, Any]:
+    if path is None:
+        return {"found": False}
+    seg = np.concatenate([a + np.linspace(0.0, 1.0, 200)[:, None] * (b - a) for a, b in zip(path[:-1], path[1:])])
+    out = {"found": True, "length": float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum()),
+           "waypoints": len(path), "min_clearance_served": float(client.esdf(scene, seg, method="bisection").min())}
+    if truth is not None:
+        out["min_clearance_truth"] = float(truth(seg).min())
+    return out
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    scenes = args.scenes or ROOT / "scenes"
+    results: dict[str, Any] = {"scene": args.scene, "margin": args.margin, "seconds": args.seconds,
+                               "problems": args.problems, "planners": args.planners, "plans": []}
+    with serve_process(scenes, ["--threads", "1"]) as srv:
+        client = GrpcClient(srv.grpc_target)
+        cache = DistanceCache(client, args.scene)
+        lo, hi = np.asarray(cache.info.bounds_min), np.asarray(cache.info.bounds_max)
+        truth = (hull_truth(args.data, lo, hi) if args.data else exact_truth(args.truth) if args.truth else None)
+        t = time.perf_counter()
+        cache.prefetch(n=args.prefetch)
+        results["prefetch"] = {"points": args.prefetch ** 3, "requests": cache.stats.requests - 1,
+                               "seconds": round(time.perf_counter() - t, 2)}
+        probs = problems(client, args.scene, lo, hi, args.problems, args.seed, truth, 0.1)
+        rec = Record()
+        paths: dict[str, list] = {}
+        bar = tqdm(total=len(probs) * len(args.planners) * 2, desc="plans", unit="plan")
+        for planner in args.planners:
+            for k, (s, g) in enumerate(probs):
+                for mode in ("cache", "per-state"):
+                    requests = [0]
+                    if mode == "cache":
+                        p = ng_ompl.problem(cache, args.margin, clearance_weight=args.clearance_weight,
+                                            seed=args.seed + k if not results["plans"] else None)
+                        record_frees(p, rec)
+                        r0, q0 = cache.stats.requests, cache.stats.asked_points
+                    else:
+                        p = per_state_problem(client, args.scene, cache, args.margin, requests)
+                    t = time.perf_counter()
+                    path = p.solve(s, g, planner=planner, seconds=args.seconds, simplify=True)
+                    wall = time.perf_counter() - t
+                    entry = {"planner": planner, "problem": k, "mode": mode, "wall_s": round(wall, 3),
+                             "states": p.counters.states, "motions": p.counters.motions,
+                             "checks_per_s": round(p.counters.checks / wall, 1),
+                             "requests": (cache.stats.requests - r0) if mode == "cache" else requests[0],
+                             **path_stats(path, client, args.scene, truth)}
+                    if mode == "cache":
+                        entry["points_asked"] = cache.stats.asked_points - q0
+                        paths.setdefault(planner, []).append((s, g, path))
+                    results["plans"].append(entry)
+                    bar.update()
+        bar.close()
+        results["verification"] = verify(client, args.scene, rec, args.margin, args.spacing)
+        results["cache_stats"] = vars(cache.stats)
+        results["lipschitz"] = cache.lipschitz
+        results["summary"] = summarise(results["plans"])
+        if args.picture:
+            results["picture"] = str(ng_ompl.plot_paths(args.picture, cache, paths, args.margin))
+    return results
+
+
+def summarise(plans: list[dict]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for planner in sorted({p["planner"] for p in plans}):
+        row: dict[str, Any] = {}
+        for mode in ("cache", "per-state"):
+            ps = [p for p in plans if p["planner"] == planner and p["mode"] == mode]
+            found = [p for p in ps if p["found"]]
+            row[mode] = {
+                "checks_per_s": round(sum(p["states"] + p["motions"] for p in ps) / sum(p["wall_s"] for p in ps), 1),
+                "requests_per_plan": round(float(np.mean([p["requests"] for p in ps])), 1),
+                "found": f"{len(found)}/{len(ps)}",
+                "path_length_mean": round(float(np.mean([p["length"] for p in found])), 3) if found else None,
+                "min_clearance_served": round(min(p["min_clearance_served"] for p in found), 4) if found else None,
+                "min_clearance_truth": (round(min(p["min_clearance_truth"] for p in found), 4)
+                                        if found and "min_clearance_truth" in found[0] else None),
+            }
+        row["ratio"] = round(row["cache"]["checks_per_s"] / max(row["per-state"]["checks_per_s"], 1e-9), 1)
+        out[planner] = row
+    return out
+
+
+def markdown(r: dict[str, Any]) -> str:
+    s = r["stamp"]
+    lines = [f"# OMPL through the DistanceCache on `{r['scene']}`", "",
+             f"Command: `{s['command']}` · commit {s['commit']} · machine: {machine_line()} · {s['date']}", "",
+             f"{r['problems']} seeded problems x {len(r['planners'])} planners, {r['seconds']} s of planning each, "
+             f"margin {r['margin']} world units, the scene's Lipschitz bound {r['lipschitz']}. Prefetch: "
+             f"{r['prefetch']['points']} points in {r['prefetch']['requests']} request(s), {r['prefetch']['seconds']} s "
+             "(once for the run, not in the per-plan figures). Validity checks: the planner's isValid and checkMotion "
+             "calls, each counted once in both modes.", "",
+             "| planner | mode | checks/s | requests/plan | plans found | mean path length | min clearance (served) "
+             "| min clearance (truth) |", "|---|---|---|---|---|---|---|---|"]
+    for planner, row in r["summary"].items():
+        for mode in ("cache", "per-state"):
+            m = row[mode]
+            lines.append(f"| {planner} | {mode} | {m['checks_per_s']} | {m['requests_per_plan']} | {m['found']} | "
+                         f"{m['path_length_mean']} | {m['min_clearance_served']} | {m['min_clearance_truth']} |")
+        lines.append(f"| {planner} | **cache / per-state** | **{row['ratio']}x** | | | | | |")
+    v = r["verification"]
+    lines += ["", f"Safety: every state ({v['states']}) and motion ({v['motions']}, re-asked at points {v['spacing']} "
+                  f"apart, {v['motion_points']} points) the cache called free was asked of the server directly: "
+                  f"**{v['false_free_states']} states and {v['false_free_motions']} motions** it calls occupied "
+                  f"(smallest served distance on a free motion: {v['min_served_distance_on_free_motions']}).", ""]
+    if r.get("picture"):
+        lines += [f"![paths]({Path(r['picture']).name})", ""]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m bench.ompl_cache", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--scenes", type=Path, default=None, help="scenes dir [default scenes/]")
+    ap.add_argument("--scene", default="lego", help="scene name [default lego]")
+    ap.add_argument("--data", type=Path, default=None, help="the scene's data set: its visual hull is the ground truth")
+    ap.add_argument("--truth", type=Path, default=None, help="a tools.synth environment.json: exact ground truth")
+    ap.add_argument("--problems", type=int, default=4, help="start/goal problems [default 4]")
+    ap.add_argument("--planners", type=lambda s: s.split(","), default=list(PLANNERS),
+                    help="comma-separated [default rrtstar,prm]")
+    ap.add_argument("--seconds", type=float, default=2.0, help="planning time per plan [default 2]")
+    ap.add_argument("--margin", type=float, default=0.02, help="clearance a state needs, world units [default 0.02]")
+    ap.add_argument("--clearance-weight", type=float, default=0.2,
+                    help="weight of the clearance objective beside path length (RRT* only) [default 0.2]")
+    ap.add_argument("--prefetch", type=int, default=PREFETCH, help=f"prefetch lattice per axis [default {PREFETCH}]")
+    ap.add_argument("--spacing", type=float, default=SPACING, help="re-check spacing along free motions [0.005]")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the problems and of OMPL [default 0]")
+    ap.add_argument("--json", type=Path, default=None, help="[default reports/ompl-SCENE.json]")
+    ap.add_argument("--md", type=Path, default=None, help="[default reports/ompl-SCENE.md]")
+    ap.add_argument("--picture", type=Path, default=None, help="[default reports/ompl-SCENE.png]")
+    a = ap.parse_args(argv)
+    if a.data and a.truth:
+        ap.error("give --data or --truth, not both")
+    a.json = a.json or ROOT / "reports" / f"ompl-{a.scene}.json"
+    a.md = a.md or a.json.with_suffix(".md")
+    a.picture = a.picture or a.json.with_suffix(".png")
+    r = run(a)
+    r["stamp"] = stamp("bench.ompl_cache", argv)
+    write_json(a.json, r)
+    a.md.write_text(markdown(r))
+    print(markdown(r))
+    v = r["verification"]
+    return 0 if v["false_free_states"] == 0 and v["false_free_motions"] == 0 else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,221 @@
+"""OMPL on a nerfgrad scene, through the DistanceCache: ``pip install 'nerfgrad-client[ompl]'``.
+
+    from nerfgrad_client import DistanceCache, GrpcClient
+    from nerfgrad_client.ompl import problem
+    cache = DistanceCache(GrpcClient(), "lego"); cache.prefetch()
+    p = problem(cache, margin=0.02, clearance_weight=0.5)
+    path = p.solve(start, goal, planner="rrtstar", seconds=2.0)   # (K, 3) world units, or None
+
+What it gives OMPL (the ``ompl`` wheel on PyPI, 2.0.1):
+- :class:`ValidityChecker`: a state is valid when the cache proves d > margin (asking the server
+  where it cannot), and ``clearance`` is the cache's proven lower bound on d;
+- :class:`MotionValidator`: a motion is valid when the cache proves every point of the segment
+  clear (sphere tracing; see nerfgrad_client.cache), so OMPL's discretised check, which can step
+  over a thin obstacle, is not used;
+- :class:`ClearanceObjective`: the integral of 1 / (clearance - margin + eps) along a motion, to be
+  added to path length so that paths keep away from obstacles (RRT*-family planners only: with
+  PRM a Python objective deadlocks OMPL 2.0.1's threads, see :func:`problem`).
+
+Units: world units (the scene's), as the service's; states are (x, y, z) positions.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+try:
+    from ompl import base as ob
+    from ompl import geometric as og
+    from ompl import util as ou
+except ImportError as e:  # pragma: no cover - exercised where the extra is not installed
+    raise ImportError("nerfgrad_client.ompl needs the ompl package: pip install 'nerfgrad-client[ompl]'") from e
+
+from .cache import DistanceCache
+
+#: Planners this module sets up by name.
+PLANNERS = {"rrtstar": og.RRTstar, "rrtconnect": og.RRTConnect, "prm": og.PRM, "prmstar": og.PRMstar,
+            "informedrrtstar": og.InformedRRTstar}
+#: Planners whose threads deadlock on a Python objective (OMPL 2.0.1's PRM checks solutions on a
+#: second thread while solve() holds the GIL): they plan for path length, a C++ objective.
+NO_PYTHON_OBJECTIVE = ("prm", "prmstar")
+EPS = 1e-3  # world units: keeps the clearance cost finite at the margin
+
+
+@dataclass
+class Counters:
+    """Calls OMPL made into the validators, and the wall time they took."""
+
+    states: int = 0
+    motions: int = 0
+    seconds: float = 0.0
+
+    @property
+    def checks(self) -> int:
+        return self.states + self.motions
+
+
+class ValidityChecker(ob.StateValidityChecker):
+    """d > margin, proven by the cache or asked of the server. Returns a Python bool (OMPL needs one)."""
+
+    def __init__(self, si: ob.SpaceInformation, cache: DistanceCache, margin: float, counters: Counters) -> None:
+        super().__init__(si)
+        self.cache, self.margin, self.counters = cache, float(margin), counters
+
+    def isValid(self, s: Any) -> bool:
+        t = time.perf_counter()
+        ok = self.cache.state_free(s[0], s[1], s[2], self.margin)  # copy the values: s is OMPL's memory
+        self.counters.states += 1
+        self.counters.seconds += time.perf_counter() - t
+        return bool(ok)
+
+    def clearance(self, s: Any) -> float:
+        lb = self.cache.lower_bound(s[0], s[1], s[2])
+        return lb if math.isfinite(lb) else 0.0
+
+
+class MotionValidator(ob.MotionValidator):
+    """Every point of the segment s1 -> s2 has d > margin, proven by the cache (sphere tracing)."""
+
+    def __init__(self, si: ob.SpaceInformation, cache: DistanceCache, margin: float, counters: Counters) -> None:
+        super().__init__(si)
+        self.cache, self.margin, self.counters = cache, float(margin), counters
+
+    def checkMotion(self, s1: Any, s2: Any, *_: Any) -> bool:
+        t = time.perf_counter()
+        ok = self.cache.segment_free((s1[0], s1[1], s1[2]), (s2[0], s2[1], s2[2]), self.margin)
+        self.counters.motions += 1
+        self.counters.seconds += time.perf_counter() - t
+        return bool(ok)
+
+
+class ClearanceObjective(ob.OptimizationObjective):
+    """Cost of a motion: the mean of 1 / (clearance - margin + EPS) at its ends times its length,
+    with the clearance the lower bound the cache's grid proves (one look-up, no request)."""
+
+    def __init__(self, si: ob.SpaceInformation, cache: DistanceCache, margin: float) -> None:
+        super().__init__(si)
+        self.si, self.cache, self.margin = si, cache, float(margin)
+
+    def _penalty(self, s: Any) -> float:
+        lb = self.cache.grid_lower_bound(s[0], s[1], s[2])  # one look-up: OMPL asks this very often
+        return 1.0 / (max(lb - self.margin, 0.0) + EPS)
+
+    def stateCost(self, s: Any) -> Any:
+        return ob.Cost(self._penalty(s))
+
+    def motionCost(self, a: Any, b: Any) -> Any:
+        return ob.Cost(0.5 * (self._penalty(a) + self._penalty(b)) * self.si.distance(a, b))
+
+
+@dataclass
+class Problem:
+    """A scene's OMPL setup: space, validators and objective, ready to solve start -> goal."""
+
+    cache: DistanceCache
+    margin: float
+    clearance_weight: float
+    si: Any
+    counters: Counters = field(default_factory=Counters)
+
+    def solve(self, start: Any, goal: Any, *, planner: str = "rrtstar", seconds: float = 1.0,
+              range_: float | None = None, simplify: bool = True) -> np.ndarray | None:
+        """Plan start -> goal for ``seconds``; the path as (K, 3) world units, None if none was found."""
+        if planner not in PLANNERS:
+            raise ValueError(f"unknown planner {planner!r}; known: {sorted(PLANNERS)}")
+        pdef = ob.ProblemDefinition(self.si)
+        pdef.setStartAndGoalStates(self._state(start), self._state(goal))
+        objective = ob.PathLengthOptimizationObjective(self.si)
+        if self.clearance_weight > 0 and planner not in NO_PYTHON_OBJECTIVE:
+            multi = ob.MultiOptimizationObjective(self.si)
+            multi.addObjective(objective, 1.0)
+            multi.addObjective(ClearanceObjective(self.si, self.cache, self.margin), self.clearance_weight)
+            objective = multi
+        pdef.setOptimizationObjective(objective)
+        p = PLANNERS[planner](self.si)
+        if range_ is not None and hasattr(p, "setRange"):
+            p.setRange(float(range_))
+        p.setProblemDefinition(pdef)
+        p.setup()
+        status = p.solve(float(seconds))
+        if not bool(status) or status != ob.PlannerStatus.EXACT_SOLUTION:
+            return None
+        path = og.PathGeometric(pdef.getSolutionPath())
+        if simplify:
+            og.PathSimplifier(self.si).simplifyMax(path)  # uses the validators: still proven clear
+        return np.array([(s[0], s[1], s[2]) for s in path.getStates()], dtype=np.float64)
+
+    def _state(self, v: Any) -> Any:
+        a = np.asarray(v, dtype=np.float64).reshape(3)
+        st = self.si.allocState()
+        for i in range(3):
+            st[i] = float(a[i])
+        return st
+
+
+def problem(cache: DistanceCache, margin: float, *, clearance_weight: float = 0.0, lo: Any = None,
+            hi: Any = None, seed: int | None = None) -> Problem:
+    """The OMPL setup for ``cache``'s scene: a 3-D real vector space over the scene's bounds (or
+    lo..hi), the cache's validity checker and motion validator, and, with ``clearance_weight`` > 0,
+    path length plus that weight times :class:`ClearanceObjective` (RRT*-family planners only).
+    ``seed`` seeds OMPL's random numbers (one seed per process: OMPL's RNG is global)."""
+    if seed is not None:
+        ou.RNG.setSeed(int(seed))
+    ou.setLogLevel(ou.LogLevel.LOG_WARN)
+    lo_ = np.asarray(cache.info.bounds_min if lo is None else lo, dtype=np.float64).reshape(3)
+    hi_ = np.asarray(cache.info.bounds_max if hi is None else hi, dtype=np.float64).reshape(3)
+    space = ob.RealVectorStateSpace(3)
+    bounds = ob.RealVectorBounds(3)
+    for i in range(3):
+        bounds.setLow(i, float(lo_[i]))
+        bounds.setHigh(i, float(hi_[i]))
+    space.setBounds(bounds)
+    si = ob.SpaceInformation(space)
+    out = Problem(cache=cache, margin=float(margin), clearance_weight=float(clearance_weight), si=si)
+    si.setStateValidityChecker(ValidityChecker(si, cache, margin, out.counters))
+    si.setMotionValidator(MotionValidator(si, cache, margin, out.counters))
+    si.setup()
+    return out
+
+
+def plot_paths(out: Any, cache: DistanceCache, paths: dict[str, list], margin: float) -> Any:
+    """A picture of planned paths over the obstacles (a 48^3 lattice's points the cache calls not
+    free), from the top and the side. ``paths``: planner name -> [(start, goal, path or None)].
+    Needs matplotlib; writes ``out`` (a path) and returns it."""
+    from pathlib import Path
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    lo, hi = np.asarray(cache.info.bounds_min), np.asarray(cache.info.bounds_max)
+    pts = np.stack(np.meshgrid(*[np.linspace(lo[k], hi[k], 48) for k in range(3)], indexing="ij"), -1).reshape(-1, 3)
+    occ = pts[~cache.is_free(pts, margin)]
+    fig, axes = plt.subplots(1, 2, figsize=(11, 5.2))
+    colours = {"rrtstar": "tab:blue", "prm": "tab:red", "rrtconnect": "tab:green", "prmstar": "tab:purple"}
+    for ax, (i, j, name) in zip(axes, ((0, 1, "top (x, y)"), (0, 2, "side (x, z)"))):
+        ax.scatter(occ[:, i], occ[:, j], s=2, c="0.75", label="not free (served d <= margin)")
+        for planner, items in paths.items():
+            for n, (s, g, p) in enumerate(items):
+                if p is not None:
+                    ax.plot(p[:, i], p[:, j], "-", c=colours.get(planner, "k"), lw=1.5,
+                            label=planner if n == 0 else None)
+                ax.plot(s[i], s[j], "go", ms=5)
+                ax.plot(g[i], g[j], "k*", ms=7)
+        ax.set_title(name)
+        ax.set_aspect("equal")
+        ax.set_xlim(lo[i], hi[i])
+        ax.set_ylim(lo[j], hi[j])
+    axes[0].legend(loc="upper left", fontsize=8)
+    fig.suptitle(f"OMPL through the DistanceCache on {cache.scene}: start o, goal *, margin {margin} units")
+    fig.tight_layout()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
