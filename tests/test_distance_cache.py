@@ -174,3 +174,30 @@ def test_async_twin() -> None:
         f.set([[0.0, 0.0, 0.0]], [0.5], "v2")
         assert await cache.sync() is True
     asyncio.run(go())
+
+
+def test_answers_are_clipped_where_the_field_is_steep() -> None:
+    """A field of slope 1 below 0.3 and 3 above (a learned distance is steepest near its top): the
+    scene's table says min(d, 0.3) has bound 1, so the cache clips there and proves with 1, and is
+    still exactly right; margins at or above the clip are always asked."""
+    class Kinked(SphereField):
+        def distance(self, p):
+            d = SphereField.distance(self, p)
+            return np.where(d < 0.3, d, np.minimum(0.3 + 3.0 * (d - 0.3), 0.5))
+
+        def scene(self, name):
+            info = SphereField.scene(self, name)
+            return SceneInfo(**{**info.__dict__, "metadata": {"distance": {"lipschitz": {
+                "bound": 3.0, "clipped": [[0.3, 1.0], [0.5, 3.0]]}}}})
+
+    f = Kinked([[0.0, 0.0, 0.0]], [0.2], lipschitz=3.0)
+    cache = DistanceCache(f, "s")  # type: ignore[arg-type]
+    assert (cache.clip, cache.lipschitz) == (0.3, 1.0)
+    cache.prefetch(n=20)
+    pts = np.random.default_rng(6).uniform(-1, 1, (2000, 3))
+    assert np.array_equal(cache.is_free(pts, MARGIN), f.distance(pts) > MARGIN)
+    before = f.requests
+    assert np.array_equal(cache.is_free(pts[:50], 0.35), f.distance(pts[:50]) > 0.35)
+    assert f.requests == before + 1  # above the clip: asked, every one
+    a, b = np.array([-0.9, 0.0, 0.25]), np.array([0.9, 0.0, 0.25])
+    assert cache.motion_free(a, b, MARGIN) is True and cache.motion_free(a, b - [0, 0, 0.1], MARGIN) is False

@@ -152,6 +152,8 @@ _DELETE = object()
     ("distance.lipschitz", {"bound": 0.5}, "field 'distance.lipschitz.bound': 0.5 outside [1, 100]"),
     ("distance.lipschitz", {"bound": float("inf")}, "field 'distance.lipschitz.bound'"),
     ("distance.lipschitz", {"max": 2.0}, "field 'distance.lipschitz.bound': missing"),
+    ("distance.lipschitz", {"bound": 2.0, "clipped": [[0.3, 0.5]]}, "field 'distance.lipschitz.clipped[0]'"),
+    ("distance.lipschitz", {"bound": 2.0, "clipped": {"0.3": 1.5}}, "field 'distance.lipschitz.clipped'"),
     ("rmp", [], "field 'rmp': expected an object"),
     ("rmp", {"eta_rep": 1.0}, "field 'rmp': unknown RMP parameter(s) ['eta_rep']"),
     ("rmp", {**RmpParams().to_dict(), "goal_alpha": -1.0}, "field 'rmp.goal_alpha': RMP parameter 'goal_alpha' must be"),

@@ -429,6 +429,15 @@ def _parse_meta(meta: Any, path: Path) -> _Meta:
         if not 1.0 <= bound <= MAX_LIPSCHITZ:
             raise rd.fail("distance.lipschitz.bound", f"{bound} outside [1, {MAX_LIPSCHITZ}]: a distance's "
                                                       "Lipschitz constant is at least 1")
+        clipped = lip.get("clipped", [])
+        if not isinstance(clipped, list):
+            raise rd.fail("distance.lipschitz.clipped", "expected a list of [tau, bound] pairs")
+        for i, row in enumerate(clipped):
+            ok = (isinstance(row, list) and len(row) == 2
+                  and all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in row))
+            if not ok or not row[0] > 0 or not 1.0 <= row[1] <= MAX_LIPSCHITZ:
+                raise rd.fail(f"distance.lipschitz.clipped[{i}]",
+                              f"expected [tau > 0, bound in [1, {MAX_LIPSCHITZ}]], got {row!r}")
     distance = DistanceSettings(method=method, logit_calibration=cal, bisection_steps=steps, lipschitz=lip)
 
     extras = {}

@@ -8,6 +8,11 @@ holds bounds the distance everywhere near c:
 
     d(c) - L |x - c|  <=  d(x)  <=  d(c) + L |x - c|
 
+**Clipping.** A learned distance is steepest just below its saturation (Lego: slope 2.9 overall,
+2.4 for min(d, 0.37)), and min(d, tau) is exactly as steep as d is where d < tau. The scene lists
+bounds for a few tau (``distance.lipschitz.clipped``); the cache holds its answers as min(d, tau)
+for the pair that proves farthest, and asks the server about every margin at or above tau.
+
 **The safety rule.** The cache answers "free" (d > margin) only where a lower bound proves it, and
 "occupied" only where an upper bound or the server's own answer does; everything else it asks the
 server, in one batched request per call. A motion a -> b is free when balls on which a lower bound
@@ -102,8 +107,11 @@ class CacheStats:
 class _Store:
     """The tables: answers in a spatial hash, and the lower-bound grid. Pure computation, no I/O."""
 
-    def __init__(self, info: SceneInfo, lipschitz: float, grid: int, max_entries: int) -> None:
+    def __init__(self, info: SceneInfo, lipschitz: float, grid: int, max_entries: int, tau: float = math.inf) -> None:
         self.L = float(lipschitz)
+        #: answers are held as min(d, tau), whose slope is at most L (see _clip_and_bound): no margin
+        #: at or above tau can be proven either way from them
+        self.tau = float(tau)
         self.lo = tuple(float(v) for v in info.bounds_min)
         extent = np.asarray(info.bounds_max, dtype=np.float64) - np.asarray(self.lo)
         self.h = float(extent.max()) / grid
@@ -129,6 +137,7 @@ class _Store:
 
     def insert(self, pts: np.ndarray, d: np.ndarray, reach_cells: int = RAISE_CELLS) -> None:
         """Hold answers d at pts, and raise the grid within ``reach_cells`` cells of each."""
+        d = np.minimum(np.asarray(d, dtype=np.float64), self.tau)
         with self.lock:
             if len(self.entries) + len(pts) > self.max_entries:
                 self._compact(len(pts))
@@ -247,6 +256,8 @@ class _Store:
 
     def decide(self, x: float, y: float, z: float, margin: float) -> Decision:
         """True: proven free (d > margin); False: proven occupied; None: the server must say."""
+        if margin >= self.tau:  # answers clipped at tau say nothing at this margin
+            return None
         if self.grid_bound(x, y, z) > margin:
             return True
         lower, upper = self.bounds(x, y, z)
@@ -265,6 +276,8 @@ class _Store:
         of the coarsest grid cell (any level) holding p(t) whose bound exceeds the margin (the
         closed cell is proven, its faces included), and the ball radius (l - margin) / L around p(t)
         from the best bound l there."""
+        if margin >= self.tau:
+            return None, t
         with self.lock:
             return self._trace(a, b, t, margin)
 
@@ -410,7 +423,7 @@ def _motions_job(store: _Store, a: np.ndarray, b: np.ndarray, margin: float, max
                 out[i] = False
                 live.remove(i)
                 continue
-            t[i] = _covered(ts, dj, t[i], margin, store.L)
+            t[i] = _covered(ts, np.minimum(dj, store.tau), t[i], margin, store.L)
             if t[i] > length:
                 out[i] = True
                 live.remove(i)
@@ -430,6 +443,27 @@ def _covered(ts: np.ndarray, d: np.ndarray, t: float, margin: float, L: float) -
     return reach
 
 
+def _clip_and_bound(info: SceneInfo, bound: float) -> tuple[float, float]:
+    """(tau, L) that proves farthest: the scene's metadata lists bounds of min(d, tau) for a few tau
+    (distance.lipschitz.clipped, measured by nerfgrad.build.lipschitz); an answer proves a ball of
+    radius about min(d, tau) / L, so the pair with the largest min(tau, r_max) / L wins."""
+    r_max = float(info.radius_range[1])
+    best = (math.inf, float(bound))
+    score = r_max / float(bound)
+    try:
+        table = info.metadata["distance"]["lipschitz"].get("clipped", [])
+    except (KeyError, AttributeError, TypeError):
+        return best
+    for row in table if isinstance(table, list) else []:
+        try:
+            tau, L = float(row[0]), float(row[1])
+        except (TypeError, ValueError, IndexError):
+            continue
+        if math.isfinite(tau) and tau > 0 and math.isfinite(L) and L >= 1.0 and min(tau, r_max) / L > score:
+            best, score = (tau, L), min(tau, r_max) / L
+    return best
+
+
 def _lattice(lo: np.ndarray, hi: np.ndarray, n: int) -> np.ndarray:
     axes = [np.linspace(lo[k], hi[k], n) for k in range(3)]
     return np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
@@ -440,7 +474,10 @@ class _Base:
 
     def __init__(self, scene: str, info: SceneInfo, lipschitz: float | None, grid: int, max_entries: int,
                  max_rounds: int) -> None:
+        tau = math.inf
         L = info.lipschitz if lipschitz is None else float(lipschitz)
+        if lipschitz is None and L is not None:
+            tau, L = _clip_and_bound(info, L)
         if L is None:
             raise InvalidArgumentError(
                 f"scene '{scene}' declares no Lipschitz bound (SceneInfo.lipschitz); measure one with "
@@ -455,12 +492,18 @@ class _Base:
         self.info = info
         self.max_rounds = int(max_rounds)
         self.max_points = info.max_points or 100_000
-        self._store = _Store(info, L, grid, max_entries)
+        self._store = _Store(info, L, grid, max_entries, tau)
         self.stats = CacheStats()
 
     @property
     def lipschitz(self) -> float:
+        """The slope bound the cache proves with (of its answers clipped at :attr:`clip`)."""
         return self._store.L
+
+    @property
+    def clip(self) -> float:
+        """Answers are held as min(d, clip) (inf: not clipped); margins at or above it are always asked."""
+        return self._store.tau
 
     @property
     def version(self) -> str:

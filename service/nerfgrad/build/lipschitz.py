@@ -9,7 +9,10 @@ with 1 would call points free that the server calls occupied. A client-side cach
 - |grad d| of the bisection distance (exact, by the implicit function theorem) at ``points``
   seeded uniform points of the scene's box, and as many more jittered by ``JITTER`` around the
   uniform points within the trained radius range, where the steepest places are;
-- the bound is the largest norm seen times ``SAFETY`` (1.25), rounded up to 0.05, and at least 1.
+- the bound is the largest norm seen times ``SAFETY`` (1.25), rounded up to 0.05, and at least 1;
+- ``clipped``: the same for min(d, tau) at a few tau (the norms where d <= tau): a client that
+  clips its answers at tau may use that smaller bound (``nerfgrad_client.DistanceCache`` picks
+  the tau that proves farthest).
 
 For a continuously differentiable field the Lipschitz constant is the supremum of |grad d|, and
 the clamps at the radius range's ends only flatten it; a sample's maximum can still miss a
@@ -33,6 +36,10 @@ import numpy as np
 from nerfgrad.scene import Scene
 
 SAFETY = 1.25
+#: Clip levels tau, as fractions of the radius range's top, at which the bound of min(d, tau) is
+#: measured: the learned distance is steepest just below its saturation (Lego: 1.74 below 0.37,
+#: 2.9 above), so a cache that clips its answers there proves 1.7 times farther.
+CLIP_FRACTIONS = (0.25, 0.5, 0.75, 0.9, 0.95, 0.98, 0.99, 1.0)
 JITTER = 0.01  # world units: how far from a near point its extra samples lie
 POINTS = 100_000
 SEED = 0
@@ -56,17 +63,29 @@ def measure(scene: Scene, points: int = POINTS, seed: int = SEED, safety: float 
     near = uniform[d < r_max]
     if len(near):
         near = near[rng.integers(0, len(near), points)] + rng.normal(0.0, JITTER, (points, 3))
-        _, n_near = norms(np.clip(near, lo, hi))
+        d_near, n_near = norms(np.clip(near, lo, hi))
     else:
-        n_near = np.zeros(0)
+        d_near, n_near = np.zeros(0), np.zeros(0)
     all_norms = np.concatenate((n_uniform, n_near))
+    all_d = np.concatenate((d, d_near))
     top = float(all_norms.max())
-    bound = max(1.0, math.ceil(top * safety / 0.05 - 1e-9) * 0.05)
-    return {"bound": round(bound, 2), "max_gradient_norm": round(top, 4),
+    table = []
+    for f in CLIP_FRACTIONS:  # min(d, tau) is as steep as d is where d < tau, and no steeper
+        tau = f * r_max
+        below = all_norms[all_d <= tau]
+        if len(below):
+            table.append([round(tau, 6), _rounded_bound(float(below.max()), safety)])
+    return {"bound": _rounded_bound(top, safety), "max_gradient_norm": round(top, 4),
             "p999_gradient_norm": round(float(np.quantile(all_norms, 0.999)), 4),
+            "clipped": table,
             "points": int(len(all_norms)), "seed": seed, "safety_factor": safety,
             "rule": "max |grad d| (bisection) over uniform and near-surface points, times the safety factor, "
-                    "rounded up to 0.05, at least 1 (nerfgrad.build.lipschitz)"}
+                    "rounded up to 0.05, at least 1 (nerfgrad.build.lipschitz); 'clipped' lists [tau, bound] for "
+                    "min(d, tau), from the points where d <= tau"}
+
+
+def _rounded_bound(top: float, safety: float) -> float:
+    return round(max(1.0, math.ceil(top * safety / 0.05 - 1e-9) * 0.05), 2)
 
 
 def stamp(scenes_dir: str | Path, name: str, points: int = POINTS, seed: int = SEED) -> dict[str, Any]:
