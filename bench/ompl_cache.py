@@ -53,9 +53,10 @@ PREFETCH = 40
 # --- ground truth ------------------------------------------------------------------------------
 
 def hull_truth(data: Path, lo: np.ndarray, hi: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
-    """Distance to the visual hull of the data set's masks (128^3 cells, dilated one cell): a
-    conservative stand-in for an object whose exact surface nobody has. Distance from a point to
-    the nearest occupied cell's centre, less half a cell diagonal; 0 inside."""
+    """Distance to the visual hull of the data set's masks (128^3 cells, neither masks nor cells
+    dilated): a superset of the object (it fills concavities no view sees into), the stand-in for
+    a surface nobody has. Distance from a point to the nearest occupied cell's centre, less half a
+    cell diagonal; 0 inside."""
     from scipy.spatial import cKDTree
 
     from nerfgrad.build.nerf.datasets import read_dataset
@@ -63,7 +64,7 @@ def hull_truth(data: Path, lo: np.ndarray, hi: np.ndarray) -> Callable[[np.ndarr
 
     ds = read_dataset(data, 100, ("train",))
     v = ds.train
-    grid = visual_hull(v.alpha, v.c2w, v.intrinsics, res=128, lo=tuple(lo), hi=tuple(hi))
+    grid = visual_hull(v.alpha, v.c2w, v.intrinsics, res=128, lo=tuple(lo), hi=tuple(hi), pad_px=0, dilate_cells=0)
     centres = grid.cell_centres().reshape(-1, 3)[grid.occupied.reshape(-1)].numpy().astype(np.float64)
     half_diag = 0.5 * math.sqrt(3) * float(np.max(hi - lo)) / 128
     tree = cKDTree(centres)
@@ -125,8 +126,8 @@ class PerStateMotions(ob.MotionValidator):
 
 
 def per_state_problem(client: GrpcClient, scene: str, cache: DistanceCache, margin: float,
-                      requests: list[int]) -> ng_ompl.Problem:
-    p = ng_ompl.problem(cache, margin)  # the same space and bounds; its validators replaced below
+                      requests: list[int], lo: np.ndarray, hi: np.ndarray) -> ng_ompl.Problem:
+    p = ng_ompl.problem(cache, margin, lo=lo, hi=hi)  # the same space and bounds; its validators replaced below
     checker = PerStateChecker(p.si, client, scene, margin, p.counters, requests)
     p.si.setStateValidityChecker(checker)
     p.si.setMotionValidator(PerStateMotions(p.si, checker, p.counters))
@@ -247,7 +248,11 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         client = GrpcClient(srv.grpc_target)
         cache = DistanceCache(client, args.scene)
         lo, hi = np.asarray(cache.info.bounds_min), np.asarray(cache.info.bounds_max)
-        truth = (hull_truth(args.data, lo, hi) if args.data else exact_truth(args.truth) if args.truth else None)
+        if args.box:
+            lo, hi = np.asarray(args.box[:3]), np.asarray(args.box[3:])
+        results["box"] = [lo.tolist(), hi.tolist()]
+        slo, shi = np.asarray(cache.info.bounds_min), np.asarray(cache.info.bounds_max)
+        truth = (hull_truth(args.data, slo, shi) if args.data else exact_truth(args.truth) if args.truth else None)
         t = time.perf_counter()
         cache.prefetch(n=args.prefetch)
         results["prefetch"] = {"points": args.prefetch ** 3, "requests": cache.stats.requests - 1,
@@ -261,12 +266,12 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 for mode in ("cache", "per-state"):
                     requests = [0]
                     if mode == "cache":
-                        p = ng_ompl.problem(cache, args.margin, clearance_weight=args.clearance_weight,
+                        p = ng_ompl.problem(cache, args.margin, clearance_weight=args.clearance_weight, lo=lo, hi=hi,
                                             seed=args.seed + k if not results["plans"] else None)
                         record_frees(p, rec)
                         r0, q0 = cache.stats.requests, cache.stats.asked_points
                     else:
-                        p = per_state_problem(client, args.scene, cache, args.margin, requests)
+                        p = per_state_problem(client, args.scene, cache, args.margin, requests, lo, hi)
                     t = time.perf_counter()
                     path = p.solve(s, g, planner=planner, seconds=args.seconds, simplify=True)
                     wall = time.perf_counter() - t
@@ -315,7 +320,8 @@ def markdown(r: dict[str, Any]) -> str:
     s = r["stamp"]
     lines = [f"# OMPL through the DistanceCache on `{r['scene']}`", "",
              f"Command: `{s['command']}` · commit {s['commit']} · machine: {machine_line()} · {s['date']}", "",
-             f"{r['problems']} seeded problems x {len(r['planners'])} planners, {r['seconds']} s of planning each, "
+             f"{r['problems']} seeded problems x {len(r['planners'])} planners in the box {r['box']}, "
+             f"{r['seconds']} s of planning each, "
              f"margin {r['margin']} world units, the scene's Lipschitz bound {r['lipschitz']}. Prefetch: "
              f"{r['prefetch']['points']} points in {r['prefetch']['requests']} request(s), {r['prefetch']['seconds']} s "
              "(once for the run, not in the per-plan figures). Validity checks: the planner's isValid and checkMotion "
@@ -354,6 +360,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--prefetch", type=int, default=PREFETCH, help=f"prefetch lattice per axis [default {PREFETCH}]")
     ap.add_argument("--spacing", type=float, default=SPACING, help="re-check spacing along free motions [0.005]")
     ap.add_argument("--seed", type=int, default=0, help="seed of the problems and of OMPL [default 0]")
+    ap.add_argument("--box", type=float, nargs=6, default=None, metavar=("X0", "Y0", "Z0", "X1", "Y1", "Z1"),
+                    help="the planning box, world units [default: the scene's bounds]; e.g. above a floor")
     ap.add_argument("--json", type=Path, default=None, help="[default reports/ompl-SCENE.json]")
     ap.add_argument("--md", type=Path, default=None, help="[default reports/ompl-SCENE.md]")
     ap.add_argument("--picture", type=Path, default=None, help="[default reports/ompl-SCENE.png]")

@@ -70,14 +70,15 @@ MAX_TRACE_STEPS = 512
 #: The most answers a look-up cell keeps (the newest): a bound from any subset is still true.
 CELL_CAP = 12
 #: How far (in grid cells) one answer raises the grid: its cost grows with the cube of this. A
-#: prefetch raises it far; the answers a motion check asks for, near (they also act as answers).
+#: prefetch or a state's answer raises it far; the answers a motion check asks for, not at all
+#: (they serve as answers; raising the grid for each cost more than it saved, bench.ompl_cache).
 RAISE_CELLS = 6
-RAISE_CELLS_NEAR = 2
+RAISE_CELLS_NEAR = 0
 #: Stencil cells per vectorised pass when raising the grid (about 100 MB of temporaries at most).
 RAISE_ELEMENTS = 1_000_000
 #: Coarser grid levels for the trace, and how many inserted answers between their rebuilds.
 PYRAMID_LEVELS = 3
-PYRAMID_EVERY = 2048
+PYRAMID_EVERY = 32768
 #: The most times one call restarts because the scene's version changed under it.
 MAX_RESTARTS = 3
 #: The most points a prefetch lattice may have along one axis.
@@ -185,6 +186,8 @@ class _Store:
         (closed) cell. One vectorised pass over a stencil of cells around the points."""
         # Weaker, still true: the served distance saturates at the radius range's top inside the box, and
         # a reach of RAISE_CELLS cells is enough for the grid (the answers themselves keep the full bound).
+        if reach_cells <= 0:
+            return
         d = np.minimum(d, min(self.cap, reach_cells * self.L * self.h))
         # No cell's farthest corner is nearer than half a cell diagonal: an answer below L times that
         # proves nothing positive for any cell (the answers themselves still hold it, exactly).
@@ -392,6 +395,7 @@ def _motions_job(store: _Store, a: np.ndarray, b: np.ndarray, margin: float, max
     n = len(a)
     out = np.zeros(n, dtype=bool)
     t = np.zeros(n)
+    spacing = np.full(n, store.h)  # between the points asked along a motion; narrowed at a gap
     live = list(range(n))
     stats.motions += n
     for round_ in range(max_rounds + 1):
@@ -407,9 +411,9 @@ def _motions_job(store: _Store, a: np.ndarray, b: np.ndarray, margin: float, max
             ab = b[i] - a[i]
             length = float(np.linalg.norm(ab))
             u = ab / length if length > 0 else ab
-            rest = length - t[i]  # ask the rest of the segment, at most a cell apart
-            ts = t[i] + (np.linspace(0.0, rest, LOOKAHEAD) if rest <= store.h * (LOOKAHEAD - 1)
-                         else store.h * np.arange(LOOKAHEAD))
+            rest = length - t[i]  # ask the rest of the segment, at most `spacing` apart
+            ts = t[i] + (np.linspace(0.0, rest, LOOKAHEAD) if rest <= spacing[i] * (LOOKAHEAD - 1)
+                         else spacing[i] * np.arange(LOOKAHEAD))
             asks.append(a[i] + ts[:, None] * u)
             owners.append((i, ts, length))
         if round_ == 0:
@@ -423,24 +427,28 @@ def _motions_job(store: _Store, a: np.ndarray, b: np.ndarray, margin: float, max
                 out[i] = False
                 live.remove(i)
                 continue
-            t[i] = _covered(ts, np.minimum(dj, store.tau), t[i], margin, store.L)
+            t[i], near = _covered(ts, np.minimum(dj, store.tau), t[i], margin, store.L)
             if t[i] > length:
                 out[i] = True
                 live.remove(i)
+            else:  # a gap where the segment passes near an obstacle: ask closer there next time
+                spacing[i] = min(store.h, max(store.h / 64, 1.6 * (near - margin) / store.L))
     return out
 
 
-def _covered(ts: np.ndarray, d: np.ndarray, t: float, margin: float, L: float) -> float:
+def _covered(ts: np.ndarray, d: np.ndarray, t: float, margin: float, L: float) -> tuple[float, float]:
     """How far from t the answers d at parameters ts (ascending, ts[0] = t) prove the segment free:
     each proves the open stretch (ts - r, ts + r), r = (d - margin) / L. Returns the end of the
-    proven run starting at t (the trace resumes there); past the segment's length means all of it."""
+    proven run starting at t (the trace resumes there; past the segment's length means all of it)
+    and the answers' distance at its end (how close the next points must be)."""
     r = (d - margin) / L
     reach = t  # [.., reach) is proven
-    for tj, rj in zip(ts.tolist(), r.tolist()):
+    dl = d.tolist()
+    for j, (tj, rj) in enumerate(zip(ts.tolist(), r.tolist())):
         if tj - rj >= reach:  # a gap: [reach, tj - rj] is not proven
-            break
+            return reach, min(dl[j], dl[j - 1] if j else dl[j])
         reach = max(reach, tj + rj)
-    return reach
+    return reach, float(d.min())
 
 
 def _clip_and_bound(info: SceneInfo, bound: float) -> tuple[float, float]:
