@@ -289,9 +289,12 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         results["verification"] = verify(client, args.scene, rec, args.margin, args.spacing)
         results["cache_stats"] = vars(cache.stats)
         results["lipschitz"] = cache.lipschitz
+        results["clip"] = cache.clip if math.isfinite(cache.clip) else None  # None: not clipped
+        results["scene_lipschitz"] = cache.info.lipschitz
         results["summary"] = summarise(results["plans"])
         if args.picture:
-            results["picture"] = str(ng_ompl.plot_paths(args.picture, cache, paths, args.margin))
+            pic = Path(ng_ompl.plot_paths(args.picture, cache, paths, args.margin)).resolve()
+            results["picture"] = str(pic.relative_to(ROOT)) if pic.is_relative_to(ROOT) else pic.name
     return results
 
 
@@ -322,7 +325,8 @@ def markdown(r: dict[str, Any]) -> str:
              f"Command: `{s['command']}` · commit {s['commit']} · machine: {machine_line()} · {s['date']}", "",
              f"{r['problems']} seeded problems x {len(r['planners'])} planners in the box {r['box']}, "
              f"{r['seconds']} s of planning each, "
-             f"margin {r['margin']} world units, the scene's Lipschitz bound {r['lipschitz']}. Prefetch: "
+             f"margin {r['margin']} world units; the cache proves with the Lipschitz bound {r['lipschitz']} of its "
+             f"answers clipped at {r['clip'] or 'none (no clip proves farther)'} (the scene's unclipped bound: {r['scene_lipschitz']}). Prefetch: "
              f"{r['prefetch']['points']} points in {r['prefetch']['requests']} request(s), {r['prefetch']['seconds']} s "
              "(once for the run, not in the per-plan figures). Validity checks: the planner's isValid and checkMotion "
              "calls, each counted once in both modes.", "",
@@ -342,6 +346,14 @@ def markdown(r: dict[str, Any]) -> str:
     if r.get("picture"):
         lines += [f"![paths]({Path(r['picture']).name})", ""]
     return "\n".join(lines) + "\n"
+
+
+def rewrite(json_path: Path) -> None:
+    """Redraw a report's markdown from its JSON (the figures and stamp of the run that made them)."""
+    import json
+
+    r = json.loads(json_path.read_text())
+    json_path.with_suffix(".md").write_text(markdown(r))
 
 
 def main(argv: list[str] | None = None) -> int:
