@@ -254,8 +254,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         slo, shi = np.asarray(cache.info.bounds_min), np.asarray(cache.info.bounds_max)
         truth = (hull_truth(args.data, slo, shi) if args.data else exact_truth(args.truth) if args.truth else None)
         t = time.perf_counter()
-        cache.prefetch(n=args.prefetch)
-        results["prefetch"] = {"points": args.prefetch ** 3, "requests": cache.stats.requests - 1,
+        asked = cache.prefetch(n=args.prefetch, refine=args.refine)
+        results["prefetch"] = {"points": asked, "refine": args.refine, "requests": cache.stats.requests - 1,
                                "seconds": round(time.perf_counter() - t, 2)}
         probs = problems(client, args.scene, lo, hi, args.problems, args.seed, truth, 0.1)
         rec = Record()
@@ -370,6 +370,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--clearance-weight", type=float, default=0.2,
                     help="weight of the clearance objective beside path length (RRT* only) [default 0.2]")
     ap.add_argument("--prefetch", type=int, default=PREFETCH, help=f"prefetch lattice per axis [default {PREFETCH}]")
+    ap.add_argument("--refine", type=int, default=0, help="prefetch refinements near surfaces [default 0]")
     ap.add_argument("--spacing", type=float, default=SPACING, help="re-check spacing along free motions [0.005]")
     ap.add_argument("--seed", type=int, default=0, help="seed of the problems and of OMPL [default 0]")
     ap.add_argument("--box", type=float, nargs=6, default=None, metavar=("X0", "Y0", "Z0", "X1", "Y1", "Z1"),

@@ -201,3 +201,19 @@ def test_answers_are_clipped_where_the_field_is_steep() -> None:
     assert f.requests == before + 1  # above the clip: asked, every one
     a, b = np.array([-0.9, 0.0, 0.25]), np.array([0.9, 0.0, 0.25])
     assert cache.motion_free(a, b, MARGIN) is True and cache.motion_free(a, b - [0, 0, 0.1], MARGIN) is False
+
+
+def test_prefetch_refines_near_surfaces_only() -> None:
+    f = _field()
+    plain = DistanceCache(f, "s")  # type: ignore[arg-type]
+    n0 = plain.prefetch(n=16)
+    fine = DistanceCache(f, "s")  # type: ignore[arg-type]
+    n1 = fine.prefetch(n=16, refine=1)
+    lattice = 16 ** 3
+    assert n0 == lattice and lattice < n1 < 9 * lattice  # children only around the near points
+    pts = np.random.default_rng(7).uniform(-1, 1, (3000, 3))
+    truth = f.distance(pts) > MARGIN
+    assert np.array_equal(plain.is_free(pts, MARGIN), truth) and np.array_equal(fine.is_free(pts, MARGIN), truth)
+    assert fine.stats.decided > plain.stats.decided  # finer answers where bounds were weakest
+    with pytest.raises(InvalidArgumentError, match="refine"):
+        fine.prefetch(n=4, refine=9)

@@ -81,8 +81,9 @@ PYRAMID_LEVELS = 3
 PYRAMID_EVERY = 32768
 #: The most times one call restarts because the scene's version changed under it.
 MAX_RESTARTS = 3
-#: The most points a prefetch lattice may have along one axis.
+#: The most points a prefetch lattice may have along one axis, and the most refinements.
 MAX_PREFETCH = 256
+MAX_REFINE = 3
 
 Decision = Union[bool, None]
 Ask = tuple[np.ndarray, int]  # (K, 3) points to ask and how far their answers raise the grid; the
@@ -560,6 +561,28 @@ class _Base:
     def _chunks(self, pts: np.ndarray) -> list[np.ndarray]:
         return [pts[i:i + self.max_points] for i in range(0, len(pts), self.max_points)]
 
+    def _prefetch_job(self, lo: Any, hi: Any, n: int, refine: int, band: float | None) -> Job:
+        pts = self._prefetch_points(lo, hi, n)
+        if not 0 <= refine <= MAX_REFINE:
+            raise InvalidArgumentError(f"refine must be in [0, {MAX_REFINE}], got {refine}", status="client")
+        r_min, r_max = (float(v) for v in self.info.radius_range)
+        top = 0.6 * r_max if band is None else float(band)
+        lo_, hi_ = pts.min(axis=0), pts.max(axis=0)
+        step = (hi_ - lo_) / max(1, n - 1)
+        d = yield pts, RAISE_CELLS
+        asked = len(pts)
+        corners = np.array([[i, j, k] for i in (-1, 1) for j in (-1, 1) for k in (-1, 1)], dtype=np.float64)
+        for _ in range(refine):
+            near = pts[(d > 1.5 * r_min) & (d < top)]
+            if not len(near):
+                break
+            pts = (near[:, None, :] + corners[None] * (step / 4)).reshape(-1, 3)
+            pts = pts[((pts >= lo_) & (pts <= hi_)).all(axis=1)]
+            step = step / 2
+            d = yield pts, RAISE_CELLS
+            asked += len(pts)
+        return asked
+
     def _prefetch_points(self, lo: Any, hi: Any, n: int) -> np.ndarray:
         if not 2 <= n <= MAX_PREFETCH:
             raise InvalidArgumentError(f"n must be in [2, {MAX_PREFETCH}] points per axis, got {n}", status="client")
@@ -658,16 +681,14 @@ class DistanceCache(_Base):
         out = self._run(lambda: _motions_job(self._store, pa, pb, m, self.max_rounds, self.stats))
         return bool(out[0]) if single else out
 
-    def prefetch(self, lo: Any = None, hi: Any = None, n: int = 32) -> int:
+    def prefetch(self, lo: Any = None, hi: Any = None, n: int = 32, *, refine: int = 0,
+                 band: float | None = None) -> int:
         """Ask an n x n x n lattice over the box lo..hi (default the scene's bounds) in as few
         requests as the server's max_points allows (one, up to n = 46 on a default server), binary
-        on both transports. Returns the points asked."""
-        pts = self._prefetch_points(lo, hi, n)
-
-        def job() -> Job:
-            yield pts, RAISE_CELLS
-        self._run(job)
-        return len(pts)
+        on both transports. With ``refine`` = k, then k times: around every point answered so far
+        with r_min < d < ``band`` (default 0.6 of the radius range's top: near a surface, where an
+        answer proves least), the 8 points of the lattice twice as fine. Returns the points asked."""
+        return self._run(lambda: self._prefetch_job(lo, hi, n, refine, band))
 
     def sync(self) -> bool:
         """Ask the scene's metadata; if its version changed, empty the cache. True if it changed."""
@@ -727,13 +748,9 @@ class AsyncDistanceCache(_Base):
         out = await self._run(lambda: _motions_job(self._store, pa, pb, m, self.max_rounds, self.stats))
         return bool(out[0]) if single else out
 
-    async def prefetch(self, lo: Any = None, hi: Any = None, n: int = 32) -> int:
-        pts = self._prefetch_points(lo, hi, n)
-
-        def job() -> Job:
-            yield pts, RAISE_CELLS
-        await self._run(job)
-        return len(pts)
+    async def prefetch(self, lo: Any = None, hi: Any = None, n: int = 32, *, refine: int = 0,
+                       band: float | None = None) -> int:
+        return await self._run(lambda: self._prefetch_job(lo, hi, n, refine, band))
 
     async def sync(self) -> bool:
         info = await self.client.scene(self.scene)
