@@ -61,8 +61,8 @@ MAX_ENTRIES = 200_000
 MAX_ROUNDS = 8
 #: Points asked per undecided motion per request: the first undecided point and the next ones, at
 #: most a grid cell apart, so that most motions are settled by one request (its cost is the round
-#: trip, hardly the points: 1 and 64 points cost about the same).
-LOOKAHEAD = 64
+#: trip more than the points: 1, 32 and 64 points cost 1.9, 2.7 and 3.3 ms on Lego).
+LOOKAHEAD = 32
 #: A sphere-tracing step shorter than this many grid cells asks the server instead (a trace that
 #: grazes a surface would otherwise crawl), and one trace takes at most MAX_TRACE_STEPS steps.
 MIN_STEP = 0.05
