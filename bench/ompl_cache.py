@@ -384,8 +384,9 @@ def main(argv: list[str] | None = None) -> int:
     a.json = a.json or ROOT / "reports" / f"ompl-{a.scene}.json"
     a.md = a.md or a.json.with_suffix(".md")
     a.picture = a.picture or a.json.with_suffix(".png")
+    st = stamp("bench.ompl_cache", argv)  # before the run: its own picture must not read as a dirty tree
     r = run(a)
-    r["stamp"] = stamp("bench.ompl_cache", argv)
+    r["stamp"] = st
     write_json(a.json, r)
     a.md.write_text(markdown(r))
     print(markdown(r))

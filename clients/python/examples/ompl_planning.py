@@ -48,6 +48,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--clearance-weight", type=float, default=0.2,
                     help="weight of the clearance objective beside path length (RRT* only; 0: length alone)")
     ap.add_argument("--prefetch", type=int, default=32, help="prefetch lattice points per axis (0: none)")
+    ap.add_argument("--refine", type=int, default=1, help="prefetch refinements near surfaces (0: none)")
     ap.add_argument("--truth", default=None, help="a tools.synth environment.json: judge paths by the exact shapes")
     ap.add_argument("--picture", default=None, help="write a picture of the paths here (needs matplotlib)")
     ap.add_argument("--seed", type=int, default=1, help="OMPL's random seed")
@@ -70,7 +71,7 @@ def main(argv: list[str] | None = None) -> int:
         goal = np.asarray(a.goal if a.goal else hi - 0.1 * (hi - lo))
         if a.prefetch:
             t = time.perf_counter()
-            n = cache.prefetch(n=a.prefetch)
+            n = cache.prefetch(n=a.prefetch, refine=a.refine)
             print(f"prefetched {n} points in {time.perf_counter() - t:.2f} s; Lipschitz bound {cache.lipschitz}")
         paths: dict[str, list] = {}
         for k, planner in enumerate(a.planners.split(",")):
