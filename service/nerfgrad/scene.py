@@ -134,7 +134,7 @@ class DistanceSettings:
     #: The measured Lipschitz bound of the bisection distance (``distance.lipschitz`` in scene.json,
     #: written by :mod:`nerfgrad.build.lipschitz`): ``bound`` is what a client may assume,
     #: |d(x) - d(y)| <= bound * |x - y|, and the rest says how it was measured. None: never measured.
-    #: A learned distance is not exactly 1-Lipschitz (Lego's gradient reaches 1.7), so a client that
+    #: A learned distance is not exactly 1-Lipschitz (Lego's gradient reaches 2.9), so a client that
     #: proves points free from cached answers needs this figure, not the textbook 1.
     lipschitz: Mapping[str, Any] | None = None
 

@@ -41,7 +41,7 @@ from __future__ import annotations
 import math
 import threading
 from dataclasses import dataclass
-from typing import Any, Callable, Generator, Union
+from typing import Any, Callable, Generator, NamedTuple, Union
 
 import numpy as np
 
@@ -539,6 +539,26 @@ class _Base:
             store.insert(pts, d, reach)
         return d
 
+    # --- the calls, validated once for both twins: a job to run and how to shape its result ----
+
+    def _is_free_call(self, points: Any, margin: float) -> "_Call":
+        pts, single = _as_points(points)
+        m = _margin(margin)
+        return _Call(lambda: _states_job(self._store, pts, m, self.stats), single, bool)
+
+    def _lower_bound_call(self, points: Any, ask_below: float | None) -> "_Call":
+        pts, single = _as_points(points)
+        return _Call(lambda: _lower_bound_job(self._store, pts, ask_below, self.stats), single, float)
+
+    def _motion_call(self, a: Any, b: Any, margin: float) -> "_Call":
+        pa, single = _as_points(a, "a")
+        pb, _ = _as_points(b, "b")
+        if pa.shape != pb.shape:
+            raise InvalidArgumentError(f"a and b must have the same shape, got {pa.shape} and {pb.shape}",
+                                       status="client")
+        m = _margin(margin)
+        return _Call(lambda: _motions_job(self._store, pa, pb, m, self.max_rounds, self.stats), single, bool)
+
     def _sync(self, info: SceneInfo) -> bool:
         with self._store.lock:
             if info.version == self._store.version:
@@ -591,6 +611,18 @@ class _Base:
         if not (np.isfinite(lo_).all() and np.isfinite(hi_).all() and (lo_ < hi_).all()):
             raise InvalidArgumentError(f"prefetch box needs finite lo < hi, got {lo_} and {hi_}", status="client")
         return _lattice(lo_, hi_, n)
+
+
+class _Call(NamedTuple):
+    """A validated call: ``make`` starts its job; ``result`` shapes what the job returns (a scalar
+    for a single (3,) input, else the array)."""
+
+    make: Callable[[], Job]
+    single: bool
+    cast: Callable[[Any], Any]
+
+    def result(self, out: np.ndarray) -> Any:
+        return self.cast(out[0]) if self.single else out
 
 
 class _Restart(Exception):
@@ -658,28 +690,19 @@ class DistanceCache(_Base):
 
     def is_free(self, points: Any, margin: float) -> Any:
         """Whether d > margin at each point: (N,) bool, or a bool for one (3,) point."""
-        pts, single = _as_points(points)
-        m = _margin(margin)
-        out = self._run(lambda: _states_job(self._store, pts, m, self.stats))
-        return bool(out[0]) if single else out
+        c = self._is_free_call(points, margin)
+        return c.result(self._run(c.make))
 
     def clearance_lower_bound(self, points: Any, *, ask_below: float | None = None) -> Any:
         """A proven lower bound on d at each point (-inf where nothing is known), from what is held;
         points whose bound is below ``ask_below`` are asked, and get the server's distance."""
-        pts, single = _as_points(points)
-        out = self._run(lambda: _lower_bound_job(self._store, pts, ask_below, self.stats))
-        return float(out[0]) if single else out
+        c = self._lower_bound_call(points, ask_below)
+        return c.result(self._run(c.make))
 
     def motion_free(self, a: Any, b: Any, margin: float) -> Any:
         """Whether d > margin at every point of each segment a -> b: (N,) bool, or a bool."""
-        pa, single = _as_points(a, "a")
-        pb, _ = _as_points(b, "b")
-        if pa.shape != pb.shape:
-            raise InvalidArgumentError(f"a and b must have the same shape, got {pa.shape} and {pb.shape}",
-                                       status="client")
-        m = _margin(margin)
-        out = self._run(lambda: _motions_job(self._store, pa, pb, m, self.max_rounds, self.stats))
-        return bool(out[0]) if single else out
+        c = self._motion_call(a, b, margin)
+        return c.result(self._run(c.make))
 
     def prefetch(self, lo: Any = None, hi: Any = None, n: int = 32, *, refine: int = 0,
                  band: float | None = None) -> int:
@@ -728,25 +751,16 @@ class AsyncDistanceCache(_Base):
                                   status="client")
 
     async def is_free(self, points: Any, margin: float) -> Any:
-        pts, single = _as_points(points)
-        m = _margin(margin)
-        out = await self._run(lambda: _states_job(self._store, pts, m, self.stats))
-        return bool(out[0]) if single else out
+        c = self._is_free_call(points, margin)
+        return c.result(await self._run(c.make))
 
     async def clearance_lower_bound(self, points: Any, *, ask_below: float | None = None) -> Any:
-        pts, single = _as_points(points)
-        out = await self._run(lambda: _lower_bound_job(self._store, pts, ask_below, self.stats))
-        return float(out[0]) if single else out
+        c = self._lower_bound_call(points, ask_below)
+        return c.result(await self._run(c.make))
 
     async def motion_free(self, a: Any, b: Any, margin: float) -> Any:
-        pa, single = _as_points(a, "a")
-        pb, _ = _as_points(b, "b")
-        if pa.shape != pb.shape:
-            raise InvalidArgumentError(f"a and b must have the same shape, got {pa.shape} and {pb.shape}",
-                                       status="client")
-        m = _margin(margin)
-        out = await self._run(lambda: _motions_job(self._store, pa, pb, m, self.max_rounds, self.stats))
-        return bool(out[0]) if single else out
+        c = self._motion_call(a, b, margin)
+        return c.result(await self._run(c.make))
 
     async def prefetch(self, lo: Any = None, hi: Any = None, n: int = 32, *, refine: int = 0,
                        band: float | None = None) -> int:

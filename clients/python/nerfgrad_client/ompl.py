@@ -142,7 +142,7 @@ class Problem:
         p.setProblemDefinition(pdef)
         p.setup()
         status = p.solve(float(seconds))
-        if not bool(status) or status != ob.PlannerStatus.EXACT_SOLUTION:
+        if status != ob.PlannerStatus.EXACT_SOLUTION:
             return None
         path = og.PathGeometric(pdef.getSolutionPath())
         if simplify:

@@ -1,7 +1,7 @@
 """`nerfgrad eval-lipschitz NAME`: how steep a served distance can be, the figure a client cache needs.
 
 A true distance field is 1-Lipschitz, so a client that knows d(c) knows d(x) >= d(c) - |x - c|
-without asking. The served distance is learned: on Lego its gradient reaches 1.7, so that rule
+without asking. The served distance is learned: on Lego its gradient reaches 2.9, so that rule
 with 1 would call points free that the server calls occupied. A client-side cache
 (``nerfgrad_client.DistanceCache``) therefore uses the bound each scene declares in scene.json,
 ``distance.lipschitz.bound``, measured here:
@@ -37,8 +37,8 @@ from nerfgrad.scene import Scene
 
 SAFETY = 1.25
 #: Clip levels tau, as fractions of the radius range's top, at which the bound of min(d, tau) is
-#: measured: the learned distance is steepest just below its saturation (Lego: 1.74 below 0.37,
-#: 2.9 above), so a cache that clips its answers there proves 1.7 times farther.
+#: measured: the learned distance is steepest just below its saturation (Lego: bound 2.4 for
+#: min(d, 0.371), 3.7 unclipped), so a cache that clips its answers there proves 1.5 times farther.
 CLIP_FRACTIONS = (0.25, 0.5, 0.75, 0.9, 0.95, 0.98, 0.99, 1.0)
 JITTER = 0.01  # world units: how far from a near point its extra samples lie
 POINTS = 100_000
