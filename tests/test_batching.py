@@ -299,7 +299,7 @@ def test_work_handed_to_a_thread_holds_the_services_spinner(scenes_dir) -> None:
     from nerfgrad.dataplane import GeometryService
 
     service = GeometryService.from_dir(scenes_dir, BatchConfig(threads=1))
-    assert all(b.spinner is service.spinner for b in service._batchers.values())  # one per loop
+    assert all(service.batcher(n).spinner is service.spinner for n in service.scene_names)  # one per loop
 
     async def main() -> None:
         await service.start()

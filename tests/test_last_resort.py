@@ -31,11 +31,13 @@ def live(scenes_dir):
 
 @pytest.fixture()
 def broken(live: LiveServer, monkeypatch: pytest.MonkeyPatch):
-    """The data plane's esdf raises what no rule foresaw (the gradient still works)."""
+    """The data plane's esdf (on the scene's version served now) raises what no rule foresaw (the
+    gradient still works)."""
     async def esdf(*args, **kwargs):
         raise RuntimeError("the engine fell over")
 
-    monkeypatch.setattr(live.service, "esdf", esdf)
+    for name in live.service.scene_names:
+        monkeypatch.setattr(live.service.current(name), "esdf", esdf)
     return live
 
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 import asyncio
 import json
 import socket
+import time
 
 import httpx
 import numpy as np
@@ -51,7 +52,11 @@ def test_health_ready_and_scenes(client: TestClient, scene: Scene) -> None:
                  "version": scene.version, "lipschitz": scene.distance.lipschitz_bound, "metadata": scene.metadata()}
     assert len(s["version"]) == 16 and int(s["version"], 16) >= 0
     assert set(s["default_params"]) == set(RmpParams.names())
-    assert client.get(f"/scenes/{SCENE}").json() == scene.metadata()
+    described = client.get(f"/scenes/{SCENE}").json()
+    serving = described.pop("serving")
+    assert described == scene.metadata()  # scene.json, and how it is served:
+    assert serving["version"] == scene.version and serving["last_error"] is None
+    assert abs(serving["loaded_at"] - time.time()) < 3600
     assert client.get("/scenes", params={"name": SCENE}).json() == [s]  # one scene, the same entry
     _problem(client.get("/scenes", params={"name": "nowhere"}), 404, "no scene named 'nowhere'")
 

@@ -63,7 +63,7 @@ def test_guide_grids_are_built_before_the_service_is_ready(scene: Scene, monkeyp
 
     with caplog.at_level(logging.INFO, logger="nerfgrad"):
         asyncio.run(run())
-    assert re.search(rf"built the guide grid of scene {SCENE} \(48\^3 nodes\) in \d+\.\d\d s", caplog.text), caplog.text
+    assert re.search(rf"built the guide grid of scene {SCENE} version {scene.version} \(48\^3 nodes\) in \d+\.\d\d s", caplog.text), caplog.text
 
 
 # --- the client library: a stream the server has ended ------------------------------------------

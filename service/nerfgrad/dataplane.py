@@ -9,9 +9,13 @@ apart. Results are float32 numpy arrays in world units; gradients point away fro
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import logging
+import time
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any, Callable, Iterator, Mapping, Sequence
 
 import numpy as np
 
@@ -35,24 +39,126 @@ from nerfgrad.validation import (
 log = logging.getLogger("nerfgrad")
 
 
+@dataclass(eq=False)
+class LoadedScene:
+    """One version of one scene as served: its Scene, the batcher that answers for it, and how many
+    requests hold it now.
+
+    Why a unit of its own: a scene that changes on disk is swapped (:meth:`GeometryService.put`,
+    driven by :mod:`nerfgrad.repository`) by replacing its LoadedScene in one assignment on the
+    event loop. A request pins the LoadedScene it starts on (:meth:`GeometryService.pin`) and
+    finishes on it, validation, geometry and the version its answer carries alike, so no answer
+    mixes two versions; the old version's batcher stops once its last request is done.
+    Queries here validate exactly as the service's methods do (they are the same code)."""
+
+    scene: Scene
+    batcher: Batcher
+    owner: "GeometryService" = field(repr=False)
+    #: when this version began to be served (Unix time, s)
+    loaded_at: float = field(default_factory=time.time)
+    users: int = 0
+    retired: bool = False
+    _idle: asyncio.Event = field(default_factory=asyncio.Event, repr=False)
+
+    @property
+    def name(self) -> str:
+        return self.scene.name
+
+    @property
+    def version(self) -> str:
+        return self.scene.version
+
+    @property
+    def limits(self) -> Limits:
+        return self.owner.limits  # the server's, one for every scene and version
+
+    async def occupancy(self, points: Any, radius: float | None = None,
+                        radii: Sequence[float] | np.ndarray | None = None) -> np.ndarray:
+        """P(obstacle within r of x), (N,) float32; one ``radius`` or per-point ``radii``."""
+        s = self.scene
+        pts = check_points(points, self.limits)
+        r = check_radii(s, len(pts), radius, radii)
+        check_cost(query_cost(s, "occupancy", len(pts)), self.limits, "points", f"an occupancy query of {len(pts)} points")
+        p = await self.batcher.occupancy(pts, r)
+        check_answer(f"occupancy on {s.name}", probability=p)
+        return p
+
+    async def esdf(self, points: Any, method: str | None = None) -> np.ndarray:
+        """Distance to the nearest obstacle (N,) float32, world units."""
+        s = self.scene
+        pts = check_points(points, self.limits)
+        m = check_method(s, method)
+        check_cost(query_cost(s, "esdf", len(pts), m), self.limits, "points", f"an esdf query of {len(pts)} points")
+        d = await self.batcher.esdf(pts, m)
+        check_answer(f"esdf on {s.name}", distance=d)
+        return d
+
+    async def gradient(self, points: Any, method: str | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(distance (N,), gradient (N,3)) float32; the gradient points away from obstacles."""
+        s = self.scene
+        pts = check_points(points, self.limits)
+        m = check_method(s, method)
+        check_cost(query_cost(s, "gradient", len(pts), m), self.limits, "points",
+                   f"a gradient query of {len(pts)} points")
+        d, g = await self.batcher.gradient(pts, m)
+        check_answer(f"gradient on {s.name}", distance=d, gradient=g)
+        return d, g
+
+    def release(self) -> None:
+        self.users -= 1
+        if self.retired and self.users == 0:
+            self._idle.set()
+
+    async def retire(self) -> None:
+        """No longer current: wait for the requests that hold it, then stop its batcher."""
+        self.retired = True
+        if self.users == 0:
+            self._idle.set()
+        await self._idle.wait()
+        await self.batcher.stop()
+
+
+@dataclass(frozen=True)
+class LoadFailure:
+    """The last failed load of a scene (its version before, if any, stays served)."""
+
+    message: str
+    at: float  # Unix time, s
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"message": self.message, "at": self.at}
+
+
 class GeometryService:
-    """Loaded scenes with one engine and one batcher each. ``await start()`` before use."""
+    """Loaded scenes with one engine and one batcher each. ``await start()`` before use.
+
+    The scenes may change while it serves (:meth:`put`, :meth:`remove`: the scenes repository
+    calls them); every method runs on the service's event loop, so a swap is one assignment."""
 
     def __init__(self, scenes: Sequence[Scene], batch: BatchConfig = BatchConfig(), limits: Limits = Limits(),
                  motion: MotionConfig = MotionConfig()) -> None:
         self.batch_config = batch
         self.limits = limits
-        self._scenes: dict[str, Scene] = {}
-        for s in scenes:
-            if s.name in self._scenes:
-                raise SceneError(f"scene '{s.name}' given twice")
-            self._scenes[s.name] = s
         self.spinner = Spinner(batch.spin_us)  # one per service (its loop), shared by the scenes' batchers
-        self._batchers = {name: Batcher(Engine(s), batch, self.spinner) for name, s in self._scenes.items()}
+        self._loaded: dict[str, LoadedScene] = {}
+        for s in scenes:
+            if s.name in self._loaded:
+                raise SceneError(f"scene '{s.name}' given twice")
+            self._loaded[s.name] = self._wrap(s)
+        #: the last failed load of each scene whose files failed to load since (cleared by a good load)
+        self.failures: dict[str, LoadFailure] = {}
+        #: bumped by every change of the scenes served (what the OpenAPI document's bounds depend on)
+        self.generation = 0
+        #: called (no arguments) after every change of the scenes served or of readiness
+        self.listeners: list[Callable[[], Any]] = []
+        self._retiring: set[asyncio.Task] = set()
         self.ready = False
         self._started = False
         #: the motion requests (RMP steps, Plan streams, rollouts) over this service's scenes and batchers
         self.motion = MotionService(self, motion)
+
+    def _wrap(self, scene: Scene) -> LoadedScene:
+        return LoadedScene(scene, Batcher(Engine(scene), self.batch_config, self.spinner), self)
 
     @classmethod
     def from_dir(cls, scenes_dir: str | Path, batch: BatchConfig = BatchConfig(), limits: Limits = Limits(),
@@ -79,36 +185,114 @@ class GeometryService:
         if self._started:
             return
         self._started = True
-        for b in self._batchers.values():
-            await b.start()
+        for s in self._loaded.values():
+            await s.batcher.start()
         await self.motion.start()
-        self.ready = bool(self._batchers)
+        self._set_ready()
 
     async def stop(self) -> None:
         """Answer what is admitted, then stop (graceful shutdown). Rollouts stop first, at their
         next step, while the batchers still answer the step each one has in flight."""
         self.ready = False
         await self.motion.stop()
-        for b in self._batchers.values():
-            await b.stop()
+        for s in self._loaded.values():
+            await s.batcher.stop()
+        if self._retiring:
+            await asyncio.gather(*self._retiring)
         self._started = False
+
+    def _set_ready(self) -> None:
+        self.ready = self._started and bool(self._loaded)
+        for fn in self.listeners:
+            fn()
 
     # --- scenes ----------------------------------------------------------------------------
 
     @property
     def scene_names(self) -> list[str]:
-        return sorted(self._scenes)
+        return sorted(self._loaded)
 
-    def scene(self, name: str) -> Scene:
+    def current(self, name: str) -> LoadedScene:
+        """The version of scene ``name`` served now (NotFound if there is none; a scene whose
+        files failed to load says why)."""
         check_scene_name(name)
         try:
-            return self._scenes[name]
+            return self._loaded[name]
         except KeyError:
-            raise NotFound(f"no scene named '{name}' (loaded: {', '.join(self.scene_names) or 'none'})",
+            failed = self.failures.get(name)
+            why = f"; its files failed to load: {failed.message}" if failed else ""
+            raise NotFound(f"no scene named '{name}' (loaded: {', '.join(self.scene_names) or 'none'}){why}",
                            field="scene") from None
 
+    @contextlib.contextmanager
+    def pin(self, name: str) -> Iterator[LoadedScene]:
+        """Hold the version of scene ``name`` served now for one request: a swap meanwhile does
+        not touch it, and its batcher keeps answering until every holder is done."""
+        s = self.current(name)
+        s.users += 1
+        try:
+            yield s
+        finally:
+            s.release()
+
+    def scene(self, name: str) -> Scene:
+        return self.current(name).scene
+
     def batcher(self, name: str) -> Batcher:
-        return self._batchers[self.scene(name).name]
+        return self.current(name).batcher
+
+    async def put(self, scene: Scene) -> LoadedScene:
+        """Serve ``scene``: a new scene is added, a new version of a served one replaces it.
+
+        The new version is made ready first (its batcher started and warmed up, its guide grid
+        built: :meth:`MotionService.prepare`), while the old one serves on; then one assignment
+        makes it current. Requests that pinned the old version finish on it; its batcher stops
+        after the last. Clears the scene's load failure."""
+        new = self._wrap(scene)
+        if self._started:
+            await new.batcher.start()
+            try:
+                await self.motion.prepare(new)
+            except BaseException:
+                await new.batcher.stop()
+                raise
+        old = self._loaded.get(scene.name)
+        self._loaded[scene.name] = new
+        self.failures.pop(scene.name, None)
+        self._changed()
+        if old is not None:
+            self._retire(old)
+        return new
+
+    async def remove(self, name: str) -> None:
+        """Stop serving scene ``name``: requests that hold it finish first."""
+        old = self._loaded.pop(name, None)
+        self.failures.pop(name, None)
+        if old is not None:
+            self._changed()
+            self._retire(old)
+
+    def _retire(self, old: LoadedScene) -> None:
+        task = asyncio.get_running_loop().create_task(old.retire(), name=f"retire-{old.name}-{old.version}")
+        self._retiring.add(task)
+        task.add_done_callback(self._retiring.discard)
+
+    def _changed(self) -> None:
+        self.generation += 1
+        if self._started:
+            self._set_ready()
+
+    def record_failure(self, name: str, message: str) -> LoadFailure:
+        """Note that scene ``name``'s files failed to load (what GET /scenes/{scene} and a 404 report)."""
+        f = self.failures[name] = LoadFailure(message, time.time())
+        return f
+
+    def serving(self, name: str) -> dict[str, Any]:
+        """How scene ``name`` is served: its version, since when (Unix time, s), and the last load
+        of its files that failed since then (None: the files on disk are what is served)."""
+        s = self.current(name)
+        failed = self.failures.get(name)
+        return {"version": s.version, "loaded_at": s.loaded_at, "last_error": failed.to_dict() if failed else None}
 
     def summary(self, name: str) -> dict[str, Any]:
         """What a client needs to know of a scene, in one answer: ``GET /scenes`` lists it and the
@@ -134,35 +318,19 @@ class GeometryService:
     async def occupancy(self, name: str, points: Any, radius: float | None = None,
                         radii: Sequence[float] | np.ndarray | None = None) -> np.ndarray:
         """P(obstacle within r of x), (N,) float32; one ``radius`` or per-point ``radii``."""
-        s = self.scene(name)
-        pts = check_points(points, self.limits)
-        r = check_radii(s, len(pts), radius, radii)
-        check_cost(query_cost(s, "occupancy", len(pts)), self.limits, "points", f"an occupancy query of {len(pts)} points")
-        p = await self._batchers[s.name].occupancy(pts, r)
-        check_answer(f"occupancy on {s.name}", probability=p)
-        return p
+        with self.pin(name) as s:
+            return await s.occupancy(points, radius, radii)
 
     async def esdf(self, name: str, points: Any, method: str | None = None) -> np.ndarray:
         """Distance to the nearest obstacle (N,) float32, world units."""
-        s = self.scene(name)
-        pts = check_points(points, self.limits)
-        m = check_method(s, method)
-        check_cost(query_cost(s, "esdf", len(pts), m), self.limits, "points", f"an esdf query of {len(pts)} points")
-        d = await self._batchers[s.name].esdf(pts, m)
-        check_answer(f"esdf on {s.name}", distance=d)
-        return d
+        with self.pin(name) as s:
+            return await s.esdf(points, method)
 
     async def gradient(self, name: str, points: Any, method: str | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(distance (N,), gradient (N,3)) float32; the gradient points away from obstacles."""
-        s = self.scene(name)
-        pts = check_points(points, self.limits)
-        m = check_method(s, method)
-        check_cost(query_cost(s, "gradient", len(pts), m), self.limits, "points",
-                   f"a gradient query of {len(pts)} points")
-        d, g = await self._batchers[s.name].gradient(pts, m)
-        check_answer(f"gradient on {s.name}", distance=d, gradient=g)
-        return d, g
+        with self.pin(name) as s:
+            return await s.gradient(points, method)
 
     def stats(self) -> Mapping[str, dict[str, int]]:
-        return {n: {"engine_calls": b.engine_calls, "requests": b.requests_done, "pending": b.pending}
-                for n, b in self._batchers.items()}
+        return {n: {"engine_calls": s.batcher.engine_calls, "requests": s.batcher.requests_done,
+                    "pending": s.batcher.pending} for n, s in self._loaded.items()}

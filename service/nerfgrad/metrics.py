@@ -36,6 +36,12 @@ ROLLOUTS_REJECTED = Counter("nerfgrad_rollouts_rejected_total",
 SPIN_SECONDS = Counter("nerfgrad_spin_seconds_total",
                        "Event-loop time spent busy-polling with nothing else to do (--spin-us): the CPU that "
                        "spinning costs, i.e. rounds of the spin loop in which no request was handled")
+SCENE_LOADS = Counter("nerfgrad_scene_loads_total",
+                      "Scenes (re)loaded from the scenes directory while serving, by result: loaded (a new scene), "
+                      "swapped (a new version), unloaded (gone from the directory), failed (the old version, if any, "
+                      "stays served)", ["result"])
+SCENES_FAILING = Gauge("nerfgrad_scenes_failing",
+                       "Scenes whose files on disk failed to load at the last try (GET /scenes/{scene} says why)")
 GC_PAUSE = Histogram("nerfgrad_gc_pause_seconds",
                      "Python garbage-collector pauses, by generation: every thread of the process waits them out, "
                      "so each one is latency some request pays", ["generation"], buckets=_LATENCY_BUCKETS)

@@ -31,7 +31,8 @@ from nerfgrad.api.rest import create_app
 from nerfgrad.batching import BatchConfig
 from nerfgrad.dataplane import GeometryService
 from nerfgrad.motion.service import MotionConfig
-from nerfgrad.scene import default_scenes_dir
+from nerfgrad.repository import DEFAULT_POLL_S, SceneRepository, fingerprint
+from nerfgrad.scene import default_scenes_dir, list_scenes
 from nerfgrad.settings import check, group, resolve, setting
 from nerfgrad.validation import Limits
 
@@ -50,6 +51,10 @@ class ServeConfig:
     scenes_dir: Path = setting(default_factory=default_scenes_dir, flag="scenes", metavar="DIR",
                                help="the scenes to serve: one subdirectory per scene",
                                default_text="the repository's scenes/ when run from a checkout, else ./scenes")
+    scenes_poll_s: float = setting(DEFAULT_POLL_S, min=0, max=3600, unit="s",
+                                   help="how often the scenes directory is polled for scenes that appear, change or go: "
+                                        "each is loaded, swapped or unloaded without a restart (0: never, the scenes "
+                                        "loaded at start are served until exit)")
     follow_symlinks: bool = setting(False, help="serve scenes that are symbolic links out of the scenes directory "
                                                "(by default such a scene stops the start, exit 2)")
     host: str = setting("127.0.0.1", metavar="ADDR",
@@ -100,9 +105,13 @@ async def run(cfg: ServeConfig) -> None:
     if cfg.batch.threads:
         torch.set_num_threads(cfg.batch.threads)
     batch = cfg.batch if cfg.batching else cfg.batch.unbatched()
+    before = {n: fingerprint(cfg.scenes_dir, n) for n in list_scenes(cfg.scenes_dir)}  # a change while loading is seen
     service = GeometryService.from_dir(cfg.scenes_dir, batch, cfg.limits, motion=cfg.motion,
                                        follow_symlinks=cfg.follow_symlinks)
     await service.start()
+    repository = SceneRepository(service, cfg.scenes_dir, poll_s=cfg.scenes_poll_s, follow_symlinks=cfg.follow_symlinks)
+    repository.baseline(before)
+    await repository.start()
     log.info("froze %d objects out of the garbage collector's reach", freeze_heap())
     metrics.watch_gc()  # after the freeze: /metrics shows the pauses of serving, not start-up's one
     http = _Uvicorn(uvicorn.Config(create_app(service, own_lifecycle=False), host=cfg.host, port=cfg.http_port,
@@ -134,6 +143,7 @@ async def run(cfg: ServeConfig) -> None:
         await http.serve()
     finally:
         stopping.set()
+        await repository.stop()
         await sides_stopped
         await service.stop()
         for sig in (signal.SIGINT, signal.SIGTERM):

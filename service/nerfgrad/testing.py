@@ -8,6 +8,8 @@ never imports it (nothing under nerfgrad.server, nerfgrad.api or nerfgrad.cli do
 - :class:`LiveServer`: REST (uvicorn) and gRPC over one GeometryService in a background thread's
   event loop of this process (the wiring of nerfgrad.server minus its signal handling, which only
   a main thread may own), so that a test can look at the service while it serves.
+- :func:`scene_variant`: a copy of a scene whose answers differ (another version), for the
+  tests and benchmarks of scenes that change while served.
 - :class:`ServerProcess` and :func:`serve_process`: a server command (`python -m nerfgrad serve`,
   or a benchmark's zero-work floor server) in a subprocess, ready once GET /readyz answers 200,
   stopped by SIGTERM: the real process, signals and start-up included.
@@ -40,6 +42,8 @@ from nerfgrad.api.rest import create_app
 from nerfgrad.batching import BatchConfig
 from nerfgrad.dataplane import GeometryService
 from nerfgrad.motion.service import MotionConfig
+from nerfgrad.repository import SceneRepository
+from nerfgrad.scene import SCENE_JSON, WEIGHTS, check_scene_name
 from nerfgrad.validation import Limits
 
 HOST = "127.0.0.1"
@@ -56,13 +60,15 @@ class LiveServer:
     """``with LiveServer(dir) as srv:`` srv.grpc_target, srv.http_url, srv.service, srv.run(coro).
 
     ``http=False`` serves gRPC only (no uvicorn); ``http_config`` sets REST's connection limits
-    (read deadlines, connections per client: nerfgrad.api.http).
+    (read deadlines, connections per client: nerfgrad.api.http); ``scenes_poll_s`` > 0 watches the
+    scenes directory as ``nerfgrad serve`` does (nerfgrad.repository; ``srv.repository``).
     """
 
     def __init__(self, scenes_dir: Path, batch: BatchConfig = BatchConfig(threads=1), limits: Limits = Limits(),
                  http: bool = True, motion: MotionConfig = MotionConfig(),
-                 http_config: HttpConfig = HttpConfig()) -> None:
+                 http_config: HttpConfig = HttpConfig(), scenes_poll_s: float = 0.0) -> None:
         self.scenes_dir, self.batch, self.limits, self.with_http = scenes_dir, batch, limits, http
+        self.scenes_poll_s = scenes_poll_s
         self.http_config = http_config
         self.motion = motion
         self._ready: Future = Future()
@@ -75,6 +81,8 @@ class LiveServer:
             self._stop = asyncio.Event()
             self.service = GeometryService.from_dir(self.scenes_dir, self.batch, self.limits, motion=self.motion)
             await self.service.start()
+            self.repository = SceneRepository(self.service, self.scenes_dir, poll_s=self.scenes_poll_s)
+            await self.repository.start()
             self.grpc = GrpcServer(self.service, GrpcConfig(port=0, drain_grace_s=1.0))
             self.grpc_target = f"{HOST}:{await self.grpc.start()}"
             http = None
@@ -97,6 +105,7 @@ class LiveServer:
         if http is not None:
             http.should_exit = True
             await http_task
+        await self.repository.stop()
         await self.grpc.stop(1.0)
         await self.service.stop()
 
@@ -113,6 +122,31 @@ class LiveServer:
         if self._stop is not None:
             self.loop.call_soon_threadsafe(self._stop.set)
         self._thread.join(timeout=30)
+
+
+#: The weights' key of the head's last bias: the occupancy logit's offset.
+_LOGIT_BIAS = "head.l_add.4.bias"
+
+
+def scene_variant(scenes_dir: Path, name: str, out_dir: Path, logit_shift: float = 1.0) -> Path:
+    """Write scene ``name`` of ``scenes_dir`` into ``out_dir`` (scene.json as it is, the weights
+    with ``logit_shift`` added to the occupancy logit's offset): another version of the same
+    scene, whose occupancy is higher and distances shorter everywhere (``logit_shift`` > 0), as a
+    retrained scene would differ. The files are written beside and renamed into place, as a
+    scenes volume should be updated. Returns the scene's directory."""
+    from safetensors.torch import load_file, save_file  # only here: the launcher itself needs neither
+
+    check_scene_name(name)
+    src, dst = Path(scenes_dir) / name, Path(out_dir) / name
+    tensors = load_file(str(src / WEIGHTS))
+    tensors[_LOGIT_BIAS] = tensors[_LOGIT_BIAS] + logit_shift
+    dst.mkdir(parents=True, exist_ok=True)
+    for f, write in ((SCENE_JSON, lambda p: p.write_bytes((src / SCENE_JSON).read_bytes())),
+                     (WEIGHTS, lambda p: save_file(tensors, str(p)))):
+        tmp = dst / f".{f}.tmp"
+        write(tmp)
+        os.replace(tmp, dst / f)
+    return dst
 
 
 class ServerStartError(RuntimeError):

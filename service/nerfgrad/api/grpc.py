@@ -51,6 +51,8 @@ MAX_MESSAGE_BYTES = 64 * 1024 * 1024
 RETRY_AFTER_KEY = "retry-after-ms"
 #: The trailing-metadata key of an INTERNAL error's request id (the id in its log line).
 REQUEST_ID_KEY = "request-id"
+#: The trailing-metadata key of a query answer's scene version (also its ``scene_version`` field).
+VERSION_KEY = "scene-version"
 #: States per RolloutChunk message: 256 states = 10 KB, so a long rollout streams steadily.
 ROLLOUT_CHUNK = 256
 
@@ -167,6 +169,12 @@ def _opt_vec(msg: Any, name: str) -> list[float] | None:
     return _vec(getattr(msg, name)) if msg.HasField(name) else None
 
 
+def _version_trailer(context: grpc.aio.ServicerContext, version: str) -> None:
+    """The answer's scene version as trailing metadata too (``scene-version``), as REST's
+    X-Scene-Version header: a proxy or a generic client sees it without decoding the message."""
+    context.set_trailing_metadata(((VERSION_KEY, version),))
+
+
 def _opt_params(msg: Any) -> dict[str, float] | None:
     """The message's RMP parameter overrides, None when it carries none."""
     return params_dict(msg.params) if msg.HasField("params") else None
@@ -201,24 +209,27 @@ class GeometryServicer(pb_grpc.GeometryServicer):
 
     @_unary
     async def Occupancy(self, request: pb.OccupancyRequest, context: grpc.aio.ServicerContext) -> pb.OccupancyResponse:
-        version = self.service.scene(request.scene).version
-        pts = _points(request.points)
-        radius = request.radius if request.HasField("radius") else None
-        radii = decode_f32(request.radii, None, "radii") if request.radii else None
-        p = await self.service.occupancy(request.scene, pts, radius=radius, radii=radii)
-        return pb.OccupancyResponse(probability=encode_f32(p), scene_version=version)
+        with self.service.pin(request.scene) as served:  # validated, computed and labelled on one version
+            pts = _points(request.points)
+            radius = request.radius if request.HasField("radius") else None
+            radii = decode_f32(request.radii, None, "radii") if request.radii else None
+            p = await served.occupancy(pts, radius=radius, radii=radii)
+        _version_trailer(context, served.version)
+        return pb.OccupancyResponse(probability=encode_f32(p), scene_version=served.version)
 
     @_unary
     async def Esdf(self, request: pb.EsdfRequest, context: grpc.aio.ServicerContext) -> pb.EsdfResponse:
-        version = self.service.scene(request.scene).version
-        d = await self.service.esdf(request.scene, _points(request.points), request.method or None)
-        return pb.EsdfResponse(distance=encode_f32(d), scene_version=version)
+        with self.service.pin(request.scene) as served:
+            d = await served.esdf(_points(request.points), request.method or None)
+        _version_trailer(context, served.version)
+        return pb.EsdfResponse(distance=encode_f32(d), scene_version=served.version)
 
     @_unary
     async def Gradient(self, request: pb.GradientRequest, context: grpc.aio.ServicerContext) -> pb.GradientResponse:
-        version = self.service.scene(request.scene).version
-        d, g = await self.service.gradient(request.scene, _points(request.points), request.method or None)
-        return pb.GradientResponse(distance=encode_f32(d), gradient=encode_f32(g), scene_version=version)
+        with self.service.pin(request.scene) as served:
+            d, g = await served.gradient(_points(request.points), request.method or None)
+        _version_trailer(context, served.version)
+        return pb.GradientResponse(distance=encode_f32(d), gradient=encode_f32(g), scene_version=served.version)
 
     # --- motion policies (service.motion: the same rules, batching and rollout pool as REST) ----
 
@@ -348,6 +359,7 @@ class GrpcServer:
         self.config = config
         self.servicer = GeometryServicer(service)
         self.health = health.aio.HealthServicer()
+        self._stopping = False
         self.port: int | None = None
         opts = [("grpc.max_send_message_length", config.max_message_bytes),
                 ("grpc.max_receive_message_length", config.max_message_bytes),
@@ -373,6 +385,10 @@ class GrpcServer:
         await self.server.start()
         self.port = port
         await self.set_serving(self.service.ready)
+        loop = asyncio.get_running_loop()
+        # scenes that come and go (the scenes repository) change readiness: health follows it
+        self.service.listeners.append(lambda: None if self._stopping else loop.create_task(
+            self.set_serving(self.service.ready)))
         log.info("gRPC listening on %s:%d", self.config.host, port)
         return port
 
@@ -383,6 +399,7 @@ class GrpcServer:
 
     async def stop(self, grace: float | None = None) -> None:
         grace = self.config.drain_grace_s if grace is None else grace
+        self._stopping = True
         await self.health.enter_graceful_shutdown()
         self.servicer.drain_last_read_s = min(DRAIN_LAST_READ_S, grace / 2)  # streams end well within the grace
         self.servicer.draining.set()

@@ -524,9 +524,13 @@ def create_app(service: GeometryService, *, own_lifecycle: bool = True) -> FastA
     app.add_middleware(errors.LastResort)  # outermost: whatever escapes is a 500 problem, logged once
     generate_openapi = app.openapi
 
+    made_at = [-1]  # the service generation the document was made for: scenes that change change its bounds
+
     def openapi() -> dict[str, Any]:  # FastAPI's document, with this server's limits and scenes' bounds
-        if app.openapi_schema is None:
+        if app.openapi_schema is None or made_at[0] != service.generation:
+            app.openapi_schema = None
             app.openapi_schema = _with_server_bounds(generate_openapi(), service)
+            made_at[0] = service.generation
         return app.openapi_schema
 
     app.openapi = openapi  # type: ignore[method-assign]
@@ -551,7 +555,7 @@ def create_app(service: GeometryService, *, own_lifecycle: bool = True) -> FastA
     @app.get("/scenes", tags=["scenes"], summary="The loaded scenes, each with what a client needs to use it.",
              description="Every field of gRPC's Scene message: a client builds its scene list from this one "
                          "request. With 'name', the list holds that scene alone (404 if there is none), which "
-                         "is how a client describes one scene; GET /scenes/{scene} is its scene.json.",
+                         "is how a client describes one scene; GET /scenes/{scene} is its scene.json and how it is served.",
              response_model=list[SceneSummary], responses={404: _ERRORS[404]})
     async def list_scenes(name: str | None = Query(None, description="Only this scene.")) -> list[dict]:
         return [service.summary(n) for n in ([name] if name is not None else service.scene_names)]
@@ -559,7 +563,7 @@ def create_app(service: GeometryService, *, own_lifecycle: bool = True) -> FastA
     @app.get("/scenes/{scene}", tags=["scenes"], summary="A scene's metadata (its scene.json).",
              responses={200: {"model": SceneMetadata}, 404: _ERRORS[404]})
     async def get_scene(scene: str) -> Response:
-        return JSONResponse(service.describe(scene))
+        return JSONResponse({**service.describe(scene), "serving": service.serving(scene)})
 
     @app.post("/scenes/{scene}/occupancy", tags=["queries"], summary="P(obstacle within r of x).",
               openapi_extra=_openapi_body(OccupancyRequest, "X-Shape: N,3 (x,y,z; radius query parameter) or "
@@ -569,38 +573,38 @@ def create_app(service: GeometryService, *, own_lifecycle: bool = True) -> FastA
                         radius: float | None = Query(None, description="Binary bodies only: one radius for all "
                                                                         "points, world units.")) -> Response:
         binary_out = _negotiate(request)
-        version = service.scene(scene).version
-        body = await request.body()
-        if _is_binary(request):
-            a = _binary_array(request, body, (3, 4))
-            pts, radii = (a, None) if a.shape[1] == 3 else (a[:, :3], a[:, 3])
-            if radii is not None and radius is not None:
-                raise InvalidArgument("give per-point radii (X-Shape N,4) or the radius query parameter, not both",
-                                      field="radius")
-            p = await service.occupancy(scene, pts, radius=radius, radii=radii)
-        else:
-            _no_query(request, "radius")
-            req = OccupancyRequest.model_validate_json(body)
-            p = await service.occupancy(scene, req.points, radius=req.radius, radii=req.radii)
-        return _answer(binary_out, {"probability": p}, p, "probability", version)
+        with service.pin(scene) as served:  # validated, computed and labelled on one version
+            body = await request.body()
+            if _is_binary(request):
+                a = _binary_array(request, body, (3, 4))
+                pts, radii = (a, None) if a.shape[1] == 3 else (a[:, :3], a[:, 3])
+                if radii is not None and radius is not None:
+                    raise InvalidArgument("give per-point radii (X-Shape N,4) or the radius query parameter, "
+                                          "not both", field="radius")
+                p = await served.occupancy(pts, radius=radius, radii=radii)
+            else:
+                _no_query(request, "radius")
+                req = OccupancyRequest.model_validate_json(body)
+                p = await served.occupancy(req.points, radius=req.radius, radii=req.radii)
+        return _answer(binary_out, {"probability": p}, p, "probability", served.version)
 
     async def _distance(scene: str, request: Request, model: type[EsdfRequest], method: str | None,
                         with_gradient: bool) -> Response:
         binary_out = _negotiate(request)
-        version = service.scene(scene).version
-        body = await request.body()
-        if _is_binary(request):
-            pts: Any = _binary_array(request, body, (3,))
-        else:
-            _no_query(request, "method")
-            req = model.model_validate_json(body)
-            pts, method = req.points, req.method
-        if not with_gradient:
-            d = await service.esdf(scene, pts, method=method)
-            return _answer(binary_out, {"distance": d}, d, "distance", version)
-        d, g = await service.gradient(scene, pts, method=method)
+        with service.pin(scene) as served:  # validated, computed and labelled on one version
+            body = await request.body()
+            if _is_binary(request):
+                pts: Any = _binary_array(request, body, (3,))
+            else:
+                _no_query(request, "method")
+                req = model.model_validate_json(body)
+                pts, method = req.points, req.method
+            if not with_gradient:
+                d = await served.esdf(pts, method=method)
+                return _answer(binary_out, {"distance": d}, d, "distance", served.version)
+            d, g = await served.gradient(pts, method=method)
         return _answer(binary_out, {"distance": d, "gradient": g}, np.column_stack((d, g)), "distance,gx,gy,gz",
-                       version)
+                       served.version)
 
     @app.post("/scenes/{scene}/esdf", tags=["queries"], summary="Distance to the nearest obstacle (world units).",
               openapi_extra=_openapi_body(EsdfRequest, "X-Shape: N,3 (x,y,z)."),

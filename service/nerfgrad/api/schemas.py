@@ -161,17 +161,36 @@ class SceneSummary(BaseModel):
     lipschitz: float | None = Field(description="A measured bound L on the distance's slope: |d(x) - d(y)| <= L |x - y| "
                                                 "(scene.json distance.lipschitz; null where never measured).",
                                     examples=[3.7])
-    metadata: dict[str, Any] = Field(description="The scene's scene.json, exactly as GET /scenes/{scene} answers it.")
+    metadata: dict[str, Any] = Field(description="The scene's scene.json, as GET /scenes/{scene} answers it (less "
+                                                 "'serving').")
+
+
+class LoadError(BaseModel):
+    message: str = Field(description="Why the scene's files failed to load: the file and the field at fault.")
+    at: float = Field(description="When the load failed, Unix time in seconds.")
+
+
+class SceneServing(BaseModel):
+    """How this server serves the scene now: the scenes directory is watched, and a scene whose files change
+    is swapped without a restart (or kept, when the new files fail to load)."""
+
+    version: str = Field(description="The version served (as GET /scenes 'version' and X-Scene-Version).")
+    loaded_at: float = Field(description="When this version began to be served, Unix time in seconds.")
+    last_error: LoadError | None = Field(description="The last load of the scene's files since then that failed "
+                                                     "(the version above stays served); null when the files on "
+                                                     "disk are what is served.")
 
 
 class SceneMetadata(BaseModel):
     """The scene's scene.json: format_version, name, units, bounds, normalisation, trunk, head, radius_range,
-    distance, rmp (default motion-policy parameters), provenance, metrics."""
+    distance, rmp (default motion-policy parameters), provenance, metrics; and 'serving', which is not in
+    scene.json: how this server serves it."""
 
     model_config = ConfigDict(extra="allow")
     name: str
     units: str
     format_version: int
+    serving: SceneServing
 
 
 class Problem(BaseModel):

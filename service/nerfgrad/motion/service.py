@@ -56,6 +56,7 @@ import contextlib
 import logging
 import threading
 import time
+import weakref
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any, Callable, Iterator, Mapping, Protocol, Sequence, TypeVar
@@ -149,9 +150,19 @@ class Geometry(Protocol):
 
     def scene(self, name: str) -> Scene: ...
 
-    def batcher(self, name: str) -> Batcher: ...
+    def current(self, name: str) -> Served: ...
 
-    async def gradient(self, name: str, points: Any, method: str | None = None) -> tuple[np.ndarray, np.ndarray]: ...
+    def pin(self, name: str) -> contextlib.AbstractContextManager[Served]: ...
+
+
+class Served(Protocol):
+    """One served version of a scene (:class:`nerfgrad.dataplane.LoadedScene`): a request pins one
+    and finishes on it, so a scene swapped meanwhile never mixes into its answer."""
+
+    scene: Scene
+    batcher: Batcher
+
+    async def gradient(self, points: Any, method: str | None = None) -> tuple[np.ndarray, np.ndarray]: ...
 
 
 @contextlib.contextmanager
@@ -497,7 +508,8 @@ class MotionService:
         self._pool = _RolloutPool(config, geometry.spinner)
         self._guide_lane: ThreadPoolExecutor | None = None
         self._merger: _Merger | None = None
-        self._grids: dict[str, FreeSpaceGrid] = {}
+        # per served version (a swapped-out version's grid goes with it)
+        self._grids: weakref.WeakKeyDictionary[Served, FreeSpaceGrid] = weakref.WeakKeyDictionary()
         self._grid_lock = threading.Lock()
 
     async def start(self) -> None:
@@ -510,7 +522,16 @@ class MotionService:
         if self._guide_lane is None:
             self._guide_lane = ThreadPoolExecutor(self.config.guide_workers, thread_name_prefix="nerfgrad-guide")
         for name in self.geometry.scene_names:
-            await self.geometry.spinner.in_thread(self.guide_grid, name, executor=self._guide_lane)
+            await self.prepare(self.geometry.current(name))
+
+    async def prepare(self, served: Served) -> None:
+        """Build a served version's guide grid in the guide lane (:meth:`guide_grid`): before it
+        becomes current, for a scene loaded or swapped while serving."""
+        lane = self._guide_lane
+        if lane is None:
+            raise Overloaded("scenes are not prepared now: the service is starting or shutting down",
+                             retry_after_s=self.config.retry_after_s)
+        await self.geometry.spinner.in_thread(self.guide_grid, served, executor=lane)
 
     async def stop(self) -> None:
         """Refuse new rollouts and stop the running ones (their callers get Overloaded); call it
@@ -533,12 +554,13 @@ class MotionService:
 
     # --- rules ---------------------------------------------------------------------------------
 
-    def params(self, scene: str, overrides: Mapping[str, Any] | None = None) -> RmpParams:
-        """The scene's default parameters (scene.json ``rmp``) with a request's overrides applied.
+    def params(self, scene: str | Scene, overrides: Mapping[str, Any] | None = None) -> RmpParams:
+        """The scene's default parameters (scene.json ``rmp``) with a request's overrides applied
+        (``scene``: a name means the version served now).
 
         With the bisection distance, which is clamped at the top of the trained radius range, an
         influence radius beyond that range is rejected (the metric would act on a constant)."""
-        s = self.geometry.scene(scene)
+        s = self.geometry.scene(scene) if isinstance(scene, str) else scene
         with _invalid_argument():
             params = RmpParams.for_scene(s.rmp, overrides)
             if s.distance.method == "bisection":
@@ -554,8 +576,14 @@ class MotionService:
         ``params`` an RmpParams or overrides of the scene's.
 
         One batched distance-and-gradient call (merged with other callers' by the scene's
-        batcher), then the policy, merged with the other robots answered by the same engine call."""
-        s = self.geometry.scene(scene)
+        batcher), then the policy, merged with the other robots answered by the same engine call.
+        The whole step runs on the version of the scene served when it began."""
+        with self.geometry.pin(scene) as served:
+            return await self._rmp(served, states, robot, params)
+
+    async def _rmp(self, served: Served, states: Sequence[Robot] | None, robot: Robot,
+                   params: RmpParams | Mapping[str, Any] | None) -> PolicyAnswer:
+        s = served.scene
         if states is not None:
             if robot.given():
                 raise InvalidArgument("give one robot ('position', 'velocity', 'goal') or many ('states'), not both",
@@ -578,10 +606,10 @@ class MotionService:
         v = check_points([[0.0, 0.0, 0.0] if r.velocity is None else r.velocity for r in robots], limits,
                          f"{prefix}velocity", bound=MAX_SPEED, unit="units/s")
         g = check_in_motion_box(s, check_points([r.goal for r in robots], limits, f"{prefix}goal"), f"{prefix}goal")
-        p = params if isinstance(params, RmpParams) else self.params(scene, params)
+        p = params if isinstance(params, RmpParams) else self.params(s, params)
         check_cost(query_cost(s, "gradient", len(x)), limits, prefix.rstrip(".") or "position",
                    f"an RMP step of {len(x)} robots")
-        d, grad = await self.geometry.gradient(scene, x)
+        d, grad = await served.gradient(x)
         item = (x, v, g, d, grad)
         if self.geometry.batch_config.max_batch_requests == 1:
             acc = _policy([item], p)
@@ -599,22 +627,23 @@ class MotionService:
 
     # --- guides --------------------------------------------------------------------------------
 
-    def guide_grid(self, name: str) -> FreeSpaceGrid:
-        """The scene's free-space grid for guided rollouts (:mod:`nerfgrad.motion.guide`), built
-        from the engine's own distance (resolution^3 points: 4.5 s on Lego at one thread) and kept;
-        :meth:`start` builds every scene's before the service is ready, so a request never waits
+    def guide_grid(self, scene: str | Served) -> FreeSpaceGrid:
+        """A served scene's free-space grid for guided rollouts (:mod:`nerfgrad.motion.guide`), built
+        from the engine's own distance (resolution^3 points: 4.5 s on Lego at one thread) and kept
+        with that version (``scene``: a name means the version served now);
+        :meth:`start` and :meth:`prepare` build each one before it is served, so a request never waits
         for one. It is a pure function of the read-only scene, so replicas stay interchangeable.
         Called from worker threads (rollouts, the guide lane); the engine is safe to share between threads."""
-        s = self.geometry.scene(name)
+        served = self.geometry.current(scene) if isinstance(scene, str) else scene
         with self._grid_lock:
-            grid = self._grids.get(s.name)
+            grid = self._grids.get(served)
             if grid is None:
-                engine = self.geometry.batcher(s.name).engine
+                s, engine = served.scene, served.batcher.engine
                 t0 = time.perf_counter()
                 grid = FreeSpaceGrid.build(lambda p: engine.esdf(p).numpy(), s.bounds.lo, s.bounds.hi, GuideConfig())
-                self._grids[s.name] = grid
-                log.info("built the guide grid of scene %s (%d^3 nodes) in %.2f s", s.name, grid.config.resolution,
-                         time.perf_counter() - t0)
+                self._grids[served] = grid
+                log.info("built the guide grid of scene %s version %s (%d^3 nodes) in %.2f s", s.name, s.version,
+                         grid.config.resolution, time.perf_counter() - t0)
         return grid
 
     async def plan_path(self, scene: str, start: Sequence[float], goal: Sequence[float]) -> PathFollower:
@@ -651,14 +680,23 @@ class MotionService:
         ``guide``: "grid" (the default) lets the goal attractor follow a shortest clear path on the
         scene's guide grid (:mod:`nerfgrad.motion.guide`), which takes the robot around faces where
         the pure RMP stalls; "none" is the pure reactive RMP of docs/rmp.md.
+
+        The whole rollout runs on the version of the scene served when it began (a swap meanwhile
+        leaves it alone).
         """
-        s = self.geometry.scene(scene)
+        with self.geometry.pin(scene) as served:
+            return await self._rollout(served, start, goal, dt, max_steps, tolerance, params, guide)
+
+    async def _rollout(self, served: Served, start: Sequence[float], goal: Sequence[float], dt: float | None,
+                       max_steps: int | None, tolerance: float | None, params: Mapping[str, Any] | None,
+                       guide: str | None) -> RolloutResult:
+        s = served.scene
         limits = self.geometry.limits
         x0 = check_in_motion_box(s, check_points([start], limits, "start"), "start")
         g0 = check_in_motion_box(s, check_points([goal], limits, "goal"), "goal")
         steps = DEFAULT_MAX_STEPS if max_steps is None else max_steps
         kind = check_guide(guide)
-        p = self.params(scene, params)
+        p = self.params(s, params)
         period = p.dt if dt is None else dt
         tol = DEFAULT_TOLERANCE if tolerance is None else tolerance
         collision = collision_distance(s)
@@ -676,7 +714,7 @@ class MotionService:
                 raise InvalidArgument(f"the rollout diverged: the robot reached {points[0].tolist()}, beyond "
                                       f"+-{MAX_COORDINATE:g} world units; lower 'dt' ({period:g} s) or the "
                                       "parameters' gains", field="dt")
-            fut = asyncio.run_coroutine_threadsafe(self.geometry.gradient(scene, points.numpy()), loop)
+            fut = asyncio.run_coroutine_threadsafe(served.gradient(points.numpy()), loop)
             while True:  # never blocked for good on a loop that went away: the stop flag is seen
                 try:
                     return fut.result(timeout=_CANCEL_POLL_S)
@@ -686,7 +724,7 @@ class MotionService:
                         raise _Cancelled() from None
 
         def run() -> RolloutResult:
-            fol = follower(self.guide_grid(scene), x0, g0) if kind == "grid" else None
+            fol = follower(self.guide_grid(served), x0, g0) if kind == "grid" else None
             return rollout(distance_and_gradient, x0[0], g0[0], p, dt=period, max_steps=steps, tolerance=tol,
                            collision_distance=collision, guide=fol)
 
