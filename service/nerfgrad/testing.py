@@ -8,6 +8,9 @@ never imports it (nothing under nerfgrad.server, nerfgrad.api or nerfgrad.cli do
 - :class:`LiveServer`: REST (uvicorn) and gRPC over one GeometryService in a background thread's
   event loop of this process (the wiring of nerfgrad.server minus its signal handling, which only
   a main thread may own), so that a test can look at the service while it serves.
+- :class:`Balancer`: Debian's nginx in front of replicas, from deploy/nginx's template (REST
+  over HTTP/1.1 keep-alive, gRPC over HTTP/2), on loopback ports; :func:`find_nginx` says
+  whether there is one.
 - :func:`scene_variant`: a copy of a scene whose answers differ (another version), for the
   tests and benchmarks of scenes that change while served.
 - :class:`ServerProcess` and :func:`serve_process`: a server command (`python -m nerfgrad serve`,
@@ -23,8 +26,10 @@ import asyncio
 import http.client
 import os
 import resource
+import shutil
 import signal
 import socket
+import string
 import subprocess
 import sys
 import tempfile
@@ -122,6 +127,100 @@ class LiveServer:
         if self._stop is not None:
             self.loop.call_soon_threadsafe(self._stop.set)
         self._thread.join(timeout=30)
+
+
+#: deploy/nginx's template, which the compose file's nginx renders too (one config for both).
+NGINX_TEMPLATE = Path(__file__).resolve().parents[2] / "deploy" / "nginx" / "nerfgrad.conf.template"
+#: What the access log of :class:`Balancer` writes per request: the replicas tried (comma-separated
+#: when nginx retried on another), their statuses, and the status answered.
+_LB_LOG_FORMAT = "$upstream_addr|$upstream_status|$status"
+
+
+def find_nginx() -> str | None:
+    """The nginx binary (PATH, then Debian's /usr/sbin), or None."""
+    return shutil.which("nginx") or next((p for p in ("/usr/sbin/nginx",) if os.access(p, os.X_OK)), None)
+
+
+class Balancer:
+    """nginx on two free loopback ports (``http_url``, ``grpc_target``) in front of ``replicas``
+    (:class:`ServerProcess` objects with gRPC ports), configured by deploy/nginx's template, from
+    ``with`` until the context ends. ``log_path`` holds one line per request
+    (:data:`_LB_LOG_FORMAT`); :meth:`retried` counts the requests nginx sent to a second replica.
+
+    Everything nginx writes (config, pid, temp files, logs) is in a temporary directory of its
+    own; it runs in the foreground (``daemon off``) under this process."""
+
+    def __init__(self, replicas: Sequence["ServerProcess"], *, fail_timeout_s: float = 2.0) -> None:
+        nginx = find_nginx()
+        if nginx is None:
+            raise FileNotFoundError("nginx is not installed (Debian: apt-get install nginx)")
+        self.replicas = list(replicas)
+        self.http_port, self.grpc_port = free_port(), free_port()
+        self._dir = tempfile.TemporaryDirectory(prefix="nerfgrad-lb-")
+        d = Path(self._dir.name)
+        os.chmod(d, 0o755)
+        for sub in ("body", "proxy", "fastcgi", "uwsgi", "scgi"):
+            (d / sub).mkdir()
+            os.chmod(d / sub, 0o777)  # nginx's workers drop root (to nobody) and must write here
+        self.log_path = d / "access.log"
+
+        def servers(ports: list[int]) -> str:
+            return "\n    ".join(f"server {HOST}:{p} max_fails=1 fail_timeout={fail_timeout_s:g}s;" for p in ports)
+
+        site = string.Template(NGINX_TEMPLATE.read_text()).safe_substitute(  # nginx's own $variables stay
+            NERFGRAD_REST_SERVERS=servers([r.port for r in self.replicas]),
+            NERFGRAD_GRPC_SERVERS=servers([r.grpc_port for r in self.replicas]),  # type: ignore[misc]
+            NERFGRAD_LB_REST_PORT=f"{HOST}:{self.http_port}", NERFGRAD_LB_GRPC_PORT=f"{HOST}:{self.grpc_port}")
+        if "${NERFGRAD_" in site:
+            raise ValueError(f"{NGINX_TEMPLATE}: a placeholder the harness does not fill: {site[site.index('${NERFGRAD_'):][:40]}")
+        (d / "nerfgrad.conf").write_text(site)
+        (d / "nginx.conf").write_text(f"""daemon off;
+worker_processes 1;
+pid {d}/nginx.pid;
+error_log {d}/error.log warn;
+events {{ worker_connections 4096; }}
+http {{
+    log_format lb '{_LB_LOG_FORMAT}';
+    access_log {self.log_path} lb;
+    client_body_temp_path {d}/body;
+    proxy_temp_path {d}/proxy;
+    fastcgi_temp_path {d}/fastcgi;
+    uwsgi_temp_path {d}/uwsgi;
+    scgi_temp_path {d}/scgi;
+    include {d}/nerfgrad.conf;
+}}
+""")
+        self.process = ServerProcess([nginx, "-p", str(d), "-c", str(d / "nginx.conf"), "-e", str(d / "error.log")],
+                                     self.http_port, grpc_port=self.grpc_port, ready_path=None, capture=True,
+                                     ready_timeout=30, stop_timeout=10)
+
+    @property
+    def http_url(self) -> str:
+        return f"http://{HOST}:{self.http_port}"
+
+    @property
+    def grpc_target(self) -> str:
+        return f"{HOST}:{self.grpc_port}"
+
+    def log(self) -> list[tuple[list[str], list[str], str]]:
+        """The access log so far: per request, the replicas tried, their statuses, the answer's status."""
+        out = []
+        for line in self.log_path.read_text().splitlines() if self.log_path.exists() else []:
+            addrs, statuses, status = line.split("|")
+            out.append(([a.strip() for a in addrs.split(",")], [x.strip() for x in statuses.split(",")], status))
+        return out
+
+    def retried(self) -> int:
+        """Requests nginx sent on to another replica after the first one failed."""
+        return sum(len(addrs) > 1 for addrs, _, _ in self.log())
+
+    def __enter__(self) -> "Balancer":
+        self.process.__enter__()
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.process.__exit__(*exc)
+        self._dir.cleanup()
 
 
 #: The weights' key of the head's last bias: the occupancy logit's offset.

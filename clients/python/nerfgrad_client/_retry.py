@@ -11,7 +11,7 @@ from __future__ import annotations
 import asyncio
 import random
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Awaitable, Callable, TypeVar
 
 from .errors import OverloadedError, TransportError
@@ -20,15 +20,21 @@ T = TypeVar("T")
 RETRYABLE = (OverloadedError, TransportError)
 
 
-@dataclass(frozen=True)
+@dataclass
 class RetryPolicy:
-    """``retries`` extra attempts; the k-th waits U(0, min(max_backoff, backoff * 2**k)) seconds."""
+    """``retries`` extra attempts; the k-th waits U(0, min(max_backoff, backoff * 2**k)) seconds.
+
+    ``retried`` counts the attempts repeated so far (every call of this policy, and the plan
+    streams reopened): what a load test behind a balancer reports beside the calls that failed."""
 
     retries: int = 3
     backoff: float = 0.05     # s
     max_backoff: float = 2.0  # s
+    retried: int = field(default=0, compare=False)
 
     def delay(self, attempt: int, error: Exception) -> float:
+        """How long to wait before repeat ``attempt`` + 1 (counted in ``retried``)."""
+        self.retried += 1
         cap = min(self.max_backoff, self.backoff * (2 ** attempt))
         wait = random.uniform(0.0, cap)
         hint = getattr(error, "retry_after", None)

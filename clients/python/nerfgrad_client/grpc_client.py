@@ -13,6 +13,7 @@ from __future__ import annotations
 import asyncio
 import json
 import queue
+import time
 from typing import Any, AsyncIterable, AsyncIterator, Iterable, Iterator, Mapping, Sequence
 
 import grpc
@@ -22,7 +23,7 @@ import numpy as np
 from . import errors
 from ._proto import geometry_pb2 as pb
 from ._proto.geometry_pb2_grpc import GeometryStub
-from ._retry import RetryPolicy
+from ._retry import RETRYABLE, RetryPolicy
 from ._wire import WireError, decode_f32, encode_f32, from_vec3, params_dict, params_message, vec3
 from .types import Distances, PlanStep, RmpResult, Rollout, SceneInfo, VersionedDistance
 
@@ -185,6 +186,20 @@ def _plan_request(seq: int, scene: str, position: Any, velocity: Any, goal: Any,
 def _plan_step(m: pb.PlanResponse) -> PlanStep:
     return PlanStep(acceleration=from_vec3(m.acceleration), distance=float(m.distance),
                     gradient=from_vec3(m.gradient), seq=int(m.seq), target=from_vec3(m.target))
+
+
+class _Resume:
+    """What a reopened plan stream needs to carry on: the goal in force (the last one a state
+    gave, else the stream's), and how many times it was reopened."""
+
+    def __init__(self, goal: Any) -> None:
+        self.goal, self.reconnects = goal, 0
+
+    def state(self, state: Any) -> tuple[Any, Any, Any]:
+        p, v, g = _split_state(state)
+        if g is not None:
+            self.goal = g
+        return p, v, g
 
 
 def _split_state(state: Any) -> tuple[Any, Any, Any]:
@@ -364,20 +379,40 @@ class GrpcClient:
         return PlanStream(self._stub, scene, goal, params, timeout, guide)
 
     def plan_stream(self, scene: str, states: Iterable[Sequence[Any]], goal: Any,
-                    params: Mapping[str, float] | None = None, *,
-                    timeout: float | None = None, guide: str | None = None) -> Iterator[PlanStep]:
+                    params: Mapping[str, float] | None = None, *, timeout: float | None = None,
+                    guide: str | None = None, reconnect: bool = False) -> Iterator[PlanStep]:
         """Yield one :class:`PlanStep` per state taken from ``states``, in lock step.
 
         ``states`` yields (position, velocity) or (position, velocity, goal). It is read lazily,
         one state after each answer, so a generator may compute the next state from the last
         acceleration. The stream closes when ``states`` is exhausted or the loop stops early.
+
+        ``reconnect=True``: when the stream ends with a retryable error (UNAVAILABLE: the replica
+        drains or went away, behind a balancer or not), a new stream is opened, with the goal in
+        force and the parameters, and the state that went unanswered is sent on it: the robot
+        resumes from its current state, on whichever replica the new stream reaches. At most
+        ``retries`` reopenings per state, with the client's backoff; each step's ``reconnects``
+        counts them, and ``seq`` restarts at 0 on each new stream. ``timeout`` bounds each stream.
         """
+        resume = _Resume(goal)
         stream = self.open_plan_stream(scene, goal, params, timeout=timeout, guide=guide)
         ok = False
         try:
             for state in states:
-                p, v, g = _split_state(state)
-                yield stream.step(p, v, g)
+                p, v, g = resume.state(state)
+                for attempt in range(self.retry.retries + 1):
+                    try:
+                        step = stream.step(p, v, g)
+                        break
+                    except RETRYABLE as e:
+                        if not reconnect or attempt == self.retry.retries:
+                            raise
+                        stream.cancel()
+                        time.sleep(self.retry.delay(attempt, e))
+                        stream, g = self.open_plan_stream(scene, resume.goal, params, timeout=timeout,
+                                                          guide=guide), None
+                        resume.reconnects += 1
+                yield step._replace(reconnects=resume.reconnects)
             ok = True
         finally:
             stream.close() if ok else stream.cancel()
@@ -580,18 +615,36 @@ class AsyncGrpcClient:
         return AsyncPlanStream(self._stub, scene, goal, params, timeout, guide)
 
     async def plan_stream(self, scene: str, states: Iterable[Sequence[Any]] | AsyncIterable[Sequence[Any]],
-                          goal: Any, params: Mapping[str, float] | None = None, *,
-                          timeout: float | None = None, guide: str | None = None) -> AsyncIterator[PlanStep]:
-        """Async generator: one :class:`PlanStep` per state, read lazily in lock step."""
+                          goal: Any, params: Mapping[str, float] | None = None, *, timeout: float | None = None,
+                          guide: str | None = None, reconnect: bool = False) -> AsyncIterator[PlanStep]:
+        """Async generator: one :class:`PlanStep` per state, read lazily in lock step;
+        ``reconnect`` as :meth:`GrpcClient.plan_stream`."""
+        resume = _Resume(goal)
         stream = self.open_plan_stream(scene, goal, params, timeout=timeout, guide=guide)
+
+        async def step(state: Sequence[Any]) -> PlanStep:
+            nonlocal stream
+            p, v, g = resume.state(state)
+            for attempt in range(self.retry.retries + 1):
+                try:
+                    return (await stream.step(p, v, g))._replace(reconnects=resume.reconnects)
+                except RETRYABLE as e:
+                    if not reconnect or attempt == self.retry.retries:
+                        raise
+                    stream.cancel()
+                    await asyncio.sleep(self.retry.delay(attempt, e))
+                    stream, g = self.open_plan_stream(scene, resume.goal, params, timeout=timeout, guide=guide), None
+                    resume.reconnects += 1
+            raise AssertionError("unreachable")
+
         ok = False
         try:
             if hasattr(states, "__aiter__"):
                 async for state in states:  # type: ignore[union-attr]
-                    yield await stream.step(*_split_state(state))
+                    yield await step(state)
             else:
                 for state in states:  # type: ignore[union-attr]
-                    yield await stream.step(*_split_state(state))
+                    yield await step(state)
             ok = True
         finally:
             if ok:

@@ -59,8 +59,9 @@ class PlanStep(NamedTuple):
     acceleration: np.ndarray  # (3,) units/s^2: apply until the next tick
     distance: float           # units, at the sent position
     gradient: np.ndarray      # (3,) grad d, pointing away from obstacles
-    seq: int                  # 0-based index of the state this answers
+    seq: int                  # 0-based index of the state this answers, on the stream that answered it
     target: np.ndarray | None = None  # (3,) units: where the goal attractor pulled (the goal without a guide)
+    reconnects: int = 0       # plan_stream(reconnect=True): streams reopened so far (seq restarts at 0 on each)
 
 
 @dataclass(frozen=True)
