@@ -10,7 +10,6 @@ the issue's size.
 
 from __future__ import annotations
 
-import contextlib
 import shutil
 from pathlib import Path
 from typing import Iterator
@@ -20,7 +19,7 @@ import pytest
 from conftest import SCENE
 
 from nerfgrad import drills
-from nerfgrad.testing import Balancer, ServerProcess, find_nginx, serve_process
+from nerfgrad.testing import Balancer, ServerProcess, cluster, find_nginx
 from nerfgrad_client import Client, GrpcClient
 
 pytestmark = [pytest.mark.e2e,
@@ -29,27 +28,16 @@ pytestmark = [pytest.mark.e2e,
 
 START, GOAL = [-1.2, -1.2, -1.2], [1.2, 1.2, 1.2]
 POINTS = np.random.default_rng(0).uniform(-1.4, 1.4, (64, 3)).astype(np.float32)
-MEMORY_CAP = 4 * 2**30  # per replica: a fault in one never takes the machine down
-
-
-@contextlib.contextmanager
-def _cluster(scenes: Path, n: int = 3, poll_s: float = 0.0) -> Iterator[tuple[list[ServerProcess], Balancer]]:
-    with contextlib.ExitStack() as stack:
-        replicas = [serve_process(scenes, ["--threads", "1", "--scenes-poll-s", str(poll_s), "--shutdown-grace-s", "5"],
-                                  capture=True, memory_cap_bytes=MEMORY_CAP) for _ in range(n)]
-        for r in replicas:
-            stack.enter_context(r)
-        yield replicas, stack.enter_context(Balancer(replicas))
 
 
 @pytest.fixture(scope="module")
-def cluster(scenes_dir: Path) -> Iterator[tuple[list[ServerProcess], Balancer]]:
-    with _cluster(scenes_dir) as c:
+def three(scenes_dir: Path) -> Iterator[tuple[list[ServerProcess], Balancer]]:
+    with cluster(scenes_dir, grace_s=5) as c:
         yield c
 
 
-def test_requests_spread_over_the_replicas_and_answers_match_a_lone_replica(cluster) -> None:  # noqa: ANN001
-    replicas, lb = cluster
+def test_requests_spread_over_the_replicas_and_answers_match_a_lone_replica(three) -> None:  # noqa: ANN001
+    replicas, lb = three
     before = [drills.requests_served(r, "rest", drills.ESDF_ENDPOINT) for r in replicas]
     grpc_before = [drills.requests_served(r, "grpc", "Gradient") for r in replicas]
     with Client(replicas[0].http_url) as lone, Client(lb.http_url) as rest, GrpcClient(lb.grpc_target) as g:
@@ -68,7 +56,7 @@ def test_requests_spread_over_the_replicas_and_answers_match_a_lone_replica(clus
 
 
 def test_a_replica_drained_under_load_loses_no_unary_call_and_streams_resume(scenes_dir: Path) -> None:
-    with _cluster(scenes_dir) as (replicas, lb):
+    with cluster(scenes_dir, grace_s=5) as (replicas, lb):
         r = drills.drain(lb, replicas[1], SCENE, POINTS[:4], START, GOAL, rest_clients=3, streams=4,
                          before_s=3.0, after_s=3.0)
         survivors = [drills.requests_served(x, "rest", drills.ESDF_ENDPOINT) for x in (replicas[0], replicas[2])]
@@ -85,7 +73,7 @@ def test_a_replica_drained_under_load_loses_no_unary_call_and_streams_resume(sce
 def test_a_scene_swapped_under_load_gives_no_failed_or_mixed_answer(scenes_dir: Path, tmp_path: Path) -> None:
     scenes = tmp_path / "scenes"
     shutil.copytree(scenes_dir / SCENE, scenes / SCENE)
-    with _cluster(scenes, n=2, poll_s=0.2) as (replicas, lb):
+    with cluster(scenes, 2, poll_s=0.2, grace_s=5) as (replicas, lb):
         r = drills.swap(lb, replicas, scenes, SCENE, POINTS[:8], clients=4, swaps=2)
     assert r.swaps == 2 and r.failed == 0 and r.mixed == 0, r.errors[:5]
     assert len(r.by_version) == 2 and all(n > 5 for n in r.by_version.values()), r.by_version  # both were served

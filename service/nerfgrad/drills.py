@@ -76,10 +76,25 @@ class DrainReport:
     longest_unary_s: float = 0.0
     victim_exit: int | None = None
     victim_exit_s: float = 0.0
+    #: when SIGTERM was sent, seconds from the start of the load
+    drain_at_s: float = 0.0
+    #: answers per TIMELINE_BIN_S bin from the start of the load: [unary answers, stream answers]
+    timeline: list[list[int]] = field(default_factory=list)
     errors: list[str] = field(default_factory=list)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
+
+    def count(self, t: float, kind: int) -> None:
+        """One answer at ``t`` s from the start (kind 0: unary, 1: stream); call under the drill's lock."""
+        b = int(t / TIMELINE_BIN_S)
+        while len(self.timeline) <= b:
+            self.timeline.append([0, 0])
+        self.timeline[b][kind] += 1
+
+
+#: The width of a DrainReport.timeline bin, seconds.
+TIMELINE_BIN_S = 0.25
 
 
 def _point_robot(start: np.ndarray, goal: np.ndarray, dt: float, stop: threading.Event,
@@ -122,6 +137,7 @@ def drain(balancer: Balancer, victim: ServerProcess, scene: str, points: np.ndar
     report = DrainReport(rest_clients, streams)
     stop = threading.Event()
     lock = threading.Lock()
+    t_start = time.perf_counter()
 
     def rest_loop() -> None:
         with Client(balancer.http_url, retries=retries, backoff=0.02, timeout=30) as client:
@@ -135,6 +151,8 @@ def drain(balancer: Balancer, victim: ServerProcess, scene: str, points: np.ndar
                 dt = time.perf_counter() - t0
                 with lock:
                     report.unary_calls += 1
+                    if ok:
+                        report.count(time.perf_counter() - t_start, 0)
                     report.longest_unary_s = max(report.longest_unary_s, dt)
                     if not ok:
                         report.unary_failed += 1
@@ -154,6 +172,8 @@ def drain(balancer: Balancer, victim: ServerProcess, scene: str, points: np.ndar
             gap[0] = max(gap[0], now - last[0])
             last[0] = now
             steps[0] += 1
+            with lock:
+                report.count(now - t_start, 1)
             time.sleep(period_s)
 
         states, seen = _point_robot(s, np.asarray(goal, float), period_s, stop, answered)
@@ -180,6 +200,7 @@ def drain(balancer: Balancer, victim: ServerProcess, scene: str, points: np.ndar
         t.start()
     time.sleep(before_s)
     t0 = time.perf_counter()
+    report.drain_at_s = t0 - t_start
     report.victim_exit = victim.stop()
     report.victim_exit_s = time.perf_counter() - t0
     time.sleep(after_s)

@@ -10,7 +10,7 @@ never imports it (nothing under nerfgrad.server, nerfgrad.api or nerfgrad.cli do
   a main thread may own), so that a test can look at the service while it serves.
 - :class:`Balancer`: Debian's nginx in front of replicas, from deploy/nginx's template (REST
   over HTTP/1.1 keep-alive, gRPC over HTTP/2), on loopback ports; :func:`find_nginx` says
-  whether there is one.
+  whether there is one; :func:`cluster`: replicas and a Balancer in front of them.
 - :func:`scene_variant`: a copy of a scene whose answers differ (another version), for the
   tests and benchmarks of scenes that change while served.
 - :class:`ServerProcess` and :func:`serve_process`: a server command (`python -m nerfgrad serve`,
@@ -23,6 +23,7 @@ Every server binds 127.0.0.1 only.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import http.client
 import os
 import resource
@@ -37,7 +38,7 @@ import threading
 import time
 from concurrent.futures import Future
 from pathlib import Path
-from typing import Any, Coroutine, Sequence
+from typing import Any, Coroutine, Iterator, Sequence
 
 import uvicorn
 
@@ -221,6 +222,21 @@ http {{
     def __exit__(self, *exc: Any) -> None:
         self.process.__exit__(*exc)
         self._dir.cleanup()
+
+
+@contextlib.contextmanager
+def cluster(scenes: Path, replicas: int = 3, *, poll_s: float = 0.0, grace_s: float = 10.0,
+            memory_cap_bytes: int | None = 4 * 2**30) -> Iterator[tuple[list["ServerProcess"], Balancer]]:
+    """``replicas`` `nerfgrad serve` processes of ``scenes`` (one torch thread each, no
+    busy-polling: they share the machine's cores with each other and their clients; scenes polled
+    every ``poll_s`` s, 0: never), and a :class:`Balancer` in front of them."""
+    with contextlib.ExitStack() as stack:
+        procs = [serve_process(scenes, ["--threads", "1", "--spin-us", "0", "--scenes-poll-s", str(poll_s),
+                                        "--shutdown-grace-s", str(grace_s)],
+                               capture=True, memory_cap_bytes=memory_cap_bytes) for _ in range(replicas)]
+        for p in procs:
+            stack.enter_context(p)
+        yield procs, stack.enter_context(Balancer(procs))
 
 
 #: The weights' key of the head's last bias: the occupancy logit's offset.
