@@ -53,3 +53,49 @@ services:
     cap_drop: [ALL]
     security_opt:
       - no-new-privileges:true
+
+  # --- profile "scale": replicas behind nginx ----------------------------------------------------
+  #   docker compose -f deploy/docker-compose.yml --profile scale up balancer
+  # starts REPLICAS (default 3) nerfgrad replicas and nginx in front of them (deploy/nginx's
+  # template, rendered by the official image's envsubst at start): REST on 127.0.0.1:8080, gRPC
+  # on 127.0.0.1:50052. nginx re-resolves the replicas' name every 5 s (the "resolve" parameter,
+  # nginx 1.27.3 or newer), so `docker compose --profile scale up --scale nerfgrad-replica=5`
+  # reaches the new ones. `docker compose stop` drains each replica (SIGTERM) within the grace.
+  nerfgrad-replica:
+    profiles: ["scale"]
+    image: ${IMAGE:-nerfgrad:latest}
+    environment:
+      NERFGRAD_THREADS: "2"
+      NERFGRAD_SPIN_US: "0"           # replicas share hosts: no busy-polling
+      # NERFGRAD_SCENES_POLL_S: "5"   # scenes mounted below are swapped when they change (0: never)
+    cpus: 2
+    deploy:
+      replicas: ${REPLICAS:-3}
+    # volumes:
+    #   - ./my-scenes:/opt/nerfgrad/scenes:ro
+    read_only: true
+    tmpfs:
+      - /tmp
+    cap_drop: [ALL]
+    security_opt:
+      - no-new-privileges:true
+    stop_grace_period: 30s
+    restart: unless-stopped
+
+  balancer:
+    profiles: ["scale"]
+    image: ${NGINX_IMAGE:-nginx:1.27-alpine}
+    depends_on:
+      nerfgrad-replica:
+        condition: service_healthy
+    environment:
+      LB_REST_SERVERS: "resolver 127.0.0.11 valid=5s ipv6=off; server nerfgrad-replica:8000 resolve max_fails=1 fail_timeout=2s;"
+      LB_GRPC_SERVERS: "resolver 127.0.0.11 valid=5s ipv6=off; server nerfgrad-replica:50051 resolve max_fails=1 fail_timeout=2s;"
+      LB_REST_PORT: "8080"
+      LB_GRPC_PORT: "50052"
+    volumes:
+      - ./nginx/nerfgrad.conf.template:/etc/nginx/templates/nerfgrad.conf.template:ro
+    ports:
+      - "127.0.0.1:8080:8080"       # REST through the balancer
+      - "127.0.0.1:50052:50052"     # gRPC through the balancer
+    restart: unless-stopped

@@ -387,3 +387,25 @@ def test_the_image_ships_the_default_scene_and_keeps_the_context_small() -> None
     assert rules[0] == "*" and "!scenes/" in rules  # an allow-list: what is not named stays out
     allowed = [r for r in rules if r.startswith("!")]
     assert not [r for r in allowed if any(big in r for big in (".venv", "runs", ".git", "reports"))]
+
+
+# --- replicas behind nginx (compose profile "scale") --------------------------------------------
+
+NGINX_TEMPLATE = ROOT / "deploy" / "nginx" / "nerfgrad.conf.template"
+
+
+def test_the_compose_balancer_fills_every_placeholder_of_the_nginx_template() -> None:
+    """The balancer renders deploy/nginx's template with envsubst: every ${LB_*} it holds must be
+    set (an unset one stays as text and nginx refuses to start), and it reaches the replicas on
+    the ports the image serves."""
+    services = yaml.safe_load(COMPOSE.read_text())["services"]
+    lb, replica = services["balancer"], services["nerfgrad-replica"]
+    assert lb["profiles"] == replica["profiles"] == ["scale"]
+    placeholders = set(re.findall(r"\$\{(LB_[A-Z_]+)\}", NGINX_TEMPLATE.read_text()))
+    assert placeholders == set(lb["environment"]), placeholders ^ set(lb["environment"])
+    mount = next(v for v in lb["volumes"] if "nerfgrad.conf.template" in v)
+    assert (COMPOSE.parent / mount.split(":")[0]).resolve() == NGINX_TEMPLATE
+    env = _dockerfile_env()
+    assert f"nerfgrad-replica:{env['NERFGRAD_HTTP_PORT']} " in lb["environment"]["LB_REST_SERVERS"]
+    assert f"nerfgrad-replica:{env['NERFGRAD_GRPC_PORT']} " in lb["environment"]["LB_GRPC_SERVERS"]
+    assert lb["depends_on"]["nerfgrad-replica"]["condition"] == "service_healthy"  # /readyz, the image's HEALTHCHECK

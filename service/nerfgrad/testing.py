@@ -169,11 +169,11 @@ class Balancer:
             return "\n    ".join(f"server {HOST}:{p} max_fails=1 fail_timeout={fail_timeout_s:g}s;" for p in ports)
 
         site = string.Template(NGINX_TEMPLATE.read_text()).safe_substitute(  # nginx's own $variables stay
-            NERFGRAD_REST_SERVERS=servers([r.port for r in self.replicas]),
-            NERFGRAD_GRPC_SERVERS=servers([r.grpc_port for r in self.replicas]),  # type: ignore[misc]
-            NERFGRAD_LB_REST_PORT=f"{HOST}:{self.http_port}", NERFGRAD_LB_GRPC_PORT=f"{HOST}:{self.grpc_port}")
-        if "${NERFGRAD_" in site:
-            raise ValueError(f"{NGINX_TEMPLATE}: a placeholder the harness does not fill: {site[site.index('${NERFGRAD_'):][:40]}")
+            LB_REST_SERVERS=servers([r.port for r in self.replicas]),
+            LB_GRPC_SERVERS=servers([r.grpc_port for r in self.replicas]),  # type: ignore[misc]
+            LB_REST_PORT=f"{HOST}:{self.http_port}", LB_GRPC_PORT=f"{HOST}:{self.grpc_port}")
+        if "${LB_" in site:
+            raise ValueError(f"{NGINX_TEMPLATE}: a placeholder the harness does not fill: {site[site.index('${LB_'):][:40]}")
         (d / "nerfgrad.conf").write_text(site)
         (d / "nginx.conf").write_text(f"""daemon off;
 worker_processes 1;
