@@ -112,6 +112,8 @@ def markdown(r: dict[str, Any]) -> str:
              f"| streams that reconnected (resumed on another replica) | {d['streams_reconnected']} of {d['streams']} |",
              f"| reconnections | {d['reconnects']} |",
              f"| **longest gap between two answers a stream saw** | **{d['longest_stream_gap_s'] * 1000:.0f} ms** |",
+             f"| ... across a reconnection / between two answers on one stream | "
+             f"{d['longest_reconnect_gap_s'] * 1000:.0f} ms / {d['longest_steady_gap_s'] * 1000:.0f} ms |",
              f"| drained replica's exit status, time to exit | {d['victim_exit']}, {d['victim_exit_s']:.1f} s |", "",
              "![drain](scale-out.png)", "",
              "## A scene swapped under load", "",

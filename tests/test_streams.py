@@ -122,6 +122,55 @@ def test_a_state_sent_to_an_ended_stream_is_unavailable() -> None:
     assert not wrong, wrong
 
 
+@pytest.mark.e2e
+@pytest.mark.parametrize("twin", ["blocking", "asyncio"])
+def test_plan_stream_reconnect_resumes_on_another_server_from_the_current_state(scenes_dir: Path, twin: str) -> None:
+    """``plan_stream(..., reconnect=True)``: the server the stream is on drains; the stream ends
+    with UNAVAILABLE, and the client reopens it (the channel's next address: what a balancer or a
+    headless name gives) and resends the state that went unanswered, so every state is answered
+    once, in order; ``reconnects`` counts the reopening. Without ``reconnect`` the same drain
+    is the caller's TransportError."""
+    n, drain_at = 30, 8
+    with LiveServer(scenes_dir, http=False) as a, LiveServer(scenes_dir, http=False) as b:
+        target = f"ipv4:{a.grpc_target},{b.grpc_target}"  # pick_first: a, then b once a is gone
+        sent: list[list[float]] = []
+
+        def states():
+            for i in range(n):
+                if i == drain_at:
+                    threading.Thread(target=a.run, args=(a.grpc.stop(1.0),), daemon=True).start()
+                    time.sleep(0.3)  # the drain is under way when the next state is sent
+                x = [1.2 - 0.05 * i, 1.2, 1.2]
+                sent.append(x)
+                yield x, [0.0, 0.0, 0.0]
+
+        if twin == "blocking":
+            with GrpcClient(target, retries=5) as c:
+                steps = list(c.plan_stream(SCENE, states(), GOAL, guide="none", reconnect=True))
+        else:
+            async def run() -> list:
+                async with AsyncGrpcClient(target, retries=5) as c:
+                    return [s async for s in c.plan_stream(SCENE, states(), GOAL, guide="none", reconnect=True)]
+
+            steps = asyncio.run(run())
+        assert len(steps) == len(sent) == n  # every state answered once
+        assert steps[-1].reconnects == 1 and steps[drain_at - 1].reconnects == 0
+        assert [s.seq for s in steps[:drain_at]] == list(range(drain_at))
+        assert steps[-1].seq == n - 1 - drain_at  # the new stream numbers from 0 at the resent state
+        assert all(np.isfinite(s.acceleration).all() for s in steps)
+        with GrpcClient(b.grpc_target) as c, pytest.raises(TransportError):
+            list(c.plan_stream(SCENE, _drained_after(b, 3), GOAL, guide="none"))
+
+
+def _drained_after(srv: LiveServer, k: int):
+    """States of a robot at rest whose server drains after ``k`` of them."""
+    for i in range(k + 5):
+        if i == k:
+            threading.Thread(target=srv.run, args=(srv.grpc.stop(1.0),), daemon=True).start()
+            time.sleep(0.3)
+        yield [0.5, 0.5, 0.5], [0.0, 0.0, 0.0]
+
+
 # --- dropped, cancelled and abandoned streams --------------------------------------------------
 
 def _alive() -> dict[str, int]:

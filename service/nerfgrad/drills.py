@@ -73,6 +73,9 @@ class DrainReport:
     streams_reconnected: int = 0
     reconnects: int = 0
     longest_stream_gap_s: float = 0.0
+    #: the longest gap that spanned a reconnection (the drain's cost to a robot), and the longest other one
+    longest_reconnect_gap_s: float = 0.0
+    longest_steady_gap_s: float = 0.0
     longest_unary_s: float = 0.0
     victim_exit: int | None = None
     victim_exit_s: float = 0.0
@@ -164,12 +167,15 @@ def drain(balancer: Balancer, victim: ServerProcess, scene: str, points: np.ndar
         rng = np.random.default_rng(i)
         s = np.asarray(start, float) + rng.uniform(-0.02, 0.02, 3)
         last = [time.perf_counter()]
-        gap = [0.0]
-        steps = [0]
+        gap = [0.0, 0.0]  # steady, across a reconnection
+        steps, seen_reconnects = [0], [0]
 
         def answered(step: Any) -> None:
             now = time.perf_counter()
-            gap[0] = max(gap[0], now - last[0])
+            across = step.reconnects != seen_reconnects[0]
+            seen_reconnects[0] = step.reconnects
+            if steps[0]:  # the first answer's wait is the stream's opening, not a gap
+                gap[across] = max(gap[across], now - last[0])
             last[0] = now
             steps[0] += 1
             with lock:
@@ -189,7 +195,9 @@ def drain(balancer: Balancer, victim: ServerProcess, scene: str, points: np.ndar
             report.stream_steps += steps[0]
             report.reconnects += reconnects
             report.streams_reconnected += reconnects > 0
-            report.longest_stream_gap_s = max(report.longest_stream_gap_s, gap[0])
+            report.longest_stream_gap_s = max(report.longest_stream_gap_s, *gap)
+            report.longest_steady_gap_s = max(report.longest_steady_gap_s, gap[0])
+            report.longest_reconnect_gap_s = max(report.longest_reconnect_gap_s, gap[1])
             if failed:
                 report.streams_failed += 1
                 report.errors.append(why)
