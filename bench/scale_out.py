@@ -50,7 +50,7 @@ def run(a: argparse.Namespace, scenes: Path, name: str) -> dict[str, Any]:
     print(f"drain: {a.replicas} replicas of {name}, {a.rest_clients} REST clients, {a.streams} Plan streams", flush=True)
     with cluster(scenes, a.replicas) as (replicas, lb):
         d = drills.drain(lb, replicas[0], name, points, start, goal, rest_clients=a.rest_clients, streams=a.streams,
-                         before_s=a.before, after_s=a.after)
+                         before_s=a.before, after_s=a.after, period_s=a.period, rest_period_s=a.rest_period)
         out["served_by_survivors"] = [drills.requests_served(r, "rest", drills.ESDF_ENDPOINT) for r in replicas[1:]]
     out["drain"] = d.to_dict()
     print(f"swap: {a.swaps} swaps under {a.swap_clients} clients", flush=True)
@@ -93,12 +93,16 @@ def picture(r: dict[str, Any], path: Path) -> Path:
 
 def markdown(r: dict[str, Any]) -> str:
     s, d, w = r["stamp"], r["drain"], r["swap"]
+    rate = d["stream_steps"] / max(d["streams"] * len(d["timeline"]) * drills.TIMELINE_BIN_S, 1e-9)
+    pacing = "back to back" if not d["rest_period_s"] else f"one call every {d['rest_period_s'] * 1000:.0f} ms"
     lines = [f"# Scale out: {r['replicas']} replicas of `{r['scene']}` behind nginx", "",
              f"Command: `{s['command']}` · commit {s['commit']}{' (dirty tree)' if s.get('dirty') else ''} · "
              f"machine: {machine_line()} · {s['date']}", "",
              "## One replica drained under load", "",
-             f"{d['rest_clients']} REST clients (esdf, 4 points, nerfgrad_client.Client, 5 retries) and "
-             f"{d['streams']} Plan streams (a point robot at 50 Hz, `plan_stream(..., reconnect=True)`), all through "
+             f"{d['rest_clients']} REST clients (esdf, 4 points, nerfgrad_client.Client, 5 retries, "
+             f"{pacing}) and "
+             f"{d['streams']} Plan streams (a point robot, one state every {d['period_s'] * 1000:.0f} ms plus the answer's "
+             "time, `plan_stream(..., reconnect=True)`), all through "
              f"nginx; SIGTERM to one replica {d['drain_at_s']:.1f} s in. REST calls the other replicas answered "
              f"(their /metrics): {', '.join(f'{x:.0f}' for x in r['served_by_survivors'])}.", "",
              "| figure | value |", "|---|---|",
@@ -107,7 +111,8 @@ def markdown(r: dict[str, Any]) -> str:
              f"| unary attempts repeated by the client | {d['unary_retried_by_client']} |",
              f"| requests nginx sent on to another replica | {d['retried_by_nginx']} |",
              f"| longest unary call (retries included) | {d['longest_unary_s'] * 1000:.0f} ms |",
-             f"| Plan stream steps | {d['stream_steps']} |",
+             f"| Plan stream steps | {d['stream_steps']} ({rate:.1f} per stream per s; asked: at most "
+             f"{1 / d['period_s']:.0f}) |",
              f"| **streams failed** | **{d['streams_failed']}** |",
              f"| streams that reconnected (resumed on another replica) | {d['streams_reconnected']} of {d['streams']} |",
              f"| reconnections | {d['reconnects']} |",
@@ -143,6 +148,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--streams", type=int, default=16)
     ap.add_argument("--before", type=float, default=10.0, help="seconds of load before the SIGTERM [10]")
     ap.add_argument("--after", type=float, default=10.0, help="seconds of load after it [10]")
+    ap.add_argument("--period", type=float, default=0.02, help="a stream's control period, s [0.02: 50 Hz]")
+    ap.add_argument("--rest-period", type=float, default=0.0,
+                    help="a REST client's wait between calls, s [0: none, as much load as it makes]")
     ap.add_argument("--swaps", type=int, default=4)
     ap.add_argument("--swap-clients", type=int, default=8)
     ap.add_argument("--json", type=Path, default=None, help="[default reports/scale-out.json]")

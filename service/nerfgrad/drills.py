@@ -64,6 +64,8 @@ class DrainReport:
 
     rest_clients: int
     streams: int
+    period_s: float = 0.02
+    rest_period_s: float = 0.0
     unary_calls: int = 0
     unary_failed: int = 0
     unary_retried_by_client: int = 0
@@ -131,13 +133,14 @@ def _point_robot(start: np.ndarray, goal: np.ndarray, dt: float, stop: threading
 
 def drain(balancer: Balancer, victim: ServerProcess, scene: str, points: np.ndarray, start: Sequence[float],
           goal: Sequence[float], *, rest_clients: int = 8, streams: int = 16, before_s: float = 5.0,
-          after_s: float = 5.0, period_s: float = 0.02, retries: int = 5) -> DrainReport:
+          after_s: float = 5.0, period_s: float = 0.02, rest_period_s: float = 0.0, retries: int = 5) -> DrainReport:
     """Load through ``balancer`` (``rest_clients`` threads calling esdf on ``points``, ``streams``
-    Plan streams of a point robot from ``start`` to ``goal`` at one step per ``period_s``), SIGTERM
+    Plan streams of a point robot from ``start`` to ``goal`` at one step per ``period_s``; a REST
+    client waits ``rest_period_s`` between its calls, 0: none, as much load as it can make), SIGTERM
     ``victim`` after ``before_s``, go on for ``after_s`` more, and report (:class:`DrainReport`)."""
     from nerfgrad_client import Client, GrpcClient
 
-    report = DrainReport(rest_clients, streams)
+    report = DrainReport(rest_clients, streams, period_s, rest_period_s)
     stop = threading.Event()
     lock = threading.Lock()
     t_start = time.perf_counter()
@@ -160,6 +163,8 @@ def drain(balancer: Balancer, victim: ServerProcess, scene: str, points: np.ndar
                     if not ok:
                         report.unary_failed += 1
                         report.errors.append(why)
+                if rest_period_s:
+                    time.sleep(rest_period_s)
             with lock:
                 report.unary_retried_by_client += client.retry.retried
 
