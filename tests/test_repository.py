@@ -17,6 +17,7 @@ from typing import Any, Awaitable, Callable
 
 import grpc
 import httpx
+from grpc_health.v1 import health_pb2, health_pb2_grpc
 import numpy as np
 import pytest
 from conftest import SCENE
@@ -32,6 +33,7 @@ from nerfgrad_client._proto import geometry_pb2 as pb
 from nerfgrad_client._proto import geometry_pb2_grpc as pb_grpc
 from nerfgrad_client._wire import decode_f32, encode_f32
 
+SERVING = health_pb2.HealthCheckResponse.SERVING
 POINTS = np.array([[0.5, 0.5, 0.5], [0.0, 0.0, 0.0], [-0.9, 0.3, 0.2]], np.float32)
 
 
@@ -181,7 +183,8 @@ def test_a_change_is_read_only_once_its_files_have_settled(scene_copy: Path) -> 
 def test_a_live_server_swaps_a_scene_its_answers_naming_the_version(scene_copy: Path) -> None:
     """End to end: the server polls the directory itself; REST's X-Scene-Version, gRPC's
     scene_version field and its scene-version trailer name the version each answer came from;
-    /readyz stays 200 throughout; GET /scenes/{scene} shows a failed load."""
+    /readyz stays 200 throughout; GET /scenes/{scene} shows a failed load; once the last scene
+    goes, /readyz and gRPC health say not ready."""
     with LiveServer(scene_copy, scenes_poll_s=0.1) as srv, httpx.Client(base_url=srv.http_url) as http, \
             grpc.insecure_channel(srv.grpc_target) as ch:
         stub = pb_grpc.GeometryStub(ch)
@@ -210,3 +213,9 @@ def test_a_live_server_swaps_a_scene_its_answers_naming_the_version(scene_copy: 
         _eventually(lambda: serving()["last_error"] is not None, "the failed load reported")
         assert serving()["version"] == v1 and "not valid JSON" in serving()["last_error"]["message"]
         assert both()[0] == v1 and http.get("/readyz").status_code == 200
+        health = health_pb2_grpc.HealthStub(ch)
+        assert health.Check(health_pb2.HealthCheckRequest(service=""), timeout=5).status == SERVING
+        shutil.rmtree(scene_copy / SCENE)  # the last scene goes: not ready, over both protocols
+        _eventually(lambda: http.get("/readyz").status_code == 503, "503 from /readyz")
+        _eventually(lambda: health.Check(health_pb2.HealthCheckRequest(service=""), timeout=5).status != SERVING,
+                    "gRPC health NOT_SERVING")

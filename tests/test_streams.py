@@ -66,6 +66,41 @@ def test_guide_grids_are_built_before_the_service_is_ready(scene: Scene, monkeyp
     assert re.search(rf"built the guide grid of scene {SCENE} version {scene.version} \(48\^3 nodes\) in \d+\.\d\d s", caplog.text), caplog.text
 
 
+def test_a_goal_sent_again_with_every_state_is_planned_once(scene: Scene, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A client that sends the goal in force with every state (the 3-tuple states of plan_stream)
+    costs one guide path, not one per tick: a path takes tens of ms in the guide lane, and 16 such
+    streams once ran at 1.5 steps/s each behind a balancer. A new goal is planned at once."""
+    from nerfgrad.motion.service import MotionService
+
+    service = GeometryService([scene], BatchConfig(threads=1))
+    plans: list[list[float]] = []
+    real = MotionService.plan_path
+
+    async def counted(self, scene_name, start, goal):  # noqa: ANN001
+        plans.append(list(goal))
+        return await real(self, scene_name, start, goal)
+
+    monkeypatch.setattr(MotionService, "plan_path", counted)
+
+    async def run() -> None:
+        await service.start()
+        try:
+            stream = service.motion.stream()
+            x = list(START)
+            for i in range(6):
+                a = await stream.step(Tick(position=x, goal=list(GOAL), scene=SCENE if i == 0 else None))
+                x = [x[0] - 0.01, x[1], x[2]]
+            assert plans == [GOAL] and a.seq == 5
+            other = [-1.2, 1.2, -1.2]
+            await stream.step(Tick(position=x, goal=other))
+            await stream.step(Tick(position=x, goal=list(GOAL)))  # back to the first: planned again
+            assert plans == [GOAL, other, GOAL]
+        finally:
+            await service.stop()
+
+    asyncio.run(run())
+
+
 # --- the client library: a stream the server has ended ------------------------------------------
 
 class _EndsAtOnce(pb_grpc.GeometryServicer):

@@ -360,6 +360,7 @@ class GrpcServer:
         self.servicer = GeometryServicer(service)
         self.health = health.aio.HealthServicer()
         self._stopping = False
+        self._tasks: set[asyncio.Task] = set()
         self.port: int | None = None
         opts = [("grpc.max_send_message_length", config.max_message_bytes),
                 ("grpc.max_receive_message_length", config.max_message_bytes),
@@ -385,12 +386,16 @@ class GrpcServer:
         await self.server.start()
         self.port = port
         await self.set_serving(self.service.ready)
-        loop = asyncio.get_running_loop()
-        # scenes that come and go (the scenes repository) change readiness: health follows it
-        self.service.listeners.append(lambda: None if self._stopping else loop.create_task(
-            self.set_serving(self.service.ready)))
+        self.service.listeners.append(self._follow_readiness)
         log.info("gRPC listening on %s:%d", self.config.host, port)
         return port
+
+    def _follow_readiness(self) -> None:
+        """Scenes that come and go (nerfgrad.repository) change readiness: health follows it."""
+        if not self._stopping:
+            task = asyncio.get_running_loop().create_task(self.set_serving(self.service.ready))
+            self._tasks.add(task)  # held until done: the loop keeps only a weak reference
+            task.add_done_callback(self._tasks.discard)
 
     async def set_serving(self, serving: bool) -> None:
         status = health_pb2.HealthCheckResponse.SERVING if serving else health_pb2.HealthCheckResponse.NOT_SERVING

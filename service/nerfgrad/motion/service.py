@@ -426,7 +426,9 @@ class StreamGuide:
     the goal was set (or changed) to the goal, followed by pure pursuit
     (:class:`nerfgrad.motion.guide.PathFollower`): what /plan does, one client tick at a time.
     With "none", the goal itself. Planning a path takes tens of milliseconds, so it runs in the
-    service's guide lane, once per goal; a tick costs a few small tensor operations.
+    service's guide lane, once per goal (a message that repeats the goal in force plans nothing:
+    clients that send the goal with every state cost one path, not one per tick); a tick costs a
+    few small tensor operations.
     """
 
     def __init__(self, motion: "MotionService", scene: str, guide: str | None) -> None:
@@ -438,6 +440,8 @@ class StreamGuide:
         limits, scene = self.motion.geometry.limits, self.motion.geometry.scene(self.scene)
         for name, v in (("position", position), ("goal", goal)):  # finite and near the scene before any planning
             check_in_motion_box(scene, check_points([v], limits, name), name)
+        if self._goal is not None and list(goal) == self._goal:
+            return  # the goal in force, sent again (a client that sends it every tick): nothing to replan
         self._goal = list(goal)
         if self.kind == "grid":
             self._follow = await self.motion.plan_path(self.scene, position, goal)
