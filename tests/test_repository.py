@@ -8,10 +8,13 @@ stays served, a removed one unloaded; then the same through a live server's REST
 from __future__ import annotations
 
 import asyncio
+import gc
 import json
 import os
 import shutil
+import threading
 import time
+import weakref
 from pathlib import Path
 from typing import Any, Awaitable, Callable
 
@@ -110,6 +113,30 @@ def test_a_changed_scene_is_swapped_and_a_pinned_request_finishes_on_its_version
         scene_variant(scene_copy, SCENE, scene_copy, logit_shift=0.0)
         assert (await repo.sync()).changes == {SCENE: "unchanged"}
         assert service.current(SCENE) is new
+
+    _run(scene_copy, body)
+
+
+def test_swaps_leave_nothing_behind(scene_copy: Path) -> None:
+    """Every swap makes a new engine, batcher thread and guide grid; the retired ones must go, or
+    a scene that changes every few minutes grows the server without bound."""
+    async def body(service: GeometryService, repo: SceneRepository) -> None:
+        retired: list[weakref.ref] = []
+        threads: set[str] = set()
+        for k in range(6):
+            if k == 2:  # after two swaps: asyncio's own worker threads (the loads run there) have started
+                threads = {t.name for t in threading.enumerate()}
+            retired.append(weakref.ref(service.current(SCENE)))
+            scene_variant(scene_copy, SCENE, scene_copy, logit_shift=2.0 if k % 2 == 0 else -2.0)
+            assert (await repo.sync()).changes == {SCENE: "swapped"}
+            await service.esdf(SCENE, POINTS)
+            await asyncio.gather(*service._retiring)
+        gc.collect()
+        assert [r() for r in retired] == [None] * 6  # no version held by anything
+        assert {t.name for t in threading.enumerate()} <= threads
+        engines = [t for t in threading.enumerate() if t.name.startswith(f"engine-{SCENE}")]
+        assert len(engines) == 1, engines  # the retired batchers' threads are gone: one, the version served
+        assert len(service.motion._grids) == 1  # one guide grid: the version served
 
     _run(scene_copy, body)
 
