@@ -49,7 +49,7 @@ class LoadedScene:
     event loop. A request pins the LoadedScene it starts on (:meth:`GeometryService.pin`) and
     finishes on it, validation, geometry and the version its answer carries alike, so no answer
     mixes two versions; the old version's batcher stops once its last request is done.
-    Queries here validate exactly as the service's methods do (they are the same code)."""
+    The queries live here, rules and all; the service's own query methods pin and call them."""
 
     scene: Scene
     batcher: Batcher
