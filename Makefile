@@ -10,14 +10,15 @@ venv: $(STAMP)
 
 # torch==2.13.0 first: it is the CPU wheel on this machine's disk. A bare `torch` would pull a
 # multi-GB CUDA build. pyproject's range admits 2.13.0, so the second install adds nothing to it.
-# clients/python (the nerfgrad-client distribution, with its ompl extra for nerfgrad_client.ompl)
+# clients/python (the nerfgrad-client distribution, with its ompl extra for nerfgrad_client.ompl and
+# its viewer extra for nerfgrad-view)
 # before the server: the server imports its generated gRPC stubs, and installing it first means pip
 # never looks `nerfgrad-client` up on PyPI.
 $(STAMP): pyproject.toml clients/python/pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
 	$(BIN)/pip install --quiet torch==2.13.0
-	$(BIN)/pip install --quiet -e 'clients/python[ompl]'
+	$(BIN)/pip install --quiet -e 'clients/python[ompl,viewer]'
 	$(BIN)/pip install --quiet -e '.[test]'
 	touch $(STAMP)
 
