@@ -519,7 +519,7 @@ class Viewer:
                     nxt = time.perf_counter()
 
         try:
-            for step in grpc.plan_stream(info.name, states(), goal=r.goal):
+            for step in grpc.plan_stream(info.name, states(), goal=r.goal, reconnect=True):  # a replica that drains
                 r.x, r.v = geo.euler_step(r.x, r.v, step.acceleration, dt)
                 r.steps += 1
                 r.meter.tick(time.monotonic())
