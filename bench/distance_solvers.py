@@ -14,8 +14,9 @@ Solvers, each from the calibrated logit's estimate r0 = scale * (-lambda(x, r_ca
 value it computes, and stepping by bisection wherever its step leaves the bracket (rtsafe's
 safeguard):
 
-- **newton**: r <- r - lambda / (dlambda/dr), the derivative by forward-mode AD (torch.func.jvp:
-  one head pass with its tangent, about two passes' work);
+- **newton**: r <- r - lambda / (dlambda/dr), the derivative carried through the head by hand in
+  forward mode (:func:`logit_and_slope`: one head pass on values and tangents stacked, about two
+  passes' work);
 - **secant**: r <- the secant of the last two points (the first step uses the calibration's slope
   1 / scale); one head pass per step.
 
@@ -41,6 +42,9 @@ from bench.harness import ROOT, bench_scene, machine_line, stamp, write_json
 from nerfgrad.model.head import GeometryNet, bisection_radius
 from nerfgrad.scene import Scene, load_scene
 
+#: Radii of the grid on which lambda's sign changes are counted, and how many points it is run for.
+CROSSING_GRID, CROSSING_POINTS = 512, 4096
+
 Solver = Callable[[GeometryNet, torch.Tensor, float, float, int], tuple[torch.Tensor, float]]
 
 
@@ -51,10 +55,37 @@ def _start(net: GeometryNet, ft: torch.Tensor, scene: Scene, r_lo: float, r_hi: 
     return (cal.scale * -lam + cal.offset).clamp(r_lo, r_hi)
 
 
-def _bracketed(r_new: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
-    """``r_new`` where it lies strictly inside (lo, hi) and is finite, else the midpoint."""
-    ok = torch.isfinite(r_new) & (r_new > lo) & (r_new < hi)
+def _bracketed(r_new: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor, r_lo: float, r_hi: float) -> torch.Tensor:
+    """``r_new``, clamped to the trained range, where it lies in [lo, hi] and is finite, else the
+    midpoint. Clamping lets a step that aims beyond the range land on its end, so that a point
+    inside an obstacle (or beyond the range) is settled by one evaluation there, not halved
+    towards it step after step."""
+    r_new = r_new.clamp(r_lo, r_hi)
+    ok = torch.isfinite(r_new) & (r_new >= lo) & (r_new <= hi)
     return torch.where(ok, r_new, 0.5 * (lo + hi))
+
+
+def logit_and_slope(net: GeometryNet, ft: torch.Tensor, r: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(lambda(x, r), dlambda/dr) on the feature term, the tangent carried through the head by hand
+    (forward mode: each layer's product runs on the values and their tangents stacked, one matmul
+    of twice the rows), which is what an engine would do; torch.func.jvp costs several times more."""
+    head = net.head
+    n = ft.shape[0]
+    pre = head.l_ir((r * net.radius_scale)[:, None])
+    on = pre > 0
+    z = torch.relu(pre)
+    dz = on * (head.l_ir.weight[:, 0] * net.radius_scale)
+    first = head.l_add[0]
+    wb = first.weight[:, first.a_features:]
+    hd = torch.cat((ft + z @ wb.T, dz @ wb.T))  # values, then tangents: (2n, width)
+    for layer in list(head.l_add)[1:]:
+        if isinstance(layer, torch.nn.ReLU):
+            mask = hd[:n] > 0
+            hd = hd * torch.cat((mask, mask))
+        else:
+            hd = hd @ layer.weight.T
+            hd[:n] += layer.bias
+    return hd[:n, 0], hd[n:, 0]
 
 
 def newton(scene: Scene) -> Solver:
@@ -64,11 +95,11 @@ def newton(scene: Scene) -> Solver:
         r = _start(net, ft, scene, r_lo, r_hi)
         passes = 1.0
         for _ in range(k):
-            lam, dlam = torch.func.jvp(lambda rr: net.logit_from_feature_term(ft, rr), (r,), (torch.ones_like(r),))
+            lam, dlam = logit_and_slope(net, ft, r)
             passes += 2.0
             pos = lam >= 0
             hi, lo = torch.where(pos, r, hi), torch.where(pos, lo, r)
-            r = _bracketed(r - lam / dlam, lo, hi)
+            r = _bracketed(r - lam / dlam, lo, hi, r_lo, r_hi)
         return r.clamp(r_lo, r_hi), passes
 
     return solve
@@ -95,7 +126,7 @@ def secant(scene: Scene) -> Solver:
                 step = torch.where(den != 0, r - lam * (r - r_prev) / torch.where(den != 0, den, torch.ones_like(den)),
                                    0.5 * (lo + hi))
             r_prev, lam_prev = r, lam
-            r = _bracketed(step, lo, hi)
+            r = _bracketed(step, lo, hi, r_lo, r_hi)
         return r.clamp(r_lo, r_hi), passes
 
     return solve
@@ -125,7 +156,18 @@ def run(scene: Scene, n: int, budgets: list[int], repeats: int, seed: int) -> di
         ref = bisection_radius(net, ft, r_lo, r_hi, steps)
         t_bis = _best_time(lambda: bisection_radius(net, ft, r_lo, r_hi, steps), repeats)
         inside = ((ref > r_lo + resolution) & (ref < r_hi - resolution))
+        # where lambda(x, .) crosses 0 more than once in the trained range, every bracketing solver
+        # may converge to another crossing than the bisection's: count the sign changes on a fine grid
+        radii = torch.linspace(r_lo, r_hi, CROSSING_GRID)
+        m = min(n, CROSSING_POINTS)
+        lam = net.logit_from_feature_term(ft[:m].repeat_interleave(CROSSING_GRID, 0), radii.repeat(m)).view(m, -1)
+        crossings = ((lam[:, 1:] >= 0) != (lam[:, :-1] >= 0)).sum(1)
+        single = torch.zeros(n, dtype=torch.bool)
+        single[:m] = crossings <= 1
+        sub = torch.zeros(n, dtype=torch.bool)
+        sub[:m] = True
         rows = [{"solver": "bisection", "budget": steps, "passes": float(steps), "within_resolution": 1.0,
+                 "within_resolution_single": 1.0,
                  "within_resolution_inside": 1.0, "max_diff": 0.0, "search_s": t_bis,
                  "search_ratio": 1.0, "distance_ratio": 1.0}]
         for name, make in (("secant", secant), ("newton", newton)):
@@ -136,13 +178,16 @@ def run(scene: Scene, n: int, budgets: list[int], repeats: int, seed: int) -> di
                 t = _best_time(lambda: solve(net, ft, r_lo, r_hi, k), repeats)
                 rows.append({"solver": name, "budget": k, "passes": passes,
                              "within_resolution": float((diff <= resolution).float().mean()),
+                             "within_resolution_single": float((diff[single] <= resolution).float().mean()),
                              "within_resolution_inside": float((diff[inside] <= resolution).float().mean()),
                              "max_diff": float(diff.max()), "search_s": t, "search_ratio": t_bis / t,
                              "distance_ratio": (t_trunk + t_bis) / (t_trunk + t)})
                 print(f"{name} K={k}: {passes:g} passes, {rows[-1]['within_resolution']:.4f} within resolution, "
                       f"search {t_bis / t:.2f}x, distance {rows[-1]['distance_ratio']:.2f}x", flush=True)
     return {"scene": scene.name, "points": n, "steps": steps, "resolution": resolution, "trunk_s": t_trunk,
-            "inside_share": float(inside.float().mean()), "rows": rows}
+            "inside_share": float(inside.float().mean()), "crossing_points": m, "crossing_grid": CROSSING_GRID,
+            "several_crossings_share": float((crossings > 1).float().mean()),
+            "several_crossings_inside_share": float((crossings[inside[:m]] > 1).float().mean()), "rows": rows}
 
 
 def markdown(r: dict[str, Any]) -> str:
@@ -154,11 +199,17 @@ def markdown(r: dict[str, Any]) -> str:
              f"bisection's own, (r_max - r_min) / 2^{r['steps']} = {r['resolution']:.2e} world units. 'Inside': the "
              f"{r['inside_share']:.0%} of points whose distance is not clamped to the trained range. Times are the best "
              f"of the repeats; the trunk pass (features and the feature term) took {r['trunk_s'] * 1000:.0f} ms.", "",
-             "| solver | steps | head passes (equivalent) | within resolution of bisection: all / inside | largest difference | "
-             "radius search: x faster than bisection | whole distance: x faster |", "|---|---|---|---|---|---|---|"]
+             f"**The head is not monotone in r everywhere**: on {r['crossing_grid']} radii over the trained range, "
+             f"lambda(x, .) changes sign more than once at {r['several_crossings_share']:.1%} of {r['crossing_points']} "
+             f"points ({r['several_crossings_inside_share']:.1%} of those not clamped). There a bracketing solver may "
+             "converge to another crossing than the bisection's; 'single' is the share within resolution among "
+             "points with at most one crossing.", "",
+             "| solver | steps | head passes (equivalent) | within resolution of bisection: all / inside / single | "
+             "largest difference | radius search: x faster than bisection | whole distance: x faster |",
+             "|---|---|---|---|---|---|---|"]
     for row in r["rows"]:
         lines.append(f"| {row['solver']} | {row['budget']} | {row['passes']:g} | {row['within_resolution']:.4f} / "
-                     f"{row['within_resolution_inside']:.4f} | {row['max_diff']:.2e} | {row['search_ratio']:.2f} | "
+                     f"{row['within_resolution_inside']:.4f} / {row['within_resolution_single']:.4f} | {row['max_diff']:.2e} | {row['search_ratio']:.2f} | "
                      f"{row['distance_ratio']:.2f} |")
     return "\n".join(lines) + "\n"
 
