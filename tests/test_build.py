@@ -15,7 +15,9 @@ import pytest
 from test_nerf import _snapshot, make_ball_dataset
 
 from nerfgrad.batching import BatchConfig
+from nerfgrad.build.bake import BAKE_FILE, BakedDensity
 from nerfgrad.build.build import LEDGER, PROBE_STEPS, main_build
+from nerfgrad.build.pipeline import OBSERVED_FILE, THRESHOLD_FILE, load_observed
 from nerfgrad.testing import LiveServer
 from tools.synth.environments import Environment
 from tools.synth.primitives import Box, Sphere
@@ -74,6 +76,13 @@ def test_build_interrupted_resumed_then_served_and_queried(tmp_path: Path, capsy
     assert sorted(p.name for p in scenes.iterdir()) == ["blocks"]  # no staging dir left behind
     assert (old / "scene.json").is_file() and not (old / "old-scene.txt").exists()
     assert time.time() - t0 < 90
+
+    # --unseen occupied (the default): the cells no training camera saw were counted as occupied
+    baked = BakedDensity.load(tmp_path / "work" / "bake" / BAKE_FILE)
+    th = json.loads((tmp_path / "work" / "bake" / THRESHOLD_FILE).read_text())
+    seen = load_observed(tmp_path / "work" / "bake" / OBSERVED_FILE, baked.res)
+    occ = baked.occupancy(float(th["chosen"]))
+    assert not (seen & occ).any() and 0 < seen.sum() < (~occ).sum()  # some free cells seen, not all
 
     with LiveServer(scenes, batch=BatchConfig(threads=1, max_wait_us=0)) as srv:
         r = httpx.post(f"{srv.http_url}/scenes/blocks/gradient", json={"points": [[0.0, 0.0, 0.9], [1.0, -0.5, 0.2]]},

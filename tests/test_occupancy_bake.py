@@ -7,7 +7,8 @@ import math
 import numpy as np
 import torch
 
-from nerfgrad.build.bake import BakeConfig, BakedDensity, bake_density, choose_threshold, project, silhouette_iou
+from nerfgrad.build.bake import (BakeConfig, BakedDensity, bake_density, choose_threshold, observed_cells, project,
+                                  silhouette_iou)
 from nerfgrad.build.groundtruth import voxel_centres
 from nerfgrad.build.nerf.data import camera_rays
 from nerfgrad.build.nerf.render import OccupancyGrid
@@ -101,3 +102,35 @@ def test_threshold_choice_recovers_the_sphere_seen_by_the_masks() -> None:
     # the sweep has a peak: much lower and much higher thresholds match the masks worse
     ious = dict(zip(choice.thresholds, choice.iou))
     assert ious[min(ious)] < choice.chosen_iou - 0.2 and ious[max(ious)] < choice.chosen_iou - 0.2
+
+
+def test_observed_cells_are_the_free_cells_a_camera_sees_past_the_occupancy() -> None:
+    """A hollow box in front of a camera: the cells between them are seen, the box's inside and
+    its shadow are not, nor anything outside the frame; a second camera behind sees the shadow."""
+
+    res, lo, hi = 32, -1.5, 1.5
+    cell = (hi - lo) / res
+    c = lo + (np.arange(res) + 0.5) * cell
+    x, y, z = np.meshgrid(c, c, c, indexing="ij")
+    box = (np.abs(x) < 0.5) & (np.abs(y) < 0.5) & (np.abs(z) < 0.5)
+    inner = (np.abs(x) < 0.4) & (np.abs(y) < 0.4) & (np.abs(z) < 0.4)
+    occ = box & ~inner
+    front = np.eye(4)
+    front[:3, 3] = [0.0, 0.0, 4.0]  # OpenGL: looks down -z, at the box
+    f = 64 / math.tan(0.3)  # a 128-pixel frame of horizontal field of view 0.6 rad
+    k = torch.tensor([[f, f, 64.0, 64.0]], dtype=torch.float64)
+    seen = observed_cells(occ, lo, hi, front[None], k, 128, 128)
+
+    def at(s: np.ndarray, p: tuple[float, float, float]) -> bool:
+        return bool(s[tuple(int((v - lo) / cell) for v in p)])
+
+    assert not (seen & occ).any()  # only free cells are ever seen
+    assert not seen[inner].any()  # a hollow inside no ray reaches
+    assert at(seen, (0.0, 0.0, 1.0)) and at(seen, (0.3, -0.2, 1.4))  # between the camera and the box
+    assert not at(seen, (0.0, 0.0, -1.0)) and not at(seen, (0.2, 0.2, -1.4))  # in the box's shadow
+    assert not at(seen, (1.45, 0.0, 1.0))  # outside the frame (half-angle 0.3 rad at depth 3: 0.93)
+    back = np.diag([-1.0, 1.0, -1.0, 1.0])  # turned around: looks down +z
+    back[:3, 3] = [0.0, 0.0, -4.0]
+    both = observed_cells(occ, lo, hi, np.stack([front, back]), k, 128, 128)
+    assert at(both, (0.0, 0.0, -1.0)) and not both[inner].any()
+    assert (both >= seen).all()

@@ -29,7 +29,7 @@ from tqdm import tqdm
 
 from nerfgrad.build.groundtruth import PointCloudTruth
 from nerfgrad.build.nerf.render import OccupancyGrid
-from nerfgrad.build.nerf.views import Camera, intrinsics_of
+from nerfgrad.build.nerf.views import Camera, intrinsics_of, pinhole_rays
 from nerfgrad.build.nerf.views import project as project_view
 from nerfgrad.model.nerf import NeRF
 
@@ -255,3 +255,63 @@ def held_out_iou(baked: BakedDensity, threshold: float, alpha: torch.Tensor, c2w
 def alpha_per_sample(sigma: float, delta: float) -> float:
     """Opacity 1 - exp(-sigma * delta) of one render sample of length delta: what a threshold means."""
     return 1.0 - math.exp(-sigma * delta)
+
+
+# --- what the cameras saw ---------------------------------------------------------------------
+
+def observed_cells(occ: np.ndarray, lo: float, hi: float, c2w: torch.Tensor | np.ndarray, k: torch.Tensor,
+                   h: int, w: int, progress: bool = False) -> np.ndarray:
+    """(res, res, res) bool: the free cells of ``occ`` that at least one camera sees, by the
+    occupancy's own occlusion. Cameras as the data reader gives them: OpenGL camera-to-world poses
+    ``c2w`` (V, 4, 4) and per-view pinholes ``k`` (V, 4: fx, fy, cx, cy in pixels of an h x w
+    frame; :func:`nerfgrad.build.nerf.views.intrinsics_of`).
+
+    Why: a NeRF knows only what its cameras saw. A region no training ray reached (behind a wall,
+    under a table, inside a hollow shell, outside every frustum) holds no density because nothing
+    was ever there to see, and a distance built on it claims clearance nobody measured. Treating
+    unseen cells as occupied (``occ | ~observed``) makes the served distance conservative there.
+
+    How: per camera, a ray through every pixel centre is marched through ``occ`` one cell at a
+    time to its first occupied cell (a depth map); a free cell is seen when its centre projects
+    into the frame and is nearer the camera than that pixel's depth by more than one cell. Cells
+    already seen are not tested again. Conservative: a cell counts as seen only on this evidence
+    (the one-cell margin, and pixels coarser than cells, err towards "not seen")."""
+    res = occ.shape[0]
+    cell = (hi - lo) / res
+    occ_t = torch.from_numpy(np.ascontiguousarray(occ)).reshape(-1)
+    free = torch.from_numpy(np.flatnonzero(~occ.reshape(-1)))
+    centres = (lo + (torch.stack(torch.unravel_index(free, (res,) * 3), -1).to(torch.float32) + 0.5) * cell)
+    seen = torch.zeros(free.numel(), dtype=torch.bool)
+    c2w = torch.as_tensor(np.asarray(c2w), dtype=torch.float32)
+    k = torch.as_tensor(k, dtype=torch.float64).reshape(-1, 4).expand(c2w.shape[0], 4)
+    steps = int(math.ceil(math.sqrt(3) * (hi - lo) / cell)) + 2
+    for v in tqdm(range(c2w.shape[0]), desc="cameras", disable=not progress, mininterval=5, ncols=100):
+        todo = (~seen).nonzero().squeeze(-1)
+        if todo.numel() == 0:
+            break
+        fx, fy, cx, cy = (float(t) for t in k[v])
+        o, d = pinhole_rays(c2w[v], h, w, fx, fy, cx, cy)
+        origin, d = o.reshape(-1, 3)[0], d.reshape(-1, 3)
+        # box entry and exit (slab method), then march cell by cell to the first occupied cell
+        inv = 1.0 / torch.where(d.abs() < 1e-9, torch.full_like(d, 1e-9), d)
+        t0 = ((lo - origin) * inv).minimum((hi - origin) * inv).amax(-1).clamp(min=0.0)
+        t1 = ((lo - origin) * inv).maximum((hi - origin) * inv).amin(-1)
+        depth = torch.full((d.shape[0],), float("inf"))
+        alive = (t1 > t0).nonzero().squeeze(-1)
+        for s in range(steps):
+            if alive.numel() == 0:
+                break
+            t = t0[alive] + (s + 0.5) * cell
+            inside = t < t1[alive]
+            ijk = ((origin + d[alive] * t[:, None] - lo) / cell).floor().long().clamp(0, res - 1)
+            hit = occ_t[(ijk[:, 0] * res + ijk[:, 1]) * res + ijk[:, 2]] & inside
+            depth[alive[hit]] = t[hit]
+            alive = alive[~hit & inside]
+        q = centres[todo]
+        pix = project_view(q, c2w[v], k[v], h, w)
+        ok = pix >= 0
+        ok &= (q - origin).norm(dim=-1) < depth[pix.clamp(min=0)] - cell
+        seen[todo[ok]] = True
+    out = np.zeros(res ** 3, dtype=bool)
+    out[free.numpy()[seen.numpy()]] = True
+    return out.reshape((res,) * 3)

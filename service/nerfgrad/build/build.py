@@ -152,7 +152,8 @@ def _bake_config(a: argparse.Namespace, box: dict):
                                                                    device=a.device))
     if a.head_epochs:
         cfg = replace(cfg, served=replace(cfg.served, epochs=a.head_epochs), baseline_epochs=a.head_epochs)
-    cfg = replace(cfg, iou_resolution=a.resolution)  # the masks at the training images' width
+    cfg = replace(cfg, iou_resolution=a.resolution,  # the masks at the training images' width
+                  unseen_occupied=a.unseen == "occupied")
     if not a.study:
         cfg = replace(cfg, sigma=round(LEGO_SIGMA_PER_HALF_BOX * 0.5 * (hi - lo), 6), k=SERVED_K, control=False,
                       paper_heads=False, mse_baseline=False, study_ks=(), sigma_sweep=(), study_at_served_sigma=False)
@@ -221,6 +222,10 @@ def _parser() -> argparse.ArgumentParser:
                    help="also run the research extras (attachment study, sigma sweep, MSE baseline, sigma-0 twins)")
     p.add_argument("--quick", action="store_true", help="the bake's smoke sizes: short heads, fewer evaluation points")
     p.add_argument("--box", default=None, metavar="H|x0,y0,z0,x1,y1,z1", help="scene box [default the data's]")
+    p.add_argument("--unseen", choices=("occupied", "free"), default="occupied",
+                   help="cells of the box no training camera saw: 'occupied' (the default: the distance never claims "
+                        "clearance nobody measured, behind walls, inside hollow shells, outside every view) or 'free' "
+                        "(the NeRF's density as it is)")
     p.add_argument("--threshold", type=float, default=None, metavar="SIGMA",
                    help="fix the density threshold [default: chosen on the masks; "
                         f"{NO_ALPHA_THRESHOLD:g} without alpha]")

@@ -76,6 +76,9 @@ from nerfgrad.model.head import GeometryNet, LogitCalibration
 from nerfgrad.model.nerf import NeRF, NerfConfig
 
 THRESHOLD_FILE = "threshold.json"
+#: The bake's cells some training camera saw (packed bits) and how they were counted: load_truth
+#: applies them, so the reports and the planning evaluation judge against the truth the head learned.
+OBSERVED_FILE = "observed.npz"
 METRICS_FILE = "metrics.json"
 EVAL_FILE = "eval.npz"
 
@@ -102,6 +105,10 @@ class PipelineConfig:
     mse_baseline: bool = True  # also train the MSE-regression baseline (a research extra: `nerfgrad build` skips it)
     baseline_pool: int = 1_000_000  # ESDF samples the MSE baseline draws its batches from
     iou_resolution: int = 100  # masks are compared at this many pixels square
+    # cells no training camera saw (by the bake's own occlusion: bake.observed_cells) count as occupied
+    # in the ground truth, so the head never learns clearance nobody measured (inside hollow shells,
+    # behind walls, outside every frustum): the floor scene's false-free rate 13% -> 1.6% for the bake
+    unseen_occupied: bool = True
     iou_views: int = 100  # training views used to choose the threshold
     held_out_views: int = 25  # test views used to check it
     curve_n: int = 20_000  # validation samples per learning-curve point
@@ -186,7 +193,38 @@ def load_truth(work: str | Path, workers: int = -1) -> tuple[PointCloudTruth, di
     work = Path(work)
     baked = BakedDensity.load(work / BAKE_FILE)
     th = json.loads((work / THRESHOLD_FILE).read_text())
-    return baked.truth(float(th["chosen"]), workers=workers), th
+    occ = baked.occupancy(float(th["chosen"]))
+    if (work / OBSERVED_FILE).exists():
+        occ |= ~load_observed(work / OBSERVED_FILE, baked.res)
+    return PointCloudTruth.from_voxels(occ, [baked.lo] * 3, [baked.hi] * 3, workers=workers), th
+
+
+def load_observed(path: Path, res: int) -> np.ndarray:
+    with np.load(path) as z:
+        return np.unpackbits(z["seen"], count=res ** 3).astype(bool).reshape((res,) * 3)
+
+
+def stage_unseen(baked: BakedDensity, occ: np.ndarray, data: str | None, cfg: "PipelineConfig", work: Path) -> np.ndarray:
+    """``occ`` with the cells no training camera saw counted as occupied (:func:`observed_cells`),
+    the seen cells saved in the work dir for :func:`load_truth`; ``occ`` as it is without cameras."""
+    path = work / OBSERVED_FILE
+    path.unlink(missing_ok=True)
+    if not cfg.unseen_occupied or data is None:
+        log("unseen cells: left free (" + ("--no-unseen-occupied" if data else "no --data: no cameras") + ")")
+        return occ
+    from nerfgrad.build.bake import observed_cells
+    from nerfgrad.build.nerf.datasets import read_dataset
+
+    tr = read_dataset(data, cfg.iou_resolution, ("train",)).train
+    h, w = tr.hw
+    s = max(1.0, baked.res / max(h, w))  # about a ray per cell across the frame
+    k = tr.intrinsics.to(torch.float64) * s
+    seen = observed_cells(occ, baked.lo, baked.hi, tr.c2w, k, int(round(h * s)), int(round(w * s)), progress=True)
+    out = occ | ~seen
+    np.savez_compressed(path, seen=np.packbits(seen.reshape(-1)))
+    log(f"unseen cells: {int((~seen & ~occ).sum())} free cells no training camera saw count as occupied "
+        f"({len(tr.names)} cameras, {int(round(w * s))}x{int(round(h * s))} rays each)")
+    return out
 
 
 # --- stages -----------------------------------------------------------------------------------
@@ -511,7 +549,8 @@ def run_bake(name: str, nerf_dir: Path, out: Path, work: Path, cfg: PipelineConf
     t = time.time()
     stage("ground truth")
     th = stage_threshold(baked, data, threshold, cfg, work)
-    truth = baked.truth(float(th["chosen"]))
+    occ = stage_unseen(baked, baked.occupancy(float(th["chosen"])), data, cfg, work)
+    truth = PointCloudTruth.from_voxels(occ, [baked.lo] * 3, [baked.hi] * 3)
     timings["threshold_and_truth_s"] = round(time.time() - t, 1)
     log(f"ground truth: {len(truth.points)} surface voxels in the kd-tree; {timings['threshold_and_truth_s']} s")
 

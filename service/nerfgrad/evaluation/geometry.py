@@ -29,10 +29,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import platform
 import sys
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
 
@@ -140,10 +141,13 @@ def evaluate_geometry(served: Callable[[np.ndarray], tuple[np.ndarray, np.ndarra
                       lo: np.ndarray, hi: np.ndarray, radius_range: tuple[float, float], n: int = 20_000,
                       seed: int = 5005, margin: float = 0.02,
                       bake: Callable[[np.ndarray], np.ndarray] | None = None,
-                      cameras: tuple[np.ndarray, float] | None = None) -> tuple[dict, dict]:
+                      cameras: tuple[np.ndarray, float] | None = None,
+                      bake_unseen: Callable[[np.ndarray], np.ndarray] | None = None) -> tuple[dict, dict]:
     """The figures (see the module doc) and the arrays they came from. ``cameras`` (camera-to-world
     poses and the horizontal field of view) adds the false-free rate by where a point is: inside
-    matter, in free space any training camera saw, and in free space none saw."""
+    matter, in free space any training camera saw, and in free space none saw. ``bake_unseen``:
+    the bake's distance with the cells no training camera saw counted as occupied
+    (:func:`nerfgrad.build.bake.observed_cells`), a lever on the false-free rate, measured beside."""
     x = sample_points(truth, lo, hi, n, seed)
     d_true = truth.signed_distance(x)
     g_true = truth.signed_distance_gradient(x)
@@ -156,6 +160,9 @@ def evaluate_geometry(served: Callable[[np.ndarray], tuple[np.ndarray, np.ndarra
         arrays["bake"] = d_bake
         res["bake_vs_truth"] = _metrics(d_bake, d_true, r_lo, r_hi, margin)
         res["served_vs_bake"] = _metrics(d_srv, d_bake, r_lo, r_hi, margin)
+    if bake_unseen is not None:
+        arrays["bake_unseen"] = bake_unseen(x)
+        res["bake_unseen_vs_truth"] = _metrics(arrays["bake_unseen"], d_true, r_lo, r_hi, margin)
     near = d_true <= r_hi
     where = {"near obstacles (inside matter included)": near, "inside matter": d_true <= 0,
              "free space near obstacles": near & (d_true > 0)}
@@ -167,9 +174,11 @@ def evaluate_geometry(served: Callable[[np.ndarray], tuple[np.ndarray, np.ndarra
         where["free space no training camera saw"] = near & (d_true > 0) & ~seen
     ff_served = false_free(d_srv, d_true, r_lo, r_hi, margin)
     ff_bake = false_free(arrays["bake"], d_true, r_lo, r_hi, margin) if "bake" in arrays else None
+    ff_unseen = false_free(arrays["bake_unseen"], d_true, r_lo, r_hi, margin) if "bake_unseen" in arrays else None
     res["false_free_by_region"] = {
         k: {"points": int(m.sum()), "served": float(ff_served[m].mean()) if m.any() else None,
-            "bake": float(ff_bake[m].mean()) if ff_bake is not None and m.any() else None}
+            "bake": float(ff_bake[m].mean()) if ff_bake is not None and m.any() else None,
+            "bake_unseen": float(ff_unseen[m].mean()) if ff_unseen is not None and m.any() else None}
         for k, m in where.items()}
     return res, arrays
 
@@ -217,6 +226,8 @@ def write_report(name: str, res: dict, out: Path, command: str, picture: Path | 
     if "bake_vs_truth" in res:
         rows += [("NeRF bake vs exact (the NeRF's share)", res["bake_vs_truth"]),
                  ("served vs bake (the head's share)", res["served_vs_bake"])]
+    if "bake_unseen_vs_truth" in res:
+        rows += [("NeRF bake, cells no camera saw as occupied, vs exact (a lever)", res["bake_unseen_vs_truth"])]
     lines = [f"# {name}: the served distance against the exact geometry", "",
              f"Command: `{command}` · commit {git_commit()} · machine: {platform.machine()}, Python "
              f"{platform.python_version()}", "",
@@ -233,8 +244,9 @@ def write_report(name: str, res: dict, out: Path, command: str, picture: Path | 
     by = res.get("false_free_by_region")
     if by:
         lines += ["False-free rate by where the point is (a NeRF can only know what a camera saw):", "",
-                  "| points | count | served | NeRF bake |", "|---|---|---|---|"]
-        lines += [f"| {k} | {v['points']} | {_fmt(v['served'])} | {_fmt(v['bake'])} |" for k, v in by.items()]
+                  "| points | count | served | NeRF bake | NeRF bake, unseen as occupied |", "|---|---|---|---|---|"]
+        lines += [f"| {k} | {v['points']} | {_fmt(v['served'])} | {_fmt(v['bake'])} | {_fmt(v.get('bake_unseen'))} |"
+                  for k, v in by.items()]
         lines.append("")
     if picture is not None:
         lines.append(f"![slice]({picture.name})")
@@ -248,6 +260,24 @@ def write_report(name: str, res: dict, out: Path, command: str, picture: Path | 
     return md
 
 
+def unseen_occupied_truth(work: Path, threshold: float, cameras: tuple[np.ndarray, float]) -> Any:
+    """The kd-tree truth of a finished bake with every cell no training camera saw counted as
+    occupied (:func:`nerfgrad.build.bake.observed_cells`, on the bake's own occlusion)."""
+    from nerfgrad.build.bake import BAKE_FILE, BakedDensity, observed_cells
+    import torch
+
+    from nerfgrad.build.groundtruth import PointCloudTruth
+
+    baked = BakedDensity.load(work / BAKE_FILE)
+    occ = baked.occupancy(threshold)
+    c2w, fov_x = cameras
+    side = baked.res  # a pixel per cell across the frame
+    f = 0.5 * side / math.tan(0.5 * fov_x)
+    k = torch.tensor([[f, f, 0.5 * side, 0.5 * side]], dtype=torch.float64)
+    seen = observed_cells(occ, baked.lo, baked.hi, c2w, k, side, side, progress=True)
+    return PointCloudTruth.from_voxels(occ | ~seen, [baked.lo] * 3, [baked.hi] * 3)
+
+
 def main_eval_geometry(argv: list[str] | None = None) -> int:
     """`nerfgrad eval-geometry NAME --truth FILE`: see the module docstring."""
     ap = argparse.ArgumentParser(prog="nerfgrad eval-geometry", description=__doc__.split("\n\n")[0])
@@ -259,6 +289,9 @@ def main_eval_geometry(argv: list[str] | None = None) -> int:
     ap.add_argument("--margin", type=float, default=0.02, help="false-free margin, world units [default 0.02]")
     ap.add_argument("--slice-y", type=float, default=0.0, help="the picture's vertical plane [default 0]")
     ap.add_argument("--seed", type=int, default=5005, help="seed of the evaluation points [default 5005]")
+    ap.add_argument("--unseen-occupied", action="store_true",
+                    help="with --work and the data's training cameras: also measure the bake with the cells no "
+                         "camera saw counted as occupied (a lever on the false-free rate)")
     ap.add_argument("--out", default="reports", metavar="DIR",
                     help="where geometry-NAME.md, .json and the slice picture go [default reports]")
     a = ap.parse_args(argv)
@@ -281,17 +314,19 @@ def main_eval_geometry(argv: list[str] | None = None) -> int:
         d, g = engine.gradient(p.astype(np.float32))
         return d.numpy().astype(np.float64), g.numpy().astype(np.float64)
 
-    bake = None
+    bake = bake_unseen = None
+    cams = training_cameras(Path(a.truth))
     if a.work:
         from nerfgrad.build.pipeline import load_truth
 
-        kd, _ = load_truth(a.work)
+        kd, th = load_truth(a.work)
         bake = kd.signed_distance
+        if a.unseen_occupied and cams is not None:
+            bake_unseen = unseen_occupied_truth(Path(a.work), float(th["chosen"]), cams).signed_distance
     lo, hi = np.asarray(scene.bounds.lo, dtype=np.float64), np.asarray(scene.bounds.hi, dtype=np.float64)
     rr = (float(scene.radius_range.world[0]), float(scene.radius_range.world[1]))
-    cams = training_cameras(Path(a.truth))
     res, _ = evaluate_geometry(served, truth, lo, hi, rr, a.points, a.seed, a.margin, bake,
-                               cams)
+                               cams, bake_unseen)
     out = Path(a.out)
     pic = slice_picture(out / f"geometry-{scene.name}-slice.png", lambda p: served(p)[0], truth, lo, hi, a.slice_y, rr[1])
     command = "nerfgrad eval-geometry " + " ".join(sys.argv[1:] if argv is None else argv)
