@@ -199,9 +199,9 @@ def markdown(r: dict[str, Any]) -> str:
              f"bisection's own, (r_max - r_min) / 2^{r['steps']} = {r['resolution']:.2e} world units. 'Inside': the "
              f"{r['inside_share']:.0%} of points whose distance is not clamped to the trained range. Times are the best "
              f"of the repeats; the trunk pass (features and the feature term) took {r['trunk_s'] * 1000:.0f} ms.", "",
-             f"**The head is not monotone in r everywhere**: on {r['crossing_grid']} radii over the trained range, "
-             f"lambda(x, .) changes sign more than once at {r['several_crossings_share']:.1%} of {r['crossing_points']} "
-             f"points ({r['several_crossings_inside_share']:.1%} of those not clamped). There a bracketing solver may "
+             f"**Crossings**: on {r['crossing_grid']} radii over the trained range, lambda(x, .) changes sign more "
+             f"than once at {r['several_crossings_share']:.1%} of {r['crossing_points']} points "
+             f"({r['several_crossings_inside_share']:.1%} of those not clamped). Where it does, a bracketing solver may "
              "converge to another crossing than the bisection's; 'single' is the share within resolution among "
              "points with at most one crossing.", "",
              "| solver | steps | head passes (equivalent) | within resolution of bisection: all / inside / single | "
