@@ -31,14 +31,13 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
 import torch
 
-from bench.harness import ROOT, bench_scene, machine_line, stamp, write_json
+from bench.harness import ROOT, bench_scene, machine_line, stamp, time_calls, write_json
 from nerfgrad.model.head import GeometryNet, bisection_radius
 from nerfgrad.scene import Scene, load_scene
 
@@ -133,12 +132,9 @@ def secant(scene: Scene) -> Solver:
 
 
 def _best_time(fn: Callable[[], Any], repeats: int) -> float:
-    best = float("inf")
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t0)
-    return best
+    """The harness's loop, its best call (other jobs only ever add time): ``repeats`` calls, no warm-up
+    beyond the first solve the caller already ran."""
+    return float(time_calls(fn, min_calls=repeats, max_calls=repeats, warmup=0).min())
 
 
 def run(scene: Scene, n: int, budgets: list[int], repeats: int, seed: int) -> dict[str, Any]:

@@ -51,7 +51,7 @@ def run(a: argparse.Namespace, scenes: Path, name: str) -> dict[str, Any]:
     with cluster(scenes, a.replicas) as (replicas, lb):
         d = drills.drain(lb, replicas[0], name, points, start, goal, rest_clients=a.rest_clients, streams=a.streams,
                          before_s=a.before, after_s=a.after, period_s=a.period, rest_period_s=a.rest_period)
-        out["served_by_survivors"] = [drills.requests_served(r, "rest", drills.ESDF_ENDPOINT) for r in replicas[1:]]
+        out["served_by_survivors"] = [drills.requests_served(r.http_url, "rest", drills.ESDF_ENDPOINT) for r in replicas[1:]]
     out["drain"] = d.to_dict()
     print(f"swap: {a.swaps} swaps under {a.swap_clients} clients", flush=True)
     with tempfile.TemporaryDirectory(prefix="nerfgrad-swap-") as tmp:

@@ -38,8 +38,8 @@ def three(scenes_dir: Path) -> Iterator[tuple[list[ServerProcess], Balancer]]:
 
 def test_requests_spread_over_the_replicas_and_answers_match_a_lone_replica(three) -> None:  # noqa: ANN001
     replicas, lb = three
-    before = [drills.requests_served(r, "rest", drills.ESDF_ENDPOINT) for r in replicas]
-    grpc_before = [drills.requests_served(r, "grpc", "Gradient") for r in replicas]
+    before = [drills.requests_served(r.http_url, "rest", drills.ESDF_ENDPOINT) for r in replicas]
+    grpc_before = [drills.requests_served(r.http_url, "grpc", "Gradient") for r in replicas]
     with Client(replicas[0].http_url) as lone, Client(lb.http_url) as rest, GrpcClient(lb.grpc_target) as g:
         want_d = lone.esdf(SCENE, POINTS)
         want_dg = lone.gradient(SCENE, POINTS)
@@ -48,8 +48,8 @@ def test_requests_spread_over_the_replicas_and_answers_match_a_lone_replica(thre
             got = g.gradient(SCENE, POINTS)
             np.testing.assert_array_equal(got.distance, want_dg.distance)
             np.testing.assert_array_equal(got.gradient, want_dg.gradient)
-    shares = [drills.requests_served(r, "rest", drills.ESDF_ENDPOINT) - b for r, b in zip(replicas, before)]
-    grpc_shares = [drills.requests_served(r, "grpc", "Gradient") - b for r, b in zip(replicas, grpc_before)]
+    shares = [drills.requests_served(r.http_url, "rest", drills.ESDF_ENDPOINT) - b for r, b in zip(replicas, before)]
+    grpc_shares = [drills.requests_served(r.http_url, "grpc", "Gradient") - b for r, b in zip(replicas, grpc_before)]
     assert sum(shares) == 12 + 1 and all(s >= 1 for s in shares), shares  # REST: round robin per request
     # gRPC: one HTTP/2 connection from the client, each call a stream nginx balances on its own
     assert sum(grpc_shares) == 12 and all(s >= 1 for s in grpc_shares), grpc_shares
@@ -59,7 +59,7 @@ def test_a_replica_drained_under_load_loses_no_unary_call_and_streams_resume(sce
     with cluster(scenes_dir, grace_s=5) as (replicas, lb):
         r = drills.drain(lb, replicas[1], SCENE, POINTS[:4], START, GOAL, rest_clients=3, streams=4,
                          before_s=3.0, after_s=3.0)
-        survivors = [drills.requests_served(x, "rest", drills.ESDF_ENDPOINT) for x in (replicas[0], replicas[2])]
+        survivors = [drills.requests_served(x.http_url, "rest", drills.ESDF_ENDPOINT) for x in (replicas[0], replicas[2])]
     assert r.victim_exit == 0, r  # the drained replica exited cleanly
     assert r.unary_calls > 50 and r.unary_failed == 0, r.errors[:5]
     assert r.streams_failed == 0, r.errors[:5]

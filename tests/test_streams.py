@@ -16,7 +16,6 @@ from pathlib import Path
 
 import grpc
 import grpc.aio
-import httpx
 import numpy as np
 import pytest
 from conftest import SCENE
@@ -24,6 +23,7 @@ from nerfgrad_client import AsyncClient, AsyncGrpcClient, GrpcClient, NerfgradEr
 from nerfgrad_client._proto import geometry_pb2 as pb
 from nerfgrad_client._proto import geometry_pb2_grpc as pb_grpc
 
+from nerfgrad import drills
 from nerfgrad.api.grpc import _Messages
 from nerfgrad.batching import BatchConfig
 from nerfgrad.dataplane import GeometryService
@@ -276,9 +276,7 @@ def _rss_mib(pid: int) -> float:
 
 def _plan_streams_ended(http_url: str) -> float:
     """How many Plan calls the server has finished, whatever their status (its /metrics)."""
-    text = httpx.get(f"{http_url}/metrics", timeout=10).text
-    return sum(float(v) for v in re.findall(r'nerfgrad_requests_total\{endpoint="Plan",protocol="grpc",status="\w+"\} '
-                                            r'(\S+)', text))
+    return drills.requests_served(http_url, "grpc", "Plan")
 
 
 @pytest.mark.e2e

@@ -25,6 +25,7 @@ Every thread is bounded by the drill's duration; every server is on loopback.
 
 from __future__ import annotations
 
+import json
 import re
 import threading
 import time
@@ -44,10 +45,10 @@ from nerfgrad.testing import Balancer, ServerProcess, scene_variant
 ESDF_ENDPOINT = "/scenes/{scene}/esdf"
 
 
-def requests_served(replica: ServerProcess, protocol: str, endpoint: str) -> float:
-    """How many requests ``replica`` answered, from its /metrics (``nerfgrad_requests_total``,
-    every status): how the drills see that the balancer spread the load."""
-    with urllib.request.urlopen(f"{replica.http_url}/metrics", timeout=5) as r:
+def requests_served(http_url: str, protocol: str, endpoint: str) -> float:
+    """How many requests the server at ``http_url`` answered, from its /metrics
+    (``nerfgrad_requests_total``, every status): how the drills see that the balancer spread the load."""
+    with urllib.request.urlopen(f"{http_url}/metrics", timeout=5) as r:
         text = r.read().decode()
     pattern = re.compile(r'^nerfgrad_requests_total\{(.*)\} (\S+)$', re.M)  # an endpoint holds braces
     total = 0.0
@@ -263,7 +264,8 @@ def swap(balancer: Balancer, replicas: Sequence[ServerProcess], scenes_dir: Path
 
     original = scene_variant(scenes_dir, name, scenes_dir.parent / f".{scenes_dir.name}-a", logit_shift=0.0)
     shifted = scene_variant(scenes_dir, name, scenes_dir.parent / f".{scenes_dir.name}-b", logit_shift=logit_shift)
-    refs = dict(reference(p.parent, name, points) for p in (original, shifted))
+    versions = {p: reference(p.parent, name, points) for p in (original, shifted)}  # source -> (version, answers)
+    refs = dict(versions.values())
     if len(refs) != 2:
         raise ValueError("the two versions have the same content: no swap to see")
     report = SwapReport()
@@ -307,7 +309,6 @@ def swap(balancer: Balancer, replicas: Sequence[ServerProcess], scenes_dir: Path
             time.sleep(0.05)
 
     def served(r: ServerProcess) -> str:
-        import json
         with urllib.request.urlopen(f"{r.http_url}/scenes/{name}", timeout=5) as resp:
             return json.loads(resp.read())["serving"]["version"]
 
@@ -320,7 +321,7 @@ def swap(balancer: Balancer, replicas: Sequence[ServerProcess], scenes_dir: Path
         for k in range(swaps):
             source = shifted if k % 2 == 0 else original
             scene_variant(source.parent, name, scenes_dir, logit_shift=0.0)
-            want = reference(scenes_dir, name, points)[0]
+            want = versions[source][0]  # the copy's content is the source's, so is its version
             t0 = time.perf_counter()
             while any(served(r) != want for r in replicas):
                 if time.perf_counter() - t0 > swap_timeout_s:

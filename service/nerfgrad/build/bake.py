@@ -80,11 +80,15 @@ class BakedDensity:
         occ[self.cells[self.sigma >= threshold].astype(np.int64)] = True
         return occ.reshape((self.res,) * 3)
 
-    def truth(self, threshold: float, workers: int = -1) -> PointCloudTruth:
-        """The kd-tree ground truth over the kept cells (surface voxels + inside grid, exact)."""
+    def truth(self, threshold: float, workers: int = -1, seen: np.ndarray | None = None) -> PointCloudTruth:
+        """The kd-tree ground truth over the kept cells (surface voxels + inside grid, exact);
+        with ``seen`` (:func:`observed_cells`), every cell no camera saw counts as kept too."""
         if threshold < self.floor:
             raise ValueError(f"threshold {threshold} is below the bake's stored floor {self.floor}")
-        return PointCloudTruth.from_voxels(self.occupancy(threshold), [self.lo] * 3, [self.hi] * 3, workers=workers)
+        occ = self.occupancy(threshold)
+        if seen is not None:
+            occ |= ~seen
+        return PointCloudTruth.from_voxels(occ, [self.lo] * 3, [self.hi] * 3, workers=workers)
 
     def save(self, path: str | Path) -> Path:
         path = Path(path)

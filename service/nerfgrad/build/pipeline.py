@@ -193,10 +193,8 @@ def load_truth(work: str | Path, workers: int = -1) -> tuple[PointCloudTruth, di
     work = Path(work)
     baked = BakedDensity.load(work / BAKE_FILE)
     th = json.loads((work / THRESHOLD_FILE).read_text())
-    occ = baked.occupancy(float(th["chosen"]))
-    if (work / OBSERVED_FILE).exists():
-        occ |= ~load_observed(work / OBSERVED_FILE, baked.res)
-    return PointCloudTruth.from_voxels(occ, [baked.lo] * 3, [baked.hi] * 3, workers=workers), th
+    seen = load_observed(work / OBSERVED_FILE, baked.res) if (work / OBSERVED_FILE).exists() else None
+    return baked.truth(float(th["chosen"]), workers=workers, seen=seen), th
 
 
 def load_observed(path: Path, res: int) -> np.ndarray:
@@ -204,14 +202,16 @@ def load_observed(path: Path, res: int) -> np.ndarray:
         return np.unpackbits(z["seen"], count=res ** 3).astype(bool).reshape((res,) * 3)
 
 
-def stage_unseen(baked: BakedDensity, occ: np.ndarray, data: str | None, cfg: "PipelineConfig", work: Path) -> np.ndarray:
-    """``occ`` with the cells no training camera saw counted as occupied (:func:`observed_cells`),
-    the seen cells saved in the work dir for :func:`load_truth`; ``occ`` as it is without cameras."""
+def stage_unseen(baked: BakedDensity, threshold: float, data: str | None, cfg: "PipelineConfig",
+                 work: Path) -> np.ndarray | None:
+    """The cells some training camera saw (:func:`observed_cells`, on the bake's occupancy at
+    ``threshold``), saved in the work dir for :func:`load_truth`; None where unseen cells stay
+    free (``--unseen free``, or no cameras)."""
     path = work / OBSERVED_FILE
     path.unlink(missing_ok=True)
     if not cfg.unseen_occupied or data is None:
         log("unseen cells: left free (" + ("--no-unseen-occupied" if data else "no --data: no cameras") + ")")
-        return occ
+        return None
     from nerfgrad.build.bake import observed_cells
     from nerfgrad.build.nerf.datasets import read_dataset
 
@@ -219,12 +219,12 @@ def stage_unseen(baked: BakedDensity, occ: np.ndarray, data: str | None, cfg: "P
     h, w = tr.hw
     s = max(1.0, baked.res / max(h, w))  # about a ray per cell across the frame
     k = tr.intrinsics.to(torch.float64) * s
+    occ = baked.occupancy(threshold)
     seen = observed_cells(occ, baked.lo, baked.hi, tr.c2w, k, int(round(h * s)), int(round(w * s)), progress=True)
-    out = occ | ~seen
     np.savez_compressed(path, seen=np.packbits(seen.reshape(-1)))
     log(f"unseen cells: {int((~seen & ~occ).sum())} free cells no training camera saw count as occupied "
         f"({len(tr.names)} cameras, {int(round(w * s))}x{int(round(h * s))} rays each)")
-    return out
+    return seen
 
 
 # --- stages -----------------------------------------------------------------------------------
@@ -549,8 +549,8 @@ def run_bake(name: str, nerf_dir: Path, out: Path, work: Path, cfg: PipelineConf
     t = time.time()
     stage("ground truth")
     th = stage_threshold(baked, data, threshold, cfg, work)
-    occ = stage_unseen(baked, baked.occupancy(float(th["chosen"])), data, cfg, work)
-    truth = PointCloudTruth.from_voxels(occ, [baked.lo] * 3, [baked.hi] * 3)
+    seen = stage_unseen(baked, float(th["chosen"]), data, cfg, work)
+    truth = baked.truth(float(th["chosen"]), seen=seen)
     timings["threshold_and_truth_s"] = round(time.time() - t, 1)
     log(f"ground truth: {len(truth.points)} surface voxels in the kd-tree; {timings['threshold_and_truth_s']} s")
 

@@ -33,11 +33,11 @@ import math
 import platform
 import sys
 from pathlib import Path
-from typing import Any, Callable
+from typing import Callable
 
 import numpy as np
 
-from nerfgrad.build.groundtruth import AnalyticTruth
+from nerfgrad.build.groundtruth import AnalyticTruth, PointCloudTruth
 from nerfgrad.build.pipeline import git_commit
 
 NEAR = 0.25  # world units: "near an obstacle", for the gradient and the near point set
@@ -260,22 +260,20 @@ def write_report(name: str, res: dict, out: Path, command: str, picture: Path | 
     return md
 
 
-def unseen_occupied_truth(work: Path, threshold: float, cameras: tuple[np.ndarray, float]) -> Any:
+def unseen_occupied_truth(work: Path, threshold: float, cameras: tuple[np.ndarray, float]) -> PointCloudTruth:
     """The kd-tree truth of a finished bake with every cell no training camera saw counted as
     occupied (:func:`nerfgrad.build.bake.observed_cells`, on the bake's own occlusion)."""
-    from nerfgrad.build.bake import BAKE_FILE, BakedDensity, observed_cells
     import torch
 
-    from nerfgrad.build.groundtruth import PointCloudTruth
+    from nerfgrad.build.bake import BAKE_FILE, BakedDensity, observed_cells
 
     baked = BakedDensity.load(work / BAKE_FILE)
-    occ = baked.occupancy(threshold)
     c2w, fov_x = cameras
     side = baked.res  # a pixel per cell across the frame
     f = 0.5 * side / math.tan(0.5 * fov_x)
     k = torch.tensor([[f, f, 0.5 * side, 0.5 * side]], dtype=torch.float64)
-    seen = observed_cells(occ, baked.lo, baked.hi, c2w, k, side, side, progress=True)
-    return PointCloudTruth.from_voxels(occ | ~seen, [baked.lo] * 3, [baked.hi] * 3)
+    seen = observed_cells(baked.occupancy(threshold), baked.lo, baked.hi, c2w, k, side, side, progress=True)
+    return baked.truth(threshold, seen=seen)
 
 
 def main_eval_geometry(argv: list[str] | None = None) -> int:
