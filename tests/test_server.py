@@ -50,6 +50,15 @@ def test_cli_lists_every_command_and_each_resolves(capsys: pytest.CaptureFixture
         assert callable(cli._resolve(target)), target  # a registered command that cannot import fails here
 
 
+@pytest.mark.parametrize("words", sorted(cli.COMMANDS))
+def test_every_command_prints_its_help(words: str, capsys: pytest.CaptureFixture) -> None:
+    """A help string argparse cannot expand (a bare '%' in it) crashes only when a user asks
+    for help, which no other test does."""
+    with pytest.raises(SystemExit) as e:
+        cli.main([*words.split(), "--help"])
+    assert e.value.code == 0 and f"usage: nerfgrad {words}" in capsys.readouterr().out
+
+
 def test_cli_dispatch(capsys: pytest.CaptureFixture) -> None:
     with pytest.raises(SystemExit) as e:
         cli.main(["nerf", "train", "--help"])

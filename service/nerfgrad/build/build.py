@@ -217,7 +217,7 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--stop-after", choices=STAGES[:-1], default=None, metavar="STAGE",
                    help=f"stop after this stage (one of: {', '.join(STAGES[:-1])}); --resume goes on")
     p.add_argument("--budget-min", type=float, default=None, metavar="M",
-                   help=f"fit the NeRF steps to {NERF_SHARE:.0%} of M minutes, from a {PROBE_STEPS}-step timing")
+                   help=f"fit the NeRF steps to {NERF_SHARE * 100:.0f}%% of M minutes, from a {PROBE_STEPS}-step timing")
     p.add_argument("--study", action="store_true",
                    help="also run the research extras (attachment study, sigma sweep, MSE baseline, sigma-0 twins)")
     p.add_argument("--quick", action="store_true", help="the bake's smoke sizes: short heads, fewer evaluation points")
