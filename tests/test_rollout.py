@@ -4,6 +4,7 @@ exact SDF and gradient: no network, no server, no /work/shared."""
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 import math
 
 import numpy as np
@@ -173,13 +174,39 @@ SMALL = AnalyticTruth([Box((0.0, 0.0, -0.2), (0.5, 0.35, 0.2)), Sphere((0.2, 0.0
 
 def test_pairs_are_seeded_free_and_many_cross_the_model():
     cfg = EvalConfig(pairs=30, seed=3, lo=(-1.0, -1.0, -1.0), hi=(1.0, 1.0, 1.0))
-    s, g, crossing = sample_pairs(SMALL.signed_distance, cfg)
-    s2, g2, _ = sample_pairs(SMALL.signed_distance, cfg)
+    pairs = sample_pairs(SMALL.signed_distance, cfg)
+    s, g, crossing = pairs.starts, pairs.goals, pairs.crossing
+    again = sample_pairs(SMALL.signed_distance, cfg)
+    s2, g2 = again.starts, again.goals
+    assert not pairs.passage.any() and pairs.unseen_excluded == 0
     assert np.array_equal(s, s2) and np.array_equal(g, g2)
     assert (SMALL.signed_distance(s) > cfg.margin).all() and (SMALL.signed_distance(g) > cfg.margin).all()
     assert (np.linalg.norm(g - s, axis=-1) >= cfg.min_separation).all()
     assert crossing.sum() == 18  # 60 %
     assert (straight_line_clearance(SMALL.signed_distance, s[crossing], g[crossing]) <= cfg.collision_margin).all()
+
+
+def test_passage_pairs_thread_the_passage_and_unseen_points_are_never_drawn():
+    # a wall at x in [-0.05, 0.05] with a 0.3-wide slot (|y| < 0.15) through it
+    wall = AnalyticTruth([Box((0.0, 0.6, 0.0), (0.05, 0.45, 1.0)), Box((0.0, -0.6, 0.0), (0.05, 0.45, 1.0))])
+    slot = ((-0.5, 0.0, 0.0), (0.5, 0.0, 0.0))
+    cfg = EvalConfig(pairs=40, seed=2, lo=(-1.0, -1.0, -1.0), hi=(1.0, 1.0, 1.0), passages=(slot,),
+                     passage_fraction=0.25, margin=0.05)
+    seen = lambda q: q[:, 2] < 0.5  # noqa: E731  (the cameras never saw the top of the box)
+    pairs = sample_pairs(wall.signed_distance, cfg, seen)
+    p = pairs.passage
+    assert p.sum() == 10 and len(pairs.starts) == 40
+    # both ways through, each end near its side's point, and the straight line through the slot
+    forward = pairs.starts[p, 0] < 0
+    assert 0 < forward.sum() < 10
+    ends = np.where(forward[:, None], pairs.starts[p], pairs.goals[p])
+    assert np.abs(ends - slot[0]).max() <= cfg.passage_jitter + 1e-12
+    assert (straight_line_clearance(wall.signed_distance, pairs.starts[p], pairs.goals[p]) > 0.05).all()
+    assert not pairs.crossing[p].any()
+    # no start or goal where no camera saw, and the dropped ones are counted
+    assert (pairs.starts[:, 2] < 0.5).all() and (pairs.goals[:, 2] < 0.5).all()
+    assert pairs.unseen_excluded > 0
+    assert not sample_pairs(wall.signed_distance, replace(cfg, passages=())).passage.any()
 
 
 @pytest.mark.slow

@@ -107,3 +107,21 @@ def test_the_room_is_seen_from_inside_and_read_as_images_without_alpha(tmp_path:
     named = {p.name: p for p in env.primitives}
     door = named["divider +y"].lo[1] - named["divider -y"].hi[1]
     assert math.isclose(door, 0.5, abs_tol=1e-9)
+
+
+@pytest.mark.parametrize("name", ["floor", "room"])
+def test_each_passage_is_free_at_both_ends_and_its_line_threads_the_opening(name: str, tmp_path: Path) -> None:
+    from nerfgrad.evaluation.planning import environment_passages
+    from tools.synth.environments import ENVIRONMENTS
+
+    env = ENVIRONMENTS[name](0)
+    assert env.passages
+    for q in env.passages:
+        a, b = np.asarray(q.a), np.asarray(q.b)
+        line = a + (b - a) * np.linspace(0, 1, 400)[:, None]
+        clearance = union_sdf(list(env.primitives), line)
+        assert clearance.min() >= 0.15 - 1e-9  # through the middle of a 0.30 (gate) or 0.50 (door) opening
+        assert clearance.min() < union_sdf(list(env.primitives), np.stack([a, b])).min()  # it passes something close
+    f = tmp_path / "environment.json"
+    f.write_text(json.dumps(env.to_dict()))
+    assert environment_passages(f) == tuple((q.a, q.b) for q in env.passages)  # what eval-planning reads back

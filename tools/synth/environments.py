@@ -26,6 +26,21 @@ Region = tuple[tuple[float, float, float], tuple[float, float, float]]
 
 
 @dataclass(frozen=True)
+class Passage:
+    """A narrow way through (a gate, a doorway): a free point on each side, world units, whose
+    straight line goes through the opening. Why: random start/goal pairs almost never ask a
+    planner to thread one, and threading one is what clearance is for; ``nerfgrad eval-planning
+    --truth`` draws a share of its pairs around these two points."""
+
+    name: str
+    a: tuple[float, float, float]
+    b: tuple[float, float, float]
+
+    def to_dict(self) -> dict:
+        return {"name": self.name, "a": list(self.a), "b": list(self.b)}
+
+
+@dataclass(frozen=True)
 class Environment:
     """The shapes and where the cameras are: around ``look_at`` (outside-in), or, with
     ``camera_region``, at seeded points of that region each looking at a seeded point of
@@ -37,11 +52,13 @@ class Environment:
     seed: int
     camera_region: Region | None = None
     look_region: Region | None = None
+    passages: tuple[Passage, ...] = ()
 
     def to_dict(self) -> dict:
         return {"name": self.name, "seed": self.seed, "look_at": list(self.look_at), "units": "world units, z up",
                 "sdf_sign": "positive outside, negative inside", "camera_region": self.camera_region,
-                "look_region": self.look_region, "primitives": [p.to_dict() for p in self.primitives]}
+                "look_region": self.look_region, "primitives": [p.to_dict() for p in self.primitives],
+                "passages": [q.to_dict() for q in self.passages]}
 
 
 def floor(seed: int = 0) -> Environment:
@@ -72,7 +89,9 @@ def floor(seed: int = 0) -> Environment:
     for i, base in enumerate(((0.6, -0.95), (-1.05, -0.15))):
         dx, dy = j()
         prims.append(Cylinder(f"pole {i + 1}", tint((0.85, 0.85, 0.85)), (base[0] + dx, base[1] + dy), 0.02, z0, 0.4))
-    return Environment("floor", tuple(prims), (0.0, 0.0, 0.1), seed)
+    mid = 0.5 * (a + 0.1 + b)  # the opening's centre line, 0.15 from either post
+    gate = Passage("gate", (mid, -1.15, -0.45), (mid, -0.25, -0.45))
+    return Environment("floor", tuple(prims), (0.0, 0.0, 0.1), seed, passages=(gate,))
 
 
 def room(seed: int = 0) -> Environment:
@@ -108,7 +127,8 @@ def room(seed: int = 0) -> Environment:
         prims.append(Cylinder(f"table leg {k + 1}", tint((0.3, 0.45, 0.25)), (x, y), 0.02, z0, -0.35))
     return Environment("room", tuple(prims), (0.0, 0.0, 0.0), seed,
                        camera_region=((-1.1, -0.9, -0.4), (0.0, 0.9, 0.6)),
-                       look_region=((-1.3, -1.1, z0), (1.3, 1.1, z1)))
+                       look_region=((-1.3, -1.1, z0), (1.3, 1.1, z1)),
+                       passages=(Passage("doorway", (-0.15, 0.0, -0.25), (0.75, 0.0, -0.25)),))
 
 
 ENVIRONMENTS = {"floor": floor, "room": room}

@@ -47,7 +47,10 @@ class EvalConfig:
     hi: tuple[float, float, float] = (1.4, 1.4, 1.4)
     margin: float = 0.1  # starts and goals have ground-truth clearance above this
     min_separation: float = 1.0  # |goal - start| at least this
-    crossing_fraction: float = 0.6  # share of pairs whose straight line hits the model
+    crossing_fraction: float = 0.6  # share of the random pairs whose straight line hits the model
+    passages: tuple[tuple[tuple[float, float, float], tuple[float, float, float]], ...] = ()  # (a, b) per passage
+    passage_fraction: float = 0.15  # share of all pairs drawn through the passages, when there are any
+    passage_jitter: float = 0.05  # passage pairs: a and b moved by up to this much per axis
     collision_margin: float = 0.01  # ground-truth ESDF <= this counts as a collision
     subsamples: int = 4  # ground-truth checks per control step along each segment
     max_steps: int = 3000
@@ -144,19 +147,60 @@ def straight_line_clearance(signed_distance: SignedDistance, a: np.ndarray, b: n
     return np.minimum(signed_distance(a), segment_clearance(signed_distance, a, b, k))
 
 
-def sample_pairs(signed_distance: SignedDistance, cfg: EvalConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+@dataclass(frozen=True)
+class Pairs:
+    """Seeded start/goal pairs (world units) and what each tests: ``crossing``, a straight line
+    through an obstacle; ``passage``, drawn through one of the scene's passages (a gate, a
+    doorway); neither, a way around. ``unseen_excluded``: drawn free points that were dropped
+    because no training camera saw them."""
+
+    starts: np.ndarray  # (N, 3)
+    goals: np.ndarray  # (N, 3)
+    crossing: np.ndarray  # (N,) bool
+    passage: np.ndarray  # (N,) bool
+    unseen_excluded: int = 0
+
+
+def sample_pairs(signed_distance: SignedDistance, cfg: EvalConfig,
+                 seen: Callable[[np.ndarray], np.ndarray] | None = None) -> Pairs:
     """Seeded start/goal pairs in free space (clearance > margin, |goal-start| >= min_separation).
 
-    A share ``crossing_fraction`` has a straight line that passes through an obstacle (these test
-    avoidance); the rest go around the scene. Returns starts (N,3), goals (N,3), crossing (N,).
+    With ``cfg.passages``, a share ``passage_fraction`` of the pairs goes through them, round
+    robin and in both directions, each end jittered by up to ``passage_jitter`` per axis. Of the
+    rest, a share ``crossing_fraction`` has a straight line that passes through an obstacle (these
+    test avoidance); the others go around the scene. With ``seen`` ((N,3) -> (N,) bool), every
+    start and goal is a point some training camera saw. Why: a map built from images knows nothing
+    of space no camera saw, and the served distance calls it occupied by design (``nerfgrad build
+    --unseen occupied``), so a pair that starts or ends there tests the camera rig, not the planner.
     """
     rng = np.random.default_rng(cfg.seed)
-    n_cross = int(round(cfg.crossing_fraction * cfg.pairs))
-    want = {True: n_cross, False: cfg.pairs - n_cross}
-    got: dict[bool, list[tuple[np.ndarray, np.ndarray]]] = {True: [], False: []}
+    n_pass = int(round(cfg.passage_fraction * cfg.pairs)) if cfg.passages else 0
+    n_cross = int(round(cfg.crossing_fraction * (cfg.pairs - n_pass)))
+    want = {"passage": n_pass, True: n_cross, False: cfg.pairs - n_pass - n_cross}
+    got: dict[object, list[tuple[np.ndarray, np.ndarray]]] = {k: [] for k in want}
+    excluded = 0
+
+    def keep(pts: np.ndarray) -> np.ndarray:
+        nonlocal excluded
+        ok = signed_distance(pts) > cfg.margin
+        if seen is not None and ok.any():
+            vis = np.zeros(len(pts), dtype=bool)
+            vis[ok] = seen(pts[ok])
+            excluded += int((ok & ~vis).sum())
+            ok &= vis
+        return ok
+
     for _ in range(1000):
+        if len(got["passage"]) < n_pass:
+            n_p, j0 = len(cfg.passages), len(got["passage"])
+            ends = np.array([cfg.passages[j % n_p][::1 if (j // n_p) % 2 == 0 else -1]  # both ways, in turn
+                             for j in range(j0, j0 + 2 * n_pass)], dtype=np.float64)  # (M, 2, 3): start, goal
+            ends = ends + rng.uniform(-cfg.passage_jitter, cfg.passage_jitter, size=ends.shape)
+            ok = keep(ends[:, 0]) & keep(ends[:, 1])
+            for s, g in ends[ok][: n_pass - len(got["passage"])]:
+                got["passage"].append((s, g))
         pts = rng.uniform(cfg.lo, cfg.hi, size=(4 * cfg.pairs + 64, 3))
-        pts = pts[signed_distance(pts) > cfg.margin]
+        pts = pts[keep(pts)]
         m = len(pts) // 2
         s, g = pts[:m], pts[m: 2 * m]
         ok = np.linalg.norm(g - s, axis=-1) >= cfg.min_separation
@@ -166,14 +210,31 @@ def sample_pairs(signed_distance: SignedDistance, cfg: EvalConfig) -> tuple[np.n
             c = bool(crossing[i])
             if len(got[c]) < want[c]:
                 got[c].append((s[i], g[i]))
-        if all(len(got[c]) >= want[c] for c in (True, False)):
+        if all(len(got[c]) >= want[c] for c in want):
             break
     else:
-        raise RuntimeError(f"could not draw {cfg.pairs} pairs: the free space is too small for margin {cfg.margin}")
-    rows = [(s, g, c) for c in (True, False) for s, g in got[c]]
+        raise RuntimeError(f"could not draw {cfg.pairs} pairs: the free space is too small for margin {cfg.margin}"
+                           + (" among the points the training cameras saw" if seen is not None else ""))
+    rows = [(s, g, c) for c in want for s, g in got[c]]
     order = np.random.default_rng(cfg.seed + 1).permutation(len(rows))
     rows = [rows[i] for i in order]
-    return (np.stack([r[0] for r in rows]), np.stack([r[1] for r in rows]), np.array([r[2] for r in rows]))
+    starts, goals = np.stack([r[0] for r in rows]), np.stack([r[1] for r in rows])
+    passage = np.array([r[2] == "passage" for r in rows])
+    crossing = np.array([r[2] is True for r in rows])
+    if passage.any():  # a passage pair crosses when its jittered line happens to clip a side
+        crossing[passage] = straight_line_clearance(signed_distance, starts[passage], goals[passage]) <= cfg.collision_margin
+    return Pairs(starts, goals, crossing, passage, excluded)
+
+
+def environment_passages(path: str | Path) -> tuple[tuple[tuple[float, ...], tuple[float, ...]], ...]:
+    """The (a, b) end points of every passage an ``environment.json`` of ``python -m tools.synth``
+    names (none in one written before passages were); world units."""
+    f = Path(path)
+    try:
+        return tuple((tuple(map(float, q["a"])), tuple(map(float, q["b"])))
+                     for q in json.loads(f.read_text()).get("passages", []))
+    except (OSError, KeyError, TypeError, ValueError) as e:
+        raise ValueError(f"{f}: unreadable passages ({e})") from None
 
 
 def ground_truth_check(signed_distance: SignedDistance, cfg: EvalConfig) -> Callable[[torch.Tensor, torch.Tensor], torch.Tensor]:
@@ -243,15 +304,18 @@ def evaluate_planning(distance_and_gradient: DistanceAndGradient, signed_distanc
                       occupied_points: np.ndarray, params: RmpParams = RmpParams(),
                       cfg: EvalConfig = EvalConfig(), out_dir: Path | str | None = None,
                       name: str = "scene", progress: bool = True, command: str = "",
-                      guide_grid: FreeSpaceGrid | None = None) -> PlanningReport:
-    """Run cfg.pairs seeded start/goal pairs batched and judge them with the ground truth.
+                      guide_grid: FreeSpaceGrid | None = None,
+                      seen: Callable[[np.ndarray], np.ndarray] | None = None) -> PlanningReport:
+    """Run cfg.pairs seeded start/goal pairs batched and judge them with the ground truth
+    (``seen``: starts and goals only where a training camera saw, see :func:`sample_pairs`).
 
     A pair succeeds when its robot "reached" the goal and its sub-sampled path never came within
     collision_margin of an obstacle by the ground truth. Writes planning-<name>.{json,md} and
     PNGs into ``out_dir`` when given.
     """
     torch.manual_seed(cfg.seed)
-    starts, goals, crossing = sample_pairs(signed_distance, cfg)
+    pairs = sample_pairs(signed_distance, cfg, seen)
+    starts, goals, crossing, passage = pairs.starts, pairs.goals, pairs.crossing, pairs.passage
     if (cfg.guide == "grid") != (guide_grid is not None):
         raise ValueError(f"guide {cfg.guide!r} needs {'a' if cfg.guide == 'grid' else 'no'} guide grid")
     t_guide = time.perf_counter()
@@ -280,9 +344,13 @@ def evaluate_planning(distance_and_gradient: DistanceAndGradient, signed_distanc
     summary = {
         "pairs": int(len(starts)),
         "success_rate": float(success.mean()),
-        "success_rate_crossing": rate(crossing),
-        "success_rate_around": rate(~crossing),
-        "crossing_pairs": int(crossing.sum()),
+        "success_rate_crossing": rate(crossing & ~passage),
+        "success_rate_around": rate(~crossing & ~passage),
+        "success_rate_passage": rate(passage) if passage.any() else None,
+        "crossing_pairs": int((crossing & ~passage).sum()),
+        "passage_pairs": int(passage.sum()),
+        "seen_only": seen is not None,
+        "unseen_excluded": pairs.unseen_excluded,
         "collisions": int(collided.sum()),
         "status": {s: int((status == s).sum()) for s in ("reached", "collided", "stalled", "max_steps")},
         "min_clearance_ground_truth": _percentiles(gt_clear),
@@ -299,6 +367,7 @@ def evaluate_planning(distance_and_gradient: DistanceAndGradient, signed_distanc
                     "torch_threads": torch.get_num_threads()},
     }
     per_pair = [{"start": starts[i].tolist(), "goal": goals[i].tolist(), "crossing": bool(crossing[i]),
+                 "passage": bool(passage[i]),
                  "status": res.status[i], "success": bool(success[i]), "steps": int(res.steps[i]),
                  "path_length": float(res.path_length[i]), "straight": float(straight[i]),
                  "min_clearance_ground_truth": float(gt_clear[i])} for i in range(len(starts))]
@@ -308,7 +377,7 @@ def evaluate_planning(distance_and_gradient: DistanceAndGradient, signed_distanc
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
         report.images = plot_trajectories(res, goals, occupied_points, crossing, success, out, name, cfg.plots,
-                                          guide.paths if guide is not None else None)
+                                          guide.paths if guide is not None else None, passage)
         write_report(report, out)
     return report
 
@@ -324,7 +393,8 @@ def _config_dict(cfg: EvalConfig) -> dict:
 
 def plot_trajectories(res: RolloutResult, goals: np.ndarray, occupied_points: np.ndarray, crossing: np.ndarray,
                       success: np.ndarray, out: Path, name: str, count: int,
-                      paths: Sequence[np.ndarray | None] | None = None) -> list[str]:
+                      paths: Sequence[np.ndarray | None] | None = None,
+                      passage: np.ndarray | None = None) -> list[str]:
     """3-D pictures of trajectories over the occupied points, coloured from start (purple) to
     goal (yellow) as in the paper's Figure 1: crossing successes first, then any failures
     (their goal is the star, where they stopped the cross). ``count`` 0: none (a negative slice
@@ -338,9 +408,11 @@ def plot_trajectories(res: RolloutResult, goals: np.ndarray, occupied_points: np
 
     rng = np.random.default_rng(0)
     pts = occupied_points[rng.permutation(len(occupied_points))[:8000]] if len(occupied_points) else occupied_points
-    chosen = [i for i in np.flatnonzero(crossing & success)[: max(1, count - 2)]]
+    chosen = [int(i) for i in np.flatnonzero(passage & success)[:1]] if passage is not None else []  # a passage first
+    chosen += [int(i) for i in np.flatnonzero(crossing & success)[: max(1, count - 2 - len(chosen))]]
     chosen += [int(i) for i in np.flatnonzero(~success)[: max(0, count - len(chosen))]]
     chosen += [int(i) for i in np.flatnonzero(success & ~crossing)[: max(0, count - len(chosen))]]
+    chosen = list(dict.fromkeys(chosen))[:count]  # a passage pair may cross too
     files = []
     for k, i in enumerate(chosen):
         tr = res.trajectory(int(i))["positions"].numpy()
@@ -376,9 +448,13 @@ def write_report(report: PlanningReport, out: Path) -> tuple[Path, Path]:
     js.write_text(json.dumps(asdict(report), indent=1))
     s = report.summary
     lines = [f"# Reactive planning on `{report.name}`", "",
-             f"{s['pairs']} seeded start/goal pairs ({s['crossing_pairs']} whose straight line passes through the model), "
+             f"{s['pairs']} seeded start/goal pairs ({s['crossing_pairs']} whose straight line passes through the model"
+             + (f", {s['passage_pairs']} through the scene's passages" if s.get("passage_pairs") else "") + "), "
              "one batched rollout of the resolved RMP (goal attractor + obstacle avoidance), judged with the "
              "ground-truth ESDF along sub-sampled segments. Units: world units and seconds.", "",
+             *([f"Starts and goals are points some training camera saw ({s['unseen_excluded']} drawn free points no "
+                "camera saw were dropped): the served distance calls unseen space occupied by design.", ""]
+               if s.get("seen_only") else []),
              (f"Guide: `grid` ({s['guide_paths_found']} of {s['pairs']} pairs got a path, "
               f"{1e3 * s['guide_seconds_per_pair']:.0f} ms per pair): the goal attractor follows a shortest clear "
               "path on a grid of the served distance (nerfgrad/motion/guide.py; dashed green in the pictures), the "
@@ -389,6 +465,8 @@ def write_report(report: PlanningReport, out: Path) -> tuple[Path, Path]:
              f"| success rate (reached, no collision) | {s['success_rate']:.1%} |",
              f"| success rate, crossing pairs | {s['success_rate_crossing']:.1%} |",
              f"| success rate, pairs around | {s['success_rate_around']:.1%} |",
+             *([f"| success rate, pairs through a passage | {s['success_rate_passage']:.1%} |"]
+               if s.get("success_rate_passage") is not None else []),
              f"| ground-truth collisions | {s['collisions']} |",
              f"| status counts | {', '.join(f'{k} {v}' for k, v in s['status'].items())} |"]
     for key, label in (("min_clearance_ground_truth", "min clearance (ground truth)"),
@@ -433,6 +511,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--truth", default=None, metavar="FILE",
                    help="judge collisions against the scene's exact shapes (an environment.json of python -m "
                         "tools.synth) instead of the bake's kd-tree [default: the bake]")
+    p.add_argument("--anywhere", action="store_true",
+                   help="with --truth: also draw starts and goals where no training camera saw (by default they "
+                        "are points some camera saw: the served distance calls unseen space occupied)")
     p.add_argument("--pairs", type=int, default=EvalConfig.pairs, metavar="N",
                    help=f"start-goal pairs to plan between [default {EvalConfig.pairs}]")
     p.add_argument("--seed", type=int, default=EvalConfig.seed, metavar="N",
@@ -469,6 +550,7 @@ def main_eval_planning(argv: Sequence[str] | None = None) -> int:
         p.error(f"--params is not JSON: {e}")
     cfg = EvalConfig(pairs=args.pairs, seed=args.seed, max_steps=args.max_steps, bench_steps=args.bench_steps,
                      plots=args.plots, guide=args.guide)
+    seen = None
     if args.analytic:
         name = "analytic"
         truth = demo_scene()
@@ -496,6 +578,15 @@ def main_eval_planning(argv: Sequence[str] | None = None) -> int:
             sd = exact.signed_distance
             occupied = surface_points(sd, scene.bounds.lo, scene.bounds.hi, n=20_000)
             name = f"{scene.name}-exact"
+            try:
+                cfg = replace(cfg, passages=environment_passages(args.truth))
+            except ValueError as e:
+                p.error(str(e))
+            from nerfgrad.evaluation.geometry import observed, training_cameras
+
+            cams = training_cameras(Path(args.truth))
+            if cams is not None and not args.anywhere:
+                seen = lambda q: observed(q, exact, *cams)  # noqa: E731
         else:
             gt, _ = load_truth(work)
             sd, occupied = gt.signed_distance, gt.points
@@ -516,7 +607,7 @@ def main_eval_planning(argv: Sequence[str] | None = None) -> int:
         name = f"{name}-rmp-only"
     command = "nerfgrad eval-planning " + " ".join(sys.argv[1:] if argv is None else argv)  # as parse_args reads it
     rep = evaluate_planning(dg, sd, occupied, params, cfg, out_dir=args.out, name=name, progress=not args.no_progress,
-                            command=command, guide_grid=grid)
+                            command=command, guide_grid=grid, seen=seen)
     s = rep.summary
     print(f"success {s['success_rate']:.1%} over {s['pairs']} pairs, {s['collisions']} collisions, "
           f"status {s['status']}; report in {Path(args.out) / f'planning-{name}.md'}")
