@@ -14,7 +14,8 @@ values are not fitted to the pairs they are reported on; the chosen row goes int
 ``scene.json`` ``rmp``, which the server and ``eval-planning`` both read.
 
 Writes reports/rmp-sweep-NAME.{md,json}: per setting, success and collisions summed over the
-seeds; the choice is the most successes among settings with no ground-truth collision.
+seeds; the choice is the most successes among settings with no ground-truth collision (among all
+settings where every one has some), then the fewest collisions, then the fewest stalls.
 """
 
 from __future__ import annotations
@@ -73,7 +74,7 @@ def main(argv: list[str] | None = None) -> int:
             rows.append(row)
         bar.close()
     clean = [r for r in rows if r["collisions"] == 0]
-    best = max(clean or rows, key=lambda r: (r["successes"], -r["collisions"]))
+    best = max(clean or rows, key=lambda r: (r["successes"], -r["collisions"], -r["stalled"]))
     out = {"scene": a.scene, "seeds": seeds, "rows": rows, "chosen": best, "stamp": st}
     a.out.mkdir(parents=True, exist_ok=True)
     (a.out / f"rmp-sweep-{a.scene}.json").write_text(json.dumps(out, indent=1))
@@ -81,7 +82,8 @@ def main(argv: list[str] | None = None) -> int:
              f"Command: `{st['command']}` · commit {st['commit']} · machine: {machine_line()}", "",
              f"Seeds {seeds} ({a.pairs} pairs each; the reported evaluation uses seed 0), judged against "
              + ("the exact shapes" if a.truth else "the bake") + ". The choice: the most successes with no "
-             "ground-truth collision.", "",
+             "ground-truth collision (among all where none is clean), then the fewest collisions, then the fewest "
+             "stalls.", "",
              "| obstacle_eta_rep | obstacle_nu_rep | success | collisions | stalled | through a passage |",
              "|---:|---:|---:|---:|---:|---:|"]
     for r in rows:
