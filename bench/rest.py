@@ -106,10 +106,15 @@ def floor_app(kind: str):
 
     api = FastAPI()
 
-    @api.post("/scenes/{scene}/gradient")
     async def gradient(scene: str, request: Request) -> Response:
         GradientRequest.model_validate_json(await request.body())
         return Response(FLOOR_BODY, media_type="application/json")
+
+    # the annotations as objects: under `from __future__ import annotations` they are strings that
+    # FastAPI resolves in this module's globals, where these local imports are not, and it would
+    # then read `request` as a required query parameter and answer every call 422
+    gradient.__annotations__ = {"scene": str, "request": Request, "return": Response}
+    api.post("/scenes/{scene}/gradient")(gradient)
 
     @api.get("/readyz")
     async def readyz() -> dict:

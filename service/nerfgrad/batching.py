@@ -81,6 +81,9 @@ class BatchConfig:
     threads: int | None = setting(1, min=1, help="torch intra-op threads of each scene's worker thread "
                                                  "(none: torch's default, one per core)")
     retry_after_s: int = setting(1, min=0, unit="s", help="the Retry-After an overloaded scene tells callers")
+    compiled: bool = setting(True, help="answer batches of up to 64 points with the compiled kernel "
+                                        "(nerfgrad.compiled: the same bits, several times faster); "
+                                        "--no-compiled: the torch path for every batch (for comparisons)")
     inline_max_points: int = setting(64, min=0, unit="points",
                                      help="a lone caller's batch of at most this many points runs on the event loop "
                                           "instead of the worker thread, saving the thread hop (0: never)")

@@ -158,7 +158,8 @@ class GeometryService:
         self.motion = MotionService(self, motion)
 
     def _wrap(self, scene: Scene) -> LoadedScene:
-        return LoadedScene(scene, Batcher(Engine(scene), self.batch_config, self.spinner), self)
+        engine = Engine(scene, use_kernel=self.batch_config.compiled)
+        return LoadedScene(scene, Batcher(engine, self.batch_config, self.spinner), self)
 
     @classmethod
     def from_dir(cls, scenes_dir: str | Path, batch: BatchConfig = BatchConfig(), limits: Limits = Limits(),

@@ -54,6 +54,7 @@ sqrt(r^2 - |e|^2) of p, so P(x, r) = P(p, max(sqrt(r^2 - |e|^2), r_min)), and 0 
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 from typing import Callable
 
@@ -69,8 +70,11 @@ from nerfgrad.model.head import (
     logit_distance,
     repeat_last_row,
 )
+from nerfgrad import compiled
 from nerfgrad.scene import METHODS, Scene
 
+
+_log = logging.getLogger("nerfgrad.engine")
 
 #: Rows per tile of the batch-invariant layers (see :func:`batch_invariant`).
 TILE = 32
@@ -272,6 +276,13 @@ class _InvariantNet(GeometryNet):
         self._w_ir_np, self._b_ir_np = self._w_ir.numpy(), self._b_ir.numpy()
         self._hidden = [(m.weight_t, m.weight, m.bias, _Stack(m.weight_t), _Stack(m.weight)) for m in rest[:-1]]
         self._w_out, self._b_out = rest[-1].weight[0].contiguous(), rest[-1].bias
+        # the 1-wide reductions as tiled products with a weight column, not as .sum(): MKL's
+        # fixed-shape product sums each row in order (one fused multiply-add per term), which a
+        # compiled per-row kernel can repeat bit for bit (nerfgrad.compiled); torch's sum
+        # reduction interleaves its own partial sums. The column has a zero twin: a 1-column
+        # product of a single tile goes to a matrix-vector kernel that sums in another order
+        self._s_w_out_col = _Stack(_with_zero_column(self._w_out))
+        self._s_w_ir_col = _Stack(_with_zero_column(self._w_ir))
 
     @staticmethod
     def _tracked(*ts: torch.Tensor) -> bool:
@@ -279,10 +290,20 @@ class _InvariantNet(GeometryNet):
 
     # --- forward ---------------------------------------------------------------------------
 
+    def encoding(self, x: torch.Tensor) -> torch.Tensor:
+        """gamma(x) (m, 3 + 6 L), as PositionalEncoding.forward computes it, without the module call."""
+        xf = x[..., None, :] * self._freqs_col
+        return torch.cat((x, torch.stack((torch.sin(xf), torch.cos(xf)), dim=-2).flatten(-3)), dim=-1)
+
+    def d_encoding(self, enc: torch.Tensor) -> torch.Tensor:
+        """(m, 2 L, 3): each entry of gamma(x) differentiated by its own coordinate (see __init__):
+        2 ops here instead of a dozen in the backward pass."""
+        m = enc.shape[0]
+        return enc[:, 3:].reshape(m, -1, 2, 3).flip(2).mul_(self._d_sc).view(m, -1, 3)
+
     def _trunk(self, x: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]]:
         """(gamma(x), the k layers' outputs), as :class:`~nerfgrad.model.head.Trunk` computes them."""
-        xf = x[..., None, :] * self._freqs_col  # PositionalEncoding.forward, without the module call
-        enc = torch.cat((x, torch.stack((torch.sin(xf), torch.cos(xf)), dim=-2).flatten(-3)), dim=-1)
+        enc = self.encoding(x)
         h, acts = enc, []
         for i, (wt, w, b, s_wt, _) in enumerate(self._trunk_layers):
             if i > 0 and (i - 1) in self._skips:
@@ -325,7 +346,7 @@ class _InvariantNet(GeometryNet):
         for _, _, b, s_wt, _ in self._hidden:  # bmm, then the bias in place: baddbmm would first copy it out
             h = torch.bmm(h, s_wt(t)).add_(b).relu_()
             hs.append(h)
-        return ((h * self._w_out).sum(-1).view(-1) + self._b_out)[:m], a0, hs
+        return (torch.bmm(h, self._s_w_out_col(t))[..., 0].reshape(-1) + self._b_out)[:m], a0, hs
 
     def features(self, x: torch.Tensor) -> torch.Tensor:
         if self._tracked(x) or x.dim() != 2:
@@ -348,9 +369,7 @@ class _InvariantNet(GeometryNet):
         with torch.no_grad():
             enc, acts = self._trunk(x)
             ft = _tiled(acts[-1], self._first.wa_t, self._wa, self._first.bias, self._s_wa_t)  # _first.left
-            # d gamma / dx for the backward pass (see __init__): 2 ops here instead of a dozen there
-            m = x.shape[0]
-            d_sc = enc[:, 3:].view(m, -1, 2, 3).flip(2).mul_(self._d_sc).view(m, -1, 3)
+            d_sc = self.d_encoding(enc)
         return ft, ManualTape(enc, acts, ft, d_sc)
 
     def logit_and_grads(self, tape: Tape, r: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -369,7 +388,8 @@ class _InvariantNet(GeometryNet):
             g = relu_back(self._w_out.expand_as(hs[-1]), hs[-1], 0.0)  # dlambda / d(pre-activation), downwards
             for (_, _, _, _, s_w), a in zip(reversed(self._hidden), reversed(hs[:-1])):
                 g = relu_back(back(g, s_w), a, 0.0)
-            g_r = (relu_back(back(g, self._s_wb).view(-1, a0.shape[1]), a0, 0.0) * self._w_ir).sum(-1)[:m]
+            g_a0 = relu_back(back(g, self._s_wb).view(-1, a0.shape[1]), a0, 0.0)
+            g_r = torch.bmm(g_a0.view(t, TILE, -1), self._s_w_ir_col(t))[..., 0].reshape(-1)[:m]
             g_h = back(g, self._s_wa).view(-1, self._wa.shape[1])[:m]  # trunk width
             g_enc = None
             for i in reversed(range(len(acts))):
@@ -384,8 +404,27 @@ class _InvariantNet(GeometryNet):
                     g_h = g_in
             # gamma(x) = [x, sin(f_l x), cos(f_l x) per frequency f_l]: each entry's derivative by
             # its own coordinate is in the tape (d_sc), so the chain rule is one product and a sum
-            g_x = g_enc[:, :3] + (g_enc[:, 3:].reshape(m, -1, 3) * d_sc).sum(1)
+            g_x = g_enc[:, :3] + tree_sum(g_enc[:, 3:].reshape(m, -1, 3) * d_sc)
         return lam, g_x, g_r * self._rscale
+
+
+def _with_zero_column(w: torch.Tensor) -> torch.Tensor:
+    """(k,) -> (k, 2): w and a zero column (see _InvariantNet.__init__)."""
+    return torch.stack((w, torch.zeros_like(w)), 1).contiguous()
+
+
+def tree_sum(x: torch.Tensor) -> torch.Tensor:
+    """x (m, J, c) summed over J in a fixed order: halves added while J is even, then the rest
+    left to right. Why not ``x.sum(1)``: its order is torch's, which a compiled per-row kernel
+    cannot repeat; this one is elementwise adds, each exactly rounded (nerfgrad.compiled repeats
+    it)."""
+    while x.shape[1] % 2 == 0 and x.shape[1] > 1:
+        half = x.shape[1] // 2
+        x = x[:, :half] + x[:, half:]
+    out = x[:, 0]
+    for j in range(1, x.shape[1]):
+        out = out + x[:, j]
+    return out
 
 
 def _zero_pad_rows(x: torch.Tensor) -> torch.Tensor:
@@ -426,15 +465,41 @@ def _as_points(points: torch.Tensor | np.ndarray) -> torch.Tensor:
 class Engine:
     """Queries on one scene. Thread-compatible: calls do not mutate the engine or the scene."""
 
-    def __init__(self, scene: Scene) -> None:
+    def __init__(self, scene: Scene, use_kernel: bool = True) -> None:
+        """``use_kernel``: answer batches of up to :data:`nerfgrad.compiled.MAX_ROWS` points with the
+        compiled kernel where it computes this scene (the same bits; False: torch for all)."""
         self.scene = scene
         self.net = batch_invariant(scene.net)  # the scene's net, made batch-invariant
         self._lo = torch.tensor(scene.bounds.lo, dtype=torch.float32)
         self._hi = torch.tensor(scene.bounds.hi, dtype=torch.float32)
         self._lo_np, self._hi_np = self._lo.numpy(), self._hi.numpy()
         self.r_min, self.r_max = scene.radius_range.world
+        # the few-point kernel's copy of the weights, where it computes this net (same bits)
+        self._compiled = self._kernel() if use_kernel and compiled.supports(self.net) else None
 
     # --- helpers ---------------------------------------------------------------------------
+
+    def _kernel(self) -> "compiled.Weights | None":
+        """The compiled kernel's weights, once it has given the torch path's bits on seeded points
+        of this scene (in range and clamped at both ends); None, with a warning, where it does not
+        (a CPU whose MKL kernels sum another way) or cannot compile: the torch path then serves."""
+        lo, hi = self._lo.numpy(), self._hi.numpy()
+        x = torch.from_numpy(np.random.default_rng(0).uniform(lo, hi, (32, 3)).astype(np.float32))
+        steps = self.scene.distance.bisection_steps
+        try:
+            w = compiled.weights_of(self.net)
+            enc = self.net.encoding(x)
+            r, g = compiled.bisection_distance_and_gradient(w, enc.numpy(), np.ascontiguousarray(
+                self.net.d_encoding(enc).numpy()), self.r_min, self.r_max, steps, True)
+        except Exception as e:  # noqa: BLE001 - any failure to compile leaves the torch path serving
+            _log.warning("scene %s: the compiled few-point kernel is off (%s: %s)", self.scene.name, type(e).__name__, e)
+            return None
+        r_t, g_t = bisection_distance_and_gradient(self.net, x, self.r_min, self.r_max, steps, True)
+        if not (np.array_equal(r, r_t.numpy()) and np.array_equal(g, g_t.numpy())):
+            _log.warning("scene %s: the compiled few-point kernel is off: its answers differ from the torch "
+                         "path's in the last bits on this machine", self.scene.name)
+            return None
+        return w
 
     def method(self, method: str | None) -> str:
         m = self.scene.distance.method if method is None else method
@@ -476,6 +541,16 @@ class Engine:
         """Distance (and gradient) at in-box points p; rows past ``rows`` are :meth:`_pad`'s copies."""
         if method == "bisection":
             s = self.scene.distance
+            if self._compiled is not None and rows <= compiled.MAX_ROWS:
+                with torch.no_grad():  # the encoding over the padded rows: torch's sine, as the torch path's
+                    enc = self.net.encoding(p)
+                    d_sc = self.net.d_encoding(enc) if need_grad else enc[:, :0, None]
+                r, g = compiled.bisection_distance_and_gradient(
+                    self._compiled, enc[:rows].numpy(), np.ascontiguousarray(d_sc[:rows].numpy()), self.r_min,
+                    self.r_max, s.bisection_steps, need_grad)
+                pad = p.shape[0] - rows  # the padding rows are copies of the last: the same answers
+                r_t = repeat_last_row(torch.from_numpy(r), pad)
+                return r_t, (repeat_last_row(torch.from_numpy(g), pad) if g is not None else None)
             return bisection_distance_and_gradient(self.net, p, self.r_min, self.r_max, s.bisection_steps, need_grad,
                                                    rows=rows)
         cal = self.scene.distance.logit_calibration

@@ -19,6 +19,11 @@ import numpy as np
 from tools.synth.primitives import Box, Cylinder, Primitive, Sphere
 
 FLOOR_TOP = -0.9
+#: NeRF-synthetic's (Lego's) horizontal field of view, radians
+NERF_SYNTHETIC_FOV = 0.6911112070083618
+#: a phone camera's, about 69 degrees: an interior seen through NeRF-synthetic's 40 degrees is a
+#: mosaic of close-ups, each wall patch in few views
+WIDE_FOV = 1.2
 
 
 #: an axis-aligned region, world units: (lo corner, hi corner)
@@ -53,12 +58,13 @@ class Environment:
     camera_region: Region | None = None
     look_region: Region | None = None
     passages: tuple[Passage, ...] = ()
+    camera_angle_x: float = NERF_SYNTHETIC_FOV  # the views' horizontal field of view, radians
 
     def to_dict(self) -> dict:
         return {"name": self.name, "seed": self.seed, "look_at": list(self.look_at), "units": "world units, z up",
                 "sdf_sign": "positive outside, negative inside", "camera_region": self.camera_region,
                 "look_region": self.look_region, "primitives": [p.to_dict() for p in self.primitives],
-                "passages": [q.to_dict() for q in self.passages]}
+                "passages": [q.to_dict() for q in self.passages], "camera_angle_x": self.camera_angle_x}
 
 
 def floor(seed: int = 0) -> Environment:
@@ -128,7 +134,8 @@ def room(seed: int = 0) -> Environment:
     return Environment("room", tuple(prims), (0.0, 0.0, 0.0), seed,
                        camera_region=((-1.1, -0.9, -0.4), (0.0, 0.9, 0.6)),
                        look_region=((-1.3, -1.1, z0), (1.3, 1.1, z1)),
-                       passages=(Passage("doorway", (-0.15, 0.0, -0.25), (0.75, 0.0, -0.25)),))
+                       passages=(Passage("doorway", (-0.15, 0.0, -0.25), (0.75, 0.0, -0.25)),),
+                       camera_angle_x=WIDE_FOV)
 
 
 ENVIRONMENTS = {"floor": floor, "room": room}

@@ -36,10 +36,10 @@ from tqdm import tqdm
 from trimesh.ray.ray_pyembree import RayMeshIntersector
 
 from nerfgrad.build.nerf.views import pinhole_rays
-from tools.synth.environments import Environment
+from tools.synth.environments import NERF_SYNTHETIC_FOV, Environment
 from tools.synth.primitives import truth_of
 
-CAMERA_ANGLE_X = 0.6911112070083618  # NeRF-synthetic's (Lego's) horizontal field of view, radians
+CAMERA_ANGLE_X = NERF_SYNTHETIC_FOV  # the default horizontal field of view, radians (Environment.camera_angle_x)
 LIGHT = np.array([0.4, 0.3, 1.0]) / np.linalg.norm([0.4, 0.3, 1.0])
 AMBIENT = 0.35
 CHECKER = 0.1  # world units per checker cell
@@ -115,7 +115,7 @@ def write_dataset(env: Environment, out: Path, size: int = 200, views: dict[str,
     """Render ``env`` into ``out`` (NeRF-synthetic layout, ``size`` px square) and its ground truth."""
     views = views or {"train": 100, "val": 10, "test": 200}
     rng = np.random.default_rng(env.seed + 1000)
-    focal = 0.5 * size / math.tan(0.5 * CAMERA_ANGLE_X)
+    focal = 0.5 * size / math.tan(0.5 * env.camera_angle_x)
     r = Renderer(env)
     out.mkdir(parents=True, exist_ok=True)
     target = np.asarray(env.look_at)
@@ -130,7 +130,7 @@ def write_dataset(env: Environment, out: Path, size: int = 200, views: dict[str,
             img = r.render(c2w, size, focal)
             Image.fromarray((np.clip(img, 0, 1) * 255).round().astype(np.uint8), "RGBA").save(out / split / f"r_{i}.png")
             frames.append({"file_path": f"./{split}/r_{i}", "transform_matrix": c2w.tolist()})
-        (out / f"transforms_{split}.json").write_text(json.dumps({"camera_angle_x": CAMERA_ANGLE_X, "frames": frames},
+        (out / f"transforms_{split}.json").write_text(json.dumps({"camera_angle_x": env.camera_angle_x, "frames": frames},
                                                                  indent=1) + "\n")
     r.mesh.export(out / "mesh.ply")
     (out / "environment.json").write_text(json.dumps(env.to_dict(), indent=2) + "\n")

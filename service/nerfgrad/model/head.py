@@ -410,7 +410,10 @@ def bisection_distance_and_gradient(net: GeometryNet, x: torch.Tensor, r_lo: flo
     clamped = (r_n <= np.float32(r_lo + last)) | (r_n >= np.float32(r_hi - last))
     if not clamped.any():  # the common case for a few points: nothing to normalise
         return r, g
-    clamped = torch.from_numpy(clamped)
-    norm = torch.linalg.vector_norm(g, dim=-1, keepdim=True)
-    unit = torch.where(norm > 0, g / torch.where(norm > 0, norm, torch.ones_like(norm)), g)
-    return r, torch.where(clamped[..., None], unit, g)
+    # |g| as sqrt((gx^2 + gy^2) + gz^2), each step an exactly rounded float32 operation, in
+    # that order (torch's vector_norm has its own), so that nerfgrad.compiled repeats it bit for bit
+    gn = g.numpy()
+    sq = gn * gn
+    norm = np.sqrt((sq[..., 0] + sq[..., 1]) + sq[..., 2])[..., None]
+    unit = np.where(norm > 0, gn / np.where(norm > 0, norm, np.float32(1)), gn)
+    return r, torch.from_numpy(np.where(clamped[..., None], unit, gn))
