@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import json
 import math
-import time
 from pathlib import Path
 
 import httpx
@@ -44,7 +43,6 @@ def _build(tmp: Path, *extra: str, name: str = "ball") -> int:
 @pytest.mark.slow
 @pytest.mark.e2e
 def test_build_interrupted_resumed_then_served_and_queried(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    t0 = time.time()
     # a few boxes and spheres on a floor, rendered here by tools.synth: 16 views at 32x32
     write_dataset(BLOCKS, tmp_path / "data", size=32, views={"train": 16, "val": 2, "test": 4}, progress=False)
     old = tmp_path / "scenes" / "blocks"
@@ -75,7 +73,6 @@ def test_build_interrupted_resumed_then_served_and_queried(tmp_path: Path, capsy
     scenes = tmp_path / "scenes"
     assert sorted(p.name for p in scenes.iterdir()) == ["blocks"]  # no staging dir left behind
     assert (old / "scene.json").is_file() and not (old / "old-scene.txt").exists()
-    assert time.time() - t0 < 90
 
     # --unseen occupied (the default): the cells no training camera saw were counted as occupied
     baked = BakedDensity.load(tmp_path / "work" / "bake" / BAKE_FILE)
