@@ -242,6 +242,9 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("--feature-res", type=int, default=80, metavar="N",
                    help="grid: colour-feature table cells per axis [default 80]")
     g.add_argument("--samples", type=int, default=None, help="samples per ray [default 256 grid, 128 mlp]")
+    g.add_argument("--lambertian", action="store_true",
+                   help="grid: colour from position alone, not the view direction (for scenes without shine, and "
+                        "inside-out captures, where view-dependent colour lets haze near each camera paint its view)")
     g.add_argument("--grid-res", type=int, default=128, metavar="N", help="occupancy grid cells per axis [default 128]")
     g.add_argument("--eval-views", type=int, default=200, metavar="N", help="test views for the PSNR [default 200]")
     g = p.add_argument_group("bake and head")
@@ -299,6 +302,7 @@ def main_build(argv: list[str] | None = None) -> int:
         a.steps = DEFAULT_STEPS[a.model]
     tcfg = TrainConfig(data=str(data), run_dir=str(work / "nerf-run"), resolution=a.resolution, steps=a.steps,
                        model=a.model, density_res=a.density_res, feature_res=a.feature_res,
+                       view_dependent=not a.lambertian,
                        batch_rays=a.batch_rays, width=a.width, samples=a.samples, grid_res=a.grid_res,
                        box=a.box, threads=a.threads, checkpoint_every_s=60.0, device=a.device)
     # the floor-scene finding: refining the occupancy grid early is what keeps a step fast

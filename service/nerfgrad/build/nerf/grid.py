@@ -39,6 +39,7 @@ class GridNerfConfig:
     features: int = 12  # colour features per cell
     width: int = 64  # hidden units of the colour MLP (2 layers)
     dir_freqs: int = 4  # L for the view direction's encoding
+    view_dependent: bool = True  # False: colour from position alone (a Lambertian scene), no direction input
     density_init: float = 1.0  # density per world unit at initialisation: above the trainer's refinement floor
     # (0.5), so a cell no ray has trained yet is never pruned; alpha ~1.6% per 0.016-unit sample
     lo: tuple[float, float, float] = (-1.5, -1.5, -1.5)  # world box the tables span
@@ -107,7 +108,8 @@ class GridNeRF(nn.Module):
         self.feature_grid = nn.Parameter(torch.zeros(c.feature_res ** 3, c.features))
         nn.init.uniform_(self.feature_grid, -1e-2, 1e-2)
         self.embed_dir = PositionalEncoding(c.dir_freqs)
-        self.rgb_net = nn.Sequential(nn.Linear(c.features + self.embed_dir.out_dims, c.width), nn.ReLU(),
+        dir_dims = self.embed_dir.out_dims if c.view_dependent else 0
+        self.rgb_net = nn.Sequential(nn.Linear(c.features + dir_dims, c.width), nn.ReLU(),
                                      nn.Linear(c.width, c.width), nn.ReLU(), nn.Linear(c.width, 3))
         self.register_buffer("lo", torch.tensor(c.lo, dtype=torch.float32), persistent=False)
         self.register_buffer("hi", torch.tensor(c.hi, dtype=torch.float32), persistent=False)
@@ -134,6 +136,8 @@ class GridNeRF(nn.Module):
         compositing weight matters (:func:`nerfgrad.build.nerf.render.render_rays`)."""
         idx, w = _corners(x, self.lo, self.hi, self.config.feature_res)
         feat = _Trilinear.apply(self.feature_grid, idx, w)
+        if not self.config.view_dependent:
+            return torch.sigmoid(self.rgb_net(feat))
         return torch.sigmoid(self.rgb_net(torch.cat((feat, self.embed_dir(d)), dim=-1)))
 
     def forward(self, x: torch.Tensor, d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -64,6 +64,10 @@ class TrainConfig:
                                        "by the same factor as --lr")
     density_res: int = setting(160, unit="cells", help="grid model: density table resolution per axis")
     feature_res: int = setting(80, unit="cells", help="grid model: colour-feature table resolution per axis")
+    view_dependent: bool = setting(True, help="grid model: colour depends on the view direction; "
+                                              "--no-view-dependent: colour from position alone (a Lambertian scene), "
+                                              "which keeps an inside-out capture from painting each view with haze "
+                                              "near its camera")
     distortion_weight: float = setting(1e-2, help="grid model: weight of mip-NeRF 360's distortion loss (world "
                                                   "units), which makes matter thin opaque surfaces, not haze")
     tv_weight: float = setting(1e-4, help="grid model: weight of the density table's total variation in the loss "
@@ -112,7 +116,7 @@ def make_model(cfg: TrainConfig, lo: torch.Tensor, hi: torch.Tensor) -> NerfMode
     """The untrained representation ``--model`` names, over the data's box (world units)."""
     if cfg.model == "grid":
         return GridNeRF(GridNerfConfig(density_res=cfg.density_res, feature_res=cfg.feature_res,
-                                       lo=tuple(float(v) for v in lo), hi=tuple(float(v) for v in hi)))
+                                       view_dependent=cfg.view_dependent, lo=tuple(float(v) for v in lo), hi=tuple(float(v) for v in hi)))
     return NeRF(NerfConfig(depth=cfg.depth, width=cfg.width))
 
 
@@ -231,7 +235,7 @@ def train(cfg: TrainConfig, export_dir: str | None = None) -> dict:
     if ckpt_path.exists():
         ck = torch.load(ckpt_path, weights_only=False, map_location=dev)
         if ck["config"] != asdict(cfg):
-            print(f"[nerf] note: resuming with a config that differs from the checkpoint's", flush=True)
+            print("[nerf] note: resuming with a config that differs from the checkpoint's", flush=True)
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optim"])
         step, elapsed = ck["step"], ck.get("elapsed_s", 0.0)
