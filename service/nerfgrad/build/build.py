@@ -242,6 +242,9 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("--feature-res", type=int, default=80, metavar="N",
                    help="grid: colour-feature table cells per axis [default 80]")
     g.add_argument("--samples", type=int, default=None, help="samples per ray [default 256 grid, 128 mlp]")
+    g.add_argument("--density-init", type=float, default=1.0, metavar="SIGMA",
+                   help="grid: density per world unit everywhere at the start [default 1]; an inside-out capture "
+                        "wants far less, or its rays learn from the fog in front of each camera")
     g.add_argument("--lambertian", action="store_true",
                    help="grid: colour from position alone, not the view direction (for scenes without shine, and "
                         "inside-out captures, where view-dependent colour lets haze near each camera paint its view)")
@@ -302,12 +305,15 @@ def main_build(argv: list[str] | None = None) -> int:
         a.steps = DEFAULT_STEPS[a.model]
     tcfg = TrainConfig(data=str(data), run_dir=str(work / "nerf-run"), resolution=a.resolution, steps=a.steps,
                        model=a.model, density_res=a.density_res, feature_res=a.feature_res,
-                       view_dependent=not a.lambertian,
+                       view_dependent=not a.lambertian, density_init=a.density_init,
                        batch_rays=a.batch_rays, width=a.width, samples=a.samples, grid_res=a.grid_res,
                        box=a.box, threads=a.threads, checkpoint_every_s=60.0, device=a.device)
     # the floor-scene finding: refining the occupancy grid early is what keeps a step fast
     tcfg = replace(tcfg, grid_update_start=min(300, max(1, a.steps // 4)), grid_update_every=min(500, max(1, a.steps // 4)))
     key_cfg = {k: v for k, v in asdict(tcfg).items() if k not in ("run_dir", "threads", "checkpoint_every_s", "device")}
+    for k, default in (("view_dependent", True), ("density_init", 1.0)):  # newer settings: at their defaults, a
+        if key_cfg.get(k) == default:  # work dir from before they existed resumes rather than retrains
+            del key_cfg[k]
 
     def budget_stage() -> dict:
         if a.budget_min is None:

@@ -64,6 +64,10 @@ class TrainConfig:
                                        "by the same factor as --lr")
     density_res: int = setting(160, unit="cells", help="grid model: density table resolution per axis")
     feature_res: int = setting(80, unit="cells", help="grid model: colour-feature table resolution per axis")
+    density_init: float = setting(1.0, min=1e-4, help="grid model: density per world unit everywhere at the start. "
+                                                     "1 keeps every untrained cell above --grid-sigma-min; an "
+                                                     "inside-out capture wants less (a fog that thick in front of "
+                                                     "every camera is what its rays learn from, not the walls)")
     view_dependent: bool = setting(True, help="grid model: colour depends on the view direction; "
                                               "--no-view-dependent: colour from position alone (a Lambertian scene), "
                                               "which keeps an inside-out capture from painting each view with haze "
@@ -116,7 +120,7 @@ def make_model(cfg: TrainConfig, lo: torch.Tensor, hi: torch.Tensor) -> NerfMode
     """The untrained representation ``--model`` names, over the data's box (world units)."""
     if cfg.model == "grid":
         return GridNeRF(GridNerfConfig(density_res=cfg.density_res, feature_res=cfg.feature_res,
-                                       view_dependent=cfg.view_dependent, lo=tuple(float(v) for v in lo), hi=tuple(float(v) for v in hi)))
+                                       view_dependent=cfg.view_dependent, density_init=cfg.density_init, lo=tuple(float(v) for v in lo), hi=tuple(float(v) for v in hi)))
     return NeRF(NerfConfig(depth=cfg.depth, width=cfg.width))
 
 
