@@ -125,3 +125,16 @@ def test_each_passage_is_free_at_both_ends_and_its_line_threads_the_opening(name
     f = tmp_path / "environment.json"
     f.write_text(json.dumps(env.to_dict()))
     assert environment_passages(f) == tuple((q.a, q.b) for q in env.passages)  # what eval-planning reads back
+
+
+def test_the_box_room_is_the_smallest_interior(tmp_path: Path) -> None:
+    """The debugging interior: closed (every pixel opaque), cameras inside and clear of its shapes."""
+    from tools.synth.environments import box_room
+
+    env = box_room(0)
+    assert env.to_dict() == box_room(0).to_dict()
+    write_dataset(env, tmp_path / "box", size=16, views={"train": 6, "val": 1, "test": 1}, progress=False)
+    ds = read_dataset(tmp_path / "box", 16, ("train",))
+    assert not ds.has_alpha
+    eyes = ds.train.c2w[:, :3, 3].numpy()
+    assert (union_sdf(list(env.primitives), eyes) >= 0.1).all() and (np.abs(eyes) < 0.6).all()

@@ -138,4 +138,25 @@ def room(seed: int = 0) -> Environment:
                        camera_angle_x=WIDE_FOV)
 
 
-ENVIRONMENTS = {"floor": floor, "room": room}
+def box_room(seed: int = 0) -> Environment:
+    """A 1.2-unit closed box room with a ball and a crate, seen from inside: the smallest interior,
+    for debugging why an inside-out capture's NeRF does not form its geometry (docs/training.md,
+    "The room scene: not built yet"); at 48 px and 80 views it trains in minutes."""
+    rng = np.random.default_rng(seed)
+    tint = lambda c: tuple(float(np.clip(v + rng.uniform(-0.05, 0.05), 0, 1)) for v in c)  # noqa: E731
+    prims: tuple[Primitive, ...] = (
+        Box("floor", tint((0.5, 0.45, 0.4)), (-0.7, -0.7, -0.7), (0.7, 0.7, -0.6)),
+        Box("ceiling", tint((0.9, 0.9, 0.88)), (-0.7, -0.7, 0.6), (0.7, 0.7, 0.7)),
+        Box("wall -x", tint((0.8, 0.78, 0.7)), (-0.7, -0.6, -0.6), (-0.6, 0.6, 0.6)),
+        Box("wall +x", tint((0.7, 0.75, 0.8)), (0.6, -0.6, -0.6), (0.7, 0.6, 0.6)),
+        Box("wall -y", tint((0.75, 0.7, 0.8)), (-0.6, -0.7, -0.6), (0.6, -0.6, 0.6)),
+        Box("wall +y", tint((0.65, 0.55, 0.5)), (-0.6, 0.6, -0.6), (0.6, 0.7, 0.6)),
+        Sphere("ball", tint((0.3, 0.6, 0.8)), (0.35, 0.3, -0.4), 0.15),
+        Box("crate", tint((0.7, 0.45, 0.2)), (-0.5, -0.5, -0.6), (-0.25, -0.25, -0.35)),
+    )
+    return Environment("box_room", prims, (0.0, 0.0, 0.0), seed,
+                       camera_region=((-0.3, -0.3, -0.2), (0.3, 0.3, 0.3)),
+                       look_region=((-0.6, -0.6, -0.6), (0.6, 0.6, 0.6)), camera_angle_x=WIDE_FOV)
+
+
+ENVIRONMENTS = {"floor": floor, "room": room, "box_room": box_room}
