@@ -70,7 +70,8 @@ if AVAILABLE:
 
     @_jit
     def _chain(x, w, out):  # noqa: ANN001
-        """out = x @ w, each output an in-order FMA chain from zero (x (k,), w (k, n))."""
+        """out = x @ w, each output an in-order FMA chain from zero (x (k,), w (k, n)). A layer's
+        input gradient is the same product with its (out, in) weight: g @ W."""
         n = w.shape[1]
         for j in range(n):
             out[j] = np.float32(0.0)
@@ -78,17 +79,6 @@ if AVAILABLE:
             a = x[p]
             for j in range(n):
                 out[j] = _fma(a, w[p, j], out[j])
-
-    @_jit
-    def _chain_t(g, w, out):  # noqa: ANN001
-        """out = g @ w for w (n, k) read row by row: the input gradient of a layer with weight w."""
-        k = w.shape[1]
-        for q in range(k):
-            out[q] = np.float32(0.0)
-        for j in range(g.shape[0]):
-            a = g[j]
-            for q in range(k):
-                out[q] = _fma(a, w[j, q], out[q])
 
     @_jit
     def _head(ft, r, rscale, w_ir, b_ir, wb_t, hid_t, hid_b, w_out, b_out, a0, hs, tmp):  # noqa: ANN001
@@ -164,23 +154,23 @@ if AVAILABLE:
             for j in range(heads):
                 g[j] = w_out[j] if hs[n_hidden, j] > zero else zero
             for layer in range(n_hidden - 1, -1, -1):
-                _chain_t(g, hid_w[layer], g2)
+                _chain(g, hid_w[layer], g2)
                 for j in range(heads):
                     g[j] = g2[j] if hs[layer, j] > zero else zero
-            _chain_t(g, wb, g_a0)
+            _chain(g, wb, g_a0)
             g_r = zero
             for q in range(g_a0.shape[0]):
                 v = g_a0[q] if a0[q] > zero else zero
                 g_r = _fma(v, w_ir[q], g_r)
             g_r = g_r * rscale
-            _chain_t(g, wa, g_t)
+            _chain(g, wa, g_t)
             for layer in range(depth - 1, 0, -1):
                 for j in range(width):
                     t[j] = g_t[j] if acts[layer, j] > zero else zero
-                _chain_t(t, tr_w[layer - 1], g_t)
+                _chain(t, tr_w[layer - 1], g_t)
             for j in range(width):
                 g_t[j] = g_t[j] if acts[0, j] > zero else zero
-            _chain_t(g_t, w0, g_enc)
+            _chain(g_t, w0, g_enc)
             # the encoding's chain rule, summed over its entries as the engine's tree_sum does
             denom = g_r if g_r > np.float32(1e-6) else np.float32(1e-6)
             for c in range(3):
