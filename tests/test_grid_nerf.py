@@ -147,3 +147,63 @@ def test_a_device_torch_cannot_train_on_is_one_line_and_exit_2(tmp_path: Path, d
     err = capsys.readouterr().err.strip().splitlines()
     assert e.value.code == 2 and len(err) == 1 and err[0].startswith(f"nerfgrad nerf train: --device {device}: ")
     assert why in err[0] and not (tmp_path / "run").exists()
+
+
+def test_growing_the_tables_keeps_the_field_they_render() -> None:
+    """Coarse to fine (``--density-res-start``): the finer tables render, at their nodes, the
+    density and features the coarser ones did, so a growth changes the field only between them."""
+    torch.manual_seed(0)
+    cfg = GridNerfConfig(density_res=9, feature_res=5, density_init=0.05, lo=(-1.0, -0.5, -1.0), hi=(1.0, 1.5, 1.0))
+    m = GridNeRF(cfg, density_res=5, feature_res=3)
+    with torch.no_grad():
+        m.density_grid.normal_(0.0, 3.0)
+        m.feature_grid.normal_(0.0, 1.0)
+    nodes = torch.stack(torch.meshgrid(*[torch.linspace(lo, hi, 9) for lo, hi in zip(cfg.lo, cfg.hi)],
+                                       indexing="ij"), -1).reshape(-1, 3)
+    sigma = m.density(nodes)
+    feat = _Trilinear.apply(m.feature_grid, *_corners(nodes, m.lo, m.hi, m.feature_res))
+    m.grow(9, 5)
+    assert (m.density_res, m.feature_res) == (9, 5) and m.density_grid.shape == (9 ** 3, 1)
+    assert torch.allclose(m.density(nodes), sigma, rtol=1e-4, atol=1e-6)
+    assert torch.allclose(_Trilinear.apply(m.feature_grid, *_corners(nodes, m.lo, m.hi, 5)), feat, atol=1e-6)
+    # a grown model is the config's: what the artifact reloads at the full sizes
+    assert torch.equal(GridNeRF(cfg).scale * torch.ones(1), m.scale * torch.ones(1)) and GridNeRF(cfg).shift == m.shift
+
+
+def test_the_coarse_to_fine_schedule_doubles_at_most_and_ends_full_by_half_the_steps() -> None:
+    from nerfgrad.build.nerf.train import GROW_UNTIL, TrainConfig, table_schedule
+
+    rows = table_schedule(TrainConfig(data="x", density_res=160, feature_res=80, steps=1000, density_res_start=16))
+    assert rows[0] == (0, 16, 8) and rows[-1] == (round(GROW_UNTIL * 1000), 160, 80)
+    assert all(b[1] <= 2 * a[1] and b[0] > a[0] and b[2] >= a[2] for a, b in zip(rows, rows[1:]))
+    assert table_schedule(TrainConfig(data="x", steps=1000)) == [(0, 160, 80)]  # no start: full from step 0
+    assert table_schedule(TrainConfig(data="x", model="mlp", density_res_start=16)) == [(0, 160, 80)]
+
+
+@pytest.mark.slow
+def test_a_coarse_to_fine_training_resumes_mid_growth_and_exports_full_tables(tmp_path: Path, monkeypatch) -> None:
+    """~10 s: a run stopped while its tables are coarse resumes at their sizes and ends at the full ones."""
+    sphere_capture(tmp_path / "data", alpha=True)
+    from nerfgrad.build.nerf import train as trainer
+
+    cfg = trainer.TrainConfig(data=str(tmp_path / "data"), run_dir=str(tmp_path / "run"), resolution=HW, steps=40,
+                              model="grid", density_res=24, feature_res=8, density_res_start=6, batch_rays=256,
+                              samples=48, grid_res=16, grid_update_start=1000, checkpoint_every_s=0.0, threads=1)
+    grown = []
+    real = trainer.grow_tables
+
+    def stop_after_first(model, opt, d, f):  # the first growth happens, then the run is "killed"
+        real(model, opt, d, f)
+        grown.append(d)
+        if len(grown) == 1:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(trainer, "grow_tables", stop_after_first)
+    with pytest.raises(KeyboardInterrupt):
+        trainer.train(cfg)
+    ck = torch.load(tmp_path / "run" / "ckpt.pt", weights_only=False)
+    assert ck["model"]["density_grid"].shape[0] == 6 ** 3  # the last checkpoint: before the growth
+    trainer.train(cfg, export_dir=str(tmp_path / "nerf"))
+    assert grown[1:] == [d for _, d, _ in trainer.table_schedule(cfg)[1:]]  # every growth, the first one again
+    model, _, _, _ = load_nerf(tmp_path / "nerf")
+    assert isinstance(model, GridNeRF) and (model.density_res, model.feature_res) == (24, 8)

@@ -138,3 +138,21 @@ def test_the_box_room_is_the_smallest_interior(tmp_path: Path) -> None:
     assert not ds.has_alpha
     eyes = ds.train.c2w[:, :3, 3].numpy()
     assert (union_sdf(list(env.primitives), eyes) >= 0.1).all() and (np.abs(eyes) < 0.6).all()
+
+
+def test_an_interior_carries_the_stronger_checker() -> None:
+    """Inside-out scenes darken their checker's dark cells to CONTRAST (the floor keeps 0.78): the
+    same view differs only on those cells, by exactly the ratio of the two."""
+    from dataclasses import replace
+
+    from tools.synth.environments import CONTRAST, box_room, room
+
+    assert room(0).checker_dark == box_room(0).checker_dark == CONTRAST < floor(0).checker_dark == 0.78
+    env = box_room(0)
+    c2w = look_at(np.array([0.0, 0.0, 0.1]), np.array([0.0, -0.6, -0.1]))
+    strong = Renderer(env).render(c2w, 24, 20.0)[..., :3]
+    weak = Renderer(replace(env, checker_dark=0.78)).render(c2w, 24, 20.0)[..., :3]
+    ratio = strong.sum(-1) / weak.sum(-1)
+    dark = ratio < 0.999  # pixels on a dark cell (pixels straddling an edge fall between)
+    assert 0.2 < dark.mean() < 0.8
+    assert np.isclose(np.median(ratio[dark]), CONTRAST / 0.78, atol=0.02) and np.allclose(ratio[~dark], 1.0)

@@ -193,3 +193,17 @@ def test_bake_threshold_takes_any_layout(capture: tuple[Path, bool], tmp_path: P
     err = _exit_2(lambda argv: stage_threshold(baked, str(missing), None, cfg, tmp_path), [], capsys)
     assert err.startswith(f"nerfgrad bake: {missing}: not found") and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "threshold.json").exists()
+
+
+def test_near_keeps_every_ray_off_its_own_camera(captures: dict[bool, Path], tmp_path: Path) -> None:
+    """``--near`` (world units) replaces the data's rule, is recorded in the artifact, and no sample
+    the renderer takes lies nearer its camera than that."""
+    meta = _train(captures[False], tmp_path, "--near", "0.3")
+    assert meta["render"]["near"] == 0.3 and meta["render"]["far"] is None
+    model, grid, rcfg, _ = load_nerf(tmp_path / "scene" / "nerf")
+    o, d = read_dataset(captures[False], HW, ("train",)).train.rays()
+    out = render_rays(model, grid, o[0].reshape(-1, 3), d[0].reshape(-1, 3), rcfg, False)
+    live = out["weights"] > 0
+    assert live.any() and float(out["t"][live].min()) >= 0.3
+    with pytest.raises(SystemExit):  # a negative near is refused like every bounded flag
+        main_train(["--data", str(captures[False]), "--run-dir", str(tmp_path / "r2"), "--near", "-1"])

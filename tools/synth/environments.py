@@ -26,6 +26,13 @@ NERF_SYNTHETIC_FOV = 0.6911112070083618
 WIDE_FOV = 1.2
 
 
+#: the dark checker cells' brightness for an inside-out capture. Why stronger than the floor's 0.78:
+#: seen from inside, nothing but the texture's edges tells a wall from a haze in front of the
+#: camera (no silhouette, no visual hull), and at 0.78 a haze that blurs them costs a few dB at
+#: most, so the NeRF settles on the haze (docs/training.md, "The room scene")
+CONTRAST = 0.35
+
+
 #: an axis-aligned region, world units: (lo corner, hi corner)
 Region = tuple[tuple[float, float, float], tuple[float, float, float]]
 
@@ -59,12 +66,14 @@ class Environment:
     look_region: Region | None = None
     passages: tuple[Passage, ...] = ()
     camera_angle_x: float = NERF_SYNTHETIC_FOV  # the views' horizontal field of view, radians
+    checker_dark: float = 0.78  # brightness of the texture's dark checker cells (light ones: 1); see CONTRAST
 
     def to_dict(self) -> dict:
         return {"name": self.name, "seed": self.seed, "look_at": list(self.look_at), "units": "world units, z up",
                 "sdf_sign": "positive outside, negative inside", "camera_region": self.camera_region,
                 "look_region": self.look_region, "primitives": [p.to_dict() for p in self.primitives],
-                "passages": [q.to_dict() for q in self.passages], "camera_angle_x": self.camera_angle_x}
+                "passages": [q.to_dict() for q in self.passages], "camera_angle_x": self.camera_angle_x,
+                "checker_dark": self.checker_dark}
 
 
 def floor(seed: int = 0) -> Environment:
@@ -135,7 +144,7 @@ def room(seed: int = 0) -> Environment:
                        camera_region=((-1.1, -0.9, -0.4), (0.0, 0.9, 0.6)),
                        look_region=((-1.3, -1.1, z0), (1.3, 1.1, z1)),
                        passages=(Passage("doorway", (-0.15, 0.0, -0.25), (0.75, 0.0, -0.25)),),
-                       camera_angle_x=WIDE_FOV)
+                       camera_angle_x=WIDE_FOV, checker_dark=CONTRAST)
 
 
 def box_room(seed: int = 0) -> Environment:
@@ -156,7 +165,8 @@ def box_room(seed: int = 0) -> Environment:
     )
     return Environment("box_room", prims, (0.0, 0.0, 0.0), seed,
                        camera_region=((-0.3, -0.3, -0.2), (0.3, 0.3, 0.3)),
-                       look_region=((-0.6, -0.6, -0.6), (0.6, 0.6, 0.6)), camera_angle_x=WIDE_FOV)
+                       look_region=((-0.6, -0.6, -0.6), (0.6, 0.6, 0.6)), camera_angle_x=WIDE_FOV,
+                       checker_dark=CONTRAST)
 
 
 ENVIRONMENTS = {"floor": floor, "room": room, "box_room": box_room}

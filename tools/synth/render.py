@@ -10,7 +10,7 @@ How a pixel is made: 2x2 rays through the pixel, each through
 the reader cannot disagree on a convention), the first hit found by embree
 (``trimesh.ray.ray_pyembree``), shaded Lambertian (ambient 0.35, a key light from above) times
 the shape's colour times a 0.1-unit 3D checker (so views can be matched: flat colour cannot be
-triangulated), then averaged: colour and alpha are the pixel's coverage-weighted mean.
+triangulated; its dark cells at ``Environment.checker_dark``), then averaged: colour and alpha are the pixel's coverage-weighted mean.
 
 Cameras: on a sphere of radius 4.6 about the environment's look-at point, seeded azimuths and
 elevations between 15 and 65 degrees (around and above), every camera looking at that point; or,
@@ -90,6 +90,7 @@ class Renderer:
         self.mesh = trimesh.util.concatenate(meshes)
         self.face_colour = np.concatenate([np.tile(p.colour, (len(m.faces), 1)) for p, m in zip(env.primitives, meshes)])
         self.rays = RayMeshIntersector(self.mesh)
+        self.checker_dark = env.checker_dark
 
     def render(self, c2w: np.ndarray, size: int, focal: float) -> np.ndarray:
         """(size, size, 4) RGBA in [0, 1]: the covered rays' mean colour, alpha the covered share of the pixel."""
@@ -102,7 +103,7 @@ class Renderer:
         n = np.where(((n * d[ray]).sum(-1) > 0)[:, None], -n, n)  # the side the ray sees
         shade = AMBIENT + (1 - AMBIENT) * np.clip(n @ LIGHT, 0.0, 1.0)
         cell = np.floor(loc / CHECKER).astype(np.int64).sum(-1) % 2
-        rgba[ray, :3] = self.face_colour[tri] * shade[:, None] * np.where(cell == 0, 1.0, 0.78)[:, None]
+        rgba[ray, :3] = self.face_colour[tri] * shade[:, None] * np.where(cell == 0, 1.0, self.checker_dark)[:, None]
         rgba[ray, 3] = 1.0
         px = rgba.reshape(size, SUPER, size, SUPER, 4).mean(axis=(1, 3))
         # PNG alpha is straight, not premultiplied: a half-covered pixel keeps its surface's colour

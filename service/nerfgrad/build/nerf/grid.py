@@ -95,17 +95,17 @@ def _corners(x: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor, res: int) -> t
 class GridNeRF(nn.Module):
     """Density and view-dependent colour from two voxel tables and a small colour MLP."""
 
-    def __init__(self, config: GridNerfConfig = GridNerfConfig()) -> None:
+    def __init__(self, config: GridNerfConfig = GridNerfConfig(), density_res: int | None = None,
+                 feature_res: int | None = None) -> None:
+        """``density_res``/``feature_res``: the tables' sizes now, when a coarse-to-fine training
+        starts them smaller than the config's (:meth:`grow`); the config's by default."""
         super().__init__()
         self.config = config
         c = config
-        # density = softplus(raw + shift) / cell: raw is in units of one cell's optical depth, so an
-        # opaque cell is raw ~ 3 whatever the resolution (DVGO's voxel-step units), and Adam's steps
-        # (~ its learning rate in raw) reach a surface in tens of steps, not thousands
-        self.scale = (c.density_res - 1) / min(h - l for l, h in zip(c.lo, c.hi))
-        self.shift = math.log(math.expm1(c.density_init / self.scale))
-        self.density_grid = nn.Parameter(torch.zeros(c.density_res ** 3, 1))
-        self.feature_grid = nn.Parameter(torch.zeros(c.feature_res ** 3, c.features))
+        self.density_res = density_res or c.density_res
+        self.feature_res = feature_res or c.feature_res
+        self.density_grid = nn.Parameter(torch.zeros(self.density_res ** 3, 1))
+        self.feature_grid = nn.Parameter(torch.zeros(self.feature_res ** 3, c.features))
         nn.init.uniform_(self.feature_grid, -1e-2, 1e-2)
         self.embed_dir = PositionalEncoding(c.dir_freqs)
         dir_dims = self.embed_dir.out_dims if c.view_dependent else 0
@@ -113,6 +113,42 @@ class GridNeRF(nn.Module):
                                      nn.Linear(c.width, c.width), nn.ReLU(), nn.Linear(c.width, 3))
         self.register_buffer("lo", torch.tensor(c.lo, dtype=torch.float32), persistent=False)
         self.register_buffer("hi", torch.tensor(c.hi, dtype=torch.float32), persistent=False)
+
+    @property
+    def scale(self) -> float:
+        """density = softplus(raw + shift) * scale: raw is in units of one cell's optical depth, so an
+        opaque cell is raw ~ 3 whatever the resolution (DVGO's voxel-step units), and Adam's steps
+        (~ its learning rate in raw) reach a surface in tens of steps, not thousands."""
+        c = self.config
+        return (self.density_res - 1) / min(h - l for l, h in zip(c.lo, c.hi))
+
+    @property
+    def shift(self) -> float:
+        return math.log(math.expm1(self.config.density_init / self.scale))
+
+    @torch.no_grad()
+    def grow(self, density_res: int, feature_res: int) -> None:
+        """Resample both tables to these sizes, keeping the field: new density nodes take the
+        density the old table renders there, features their trilinear value. The parameters are
+        new tensors, so an optimiser must forget the old ones' state (:func:`~nerfgrad.build.nerf.train.grow_tables`).
+
+        Why coarse to fine: a fine table lets each camera of an inside-out capture paint its view on
+        an opaque shell a few cells in front of it, which no other camera contradicts enough to undo
+        (docs/training.md, "The room scene"); a coarse one cannot hold a shell that thin without
+        blocking the other cameras, so the walls form first and the fine tables only sharpen them."""
+        def resample(table: torch.Tensor, old: int, new: int) -> torch.Tensor:
+            vol = table.reshape(old, old, old, -1).permute(3, 0, 1, 2)[None]
+            out = F.interpolate(vol, size=(new, new, new), mode="trilinear", align_corners=True)
+            return out[0].permute(1, 2, 3, 0).reshape(new ** 3, -1).contiguous()
+
+        raw = resample(self.density_grid.data, self.density_res, density_res)
+        sigma_cells = F.softplus(raw + self.shift) * self.scale  # what the old table renders at the new nodes
+        self.density_res = density_res
+        y = (sigma_cells / self.scale).clamp_min(1e-30)
+        raw = torch.where(y > 20, y, torch.log(torch.expm1(y))) - self.shift  # softplus^-1, then the new shift
+        self.density_grid = nn.Parameter(raw.to(self.density_grid.dtype))
+        self.feature_grid = nn.Parameter(resample(self.feature_grid.data, self.feature_res, feature_res))
+        self.feature_res = feature_res
 
     def grid_parameters(self) -> list[nn.Parameter]:
         """The tables: trained with a far larger learning rate than the MLP (DVGO's 0.1 vs 1e-3)."""
@@ -125,7 +161,7 @@ class GridNeRF(nn.Module):
         """Density per world unit at world points x (..., 3), shape (...,); >= 0."""
         shape = x.shape[:-1]
         x = x.reshape(-1, 3)
-        idx, w = _corners(x, self.lo, self.hi, self.config.density_res)
+        idx, w = _corners(x, self.lo, self.hi, self.density_res)
         raw = _Trilinear.apply(self.density_grid, idx, w)[:, 0]
         return (F.softplus(raw + self.shift) * self.scale).reshape(shape)
 
@@ -134,7 +170,7 @@ class GridNeRF(nn.Module):
 
         Apart from :meth:`density` so that the renderer can decode colour only where a sample's
         compositing weight matters (:func:`nerfgrad.build.nerf.render.render_rays`)."""
-        idx, w = _corners(x, self.lo, self.hi, self.config.feature_res)
+        idx, w = _corners(x, self.lo, self.hi, self.feature_res)
         feat = _Trilinear.apply(self.feature_grid, idx, w)
         if not self.config.view_dependent:
             return torch.sigmoid(self.rgb_net(feat))
@@ -147,7 +183,7 @@ class GridNeRF(nn.Module):
     def total_variation(self) -> torch.Tensor:
         """Mean squared difference of neighbouring raw densities: suppresses haze and speckle that
         the colour loss cannot see (the lesson of the floor scene: PSNR does not measure geometry)."""
-        n = self.config.density_res
+        n = self.density_res
         g = self.density_grid.view(n, n, n)
         return ((g[1:] - g[:-1]).pow(2).mean() + (g[:, 1:] - g[:, :-1]).pow(2).mean()
                 + (g[:, :, 1:] - g[:, :, :-1]).pow(2).mean())

@@ -64,6 +64,12 @@ class TrainConfig:
                                        "by the same factor as --lr")
     density_res: int = setting(160, unit="cells", help="grid model: density table resolution per axis")
     feature_res: int = setting(80, unit="cells", help="grid model: colour-feature table resolution per axis")
+    density_res_start: int | None = setting(None, min=4, unit="cells", default_text="--density-res (no growth)",
+                                            help="grid model: coarse to fine. Both tables start this many cells per "
+                                                 "axis (the feature table in proportion) and double in resolution at "
+                                                 "even steps until the full sizes by half the steps. An inside-out "
+                                                 "capture needs it (16 for a room): a fine table from the start paints "
+                                                 "each view on a shell in front of its own camera")
     density_init: float = setting(1.0, min=1e-4, help="grid model: density per world unit everywhere at the start. "
                                                      "1 keeps every untrained cell above --grid-sigma-min; an "
                                                      "inside-out capture wants less (a fog that thick in front of "
@@ -82,6 +88,10 @@ class TrainConfig:
     samples: int | None = setting(None, default_text="128 mlp, 256 grid",
                                   help="stratified samples per ray over its segment inside the grid box")
     grid_res: int = setting(128, unit="cells", help="occupancy grid resolution per axis")
+    near: float | None = setting(None, min=0.0, unit="world units", default_text="the data's rule",
+                                 help="no ray is sampled nearer its camera than this. A capture from inside a "
+                                      "room wants about the cameras' least clearance: at near 0 the grid paints "
+                                      "each view on an opaque shell a few cells in front of its own camera")
     box: str | None = setting(None, metavar="H|x0,y0,z0,x1,y1,z1", default_text="the data's scene box",
                               help="the grid and sampling box, world units: H for [-H, H]^3, or its low and high "
                                    "corners; it must be in the cameras' view")
@@ -116,12 +126,46 @@ class TrainConfig:
         return self.samples if self.samples is not None else (256 if self.model == "grid" else 128)
 
 
-def make_model(cfg: TrainConfig, lo: torch.Tensor, hi: torch.Tensor) -> NerfModel:
-    """The untrained representation ``--model`` names, over the data's box (world units)."""
+#: a coarse-to-fine training reaches the full table sizes by this share of its steps
+GROW_UNTIL = 0.5
+
+
+def table_schedule(cfg: TrainConfig) -> list[tuple[int, int, int]]:
+    """(step, density cells, feature cells) per axis of a grid model's tables: the first row is the
+    start (step 0), each later one a growth at that step; one row where there is no
+    ``--density-res-start``. The resolution grows by a factor of at most 2 each time, so each
+    resampling keeps what the last one learnt."""
+    start = cfg.density_res_start
+    if cfg.model != "grid" or start is None or start >= cfg.density_res:
+        return [(0, cfg.density_res, cfg.feature_res)]
+    k = math.ceil(math.log2(cfg.density_res / start))
+    rows = []
+    for i in range(k + 1):
+        d = round(start * (cfg.density_res / start) ** (i / k))
+        f = max(4, round(cfg.feature_res * d / cfg.density_res))
+        rows.append((round(i / k * GROW_UNTIL * cfg.steps), d, f))
+    return rows[:-1] + [(rows[-1][0], cfg.density_res, cfg.feature_res)]  # exactly the full sizes, whatever the rounding
+
+
+def make_model(cfg: TrainConfig, lo: torch.Tensor, hi: torch.Tensor, sizes: tuple[int, int] | None = None) -> NerfModel:
+    """The untrained representation ``--model`` names, over the data's box (world units); a grid
+    model's tables at ``sizes`` (density, feature cells per axis), by default its schedule's start."""
     if cfg.model == "grid":
+        d, f = sizes or table_schedule(cfg)[0][1:]
         return GridNeRF(GridNerfConfig(density_res=cfg.density_res, feature_res=cfg.feature_res,
-                                       view_dependent=cfg.view_dependent, density_init=cfg.density_init, lo=tuple(float(v) for v in lo), hi=tuple(float(v) for v in hi)))
+                                       view_dependent=cfg.view_dependent, density_init=cfg.density_init,
+                                       lo=tuple(float(v) for v in lo), hi=tuple(float(v) for v in hi)),
+                        density_res=d, feature_res=f)
     return NeRF(NerfConfig(depth=cfg.depth, width=cfg.width))
+
+
+def grow_tables(model: GridNeRF, opt: torch.optim.Adam, density_res: int, feature_res: int) -> None:
+    """Resample the tables (:meth:`GridNeRF.grow`) and start their Adam moments afresh: the old
+    moments belong to cells that no longer exist."""
+    for p in model.grid_parameters():
+        opt.state.pop(p, None)
+    model.grow(density_res, feature_res)
+    opt.param_groups[0]["params"] = model.grid_parameters()
 
 
 def make_optimizer(model: NerfModel, cfg: TrainConfig) -> torch.optim.Adam:
@@ -214,7 +258,8 @@ def train(cfg: TrainConfig, export_dir: str | None = None) -> dict:
     torch.manual_seed(cfg.seed)
     h, w = views.hw
     lo, hi = ds.box.lo, ds.box.hi
-    rcfg = RenderConfig(near=ds.near_far[0], far=ds.near_far[1], samples=cfg.ray_samples, background=plan.render)
+    near = ds.near_far[0] if cfg.near is None else cfg.near
+    rcfg = RenderConfig(near=near, far=ds.near_far[1], samples=cfg.ray_samples, background=plan.render)
     if views.alpha is not None:  # each view's own intrinsics: an off-centre principal point carves where its rays go
         hull = visual_hull(views.alpha, views.c2w, views.intrinsics, res=cfg.grid_res, lo=lo, hi=hi)
     else:  # no masks: the whole box is live until refined from the network's density
@@ -232,6 +277,7 @@ def train(cfg: TrainConfig, export_dir: str | None = None) -> dict:
           f"{hit.numel()} of {o.shape[0]} rays cross it", flush=True)
     print(f"[nerf] background: {plan.text}", flush=True)
 
+    schedule = table_schedule(cfg)
     model = make_model(cfg, lo, hi).to(dev)
     opt = make_optimizer(model, cfg)
     step, elapsed = 0, 0.0
@@ -240,6 +286,11 @@ def train(cfg: TrainConfig, export_dir: str | None = None) -> dict:
         ck = torch.load(ckpt_path, weights_only=False, map_location=dev)
         if ck["config"] != asdict(cfg):
             print("[nerf] note: resuming with a config that differs from the checkpoint's", flush=True)
+        if isinstance(model, GridNeRF):  # a coarse-to-fine run stopped before its full sizes: its tables' sizes now
+            sizes = tuple(round(ck["model"][k].shape[0] ** (1 / 3)) for k in ("density_grid", "feature_grid"))
+            if sizes != (model.density_res, model.feature_res):
+                model = make_model(cfg, lo, hi, sizes).to(dev)
+                opt = make_optimizer(model, cfg)
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optim"])
         step, elapsed = ck["step"], ck.get("elapsed_s", 0.0)
@@ -284,6 +335,10 @@ def train(cfg: TrainConfig, export_dir: str | None = None) -> dict:
             loss.backward()
             opt.step()
         step += 1
+        for at, dres, fres in schedule[1:]:
+            if step == at and isinstance(model, GridNeRF):
+                grow_tables(model, opt, dres, fres)
+                tqdm.write(f"[nerf] step {step}: tables grown to {dres}^3 density, {fres}^3 features")
         if step >= cfg.grid_update_start and (step - cfg.grid_update_start) % cfg.grid_update_every == 0:
             grid = refine_grid(model, hull, cfg.grid_sigma_min, gen)
             tqdm.write(f"[nerf] step {step}: grid refined to {grid.occupied.float().mean().item():.2%} of the box")
