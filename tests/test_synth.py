@@ -156,3 +156,32 @@ def test_an_interior_carries_the_stronger_checker() -> None:
     dark = ratio < 0.999  # pixels on a dark cell (pixels straddling an edge fall between)
     assert 0.2 < dark.mean() < 0.8
     assert np.isclose(np.median(ratio[dark]), CONTRAST / 0.78, atol=0.02) and np.allclose(ratio[~dark], 1.0)
+
+
+@pytest.mark.slow
+def test_a_nerf_seeded_with_the_truth_has_its_depth_and_an_untrained_one_does_not(tmp_path: Path) -> None:
+    """~10 s: ``seed-truth`` puts the shapes into the density table, and ``depth`` reads them back
+    from the renders (median depth within a table cell of the mesh's); an untrained NeRF's rays
+    never turn opaque."""
+    from tools.synth.depth import depth_report
+    from tools.synth.environments import box_room
+    from tools.synth.__main__ import main
+
+    write_dataset(box_room(0), tmp_path / "box", size=16, views={"train": 4, "val": 1, "test": 2}, progress=False)
+    flags = ["--data", str(tmp_path / "box"), "--resolution", "16", "--box", "0.75", "--density-res", "32",
+             "--feature-res", "8", "--samples", "64", "--steps", "1", "--batch-rays", "64", "--threads", "1",
+             "--grid-update-start", "100"]
+    from nerfgrad.build.nerf.train import main_train
+
+    assert main(["seed-truth", *flags, "--run-dir", str(tmp_path / "seeded")]) == 0
+    main_train([*flags, "--run-dir", str(tmp_path / "seeded"), "--export", str(tmp_path / "seeded-nerf")])
+    main_train([*flags, "--run-dir", str(tmp_path / "fresh"), "--export", str(tmp_path / "fresh-nerf"),
+                "--density-init", "0.01"])  # a thin fog: the same start but for the seeded table
+    seeded = depth_report(tmp_path / "seeded-nerf", tmp_path / "box", views=2, threads=1)
+    fresh = depth_report(tmp_path / "fresh-nerf", tmp_path / "box", views=2, threads=1)
+    cell = 1.5 / 31
+    for split in ("train", "test"):
+        assert seeded[split]["never_opaque"] < 0.05 and seeded[split]["depth_error"] < cell
+        assert 0.9 < seeded[split]["depth_ratio"] < 1.1
+        assert fresh[split]["never_opaque"] > 0.9
+    assert seeded["density_free_median"] < 0.01 < seeded["density_surface_median"]

@@ -1,8 +1,12 @@
-"""`python -m tools.synth NAME --out DIR`: render an environment's data set and write its ground truth."""
+"""`python -m tools.synth NAME --out DIR`: render an environment's data set and write its ground truth.
+
+`python -m tools.synth depth ...` and `... seed-truth ...`: a NeRF's depth against the exact
+geometry, and a NeRF started from it (:mod:`tools.synth.depth`)."""
 
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from tools.synth.environments import ENVIRONMENTS
@@ -10,6 +14,14 @@ from tools.synth.render import write_dataset
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["depth"]:
+        from tools.synth.depth import main_depth
+        return main_depth(argv[1:])
+    if argv[:1] == ["seed-truth"]:
+        from tools.synth.depth import seed_truth
+        seed_truth(argv[1:])
+        return 0
     ap = argparse.ArgumentParser(prog="python -m tools.synth", description=__doc__)
     ap.add_argument("name", choices=sorted(ENVIRONMENTS))
     ap.add_argument("--out", type=Path, required=True, metavar="DIR")
