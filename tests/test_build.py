@@ -131,3 +131,13 @@ def test_a_study_build_on_a_grid_nerf_reports_why_there_is_no_attachment_study(t
     assert "Not run: the head's trunk is a seeded random layer of the vanilla NeRF's shape" in section
     scene = json.loads((tmp_path / "scenes" / "ball" / "scene.json").read_text())
     assert "random" in scene["provenance"]["trunk"]["source"] and scene["trunk"]["k"] == 1
+
+
+@pytest.mark.parametrize("flag", [("--near", "-0.1"), ("--near", "nan"), ("--density-res-start", "2")])
+def test_an_out_of_range_nerf_flag_exits_2_before_anything_is_written(tmp_path: Path, flag: tuple[str, str],
+                                                                      capsys: pytest.CaptureFixture[str]) -> None:
+    make_ball_dataset(tmp_path / "data", n_views=4, size=16)
+    with pytest.raises(SystemExit) as e:
+        _build(tmp_path, *flag)
+    assert e.value.code == 2 and flag[0] in capsys.readouterr().err
+    assert not (tmp_path / "work").exists() and not (tmp_path / "scenes").exists()

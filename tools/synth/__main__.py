@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 from tools.synth.environments import ENVIRONMENTS
@@ -30,8 +31,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--train", type=int, default=100)
     ap.add_argument("--val", type=int, default=10)
     ap.add_argument("--test", type=int, default=200)
+    ap.add_argument("--checker-dark", type=float, default=None, metavar="B",
+                    help="brightness of the texture's dark checker cells, in (0, 1] [default the environment's: "
+                         "0.78 outside-in, 0.35 for interiors]")
     a = ap.parse_args(argv)
     env = ENVIRONMENTS[a.name](a.seed)
+    if a.checker_dark is not None:
+        if not 0.0 < a.checker_dark <= 1.0:
+            ap.error(f"--checker-dark {a.checker_dark:g}: expected a brightness in (0, 1]")
+        env = replace(env, checker_dark=a.checker_dark)
     out = write_dataset(env, a.out, a.size, {"train": a.train, "val": a.val, "test": a.test})
     print(f"wrote {out}: {a.train} train, {a.val} val, {a.test} test views at {a.size}x{a.size}, mesh.ply, environment.json")
     return 0

@@ -202,6 +202,19 @@ def install(staged: Path, scenes_dir: Path, name: str) -> Path:
     return dest
 
 
+def _at_least(lo: float, kind: type = float):
+    """An argparse type: a number of ``kind`` no smaller than ``lo`` (argparse's usage error, exit 2)."""
+    def parse(text: str):
+        try:
+            v = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+        if not v >= lo:
+            raise argparse.ArgumentTypeError(f"{text}: expected at least {lo:g}")
+        return v
+    return parse
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="nerfgrad build", description="Build a served scene from posed images: "
                                 "read the data, train the NeRF, bake, ground truth, head, calibration, evaluation, "
@@ -248,6 +261,12 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("--lambertian", action="store_true",
                    help="grid: colour from position alone, not the view direction (for scenes without shine, and "
                         "inside-out captures, where view-dependent colour lets haze near each camera paint its view)")
+    g.add_argument("--near", type=_at_least(0.0), default=None, metavar="D",
+                   help="no ray is sampled nearer its camera than D world units [default the data's rule]; an "
+                        "inside-out capture wants about its cameras' least clearance")
+    g.add_argument("--density-res-start", type=_at_least(4, int), default=None, metavar="N",
+                   help="grid: coarse to fine, both tables start at N cells per axis and grow to full size by half "
+                        "the steps [default: full size from the start]")
     g.add_argument("--grid-res", type=int, default=128, metavar="N", help="occupancy grid cells per axis [default 128]")
     g.add_argument("--eval-views", type=int, default=200, metavar="N", help="test views for the PSNR [default 200]")
     g = p.add_argument_group("bake and head")
@@ -305,13 +324,14 @@ def main_build(argv: list[str] | None = None) -> int:
         a.steps = DEFAULT_STEPS[a.model]
     tcfg = TrainConfig(data=str(data), run_dir=str(work / "nerf-run"), resolution=a.resolution, steps=a.steps,
                        model=a.model, density_res=a.density_res, feature_res=a.feature_res,
-                       view_dependent=not a.lambertian, density_init=a.density_init,
+                       view_dependent=not a.lambertian, density_init=a.density_init, near=a.near,
+                       density_res_start=a.density_res_start,
                        batch_rays=a.batch_rays, width=a.width, samples=a.samples, grid_res=a.grid_res,
                        box=a.box, threads=a.threads, checkpoint_every_s=60.0, device=a.device)
     # the issue's floor-scene finding: refining the occupancy grid early is what keeps a step fast
     tcfg = replace(tcfg, grid_update_start=min(300, max(1, a.steps // 4)), grid_update_every=min(500, max(1, a.steps // 4)))
     key_cfg = {k: v for k, v in asdict(tcfg).items() if k not in ("run_dir", "threads", "checkpoint_every_s", "device")}
-    for k, default in (("view_dependent", True), ("density_init", 1.0)):  # newer settings: at their defaults, a
+    for k, default in (("view_dependent", True), ("density_init", 1.0), ("near", None), ("density_res_start", None)):  # newer settings: at their defaults, a
         if key_cfg.get(k) == default:  # work dir from before they existed resumes rather than retrains
             del key_cfg[k]
 
