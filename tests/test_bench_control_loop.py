@@ -9,7 +9,8 @@ from pathlib import Path
 import pytest
 
 from bench.control_loop import main
-from nerfgrad.scene import default_scenes_dir
+from nerfgrad.engine import Engine
+from nerfgrad.scene import default_scenes_dir, load_scene
 
 
 @pytest.mark.slow
@@ -17,7 +18,8 @@ def test_the_control_loop_bench_runs_and_reports_every_ratio(tmp_path: Path, cap
     out = tmp_path / "control.json"
     assert main(["--quick", "--scenes", str(default_scenes_dir()), "--scene", "lego", "--json", str(out)]) == 0
     report = json.loads(out.read_text())
-    assert report["engine"]["kernel_on"] is True
+    # on wherever this CPU's MKL sums as the kernel does; the bench reports which (the engine's self-check)
+    assert report["engine"]["kernel_on"] is (Engine(load_scene(default_scenes_dir(), "lego"))._compiled is not None)
     keys = {f"rest_p50_{k}" for k in ("kernel", "torch")}
     keys |= {f"plan_{g}_{k}_{m}" for g in ("grid", "none") for k in ("kernel", "torch") for m in ("steps", "p99")}
     assert keys <= set(report["ratios"]) and all(math.isfinite(v) and v > 0 for v in report["ratios"].values())

@@ -38,9 +38,26 @@ def _points(engine: Engine, n: int, seed: int) -> torch.Tensor:
     return torch.from_numpy(np.random.default_rng(seed).uniform(lo - pad, hi + pad, (n, 3)).astype(np.float32))
 
 
+def _weights(e: Engine) -> "compiled.Weights":
+    """The kernel's weights: the engine's where its self-check passed, else built again, so that a
+    machine whose MKL sums another way (the engine then serves torch) still checks the kernel."""
+    return e._compiled if e._compiled is not None else compiled.weights_of(e.net)
+
+
+def _same_or_within_rounding(e: Engine, got: np.ndarray, want: np.ndarray) -> None:
+    """Bit for bit where the engine serves the kernel; where its self-check turned it off, the
+    kernel is still right to float32 rounding, which is what that check found and refused."""
+    if e._compiled is not None:
+        assert np.array_equal(got, want)
+    else:
+        assert np.allclose(got, want, rtol=1e-4, atol=1e-5)
+
+
 def test_the_kernel_covers_the_shipped_scenes_and_the_demo_scene(shipped: Engine, engine: Engine) -> None:
-    assert compiled.supports(shipped.net) and shipped._compiled is not None
-    assert compiled.supports(engine.net) and engine._compiled is not None  # the demo's trunk has k = 2
+    # the demo's trunk has k = 2; the kernel is on wherever this CPU's MKL sums as it does (AVX-512
+    # here before; an AMD EPYC without AVX-512 sums another way, and the engine keeps torch there)
+    assert compiled.supports(shipped.net) and compiled.supports(engine.net)
+    assert (shipped._compiled is None) == (engine._compiled is None)
 
 
 @pytest.mark.parametrize("n", [1, 7, 32, 33, 4096])
@@ -54,13 +71,14 @@ def test_the_kernel_gives_the_torch_paths_bits(shipped: Engine, n: int) -> None:
     padded = torch.cat((p, p[-1:].expand(-n % 32, 3)))  # the encoding over whole tiles, as the engine pads
     enc = e.net.encoding(padded)
     d_sc = np.ascontiguousarray(e.net.d_encoding(enc)[:n].numpy())
-    r_c, g_c = compiled.bisection_distance_and_gradient(e._compiled, enc[:n].numpy(), d_sc, e.r_min, e.r_max, steps,
+    r_c, g_c = compiled.bisection_distance_and_gradient(_weights(e), enc[:n].numpy(), d_sc, e.r_min, e.r_max, steps,
                                                         True)
-    assert np.array_equal(r_c, r_t.numpy()) and np.array_equal(g_c, g_t.numpy())
+    _same_or_within_rounding(e, r_c, r_t.numpy())
+    _same_or_within_rounding(e, g_c, g_t.numpy())
     clamped = (r_c <= e.r_min + 1e-4) | (r_c >= e.r_max - 1e-4)
     if n >= 32:  # both ends and the range between, so the unit-gradient branch is compared too
         assert clamped.any() and (~clamped).any()
-    r_only, none = compiled.bisection_distance_and_gradient(e._compiled, enc[:n].numpy(), d_sc, e.r_min, e.r_max,
+    r_only, none = compiled.bisection_distance_and_gradient(_weights(e), enc[:n].numpy(), d_sc, e.r_min, e.r_max,
                                                             steps, False)
     assert none is None and np.array_equal(r_only, r_c)
 
