@@ -39,7 +39,7 @@ def server(scenes_dir: Path, tmp_path_factory: pytest.TempPathFactory):
 
 def test_example_plans_with_rrtstar_and_prm(server, capsys: pytest.CaptureFixture, tmp_path: Path) -> None:
     picture = tmp_path / "paths.png"
-    argv = ["ompl_planning.py", "--target", server.grpc_target, "--scene", SCENE, "--seconds", "0.4",
+    argv = ["ompl_planning.py", "--target", server.grpc_target, "--scene", SCENE, "--seconds", "60", "--first-solution",
             "--prefetch", "12", "--refine", "0", "--start", "-1.2", "-1.2", "-1.2", "--goal", "1.2", "1.2", "1.2",
             "--picture", str(picture)]
     old = sys.argv

@@ -418,3 +418,17 @@ def test_version_follows_the_content_and_nothing_else(scene_copy: Path) -> None:
     tensors[key] = tensors[key] + 1e-3
     save_file(tensors, str(w))
     assert load_scene(scene_copy, SCENE).version not in (first.version, stamped.version)
+
+
+def test_a_bound_too_steep_for_scene_json_is_not_written(scene_copy: Path, monkeypatch, capsys) -> None:
+    """The writer never stamps what the loader refuses: a bound above the ceiling leaves the scene
+    declaring none (and removes an older one), and the scene still loads."""
+    from nerfgrad.build import lipschitz
+
+    lipschitz.stamp(scene_copy, SCENE, points=2000)
+    assert load_scene(scene_copy, SCENE).distance.lipschitz_bound is not None
+    monkeypatch.setattr(lipschitz, "MAX_LIPSCHITZ", 1.0)  # as if this head were steeper than any scene may declare
+    record = lipschitz.stamp(scene_copy, SCENE, points=2000)
+    assert record["bound"] > 1.0 and all(row[1] <= 1.0 for row in record["clipped"])
+    assert load_scene(scene_copy, SCENE).distance.lipschitz_bound is None
+    assert "scene.json declares none" in capsys.readouterr().err

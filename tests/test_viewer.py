@@ -15,6 +15,7 @@ otherwise it goes to the test's tmp dir.
 from __future__ import annotations
 
 import base64
+import io
 import itertools
 import json
 import os
@@ -54,10 +55,12 @@ def _wait(cond: Callable[[], object], timeout: float, what: str) -> None:
 
 
 def _screenshot(url: str, path: Path, connected: Callable[[], bool], user_dir: Path, settle_s: float = 3.0,
-                timeout: float = 40.0) -> None:
+                timeout: float = 40.0, drawn: Callable[[bytes], bool] | None = None) -> None:
     """Open ``url`` in headless Chromium and write a 1000x700 PNG of it to ``path``, driven over
     the DevTools protocol: once ``connected()`` (the page's websocket reached viser), ``settle_s``
-    of real time to draw, the viewer's notifications closed, then the capture. Why not
+    of real time to draw, the viewer's notifications closed, then the capture, taken again each
+    second until ``drawn(png)`` or ``timeout`` (software GL on a slow CPU draws in more than
+    ``settle_s``; the caller's assertions judge the last one). Why not
     ``--screenshot``: it runs on virtual time, in which viser's image textures (the slice) never
     load."""
     import httpx
@@ -100,7 +103,13 @@ def _screenshot(url: str, path: Path, connected: Callable[[], bool], user_dir: P
             call("Runtime.evaluate", expression="document.querySelectorAll('.mantine-Notification-closeButton')"
                                                 ".forEach(b => b.click())")   # 'software WebGL' info
             time.sleep(0.5)
-            path.write_bytes(base64.b64decode(call("Page.captureScreenshot", format="png")["data"]))
+            deadline = time.monotonic() + timeout
+            while True:
+                png = base64.b64decode(call("Page.captureScreenshot", format="png")["data"])
+                if drawn is None or drawn(png) or time.monotonic() > deadline:
+                    break
+                time.sleep(1.0)
+            path.write_bytes(png)
     finally:
         proc.terminate()
         try:
@@ -254,8 +263,13 @@ def test_viewer_in_a_browser(scenes_dir: Path, tmp_path: Path) -> None:
 
         # the page in a real browser: the websocket connects, the canvas shows the surface
         shot = ROOT / "docs" / "viewer.png" if docs else tmp_path / "viewer.png"
-        _screenshot(viewer.url, shot, lambda: bool(viewer.server.get_clients()), tmp_path / "chromium")
         from PIL import Image
+
+        def surface_drawn(png: bytes) -> bool:
+            return int(_orange(np.asarray(Image.open(io.BytesIO(png)).convert("RGB"))).sum()) > 300
+
+        _screenshot(viewer.url, shot, lambda: bool(viewer.server.get_clients()), tmp_path / "chromium",
+                    drawn=surface_drawn)
 
         img = np.asarray(Image.open(shot).convert("RGB"))
         assert img.shape[:2] == (700, 1000)

@@ -44,6 +44,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="default: near the opposite corner")
     ap.add_argument("--planners", default="rrtstar,prm", help="comma-separated: rrtstar, prm, rrtconnect, prmstar")
     ap.add_argument("--seconds", type=float, default=2.0, help="planning time per planner")
+    ap.add_argument("--first-solution", action="store_true",
+                    help="stop each planner at its first path, --seconds being only the cap")
     ap.add_argument("--margin", type=float, default=0.02, help="clearance every state needs (world units)")
     ap.add_argument("--clearance-weight", type=float, default=0.2,
                     help="weight of the clearance objective beside path length (RRT* only; 0: length alone)")
@@ -78,7 +80,7 @@ def main(argv: list[str] | None = None) -> int:
             p = ng_ompl.problem(cache, a.margin, clearance_weight=a.clearance_weight, seed=a.seed if k == 0 else None)
             r0 = cache.stats.requests
             t = time.perf_counter()
-            path = p.solve(start, goal, planner=planner, seconds=a.seconds)
+            path = p.solve(start, goal, planner=planner, seconds=a.seconds, first_solution=a.first_solution)
             wall = time.perf_counter() - t
             line = (f"{planner}: {p.counters.checks / wall:.0f} checks/s ({p.counters.states} states, "
                     f"{p.counters.motions} motions), {cache.stats.requests - r0} server requests")

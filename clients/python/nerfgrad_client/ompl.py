@@ -123,8 +123,12 @@ class Problem:
     counters: Counters = field(default_factory=Counters)
 
     def solve(self, start: Any, goal: Any, *, planner: str = "rrtstar", seconds: float = 1.0,
-              range_: float | None = None, simplify: bool = True) -> np.ndarray | None:
-        """Plan start -> goal for ``seconds``; the path as (K, 3) world units, None if none was found."""
+              range_: float | None = None, simplify: bool = True, first_solution: bool = False) -> np.ndarray | None:
+        """Plan start -> goal for ``seconds``; the path as (K, 3) world units, None if none was found.
+
+        ``first_solution``: stop at the first path found, with ``seconds`` only the cap (an
+        optimising planner such as RRT* otherwise spends all of it improving the path); for a
+        check that a path exists, whose wall time then follows the machine, not a guess."""
         if planner not in PLANNERS:
             raise ValueError(f"unknown planner {planner!r}; known: {sorted(PLANNERS)}")
         pdef = ob.ProblemDefinition(self.si)
@@ -141,7 +145,10 @@ class Problem:
             p.setRange(float(range_))
         p.setProblemDefinition(pdef)
         p.setup()
-        status = p.solve(float(seconds))
+        stop = ob.timedPlannerTerminationCondition(float(seconds))
+        if first_solution:
+            stop = ob.plannerOrTerminationCondition(stop, ob.exactSolnPlannerTerminationCondition(pdef))
+        status = p.solve(stop)
         if status != ob.PlannerStatus.EXACT_SOLUTION:
             return None
         path = og.PathGeometric(pdef.getSolutionPath())

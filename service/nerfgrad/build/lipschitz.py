@@ -33,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from nerfgrad.scene import Scene
+from nerfgrad.scene import MAX_LIPSCHITZ, Scene
 
 SAFETY = 1.25
 #: Clip levels tau, as fractions of the radius range's top, at which the bound of min(d, tau) is
@@ -73,7 +73,7 @@ def measure(scene: Scene, points: int = POINTS, seed: int = SEED, safety: float 
     for f in CLIP_FRACTIONS:  # min(d, tau) is as steep as d is where d < tau, and no steeper
         tau = f * r_max
         below = all_norms[all_d <= tau]
-        if len(below):
+        if len(below) and _rounded_bound(float(below.max()), safety) <= MAX_LIPSCHITZ:  # a steeper row helps no cache
             table.append([round(tau, 6), _rounded_bound(float(below.max()), safety)])
     return {"bound": _rounded_bound(top, safety), "max_gradient_norm": round(top, 4),
             "p999_gradient_norm": round(float(np.quantile(all_norms, 0.999)), 4),
@@ -91,11 +91,26 @@ def _rounded_bound(top: float, safety: float) -> float:
 def stamp(scenes_dir: str | Path, name: str, points: int = POINTS, seed: int = SEED) -> dict[str, Any]:
     """Measure a written scene and record the result as its scene.json ``distance.lipschitz``.
 
-    The scene's version changes with it (scene.json is part of the version)."""
+    The scene's version changes with it (scene.json is part of the version). A bound above
+    :data:`~nerfgrad.scene.MAX_LIPSCHITZ` (an undertrained head: a tiny build measured 151) is
+    not written, and an older one is removed: the scene then declares none, which a client cache
+    refuses with a message, rather than a scene.json the loader refuses. The record is returned
+    either way."""
     from nerfgrad.scene import load_scene, update_scene_json
 
     record = measure(load_scene(scenes_dir, name), points, seed)
-    update_scene_json(scenes_dir, name, lambda meta: meta["distance"].__setitem__("lipschitz", record))
+    written = record["bound"] <= MAX_LIPSCHITZ
+
+    def put(meta: dict) -> None:
+        if written:
+            meta["distance"]["lipschitz"] = record
+        else:
+            meta["distance"].pop("lipschitz", None)
+
+    update_scene_json(scenes_dir, name, put)
+    if not written:
+        print(f"nerfgrad: scene {name}: measured Lipschitz bound {record['bound']} is above {MAX_LIPSCHITZ}; "
+              "scene.json declares none, so client caches will not serve it", file=sys.stderr)
     return record
 
 
