@@ -31,7 +31,7 @@ from trimesh.ray.ray_pyembree import RayMeshIntersector
 from nerfgrad.build.nerf.artifact import load_nerf
 from nerfgrad.build.nerf.data import load_split
 from nerfgrad.build.nerf.render import render_rays
-from tools.synth.primitives import primitive_from_dict, truth_of
+from nerfgrad.build.groundtruth import AnalyticTruth
 
 #: points farther than this from every shape (world units) count as free space in the density figures
 FREE = 0.15
@@ -85,7 +85,7 @@ def depth_report(nerf_dir: Path, data: Path, views: int = 8, threads: int = 2) -
         out[split] = {"views": len(psnr), "psnr_db": float(np.mean(psnr)), "depth_error": _mean(err),
                       "depth_ratio": _mean(ratio), "never_opaque": float(np.mean(miss))}
     env = _environment(data)
-    truth = truth_of([primitive_from_dict(p) for p in env["primitives"]])
+    truth = AnalyticTruth.from_environment(data / "environment.json")
     lo, hi = (env["look_region"] if env.get("look_region") else (grid.lo.tolist(), grid.hi.tolist()))
     p = np.random.default_rng(0).uniform(lo, hi, (50_000, 3))
     sd = truth.signed_distance(p)
@@ -125,8 +125,7 @@ def seed_truth(argv: list[str]) -> Path:
     n = model.density_res
     axes = [np.linspace(float(a), float(b), n) for a, b in zip(ds.box.lo, ds.box.hi)]
     nodes = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
-    env = _environment(Path(cfg.data))
-    inside = truth_of([primitive_from_dict(p) for p in env["primitives"]]).signed_distance(nodes) < 0
+    inside = AnalyticTruth.from_environment(Path(cfg.data) / "environment.json").signed_distance(nodes) < 0
     with torch.no_grad():
         model.density_grid.copy_(torch.tensor(np.where(inside, OPAQUE_RAW, CLEAR_RAW) - model.shift,
                                               dtype=torch.float32)[:, None])

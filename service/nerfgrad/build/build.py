@@ -202,19 +202,6 @@ def install(staged: Path, scenes_dir: Path, name: str) -> Path:
     return dest
 
 
-def _at_least(lo: float, kind: type = float):
-    """An argparse type: a number of ``kind`` no smaller than ``lo`` (argparse's usage error, exit 2)."""
-    def parse(text: str):
-        try:
-            v = kind(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-        if not v >= lo:
-            raise argparse.ArgumentTypeError(f"{text}: expected at least {lo:g}")
-        return v
-    return parse
-
-
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="nerfgrad build", description="Build a served scene from posed images: "
                                 "read the data, train the NeRF, bake, ground truth, head, calibration, evaluation, "
@@ -261,10 +248,10 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("--lambertian", action="store_true",
                    help="grid: colour from position alone, not the view direction (for scenes without shine, and "
                         "inside-out captures, where view-dependent colour lets haze near each camera paint its view)")
-    g.add_argument("--near", type=_at_least(0.0), default=None, metavar="D",
+    g.add_argument("--near", type=float, default=None, metavar="D",
                    help="no ray is sampled nearer its camera than D world units [default the data's rule]; an "
                         "inside-out capture wants about its cameras' least clearance")
-    g.add_argument("--density-res-start", type=_at_least(4, int), default=None, metavar="N",
+    g.add_argument("--density-res-start", type=int, default=None, metavar="N",
                    help="grid: coarse to fine, both tables start at N cells per axis and grow to full size by half "
                         "the steps [default: full size from the start]")
     g.add_argument("--grid-res", type=int, default=128, metavar="N", help="occupancy grid cells per axis [default 128]")
@@ -294,6 +281,24 @@ def main_build(argv: list[str] | None = None) -> int:
     data = Path(a.data).resolve()
     work = Path(a.work or f"runs/build-{name}")
     scenes_dir, report_dir = Path(a.out), Path(a.report)
+    from nerfgrad.build.nerf.train import TrainConfig, train
+    from nerfgrad.settings import ConfigError, check
+
+    if a.steps is None:
+        a.steps = DEFAULT_STEPS[a.model]
+    tcfg = TrainConfig(data=str(data), run_dir=str(work / "nerf-run"), resolution=a.resolution, steps=a.steps,
+                       model=a.model, density_res=a.density_res, feature_res=a.feature_res,
+                       view_dependent=not a.lambertian, density_init=a.density_init, near=a.near,
+                       density_res_start=a.density_res_start,
+                       batch_rays=a.batch_rays, width=a.width, samples=a.samples, grid_res=a.grid_res,
+                       box=a.box, threads=a.threads, checkpoint_every_s=60.0, device=a.device)
+    # the issue's floor-scene finding: refining the occupancy grid early is what keeps a step fast
+    tcfg = replace(tcfg, grid_update_start=min(300, max(1, a.steps // 4)), grid_update_every=min(500, max(1, a.steps // 4)))
+    try:  # the NeRF flags' bounds are TrainConfig's, the ones `nerf train` checks: before anything is written
+        check(tcfg)
+    except ConfigError as e:
+        print(f"nerfgrad build: --{e.field.replace('_', '-')}: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
     if work.exists() and not a.resume:  # a fresh build: only a previous build's work dir is cleared
         if any(work.iterdir()) and not (work / LEDGER).is_file():
             print(f"nerfgrad build: --work {work} exists and is not a build's work dir; choose another", file=sys.stderr)
@@ -318,18 +323,6 @@ def main_build(argv: list[str] | None = None) -> int:
         if not any(work.glob("*.json")) or not b.ledger.stages:
             shutil.rmtree(work, ignore_errors=True)  # nothing of this build is worth keeping
         raise
-    from nerfgrad.build.nerf.train import TrainConfig, train
-
-    if a.steps is None:
-        a.steps = DEFAULT_STEPS[a.model]
-    tcfg = TrainConfig(data=str(data), run_dir=str(work / "nerf-run"), resolution=a.resolution, steps=a.steps,
-                       model=a.model, density_res=a.density_res, feature_res=a.feature_res,
-                       view_dependent=not a.lambertian, density_init=a.density_init, near=a.near,
-                       density_res_start=a.density_res_start,
-                       batch_rays=a.batch_rays, width=a.width, samples=a.samples, grid_res=a.grid_res,
-                       box=a.box, threads=a.threads, checkpoint_every_s=60.0, device=a.device)
-    # the issue's floor-scene finding: refining the occupancy grid early is what keeps a step fast
-    tcfg = replace(tcfg, grid_update_start=min(300, max(1, a.steps // 4)), grid_update_every=min(500, max(1, a.steps // 4)))
     key_cfg = {k: v for k, v in asdict(tcfg).items() if k not in ("run_dir", "threads", "checkpoint_every_s", "device")}
     for k, default in (("view_dependent", True), ("density_init", 1.0), ("near", None), ("density_res_start", None)):  # newer settings: at their defaults, a
         if key_cfg.get(k) == default:  # work dir from before they existed resumes rather than retrains

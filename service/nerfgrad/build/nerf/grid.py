@@ -135,16 +135,17 @@ class GridNeRF(nn.Module):
         Why coarse to fine: a fine table lets each camera of an inside-out capture paint its view on
         an opaque shell a few cells in front of it, which no other camera contradicts enough to undo
         (docs/training.md, "The room scene"); a coarse one cannot hold a shell that thin without
-        blocking the other cameras, so the walls form first and the fine tables only sharpen them."""
+        blocking the other cameras. Measured there, it moves the matter out (0.38 of the true
+        depth against 0.06), and is not enough alone."""
         def resample(table: torch.Tensor, old: int, new: int) -> torch.Tensor:
             vol = table.reshape(old, old, old, -1).permute(3, 0, 1, 2)[None]
             out = F.interpolate(vol, size=(new, new, new), mode="trilinear", align_corners=True)
             return out[0].permute(1, 2, 3, 0).reshape(new ** 3, -1).contiguous()
 
         raw = resample(self.density_grid.data, self.density_res, density_res)
-        sigma_cells = F.softplus(raw + self.shift) * self.scale  # what the old table renders at the new nodes
+        sigma = F.softplus(raw + self.shift) * self.scale  # what the old table renders at the new nodes
         self.density_res = density_res
-        y = (sigma_cells / self.scale).clamp_min(1e-30)
+        y = (sigma / self.scale).clamp_min(1e-30)
         raw = torch.where(y > 20, y, torch.log(torch.expm1(y))) - self.shift  # softplus^-1, then the new shift
         self.density_grid = nn.Parameter(raw.to(self.density_grid.dtype))
         self.feature_grid = nn.Parameter(resample(self.feature_grid.data, self.feature_res, feature_res))
