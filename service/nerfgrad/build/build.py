@@ -254,6 +254,9 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("--density-res-start", type=int, default=None, metavar="N",
                    help="grid: coarse to fine, both tables start at N cells per axis and grow to full size by half "
                         "the steps [default: full size from the start]")
+    g.add_argument("--init", choices=("fog", "stereo"), default="fog",
+                   help="grid: the density table's start: fog everywhere, or stereo, a plane-sweep stereo guess "
+                        "from the training views (an inside-out capture needs it) [default fog]")
     g.add_argument("--grid-res", type=int, default=128, metavar="N", help="occupancy grid cells per axis [default 128]")
     g.add_argument("--eval-views", type=int, default=200, metavar="N", help="test views for the PSNR [default 200]")
     g = p.add_argument_group("bake and head")
@@ -282,20 +285,20 @@ def main_build(argv: list[str] | None = None) -> int:
     work = Path(a.work or f"runs/build-{name}")
     scenes_dir, report_dir = Path(a.out), Path(a.report)
     from nerfgrad.build.nerf.train import TrainConfig, train
-    from nerfgrad.settings import ConfigError, check
+    from nerfgrad.settings import ConfigError
 
     if a.steps is None:
         a.steps = DEFAULT_STEPS[a.model]
     tcfg = TrainConfig(data=str(data), run_dir=str(work / "nerf-run"), resolution=a.resolution, steps=a.steps,
                        model=a.model, density_res=a.density_res, feature_res=a.feature_res,
                        view_dependent=not a.lambertian, density_init=a.density_init, near=a.near,
-                       density_res_start=a.density_res_start,
+                       density_res_start=a.density_res_start, init=a.init,
                        batch_rays=a.batch_rays, width=a.width, samples=a.samples, grid_res=a.grid_res,
                        box=a.box, threads=a.threads, checkpoint_every_s=60.0, device=a.device)
     # the issue's floor-scene finding: refining the occupancy grid early is what keeps a step fast
     tcfg = replace(tcfg, grid_update_start=min(300, max(1, a.steps // 4)), grid_update_every=min(500, max(1, a.steps // 4)))
     try:  # the NeRF flags' bounds are TrainConfig's, the ones `nerf train` checks: before anything is written
-        check(tcfg)
+        tcfg.check()
     except ConfigError as e:
         print(f"nerfgrad build: --{e.field.replace('_', '-')}: {e}", file=sys.stderr)
         raise SystemExit(2) from None
@@ -324,14 +327,16 @@ def main_build(argv: list[str] | None = None) -> int:
             shutil.rmtree(work, ignore_errors=True)  # nothing of this build is worth keeping
         raise
     key_cfg = {k: v for k, v in asdict(tcfg).items() if k not in ("run_dir", "threads", "checkpoint_every_s", "device")}
-    for k, default in (("view_dependent", True), ("density_init", 1.0), ("near", None), ("density_res_start", None)):  # newer settings: at their defaults, a
+    for k, default in (("view_dependent", True), ("density_init", 1.0), ("near", None), ("density_res_start", None),
+                       ("init", "fog")):  # newer settings: at their defaults, a
         if key_cfg.get(k) == default:  # work dir from before they existed resumes rather than retrains
             del key_cfg[k]
 
     def budget_stage() -> dict:
         if a.budget_min is None:
             return {"steps": a.steps, "rule": "--steps (no --budget-min)"}
-        probe = replace(tcfg, run_dir=str(work / "nerf-probe"), steps=PROBE_STEPS, checkpoint_every_s=1e9)
+        probe = replace(tcfg, run_dir=str(work / "nerf-probe"), steps=PROBE_STEPS, checkpoint_every_s=1e9,
+                        init="fog")  # a step costs the same from any start; the sweep is not a step
         per_step = train(probe)["wall_s"] / PROBE_STEPS
         shutil.rmtree(work / "nerf-probe", ignore_errors=True)
         steps = max(PROBE_STEPS, min(a.steps, int(NERF_SHARE * a.budget_min * 60 / max(per_step, 1e-6))))

@@ -35,12 +35,16 @@ from nerfgrad.build.nerf.datasets import (
 )
 from nerfgrad.build.nerf.grid import GridNeRF, GridNerfConfig
 from nerfgrad.build.nerf.render import OccupancyGrid, RenderConfig, distortion, ray_segment, render_rays, visual_hull
+from nerfgrad.build.nerf.stereo import initial_density, sweep
+from nerfgrad.build.nerf.views import Views
 from nerfgrad.model.nerf import NeRF, NerfConfig
-from nerfgrad.settings import Table, setting
+from nerfgrad.settings import ConfigError, Table, check, setting
 
 
 #: ``--model`` choices
 MODELS = ("grid", "mlp")
+#: ``--init`` choices
+INITS = ("fog", "stereo")
 
 
 @dataclass
@@ -74,6 +78,12 @@ class TrainConfig:
                                                      "1 keeps every untrained cell above --grid-sigma-min; an "
                                                      "inside-out capture wants less (a fog that thick in front of "
                                                      "every camera is what its rays learn from, not the walls)")
+    init: str = setting("fog", choices=INITS,
+                        help="grid model: the density table's start. fog is --density-init everywhere; stereo "
+                             "is a plane-sweep stereo guess from the training views (nerfgrad.build.nerf.stereo): "
+                             "opaque where neighbouring views agree on a surface, clear in front of it, fog "
+                             "elsewhere. An inside-out capture needs it: from a fog, each view is painted on a "
+                             "shell in front of its own camera")
     view_dependent: bool = setting(True, help="grid model: colour depends on the view direction; "
                                               "--no-view-dependent: colour from position alone (a Lambertian scene), "
                                               "which keeps an inside-out capture from painting each view with haze "
@@ -108,6 +118,13 @@ class TrainConfig:
     threads: int = setting(2, help="torch threads")
     device: str = setting("cpu", help="where to train: cpu (the default, and the one tested) or cuda (a GPU, "
                                       "where torch sees one); the random draws are the CPU's either way")
+
+    def check(self) -> None:
+        """Each field's bounds (:func:`nerfgrad.settings.check`), then the rules between fields;
+        ConfigError naming the field, before anything is read or written."""
+        check(self)
+        if self.init == "stereo" and self.model != "grid":
+            raise ConfigError("init", "--init stereo: only the grid model has a density table to start (--model grid)")
 
     @staticmethod
     def from_dict(d: dict) -> "TrainConfig":
@@ -166,6 +183,19 @@ def grow_tables(model: GridNeRF, opt: torch.optim.Adam, density_res: int, featur
         opt.state.pop(p, None)
     model.grow(density_res, feature_res)
     opt.param_groups[0]["params"] = model.grid_parameters()
+
+
+def stereo_start(model: GridNeRF, views: Views, lo: tuple[float, ...], hi: tuple[float, ...]) -> dict:
+    """Write the plane-sweep stereo guess (:mod:`nerfgrad.build.nerf.stereo`) into the density table
+    at its current size; Adam's state is untouched (there is none before step 0)."""
+    maps = sweep(views, lo, hi)
+    raw, counts = initial_density(maps, views, lo, hi, model.density_res, fog=model.shift)
+    with torch.no_grad():
+        model.density_grid.copy_((raw - model.shift)[:, None].to(model.density_grid))
+    print(f"[nerf] stereo start: {counts['trusted_pixels']:.0%} of pixels have a trusted depth; of "
+          f"{counts['nodes']} density nodes {counts['opaque']} start opaque, {counts['clear']} clear, the rest fog",
+          flush=True)
+    return counts
 
 
 def make_optimizer(model: NerfModel, cfg: TrainConfig) -> torch.optim.Adam:
@@ -299,6 +329,8 @@ def train(cfg: TrainConfig, export_dir: str | None = None) -> dict:
             grid = OccupancyGrid(ck["grid"].to(dev), hull.lo, hull.hi)
         torch.set_rng_state(ck["torch_rng"].cpu())
         print(f"[nerf] resumed from {ckpt_path} at step {step}", flush=True)
+    elif cfg.init == "stereo" and isinstance(model, GridNeRF):
+        stereo_start(model, views, lo, hi)
 
     def save_ckpt() -> None:
         tmp = ckpt_path.with_suffix(".tmp")
@@ -376,6 +408,10 @@ def main_train(argv: list[str] | None = None) -> None:
     ap.add_argument("--export", default=None, metavar="DIR",
                     help="write the trained NeRF artifact here (e.g. scenes/lego/nerf) [default: no export]")
     cfg, rest = table.parse_args(ap, argv)
+    try:
+        cfg.check()
+    except ConfigError as e:
+        ap.error(str(e))
     with exit_on_dataset_error(ap.prog):  # bad data: one line naming the file and field, exit status 2
         check_dataset(cfg.data, "train")
         summary = train(cfg, export_dir=rest.export)

@@ -1,0 +1,88 @@
+"""The plane-sweep stereo start (nerfgrad.build.nerf.stereo) on a small interior rendered here,
+judged against the mesh it was rendered from."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import trimesh
+
+from nerfgrad.build.nerf.datasets import read_dataset
+from nerfgrad.build.nerf.stereo import CLEAR_RAW, OPAQUE_RAW, StereoConfig, initial_density, sweep
+from tools.synth.environments import box_room
+from tools.synth.primitives import union_sdf
+from tools.synth.render import write_dataset
+
+
+@pytest.fixture(scope="module")
+def room(tmp_path_factory: pytest.TempPathFactory):
+    """The box room seen from inside, 24 views at 32 px: the inside-out case a fog start fails on."""
+    root = tmp_path_factory.mktemp("stereo") / "box"
+    env = box_room(0)
+    write_dataset(env, root, size=32, views={"train": 24, "val": 1, "test": 1}, progress=False)
+    ds = read_dataset(root, 32, ("train",), box=0.75)
+    return env, root, ds
+
+
+def _mesh_depth(root: Path, views) -> np.ndarray:
+    """(N, H, W) distance to the mesh's first hit along every pixel's ray; NaN where none."""
+    from trimesh.ray.ray_pyembree import RayMeshIntersector
+
+    rays = RayMeshIntersector(trimesh.load(root / "mesh.ply", force="mesh"))
+    o, d = views.rays()
+    oo, dd = o.reshape(-1, 3).double().numpy(), d.reshape(-1, 3).double().numpy()
+    _, ray, loc = rays.intersects_id(oo, dd, multiple_hits=False, return_locations=True)
+    true = np.full(oo.shape[0], np.nan)
+    true[ray] = np.linalg.norm(loc - oo[ray], axis=1)
+    return true.reshape(views.rgb.shape[:3])
+
+
+def test_trusted_depths_sit_on_the_mesh(room) -> None:
+    """Where the sweep trusts a depth, it is the mesh's to within a few plane spacings for most
+    pixels, and the flat patches it cannot match are left out, not guessed."""
+    _, root, ds = room
+    maps = sweep(ds.train, ds.box.lo, ds.box.hi, StereoConfig(planes=64), progress=False)
+    true = _mesh_depth(root, ds.train)
+    got = maps.depth.numpy()
+    ok = ~np.isnan(got) & ~np.isnan(true)
+    assert 0.15 < maps.trusted < 0.95
+    err = np.abs(got[ok] - true[ok])
+    assert np.median(err) < 0.05  # the room is 1.4 across
+    assert np.median(got[ok] / true[ok]) == pytest.approx(1.0, abs=0.05)  # no shell in front of the camera
+    assert (err < 2 * maps.step.numpy()[ok] + 0.05).mean() > 0.7
+
+
+def test_the_fused_start_is_clear_in_front_of_the_cameras_and_opaque_at_the_walls(room) -> None:
+    """No clear node lies inside a shape; the opaque ones hug the surfaces; no node around a camera
+    starts opaque and many start clear, which is what keeps the trainer off the shell in front of it."""
+    env, _, ds = room
+    maps = sweep(ds.train, ds.box.lo, ds.box.hi, StereoConfig(planes=64), progress=False)
+    res = 24
+    raw, counts = initial_density(maps, ds.train, ds.box.lo, ds.box.hi, res, fog=-1.0)
+    assert counts["opaque"] > 0 and counts["clear"] > 0
+    axes = [np.linspace(a, b, res) for a, b in zip(ds.box.lo, ds.box.hi)]
+    nodes = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    sd = union_sdf(list(env.primitives), nodes)
+    cell = 1.5 / (res - 1)
+    raw = raw.numpy()
+    assert set(np.unique(raw)) <= {OPAQUE_RAW, CLEAR_RAW, -1.0}
+    assert (sd[raw == CLEAR_RAW] > 0).all()
+    assert (sd[raw == OPAQUE_RAW] < 2 * cell).mean() > 0.8
+    eyes = ds.train.c2w[:, :3, 3].numpy()
+    near_eye = np.linalg.norm(nodes[:, None] - eyes[None], axis=-1).min(1) < 0.1
+    # nodes behind a camera are seen by no ray of its own and may stay fog; none may start opaque
+    assert (raw[near_eye] == CLEAR_RAW).mean() > 0.3 and not (raw[near_eye] == OPAQUE_RAW).any()
+
+
+def test_train_refuses_a_stereo_start_without_a_density_table(tmp_path: Path, room) -> None:
+    from nerfgrad.build.nerf.train import main_train
+
+    _, root, _ = room
+    with pytest.raises(SystemExit) as e:
+        main_train(["--data", str(root), "--model", "mlp", "--init", "stereo", "--steps", "1",
+                    "--run-dir", str(tmp_path / "run")])
+    assert e.value.code == 2
+    assert not (tmp_path / "run").exists()
