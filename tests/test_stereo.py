@@ -61,7 +61,7 @@ def test_the_fused_start_is_clear_in_front_of_the_cameras_and_opaque_at_the_wall
     env, _, ds = room
     maps = sweep(ds.train, ds.box.lo, ds.box.hi, StereoConfig(planes=64), progress=False)
     res = 24
-    raw, counts = initial_density(maps, ds.train, ds.box.lo, ds.box.hi, res, fog=-1.0)
+    raw, counts = initial_density(maps, ds.box.lo, ds.box.hi, res, fog=-1.0)
     assert counts["opaque"] > 0 and counts["clear"] > 0
     axes = [np.linspace(a, b, res) for a, b in zip(ds.box.lo, ds.box.hi)]
     nodes = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)

@@ -9,8 +9,10 @@ the room (36 dB, depth error 0.024), so what is missing is a start in the right 
 stereo gives one without the truth: a surface is where neighbouring views agree on its colour, and
 a shell in front of one camera is exactly what its neighbours disagree with.
 
-The sweep: for each view, depths along every pixel's ray in equal steps of inverse depth; at each,
-the pixel's colour against what each of its nearest neighbouring views sees there (bilinear), as
+The sweep: for each view (at most ``max_views`` of them, evenly spread, area-downsampled to at
+most ``max_px`` wide: its cost is per pixel, and the start needs the walls, not the texture),
+depths along every pixel's ray in equal steps of inverse depth; at each, the pixel's colour
+against what each of its nearest neighbouring views sees there (bilinear), as
 the sum of absolute RGB differences, box-filtered over a window so that a texture edge anywhere
 in it decides; the mean of the better half of the neighbours, so that a neighbour that sees
 something in front does not veto the surface. A pixel's depth is the argmin; it is trusted where
@@ -52,6 +54,8 @@ class StereoConfig:
     trust: float = 0.6  # a depth is trusted where best cost <= trust x the pixel's median cost
     min_votes: int = 2  # views that must agree before a node is set opaque or clear
     tolerance_cells: float = 1.5  # surface band half-width, in density-table cells (at least half a plane's spacing)
+    max_px: int = 64  # views wider than this are area-downsampled for the sweep (its cost is per pixel)
+    max_views: int = 96  # reference views, evenly spread over the training views; every view is a neighbour
 
 
 @dataclass
@@ -60,10 +64,30 @@ class DepthMaps:
 
     depth: torch.Tensor  # (N, H, W) float32 world units along each pixel's unit ray; NaN where not trusted
     step: torch.Tensor  # (N, H, W) float32 the sweep's depth spacing at that depth, world units
+    c2w: torch.Tensor  # (N, 4, 4) the reference views' poses (OpenGL convention)
+    intrinsics: torch.Tensor  # (N, 4) fx, fy, cx, cy in pixels of these maps
+    views: list[int]  # which training views they are
 
     @property
     def trusted(self) -> float:
         return float((~torch.isnan(self.depth)).float().mean())
+
+
+def _smaller(views: Views, max_px: int) -> Views:
+    """The views area-downsampled so that the wider side is at most ``max_px``; intrinsics scaled
+    with them (pixel centres at +0.5 stay the convention)."""
+    h, w = views.hw
+    if max(h, w) <= max_px:
+        return views
+    s = max_px / max(h, w)
+    ht, wt = max(1, round(h * s)), max(1, round(w * s))
+    rgb = F.interpolate(views.rgb.permute(0, 3, 1, 2), size=(ht, wt), mode="area").permute(0, 2, 3, 1).contiguous()
+    k = views.intrinsics.clone()
+    k[:, 0] *= wt / w
+    k[:, 2] *= wt / w
+    k[:, 1] *= ht / h
+    k[:, 3] *= ht / h
+    return Views(rgb=rgb, alpha=None, c2w=views.c2w, intrinsics=k, names=views.names)
 
 
 def _neighbours(c2w: torch.Tensor, k: int) -> torch.Tensor:
@@ -106,7 +130,9 @@ def sweep(views: Views, lo: tuple[float, float, float], hi: tuple[float, float, 
           config: StereoConfig = StereoConfig(), progress: bool = True) -> DepthMaps:
     """Plane-sweep depth per pixel of every view; see the module docstring for the rule."""
     c = config
+    views = _smaller(views, c.max_px)
     n, (h, w) = views.rgb.shape[0], views.hw
+    refs = sorted({round(v) for v in np.linspace(0, n - 1, min(n, c.max_views))})
     o, d = views.rays()
     lo_t, hi_t = torch.tensor(lo, dtype=torch.float32), torch.tensor(hi, dtype=torch.float32)
     far = _far(o.reshape(-1, 3), d.reshape(-1, 3), lo_t, hi_t).reshape(n, h, w)
@@ -115,10 +141,10 @@ def sweep(views: Views, lo: tuple[float, float, float], hi: tuple[float, float, 
     ts = 1.0 / inv  # (J,) near to far
     near = _neighbours(views.c2w, c.neighbours)
     keep = max(1, near.shape[1] // 2)
-    depth = torch.full((n, h, w), float("nan"))
-    spacing = torch.zeros((n, h, w))
+    depth = torch.full((len(refs), h, w), float("nan"))
+    spacing = torch.zeros((len(refs), h, w))
     pad = c.window // 2
-    for i in tqdm(range(n), desc="stereo sweep", unit="view", disable=not progress):
+    for r, i in enumerate(tqdm(refs, desc="stereo sweep", unit="view", disable=not progress)):
         oi, di = o[i].reshape(-1, 3), d[i].reshape(-1, 3)
         ref = views.rgb[i].reshape(1, -1, 3)
         pts = (oi[None] + ts[:, None, None] * di[None]).reshape(-1, 3)  # (J*P, 3), plane-major
@@ -148,20 +174,20 @@ def sweep(views: Views, lo: tuple[float, float, float], hi: tuple[float, float, 
                             0.5 * (cm - cp) / curv.clamp(min=1e-9), torch.zeros_like(bc)).clamp(-0.5, 0.5)
         dinv = inv[1] - inv[0]
         t_best = 1.0 / (inv[bj] + shift * dinv)
-        depth[i] = torch.where(ok, t_best, torch.full_like(bc, float("nan"))).reshape(h, w)
-        spacing[i] = (t_best ** 2 * dinv.abs()).reshape(h, w)  # one plane's spacing at that depth
-    return DepthMaps(depth, spacing)
+        depth[r] = torch.where(ok, t_best, torch.full_like(bc, float("nan"))).reshape(h, w)
+        spacing[r] = (t_best ** 2 * dinv.abs()).reshape(h, w)  # one plane's spacing at that depth
+    return DepthMaps(depth, spacing, views.c2w[refs], views.intrinsics[refs], refs)
 
 
-def fuse(maps: DepthMaps, views: Views, nodes: torch.Tensor, cell: float,
+def fuse(maps: DepthMaps, nodes: torch.Tensor, cell: float,
          config: StereoConfig = StereoConfig()) -> tuple[torch.Tensor, torch.Tensor]:
     """(surface votes, free votes), each (M,) int32, for world points ``nodes`` (M, 3): per view, a
     node nearer than its pixel's trusted depth by more than the tolerance is free, within it surface."""
-    h, w = views.hw
+    h, w = maps.depth.shape[1:]
     surf = torch.zeros(nodes.shape[0], dtype=torch.int32)
     free = torch.zeros(nodes.shape[0], dtype=torch.int32)
-    for i in range(views.rgb.shape[0]):
-        c2w, k = views.c2w[i], views.intrinsics[i]
+    for i in range(maps.depth.shape[0]):
+        c2w, k = maps.c2w[i], maps.intrinsics[i]
         w2c = torch.linalg.inv(c2w)
         pc = nodes @ w2c[:3, :3].T + w2c[:3, 3]
         z = -pc[:, 2]
@@ -180,7 +206,7 @@ def fuse(maps: DepthMaps, views: Views, nodes: torch.Tensor, cell: float,
     return surf, free
 
 
-def initial_density(maps: DepthMaps, views: Views, lo: tuple[float, float, float], hi: tuple[float, float, float],
+def initial_density(maps: DepthMaps, lo: tuple[float, float, float], hi: tuple[float, float, float],
                     res: int, fog: float, config: StereoConfig = StereoConfig()) -> tuple[torch.Tensor, dict]:
     """Raw density-table values (res^3,) over the box's nodes (x slowest, the table's order), before
     the model's shift: opaque, clear, or ``fog`` (the trainer's usual start) by the fusion's votes;
@@ -188,7 +214,7 @@ def initial_density(maps: DepthMaps, views: Views, lo: tuple[float, float, float
     axes = [torch.linspace(a, b, res) for a, b in zip(lo, hi)]
     nodes = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
     cell = min(b - a for a, b in zip(lo, hi)) / (res - 1)
-    surf, free = fuse(maps, views, nodes, cell, config)
+    surf, free = fuse(maps, nodes, cell, config)
     opaque = (surf >= config.min_votes) & (surf > free)
     clear = ~opaque & (free >= config.min_votes)
     raw = torch.full((nodes.shape[0],), float(fog))

@@ -189,7 +189,7 @@ def stereo_start(model: GridNeRF, views: Views, lo: tuple[float, ...], hi: tuple
     """Write the plane-sweep stereo guess (:mod:`nerfgrad.build.nerf.stereo`) into the density table
     at its current size; Adam's state is untouched (there is none before step 0)."""
     maps = sweep(views, lo, hi)
-    raw, counts = initial_density(maps, views, lo, hi, model.density_res, fog=model.shift)
+    raw, counts = initial_density(maps, lo, hi, model.density_res, fog=model.shift)
     with torch.no_grad():
         model.density_grid.copy_((raw - model.shift)[:, None].to(model.density_grid))
     print(f"[nerf] stereo start: {counts['trusted_pixels']:.0%} of pixels have a trusted depth; of "
