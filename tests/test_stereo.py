@@ -86,3 +86,28 @@ def test_train_refuses_a_stereo_start_without_a_density_table(tmp_path: Path, ro
                     "--run-dir", str(tmp_path / "run")])
     assert e.value.code == 2
     assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.slow
+def test_a_stereo_started_nerf_has_its_matter_at_the_walls(tmp_path: Path, room) -> None:
+    """~20 s: ``nerf train --init stereo`` writes the start into the table before step 0, so after
+    a handful of steps the rendered depth is the mesh's (within a few table cells), where a fog
+    start's is not."""
+    from nerfgrad.build.nerf.train import main_train
+    from tools.synth.depth import depth_report
+
+    _, root, _ = room
+    flags = ["--data", str(root), "--resolution", "32", "--box", "0.75", "--density-res", "32",
+             "--feature-res", "8", "--samples", "64", "--steps", "5", "--batch-rays", "256", "--threads", "1",
+             "--grid-update-start", "100"]
+    main_train([*flags, "--run-dir", str(tmp_path / "stereo"), "--export", str(tmp_path / "stereo-nerf"),
+                "--init", "stereo"])
+    main_train([*flags, "--run-dir", str(tmp_path / "fog"), "--export", str(tmp_path / "fog-nerf")])
+    stereo = depth_report(tmp_path / "stereo-nerf", root, views=4, threads=1)
+    fog = depth_report(tmp_path / "fog-nerf", root, views=4, threads=1)
+    cell = 1.5 / 31
+    assert stereo["train"]["never_opaque"] < 0.25
+    assert stereo["train"]["depth_error"] < 3 * cell
+    assert 0.85 < stereo["train"]["depth_ratio"] < 1.15
+    # the fog start's rays turn opaque (if at all) wherever the fog's optical depth runs out, not at the walls
+    assert fog["train"]["never_opaque"] > 0.9 or fog["train"]["depth_error"] > 2 * stereo["train"]["depth_error"]
