@@ -14,7 +14,7 @@ Measured, each against its floor in the same run:
   own request model and answers a gradient of the same size (bench.rest's floor server). Target:
   p50 <= 1.5x the floor's.
 - **gRPC**: one Plan stream in lock step (``AsyncGrpcClient``), guided and unguided, against a
-  zero-work grpc.aio echo stream in the same lock step (bench.grpc_api's transport floor).
+  zero-work grpc.aio echo stream in the same lock step (bench.echo's transport floor).
   Targets: >= 0.5x the floor's steps/s, p99 <= 2x the floor's.
 
 Every server is a subprocess (``nerfgrad serve`` through nerfgrad.testing.serve_process, 1 torch
@@ -33,7 +33,8 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from bench.grpc_api import streams, transport_floor
+from bench.echo import transport_floor
+from bench.grpc_api import streams
 from bench.harness import add_json_option, add_scene_options, bench_scene, machine_line, percentiles_ms, stamp, \
     time_calls, write_json
 from bench.rest import floor_server

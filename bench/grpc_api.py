@@ -19,9 +19,10 @@ Targets (issue 6): one stream >= 1,000 steps/s with p99 < 2 ms; 64 streams >= 4x
 throughput without batching.
 
 - transport floor: the same lock-step loop on a zero-work grpc.aio echo stream (raw 64-byte
-  messages, no protobuf, no engine; server in its own process): the most any grpc.aio Plan
-  stream could reach on this machine, to read the single-stream figures against. Not run in CI. Timings depend on the machine: say which, and what
-else ran on it.
+  messages, no protobuf, no engine; server in its own process; bench.echo's ``aio``): the most
+  any grpc.aio Plan stream could reach on this machine, to read the single-stream figures
+  against (bench.grpc_transport compares it with other server models and options). Not run in
+  CI. Timings depend on the machine: say which, and what else ran on it.
 """
 
 from __future__ import annotations
@@ -33,12 +34,13 @@ import platform
 import sys
 import time
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 from tqdm import tqdm
 
+from bench.echo import transport_floor
 from bench.harness import (
-    ROOT,
     add_json_option,
     add_scene_options,
     atime_calls,
@@ -47,7 +49,7 @@ from bench.harness import (
     percentiles_ms,
     write_json,
 )
-from nerfgrad.testing import ServerProcess, free_port, serve_process
+from nerfgrad.testing import serve_process
 from nerfgrad_client import AsyncGrpcClient
 
 
@@ -84,12 +86,18 @@ async def _robot(client: AsyncGrpcClient, scene: str, steps: int, seed: int, ts:
 
 
 async def streams(client: AsyncGrpcClient, scene: str, k: int, steps: int, bar: tqdm,
-                  guide: str | None = None) -> dict[str, float]:
+                  guide: str | None = None, before_clock: Callable[[], object] | None = None) -> dict[str, float]:
+    """``k`` robots on Plan streams of their own, ``steps`` lock-step steps each, timed from when
+    every stream is open: per-step round-trip percentiles and total steps/s. ``before_clock()``
+    runs once every stream is open and before the first timed step (bench.grpc_transport reads
+    the server's metrics there, so that the streams' opening steps are not in its figures)."""
     ts: list[float] = []
     gate, all_open, opened = asyncio.Event(), asyncio.Event(), [0]
     tasks = [asyncio.create_task(_robot(client, scene, steps, i, ts, bar, gate, opened, all_open, k, guide))
              for i in range(k)]
     await asyncio.wait_for(all_open.wait(), timeout=600)  # every stream open (a guided one planned its path)
+    if before_clock is not None:
+        before_clock()
     await asyncio.sleep(0.2)
     t0 = time.perf_counter()
     gate.set()
@@ -112,56 +120,6 @@ async def measure(target: str, scene: str, args: argparse.Namespace, label: str)
     return out
 
 
-ECHO = "/nerfgrad.bench.Echo/Echo"
-
-
-async def _echo_server(port: int) -> None:
-    """A zero-work grpc.aio bidirectional stream (raw bytes, no protobuf): every message is
-    answered with itself. What any grpc.aio service on this machine pays per step, at least."""
-    import grpc
-    from grpc import aio
-
-    async def echo(requests, context):
-        async for m in requests:
-            yield m
-
-    server = aio.server()
-    server.add_generic_rpc_handlers((grpc.method_handlers_generic_handler(
-        "nerfgrad.bench.Echo", {"Echo": grpc.stream_stream_rpc_method_handler(echo)}),))
-    server.add_insecure_port(f"127.0.0.1:{port}")
-    await server.start()
-    await server.wait_for_termination()
-
-
-async def _echo_stream(port: int, steps: int, size: int) -> dict[str, float]:
-    from grpc import aio
-
-    async with aio.insecure_channel(f"127.0.0.1:{port}") as ch:
-        call = ch.stream_stream(ECHO)()
-        msg = b"x" * size
-
-        async def step() -> None:
-            await call.write(msg)
-            await call.read()
-        for _ in range(50):  # warm-up, outside the wall time
-            await step()
-        t0 = time.perf_counter()
-        ts = await atime_calls(step, steps)
-        wall = time.perf_counter() - t0
-        await call.done_writing()
-    return {**_pct(ts), "steps_per_s": steps / wall, "message_bytes": size}
-
-
-def transport_floor(steps: int) -> dict[str, float]:
-    """The echo stream's lock-step round trip: server in a subprocess (this module's hidden
-    --echo-server; ready once its port accepts connections), client here, as for nerfgrad."""
-    port = free_port()
-    with ServerProcess([sys.executable, "-m", "bench.grpc_api", "--echo-server", str(port)], port, cwd=ROOT,
-                       ready_path=None, ready_timeout=60, stop_timeout=30):
-        # a Plan step's messages are about this size (position, velocity, goal; acceleration, distance, gradient)
-        return asyncio.run(_echo_stream(port, steps, 64))
-
-
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     add_scene_options(ap)
@@ -175,11 +133,7 @@ def main(argv: list[str] | None = None) -> int:
                          "when it opens, before the clock starts, and then pays a pure-pursuit lookup per tick")
     add_json_option(ap)
     ap.add_argument("--serve-arg", action="append", default=[], help="extra `nerfgrad serve` argument (repeat)")
-    ap.add_argument("--echo-server", type=int, default=None, help=argparse.SUPPRESS)  # the floor's server process
     args = ap.parse_args(argv)
-    if args.echo_server is not None:
-        asyncio.run(_echo_server(args.echo_server))
-        return 0
     with bench_scene(args.scenes, args.scene, args.demo, progress=True) as (scenes, scene):
         return _run(args, scenes, scene, argv)
 

@@ -139,25 +139,34 @@ def git_commit() -> str | None:
 
 
 def machine() -> dict[str, Any]:
-    """Host, CPU model, cores, Python, torch version and the torch threads in use now."""
+    """Host, CPU model, cores, whether the CPU has AVX-512 (None where /proc/cpuinfo cannot say),
+    Python, torch version and the torch threads in use now.
+
+    AVX-512 is in it because it decides which engine path serves few-point batches: the compiled
+    kernel's self-check refuses it on a CPU whose MKL sums another way (nerfgrad.compiled), and
+    the figures of the two paths differ several-fold."""
     import torch
 
-    cpu = platform.processor() or platform.machine()
     try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
+        lines = Path("/proc/cpuinfo").read_text().splitlines()
     except OSError:
-        pass
+        lines = []
+    fields: dict[str, str] = {}  # the first processor's, which the others repeat
+    for line in lines:
+        key, _, value = line.partition(":")
+        fields.setdefault(key.strip(), value.strip())
+    cpu = fields.get("model name") or platform.processor() or platform.machine()
+    avx512 = any(f.startswith("avx512") for f in fields["flags"].split()) if "flags" in fields else None
     return {"host": platform.node(), "cpu": cpu, "arch": platform.machine(), "cores": os.cpu_count(),
-            "python": platform.python_version(), "torch": torch.__version__, "torch_threads": torch.get_num_threads()}
+            "avx512": avx512, "python": platform.python_version(), "torch": torch.__version__,
+            "torch_threads": torch.get_num_threads()}
 
 
 def machine_line() -> str:
     """The machine in one line, for a report's header."""
     m = machine()
-    return f"{m['host']}, {m['cpu']}, {m['cores']} CPUs, Python {m['python']}, torch {m['torch']}"
+    avx = {True: ", AVX-512", False: ", no AVX-512", None: ""}[m["avx512"]]
+    return f"{m['host']}, {m['cpu']}{avx}, {m['cores']} CPUs, Python {m['python']}, torch {m['torch']}"
 
 
 def load_snapshot() -> dict:

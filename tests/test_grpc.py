@@ -25,6 +25,7 @@ from _problem import problem as _problem
 from conftest import SCENE
 from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
+from prometheus_client import REGISTRY
 
 from nerfgrad.batching import BatchConfig
 from nerfgrad.motion.service import MAX_ROLLOUT_STEPS, MotionConfig
@@ -192,6 +193,21 @@ def test_plan_stream_goal_and_params_carry_over_and_change(stub, server, engine)
         np.testing.assert_allclose([m.acceleration.x, m.acceleration.y, m.acceleration.z], w.numpy(), rtol=1e-4, atol=1e-5)
     assert [m.seq for m in out] == [0, 1, 2]
     assert [[m.target.x, m.target.y, m.target.z] for m in out] == [g1, g1, g2]  # no guide: the goal itself
+
+
+def test_each_plan_message_is_timed_in_the_handler(stub):
+    """nerfgrad_plan_tick_seconds observes every Plan message answered, not every stream: the
+    handler's share of a step, which bench.grpc_transport tells apart from the transport's."""
+    def ticks() -> tuple[float, float]:
+        return (REGISTRY.get_sample_value("nerfgrad_plan_tick_seconds_count") or 0.0,
+                REGISTRY.get_sample_value("nerfgrad_plan_tick_seconds_sum") or 0.0)
+
+    n0, s0 = ticks()
+    reqs = [pb.PlanRequest(scene=FAST, position=vec3([1.0, 1.0, 1.0]), goal=vec3([-1.0, -1.0, -1.0]), guide="none")]
+    reqs += [pb.PlanRequest(position=vec3([1.0, 1.0, 1.0])) for _ in range(4)]
+    assert len(list(stub.Plan(iter(reqs), timeout=60))) == 5
+    n1, s1 = ticks()
+    assert n1 - n0 == 5 and s1 > s0
 
 
 def _drive(stub, start, goal, guide, steps, dt=0.02):

@@ -27,6 +27,10 @@ QUEUE_DELAY = Histogram("nerfgrad_queue_delay_seconds", "Time from admission to 
                         ["scene"], buckets=_LATENCY_BUCKETS)
 ENGINE_SECONDS = Histogram("nerfgrad_engine_seconds", "Duration of one engine call", ["scene", "kind"],
                            buckets=_LATENCY_BUCKETS)
+PLAN_TICK = Histogram("nerfgrad_plan_tick_seconds",
+                      "One gRPC Plan-stream message in the server's handler, from its arrival to its answer (the "
+                      "policy step with its batched geometry query, and the guide); the transport is not in it",
+                      buckets=_LATENCY_BUCKETS)
 QUEUE_DEPTH = Gauge("nerfgrad_queue_requests", "Requests admitted and not yet computed", ["scene"])
 REJECTED = Counter("nerfgrad_rejected_total", "Requests refused because the scene's queue was full", ["scene"])
 ROLLOUTS = Gauge("nerfgrad_rollouts", "Server-side rollouts (REST /plan, gRPC Rollout) admitted to the rollout pool, "

@@ -168,8 +168,9 @@ def freeze_heap() -> int:
     return gc.get_freeze_count()
 
 
-def _loop_factory():
-    """uvloop where it is installed (a faster event loop for many small requests), else asyncio's."""
+def loop_factory():
+    """uvloop where it is installed (a faster event loop for many small requests), else asyncio's
+    (None: asyncio.Runner's default). Public for bench.echo, whose floors run on the server's loop."""
     try:
         import uvloop
     except ImportError:
@@ -178,5 +179,5 @@ def _loop_factory():
 
 
 def serve(cfg: ServeConfig) -> None:
-    with asyncio.Runner(loop_factory=_loop_factory()) as runner:
+    with asyncio.Runner(loop_factory=loop_factory()) as runner:
         runner.run(run(cfg))

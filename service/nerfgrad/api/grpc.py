@@ -282,11 +282,16 @@ class GeometryServicer(pb_grpc.GeometryServicer):
                         continue
                     if req is _DONE:
                         break
+                    t0 = time.perf_counter()
                     a = await stream.step(Tick(position=_opt_vec(req, "position"), velocity=_vec(req.velocity),
                                                goal=_opt_vec(req, "goal"), scene=req.scene or None,
                                                params=_opt_params(req), guide=req.guide or None))
-                    yield pb.PlanResponse(acceleration=vec3(a.acceleration), distance=a.distance,
-                                          gradient=vec3(a.gradient), seq=a.seq, target=vec3(a.target))
+                    answer = pb.PlanResponse(acceleration=vec3(a.acceleration), distance=a.distance,
+                                             gradient=vec3(a.gradient), seq=a.seq, target=vec3(a.target))
+                    # the handler's share of a step: what the client's round trip holds beyond it is the
+                    # transport's (bench.grpc_transport splits a step with it)
+                    metrics.PLAN_TICK.observe(time.perf_counter() - t0)
+                    yield answer
             finally:
                 drained.cancel()
                 messages.close()
@@ -343,6 +348,27 @@ class GrpcConfig:
         check(self)
 
 
+def server_options(config: GrpcConfig) -> list[tuple[str, int]]:
+    """The gRPC core channel arguments :class:`GrpcServer` runs with, from its config: explicit
+    message limits, streams per connection, no port sharing, keepalive.
+
+    A function of its own so that bench.echo's floors run with exactly these (the floor of *this*
+    server's setup, not of gRPC's defaults). The latency options measured there
+    (``grpc.optimization_target``, ``grpc.http2.bdp_probe``, ``grpc.minimal_stack``) bought
+    nothing a lock-step stream could see, so none is among them (docs/benchmarks.md, "The gRPC
+    per-message cost")."""
+    opts = [("grpc.max_send_message_length", config.max_message_bytes),
+            ("grpc.max_receive_message_length", config.max_message_bytes),
+            ("grpc.max_concurrent_streams", config.max_concurrent_streams),
+            ("grpc.so_reuseport", 0)]
+    if config.keepalive_s > 0:  # a vanished peer's streams end (cancelled) instead of lingering for hours
+        opts += [("grpc.keepalive_time_ms", int(config.keepalive_s * 1000)),
+                 ("grpc.keepalive_timeout_ms", int(config.keepalive_timeout_s * 1000)),
+                 ("grpc.http2.ping_timeout_ms", int(config.keepalive_timeout_s * 1000)),
+                 ("grpc.http2.max_pings_without_data", 0)]  # an idle stream is still pinged
+    return opts
+
+
 class GrpcServer:
     """grpc.aio server for one :class:`GeometryService`, in the caller's event loop.
 
@@ -362,16 +388,7 @@ class GrpcServer:
         self._stopping = False
         self._tasks: set[asyncio.Task] = set()
         self.port: int | None = None
-        opts = [("grpc.max_send_message_length", config.max_message_bytes),
-                ("grpc.max_receive_message_length", config.max_message_bytes),
-                ("grpc.max_concurrent_streams", config.max_concurrent_streams),
-                ("grpc.so_reuseport", 0)]
-        if config.keepalive_s > 0:  # a vanished peer's streams end (cancelled) instead of lingering for hours
-            opts += [("grpc.keepalive_time_ms", int(config.keepalive_s * 1000)),
-                     ("grpc.keepalive_timeout_ms", int(config.keepalive_timeout_s * 1000)),
-                     ("grpc.http2.ping_timeout_ms", int(config.keepalive_timeout_s * 1000)),
-                     ("grpc.http2.max_pings_without_data", 0)]  # an idle stream is still pinged
-        self.server = grpc.aio.server(options=opts)
+        self.server = grpc.aio.server(options=server_options(config))
         pb_grpc.add_GeometryServicer_to_server(self.servicer, self.server)
         health_pb2_grpc.add_HealthServicer_to_server(self.health, self.server)
         reflection.enable_server_reflection(
