@@ -51,11 +51,13 @@ class StereoConfig:
     neighbours: int = 6  # views compared with each view
     window: int = 5  # px, the box filter over the matching cost
     near: float = 0.05  # world units: the nearest depth tried
-    trust: float = 0.6  # a depth is trusted where best cost <= trust x the pixel's median cost
+    trust: float = 0.5  # a depth is trusted where best cost <= trust x the pixel's median cost
     min_votes: int = 2  # views that must agree before a node is set opaque or clear
-    tolerance_cells: float = 1.5  # surface band half-width, in density-table cells (at least half a plane's spacing)
+    surface_share: float = 0.5  # a node is opaque only where more than this share of its votes say surface
+    tolerance_cells: float = 1.5  # surface band half-width, in density-table cells ...
+    tolerance_planes: float = 0.0  # ... or this share of a plane's spacing at that depth, the larger
     max_px: int = 64  # views wider than this are area-downsampled for the sweep (its cost is per pixel)
-    max_views: int = 96  # reference views, evenly spread over the training views; every view is a neighbour
+    max_views: int = 256  # reference views, evenly spread over the training views; every view is a neighbour
 
 
 @dataclass
@@ -64,6 +66,7 @@ class DepthMaps:
 
     depth: torch.Tensor  # (N, H, W) float32 world units along each pixel's unit ray; NaN where not trusted
     step: torch.Tensor  # (N, H, W) float32 the sweep's depth spacing at that depth, world units
+    score: torch.Tensor  # (N, H, W) float32 best cost over the pixel's median cost (lower: surer); inf where none
     c2w: torch.Tensor  # (N, 4, 4) the reference views' poses (OpenGL convention)
     intrinsics: torch.Tensor  # (N, 4) fx, fy, cx, cy in pixels of these maps
     views: list[int]  # which training views they are
@@ -143,6 +146,7 @@ def sweep(views: Views, lo: tuple[float, float, float], hi: tuple[float, float, 
     keep = max(1, near.shape[1] // 2)
     depth = torch.full((len(refs), h, w), float("nan"))
     spacing = torch.zeros((len(refs), h, w))
+    scores = torch.full((len(refs), h, w), float("inf"))
     pad = c.window // 2
     for r, i in enumerate(tqdm(refs, desc="stereo sweep", unit="view", disable=not progress)):
         oi, di = o[i].reshape(-1, 3), d[i].reshape(-1, 3)
@@ -165,7 +169,9 @@ def sweep(views: Views, lo: tuple[float, float, float], hi: tuple[float, float, 
         bc, bj = cost.min(0)
         finite = torch.where(torch.isinf(cost), torch.full_like(cost, float("nan")), cost)
         med = finite.nanmedian(0).values
-        ok = torch.isfinite(bc) & (bc <= c.trust * med)
+        score = torch.where(torch.isfinite(bc) & (med > 0), bc / med.clamp(min=1e-12), torch.full_like(bc, float("inf")))
+        ok = score <= c.trust
+        scores[r] = score.reshape(h, w)
         # sub-plane: a parabola through the best plane and its two neighbours, in inverse depth
         jm, jp = (bj - 1).clamp(min=0), (bj + 1).clamp(max=c.planes - 1)
         cm, cp = cost.gather(0, jm[None])[0], cost.gather(0, jp[None])[0]
@@ -176,7 +182,7 @@ def sweep(views: Views, lo: tuple[float, float, float], hi: tuple[float, float, 
         t_best = 1.0 / (inv[bj] + shift * dinv)
         depth[r] = torch.where(ok, t_best, torch.full_like(bc, float("nan"))).reshape(h, w)
         spacing[r] = (t_best ** 2 * dinv.abs()).reshape(h, w)  # one plane's spacing at that depth
-    return DepthMaps(depth, spacing, views.c2w[refs], views.intrinsics[refs], refs)
+    return DepthMaps(depth, spacing, scores, views.c2w[refs], views.intrinsics[refs], refs)
 
 
 def fuse(maps: DepthMaps, nodes: torch.Tensor, cell: float,
@@ -198,7 +204,7 @@ def fuse(maps: DepthMaps, nodes: torch.Tensor, cell: float,
         ok = (z > 1e-6) & (ix >= 0) & (ix < w) & (iy >= 0) & (iy < h)
         flat = torch.where(ok, iy * w + ix, torch.zeros_like(ix))
         dm = maps.depth[i].reshape(-1)[flat]
-        tol = torch.maximum(0.5 * maps.step[i].reshape(-1)[flat], torch.tensor(config.tolerance_cells * cell))
+        tol = torch.maximum(config.tolerance_planes * maps.step[i].reshape(-1)[flat], torch.tensor(config.tolerance_cells * cell))
         t = (nodes - c2w[:3, 3]).norm(dim=-1)
         seen = ok & ~torch.isnan(dm)
         free += (seen & (t < dm - tol)).int()
@@ -215,7 +221,7 @@ def initial_density(maps: DepthMaps, lo: tuple[float, float, float], hi: tuple[f
     nodes = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
     cell = min(b - a for a, b in zip(lo, hi)) / (res - 1)
     surf, free = fuse(maps, nodes, cell, config)
-    opaque = (surf >= config.min_votes) & (surf > free)
+    opaque = (surf >= config.min_votes) & (surf > config.surface_share * (surf + free))
     clear = ~opaque & (free >= config.min_votes)
     raw = torch.full((nodes.shape[0],), float(fog))
     raw[opaque] = OPAQUE_RAW
