@@ -1,12 +1,12 @@
 """Zero-work gRPC echo streams: the transport floors the gRPC benchmarks read their figures against.
 
-    .venv/bin/python -m bench.echo aio 50099        # serve one floor on a port until SIGTERM
+    .venv/bin/python -m bench.echo aio 127.0.0.1:50099    # serve one floor on an address until SIGTERM
 
 Each floor is a bidirectional stream that answers every message with itself (raw bytes, no
 protobuf, no engine), served in a process of its own (:func:`echo_servers`, through
-nerfgrad.testing.ServerProcess, the launcher every benchmark uses) and driven in lock step
-(:func:`lock_step`: send, wait for the echo, send the next), as a control loop drives a Plan
-stream. Why several: issue 18's lever 3 asks what the server model and the channel options cost
+nerfgrad.testing.ServerProcess, the launcher every benchmark uses; all started at once) and
+driven in lock step (:func:`lock_step`: send, wait for the echo, send the next), as a control
+loop drives a Plan stream. Why several: issue 18's lever 3 asks what the server model and the channel options cost
 per message, which only the same loop on each of them, on one machine, can say.
 
 The floors (:data:`FLOORS`):
@@ -14,7 +14,7 @@ The floors (:data:`FLOORS`):
 - ``aio``: grpc.aio on asyncio's loop with gRPC's default options, the client likewise: issue
   18's echo floor (:func:`transport_floor`, as bench.grpc_api and bench.control_loop report it).
 - ``aio-serve``: grpc.aio on nerfgrad serve's event loop (uvloop) with the options it sets
-  (:func:`nerfgrad.api.grpc.server_options`), the client with nerfgrad_client's
+  (:func:`nerfgrad.api.grpc_base.server_options`), the client with nerfgrad_client's
   (:func:`~nerfgrad_client.grpc_client.channel_options`): this server's own floor.
 - ``latency``, ``no-bdp-probe``, ``minimal-stack``: aio-serve plus one channel option on both
   ends (``grpc.optimization_target=latency``; ``grpc.http2.bdp_probe=0``; ``grpc.minimal_stack=1``,
@@ -24,7 +24,7 @@ The floors (:data:`FLOORS`):
   (``run_coroutine_threadsafe``): what a thread-per-stream server would pay per message to keep
   nerfgrad's batcher, which lives on the event loop and merges concurrent streams there.
 - ``drain-read``: aio-serve, reading as nerfgrad's Plan handler does
-  (:class:`nerfgrad.api.grpc._Messages`: each read a task raced against the drain).
+  (:class:`nerfgrad.api.grpc_base._Messages`: each read a task raced against the drain).
 - ``plan-zero-work``: aio-serve serving the real Plan RPC (nerfgrad.api.grpc.GeometryServicer,
   the one proto's messages) over a data plane that answers every tick at once, driven by the
   real client (``AsyncGrpcClient.open_plan_stream``): the Plan API's own floor, protobuf and
@@ -33,6 +33,12 @@ The floors (:data:`FLOORS`):
   first, as the engine and policy hold it: its step less BUSY_MS is what a step pays outside the
   handler when the handler takes as long as a real one (client and server wait longer for each
   other, and on a shared machine a longer wait is a longer way back onto a core).
+
+A floor's server process imports only what its floor serves: the imports at the top are grpc,
+numpy and the torch-free pieces (nerfgrad.api.grpc_base, nerfgrad.eventloop, nerfgrad_client's
+channel options), so that the pure-gRPC floors start in well under a second. The plan-* floors
+import nerfgrad's servicer (and so torch) when they start serving, and the client side
+(bench.harness, nerfgrad.testing: torch too) is imported in the functions that drive the floors.
 """
 
 from __future__ import annotations
@@ -51,12 +57,9 @@ import grpc
 import numpy as np
 from grpc import aio
 
-from bench.harness import ROOT, atime_calls, percentiles_ms
 # _Messages: the Plan handler's own reader, measured as it is (drain-read)
-from nerfgrad.api.grpc import _DONE, GeometryServicer, GrpcConfig, _Messages, server_options
-from nerfgrad.motion.service import TickAnswer
-from nerfgrad.server import loop_factory
-from nerfgrad.testing import HOST, ServerProcess, free_port
+from nerfgrad.api.grpc_base import _DONE, GrpcConfig, _Messages, server_options
+from nerfgrad.eventloop import loop_factory
 from nerfgrad_client import AsyncGrpcClient
 from nerfgrad_client._proto import geometry_pb2_grpc as pb_grpc
 from nerfgrad_client.grpc_client import channel_options
@@ -133,43 +136,47 @@ async def _drain_read_echo(requests: AsyncIterator[bytes], context: Any) -> Asyn
 
 class _ZeroWorkStream:
     """A Plan stream that answers every tick at once (after ``busy_s`` of busy-waiting on the
-    loop): the data plane's place, with no work."""
+    loop) with ``answer`` (nerfgrad.motion.service.TickAnswer, which :func:`_serve_aio` imports
+    and hands in): the data plane's place, with no work."""
 
-    def __init__(self, busy_s: float) -> None:
-        self.seq, self.busy_s = 0, busy_s
+    def __init__(self, busy_s: float, answer: Callable[..., Any]) -> None:
+        self.seq, self.busy_s, self.answer = 0, busy_s, answer
 
-    async def step(self, tick: Any) -> TickAnswer:
+    async def step(self, tick: Any) -> Any:
         t_end = time.perf_counter() + self.busy_s
         while time.perf_counter() < t_end:
             pass
         self.seq += 1
-        return TickAnswer(seq=self.seq - 1, acceleration=np.zeros(3, np.float32), distance=1.0,
-                          gradient=np.zeros(3, np.float32), target=[0.0, 0.0, 0.0])
+        return self.answer(seq=self.seq - 1, acceleration=np.zeros(3, np.float32), distance=1.0,
+                           gradient=np.zeros(3, np.float32), target=[0.0, 0.0, 0.0])
 
 
 class _ZeroWorkService:
     """What GeometryServicer.Plan asks of the data plane (``service.motion.stream()``), and no more."""
 
-    def __init__(self, busy_s: float) -> None:
-        self.motion, self.busy_s = self, busy_s
+    def __init__(self, busy_s: float, answer: Callable[..., Any]) -> None:
+        self.motion, self.busy_s, self.answer = self, busy_s, answer
 
     def stream(self) -> _ZeroWorkStream:
-        return _ZeroWorkStream(self.busy_s)
+        return _ZeroWorkStream(self.busy_s, self.answer)
 
 
-async def _serve_aio(floor: Floor, port: int) -> None:
+async def _serve_aio(floor: Floor, address: str) -> None:
     server = aio.server(options=list(floor.server_options))
     if floor.server in ("plan-zero-work", "plan-busy"):
-        service = _ZeroWorkService(BUSY_MS * 1e-3 if floor.server == "plan-busy" else 0.0)
+        # only these floors need nerfgrad's servicer (the data plane, torch): imported here, not at the top
+        from nerfgrad.api.grpc import GeometryServicer
+        from nerfgrad.motion.service import TickAnswer
+        service = _ZeroWorkService(BUSY_MS * 1e-3 if floor.server == "plan-busy" else 0.0, TickAnswer)
         pb_grpc.add_GeometryServicer_to_server(GeometryServicer(service), server)  # type: ignore[arg-type]
     else:
         server.add_generic_rpc_handlers((_handler(_drain_read_echo if floor.server == "drain-read" else _aio_echo),))
-    server.add_insecure_port(f"{HOST}:{port}")
+    server.add_insecure_port(address)
     await server.start()
     await server.wait_for_termination()
 
 
-def _serve_sync(floor: Floor, port: int) -> None:
+def _serve_sync(floor: Floor, address: str) -> None:
     if floor.server == "sync-hop":
         loop = (loop_factory() or asyncio.new_event_loop)()
         threading.Thread(target=loop.run_forever, daemon=True, name="event-loop").start()
@@ -186,32 +193,40 @@ def _serve_sync(floor: Floor, port: int) -> None:
 
     server = grpc.server(ThreadPoolExecutor(max_workers=4), options=list(floor.server_options))
     server.add_generic_rpc_handlers((_handler(echo),))
-    server.add_insecure_port(f"{HOST}:{port}")
+    server.add_insecure_port(address)
     server.start()
     server.wait_for_termination()
 
 
-def serve_echo(name: str, port: int) -> None:
-    """Serve floor ``name`` on ``port`` until the process is stopped."""
+def serve_echo(name: str, address: str) -> None:
+    """Serve floor ``name`` on ``address`` (host:port) until the process is stopped."""
     floor = BY_NAME[name]
     if floor.server in ("sync", "sync-hop"):
-        _serve_sync(floor, port)
+        _serve_sync(floor, address)
     else:
         with asyncio.Runner(loop_factory=loop_factory() if floor.loop == "serve" else None) as runner:
-            runner.run(_serve_aio(floor, port))
+            runner.run(_serve_aio(floor, address))
 
 
 @contextlib.contextmanager
 def echo_servers(names: Sequence[str]) -> Iterator[dict[str, int]]:
-    """Each named floor's server in a process of its own, all at once: name -> port. Ready once
-    its port accepts connections; stopped (SIGTERM) when the context ends."""
+    """Each named floor's server in a process of its own, all started at once (then each waited
+    for): name -> port. Ready once its port accepts connections; stopped (SIGTERM) when the
+    context ends."""
+    from bench.harness import ROOT
+    from nerfgrad.testing import HOST, ServerProcess, free_port
+
     with contextlib.ExitStack() as stack:
-        ports = {}
+        ports, procs = {}, []
         for name in names:
             port = free_port()
-            stack.enter_context(ServerProcess([sys.executable, "-m", "bench.echo", name, str(port)], port, cwd=ROOT,
-                                              ready_path=None, ready_timeout=60, stop_timeout=30))
+            proc = ServerProcess([sys.executable, "-m", "bench.echo", name, f"{HOST}:{port}"], port, cwd=ROOT,
+                                 ready_path=None, ready_timeout=60, stop_timeout=30).start()
+            stack.push(proc.__exit__)
+            procs.append(proc)
             ports[name] = port
+        for proc in procs:
+            proc.wait_ready()
         yield ports
 
 
@@ -241,6 +256,9 @@ def open_stream(floor: Floor, channel: aio.Channel) -> tuple[Step, Step]:
 
 
 async def _floor(port: int, steps: int) -> dict[str, float]:
+    from bench.harness import atime_calls, percentiles_ms
+    from nerfgrad.testing import HOST
+
     async with aio.insecure_channel(f"{HOST}:{port}") as ch:
         call = ch.stream_stream(ECHO)()
         step = lock_step(call)
@@ -263,9 +281,9 @@ def transport_floor(steps: int) -> dict[str, float]:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench.echo", description=__doc__.splitlines()[0])
     ap.add_argument("floor", choices=sorted(BY_NAME))
-    ap.add_argument("port", type=int)
+    ap.add_argument("address", help="host:port to listen on (echo_servers passes nerfgrad.testing.HOST and a free port)")
     a = ap.parse_args(argv)
-    serve_echo(a.floor, a.port)
+    serve_echo(a.floor, a.address)
     return 0
 
 

@@ -30,6 +30,7 @@ from nerfgrad.api.http import HttpConfig, protocol_class
 from nerfgrad.api.rest import create_app
 from nerfgrad.batching import BatchConfig
 from nerfgrad.dataplane import GeometryService
+from nerfgrad.eventloop import loop_factory
 from nerfgrad.motion.service import MotionConfig
 from nerfgrad.repository import DEFAULT_POLL_S, SceneRepository, fingerprint
 from nerfgrad.scene import default_scenes_dir, list_scenes
@@ -166,16 +167,6 @@ def freeze_heap() -> int:
     gc.collect()
     gc.freeze()
     return gc.get_freeze_count()
-
-
-def loop_factory():
-    """uvloop where it is installed (a faster event loop for many small requests), else asyncio's
-    (None: asyncio.Runner's default). Public for bench.echo, whose floors run on the server's loop."""
-    try:
-        import uvloop
-    except ImportError:
-        return None
-    return uvloop.new_event_loop
 
 
 def serve(cfg: ServeConfig) -> None:

@@ -292,6 +292,8 @@ def tcp_ready(port: int, timeout: float = 0.5) -> bool:
 class ServerProcess:
     """``cmd`` in a subprocess, serving HTTP on ``port`` (and gRPC on ``grpc_port``, when given),
     from ``with`` until the context ends (SIGTERM, graceful; killed after ``stop_timeout`` s).
+    ``with`` is :meth:`start` then :meth:`wait_ready`, which several servers can also call apart
+    (start them all, then wait for each), so that their start-ups overlap.
 
     Ready when GET ``ready_path`` answers 200, or, with ``ready_path=None``, when ``port`` accepts
     a TCP connection (a server with no HTTP). ``capture=True`` keeps the process's stdout and
@@ -333,22 +335,32 @@ class ServerProcess:
     def _ready(self) -> bool:
         return tcp_ready(self.port) if self.ready_path is None else http_ready(self.port, self.ready_path)
 
-    def __enter__(self) -> "ServerProcess":
+    def start(self) -> "ServerProcess":
+        """Start the process and return at once (not ready yet): :meth:`wait_ready` next. Apart
+        from ``with`` (which does both) so that several servers can start at once."""
         cap = self.memory_cap_bytes
         self.proc = subprocess.Popen(self.cmd, env=self.env, cwd=self.cwd, stdout=self._log,
                                      stderr=None if self._log is None else subprocess.STDOUT,
                                      preexec_fn=None if cap is None else lambda: resource.setrlimit(
                                          resource.RLIMIT_AS, (cap, cap)))
-        deadline = time.monotonic() + self.ready_timeout
+        self._deadline = time.monotonic() + self.ready_timeout
+        return self
+
+    def wait_ready(self) -> "ServerProcess":
+        """Wait until the started process is ready (at most ``ready_timeout`` s after :meth:`start`);
+        ServerStartError if it exits first or is not ready in time (then it is stopped)."""
         what = " ".join(self.cmd[:4])
         while not self._ready():
             if self.proc.poll() is not None:
                 raise ServerStartError(f"{what} exited with {self.proc.returncode}\n{self.output()}")
-            if time.monotonic() > deadline:
+            if time.monotonic() > self._deadline:
                 self.stop()
                 raise ServerStartError(f"{what} not ready in {self.ready_timeout:g} s\n{self.output()}")
             time.sleep(0.1)
         return self
+
+    def __enter__(self) -> "ServerProcess":
+        return self.start().wait_ready()
 
     def stop(self, sig: int = signal.SIGTERM) -> int:
         """Send ``sig`` and wait for the exit (kill after ``stop_timeout`` s); the exit status."""

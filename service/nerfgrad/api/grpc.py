@@ -22,7 +22,7 @@ import contextlib
 import json
 import logging
 import time
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from functools import wraps
 from typing import Any, AsyncIterator, Awaitable, Callable
 
@@ -34,9 +34,10 @@ from grpc_reflection.v1alpha import reflection
 
 from nerfgrad import metrics
 from nerfgrad.api import errors
+# the torch-free pieces, apart so that bench.echo's floor servers can use them without the engine
+from nerfgrad.api.grpc_base import _DONE, _DRAINED, GrpcConfig, _Messages, server_options
 from nerfgrad.dataplane import GeometryService
 from nerfgrad.motion.service import Robot, Tick
-from nerfgrad.settings import check, setting
 from nerfgrad.validation import InvalidArgument, Overloaded, ServiceError
 from nerfgrad_client._proto import geometry_pb2 as pb
 from nerfgrad_client._proto import geometry_pb2_grpc as pb_grpc
@@ -45,9 +46,6 @@ from nerfgrad_client._wire import WireError, decode_f32, encode_f32, params_dict
 log = logging.getLogger("nerfgrad.grpc")
 
 SERVICE_NAME = pb.DESCRIPTOR.services_by_name["Geometry"].full_name  # "nerfgrad.v1.Geometry"
-#: Explicit message-size limits, both directions (the client sets the same): 64 MiB holds the
-#: largest batch the data plane admits (100,000 points = 1.2 MB of float32) many times over.
-MAX_MESSAGE_BYTES = 64 * 1024 * 1024
 RETRY_AFTER_KEY = "retry-after-ms"
 #: The trailing-metadata key of an INTERNAL error's request id (the id in its log line).
 REQUEST_ID_KEY = "request-id"
@@ -120,44 +118,10 @@ def _points(data: bytes, field: str = "points") -> np.ndarray:
     return flat.reshape(-1, 3) if flat.size % 3 == 0 else flat
 
 
-_DONE, _DRAINED = object(), object()
 _DRAIN_MESSAGE = "server is shutting down: reconnect (to another replica) and continue"
 #: On a drain, how long a Plan stream waits for its client's next message before it ends anyway
 #: (at most the drain grace): a control loop of 1 Hz or faster sends one within it.
 DRAIN_LAST_READ_S = 1.0
-
-
-class _Messages:
-    """A stream's messages, one at a time, from one pending read that outlives an interrupted
-    wait: the drain may interrupt a wait and then wait for the same message again."""
-
-    def __init__(self, requests: AsyncIterator[Any]) -> None:
-        self._it = aiter(requests)
-        self._read: asyncio.Future | None = None
-
-    async def next(self, until: asyncio.Future | None = None, timeout: float | None = None) -> Any:
-        """The next message; _DONE when the client half-closed; _DRAINED if ``until`` completed
-        or ``timeout`` (s) passed first (the read stays pending, for the next call)."""
-        if self._read is None:
-            self._read = asyncio.ensure_future(anext(self._it))
-        try:
-            done, _ = await asyncio.wait([self._read] + ([until] if until is not None else []), timeout=timeout,
-                                         return_when=asyncio.FIRST_COMPLETED)
-        except asyncio.CancelledError:  # the call was cancelled (client gone, deadline): leave nothing behind
-            self.close()
-            raise
-        if self._read not in done:
-            return _DRAINED
-        read, self._read = self._read, None
-        try:
-            return read.result()
-        except StopAsyncIteration:
-            return _DONE
-
-    def close(self) -> None:
-        if self._read is not None:
-            self._read.cancel()
-            self._read = None
 
 
 def _vec(m: pb.Vec3) -> list[float]:
@@ -323,50 +287,6 @@ class GeometryServicer(pb_grpc.GeometryServicer):
 
 # ----------------------------------------------------------------------------------------------
 # The server: Geometry + health + reflection, explicit limits, graceful drain.
-
-
-@dataclass(frozen=True)
-class GrpcConfig:
-    """The gRPC server's settings. Under ``nerfgrad serve``, host, port and drain_grace_s come from
-    ServeConfig's host, grpc_port and shutdown_grace_s (see :func:`side_server`)."""
-
-    host: str = setting("127.0.0.1", help="address to listen on")
-    port: int = setting(50051, min=0, max=65535, help="port to listen on (0: any free port, as tests use)")
-    max_message_bytes: int = setting(MAX_MESSAGE_BYTES, min=1, unit="bytes",
-                                     help="largest gRPC message, each direction (RESOURCE_EXHAUSTED beyond)")
-    max_concurrent_streams: int = setting(1024, min=1, unit="streams",
-                                          help="HTTP/2 streams (calls in progress) per client connection")
-    drain_grace_s: float = setting(5.0, min=0, unit="s",
-                                   help="how long stop() lets in-flight calls finish before cancelling them")
-    keepalive_s: float = setting(60.0, min=0, max=86_400, unit="s",
-                                 help="ping a client connection after this long without traffic, so streams of a client "
-                                      "that vanished without closing TCP end (0: gRPC's default, 2 hours)")
-    keepalive_timeout_s: float = setting(20.0, min=0.001, max=3_600, unit="s",
-                                         help="close a connection whose ping is not acknowledged within this long")
-
-    def __post_init__(self) -> None:
-        check(self)
-
-
-def server_options(config: GrpcConfig) -> list[tuple[str, int]]:
-    """The gRPC core channel arguments :class:`GrpcServer` runs with, from its config: explicit
-    message limits, streams per connection, no port sharing, keepalive.
-
-    A function of its own so that bench.echo's floors run with exactly these (the floor of *this*
-    server's setup, not of gRPC's defaults). The latency options measured there
-    (``grpc.optimization_target``, ``grpc.http2.bdp_probe``, ``grpc.minimal_stack``) bought
-    nothing a lock-step stream could see, so none is among them (docs/benchmarks.md, "The gRPC
-    per-message cost")."""
-    opts = [("grpc.max_send_message_length", config.max_message_bytes),
-            ("grpc.max_receive_message_length", config.max_message_bytes),
-            ("grpc.max_concurrent_streams", config.max_concurrent_streams),
-            ("grpc.so_reuseport", 0)]
-    if config.keepalive_s > 0:  # a vanished peer's streams end (cancelled) instead of lingering for hours
-        opts += [("grpc.keepalive_time_ms", int(config.keepalive_s * 1000)),
-                 ("grpc.keepalive_timeout_ms", int(config.keepalive_timeout_s * 1000)),
-                 ("grpc.http2.ping_timeout_ms", int(config.keepalive_timeout_s * 1000)),
-                 ("grpc.http2.max_pings_without_data", 0)]  # an idle stream is still pinged
-    return opts
 
 
 class GrpcServer:
