@@ -36,7 +36,7 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from nerfgrad.build.nerf.views import Views
+from nerfgrad.build.nerf.views import Views, project
 
 #: raw density-table value of an opaque node, in cell optical depths (softplus(3) ~ 3: opaque
 #: within a cell), and of a clear one
@@ -193,16 +193,10 @@ def fuse(maps: DepthMaps, nodes: torch.Tensor, cell: float,
     surf = torch.zeros(nodes.shape[0], dtype=torch.int32)
     free = torch.zeros(nodes.shape[0], dtype=torch.int32)
     for i in range(maps.depth.shape[0]):
-        c2w, k = maps.c2w[i], maps.intrinsics[i]
-        w2c = torch.linalg.inv(c2w)
-        pc = nodes @ w2c[:3, :3].T + w2c[:3, 3]
-        z = -pc[:, 2]
-        zs = z.clamp(min=1e-6)
-        fx, fy, cx, cy = (float(v) for v in k)
-        ix = (fx * pc[:, 0] / zs + cx).floor().long()
-        iy = (-fy * pc[:, 1] / zs + cy).floor().long()
-        ok = (z > 1e-6) & (ix >= 0) & (ix < w) & (iy >= 0) & (iy < h)
-        flat = torch.where(ok, iy * w + ix, torch.zeros_like(ix))
+        c2w = maps.c2w[i]
+        pix = project(nodes, c2w, maps.intrinsics[i], h, w)  # -1 behind the camera or off-frame
+        ok = pix >= 0
+        flat = pix.clamp(min=0)
         dm = maps.depth[i].reshape(-1)[flat]
         tol = torch.maximum(config.tolerance_planes * maps.step[i].reshape(-1)[flat], torch.tensor(config.tolerance_cells * cell))
         t = (nodes - c2w[:3, 3]).norm(dim=-1)
