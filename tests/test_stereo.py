@@ -30,12 +30,10 @@ def _mesh_depth(root: Path, views) -> np.ndarray:
     """(N, H, W) distance to the mesh's first hit along every pixel's ray; NaN where none."""
     from trimesh.ray.ray_pyembree import RayMeshIntersector
 
-    rays = RayMeshIntersector(trimesh.load(root / "mesh.ply", force="mesh"))
+    from tools.synth.depth import mesh_depth
+
     o, d = views.rays()
-    oo, dd = o.reshape(-1, 3).double().numpy(), d.reshape(-1, 3).double().numpy()
-    _, ray, loc = rays.intersects_id(oo, dd, multiple_hits=False, return_locations=True)
-    true = np.full(oo.shape[0], np.nan)
-    true[ray] = np.linalg.norm(loc - oo[ray], axis=1)
+    true = mesh_depth(RayMeshIntersector(trimesh.load(root / "mesh.ply", force="mesh")), o.reshape(-1, 3), d.reshape(-1, 3))
     return true.reshape(views.rgb.shape[:3])
 
 

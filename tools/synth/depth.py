@@ -31,14 +31,13 @@ from trimesh.ray.ray_pyembree import RayMeshIntersector
 from nerfgrad.build.nerf.artifact import load_nerf
 from nerfgrad.build.nerf.data import load_split
 from nerfgrad.build.nerf.render import render_rays
+from nerfgrad.build.nerf.stereo import CLEAR_RAW, OPAQUE_RAW  # the table's opaque and clear values, one definition
 from nerfgrad.build.groundtruth import AnalyticTruth
 
 #: points farther than this from every shape (world units) count as free space in the density figures
 FREE = 0.15
 #: points within this of a surface count as at it
 AT_SURFACE = 0.02
-#: raw table value inside a shape, in cell optical depths (softplus(3) ~ 3: opaque within a cell); outside, clear
-OPAQUE_RAW, CLEAR_RAW = 3.0, -10.0
 
 
 def _mean(values: list[float]) -> float:
@@ -49,6 +48,15 @@ def _mean(values: list[float]) -> float:
 
 def _environment(data: Path) -> dict:
     return json.loads((data / "environment.json").read_text())
+
+
+def mesh_depth(rays: RayMeshIntersector, o: torch.Tensor, d: torch.Tensor) -> np.ndarray:
+    """Distance (world units) along each ray (o, d: (N, 3), d unit) to the mesh's first hit; NaN where none."""
+    oo, dd = o.double().numpy(), d.double().numpy()
+    _, ray, loc = rays.intersects_id(oo, dd, multiple_hits=False, return_locations=True)
+    true = np.full(oo.shape[0], np.nan)
+    true[ray] = np.linalg.norm(loc - oo[ray], axis=1)
+    return true
 
 
 def depth_report(nerf_dir: Path, data: Path, views: int = 8, threads: int = 2) -> dict:
@@ -69,10 +77,7 @@ def depth_report(nerf_dir: Path, data: Path, views: int = 8, threads: int = 2) -
             with torch.no_grad():
                 r = render_rays(model, grid, oo, dd, rcfg, perturb=False)
             psnr.append(-10 * math.log10(max(float(((r["rgb"].clamp(0, 1) - v.rgb[i].reshape(-1, 3)) ** 2).mean()), 1e-12)))
-            _, ray, loc = rays.intersects_id(oo.double().numpy(), dd.double().numpy(), multiple_hits=False,
-                                             return_locations=True)
-            true = np.full(oo.shape[0], np.nan)
-            true[ray] = np.linalg.norm(loc - oo.double().numpy()[ray], axis=1)
+            true = mesh_depth(rays, oo, dd)
             trans = r["transmittance"]
             first = (trans < 0.5).float().argmax(-1)
             got = r["t"].gather(1, first[:, None])[:, 0].double().numpy()

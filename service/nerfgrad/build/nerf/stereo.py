@@ -36,7 +36,8 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
-from nerfgrad.build.nerf.views import Views, project
+from nerfgrad.build.nerf.render import ray_box
+from nerfgrad.build.nerf.views import Views, image_coords, project
 
 #: raw density-table value of an opaque node, in cell optical depths (softplus(3) ~ 3: opaque
 #: within a cell), and of a clear one
@@ -106,23 +107,15 @@ def _neighbours(c2w: torch.Tensor, k: int) -> torch.Tensor:
 
 
 def _far(o: torch.Tensor, d: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor) -> torch.Tensor:
-    """Distance along each ray to where it leaves the box (slab method); 0 where it misses."""
-    inv = 1.0 / torch.where(d.abs() < 1e-9, torch.full_like(d, 1e-9), d)
-    t0, t1 = (lo - o) * inv, (hi - o) * inv
-    tmax = torch.minimum(t0, t1).amax(-1).clamp(min=0), torch.maximum(t0, t1).amin(-1)
-    return torch.where(tmax[1] > tmax[0], tmax[1], torch.zeros_like(tmax[1]))
+    """Distance along each ray to where it leaves the box; 0 where it misses."""
+    t_in, t_out = ray_box(o, d, lo, hi)
+    return torch.where(t_out > t_in.clamp(min=0), t_out, torch.zeros_like(t_out))
 
 
 def _sample(img: torch.Tensor, pts: torch.Tensor, c2w: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
     """Colours (P, 3) of world points (P, 3) in one view, bilinear, NaN behind the camera or off-frame."""
     h, w = img.shape[:2]
-    w2c = torch.linalg.inv(c2w)
-    pc = pts @ w2c[:3, :3].T + w2c[:3, 3]
-    z = -pc[:, 2]
-    zs = z.clamp(min=1e-6)
-    fx, fy, cx, cy = (float(v) for v in k)
-    px = fx * pc[:, 0] / zs + cx
-    py = -fy * pc[:, 1] / zs + cy
+    px, py, z = image_coords(pts, c2w, k)
     ok = (z > 1e-6) & (px >= 0.5) & (px <= w - 0.5) & (py >= 0.5) & (py <= h - 0.5)
     grid = torch.stack((px / w * 2 - 1, py / h * 2 - 1), -1)[None, None]  # align_corners=False pixel centres
     col = F.grid_sample(img.permute(2, 0, 1)[None], grid, mode="bilinear", align_corners=False)[0, :, 0].T

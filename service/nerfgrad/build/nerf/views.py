@@ -95,17 +95,23 @@ def intrinsics_of(camera: Camera, n: int, h: int, w: int) -> torch.Tensor:
     return k
 
 
-def project(points: torch.Tensor, c2w: torch.Tensor, k: torch.Tensor, h: int, w: int) -> torch.Tensor:
-    """Flat pixel index (N,) of world points in one pinhole view, -1 where a point is behind the
-    camera or off-frame; ``k`` is that view's fx, fy, cx, cy in pixels (pixel centres at +0.5, the
-    convention of :func:`pinhole_rays`), ``c2w`` its (4, 4) OpenGL camera-to-world pose."""
+def image_coords(points: torch.Tensor, c2w: torch.Tensor, k: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(px, py, z) of world points (N, 3) in one pinhole view: continuous pixel coordinates from the
+    image's top-left corner (pixel centres at +0.5, the convention of :func:`pinhole_rays`) and the
+    depth along the optical axis (> 0 in front of the camera; px, py are meaningless elsewhere);
+    ``k`` is that view's fx, fy, cx, cy in pixels, ``c2w`` its (4, 4) OpenGL camera-to-world pose."""
     fx, fy, cx, cy = (float(v) for v in k)
     w2c = torch.linalg.inv(c2w)
     pc = points @ w2c[:3, :3].T + w2c[:3, 3]
     z = -pc[:, 2]
     zs = torch.where(z > 1e-6, z, torch.ones_like(z))
-    px = fx * pc[:, 0] / zs + cx
-    py = -fy * pc[:, 1] / zs + cy
+    return fx * pc[:, 0] / zs + cx, -fy * pc[:, 1] / zs + cy, z
+
+
+def project(points: torch.Tensor, c2w: torch.Tensor, k: torch.Tensor, h: int, w: int) -> torch.Tensor:
+    """Flat pixel index (N,) of world points in one pinhole view, -1 where a point is behind the
+    camera or off-frame (:func:`image_coords`' conventions)."""
+    px, py, z = image_coords(points, c2w, k)
     ix, iy = px.floor().long(), py.floor().long()
     ok = (z > 1e-6) & (ix >= 0) & (ix < w) & (iy >= 0) & (iy < h)
     return torch.where(ok, iy * w + ix, torch.full_like(ix, -1))
