@@ -8,7 +8,8 @@ this process over gRPC. The same seeded start/goal problems are planned twice pe
 (RRT* and PRM), for the same wall time each:
 
 - **cache**: nerfgrad_client.ompl, the validators over one DistanceCache for the whole run
-  (prefetched once: a 40^3 lattice, counted apart), motions checked by sphere tracing;
+  (prefetched once: a 40^3 lattice over the planning box, counted apart), motions checked by
+  sphere tracing;
 - **per-state**: one Esdf request per state the planner asks about, and OMPL's own way of
   checking a motion (states along it at the space's resolution, one request each).
 
@@ -243,6 +244,7 @@ def path_stats(path: np.ndarray | None, client: GrpcClient, scene: str,
 def run(args: argparse.Namespace) -> dict[str, Any]:
     scenes = args.scenes or ROOT / "scenes"
     results: dict[str, Any] = {"scene": args.scene, "margin": args.margin, "seconds": args.seconds,
+                               "clearance_weight": args.clearance_weight,
                                "problems": args.problems, "planners": args.planners, "plans": []}
     with serve_process(scenes, ["--threads", "1"]) as srv:
         client = GrpcClient(srv.grpc_target)
@@ -254,7 +256,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         slo, shi = np.asarray(cache.info.bounds_min), np.asarray(cache.info.bounds_max)
         truth = (hull_truth(args.data, slo, shi) if args.data else exact_truth(args.truth) if args.truth else None)
         t = time.perf_counter()
-        asked = cache.prefetch(n=args.prefetch, refine=args.refine)
+        asked = cache.prefetch(lo, hi, n=args.prefetch, refine=args.refine)  # the planner's workspace
         results["prefetch"] = {"points": asked, "refine": args.refine, "requests": cache.stats.requests - 1,
                                "seconds": round(time.perf_counter() - t, 2)}
         probs = problems(client, args.scene, lo, hi, args.problems, args.seed, truth, 0.1)
@@ -329,7 +331,10 @@ def markdown(r: dict[str, Any]) -> str:
              f"answers clipped at {r['clip'] or 'none (no clip proves farther)'} (the scene's unclipped bound: {r['scene_lipschitz']}). Prefetch: "
              f"{r['prefetch']['points']} points in {r['prefetch']['requests']} request(s), {r['prefetch']['seconds']} s "
              "(once for the run, not in the per-plan figures). Validity checks: the planner's isValid and checkMotion "
-             "calls, each counted once in both modes.", "",
+             "calls, each counted once in both modes."
+             + (f" Objective: path length, plus {r['clearance_weight']} times nerfgrad_client.ompl's clearance objective "
+                "in the cache mode's RRT* (a grid look-up per motion cost, no request; in the per-state mode such a cost "
+                "would be a request, so it plans path length only)." if r.get("clearance_weight") else ""), "",
              "| planner | mode | checks/s | requests/plan | plans found | mean path length | min clearance (served) "
              "| min clearance (truth) |", "|---|---|---|---|---|---|---|---|"]
     for planner, row in r["summary"].items():
@@ -370,7 +375,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--clearance-weight", type=float, default=0.2,
                     help="weight of the clearance objective beside path length (RRT* only) [default 0.2]")
     ap.add_argument("--prefetch", type=int, default=PREFETCH, help=f"prefetch lattice per axis [default {PREFETCH}]")
-    ap.add_argument("--refine", type=int, default=0, help="prefetch refinements near surfaces [default 0]")
+    ap.add_argument("--refine", type=int, default=0, help="prefetch refinements near surfaces and inside matter [default 0]")
     ap.add_argument("--spacing", type=float, default=SPACING, help="re-check spacing along free motions [0.005]")
     ap.add_argument("--seed", type=int, default=0, help="seed of the problems and of OMPL [default 0]")
     ap.add_argument("--box", type=float, nargs=6, default=None, metavar=("X0", "Y0", "Z0", "X1", "Y1", "Z1"),

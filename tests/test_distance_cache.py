@@ -203,7 +203,29 @@ def test_answers_are_clipped_where_the_field_is_steep() -> None:
     assert cache.motion_free(a, b, MARGIN) is True and cache.motion_free(a, b - [0, 0, 0.1], MARGIN) is False
 
 
-def test_prefetch_refines_near_surfaces_only() -> None:
+def test_a_motion_through_an_obstacle_is_refused_from_answers_held_inside_it() -> None:
+    f = _field()
+    cache = DistanceCache(f, "s")  # type: ignore[arg-type]
+    cache.prefetch(n=24, refine=1)  # the refinement also places answers inside the spheres
+    q = np.linspace(-1, 1, 24)[12]  # a lattice line through the first sphere's middle
+    a, b = np.array([-0.9, q, q]), np.array([0.9, q, q])
+    assert cache.is_free(a, MARGIN) and cache.is_free(b, MARGIN)
+    before = f.requests
+    assert cache.motion_free(a, b, MARGIN) is False and f.requests == before  # no request: proven blocked
+    # the proof is an upper bound: every motion it refuses has a point the field calls occupied
+    store = cache._store
+    rng = np.random.default_rng(3)
+    s, e = rng.uniform(-1, 1, (600, 3)), rng.uniform(-1, 1, (600, 3))
+    refused = [(x, y) for x, y in zip(s, e) if store.blocked(x, y, 0.0, MARGIN)]
+    assert len(refused) > 50
+    for x, y in refused:
+        assert f.distance(x + np.linspace(0, 1, 4001)[:, None] * (y - x)).min() <= MARGIN + 1e-6
+    # a free motion is never refused by it, and a clear one still is proven free
+    a2, b2 = np.array([-0.9, 0.0, 0.25]), np.array([0.9, 0.0, 0.25])
+    assert not store.blocked(a2, b2, 0.0, MARGIN) and cache.motion_free(a2, b2, MARGIN) is True
+
+
+def test_prefetch_refines_near_surfaces_and_inside_matter() -> None:
     f = _field()
     plain = DistanceCache(f, "s")  # type: ignore[arg-type]
     n0 = plain.prefetch(n=16)

@@ -18,7 +18,10 @@ for the pair that proves farthest, and asks the server about every margin at or 
 server, in one batched request per call. A motion a -> b is free when balls on which a lower bound
 exceeds the margin cover the whole segment (sphere tracing: from a point p with lower bound l > margin,
 every point nearer than (l - margin) / L is free), so a motion that grazes an obstacle between its
-ends is refused even when both ends are far from it. The rule is exact given the server's distance
+ends is refused even when both ends are far from it. A motion is refused without a request when a
+held answer c proves some point x of it occupied (d(c) + L |x - c| <= margin): a planner's long
+steers cross obstacles, and answers from inside matter (a prefetch refines there too) settle most of
+them. The rule is exact given the server's distance
 and its bound L; where the cache cannot prove a motion free within ``max_rounds`` requests, it
 answers "not free" (never the other way round).
 
@@ -55,8 +58,9 @@ AnyAsyncClient = Union[AsyncClient, AsyncGrpcClient]
 
 #: Default cells of the lower-bound grid along the scene box's longest edge.
 GRID = 96
-#: Default most answers held.
-MAX_ENTRIES = 200_000
+#: Default most answers held (about 80 MB): a 40^3 prefetch with one refinement near surfaces
+#: holds 130,000-240,000, and the answers a planner then asks must fit beside them.
+MAX_ENTRIES = 400_000
 #: Default most requests one motion check may make before it gives up and answers "not free".
 MAX_ROUNDS = 8
 #: Points asked per undecided motion per request: the first undecided point and the next ones, at
@@ -271,6 +275,51 @@ class _Store:
             return False
         return None
 
+    def blocked(self, a: np.ndarray, b: np.ndarray, t: float, margin: float) -> bool:
+        """Whether the held answers prove some point of the segment's rest (from parameter length
+        ``t`` to b) occupied: an answer d(c) with d(c) + L * dist(c, segment) <= margin bounds d at
+        the segment's point nearest c by the margin. A motion that crosses an obstacle is then
+        refused without a request, with the answer the server would give: the trace alone stops at
+        the obstacle's edge, where no upper bound reaches. It looks at the answers of the look-up
+        cells along the segment (those within half a cell of a point every half cell along it);
+        False says only that none of them proves it."""
+        if margin >= self.tau:
+            return False
+        with self.lock:
+            return self._blocked(a, b, t, margin)
+
+    def _blocked(self, a: np.ndarray, b: np.ndarray, t: float, margin: float) -> bool:
+        a0, a1, a2 = float(a[0]), float(a[1]), float(a[2])
+        d0, d1, d2 = float(b[0]) - a0, float(b[1]) - a1, float(b[2]) - a2
+        length = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+        if length == 0.0 or t >= length:
+            return False
+        u0, u1, u2 = d0 / length, d1 / length, d2 / length
+        h, L, cells = self.h, self.L, self.cells
+        seen: set[tuple[int, int, int]] = set()
+        n = int(math.ceil((length - t) / (0.5 * h))) + 1
+        for j in range(n):
+            s_ = min(t + j * 0.5 * h, length)
+            fi, fj, fk = (a0 + u0 * s_) / h, (a1 + u1 * s_) / h, (a2 + u2 * s_) / h
+            ci, cj, ck = math.floor(fi), math.floor(fj), math.floor(fk)
+            for ka in (ci, ci - 1 if fi - ci < 0.5 else ci + 1):
+                for kb in (cj, cj - 1 if fj - cj < 0.5 else cj + 1):
+                    for kc in (ck, ck - 1 if fk - ck < 0.5 else ck + 1):
+                        key = (ka, kb, kc)
+                        if key in seen:
+                            continue
+                        seen.add(key)
+                        for px, py, pz, v in cells.get(key, ()):
+                            if v >= margin:
+                                continue
+                            wx, wy, wz = px - a0, py - a1, pz - a2
+                            q = wx * u0 + wy * u1 + wz * u2  # the segment's point nearest the answer
+                            q = t if q < t else length if q > length else q
+                            ex, ey, ez = wx - q * u0, wy - q * u1, wz - q * u2
+                            if v + L * math.sqrt(ex * ex + ey * ey + ez * ez) <= margin:
+                                return True
+        return False
+
     def trace(self, a: np.ndarray, b: np.ndarray, t: float, margin: float) -> tuple[Decision, float]:
         """Sphere-trace a -> b from parameter length ``t`` (every point before t already proven):
         (True, len) when the rest is proven free, (False, t) when the point at t is proven occupied,
@@ -405,6 +454,8 @@ def _motions_job(store: _Store, a: np.ndarray, b: np.ndarray, margin: float, max
         still = []
         for i in live:
             r, t[i] = store.trace(a[i], b[i], t[i], margin)
+            if r is None and store.blocked(a[i], b[i], t[i], margin):
+                r = False
             if r is not None:
                 out[i] = r
                 continue
@@ -585,7 +636,7 @@ class _Base:
         pts = self._prefetch_points(lo, hi, n)
         if not 0 <= refine <= MAX_REFINE:
             raise InvalidArgumentError(f"refine must be in [0, {MAX_REFINE}], got {refine}", status="client")
-        r_min, r_max = (float(v) for v in self.info.radius_range)
+        r_max = float(self.info.radius_range[1])
         top = 0.6 * r_max if band is None else float(band)
         lo_, hi_ = pts.min(axis=0), pts.max(axis=0)
         step = (hi_ - lo_) / max(1, n - 1)
@@ -593,7 +644,7 @@ class _Base:
         asked = len(pts)
         corners = np.array([[i, j, k] for i in (-1, 1) for j in (-1, 1) for k in (-1, 1)], dtype=np.float64)
         for _ in range(refine):
-            near = pts[(d > 1.5 * r_min) & (d < top)]
+            near = pts[d < top]
             if not len(near):
                 break
             pts = (near[:, None, :] + corners[None] * (step / 4)).reshape(-1, 3)
@@ -672,7 +723,10 @@ class DistanceCache(_Base):
     def segment_free(self, a: tuple[float, float, float], b: tuple[float, float, float], margin: float) -> bool:
         """motion_free for one segment given as two 3-tuples: the planner's per-motion call, with
         no request where the held answers prove it either way."""
-        r, _ = self._store.trace(np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64), 0.0, margin)
+        pa, pb = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+        r, t = self._store.trace(pa, pb, 0.0, margin)
+        if r is None and math.isfinite(margin) and self._store.blocked(pa, pb, t, margin):
+            r = False
         if r is None or not math.isfinite(margin):
             return bool(self.motion_free(a, b, margin))
         self.stats.motions += 1
@@ -709,8 +763,9 @@ class DistanceCache(_Base):
         """Ask an n x n x n lattice over the box lo..hi (default the scene's bounds) in as few
         requests as the server's max_points allows (one, up to n = 46 on a default server), binary
         on both transports. With ``refine`` = k, then k times: around every point answered so far
-        with r_min < d < ``band`` (default 0.6 of the radius range's top: near a surface, where an
-        answer proves least), the 8 points of the lattice twice as fine. Returns the points asked."""
+        with d < ``band`` (default 0.6 of the radius range's top: near a surface, where an answer
+        proves least free space, and inside matter, where answers prove motions blocked), the 8
+        points of the lattice twice as fine. Returns the points asked."""
         return self._run(lambda: self._prefetch_job(lo, hi, n, refine, band))
 
     def sync(self) -> bool:
