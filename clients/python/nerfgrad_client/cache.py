@@ -131,10 +131,14 @@ class _Store:
 
     def clear(self) -> None:
         self.lb = np.full(self.shape, -np.inf, dtype=np.float32)
+        self._lb_flat = memoryview(self.lb.reshape(-1)).cast("B").cast("f")  # a view: raising lb shows in it
         #: coarser copies of lb (cells 2, 4, 8 times larger, each the min of its children): a trace
         #: crosses a large proven cell in one step. Rebuilt every PYRAMID_EVERY inserted answers; a
         #: stale level is still true (lb only rises), just weaker.
         self.levels: list[np.ndarray] = []
+        self._tables: list[tuple[memoryview, int, int, int, int]] = []
+        self._tables_of: list[np.ndarray] | None = None  # the levels and lb the trace's tables view
+        self._tables_lb: np.ndarray | None = None
         self.since_rebuild = 0
         self.entries: list[tuple[float, float, float, float]] = []  # (x, y, z, d), oldest first
         self.cells: dict[tuple[int, int, int], list[tuple[float, float, float, float]]] = {}
@@ -259,7 +263,7 @@ class _Store:
         h, lo, shape = self.h, self.lo, self.shape
         gi, gj, gk = (x - lo[0]) / h, (y - lo[1]) / h, (z - lo[2]) / h
         if 0 <= gi < shape[0] and 0 <= gj < shape[1] and 0 <= gk < shape[2]:
-            return float(self.lb[int(gi), int(gj), int(gk)])
+            return self._lb_flat[(int(gi) * shape[1] + int(gj)) * shape[2] + int(gk)]
         return -math.inf
 
     def decide(self, x: float, y: float, z: float, margin: float) -> Decision:
@@ -334,49 +338,75 @@ class _Store:
         with self.lock:
             return self._trace(a, b, t, margin)
 
+    def _trace_tables(self) -> list[tuple[memoryview, int, int, int, int]]:
+        """The grid levels as the trace reads them, coarsest first: (flat float32 view, size in
+        fine cells, shape). Views of the arrays themselves, so raising lb shows in them;
+        rebuilt where the arrays are replaced (clear, a levels rebuild)."""
+        out = []
+        for size, grid in reversed([(1, self.lb)] + [(2 ** (k + 1), lv) for k, lv in enumerate(self.levels)]):
+            flat = memoryview(np.ascontiguousarray(grid).reshape(-1)).cast("B").cast("f")
+            out.append((flat, size, grid.shape[0], grid.shape[1], grid.shape[2]))
+        return out
+
     def _trace(self, a: np.ndarray, b: np.ndarray, t: float, margin: float) -> tuple[Decision, float]:
+        # One step's whole cost is plain float arithmetic and a memoryview read per level: the trace
+        # runs for every motion a planner checks, so it is written out axis by axis.
         ab = b - a
         length = math.sqrt(float(ab @ ab))
-        if length == 0.0:
-            r = self.decide(float(a[0]), float(a[1]), float(a[2]), margin)
-            return r, 0.0 if r is not True else length
-        u = (float(ab[0]) / length, float(ab[1]) / length, float(ab[2]) / length)
         a0, a1, a2 = float(a[0]), float(a[1]), float(a[2])
-        lo, h, shape, L = self.lo, self.h, self.shape, self.L
+        if length == 0.0:
+            r = self.decide(a0, a1, a2, margin)
+            return r, 0.0 if r is not True else length
+        u0, u1, u2 = float(ab[0]) / length, float(ab[1]) / length, float(ab[2]) / length
+        lo0, lo1, lo2 = self.lo
+        h, L = self.h, self.L
+        s0, s1, s2 = self.shape
         min_step = MIN_STEP * h
-        levels = [(self.lb, 1)] + [(lv, 2 ** (k + 1)) for k, lv in enumerate(self.levels)]
+        if self._tables_of is not self.levels or self._tables_lb is not self.lb:
+            self._tables = self._trace_tables()
+            self._tables_of, self._tables_lb = self.levels, self.lb
+        tables = self._tables
+        floor = math.floor
         for _ in range(MAX_TRACE_STEPS):
-            x, y, z = a0 + u[0] * t, a1 + u[1] * t, a2 + u[2] * t
-            rel = ((x - lo[0]) / h, (y - lo[1]) / h, (z - lo[2]) / h)
+            x, y, z = a0 + u0 * t, a1 + u1 * t, a2 + u2 * t
+            r0, r1, r2 = (x - lo0) / h, (y - lo1) / h, (z - lo2) / h
             step = 0.0
-            inside = all(0.0 <= rel[k] <= shape[k] for k in range(3))
-            if inside:
-                for grid, size in reversed(levels):  # coarsest first: the first proven cell is the largest
-                    ijk = []
-                    for k in range(3):
-                        q = rel[k] / size
-                        i = math.floor(q)
-                        if u[k] < 0.0 and q == i:  # on a face, moving back: the cell behind it
-                            i -= 1
-                        ijk.append(i)
-                    if not all(0 <= ijk[k] < grid.shape[k] for k in range(3)):
+            if 0.0 <= r0 <= s0 and 0.0 <= r1 <= s1 and 0.0 <= r2 <= s2:
+                for flat, size, n0, n1, n2 in tables:  # coarsest first: the first proven cell is the largest
+                    q0, q1, q2 = r0 / size, r1 / size, r2 / size
+                    i0, i1, i2 = floor(q0), floor(q1), floor(q2)
+                    if u0 < 0.0 and q0 == i0:  # on a face, moving back: the cell behind it
+                        i0 -= 1
+                    if u1 < 0.0 and q1 == i1:
+                        i1 -= 1
+                    if u2 < 0.0 and q2 == i2:
+                        i2 -= 1
+                    if not (0 <= i0 < n0 and 0 <= i1 < n1 and 0 <= i2 < n2):
                         continue
-                    v = float(grid[ijk[0], ijk[1], ijk[2]])
+                    v = flat[(i0 * n1 + i1) * n2 + i2]
                     if v > margin:
                         exit_ = math.inf
-                        for k in range(3):
-                            if u[k] > 0.0:
-                                exit_ = min(exit_, ((ijk[k] + 1) * size * h + lo[k] - (x, y, z)[k]) / u[k])
-                            elif u[k] < 0.0:
-                                exit_ = min(exit_, (ijk[k] * size * h + lo[k] - (x, y, z)[k]) / u[k])
-                        if exit_ >= length - t or (v - margin) / L > length - t:
+                        if u0 > 0.0:
+                            exit_ = ((i0 + 1) * size * h + lo0 - x) / u0
+                        elif u0 < 0.0:
+                            exit_ = (i0 * size * h + lo0 - x) / u0
+                        if u1 > 0.0:
+                            exit_ = min(exit_, ((i1 + 1) * size * h + lo1 - y) / u1)
+                        elif u1 < 0.0:
+                            exit_ = min(exit_, (i1 * size * h + lo1 - y) / u1)
+                        if u2 > 0.0:
+                            exit_ = min(exit_, ((i2 + 1) * size * h + lo2 - z) / u2)
+                        elif u2 < 0.0:
+                            exit_ = min(exit_, (i2 * size * h + lo2 - z) / u2)
+                        ball = (v - margin) / L
+                        if exit_ >= length - t or ball > length - t:
                             return True, length  # the closed cell, or the open ball, holds b
-                        step = max(exit_, (v - margin) / L)
+                        step = exit_ if exit_ > ball else ball
                         break
             if step >= min_step:
                 t += step
                 continue
-            lower, upper = self.bounds(x, y, z)  # the grid proves too little here: the answers near p
+            lower, upper = self._bounds(x, y, z)  # the grid proves too little here: the answers near p
             step = (lower - margin) / L
             if step > length - t:
                 return True, length

@@ -100,16 +100,20 @@ class ClearanceObjective(ob.OptimizationObjective):
     def __init__(self, si: ob.SpaceInformation, cache: DistanceCache, margin: float) -> None:
         super().__init__(si)
         self.si, self.cache, self.margin = si, cache, float(margin)
+        self._bound = cache._store.grid_bound  # one look-up, no lock: RRT* asks this ~50 times a check
 
     def _penalty(self, s: Any) -> float:
-        lb = self.cache.grid_lower_bound(s[0], s[1], s[2])  # one look-up: OMPL asks this very often
-        return 1.0 / (max(lb - self.margin, 0.0) + EPS)
+        v = self._bound(s[0], s[1], s[2]) - self.margin
+        return 1.0 / ((v if v > 0.0 else 0.0) + EPS)
 
     def stateCost(self, s: Any) -> Any:
         return ob.Cost(self._penalty(s))
 
     def motionCost(self, a: Any, b: Any) -> Any:
-        return ob.Cost(0.5 * (self._penalty(a) + self._penalty(b)) * self.si.distance(a, b))
+        bound, m = self._bound, self.margin
+        va, vb = bound(a[0], a[1], a[2]) - m, bound(b[0], b[1], b[2]) - m
+        pa, pb = 1.0 / ((va if va > 0.0 else 0.0) + EPS), 1.0 / ((vb if vb > 0.0 else 0.0) + EPS)
+        return ob.Cost(0.5 * (pa + pb) * self.si.distance(a, b))
 
 
 @dataclass
