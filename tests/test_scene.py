@@ -432,3 +432,26 @@ def test_a_bound_too_steep_for_scene_json_is_not_written(scene_copy: Path, monke
     assert record["bound"] > 1.0 and all(row[1] <= 1.0 for row in record["clipped"])
     assert load_scene(scene_copy, SCENE).distance.lipschitz_bound is None
     assert "scene.json declares none" in capsys.readouterr().err
+
+
+def test_the_secant_check_measures_slopes_where_a_cache_proves(scene_copy: Path, capsys) -> None:
+    """`eval-lipschitz --secant TAU`: the steepest slope between two points of min(d, tau) at each
+    pair length, through the steepest points sampled. Over the shortest pair laid along a point's
+    gradient the slope is that gradient's norm, so the check sees at least most of it; nothing
+    is written to scene.json."""
+    from nerfgrad.build import lipschitz
+
+    before = (scene_copy / SCENE / "scene.json").read_text()
+    scene = load_scene(scene_copy, SCENE)
+    tau = 0.9 * scene.radius_range.world[1]
+    out = lipschitz.secant(scene, tau, points=2000)
+    assert [row[0] for row in out["max_secant_slope"]] == list(lipschitz.SECANT_LENGTHS)
+    slopes = [row[1] for row in out["max_secant_slope"]]
+    assert all(0.0 <= v < 100.0 for v in slopes)
+    assert slopes[0] >= 0.75 * out["steepest_gradient_norm"] > 0.0
+    assert cli.main(["eval-lipschitz", SCENE, "--scenes", str(scene_copy), "--points", "500", "--secant", str(tau)]) == 0
+    assert json.loads(capsys.readouterr().out)["secant"]["tau"] == round(tau, 6)
+    assert (scene_copy / SCENE / "scene.json").read_text() == before
+    with pytest.raises(SystemExit) as e:
+        cli.main(["eval-lipschitz", SCENE, "--scenes", str(scene_copy), "--secant", "-1"])
+    assert e.value.code == 2

@@ -20,6 +20,14 @@ steeper spot, which is what the safety factor is for. ``bench/ompl_cache.py`` ch
 end to end: every state and motion the cache calls free is asked of the server directly.
 
 ``nerfgrad build`` and ``bake`` stamp every scene they write; ``--write`` stamps an existing one.
+
+``--secant`` checks the bound where a cache uses it. A sampled maximum of |grad d| grows with the
+sample: the floor's rose from 2.44 at 200,000 points to 2.8 at 8,000,000, past the 2.2 its
+clipped bound of 2.75 was made from. What a cache's proof needs is the slope between two points,
+|d(x) - d(c)| / |x - c|, over the lengths its balls have: :func:`secant` measures the steepest
+such slope of min(d, tau) across pairs of each length laid through the steepest points sampled,
+along their gradient and in random directions, to say by how much a declared bound could
+fall short, and at which lengths.
 """
 
 from __future__ import annotations
@@ -84,6 +92,62 @@ def measure(scene: Scene, points: int = POINTS, seed: int = SEED, safety: float 
                     "min(d, tau), from the points where d <= tau"}
 
 
+#: Pair lengths (world units) of the secant check: from a millimetre-scale ball to the largest a
+#: cache proves (about tau / L).
+SECANT_LENGTHS = (0.001, 0.0025, 0.005, 0.01, 0.02, 0.05, 0.1)
+SECANT_STEEPEST = 256  # the steepest points sampled, below tau, that the pairs are laid through
+SECANT_PAIRS = 16      # pairs per point and length: half along its gradient, half in random directions
+
+
+def secant(scene: Scene, tau: float, points: int = POINTS, seed: int = SEED) -> dict[str, Any]:
+    """The steepest secant slope of min(d, tau) at each of SECANT_LENGTHS, over pairs laid through
+    the SECANT_STEEPEST steepest of ``points`` uniform and as many near-surface points where d <= tau
+    (the sampling of :func:`measure`); each pair is placed at a random offset along its line, so
+    that the point lies somewhere between its ends."""
+    from nerfgrad.engine import Engine
+
+    engine = Engine(scene)
+    rng = np.random.default_rng(seed)
+    lo, hi = np.asarray(scene.bounds.lo), np.asarray(scene.bounds.hi)
+    r_max = scene.radius_range.world[1]
+
+    def grad(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        d, g = engine.gradient(np.clip(p, lo, hi).astype(np.float32), "bisection")
+        return np.asarray(d, dtype=np.float64), np.asarray(g, dtype=np.float64)
+
+    uniform = rng.uniform(lo, hi, (points, 3))
+    d, g = grad(uniform)
+    near = uniform[d < r_max]
+    if len(near):
+        jit = near[rng.integers(0, len(near), points)] + rng.normal(0.0, JITTER, (points, 3))
+        d2, g2 = grad(jit)
+        pts, d, g = np.concatenate((uniform, np.clip(jit, lo, hi))), np.concatenate((d, d2)), np.concatenate((g, g2))
+    else:
+        pts = uniform
+    n = np.linalg.norm(g, axis=1)
+    keep = np.flatnonzero(d <= tau)
+    top = keep[np.argsort(n[keep])[-SECANT_STEEPEST:]]
+    p0, u0 = pts[top], g[top] / np.maximum(n[top], 1e-12)[:, None]
+    rows = []
+    for length in SECANT_LENGTHS:
+        worst = 0.0
+        for j in range(SECANT_PAIRS):
+            u = u0 if j < SECANT_PAIRS // 2 else rng.normal(size=u0.shape)
+            u = u / np.linalg.norm(u, axis=1, keepdims=True)
+            a = p0 - rng.uniform(0.0, 1.0, (len(p0), 1)) * length * u
+            b = np.clip(a + length * u, lo, hi)
+            a = b - length * u  # both ends inside the box, exactly `length` apart
+            if not len(a):
+                continue
+            da, db = grad(a)[0], grad(b)[0]
+            worst = max(worst, float((np.abs(np.minimum(db, tau) - np.minimum(da, tau)) / length).max()))
+        rows.append([length, round(worst, 4)])
+    return {"tau": round(tau, 6), "steepest_gradient_norm": round(float(n[top].max()) if len(top) else 0.0, 4),
+            "points": int(len(pts)), "seed": seed, "max_secant_slope": rows,
+            "rule": f"max |min(d, tau)(b) - min(d, tau)(a)| / |b - a| over {SECANT_PAIRS} pairs per length through "
+                    f"each of the {SECANT_STEEPEST} steepest points with d <= tau (nerfgrad.build.lipschitz.secant)"}
+
+
 def _rounded_bound(top: float, safety: float) -> float:
     return round(max(1.0, math.ceil(top * safety / 0.05 - 1e-9) * 0.05), 2)
 
@@ -123,15 +187,22 @@ def main_eval_lipschitz(argv: list[str] | None = None) -> int:
                     help=f"uniform points, and as many near-surface ones [default {POINTS}]")
     ap.add_argument("--seed", type=int, default=SEED, help=f"seed of the points [default {SEED}]")
     ap.add_argument("--write", action="store_true", help="record the result in the scene's scene.json")
+    ap.add_argument("--secant", type=float, default=None, metavar="TAU",
+                    help="also measure the steepest slope between two points of min(d, TAU) at a few pair lengths "
+                         "(world units), where a client cache's proofs live; printed, never written")
     a = ap.parse_args(argv)
     if a.points < 1:
         ap.error("--points must be at least 1")
+    if a.secant is not None and not (math.isfinite(a.secant) and a.secant > 0):
+        ap.error("--secant must be a positive number of world units")
     from nerfgrad.scene import SceneError, default_scenes_dir, load_scene
 
     scenes = a.scenes or default_scenes_dir()
     try:
         record = stamp(scenes, a.scene, a.points, a.seed) if a.write else measure(load_scene(scenes, a.scene),
                                                                                   a.points, a.seed)
+        if a.secant is not None:
+            record = {**record, "secant": secant(load_scene(scenes, a.scene), a.secant, a.points, a.seed)}
     except (SceneError, OSError) as e:
         print(f"nerfgrad eval-lipschitz: {e}", file=sys.stderr)
         return 2
