@@ -134,7 +134,8 @@ def test_a_study_build_on_a_grid_nerf_reports_why_there_is_no_attachment_study(t
 
 
 @pytest.mark.parametrize("flag", [("--near", "-0.1"), ("--near", "nan"), ("--density-res-start", "2"),
-                                  ("--init", "stereo", "--model", "mlp")])
+                                  ("--init", "stereo", "--model", "mlp"), ("--head-slope-penalty", "-1"),
+                                  ("--head-slope-penalty", "nan")])
 def test_an_out_of_range_nerf_flag_exits_2_before_anything_is_written(tmp_path: Path, flag: tuple[str, ...],
                                                                       capsys: pytest.CaptureFixture[str]) -> None:
     make_ball_dataset(tmp_path / "data", n_views=4, size=16)

@@ -111,3 +111,31 @@ def test_logit_calibration_is_positive_and_metric_on_the_sphere(sphere_head) -> 
     d, g = logit_method(net, cal)(x, True)
     assert np.abs(d.numpy() - true_d).mean() < 0.08  # affine in the logit: coarser than bisection
     assert g.shape == (2000, 3)
+
+
+def test_a_slope_penalty_flattens_the_served_distance_where_it_is_too_steep() -> None:
+    """HeadTrainConfig.slope_penalty: the same demo head trained with it has a much smaller
+    steepest slope of its bisection distance near the obstacles (what a client cache's Lipschitz
+    bound is made from), at nearly the same held-out accuracy; off, the record is the old one."""
+    from dataclasses import replace
+
+    from nerfgrad.build.demo import DEMO_TRUTH
+    from nerfgrad.build.training import accuracy
+
+    torch.manual_seed(0)
+    nerf, norm = NeRF(NerfConfig(width=64, pos_freqs=4)), Normalisation()
+    base = HeadTrainConfig(k=2, head=HeadConfig(radius_width=8, add_hidden=(64, 64)), batches_per_epoch=100,
+                           epochs=6, lr=3e-3, lr_final=3e-4, seed=0, threads=1)
+    assert "slope_penalty" not in base.to_dict() and replace(base, slope_penalty=1.0).to_dict()["slope_limit"] == 1.0
+    x = norm.to_world(np.random.default_rng(3).uniform(-1, 1, (40000, 3)))
+    d = DEMO_TRUTH.signed_distance(x)
+    x = torch.from_numpy(x[(d > 0.02) & (d < 0.3)]).float()
+    r_lo, r_hi = base.r_min * norm.scale, base.r_max * norm.scale
+    steepest, acc = {}, {}
+    for w in (0.0, 1.0):
+        net, _ = train_head(nerf, DEMO_TRUTH, norm, replace(base, slope_penalty=w), progress=False)
+        dist, g = bisection_distance_and_gradient(net, x, r_lo, r_hi, 16, True)
+        n = g.norm(dim=1)[dist < 0.9 * r_hi]
+        steepest[w], acc[w] = float(torch.quantile(n, 0.99)), accuracy(net, DEMO_TRUTH, norm, base, n=20000)
+    assert steepest[1.0] < 0.7 * steepest[0.0]
+    assert acc[1.0] > acc[0.0] - 0.02

@@ -29,6 +29,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import math
 import os
 import shutil
 import subprocess
@@ -152,6 +153,8 @@ def _bake_config(a: argparse.Namespace, box: dict):
                                                                    device=a.device))
     if a.head_epochs:
         cfg = replace(cfg, served=replace(cfg.served, epochs=a.head_epochs), baseline_epochs=a.head_epochs)
+    if a.head_slope_penalty:
+        cfg = replace(cfg, served=replace(cfg.served, slope_penalty=a.head_slope_penalty))
     cfg = replace(cfg, iou_resolution=a.resolution,  # the masks at the training images' width
                   unseen_occupied=a.unseen == "occupied")
     if not a.study:
@@ -262,6 +265,9 @@ def _parser() -> argparse.ArgumentParser:
     g = p.add_argument_group("bake and head")
     g.add_argument("--bake-res", type=int, default=256, metavar="N", help="bake cells per axis [default 256]")
     g.add_argument("--head-epochs", type=int, default=None, metavar="N", help="served head epochs [default 300; quick 20]")
+    g.add_argument("--head-slope-penalty", type=float, default=0.0, metavar="W",
+                   help="served head: weight of a penalty on the distance's slope above 1, which a client cache's "
+                        "Lipschitz bound rests on (HeadTrainConfig.slope_penalty) [default 0: off]")
     g.add_argument("--planning-pairs", type=int, default=8, metavar="N", help="smoke-test start/goal pairs [default 8]")
     p.add_argument("--threads", type=int, default=2, metavar="N", help="torch threads [default 2]")
     p.add_argument("--device", default="cpu", metavar="cpu|cuda",
@@ -297,6 +303,9 @@ def main_build(argv: list[str] | None = None) -> int:
                        box=a.box, threads=a.threads, checkpoint_every_s=60.0, device=a.device)
     # the issue's floor-scene finding: refining the occupancy grid early is what keeps a step fast
     tcfg = replace(tcfg, grid_update_start=min(300, max(1, a.steps // 4)), grid_update_every=min(500, max(1, a.steps // 4)))
+    if not (math.isfinite(a.head_slope_penalty) and 0.0 <= a.head_slope_penalty <= 100.0):
+        print(f"nerfgrad build: --head-slope-penalty: must be in [0, 100], got {a.head_slope_penalty}", file=sys.stderr)
+        raise SystemExit(2)
     try:  # the NeRF flags' bounds are TrainConfig's, the ones `nerf train` checks: before anything is written
         tcfg.check()
     except ConfigError as e:

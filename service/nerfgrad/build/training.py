@@ -104,6 +104,9 @@ def train_head(nerf: NeRF, truth: GroundTruth, norm: Normalisation, cfg: HeadTra
                     feats = net.features(x)
                 out = net.logit_from_features(feats, r)
                 loss = bce(out, y) if cfg.loss == "bce" else torch.mean((out - y) ** 2)
+                if cfg.slope_penalty > 0 and cfg.loss == "bce":
+                    loss = loss + cfg.slope_penalty * slope_excess(net, x[: max(1, len(x) // 4)],
+                                                                   r[: max(1, len(r) // 4)], cfg.slope_limit)
                 opt.zero_grad(set_to_none=True)
                 loss.backward()
                 opt.step()
@@ -124,6 +127,18 @@ def train_head(nerf: NeRF, truth: GroundTruth, norm: Normalisation, cfg: HeadTra
     if history:
         out["history"] = history
     return net, out
+
+
+def slope_excess(net: GeometryNet, x: torch.Tensor, r: torch.Tensor, limit: float) -> torch.Tensor:
+    """The slope penalty of HeadTrainConfig.slope_penalty (see there), differentiable in the head."""
+    xs = x.detach().clone().requires_grad_(True)
+    rs = r.detach().clone().requires_grad_(True)
+    lam = net.logit_from_features(net.features(xs), rs)
+    gx, gr = torch.autograd.grad(lam.sum(), (xs, rs), create_graph=True)
+    gxn = gx.norm(dim=1)
+    p = torch.sigmoid(lam).detach()
+    scale = (gxn + gr.abs()).detach().clamp_min(1e-6)
+    return (4.0 * p * (1.0 - p) * torch.relu(gxn - limit * gr) / scale).mean()
 
 
 @torch.no_grad()

@@ -44,10 +44,21 @@ class HeadTrainConfig:
     loss: str = "bce"  # "bce": the paper's occupancy head; "mse": the naive ESDF regression baseline
     encoding_sigma: float = 0.0  # world units; > 0 low-passes the trunk's encoding (Trunk.from_nerf); 0 = the paper
     pool: int = 0  # loss="mse" only: draw x from a fixed pool of this many ESDF samples (0: fresh x every batch)
+    #: loss="bce" only: weight of a penalty on the served distance's slope above ``slope_limit``. Why:
+    #: a client cache proves balls of radius (d - margin) / L, L the distance's Lipschitz bound, and a
+    #: learned distance is steeper than a true one (slope 1). The slope of the level set lambda = 0 is
+    #: |grad_x lambda| / (d lambda / d r); the penalty is relu(|grad_x lambda| - limit * d lambda / d r)
+    #: over their sum (unitless, in [0, 1)), weighted by 4 p (1 - p) to act near the level set, on a
+    #: quarter of each batch. 0: off, the paper's loss.
+    slope_penalty: float = 0.0
+    slope_limit: float = 1.0
 
     def to_dict(self) -> dict:
         d = asdict(self)
         d["head"] = self.head.to_dict()
+        if not self.slope_penalty:  # off: the record (and a build ledger's key) as before the option
+            d.pop("slope_penalty")
+            d.pop("slope_limit")
         return d
 
 
