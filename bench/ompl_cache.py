@@ -44,7 +44,7 @@ from bench.harness import ROOT, machine_line, stamp, write_json
 from nerfgrad.testing import serve_process
 from nerfgrad_client import DistanceCache, GrpcClient
 from nerfgrad_client import ompl as ng_ompl
-from nerfgrad_client.ompl import Counters, ob, og
+from nerfgrad_client.ompl import Counters, ob
 
 PLANNERS = ("rrtstar", "prm")
 SPACING = 0.005  # world units between the points a free motion is re-checked at
