@@ -53,29 +53,32 @@ POINTS = 100_000
 SEED = 0
 
 
+def _grad(engine: Any, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    d, g = engine.gradient(p.astype(np.float32), "bisection")
+    return np.asarray(d, dtype=np.float64), np.asarray(g, dtype=np.float64)
+
+
+def _sample(engine: Any, scene: Scene, points: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The points both checks look at, with d and grad d there: ``points`` uniform in the box, and
+    as many jittered by JITTER around the uniform ones within the trained radius range."""
+    lo, hi = np.asarray(scene.bounds.lo), np.asarray(scene.bounds.hi)
+    uniform = rng.uniform(lo, hi, (points, 3))
+    d, g = _grad(engine, uniform)
+    near = uniform[d < scene.radius_range.world[1]]
+    if not len(near):
+        return uniform, d, g
+    near = np.clip(near[rng.integers(0, len(near), points)] + rng.normal(0.0, JITTER, (points, 3)), lo, hi)
+    d2, g2 = _grad(engine, near)
+    return np.concatenate((uniform, near)), np.concatenate((d, d2)), np.concatenate((g, g2))
+
+
 def measure(scene: Scene, points: int = POINTS, seed: int = SEED, safety: float = SAFETY) -> dict[str, Any]:
     """The ``distance.lipschitz`` record of a loaded scene (see the module docstring)."""
     from nerfgrad.engine import Engine
 
-    engine = Engine(scene)
-    rng = np.random.default_rng(seed)
-    lo, hi = np.asarray(scene.bounds.lo), np.asarray(scene.bounds.hi)
     r_max = scene.radius_range.world[1]
-
-    def norms(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        d, g = engine.gradient(p.astype(np.float32), "bisection")
-        return np.asarray(d, dtype=np.float64), np.linalg.norm(np.asarray(g, dtype=np.float64), axis=1)
-
-    uniform = rng.uniform(lo, hi, (points, 3))
-    d, n_uniform = norms(uniform)
-    near = uniform[d < r_max]
-    if len(near):
-        near = near[rng.integers(0, len(near), points)] + rng.normal(0.0, JITTER, (points, 3))
-        d_near, n_near = norms(np.clip(near, lo, hi))
-    else:
-        d_near, n_near = np.zeros(0), np.zeros(0)
-    all_norms = np.concatenate((n_uniform, n_near))
-    all_d = np.concatenate((d, d_near))
+    _, all_d, g = _sample(Engine(scene), scene, points, np.random.default_rng(seed))
+    all_norms = np.linalg.norm(g, axis=1)
     top = float(all_norms.max())
     table = []
     for f in CLIP_FRACTIONS:  # min(d, tau) is as steep as d is where d < tau, and no steeper
@@ -106,24 +109,14 @@ def secant(scene: Scene, tau: float, points: int = POINTS, seed: int = SEED) -> 
     that the point lies somewhere between its ends."""
     from nerfgrad.engine import Engine
 
-    engine = Engine(scene)
     rng = np.random.default_rng(seed)
     lo, hi = np.asarray(scene.bounds.lo), np.asarray(scene.bounds.hi)
-    r_max = scene.radius_range.world[1]
+    engine = Engine(scene)
+    pts, d, g = _sample(engine, scene, points, rng)
 
     def grad(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        d, g = engine.gradient(np.clip(p, lo, hi).astype(np.float32), "bisection")
-        return np.asarray(d, dtype=np.float64), np.asarray(g, dtype=np.float64)
+        return _grad(engine, np.clip(p, lo, hi))
 
-    uniform = rng.uniform(lo, hi, (points, 3))
-    d, g = grad(uniform)
-    near = uniform[d < r_max]
-    if len(near):
-        jit = near[rng.integers(0, len(near), points)] + rng.normal(0.0, JITTER, (points, 3))
-        d2, g2 = grad(jit)
-        pts, d, g = np.concatenate((uniform, np.clip(jit, lo, hi))), np.concatenate((d, d2)), np.concatenate((g, g2))
-    else:
-        pts = uniform
     n = np.linalg.norm(g, axis=1)
     keep = np.flatnonzero(d <= tau)
     top = keep[np.argsort(n[keep])[-SECANT_STEEPEST:]]
