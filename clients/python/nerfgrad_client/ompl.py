@@ -95,25 +95,48 @@ class MotionValidator(ob.MotionValidator):
 
 class ClearanceObjective(ob.OptimizationObjective):
     """Cost of a motion: the mean of 1 / (clearance - margin + EPS) at its ends times its length,
-    with the clearance the lower bound the cache's grid proves (one look-up, no request)."""
+    with the clearance the lower bound the cache's grid proves (one look-up, no request).
+
+    Why a memo: RRT* prices a new state against each of its ~30-60 neighbours, every one a call
+    from C++ into Python, so this is the planner's hottest Python (about half the local time per
+    check on the floor scene). The penalty of a state is looked up once per solve and kept by its
+    coordinates: the new state is priced once per iteration, a tree node once per solve. A kept
+    penalty can only be too high (the grid's bound only rises as answers arrive), and RRT* keeps a
+    node's cost once computed anyway. ``MEMO`` bounds the memory: the memo empties when full."""
+
+    MEMO = 200_000
 
     def __init__(self, si: ob.SpaceInformation, cache: DistanceCache, margin: float) -> None:
         super().__init__(si)
         self.si, self.cache, self.margin = si, cache, float(margin)
         self._bound = cache._store.grid_bound  # one look-up, no lock: RRT* asks this ~50 times a check
+        self._memo: dict[tuple[float, float, float], float] = {}
 
-    def _penalty(self, s: Any) -> float:
-        v = self._bound(s[0], s[1], s[2]) - self.margin
-        return 1.0 / ((v if v > 0.0 else 0.0) + EPS)
+    def _penalty(self, x: float, y: float, z: float) -> float:
+        memo = self._memo
+        key = (x, y, z)
+        p = memo.get(key)
+        if p is None:
+            v = self._bound(x, y, z) - self.margin
+            p = 1.0 / ((v if v > 0.0 else 0.0) + EPS)
+            if len(memo) >= self.MEMO:
+                memo.clear()
+            memo[key] = p
+        return p
 
     def stateCost(self, s: Any) -> Any:
-        return ob.Cost(self._penalty(s))
+        return ob.Cost(self._penalty(s[0], s[1], s[2]))
 
     def motionCost(self, a: Any, b: Any) -> Any:
-        bound, m = self._bound, self.margin
-        va, vb = bound(a[0], a[1], a[2]) - m, bound(b[0], b[1], b[2]) - m
-        pa, pb = 1.0 / ((va if va > 0.0 else 0.0) + EPS), 1.0 / ((vb if vb > 0.0 else 0.0) + EPS)
-        return ob.Cost(0.5 * (pa + pb) * self.si.distance(a, b))
+        ax, ay, az, bx, by, bz = a[0], a[1], a[2], b[0], b[1], b[2]
+        memo = self._memo  # _penalty inlined for the two hits, the common case
+        pa, pb = memo.get((ax, ay, az)), memo.get((bx, by, bz))
+        if pa is None:
+            pa = self._penalty(ax, ay, az)
+        if pb is None:
+            pb = self._penalty(bx, by, bz)
+        dx, dy, dz = bx - ax, by - ay, bz - az
+        return ob.Cost(0.5 * (pa + pb) * math.sqrt(dx * dx + dy * dy + dz * dz))
 
 
 @dataclass
