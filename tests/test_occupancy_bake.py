@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 import torch
 
 from nerfgrad.build.bake import (BakeConfig, BakedDensity, bake_density, choose_threshold, observed_cells, project,
@@ -134,3 +135,40 @@ def test_observed_cells_are_the_free_cells_a_camera_sees_past_the_occupancy() ->
     both = observed_cells(occ, lo, hi, np.stack([front, back]), k, 128, 128)
     assert at(both, (0.0, 0.0, -1.0)) and not both[inner].any()
     assert (both >= seen).all()
+
+
+def test_a_faint_wall_below_the_threshold_still_hides_what_is_behind_it() -> None:
+    """The room's failure: a shell the NeRF made faint (no cell kept by the threshold) is opaque in
+    the renders. Marched through the occupancy alone, the camera "sees" through it; with the density,
+    its rays stop where the transmittance falls to 1/2, so the inside and the shadow stay unseen,
+    while a haze too thin to stop any ray changes nothing."""
+
+    res, lo, hi = 32, -1.5, 1.5
+    cell = (hi - lo) / res
+    c = lo + (np.arange(res) + 0.5) * cell
+    x, y, z = np.meshgrid(c, c, c, indexing="ij")
+    box = (np.abs(x) < 0.5) & (np.abs(y) < 0.5) & (np.abs(z) < 0.5)
+    inner = (np.abs(x) < 0.4) & (np.abs(y) < 0.4) & (np.abs(z) < 0.4)
+    shell = box & ~inner
+    occ = np.zeros_like(shell)  # the threshold kept nothing
+    cam = np.eye(4)
+    cam[:3, 3] = [0.0, 0.0, 4.0]
+    f = 64 / math.tan(0.3)
+    k = torch.tensor([[f, f, 64.0, 64.0]], dtype=torch.float64)
+
+    def at(s: np.ndarray, p: tuple[float, float, float]) -> bool:
+        return bool(s[tuple(int((v - lo) / cell) for v in p)])
+
+    blind = observed_cells(occ, lo, hi, cam[None], k, 128, 128)
+    assert blind[inner].all() and at(blind, (0.0, 0.0, -1.0))  # seen straight through the shell
+    # a shell wall is one cell (0.094) thick: density 10 per unit crosses optical depth 0.94 > ln 2
+    faint = np.where(shell, 10.0, 0.0).astype(np.float32)
+    seen = observed_cells(occ, lo, hi, cam[None], k, 128, 128, sigma=faint)
+    assert not seen[inner].any() and not at(seen, (0.0, 0.0, -1.0))  # stopped at the shell
+    assert at(seen, (0.0, 0.0, 1.0)) and at(seen, (0.3, -0.2, 1.4))  # in front of it, still seen
+    assert (seen <= blind).all()  # a ray only ever stops earlier
+    # 0.2 per unit: even a ray grazing along a wall crosses at most ~1.5 units of it, optical depth 0.3
+    haze = np.where(shell, 0.2, 0.0).astype(np.float32)
+    assert (observed_cells(occ, lo, hi, cam[None], k, 128, 128, sigma=haze) == blind).all()
+    with pytest.raises(ValueError, match="not the occupancy"):
+        observed_cells(occ, lo, hi, cam[None], k, 128, 128, sigma=faint[:-1])

@@ -80,6 +80,13 @@ class BakedDensity:
         occ[self.cells[self.sigma >= threshold].astype(np.int64)] = True
         return occ.reshape((self.res,) * 3)
 
+    def density_grid(self) -> np.ndarray:
+        """Dense (res,res,res) float32 density per world unit; the cells below ``floor`` (not
+        stored) are 0. For :func:`observed_cells`' transmittance: res 256 is 67 MB."""
+        g = np.zeros(self.res ** 3, dtype=np.float32)
+        g[self.cells.astype(np.int64)] = self.sigma
+        return g.reshape((self.res,) * 3)
+
     def truth(self, threshold: float, workers: int = -1, seen: np.ndarray | None = None) -> PointCloudTruth:
         """The kd-tree ground truth over the kept cells (surface voxels + inside grid, exact);
         with ``seen`` (:func:`observed_cells`), every cell no camera saw counts as kept too."""
@@ -264,7 +271,8 @@ def alpha_per_sample(sigma: float, delta: float) -> float:
 # --- what the cameras saw ---------------------------------------------------------------------
 
 def observed_cells(occ: np.ndarray, lo: float, hi: float, c2w: torch.Tensor | np.ndarray, k: torch.Tensor,
-                   h: int, w: int, progress: bool = False) -> np.ndarray:
+                   h: int, w: int, progress: bool = False, sigma: np.ndarray | None = None,
+                   optical_depth: float = math.log(2.0)) -> np.ndarray:
     """(res, res, res) bool: the free cells of ``occ`` that at least one camera sees, by the
     occupancy's own occlusion. Cameras as the data reader gives them: OpenGL camera-to-world poses
     ``c2w`` (V, 4, 4) and per-view pinholes ``k`` (V, 4: fx, fy, cx, cy in pixels of an h x w
@@ -275,6 +283,14 @@ def observed_cells(occ: np.ndarray, lo: float, hi: float, c2w: torch.Tensor | np
     was ever there to see, and a distance built on it claims clearance nobody measured. Treating
     unseen cells as occupied (``occ | ~observed``) makes the served distance conservative there.
 
+    With ``sigma`` (the density on the same grid, per world unit: :meth:`BakedDensity.density_grid`)
+    a ray also stops where the density it has crossed reaches ``optical_depth`` (ln 2: transmittance
+    1/2, the renderer's median depth), whichever comes first. Why: a wall the NeRF made faint, below
+    the threshold but opaque in the renders, is not in ``occ``; marched through ``occ`` alone the
+    rays pass it and call the space behind it seen (the room scene: everything outside its walls).
+    Its transmittance stops them where the renders put the surface. A ray can only stop earlier, so
+    this never calls more cells seen than ``occ`` alone does.
+
     How: per camera, a ray through every pixel centre is marched through ``occ`` one cell at a
     time to its first occupied cell (a depth map); a free cell is seen when its centre projects
     into the frame and is nearer the camera than that pixel's depth by more than one cell. Cells
@@ -283,6 +299,10 @@ def observed_cells(occ: np.ndarray, lo: float, hi: float, c2w: torch.Tensor | np
     res = occ.shape[0]
     cell = (hi - lo) / res
     occ_t = torch.from_numpy(np.ascontiguousarray(occ)).reshape(-1)
+    if sigma is not None and sigma.shape != occ.shape:
+        raise ValueError(f"sigma's grid {sigma.shape} is not the occupancy's {occ.shape}")
+    # density times the step (one cell): the optical depth a ray gathers crossing one cell
+    tau_t = None if sigma is None else (torch.from_numpy(np.ascontiguousarray(sigma, dtype=np.float32)).reshape(-1) * cell)
     free = torch.from_numpy(np.flatnonzero(~occ.reshape(-1)))
     centres = (lo + (torch.stack(torch.unravel_index(free, (res,) * 3), -1).to(torch.float32) + 0.5) * cell)
     seen = torch.zeros(free.numel(), dtype=torch.bool)
@@ -302,15 +322,22 @@ def observed_cells(occ: np.ndarray, lo: float, hi: float, c2w: torch.Tensor | np
         t1 = ((lo - origin) * inv).maximum((hi - origin) * inv).amin(-1)
         depth = torch.full((d.shape[0],), float("inf"))
         alive = (t1 > t0).nonzero().squeeze(-1)
+        crossed = torch.zeros(alive.numel())  # optical depth gathered so far, per alive ray
         for s in range(steps):
             if alive.numel() == 0:
                 break
             t = t0[alive] + (s + 0.5) * cell
             inside = t < t1[alive]
             ijk = ((origin + d[alive] * t[:, None] - lo) / cell).floor().long().clamp(0, res - 1)
-            hit = occ_t[(ijk[:, 0] * res + ijk[:, 1]) * res + ijk[:, 2]] & inside
+            flat = (ijk[:, 0] * res + ijk[:, 1]) * res + ijk[:, 2]
+            hit = occ_t[flat]
+            if tau_t is not None:
+                crossed = crossed + tau_t[flat]
+                hit = hit | (crossed >= optical_depth)
+            hit &= inside
             depth[alive[hit]] = t[hit]
-            alive = alive[~hit & inside]
+            go = ~hit & inside
+            alive, crossed = alive[go], crossed[go]
         q = centres[todo]
         pix = project_view(q, c2w[v], k[v], h, w)
         ok = pix >= 0

@@ -28,6 +28,7 @@ import argparse
 import dataclasses
 import hashlib
 import json
+import math
 import os
 import platform
 import subprocess
@@ -109,6 +110,10 @@ class PipelineConfig:
     # in the ground truth, so the head never learns clearance nobody measured (inside hollow shells,
     # behind walls, outside every frustum): the floor scene's false-free rate 13% -> 1.6% for the bake
     unseen_occupied: bool = True
+    # ...and a camera's ray also stops where the bake's density it crossed reaches this optical depth
+    # (ln 2: transmittance 1/2, the renders' median depth), so a wall the NeRF made faint (below the
+    # threshold, opaque in the renders) still hides what is behind it: the room scene. None: `occ` only
+    seen_optical_depth: float | None = round(math.log(2.0), 6)
     iou_views: int = 100  # training views used to choose the threshold
     held_out_views: int = 25  # test views used to check it
     curve_n: int = 20_000  # validation samples per learning-curve point
@@ -220,10 +225,14 @@ def stage_unseen(baked: BakedDensity, threshold: float, data: str | None, cfg: "
     s = max(1.0, baked.res / max(h, w))  # about a ray per cell across the frame
     k = tr.intrinsics.to(torch.float64) * s
     occ = baked.occupancy(threshold)
-    seen = observed_cells(occ, baked.lo, baked.hi, tr.c2w, k, int(round(h * s)), int(round(w * s)), progress=True)
+    tau = cfg.seen_optical_depth
+    sigma = None if tau is None else baked.density_grid()
+    seen = observed_cells(occ, baked.lo, baked.hi, tr.c2w, k, int(round(h * s)), int(round(w * s)), progress=True,
+                          sigma=sigma, optical_depth=tau if tau is not None else math.inf)
     np.savez_compressed(path, seen=np.packbits(seen.reshape(-1)))
+    stop = "the first kept cell" + ("" if tau is None else f" or optical depth {tau:g}, whichever is first")
     log(f"unseen cells: {int((~seen & ~occ).sum())} free cells no training camera saw count as occupied "
-        f"({len(tr.names)} cameras, {int(round(w * s))}x{int(round(h * s))} rays each)")
+        f"({len(tr.names)} cameras, {int(round(w * s))}x{int(round(h * s))} rays each, stopping at {stop})")
     return seen
 
 
