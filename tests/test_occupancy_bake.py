@@ -105,25 +105,39 @@ def test_threshold_choice_recovers_the_sphere_seen_by_the_masks() -> None:
     assert ious[min(ious)] < choice.chosen_iou - 0.2 and ious[max(ious)] < choice.chosen_iou - 0.2
 
 
+RES, LO, HI = 32, -1.5, 1.5
+CELL = (HI - LO) / RES
+
+
+def _hollow_box() -> tuple[np.ndarray, np.ndarray]:
+    """(shell, inner) on a 32^3 grid over [-1.5, 1.5]^3: a box of half-size 0.5 with walls one cell thick."""
+    c = LO + (np.arange(RES) + 0.5) * CELL
+    x, y, z = np.meshgrid(c, c, c, indexing="ij")
+    box = (np.abs(x) < 0.5) & (np.abs(y) < 0.5) & (np.abs(z) < 0.5)
+    inner = (np.abs(x) < 0.4) & (np.abs(y) < 0.4) & (np.abs(z) < 0.4)
+    return box & ~inner, inner
+
+
+def _front_camera() -> tuple[np.ndarray, torch.Tensor]:
+    """A camera at z = 4 looking down -z (OpenGL) at the box: a 128-pixel frame of horizontal field of view 0.6 rad."""
+    front = np.eye(4)
+    front[:3, 3] = [0.0, 0.0, 4.0]
+    f = 64 / math.tan(0.3)
+    return front, torch.tensor([[f, f, 64.0, 64.0]], dtype=torch.float64)
+
+
+def _at(s: np.ndarray, p: tuple[float, float, float]) -> bool:
+    return bool(s[tuple(int((v - LO) / CELL) for v in p)])
+
+
 def test_observed_cells_are_the_free_cells_a_camera_sees_past_the_occupancy() -> None:
     """A hollow box in front of a camera: the cells between them are seen, the box's inside and
     its shadow are not, nor anything outside the frame; a second camera behind sees the shadow."""
 
-    res, lo, hi = 32, -1.5, 1.5
-    cell = (hi - lo) / res
-    c = lo + (np.arange(res) + 0.5) * cell
-    x, y, z = np.meshgrid(c, c, c, indexing="ij")
-    box = (np.abs(x) < 0.5) & (np.abs(y) < 0.5) & (np.abs(z) < 0.5)
-    inner = (np.abs(x) < 0.4) & (np.abs(y) < 0.4) & (np.abs(z) < 0.4)
-    occ = box & ~inner
-    front = np.eye(4)
-    front[:3, 3] = [0.0, 0.0, 4.0]  # OpenGL: looks down -z, at the box
-    f = 64 / math.tan(0.3)  # a 128-pixel frame of horizontal field of view 0.6 rad
-    k = torch.tensor([[f, f, 64.0, 64.0]], dtype=torch.float64)
+    occ, inner = _hollow_box()
+    front, k = _front_camera()
+    lo, hi, at = LO, HI, _at
     seen = observed_cells(occ, lo, hi, front[None], k, 128, 128)
-
-    def at(s: np.ndarray, p: tuple[float, float, float]) -> bool:
-        return bool(s[tuple(int((v - lo) / cell) for v in p)])
 
     assert not (seen & occ).any()  # only free cells are ever seen
     assert not seen[inner].any()  # a hollow inside no ray reaches
@@ -143,21 +157,10 @@ def test_a_faint_wall_below_the_threshold_still_hides_what_is_behind_it() -> Non
     its rays stop where the transmittance falls to 1/2, so the inside and the shadow stay unseen,
     while a haze too thin to stop any ray changes nothing."""
 
-    res, lo, hi = 32, -1.5, 1.5
-    cell = (hi - lo) / res
-    c = lo + (np.arange(res) + 0.5) * cell
-    x, y, z = np.meshgrid(c, c, c, indexing="ij")
-    box = (np.abs(x) < 0.5) & (np.abs(y) < 0.5) & (np.abs(z) < 0.5)
-    inner = (np.abs(x) < 0.4) & (np.abs(y) < 0.4) & (np.abs(z) < 0.4)
-    shell = box & ~inner
+    shell, inner = _hollow_box()
     occ = np.zeros_like(shell)  # the threshold kept nothing
-    cam = np.eye(4)
-    cam[:3, 3] = [0.0, 0.0, 4.0]
-    f = 64 / math.tan(0.3)
-    k = torch.tensor([[f, f, 64.0, 64.0]], dtype=torch.float64)
-
-    def at(s: np.ndarray, p: tuple[float, float, float]) -> bool:
-        return bool(s[tuple(int((v - lo) / cell) for v in p)])
+    cam, k = _front_camera()
+    lo, hi, at = LO, HI, _at
 
     blind = observed_cells(occ, lo, hi, cam[None], k, 128, 128)
     assert blind[inner].all() and at(blind, (0.0, 0.0, -1.0))  # seen straight through the shell
