@@ -158,34 +158,6 @@ def test_an_interior_carries_the_stronger_checker() -> None:
     assert np.isclose(np.median(ratio[dark]), CONTRAST / 0.78, atol=0.02) and np.allclose(ratio[~dark], 1.0)
 
 
-def test_the_room_texture_repeats_nowhere_at_the_checker_contrast() -> None:
-    """The room's ``cells`` texture: about half the cells dark, at exactly the interior contrast,
-    the same cell the same in every view, and no period (a checker is equal to itself two cells
-    on; this is not), so a wall at the wrong depth cannot line up with the right one."""
-    from dataclasses import replace
-
-    from tools.synth.environments import CONTRAST, room
-    from tools.synth.render import cell_hash
-
-    env = room(0)
-    assert env.texture == "cells" and floor(0).texture == "checker" and env.to_dict()["texture"] == "cells"
-    g = np.stack(np.meshgrid(*[np.arange(-20, 20)] * 3, indexing="ij"), -1).reshape(-1, 3)
-    dark = (cell_hash(g, env.seed) & 1 == 1).reshape(40, 40, 40)
-    assert 0.45 < dark.mean() < 0.55
-    for axis in range(3):  # shifted by the checker's period, half the cells change
-        assert 0.4 < (dark != np.roll(dark, 2, axis=axis)).mean() < 0.6
-    assert (cell_hash(g, env.seed) == cell_hash(g, env.seed)).all() and (cell_hash(g, 1) != cell_hash(g, 0)).any()
-    c2w = look_at(np.array([-0.5, 0.0, 0.1]), np.array([-0.5, 1.1, 0.0]))  # the +y wall, from inside
-    img = Renderer(env).render(c2w, 24, 20.0)[..., :3]
-    flat = Renderer(replace(env, checker_dark=1.0)).render(c2w, 24, 20.0)[..., :3]
-    ratio = img.sum(-1) / flat.sum(-1)
-    on_dark = ratio < 0.999  # pixels wholly or partly on a dark cell
-    assert 0.2 < on_dark.mean() < 0.8 and np.isclose(ratio, 1.0).mean() > 0.1
-    assert ratio.min() > CONTRAST - 1e-6 and np.isclose(ratio, CONTRAST, atol=1e-3).mean() > 0.05  # wholly dark
-    with pytest.raises(ValueError, match="texture"):
-        replace(env, texture="stripes")
-
-
 @pytest.mark.slow
 def test_a_nerf_seeded_with_the_truth_has_its_depth_and_an_untrained_one_does_not(tmp_path: Path) -> None:
     """~10 s: ``seed-truth`` puts the shapes into the density table, and ``depth`` reads them back

@@ -67,18 +67,13 @@ class Environment:
     passages: tuple[Passage, ...] = ()
     camera_angle_x: float = NERF_SYNTHETIC_FOV  # the views' horizontal field of view, radians
     checker_dark: float = 0.78  # brightness of the texture's dark checker cells (light ones: 1); see CONTRAST
-    texture: str = "checker"  # "checker", or "cells": dark or light by a hash of the cell (tools.synth.render)
-
-    def __post_init__(self) -> None:
-        if self.texture not in ("checker", "cells"):
-            raise ValueError(f"texture {self.texture!r}: expected 'checker' or 'cells'")
 
     def to_dict(self) -> dict:
         return {"name": self.name, "seed": self.seed, "look_at": list(self.look_at), "units": "world units, z up",
                 "sdf_sign": "positive outside, negative inside", "camera_region": self.camera_region,
                 "look_region": self.look_region, "primitives": [p.to_dict() for p in self.primitives],
                 "passages": [q.to_dict() for q in self.passages], "camera_angle_x": self.camera_angle_x,
-                "checker_dark": self.checker_dark, "texture": self.texture}
+                "checker_dark": self.checker_dark}
 
 
 def floor(seed: int = 0) -> Environment:
@@ -149,7 +144,7 @@ def room(seed: int = 0) -> Environment:
                        camera_region=((-1.1, -0.9, -0.4), (0.0, 0.9, 0.6)),
                        look_region=((-1.3, -1.1, z0), (1.3, 1.1, z1)),
                        passages=(Passage("doorway", (-0.15, 0.0, -0.25), (0.75, 0.0, -0.25)),),
-                       camera_angle_x=WIDE_FOV, checker_dark=CONTRAST, texture="cells")
+                       camera_angle_x=WIDE_FOV, checker_dark=CONTRAST)
 
 
 def box_room(seed: int = 0) -> Environment:

@@ -9,12 +9,8 @@ How a pixel is made: 2x2 rays through the pixel, each through
 :func:`nerfgrad.build.nerf.views.pinhole_rays` (the reader's own camera model, so the data and
 the reader cannot disagree on a convention), the first hit found by embree
 (``trimesh.ray.ray_pyembree``), shaded Lambertian (ambient 0.35, a key light from above) times
-the shape's colour times a texture of 0.1-unit 3D cells (so views can be matched: flat colour cannot be
+the shape's colour times a 0.1-unit 3D checker (so views can be matched: flat colour cannot be
 triangulated; its dark cells at ``Environment.checker_dark``), then averaged: colour and alpha are the pixel's coverage-weighted mean.
-The texture (``Environment.texture``) is a checker, or ``cells``: each cell dark or light by a hash of
-its index and the seed. Why the second: a checker is periodic, so a wall seen at the wrong depth can
-line its pattern up with the right one in several views at once (the room's stereo start and NeRF put
-walls up to 0.3 behind the true ones); a hashed pattern repeats nowhere, at the same contrast.
 
 Cameras: on a sphere of radius 4.6 about the environment's look-at point, seeded azimuths and
 elevations between 15 and 65 degrees (around and above), every camera looking at that point; or,
@@ -48,18 +44,6 @@ LIGHT = np.array([0.4, 0.3, 1.0]) / np.linalg.norm([0.4, 0.3, 1.0])
 AMBIENT = 0.35
 CHECKER = 0.1  # world units per checker cell
 SUPER = 2  # rays per pixel along each axis
-
-
-def cell_hash(idx: np.ndarray, seed: int) -> np.ndarray:
-    """(N,) uint64: splitmix64 of each (N, 3) integer cell index and the seed, so the ``cells``
-    texture is a pure function of where a point is (every view of a cell agrees) and repeats nowhere."""
-    u = idx.astype(np.int64).astype(np.uint64)
-    with np.errstate(over="ignore"):
-        z = (u[:, 0] * np.uint64(0x9E3779B97F4A7C15) + u[:, 1] * np.uint64(0xC2B2AE3D27D4EB4F)
-             + u[:, 2] * np.uint64(0x165667B19E3779F9) + np.uint64(seed) * np.uint64(0x27D4EB2F165667C5))
-        z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
-        z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
-        return z ^ (z >> np.uint64(31))
 
 
 def look_at(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
@@ -106,7 +90,7 @@ class Renderer:
         self.mesh = trimesh.util.concatenate(meshes)
         self.face_colour = np.concatenate([np.tile(p.colour, (len(m.faces), 1)) for p, m in zip(env.primitives, meshes)])
         self.rays = RayMeshIntersector(self.mesh)
-        self.checker_dark, self.texture, self.seed = env.checker_dark, env.texture, env.seed
+        self.checker_dark = env.checker_dark
 
     def render(self, c2w: np.ndarray, size: int, focal: float) -> np.ndarray:
         """(size, size, 4) RGBA in [0, 1]: the covered rays' mean colour, alpha the covered share of the pixel."""
@@ -118,9 +102,8 @@ class Renderer:
         n = self.mesh.face_normals[tri]
         n = np.where(((n * d[ray]).sum(-1) > 0)[:, None], -n, n)  # the side the ray sees
         shade = AMBIENT + (1 - AMBIENT) * np.clip(n @ LIGHT, 0.0, 1.0)
-        idx = np.floor(loc / CHECKER).astype(np.int64)
-        dark = (idx.sum(-1) % 2 == 1) if self.texture == "checker" else (cell_hash(idx, self.seed) & 1 == 1)
-        rgba[ray, :3] = self.face_colour[tri] * shade[:, None] * np.where(dark, self.checker_dark, 1.0)[:, None]
+        cell = np.floor(loc / CHECKER).astype(np.int64).sum(-1) % 2
+        rgba[ray, :3] = self.face_colour[tri] * shade[:, None] * np.where(cell == 0, 1.0, self.checker_dark)[:, None]
         rgba[ray, 3] = 1.0
         px = rgba.reshape(size, SUPER, size, SUPER, 4).mean(axis=(1, 3))
         # PNG alpha is straight, not premultiplied: a half-covered pixel keeps its surface's colour
