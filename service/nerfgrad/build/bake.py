@@ -34,6 +34,9 @@ from nerfgrad.build.nerf.views import project as project_view
 from nerfgrad.model.nerf import NeRF
 
 BAKE_FILE = "baked.npz"
+#: where a camera's ray stops in :func:`observed_cells` given the density: transmittance 1/2, the
+#: renders' median depth
+SEEN_OPTICAL_DEPTH = math.log(2.0)
 
 
 @dataclass(frozen=True)
@@ -272,7 +275,7 @@ def alpha_per_sample(sigma: float, delta: float) -> float:
 
 def observed_cells(occ: np.ndarray, lo: float, hi: float, c2w: torch.Tensor | np.ndarray, k: torch.Tensor,
                    h: int, w: int, progress: bool = False, sigma: np.ndarray | None = None,
-                   optical_depth: float = math.log(2.0)) -> np.ndarray:
+                   optical_depth: float = SEEN_OPTICAL_DEPTH) -> np.ndarray:
     """(res, res, res) bool: the free cells of ``occ`` that at least one camera sees, by the
     occupancy's own occlusion. Cameras as the data reader gives them: OpenGL camera-to-world poses
     ``c2w`` (V, 4, 4) and per-view pinholes ``k`` (V, 4: fx, fy, cx, cy in pixels of an h x w

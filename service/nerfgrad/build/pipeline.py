@@ -28,7 +28,6 @@ import argparse
 import dataclasses
 import hashlib
 import json
-import math
 import os
 import platform
 import subprocess
@@ -45,6 +44,7 @@ from safetensors.torch import save_file
 
 from nerfgrad.build.bake import (
     BAKE_FILE,
+    SEEN_OPTICAL_DEPTH,
     BakeConfig,
     BakedDensity,
     ThresholdChoice,
@@ -113,7 +113,7 @@ class PipelineConfig:
     # ...and a camera's ray also stops where the bake's density it crossed reaches this optical depth
     # (ln 2: transmittance 1/2, the renders' median depth), so a wall the NeRF made faint (below the
     # threshold, opaque in the renders) still hides what is behind it: the room scene. None: `occ` only
-    seen_optical_depth: float | None = round(math.log(2.0), 6)
+    seen_optical_depth: float | None = round(SEEN_OPTICAL_DEPTH, 6)
     iou_views: int = 100  # training views used to choose the threshold
     held_out_views: int = 25  # test views used to check it
     curve_n: int = 20_000  # validation samples per learning-curve point
@@ -226,9 +226,9 @@ def stage_unseen(baked: BakedDensity, threshold: float, data: str | None, cfg: "
     k = tr.intrinsics.to(torch.float64) * s
     occ = baked.occupancy(threshold)
     tau = cfg.seen_optical_depth
-    sigma = None if tau is None else baked.density_grid()
+    stop_at = {} if tau is None else {"sigma": baked.density_grid(), "optical_depth": tau}
     seen = observed_cells(occ, baked.lo, baked.hi, tr.c2w, k, int(round(h * s)), int(round(w * s)), progress=True,
-                          sigma=sigma, optical_depth=tau if tau is not None else math.inf)
+                          **stop_at)
     np.savez_compressed(path, seen=np.packbits(seen.reshape(-1)))
     stop = "the first kept cell" + ("" if tau is None else f" or optical depth {tau:g}, whichever is first")
     log(f"unseen cells: {int((~seen & ~occ).sum())} free cells no training camera saw count as occupied "
