@@ -260,6 +260,9 @@ def _parser() -> argparse.ArgumentParser:
     g.add_argument("--init", choices=("fog", "stereo"), default="fog",
                    help="grid: the density table's start: fog everywhere, or stereo, a plane-sweep stereo guess "
                         "from the training views (an inside-out capture needs it) [default fog]")
+    g.add_argument("--depth-prior", type=float, default=0.0, metavar="W",
+                   help="grid with --init stereo: weight of the loss that holds each ray's weight near its trusted "
+                        "stereo depth, so that surfaces stay where the stereo start put them [default 0: off]")
     g.add_argument("--grid-res", type=int, default=128, metavar="N", help="occupancy grid cells per axis [default 128]")
     g.add_argument("--eval-views", type=int, default=200, metavar="N", help="test views for the PSNR [default 200]")
     g = p.add_argument_group("bake and head")
@@ -298,7 +301,7 @@ def main_build(argv: list[str] | None = None) -> int:
     tcfg = TrainConfig(data=str(data), run_dir=str(work / "nerf-run"), resolution=a.resolution, steps=a.steps,
                        model=a.model, density_res=a.density_res, feature_res=a.feature_res,
                        view_dependent=not a.lambertian, density_init=a.density_init, near=a.near,
-                       density_res_start=a.density_res_start, init=a.init,
+                       density_res_start=a.density_res_start, init=a.init, depth_prior=a.depth_prior,
                        batch_rays=a.batch_rays, width=a.width, samples=a.samples, grid_res=a.grid_res,
                        box=a.box, threads=a.threads, checkpoint_every_s=60.0, device=a.device)
     # the floor-scene finding: refining the occupancy grid early is what keeps a step fast
@@ -337,7 +340,7 @@ def main_build(argv: list[str] | None = None) -> int:
         raise
     key_cfg = {k: v for k, v in asdict(tcfg).items() if k not in ("run_dir", "threads", "checkpoint_every_s", "device")}
     for k, default in (("view_dependent", True), ("density_init", 1.0), ("near", None), ("density_res_start", None),
-                       ("init", "fog")):  # newer settings: at their defaults, a
+                       ("init", "fog"), ("depth_prior", 0.0)):  # newer settings: at their defaults, a
         if key_cfg.get(k) == default:  # work dir from before they existed resumes rather than retrains
             del key_cfg[k]
 

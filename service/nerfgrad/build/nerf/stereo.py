@@ -215,3 +215,38 @@ def initial_density(maps: DepthMaps, lo: tuple[float, float, float], hi: tuple[f
     raw[clear] = CLEAR_RAW
     return raw, {"nodes": int(nodes.shape[0]), "opaque": int(opaque.sum()), "clear": int(clear.sum()),
                  "trusted_pixels": maps.trusted}
+
+
+def ray_targets(maps: DepthMaps, n_views: int, h: int, w: int, cell: float,
+                config: StereoConfig = StereoConfig()) -> tuple[torch.Tensor, torch.Tensor]:
+    """Each training ray's trusted stereo depth and its band half-width, both (n_views * H * W,)
+    world units in the rays' order (view, row, column); NaN depth where the sweep trusted none.
+
+    A training pixel takes the depth of the map pixel it falls in (the maps are the views at most
+    ``max_px`` wide). Its ray differs from the map pixel's by under a map pixel, which on a surface
+    seen head-on moves the depth far less than the band; the band is the fusion's (``fuse``)."""
+    hm, wm = maps.depth.shape[1:]
+    rows = torch.div(torch.arange(h) * hm, h, rounding_mode="floor")
+    cols = torch.div(torch.arange(w) * wm, w, rounding_mode="floor")
+    depth = torch.full((n_views, h, w), float("nan"))
+    band = torch.full((n_views, h, w), float(config.tolerance_cells * cell))
+    for r, v in enumerate(maps.views):
+        depth[v] = maps.depth[r][rows][:, cols]
+        band[v] = torch.clamp(config.tolerance_planes * maps.step[r][rows][:, cols], min=config.tolerance_cells * cell)
+    return depth.reshape(-1), band.reshape(-1)
+
+
+def depth_prior(weights: torch.Tensor, t: torch.Tensor, depth: torch.Tensor, band: torch.Tensor) -> torch.Tensor:
+    """Per ray (R,), world units: how far the ray's compositing weight sits outside the band
+    around its trusted stereo depth, sum_i w_i max(0, |t_i - D| - band); 0 where D is NaN.
+
+    Why: the photometric loss alone lets a surface slide along the rays that see it wherever the
+    views stay consistent (a room's wall 0.3 behind the true one, docs/training.md, "The room
+    scene"); the stereo start puts it right and this term keeps it there, as depth-supervised NeRF
+    (Deng et al. 2022) does with structure-from-motion points. It is linear in the distance, so one
+    wrong stereo depth pulls with bounded force, and zero inside the band, so it does not fight
+    the photometric loss over the surface's exact place."""
+    ok = ~torch.isnan(depth)
+    d = torch.where(ok, depth, torch.zeros_like(depth))
+    excess = torch.relu((t - d[:, None]).abs() - band[:, None])
+    return torch.where(ok, (weights * excess).sum(-1), torch.zeros_like(depth))

@@ -35,7 +35,7 @@ from nerfgrad.build.nerf.datasets import (
 )
 from nerfgrad.build.nerf.grid import GridNeRF, GridNerfConfig
 from nerfgrad.build.nerf.render import OccupancyGrid, RenderConfig, distortion, ray_segment, render_rays, visual_hull
-from nerfgrad.build.nerf.stereo import initial_density, sweep
+from nerfgrad.build.nerf.stereo import depth_prior, initial_density, ray_targets, sweep
 from nerfgrad.build.nerf.views import Views
 from nerfgrad.model.nerf import NeRF, NerfConfig
 from nerfgrad.settings import ConfigError, Table, check, setting
@@ -90,6 +90,12 @@ class TrainConfig:
                                               "near its camera")
     distortion_weight: float = setting(1e-2, help="grid model: weight of mip-NeRF 360's distortion loss (world "
                                                   "units), which makes matter thin opaque surfaces, not haze")
+    depth_prior: float = setting(0.0, min=0.0, max=10.0,
+                                 help="grid model with --init stereo: weight of a loss that holds each ray's "
+                                      "compositing weight within the band around its pixel's trusted stereo depth "
+                                      "(nerfgrad.build.nerf.stereo.depth_prior, world units); 0: off. It keeps "
+                                      "surfaces where the stereo start put them, where the colours alone let them "
+                                      "slide (a room's walls)")
     tv_weight: float = setting(1e-4, help="grid model: weight of the density table's total variation in the loss "
                                           "(suppresses haze the colours cannot see)")
     seed: int = setting(0, help="seed of the network init and the ray draws")
@@ -125,6 +131,8 @@ class TrainConfig:
         check(self)
         if self.init == "stereo" and self.model != "grid":
             raise ConfigError("init", "--init stereo: only the grid model has a density table to start (--model grid)")
+        if self.depth_prior > 0 and self.init != "stereo":
+            raise ConfigError("depth_prior", "--depth-prior: needs the stereo start's depths (--init stereo)")
 
     @staticmethod
     def from_dict(d: dict) -> "TrainConfig":
@@ -185,11 +193,24 @@ def grow_tables(model: GridNeRF, opt: torch.optim.Adam, density_res: int, featur
     opt.param_groups[0]["params"] = model.grid_parameters()
 
 
-def stereo_start(model: GridNeRF, views: Views, lo: tuple[float, ...], hi: tuple[float, ...]) -> dict:
+#: in a run dir: each training ray's trusted stereo depth and band (``--depth-prior``), kept so that
+#: a resumed run holds the same targets without sweeping again
+STEREO_DEPTH = "stereo-depth.pt"
+
+
+def stereo_start(model: GridNeRF, views: Views, lo: tuple[float, ...], hi: tuple[float, ...],
+                 depth_out: Path | None = None) -> dict:
     """Write the plane-sweep stereo guess (:mod:`nerfgrad.build.nerf.stereo`) into the density table
-    at its current size; Adam's state is untouched (there is none before step 0)."""
+    at its current size; Adam's state is untouched (there is none before step 0). ``depth_out``:
+    also save every training ray's trusted depth and band there (:func:`ray_targets`)."""
     maps = sweep(views, lo, hi)
     raw, counts = initial_density(maps, lo, hi, model.density_res, fog=model.shift)
+    if depth_out is not None:
+        cell = min(b - a for a, b in zip(lo, hi)) / (model.density_res - 1)
+        depth, band = ray_targets(maps, len(views.names), *views.hw, cell)
+        tmp = depth_out.with_suffix(".tmp")
+        torch.save({"depth": depth, "band": band}, tmp)
+        tmp.replace(depth_out)
     with torch.no_grad():
         model.density_grid.copy_((raw - model.shift)[:, None].to(model.density_grid))
     print(f"[nerf] stereo start: {counts['trusted_pixels']:.0%} of pixels have a trusted depth; of "
@@ -330,7 +351,17 @@ def train(cfg: TrainConfig, export_dir: str | None = None) -> dict:
         torch.set_rng_state(ck["torch_rng"].cpu())
         print(f"[nerf] resumed from {ckpt_path} at step {step}", flush=True)
     elif cfg.init == "stereo" and isinstance(model, GridNeRF):
-        stereo_start(model, views, lo, hi)
+        stereo_start(model, views, lo, hi, depth_out=run / STEREO_DEPTH if cfg.depth_prior > 0 else None)
+    prior = None
+    if cfg.depth_prior > 0:
+        if not (run / STEREO_DEPTH).is_file():  # a run resumed with --depth-prior that was started without it
+            cell = min(b - a for a, b in zip(lo, hi)) / (model.density_res - 1)
+            depth, band = ray_targets(sweep(views, lo, hi), len(views.names), h, w, cell)
+            torch.save({"depth": depth, "band": band}, run / STEREO_DEPTH)
+        pk = torch.load(run / STEREO_DEPTH, weights_only=True)
+        prior = (pk["depth"].to(dev), pk["band"].to(dev))
+        print(f"[nerf] depth prior, weight {cfg.depth_prior:g}: {float((~torch.isnan(pk['depth'])).float().mean()):.0%} "
+              "of the training rays have a trusted stereo depth", flush=True)
 
     def save_ckpt() -> None:
         tmp = ckpt_path.with_suffix(".tmp")
@@ -362,6 +393,8 @@ def train(cfg: TrainConfig, export_dir: str | None = None) -> dict:
             loss = loss + cfg.tv_weight * model.total_variation()
         if isinstance(model, GridNeRF) and cfg.distortion_weight > 0:
             loss = loss + cfg.distortion_weight * distortion(out["weights"], out["t"], out["delta"]).mean()
+        if prior is not None:
+            loss = loss + cfg.depth_prior * depth_prior(out["weights"], out["t"], prior[0][idx], prior[1][idx]).mean()
         opt.zero_grad(set_to_none=True)
         if loss.requires_grad:  # False only if no sampled point fell in an occupied cell
             loss.backward()
