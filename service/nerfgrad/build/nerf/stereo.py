@@ -22,7 +22,12 @@ everywhere and is not trusted).
 The fusion: every density node between a view's camera and a trusted depth, by more than a
 tolerance, is a free-space vote; within it, a surface vote. A node opaque in the start has surface
 votes from at least ``min_votes`` views and more surface votes than free ones; a node clear in the
-start has free votes from ``min_votes`` views; the rest keep the trainer's usual fog.
+start has free votes from ``min_votes`` views and no surface vote at all; the rest keep the
+trainer's usual fog. Why no surface vote: a clear node is all but dead to the trainer (softplus at
+CLEAR_RAW has a slope of 5e-5, and the occupancy grid then carves the cell for good), so a node
+goes clear only where no view saw a surface there. In the room, views that matched the checker a
+period off voted the true +y wall free, 5 to 0 at its face, and the NeRF built the wall 0.3 behind
+it; the fog keeps such a node open for the photometric loss to decide.
 
 Units: depths are distances along unit rays from the camera centre, world units.
 """
@@ -55,6 +60,7 @@ class StereoConfig:
     trust: float = 0.5  # a depth is trusted where best cost <= trust x the pixel's median cost
     min_votes: int = 2  # views that must agree before a node is set opaque or clear
     surface_share: float = 0.5  # a node is opaque only where more than this share of its votes say surface
+    clear_veto: bool = True  # a node any view calls surface is never set clear (fog instead)
     tolerance_cells: float = 1.5  # surface band half-width, in density-table cells ...
     tolerance_planes: float = 0.0  # ... or this share of a plane's spacing at that depth, the larger
     max_px: int = 64  # views wider than this are area-downsampled for the sweep (its cost is per pixel)
@@ -210,6 +216,8 @@ def initial_density(maps: DepthMaps, lo: tuple[float, float, float], hi: tuple[f
     surf, free = fuse(maps, nodes, cell, config)
     opaque = (surf >= config.min_votes) & (surf > config.surface_share * (surf + free))
     clear = ~opaque & (free >= config.min_votes)
+    if config.clear_veto:
+        clear &= surf == 0
     raw = torch.full((nodes.shape[0],), float(fog))
     raw[opaque] = OPAQUE_RAW
     raw[clear] = CLEAR_RAW
