@@ -26,7 +26,7 @@ def torch_path(engine: Engine) -> Iterator[Engine]:
         engine._compiled = saved
 
 
-@pytest.fixture(scope="module", params=["lego", "floor"])
+@pytest.fixture(scope="module", params=["lego", "floor", "room"])
 def shipped(request: pytest.FixtureRequest) -> Engine:
     return Engine(load_scene(default_scenes_dir(), request.param))
 
