@@ -133,7 +133,14 @@ def test_swaps_leave_nothing_behind(scene_copy: Path) -> None:
             await asyncio.gather(*service._retiring)
         gc.collect()
         assert [r() for r in retired] == [None] * 6  # no version held by anything
-        assert {t.name for t in threading.enumerate()} <= threads
+        # asyncio's default executor (the loads run there) is a bounded pool that adds a worker
+        # whenever two loads overlap, not one per swap: its threads are bounded, ours must not grow
+        def ours(names: set[str]) -> set[str]:
+            return {n for n in names if not n.startswith("asyncio_")}
+
+        now = {t.name for t in threading.enumerate()}
+        assert ours(now) <= ours(threads)
+        assert len(now - ours(now)) <= min(32, (os.cpu_count() or 1) + 4)
         engines = [t for t in threading.enumerate() if t.name.startswith(f"engine-{SCENE}")]
         assert len(engines) == 1, engines  # the retired batchers' threads are gone: one, the version served
         assert len(service.motion._grids) == 1  # one guide grid: the version served
