@@ -114,3 +114,44 @@ def test_a_point_behind_a_wall_is_not_observed_and_one_in_front_is() -> None:
     pts = np.array([[0.0, -0.5, 0.0], [0.0, 0.5, 0.0], [0.2, 0.3, 0.1], [3.0, -0.5, 0.0]])
     # in front; behind the wall; behind it too; in front but out of the camera's frame (fov 0.69 rad)
     assert observed(pts, wall, cam, 0.69).tolist() == [True, False, False, False]
+
+
+def _shell() -> AnalyticTruth:
+    """A closed 2-unit room (walls 0.1 thick) in the middle of the 3-unit box."""
+    return AnalyticTruth([Box((0.0, 0.0, c), (1.0, 1.0, 0.05)) for c in (-0.95, 0.95)]
+                         + [Box((c, 0.0, 0.0), (0.05, 1.0, 1.0)) for c in (-0.95, 0.95)]
+                         + [Box((0.0, c, 0.0), (1.0, 0.05, 1.0)) for c in (-0.95, 0.95)])
+
+
+def test_reachable_space_is_the_free_component_holding_a_camera() -> None:
+    from nerfgrad.evaluation.geometry import reachable_space
+
+    room = _shell()
+    pts = np.array([[0.0, 0.0, 0.0], [0.5, -0.6, 0.3],  # inside the room
+                    [1.3, 0.0, 0.0], [0.0, -1.4, 1.4],  # beyond its walls
+                    [0.0, 0.0, -0.95], [0.0, 0.0, -1.05]])  # in the floor slab; beneath it, 0.15 from the inside
+    inside = reachable_space(room, LO, HI, np.array([[0.2, 0.1, 0.0]]), reach=0.05, res=64)(pts)
+    assert inside.tolist() == [True, True, False, False, True, False]
+    # a camera outside the box (outside-in) reaches every free point that touches the box's faces
+    outside = reachable_space(room, LO, HI, np.array([[0.0, -4.6, 1.0]]), reach=0.05, res=64)(pts)
+    # (the slab's middle is 0.05 from either side, so within reach of both spaces)
+    assert outside.tolist() == [False, False, True, True, True, True]
+
+
+def test_the_reachable_rows_leave_out_what_lies_beyond_a_room_s_walls() -> None:
+    """Served as occupied everywhere outside the room (as a NeRF serves space no camera saw), exact
+    inside: over the whole box the error shows; where a robot in the room can reach, it is zero."""
+    from tools.synth.render import look_at
+
+    room = _shell()
+    inner = lambda p: np.all(np.abs(p) < 0.9, axis=1)  # noqa: E731
+
+    def served(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        d = room.signed_distance(p)
+        return np.where(inner(p), d, RR[0]), room.signed_distance_gradient(p)
+
+    cams = (look_at(np.array([0.0, -0.5, 0.0]), np.zeros(3))[None], 1.0)
+    res, arrays = evaluate_geometry(served, room, LO, HI, RR, n=3000, seed=3, cameras=cams)
+    assert res["served_vs_truth"]["median_abs_in_range"] > 0.05
+    assert res["served_vs_truth_reachable"]["median_abs_in_range"] == 0.0
+    assert 0.2 < res["reachable_points"]["share"] < 0.8

@@ -20,6 +20,11 @@ uniform points kept where the true distance is at most 0.25):
 - **the split**: the same figures for the bake's kd-tree distance against the truth (how well the
   NeRF got the geometry: ``--work``, the scene's bake work dir) and for the served distance
   against the bake (how well the head learned what the NeRF gave it);
+- **where a robot can be** (with the data's training cameras beside environment.json): the same
+  figures over the free space connected to a camera and the matter near it
+  (:func:`reachable_space`). An interior scene's box also holds the space beyond its walls, which
+  no robot inside reaches and no camera sees, where the served distance is occupied by design;
+  over the whole box that space sets the median error and the cosine. Both rows are reported;
 - a picture: served distance, true distance and their difference on a vertical slice.
 
 Writes ``reports/geometry-NAME.md`` and ``.json`` (``--out``).
@@ -41,6 +46,7 @@ from nerfgrad.build.groundtruth import AnalyticTruth, PointCloudTruth
 from nerfgrad.build.pipeline import git_commit
 
 NEAR = 0.25  # world units: "near an obstacle", for the gradient and the near point set
+REACH_RES = 128  # grid nodes per axis of :func:`reachable_space`
 
 
 def false_free(est: np.ndarray, true: np.ndarray, r_lo: float, r_hi: float, margin: float) -> np.ndarray:
@@ -137,6 +143,45 @@ def sample_points(truth: AnalyticTruth, lo: np.ndarray, hi: np.ndarray, n: int, 
     return np.concatenate([uni, np.concatenate(near)[:n]])
 
 
+def reachable_space(truth: AnalyticTruth, lo: np.ndarray, hi: np.ndarray, eyes: np.ndarray, reach: float,
+                    res: int = REACH_RES) -> Callable[[np.ndarray], np.ndarray]:
+    """A predicate (M,3) -> (M,) bool: the point lies in the free space a robot at the training
+    cameras could move through (the connected free component of the box, on a ``res``^3 grid of
+    the exact distance, that holds a camera), or in matter within ``reach`` of it (world units).
+
+    Why: an interior scene's box holds space beyond its walls (the room: 62% of the box) that no
+    camera sees and no robot in the room can reach, where the served distance is occupied by
+    design; over the whole box it dominates the median error and the gradient cosine of a room
+    whose inside is right. Outside-in scenes (cameras outside the box) have one free component,
+    so there the predicate is the whole box. A camera outside the box seeds the free nodes on the
+    box's faces."""
+    from scipy import ndimage
+
+    axes = [np.linspace(a, b, res) for a, b in zip(lo, hi)]
+    nodes = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    free = (truth.signed_distance(nodes) > 0).reshape(res, res, res)
+    labels, _ = ndimage.label(free)
+    step = (hi - lo) / (res - 1)
+    eyes = np.asarray(eyes, dtype=np.float64).reshape(-1, 3)
+    inside = np.all((eyes >= lo) & (eyes <= hi), axis=1)
+    keep = set(labels[tuple(np.round((eyes[inside] - lo) / step).astype(np.int64).T)].tolist())
+    if not inside.all():
+        faces = np.zeros_like(free)
+        faces[[0, -1]] = faces[:, [0, -1]] = faces[:, :, [0, -1]] = True
+        keep |= set(np.unique(labels[faces & free]).tolist())
+    keep.discard(0)
+    space = np.isin(labels, sorted(keep))
+    # matter within reach of that space (a wall's inside, near the room); never another free
+    # component, such as the space beyond a wall thinner than the reach
+    near = space | (~free & (ndimage.distance_transform_edt(~space, sampling=step) <= reach + float(step.max())))
+
+    def contains(points: np.ndarray) -> np.ndarray:
+        ijk = np.clip(np.round((np.asarray(points, dtype=np.float64) - lo) / step), 0, res - 1).astype(np.int64)
+        return near[tuple(ijk.T)]
+
+    return contains
+
+
 def evaluate_geometry(served: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]], truth: AnalyticTruth,
                       lo: np.ndarray, hi: np.ndarray, radius_range: tuple[float, float], n: int = 20_000,
                       seed: int = 5005, margin: float = 0.02,
@@ -167,6 +212,13 @@ def evaluate_geometry(served: Callable[[np.ndarray], tuple[np.ndarray, np.ndarra
     where = {"near obstacles (inside matter included)": near, "inside matter": d_true <= 0,
              "free space near obstacles": near & (d_true > 0)}
     if cameras is not None:
+        inside = reachable_space(truth, lo, hi, cameras[0][:, :3, 3], r_hi)(x)
+        res["reachable_points"] = {"share": float(inside.mean()), "points": int(inside.sum())}
+        res["served_vs_truth_reachable"] = _metrics(d_srv[inside], d_true[inside], r_lo, r_hi, margin,
+                                                    g_srv[inside], g_true[inside])
+        if bake is not None:
+            res["bake_vs_truth_reachable"] = _metrics(arrays["bake"][inside], d_true[inside], r_lo, r_hi, margin)
+            res["served_vs_bake_reachable"] = _metrics(d_srv[inside], arrays["bake"][inside], r_lo, r_hi, margin)
         free = np.flatnonzero(near & (d_true > 0))
         seen = np.zeros(len(x), dtype=bool)
         seen[free] = observed(x[free], truth, cameras[0], cameras[1])
@@ -228,6 +280,11 @@ def write_report(name: str, res: dict, out: Path, command: str, picture: Path | 
                  ("served vs bake (the head's share)", res["served_vs_bake"])]
     if "bake_unseen_vs_truth" in res:
         rows += [("NeRF bake, cells no camera saw as occupied, vs exact (a lever)", res["bake_unseen_vs_truth"])]
+    if "served_vs_truth_reachable" in res:
+        rows += [("served vs exact, where a robot at the cameras can reach", res["served_vs_truth_reachable"])]
+        if "bake_vs_truth_reachable" in res:
+            rows += [("NeRF bake vs exact, reachable", res["bake_vs_truth_reachable"]),
+                     ("served vs bake, reachable", res["served_vs_bake_reachable"])]
     lines = [f"# {name}: the served distance against the exact geometry", "",
              f"Command: `{command}` · commit {git_commit()} · machine: {platform.machine()}, Python "
              f"{platform.python_version()}", "",
@@ -241,6 +298,10 @@ def write_report(name: str, res: dict, out: Path, command: str, picture: Path | 
                      f"{_fmt(m['p90_abs_in_range'])} | {_fmt(m['false_free_rate'])} | "
                      f"{_fmt(m.get('gradient_cosine_median'), 3)} | {m['points_in_range']} / {m['points_near']} |")
     lines.append("")
+    if "reachable_points" in res:
+        lines += [f"Reachable: the free space connected to a training camera (exact shapes, a {REACH_RES}^3 grid), and "
+                  f"the matter within {radius_range[1]:.3f} of it; {res['reachable_points']['share']:.1%} of the points. "
+                  "The rest (beyond an interior scene's walls) no robot in the scene can reach and no camera saw.", ""]
     by = res.get("false_free_by_region")
     if by:
         lines += ["False-free rate by where the point is (a NeRF can only know what a camera saw):", "",
