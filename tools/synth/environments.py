@@ -114,7 +114,11 @@ def room(seed: int = 0) -> Environment:
     images have no alpha and the NeRF no visual hull). Room A is x in [-1.3, 0.25], room B x in
     [0.35, 1.3], both y in [-1.1, 1.1], floor top z = -0.9, ceiling z = 0.9; the dividing wall's
     doorway is 0.5 wide (y in [-0.25, 0.25]) and 1.3 high. Furniture in A: a table on thin legs, a
-    cabinet, a pillar and a lamp hanging from the ceiling on a rod; in B: a crate and a ball."""
+    cabinet, a pillar and a lamp hanging from the ceiling on a rod; in B: a crate and a ball.
+
+    The cameras stand in both spaces, as a capture walked through them would: with cameras in A
+    only, B was seen through the doorway alone, and its served distance was off by 0.075 at the
+    median (A: 0.024), with 32 of 71 plans into B stalled (docs/training.md, "The room scene")."""
     rng = np.random.default_rng(seed)
     tint = lambda c: tuple(float(np.clip(v + rng.uniform(-0.05, 0.05), 0, 1)) for v in c)  # noqa: E731
     z0, z1, t = FLOOR_TOP, 0.9, 0.1  # floor top, ceiling, wall thickness
@@ -141,7 +145,7 @@ def room(seed: int = 0) -> Environment:
     for k, (x, y) in enumerate(((-0.85, 0.35), (-0.35, 0.35), (-0.85, 0.75), (-0.35, 0.75))):
         prims.append(Cylinder(f"table leg {k + 1}", tint((0.3, 0.45, 0.25)), (x, y), 0.02, z0, -0.35))
     return Environment("room", tuple(prims), (0.0, 0.0, 0.0), seed,
-                       camera_region=((-1.1, -0.9, -0.4), (0.0, 0.9, 0.6)),
+                       camera_region=((-1.1, -0.9, -0.4), (1.1, 0.9, 0.6)),
                        look_region=((-1.3, -1.1, z0), (1.3, 1.1, z1)),
                        passages=(Passage("doorway", (-0.15, 0.0, -0.25), (0.75, 0.0, -0.25)),),
                        camera_angle_x=WIDE_FOV, checker_dark=CONTRAST)

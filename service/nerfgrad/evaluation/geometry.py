@@ -149,7 +149,7 @@ def reachable_space(truth: AnalyticTruth, lo: np.ndarray, hi: np.ndarray, eyes: 
     cameras could move through (the connected free component of the box, on a ``res``^3 grid of
     the exact distance, that holds a camera), or in matter within ``reach`` of it (world units).
 
-    Why: an interior scene's box holds space beyond its walls (the room: 62% of the box) that no
+    Why: an interior scene's box holds space beyond its walls (the room: half its box) that no
     camera sees and no robot in the room can reach, where the served distance is occupied by
     design; over the whole box it dominates the median error and the gradient cosine of a room
     whose inside is right. Outside-in scenes (cameras outside the box) have one free component,
