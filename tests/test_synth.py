@@ -107,6 +107,10 @@ def test_the_room_is_seen_from_inside_and_read_as_images_without_alpha(tmp_path:
     named = {p.name: p for p in env.primitives}
     door = named["divider +y"].lo[1] - named["divider -y"].hi[1]
     assert math.isclose(door, 0.5, abs_tol=1e-9)
+    # the cameras stand in both spaces, as a walked capture's would: seen only through the
+    # doorway, the far room was served off by 0.08 at the median (docs/training.md)
+    wall_lo, wall_hi = named["divider -y"].lo[0], named["divider -y"].hi[0]
+    assert (eyes[:, 0] < wall_lo).any() and (eyes[:, 0] > wall_hi).any()
 
 
 @pytest.mark.parametrize("name", ["floor", "room"])
