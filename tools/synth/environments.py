@@ -117,7 +117,7 @@ def room(seed: int = 0) -> Environment:
     cabinet, a pillar and a lamp hanging from the ceiling on a rod; in B: a crate and a ball.
 
     The cameras stand in both spaces, as a capture walked through them would: with cameras in A
-    only, B was seen through the doorway alone, and its served distance was off by 0.075 at the
+    only, B was seen through the doorway alone, and its served distance was off by 0.080 at the
     median (A: 0.024), with 32 of 71 plans into B stalled (docs/training.md, "The room scene")."""
     rng = np.random.default_rng(seed)
     tint = lambda c: tuple(float(np.clip(v + rng.uniform(-0.05, 0.05), 0, 1)) for v in c)  # noqa: E731

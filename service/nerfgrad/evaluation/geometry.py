@@ -198,13 +198,20 @@ def evaluate_geometry(served: Callable[[np.ndarray], tuple[np.ndarray, np.ndarra
     g_true = truth.signed_distance_gradient(x)
     d_srv, g_srv = served(x)
     r_lo, r_hi = radius_range
-    res = {"served_vs_truth": _metrics(d_srv, d_true, r_lo, r_hi, margin, g_srv, g_true)}
     arrays = {"x": x, "true": d_true, "served": d_srv}
-    if bake is not None:
-        d_bake = bake(x)
+    d_bake = bake(x) if bake is not None else None
+    if d_bake is not None:
         arrays["bake"] = d_bake
-        res["bake_vs_truth"] = _metrics(d_bake, d_true, r_lo, r_hi, margin)
-        res["served_vs_bake"] = _metrics(d_srv, d_bake, r_lo, r_hi, margin)
+
+    def split(m: np.ndarray | slice, suffix: str = "") -> dict:
+        """The served distance against the truth and, with a bake, the split, over points m."""
+        out = {"served_vs_truth" + suffix: _metrics(d_srv[m], d_true[m], r_lo, r_hi, margin, g_srv[m], g_true[m])}
+        if d_bake is not None:
+            out["bake_vs_truth" + suffix] = _metrics(d_bake[m], d_true[m], r_lo, r_hi, margin)
+            out["served_vs_bake" + suffix] = _metrics(d_srv[m], d_bake[m], r_lo, r_hi, margin)
+        return out
+
+    res = split(slice(None))
     if bake_unseen is not None:
         arrays["bake_unseen"] = bake_unseen(x)
         res["bake_unseen_vs_truth"] = _metrics(arrays["bake_unseen"], d_true, r_lo, r_hi, margin)
@@ -214,18 +221,14 @@ def evaluate_geometry(served: Callable[[np.ndarray], tuple[np.ndarray, np.ndarra
     if cameras is not None:
         inside = reachable_space(truth, lo, hi, cameras[0][:, :3, 3], r_hi)(x)
         res["reachable_points"] = {"share": float(inside.mean()), "points": int(inside.sum())}
-        res["served_vs_truth_reachable"] = _metrics(d_srv[inside], d_true[inside], r_lo, r_hi, margin,
-                                                    g_srv[inside], g_true[inside])
-        if bake is not None:
-            res["bake_vs_truth_reachable"] = _metrics(arrays["bake"][inside], d_true[inside], r_lo, r_hi, margin)
-            res["served_vs_bake_reachable"] = _metrics(d_srv[inside], arrays["bake"][inside], r_lo, r_hi, margin)
+        res.update(split(inside, "_reachable"))
         free = np.flatnonzero(near & (d_true > 0))
         seen = np.zeros(len(x), dtype=bool)
         seen[free] = observed(x[free], truth, cameras[0], cameras[1])
         where["free space a training camera saw"] = seen
         where["free space no training camera saw"] = near & (d_true > 0) & ~seen
     ff_served = false_free(d_srv, d_true, r_lo, r_hi, margin)
-    ff_bake = false_free(arrays["bake"], d_true, r_lo, r_hi, margin) if "bake" in arrays else None
+    ff_bake = false_free(d_bake, d_true, r_lo, r_hi, margin) if d_bake is not None else None
     ff_unseen = false_free(arrays["bake_unseen"], d_true, r_lo, r_hi, margin) if "bake_unseen" in arrays else None
     res["false_free_by_region"] = {
         k: {"points": int(m.sum()), "served": float(ff_served[m].mean()) if m.any() else None,
@@ -274,17 +277,13 @@ def _fmt(v: float | None, digits: int = 4) -> str:
 
 def write_report(name: str, res: dict, out: Path, command: str, picture: Path | None, margin: float,
                  radius_range: tuple[float, float]) -> Path:
-    rows = [("served vs exact", res["served_vs_truth"])]
-    if "bake_vs_truth" in res:
-        rows += [("NeRF bake vs exact (the NeRF's share)", res["bake_vs_truth"]),
-                 ("served vs bake (the head's share)", res["served_vs_bake"])]
-    if "bake_unseen_vs_truth" in res:
-        rows += [("NeRF bake, cells no camera saw as occupied, vs exact (a lever)", res["bake_unseen_vs_truth"])]
-    if "served_vs_truth_reachable" in res:
-        rows += [("served vs exact, where a robot at the cameras can reach", res["served_vs_truth_reachable"])]
-        if "bake_vs_truth_reachable" in res:
-            rows += [("NeRF bake vs exact, reachable", res["bake_vs_truth_reachable"]),
-                     ("served vs bake, reachable", res["served_vs_bake_reachable"])]
+    labels = [("served_vs_truth", "served vs exact"), ("bake_vs_truth", "NeRF bake vs exact (the NeRF's share)"),
+              ("served_vs_bake", "served vs bake (the head's share)"),
+              ("bake_unseen_vs_truth", "NeRF bake, cells no camera saw as occupied, vs exact (a lever)"),
+              ("served_vs_truth_reachable", "served vs exact, where a robot at the cameras can reach"),
+              ("bake_vs_truth_reachable", "NeRF bake vs exact, reachable"),
+              ("served_vs_bake_reachable", "served vs bake, reachable")]
+    rows = [(label, res[key]) for key, label in labels if key in res]
     lines = [f"# {name}: the served distance against the exact geometry", "",
              f"Command: `{command}` · commit {git_commit()} · machine: {platform.machine()}, Python "
              f"{platform.python_version()}", "",
