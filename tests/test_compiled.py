@@ -54,8 +54,8 @@ def _same_or_within_rounding(e: Engine, got: np.ndarray, want: np.ndarray) -> No
 
 
 def test_the_kernel_covers_the_shipped_scenes_and_the_demo_scene(shipped: Engine, engine: Engine) -> None:
-    # the demo's trunk has k = 2; the kernel is on wherever this CPU's MKL sums as it does (AVX-512
-    # here before; an AMD EPYC without AVX-512 sums another way, and the engine keeps torch there)
+    # the demo's trunk has k = 2; the kernel is on wherever each of the net's products follows one of
+    # its two chains through this CPU's MKL (an AVX-512 Xeon and an AMD EPYC both; see nerfgrad.compiled)
     assert compiled.supports(shipped.net) and compiled.supports(engine.net)
     assert (shipped._compiled is None) == (engine._compiled is None)
 
@@ -120,6 +120,46 @@ def test_the_kernel_is_thread_safe(shipped: Engine) -> None:
     with ThreadPoolExecutor(4) as pool:
         got = list(pool.map(lambda i: shipped.gradient(x[i:i + 1]), range(64)))
     assert all(torch.equal(a[0], b[0]) and torch.equal(a[1], b[1]) for a, b in zip(want, got))
+
+
+def test_each_product_is_summed_as_this_machines_torch_path_sums_it(shipped: Engine, engine: Engine) -> None:
+    """The orders the engine found (on seed 0) hold on other values of every product's shape: the
+    order is the CPU's kernel choice for that shape, not a property of the values."""
+    for e in (shipped, engine):
+        if e._compiled is None:
+            pytest.skip("the kernel is off on this machine: no order to check")
+        rng = np.random.default_rng(1)
+        for i, (k, n) in enumerate(compiled.product_shapes(e._compiled)):
+            x = rng.standard_normal((64, k)).astype(np.float32)
+            m = rng.standard_normal((k, n)).astype(np.float32)
+            want = torch.bmm(torch.from_numpy(x).view(2, 32, k), torch.from_numpy(m).expand(2, k, n)).reshape(-1, n)
+            got = np.empty((64, n), np.float32)
+            compiled._probe(x, m, bool(e._compiled.fused[i]), got)
+            assert np.array_equal(got, want.numpy()), (i, k, n)
+            other = np.empty_like(got)
+            compiled._probe(x, m, not e._compiled.fused[i], other)
+            assert not np.array_equal(other, got) and np.allclose(other, got, rtol=1e-5, atol=1e-5), (i, k, n)
+
+
+def test_a_product_summed_some_third_way_keeps_the_kernel_off(scene, monkeypatch: pytest.MonkeyPatch,  # noqa: ANN001
+                                                              caplog: pytest.LogCaptureFixture) -> None:
+    """A shape where neither chain gives torch's bits (an AMD EPYC's MKL sums 5-7 output columns
+    so) turns the kernel off before the whole-scene check, and torch serves the same answers."""
+    real = compiled._probe
+
+    def neither(x, m, fused, out):  # noqa: ANN001, ANN202
+        real(x, m, fused, out)
+        if m.shape[1] == 2:
+            out[:] = np.nextafter(out, np.float32(np.inf))
+
+    x = torch.tensor([[0.1, -0.2, 0.3]])
+    want = Engine(scene, use_kernel=False).gradient(x)
+    monkeypatch.setattr(compiled, "_probe", neither)
+    with caplog.at_level("WARNING", logger="nerfgrad.engine"):
+        e = Engine(scene)
+    assert e._compiled is None and "differ" in caplog.text
+    d, g = e.gradient(x)
+    assert torch.equal(d, want[0]) and torch.equal(g, want[1])
 
 
 def test_a_kernel_that_disagrees_or_fails_is_switched_off(scene, monkeypatch: pytest.MonkeyPatch,  # noqa: ANN001

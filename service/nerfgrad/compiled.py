@@ -9,7 +9,14 @@ hand-written backward pass run in one call per point, with no allocation per ste
 The same bits as the torch path, for any batch size (tests/test_compiled.py): every product of
 the torch path is an MKL fixed-shape tile product, which sums each output in order with one fused
 multiply-add per term (from zero, then adds the bias with one rounding); this kernel does exactly
-that, with the hardware FMA (``llvm.fma.f32``, never contracted or reordered: no fastmath). The
+that, with the hardware FMA (``llvm.fma.f32``, never contracted or reordered: no fastmath), or,
+where MKL sums a product as an in-order chain of a rounded product and a rounded sum, with those
+two roundings. Which of the two MKL does depends on the CPU and the product's shape: an AVX-512
+Xeon fuses every product of the net; an AMD EPYC (Zen 4, the same MKL) fuses the wide ones and not
+those with at most 8 output columns (the head's output and radius columns, and an 8-wide l_ir's
+input gradient), and sums 5-7 and 9-11 columns some third way. So the order of each product is
+found on the machine (:func:`machine_orders`: each product's shape through torch's bmm against both
+chains) and kept in ``Weights.fused``; a shape that follows neither keeps the kernel off. The
 remaining reductions of the torch path are written out in an order both can follow (the engine's
 ``tree_sum``, a weight column instead of ``.sum()``, the explicit norm of the clamped gradient),
 and elementwise steps (ReLU, its derivative, float32 products, sums and quotients) are exactly
@@ -27,7 +34,7 @@ Units: world units for points, radii and distances; the gradient points away fro
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -38,6 +45,13 @@ try:  # numba is a dependency; without it (an unusual install) the engine keeps 
     from numba.extending import intrinsic
 except ImportError:  # pragma: no cover - exercised only where numba is missing
     njit = None
+
+#: The net's products, each summed as this machine's MKL sums it (``Weights.fused``): the forward
+#: layers (trunk's first, the trunk's others, l_add's trunk half, its l_ir half, the hidden layers,
+#: the 1-wide output), then the backward ones, output to input (the radius column among them).
+(P_W0, P_TR, P_WA, P_WB, P_HID, P_OUT,
+ P_HID_BACK, P_WB_BACK, P_RADIUS, P_WA_BACK, P_TR_BACK, P_W0_BACK) = range(12)
+N_PRODUCTS = 12
 
 #: At most this many points per call go through the kernel; more run in torch (MKL tiles win
 #: from about here: bench/engine.py --compiled).
@@ -69,43 +83,64 @@ if AVAILABLE:
         return sig, codegen
 
     @_jit
-    def _chain(x, w, out):  # noqa: ANN001
-        """out = x @ w, each output an in-order FMA chain from zero (x (k,), w (k, n)). A layer's
-        input gradient is the same product with its (out, in) weight: g @ W."""
+    def _chain(x, w, out, fused):  # noqa: ANN001
+        """out = x @ w, each output an in-order chain from zero (x (k,), w (k, n)): one FMA per term
+        where ``fused``, else the product rounded, then the sum (no fastmath: never contracted). A
+        layer's input gradient is the same product with its (out, in) weight: g @ W."""
         n = w.shape[1]
         for j in range(n):
             out[j] = np.float32(0.0)
-        for p in range(x.shape[0]):
-            a = x[p]
-            for j in range(n):
-                out[j] = _fma(a, w[p, j], out[j])
+        if fused:
+            for p in range(x.shape[0]):
+                a = x[p]
+                for j in range(n):
+                    out[j] = _fma(a, w[p, j], out[j])
+        else:
+            for p in range(x.shape[0]):
+                a = x[p]
+                for j in range(n):
+                    out[j] = out[j] + a * w[p, j]
 
     @_jit
-    def _head(ft, r, rscale, w_ir, b_ir, wb_t, hid_t, hid_b, w_out, b_out, a0, hs, tmp):  # noqa: ANN001
+    def _dot(x, w, fused):  # noqa: ANN001
+        """x . w as the first column of a (k, 2) product (the torch path's 1-wide layers)."""
+        acc = np.float32(0.0)
+        if fused:
+            for p in range(x.shape[0]):
+                acc = _fma(x[p], w[p], acc)
+        else:
+            for p in range(x.shape[0]):
+                acc = acc + x[p] * w[p]
+        return acc
+
+    @_jit
+    def _probe(x, w, fused, out):  # noqa: ANN001
+        """out[i] = x[i] @ w for each row, as _chain computes it (machine_orders)."""
+        for i in range(x.shape[0]):
+            _chain(x[i], w, out[i], fused)
+
+    @_jit
+    def _head(ft, r, rscale, w_ir, b_ir, wb_t, hid_t, hid_b, w_out, b_out, a0, hs, tmp, fu):  # noqa: ANN001
         """lambda(x, r) from the feature term ft; keeps l_ir's output (a0) and the hidden outputs (hs)."""
         zero = np.float32(0.0)
         rs = r * rscale
         for q in range(a0.shape[0]):
             v = rs * w_ir[q] + b_ir[q]  # two roundings, as torch's and numpy's product then sum
             a0[q] = v if v > zero else zero
-        _chain(a0, wb_t, tmp)
+        _chain(a0, wb_t, tmp, fu[P_WB])
         for j in range(tmp.shape[0]):
             v = tmp[j] + ft[j]
             hs[0, j] = v if v > zero else zero
         for layer in range(hid_t.shape[0]):
-            _chain(hs[layer], hid_t[layer], tmp)
+            _chain(hs[layer], hid_t[layer], tmp, fu[P_HID])
             for j in range(tmp.shape[0]):
                 v = tmp[j] + hid_b[layer, j]
                 hs[layer + 1, j] = v if v > zero else zero
-        lam = zero
-        last = hs[hid_t.shape[0]]
-        for j in range(last.shape[0]):
-            lam = _fma(last[j], w_out[j], lam)
-        return lam + b_out
+        return _dot(hs[hid_t.shape[0]], w_out, fu[P_OUT]) + b_out
 
     @_jit
     def _rows(enc, d_sc, w0t, b0, w0, tr_t, tr_b, tr_w, wa_t, ba, wa, wb_t, wb, hid_t, hid_b, hid_w, w_ir, b_ir,  # noqa: ANN001
-              w_out, b_out, rscale, r_lo, r_hi, steps, clamp_lo, clamp_hi, need_grad, out_r, out_g):
+              w_out, b_out, rscale, r_lo, r_hi, steps, clamp_lo, clamp_hi, need_grad, fu, out_r, out_g):
         zero, half = np.float32(0.0), np.float32(0.5)
         width, heads = w0t.shape[1], wa_t.shape[1]
         n_hidden = hid_t.shape[0]
@@ -125,23 +160,23 @@ if AVAILABLE:
         prod = np.empty(n_j, np.float32)
         for i in range(enc.shape[0]):
             # trunk: the NeRF's first k layers, then l_add's first layer's trunk half (the feature term)
-            _chain(enc[i], w0t, t)
+            _chain(enc[i], w0t, t, fu[P_W0])
             for j in range(width):
                 v = t[j] + b0[j]
                 acts[0, j] = v if v > zero else zero
             for layer in range(1, depth):
-                _chain(acts[layer - 1], tr_t[layer - 1], t)
+                _chain(acts[layer - 1], tr_t[layer - 1], t, fu[P_TR])
                 for j in range(width):
                     v = t[j] + tr_b[layer - 1, j]
                     acts[layer, j] = v if v > zero else zero
-            _chain(acts[depth - 1], wa_t, ft)
+            _chain(acts[depth - 1], wa_t, ft, fu[P_WA])
             for j in range(heads):
                 ft[j] = ft[j] + ba[j]
             # bisection on r: lambda >= 0 at the midpoint -> the obstacle is within it
             lo, hi = r_lo, r_hi
             for _ in range(steps):
                 mid = half * (lo + hi)
-                if _head(ft, mid, rscale, w_ir, b_ir, wb_t, hid_t, hid_b, w_out, b_out, a0, hs, tmp) >= zero:
+                if _head(ft, mid, rscale, w_ir, b_ir, wb_t, hid_t, hid_b, w_out, b_out, a0, hs, tmp, fu) >= zero:
                     hi = mid
                 else:
                     lo = mid
@@ -150,27 +185,25 @@ if AVAILABLE:
             if not need_grad:
                 continue
             # dlambda/dx and dlambda/dr at r*, backwards through the ReLU network
-            _head(ft, r, rscale, w_ir, b_ir, wb_t, hid_t, hid_b, w_out, b_out, a0, hs, tmp)
+            _head(ft, r, rscale, w_ir, b_ir, wb_t, hid_t, hid_b, w_out, b_out, a0, hs, tmp, fu)
             for j in range(heads):
                 g[j] = w_out[j] if hs[n_hidden, j] > zero else zero
             for layer in range(n_hidden - 1, -1, -1):
-                _chain(g, hid_w[layer], g2)
+                _chain(g, hid_w[layer], g2, fu[P_HID_BACK])
                 for j in range(heads):
                     g[j] = g2[j] if hs[layer, j] > zero else zero
-            _chain(g, wb, g_a0)
-            g_r = zero
+            _chain(g, wb, g_a0, fu[P_WB_BACK])
             for q in range(g_a0.shape[0]):
-                v = g_a0[q] if a0[q] > zero else zero
-                g_r = _fma(v, w_ir[q], g_r)
-            g_r = g_r * rscale
-            _chain(g, wa, g_t)
+                g_a0[q] = g_a0[q] if a0[q] > zero else zero
+            g_r = _dot(g_a0, w_ir, fu[P_RADIUS]) * rscale
+            _chain(g, wa, g_t, fu[P_WA_BACK])
             for layer in range(depth - 1, 0, -1):
                 for j in range(width):
                     t[j] = g_t[j] if acts[layer, j] > zero else zero
-                _chain(t, tr_w[layer - 1], g_t)
+                _chain(t, tr_w[layer - 1], g_t, fu[P_TR_BACK])
             for j in range(width):
                 g_t[j] = g_t[j] if acts[0, j] > zero else zero
-            _chain(g_t, w0, g_enc)
+            _chain(g_t, w0, g_enc, fu[P_W0_BACK])
             # the encoding's chain rule, summed over its entries as the engine's tree_sum does
             denom = g_r if g_r > np.float32(1e-6) else np.float32(1e-6)
             for c in range(3):
@@ -215,6 +248,9 @@ class Weights:
     w_out: np.ndarray
     b_out: np.float32
     rscale: np.float32
+    #: (N_PRODUCTS,) bool: each product one FMA per term (True) or a rounded product then a rounded
+    #: sum (False), as this machine's MKL sums it; all fused until :func:`machine_orders` says
+    fused: np.ndarray = field(default_factory=lambda: np.ones(N_PRODUCTS, dtype=np.bool_))
 
 
 def supports(net: object) -> bool:
@@ -265,5 +301,40 @@ def bisection_distance_and_gradient(w: Weights, enc: np.ndarray, d_sc: np.ndarra
     last = (r_hi - r_lo) / 2 ** steps
     _rows(enc, d_sc, w.w0t, w.b0, w.w0, w.tr_t, w.tr_b, w.tr_w, w.wa_t, w.ba, w.wa, w.wb_t, w.wb, w.hid_t, w.hid_b, w.hid_w, w.w_ir,
           w.b_ir, w.w_out, w.b_out, w.rscale, np.float32(r_lo), np.float32(r_hi), steps,
-          np.float32(r_lo + last), np.float32(r_hi - last), need_grad, out_r, out_g)
+          np.float32(r_lo + last), np.float32(r_hi - last), need_grad, w.fused, out_r, out_g)
     return out_r, (out_g if need_grad else None)
+
+
+def product_shapes(w: Weights) -> list[tuple[int, int]]:
+    """The (in, out) shape of each product as the torch path multiplies it, in P_* order (the
+    1-wide layers there are (k, 2) products with a zero column)."""
+    width, heads, l_ir, enc = w.w0t.shape[1], w.wa_t.shape[1], w.w_ir.shape[0], w.w0t.shape[0]
+    return [(enc, width), (width, width), (width, heads), (l_ir, heads), (heads, heads), (heads, 2),
+            (heads, heads), (heads, l_ir), (l_ir, 2), (heads, width), (width, width), (width, enc)]
+
+
+def machine_orders(w: Weights, tile: int) -> Weights | None:
+    """``w`` with ``fused`` set to how this machine's MKL sums each product: the torch path's
+    fixed-shape product (torch.bmm of (t, tile, k) by (t, k, n)) on seeded values, against both
+    chains; None where some product follows neither (the engine then keeps torch). The engine's
+    whole-scene comparison still decides whether the kernel serves."""
+    import torch
+
+    rng = np.random.default_rng(0)
+    fused = np.ones(N_PRODUCTS, dtype=np.bool_)
+    known: dict[tuple[int, int], bool] = {}
+    for i, (k, n) in enumerate(product_shapes(w)):
+        if (k, n) not in known:
+            x = rng.standard_normal((2 * tile, k)).astype(np.float32)
+            m = rng.standard_normal((k, n)).astype(np.float32)
+            want = torch.bmm(torch.from_numpy(x).view(2, tile, k), torch.from_numpy(m).expand(2, k, n)).reshape(-1, n)
+            for mode in (True, False):
+                got = np.empty((2 * tile, n), np.float32)
+                _probe(x, m, mode, got)
+                if np.array_equal(got, want.numpy()):
+                    known[(k, n)] = mode
+                    break
+            else:
+                return None
+        fused[i] = known[(k, n)]
+    return replace(w, fused=fused)

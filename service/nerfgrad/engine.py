@@ -78,6 +78,8 @@ _log = logging.getLogger("nerfgrad.engine")
 
 #: Rows per tile of the batch-invariant layers (see :func:`batch_invariant`).
 TILE = 32
+#: Seeded in-box points the compiled kernel must answer with the torch path's bits before it serves.
+KERNEL_CHECK_POINTS = 256
 #: Elementwise steps of at most this many rows run in numpy, more in torch (see
 #: :meth:`_InvariantNet._radius_features`).
 NUMPY_ROWS = 256
@@ -480,26 +482,30 @@ class Engine:
     # --- helpers ---------------------------------------------------------------------------
 
     def _kernel(self) -> "compiled.Weights | None":
-        """The compiled kernel's weights, once it has given the torch path's bits on seeded points
-        of this scene (in range and clamped at both ends); None, with a warning, where it does not
-        (a CPU whose MKL kernels sum another way) or cannot compile: the torch path then serves."""
+        """The compiled kernel's weights, with each product summed as this machine's MKL sums it
+        (:func:`nerfgrad.compiled.machine_orders`), once it has given the torch path's bits on
+        seeded points of this scene (in range and clamped at both ends); None, with a warning,
+        where it does not (a product MKL sums some third way here) or cannot compile: the torch
+        path then serves."""
         lo, hi = self._lo.numpy(), self._hi.numpy()
-        x = torch.from_numpy(np.random.default_rng(0).uniform(lo, hi, (32, 3)).astype(np.float32))
+        x = torch.from_numpy(np.random.default_rng(0).uniform(lo, hi, (KERNEL_CHECK_POINTS, 3)).astype(np.float32))
         steps = self.scene.distance.bisection_steps
         try:
-            w = compiled.weights_of(self.net)
-            enc = self.net.encoding(x)
-            r, g = compiled.bisection_distance_and_gradient(w, enc.numpy(), np.ascontiguousarray(
-                self.net.d_encoding(enc).numpy()), self.r_min, self.r_max, steps, True)
+            w = compiled.machine_orders(compiled.weights_of(self.net), TILE)
+            if w is not None:
+                enc = self.net.encoding(x)
+                r, g = compiled.bisection_distance_and_gradient(w, enc.numpy(), np.ascontiguousarray(
+                    self.net.d_encoding(enc).numpy()), self.r_min, self.r_max, steps, True)
         except Exception as e:  # noqa: BLE001 - any failure to compile leaves the torch path serving
             _log.warning("scene %s: the compiled few-point kernel is off (%s: %s)", self.scene.name, type(e).__name__, e)
             return None
-        r_t, g_t = bisection_distance_and_gradient(self.net, x, self.r_min, self.r_max, steps, True)
-        if not (np.array_equal(r, r_t.numpy()) and np.array_equal(g, g_t.numpy())):
-            _log.warning("scene %s: the compiled few-point kernel is off: its answers differ from the torch "
-                         "path's in the last bits on this machine", self.scene.name)
-            return None
-        return w
+        if w is not None:
+            r_t, g_t = bisection_distance_and_gradient(self.net, x, self.r_min, self.r_max, steps, True)
+            if np.array_equal(r, r_t.numpy()) and np.array_equal(g, g_t.numpy()):
+                return w
+        _log.warning("scene %s: the compiled few-point kernel is off: its answers differ from the torch "
+                     "path's in the last bits on this machine", self.scene.name)
+        return None
 
     def method(self, method: str | None) -> str:
         m = self.scene.distance.method if method is None else method
