@@ -492,20 +492,22 @@ class Engine:
         steps = self.scene.distance.bisection_steps
         try:
             w = compiled.machine_orders(compiled.weights_of(self.net), TILE)
-            if w is not None:
+            same = w is not None
+            if same:
                 enc = self.net.encoding(x)
                 r, g = compiled.bisection_distance_and_gradient(w, enc.numpy(), np.ascontiguousarray(
                     self.net.d_encoding(enc).numpy()), self.r_min, self.r_max, steps, True)
         except Exception as e:  # noqa: BLE001 - any failure to compile leaves the torch path serving
             _log.warning("scene %s: the compiled few-point kernel is off (%s: %s)", self.scene.name, type(e).__name__, e)
             return None
-        if w is not None:
+        if same:
             r_t, g_t = bisection_distance_and_gradient(self.net, x, self.r_min, self.r_max, steps, True)
-            if np.array_equal(r, r_t.numpy()) and np.array_equal(g, g_t.numpy()):
-                return w
-        _log.warning("scene %s: the compiled few-point kernel is off: its answers differ from the torch "
-                     "path's in the last bits on this machine", self.scene.name)
-        return None
+            same = np.array_equal(r, r_t.numpy()) and np.array_equal(g, g_t.numpy())
+        if not same:
+            _log.warning("scene %s: the compiled few-point kernel is off: its answers differ from the torch "
+                         "path's in the last bits on this machine", self.scene.name)
+            return None
+        return w
 
     def method(self, method: str | None) -> str:
         m = self.scene.distance.method if method is None else method
