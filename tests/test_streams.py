@@ -239,9 +239,14 @@ def test_dropped_and_cancelled_plan_streams_leave_nothing_behind(scenes_dir: Pat
 
         asyncio.run(drop())
         end = time.monotonic() + 30
-        while (srv.grpc.servicer.open_streams or any(_alive().values())) and time.monotonic() < end:
+        motion = srv.service.motion
+        # a path being planned when its stream ended is finished in the lane, then dropped: wait for
+        # the lane too (planning_paths is read before _alive(), so a follower it has just handed on
+        # is still counted there)
+        while (srv.grpc.servicer.open_streams or motion.planning_paths or any(_alive().values())) \
+                and time.monotonic() < end:
             time.sleep(0.1)
-        assert srv.grpc.servicer.open_streams == 0
+        assert srv.grpc.servicer.open_streams == 0 and motion.planning_paths == 0
         assert _alive() == {"PlanStream": 0, "StreamGuide": 0, "PathFollower": 0, "_Messages": 0}
         assert srv.service.stats()[SCENE]["pending"] == 0
 

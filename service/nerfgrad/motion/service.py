@@ -515,6 +515,8 @@ class MotionService:
         # per served version (a swapped-out version's grid goes with it)
         self._grids: weakref.WeakKeyDictionary[Served, FreeSpaceGrid] = weakref.WeakKeyDictionary()
         self._grid_lock = threading.Lock()
+        self._planning = 0  # guide paths in a lane thread now (plan_path), under _planning_lock
+        self._planning_lock = threading.Lock()
 
     async def start(self) -> None:
         """Open the rollout pool and the guide lane, and build every scene's guide grid (in the
@@ -550,6 +552,14 @@ class MotionService:
     def running_rollouts(self) -> int:
         """Rollouts in a worker thread now (a cancelled one leaves at its next step)."""
         return self._pool.running
+
+    @property
+    def planning_paths(self) -> int:
+        """Guide paths being planned in the guide lane now. A stream that ends while its path is
+        planned does not stop the thread: the path is finished, then dropped. Counted from before
+        the follower exists until it is the thread's return value, so once this reads 0 every
+        follower ever planned is either held by its stream or already on its way to be freed."""
+        return self._planning
 
     @property
     def admitted_rollouts(self) -> int:
@@ -659,9 +669,15 @@ class MotionService:
                              retry_after_s=self.config.retry_after_s)
 
         def plan() -> PathFollower:
-            fol = follower(self.guide_grid(scene), [start], [goal])
-            assert fol is not None
-            return fol
+            with self._planning_lock:
+                self._planning += 1
+            try:
+                fol = follower(self.guide_grid(scene), [start], [goal])
+                assert fol is not None
+                return fol
+            finally:
+                with self._planning_lock:
+                    self._planning -= 1
 
         return await self.geometry.spinner.in_thread(plan, executor=lane)
 
