@@ -144,14 +144,15 @@ def test_the_box_room_is_the_smallest_interior(tmp_path: Path) -> None:
     assert (union_sdf(list(env.primitives), eyes) >= 0.1).all() and (np.abs(eyes) < 0.6).all()
 
 
-def test_an_interior_carries_the_stronger_checker() -> None:
-    """Inside-out scenes darken their checker's dark cells to CONTRAST (the floor keeps 0.78): the
-    same view differs only on those cells, by exactly the ratio of the two."""
+def test_every_environment_carries_the_stronger_checker() -> None:
+    """Every environment darkens its checker's dark cells to CONTRAST, the floor too (at 0.78 its
+    top floated above the true one: docs/training.md, "The floor's checker"): the same view
+    differs from a 0.78 checker's only on those cells, by exactly the ratio of the two."""
     from dataclasses import replace
 
     from tools.synth.environments import CONTRAST, box_room, room
 
-    assert room(0).checker_dark == box_room(0).checker_dark == CONTRAST < floor(0).checker_dark == 0.78
+    assert room(0).checker_dark == box_room(0).checker_dark == floor(0).checker_dark == CONTRAST == 0.35
     env = box_room(0)
     c2w = look_at(np.array([0.0, 0.0, 0.1]), np.array([0.0, -0.6, -0.1]))
     strong = Renderer(env).render(c2w, 24, 20.0)[..., :3]

@@ -26,10 +26,12 @@ NERF_SYNTHETIC_FOV = 0.6911112070083618
 WIDE_FOV = 1.2
 
 
-#: the dark checker cells' brightness for an inside-out capture. Why stronger than the floor's 0.78:
-#: seen from inside, nothing but the texture's edges tells a wall from a haze in front of the
-#: camera (no silhouette, no visual hull), and at 0.78 a haze that blurs them costs a few dB at
-#: most, so the NeRF settles on the haze (docs/training.md, "The room scene")
+#: the dark checker cells' brightness (light ones: 1), in every environment. Why this strong: where
+#: no silhouette carves the space (a room seen from inside; the middle of a floor seen from above),
+#: nothing but the texture's edges tells a surface from a haze in front of it, and at a weak
+#: checker (0.78) a haze that blurs them costs a few dB at most, so the NeRF settles on the haze:
+#: the room's walls became a shell in front of each camera, and the floor's top floated 0.12-0.30
+#: above the true one (docs/training.md, "The room scene" and "The floor's checker")
 CONTRAST = 0.35
 
 
@@ -66,7 +68,7 @@ class Environment:
     look_region: Region | None = None
     passages: tuple[Passage, ...] = ()
     camera_angle_x: float = NERF_SYNTHETIC_FOV  # the views' horizontal field of view, radians
-    checker_dark: float = 0.78  # brightness of the texture's dark checker cells (light ones: 1); see CONTRAST
+    checker_dark: float = CONTRAST  # brightness of the texture's dark checker cells (light ones: 1)
 
     def to_dict(self) -> dict:
         return {"name": self.name, "seed": self.seed, "look_at": list(self.look_at), "units": "world units, z up",
@@ -148,7 +150,7 @@ def room(seed: int = 0) -> Environment:
                        camera_region=((-1.1, -0.9, -0.4), (1.1, 0.9, 0.6)),
                        look_region=((-1.3, -1.1, z0), (1.3, 1.1, z1)),
                        passages=(Passage("doorway", (-0.15, 0.0, -0.25), (0.75, 0.0, -0.25)),),
-                       camera_angle_x=WIDE_FOV, checker_dark=CONTRAST)
+                       camera_angle_x=WIDE_FOV)
 
 
 def box_room(seed: int = 0) -> Environment:
@@ -169,8 +171,7 @@ def box_room(seed: int = 0) -> Environment:
     )
     return Environment("box_room", prims, (0.0, 0.0, 0.0), seed,
                        camera_region=((-0.3, -0.3, -0.2), (0.3, 0.3, 0.3)),
-                       look_region=((-0.6, -0.6, -0.6), (0.6, 0.6, 0.6)), camera_angle_x=WIDE_FOV,
-                       checker_dark=CONTRAST)
+                       look_region=((-0.6, -0.6, -0.6), (0.6, 0.6, 0.6)), camera_angle_x=WIDE_FOV)
 
 
 ENVIRONMENTS = {"floor": floor, "room": room, "box_room": box_room}
