@@ -110,14 +110,15 @@ def test_freeze_heap_takes_start_up_out_of_full_collections() -> None:
     before = cycle()
     try:
         frozen = freeze_heap()
-        assert frozen == gc.get_freeze_count() > 10_000
+        # the count it returns is the collector's, less any frozen object another thread of the
+        # process has freed since by refcounting (CI once saw 641,060 then 641,058)
+        assert frozen > 10_000 and frozen - 1_000 < gc.get_freeze_count() <= frozen
         assert before() is None  # garbage is collected first, never frozen
         after = cycle()
         assert after() is not None
         gc.collect()
         assert after() is None  # later garbage: collected as usual
-        # ...and a collection leaves the frozen heap frozen. The count may fall a little: a frozen
-        # object whose last reference another thread of the process drops is freed by refcounting.
+        # ...and a collection leaves the frozen heap frozen (the count may fall a little, as above)
         assert frozen - 1_000 < gc.get_freeze_count() <= frozen
     finally:
         gc.unfreeze()
