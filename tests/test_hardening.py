@@ -14,7 +14,9 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import queue
+import sys
 import tracemalloc
 from pathlib import Path
 
@@ -31,7 +33,7 @@ from nerfgrad.engine import Engine
 from nerfgrad.motion.guide import FreeSpaceGrid, GuideConfig, PathFollower
 from nerfgrad.motion.rmp import PARAM_RANGES, RmpInputError, RmpParams, check_rollout_settings, rmp_step, rollout
 from nerfgrad.scene import Scene
-from nerfgrad.testing import LiveServer, serve_process
+from nerfgrad.testing import LiveServer, ServerProcess, serve_process
 from nerfgrad.validation import (
     MAX_COORDINATE,
     Limits,
@@ -430,6 +432,30 @@ def test_a_non_finite_answer_is_never_sent(server, rest, stub, monkeypatch, capl
 
 
 # --- the far goal under a memory cap, in a real `nerfgrad serve` ---------------------------------
+
+def test_a_capped_process_sets_its_own_cap_and_no_python_runs_in_a_fork(tmp_path: Path) -> None:
+    """ServerProcess's memory cap is the command's own RLIMIT_AS, set by the process that then
+    becomes the command (the same pid, so stop()'s signals reach it), and no Python of this process
+    runs in a fork of it: a preexec_fn did, and grpc's at-fork handlers once aborted a capped
+    server before it started (CI, exit -6)."""
+    marker, armed = tmp_path / "forked", [True]
+
+    def in_child() -> None:  # at-fork hooks cannot be removed: disarmed after the test
+        if armed[0]:
+            marker.write_text("Python ran in a fork of the test process")
+
+    os.register_at_fork(after_in_child=in_child)
+    cap = 3 * 2**30
+    try:
+        p = ServerProcess([sys.executable, "-c", "import os, resource; print(os.getpid(), *resource.getrlimit("
+                           "resource.RLIMIT_AS))"], port=1, capture=True, memory_cap_bytes=cap).start()
+        assert p.proc.wait(timeout=60) == 0, p.output()
+    finally:
+        armed[0] = False
+    pid, soft, hard = map(int, p.output().split())
+    assert pid == p.proc.pid and soft == hard == cap
+    assert not marker.exists()
+
 
 @pytest.mark.e2e
 @pytest.mark.slow

@@ -26,7 +26,6 @@ import asyncio
 import contextlib
 import http.client
 import os
-import resource
 import shutil
 import signal
 import socket
@@ -289,6 +288,15 @@ def tcp_ready(port: int, timeout: float = 0.5) -> bool:
         return False
 
 
+#: Sets its own address-space cap (argv[1], bytes), then execs the rest of argv: what a capped
+#: ServerProcess runs. Why not a preexec_fn: that runs Python in a forked copy of this process,
+#: whose at-fork handlers (grpc's, when another thread is inside grpc) can abort the child before it
+#: ever execs (CI saw "Epoll1Poller ... epoll_wait error: Bad file descriptor", exit -6). Without a
+#: preexec_fn, subprocess starts the child without running any Python in a fork.
+_CAPPED = ("import os, resource, sys; n = int(sys.argv[1]); resource.setrlimit(resource.RLIMIT_AS, (n, n)); "
+           "os.execvp(sys.argv[2], sys.argv[2:])")
+
+
 class ServerProcess:
     """``cmd`` in a subprocess, serving HTTP on ``port`` (and gRPC on ``grpc_port``, when given),
     from ``with`` until the context ends (SIGTERM, graceful; killed after ``stop_timeout`` s).
@@ -299,8 +307,9 @@ class ServerProcess:
     a TCP connection (a server with no HTTP). ``capture=True`` keeps the process's stdout and
     stderr in a temporary file (never a pipe, which a chatty server could fill and block on) for
     :meth:`output`; otherwise they go to this process's. ``env`` is added to this environment.
-    ``memory_cap_bytes`` caps the process's address space (RLIMIT_AS, set in the child before it
-    runs ``cmd``), so that a request that would exhaust memory fails in the server, not the machine.
+    ``memory_cap_bytes`` caps the process's address space (RLIMIT_AS, set by a small Python that
+    then becomes ``cmd``: :data:`_CAPPED`), so that a request that would exhaust memory fails in the
+    server, not the machine.
     """
 
     def __init__(self, cmd: Sequence[str], port: int, *, grpc_port: int | None = None,
@@ -339,10 +348,9 @@ class ServerProcess:
         """Start the process and return at once (not ready yet): :meth:`wait_ready` next. Apart
         from ``with`` (which does both) so that several servers can start at once."""
         cap = self.memory_cap_bytes
-        self.proc = subprocess.Popen(self.cmd, env=self.env, cwd=self.cwd, stdout=self._log,
-                                     stderr=None if self._log is None else subprocess.STDOUT,
-                                     preexec_fn=None if cap is None else lambda: resource.setrlimit(
-                                         resource.RLIMIT_AS, (cap, cap)))
+        argv = self.cmd if cap is None else [sys.executable, "-c", _CAPPED, str(cap), *self.cmd]
+        self.proc = subprocess.Popen(argv, env=self.env, cwd=self.cwd, stdout=self._log,
+                                     stderr=None if self._log is None else subprocess.STDOUT)
         self._deadline = time.monotonic() + self.ready_timeout
         return self
 
