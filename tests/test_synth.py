@@ -146,7 +146,7 @@ def test_the_box_room_is_the_smallest_interior(tmp_path: Path) -> None:
 
 def test_every_environment_carries_the_stronger_checker() -> None:
     """Every environment darkens its checker's dark cells to CONTRAST, the floor too (at 0.78 its
-    top floated above the true one: docs/training.md, "The floor's checker"): the same view
+    top floated above the true one: docs/training.md, the floor scene): the same view
     differs from a 0.78 checker's only on those cells, by exactly the ratio of the two."""
     from dataclasses import replace
 

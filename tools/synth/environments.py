@@ -31,7 +31,7 @@ WIDE_FOV = 1.2
 #: nothing but the texture's edges tells a surface from a haze in front of it, and at a weak
 #: checker (0.78) a haze that blurs them costs a few dB at most, so the NeRF settles on the haze:
 #: the room's walls became a shell in front of each camera, and the floor's top floated 0.12-0.30
-#: above the true one (docs/training.md, "The room scene" and "The floor's checker")
+#: above the true one (docs/training.md, "The room scene" and "A scene that fills its box: the floor scene")
 CONTRAST = 0.35
 
 
