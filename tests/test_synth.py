@@ -146,13 +146,15 @@ def test_the_box_room_is_the_smallest_interior(tmp_path: Path) -> None:
 
 def test_every_environment_carries_the_stronger_checker() -> None:
     """Every environment darkens its checker's dark cells to CONTRAST, the floor too (at 0.78 its
-    top floated above the true one: docs/training.md, the floor scene): the same view
-    differs from a 0.78 checker's only on those cells, by exactly the ratio of the two."""
+    top floated above the true one: docs/training.md, the floor scene), and the room, seen only
+    from inside, to ROOM_CONTRAST: the same view differs from a 0.78 checker's only on those
+    cells, by exactly the ratio of the two."""
     from dataclasses import replace
 
-    from tools.synth.environments import CONTRAST, box_room, room
+    from tools.synth.environments import CONTRAST, ROOM_CONTRAST, box_room, room
 
-    assert room(0).checker_dark == box_room(0).checker_dark == floor(0).checker_dark == CONTRAST == 0.35
+    assert box_room(0).checker_dark == floor(0).checker_dark == CONTRAST == 0.35
+    assert room(0).checker_dark == ROOM_CONTRAST == 0.2
     env = box_room(0)
     c2w = look_at(np.array([0.0, 0.0, 0.1]), np.array([0.0, -0.6, -0.1]))
     strong = Renderer(env).render(c2w, 24, 20.0)[..., :3]

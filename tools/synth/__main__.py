@@ -32,8 +32,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--val", type=int, default=10)
     ap.add_argument("--test", type=int, default=200)
     ap.add_argument("--checker-dark", type=float, default=None, metavar="B",
-                    help="brightness of the texture's dark checker cells, in (0, 1] [default 0.35, every "
-                         "environment's: tools.synth.environments.CONTRAST]")
+                    help="brightness of the texture's dark checker cells, in (0, 1] [default: the environment's "
+                         "own, 0.2 for room (ROOM_CONTRAST), 0.35 for the others (CONTRAST)]")
     a = ap.parse_args(argv)
     env = ENVIRONMENTS[a.name](a.seed)
     if a.checker_dark is not None:

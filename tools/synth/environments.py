@@ -34,6 +34,12 @@ WIDE_FOV = 1.2
 #: above the true one (docs/training.md, "The room scene" and "A scene that fills its box: the floor scene")
 CONTRAST = 0.35
 
+#: the room's dark checker cells, stronger still. Why: a room seen from inside has no silhouette
+#: anywhere, so every surface rests on its texture alone; at 0.2 against 0.35, the same build
+#: served the room closer to its mesh on every measure (reachable false-free 1.04% against 1.38%,
+#: guided planning 81.0% against 77.5%: docs/training.md, "The room scene")
+ROOM_CONTRAST = 0.2
+
 
 #: an axis-aligned region, world units: (lo corner, hi corner)
 Region = tuple[tuple[float, float, float], tuple[float, float, float]]
@@ -150,7 +156,7 @@ def room(seed: int = 0) -> Environment:
                        camera_region=((-1.1, -0.9, -0.4), (1.1, 0.9, 0.6)),
                        look_region=((-1.3, -1.1, z0), (1.3, 1.1, z1)),
                        passages=(Passage("doorway", (-0.15, 0.0, -0.25), (0.75, 0.0, -0.25)),),
-                       camera_angle_x=WIDE_FOV)
+                       camera_angle_x=WIDE_FOV, checker_dark=ROOM_CONTRAST)
 
 
 def box_room(seed: int = 0) -> Environment:
