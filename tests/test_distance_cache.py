@@ -150,6 +150,23 @@ def test_memory_is_bounded() -> None:
         assert cache.entries <= 500
 
 
+def test_one_answer_set_larger_than_the_bound_is_held_in_part_and_still_proves() -> None:
+    """A prefetch of more points than max_entries holds an even subset (the bound holds), and
+    the grid still proves from all of them; answers of a later, small call keep older ones."""
+    f = _field()
+    cache = DistanceCache(f, "s", max_entries=500)  # type: ignore[arg-type]
+    asked = cache.prefetch(n=24)  # 13,824 points in one call (max_points 5000: three requests)
+    assert asked == 24 ** 3 and cache.entries == 250  # one insert (the requests are joined): an even half
+    rng = np.random.default_rng(5)
+    far = rng.uniform(-1, 1, (2000, 3))
+    far = far[f.distance(far) > 0.3][:50]
+    before = f.requests
+    assert cache.is_free(far, MARGIN).all() and f.requests == before  # proven without a request
+    pts = rng.uniform(-1, 1, (100, 3))
+    assert np.array_equal(cache.is_free(pts, MARGIN), f.distance(pts) > MARGIN)
+    assert 250 < cache.entries <= 500
+
+
 def test_threads_share_one_cache() -> None:
     f = _field()
     cache = DistanceCache(f, "s")  # type: ignore[arg-type]

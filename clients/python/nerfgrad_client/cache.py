@@ -27,7 +27,8 @@ answers "not free" (never the other way round).
 
 What it holds, and bounds on it:
 - every answer (point, distance), in a spatial hash of cells of the lower-bound grid's size,
-  at most ``max_entries`` (the oldest half is dropped when full; about 200 bytes an entry);
+  at most ``max_entries`` (the oldest are dropped when full, down to half; of one insert larger
+  than half, an even subset is held; about 200 bytes an entry);
 - a grid over the scene's box (``grid`` cells along its longest edge, float32) holding, per cell,
   the best lower bound proven for every point of the cell, so that most checks cost one look-up.
 
@@ -149,11 +150,16 @@ class _Store:
         """Hold answers d at pts, and raise the grid within ``reach_cells`` cells of each."""
         d = np.minimum(np.asarray(d, dtype=np.float64), self.tau)
         with self.lock:
-            if len(self.entries) + len(pts) > self.max_entries:
-                self._compact(len(pts))
+            held_pts, held_d = pts, d
+            half = self.max_entries // 2
+            if len(pts) > half:  # more than half the capacity at once (a large prefetch): hold an even
+                #                  subset, so that the bound holds and the answers still cover their region
+                pick = np.linspace(0, len(pts) - 1, half).round().astype(np.int64)
+                held_pts, held_d = pts[pick], d[pick]
+            if len(self.entries) + len(held_pts) > self.max_entries:
+                self._compact(len(held_pts))
             h, cells = self.h, self.cells
-            d = np.asarray(d, dtype=np.float64)
-            for p, v in zip(pts.tolist(), d.tolist()):
+            for p, v in zip(held_pts.tolist(), held_d.tolist()):
                 e = (p[0], p[1], p[2], v)
                 self.entries.append(e)
                 members = cells.setdefault((math.floor(p[0] / h), math.floor(p[1] / h), math.floor(p[2] / h)), [])
@@ -177,8 +183,9 @@ class _Store:
         self.since_rebuild = 0
 
     def _compact(self, incoming: int) -> None:
-        """Drop the oldest answers so that ``incoming`` more fit in half the capacity: memory stays
-        bounded. The grid keeps what they proved (it is still true of this version)."""
+        """Drop the oldest answers so that ``incoming`` (at most half the capacity) more fit in half
+        the capacity: memory stays bounded. The grid keeps what they proved (it is still true of
+        this version)."""
         keep = max(0, min(len(self.entries), self.max_entries // 2 - incoming))
         self.entries = self.entries[len(self.entries) - keep:] if keep else []
         h = self.h
