@@ -142,6 +142,10 @@ def per_state_problem(client: GrpcClient, scene: str, cache: DistanceCache, marg
 class Record:
     states: list[tuple[float, float, float]] = field(default_factory=list)
     motions: list[tuple[tuple[float, ...], tuple[float, ...]]] = field(default_factory=list)
+    #: motions the cache could not settle without asking the server (free or not): what the
+    #: requests per plan are spent on
+    asked: list[tuple[tuple[float, ...], tuple[float, ...]]] = field(default_factory=list)
+    checked_motions: int = 0
 
 
 def record_frees(p: ng_ompl.Problem, rec: Record) -> None:
@@ -157,9 +161,14 @@ def record_frees(p: ng_ompl.Problem, rec: Record) -> None:
 
     class RecMotions(ng_ompl.MotionValidator):
         def checkMotion(self, s1: Any, s2: Any, *_: Any) -> bool:
+            r0 = self.cache.stats.requests
             ok = ng_ompl.MotionValidator.checkMotion(self, s1, s2)
+            m = ((s1[0], s1[1], s1[2]), (s2[0], s2[1], s2[2]))
+            rec.checked_motions += 1
             if ok:
-                rec.motions.append(((s1[0], s1[1], s1[2]), (s2[0], s2[1], s2[2])))
+                rec.motions.append(m)
+            if self.cache.stats.requests > r0:  # (PRM's second thread may ask in between: a few too many)
+                rec.asked.append(m)
             return ok
 
     p.si.setStateValidityChecker(RecChecker(p.si, sv.cache, sv.margin, p.counters))
@@ -203,6 +212,28 @@ def verify(client: GrpcClient, scene: str, rec: Record, margin: float, spacing: 
     out.update(false_free_states=bad_states, false_free_motions=bad_motions, motion_points=points,
                min_served_distance_on_free_motions=None if math.isinf(worst) else round(worst, 4))
     return out
+
+
+def asked_motions(client: GrpcClient, scene: str, rec: Record, margin: float, spacing: float,
+                  lipschitz: float) -> dict[str, Any]:
+    """Why the cache asks: the motions it could not settle alone, and how near the server's
+    obstacles they pass (the least served distance along each, at points ``spacing`` apart). A
+    motion passing at d proves free from an answer no farther than (d - margin) / L from its
+    nearest point, so a motion that grazes the margin needs an answer almost on it."""
+    if not rec.asked:
+        return {"motions": 0, "of": rec.checked_motions}
+    mins = []
+    for a, b in rec.asked:
+        a_, b_ = np.asarray(a), np.asarray(b)
+        n = max(2, int(math.ceil(np.linalg.norm(b_ - a_) / spacing)) + 1)
+        mins.append(float(client.esdf(scene, a_ + np.linspace(0.0, 1.0, n)[:, None] * (b_ - a_),
+                                      method="bisection").min()))
+    d = np.asarray(mins)
+    p5, p50, p95 = (float(v) for v in np.percentile(d, [5, 50, 95]))
+    return {"motions": len(d), "of": rec.checked_motions, "share_blocked": round(float(np.mean(d <= margin)), 3),
+            "share_within_2_margins": round(float(np.mean(d <= 2 * margin)), 3),
+            "least_distance_p5_p50_p95": [round(p5, 4), round(p50, 4), round(p95, 4)],
+            "proof_radius_at_p50": round(max(0.0, p50 - margin) / lipschitz, 4)}
 
 
 # --- problems and the run -----------------------------------------------------------------------
@@ -289,6 +320,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                     bar.update()
         bar.close()
         results["verification"] = verify(client, args.scene, rec, args.margin, args.spacing)
+        results["asked"] = asked_motions(client, args.scene, rec, args.margin, args.spacing, cache.lipschitz)
         results["cache_stats"] = vars(cache.stats)
         results["lipschitz"] = cache.lipschitz
         results["clip"] = cache.clip if math.isfinite(cache.clip) else None  # None: not clipped
@@ -348,6 +380,15 @@ def markdown(r: dict[str, Any]) -> str:
                   f"apart, {v['motion_points']} points) the cache called free was asked of the server directly: "
                   f"**{v['false_free_states']} states and {v['false_free_motions']} motions** it calls occupied "
                   f"(smallest served distance on a free motion: {v['min_served_distance_on_free_motions']}).", ""]
+    q = r.get("asked")
+    if q and q["motions"]:
+        lo_, mid, hi_ = q["least_distance_p5_p50_p95"]
+        lines += [f"What the requests are spent on: {q['motions']} of the cache mode's {q['of']} motion checks "
+                  f"asked the server. By the served distance (points {v['spacing']} apart), they pass within "
+                  f"{lo_} / {mid} / {hi_} of an obstacle (p5 / median / p95); {q['share_blocked']:.1%} enter the margin "
+                  f"and {q['share_within_2_margins']:.1%} pass within twice it. At the median, an answer proves such a "
+                  f"motion free only within (d - margin) / L = {q['proof_radius_at_p50']} of it, closer than any "
+                  "prefetch lattice holds.", ""]
     if r.get("picture"):
         lines += [f"![paths]({Path(r['picture']).name})", ""]
     return "\n".join(lines) + "\n"
