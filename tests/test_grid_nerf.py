@@ -207,3 +207,27 @@ def test_a_coarse_to_fine_training_resumes_mid_growth_and_exports_full_tables(tm
     assert grown[1:] == [d for _, d, _ in trainer.table_schedule(cfg)[1:]]  # every growth, the first one again
     model, _, _, _ = load_nerf(tmp_path / "nerf")
     assert isinstance(model, GridNeRF) and (model.density_res, model.feature_res) == (24, 8)
+
+
+def test_a_full_grid_is_crossed_by_every_ray_that_crosses_its_box() -> None:
+    """The shortcut for data without masks: on a full grid, the rays kept are those the sampled
+    look-up keeps (every one crossing the box within [near, far]); on a grid with a hole, the
+    look-up still decides."""
+    from nerfgrad.build.nerf.render import ray_segment
+    from nerfgrad.build.nerf.train import _hitting_rays
+
+    gen = torch.Generator().manual_seed(7)
+    o = torch.rand(4000, 3, generator=gen) * 6.0 - 3.0  # inside and outside the box
+    d = torch.nn.functional.normalize(torch.randn(4000, 3, generator=gen), dim=-1)
+    cfg = RenderConfig(near=0.1, far=6.0, samples=32)
+    full = OccupancyGrid.full(-1.5, 1.5, res=8)
+    tn, tf = ray_segment(full, o, d, cfg)
+    u = (torch.arange(64, dtype=torch.float32) + 0.5) / 64
+    looked = (full.lookup(o[:, None] + d[:, None] * (tn[:, None] + (tf - tn)[:, None] * u)[..., None]).any(-1)
+              & (tf > tn)).nonzero().squeeze(-1)
+    got = _hitting_rays(full, o, d, cfg, chunk=1000)
+    assert 500 < len(got) < 4000 and torch.equal(got, looked)
+    holed = OccupancyGrid(full.occupied.clone(), full.lo, full.hi)
+    holed.occupied[:4] = False  # the low-x half empty
+    kept = _hitting_rays(holed, o, d, cfg, chunk=1000)
+    assert len(kept) < len(got) and set(kept.tolist()) <= set(got.tolist())

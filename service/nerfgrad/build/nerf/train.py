@@ -230,11 +230,19 @@ def make_optimizer(model: NerfModel, cfg: TrainConfig) -> torch.optim.Adam:
 
 
 def _hitting_rays(grid: OccupancyGrid, o: torch.Tensor, d: torch.Tensor, cfg: RenderConfig, chunk: int = 32768) -> torch.Tensor:
-    """Indices of rays that cross at least one occupied cell; the rest always render the background."""
+    """Indices of rays that cross at least one occupied cell; the rest always render the background.
+
+    A full grid (data without masks, such as a room seen from inside) is crossed by every ray that
+    crosses its box: the samples are not looked up then. Why: looking up 2 x ``samples`` points of
+    each of 12 M rays (300 views at 200 px) took longer than the stereo start."""
     keep = []
+    full = bool(grid.occupied.all())
     for i in range(0, o.shape[0], chunk):
         oo, dd = o[i:i + chunk], d[i:i + chunk]
         tn, tf = ray_segment(grid, oo, dd, cfg)
+        if full:
+            keep.append((tf > tn).nonzero().squeeze(-1) + i)
+            continue
         u = (torch.arange(cfg.samples * 2, dtype=torch.float32, device=o.device) + 0.5) / (cfg.samples * 2)
         x = oo[:, None] + dd[:, None] * (tn[:, None] + (tf - tn)[:, None] * u)[..., None]
         keep.append((grid.lookup(x).any(-1) & (tf > tn)).nonzero().squeeze(-1) + i)
