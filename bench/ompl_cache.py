@@ -176,6 +176,14 @@ def record_frees(p: ng_ompl.Problem, rec: Record) -> None:
     p.si.setup()
 
 
+def along(a: Any, b: Any, spacing: float) -> np.ndarray:
+    """The points of the motion a -> b at most ``spacing`` apart, both ends included: where the
+    server is asked again about a motion."""
+    a_, b_ = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    n = max(2, int(math.ceil(np.linalg.norm(b_ - a_) / spacing)) + 1)
+    return a_ + np.linspace(0.0, 1.0, n)[:, None] * (b_ - a_)
+
+
 def verify(client: GrpcClient, scene: str, rec: Record, margin: float, spacing: float) -> dict[str, Any]:
     """Ask the server directly about everything the cache called free; count what it calls occupied."""
     out: dict[str, Any] = {"states": len(rec.states), "motions": len(rec.motions), "spacing": spacing}
@@ -202,9 +210,7 @@ def verify(client: GrpcClient, scene: str, rec: Record, margin: float, spacing: 
         owners.clear()
 
     for k, (a, b) in enumerate(rec.motions):
-        a_, b_ = np.asarray(a), np.asarray(b)
-        n = max(2, int(math.ceil(np.linalg.norm(b_ - a_) / spacing)) + 1)
-        batch.append(a_ + np.linspace(0.0, 1.0, n)[:, None] * (b_ - a_))
+        batch.append(along(a, b, spacing))
         owners.append(k)
         if sum(len(x) for x in batch) > 200_000:
             flush()
@@ -222,13 +228,12 @@ def asked_motions(client: GrpcClient, scene: str, rec: Record, margin: float, sp
     nearest point, so a motion that grazes the margin needs an answer almost on it."""
     if not rec.asked:
         return {"motions": 0, "of": rec.checked_motions}
-    mins = []
-    for a, b in rec.asked:
-        a_, b_ = np.asarray(a), np.asarray(b)
-        n = max(2, int(math.ceil(np.linalg.norm(b_ - a_) / spacing)) + 1)
-        mins.append(float(client.esdf(scene, a_ + np.linspace(0.0, 1.0, n)[:, None] * (b_ - a_),
-                                      method="bisection").min()))
-    d = np.asarray(mins)
+    pts = [along(a, b, spacing) for a, b in rec.asked]
+    flat = np.concatenate(pts)
+    served = np.concatenate([client.esdf(scene, flat[i:i + 50_000], method="bisection")
+                             for i in range(0, len(flat), 50_000)])  # batched, as verify asks
+    starts = np.cumsum([0] + [len(p) for p in pts[:-1]])
+    d = np.minimum.reduceat(np.asarray(served, dtype=np.float64), starts)
     p5, p50, p95 = (float(v) for v in np.percentile(d, [5, 50, 95]))
     return {"motions": len(d), "of": rec.checked_motions, "share_blocked": round(float(np.mean(d <= margin)), 3),
             "share_within_2_margins": round(float(np.mean(d <= 2 * margin)), 3),
