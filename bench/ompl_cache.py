@@ -81,18 +81,29 @@ def exact_truth(path: Path) -> Callable[[np.ndarray], np.ndarray]:
 
 # --- the per-state baseline -----------------------------------------------------------------------
 
+@dataclass
+class Asked:
+    """The per-state mode's requests, and the wall time spent waiting on them (s): the twin of the
+    cache's ``stats.requests`` and ``stats.request_seconds``."""
+
+    requests: int = 0
+    seconds: float = 0.0
+
+
 class PerStateChecker(ob.StateValidityChecker):
     """One Esdf request per state: what a planner gets from the bare client."""
 
     def __init__(self, si: Any, client: GrpcClient, scene: str, margin: float, counters: Counters,
-                 requests: list[int]) -> None:
+                 asked: Asked) -> None:
         super().__init__(si)
-        self.client, self.scene, self.margin, self.counters, self.requests = client, scene, margin, counters, requests
+        self.client, self.scene, self.margin, self.counters, self.asked = client, scene, margin, counters, asked
 
     def isValid(self, s: Any) -> bool:
         t = time.perf_counter()
         d = float(self.client.esdf(self.scene, [(s[0], s[1], s[2])], method="bisection")[0])
-        self.requests[0] += 1
+        waited = time.perf_counter() - t
+        self.asked.requests += 1
+        self.asked.seconds += waited
         self.counters.states += 1
         self.counters.seconds += time.perf_counter() - t
         return bool(d > self.margin)
@@ -127,9 +138,9 @@ class PerStateMotions(ob.MotionValidator):
 
 
 def per_state_problem(client: GrpcClient, scene: str, cache: DistanceCache, margin: float,
-                      requests: list[int], lo: np.ndarray, hi: np.ndarray) -> ng_ompl.Problem:
+                      asked: Asked, lo: np.ndarray, hi: np.ndarray) -> ng_ompl.Problem:
     p = ng_ompl.problem(cache, margin, lo=lo, hi=hi)  # the same space and bounds; its validators replaced below
-    checker = PerStateChecker(p.si, client, scene, margin, p.counters, requests)
+    checker = PerStateChecker(p.si, client, scene, margin, p.counters, asked)
     p.si.setStateValidityChecker(checker)
     p.si.setMotionValidator(PerStateMotions(p.si, checker, p.counters))
     p.si.setup()
@@ -302,24 +313,28 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         for planner in args.planners:
             for k, (s, g) in enumerate(probs):
                 for mode in ("cache", "per-state"):
-                    requests = [0]
+                    per_state = Asked()
                     if mode == "cache":
                         p = ng_ompl.problem(cache, args.margin, clearance_weight=args.clearance_weight, lo=lo, hi=hi,
                                             seed=args.seed + k if not results["plans"] else None)
                         record_frees(p, rec)
-                        r0, q0 = cache.stats.requests, cache.stats.asked_points
+                        r0, q0, w0 = cache.stats.requests, cache.stats.asked_points, cache.stats.request_seconds
                     else:
-                        p = per_state_problem(client, args.scene, cache, args.margin, requests, lo, hi)
+                        p = per_state_problem(client, args.scene, cache, args.margin, per_state, lo, hi)
                     t = time.perf_counter()
                     path = p.solve(s, g, planner=planner, seconds=args.seconds, simplify=True)
                     wall = time.perf_counter() - t
                     entry = {"planner": planner, "problem": k, "mode": mode, "wall_s": round(wall, 3),
                              "states": p.counters.states, "motions": p.counters.motions,
                              "checks_per_s": round(p.counters.checks / wall, 1),
-                             "requests": (cache.stats.requests - r0) if mode == "cache" else requests[0],
+                             "requests": (cache.stats.requests - r0) if mode == "cache" else per_state.requests,
+                             "request_s": round((cache.stats.request_seconds - w0) if mode == "cache"
+                                                else per_state.seconds, 4),
                              **path_stats(path, client, args.scene, truth)}
                     if mode == "cache":
                         entry["points_asked"] = cache.stats.asked_points - q0
+                    else:
+                        entry["points_asked"] = per_state.requests  # one point a request
                         paths.setdefault(planner, []).append((s, g, path))
                     results["plans"].append(entry)
                     bar.update()
@@ -337,6 +352,20 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     return results
 
 
+def _waits(ps: list[dict]) -> dict[str, Any]:
+    """Where a mode's planning time goes: the share of it spent waiting on the server, and what a
+    request cost. Why: the ratio is checks per second, so a request that costs more per point
+    (the cache asks many points at once) or less (a one-point request on a quiet machine) moves it
+    as much as the requests the cache saves. Plans made before request_s was recorded give None."""
+    if any("request_s" not in p for p in ps):
+        return {"server_share": None, "ms_per_request": None, "points_per_request": None}
+    wall, wait = sum(p["wall_s"] for p in ps), sum(p["request_s"] for p in ps)
+    n, pts = sum(p["requests"] for p in ps), sum(p.get("points_asked", 0) for p in ps)
+    return {"server_share": round(wait / wall, 3) if wall > 0 else None,
+            "ms_per_request": round(1e3 * wait / n, 3) if n else None,
+            "points_per_request": round(pts / n, 1) if n else None}
+
+
 def summarise(plans: list[dict]) -> dict[str, Any]:
     out: dict[str, Any] = {}
     for planner in sorted({p["planner"] for p in plans}):
@@ -347,6 +376,7 @@ def summarise(plans: list[dict]) -> dict[str, Any]:
             row[mode] = {
                 "checks_per_s": round(sum(p["states"] + p["motions"] for p in ps) / sum(p["wall_s"] for p in ps), 1),
                 "requests_per_plan": round(float(np.mean([p["requests"] for p in ps])), 1),
+                **_waits(ps),
                 "found": f"{len(found)}/{len(ps)}",
                 "path_length_mean": round(float(np.mean([p["length"] for p in found])), 3) if found else None,
                 "min_clearance_served": round(min(p["min_clearance_served"] for p in found), 4) if found else None,
@@ -380,6 +410,14 @@ def markdown(r: dict[str, Any]) -> str:
             lines.append(f"| {planner} | {mode} | {m['checks_per_s']} | {m['requests_per_plan']} | {m['found']} | "
                          f"{m['path_length_mean']} | {m['min_clearance_served']} | {m['min_clearance_truth']} |")
         lines.append(f"| {planner} | **cache / per-state** | **{row['ratio']}x** | | | | | |")
+    waits = [(planner, row) for planner, row in r["summary"].items() if row["cache"].get("server_share") is not None]
+    if waits:
+        parts = [f"{planner}: the cache mode waits on the server for {row['cache']['server_share']:.0%} of its planning "
+                 f"time, {row['cache']['ms_per_request']} ms a request of {row['cache']['points_per_request']} points "
+                 f"on average; the per-state mode for {row['per-state']['server_share']:.0%}, "
+                 f"{row['per-state']['ms_per_request']} ms a request of one point" for planner, row in waits]
+        lines += ["", "Where the planning time goes (wall time waiting on the server's answers, over the plans' wall "
+                      "time; PRM's second thread can wait while the first works): " + "; ".join(parts) + "."]
     v = r["verification"]
     lines += ["", f"Safety: every state ({v['states']}) and motion ({v['motions']}, re-asked at points {v['spacing']} "
                   f"apart, {v['motion_points']} points) the cache called free was asked of the server directly: "

@@ -76,6 +76,28 @@ def test_states_match_the_server_exactly_and_repeat_for_free() -> None:
     assert cache.is_free(np.zeros(3), MARGIN) is False and cache.is_free([0.9, 0.9, 0.9], 0.0) is True
 
 
+class SlowField(SphereField):
+    """The sphere field, answering after a known wait: what request_seconds must account for."""
+
+    WAIT = 0.02
+
+    def esdf_versioned(self, scene: str, points) -> VersionedDistance:
+        import time
+        time.sleep(self.WAIT)
+        return SphereField.esdf_versioned(self, scene, points)
+
+
+def test_request_seconds_counts_the_waits_on_the_server_and_nothing_decided_locally() -> None:
+    f = SlowField([[0.0, 0.0, 0.0]], [0.2])
+    cache = DistanceCache(f, "s", grid=32)  # type: ignore[arg-type]
+    assert cache.stats.request_seconds == 0.0
+    cache.is_free(np.array([[0.5, 0.5, 0.5], [-0.6, 0.1, 0.0]]), MARGIN)
+    assert f.requests == 1 and SlowField.WAIT <= cache.stats.request_seconds < SlowField.WAIT + 0.5
+    held = cache.stats.request_seconds
+    cache.is_free(np.array([[0.5, 0.5, 0.5]]), MARGIN)  # proven by the answer held: no request, no wait
+    assert f.requests == 1 and cache.stats.request_seconds == held
+
+
 def test_a_motion_that_grazes_an_obstacle_between_its_ends_is_refused() -> None:
     f = _field()
     cache = DistanceCache(f, "s")  # type: ignore[arg-type]

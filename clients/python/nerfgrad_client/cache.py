@@ -44,6 +44,7 @@ from __future__ import annotations
 
 import math
 import threading
+import time
 from dataclasses import dataclass
 from typing import Any, Callable, Generator, NamedTuple, Union
 
@@ -109,6 +110,9 @@ class CacheStats:
     asked_points: int = 0     # points sent to the server
     requests: int = 0         # requests made (prefetch and scene info included)
     clears: int = 0           # times a new scene version emptied the cache
+    #: wall time (s) spent waiting on the server's distance answers (prefetch included; scene
+    #: info not): with a planner's own clock, the share of its time the server still costs
+    request_seconds: float = 0.0
 
 
 class _Store:
@@ -738,7 +742,11 @@ class DistanceCache(_Base):
             try:
                 ask = next(job)
                 while True:
-                    answers = [self.client.esdf_versioned(self.scene, c) for c in self._chunks(ask[0])]
+                    t0 = time.perf_counter()
+                    try:
+                        answers = [self.client.esdf_versioned(self.scene, c) for c in self._chunks(ask[0])]
+                    finally:
+                        self.stats.request_seconds += time.perf_counter() - t0
                     ask = job.send(self._accept(ask, answers))
             except StopIteration as done:
                 return done.value
@@ -833,7 +841,11 @@ class AsyncDistanceCache(_Base):
             try:
                 ask = next(job)
                 while True:
-                    answers = [await self.client.esdf_versioned(self.scene, c) for c in self._chunks(ask[0])]
+                    t0 = time.perf_counter()
+                    try:
+                        answers = [await self.client.esdf_versioned(self.scene, c) for c in self._chunks(ask[0])]
+                    finally:
+                        self.stats.request_seconds += time.perf_counter() - t0
                     ask = job.send(self._accept(ask, answers))
             except StopIteration as done:
                 return done.value
