@@ -333,9 +333,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                              **path_stats(path, client, args.scene, truth)}
                     if mode == "cache":
                         entry["points_asked"] = cache.stats.asked_points - q0
+                        paths.setdefault(planner, []).append((s, g, path))
                     else:
                         entry["points_asked"] = per_state.requests  # one point a request
-                        paths.setdefault(planner, []).append((s, g, path))
                     results["plans"].append(entry)
                     bar.update()
         bar.close()
