@@ -42,7 +42,7 @@ from tqdm import tqdm
 
 from bench.harness import ROOT, machine_line, stamp, write_json
 from nerfgrad.testing import serve_process
-from nerfgrad_client import DistanceCache, GrpcClient
+from nerfgrad_client import CacheStats, DistanceCache, GrpcClient
 from nerfgrad_client import ompl as ng_ompl
 from nerfgrad_client.ompl import Counters, ob
 
@@ -81,20 +81,11 @@ def exact_truth(path: Path) -> Callable[[np.ndarray], np.ndarray]:
 
 # --- the per-state baseline -----------------------------------------------------------------------
 
-@dataclass
-class Asked:
-    """The per-state mode's requests, and the wall time spent waiting on them (s): the twin of the
-    cache's ``stats.requests`` and ``stats.request_seconds``."""
-
-    requests: int = 0
-    seconds: float = 0.0
-
-
 class PerStateChecker(ob.StateValidityChecker):
     """One Esdf request per state: what a planner gets from the bare client."""
 
     def __init__(self, si: Any, client: GrpcClient, scene: str, margin: float, counters: Counters,
-                 asked: Asked) -> None:
+                 asked: CacheStats) -> None:
         super().__init__(si)
         self.client, self.scene, self.margin, self.counters, self.asked = client, scene, margin, counters, asked
 
@@ -102,10 +93,10 @@ class PerStateChecker(ob.StateValidityChecker):
         t = time.perf_counter()
         d = float(self.client.esdf(self.scene, [(s[0], s[1], s[2])], method="bisection")[0])
         waited = time.perf_counter() - t
-        self.asked.requests += 1
-        self.asked.seconds += waited
+        self.asked.requests += 1  # counted as the cache counts its own (CacheStats)
+        self.asked.request_seconds += waited
         self.counters.states += 1
-        self.counters.seconds += time.perf_counter() - t
+        self.counters.seconds += waited
         return bool(d > self.margin)
 
 
@@ -138,7 +129,7 @@ class PerStateMotions(ob.MotionValidator):
 
 
 def per_state_problem(client: GrpcClient, scene: str, cache: DistanceCache, margin: float,
-                      asked: Asked, lo: np.ndarray, hi: np.ndarray) -> ng_ompl.Problem:
+                      asked: CacheStats, lo: np.ndarray, hi: np.ndarray) -> ng_ompl.Problem:
     p = ng_ompl.problem(cache, margin, lo=lo, hi=hi)  # the same space and bounds; its validators replaced below
     checker = PerStateChecker(p.si, client, scene, margin, p.counters, asked)
     p.si.setStateValidityChecker(checker)
@@ -313,7 +304,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         for planner in args.planners:
             for k, (s, g) in enumerate(probs):
                 for mode in ("cache", "per-state"):
-                    per_state = Asked()
+                    per_state = CacheStats()
                     if mode == "cache":
                         p = ng_ompl.problem(cache, args.margin, clearance_weight=args.clearance_weight, lo=lo, hi=hi,
                                             seed=args.seed + k if not results["plans"] else None)
@@ -329,7 +320,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                              "checks_per_s": round(p.counters.checks / wall, 1),
                              "requests": (cache.stats.requests - r0) if mode == "cache" else per_state.requests,
                              "request_s": round((cache.stats.request_seconds - w0) if mode == "cache"
-                                                else per_state.seconds, 4),
+                                                else per_state.request_seconds, 4),
                              **path_stats(path, client, args.scene, truth)}
                     if mode == "cache":
                         entry["points_asked"] = cache.stats.asked_points - q0

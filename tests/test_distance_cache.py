@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import asyncio
 import threading
+import time
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -82,7 +83,6 @@ class SlowField(SphereField):
     WAIT = 0.02
 
     def esdf_versioned(self, scene: str, points) -> VersionedDistance:
-        import time
         time.sleep(self.WAIT)
         return SphereField.esdf_versioned(self, scene, points)
 
