@@ -282,7 +282,7 @@ def path_stats(path: np.ndarray | None, client: GrpcClient, scene: str,
 def run(args: argparse.Namespace) -> dict[str, Any]:
     scenes = args.scenes or ROOT / "scenes"
     results: dict[str, Any] = {"scene": args.scene, "margin": args.margin, "seconds": args.seconds,
-                               "clearance_weight": args.clearance_weight,
+                               "clearance_weight": args.clearance_weight, "rewire_factor": args.rewire_factor,
                                "problems": args.problems, "planners": args.planners, "plans": []}
     with serve_process(scenes, ["--threads", "1"]) as srv:
         client = GrpcClient(srv.grpc_target)
@@ -313,7 +313,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                     else:
                         p = per_state_problem(client, args.scene, cache, args.margin, per_state, lo, hi)
                     t = time.perf_counter()
-                    path = p.solve(s, g, planner=planner, seconds=args.seconds, simplify=True)
+                    path = p.solve(s, g, planner=planner, seconds=args.seconds, simplify=True,
+                                   rewire_factor=args.rewire_factor)
                     wall = time.perf_counter() - t
                     entry = {"planner": planner, "problem": k, "mode": mode, "wall_s": round(wall, 3),
                              "states": p.counters.states, "motions": p.counters.motions,
@@ -321,6 +322,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                              "requests": (cache.stats.requests - r0) if mode == "cache" else per_state.requests,
                              "request_s": round((cache.stats.request_seconds - w0) if mode == "cache"
                                                 else per_state.request_seconds, 4),
+                             "validator_s": round(p.counters.seconds, 4), "costs": p.counters.costs,
                              **path_stats(path, client, args.scene, truth)}
                     if mode == "cache":
                         entry["points_asked"] = cache.stats.asked_points - q0
@@ -345,16 +347,26 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
 def _waits(ps: list[dict]) -> dict[str, Any]:
     """Where a mode's planning time goes: the share of it spent waiting on the server, and what a
-    request cost. Why: the ratio is checks per second, so a request that costs more per point
-    (the cache asks many points at once) or less (a one-point request on a quiet machine) moves it
-    as much as the requests the cache saves. Plans made before request_s was recorded give None."""
+    request cost; and the share spent outside the validators (the planner's own work, the Python
+    clearance costs it prices included), with those costs per check. Why: the ratio is checks per
+    wall second, so a request that costs more per point (the cache asks many points at once) or
+    less (a one-point request on a quiet machine), or planner work that no check causes, moves it
+    as much as the requests the cache saves. Plans made before a figure was recorded give None."""
+    out: dict[str, Any] = {"server_share": None, "ms_per_request": None, "points_per_request": None,
+                           "planner_share": None, "costs_per_check": None}
+    wall = sum(p["wall_s"] for p in ps)
+    if wall > 0 and all("validator_s" in p for p in ps):
+        checks = sum(p["states"] + p["motions"] for p in ps)
+        out["planner_share"] = round(max(0.0, wall - sum(p["validator_s"] for p in ps)) / wall, 3)
+        out["costs_per_check"] = round(sum(p["costs"] for p in ps) / checks, 1) if checks else None
     if any("request_s" not in p for p in ps):
-        return {"server_share": None, "ms_per_request": None, "points_per_request": None}
-    wall, wait = sum(p["wall_s"] for p in ps), sum(p["request_s"] for p in ps)
+        return out
+    wait = sum(p["request_s"] for p in ps)
     n, pts = sum(p["requests"] for p in ps), sum(p.get("points_asked", 0) for p in ps)
-    return {"server_share": round(wait / wall, 3) if wall > 0 else None,
-            "ms_per_request": round(1e3 * wait / n, 3) if n else None,
-            "points_per_request": round(pts / n, 1) if n else None}
+    out.update({"server_share": round(wait / wall, 3) if wall > 0 else None,
+                "ms_per_request": round(1e3 * wait / n, 3) if n else None,
+                "points_per_request": round(pts / n, 1) if n else None})
+    return out
 
 
 def summarise(plans: list[dict]) -> dict[str, Any]:
@@ -392,7 +404,9 @@ def markdown(r: dict[str, Any]) -> str:
              "calls, each counted once in both modes."
              + (f" Objective: path length, plus {r['clearance_weight']} times nerfgrad_client.ompl's clearance objective "
                 "in the cache mode's RRT* (a grid look-up per motion cost, no request; in the per-state mode such a cost "
-                "would be a request, so it plans path length only)." if r.get("clearance_weight") else ""), "",
+                "would be a request, so it plans path length only)." if r.get("clearance_weight") else "")
+             + (f" RRT*'s rewire factor: {r['rewire_factor']} in both modes (OMPL's default: 1.1)."
+                if r.get("rewire_factor") else ""), "",
              "| planner | mode | checks/s | requests/plan | plans found | mean path length | min clearance (served) "
              "| min clearance (truth) |", "|---|---|---|---|---|---|---|---|"]
     for planner, row in r["summary"].items():
@@ -405,10 +419,13 @@ def markdown(r: dict[str, Any]) -> str:
     if waits:
         parts = [f"{planner}: the cache mode waits on the server for {row['cache']['server_share']:.0%} of its planning "
                  f"time, {row['cache']['ms_per_request']} ms a request of {row['cache']['points_per_request']} points "
-                 f"on average; the per-state mode for {row['per-state']['server_share']:.0%}, "
-                 f"{row['per-state']['ms_per_request']} ms a request of one point" for planner, row in waits]
+                 f"on average" + _planner_part(row["cache"]) + f"; the per-state mode for "
+                 f"{row['per-state']['server_share']:.0%}, {row['per-state']['ms_per_request']} ms a request of one point"
+                 + _planner_part(row["per-state"]) for planner, row in waits]
         lines += ["", "Where the planning time goes (wall time waiting on the server's answers, over the plans' wall "
-                      "time; PRM's second thread can wait while the first works): " + "; ".join(parts) + "."]
+                      "time; PRM's second thread can wait while the first works; *outside the validators*: the "
+                      "planner's own work, with the clearance costs it prices through the Python objective, each a "
+                      "call from C++): " + "; ".join(parts) + "."]
     v = r["verification"]
     lines += ["", f"Safety: every state ({v['states']}) and motion ({v['motions']}, re-asked at points {v['spacing']} "
                   f"apart, {v['motion_points']} points) the cache called free was asked of the server directly: "
@@ -426,6 +443,13 @@ def markdown(r: dict[str, Any]) -> str:
     if r.get("picture"):
         lines += [f"![paths]({Path(r['picture']).name})", ""]
     return "\n".join(lines) + "\n"
+
+
+def _planner_part(m: dict[str, Any]) -> str:
+    if m.get("planner_share") is None:
+        return ""
+    costs = f", {m['costs_per_check']} clearance costs a check" if m.get("costs_per_check") else ""
+    return f", and spends {m['planner_share']:.0%} outside the validators{costs}"
 
 
 def rewrite(json_path: Path) -> None:
@@ -451,6 +475,8 @@ def main(argv: list[str] | None = None) -> int:
                     help="weight of the clearance objective beside path length (RRT* only) [default 0.2]")
     ap.add_argument("--prefetch", type=int, default=PREFETCH, help=f"prefetch lattice per axis [default {PREFETCH}]")
     ap.add_argument("--refine", type=int, default=0, help="prefetch refinements near surfaces and inside matter [default 0]")
+    ap.add_argument("--rewire-factor", type=float, default=None,
+                    help="RRT*'s rewire factor, in both modes [default: OMPL's, 1.1]")
     ap.add_argument("--spacing", type=float, default=SPACING, help="re-check spacing along free motions [0.005]")
     ap.add_argument("--seed", type=int, default=0, help="seed of the problems and of OMPL [default 0]")
     ap.add_argument("--box", type=float, nargs=6, default=None, metavar=("X0", "Y0", "Z0", "X1", "Y1", "Z1"),

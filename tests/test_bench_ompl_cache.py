@@ -35,3 +35,23 @@ def test_asked_motions_are_measured_by_how_near_they_pass() -> None:
     assert p50 == pytest.approx(0.08, abs=1e-4) and p5 < 0 < p95 <= 0.3 + 1e-4
     assert q["proof_radius_at_p50"] == pytest.approx((0.08 - 0.05) / 2.0, abs=1e-4)
     assert asked_motions(Sphere(), "s", Record(checked_motions=4), 0.05, 0.005, 2.0) == {"motions": 0, "of": 4}  # type: ignore[arg-type]
+
+
+def test_where_the_time_goes_splits_waits_validators_and_the_planner() -> None:
+    """The report's account of a mode's wall time: waiting on the server, and outside the
+    validators (the planner's own work), with the clearance costs priced per check."""
+    from bench.ompl_cache import _planner_part, _waits
+
+    plans = [{"wall_s": 2.0, "request_s": 0.5, "validator_s": 0.8, "requests": 100, "points_asked": 3200,
+              "states": 10, "motions": 990, "costs": 60_000},
+             {"wall_s": 2.0, "request_s": 0.3, "validator_s": 1.2, "requests": 60, "points_asked": 1920,
+              "states": 0, "motions": 1000, "costs": 100_000}]
+    w = _waits(plans)
+    assert w["server_share"] == pytest.approx(0.2) and w["ms_per_request"] == pytest.approx(5.0)
+    assert w["points_per_request"] == pytest.approx(32.0)
+    assert w["planner_share"] == pytest.approx(0.5) and w["costs_per_check"] == pytest.approx(80.0)
+    assert _planner_part(w) == ", and spends 50% outside the validators, 80.0 clearance costs a check"
+    old = [{k: v for k, v in p.items() if k not in ("validator_s", "costs", "request_s")} for p in plans]
+    assert _waits(old) == {"server_share": None, "ms_per_request": None, "points_per_request": None,
+                           "planner_share": None, "costs_per_check": None}  # reports made before these figures
+    assert _planner_part(_waits(old)) == ""

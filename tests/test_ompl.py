@@ -82,3 +82,23 @@ def test_every_free_answer_holds_by_the_server(server) -> None:
         seg = x + np.linspace(0.0, 1.0, 2000)[:, None] * (y - x)
         assert (client.esdf(SCENE, seg) > MARGIN).all()
     assert cache.stats.decided > 0 and cache.stats.requests > 0
+
+
+def test_counters_count_the_clearance_costs_the_planner_prices(server) -> None:
+    """Counters.costs is what RRT* priced through the Python clearance objective (what the bench's
+    'outside the validators' share is made of); a planner without that objective prices none."""
+    from nerfgrad_client.ompl import problem
+
+    cache = DistanceCache(GrpcClient(server.grpc_target), SCENE)
+    cache.prefetch(n=12)
+    start, goal = [-1.2, -1.2, -1.2], [1.2, 1.2, 1.2]
+    priced = problem(cache, MARGIN, clearance_weight=0.5, seed=None)
+    priced.solve(start, goal, planner="rrtstar", seconds=0.3, rewire_factor=0.5)
+    assert priced.counters.motions > 0 and priced.counters.costs > 0
+    for planner, weight in (("rrtstar", 0.0), ("prm", 0.5)):  # path length only: a C++ objective
+        p = problem(cache, MARGIN, clearance_weight=weight, seed=None)
+        p.solve(start, goal, planner=planner, seconds=0.2)
+        assert p.counters.checks > 0 and p.counters.costs == 0, planner
+    for bad in (0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="rewire_factor"):
+            priced.solve(start, goal, planner="rrtstar", seconds=0.1, rewire_factor=bad)

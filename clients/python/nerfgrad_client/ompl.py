@@ -48,11 +48,18 @@ EPS = 1e-3  # world units: keeps the clearance cost finite at the margin
 
 @dataclass
 class Counters:
-    """Calls OMPL made into the validators, and the wall time they took."""
+    """Calls OMPL made into the validators, and the wall time they took; and the costs the
+    planner priced through :class:`ClearanceObjective`.
+
+    Why ``costs``: RRT* prices each new state against its k nearest tree nodes, and OMPL 2.0.1
+    takes k = 2^(d+1) e (1 + 1/d) log n (d = 3: about 64 log n, 45 at the start and some 400 at
+    700 nodes, nearly the whole tree), each a call from C++ into Python. At tens of such calls per
+    validity check they, not the checks, can be most of a plan's wall time."""
 
     states: int = 0
     motions: int = 0
-    seconds: float = 0.0
+    seconds: float = 0.0   # wall time inside the validators (their waits on the server included)
+    costs: int = 0         # motion and state costs priced by ClearanceObjective
 
     @property
     def checks(self) -> int:
@@ -111,6 +118,7 @@ class ClearanceObjective(ob.OptimizationObjective):
         self.si, self.cache, self.margin = si, cache, float(margin)
         self._bound = cache._store.grid_bound  # one look-up, no lock: RRT* asks this ~50 times a check
         self._memo: dict[tuple[float, float, float], float] = {}
+        self.calls = 0  # costs priced (Counters.costs): one integer add, no clock read, per call
 
     def _penalty(self, x: float, y: float, z: float) -> float:
         memo = self._memo
@@ -125,9 +133,11 @@ class ClearanceObjective(ob.OptimizationObjective):
         return p
 
     def stateCost(self, s: Any) -> Any:
+        self.calls += 1
         return ob.Cost(self._penalty(s[0], s[1], s[2]))
 
     def motionCost(self, a: Any, b: Any) -> Any:
+        self.calls += 1
         ax, ay, az, bx, by, bz = a[0], a[1], a[2], b[0], b[1], b[2]
         memo = self._memo  # _penalty inlined for the two hits, the common case
         pa, pb = memo.get((ax, ay, az)), memo.get((bx, by, bz))
@@ -150,8 +160,13 @@ class Problem:
     counters: Counters = field(default_factory=Counters)
 
     def solve(self, start: Any, goal: Any, *, planner: str = "rrtstar", seconds: float = 1.0,
-              range_: float | None = None, simplify: bool = True, first_solution: bool = False) -> np.ndarray | None:
+              range_: float | None = None, simplify: bool = True, first_solution: bool = False,
+              rewire_factor: float | None = None) -> np.ndarray | None:
         """Plan start -> goal for ``seconds``; the path as (K, 3) world units, None if none was found.
+
+        ``rewire_factor``: RRT*'s (OMPL's default 1.1), which scales how many tree nodes each new
+        state is priced and rewired against (see :class:`Counters`); lower plans more iterations a
+        second, each rewiring less. Planners without one ignore it.
 
         ``first_solution``: stop at the first path found, with ``seconds`` only the cap (an
         optimising planner such as RRT* otherwise spends all of it improving the path); for a
@@ -161,21 +176,31 @@ class Problem:
         pdef = ob.ProblemDefinition(self.si)
         pdef.setStartAndGoalStates(self._state(start), self._state(goal))
         objective = ob.PathLengthOptimizationObjective(self.si)
+        clearance = None
         if self.clearance_weight > 0 and planner not in NO_PYTHON_OBJECTIVE:
             multi = ob.MultiOptimizationObjective(self.si)
             multi.addObjective(objective, 1.0)
-            multi.addObjective(ClearanceObjective(self.si, self.cache, self.margin), self.clearance_weight)
+            clearance = ClearanceObjective(self.si, self.cache, self.margin)
+            multi.addObjective(clearance, self.clearance_weight)
             objective = multi
         pdef.setOptimizationObjective(objective)
         p = PLANNERS[planner](self.si)
         if range_ is not None and hasattr(p, "setRange"):
             p.setRange(float(range_))
+        if rewire_factor is not None and hasattr(p, "setRewireFactor"):
+            if not (math.isfinite(rewire_factor) and rewire_factor > 0):
+                raise ValueError(f"rewire_factor must be a finite number > 0, got {rewire_factor!r}")
+            p.setRewireFactor(float(rewire_factor))
         p.setProblemDefinition(pdef)
         p.setup()
         stop = ob.timedPlannerTerminationCondition(float(seconds))
         if first_solution:
             stop = ob.plannerOrTerminationCondition(stop, ob.exactSolnPlannerTerminationCondition(pdef))
-        status = p.solve(stop)
+        try:
+            status = p.solve(stop)
+        finally:
+            if clearance is not None:
+                self.counters.costs += clearance.calls
         if status != ob.PlannerStatus.EXACT_SOLUTION:
             return None
         path = og.PathGeometric(pdef.getSolutionPath())
