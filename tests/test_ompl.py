@@ -99,6 +99,6 @@ def test_counters_count_the_clearance_costs_the_planner_prices(server) -> None:
         p = problem(cache, MARGIN, clearance_weight=weight, seed=None)
         p.solve(start, goal, planner=planner, seconds=0.2)
         assert p.counters.checks > 0 and p.counters.costs == 0, planner
-    for bad in (0.0, -1.0, float("nan")):
-        with pytest.raises(ValueError, match="rewire_factor"):
-            priced.solve(start, goal, planner="rrtstar", seconds=0.1, rewire_factor=bad)
+    for bad, planner in ((0.0, "rrtstar"), (-1.0, "rrtstar"), (float("nan"), "rrtstar"), (-1.0, "prm")):
+        with pytest.raises(ValueError, match="rewire_factor"):  # refused before planning, whatever the planner
+            priced.solve(start, goal, planner=planner, seconds=0.1, rewire_factor=bad)

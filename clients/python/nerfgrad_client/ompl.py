@@ -173,6 +173,8 @@ class Problem:
         check that a path exists, whose wall time then follows the machine, not a guess."""
         if planner not in PLANNERS:
             raise ValueError(f"unknown planner {planner!r}; known: {sorted(PLANNERS)}")
+        if rewire_factor is not None and not (math.isfinite(rewire_factor) and rewire_factor > 0):
+            raise ValueError(f"rewire_factor must be a finite number > 0, got {rewire_factor!r}")
         pdef = ob.ProblemDefinition(self.si)
         pdef.setStartAndGoalStates(self._state(start), self._state(goal))
         objective = ob.PathLengthOptimizationObjective(self.si)
@@ -188,8 +190,6 @@ class Problem:
         if range_ is not None and hasattr(p, "setRange"):
             p.setRange(float(range_))
         if rewire_factor is not None and hasattr(p, "setRewireFactor"):
-            if not (math.isfinite(rewire_factor) and rewire_factor > 0):
-                raise ValueError(f"rewire_factor must be a finite number > 0, got {rewire_factor!r}")
             p.setRewireFactor(float(rewire_factor))
         p.setProblemDefinition(pdef)
         p.setup()
