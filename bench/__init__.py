@@ -10,5 +10,5 @@
 - bench.head_size: head width against accuracy, beside the dense grids (needs a finished bake).
 
 Shared: bench.harness (timing loops, percentiles, the stamp, JSON out, the scene), bench.http1
-(the raw HTTP/1.1 load client); the servers come from nerfgrad.testing, as the tests' do.
+(the raw HTTP/1.1 load client); the servers come from tools.testing, as the tests' do.
 """

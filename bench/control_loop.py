@@ -17,7 +17,7 @@ Measured, each against its floor in the same run:
   zero-work grpc.aio echo stream in the same lock step (bench.echo's transport floor).
   Targets: >= 0.5x the floor's steps/s, p99 <= 2x the floor's.
 
-Every server is a subprocess (``nerfgrad serve`` through nerfgrad.testing.serve_process, 1 torch
+Every server is a subprocess (``nerfgrad serve`` through tools.testing.serve_process, 1 torch
 thread), started one at a time. Timings depend on the machine and on what else runs: say which.
 """
 
@@ -40,7 +40,7 @@ from bench.harness import add_json_option, add_scene_options, bench_scene, machi
 from bench.rest import floor_server
 from nerfgrad.engine import Engine
 from nerfgrad.scene import load_scene
-from nerfgrad.testing import serve_process
+from tools.testing import serve_process
 from nerfgrad_client import AsyncGrpcClient, Client
 
 POINT = np.array([[0.3, -0.2, 0.5]])

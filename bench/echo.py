@@ -4,7 +4,7 @@
 
 Each floor is a bidirectional stream that answers every message with itself (raw bytes, no
 protobuf, no engine), served in a process of its own (:func:`echo_servers`, through
-nerfgrad.testing.ServerProcess, the launcher every benchmark uses; all started at once) and
+tools.testing.ServerProcess, the launcher every benchmark uses; all started at once) and
 driven in lock step (:func:`lock_step`: send, wait for the echo, send the next), as a control
 loop drives a Plan stream. Why several: issue 18's lever 3 asks what the server model and the channel options cost
 per message, which only the same loop on each of them, on one machine, can say.
@@ -35,10 +35,10 @@ The floors (:data:`FLOORS`):
   other, and on a shared machine a longer wait is a longer way back onto a core).
 
 A floor's server process imports only what its floor serves: the imports at the top are grpc,
-numpy and the torch-free pieces (nerfgrad.api.grpc_base, nerfgrad.eventloop, nerfgrad_client's
+numpy and the torch-free pieces (nerfgrad.api.grpc_base, nerfgrad.serving.eventloop, nerfgrad_client's
 channel options), so that the pure-gRPC floors start in well under a second. The plan-* floors
 import nerfgrad's servicer (and so torch) when they start serving, and the client side
-(bench.harness, nerfgrad.testing: torch too) is imported in the functions that drive the floors.
+(bench.harness, tools.testing: torch too) is imported in the functions that drive the floors.
 """
 
 from __future__ import annotations
@@ -59,9 +59,9 @@ from grpc import aio
 
 # _Messages: the Plan handler's own reader, measured as it is (drain-read)
 from nerfgrad.api.grpc_base import _DONE, GrpcConfig, _Messages, server_options
-from nerfgrad.eventloop import loop_factory
+from nerfgrad.serving.eventloop import loop_factory
 from nerfgrad_client import AsyncGrpcClient
-from nerfgrad_client._proto import geometry_pb2_grpc as pb_grpc
+from nerfgrad_client.proto import geometry_pb2_grpc as pb_grpc
 from nerfgrad_client.grpc_client import channel_options
 
 SERVICE, METHOD = "nerfgrad.bench.Echo", "Echo"
@@ -136,7 +136,7 @@ async def _drain_read_echo(requests: AsyncIterator[bytes], context: Any) -> Asyn
 
 class _ZeroWorkStream:
     """A Plan stream that answers every tick at once (after ``busy_s`` of busy-waiting on the
-    loop) with ``answer`` (nerfgrad.motion.service.TickAnswer, which :func:`_serve_aio` imports
+    loop) with ``answer`` (nerfgrad.serving.motion.TickAnswer, which :func:`_serve_aio` imports
     and hands in): the data plane's place, with no work."""
 
     def __init__(self, busy_s: float, answer: Callable[..., Any]) -> None:
@@ -166,7 +166,7 @@ async def _serve_aio(floor: Floor, address: str) -> None:
     if floor.server in ("plan-zero-work", "plan-busy"):
         # only these floors need nerfgrad's servicer (the data plane, torch): imported here, not at the top
         from nerfgrad.api.grpc import GeometryServicer
-        from nerfgrad.motion.service import TickAnswer
+        from nerfgrad.serving.motion import TickAnswer
         service = _ZeroWorkService(BUSY_MS * 1e-3 if floor.server == "plan-busy" else 0.0, TickAnswer)
         pb_grpc.add_GeometryServicer_to_server(GeometryServicer(service), server)  # type: ignore[arg-type]
     else:
@@ -214,7 +214,7 @@ def echo_servers(names: Sequence[str]) -> Iterator[dict[str, int]]:
     for): name -> port. Ready once its port accepts connections; stopped (SIGTERM) when the
     context ends."""
     from bench.harness import ROOT
-    from nerfgrad.testing import HOST, ServerProcess, free_port
+    from tools.testing import HOST, ServerProcess, free_port
 
     with contextlib.ExitStack() as stack:
         ports, procs = {}, []
@@ -257,7 +257,7 @@ def open_stream(floor: Floor, channel: aio.Channel) -> tuple[Step, Step]:
 
 async def _floor(port: int, steps: int) -> dict[str, float]:
     from bench.harness import atime_calls, percentiles_ms
-    from nerfgrad.testing import HOST
+    from tools.testing import HOST
 
     async with aio.insecure_channel(f"{HOST}:{port}") as ch:
         call = ch.stream_stream(ECHO)()
@@ -281,7 +281,7 @@ def transport_floor(steps: int) -> dict[str, float]:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench.echo", description=__doc__.splitlines()[0])
     ap.add_argument("floor", choices=sorted(BY_NAME))
-    ap.add_argument("address", help="host:port to listen on (echo_servers passes nerfgrad.testing.HOST and a free port)")
+    ap.add_argument("address", help="host:port to listen on (echo_servers passes tools.testing.HOST and a free port)")
     a = ap.parse_args(argv)
     serve_echo(a.floor, a.address)
     return 0

@@ -6,7 +6,7 @@ with dynamic batching on against off, in one run.
     .venv/bin/python -m bench.grpc_api --scenes DIR --scene NAME --steps 2000 --json reports/bench/grpc.json
 
 Each configuration runs the real server (`nerfgrad serve`, REST and gRPC in one process) in its
-own subprocess (nerfgrad.testing.serve_process), one at a time, and drives it from this process
+own subprocess (tools.testing.serve_process), one at a time, and drives it from this process
 with the asyncio client (nerfgrad_client.AsyncGrpcClient): what a planner would see, client
 overhead included.
 
@@ -49,7 +49,7 @@ from bench.harness import (
     percentiles_ms,
     write_json,
 )
-from nerfgrad.testing import serve_process
+from tools.testing import serve_process
 from nerfgrad_client import AsyncGrpcClient
 
 

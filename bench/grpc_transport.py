@@ -16,7 +16,7 @@ issue 18's echo floor, ``x_aio_serve`` against aio-serve, nerfgrad's own setup),
 over every timed step. plan-busy's figures are net of its busy-wait.
 
 **The Plan split.** One Plan stream in lock step on the real server (``nerfgrad serve``, 1 torch
-thread, nerfgrad.testing.serve_process), guided and unguided (bench.grpc_api's robot). The
+thread, tools.testing.serve_process), guided and unguided (bench.grpc_api's robot). The
 server's /metrics, read once the stream is open and again after its last step, give the
 handler's mean time per message (``nerfgrad_plan_tick_seconds``: from the message's arrival in
 the handler to its answer) and the engine's (``nerfgrad_engine_seconds``). The client's mean step
@@ -49,7 +49,7 @@ from bench.echo import BUSY_MS, FLOORS, echo_servers, open_stream
 from bench.grpc_api import streams
 from bench.harness import add_json_option, add_scene_options, bench_scene, machine_line, percentiles_ms, stamp, \
     write_json
-from nerfgrad.testing import HOST, serve_process
+from tools.testing import HOST, serve_process
 from nerfgrad_client import AsyncGrpcClient
 
 #: The floors every ratio is taken against: issue 18's echo floor, and nerfgrad's own setup.

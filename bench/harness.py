@@ -235,7 +235,7 @@ def bench_scene(scenes: Path | None, scene: str | None, demo: bool, **demo_build
     demo scene built into a temporary dir for the duration (``demo_build``: build_demo_scene's
     keyword arguments, e.g. :func:`paper_shape`)."""
     if demo or (scenes is None and not list_scenes(default_scenes_dir())):
-        from nerfgrad.build.demo import build_demo_scene
+        from nerfgrad.pipeline.demo import build_demo_scene
 
         with tempfile.TemporaryDirectory(prefix="nerfgrad-bench-") as tmp:
             build_demo_scene(tmp, "demo", **demo_build)

@@ -58,8 +58,8 @@ def train_or_load(width: int, base: HeadTrainConfig, epochs: int, work: Path, ne
                   truth: object, norm: object, threads: int) -> tuple[GeometryNet, dict]:
     """The head of this width from the work dir, else trained and kept there. ``nerf`` loads the
     NeRF (once, on first need: a rerun that finds every head trains nothing)."""
-    from nerfgrad.build.pipeline import save_head
-    from nerfgrad.build.training import build_net, train_head
+    from nerfgrad.pipeline.stages import save_head
+    from nerfgrad.pipeline.training import build_net, train_head
 
     cfg = replace(base, head=replace(base.head, add_hidden=(width,) * len(base.head.add_hidden)), epochs=epochs,
                   threads=threads)
@@ -95,8 +95,8 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     t_all = time.time()
     torch.set_num_threads(args.threads)
-    from nerfgrad.build.bake import BAKE_FILE, BakedDensity
-    from nerfgrad.build.pipeline import load_truth
+    from nerfgrad.pipeline.bake import BAKE_FILE, BakedDensity
+    from nerfgrad.pipeline.stages import load_truth
     from nerfgrad.scene import load_scene
 
     work = bake_work_dir(args)
@@ -107,7 +107,7 @@ def main(argv: list[str] | None = None) -> int:
 
     @functools.lru_cache(maxsize=1)
     def nerf():  # noqa: ANN202
-        from nerfgrad.build.nerf.artifact import load_nerf
+        from nerfgrad.pipeline.nerf.artifact import load_nerf
 
         return load_nerf(args.scenes / args.scene / "nerf")[0]
 

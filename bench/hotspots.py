@@ -9,7 +9,7 @@ Prints, for the functions that hold most of the server's samples, the share of s
 contains them (inclusive), and the per-request (per-step) wall time the samples imply. Why: the
 benchmarks say how long a call takes end to end; this says which part of the server is the cost
 (the engine, the policy, the HTTP stack), which is what decides what to make faster. The server is
-the real one (`python -m nerfgrad serve`, 1 torch thread, nerfgrad.testing.serve_process); only
+the real one (`python -m nerfgrad serve`, 1 torch thread, tools.testing.serve_process); only
 the sampling is added (py-spy reads the process from outside, --nonblocking). Not run in CI.
 """
 
@@ -31,7 +31,7 @@ from bench import http1
 from bench.grpc_api import streams
 from bench.harness import add_json_option, write_json
 from nerfgrad.scene import default_scenes_dir
-from nerfgrad.testing import serve_process
+from tools.testing import serve_process
 
 RATE_HZ = 500
 

@@ -7,7 +7,7 @@ from __future__ import annotations
 import asyncio
 
 from bench.harness import closed_loop
-from nerfgrad.testing import HOST
+from tools.testing import HOST
 
 Connection = tuple[asyncio.StreamReader, asyncio.StreamWriter]
 

@@ -3,7 +3,7 @@
     .venv/bin/python -m bench.ompl_cache --scene lego --data data/nerf_synthetic/lego
     .venv/bin/python -m bench.ompl_cache --scenes scenes --scene floor --truth data/synth/floor/environment.json
 
-One real server (``nerfgrad serve``, one torch thread, nerfgrad.testing.serve_process), driven from
+One real server (``nerfgrad serve``, one torch thread, tools.testing.serve_process), driven from
 this process over gRPC. The same seeded start/goal problems are planned twice per planner
 (RRT* and PRM), for the same wall time each:
 
@@ -41,7 +41,7 @@ import numpy as np
 from tqdm import tqdm
 
 from bench.harness import ROOT, machine_line, stamp, write_json
-from nerfgrad.testing import serve_process
+from tools.testing import serve_process
 from nerfgrad_client import CacheStats, DistanceCache, GrpcClient
 from nerfgrad_client import ompl as ng_ompl
 from nerfgrad_client.ompl import Counters, ob
@@ -60,8 +60,8 @@ def hull_truth(data: Path, lo: np.ndarray, hi: np.ndarray) -> Callable[[np.ndarr
     cell diagonal; 0 inside."""
     from scipy.spatial import cKDTree
 
-    from nerfgrad.build.nerf.datasets import read_dataset
-    from nerfgrad.build.nerf.render import visual_hull
+    from nerfgrad.pipeline.nerf.datasets import read_dataset
+    from nerfgrad.pipeline.nerf.render import visual_hull
 
     ds = read_dataset(data, 100, ("train",))
     v = ds.train
@@ -73,7 +73,7 @@ def hull_truth(data: Path, lo: np.ndarray, hi: np.ndarray) -> Callable[[np.ndarr
 
 
 def exact_truth(path: Path) -> Callable[[np.ndarray], np.ndarray]:
-    from nerfgrad.build.groundtruth import AnalyticTruth
+    from nerfgrad.groundtruth import AnalyticTruth
 
     t = AnalyticTruth.from_environment(path)
     return lambda p: t.signed_distance(np.asarray(p, dtype=np.float64))

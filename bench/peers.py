@@ -12,7 +12,7 @@ The methods, the query set and the accuracy metrics are nerfgrad.evaluation.peer
 docstring says how each is made); this module times them, runs the service part and writes the
 report (reports/peers.md, peers.json and the figures).
 
-The service part runs `nerfgrad serve` in a subprocess (nerfgrad.testing.serve_process, REST and
+The service part runs `nerfgrad serve` in a subprocess (tools.testing.serve_process, REST and
 gRPC in one process), drives REST with bench.http1's load generator and gRPC with the asyncio
 client: C closed-loop clients, each sending one gradient request of ``--service-points`` points
 at a time, batching on and off. Client and server share the machine's cores.
@@ -48,7 +48,7 @@ from bench.harness import (
     time_calls,
     write_json,
 )
-from nerfgrad.build.evaluate import cosine_stats
+from nerfgrad.pipeline.evaluate import cosine_stats
 from nerfgrad.engine import Engine
 from nerfgrad.evaluation import peers as baselines
 from nerfgrad.evaluation.peers import (
@@ -66,7 +66,7 @@ from nerfgrad.evaluation.peers import (
     sampling_query,
     stencil,
 )
-from nerfgrad.testing import serve_process
+from tools.testing import serve_process
 
 # --- measurement ------------------------------------------------------------------------------
 
@@ -553,10 +553,11 @@ def main(argv: list[str] | None = None) -> int:
         cfg = replace(cfg, stencil_radius=args.stencil_radius)
     torch.set_num_threads(args.threads)
 
-    from nerfgrad.build.bake import BAKE_FILE, BakedDensity
-    from nerfgrad.build.nerf.artifact import WEIGHTS as NERF_WEIGHTS
-    from nerfgrad.build.nerf.artifact import load_nerf
-    from nerfgrad.build.pipeline import load_truth, sha256
+    from nerfgrad.pipeline.bake import BAKE_FILE, BakedDensity
+    from nerfgrad.pipeline.nerf.artifact import WEIGHTS as NERF_WEIGHTS
+    from nerfgrad.pipeline.nerf.artifact import load_nerf
+    from nerfgrad.pipeline.stages import load_truth
+    from nerfgrad.provenance import sha256
     from nerfgrad.scene import load_scene
 
     scene = load_scene(args.scenes, args.scene)

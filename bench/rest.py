@@ -3,7 +3,7 @@ concurrent clients with dynamic batching on and off (the ratio), and JSON agains
 bodies for one 50,000-point gradient request; at 1 client also the paper's distance
 (``method=logit``: one forward and one backward pass, where the Lego scene's default bisection
 runs the head 16 more times) and the default with the loop's spinning off (``--spin-us 0``, see
-nerfgrad.batching.Spinner: the ratio is what spinning buys one caller); one client at
+nerfgrad.serving.batching.Spinner: the ratio is what spinning buys one caller); one client at
 ``--paced-hz`` (100: a planner's control loop) with the default spin window and one of twice the
 period; and the latency floor:
 the same load against a zero-work ASGI app under uvicorn and a zero-work FastAPI route that
@@ -15,7 +15,7 @@ parses nerfgrad's request model, each in its own process. What the floor costs n
     .venv/bin/python -m bench.rest --ab-a='--spin-us 0' --ab-b='' --seconds 2   # A/B, alternating windows
 
 Each configuration runs the real server (`python -m nerfgrad serve`, a subprocess on free ports:
-nerfgrad.testing.serve_process, the tests' launcher) and drives it from this process over
+tools.testing.serve_process, the tests' launcher) and drives it from this process over
 keep-alive HTTP/1.1 connections with bench.http1's minimal asyncio client (pre-encoded requests,
 no HTTP library), so that the client costs the server's 2 cores as
 little as possible. Batching off is `--no-batching`: one request per engine call, through the
@@ -47,7 +47,7 @@ from bench.harness import (
     time_calls,
     write_json,
 )
-from nerfgrad.testing import ServerProcess, free_port, serve_process
+from tools.testing import ServerProcess, free_port, serve_process
 
 
 async def _paced(port: int, req: bytes, hz: float, seconds: float) -> dict:
@@ -152,7 +152,7 @@ def _gc_pauses(scenes: Path) -> dict[str, float]:
 
     from nerfgrad.api.grpc import side_server
     from nerfgrad.api.rest import create_app
-    from nerfgrad.dataplane import GeometryService
+    from nerfgrad.serving.dataplane import GeometryService
     from nerfgrad.server import ServeConfig, freeze_heap
 
     async def build() -> GeometryService:

@@ -8,7 +8,7 @@ robots, in-process and over REST (POST /scenes/{scene}/rmp), and the REST/in-pro
 
 - in-process: nerfgrad.evaluation.planning.control_rate, i.e. rmp.rollout on Engine.distance_and_gradient with
   every robot kept moving; plus the split of one step into the engine call and rmp_step alone.
-- REST: the real server (`nerfgrad serve`, a subprocess on free ports: nerfgrad.testing's
+- REST: the real server (`nerfgrad serve`, a subprocess on free ports: tools.testing's
   serve_process; bench.http1's keep-alive HTTP/1.1 client), one /rmp request per control step
   carrying every robot's state ({"states": [...]}), closed loop: the client integrates the answer
   before it sends the next step. JSON encoding and decoding on the client are part of the time, as for a real planner.
@@ -37,7 +37,7 @@ from nerfgrad.engine import Engine
 from nerfgrad.evaluation.planning import control_rate
 from nerfgrad.motion.rmp import RmpParams, rmp_step
 from nerfgrad.scene import load_scene
-from nerfgrad.testing import serve_process
+from tools.testing import serve_process
 
 
 def _states(robots: int, seed: int, lo: float = -1.2, hi: float = 1.2) -> tuple[np.ndarray, np.ndarray]:

@@ -4,8 +4,8 @@
     .venv/bin/python -m bench.scale_out --quick         # the demo scene, small and short (what CI could run)
 
 ``--replicas`` `nerfgrad serve` processes (one torch thread each, a 4 GiB address-space cap
-each) on loopback, behind Debian's nginx configured from deploy/nginx (nerfgrad.testing.Balancer).
-Then the two drills of nerfgrad.drills:
+each) on loopback, behind Debian's nginx configured from deploy/nginx (tools.testing.Balancer).
+Then the two drills of tools.drills:
 
 - **drain**: ``--rest-clients`` threads call esdf (4 points) through the balancer in a loop and
   ``--streams`` Plan streams run a point robot at 50 Hz (``plan_stream(..., reconnect=True)``);
@@ -36,9 +36,9 @@ from typing import Any
 import numpy as np
 
 from bench.harness import ROOT, bench_scene, machine_line, stamp, write_json
-from nerfgrad import drills
+from tools import drills
 from nerfgrad.scene import load_scene
-from nerfgrad.testing import cluster, find_nginx
+from tools.testing import cluster, find_nginx
 
 def run(a: argparse.Namespace, scenes: Path, name: str) -> dict[str, Any]:
     s = load_scene(scenes, name)

@@ -1,6 +1,6 @@
 """Shared fixtures: one small scene artifact built through the real pipeline, once per session.
 
-Until the Lego scene ships, the tests serve :mod:`nerfgrad.build.demo`'s scene: a seeded random NeRF
+Until the Lego scene ships, the tests serve :mod:`nerfgrad.pipeline.demo`'s scene: a seeded random NeRF
 trunk (width 64), a head trained for a few seconds with the real ``train_head`` on analytic
 spheres and a box, the real logit calibration, the real ``write_scene`` and ``load_scene``.
 """
@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from nerfgrad.build.demo import build_demo_scene
+from nerfgrad.pipeline.demo import build_demo_scene
 from nerfgrad.engine import Engine
 from nerfgrad.scene import Scene, load_scene
 

@@ -24,10 +24,39 @@ PACKAGE = "nerfgrad"
 
 #: What serving loads: the scene loader, the engine, validation, batching, the data plane,
 #: metrics, the server, both adapters and the motion requests.
-SERVING = ("nerfgrad.scene", "nerfgrad.engine", "nerfgrad.validation", "nerfgrad.batching", "nerfgrad.dataplane",
-           "nerfgrad.metrics", "nerfgrad.server", "nerfgrad.api", "nerfgrad.motion")
-TRAINERS = ("nerfgrad.build.training", "nerfgrad.build.pipeline", "nerfgrad.build.bake",
-            "nerfgrad.build.nerf.train")
+#: The layers, bottom to top. A module may import its own group and any group of a lower layer,
+#: nothing above it and no other group of its own layer (serving and the pipeline know nothing of
+#: each other; neither do the API and the evaluation). docs/architecture.md draws the same picture.
+LAYERS: tuple[tuple[tuple[str, ...], ...], ...] = (
+    (("nerfgrad", "nerfgrad.settings", "nerfgrad.provenance", "nerfgrad.compiled", "nerfgrad.model"),),
+    (("nerfgrad.motion",), ("nerfgrad.groundtruth",)),
+    (("nerfgrad.scene", "nerfgrad.engine", "nerfgrad.validation"),),
+    (("nerfgrad.serving",), ("nerfgrad.pipeline",)),
+    (("nerfgrad.api",), ("nerfgrad.evaluation",)),
+    (("nerfgrad.server",), ("nerfgrad.commands",)),
+    (("nerfgrad.cli", "nerfgrad.__main__"),),
+)
+
+#: What serving loads: the scene loader, the engine, validation, the serving components, the
+#: adapters and the server.
+SERVING = ("nerfgrad.scene", "nerfgrad.engine", "nerfgrad.validation", "nerfgrad.serving", "nerfgrad.api",
+           "nerfgrad.server")
+TRAINERS = ("nerfgrad.pipeline.training", "nerfgrad.pipeline.stages", "nerfgrad.pipeline.bake",
+            "nerfgrad.pipeline.nerf.train")
+
+
+def _group(module: str) -> tuple[int, int]:
+    """(layer, group) of ``module``: the most specific prefix wins ("nerfgrad" is the package's
+    own __init__ only)."""
+    best: tuple[int, int, int] | None = None
+    for li, layer in enumerate(LAYERS):
+        for gi, group in enumerate(layer):
+            for prefix in group:
+                hit = module == prefix if prefix == "nerfgrad" else _within(module, prefix)
+                if hit and (best is None or len(prefix) > best[2]):
+                    best = (li, gi, len(prefix))
+    assert best is not None, f"{module} is in no layer: add it to LAYERS in tests/test_architecture.py"
+    return best[0], best[1]
 
 
 def _within(module: str, prefixes: tuple[str, ...] | str) -> bool:
@@ -143,10 +172,11 @@ def test_the_graph_is_read_from_every_module() -> None:
     """A guard for the checks below: they see the modules and the imports that are really there,
     lazy ones included."""
     mods, direct = _modules(), _direct()
-    assert {"nerfgrad.server", "nerfgrad.motion.rmp", "nerfgrad.model.head", "nerfgrad.build.pipeline"} <= set(mods)
-    assert "nerfgrad.motion.service" in direct["nerfgrad.dataplane"]
+    assert {"nerfgrad.server", "nerfgrad.motion.rmp", "nerfgrad.model.head", "nerfgrad.pipeline.stages",
+            "nerfgrad.serving.dataplane", "nerfgrad.api.rest.routes", "nerfgrad.commands.build"} <= set(mods)
+    assert "nerfgrad.serving.motion" in direct["nerfgrad.serving.dataplane"]
     assert "nerfgrad.model.nerf" in direct["nerfgrad.model.head"]
-    assert "nerfgrad.build.pipeline" in direct["nerfgrad.evaluation.planning"]  # imported inside a function
+    assert "nerfgrad.pipeline.stages" in direct["nerfgrad.evaluation.planning"]  # imported inside a function
     assert "nerfgrad.motion" in _graph()["nerfgrad.scene"]  # the package around motion.rmp
     assert _cycle({"a": frozenset({"b"}), "b": frozenset({"c"}), "c": frozenset({"a"})}) == ["a", "b", "c", "a"]
     assert _cycle({"a": frozenset({"b"}), "b": frozenset()}) is None
@@ -159,6 +189,34 @@ def test_the_import_graph_has_no_cycle() -> None:
 
 # --- layering ------------------------------------------------------------------------------------
 
+def _upward(module: str, target: str) -> bool:
+    """An import that runs up the layers, or sideways into another group of the same layer."""
+    (ml, mg), (tl, tg) = _group(module), _group(target)
+    return tl > ml or (tl == ml and tg != mg)
+
+
+def test_every_module_is_in_a_layer() -> None:
+    for name in _modules():
+        _group(name)
+
+
+def test_no_import_runs_up_the_layers() -> None:
+    """Every import of every module, packages around its targets included (importing
+    nerfgrad.serving.motion runs nerfgrad.serving's __init__ too)."""
+    bad = [f"{m} -> {t}" for m, targets in sorted(_graph().items()) for t in sorted(targets) if _upward(m, t)]
+    assert bad == []
+
+
+def test_the_layer_rule_catches_an_import_back_up() -> None:
+    """The rule itself: motion importing serving, the pipeline importing the evaluation (a peer),
+    and the core importing the API are refused; the API importing the data plane is not."""
+    assert _upward("nerfgrad.motion.rmp", "nerfgrad.serving.batching")
+    assert _upward("nerfgrad.pipeline.build", "nerfgrad.evaluation.planning")
+    assert _upward("nerfgrad.scene", "nerfgrad.api.errors")
+    assert not _upward("nerfgrad.api.grpc", "nerfgrad.serving.dataplane")
+    assert not _upward("nerfgrad.commands.build", "nerfgrad.evaluation.planning")
+
+
 def test_the_model_imports_nothing_else_of_the_package() -> None:
     """nerfgrad.model is what every other layer builds on: it depends on none of them."""
     assert _violations("nerfgrad.model", lambda t: _within(t, "nerfgrad.model")) == []
@@ -167,27 +225,40 @@ def test_the_model_imports_nothing_else_of_the_package() -> None:
 def test_the_motion_math_imports_only_the_model() -> None:
     """rmp (the policy math) and guide (the path follower) know nothing of a service: the data
     plane maps their ValueErrors to request errors, never the other way round."""
-    assert _violations(("nerfgrad.motion.rmp", "nerfgrad.motion.guide"), lambda t: _within(t, "nerfgrad.model")) == []
+    assert _violations("nerfgrad.motion", lambda t: _within(t, ("nerfgrad.model", "nerfgrad.motion"))) == []
 
 
-def test_serving_never_loads_build_evaluation_or_test_support() -> None:
-    """Transitively: nothing a served request can reach trains, evaluates or launches test servers
-    (nerfgrad.testing is the tests' and benchmarks' launcher)."""
-    forbidden = ("nerfgrad.build", "nerfgrad.evaluation", "nerfgrad.testing")
+def test_serving_never_loads_the_pipeline_or_the_evaluation() -> None:
+    """Transitively: nothing a served request can reach trains or evaluates."""
+    forbidden = ("nerfgrad.pipeline", "nerfgrad.evaluation", "nerfgrad.commands")
     assert _violations(SERVING, lambda t: not _within(t, forbidden), transitive=True) == []
 
 
-def test_build_never_imports_evaluation_or_serving_front_ends() -> None:
-    """Building a scene needs the model and the scene format, never a server, a batcher or an evaluation."""
-    forbidden = ("nerfgrad.evaluation", "nerfgrad.api", "nerfgrad.server", "nerfgrad.dataplane", "nerfgrad.batching")
-    assert _violations("nerfgrad.build", lambda t: not _within(t, forbidden)) == []
+def test_no_module_starts_the_cli_in_a_subprocess() -> None:
+    """A subprocess of ``nerfgrad.cli`` is an import in disguise (it dodged the layer rule once:
+    the build ran eval-planning that way). Commands that need two layers live in nerfgrad.commands."""
+    for name, (path, _) in _modules().items():
+        text = path.read_text()
+        assert '"nerfgrad.cli"' not in text and "'nerfgrad.cli'" not in text, f"{name} starts the CLI by name"
+
+
+def test_the_server_imports_only_the_clients_public_modules() -> None:
+    """The wire contract is nerfgrad_client.proto and nerfgrad_client.wire, public modules; a
+    private one (_retry, ...) may change under the server without notice."""
+    for name, (path, _) in _modules().items():
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            names = ([a.name for a in node.names] if isinstance(node, ast.Import) else
+                     [node.module or ""] if isinstance(node, ast.ImportFrom) and not node.level else [])
+            private = [n for n in names if n.startswith("nerfgrad_client.") and
+                       any(part.startswith("_") for part in n.split(".")[1:])]
+            assert not private, f"{name} imports {private}"
 
 
 # --- what really gets loaded ------------------------------------------------------------------
 
 @pytest.mark.slow  # a fresh interpreter that imports the server
 def test_the_server_imports_no_trainer() -> None:
-    code = ("import sys, nerfgrad.server, nerfgrad.api.rest, nerfgrad.api.grpc, nerfgrad.motion.service; "
+    code = ("import sys, nerfgrad.server, nerfgrad.api.rest, nerfgrad.api.grpc, nerfgrad.serving.motion; "
             f"print(sorted(m for m in {TRAINERS!r} if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr

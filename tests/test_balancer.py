@@ -4,7 +4,7 @@ What a user who outgrows one process relies on: the balancer spreads requests ov
 replicas, its answers are bit-identical to a lone replica's, a replica drained under load loses
 no unary call and every Plan stream resumes on another replica, and a scene swapped under load
 gives no failed or mixed-version answer. Skips where nginx is not installed (.ci/run installs
-Debian's). The drills are nerfgrad.drills', run small here; bench/scale_out.py runs them at
+Debian's). The drills are tools.drills', run small here; bench/scale_out.py runs them at
 the issue's size.
 """
 
@@ -18,8 +18,8 @@ import numpy as np
 import pytest
 from conftest import SCENE
 
-from nerfgrad import drills
-from nerfgrad.testing import Balancer, ServerProcess, cluster, find_nginx
+from tools import drills
+from tools.testing import Balancer, ServerProcess, cluster, find_nginx
 from nerfgrad_client import Client, GrpcClient
 
 pytestmark = [pytest.mark.e2e,

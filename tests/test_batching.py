@@ -8,8 +8,8 @@ import asyncio
 import numpy as np
 import pytest
 
-from nerfgrad import metrics
-from nerfgrad.batching import BatchConfig, Batcher
+from nerfgrad.serving import metrics
+from nerfgrad.serving.batching import BatchConfig, Batcher
 from nerfgrad.engine import Engine
 from nerfgrad.validation import Overloaded
 
@@ -296,7 +296,7 @@ def test_no_spinning_when_spin_us_is_zero(engine: Engine) -> None:
 
 def test_work_handed_to_a_thread_holds_the_services_spinner(scenes_dir) -> None:  # noqa: ANN001
     """Rollouts and path planning run Python in a worker thread: the loop must not spin meanwhile."""
-    from nerfgrad.dataplane import GeometryService
+    from nerfgrad.serving.dataplane import GeometryService
 
     service = GeometryService.from_dir(scenes_dir, BatchConfig(threads=1))
     assert all(service.batcher(n).spinner is service.spinner for n in service.scene_names)  # one per loop

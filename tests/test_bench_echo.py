@@ -10,7 +10,7 @@ import sys
 from pathlib import Path
 
 from bench.echo import FLOORS
-from nerfgrad.testing import HOST, free_port
+from tools.testing import HOST, free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 

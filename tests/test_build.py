@@ -13,11 +13,12 @@ import httpx
 import pytest
 from test_nerf import _snapshot, make_ball_dataset
 
-from nerfgrad.batching import BatchConfig
-from nerfgrad.build.bake import BAKE_FILE, BakedDensity
-from nerfgrad.build.build import LEDGER, PROBE_STEPS, main_build
-from nerfgrad.build.pipeline import OBSERVED_FILE, THRESHOLD_FILE, load_observed
-from nerfgrad.testing import LiveServer
+from nerfgrad.serving.batching import BatchConfig
+from nerfgrad.pipeline.bake import BAKE_FILE, BakedDensity
+from nerfgrad.commands.build import main_build
+from nerfgrad.pipeline.build import LEDGER, PROBE_STEPS
+from nerfgrad.pipeline.stages import OBSERVED_FILE, THRESHOLD_FILE, load_observed
+from tools.testing import LiveServer
 from tools.synth.environments import Environment
 from tools.synth.primitives import Box, Sphere
 from tools.synth.render import write_dataset

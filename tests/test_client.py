@@ -15,9 +15,9 @@ import pytest
 
 import nerfgrad_client
 from nerfgrad_client import errors
-from nerfgrad_client._proto import geometry_pb2 as pb
+from nerfgrad_client.proto import geometry_pb2 as pb
 from nerfgrad_client._retry import RetryPolicy
-from nerfgrad_client._wire import RMP_PARAM_NAMES, WireError, decode_f32, encode_f32, params_dict, params_message
+from nerfgrad_client.wire import RMP_PARAM_NAMES, WireError, decode_f32, encode_f32, params_dict, params_message
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -34,7 +34,7 @@ def test_committed_stubs_match_the_proto(tmp_path):
     """`make proto` output is committed; regenerate into tmp and compare byte for byte."""
     gen = _load_generator()
     gen.generate(tmp_path)
-    committed = Path(nerfgrad_client.__file__).parent / "_proto"
+    committed = Path(nerfgrad_client.__file__).parent / "proto"
     assert committed == gen.DEFAULT_OUT
     for name in gen.GENERATED:
         fresh, old = (tmp_path / name).read_text(), (committed / name).read_text()
@@ -42,7 +42,7 @@ def test_committed_stubs_match_the_proto(tmp_path):
 
 
 def test_stubs_import_relatively_and_not_as_the_server_package():
-    text = (Path(nerfgrad_client.__file__).parent / "_proto" / "geometry_pb2_grpc.py").read_text()
+    text = (Path(nerfgrad_client.__file__).parent / "proto" / "geometry_pb2_grpc.py").read_text()
     assert "from . import geometry_pb2" in text
     assert "from nerfgrad.v1" not in text
 
@@ -164,8 +164,8 @@ import asyncio  # noqa: E402
 import torch  # noqa: E402
 from conftest import SCENE  # noqa: E402
 
-from nerfgrad.batching import BatchConfig  # noqa: E402
-from nerfgrad.testing import LiveServer, free_port  # noqa: E402
+from nerfgrad.serving.batching import BatchConfig  # noqa: E402
+from tools.testing import LiveServer, free_port  # noqa: E402
 from nerfgrad_client import AsyncClient, AsyncGrpcClient, Client, GrpcClient  # noqa: E402
 
 
@@ -288,7 +288,7 @@ def test_grpc_policy_calls(live, engine):
         got = c.rollout(SCENE, start, goal, max_steps=400, guide="none")
         with pytest.raises(errors.InvalidArgumentError, match="guide"):
             c.rollout(SCENE, start, goal, max_steps=10, guide="astar")
-    from nerfgrad.motion.service import collision_distance
+    from nerfgrad.serving.motion import collision_distance
     ref = rollout(engine.distance_and_gradient, start, goal, params, max_steps=400,
                   collision_distance=collision_distance(live.service.scene(SCENE)))
     assert got.status == ref.status[0] and got.steps == int(ref.steps[0])
@@ -402,5 +402,5 @@ def test_overload_is_retried_until_answered(scenes_dir):
 
 
 async def _rejected() -> float:
-    from nerfgrad import metrics
+    from nerfgrad.serving import metrics
     return metrics.REJECTED.labels(SCENE)._value.get()

@@ -36,8 +36,8 @@ import pytest
 import schemathesis  # the test extra (pip install -e '.[test]'): a missing one fails, never skips
 from conftest import SCENE
 
-from nerfgrad.batching import BatchConfig
-from nerfgrad.testing import LiveServer
+from nerfgrad.serving.batching import BatchConfig
+from tools.testing import LiveServer
 from nerfgrad.validation import Limits
 
 pytestmark = [pytest.mark.e2e, pytest.mark.slow]

@@ -16,12 +16,12 @@ import torch
 from PIL import Image
 from test_nerf import _look_at, make_ball_dataset
 
-from nerfgrad.build.nerf.data import DATASET_SOURCE, camera_rays, load_split
-from nerfgrad.build.nerf.datasets import NERF_SYNTHETIC_HALF, read_dataset
-from nerfgrad.build.nerf.frames import DatasetError, DatasetNotFound
-from nerfgrad.build.nerf.lens import OPENCV, OPENCV_FISHEYE, Distortion
-from nerfgrad.build.nerf.scenebox import SceneBox
-from nerfgrad.build.nerf.train import main_train
+from nerfgrad.pipeline.nerf.data import DATASET_SOURCE, camera_rays, load_split
+from nerfgrad.pipeline.nerf.datasets import NERF_SYNTHETIC_HALF, read_dataset
+from nerfgrad.pipeline.nerf.frames import DatasetError, DatasetNotFound
+from nerfgrad.pipeline.nerf.lens import OPENCV, OPENCV_FISHEYE, Distortion
+from nerfgrad.pipeline.nerf.scenebox import SceneBox
+from nerfgrad.pipeline.nerf.train import main_train
 
 torch.set_num_threads(1)
 

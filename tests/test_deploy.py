@@ -25,9 +25,9 @@ import pytest
 import yaml
 from prometheus_client.metrics import MetricWrapperBase
 
-from nerfgrad import metrics
+from nerfgrad.serving import metrics
 from nerfgrad.api.rest import create_app
-from nerfgrad.dataplane import GeometryService
+from nerfgrad.serving.dataplane import GeometryService
 from nerfgrad.server import ServeConfig
 from nerfgrad.settings import Table
 

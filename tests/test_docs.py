@@ -194,7 +194,7 @@ def test_no_path_outside_the_repository(doc: Path) -> None:
 
 def test_the_link_check_catches_a_missing_file_and_a_missing_heading() -> None:
     doc = ROOT / "docs" / "example.md"
-    text = ("# Title\n\nSee [the API](../README.md#flags), [a gap](missing.md), [a bad anchor](../README.md#nope),\n"
+    text = ("# Title\n\nSee [the API](../README.md#api), [a gap](missing.md), [a bad anchor](../README.md#nope),\n"
             "[up and out](../../elsewhere.md), [the web](https://example.org/x.md), [here](#title).\n\n"
             "    [code, not a link](nowhere.md)\n\nand `[inline code](nowhere.md)`.\n")
     problems = broken_links(doc, text)

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from nerfgrad.build.demo import DEMO_TRUTH
+from nerfgrad.pipeline.demo import DEMO_TRUTH
 from nerfgrad.engine import Engine
 from nerfgrad.model.head import logit_distance
 

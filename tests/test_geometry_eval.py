@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 from conftest import SCENE
 
-from nerfgrad.build.demo import DEMO_TRUTH
-from nerfgrad.build.groundtruth import AnalyticTruth, Box, Cylinder, Sphere
+from nerfgrad.pipeline.demo import DEMO_TRUTH
+from nerfgrad.groundtruth import AnalyticTruth, Box, Cylinder, Sphere
 from nerfgrad.evaluation.geometry import evaluate_geometry, main_eval_geometry
 
 LO, HI = np.full(3, -1.5), np.full(3, 1.5)

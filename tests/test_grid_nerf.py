@@ -11,11 +11,11 @@ import pytest
 import torch
 from test_train_any import HW, sphere_capture
 
-from nerfgrad.build.bake import BakeConfig, bake_density
-from nerfgrad.build.nerf.artifact import load_nerf, save_nerf
-from nerfgrad.build.nerf.grid import GridNeRF, GridNerfConfig, _corners, _Trilinear
-from nerfgrad.build.nerf.render import OccupancyGrid, RenderConfig, render_rays
-from nerfgrad.build.pipeline import trunk_source
+from nerfgrad.pipeline.bake import BakeConfig, bake_density
+from nerfgrad.pipeline.nerf.artifact import load_nerf, save_nerf
+from nerfgrad.pipeline.nerf.grid import GridNeRF, GridNerfConfig, _corners, _Trilinear
+from nerfgrad.pipeline.nerf.render import OccupancyGrid, RenderConfig, render_rays
+from nerfgrad.pipeline.stages import trunk_source
 from nerfgrad.model.nerf import NeRF
 
 torch.set_num_threads(1)
@@ -117,8 +117,8 @@ def test_a_short_grid_training_renders_the_held_out_views_and_bakes(tmp_path: Pa
     """~15 s: the RGBA sphere capture, trained as a grid NeRF, renders its two held-out views well and
     bakes to a ball of the capture's radius (0.35)."""
     sphere_capture(tmp_path / "data", alpha=True)
-    from nerfgrad.build.nerf.evaluate import evaluate
-    from nerfgrad.build.nerf.train import TrainConfig, train
+    from nerfgrad.pipeline.nerf.evaluate import evaluate
+    from nerfgrad.pipeline.nerf.train import TrainConfig, train
 
     cfg = TrainConfig(data=str(tmp_path / "data"), run_dir=str(tmp_path / "run"), resolution=HW, steps=200,
                       model="grid", density_res=24, feature_res=8, lr=1e-2, grid_lr=0.3, batch_rays=512, samples=96, grid_res=32,
@@ -139,7 +139,7 @@ def test_a_short_grid_training_renders_the_held_out_views_and_bakes(tmp_path: Pa
                          + ([] if torch.cuda.is_available() else [("cuda", "sees no CUDA device here; use --device cpu")]))
 def test_a_device_torch_cannot_train_on_is_one_line_and_exit_2(tmp_path: Path, device: str, why: str,
                                                                capsys: pytest.CaptureFixture[str]) -> None:
-    from nerfgrad.build.nerf.train import main_train
+    from nerfgrad.pipeline.nerf.train import main_train
 
     sphere_capture(tmp_path / "data", alpha=True)
     with pytest.raises(SystemExit) as e:
@@ -171,7 +171,7 @@ def test_growing_the_tables_keeps_the_field_they_render() -> None:
 
 
 def test_the_coarse_to_fine_schedule_doubles_at_most_and_ends_full_by_half_the_steps() -> None:
-    from nerfgrad.build.nerf.train import GROW_UNTIL, TrainConfig, table_schedule
+    from nerfgrad.pipeline.nerf.train import GROW_UNTIL, TrainConfig, table_schedule
 
     rows = table_schedule(TrainConfig(data="x", density_res=160, feature_res=80, steps=1000, density_res_start=16))
     assert rows[0] == (0, 16, 8) and rows[-1] == (round(GROW_UNTIL * 1000), 160, 80)
@@ -184,7 +184,7 @@ def test_the_coarse_to_fine_schedule_doubles_at_most_and_ends_full_by_half_the_s
 def test_a_coarse_to_fine_training_resumes_mid_growth_and_exports_full_tables(tmp_path: Path, monkeypatch) -> None:
     """~10 s: a run stopped while its tables are coarse resumes at their sizes and ends at the full ones."""
     sphere_capture(tmp_path / "data", alpha=True)
-    from nerfgrad.build.nerf import train as trainer
+    from nerfgrad.pipeline.nerf import train as trainer
 
     cfg = trainer.TrainConfig(data=str(tmp_path / "data"), run_dir=str(tmp_path / "run"), resolution=HW, steps=40,
                               model="grid", density_res=24, feature_res=8, density_res_start=6, batch_rays=256,
@@ -213,8 +213,8 @@ def test_a_full_grid_is_crossed_by_every_ray_that_crosses_its_box() -> None:
     """The shortcut for data without masks: on a full grid, the rays kept are those the sampled
     look-up keeps (every one crossing the box within [near, far]); on a grid with a hole, the
     look-up still decides."""
-    from nerfgrad.build.nerf.render import ray_segment
-    from nerfgrad.build.nerf.train import _hitting_rays
+    from nerfgrad.pipeline.nerf.render import ray_segment
+    from nerfgrad.pipeline.nerf.train import _hitting_rays
 
     gen = torch.Generator().manual_seed(7)
     o = torch.rand(4000, 3, generator=gen) * 6.0 - 3.0  # inside and outside the box

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from nerfgrad.build.groundtruth import (
+from nerfgrad.groundtruth import (
     AnalyticTruth,
     Box,
     CoarseDistanceBounds,

@@ -2,7 +2,7 @@
 deadlines, health, reflection, the rollout pool (over REST too: full is 503 / UNAVAILABLE, a
 client that goes stops its rollout), and `nerfgrad serve` draining on SIGTERM.
 
-The server is the real one (nerfgrad.testing.LiveServer: GeometryService + GrpcServer + uvicorn
+The server is the real one (tools.testing.LiveServer: GeometryService + GrpcServer + uvicorn
 on free ports) over the session's trained test scene (conftest.py); the scene is also served as a copy
 that uses the logit distance, which is several times cheaper per call, for the long stream.
 """
@@ -27,13 +27,13 @@ from grpc_health.v1 import health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection_pb2, reflection_pb2_grpc
 from prometheus_client import REGISTRY
 
-from nerfgrad.batching import BatchConfig
-from nerfgrad.motion.service import MAX_ROLLOUT_STEPS, MotionConfig
+from nerfgrad.serving.batching import BatchConfig
+from nerfgrad.serving.motion import MAX_ROLLOUT_STEPS, MotionConfig
 from nerfgrad.motion.rmp import RmpParams, rmp_step
-from nerfgrad.testing import LiveServer, http_ready, serve_process
-from nerfgrad_client._proto import geometry_pb2 as pb
-from nerfgrad_client._proto import geometry_pb2_grpc as pb_grpc
-from nerfgrad_client._wire import decode_f32, encode_f32, vec3
+from tools.testing import LiveServer, http_ready, serve_process
+from nerfgrad_client.proto import geometry_pb2 as pb
+from nerfgrad_client.proto import geometry_pb2_grpc as pb_grpc
+from nerfgrad_client.wire import decode_f32, encode_f32, vec3
 from nerfgrad_client.grpc_client import channel_options
 
 FAST = "spheres-logit"

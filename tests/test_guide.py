@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from nerfgrad.build.groundtruth import AnalyticTruth, Box
+from nerfgrad.groundtruth import AnalyticTruth, Box
 from nerfgrad.evaluation.planning import analytic_distance_and_gradient
 from nerfgrad.motion.guide import FreeSpaceGrid, GuideConfig, PathFollower, follower
 from nerfgrad.motion.rmp import RmpParams, rollout

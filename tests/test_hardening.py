@@ -1,7 +1,7 @@
 """Issue 17, reproductions 1-4: bounds on every input, a cost estimate, nothing non-finite sent.
 
 Each reproduction is a regression test on both protocols against one live server (REST and gRPC
-over real ports: nerfgrad.testing.LiveServer over the session's trained scene), answered with a
+over real ports: tools.testing.LiveServer over the session's trained scene), answered with a
 4xx / non-OK status that names the field, and the server is alive and ready after each. The far
 goal also runs against a `nerfgrad serve` subprocess whose address space is capped (4 GiB,
 RLIMIT_AS): the old code asked for 14.7 GiB there, so a regression fails this test, not the
@@ -28,12 +28,12 @@ import torch
 from _problem import problem
 from conftest import SCENE
 
-from nerfgrad.batching import BatchConfig
+from nerfgrad.serving.batching import BatchConfig
 from nerfgrad.engine import Engine
 from nerfgrad.motion.guide import FreeSpaceGrid, GuideConfig, PathFollower
 from nerfgrad.motion.rmp import PARAM_RANGES, RmpInputError, RmpParams, check_rollout_settings, rmp_step, rollout
 from nerfgrad.scene import Scene
-from nerfgrad.testing import LiveServer, ServerProcess, serve_process
+from tools.testing import LiveServer, ServerProcess, serve_process
 from nerfgrad.validation import (
     MAX_COORDINATE,
     Limits,
@@ -45,9 +45,9 @@ from nerfgrad.validation import (
     query_cost,
     rollout_cost,
 )
-from nerfgrad_client._proto import geometry_pb2 as pb
-from nerfgrad_client._proto import geometry_pb2_grpc as pb_grpc
-from nerfgrad_client._wire import encode_f32, vec3
+from nerfgrad_client.proto import geometry_pb2 as pb
+from nerfgrad_client.proto import geometry_pb2_grpc as pb_grpc
+from nerfgrad_client.wire import encode_f32, vec3
 from nerfgrad_client.grpc_client import channel_options
 
 START, GOAL = [1.2, 1.2, 1.2], [0.2, 1.2, 1.2]  # free space in the demo scene (bounds [-1.5, 1.5]^3)

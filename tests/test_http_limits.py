@@ -19,7 +19,7 @@ import pytest
 from conftest import SCENE
 
 from nerfgrad.api.http import HttpConfig
-from nerfgrad.testing import LiveServer
+from tools.testing import LiveServer
 
 pytestmark = pytest.mark.e2e
 

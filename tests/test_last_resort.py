@@ -15,10 +15,10 @@ from _problem import problem
 from conftest import SCENE
 
 from nerfgrad.api.grpc import REQUEST_ID_KEY
-from nerfgrad.testing import LiveServer
-from nerfgrad_client._proto import geometry_pb2 as pb
-from nerfgrad_client._proto import geometry_pb2_grpc as pb_grpc
-from nerfgrad_client._wire import encode_f32
+from tools.testing import LiveServer
+from nerfgrad_client.proto import geometry_pb2 as pb
+from nerfgrad_client.proto import geometry_pb2_grpc as pb_grpc
+from nerfgrad_client.wire import encode_f32
 
 pytestmark = pytest.mark.e2e
 

@@ -11,11 +11,11 @@ import pytest
 import torch
 from PIL import Image
 
-from nerfgrad.build.nerf.artifact import import_nerf_pytorch, load_nerf, save_nerf
-from nerfgrad.build.nerf.data import DATA_ENV, DATASET_SOURCE, area_downsample, camera_rays, load_split
-from nerfgrad.build.nerf.evaluate import main_eval
-from nerfgrad.build.nerf.render import OccupancyGrid, RenderConfig, composite, ray_box, render_rays, visual_hull
-from nerfgrad.build.nerf.train import TrainConfig, main_train, train
+from nerfgrad.pipeline.nerf.artifact import import_nerf_pytorch, load_nerf, save_nerf
+from nerfgrad.pipeline.nerf.data import DATA_ENV, DATASET_SOURCE, area_downsample, camera_rays, load_split
+from nerfgrad.pipeline.nerf.evaluate import main_eval
+from nerfgrad.pipeline.nerf.render import OccupancyGrid, RenderConfig, composite, ray_box, render_rays, visual_hull
+from nerfgrad.pipeline.nerf.train import TrainConfig, main_train, train
 from nerfgrad.model.nerf import NeRF, NerfConfig, PositionalEncoding
 from tools.synth.render import look_at
 

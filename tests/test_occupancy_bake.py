@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 import torch
 
-from nerfgrad.build.bake import (BakeConfig, BakedDensity, bake_density, choose_threshold, observed_cells, project,
+from nerfgrad.pipeline.bake import (BakeConfig, BakedDensity, bake_density, choose_threshold, observed_cells, project,
                                   silhouette_iou)
-from nerfgrad.build.groundtruth import voxel_centres
-from nerfgrad.build.nerf.data import camera_rays
-from nerfgrad.build.nerf.render import OccupancyGrid
+from nerfgrad.groundtruth import voxel_centres
+from nerfgrad.pipeline.nerf.data import camera_rays
+from nerfgrad.pipeline.nerf.render import OccupancyGrid
 from nerfgrad.model.nerf import NeRF, NerfConfig
 
 

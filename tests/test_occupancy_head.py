@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 import torch
 
-from nerfgrad.build.evaluate import fit_logit_calibration, logit_method
-from nerfgrad.build.groundtruth import AnalyticTruth, Sphere
-from nerfgrad.build.training import train_head
+from nerfgrad.pipeline.evaluate import fit_logit_calibration, logit_method
+from nerfgrad.groundtruth import AnalyticTruth, Sphere
+from nerfgrad.pipeline.training import train_head
 from nerfgrad.model.config import HeadTrainConfig, Normalisation, RadiusRange
 from nerfgrad.model.head import HeadConfig, Trunk, bisection_distance_and_gradient, encoding_attenuation, fit_affine
 from nerfgrad.model.nerf import NeRF, NerfConfig
@@ -119,8 +119,8 @@ def test_a_slope_penalty_flattens_the_served_distance_where_it_is_too_steep() ->
     bound is made from), at nearly the same held-out accuracy; off, the record is the old one."""
     from dataclasses import replace
 
-    from nerfgrad.build.demo import DEMO_TRUTH
-    from nerfgrad.build.training import accuracy
+    from nerfgrad.pipeline.demo import DEMO_TRUTH
+    from nerfgrad.pipeline.training import accuracy
 
     torch.manual_seed(0)
     nerf, norm = NeRF(NerfConfig(width=64, pos_freqs=4)), Normalisation()

@@ -20,12 +20,12 @@ import torch
 from PIL import Image
 from test_nerf import _look_at
 
-from nerfgrad.build.bake import BakeConfig
-from nerfgrad.build.evaluate import distance_metrics, slice_points
-from nerfgrad.build.nerf.artifact import save_nerf
-from nerfgrad.build.nerf.data import camera_rays
-from nerfgrad.build.nerf.render import OccupancyGrid, RenderConfig
-from nerfgrad.build.pipeline import PipelineConfig, load_truth, main_report, run_bake
+from nerfgrad.pipeline.bake import BakeConfig
+from nerfgrad.pipeline.evaluate import distance_metrics, slice_points
+from nerfgrad.pipeline.nerf.artifact import save_nerf
+from nerfgrad.pipeline.nerf.data import camera_rays
+from nerfgrad.pipeline.nerf.render import OccupancyGrid, RenderConfig
+from nerfgrad.pipeline.stages import PipelineConfig, load_truth, main_report, run_bake
 from nerfgrad.engine import Engine
 from nerfgrad.model.config import HeadTrainConfig
 from nerfgrad.model.nerf import NeRF, NerfConfig
@@ -154,8 +154,8 @@ def _rr(rec: dict):
 
 
 def test_heads_trained_in_threads_equal_heads_trained_one_by_one() -> None:
-    from nerfgrad.build.groundtruth import AnalyticTruth, Sphere
-    from nerfgrad.build.pipeline import HeadJob, train_many
+    from nerfgrad.groundtruth import AnalyticTruth, Sphere
+    from nerfgrad.pipeline.stages import HeadJob, train_many
     from nerfgrad.model.config import Normalisation
 
     torch.manual_seed(0)

@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 from conftest import SCENE
 
-from nerfgrad.build.lipschitz import stamp
-from nerfgrad.testing import LiveServer
+from nerfgrad.pipeline.lipschitz import stamp
+from tools.testing import LiveServer
 from nerfgrad_client import DistanceCache, GrpcClient
 
 pytestmark = [pytest.mark.e2e,

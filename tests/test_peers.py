@@ -15,9 +15,9 @@ import numpy as np
 import pytest
 import torch
 
-from nerfgrad.build.demo import DEMO_TRUTH
-from nerfgrad.build.evaluate import cosine_stats
-from nerfgrad.build.groundtruth import PointCloudTruth, Sphere, voxel_centres
+from nerfgrad.pipeline.demo import DEMO_TRUTH
+from nerfgrad.pipeline.evaluate import cosine_stats
+from nerfgrad.groundtruth import PointCloudTruth, Sphere, voxel_centres
 from nerfgrad.engine import Engine
 from nerfgrad.evaluation import peers
 

@@ -1,4 +1,4 @@
-"""Scenes that appear, change, break or go while the server runs (nerfgrad.repository).
+"""Scenes that appear, change, break or go while the server runs (nerfgrad.serving.repository).
 
 The rules, on a temporary scenes directory: a new scene is loaded, a changed one swapped (and
 requests that hold the old version finish on it), a broken one reported while the old version
@@ -26,15 +26,15 @@ import pytest
 from conftest import SCENE
 from prometheus_client import REGISTRY
 
-from nerfgrad.batching import BatchConfig
-from nerfgrad.dataplane import GeometryService
-from nerfgrad.repository import SceneRepository
+from nerfgrad.serving.batching import BatchConfig
+from nerfgrad.serving.dataplane import GeometryService
+from nerfgrad.serving.repository import SceneRepository
 from nerfgrad.scene import SCENE_JSON, load_scene
-from nerfgrad.testing import LiveServer, scene_variant
+from tools.testing import LiveServer, scene_variant
 from nerfgrad.validation import NotFound
-from nerfgrad_client._proto import geometry_pb2 as pb
-from nerfgrad_client._proto import geometry_pb2_grpc as pb_grpc
-from nerfgrad_client._wire import decode_f32, encode_f32
+from nerfgrad_client.proto import geometry_pb2 as pb
+from nerfgrad_client.proto import geometry_pb2_grpc as pb_grpc
+from nerfgrad_client.wire import decode_f32, encode_f32
 
 SERVING = health_pb2.HealthCheckResponse.SERVING
 POINTS = np.array([[0.5, 0.5, 0.5], [0.0, 0.0, 0.0], [-0.9, 0.3, 0.2]], np.float32)

@@ -16,12 +16,12 @@ from conftest import SCENE
 from fastapi.testclient import TestClient
 
 from nerfgrad.api.rest import create_app
-from nerfgrad.batching import BatchConfig
-from nerfgrad.dataplane import GeometryService
+from nerfgrad.serving.batching import BatchConfig
+from nerfgrad.serving.dataplane import GeometryService
 from nerfgrad.engine import Engine
 from nerfgrad.motion.rmp import RmpParams
 from nerfgrad.scene import Scene
-from nerfgrad.testing import LiveServer
+from tools.testing import LiveServer
 from nerfgrad.validation import Limits
 
 BIN = "application/octet-stream"

@@ -22,13 +22,13 @@ from fastapi.testclient import TestClient
 
 from nerfgrad.api.rest import create_app
 from nerfgrad.api.schemas import RMP_PARAM_DOCS
-from nerfgrad.batching import BatchConfig
-from nerfgrad.build.demo import DEMO_TRUTH
-from nerfgrad.dataplane import GeometryService
+from nerfgrad.serving.batching import BatchConfig
+from nerfgrad.pipeline.demo import DEMO_TRUTH
+from nerfgrad.serving.dataplane import GeometryService
 from nerfgrad.engine import Engine
 from nerfgrad.motion.guide import FreeSpaceGrid, GuideConfig, follower
 from nerfgrad.motion.rmp import RmpParams, rmp_step, rollout
-from nerfgrad.motion.service import MAX_ROLLOUT_STEPS, MotionConfig, collision_distance
+from nerfgrad.serving.motion import MAX_ROLLOUT_STEPS, MotionConfig, collision_distance
 from nerfgrad.scene import Scene
 from nerfgrad.validation import Limits
 
@@ -368,7 +368,7 @@ def test_openapi_documents_units_signs_params_and_examples(client: TestClient) -
 
 @pytest.mark.e2e
 def test_http_client_rmp_step_and_rollout_live(scenes_dir, engine: Engine, scene: Scene) -> None:
-    from nerfgrad.testing import LiveServer
+    from tools.testing import LiveServer
 
     from nerfgrad_client import Client, errors
 
@@ -409,7 +409,7 @@ def test_http_client_rmp_step_and_rollout_live(scenes_dir, engine: Engine, scene
 
 def _voxel_bake(work, res: int = 64) -> None:
     """A bake work dir (baked.npz + threshold.json) whose kd-tree truth is the demo obstacles."""
-    from nerfgrad.build.bake import BakedDensity
+    from nerfgrad.pipeline.bake import BakedDensity
 
     c = -1.5 + (np.arange(res) + 0.5) * 3.0 / res
     cells = np.stack(np.meshgrid(c, c, c, indexing="ij"), -1).reshape(-1, 3)

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from nerfgrad.build.groundtruth import AnalyticTruth, Box, Sphere
+from nerfgrad.groundtruth import AnalyticTruth, Box, Sphere
 from nerfgrad.evaluation.planning import (
     EvalConfig,
     analytic_distance_and_gradient,

@@ -32,7 +32,7 @@ from nerfgrad.scene import (
     load_scene,
     write_scene,
 )
-from nerfgrad.testing import ServerStartError, http_ready, serve_process
+from tools.testing import ServerStartError, http_ready, serve_process
 
 
 def _train_config(scene: Scene) -> HeadTrainConfig:
@@ -401,7 +401,7 @@ def test_write_scene_checks_what_it_writes(scene: Scene, tmp_path: Path) -> None
 def test_version_follows_the_content_and_nothing_else(scene_copy: Path) -> None:
     """The version a client cache keys on: the same files give the same version (a reload, another
     replica); a measurement added to scene.json or a changed weight gives another."""
-    from nerfgrad.build.lipschitz import stamp
+    from nerfgrad.pipeline.lipschitz import stamp
 
     first = load_scene(scene_copy, SCENE)
     assert len(first.version) == 16 and load_scene(scene_copy, SCENE).version == first.version
@@ -423,7 +423,7 @@ def test_version_follows_the_content_and_nothing_else(scene_copy: Path) -> None:
 def test_a_bound_too_steep_for_scene_json_is_not_written(scene_copy: Path, monkeypatch, capsys) -> None:
     """The writer never stamps what the loader refuses: a bound above the ceiling leaves the scene
     declaring none (and removes an older one), and the scene still loads."""
-    from nerfgrad.build import lipschitz
+    from nerfgrad.pipeline import lipschitz
 
     lipschitz.stamp(scene_copy, SCENE, points=2000)
     assert load_scene(scene_copy, SCENE).distance.lipschitz_bound is not None
@@ -439,7 +439,7 @@ def test_the_secant_check_measures_slopes_where_a_cache_proves(scene_copy: Path,
     pair length, through the steepest points sampled. Over the shortest pair laid along a point's
     gradient the slope is that gradient's norm, so the check sees at least most of it; nothing
     is written to scene.json."""
-    from nerfgrad.build import lipschitz
+    from nerfgrad.pipeline import lipschitz
 
     before = (scene_copy / SCENE / "scene.json").read_text()
     scene = load_scene(scene_copy, SCENE)

@@ -13,7 +13,7 @@ from conftest import SCENE
 
 from nerfgrad import cli
 from nerfgrad.engine import Engine
-from nerfgrad.testing import serve_process
+from tools.testing import serve_process
 
 
 @pytest.mark.e2e
@@ -128,7 +128,7 @@ def test_freeze_heap_takes_start_up_out_of_full_collections() -> None:
 def test_gc_pauses_are_observed_for_metrics() -> None:
     import gc
 
-    from nerfgrad import metrics
+    from nerfgrad.serving import metrics
 
     metrics.watch_gc()
     metrics.watch_gc()  # idempotent: one callback

@@ -20,9 +20,9 @@ import pytest
 from nerfgrad import cli
 from nerfgrad.api.grpc import GrpcConfig, GrpcServer, side_server
 from nerfgrad.api.http import HttpConfig
-from nerfgrad.batching import BatchConfig
-from nerfgrad.dataplane import GeometryService
-from nerfgrad.motion.service import MotionConfig
+from nerfgrad.serving.batching import BatchConfig
+from nerfgrad.serving.dataplane import GeometryService
+from nerfgrad.serving.motion import MotionConfig
 from nerfgrad.server import ServeConfig
 from nerfgrad.settings import ConfigError, Table, check, group, leaf_fields, setting
 from nerfgrad.validation import Limits

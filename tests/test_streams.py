@@ -20,17 +20,17 @@ import numpy as np
 import pytest
 from conftest import SCENE
 from nerfgrad_client import AsyncClient, AsyncGrpcClient, GrpcClient, NerfgradError, OverloadedError, TransportError
-from nerfgrad_client._proto import geometry_pb2 as pb
-from nerfgrad_client._proto import geometry_pb2_grpc as pb_grpc
+from nerfgrad_client.proto import geometry_pb2 as pb
+from nerfgrad_client.proto import geometry_pb2_grpc as pb_grpc
 
-from nerfgrad import drills
+from tools import drills
 from nerfgrad.api.grpc import _Messages
-from nerfgrad.batching import BatchConfig
-from nerfgrad.dataplane import GeometryService
+from nerfgrad.serving.batching import BatchConfig
+from nerfgrad.serving.dataplane import GeometryService
 from nerfgrad.motion.guide import FreeSpaceGrid, PathFollower
-from nerfgrad.motion.service import PlanStream, StreamGuide, Tick
+from nerfgrad.serving.motion import PlanStream, StreamGuide, Tick
 from nerfgrad.scene import Scene
-from nerfgrad.testing import LiveServer, serve_process
+from tools.testing import LiveServer, serve_process
 
 START, GOAL = [1.2, 1.2, 1.2], [-1.2, -1.2, 1.2]  # inside the spheres scene's box [-1.5, 1.5]^3
 
@@ -70,7 +70,7 @@ def test_a_goal_sent_again_with_every_state_is_planned_once(scene: Scene, monkey
     """A client that sends the goal in force with every state (the 3-tuple states of plan_stream)
     costs one guide path, not one per tick: a path takes tens of ms in the guide lane, and 16 such
     streams once ran at 1.5 steps/s each behind a balancer. A new goal is planned at once."""
-    from nerfgrad.motion.service import MotionService
+    from nerfgrad.serving.motion import MotionService
 
     service = GeometryService([scene], BatchConfig(threads=1))
     plans: list[list[float]] = []

@@ -18,14 +18,14 @@ from PIL import Image
 from test_nerf import _exit_2, _look_at, _snapshot
 from test_occupancy_bake import BallDensity, radius_of
 
-from nerfgrad.build.bake import BakeConfig, bake_density
-from nerfgrad.build.nerf.artifact import load_nerf
-from nerfgrad.build.nerf.datasets import RANDOM_MEAN, read_dataset
-from nerfgrad.build.nerf.evaluate import main_eval
-from nerfgrad.build.nerf.render import OccupancyGrid, RenderConfig, render_image, render_rays, visual_hull
-from nerfgrad.build.nerf.train import main_train
-from nerfgrad.build.nerf.views import pinhole_rays
-from nerfgrad.build.pipeline import PipelineConfig, stage_threshold
+from nerfgrad.pipeline.bake import BakeConfig, bake_density
+from nerfgrad.pipeline.nerf.artifact import load_nerf
+from nerfgrad.pipeline.nerf.datasets import RANDOM_MEAN, read_dataset
+from nerfgrad.pipeline.nerf.evaluate import main_eval
+from nerfgrad.pipeline.nerf.render import OccupancyGrid, RenderConfig, render_image, render_rays, visual_hull
+from nerfgrad.pipeline.nerf.train import main_train
+from nerfgrad.pipeline.nerf.views import pinhole_rays
+from nerfgrad.pipeline.stages import PipelineConfig, stage_threshold
 from nerfgrad.model.nerf import NeRF, NerfConfig
 
 torch.set_num_threads(1)
@@ -163,8 +163,8 @@ def test_a_short_training_renders_the_held_out_views_through_their_own_intrinsic
     """~6 s: 300 steps on the RGBA capture reach about 35 dB on its two held-out views, which a
     render through a centred principal point (3 px off) could not (about 12 dB)."""
     sphere_capture(tmp_path / "data", alpha=True)
-    from nerfgrad.build.nerf.evaluate import evaluate
-    from nerfgrad.build.nerf.train import TrainConfig, train
+    from nerfgrad.pipeline.nerf.evaluate import evaluate
+    from nerfgrad.pipeline.nerf.train import TrainConfig, train
 
     cfg = TrainConfig(data=str(tmp_path / "data"), run_dir=str(tmp_path / "run"), resolution=HW, steps=300,
                       model="mlp", batch_rays=512, width=32, samples=32, grid_res=32, lr=3e-3, lr_final=5e-4, grid_update_start=100,

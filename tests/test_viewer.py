@@ -196,7 +196,7 @@ def _orange(img: np.ndarray) -> np.ndarray:
 
 
 def _free_port() -> int:
-    from nerfgrad.testing import free_port
+    from tools.testing import free_port
     return free_port()
 
 
@@ -217,7 +217,7 @@ def test_an_unreachable_server_is_shown_and_retried(tmp_path: Path) -> None:
 def test_viewer_in_a_browser(scenes_dir: Path, tmp_path: Path) -> None:
     if CHROMIUM is None:
         pytest.skip("Debian's chromium is not installed: apt-get install -y --no-install-recommends chromium")
-    from nerfgrad.testing import LiveServer
+    from tools.testing import LiveServer
 
     t0 = time.monotonic()
     # two scenes, for the picker: the demo scene and a copy of it under another name
@@ -325,7 +325,7 @@ def test_the_viewer_loads_a_server_that_comes_up_later_and_reconnects(scenes_dir
     that address it loads the scene (surface, slice, plan); when the server stops it says so."""
     import sys
 
-    from nerfgrad.testing import HOST, ServerProcess, free_port
+    from tools.testing import HOST, ServerProcess, free_port
 
     http_port, grpc_port = free_port(), free_port()
     v = Viewer(ViewerOptions(target=f"http://{HOST}:{http_port}", grpc=f"{HOST}:{grpc_port}", port=free_port(),

@@ -132,7 +132,7 @@ class DistanceSettings:
     logit_calibration: LogitCalibration
     bisection_steps: int = 16
     #: The measured Lipschitz bound of the bisection distance (``distance.lipschitz`` in scene.json,
-    #: written by :mod:`nerfgrad.build.lipschitz`): ``bound`` is what a client may assume,
+    #: written by :mod:`nerfgrad.pipeline.lipschitz`): ``bound`` is what a client may assume,
     #: |d(x) - d(y)| <= bound * |x - y|, and the rest says how it was measured. None: never measured.
     #: A learned distance is not exactly 1-Lipschitz (Lego's gradient reaches 2.9), so a client that
     #: proves points free from cached answers needs this figure, not the textbook 1.

@@ -1,4 +1,4 @@
-"""One process serving every protocol over one :class:`~nerfgrad.dataplane.GeometryService`.
+"""One process serving every protocol over one :class:`~nerfgrad.serving.dataplane.GeometryService`.
 
 uvicorn runs the REST app; the servers registered in :data:`SIDE_SERVERS` (gRPC) run beside it on
 the same event loop, sharing the scenes, engines and batchers.
@@ -24,15 +24,15 @@ from typing import Protocol
 import torch
 import uvicorn
 
-from nerfgrad import metrics
+from nerfgrad.serving import metrics
 from nerfgrad.api.grpc import GrpcConfig
 from nerfgrad.api.http import HttpConfig, protocol_class
 from nerfgrad.api.rest import create_app
-from nerfgrad.batching import BatchConfig
-from nerfgrad.dataplane import GeometryService
-from nerfgrad.eventloop import loop_factory
-from nerfgrad.motion.service import MotionConfig
-from nerfgrad.repository import DEFAULT_POLL_S, SceneRepository, fingerprint
+from nerfgrad.serving.batching import BatchConfig
+from nerfgrad.serving.dataplane import GeometryService
+from nerfgrad.serving.eventloop import loop_factory
+from nerfgrad.serving.motion import MotionConfig
+from nerfgrad.serving.repository import DEFAULT_POLL_S, SceneRepository, fingerprint
 from nerfgrad.scene import default_scenes_dir, list_scenes
 from nerfgrad.settings import check, group, resolve, setting
 from nerfgrad.validation import Limits

@@ -28,11 +28,11 @@ import torch
 import trimesh
 from trimesh.ray.ray_pyembree import RayMeshIntersector
 
-from nerfgrad.build.nerf.artifact import load_nerf
-from nerfgrad.build.nerf.data import load_split
-from nerfgrad.build.nerf.render import render_rays
-from nerfgrad.build.nerf.stereo import CLEAR_RAW, OPAQUE_RAW  # the table's opaque and clear values, one definition
-from nerfgrad.build.groundtruth import AnalyticTruth
+from nerfgrad.pipeline.nerf.artifact import load_nerf
+from nerfgrad.pipeline.nerf.data import load_split
+from nerfgrad.pipeline.nerf.render import render_rays
+from nerfgrad.pipeline.nerf.stereo import CLEAR_RAW, OPAQUE_RAW  # the table's opaque and clear values, one definition
+from nerfgrad.groundtruth import AnalyticTruth
 
 #: points farther than this from every shape (world units) count as free space in the density figures
 FREE = 0.15
@@ -112,9 +112,9 @@ def print_report(r: dict) -> None:
 
 def seed_truth(argv: list[str]) -> Path:
     """Write ``RUN/ckpt.pt`` at step 0 with the true geometry in the density table; see the module docstring."""
-    from nerfgrad.build.nerf.datasets import read_dataset
-    from nerfgrad.build.nerf.grid import GridNeRF
-    from nerfgrad.build.nerf.train import TrainConfig, make_model, make_optimizer
+    from nerfgrad.pipeline.nerf.datasets import read_dataset
+    from nerfgrad.pipeline.nerf.grid import GridNeRF
+    from nerfgrad.pipeline.nerf.train import TrainConfig, make_model, make_optimizer
     from nerfgrad.settings import Table
 
     table = Table.of(TrainConfig, env_prefix=None)

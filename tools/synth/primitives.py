@@ -10,7 +10,7 @@ cylinder's, under 0.0002 units here), and
 tests/test_synth.py checks the analytic distance against trimesh's closest-point distance on
 the mesh itself.
 
-The distances themselves are the package's (:func:`nerfgrad.build.groundtruth.shape_from_dict`):
+The distances themselves are the package's (:func:`nerfgrad.groundtruth.shape_from_dict`):
 one formula per shape, which the evaluation reads back from ``environment.json``.
 
 Conventions: world units of the scene; z is up; the signed distance is positive outside, negative
@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import trimesh
 
-from nerfgrad.build.groundtruth import AnalyticTruth, shape_from_dict
+from nerfgrad.groundtruth import AnalyticTruth, shape_from_dict
 
 #: segments around a cylinder and the icosphere subdivision: mesh-to-shape gap <= 0.4% of the radius
 CYLINDER_SECTIONS = 48
@@ -122,7 +122,7 @@ def mesh_gap(kind: str) -> float:
 
 def union_sdf(prims: list[Primitive], p: np.ndarray) -> np.ndarray:
     """Signed distance of the union (world units, positive outside): the package's
-    :class:`~nerfgrad.build.groundtruth.AnalyticTruth` over the shapes, the one judge of every scene."""
+    :class:`~nerfgrad.groundtruth.AnalyticTruth` over the shapes, the one judge of every scene."""
     return truth_of(prims).signed_distance(p)
 
 

@@ -6,7 +6,7 @@ camera-to-world poses: the camera looks down -z, +y up), RGBA PNGs under ``train
 shapes, for the exact signed distance; :mod:`tools.synth.primitives`).
 
 How a pixel is made: 2x2 rays through the pixel, each through
-:func:`nerfgrad.build.nerf.views.pinhole_rays` (the reader's own camera model, so the data and
+:func:`nerfgrad.pipeline.nerf.views.pinhole_rays` (the reader's own camera model, so the data and
 the reader cannot disagree on a convention), the first hit found by embree
 (``trimesh.ray.ray_pyembree``), shaded Lambertian (ambient 0.35, a key light from above) times
 the shape's colour times a 0.1-unit 3D checker (so views can be matched: flat colour cannot be
@@ -35,7 +35,7 @@ from PIL import Image
 from tqdm import tqdm
 from trimesh.ray.ray_pyembree import RayMeshIntersector
 
-from nerfgrad.build.nerf.views import pinhole_rays
+from nerfgrad.pipeline.nerf.views import pinhole_rays
 from tools.synth.environments import NERF_SYNTHETIC_FOV, Environment
 from tools.synth.primitives import truth_of
 

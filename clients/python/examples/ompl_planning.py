@@ -62,7 +62,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     truth = None
     if a.truth:
-        from nerfgrad.build.groundtruth import AnalyticTruth  # the server package: the shapes' exact distance
+        from nerfgrad.groundtruth import AnalyticTruth  # the server package: the shapes' exact distance
 
         truth = AnalyticTruth.from_environment(a.truth)
     try:

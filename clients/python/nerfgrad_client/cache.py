@@ -546,7 +546,7 @@ def _covered(ts: np.ndarray, d: np.ndarray, t: float, margin: float, L: float) -
 
 def _clip_and_bound(info: SceneInfo, bound: float) -> tuple[float, float]:
     """(tau, L) that proves farthest: the scene's metadata lists bounds of min(d, tau) for a few tau
-    (distance.lipschitz.clipped, measured by nerfgrad.build.lipschitz); an answer proves a ball of
+    (distance.lipschitz.clipped, measured by nerfgrad.pipeline.lipschitz); an answer proves a ball of
     radius about min(d, tau) / L, so the pair with the largest min(tau, r_max) / L wins."""
     r_max = float(info.radius_range[1])
     best = (math.inf, float(bound))

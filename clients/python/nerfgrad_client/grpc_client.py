@@ -21,10 +21,10 @@ import grpc.aio
 import numpy as np
 
 from . import errors
-from ._proto import geometry_pb2 as pb
-from ._proto.geometry_pb2_grpc import GeometryStub
+from .proto import geometry_pb2 as pb
+from .proto.geometry_pb2_grpc import GeometryStub
 from ._retry import RETRYABLE, RetryPolicy
-from ._wire import WireError, decode_f32, encode_f32, from_vec3, params_dict, params_message, vec3
+from .wire import WireError, decode_f32, encode_f32, from_vec3, params_dict, params_message, vec3
 from .types import Distances, PlanStep, RmpResult, Rollout, SceneInfo, VersionedDistance
 
 DEFAULT_TARGET = "127.0.0.1:50051"

@@ -1,10 +1,10 @@
 """The gRPC adapter (grpc.aio): proto/nerfgrad/v1/geometry.proto over the shared data plane.
 
 Thin on purpose, like api/rest.py: each RPC decodes its message into numpy arrays and plain
-values, calls the one :class:`~nerfgrad.dataplane.GeometryService` (the same engines, batchers and
+values, calls the one :class:`~nerfgrad.serving.dataplane.GeometryService` (the same engines, batchers and
 validation rules as REST), and encodes the answer. The stubs are the client package's
-(``nerfgrad_client._proto``), generated once from the one .proto, so server and client cannot
-disagree on the contract; so is the float32 byte layout (``nerfgrad_client._wire``).
+(``nerfgrad_client.proto``), generated once from the one .proto, so server and client cannot
+disagree on the contract; so is the float32 byte layout (``nerfgrad_client.wire``).
 
 Errors: a :class:`~nerfgrad.validation.ServiceError` carries its gRPC code (INVALID_ARGUMENT,
 NOT_FOUND, RESOURCE_EXHAUSTED, UNAVAILABLE with a ``retry-after-ms`` trailer) and its message;
@@ -32,16 +32,16 @@ import numpy as np
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
 from grpc_reflection.v1alpha import reflection
 
-from nerfgrad import metrics
+from nerfgrad.serving import metrics
 from nerfgrad.api import errors
 # the torch-free pieces, apart so that bench.echo's floor servers can use them without the engine
 from nerfgrad.api.grpc_base import _DONE, _DRAINED, GrpcConfig, _Messages, server_options
-from nerfgrad.dataplane import GeometryService
-from nerfgrad.motion.service import Robot, Tick
+from nerfgrad.serving.dataplane import GeometryService
+from nerfgrad.serving.motion import Robot, Tick
 from nerfgrad.validation import InvalidArgument, Overloaded, ServiceError
-from nerfgrad_client._proto import geometry_pb2 as pb
-from nerfgrad_client._proto import geometry_pb2_grpc as pb_grpc
-from nerfgrad_client._wire import WireError, decode_f32, encode_f32, params_dict, params_message, vec3
+from nerfgrad_client.proto import geometry_pb2 as pb
+from nerfgrad_client.proto import geometry_pb2_grpc as pb_grpc
+from nerfgrad_client.wire import WireError, decode_f32, encode_f32, params_dict, params_message, vec3
 
 log = logging.getLogger("nerfgrad.grpc")
 
@@ -221,7 +221,7 @@ class GeometryServicer(pb_grpc.GeometryServicer):
                    context: grpc.aio.ServicerContext) -> AsyncIterator[pb.PlanResponse]:
         """Closed loop: answer each state, in order, until the client half-closes.
 
-        The stream (:class:`~nerfgrad.motion.service.PlanStream`) holds nothing but its scene,
+        The stream (:class:`~nerfgrad.serving.motion.PlanStream`) holds nothing but its scene,
         goal, parameters and guide between ticks; a cancelled stream (client gone, deadline)
         cancels its one pending batcher request and its pending read.
 
@@ -328,7 +328,7 @@ class GrpcServer:
         return port
 
     def _follow_readiness(self) -> None:
-        """Scenes that come and go (nerfgrad.repository) change readiness: health follows it."""
+        """Scenes that come and go (nerfgrad.serving.repository) change readiness: health follows it."""
         if not self._stopping:
             task = asyncio.get_running_loop().create_task(self.set_serving(self.service.ready))
             self._tasks.add(task)  # held until done: the loop keeps only a weak reference

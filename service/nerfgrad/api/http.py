@@ -38,7 +38,7 @@ from typing import Any, ClassVar
 import httptools
 from uvicorn.protocols.http.httptools_impl import HttpToolsProtocol
 
-from nerfgrad import metrics
+from nerfgrad.serving import metrics
 from nerfgrad.api import errors
 from nerfgrad.settings import check, setting
 

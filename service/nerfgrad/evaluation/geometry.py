@@ -3,7 +3,7 @@
 Every other accuracy figure compares the head with the NeRF's own density bake; this one asks
 how far the served distance is from the world. The truth is the scene's shapes
 (``environment.json`` from ``python -m tools.synth``, read by
-:meth:`~nerfgrad.build.groundtruth.AnalyticTruth.from_environment`): an exact signed distance,
+:meth:`~nerfgrad.groundtruth.AnalyticTruth.from_environment`): an exact signed distance,
 positive outside, its gradient pointing away from obstacles, world units.
 
 Measured on seeded points of the scene's box (``--points`` uniform ones, and as many "near" ones,
@@ -42,8 +42,8 @@ from typing import Callable
 
 import numpy as np
 
-from nerfgrad.build.groundtruth import AnalyticTruth, PointCloudTruth
-from nerfgrad.build.pipeline import git_commit
+from nerfgrad.groundtruth import AnalyticTruth, PointCloudTruth
+from nerfgrad.provenance import git_commit
 
 NEAR = 0.25  # world units: "near an obstacle", for the gradient and the near point set
 REACH_RES = 128  # grid nodes per axis of :func:`reachable_space`
@@ -192,7 +192,7 @@ def evaluate_geometry(served: Callable[[np.ndarray], tuple[np.ndarray, np.ndarra
     poses and the horizontal field of view) adds the false-free rate by where a point is: inside
     matter, in free space any training camera saw, and in free space none saw. ``bake_unseen``:
     the bake's distance with the cells no training camera saw counted as occupied
-    (:func:`nerfgrad.build.bake.observed_cells`), a lever on the false-free rate, measured beside."""
+    (:func:`nerfgrad.pipeline.bake.observed_cells`), a lever on the false-free rate, measured beside."""
     x = sample_points(truth, lo, hi, n, seed)
     d_true = truth.signed_distance(x)
     g_true = truth.signed_distance_gradient(x)
@@ -322,10 +322,10 @@ def write_report(name: str, res: dict, out: Path, command: str, picture: Path | 
 
 def unseen_occupied_truth(work: Path, threshold: float, cameras: tuple[np.ndarray, float]) -> PointCloudTruth:
     """The kd-tree truth of a finished bake with every cell no training camera saw counted as
-    occupied (:func:`nerfgrad.build.bake.observed_cells`, on the bake's own occlusion)."""
+    occupied (:func:`nerfgrad.pipeline.bake.observed_cells`, on the bake's own occlusion)."""
     import torch
 
-    from nerfgrad.build.bake import BAKE_FILE, BakedDensity, observed_cells
+    from nerfgrad.pipeline.bake import BAKE_FILE, BakedDensity, observed_cells
 
     baked = BakedDensity.load(work / BAKE_FILE)
     c2w, fov_x = cameras
@@ -375,7 +375,7 @@ def main_eval_geometry(argv: list[str] | None = None) -> int:
     bake = bake_unseen = None
     cams = training_cameras(Path(a.truth))
     if a.work:
-        from nerfgrad.build.pipeline import load_truth
+        from nerfgrad.pipeline.stages import load_truth
 
         kd, th = load_truth(a.work)
         bake = kd.signed_distance

@@ -71,9 +71,9 @@ import torch
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
-from nerfgrad.build.evaluate import cosine_stats, distance_metrics, near_points, uniform_points
-from nerfgrad.build.groundtruth import GroundTruth
-from nerfgrad.build.nerf.render import OccupancyGrid
+from nerfgrad.pipeline.evaluate import cosine_stats, distance_metrics, near_points, uniform_points
+from nerfgrad.groundtruth import GroundTruth
+from nerfgrad.pipeline.nerf.render import OccupancyGrid
 from nerfgrad.engine import Engine
 from nerfgrad.model.config import Normalisation, RadiusRange
 from nerfgrad.model.nerf import NeRF

@@ -28,7 +28,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from nerfgrad.build.groundtruth import AnalyticTruth, Box, Sphere
+from nerfgrad.groundtruth import AnalyticTruth, Box, Sphere
 from nerfgrad.model.fields import DistanceAndGradient
 from nerfgrad.motion.guide import GUIDES, FreeSpaceGrid, GuideConfig, follower
 from nerfgrad.motion.rmp import RmpParams, RolloutResult, rollout
@@ -537,6 +537,65 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+def plan_on_scene(scene_name: str, cfg: EvalConfig, *, scenes: str | Path | None = None, work: str | Path | None = None,
+                  truth: str | Path | None = None, anywhere: bool = False, overrides: dict | None = None,
+                  out: str | Path = "reports", progress: bool = True, command: str = "") -> PlanningReport:
+    """Reactive planning on a served scene, judged by its bake's kd-tree ground truth or, with
+    ``truth`` (an environment.json of tools.synth), by the world's exact shapes.
+
+    The function ``nerfgrad eval-planning SCENE`` runs, and the one ``nerfgrad build`` calls in
+    process for its smoke test (nerfgrad.commands.build). Raises ValueError on a bad environment
+    file or RMP overrides, SceneError on a scene that cannot be served."""
+    from nerfgrad.engine import Engine
+    from nerfgrad.pipeline.stages import load_truth
+    from nerfgrad.scene import default_scenes_dir, load_scene
+    from nerfgrad.serving.motion import collision_distance
+
+    seen = None
+    scene = load_scene(scenes or default_scenes_dir(), scene_name)
+    name = scene.name
+    engine = Engine(scene)
+    work = Path(work) if work else Path("runs") / f"bake-{name}"
+    if truth:  # the world's own geometry judges, not the NeRF's bake of it
+        exact = AnalyticTruth.from_environment(truth)
+        sd = exact.signed_distance
+        occupied = surface_points(sd, scene.bounds.lo, scene.bounds.hi, n=20_000)
+        name = f"{scene.name}-exact"
+        cfg = replace(cfg, passages=environment_passages(truth))
+        from nerfgrad.evaluation.geometry import observed, training_cameras
+
+        cams = training_cameras(Path(truth))
+        if cams is not None and not anywhere:
+            seen = lambda q: observed(q, exact, *cams)  # noqa: E731
+    else:
+        gt, _ = load_truth(work)
+        sd, occupied = gt.signed_distance, gt.points
+    dg = engine.distance_and_gradient
+    params = RmpParams.for_scene(scene.rmp, overrides)
+    if scene.distance.method == "bisection":  # clamped to the trained radius range
+        params.check_influence_radius(scene.radius_range.world[1])
+    # the same "collided" rule as REST /plan and gRPC Rollout (the bisection distance's floor)
+    cfg = replace(cfg, policy_collision_distance=collision_distance(scene))
+    pad = 0.1  # keep starts and goals a little inside the box the head was trained on
+    cfg = replace(cfg, lo=tuple(v + pad for v in scene.bounds.lo), hi=tuple(v - pad for v in scene.bounds.hi))
+    esdf = lambda p: engine.esdf(p).numpy()  # noqa: E731
+    return _run(dg, sd, occupied, params, cfg, esdf, (scene.bounds.lo, scene.bounds.hi), name, out, progress,
+                command, seen)
+
+
+def _run(dg: DistanceAndGradient, sd: SignedDistance, occupied: np.ndarray, params: RmpParams, cfg: EvalConfig,
+         esdf: Callable[[np.ndarray], np.ndarray], bounds: tuple, name: str, out: str | Path, progress: bool,
+         command: str, seen: Callable[[np.ndarray], np.ndarray] | None) -> PlanningReport:
+    """The guide grid (when the guide is on), then the rollouts and the report."""
+    grid = None
+    if cfg.guide == "grid":
+        grid = FreeSpaceGrid.build(esdf, *bounds, GuideConfig())
+    if cfg.guide == "none":
+        name = f"{name}-rmp-only"
+    return evaluate_planning(dg, sd, occupied, params, cfg, out_dir=out, name=name, progress=progress,
+                             command=command, guide_grid=grid, seen=seen)
+
+
 def main_eval_planning(argv: Sequence[str] | None = None) -> int:
     """``nerfgrad eval-planning SCENE`` or ``nerfgrad eval-planning --analytic``; returns the exit code."""
     p = _parser()
@@ -550,65 +609,21 @@ def main_eval_planning(argv: Sequence[str] | None = None) -> int:
         p.error(f"--params is not JSON: {e}")
     cfg = EvalConfig(pairs=args.pairs, seed=args.seed, max_steps=args.max_steps, bench_steps=args.bench_steps,
                      plots=args.plots, guide=args.guide)
-    seen = None
-    if args.analytic:
-        name = "analytic"
-        truth = demo_scene()
-        dg = analytic_distance_and_gradient(truth)
-        sd: SignedDistance = truth.signed_distance
-        occupied = surface_points(sd, cfg.lo, cfg.hi, n=8000)
-        params = RmpParams().replace(overrides)
-        bounds = ((-1.5,) * 3, (1.5,) * 3)
-        esdf = lambda p: truth.signed_distance(p.astype(np.float64))  # noqa: E731
-    else:
-        from nerfgrad.build.pipeline import load_truth
-        from nerfgrad.engine import Engine
-        from nerfgrad.motion.service import collision_distance
-        from nerfgrad.scene import default_scenes_dir, load_scene
-
-        scene = load_scene(args.scenes or default_scenes_dir(), args.scene)
-        name = scene.name
-        engine = Engine(scene)
-        work = Path(args.work) if args.work else Path("runs") / f"bake-{name}"
-        if args.truth:  # the world's own geometry judges, not the NeRF's bake of it
-            try:
-                exact = AnalyticTruth.from_environment(args.truth)
-            except ValueError as e:
-                p.error(str(e))
-            sd = exact.signed_distance
-            occupied = surface_points(sd, scene.bounds.lo, scene.bounds.hi, n=20_000)
-            name = f"{scene.name}-exact"
-            try:
-                cfg = replace(cfg, passages=environment_passages(args.truth))
-            except ValueError as e:
-                p.error(str(e))
-            from nerfgrad.evaluation.geometry import observed, training_cameras
-
-            cams = training_cameras(Path(args.truth))
-            if cams is not None and not args.anywhere:
-                seen = lambda q: observed(q, exact, *cams)  # noqa: E731
-        else:
-            gt, _ = load_truth(work)
-            sd, occupied = gt.signed_distance, gt.points
-        dg = engine.distance_and_gradient
-        params = RmpParams.for_scene(scene.rmp, overrides)
-        if scene.distance.method == "bisection":  # clamped to the trained radius range
-            params.check_influence_radius(scene.radius_range.world[1])
-        # the same "collided" rule as REST /plan and gRPC Rollout (the bisection distance's floor)
-        cfg = replace(cfg, policy_collision_distance=collision_distance(scene))
-        pad = 0.1  # keep starts and goals a little inside the box the head was trained on
-        cfg = replace(cfg, lo=tuple(v + pad for v in scene.bounds.lo), hi=tuple(v - pad for v in scene.bounds.hi))
-        bounds = (scene.bounds.lo, scene.bounds.hi)
-        esdf = lambda p: engine.esdf(p).numpy()  # noqa: E731
-    grid = None
-    if cfg.guide == "grid":
-        grid = FreeSpaceGrid.build(esdf, *bounds, GuideConfig())
-    if cfg.guide == "none":
-        name = f"{name}-rmp-only"
     command = "nerfgrad eval-planning " + " ".join(sys.argv[1:] if argv is None else argv)  # as parse_args reads it
-    rep = evaluate_planning(dg, sd, occupied, params, cfg, out_dir=args.out, name=name, progress=not args.no_progress,
-                            command=command, guide_grid=grid, seen=seen)
+    if args.analytic:
+        truth = demo_scene()
+        occupied = surface_points(truth.signed_distance, cfg.lo, cfg.hi, n=8000)
+        rep = _run(analytic_distance_and_gradient(truth), truth.signed_distance, occupied, RmpParams().replace(overrides),
+                   cfg, lambda q: truth.signed_distance(q.astype(np.float64)), ((-1.5,) * 3, (1.5,) * 3), "analytic",
+                   args.out, not args.no_progress, command, None)
+    else:
+        try:
+            rep = plan_on_scene(args.scene, cfg, scenes=args.scenes, work=args.work, truth=args.truth,
+                                anywhere=args.anywhere, overrides=overrides, out=args.out,
+                                progress=not args.no_progress, command=command)
+        except ValueError as e:
+            p.error(str(e))
     s = rep.summary
     print(f"success {s['success_rate']:.1%} over {s['pairs']} pairs, {s['collisions']} collisions, "
-          f"status {s['status']}; report in {Path(args.out) / f'planning-{name}.md'}")
+          f"status {s['status']}; report in {Path(args.out) / f'planning-{rep.name}.md'}")
     return 0

@@ -28,7 +28,7 @@ class Normalisation:
 
 @dataclass(frozen=True)
 class HeadTrainConfig:
-    """How one head is trained (nerfgrad.build.training.train_head); recorded in scene.json."""
+    """How one head is trained (nerfgrad.pipeline.training.train_head); recorded in scene.json."""
 
     k: int = 2
     head: HeadConfig = HeadConfig()

@@ -37,7 +37,7 @@ class RmpInputError(ValueError):
     out-of-range value; ``field`` names the offender (e.g. "params.goal_c", "dt").
 
     A plain ValueError: this module is the math and knows nothing of a service. The data plane
-    (:class:`nerfgrad.motion.service.MotionService`) turns it into the service's InvalidArgument
+    (:class:`nerfgrad.serving.motion.MotionService`) turns it into the service's InvalidArgument
     (REST 422 / gRPC INVALID_ARGUMENT) with the same message and field; the scene loader into a
     SceneError.
     """

@@ -1,0 +1,31 @@
+"""``nerfgrad build``: the pipeline's build with the evaluation's planning smoke test, in process."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from nerfgrad.evaluation.planning import EvalConfig, plan_on_scene
+from nerfgrad.pipeline.build import main_build as _pipeline_build
+
+#: The smoke test's budget: enough steps for a pair across a shipped scene, no pictures, and a
+#: short control-rate benchmark (the build reports success and collisions, not speed).
+SMOKE_MAX_STEPS = 600
+SMOKE_BENCH_STEPS = 5
+
+
+def planning_check(name: str, scenes_dir: Path, work: Path, pairs: int, threads: int, out: Path) -> dict:
+    """Plan ``pairs`` seeded start-goal pairs on the staged scene, judged by its bake's ground truth;
+    the summary (success_rate, collisions, pairs) and the report under ``out``."""
+    import torch
+
+    torch.set_num_threads(threads)
+    cfg = EvalConfig(pairs=pairs, max_steps=SMOKE_MAX_STEPS, bench_steps=SMOKE_BENCH_STEPS, plots=0)
+    command = (f"nerfgrad eval-planning {name} --scenes {scenes_dir} --work {work} --pairs {pairs} "
+               f"--max-steps {SMOKE_MAX_STEPS} --bench-steps {SMOKE_BENCH_STEPS} --plots 0 --out {out} "
+               f"--threads {threads}")
+    return plan_on_scene(name, cfg, scenes=scenes_dir, work=work, out=out, command=command).summary
+
+
+def main_build(argv: list[str] | None = None) -> int:
+    """`nerfgrad build NAME --data DIR`: images in, a served scene and its report out."""
+    return _pipeline_build(argv, planning=planning_check)

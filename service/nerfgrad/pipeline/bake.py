@@ -1,0 +1,351 @@
+"""Density baking: the NeRF's density on a regular grid over the scene box, and the threshold
+that turns it into obstacle points for the kd-tree ground truth (the paper's 125 * 10^6 samples).
+
+Why this shape:
+- Density is *defined* as zero outside the NeRF's occupancy grid (``grid.lookup``) and as
+  ``relu(model.density(x))`` inside it, for rendering and baking alike. So the MLP runs only on
+  the cells the grid keeps (a few per cent of the box); everything else is zero for free.
+- The bake stores every cell with density >= ``floor`` (the lowest threshold of the sweep) as
+  a flat uint32 cell index plus a float16 density: ~6 bytes a cell, in the work dir (runs/),
+  so the threshold can be re-chosen and the ground truth rebuilt without touching the NeRF.
+- The threshold is chosen by how well the kept points' silhouettes match the training masks:
+  the density has no natural unit, the masks are the one geometric measurement the data set
+  has. IoU is pooled over all pixels of all views used (sum of intersections over sum of unions).
+
+Units: world (scene) units; cell centres are ``lo + (i + 0.5) * (hi - lo) / res``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from nerfgrad.groundtruth import PointCloudTruth
+from nerfgrad.pipeline.nerf.render import OccupancyGrid
+from nerfgrad.pipeline.nerf.views import Camera, intrinsics_of, pinhole_rays
+from nerfgrad.pipeline.nerf.views import project as project_view
+from nerfgrad.model.nerf import NeRF
+
+BAKE_FILE = "baked.npz"
+#: where a camera's ray stops in :func:`observed_cells` given the density: transmittance 1/2, the
+#: renders' median depth
+SEEN_OPTICAL_DEPTH = math.log(2.0)
+
+
+@dataclass(frozen=True)
+class BakeConfig:
+    """A res^3 grid of cell centres over [lo, hi]^3; 500 is the paper's 125 * 10^6 samples."""
+
+    res: int = 500
+    lo: float = -1.5
+    hi: float = 1.5
+    floor: float = 0.5  # cells below this density are not stored (it is the lowest swept threshold)
+    chunk: int = 131072  # MLP points per forward: bounds memory (~0.2 GB of activations)
+    threads: int = 2
+    device: str = "cpu"  # where the density is evaluated (`nerfgrad build --device cuda`); not part of the result
+
+    def cell(self) -> float:
+        return (self.hi - self.lo) / self.res
+
+
+@dataclass
+class BakedDensity:
+    """The sparse result of a bake: cells with density >= floor. Everything else has density < floor."""
+
+    res: int
+    lo: float
+    hi: float
+    floor: float
+    cells: np.ndarray  # (N,) uint32 flat index i * res^2 + j * res + k, [ix, iy, iz] order
+    sigma: np.ndarray  # (N,) float32 density (stored as float16)
+    evaluated: int  # cells where the MLP ran (inside the occupancy grid)
+    wall_s: float = 0.0
+
+    def index(self, threshold: float | None = None) -> np.ndarray:
+        """(M,3) int voxel indices of cells with density >= threshold (default: all stored)."""
+        c = self.cells if threshold is None else self.cells[self.sigma >= threshold]
+        return np.stack(np.unravel_index(c.astype(np.int64), (self.res,) * 3), axis=-1)
+
+    def points(self, threshold: float | None = None) -> np.ndarray:
+        """(M,3) float32 world cell centres of cells with density >= threshold."""
+        return (self.lo + (self.index(threshold) + 0.5) * ((self.hi - self.lo) / self.res)).astype(np.float32)
+
+    def occupancy(self, threshold: float) -> np.ndarray:
+        """Boolean (res,res,res) grid of the kept cells."""
+        occ = np.zeros(self.res ** 3, dtype=bool)
+        occ[self.cells[self.sigma >= threshold].astype(np.int64)] = True
+        return occ.reshape((self.res,) * 3)
+
+    def density_grid(self) -> np.ndarray:
+        """Dense (res,res,res) float32 density per world unit; the cells below ``floor`` (not
+        stored) are 0. For :func:`observed_cells`' transmittance: res 256 is 67 MB."""
+        g = np.zeros(self.res ** 3, dtype=np.float32)
+        g[self.cells.astype(np.int64)] = self.sigma
+        return g.reshape((self.res,) * 3)
+
+    def truth(self, threshold: float, workers: int = -1, seen: np.ndarray | None = None) -> PointCloudTruth:
+        """The kd-tree ground truth over the kept cells (surface voxels + inside grid, exact);
+        with ``seen`` (:func:`observed_cells`), every cell no camera saw counts as kept too."""
+        if threshold < self.floor:
+            raise ValueError(f"threshold {threshold} is below the bake's stored floor {self.floor}")
+        occ = self.occupancy(threshold)
+        if seen is not None:
+            occ |= ~seen
+        return PointCloudTruth.from_voxels(occ, [self.lo] * 3, [self.hi] * 3, workers=workers)
+
+    def save(self, path: str | Path) -> Path:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + ".tmp.npz")
+        np.savez(tmp, cells=self.cells.astype(np.uint32), sigma=self.sigma.astype(np.float16),
+                 meta=np.frombuffer(json.dumps({"res": self.res, "lo": self.lo, "hi": self.hi, "floor": self.floor,
+                                                "evaluated": self.evaluated, "wall_s": self.wall_s}).encode(), dtype=np.uint8))
+        tmp.replace(path)
+        return path
+
+    @staticmethod
+    def load(path: str | Path) -> "BakedDensity":
+        with np.load(Path(path)) as z:
+            meta = json.loads(bytes(z["meta"]).decode())
+            return BakedDensity(res=int(meta["res"]), lo=float(meta["lo"]), hi=float(meta["hi"]), floor=float(meta["floor"]),
+                                cells=z["cells"].astype(np.uint32), sigma=z["sigma"].astype(np.float32),
+                                evaluated=int(meta["evaluated"]), wall_s=float(meta.get("wall_s", 0.0)))
+
+
+@torch.no_grad()
+def bake_density(model: NeRF, grid: OccupancyGrid, cfg: BakeConfig = BakeConfig(), progress: bool = True) -> BakedDensity:
+    """Sigma at every cell centre of a cfg.res^3 grid, one x-slab at a time (bounded memory)."""
+    torch.set_num_threads(cfg.threads)
+    t0 = time.time()
+    res = cfg.res
+    dev = next(iter(model.parameters()), torch.empty(0)).device  # the model's device: `nerfgrad build --device cuda`
+    if res > 2 ** 10:
+        raise ValueError(f"res={res}: flat cell indices must fit uint32 (res <= 1024)")
+    t = cfg.lo + (torch.arange(res, dtype=torch.float32) + 0.5) * cfg.cell()
+    yz = torch.stack(torch.meshgrid(t, t, indexing="ij"), dim=-1).reshape(-1, 2)  # (res^2, 2): [y, z] of one x-slab
+    slab = max(1, cfg.chunk // (res * res))  # x-slabs per step
+    cells_out, sig_out, evaluated = [], [], 0
+    bar = tqdm(total=res, desc=f"bake {res}^3", disable=not progress, mininterval=5, ncols=100, unit="slab")
+    for i0 in range(0, res, slab):
+        i1 = min(res, i0 + slab)
+        xs = t[i0:i1]
+        pts = torch.cat((xs.repeat_interleave(yz.shape[0])[:, None], yz.repeat(i1 - i0, 1)), dim=-1)
+        live = grid.lookup(pts).nonzero().squeeze(-1)  # density is zero outside the grid by definition
+        evaluated += live.numel()
+        for c0 in range(0, live.numel(), cfg.chunk):
+            idx = live[c0:c0 + cfg.chunk]
+            s = torch.relu(model.density(pts[idx].to(dev))).cpu()
+            keep = s >= cfg.floor
+            cells_out.append((idx[keep] + i0 * res * res).numpy().astype(np.uint32))
+            sig_out.append(s[keep].numpy())
+        bar.update(i1 - i0)
+        bar.set_postfix(evaluated=evaluated, kept=sum(len(c) for c in cells_out), refresh=False)
+    bar.close()
+    cells = np.concatenate(cells_out) if cells_out else np.zeros(0, np.uint32)
+    # rounded to the stored float16 so that a fresh bake and a reloaded one threshold identically
+    sigma = np.concatenate(sig_out).astype(np.float16).astype(np.float32) if sig_out else np.zeros(0, np.float32)
+    return BakedDensity(res=res, lo=cfg.lo, hi=cfg.hi, floor=cfg.floor, cells=cells, sigma=sigma,
+                        evaluated=evaluated, wall_s=round(time.time() - t0, 1))
+
+
+# --- threshold choice -------------------------------------------------------------------------
+
+def project(points: torch.Tensor, c2w: torch.Tensor, focal: Camera, h: int, w: int) -> torch.Tensor:
+    """Flat pixel index (N,) of world points in a pinhole view (OpenGL c2w, camera looks down -z); -1 off-frame.
+
+    The data reader's camera model (``views.project``): ``focal`` is one focal length (a centred
+    pinhole) or the view's fx, fy, cx, cy in pixels.
+    """
+    return project_view(points, c2w, intrinsics_of(focal, 1, h, w)[0], h, w)
+
+
+def max_density_images(points: np.ndarray, sigma: np.ndarray, c2w: torch.Tensor, focal: Camera, h: int, w: int,
+                       progress: bool = False) -> torch.Tensor:
+    """(V, H, W): per pixel, the largest density among the points that project onto it (0: none).
+
+    A pixel is in the silhouette of {sigma >= t} iff this value is >= t, so one projection
+    pass serves every threshold of the sweep.
+    """
+    pts = torch.from_numpy(np.asarray(points, dtype=np.float32))
+    sig = torch.from_numpy(np.asarray(sigma, dtype=np.float32))
+    k = intrinsics_of(focal, c2w.shape[0], h, w)  # one row per view: per-frame intrinsics project as their rays go
+    out = torch.zeros(c2w.shape[0], h * w)
+    for v in tqdm(range(c2w.shape[0]), desc="silhouettes", disable=not progress, mininterval=5, ncols=100):
+        pix = project_view(pts, c2w[v], k[v], h, w)
+        ok = pix >= 0
+        out[v].scatter_reduce_(0, pix[ok], sig[ok], reduce="amax", include_self=True)
+    return out.reshape(-1, h, w)
+
+
+def silhouette_iou(maxsig: torch.Tensor, masks: torch.Tensor, thresholds: list[float]) -> list[float]:
+    """Pooled IoU between {maxsig >= t} and the boolean masks, for each threshold t."""
+    ious = []
+    for t in thresholds:
+        pred = maxsig >= t
+        inter = (pred & masks).sum().item()
+        union = (pred | masks).sum().item()
+        ious.append(inter / union if union else 1.0)
+    return ious
+
+
+@dataclass
+class ThresholdChoice:
+    """The sweep and the chosen density threshold, with the rule that chose it."""
+
+    thresholds: list[float]
+    iou: list[float]
+    kept_cells: list[int]  # per threshold
+    chosen: float
+    chosen_iou: float
+    kept: int  # cells kept at the chosen threshold
+    rule: str
+    views: int
+    resolution: int
+    mask_alpha: float
+    held_out: dict = field(default_factory=dict)  # {"split", "views", "iou"} at the chosen threshold
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def sweep_thresholds(baked: BakedDensity, n: int = 17) -> list[float]:
+    """Log-spaced from the bake's floor to the 99.9th percentile of the stored densities."""
+    top = float(np.quantile(baked.sigma, 0.999)) if len(baked.sigma) else 2 * baked.floor
+    top = max(top, 2 * baked.floor)
+    return [float(f"{t:.4g}") for t in np.geomspace(baked.floor, top, n)]
+
+
+def choose_threshold(baked: BakedDensity, alpha: torch.Tensor, c2w: torch.Tensor, focal: Camera,
+                     thresholds: list[float] | None = None, mask_alpha: float = 0.5, tie: float = 0.002,
+                     refine: int = 8, progress: bool = True) -> ThresholdChoice:
+    """Pick the threshold whose kept cells best reproduce the masks (alpha >= mask_alpha).
+
+    Rule: the largest pooled IoU; thresholds within ``tie`` of it count as tied and the lowest
+    of them wins, because for planning an extra obstacle is safer than a missing one. The
+    log-spaced sweep is refined once with ``refine`` more values between the best one's
+    neighbours (the IoU curve can fall steeply just past its peak).
+    """
+    if len(baked.cells) == 0:
+        raise ValueError(f"the bake kept no cell above its floor {baked.floor}: nothing to threshold")
+    thresholds = sorted(thresholds or sweep_thresholds(baked))
+    if thresholds[0] < baked.floor:
+        raise ValueError(f"threshold {thresholds[0]} is below the bake's floor {baked.floor}")
+    _, h, w = alpha.shape
+    maxsig = max_density_images(baked.points(), baked.sigma, c2w, focal, h, w, progress=progress)
+    masks = alpha >= mask_alpha
+    ious = silhouette_iou(maxsig, masks, thresholds)
+    if refine and len(thresholds) >= 3:
+        b = int(np.argmax(ious))
+        lo_t, hi_t = thresholds[max(b - 1, 0)], thresholds[min(b + 1, len(thresholds) - 1)]
+        extra = [float(f"{t:.4g}") for t in np.geomspace(lo_t, hi_t, refine + 2)[1:-1]]
+        extra = [t for t in extra if t not in thresholds]
+        thresholds = sorted(thresholds + extra)
+        ious = silhouette_iou(maxsig, masks, thresholds)
+    best = max(ious)
+    chosen_i = next(i for i, v in enumerate(ious) if v >= best - tie)
+    kept = [int((baked.sigma >= t).sum()) for t in thresholds]
+    return ThresholdChoice(thresholds=thresholds, iou=[round(v, 5) for v in ious], kept_cells=kept,
+                           chosen=thresholds[chosen_i], chosen_iou=round(ious[chosen_i], 5), kept=kept[chosen_i],
+                           rule=f"max pooled silhouette IoU vs masks alpha>={mask_alpha}; ties within {tie} -> lowest threshold",
+                           views=int(alpha.shape[0]), resolution=int(w), mask_alpha=mask_alpha)
+
+
+def held_out_iou(baked: BakedDensity, threshold: float, alpha: torch.Tensor, c2w: torch.Tensor, focal: Camera,
+                 mask_alpha: float = 0.5) -> float:
+    """Pooled silhouette IoU of the kept cells on other views (e.g. the test split): a check, not a choice."""
+    _, h, w = alpha.shape
+    sel = baked.sigma >= threshold
+    maxsig = max_density_images(baked.points(threshold), baked.sigma[sel], c2w, focal, h, w)
+    return round(silhouette_iou(maxsig, alpha >= mask_alpha, [threshold])[0], 5)
+
+
+def alpha_per_sample(sigma: float, delta: float) -> float:
+    """Opacity 1 - exp(-sigma * delta) of one render sample of length delta: what a threshold means."""
+    return 1.0 - math.exp(-sigma * delta)
+
+
+# --- what the cameras saw ---------------------------------------------------------------------
+
+def observed_cells(occ: np.ndarray, lo: float, hi: float, c2w: torch.Tensor | np.ndarray, k: torch.Tensor,
+                   h: int, w: int, progress: bool = False, sigma: np.ndarray | None = None,
+                   optical_depth: float = SEEN_OPTICAL_DEPTH) -> np.ndarray:
+    """(res, res, res) bool: the free cells of ``occ`` that at least one camera sees, by the
+    occupancy's own occlusion. Cameras as the data reader gives them: OpenGL camera-to-world poses
+    ``c2w`` (V, 4, 4) and per-view pinholes ``k`` (V, 4: fx, fy, cx, cy in pixels of an h x w
+    frame; :func:`nerfgrad.pipeline.nerf.views.intrinsics_of`).
+
+    Why: a NeRF knows only what its cameras saw. A region no training ray reached (behind a wall,
+    under a table, inside a hollow shell, outside every frustum) holds no density because nothing
+    was ever there to see, and a distance built on it claims clearance nobody measured. Treating
+    unseen cells as occupied (``occ | ~observed``) makes the served distance conservative there.
+
+    With ``sigma`` (the density on the same grid, per world unit: :meth:`BakedDensity.density_grid`)
+    a ray also stops where the density it has crossed reaches ``optical_depth`` (ln 2: transmittance
+    1/2, the renderer's median depth), whichever comes first. Why: a wall the NeRF made faint, below
+    the threshold but opaque in the renders, is not in ``occ``; marched through ``occ`` alone the
+    rays pass it and call the space behind it seen (the room scene: everything outside its walls).
+    Its transmittance stops them where the renders put the surface. A ray can only stop earlier, so
+    this never calls more cells seen than ``occ`` alone does.
+
+    How: per camera, a ray through every pixel centre is marched through ``occ`` one cell at a
+    time to its first occupied cell (a depth map); a free cell is seen when its centre projects
+    into the frame and is nearer the camera than that pixel's depth by more than one cell. Cells
+    already seen are not tested again. Conservative: a cell counts as seen only on this evidence
+    (the one-cell margin, and pixels coarser than cells, err towards "not seen")."""
+    res = occ.shape[0]
+    cell = (hi - lo) / res
+    occ_t = torch.from_numpy(np.ascontiguousarray(occ)).reshape(-1)
+    if sigma is not None and sigma.shape != occ.shape:
+        raise ValueError(f"sigma's grid {sigma.shape} is not the occupancy's {occ.shape}")
+    # density times the step (one cell): the optical depth a ray gathers crossing one cell
+    tau_t = None if sigma is None else (torch.from_numpy(np.ascontiguousarray(sigma, dtype=np.float32)).reshape(-1) * cell)
+    free = torch.from_numpy(np.flatnonzero(~occ.reshape(-1)))
+    centres = (lo + (torch.stack(torch.unravel_index(free, (res,) * 3), -1).to(torch.float32) + 0.5) * cell)
+    seen = torch.zeros(free.numel(), dtype=torch.bool)
+    c2w = torch.as_tensor(np.asarray(c2w), dtype=torch.float32)
+    k = torch.as_tensor(k, dtype=torch.float64).reshape(-1, 4).expand(c2w.shape[0], 4)
+    steps = int(math.ceil(math.sqrt(3) * (hi - lo) / cell)) + 2
+    for v in tqdm(range(c2w.shape[0]), desc="cameras", disable=not progress, mininterval=5, ncols=100):
+        todo = (~seen).nonzero().squeeze(-1)
+        if todo.numel() == 0:
+            break
+        fx, fy, cx, cy = (float(t) for t in k[v])
+        o, d = pinhole_rays(c2w[v], h, w, fx, fy, cx, cy)
+        origin, d = o.reshape(-1, 3)[0], d.reshape(-1, 3)
+        # box entry and exit (slab method), then march cell by cell to the first occupied cell
+        inv = 1.0 / torch.where(d.abs() < 1e-9, torch.full_like(d, 1e-9), d)
+        t0 = ((lo - origin) * inv).minimum((hi - origin) * inv).amax(-1).clamp(min=0.0)
+        t1 = ((lo - origin) * inv).maximum((hi - origin) * inv).amin(-1)
+        depth = torch.full((d.shape[0],), float("inf"))
+        alive = (t1 > t0).nonzero().squeeze(-1)
+        crossed = torch.zeros(alive.numel())  # optical depth gathered so far, per alive ray
+        for s in range(steps):
+            if alive.numel() == 0:
+                break
+            t = t0[alive] + (s + 0.5) * cell
+            inside = t < t1[alive]
+            ijk = ((origin + d[alive] * t[:, None] - lo) / cell).floor().long().clamp(0, res - 1)
+            flat = (ijk[:, 0] * res + ijk[:, 1]) * res + ijk[:, 2]
+            hit = occ_t[flat]
+            if tau_t is not None:
+                crossed = crossed + tau_t[flat]
+                hit = hit | (crossed >= optical_depth)
+            hit &= inside
+            depth[alive[hit]] = t[hit]
+            go = ~hit & inside
+            alive, crossed = alive[go], crossed[go]
+        q = centres[todo]
+        pix = project_view(q, c2w[v], k[v], h, w)
+        ok = pix >= 0
+        ok &= (q - origin).norm(dim=-1) < depth[pix.clamp(min=0)] - cell
+        seen[todo[ok]] = True
+    out = np.zeros(res ** 3, dtype=bool)
+    out[free.numpy()[seen.numpy()]] = True
+    return out.reshape((res,) * 3)

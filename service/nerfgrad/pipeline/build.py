@@ -1,0 +1,500 @@
+"""`nerfgrad build NAME --data DIR`: images in, a served scene and its report out, in one command.
+
+    data -> budget -> nerf -> nerf eval (test PSNR) -> bake -> ground truth -> head -> calibration
+         -> evaluation -> scene.json -> planning smoke test -> report -> install
+
+Each stage is an existing piece: :func:`~nerfgrad.pipeline.nerf.datasets.read_dataset` (any layout it
+reads), :func:`~nerfgrad.pipeline.nerf.train.train` (the vanilla NeRF trainer),
+:func:`~nerfgrad.pipeline.nerf.evaluate.evaluate`, :func:`~nerfgrad.pipeline.stages.run_bake` (bake to
+scene.json, with the research extras off unless ``--study``) and ``nerfgrad eval-planning``.
+
+Why a work dir and an install step: the server loads every directory under the scenes dir, so
+nothing is written there until the scene is complete. Everything is built under ``--work``
+(``runs/build-NAME/`` by default); at the end the finished scene is copied next to its place under
+a dot-name (which the loader skips) and renamed into place, and an old scene of that name is
+renamed away only then. A failed or interrupted build leaves the scenes dir as it was.
+
+Why a ledger: ``--resume`` skips every stage whose record in ``<work>/ledger.json`` carries the same
+key, a hash of the inputs that matter to it (the data's JSON files, the flags of that stage) and
+of the previous stage's key, so a changed input reruns its stage and everything after it.
+
+``--budget-min M``: the NeRF trainer runs ``PROBE_STEPS`` steps in a throwaway run dir first; the
+measured seconds per step give the steps that fit ``NERF_SHARE`` of the budget (never more than
+``--steps``). The bake resolution and head epochs are not scaled (set ``--bake-res`` and
+``--head-epochs``); the later stages take a fixed, small share on the default settings.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import math
+import os
+import shutil
+import sys
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any, Callable
+
+from tqdm import tqdm
+
+#: the build's stages in order; the run_bake sub-stages ("bake" .. "scene.json") are timed by its hook
+STAGES = ("data", "budget", "nerf", "nerf eval", "bake", "ground truth", "head", "calibration", "evaluation",
+          "scene.json", "planning", "report", "install")
+LEDGER = "ledger.json"
+PROBE_STEPS = 10
+NERF_SHARE = 0.6  # of --budget-min: the rest is the bake, the head, the evaluation and the planning check
+#: NeRF steps by --model when --steps is not given (the grid figure: docs/training.md, "The grid NeRF")
+DEFAULT_STEPS = {"grid": 1000, "mlp": 4000}
+#: the served trunk's encoding low-pass when no study chooses it: the Lego study's choice (0.12 world
+#: units on a half-box of 1.5), scaled by the scene's half-box
+LEGO_SIGMA_PER_HALF_BOX = 0.12 / 1.5
+SERVED_K = 1  # the attachment depth the Lego study chose
+#: no alpha, no masks to choose the density threshold from: this density (1/world unit) is used
+#: unless --threshold is given (a slab 0.1 world units thick at it lets e^-1 of the light through)
+NO_ALPHA_THRESHOLD = 10.0
+
+
+def log(msg: str) -> None:
+    tqdm.write(f"[build] {msg}")
+
+
+def _sha(obj: Any) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def data_fingerprint(root: Path) -> dict:
+    """The data's JSON files, hashed: a changed pose or frame list is a changed input (images are
+    named by those files; their bytes are not hashed, which keeps a resume instant)."""
+    files = [root] if root.is_file() else sorted(root.glob("transforms*.json"))
+    return {str(p.name): hashlib.sha256(p.read_bytes()).hexdigest() for p in files}
+
+
+@dataclass
+class Ledger:
+    """Finished stages, each with its key and what it produced; rewritten after every stage."""
+
+    path: Path
+    stages: dict[str, dict] = field(default_factory=dict)
+
+    @staticmethod
+    def open(path: Path) -> "Ledger":
+        stages = json.loads(path.read_text())["stages"] if path.is_file() else {}
+        return Ledger(path, stages)
+
+    def done(self, stage: str, key: str) -> dict | None:
+        rec = self.stages.get(stage)
+        return rec if rec is not None and rec["key"] == key else None
+
+    def finish(self, stage: str, key: str, wall_s: float, result: dict) -> None:
+        self.stages[stage] = {"key": key, "wall_s": round(wall_s, 1), "result": result}
+        tmp = self.path.with_suffix(".tmp")
+        tmp.write_text(json.dumps({"stages": self.stages}, indent=2) + "\n")
+        tmp.replace(self.path)
+
+
+class Build:
+    """Runs the stages in order, skipping (with --resume) those the ledger has under the same key."""
+
+    def __init__(self, ledger: Ledger, resume: bool, stop_after: str | None) -> None:
+        self.ledger, self.resume, self.stop_after = ledger, resume, stop_after
+        self.key = ""  # the key chain: each stage's key includes the previous one's
+        self.times: dict[str, float] = {}
+        self.skipped: list[str] = []
+        self.bar = tqdm(total=len(STAGES), desc="build", unit="stage", ncols=100, position=0)
+
+    def next_key(self, name: str, inputs: dict, previous: str | None = None) -> str:
+        return _sha({"previous": self.key if previous is None else previous, "stage": name, "inputs": inputs})
+
+    def all_done(self, names: tuple[str, ...], inputs: dict) -> bool:
+        """Whether --resume would skip every one of ``names`` (run in order on the same inputs)."""
+        key = self.key
+        for n in names:
+            key = self.next_key(n, inputs, key)
+            if not (self.resume and self.ledger.done(n, key)):
+                return False
+        return True
+
+    def stage(self, name: str, inputs: dict, fn: Callable[[], dict]) -> dict:
+        self.key = self.next_key(name, inputs)
+        rec = self.ledger.done(name, self.key) if self.resume else None
+        if rec is not None:
+            log(f"stage {name}: done in an earlier run (ledger key {self.key}), skipped")
+            self.skipped.append(name)
+            self.times[name] = rec["wall_s"]  # the earlier run's time: the summary says which were resumed
+            result = rec["result"]
+        else:
+            self.bar.set_description(f"build: {name}")
+            log(f"stage {name} ...")
+            t = time.time()
+            result = fn()
+            self.times[name] = round(time.time() - t, 1)
+            self.ledger.finish(name, self.key, self.times[name], result)
+        self.bar.update(1)
+        if self.stop_after == name:
+            self.bar.close()
+            log(f"stopped after stage {name} (--stop-after); `--resume` continues from here")
+            raise SystemExit(0)
+        return result
+
+
+def _bake_config(a: argparse.Namespace, box: dict):
+    """The served head only (no study) unless --study; the bake box is the cube around the data's box."""
+    from nerfgrad.pipeline.stages import PipelineConfig
+
+    # the bake's box is a cube centred on the origin (run_bake normalises by its half-size)
+    hi = max(max(abs(v) for v in box["lo"]), max(abs(v) for v in box["hi"]))
+    lo = -hi
+    cfg = PipelineConfig.quick() if a.quick else PipelineConfig.full()
+    cfg = replace(cfg.with_threads(a.threads, 1), bake=replace(cfg.bake, res=a.bake_res, lo=lo, hi=hi, threads=a.threads,
+                                                                   device=a.device))
+    if a.head_epochs:
+        cfg = replace(cfg, served=replace(cfg.served, epochs=a.head_epochs), baseline_epochs=a.head_epochs)
+    if a.head_slope_penalty:
+        cfg = replace(cfg, served=replace(cfg.served, slope_penalty=a.head_slope_penalty))
+    cfg = replace(cfg, iou_resolution=a.resolution,  # the masks at the training images' width
+                  unseen_occupied=a.unseen == "occupied")
+    if not a.study:
+        cfg = replace(cfg, sigma=round(LEGO_SIGMA_PER_HALF_BOX * 0.5 * (hi - lo), 6), k=SERVED_K, control=False,
+                      paper_heads=False, mse_baseline=False, study_ks=(), sigma_sweep=(), study_at_served_sigma=False)
+    return cfg
+
+
+def _build_report(name: str, summary: dict, path: Path) -> None:
+    """reports/NAME.md of a build without --study: what was built from what, and how well it does."""
+    s, d, t = summary["metrics"], summary["data"], summary["times_s"]
+    lines = [f"# {name}: built by `nerfgrad build`", "",
+             f"Command: `{summary['command']}`. Units: the data's world units; the scene box is "
+             f"{d['box']['lo']} .. {d['box']['hi']} ({d['box'].get('source', 'the data')}).", "",
+             f"Data: {d['format']}, {d['train_views']} training views at {d['hw'][1]}x{d['hw'][0]}, "
+             f"alpha: {'yes' if d['has_alpha'] else 'no'}. Background: {d['background']}", "",
+             "| quantity | value |", "|---|---|",
+             f"| NeRF steps | {summary['nerf_steps']} |",
+             f"| test PSNR (dB) | {_fmt(s['test_psnr_db'])} |",
+             f"| held-out accuracy of the served head | {_fmt(s['held_out_accuracy'])} |",
+             f"| distance MAE, normalised, random points ({s['distance_method']}) | {_fmt(s['distance_mae_norm'])} |",
+             f"| median gradient cosine near obstacles | {_fmt(s['gradient_cosine_median'])} |",
+             f"| planning smoke test: reached / collisions | {s['planning']} |", "",
+             "Time per stage (s; a resumed stage shows the earlier run's time):", "",
+             "| stage | s | |", "|---|---|---|",
+             *[f"| {k} | {v} | {'resumed' if k in summary['skipped'] else ''} |" for k, v in t.items()], "",
+             "The research extras (attachment study, sigma sweep, MSE baseline) were not run; "
+             "`nerfgrad build --study` runs them and writes the full report.", ""]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("\n".join(lines))
+
+
+def _fmt(v: Any) -> str:
+    return f"{v:.4f}" if isinstance(v, float) else str(v)
+
+
+def install(staged: Path, scenes_dir: Path, name: str) -> Path:
+    """Put the finished scene at scenes_dir/name: copy it beside its place under a dot-name the scene
+    loader skips, then rename; an existing scene is renamed away only after the new one is complete."""
+    scenes_dir.mkdir(parents=True, exist_ok=True)
+    dest, tmp, old = scenes_dir / name, scenes_dir / f".{name}.new-{os.getpid()}", scenes_dir / f".{name}.old-{os.getpid()}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    shutil.copytree(staged, tmp)
+    if dest.exists():
+        dest.rename(old)
+    tmp.rename(dest)
+    shutil.rmtree(old, ignore_errors=True)
+    return dest
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="nerfgrad build", description="Build a served scene from posed images: "
+                                "read the data, train the NeRF, bake, ground truth, head, calibration, evaluation, "
+                                "scene.json, report and a planning smoke test.")
+    p.add_argument("name", help="scene name (letters, digits, - and _)")
+    p.add_argument("--data", required=True, metavar="DIR",
+                   help="NeRF-synthetic folder (transforms_{train,val,test}.json) or nerfstudio / Instant-NGP "
+                        "transforms.json (or its folder)")
+    p.add_argument("--out", default="scenes", metavar="SCENES_DIR", help="scenes dir to install into [default scenes]")
+    p.add_argument("--report", default="reports", metavar="DIR", help="where NAME.md goes [default reports]")
+    p.add_argument("--work", default=None, metavar="DIR", help="work dir [default runs/build-NAME]")
+    p.add_argument("--resume", action="store_true", help="skip the stages the work dir's ledger has finished")
+    p.add_argument("--stop-after", choices=STAGES[:-1], default=None, metavar="STAGE",
+                   help=f"stop after this stage (one of: {', '.join(STAGES[:-1])}); --resume goes on")
+    p.add_argument("--budget-min", type=float, default=None, metavar="M",
+                   help=f"fit the NeRF steps to {NERF_SHARE * 100:.0f}%% of M minutes, from a {PROBE_STEPS}-step timing")
+    p.add_argument("--study", action="store_true",
+                   help="also run the research extras (attachment study, sigma sweep, MSE baseline, sigma-0 twins)")
+    p.add_argument("--quick", action="store_true", help="the bake's smoke sizes: short heads, fewer evaluation points")
+    p.add_argument("--box", default=None, metavar="H|x0,y0,z0,x1,y1,z1", help="scene box [default the data's]")
+    p.add_argument("--unseen", choices=("occupied", "free"), default="occupied",
+                   help="cells of the box no training camera saw: 'occupied' (the default: the distance never claims "
+                        "clearance nobody measured, behind walls, inside hollow shells, outside every view) or 'free' "
+                        "(the NeRF's density as it is)")
+    p.add_argument("--threshold", type=float, default=None, metavar="SIGMA",
+                   help="fix the density threshold [default: chosen on the masks; "
+                        f"{NO_ALPHA_THRESHOLD:g} without alpha]")
+    g = p.add_argument_group("NeRF (see nerfgrad nerf train)")
+    g.add_argument("--model", choices=("grid", "mlp"), default="grid",
+                   help="the NeRF: grid (voxel tables, fast) or mlp (the vanilla NeRF, the paper's) [default grid]")
+    g.add_argument("--steps", type=int, default=None, help=f"NeRF steps [default {DEFAULT_STEPS['grid']} grid, "
+                                                           f"{DEFAULT_STEPS['mlp']} mlp]")
+    g.add_argument("--resolution", type=int, default=100, metavar="PX", help="training image width [default 100]")
+    g.add_argument("--batch-rays", type=int, default=4096, metavar="N", help="rays per step [default 4096]")
+    g.add_argument("--width", type=int, default=128, help="mlp: NeRF MLP width [default 128]")
+    g.add_argument("--density-res", type=int, default=160, metavar="N",
+                   help="grid: density table cells per axis [default 160]")
+    g.add_argument("--feature-res", type=int, default=80, metavar="N",
+                   help="grid: colour-feature table cells per axis [default 80]")
+    g.add_argument("--samples", type=int, default=None, help="samples per ray [default 256 grid, 128 mlp]")
+    g.add_argument("--density-init", type=float, default=1.0, metavar="SIGMA",
+                   help="grid: density per world unit everywhere at the start [default 1]; an inside-out capture "
+                        "wants far less, or its rays learn from the fog in front of each camera")
+    g.add_argument("--lambertian", action="store_true",
+                   help="grid: colour from position alone, not the view direction (for scenes without shine, and "
+                        "inside-out captures, where view-dependent colour lets haze near each camera paint its view)")
+    g.add_argument("--near", type=float, default=None, metavar="D",
+                   help="no ray is sampled nearer its camera than D world units [default the data's rule]; an "
+                        "inside-out capture wants about its cameras' least clearance")
+    g.add_argument("--density-res-start", type=int, default=None, metavar="N",
+                   help="grid: coarse to fine, both tables start at N cells per axis and grow to full size by half "
+                        "the steps [default: full size from the start]")
+    g.add_argument("--init", choices=("fog", "stereo"), default="fog",
+                   help="grid: the density table's start: fog everywhere, or stereo, a plane-sweep stereo guess "
+                        "from the training views (an inside-out capture needs it) [default fog]")
+    g.add_argument("--depth-prior", type=float, default=0.0, metavar="W",
+                   help="grid with --init stereo: weight of the loss that holds each ray's weight near its trusted "
+                        "stereo depth, so that surfaces stay where the stereo start put them [default 0: off]")
+    g.add_argument("--grid-res", type=int, default=128, metavar="N", help="occupancy grid cells per axis [default 128]")
+    g.add_argument("--eval-views", type=int, default=200, metavar="N", help="test views for the PSNR [default 200]")
+    g = p.add_argument_group("bake and head")
+    g.add_argument("--bake-res", type=int, default=256, metavar="N", help="bake cells per axis [default 256]")
+    g.add_argument("--head-epochs", type=int, default=None, metavar="N", help="served head epochs [default 300; quick 20]")
+    g.add_argument("--head-slope-penalty", type=float, default=0.0, metavar="W",
+                   help="served head: weight of a penalty on the distance's slope above 1, which a client cache's "
+                        "Lipschitz bound rests on (HeadTrainConfig.slope_penalty) [default 0: off]")
+    g.add_argument("--planning-pairs", type=int, default=8, metavar="N", help="smoke-test start/goal pairs [default 8]")
+    p.add_argument("--threads", type=int, default=2, metavar="N", help="torch threads [default 2]")
+    p.add_argument("--device", default="cpu", metavar="cpu|cuda",
+                   help="train the NeRF and bake on this device: cpu (the default, the one tested) or cuda [default cpu]")
+    return p
+
+
+#: The planning smoke test a build runs on its staged scene: (name, scenes_dir, bake_work, pairs,
+#: threads, out_dir) -> the summary {"success_rate", "collisions", "pairs"}, raising on failure. The
+#: pipeline never imports the evaluation; the command layer (nerfgrad.commands.build) passes it in.
+PlanningCheck = Callable[[str, Path, Path, int, int, Path], dict]
+
+
+def main_build(argv: list[str] | None = None, planning: PlanningCheck | None = None) -> int:
+    """`nerfgrad build NAME --data DIR`: see the module docstring. ``planning`` runs the planning
+    smoke test (nerfgrad.commands.build gives the evaluation's); None skips the stage, reported as such."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    a = _parser().parse_args(argv)
+    from nerfgrad.pipeline.nerf.datasets import exit_on_dataset_error, read_dataset
+    from nerfgrad.scene import SceneError, check_scene_name
+
+    try:
+        name = check_scene_name(a.name)
+    except SceneError as e:
+        print(f"nerfgrad build: {e}", file=sys.stderr)
+        return 2
+    data = Path(a.data).resolve()
+    work = Path(a.work or f"runs/build-{name}")
+    scenes_dir, report_dir = Path(a.out), Path(a.report)
+    from nerfgrad.pipeline.nerf.train import TrainConfig, train
+    from nerfgrad.settings import ConfigError
+
+    if a.steps is None:
+        a.steps = DEFAULT_STEPS[a.model]
+    tcfg = TrainConfig(data=str(data), run_dir=str(work / "nerf-run"), resolution=a.resolution, steps=a.steps,
+                       model=a.model, density_res=a.density_res, feature_res=a.feature_res,
+                       view_dependent=not a.lambertian, density_init=a.density_init, near=a.near,
+                       density_res_start=a.density_res_start, init=a.init, depth_prior=a.depth_prior,
+                       batch_rays=a.batch_rays, width=a.width, samples=a.samples, grid_res=a.grid_res,
+                       box=a.box, threads=a.threads, checkpoint_every_s=60.0, device=a.device)
+    # the issue's floor-scene finding: refining the occupancy grid early is what keeps a step fast
+    tcfg = replace(tcfg, grid_update_start=min(300, max(1, a.steps // 4)), grid_update_every=min(500, max(1, a.steps // 4)))
+    if not (math.isfinite(a.head_slope_penalty) and 0.0 <= a.head_slope_penalty <= 100.0):
+        print(f"nerfgrad build: --head-slope-penalty: must be in [0, 100], got {a.head_slope_penalty}", file=sys.stderr)
+        raise SystemExit(2)
+    try:  # the NeRF flags' bounds are TrainConfig's, the ones `nerf train` checks: before anything is written
+        tcfg.check()
+    except ConfigError as e:
+        print(f"nerfgrad build: --{e.field.replace('_', '-')}: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
+    if work.exists() and not a.resume:  # a fresh build: only a previous build's work dir is cleared
+        if any(work.iterdir()) and not (work / LEDGER).is_file():
+            print(f"nerfgrad build: --work {work} exists and is not a build's work dir; choose another", file=sys.stderr)
+            return 2
+        shutil.rmtree(work)
+    work.mkdir(parents=True, exist_ok=True)
+    b = Build(Ledger.open(work / LEDGER), a.resume, a.stop_after)
+    prog = "nerfgrad build"
+
+    def data_stage() -> dict:
+        with exit_on_dataset_error(prog):  # bad data: one line naming the file and field, exit 2, nothing written
+            ds = read_dataset(data, a.resolution, ("train",), box=a.box)
+        sm = ds.summary()
+        return {"format": sm["flavour"], "box": sm["box"], "has_alpha": ds.has_alpha, "background": ds.background,
+                "train_views": len(ds.train.names), "hw": list(ds.train.hw), "notes": list(ds.notes)}
+
+    try:
+        d = b.stage("data", {"data": str(data), "json": data_fingerprint(data), "resolution": a.resolution,
+                             "box": a.box}, data_stage)
+    except SystemExit:
+        b.bar.close()
+        if not any(work.glob("*.json")) or not b.ledger.stages:
+            shutil.rmtree(work, ignore_errors=True)  # nothing of this build is worth keeping
+        raise
+    key_cfg = {k: v for k, v in asdict(tcfg).items() if k not in ("run_dir", "threads", "checkpoint_every_s", "device")}
+    for k, default in (("view_dependent", True), ("density_init", 1.0), ("near", None), ("density_res_start", None),
+                       ("init", "fog"), ("depth_prior", 0.0)):  # newer settings: at their defaults, a
+        if key_cfg.get(k) == default:  # work dir from before they existed resumes rather than retrains
+            del key_cfg[k]
+
+    def budget_stage() -> dict:
+        if a.budget_min is None:
+            return {"steps": a.steps, "rule": "--steps (no --budget-min)"}
+        probe = replace(tcfg, run_dir=str(work / "nerf-probe"), steps=PROBE_STEPS, checkpoint_every_s=1e9,
+                        init="fog")  # a step costs the same from any start; the sweep is not a step
+        per_step = train(probe)["wall_s"] / PROBE_STEPS
+        shutil.rmtree(work / "nerf-probe", ignore_errors=True)
+        steps = max(PROBE_STEPS, min(a.steps, int(NERF_SHARE * a.budget_min * 60 / max(per_step, 1e-6))))
+        rule = (f"{per_step:.3f} s a step over {PROBE_STEPS} steps: {steps} steps fit {NERF_SHARE:.0%} of "
+                f"{a.budget_min:g} min (at most --steps {a.steps})")
+        log(f"budget: {rule}")
+        return {"steps": steps, "per_step_s": per_step, "rule": rule}
+
+    bud = b.stage("budget", {"budget_min": a.budget_min, **key_cfg}, budget_stage)
+    tcfg = replace(tcfg, steps=int(bud["steps"]))
+    key_cfg["steps"] = tcfg.steps
+    nerf_dir = work / "nerf"
+
+    def nerf_stage() -> dict:
+        # the trainer resumes from its checkpoint: right after an interruption, wrong after a changed input
+        run, mark = Path(tcfg.run_dir), Path(tcfg.run_dir) / "build-key.json"
+        if run.exists() and (not mark.is_file() or json.loads(mark.read_text()) != key_cfg):
+            shutil.rmtree(run)
+        run.mkdir(parents=True, exist_ok=True)
+        mark.write_text(json.dumps(key_cfg) + "\n")
+        return train(tcfg, export_dir=str(nerf_dir))
+
+    b.stage("nerf", key_cfg, nerf_stage)
+
+    def eval_stage() -> dict:
+        from nerfgrad.pipeline.nerf.evaluate import evaluate
+
+        try:
+            r = evaluate(nerf_dir, data, a.eval_views, a.resolution, threads=a.threads)
+        except Exception as e:  # noqa: BLE001 - a data set without test views has no PSNR; the build goes on
+            log(f"no test PSNR: {e}")
+            return {"psnr_db": None}
+        return {"psnr_db": r["psnr_db"], "views": r["views"]}
+
+    ev = b.stage("nerf eval", {"views": a.eval_views}, eval_stage)
+
+    cfg = _bake_config(a, d["box"])
+    threshold = a.threshold if a.threshold is not None or d["has_alpha"] else NO_ALPHA_THRESHOLD
+    bake_work, staged = work / "bake", work / "scene" / name
+    sub = ("bake", "ground truth", "head", "calibration", "evaluation", "scene.json")
+    serve_inputs = {"cfg": cfg.to_dict(), "threshold": threshold}
+    if b.all_done(sub, {"serve": serve_inputs}):
+        for s in sub:  # the whole bake was finished: skip its stages as one
+            b.stage(s, {"serve": serve_inputs}, lambda: {})
+        metrics = json.loads((bake_work / "metrics.json").read_text())
+    else:
+        metrics = _run_bake_stages(b, sub, serve_inputs, name, nerf_dir, staged, bake_work, cfg, data, threshold, argv)
+
+    def planning_stage() -> dict:
+        out = work / "planning"
+        out.mkdir(parents=True, exist_ok=True)
+        if planning is None:
+            return {"error": "no planning check was given to the pipeline"}
+        try:
+            s = planning(name, staged.parent, bake_work, a.planning_pairs, a.threads, out)
+        except Exception as e:  # noqa: BLE001 - the scene is built; the smoke test's failure is reported, not fatal
+            log(f"planning smoke test failed: {type(e).__name__}: {e}")
+            return {"error": f"eval-planning failed: {e}"}
+        return {"success_rate": s["success_rate"], "collisions": s["collisions"], "pairs": s["pairs"]}
+
+    m = metrics["metrics"]
+    sm_ = m["distance_method"]
+    summary = {"command": "nerfgrad build " + " ".join(argv), "data": d, "nerf_steps": tcfg.steps, "metrics": {
+        "test_psnr_db": ev.get("psnr_db"), "held_out_accuracy": m["served"]["held_out_accuracy"],
+        "distance_method": sm_, "distance_mae_norm": m["distance"][sm_]["random"]["mae_norm_clipped"],
+        "gradient_cosine_median": m["gradient_cosine_near"][sm_]["median"]}}
+    # the report needs the planning result, the planning check needs the scene: plan first, report after
+    pl = b.stage("planning", {"pairs": a.planning_pairs}, planning_stage)
+    summary["metrics"]["planning"] = (f"failed: {pl['error']}" if "error" in pl else
+                                      f"{pl['success_rate']:.0%} of {pl['pairs']} / {pl['collisions']}")
+
+    def report_stage() -> dict:
+        path = work / "report" / f"{name}.md"
+        if a.study:
+            from nerfgrad.pipeline.report import write_report
+
+            write_report(name, bake_work, path.parent)
+        else:
+            _build_report(name, {**summary, "times_s": dict(b.times), "skipped": list(b.skipped)}, path)
+        return {"path": str(path)}
+
+    b.stage("report", {}, report_stage)
+    b.bar.set_description("build: install")
+    dest = install(staged, scenes_dir, name)
+    report_dir.mkdir(parents=True, exist_ok=True)
+    for p in (work / "report").iterdir():
+        target = report_dir / p.name
+        if p.is_dir():
+            shutil.copytree(p, target, dirs_exist_ok=True)
+        else:
+            shutil.copy2(p, target)
+    b.times["install"] = 0.0
+    b.bar.update(1)
+    b.bar.close()
+    summary["times_s"], summary["skipped"] = dict(b.times), list(b.skipped)
+    (work / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    _print_summary(name, dest, report_dir / f"{name}.md", summary, b.skipped)
+    return 0
+
+
+def _run_bake_stages(b: Build, sub: tuple[str, ...], serve_inputs: dict, name: str, nerf_dir: Path, staged: Path,
+                     bake_work: Path, cfg, data: Path, threshold: float | None, argv: list[str]) -> dict:
+    """run_bake, its sub-stages timed through its hook and recorded in the ledger as they finish."""
+    from nerfgrad.pipeline.stages import run_bake
+
+    state: dict[str, Any] = {"name": None, "t": 0.0}
+
+    def close() -> None:
+        if state["name"] is not None:
+            s = state["name"]
+            b.times[s] = round(time.time() - state["t"], 1)
+            b.key = b.next_key(s, {"serve": serve_inputs})
+            b.ledger.finish(s, b.key, b.times[s], {})
+            b.bar.update(1)
+            if b.stop_after == s:
+                b.bar.close()
+                log(f"stopped after stage {s} (--stop-after); `--resume` continues from here")
+                raise SystemExit(0)
+
+    def on_stage(s: str) -> None:
+        close()
+        state["name"], state["t"] = s, time.time()
+        b.bar.set_description(f"build: {s}")
+        log(f"stage {s} ...")
+
+    if staged.exists():
+        shutil.rmtree(staged)
+    # reuse=True: a bake in the work dir with the same NeRF and grid is loaded, not redone (resume)
+    full = run_bake(name, nerf_dir, staged, bake_work, cfg, str(data), threshold, reuse=True,
+                    argv=["build", *argv], report_dir=None, on_stage=on_stage)
+    close()
+    return full
+
+
+def _print_summary(name: str, dest: Path, report: Path, summary: dict, skipped: list[str]) -> None:
+    m = summary["metrics"]
+    print(f"\nbuilt {name}: scene {dest}, report {report}")
+    if skipped:
+        print(f"resumed: skipped {', '.join(skipped)} (their times below are the earlier run's)")
+    print("time per stage (s): " + ", ".join(f"{k} {v}" for k, v in summary["times_s"].items()))
+    print(f"test PSNR {_fmt(m['test_psnr_db'])} dB; held-out accuracy {_fmt(m['held_out_accuracy'])}; distance MAE "
+          f"(normalised) {_fmt(m['distance_mae_norm'])}; gradient cosine (median) {_fmt(m['gradient_cosine_median'])}; "
+          f"planning {m['planning']}")
