@@ -31,7 +31,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def documents() -> list[Path]:
     """README.md, docs/, the client's README and the other user-facing markdown files."""
-    docs = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md")), ROOT / "clients" / "python" / "README.md",
+    docs = [ROOT / "README.md", *sorted((ROOT / "docs").rglob("*.md")), ROOT / "clients" / "python" / "README.md",
             *sorted((ROOT / "deploy").rglob("*.md")), *sorted((ROOT / "reports").glob("*.md"))]
     return [d for d in docs if d.is_file()]
 
@@ -85,8 +85,8 @@ def anchors(text: str) -> set[str]:
     """Every heading anchor of a markdown text (repeated headings get -1, -2, ... as on GitHub)."""
     seen: dict[str, int] = {}
     out: set[str] = set()
-    for line in prose_lines(text):
-        m = _HEADING.match(line)
+    for line, prose in zip(text.splitlines(), prose_lines(text)):
+        m = _HEADING.match(line) if prose.strip() else None  # a heading outside code, its inline code kept
         if not m:
             continue
         s = slug(m.group(2))
@@ -178,6 +178,29 @@ def test_every_doc_is_linked_from_the_readme() -> None:
     assert not orphans, f"docs the README does not link to: {orphans}"
 
 
+def test_every_decision_record_is_in_the_index() -> None:
+    """docs/decisions/NNNN-title.md: each one listed in docs/decisions/README.md, with the four sections."""
+    folder = ROOT / "docs" / "decisions"
+    index = folder / "README.md"
+    linked = {(folder / t.partition("#")[0]).resolve() for _, t in links(index.read_text(encoding="utf-8"))
+              if not _EXTERNAL.match(t)}
+    records = sorted(folder.glob("[0-9][0-9][0-9][0-9]-*.md"))
+    assert records, "docs/decisions/ holds no records"
+    assert not [r.name for r in records if r.resolve() not in linked], "records the index does not list"
+    for r in records:
+        headings = [m.group(2) for m in map(_HEADING.match, r.read_text(encoding="utf-8").splitlines()) if m]
+        assert headings[1:5] == ["Context", "Decision", "Consequences", "The figure that decided it"], (r.name, headings)
+
+
+def test_the_flags_table_has_its_markers_in_the_configuration_doc() -> None:
+    """The generated flags table lives in docs/configuration.md (tests/test_settings.py checks its content)."""
+    text = (ROOT / "docs" / "configuration.md").read_text(encoding="utf-8")
+    begin, end = text.find("<!-- flags:begin -->"), text.find("<!-- flags:end -->")
+    assert 0 <= begin < end, "docs/configuration.md needs its flags table between the flags markers"
+    assert "| flag | variable | default | meaning |" in text[begin:end]
+    assert "<!-- flags:begin -->" not in (ROOT / "README.md").read_text(encoding="utf-8"), "one flags table, not two"
+
+
 @pytest.mark.parametrize("doc", DOCS, ids=lambda d: d.relative_to(ROOT).as_posix())
 def test_relative_links_resolve(doc: Path) -> None:
     problems = broken_links(doc)
@@ -212,6 +235,11 @@ def test_the_path_check_catches_machine_paths_but_not_urls_or_image_paths() -> N
     problems = outside_paths(doc, text, allowed="COPY scenes/ /opt/nerfgrad/scenes/")
     assert [p.split(": ", 1)[1].split()[0] for p in problems] == ["'../shared/data/lego'", "'/work/main/runs'",
                                                                  "'/tmp/x.log'", "'~/nerf'"], problems
+
+
+def test_a_heading_with_inline_code_keeps_it_in_its_anchor() -> None:
+    assert "a-viewer-nerfgrad-view" in anchors("# Title\n\n## A viewer: `nerfgrad-view`\n\n    # not a heading\n")
+    assert "not-a-heading" not in anchors("```\n# not a heading\n```\n")
 
 
 def test_slugs_follow_github() -> None:
