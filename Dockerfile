@@ -56,13 +56,15 @@ RUN --mount=type=secret,id=ca \
     if [ -s /run/secrets/ca ]; then export PIP_CERT=/run/secrets/ca; fi; \
     pip install /src/clients/python
 
-# The other runtime dependencies, read from pyproject.toml so that the list lives in one place;
-# a layer of its own, rebuilt only when pyproject.toml changes. torch is already satisfied.
+# The other runtime dependencies and the pipeline extra (the image runs every command, `build`
+# included), listed by deploy/image_requirements.py from pyproject.toml so that the list lives in
+# one place; a layer of its own, rebuilt only when they change. torch is already satisfied.
 COPY pyproject.toml README.md /src/
+COPY deploy/image_requirements.py /src/deploy/
 RUN --mount=type=secret,id=ca \
     set -eu; \
     if [ -s /run/secrets/ca ]; then export PIP_CERT=/run/secrets/ca; fi; \
-    python -c "import tomllib; print('\n'.join(tomllib.load(open('/src/pyproject.toml', 'rb'))['project']['dependencies']))" > /tmp/requirements.txt; \
+    python /src/deploy/image_requirements.py /src/pyproject.toml > /tmp/requirements.txt; \
     pip install -r /tmp/requirements.txt
 
 # The package itself, non-editable. Then strip what a server never loads (~330 MB): torch's C++
@@ -78,7 +80,9 @@ RUN --mount=type=secret,id=ca \
            "$site"/torch/bin/*Test "$site"/torch/bin/test_* "$site"/torch/bin/protoc*; \
     find "$site" -depth -type d -name tests -exec rm -rf {} +; \
     pip uninstall -y pip setuptools wheel >/dev/null 2>&1 || true; \
-    python -c "import nerfgrad.cli, nerfgrad.server, torch; print('imports ok')"
+    python -c "import subprocess; from nerfgrad.cli import COMMANDS; \
+[subprocess.run(['nerfgrad', *c.split(), '--help'], check=True, stdout=subprocess.DEVNULL) for c in COMMANDS]; \
+print('every command answers --help:', ', '.join(sorted(COMMANDS)))"
 
 # Scenes last (they change most often). Made world-readable here: the scene writers leave files
 # 0600 (scene.py writes through tempfile.mkstemp), and the runtime user is not their owner.
