@@ -33,6 +33,13 @@ test: $(STAMP)
 test-unit: $(STAMP)
 	$(BIN)/python -m pytest -q -m "not e2e and not slow"
 
+# The C++ client (clients/cpp) alone: CMake build into clients/cpp/build, then its GoogleTest suite
+# and the Python comparisons against a live server (tests/test_cpp_client.py; `make test` runs it too).
+# Needs cmake g++ libgrpc++-dev protobuf-compiler-grpc libprotobuf-dev libgtest-dev pkg-config.
+.PHONY: test-cpp
+test-cpp: $(STAMP)
+	$(BIN)/python -m pytest -q tests/test_cpp_client.py
+
 # The quick service benchmarks, at short settings: the engine, REST, gRPC and the motion policy on
 # the shipped scene (no data set, no runs/ work dir), each writing its figures as JSON stamped with
 # the command, commit and machine under $(BENCH_OUT). A few minutes, and it keeps both cores busy:
