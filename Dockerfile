@@ -155,3 +155,40 @@ HEALTHCHECK --interval=15s --timeout=5s --start-period=60s --retries=3 \
 STOPSIGNAL SIGTERM
 ENTRYPOINT ["nerfgrad"]
 CMD ["serve"]
+
+# ---------------------------------------------------------------------------------------------------
+# The C++ planner example (clients/cpp/examples/point_robot.cpp) of deploy/docker-compose.yml's
+# planner-cpp service: the C++ client built with CMake from Debian's gRPC C++ packages and the one
+# .proto (proto/), then a runtime stage with only the shared libraries it links. The base must be
+# Debian bookworm (as python:3.11-slim is) for those package names. Built only with
+# --target planner-cpp:   docker build --target planner-cpp -t nerfgrad-planner-cpp .
+FROM ${BASE_IMAGE} AS planner-cpp-build
+RUN set -eu; \
+    apt-get update -qq; \
+    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends \
+        cmake make g++ pkg-config libgrpc++-dev protobuf-compiler-grpc libprotobuf-dev; \
+    rm -rf /var/lib/apt/lists/*
+COPY proto /src/proto
+COPY clients/cpp /src/clients/cpp
+RUN cmake -S /src/clients/cpp -B /tmp/build -DCMAKE_BUILD_TYPE=Release -DNERFGRAD_CLIENT_BUILD_TESTS=OFF \
+          -DCMAKE_INSTALL_PREFIX=/opt/nerfgrad-client \
+ && cmake --build /tmp/build -j2 \
+ && cmake --install /tmp/build \
+ && rm -rf /tmp/build
+
+FROM ${BASE_IMAGE} AS planner-cpp
+RUN set -eu; \
+    apt-get update -qq; \
+    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends libgrpc++1.51 libprotobuf32; \
+    rm -rf /var/lib/apt/lists/*; \
+    useradd --uid 10001 --user-group --no-log-init --create-home --home-dir /home/planner --shell /usr/sbin/nologin planner
+COPY --from=planner-cpp-build /opt/nerfgrad-client /opt/nerfgrad-client
+RUN /opt/nerfgrad-client/bin/nerfgrad-point-robot --help >/dev/null
+USER 10001:10001
+WORKDIR /home/planner
+CMD ["/opt/nerfgrad-client/bin/nerfgrad-point-robot"]
+
+# ---------------------------------------------------------------------------------------------------
+# The service image stays the default target: a plain `docker build .` builds the last stage, so
+# the stages above end with the runtime image again, unchanged.
+FROM runtime AS service

@@ -80,7 +80,13 @@ DOCKER_BUILD_ARGS = --build-arg BASE_IMAGE=$(BASE_IMAGE) --build-arg TORCH_VERSI
 	--build-arg TORCH_WHEEL=$(TORCH_WHEEL) $(if $(CA_BUNDLE),--secret id=ca$(comma)src=$(CA_BUNDLE))
 LOCAL_TORCH_WHEELS = $(firstword $(wildcard $(addsuffix /torch-$(TORCH_VERSION)+cpu-cp311-cp311-*.whl,$(TORCH_WHEEL_DIR))))
 
-.PHONY: docker docker-smoke
+.PHONY: docker docker-smoke docker-cpp
+
+# The C++ planner image (Dockerfile target planner-cpp; compose profile "cpp"): no torch, no Python
+# packages, only Debian's gRPC C++ runtime and the C++ client's example.
+PLANNER_CPP_IMAGE ?= nerfgrad-planner-cpp:latest
+docker-cpp:
+	DOCKER_BUILDKIT=1 $(DOCKER) build --build-arg BASE_IMAGE=$(BASE_IMAGE) --target planner-cpp -t $(PLANNER_CPP_IMAGE) .
 
 docker:
 	$(if $(LOCAL_TORCH_WHEELS),ln -f $(LOCAL_TORCH_WHEELS) deploy/wheels/ 2>/dev/null || cp -f $(LOCAL_TORCH_WHEELS) deploy/wheels/)

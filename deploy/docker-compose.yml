@@ -54,6 +54,26 @@ services:
     security_opt:
       - no-new-privileges:true
 
+  # --- profile "cpp": the C++ planner ------------------------------------------------------------
+  #   make docker-cpp && docker compose -f deploy/docker-compose.yml --profile cpp up planner-cpp
+  # the C++ client's example (clients/cpp/examples/point_robot.cpp, Dockerfile target planner-cpp):
+  # the same 100 Hz point robot across Lego as the planner above, on the same service.
+  planner-cpp:
+    profiles: ["cpp"]
+    image: ${PLANNER_CPP_IMAGE:-nerfgrad-planner-cpp:latest}
+    build:
+      context: ..
+      dockerfile: Dockerfile
+      target: planner-cpp
+    depends_on:
+      nerfgrad:
+        condition: service_healthy
+    command: ["/opt/nerfgrad-client/bin/nerfgrad-point-robot", "--target", "nerfgrad:50051"]
+    read_only: true
+    cap_drop: [ALL]
+    security_opt:
+      - no-new-privileges:true
+
   # --- profile "scale": replicas behind nginx ----------------------------------------------------
   #   docker compose -f deploy/docker-compose.yml --profile scale up balancer
   # starts REPLICAS (default 3) nerfgrad replicas and nginx in front of them (deploy/nginx's
