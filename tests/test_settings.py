@@ -28,7 +28,7 @@ from nerfgrad.settings import ConfigError, Table, check, group, leaf_fields, set
 from nerfgrad.validation import Limits
 
 ROOT = Path(__file__).resolve().parents[1]
-README = ROOT / "README.md"
+CONFIGURATION = ROOT / "docs" / "configuration.md"
 BEGIN, END = "<!-- flags:begin -->", "<!-- flags:end -->"
 MiB = 1 << 20
 
@@ -223,7 +223,7 @@ def test_the_table_refuses_fields_it_cannot_make_flags_of() -> None:
             Table.of(cls)
 
 
-# --- help and the README -----------------------------------------------------------------------
+# --- help and the flags table--------------------------------------------------------------------
 
 def test_serve_help_shows_each_default_unit_and_variable(capsys: pytest.CaptureFixture[str]) -> None:
     with pytest.raises(SystemExit) as e:
@@ -270,11 +270,12 @@ def test_markdown_is_what_the_module_prints() -> None:
     assert "| `--max-wait-us US` | `NERFGRAD_MAX_WAIT_US` | 200 µs |" in out.stdout
 
 
-def test_the_readme_flags_table_is_the_generated_one() -> None:
-    """README.md's flags table is `python -m nerfgrad.settings --markdown`'s output, between the markers."""
-    text = README.read_text()
-    assert BEGIN in text and END in text, (f"README.md needs its flags table between {BEGIN} and {END}: "
+def test_the_configuration_flags_table_is_the_generated_one() -> None:
+    """docs/configuration.md's flags table is `python -m nerfgrad.settings --markdown`'s output,
+    between the markers."""
+    text = CONFIGURATION.read_text()
+    assert BEGIN in text and END in text, (f"docs/configuration.md needs its flags table between {BEGIN} and {END}: "
                                            "paste the output of `python -m nerfgrad.settings --markdown`")
     table = text.split(BEGIN, 1)[1].split(END, 1)[0]
     assert table.strip() == Table.of(ServeConfig).markdown().strip(), (
-        "README.md's flags table is stale: replace it with `python -m nerfgrad.settings --markdown`")
+        "docs/configuration.md's flags table is stale: replace it with `python -m nerfgrad.settings --markdown`")

@@ -65,16 +65,19 @@ class LiveServer:
     """``with LiveServer(dir) as srv:`` srv.grpc_target, srv.http_url, srv.service, srv.run(coro).
 
     ``http=False`` serves gRPC only (no uvicorn); ``http_config`` sets REST's connection limits
-    (read deadlines, connections per client: nerfgrad.api.http); ``scenes_poll_s`` > 0 watches the
+    (read deadlines, connections per client: nerfgrad.api.http), ``grpc_config`` gRPC's (its port
+    is the one it binds: 0 for a free one); ``scenes_poll_s`` > 0 watches the
     scenes directory as ``nerfgrad serve`` does (nerfgrad.serving.repository; ``srv.repository``).
     """
 
     def __init__(self, scenes_dir: Path, batch: BatchConfig = BatchConfig(threads=1), limits: Limits = Limits(),
                  http: bool = True, motion: MotionConfig = MotionConfig(),
-                 http_config: HttpConfig = HttpConfig(), scenes_poll_s: float = 0.0) -> None:
+                 http_config: HttpConfig = HttpConfig(), scenes_poll_s: float = 0.0,
+                 grpc_config: GrpcConfig = GrpcConfig(port=0, drain_grace_s=1.0)) -> None:
         self.scenes_dir, self.batch, self.limits, self.with_http = scenes_dir, batch, limits, http
         self.scenes_poll_s = scenes_poll_s
         self.http_config = http_config
+        self.grpc_config = grpc_config
         self.motion = motion
         self._ready: Future = Future()
         self._stop: asyncio.Event | None = None
@@ -88,7 +91,7 @@ class LiveServer:
             await self.service.start()
             self.repository = SceneRepository(self.service, self.scenes_dir, poll_s=self.scenes_poll_s)
             await self.repository.start()
-            self.grpc = GrpcServer(self.service, GrpcConfig(port=0, drain_grace_s=1.0))
+            self.grpc = GrpcServer(self.service, self.grpc_config)
             self.grpc_target = f"{HOST}:{await self.grpc.start()}"
             http = None
             if self.with_http:

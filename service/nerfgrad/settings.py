@@ -26,7 +26,7 @@ bounds their fields declare (``min``, ``max``, ``choices``). A rejected value ra
 variable it came from, and the command exits 2 saying both, never with a traceback.
 
 ``python -m nerfgrad.settings --markdown`` prints ``nerfgrad serve``'s table (flag, variable,
-default, meaning) for the README.
+default, meaning) for docs/configuration.md.
 """
 
 from __future__ import annotations
@@ -78,7 +78,7 @@ def setting(default: Any = MISSING, *, help: str, unit: str | None = None, defau
             none: str = "none", default_text: str | None = None) -> Any:
     """A dataclass field that is also a flag.
 
-    ``help``: what it does, for ``--help`` and the README (the default, unit and variable are
+    ``help``: what it does, for ``--help`` and docs/configuration.md (the default, unit and variable are
     added). ``unit``: of the value (``"µs"``, ``"s"``, ``"bytes"``). ``min``/``max``/``choices``:
     what :func:`check` admits. ``flag``: the flag's name without ``--`` when it is not the field's
     name. ``env``: the variable's full name, even where the table reads no variables (e.g.
@@ -402,7 +402,7 @@ class Table:
     # --- documentation ---
 
     def markdown(self) -> str:
-        """The table as markdown: flag | variable | default | meaning (the README's flags table)."""
+        """The table as markdown: flag | variable | default | meaning (docs/configuration.md's flags table)."""
         rows = ["| flag | variable | default | meaning |", "| --- | --- | --- | --- |"]
         for o in self.options:
             flag = f"`{o.flag}`, `{o.negative}`" if o.kind is bool else f"`{o.flag} {o.metavar}`"
@@ -442,7 +442,7 @@ def _main(argv: Iterable[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m nerfgrad.settings",
                                  description="Print a command's settings table (default: nerfgrad serve's).")
     ap.add_argument("--markdown", action="store_true", required=True,
-                    help="the markdown table of flag | variable | default | meaning (the README's)")
+                    help="the markdown table of flag | variable | default | meaning (docs/configuration.md's)")
     ap.add_argument("--root", default=SERVE_CONFIG, help=f"the root dataclass, module:Class (default {SERVE_CONFIG})")
     a = ap.parse_args(None if argv is None else list(argv))
     sys.stdout.write(Table.of(resolve(a.root)).markdown())
