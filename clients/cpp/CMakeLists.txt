@@ -12,6 +12,7 @@ project(nerfgrad_client VERSION 0.1.0 LANGUAGES CXX)
 
 option(NERFGRAD_CLIENT_BUILD_EXAMPLES "Build clients/cpp/examples" ON)
 option(NERFGRAD_CLIENT_BUILD_TESTS "Build the GoogleTest suite (needs GTest)" ON)
+option(NERFGRAD_CLIENT_BUILD_BENCH "Build the timing loops bench/cpp_client.py drives" OFF)
 option(BUILD_SHARED_LIBS "Build libnerfgrad_client as a shared library" ON)
 set(NERFGRAD_PROTO_DIR "${CMAKE_CURRENT_SOURCE_DIR}/../../proto" CACHE PATH
     "The folder holding nerfgrad/v1/geometry.proto")
@@ -101,4 +102,9 @@ if(NERFGRAD_CLIENT_BUILD_TESTS)
   find_package(GTest REQUIRED)
   add_executable(nerfgrad_client_test tests/client_test.cpp)
   target_link_libraries(nerfgrad_client_test PRIVATE nerfgrad_client::nerfgrad_client GTest::gtest GTest::gtest_main)
+endif()
+
+if(NERFGRAD_CLIENT_BUILD_BENCH)
+  add_executable(nerfgrad_client_bench bench/client_bench.cpp)
+  target_link_libraries(nerfgrad_client_bench PRIVATE nerfgrad_client::nerfgrad_client)
 endif()
