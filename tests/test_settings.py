@@ -223,6 +223,74 @@ def test_the_table_refuses_fields_it_cannot_make_flags_of() -> None:
             Table.of(cls)
 
 
+@dataclass
+class Command:
+    """A pipeline command's root: a positional name, a switch, a choice list and a JSON value."""
+
+    name: str = setting(help="scene name", positional=True)
+    goal: str | None = setting(None, positional=True, metavar="GOAL", help="an optional second word")
+    quick: bool = setting(False, switch=True, help="smoke sizes")
+    no_report: bool = setting(False, switch=True, help="write no report")
+    guide: str = setting("grid", choices=("grid", "none"), help="the guide")
+    params: dict | None = setting(None, help="overrides, a JSON object")
+
+    def __post_init__(self) -> None:
+        check(self)
+
+
+def _command(argv: list[str]) -> Command:
+    table = Table.of(Command, env_prefix=None)
+    ap = argparse.ArgumentParser(prog="cmd")
+    table.add_to(ap)
+    return table.parse_args(ap, argv, {})[0]
+
+
+def test_a_positional_a_switch_a_choice_and_a_json_object() -> None:
+    assert _command(["lego"]) == Command(name="lego")
+    assert _command(["lego", "far", "--quick", "--no-report", "--guide", "none", "--params", '{"obstacle_r": 0.25}']) \
+        == Command("lego", "far", True, True, "none", {"obstacle_r": 0.25})
+    table = Table.of(Command, env_prefix=None)
+    assert [(o.flag, o.envs) for o in table.options][:4] == [("name", ()), ("GOAL", ()), ("--quick", ()),
+                                                              ("--no-report", ())]
+    ap = argparse.ArgumentParser(prog="cmd")
+    table.add_to(ap)
+    usage = ap.format_usage()
+    assert "cmd [-h] [--quick] [--no-report]" in usage and "name [GOAL]" in usage, usage
+    assert "--no-quick" not in ap.format_help()  # a switch has one flag
+
+
+@pytest.mark.parametrize("argv, says", [
+    ([], "the following arguments are required: name"),
+    (["lego", "--guide", "far"], "guide must be one of grid, none, got 'far' (from --guide)"),
+    (["lego", "--params", "{obstacle_r"], "--params is not JSON"),
+    (["lego", "--params", "[1, 2]"], "--params: '[1, 2]' is not a JSON object"),
+    (["lego", "--quick=yes"], "ignored explicit argument"),
+])
+def test_a_pipeline_commands_bad_value_is_one_line_and_exit_2(argv: list[str], says: str,
+                                                               capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as e:
+        _command(argv)
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and says in err, err
+    lines = err.strip().splitlines()  # the usage, then the one line saying what is wrong
+    assert lines[-1].startswith("cmd: error: ") and not any("error" in x for x in lines[:-1]), err
+
+
+def test_a_switch_is_a_bool_and_reads_one_variable() -> None:
+    @dataclass
+    class Wrong:
+        n: int = setting(0, switch=True, help="not a bool")
+
+    with pytest.raises(TypeError, match="switch=True is for a bool"):
+        Table.of(Wrong)
+
+    @dataclass
+    class Env:
+        quick: bool = setting(False, switch=True, help="smoke sizes")
+
+    assert Table.of(Env, env_prefix="TEST_").option("quick").envs == ("TEST_QUICK",)
+
+
 # --- help and the flags table--------------------------------------------------------------------
 
 def test_serve_help_shows_each_default_unit_and_variable(capsys: pytest.CaptureFixture[str]) -> None:

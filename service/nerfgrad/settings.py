@@ -11,8 +11,10 @@ command is one line in its root. Each leaf field, made with :func:`setting`, bec
 
 - a flag: ``--`` + the group's prefix + the field name with dashes (``max_wait_us`` ->
   ``--max-wait-us``), unless its metadata names another. Its type comes from the annotation:
-  int, float, str, Path, bool (a pair ``--x`` / ``--no-x``), and ``T | None`` (a word, "none"
-  unless the field names another, stands for None);
+  int, float, str, Path, bool (a pair ``--x`` / ``--no-x``; with ``switch=True`` the one flag
+  ``--x`` that sets it), dict (a JSON object), and ``T | None`` (a word, "none" unless the field
+  names another, stands for None). A field made with ``positional=True`` is a positional argument
+  instead (a command's scene name), required unless it has a default;
 - a variable (where the table has an ``env_prefix``): the prefix + the flag's name in upper case
   with underscores (``NERFGRAD_MAX_WAIT_US``), read when the flag is not given: a flag beats its
   variable, and an empty variable counts as unset. A boolean also reads ``NERFGRAD_NO_X`` (the
@@ -35,6 +37,7 @@ import argparse
 import dataclasses
 import functools
 import importlib
+import json
 import math
 import numbers
 import os
@@ -52,7 +55,7 @@ SERVE_CONFIG = "nerfgrad.server:ServeConfig"
 
 _TRUE = ("1", "true", "yes", "on")
 _FALSE = ("0", "false", "no", "off")
-_KINDS: tuple[type, ...] = (bool, int, float, str, Path)
+_KINDS: tuple[type, ...] = (bool, int, float, str, Path, dict)
 #: An Option's default when its field has a default_factory (computed each time the dataclass is made).
 FACTORY = object()
 
@@ -75,7 +78,8 @@ class UsageError(Exception):
 def setting(default: Any = MISSING, *, help: str, unit: str | None = None, default_factory: Any = MISSING,
             min: float | None = None, max: float | None = None, choices: Sequence[str] | None = None,
             flag: str | None = None, env: str | None = None, metavar: str | None = None,
-            none: str = "none", default_text: str | None = None) -> Any:
+            none: str = "none", default_text: str | None = None, positional: bool = False,
+            switch: bool = False) -> Any:
     """A dataclass field that is also a flag.
 
     ``help``: what it does, for ``--help`` and docs/configuration.md (the default, unit and variable are
@@ -84,9 +88,14 @@ def setting(default: Any = MISSING, *, help: str, unit: str | None = None, defau
     name. ``env``: the variable's full name, even where the table reads no variables (e.g.
     ``NERFGRAD_DATA`` for a build command). ``none``: the word that means None for a ``T | None``
     field. ``default_text``: how to show a default that is computed (``default_factory``).
+    ``positional``: a positional argument (``nerfgrad bake NAME``), named by ``metavar`` or the
+    field's name, optional (``[NAME]``) where the field has a default. ``switch``: a boolean that
+    is only ever turned on (``--quick``): one flag, no ``--no-x`` (where ``--no-x`` would be a
+    flag of its own, as ``nerfgrad bake --no-report`` beside ``--report DIR``).
     """
     md = {"help": help, "unit": unit, "min": min, "max": max, "choices": tuple(choices) if choices else None,
-          "flag": flag, "env": env, "metavar": metavar, "none": none, "default_text": default_text}
+          "flag": flag, "env": env, "metavar": metavar, "none": none, "default_text": default_text,
+          "positional": positional, "switch": switch}
     return field(default=default, default_factory=default_factory, metadata={"setting": md})
 
 
@@ -116,6 +125,8 @@ def check(obj: Any) -> None:
         if choices is not None and value not in choices:
             raise ConfigError(f.name, f"{f.name} must be one of {', '.join(choices)}, got {value!r}")
         kind, _ = _kind(hints[f.name], f"{type(obj).__name__}.{f.name}")
+        if kind is dict and not isinstance(value, dict):
+            raise ConfigError(f.name, f"{f.name} must be a JSON object, got {value!r}")
         if kind not in (int, float):
             continue
         integer = kind is int
@@ -144,9 +155,9 @@ class Option:
     """One leaf field of a root dataclass, as a flag and (maybe) a variable."""
 
     path: FieldPath
-    kind: type  # bool, int, float, str or Path
+    kind: type  # bool, int, float, str, Path or dict (a JSON object)
     optional: bool  # the annotation admits None
-    flag: str  # "--max-wait-us"
+    flag: str  # "--max-wait-us"; a positional's name ("name")
     envs: tuple[str, ...]  # ("NERFGRAD_MAX_WAIT_US",); a boolean's: (NERFGRAD_X, NERFGRAD_NO_X); () for none
     default: Any  # MISSING: required; FACTORY: computed when the dataclass is made (see default_text)
     group: str | None  # the --help section; None: the command's own options
@@ -166,6 +177,15 @@ class Option:
         return self.default is MISSING
 
     @property
+    def positional(self) -> bool:
+        return bool(self.meta["positional"])
+
+    @property
+    def switch(self) -> bool:
+        """A boolean with the one flag ``--x`` (store_true), no ``--no-x``."""
+        return self.kind is bool and bool(self.meta["switch"])
+
+    @property
     def negative(self) -> str:
         """A boolean's ``--no-x`` flag."""
         return "--no-" + self.flag[2:]
@@ -178,8 +198,11 @@ class Option:
             return self.meta["metavar"]
         if self.meta["choices"]:
             return "{" + ",".join(self.meta["choices"]) + "}"
+        if self.positional:
+            return self.flag
         by_unit = {"s": "SECONDS", "µs": "US", "bytes": "BYTES"}
-        return by_unit.get(self.meta["unit"]) or {int: "N", float: "X", str: "TEXT", Path: "PATH"}[self.kind]
+        return by_unit.get(self.meta["unit"]) or {int: "N", float: "X", str: "TEXT", Path: "PATH",
+                                                  dict: "JSON"}[self.kind]
 
     def convert(self, text: str, source: str) -> Any:
         """The value a flag's or a variable's text stands for; ``source`` names where it came
@@ -192,6 +215,14 @@ class Option:
                 return word in _TRUE
             raise UsageError(f"{source}: {text!r} is not a boolean: give one of {'/'.join(_TRUE)} or "
                              f"{'/'.join(_FALSE)}{self._also(source)}")
+        if self.kind is dict:
+            try:
+                value = json.loads(text)
+            except json.JSONDecodeError as e:
+                raise UsageError(f"{source} is not JSON: {e}{self._also(source)}") from None
+            if not isinstance(value, dict):
+                raise UsageError(f"{source}: {text!r} is not a JSON object{self._also(source)}")
+            return value
         try:
             return self.kind(text)
         except ValueError:
@@ -215,6 +246,8 @@ class Option:
             return self.meta["none"]
         if isinstance(value, bool):
             return "on" if value else "off"
+        if isinstance(value, dict):
+            return json.dumps(value)
         text = f"{value:g}" if isinstance(value, float) else str(value)
         if self.meta["unit"] == "bytes" and isinstance(value, int) and value >= 1 << 20 and not value % (1 << 20):
             return f"{text} bytes ({value >> 20} MiB)"
@@ -222,6 +255,8 @@ class Option:
 
     def help_text(self) -> str:
         """--help's text: what it does, then [its default; its variable(s)]."""
+        if self.positional and self.required:  # argparse's usage line says it is required
+            return self.meta["help"]
         tail = "required" if self.required else f"default {self.default_text()}"
         if self.env:
             tail += "; " + " / ".join(f"${e}" for e in self.envs)
@@ -239,7 +274,7 @@ def _kind(annotation: Any, where: str) -> tuple[type, bool]:
             raise TypeError(f"{where}: a setting's type must be one type or that type | None, got {annotation}")
         annotation = args[0]
     if annotation not in _KINDS:
-        raise TypeError(f"{where}: settings are int, float, str, bool or Path (or one of them | None), "
+        raise TypeError(f"{where}: settings are int, float, str, bool, Path or dict (or one of them | None), "
                         f"got {annotation}")
     return annotation, optional
 
@@ -281,13 +316,18 @@ class Table:
                 if p in bound:
                     continue
                 kind, optional = _kind(hints[f.name], where)
-                name = md["flag"] or prefix + f.name.replace("_", "-")
+                if md["switch"] and kind is not bool:
+                    raise TypeError(f"{where}: switch=True is for a bool field")
+                if md["positional"]:  # named as argparse names a positional: its metavar or its field
+                    name = md["metavar"] or f.name
+                else:
+                    name = md["flag"] or prefix + f.name.replace("_", "-")
                 upper = name.upper().replace("-", "_")
                 if md["env"]:  # a variable named in full: just that one
                     envs: tuple[str, ...] = (md["env"],)
-                elif env_prefix is None:
+                elif env_prefix is None or md["positional"]:
                     envs = ()
-                elif kind is bool:  # --x reads <prefix>X, and --no-x <prefix>NO_X
+                elif kind is bool and not md["switch"]:  # --x reads <prefix>X, and --no-x <prefix>NO_X
                     envs = (env_prefix + upper, env_prefix + "NO_" + upper)
                 else:
                     envs = (env_prefix + upper,)
@@ -295,7 +335,8 @@ class Table:
                            else MISSING if f.default_factory is MISSING else FACTORY)
                 if default is FACTORY and md["default_text"] is None:
                     raise TypeError(f"{where}: a computed default needs default_text= to show in --help")
-                options.append(Option(p, kind, optional, "--" + name, envs, default, title, md))
+                flag = name if md["positional"] else "--" + name
+                options.append(Option(p, kind, optional, flag, envs, default, title, md))
 
         walk(root, (), "", None)
         options.sort(key=lambda o: o.group is not None)  # the command's own options first, then each group
@@ -304,7 +345,7 @@ class Table:
             table.option(to)  # a field bound to a field that is no option is a mistake in the table
         seen: dict[str, FieldPath] = {}
         for o in table.options:
-            for name in (o.flag, *o.envs, *([o.negative] if o.kind is bool else [])):
+            for name in (o.flag, *o.envs, *([o.negative] if o.kind is bool and not o.switch else [])):
                 if seen.setdefault(name, o.path) != o.path:
                     raise TypeError(f"{name} is the flag or variable of both {seen[name]} and {o.path}")
         return table
@@ -327,7 +368,13 @@ class Table:
             if o.group not in sections:
                 sections[o.group] = parser.add_argument_group(o.group)
             help_ = o.help_text().replace("%", "%%")
-            if o.kind is bool:
+            if o.positional:  # argparse takes a positional's dest from its first argument
+                sections[o.group].add_argument(o.dest, metavar=o.flag, nargs=None if o.required else "?",
+                                               default=argparse.SUPPRESS, help=help_)
+            elif o.switch:
+                sections[o.group].add_argument(o.flag, dest=o.dest, action="store_true",
+                                               default=argparse.SUPPRESS, help=help_)
+            elif o.kind is bool:
                 sections[o.group].add_argument(o.flag, dest=o.dest, action=argparse.BooleanOptionalAction,
                                                default=argparse.SUPPRESS, help=help_)
             else:
@@ -405,7 +452,8 @@ class Table:
         """The table as markdown: flag | variable | default | meaning (docs/configuration.md's flags table)."""
         rows = ["| flag | variable | default | meaning |", "| --- | --- | --- | --- |"]
         for o in self.options:
-            flag = f"`{o.flag}`, `{o.negative}`" if o.kind is bool else f"`{o.flag} {o.metavar}`"
+            flag = (f"`{o.flag}`" if o.positional or o.switch else f"`{o.flag}`, `{o.negative}`" if o.kind is bool
+                    else f"`{o.flag} {o.metavar}`")
             env = ", ".join(f"`{e}`" for e in o.envs) or "-"
             cells = [flag, env, o.default_text(), o.meta["help"]]
             rows.append("| " + " | ".join(c.replace("|", "\\|") for c in cells) + " |")
