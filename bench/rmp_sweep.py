@@ -35,7 +35,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from bench.harness import ROOT, machine_line, stamp
-from nerfgrad.evaluation.planning import main_eval_planning
+from nerfgrad.commands.evaluate import main_eval_planning
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -21,7 +21,7 @@ from nerfgrad.pipeline.nerf.datasets import NERF_SYNTHETIC_HALF, read_dataset
 from nerfgrad.pipeline.nerf.frames import DatasetError, DatasetNotFound
 from nerfgrad.pipeline.nerf.lens import OPENCV, OPENCV_FISHEYE, Distortion
 from nerfgrad.pipeline.nerf.scenebox import SceneBox
-from nerfgrad.pipeline.nerf.train import main_train
+from nerfgrad.commands.nerf import main_train
 
 torch.set_num_threads(1)
 

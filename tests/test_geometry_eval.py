@@ -12,7 +12,8 @@ from conftest import SCENE
 
 from nerfgrad.pipeline.demo import DEMO_TRUTH
 from nerfgrad.groundtruth import AnalyticTruth, Box, Cylinder, Sphere
-from nerfgrad.evaluation.geometry import evaluate_geometry, main_eval_geometry
+from nerfgrad.commands.evaluate import main_eval_geometry
+from nerfgrad.evaluation.geometry import evaluate_geometry
 
 LO, HI = np.full(3, -1.5), np.full(3, 1.5)
 RR = (0.0075, 0.375)
@@ -90,7 +91,7 @@ def test_the_demo_scene_against_the_shapes_it_was_trained_on(scenes_dir: Path, t
 
 @pytest.mark.slow
 def test_planning_is_judged_against_the_exact_shapes_with_truth(scenes_dir: Path, tmp_path: Path) -> None:
-    from nerfgrad.evaluation.planning import main_eval_planning
+    from nerfgrad.commands.evaluate import main_eval_planning
 
     env = tmp_path / "environment.json"
     env.write_text(json.dumps(_env(DEMO_TRUTH)))

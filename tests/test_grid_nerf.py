@@ -139,7 +139,7 @@ def test_a_short_grid_training_renders_the_held_out_views_and_bakes(tmp_path: Pa
                          + ([] if torch.cuda.is_available() else [("cuda", "sees no CUDA device here; use --device cpu")]))
 def test_a_device_torch_cannot_train_on_is_one_line_and_exit_2(tmp_path: Path, device: str, why: str,
                                                                capsys: pytest.CaptureFixture[str]) -> None:
-    from nerfgrad.pipeline.nerf.train import main_train
+    from nerfgrad.commands.nerf import main_train
 
     sphere_capture(tmp_path / "data", alpha=True)
     with pytest.raises(SystemExit) as e:

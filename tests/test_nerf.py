@@ -13,9 +13,9 @@ from PIL import Image
 
 from nerfgrad.pipeline.nerf.artifact import import_nerf_pytorch, load_nerf, save_nerf
 from nerfgrad.pipeline.nerf.data import DATA_ENV, DATASET_SOURCE, area_downsample, camera_rays, load_split
-from nerfgrad.pipeline.nerf.evaluate import main_eval
+from nerfgrad.commands.nerf import main_eval, main_train
 from nerfgrad.pipeline.nerf.render import OccupancyGrid, RenderConfig, composite, ray_box, render_rays, visual_hull
-from nerfgrad.pipeline.nerf.train import TrainConfig, main_train, train
+from nerfgrad.pipeline.nerf.train import TrainConfig, train
 from nerfgrad.model.nerf import NeRF, NerfConfig, PositionalEncoding
 from tools.synth.render import look_at
 
@@ -225,7 +225,7 @@ def test_nerf_eval_writes_a_report_dir_and_leaves_the_scene_byte_for_byte(
     before = _snapshot(scene)
     monkeypatch.chdir(tmp_path)
     main_eval([str(scene), "--data", str(data), "--views", "2", "--resolution", "16", "--threads", "1"])
-    out = tmp_path / "reports" / "tiny" / "nerf-eval"  # the default report dir: reports/<scene>/nerf-eval
+    out = tmp_path / "runs" / "reports" / "tiny" / "nerf-eval"  # the default report dir: runs/reports/<scene>/nerf-eval
     res = json.loads((out / "test_metrics.json").read_text())
     assert res["views"] == 2 and res["resolution"] == 16 and len(res["per_view_db"]) == 2
     assert math.isfinite(res["psnr_db"]) and (out / "test_strip.png").read_bytes()[:4] == b"\x89PNG"

@@ -25,7 +25,8 @@ from nerfgrad.pipeline.evaluate import distance_metrics, slice_points
 from nerfgrad.pipeline.nerf.artifact import save_nerf
 from nerfgrad.pipeline.nerf.data import camera_rays
 from nerfgrad.pipeline.nerf.render import OccupancyGrid, RenderConfig
-from nerfgrad.pipeline.stages import PipelineConfig, load_truth, main_report, run_bake
+from nerfgrad.commands.bake import main_report
+from nerfgrad.pipeline.stages import PipelineConfig, load_truth, run_bake
 from nerfgrad.engine import Engine
 from nerfgrad.model.config import HeadTrainConfig
 from nerfgrad.model.nerf import NeRF, NerfConfig

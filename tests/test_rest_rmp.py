@@ -423,7 +423,7 @@ def _voxel_bake(work, res: int = 64) -> None:
 def test_eval_planning_command_on_the_served_scene(tmp_path, scenes_dir, scene: Scene, capsys) -> None:
     from nerfgrad.cli import COMMANDS, main
 
-    assert COMMANDS["eval-planning"][0] == "nerfgrad.evaluation.planning:main_eval_planning"
+    assert COMMANDS["eval-planning"][0] == "nerfgrad.commands.evaluate:main_eval_planning"
     work, out = tmp_path / "work", tmp_path / "reports"
     work.mkdir()
     _voxel_bake(work)

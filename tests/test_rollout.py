@@ -18,10 +18,10 @@ from nerfgrad.evaluation.planning import (
     demo_scene,
     evaluate_planning,
     ground_truth_check,
-    main_eval_planning,
     sample_pairs,
     straight_line_clearance,
 )
+from nerfgrad.commands.evaluate import main_eval_planning
 from nerfgrad.motion.guide import FreeSpaceGrid
 from nerfgrad.motion.rmp import RmpInputError, RmpParams, rollout
 

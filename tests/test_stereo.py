@@ -121,7 +121,7 @@ def test_ray_targets_give_each_training_pixel_its_map_pixels_depth() -> None:
 
 
 def test_train_refuses_a_depth_prior_without_a_stereo_start(tmp_path: Path, room) -> None:
-    from nerfgrad.pipeline.nerf.train import main_train
+    from nerfgrad.commands.nerf import main_train
 
     _, root, _ = room
     with pytest.raises(SystemExit) as e:
@@ -131,7 +131,7 @@ def test_train_refuses_a_depth_prior_without_a_stereo_start(tmp_path: Path, room
 
 
 def test_train_refuses_a_stereo_start_without_a_density_table(tmp_path: Path, room) -> None:
-    from nerfgrad.pipeline.nerf.train import main_train
+    from nerfgrad.commands.nerf import main_train
 
     _, root, _ = room
     with pytest.raises(SystemExit) as e:
@@ -146,7 +146,7 @@ def test_a_stereo_started_nerf_has_its_matter_at_the_walls(tmp_path: Path, room)
     """~20 s: ``nerf train --init stereo`` writes the start into the table before step 0, so after
     a handful of steps the rendered depth is the mesh's (within a few table cells), where a fog
     start's is not."""
-    from nerfgrad.pipeline.nerf.train import main_train
+    from nerfgrad.commands.nerf import main_train
     from tools.synth.depth import depth_report
 
     _, root, _ = room

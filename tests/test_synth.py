@@ -178,7 +178,7 @@ def test_a_nerf_seeded_with_the_truth_has_its_depth_and_an_untrained_one_does_no
     flags = ["--data", str(tmp_path / "box"), "--resolution", "16", "--box", "0.75", "--density-res", "32",
              "--feature-res", "8", "--samples", "64", "--steps", "1", "--batch-rays", "64", "--threads", "1",
              "--grid-update-start", "100"]
-    from nerfgrad.pipeline.nerf.train import main_train
+    from nerfgrad.commands.nerf import main_train
 
     assert main(["seed-truth", *flags, "--run-dir", str(tmp_path / "seeded")]) == 0
     main_train([*flags, "--run-dir", str(tmp_path / "seeded"), "--export", str(tmp_path / "seeded-nerf")])

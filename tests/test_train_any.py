@@ -21,9 +21,8 @@ from test_occupancy_bake import BallDensity, radius_of
 from nerfgrad.pipeline.bake import BakeConfig, bake_density
 from nerfgrad.pipeline.nerf.artifact import load_nerf
 from nerfgrad.pipeline.nerf.datasets import RANDOM_MEAN, read_dataset
-from nerfgrad.pipeline.nerf.evaluate import main_eval
+from nerfgrad.commands.nerf import main_eval, main_train
 from nerfgrad.pipeline.nerf.render import OccupancyGrid, RenderConfig, render_image, render_rays, visual_hull
-from nerfgrad.pipeline.nerf.train import main_train
 from nerfgrad.pipeline.nerf.views import pinhole_rays
 from nerfgrad.pipeline.stages import PipelineConfig, stage_threshold
 from nerfgrad.model.nerf import NeRF, NerfConfig

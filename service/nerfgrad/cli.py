@@ -19,19 +19,19 @@ from nerfgrad.settings import resolve as _resolve  # stdlib only: `nerfgrad --he
 #: words -> ("module:function", description). Multi-word commands ("nerf train") are fine.
 COMMANDS: dict[str, tuple[str, str]] = {
     "serve": ("nerfgrad.cli:main_serve", "serve the scenes over REST (and gRPC) with dynamic batching"),
-    "nerf train": ("nerfgrad.pipeline.nerf.train:main_train", "train a NeRF on NeRF-synthetic images (resumable)"),
-    "nerf eval": ("nerfgrad.pipeline.nerf.evaluate:main_eval", "PSNR of a scene's NeRF on the test views, with a picture"),
-    "nerf import": ("nerfgrad.pipeline.nerf.evaluate:main_import", "convert a nerf-pytorch .tar checkpoint to safetensors"),
-    "demo-scene": ("nerfgrad.pipeline.demo:main_demo_scene", "write a small synthetic scene to try the server with"),
+    "nerf train": ("nerfgrad.commands.nerf:main_train", "train a NeRF on NeRF-synthetic images (resumable)"),
+    "nerf eval": ("nerfgrad.commands.nerf:main_eval", "PSNR of a scene's NeRF on the test views, with a picture"),
+    "nerf import": ("nerfgrad.commands.nerf:main_import", "convert a nerf-pytorch .tar checkpoint to safetensors"),
+    "demo-scene": ("nerfgrad.commands.demo:main_demo_scene", "write a small synthetic scene to try the server with"),
     "build": ("nerfgrad.commands.build:main_build", "images to a served scene in one command: NeRF, bake, head, report"),
-    "bake": ("nerfgrad.pipeline.stages:main_bake", "turn a NeRF into a served scene: bake, heads, evaluation, report"),
-    "report": ("nerfgrad.pipeline.stages:main_report", "regenerate reports/<scene>.md from the bake's work dir"),
-    "eval-geometry": ("nerfgrad.evaluation.geometry:main_eval_geometry",
+    "bake": ("nerfgrad.commands.bake:main_bake", "turn a NeRF into a served scene: bake, heads, evaluation, report"),
+    "report": ("nerfgrad.commands.bake:main_report", "regenerate <scene>.md from the bake's work dir (runs/reports/)"),
+    "eval-geometry": ("nerfgrad.commands.evaluate:main_eval_geometry",
                       "a served scene against its exact geometry: distance error, false-free rate, gradient"),
-    "eval-lipschitz": ("nerfgrad.pipeline.lipschitz:main_eval_lipschitz",
+    "eval-lipschitz": ("nerfgrad.commands.evaluate:main_eval_lipschitz",
                        "how steep a served distance can be: the bound a client-side cache relies on"),
-    "eval-planning": ("nerfgrad.evaluation.planning:main_eval_planning",
-                      "reactive planning on a scene: seeded pairs, ground-truth collisions, pictures in reports/"),
+    "eval-planning": ("nerfgrad.commands.evaluate:main_eval_planning",
+                      "reactive planning on a scene: seeded pairs, ground-truth collisions, pictures in runs/reports/"),
 }
 
 

@@ -257,10 +257,10 @@ class Option:
         """--help's text: what it does, then [its default; its variable(s)]."""
         if self.positional and self.required:  # argparse's usage line says it is required
             return self.meta["help"]
-        tail = "required" if self.required else f"default {self.default_text()}"
-        if self.env:
-            tail += "; " + " / ".join(f"${e}" for e in self.envs)
-        return f"{self.meta['help']} [{tail}]"
+        parts = [] if self.switch and self.default is False else [  # a switch is off unless given
+            "required" if self.required else f"default {self.default_text()}"]
+        parts += [" / ".join(f"${e}" for e in self.envs)] if self.env else []
+        return f"{self.meta['help']} [{'; '.join(parts)}]" if parts else self.meta["help"]
 
 
 def _kind(annotation: Any, where: str) -> tuple[type, bool]:
@@ -377,9 +377,9 @@ class Table:
             elif o.kind is bool:
                 sections[o.group].add_argument(o.flag, dest=o.dest, action=argparse.BooleanOptionalAction,
                                                default=argparse.SUPPRESS, help=help_)
-            else:
+            else:  # required where no variable can stand in for it: argparse's usage shows it so
                 sections[o.group].add_argument(o.flag, dest=o.dest, metavar=o.metavar, default=argparse.SUPPRESS,
-                                               help=help_)
+                                               required=o.required and not o.envs, help=help_)
 
     def parse_args(self, parser: argparse.ArgumentParser, argv: Sequence[str] | None = None,
                    environ: Mapping[str, str] | None = None) -> tuple[Any, argparse.Namespace]:

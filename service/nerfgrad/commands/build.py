@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
+from nerfgrad.commands.flags import parse
 from nerfgrad.evaluation.planning import EvalConfig, plan_on_scene
-from nerfgrad.pipeline.build import main_build as _pipeline_build
+from nerfgrad.pipeline.build import BuildConfig, run_build
 
 #: The smoke test's budget: enough steps for a pair across a shipped scene, no pictures, and a
 #: short control-rate benchmark (the build reports success and collisions, not speed).
@@ -28,4 +30,8 @@ def planning_check(name: str, scenes_dir: Path, work: Path, pairs: int, threads:
 
 def main_build(argv: list[str] | None = None) -> int:
     """`nerfgrad build NAME --data DIR`: images in, a served scene and its report out."""
-    return _pipeline_build(argv, planning=planning_check)
+    argv = list(sys.argv[1:] if argv is None else argv)
+    cfg, _ = parse(BuildConfig, argv, prog="nerfgrad build",
+                   description="Build a served scene from posed images: read the data, train the NeRF, bake, ground "
+                               "truth, head, calibration, evaluation, scene.json, report and a planning smoke test.")
+    return run_build(cfg, argv, planning=planning_check)

@@ -32,11 +32,9 @@ Writes ``reports/geometry-NAME.md`` and ``.json`` (``--out``).
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import platform
-import sys
 from pathlib import Path
 from typing import Callable
 
@@ -336,36 +334,18 @@ def unseen_occupied_truth(work: Path, threshold: float, cameras: tuple[np.ndarra
     return baked.truth(threshold, seen=seen)
 
 
-def main_eval_geometry(argv: list[str] | None = None) -> int:
-    """`nerfgrad eval-geometry NAME --truth FILE`: see the module docstring."""
-    ap = argparse.ArgumentParser(prog="nerfgrad eval-geometry", description=__doc__.split("\n\n")[0])
-    ap.add_argument("scene", help="served scene name, e.g. floor")
-    ap.add_argument("--truth", required=True, metavar="FILE", help="the scene's environment.json (python -m tools.synth)")
-    ap.add_argument("--scenes", default=None, metavar="DIR", help="scenes dir [default: $NERFGRAD_SCENES or scenes/]")
-    ap.add_argument("--work", default=None, metavar="DIR", help="the scene's bake work dir, for the split [optional]")
-    ap.add_argument("--points", type=int, default=20_000, help="uniform points, and as many near ones [default 20000]")
-    ap.add_argument("--margin", type=float, default=0.02, help="false-free margin, world units [default 0.02]")
-    ap.add_argument("--slice-y", type=float, default=0.0, help="the picture's vertical plane [default 0]")
-    ap.add_argument("--seed", type=int, default=5005, help="seed of the evaluation points [default 5005]")
-    ap.add_argument("--unseen-occupied", action="store_true",
-                    help="with --work and the data's training cameras: also measure the bake with the cells no "
-                         "camera saw counted as occupied (a lever on the false-free rate)")
-    ap.add_argument("--out", default="reports", metavar="DIR",
-                    help="where geometry-NAME.md, .json and the slice picture go [default reports]")
-    a = ap.parse_args(argv)
-    try:
-        truth = AnalyticTruth.from_environment(a.truth)
-    except ValueError as e:
-        print(f"nerfgrad eval-geometry: {e}", file=sys.stderr)
-        return 2
+def judge_scene(scene_name: str, truth_file: str | Path, *, scenes: str | Path | None = None,
+                work: str | Path | None = None, points: int = 20_000, seed: int = 5005, margin: float = 0.02,
+                slice_y: float = 0.0, unseen_occupied: bool = False, out: str | Path = "runs/reports",
+                command: str = "") -> tuple[str, dict, Path]:
+    """A served scene against its exact geometry (and its bake's, given the bake's ``work`` dir):
+    the function ``nerfgrad eval-geometry`` runs. Returns (scene name, results, report path);
+    raises ValueError on a bad environment file, SceneError on a scene that cannot be served."""
     from nerfgrad.engine import Engine
-    from nerfgrad.scene import SceneError, default_scenes_dir, load_scene
+    from nerfgrad.scene import default_scenes_dir, load_scene
 
-    try:
-        scene = load_scene(a.scenes or default_scenes_dir(), a.scene)
-    except SceneError as e:
-        print(f"nerfgrad eval-geometry: {e}", file=sys.stderr)
-        return 2
+    truth = AnalyticTruth.from_environment(truth_file)
+    scene = load_scene(scenes or default_scenes_dir(), scene_name)
     engine = Engine(scene)
 
     def served(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -373,23 +353,26 @@ def main_eval_geometry(argv: list[str] | None = None) -> int:
         return d.numpy().astype(np.float64), g.numpy().astype(np.float64)
 
     bake = bake_unseen = None
-    cams = training_cameras(Path(a.truth))
-    if a.work:
+    cams = training_cameras(Path(truth_file))
+    if work:
         from nerfgrad.pipeline.stages import load_truth
 
-        kd, th = load_truth(a.work)
+        kd, th = load_truth(work)
         bake = kd.signed_distance
-        if a.unseen_occupied and cams is not None:
-            bake_unseen = unseen_occupied_truth(Path(a.work), float(th["chosen"]), cams).signed_distance
+        if unseen_occupied and cams is not None:
+            bake_unseen = unseen_occupied_truth(Path(work), float(th["chosen"]), cams).signed_distance
     lo, hi = np.asarray(scene.bounds.lo, dtype=np.float64), np.asarray(scene.bounds.hi, dtype=np.float64)
     rr = (float(scene.radius_range.world[0]), float(scene.radius_range.world[1]))
-    res, _ = evaluate_geometry(served, truth, lo, hi, rr, a.points, a.seed, a.margin, bake,
-                               cams, bake_unseen)
-    out = Path(a.out)
-    pic = slice_picture(out / f"geometry-{scene.name}-slice.png", lambda p: served(p)[0], truth, lo, hi, a.slice_y, rr[1])
-    command = "nerfgrad eval-geometry " + " ".join(sys.argv[1:] if argv is None else argv)
-    md = write_report(scene.name, res, out, command, pic, a.margin, rr)
+    res, _ = evaluate_geometry(served, truth, lo, hi, rr, points, seed, margin, bake, cams, bake_unseen)
+    out = Path(out)
+    pic = slice_picture(out / f"geometry-{scene.name}-slice.png", lambda p: served(p)[0], truth, lo, hi, slice_y, rr[1])
+    return scene.name, res, write_report(scene.name, res, out, command, pic, margin, rr)
+
+
+def summary_line(name: str, res: dict, report: Path) -> str:
+    """The one line ``nerfgrad eval-geometry`` prints: the served distance's error, false-free rate
+    and gradient cosine against the exact geometry, and where the report is."""
     m = res["served_vs_truth"]
-    print(f"{scene.name}: median |served - exact| in range {_fmt(m['median_abs_in_range'])}, false-free rate "
-          f"{_fmt(m['false_free_rate'])}, median gradient cosine {_fmt(m.get('gradient_cosine_median'), 3)}; {md}")
-    return 0
+    return (f"{name}: median |served - exact| in range {_fmt(m['median_abs_in_range'])}, false-free rate "
+            f"{_fmt(m['false_free_rate'])}, median gradient cosine {_fmt(m.get('gradient_cosine_median'), 3)}; "
+            f"{report}")

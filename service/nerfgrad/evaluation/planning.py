@@ -13,12 +13,10 @@ All lengths are world units, times seconds; gradients point away from obstacles.
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import os
 import platform
-import sys
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -30,7 +28,7 @@ from tqdm import tqdm
 
 from nerfgrad.groundtruth import AnalyticTruth, Box, Sphere
 from nerfgrad.model.fields import DistanceAndGradient
-from nerfgrad.motion.guide import GUIDES, FreeSpaceGrid, GuideConfig, follower
+from nerfgrad.motion.guide import FreeSpaceGrid, GuideConfig, follower
 from nerfgrad.motion.rmp import RmpParams, RolloutResult, rollout
 
 #: points (N,3) float64 world units -> ground-truth ESDF (N,), positive outside obstacles
@@ -437,7 +435,7 @@ def plot_trajectories(res: RolloutResult, goals: np.ndarray, occupied_points: np
         ax.set_ylim(-lim, lim)
         ax.set_zlim(-lim, lim)
         f = out / f"planning-{name}-{k}.png"
-        fig.savefig(f, dpi=80, bbox_inches="tight")  # ~70 KB a picture: reports/ is committed
+        fig.savefig(f, dpi=80, bbox_inches="tight")  # ~70 KB a picture: the few a doc shows are committed
         plt.close(fig)
         files.append(f.name)
     return files
@@ -498,48 +496,9 @@ def write_report(report: PlanningReport, out: Path) -> tuple[Path, Path]:
 # Entry point.
 
 
-def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="nerfgrad eval-planning", description=__doc__.splitlines()[0])
-    p.add_argument("scene", nargs="?", help="served scene name, e.g. lego (policy: the scene's engine; "
-                   "judge: the kd-tree ground truth of its bake)")
-    p.add_argument("--analytic", action="store_true",
-                   help="the built-in analytic toy scene instead (exact SDF for policy and judge, no network)")
-    p.add_argument("--scenes", default=None, metavar="DIR",
-                   help="scenes directory [default: $NERFGRAD_SCENES, else the repository's scenes/]")
-    p.add_argument("--work", default=None, metavar="DIR",
-                   help="the scene's bake work dir holding its ground truth [default runs/bake-<scene>]")
-    p.add_argument("--truth", default=None, metavar="FILE",
-                   help="judge collisions against the scene's exact shapes (an environment.json of python -m "
-                        "tools.synth) instead of the bake's kd-tree [default: the bake]")
-    p.add_argument("--anywhere", action="store_true",
-                   help="with --truth: also draw starts and goals where no training camera saw (by default they "
-                        "are points some camera saw: the served distance calls unseen space occupied)")
-    p.add_argument("--pairs", type=int, default=EvalConfig.pairs, metavar="N",
-                   help=f"start-goal pairs to plan between [default {EvalConfig.pairs}]")
-    p.add_argument("--seed", type=int, default=EvalConfig.seed, metavar="N",
-                   help=f"seed of the start-goal pairs and of the rollout [default {EvalConfig.seed}]")
-    p.add_argument("--max-steps", type=int, default=EvalConfig.max_steps, metavar="N",
-                   help=f"control steps a pair may take; one still going then ends with status max_steps "
-                        f"[default {EvalConfig.max_steps}]")
-    p.add_argument("--bench-steps", type=int, default=EvalConfig.bench_steps, metavar="N",
-                   help=f"control steps timed for each of 1 and 1024 robots [default {EvalConfig.bench_steps}]")
-    p.add_argument("--params", default=None, metavar="JSON",
-                   help="JSON object of RMP parameter overrides (world units, seconds), e.g. '{\"obstacle_r\": 0.25}'")
-    p.add_argument("--plots", type=int, default=EvalConfig.plots, metavar="N",
-                   help=f"trajectory pictures to write [default {EvalConfig.plots}]")
-    p.add_argument("--guide", choices=GUIDES, default=EvalConfig.guide,
-                   help="grid: follow a shortest clear path on a grid of the served distance (default); "
-                        "none: the pure reactive RMP (report planning-<scene>-rmp-only.md)")
-    p.add_argument("--out", default="reports", metavar="DIR",
-                   help="directory for the summary (planning-<scene>.md and .json) and pictures [default reports]")
-    p.add_argument("--threads", type=int, default=2, metavar="N", help="torch threads [default 2]")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    return p
-
-
 def plan_on_scene(scene_name: str, cfg: EvalConfig, *, scenes: str | Path | None = None, work: str | Path | None = None,
                   truth: str | Path | None = None, anywhere: bool = False, overrides: dict | None = None,
-                  out: str | Path = "reports", progress: bool = True, command: str = "") -> PlanningReport:
+                  out: str | Path = "runs/reports", progress: bool = True, command: str = "") -> PlanningReport:
     """Reactive planning on a served scene, judged by its bake's kd-tree ground truth or, with
     ``truth`` (an environment.json of tools.synth), by the world's exact shapes.
 
@@ -596,34 +555,12 @@ def _run(dg: DistanceAndGradient, sd: SignedDistance, occupied: np.ndarray, para
                              command=command, guide_grid=grid, seen=seen)
 
 
-def main_eval_planning(argv: Sequence[str] | None = None) -> int:
-    """``nerfgrad eval-planning SCENE`` or ``nerfgrad eval-planning --analytic``; returns the exit code."""
-    p = _parser()
-    args = p.parse_args(argv)
-    if args.analytic == (args.scene is not None):
-        p.error("give a scene name or --analytic (not both)")
-    torch.set_num_threads(args.threads)
-    try:
-        overrides = json.loads(args.params) if args.params else None
-    except json.JSONDecodeError as e:
-        p.error(f"--params is not JSON: {e}")
-    cfg = EvalConfig(pairs=args.pairs, seed=args.seed, max_steps=args.max_steps, bench_steps=args.bench_steps,
-                     plots=args.plots, guide=args.guide)
-    command = "nerfgrad eval-planning " + " ".join(sys.argv[1:] if argv is None else argv)  # as parse_args reads it
-    if args.analytic:
-        truth = demo_scene()
-        occupied = surface_points(truth.signed_distance, cfg.lo, cfg.hi, n=8000)
-        rep = _run(analytic_distance_and_gradient(truth), truth.signed_distance, occupied, RmpParams().replace(overrides),
-                   cfg, lambda q: truth.signed_distance(q.astype(np.float64)), ((-1.5,) * 3, (1.5,) * 3), "analytic",
-                   args.out, not args.no_progress, command, None)
-    else:
-        try:
-            rep = plan_on_scene(args.scene, cfg, scenes=args.scenes, work=args.work, truth=args.truth,
-                                anywhere=args.anywhere, overrides=overrides, out=args.out,
-                                progress=not args.no_progress, command=command)
-        except ValueError as e:
-            p.error(str(e))
-    s = rep.summary
-    print(f"success {s['success_rate']:.1%} over {s['pairs']} pairs, {s['collisions']} collisions, "
-          f"status {s['status']}; report in {Path(args.out) / f'planning-{rep.name}.md'}")
-    return 0
+def plan_analytic(cfg: EvalConfig, *, overrides: dict | None = None, out: str | Path = "runs/reports",
+                  progress: bool = True, command: str = "") -> PlanningReport:
+    """Reactive planning on the built-in analytic toy scene, its exact SDF both policy and judge (no
+    network): ``nerfgrad eval-planning --analytic``. Raises ValueError on bad RMP overrides."""
+    truth = demo_scene()
+    occupied = surface_points(truth.signed_distance, cfg.lo, cfg.hi, n=8000)
+    return _run(analytic_distance_and_gradient(truth), truth.signed_distance, occupied, RmpParams().replace(overrides),
+                cfg, lambda q: truth.signed_distance(q.astype(np.float64)), ((-1.5,) * 3, (1.5,) * 3), "analytic",
+                out, progress, command, None)

@@ -26,10 +26,8 @@ measured seconds per step give the steps that fit ``NERF_SHARE`` of the budget (
 
 from __future__ import annotations
 
-import argparse
 import hashlib
 import json
-import math
 import os
 import shutil
 import sys
@@ -39,6 +37,8 @@ from pathlib import Path
 from typing import Any, Callable
 
 from tqdm import tqdm
+
+from nerfgrad.settings import check, group, setting
 
 #: the build's stages in order; the run_bake sub-stages ("bake" .. "scene.json") are timed by its hook
 STAGES = ("data", "budget", "nerf", "nerf eval", "bake", "ground truth", "head", "calibration", "evaluation",
@@ -140,7 +140,7 @@ class Build:
         return result
 
 
-def _bake_config(a: argparse.Namespace, box: dict):
+def _bake_config(a: "BuildConfig", box: dict):
     """The served head only (no study) unless --study; the bake box is the cube around the data's box."""
     from nerfgrad.pipeline.stages import PipelineConfig
 
@@ -148,13 +148,13 @@ def _bake_config(a: argparse.Namespace, box: dict):
     hi = max(max(abs(v) for v in box["lo"]), max(abs(v) for v in box["hi"]))
     lo = -hi
     cfg = PipelineConfig.quick() if a.quick else PipelineConfig.full()
-    cfg = replace(cfg.with_threads(a.threads, 1), bake=replace(cfg.bake, res=a.bake_res, lo=lo, hi=hi, threads=a.threads,
+    cfg = replace(cfg.with_threads(a.threads, 1), bake=replace(cfg.bake, res=a.head.bake_res, lo=lo, hi=hi, threads=a.threads,
                                                                    device=a.device))
-    if a.head_epochs:
-        cfg = replace(cfg, served=replace(cfg.served, epochs=a.head_epochs), baseline_epochs=a.head_epochs)
-    if a.head_slope_penalty:
-        cfg = replace(cfg, served=replace(cfg.served, slope_penalty=a.head_slope_penalty))
-    cfg = replace(cfg, iou_resolution=a.resolution,  # the masks at the training images' width
+    if a.head.head_epochs:
+        cfg = replace(cfg, served=replace(cfg.served, epochs=a.head.head_epochs), baseline_epochs=a.head.head_epochs)
+    if a.head.head_slope_penalty:
+        cfg = replace(cfg, served=replace(cfg.served, slope_penalty=a.head.head_slope_penalty))
+    cfg = replace(cfg, iou_resolution=a.nerf.resolution,  # the masks at the training images' width
                   unseen_occupied=a.unseen == "occupied")
     if not a.study:
         cfg = replace(cfg, sigma=round(LEGO_SIGMA_PER_HALF_BOX * 0.5 * (hi - lo), 6), k=SERVED_K, control=False,
@@ -204,77 +204,104 @@ def install(staged: Path, scenes_dir: Path, name: str) -> Path:
     return dest
 
 
-def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="nerfgrad build", description="Build a served scene from posed images: "
-                                "read the data, train the NeRF, bake, ground truth, head, calibration, evaluation, "
-                                "scene.json, report and a planning smoke test.")
-    p.add_argument("name", help="scene name (letters, digits, - and _)")
-    p.add_argument("--data", required=True, metavar="DIR",
-                   help="NeRF-synthetic folder (transforms_{train,val,test}.json) or nerfstudio / Instant-NGP "
-                        "transforms.json (or its folder)")
-    p.add_argument("--out", default="scenes", metavar="SCENES_DIR", help="scenes dir to install into [default scenes]")
-    p.add_argument("--report", default="reports", metavar="DIR", help="where NAME.md goes [default reports]")
-    p.add_argument("--work", default=None, metavar="DIR", help="work dir [default runs/build-NAME]")
-    p.add_argument("--resume", action="store_true", help="skip the stages the work dir's ledger has finished")
-    p.add_argument("--stop-after", choices=STAGES[:-1], default=None, metavar="STAGE",
-                   help=f"stop after this stage (one of: {', '.join(STAGES[:-1])}); --resume goes on")
-    p.add_argument("--budget-min", type=float, default=None, metavar="M",
-                   help=f"fit the NeRF steps to {NERF_SHARE * 100:.0f}%% of M minutes, from a {PROBE_STEPS}-step timing")
-    p.add_argument("--study", action="store_true",
-                   help="also run the research extras (attachment study, sigma sweep, MSE baseline, sigma-0 twins)")
-    p.add_argument("--quick", action="store_true", help="the bake's smoke sizes: short heads, fewer evaluation points")
-    p.add_argument("--box", default=None, metavar="H|x0,y0,z0,x1,y1,z1", help="scene box [default the data's]")
-    p.add_argument("--unseen", choices=("occupied", "free"), default="occupied",
-                   help="cells of the box no training camera saw: 'occupied' (the default: the distance never claims "
-                        "clearance nobody measured, behind walls, inside hollow shells, outside every view) or 'free' "
-                        "(the NeRF's density as it is)")
-    p.add_argument("--threshold", type=float, default=None, metavar="SIGMA",
-                   help="fix the density threshold [default: chosen on the masks; "
-                        f"{NO_ALPHA_THRESHOLD:g} without alpha]")
-    g = p.add_argument_group("NeRF (see nerfgrad nerf train)")
-    g.add_argument("--model", choices=("grid", "mlp"), default="grid",
-                   help="the NeRF: grid (voxel tables, fast) or mlp (the vanilla NeRF, the paper's) [default grid]")
-    g.add_argument("--steps", type=int, default=None, help=f"NeRF steps [default {DEFAULT_STEPS['grid']} grid, "
-                                                           f"{DEFAULT_STEPS['mlp']} mlp]")
-    g.add_argument("--resolution", type=int, default=100, metavar="PX", help="training image width [default 100]")
-    g.add_argument("--batch-rays", type=int, default=4096, metavar="N", help="rays per step [default 4096]")
-    g.add_argument("--width", type=int, default=128, help="mlp: NeRF MLP width [default 128]")
-    g.add_argument("--density-res", type=int, default=160, metavar="N",
-                   help="grid: density table cells per axis [default 160]")
-    g.add_argument("--feature-res", type=int, default=80, metavar="N",
-                   help="grid: colour-feature table cells per axis [default 80]")
-    g.add_argument("--samples", type=int, default=None, help="samples per ray [default 256 grid, 128 mlp]")
-    g.add_argument("--density-init", type=float, default=1.0, metavar="SIGMA",
-                   help="grid: density per world unit everywhere at the start [default 1]; an inside-out capture "
-                        "wants far less, or its rays learn from the fog in front of each camera")
-    g.add_argument("--lambertian", action="store_true",
-                   help="grid: colour from position alone, not the view direction (for scenes without shine, and "
-                        "inside-out captures, where view-dependent colour lets haze near each camera paint its view)")
-    g.add_argument("--near", type=float, default=None, metavar="D",
-                   help="no ray is sampled nearer its camera than D world units [default the data's rule]; an "
-                        "inside-out capture wants about its cameras' least clearance")
-    g.add_argument("--density-res-start", type=int, default=None, metavar="N",
-                   help="grid: coarse to fine, both tables start at N cells per axis and grow to full size by half "
-                        "the steps [default: full size from the start]")
-    g.add_argument("--init", choices=("fog", "stereo"), default="fog",
-                   help="grid: the density table's start: fog everywhere, or stereo, a plane-sweep stereo guess "
-                        "from the training views (an inside-out capture needs it) [default fog]")
-    g.add_argument("--depth-prior", type=float, default=0.0, metavar="W",
-                   help="grid with --init stereo: weight of the loss that holds each ray's weight near its trusted "
-                        "stereo depth, so that surfaces stay where the stereo start put them [default 0: off]")
-    g.add_argument("--grid-res", type=int, default=128, metavar="N", help="occupancy grid cells per axis [default 128]")
-    g.add_argument("--eval-views", type=int, default=200, metavar="N", help="test views for the PSNR [default 200]")
-    g = p.add_argument_group("bake and head")
-    g.add_argument("--bake-res", type=int, default=256, metavar="N", help="bake cells per axis [default 256]")
-    g.add_argument("--head-epochs", type=int, default=None, metavar="N", help="served head epochs [default 300; quick 20]")
-    g.add_argument("--head-slope-penalty", type=float, default=0.0, metavar="W",
-                   help="served head: weight of a penalty on the distance's slope above 1, which a client cache's "
-                        "Lipschitz bound rests on (HeadTrainConfig.slope_penalty) [default 0: off]")
-    g.add_argument("--planning-pairs", type=int, default=8, metavar="N", help="smoke-test start/goal pairs [default 8]")
-    p.add_argument("--threads", type=int, default=2, metavar="N", help="torch threads [default 2]")
-    p.add_argument("--device", default="cpu", metavar="cpu|cuda",
-                   help="train the NeRF and bake on this device: cpu (the default, the one tested) or cuda [default cpu]")
-    return p
+#: ``--report``'s default: a build's report is regenerated output, so it goes under the ignored runs/
+#: (reports/ keeps only what the docs show: reports/README.md)
+REPORT_DIR = "runs/reports"
+
+
+@dataclass(kw_only=True)
+class BuildNerf:
+    """The NeRF flags of ``nerfgrad build`` (their meaning: ``nerfgrad nerf train``'s TrainConfig)."""
+
+    model: str = setting("grid", choices=("grid", "mlp"),
+                         help="the NeRF: grid (voxel tables, fast) or mlp (the vanilla NeRF, the paper's)")
+    steps: int | None = setting(None, default_text=f"{DEFAULT_STEPS['grid']} grid, {DEFAULT_STEPS['mlp']} mlp",
+                                help="NeRF steps")
+    resolution: int = setting(100, metavar="PX", help="training image width")
+    batch_rays: int = setting(4096, help="rays per step")
+    width: int = setting(128, metavar="WIDTH", help="mlp: NeRF MLP width")
+    density_res: int = setting(160, help="grid: density table cells per axis")
+    feature_res: int = setting(80, help="grid: colour-feature table cells per axis")
+    samples: int | None = setting(None, metavar="SAMPLES", default_text="256 grid, 128 mlp", help="samples per ray")
+    density_init: float = setting(1.0, metavar="SIGMA",
+                                  help="grid: density per world unit everywhere at the start; an inside-out capture "
+                                       "wants far less, or its rays learn from the fog in front of each camera")
+    lambertian: bool = setting(False, switch=True,
+                               help="grid: colour from position alone, not the view direction (for scenes without "
+                                    "shine, and inside-out captures, where view-dependent colour lets haze near each "
+                                    "camera paint its view)")
+    near: float | None = setting(None, metavar="D", default_text="the data's rule",
+                                 help="no ray is sampled nearer its camera than D world units; an inside-out "
+                                      "capture wants about its cameras' least clearance")
+    density_res_start: int | None = setting(None, default_text="full size from the start",
+                                            help="grid: coarse to fine, both tables start at N cells per axis and "
+                                                 "grow to full size by half the steps")
+    init: str = setting("fog", choices=("fog", "stereo"),
+                        help="grid: the density table's start: fog everywhere, or stereo, a plane-sweep stereo guess "
+                             "from the training views (an inside-out capture needs it)")
+    depth_prior: float = setting(0.0, metavar="W",
+                                 help="grid with --init stereo: weight of the loss that holds each ray's weight near "
+                                      "its trusted stereo depth, so that surfaces stay where the stereo start put "
+                                      "them (0: off)")
+    grid_res: int = setting(128, help="occupancy grid cells per axis")
+    eval_views: int = setting(200, help="test views for the PSNR")
+
+    def __post_init__(self) -> None:
+        check(self)
+
+
+@dataclass(kw_only=True)
+class BuildHead:
+    """The bake and head flags of ``nerfgrad build``."""
+
+    bake_res: int = setting(256, help="bake cells per axis")
+    head_epochs: int | None = setting(None, default_text="300; quick 20", help="served head epochs")
+    head_slope_penalty: float = setting(0.0, min=0.0, max=100.0, metavar="W",
+                                        help="served head: weight of a penalty on the distance's slope above 1, which "
+                                             "a client cache's Lipschitz bound rests on "
+                                             "(HeadTrainConfig.slope_penalty; 0: off)")
+    planning_pairs: int = setting(8, help="smoke-test start/goal pairs")
+
+    def __post_init__(self) -> None:
+        check(self)
+
+
+@dataclass(kw_only=True)
+class BuildConfig:
+    """Everything ``nerfgrad build NAME --data DIR`` is told; each field is one of its flags."""
+
+    name: str = setting(positional=True, help="scene name (letters, digits, - and _)")
+    data: str = setting(metavar="DIR", help="NeRF-synthetic folder (transforms_{train,val,test}.json) or nerfstudio / "
+                                            "Instant-NGP transforms.json (or its folder)")
+    out: str = setting("scenes", metavar="SCENES_DIR", help="scenes dir to install into")
+    report: str = setting(REPORT_DIR, metavar="DIR", help="where NAME.md goes")
+    work: str | None = setting(None, metavar="DIR", none="", default_text="runs/build-NAME", help="work dir")
+    resume: bool = setting(False, switch=True, help="skip the stages the work dir's ledger has finished")
+    stop_after: str | None = setting(None, choices=STAGES[:-1], metavar="STAGE", default_text="the last",
+                                     help=f"stop after this stage (one of: {', '.join(STAGES[:-1])}); --resume goes on")
+    budget_min: float | None = setting(None, metavar="M", default_text="--steps",
+                                       help=f"fit the NeRF steps to {NERF_SHARE * 100:.0f}% of M minutes, from a "
+                                            f"{PROBE_STEPS}-step timing")
+    study: bool = setting(False, switch=True, help="also run the research extras (attachment study, sigma sweep, "
+                                                   "MSE baseline, sigma-0 twins)")
+    quick: bool = setting(False, switch=True, help="the bake's smoke sizes: short heads, fewer evaluation points")
+    box: str | None = setting(None, metavar="H|x0,y0,z0,x1,y1,z1", none="", default_text="the data's",
+                              help="scene box")
+    unseen: str = setting("occupied", choices=("occupied", "free"),
+                          help="cells of the box no training camera saw: 'occupied' (the distance never claims "
+                               "clearance nobody measured, behind walls, inside hollow shells, outside every view) "
+                               "or 'free' (the NeRF's density as it is)")
+    threshold: float | None = setting(None, metavar="SIGMA",
+                                      default_text=f"chosen on the masks; {NO_ALPHA_THRESHOLD:g} without alpha",
+                                      help="fix the density threshold")
+    threads: int = setting(2, help="torch threads")
+    device: str = setting("cpu", metavar="cpu|cuda",
+                          help="train the NeRF and bake on this device: cpu (the one tested) or cuda")
+    nerf: BuildNerf = group(BuildNerf, title="NeRF (see nerfgrad nerf train)")
+    head: BuildHead = group(BuildHead, title="bake and head")
+
+    def __post_init__(self) -> None:
+        check(self)
 
 
 #: The planning smoke test a build runs on its staged scene: (name, scenes_dir, bake_work, pairs,
@@ -283,175 +310,248 @@ def _parser() -> argparse.ArgumentParser:
 PlanningCheck = Callable[[str, Path, Path, int, int, Path], dict]
 
 
-def main_build(argv: list[str] | None = None, planning: PlanningCheck | None = None) -> int:
-    """`nerfgrad build NAME --data DIR`: see the module docstring. ``planning`` runs the planning
-    smoke test (nerfgrad.commands.build gives the evaluation's); None skips the stage, reported as such."""
-    argv = list(sys.argv[1:] if argv is None else argv)
-    a = _parser().parse_args(argv)
-    from nerfgrad.pipeline.nerf.datasets import exit_on_dataset_error, read_dataset
-    from nerfgrad.scene import SceneError, check_scene_name
-
-    try:
-        name = check_scene_name(a.name)
-    except SceneError as e:
-        print(f"nerfgrad build: {e}", file=sys.stderr)
-        return 2
-    data = Path(a.data).resolve()
-    work = Path(a.work or f"runs/build-{name}")
-    scenes_dir, report_dir = Path(a.out), Path(a.report)
-    from nerfgrad.pipeline.nerf.train import TrainConfig, train
+def _train_config(cfg: BuildConfig, data: Path, work: Path):
+    """The NeRF trainer's config of a build; exits 2 naming the flag where TrainConfig refuses a value
+    (the NeRF flags' bounds are TrainConfig's, the ones `nerf train` checks), before anything is written."""
+    from nerfgrad.pipeline.nerf.train import TrainConfig
     from nerfgrad.settings import ConfigError
 
-    if a.steps is None:
-        a.steps = DEFAULT_STEPS[a.model]
-    tcfg = TrainConfig(data=str(data), run_dir=str(work / "nerf-run"), resolution=a.resolution, steps=a.steps,
-                       model=a.model, density_res=a.density_res, feature_res=a.feature_res,
-                       view_dependent=not a.lambertian, density_init=a.density_init, near=a.near,
-                       density_res_start=a.density_res_start, init=a.init, depth_prior=a.depth_prior,
-                       batch_rays=a.batch_rays, width=a.width, samples=a.samples, grid_res=a.grid_res,
-                       box=a.box, threads=a.threads, checkpoint_every_s=60.0, device=a.device)
+    n = cfg.nerf
+    steps = DEFAULT_STEPS[n.model] if n.steps is None else n.steps
+    tcfg = TrainConfig(data=str(data), run_dir=str(work / "nerf-run"), resolution=n.resolution, steps=steps,
+                       model=n.model, density_res=n.density_res, feature_res=n.feature_res,
+                       view_dependent=not n.lambertian, density_init=n.density_init, near=n.near,
+                       density_res_start=n.density_res_start, init=n.init, depth_prior=n.depth_prior,
+                       batch_rays=n.batch_rays, width=n.width, samples=n.samples, grid_res=n.grid_res,
+                       box=cfg.box, threads=cfg.threads, checkpoint_every_s=60.0, device=cfg.device)
     # the issue's floor-scene finding: refining the occupancy grid early is what keeps a step fast
-    tcfg = replace(tcfg, grid_update_start=min(300, max(1, a.steps // 4)), grid_update_every=min(500, max(1, a.steps // 4)))
-    if not (math.isfinite(a.head_slope_penalty) and 0.0 <= a.head_slope_penalty <= 100.0):
-        print(f"nerfgrad build: --head-slope-penalty: must be in [0, 100], got {a.head_slope_penalty}", file=sys.stderr)
-        raise SystemExit(2)
-    try:  # the NeRF flags' bounds are TrainConfig's, the ones `nerf train` checks: before anything is written
+    tcfg = replace(tcfg, grid_update_start=min(300, max(1, steps // 4)), grid_update_every=min(500, max(1, steps // 4)))
+    try:
         tcfg.check()
     except ConfigError as e:
         print(f"nerfgrad build: --{e.field.replace('_', '-')}: {e}", file=sys.stderr)
         raise SystemExit(2) from None
-    if work.exists() and not a.resume:  # a fresh build: only a previous build's work dir is cleared
-        if any(work.iterdir()) and not (work / LEDGER).is_file():
-            print(f"nerfgrad build: --work {work} exists and is not a build's work dir; choose another", file=sys.stderr)
-            return 2
-        shutil.rmtree(work)
-    work.mkdir(parents=True, exist_ok=True)
-    b = Build(Ledger.open(work / LEDGER), a.resume, a.stop_after)
+    return tcfg
+
+
+class BuildRun:
+    """One ``nerfgrad build``: the stages in order, each a method, sharing the work dir, the ledger
+    and the summary the report and the install step read."""
+
     prog = "nerfgrad build"
 
-    def data_stage() -> dict:
-        with exit_on_dataset_error(prog):  # bad data: one line naming the file and field, exit 2, nothing written
-            ds = read_dataset(data, a.resolution, ("train",), box=a.box)
-        sm = ds.summary()
-        return {"format": sm["flavour"], "box": sm["box"], "has_alpha": ds.has_alpha, "background": ds.background,
-                "train_views": len(ds.train.names), "hw": list(ds.train.hw), "notes": list(ds.notes)}
+    def __init__(self, cfg: BuildConfig, name: str, argv: list[str], planning: PlanningCheck | None) -> None:
+        self.cfg, self.name, self.argv, self.planning = cfg, name, argv, planning
+        self.data = Path(cfg.data).resolve()
+        self.work = Path(cfg.work or f"runs/build-{name}")
+        self.tcfg = _train_config(cfg, self.data, self.work)
+        self.nerf_dir = self.work / "nerf"
+        self.bake_work, self.staged = self.work / "bake", self.work / "scene" / name
+
+    def open_work(self) -> bool:
+        """A fresh build clears only a previous build's work dir; False: the dir is something else."""
+        if self.work.exists() and not self.cfg.resume:
+            if any(self.work.iterdir()) and not (self.work / LEDGER).is_file():
+                print(f"nerfgrad build: --work {self.work} exists and is not a build's work dir; choose another",
+                      file=sys.stderr)
+                return False
+            shutil.rmtree(self.work)
+        self.work.mkdir(parents=True, exist_ok=True)
+        self.b = Build(Ledger.open(self.work / LEDGER), self.cfg.resume, self.cfg.stop_after)
+        return True
+
+    def read_data(self) -> dict:
+        """The data stage; on bad data (exit 2) a work dir with nothing worth keeping is removed."""
+        from nerfgrad.pipeline.nerf.datasets import exit_on_dataset_error, read_dataset
+
+        res, box = self.cfg.nerf.resolution, self.cfg.box
+
+        def data_stage() -> dict:
+            with exit_on_dataset_error(self.prog):  # bad data: one line naming the file and field, exit 2
+                ds = read_dataset(self.data, res, ("train",), box=box)
+            sm = ds.summary()
+            return {"format": sm["flavour"], "box": sm["box"], "has_alpha": ds.has_alpha,
+                    "background": ds.background, "train_views": len(ds.train.names), "hw": list(ds.train.hw),
+                    "notes": list(ds.notes)}
+
+        try:
+            return self.b.stage("data", {"data": str(self.data), "json": data_fingerprint(self.data),
+                                         "resolution": res, "box": box}, data_stage)
+        except SystemExit:
+            self.b.bar.close()
+            if not any(self.work.glob("*.json")) or not self.b.ledger.stages:
+                shutil.rmtree(self.work, ignore_errors=True)  # nothing of this build is worth keeping
+            raise
+
+    def nerf_key(self) -> dict:
+        """The NeRF settings that make a trained NeRF this build's (the ledger key of budget and nerf)."""
+        key_cfg = {k: v for k, v in asdict(self.tcfg).items()
+                   if k not in ("run_dir", "threads", "checkpoint_every_s", "device")}
+        for k, default in (("view_dependent", True), ("density_init", 1.0), ("near", None),
+                           ("density_res_start", None), ("init", "fog"), ("depth_prior", 0.0)):
+            if key_cfg.get(k) == default:  # newer settings at their defaults: a work dir from before they
+                del key_cfg[k]  # existed resumes rather than retrains
+        return key_cfg
+
+    def budget(self, key_cfg: dict) -> None:
+        """The budget stage: the NeRF steps that fit --budget-min, from a short timed probe run."""
+        from nerfgrad.pipeline.nerf.train import train
+
+        tcfg, budget_min, work = self.tcfg, self.cfg.budget_min, self.work
+
+        def budget_stage() -> dict:
+            if budget_min is None:
+                return {"steps": tcfg.steps, "rule": "--steps (no --budget-min)"}
+            probe = replace(tcfg, run_dir=str(work / "nerf-probe"), steps=PROBE_STEPS, checkpoint_every_s=1e9,
+                            init="fog")  # a step costs the same from any start; the sweep is not a step
+            per_step = train(probe)["wall_s"] / PROBE_STEPS
+            shutil.rmtree(work / "nerf-probe", ignore_errors=True)
+            steps = max(PROBE_STEPS, min(tcfg.steps, int(NERF_SHARE * budget_min * 60 / max(per_step, 1e-6))))
+            rule = (f"{per_step:.3f} s a step over {PROBE_STEPS} steps: {steps} steps fit {NERF_SHARE:.0%} of "
+                    f"{budget_min:g} min (at most --steps {tcfg.steps})")
+            log(f"budget: {rule}")
+            return {"steps": steps, "per_step_s": per_step, "rule": rule}
+
+        bud = self.b.stage("budget", {"budget_min": budget_min, **key_cfg}, budget_stage)
+        self.tcfg = replace(tcfg, steps=int(bud["steps"]))
+        key_cfg["steps"] = self.tcfg.steps
+
+    def train_nerf(self, key_cfg: dict) -> None:
+        """The nerf stage: the trainer resumes from its checkpoint, right after an interruption, wrong
+        after a changed input (then its run dir is cleared first)."""
+        from nerfgrad.pipeline.nerf.train import train
+
+        tcfg, nerf_dir = self.tcfg, self.nerf_dir
+
+        def nerf_stage() -> dict:
+            run, mark = Path(tcfg.run_dir), Path(tcfg.run_dir) / "build-key.json"
+            if run.exists() and (not mark.is_file() or json.loads(mark.read_text()) != key_cfg):
+                shutil.rmtree(run)
+            run.mkdir(parents=True, exist_ok=True)
+            mark.write_text(json.dumps(key_cfg) + "\n")
+            return train(tcfg, export_dir=str(nerf_dir))
+
+        self.b.stage("nerf", key_cfg, nerf_stage)
+
+    def eval_nerf(self) -> dict:
+        """The nerf eval stage: the test PSNR, or None for a data set without test views."""
+        views, res, threads, nerf_dir, data = (self.cfg.nerf.eval_views, self.cfg.nerf.resolution, self.cfg.threads,
+                                               self.nerf_dir, self.data)
+
+        def eval_stage() -> dict:
+            from nerfgrad.pipeline.nerf.evaluate import evaluate
+
+            try:
+                r = evaluate(nerf_dir, data, views, res, threads=threads)
+            except Exception as e:  # noqa: BLE001 - a data set without test views has no PSNR; the build goes on
+                log(f"no test PSNR: {e}")
+                return {"psnr_db": None}
+            return {"psnr_db": r["psnr_db"], "views": r["views"]}
+
+        return self.b.stage("nerf eval", {"views": views}, eval_stage)
+
+    def bake(self, d: dict) -> dict:
+        """run_bake's stages (bake .. scene.json) on the trained NeRF; its metrics.json."""
+        cfg = _bake_config(self.cfg, d["box"])
+        threshold = self.cfg.threshold if self.cfg.threshold is not None or d["has_alpha"] else NO_ALPHA_THRESHOLD
+        sub = ("bake", "ground truth", "head", "calibration", "evaluation", "scene.json")
+        serve_inputs = {"cfg": cfg.to_dict(), "threshold": threshold}
+        if self.b.all_done(sub, {"serve": serve_inputs}):
+            for s in sub:  # the whole bake was finished: skip its stages as one
+                self.b.stage(s, {"serve": serve_inputs}, lambda: {})
+            return json.loads((self.bake_work / "metrics.json").read_text())
+        return _run_bake_stages(self.b, sub, serve_inputs, self.name, self.nerf_dir, self.staged, self.bake_work,
+                                cfg, self.data, threshold, self.argv)
+
+    def plan(self) -> dict:
+        """The planning stage: the smoke test the command layer gave, or a record that none was."""
+        name, staged, bake_work, pairs, threads = (self.name, self.staged, self.bake_work,
+                                                   self.cfg.head.planning_pairs, self.cfg.threads)
+        out, planning = self.work / "planning", self.planning
+
+        def planning_stage() -> dict:
+            out.mkdir(parents=True, exist_ok=True)
+            if planning is None:
+                return {"error": "no planning check was given to the pipeline"}
+            try:
+                s = planning(name, staged.parent, bake_work, pairs, threads, out)
+            except Exception as e:  # noqa: BLE001 - the scene is built; the smoke test's failure is reported, not fatal
+                log(f"planning smoke test failed: {type(e).__name__}: {e}")
+                return {"error": f"eval-planning failed: {e}"}
+            return {"success_rate": s["success_rate"], "collisions": s["collisions"], "pairs": s["pairs"]}
+
+        return self.b.stage("planning", {"pairs": pairs}, planning_stage)
+
+    def report(self, summary: dict) -> None:
+        """The report stage: the full bake report with --study, else the build's short one."""
+        path, study, name, bake_work, b = self.work / "report" / f"{self.name}.md", self.cfg.study, self.name, \
+            self.bake_work, self.b
+
+        def report_stage() -> dict:
+            if study:
+                from nerfgrad.pipeline.report import write_report
+
+                write_report(name, bake_work, path.parent)
+            else:
+                _build_report(name, {**summary, "times_s": dict(b.times), "skipped": list(b.skipped)}, path)
+            return {"path": str(path)}
+
+        self.b.stage("report", {}, report_stage)
+
+    def install(self) -> Path:
+        """The install step: the staged scene into the scenes dir, the report into --report."""
+        self.b.bar.set_description("build: install")
+        dest = install(self.staged, Path(self.cfg.out), self.name)
+        report_dir = Path(self.cfg.report)
+        report_dir.mkdir(parents=True, exist_ok=True)
+        for p in (self.work / "report").iterdir():
+            target = report_dir / p.name
+            if p.is_dir():
+                shutil.copytree(p, target, dirs_exist_ok=True)
+            else:
+                shutil.copy2(p, target)
+        self.b.times["install"] = 0.0
+        self.b.bar.update(1)
+        self.b.bar.close()
+        return dest
+
+
+def run_build(cfg: BuildConfig, argv: list[str], planning: PlanningCheck | None = None) -> int:
+    """`nerfgrad build NAME --data DIR`: see the module docstring; ``argv`` is recorded as the command.
+    ``planning`` runs the planning smoke test (nerfgrad.commands.build gives the evaluation's); None
+    skips the stage, reported as such. Returns the exit status."""
+    from nerfgrad.scene import SceneError, check_scene_name
 
     try:
-        d = b.stage("data", {"data": str(data), "json": data_fingerprint(data), "resolution": a.resolution,
-                             "box": a.box}, data_stage)
-    except SystemExit:
-        b.bar.close()
-        if not any(work.glob("*.json")) or not b.ledger.stages:
-            shutil.rmtree(work, ignore_errors=True)  # nothing of this build is worth keeping
-        raise
-    key_cfg = {k: v for k, v in asdict(tcfg).items() if k not in ("run_dir", "threads", "checkpoint_every_s", "device")}
-    for k, default in (("view_dependent", True), ("density_init", 1.0), ("near", None), ("density_res_start", None),
-                       ("init", "fog"), ("depth_prior", 0.0)):  # newer settings: at their defaults, a
-        if key_cfg.get(k) == default:  # work dir from before they existed resumes rather than retrains
-            del key_cfg[k]
-
-    def budget_stage() -> dict:
-        if a.budget_min is None:
-            return {"steps": a.steps, "rule": "--steps (no --budget-min)"}
-        probe = replace(tcfg, run_dir=str(work / "nerf-probe"), steps=PROBE_STEPS, checkpoint_every_s=1e9,
-                        init="fog")  # a step costs the same from any start; the sweep is not a step
-        per_step = train(probe)["wall_s"] / PROBE_STEPS
-        shutil.rmtree(work / "nerf-probe", ignore_errors=True)
-        steps = max(PROBE_STEPS, min(a.steps, int(NERF_SHARE * a.budget_min * 60 / max(per_step, 1e-6))))
-        rule = (f"{per_step:.3f} s a step over {PROBE_STEPS} steps: {steps} steps fit {NERF_SHARE:.0%} of "
-                f"{a.budget_min:g} min (at most --steps {a.steps})")
-        log(f"budget: {rule}")
-        return {"steps": steps, "per_step_s": per_step, "rule": rule}
-
-    bud = b.stage("budget", {"budget_min": a.budget_min, **key_cfg}, budget_stage)
-    tcfg = replace(tcfg, steps=int(bud["steps"]))
-    key_cfg["steps"] = tcfg.steps
-    nerf_dir = work / "nerf"
-
-    def nerf_stage() -> dict:
-        # the trainer resumes from its checkpoint: right after an interruption, wrong after a changed input
-        run, mark = Path(tcfg.run_dir), Path(tcfg.run_dir) / "build-key.json"
-        if run.exists() and (not mark.is_file() or json.loads(mark.read_text()) != key_cfg):
-            shutil.rmtree(run)
-        run.mkdir(parents=True, exist_ok=True)
-        mark.write_text(json.dumps(key_cfg) + "\n")
-        return train(tcfg, export_dir=str(nerf_dir))
-
-    b.stage("nerf", key_cfg, nerf_stage)
-
-    def eval_stage() -> dict:
-        from nerfgrad.pipeline.nerf.evaluate import evaluate
-
-        try:
-            r = evaluate(nerf_dir, data, a.eval_views, a.resolution, threads=a.threads)
-        except Exception as e:  # noqa: BLE001 - a data set without test views has no PSNR; the build goes on
-            log(f"no test PSNR: {e}")
-            return {"psnr_db": None}
-        return {"psnr_db": r["psnr_db"], "views": r["views"]}
-
-    ev = b.stage("nerf eval", {"views": a.eval_views}, eval_stage)
-
-    cfg = _bake_config(a, d["box"])
-    threshold = a.threshold if a.threshold is not None or d["has_alpha"] else NO_ALPHA_THRESHOLD
-    bake_work, staged = work / "bake", work / "scene" / name
-    sub = ("bake", "ground truth", "head", "calibration", "evaluation", "scene.json")
-    serve_inputs = {"cfg": cfg.to_dict(), "threshold": threshold}
-    if b.all_done(sub, {"serve": serve_inputs}):
-        for s in sub:  # the whole bake was finished: skip its stages as one
-            b.stage(s, {"serve": serve_inputs}, lambda: {})
-        metrics = json.loads((bake_work / "metrics.json").read_text())
-    else:
-        metrics = _run_bake_stages(b, sub, serve_inputs, name, nerf_dir, staged, bake_work, cfg, data, threshold, argv)
-
-    def planning_stage() -> dict:
-        out = work / "planning"
-        out.mkdir(parents=True, exist_ok=True)
-        if planning is None:
-            return {"error": "no planning check was given to the pipeline"}
-        try:
-            s = planning(name, staged.parent, bake_work, a.planning_pairs, a.threads, out)
-        except Exception as e:  # noqa: BLE001 - the scene is built; the smoke test's failure is reported, not fatal
-            log(f"planning smoke test failed: {type(e).__name__}: {e}")
-            return {"error": f"eval-planning failed: {e}"}
-        return {"success_rate": s["success_rate"], "collisions": s["collisions"], "pairs": s["pairs"]}
+        name = check_scene_name(cfg.name)
+    except SceneError as e:
+        print(f"nerfgrad build: {e}", file=sys.stderr)
+        return 2
+    run = BuildRun(cfg, name, argv, planning)
+    if not run.open_work():
+        return 2
+    d = run.read_data()
+    key_cfg = run.nerf_key()
+    run.budget(key_cfg)
+    run.train_nerf(key_cfg)
+    ev = run.eval_nerf()
+    metrics = run.bake(d)
 
     m = metrics["metrics"]
     sm_ = m["distance_method"]
-    summary = {"command": "nerfgrad build " + " ".join(argv), "data": d, "nerf_steps": tcfg.steps, "metrics": {
+    summary = {"command": "nerfgrad build " + " ".join(argv), "data": d, "nerf_steps": run.tcfg.steps, "metrics": {
         "test_psnr_db": ev.get("psnr_db"), "held_out_accuracy": m["served"]["held_out_accuracy"],
         "distance_method": sm_, "distance_mae_norm": m["distance"][sm_]["random"]["mae_norm_clipped"],
         "gradient_cosine_median": m["gradient_cosine_near"][sm_]["median"]}}
     # the report needs the planning result, the planning check needs the scene: plan first, report after
-    pl = b.stage("planning", {"pairs": a.planning_pairs}, planning_stage)
+    pl = run.plan()
     summary["metrics"]["planning"] = (f"failed: {pl['error']}" if "error" in pl else
                                       f"{pl['success_rate']:.0%} of {pl['pairs']} / {pl['collisions']}")
-
-    def report_stage() -> dict:
-        path = work / "report" / f"{name}.md"
-        if a.study:
-            from nerfgrad.pipeline.report import write_report
-
-            write_report(name, bake_work, path.parent)
-        else:
-            _build_report(name, {**summary, "times_s": dict(b.times), "skipped": list(b.skipped)}, path)
-        return {"path": str(path)}
-
-    b.stage("report", {}, report_stage)
-    b.bar.set_description("build: install")
-    dest = install(staged, scenes_dir, name)
-    report_dir.mkdir(parents=True, exist_ok=True)
-    for p in (work / "report").iterdir():
-        target = report_dir / p.name
-        if p.is_dir():
-            shutil.copytree(p, target, dirs_exist_ok=True)
-        else:
-            shutil.copy2(p, target)
-    b.times["install"] = 0.0
-    b.bar.update(1)
-    b.bar.close()
-    summary["times_s"], summary["skipped"] = dict(b.times), list(b.skipped)
-    (work / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
-    _print_summary(name, dest, report_dir / f"{name}.md", summary, b.skipped)
+    run.report(summary)
+    dest = run.install()
+    summary["times_s"], summary["skipped"] = dict(run.b.times), list(run.b.skipped)
+    (run.work / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    _print_summary(name, dest, Path(cfg.report) / f"{name}.md", summary, run.b.skipped)
     return 0
 
 

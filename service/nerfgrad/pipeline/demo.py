@@ -56,22 +56,3 @@ def build_demo_scene(scenes_dir: str | Path, name: str = "demo", *, seed: int = 
                        provenance={"source": "nerfgrad.pipeline.demo: random NeRF trunk, analytic spheres and a box",
                                    "seed": seed},
                        metrics=metrics)
-
-
-def main_demo_scene(argv: list[str] | None = None) -> None:
-    """`nerfgrad demo-scene`: write the synthetic demo scene (e.g. to try `nerfgrad serve`)."""
-    import argparse
-
-    from nerfgrad.scene import default_scenes_dir
-
-    ap = argparse.ArgumentParser(prog="nerfgrad demo-scene", description=main_demo_scene.__doc__)
-    ap.add_argument("--scenes", type=Path, default=None, metavar="DIR",
-                    help="scenes directory to write into [default: $NERFGRAD_SCENES, else the repository's scenes/]")
-    ap.add_argument("--name", default="demo", help="the scene's name (its subdirectory) [default demo]")
-    ap.add_argument("--seed", type=int, default=0, metavar="N",
-                    help="seed of the random NeRF trunk, head training and the calibration samples [default 0]")
-    ap.add_argument("--epochs", type=int, default=6, metavar="N",
-                    help="head training epochs, 100 batches each [default 6]")
-    a = ap.parse_args(argv)
-    out = build_demo_scene(a.scenes or default_scenes_dir(), a.name, seed=a.seed, epochs=a.epochs, progress=True)
-    print(out)

@@ -32,8 +32,6 @@ fall short, and at which lengths.
 
 from __future__ import annotations
 
-import argparse
-import json
 import math
 import sys
 from pathlib import Path
@@ -169,35 +167,3 @@ def stamp(scenes_dir: str | Path, name: str, points: int = POINTS, seed: int = S
         print(f"nerfgrad: scene {name}: measured Lipschitz bound {record['bound']} is above {MAX_LIPSCHITZ}; "
               "scene.json declares none, so client caches will not serve it", file=sys.stderr)
     return record
-
-
-def main_eval_lipschitz(argv: list[str] | None = None) -> int:
-    """`nerfgrad eval-lipschitz NAME [--write]`: see the module docstring."""
-    ap = argparse.ArgumentParser(prog="nerfgrad eval-lipschitz", description=__doc__.split("\n\n")[0])
-    ap.add_argument("scene", help="served scene name, e.g. lego")
-    ap.add_argument("--scenes", default=None, metavar="DIR", help="scenes dir [default: $NERFGRAD_SCENES or scenes/]")
-    ap.add_argument("--points", type=int, default=POINTS,
-                    help=f"uniform points, and as many near-surface ones [default {POINTS}]")
-    ap.add_argument("--seed", type=int, default=SEED, help=f"seed of the points [default {SEED}]")
-    ap.add_argument("--write", action="store_true", help="record the result in the scene's scene.json")
-    ap.add_argument("--secant", type=float, default=None, metavar="TAU",
-                    help="also measure the steepest slope between two points of min(d, TAU) at a few pair lengths "
-                         "(world units), where a client cache's proofs live; printed, never written")
-    a = ap.parse_args(argv)
-    if a.points < 1:
-        ap.error("--points must be at least 1")
-    if a.secant is not None and not (math.isfinite(a.secant) and a.secant > 0):
-        ap.error("--secant must be a positive number of world units")
-    from nerfgrad.scene import SceneError, default_scenes_dir, load_scene
-
-    scenes = a.scenes or default_scenes_dir()
-    try:
-        record = stamp(scenes, a.scene, a.points, a.seed) if a.write else measure(load_scene(scenes, a.scene),
-                                                                                  a.points, a.seed)
-        if a.secant is not None:
-            record = {**record, "secant": secant(load_scene(scenes, a.scene), a.secant, a.points, a.seed)}
-    except (SceneError, OSError) as e:
-        print(f"nerfgrad eval-lipschitz: {e}", file=sys.stderr)
-        return 2
-    print(json.dumps(record, indent=2))
-    return 0

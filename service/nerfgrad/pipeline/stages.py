@@ -24,12 +24,10 @@ An *epoch* is ``batches_per_epoch`` fresh batches of ``batch_size`` uniformly dr
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import os
 import platform
-import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, replace
@@ -701,91 +699,3 @@ def _rmp_defaults() -> dict:
     except ImportError:
         return {}
     return RmpParams().to_dict()
-
-
-def _bake_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="nerfgrad bake", description="Turn a NeRF artifact into a served scene "
-                                "(density bake, threshold, ground truth, heads, evaluation, scene.json, report).")
-    p.add_argument("name", help="scene name, e.g. lego (letters, digits, - and _)")
-    p.add_argument("--quick", action="store_true", help="smoke mode: 160^3 bake, short heads, writes under runs/")
-    p.add_argument("--nerf", default=None, metavar="DIR", help="NeRF artifact dir [default scenes/<name>/nerf]")
-    p.add_argument("--out", default=None, metavar="DIR",
-                   help="scene dir to write [default scenes/<name>; with --quick runs/bake-<name>-quick/scenes/<name>]")
-    p.add_argument("--work", default=None, metavar="DIR",
-                   help="work dir for the bake and metrics; a rerun reuses a matching bake from it "
-                        "[default runs/bake-<name>[-quick]]")
-    p.add_argument("--report", default=None, metavar="DIR",
-                   help="where <name>.md and its figures go [default reports/; with --quick <work>/report]")
-    p.add_argument("--no-report", action="store_true", help="write no report (the scene and the work dir only)")
-    p.add_argument("--data", default=None, metavar="DIR",
-                   help="NeRF-synthetic scene folder whose training masks choose the density threshold (not needed "
-                        f"with --threshold) [default ${DATA_ENV}; the data path a NeRF artifact records is "
-                        "provenance from another machine and is never used]")
-    p.add_argument("--threshold", type=float, default=None, metavar="SIGMA",
-                   help="fix the density threshold (NeRF density units, 1/world unit) instead of choosing it "
-                        "from the masks")
-    p.add_argument("--res", type=int, default=None, metavar="N",
-                   help="bake grid resolution, cells per axis [default 500; quick 160]")
-    p.add_argument("--k", type=int, default=None,
-                   help="attachment depth of the served head, a trunk layer 1-8 "
-                        "[default: chosen from the attachment study]")
-    p.add_argument("--sigma", type=float, default=None,
-                   help="encoding low-pass sigma of the served head, world units "
-                        "[default: chosen by a validation sweep]")
-    p.add_argument("--rebake", action="store_true", help="bake again even if the work dir has a matching bake")
-    p.add_argument("--threads", type=int, default=2, metavar="N", help="torch threads of the bake [default 2]")
-    p.add_argument("--head-threads", type=int, default=1, metavar="N",
-                   help="torch threads of each head's training [default 1]")
-    p.add_argument("--parallel-heads", type=int, default=2, metavar="N",
-                   help="independent heads trained at a time, in threads [default 2]")
-    p.add_argument("--epochs", type=int, default=None, metavar="N",
-                   help="epochs of the served head, the MSE baseline and their sigma-0 twins [default 300; quick 20]")
-    p.add_argument("--study-epochs", type=int, default=None, metavar="N",
-                   help="epochs of each sigma-sweep, control and attachment-study head [default 50; quick 4]")
-    return p
-
-
-def main_bake(argv: list[str] | None = None) -> int:
-    """`nerfgrad bake NAME [--quick] [--nerf DIR] [--out DIR] [--work DIR]`."""
-    argv = list(sys.argv[1:] if argv is None else argv)
-    a = _bake_parser().parse_args(argv)
-    from nerfgrad.scene import check_scene_name
-
-    name = check_scene_name(a.name)
-    cfg = (PipelineConfig.quick() if a.quick else PipelineConfig.full()).with_threads(a.threads, a.head_threads)
-    if a.res:
-        cfg = replace(cfg, bake=replace(cfg.bake, res=a.res))
-    if a.k:
-        cfg = replace(cfg, k=a.k)
-    if a.sigma is not None:
-        cfg = replace(cfg, sigma=a.sigma)
-    cfg = replace(cfg, parallel_heads=a.parallel_heads)
-    if a.epochs:
-        cfg = replace(cfg, served=replace(cfg.served, epochs=a.epochs), baseline_epochs=a.epochs)
-    if a.study_epochs:
-        cfg = replace(cfg, study=replace(cfg.study, epochs=a.study_epochs))
-    suffix = "-quick" if a.quick else ""
-    work = Path(a.work or f"runs/bake-{name}{suffix}")
-    out = Path(a.out or (work / "scenes" / name if a.quick else Path("scenes") / name))
-    nerf = Path(a.nerf or Path("scenes") / name / "nerf")
-    report = None if a.no_report else Path(a.report or (work / "report" if a.quick else "reports"))
-    run_bake(name, nerf, out, work, cfg, a.data or os.environ.get(DATA_ENV) or None, a.threshold, reuse=not a.rebake,
-             argv=["bake", *argv], report_dir=report)
-    return 0
-
-
-def main_report(argv: list[str] | None = None) -> int:
-    """`nerfgrad report NAME [--work DIR] [--out DIR]`: regenerate reports/NAME.md and its pictures."""
-    p = argparse.ArgumentParser(prog="nerfgrad report", description="Regenerate the scene's report from its bake's work dir.")
-    p.add_argument("name", help="scene name, e.g. lego")
-    p.add_argument("--work", default=None, metavar="DIR", help="work dir of the bake [default runs/bake-<name>]")
-    p.add_argument("--out", default="reports", metavar="DIR",
-                   help="where <name>.md and its figures go [default reports]")
-    a = p.parse_args(argv)
-    from nerfgrad.pipeline.report import write_report
-    from nerfgrad.scene import check_scene_name
-
-    name = check_scene_name(a.name)
-    path = write_report(name, Path(a.work or f"runs/bake-{name}"), Path(a.out))
-    print(f"wrote {path}")
-    return 0

@@ -24,13 +24,12 @@ import torch
 from tqdm import tqdm
 
 from nerfgrad.pipeline.nerf.artifact import NerfModel, save_nerf
-from nerfgrad.pipeline.nerf.data import DATASET_SOURCE, check_dataset, data_setting
+from nerfgrad.pipeline.nerf.data import data_setting
 from nerfgrad.pipeline.nerf.datasets import (
     BACKGROUND_MODES,
     BackgroundPlan,
     Dataset,
     background_plan,
-    exit_on_dataset_error,
     read_dataset,
 )
 from nerfgrad.pipeline.nerf.grid import GridNeRF, GridNerfConfig
@@ -38,7 +37,7 @@ from nerfgrad.pipeline.nerf.render import OccupancyGrid, RenderConfig, distortio
 from nerfgrad.pipeline.nerf.stereo import depth_prior, initial_density, ray_targets, sweep
 from nerfgrad.pipeline.nerf.views import Views
 from nerfgrad.model.nerf import NeRF, NerfConfig
-from nerfgrad.settings import ConfigError, Table, check, setting
+from nerfgrad.settings import ConfigError, check, setting
 
 
 #: ``--model`` choices
@@ -436,24 +435,3 @@ def train(cfg: TrainConfig, export_dir: str | None = None) -> dict:
                                         "method": f"{METHOD[cfg.model]}, occupancy grid from {grid_from} refined from "
                                                   "the network's density, CPU"}})
     return summary
-
-
-def main_train(argv: list[str] | None = None) -> None:
-    """`nerfgrad nerf train`: every TrainConfig field is a flag; rerunning resumes from --run-dir."""
-    import argparse
-
-    table = Table.of(TrainConfig, env_prefix=None)
-    ap = argparse.ArgumentParser(prog="nerfgrad nerf train", description=main_train.__doc__,
-                                 epilog=f"The data: {DATASET_SOURCE}.")
-    table.add_to(ap)
-    ap.add_argument("--export", default=None, metavar="DIR",
-                    help="write the trained NeRF artifact here (e.g. scenes/lego/nerf) [default: no export]")
-    cfg, rest = table.parse_args(ap, argv)
-    try:
-        cfg.check()
-    except ConfigError as e:
-        ap.error(str(e))
-    with exit_on_dataset_error(ap.prog):  # bad data: one line naming the file and field, exit status 2
-        check_dataset(cfg.data, "train")
-        summary = train(cfg, export_dir=rest.export)
-    print(json.dumps(summary, indent=2))
