@@ -85,3 +85,18 @@ def test_invalid_guide_config() -> None:
                 {"lookahead": 0.0}):
         with pytest.raises(ValueError, match="invalid guide config"):
             GuideConfig(**bad)
+
+
+def test_a_segment_parallel_to_a_face_outside_the_box_is_clear_and_finite() -> None:
+    """Start and goal above the box at the same height (the motion box admits positions up to one
+    box size outside the scene): the shortcut's segment runs parallel to the top face, outside it,
+    where Liang-Barsky's parameters are infinite. It used to sample inf * 0 = NaN points
+    (RuntimeWarning: invalid value encountered in multiply, seen under schemathesis)."""
+    grid = _grid(WALL)
+    start, goal = np.array([-1.0, 0.3, 2.5]), np.array([1.0, -0.4, 2.5])  # z = 2.5 > 1.5 + clearance
+    with np.errstate(all="raise"):  # any NaN or inf arithmetic is an error here
+        clear = grid._in_sight(start, goal[None], h=0.05)
+        path = grid.path(start, goal)
+    assert clear.tolist() == [True]  # nowhere near an obstacle: every obstacle is in the box
+    assert path is not None and np.isfinite(path).all()
+    assert np.allclose(path[0], start) and np.allclose(path[-1], goal)

@@ -51,6 +51,9 @@ RETRY_AFTER_KEY = "retry-after-ms"
 REQUEST_ID_KEY = "request-id"
 #: The trailing-metadata key of a query answer's scene version (also its ``scene_version`` field).
 VERSION_KEY = "scene-version"
+#: After the last call in progress ends, how long a stop waits for a call that gRPC core accepted
+#: before the stop but whose handler has not started yet, before closing what is left.
+STOP_SETTLE_S = 0.05
 #: States per RolloutChunk message: 256 states = 10 KB, so a long rollout streams steadily.
 ROLLOUT_CHUNK = 256
 
@@ -104,8 +107,12 @@ def _unary(fn: Callable[..., Awaitable[Any]]) -> Callable[..., Awaitable[Any]]:
 
     @wraps(fn)
     async def handler(self: "GeometryServicer", request: Any, context: grpc.aio.ServicerContext) -> Any:
-        async with _call(method, context):
-            return await fn(self, request, context)
+        self.calls.enter()
+        try:
+            async with _call(method, context):
+                return await fn(self, request, context)
+        finally:
+            self.calls.leave()
 
     return handler
 
@@ -144,11 +151,35 @@ def _opt_params(msg: Any) -> dict[str, float] | None:
     return params_dict(msg.params) if msg.HasField("params") else None
 
 
+class _Calls:
+    """The Geometry calls in progress, so that a stop waits for calls, not for connections: a
+    connection that never became a call (a silent TCP connection, a handshake under way) would
+    otherwise hold gRPC core's shutdown for the whole grace."""
+
+    def __init__(self) -> None:
+        self.count = 0
+        self._idle = asyncio.Event()
+        self._idle.set()
+
+    def enter(self) -> None:
+        self.count += 1
+        self._idle.clear()
+
+    def leave(self) -> None:
+        self.count -= 1
+        if self.count == 0:
+            self._idle.set()
+
+    async def idle(self) -> None:
+        await self._idle.wait()
+
+
 class GeometryServicer(pb_grpc.GeometryServicer):
     """nerfgrad.v1.Geometry over a :class:`GeometryService`."""
 
     def __init__(self, service: GeometryService) -> None:
         self.service = service
+        self.calls = _Calls()  # unary and streaming Geometry calls in progress (GrpcServer.stop waits for them)
         self.draining = asyncio.Event()  # set by GrpcServer.stop(): Plan streams end after their tick
         self.drain_last_read_s = DRAIN_LAST_READ_S  # GrpcServer.stop() caps it at its grace
         self.open_streams = 0  # Plan and Rollout calls in progress
@@ -211,11 +242,13 @@ class GeometryServicer(pb_grpc.GeometryServicer):
         :func:`_call`. The handler's task is cancelled when the client goes or the deadline
         passes, which stops its work (a rollout at its next step)."""
         self.open_streams += 1
+        self.calls.enter()
         try:
             async with _call(method, context):
                 yield
         finally:
             self.open_streams -= 1
+            self.calls.leave()
 
     async def Plan(self, requests: AsyncIterator[pb.PlanRequest],
                    context: grpc.aio.ServicerContext) -> AsyncIterator[pb.PlanResponse]:
@@ -345,7 +378,24 @@ class GrpcServer:
         await self.health.enter_graceful_shutdown()
         self.servicer.drain_last_read_s = min(DRAIN_LAST_READ_S, grace / 2)  # streams end well within the grace
         self.servicer.draining.set()
-        await self.server.stop(grace)
+        # gRPC core's stop waits out the grace for every connection, those that never made a call
+        # included (a silent one held a SIGTERM for the full 10 s). It stops accepting at once;
+        # once the calls in progress are done there is nothing left to wait for: stop(0) then
+        # closes what remains (idle and handshaking connections, health watches) at once.
+        stopping = asyncio.ensure_future(self.server.stop(grace))
+        idle = asyncio.ensure_future(self.servicer.calls.idle())
+        try:
+            await asyncio.wait([stopping, idle], return_when=asyncio.FIRST_COMPLETED)
+            if not stopping.done():
+                await asyncio.sleep(STOP_SETTLE_S)  # a call core accepted just before the stop reaches its handler
+                idle_again = asyncio.ensure_future(self.servicer.calls.idle())
+                await asyncio.wait([stopping, idle_again], return_when=asyncio.FIRST_COMPLETED)
+                idle_again.cancel()
+                if not stopping.done():
+                    await self.server.stop(0)
+            await stopping
+        finally:
+            idle.cancel()
 
     async def wait_for_termination(self) -> None:
         await self.server.wait_for_termination()

@@ -74,6 +74,10 @@ class GrpcConfig:
                                       "that vanished without closing TCP end (0: gRPC's default, 2 hours)")
     keepalive_timeout_s: float = setting(20.0, min=0.001, max=3_600, unit="s",
                                          help="close a connection whose ping is not acknowledged within this long")
+    handshake_timeout_s: float = setting(10.0, min=0.001, max=3_600, unit="s",
+                                         help="a client connection must complete its HTTP/2 handshake within this of "
+                                              "connecting, else it is closed (as REST's header timeout; gRPC's own "
+                                              "default is 120 s)")
 
     def __post_init__(self) -> None:
         check(self)
@@ -81,7 +85,7 @@ class GrpcConfig:
 
 def server_options(config: GrpcConfig) -> list[tuple[str, int]]:
     """The gRPC core channel arguments :class:`nerfgrad.api.grpc.GrpcServer` runs with, from its config: explicit
-    message limits, streams per connection, no port sharing, keepalive.
+    message limits, streams per connection, no port sharing, a handshake deadline, keepalive.
 
     A function of its own so that bench.echo's floors run with exactly these (the floor of *this*
     server's setup, not of gRPC's defaults). The latency options measured there
@@ -91,7 +95,9 @@ def server_options(config: GrpcConfig) -> list[tuple[str, int]]:
     opts = [("grpc.max_send_message_length", config.max_message_bytes),
             ("grpc.max_receive_message_length", config.max_message_bytes),
             ("grpc.max_concurrent_streams", config.max_concurrent_streams),
-            ("grpc.so_reuseport", 0)]
+            ("grpc.so_reuseport", 0),
+            # a connection that never sends the HTTP/2 preface is closed, not held open forever
+            ("grpc.server_handshake_timeout_ms", int(config.handshake_timeout_s * 1000))]
     if config.keepalive_s > 0:  # a vanished peer's streams end (cancelled) instead of lingering for hours
         opts += [("grpc.keepalive_time_ms", int(config.keepalive_s * 1000)),
                  ("grpc.keepalive_timeout_ms", int(config.keepalive_timeout_s * 1000)),

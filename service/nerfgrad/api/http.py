@@ -21,7 +21,15 @@ a dependency; ``uvicorn.Config(http=...)`` takes the class) that adds, per :clas
 - a **per-client cap**: at most ``max_connections_per_client`` open connections per client IP
   address; a connection beyond it is answered 503 with ``Retry-After`` on its first request and
   closed. Counted per server (one dict shared by the connections of one class);
-- **problem+json for parser errors**: 400 with the parser's reason.
+- **problem+json for parser errors**: 400 with the parser's reason;
+- a **lingering close**: a connection closed while part of a request is unread (a 413 answered
+  from the headers, a 431 or a 400) is half-closed after its answer and read on, the bytes
+  discarded, until the client closes, ``close_linger_s`` passes or ``close_linger_bytes`` are
+  read; only then closed. Closing at once with unread bytes makes the kernel reset the
+  connection, and a client still sending its body then gets ECONNRESET instead of the answer
+  (13 of 20 tries with a 20 MB body). Both bounds keep a refusal from becoming a slow read
+  (nginx's ``lingering_close`` does the same). A 408 closes at once: its client is cut for
+  being slow, and lingering would hand it more of the time it was cut for.
 
 Timers are armed at connection_made / the first byte of a request and cancelled when the head
 (or the body) is complete: two timer handles per request, a few microseconds.
@@ -65,6 +73,14 @@ class HttpConfig:
                                                 "else 408 and close (off: no deadline)")
     max_header_bytes: int = setting(64 * 1024, min=1024, unit="bytes",
                                     help="largest request line plus headers; beyond, 431 and close")
+    close_linger_s: float | None = setting(5.0, min=0.001, max=60, unit="s", none="off",
+                                           help="a connection closed with part of a request unread (a 413, 431 or "
+                                                "400) is half-closed and read on, discarding, for at most this "
+                                                "long, so that the client reads the answer instead of a reset (off: "
+                                                "close at once)")
+    close_linger_bytes: int = setting(64 * 1024 * 1024, min=0, max=1 << 30, unit="bytes",
+                                      help="the most bytes such a lingering close reads and discards before it "
+                                           "closes anyway")
     max_connections_per_client: int | None = setting(256, min=1, unit="connections", none="off",
                                                      help="open HTTP connections per client IP address; one more is "
                                                           "answered 503 with Retry-After and closed (off: no cap; "
@@ -73,6 +89,24 @@ class HttpConfig:
 
     def __post_init__(self) -> None:
         check(self)
+
+
+class _LingeringTransport:
+    """The connection's transport as uvicorn sees it, except that ``close()`` is the protocol's
+    lingering close (uvicorn's cycle closes the transport it was given, so the wrapper is how
+    that close reaches the protocol). Everything else is the real transport's."""
+
+    def __init__(self, transport: asyncio.Transport, protocol: "GuardedHttpProtocol") -> None:
+        self._transport, self._protocol = transport, protocol
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._transport, name)
+
+    def close(self) -> None:
+        self._protocol._close()
+
+    def is_closing(self) -> bool:
+        return self._protocol._lingering or self._transport.is_closing()
 
 
 class _HeadTooLarge(Exception):
@@ -101,11 +135,18 @@ class GuardedHttpProtocol(HttpToolsProtocol):
         self._head_size = 0  # bytes of request line and headers the parser has handed over
         self._head_too_large = False
         self._deferred: tuple[int, str] | None = None  # a problem to answer once the answer in progress is sent
+        self._raw: asyncio.Transport | None = None  # the real transport under _LingeringTransport
+        self._in_message = False  # a request has begun and not all of it has been read
+        self._lingering = False  # half-closed, reading and discarding until the real close
+        self._linger_left = 0  # bytes a lingering close may still discard
+        self._linger_timer: asyncio.TimerHandle | None = None
+        self._abrupt = False  # the next close is at once, unread bytes or not (a 408)
 
     # --- connection ---
 
     def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
-        super().connection_made(transport)
+        self._raw = transport
+        super().connection_made(_LingeringTransport(transport, self))  # type: ignore[arg-type]
         cap = self.limits.max_connections_per_client
         host = self.client[0] if self.client else None
         if cap is not None and host is not None:
@@ -118,6 +159,9 @@ class GuardedHttpProtocol(HttpToolsProtocol):
 
     def connection_lost(self, exc: Exception | None) -> None:
         self._disarm()
+        if self._linger_timer is not None:
+            self._linger_timer.cancel()
+            self._linger_timer = None
         if self._counted is not None:
             left = self.open_per_client.get(self._counted, 1) - 1
             if left > 0:
@@ -128,6 +172,11 @@ class GuardedHttpProtocol(HttpToolsProtocol):
         super().connection_lost(exc)
 
     def data_received(self, data: bytes) -> None:
+        if self._lingering:  # the rest of a refused request: discarded, up to the byte bound
+            self._linger_left -= len(data)
+            if self._linger_left < 0 and self._raw is not None:
+                self._raw.close()
+            return
         self._unset_keepalive_if_required()
         try:
             self.parser.feed_data(data)
@@ -157,6 +206,7 @@ class GuardedHttpProtocol(HttpToolsProtocol):
     # --- parser callbacks ---
 
     def on_message_begin(self) -> None:
+        self._in_message = True
         super().on_message_begin()
         self._in_head, self._head_bytes, self._head_size = True, 0, 0
         if self._timer is None:  # the first request's deadline runs from connection_made
@@ -185,8 +235,29 @@ class GuardedHttpProtocol(HttpToolsProtocol):
         self._arm(self.limits.body_timeout_s, "body")
 
     def on_message_complete(self) -> None:
+        self._in_message = False
         self._disarm()
         super().on_message_complete()
+
+    # --- closing ---
+
+    def _close(self) -> None:
+        """Every close of this connection (uvicorn's and ours): at once when nothing of a request
+        is left unread, else the lingering close of the module doc."""
+        raw = self._raw
+        if raw is None or self._lingering or raw.is_closing():
+            return
+        linger = self.limits.close_linger_s
+        if not self._in_message or self._abrupt or linger is None or not raw.can_write_eof():
+            raw.close()
+            return
+        self._disarm()
+        self._lingering, self._linger_left = True, self.limits.close_linger_bytes
+        raw.write_eof()  # FIN once the answer is written: the client reads it, then sees the end
+        if self.flow is not None:
+            self.flow.read_paused = False
+        raw.resume_reading()
+        self._linger_timer = self.loop.call_later(linger, raw.close)
 
     # --- deadlines and answers ---
 
@@ -203,6 +274,7 @@ class GuardedHttpProtocol(HttpToolsProtocol):
     def _timed_out(self, what: str, seconds: float) -> None:
         self._timer = None
         log.info("%s: the request's %s did not arrive within %g s: closing", self._who(), what, seconds)
+        self._abrupt = True  # a slow client is cut, not lingered on (module doc)
         self._answer_and_close(408, f"the request's {what} did not arrive within {seconds:g} s")
 
     def _answer_and_close(self, status: int, detail: str) -> None:

@@ -185,6 +185,11 @@ class FreeSpaceGrid:
     def _in_sight(self, a: np.ndarray, b: np.ndarray, h: float) -> np.ndarray:
         """Whether each segment a -> b[c] stays ``clearance`` clear, sampled every ``h`` (C,) bool."""
         t0, t1 = self._clip(a, b)
+        # a segment with no part near the box (t0 > t1) is clear; its parameters are infinite
+        # when it runs parallel to a face outside the box (Liang-Barsky's non-moving axis), and
+        # inf * 0 would make NaN samples: sample it at t = 0 instead, and let `away` clear it
+        away = t0 > t1
+        t0, t1 = np.where(away, 0.0, t0), np.where(away, 0.0, t1)
         seg = b - a
         span = np.clip(t1 - t0, 0, None)
         m = max(2, int(np.ceil((np.linalg.norm(seg, axis=1) * span).max() / h)) + 1)
@@ -194,7 +199,7 @@ class FreeSpaceGrid:
         # the segment's own ends may sit closer (the start and goal are the robot's own)
         clear[:, 0] |= t0 <= 0
         clear[:, -1] |= t1 >= 1
-        return (clear | (t0 > t1)[:, None]).all(1)
+        return (clear | away[:, None]).all(1)
 
 
 #: Shortcut candidates sampled at once: with at most ~4 resolution samples each, a few MB.

@@ -1,0 +1,184 @@
+"""The edge of the wire: a refusal the client can read, silent gRPC connections cut, a stop that
+waits for calls and not for connections (issue 43's findings, each reproduced here first).
+
+Live servers on loopback (tools.testing.LiveServer: the real uvicorn with nerfgrad.api.http's
+connection layer, and the real grpc.aio server), bounded in count and time.
+"""
+
+from __future__ import annotations
+
+import http.client
+import json
+import socket
+import time
+from concurrent.futures import ThreadPoolExecutor
+
+import grpc
+import pytest
+from conftest import SCENE
+from nerfgrad.api.grpc import GrpcConfig
+from nerfgrad.api.http import HttpConfig
+from nerfgrad.serving.batching import BatchConfig
+from nerfgrad.validation import Limits
+from nerfgrad_client.proto import geometry_pb2 as pb
+from nerfgrad_client.proto import geometry_pb2_grpc as pb_grpc
+from nerfgrad_client.wire import vec3
+
+from tools.testing import HOST, LiveServer
+
+pytestmark = [pytest.mark.e2e]
+
+TRIES = 50
+MiB = 1 << 20
+
+
+@pytest.fixture(scope="module")
+def live(scenes_dir):
+    with LiveServer(scenes_dir, batch=BatchConfig(threads=1, max_wait_us=0),
+                    limits=Limits(max_body_bytes=1 * MiB)) as srv:
+        yield srv
+
+
+# --- 1. a 413 the client reads ------------------------------------------------------------------
+
+def _slowly(total: int, chunk: int = 64 * 1024, pause_s: float = 0.002):
+    """A body sent a chunk at a time with a pause between (chunked transfer: no Content-Length,
+    so the server counts bytes as they come and refuses in the middle of the body)."""
+    sent = 0
+    while sent < total:
+        n = min(chunk, total - sent)
+        yield b"0" * n
+        sent += n
+        time.sleep(pause_s)
+
+
+def _posts(live: LiveServer, make_body, tries: int) -> list[str]:
+    """What ``tries`` fresh clients get for an oversized body: 'ok' for a readable 413 problem
+    body, else the error. The client is the standard library's: it writes its whole body before it
+    reads, as most HTTP/1.1 clients do, so a server that closes with the body unread resets it
+    mid-write (BrokenPipeError, ConnectionResetError: 20 of 20 before the lingering close)."""
+    host, port = live.http_url.split("//", 1)[1].rsplit(":", 1)
+    out = []
+    for _ in range(tries):
+        conn = http.client.HTTPConnection(host, int(port), timeout=30)
+        try:
+            conn.request("POST", f"/scenes/{SCENE}/esdf", body=make_body(), headers={"Content-Type": "application/json"})
+            r = conn.getresponse()
+            p = json.loads(r.read())
+            out.append("ok" if r.status == 413 and p["status"] == 413 and "exceeds" in p["detail"]
+                       else f"{r.status}: {p}")
+        except OSError as e:
+            out.append(f"{type(e).__name__}: {e}")
+        finally:
+            conn.close()
+    return out
+
+
+def test_a_large_body_sent_fast_gets_its_413_not_a_reset(live: LiveServer) -> None:
+    """20 times the limit, declared by Content-Length: refused from the headers, before a byte of
+    the body is read; the client, still writing, must then read the answer."""
+    body = b"0" * (20 * MiB)
+    got = _posts(live, lambda: body, TRIES)
+    assert got == ["ok"] * TRIES, [g for g in got if g != "ok"][:5]
+
+
+def test_a_large_body_sent_slowly_gets_its_413_not_a_reset(live: LiveServer) -> None:
+    got = _posts(live, lambda: _slowly(2 * MiB), TRIES)
+    assert got == ["ok"] * TRIES, [g for g in got if g != "ok"][:5]
+
+
+def test_the_lingering_read_is_bounded_in_bytes(scenes_dir) -> None:
+    """A client that sends forever after its refusal is cut once close_linger_bytes are read,
+    well before the linger time (60 s here): a refusal never becomes an unbounded read."""
+    cfg = HttpConfig(close_linger_s=60.0, close_linger_bytes=4 * MiB)
+    with LiveServer(scenes_dir, limits=Limits(max_body_bytes=1 * MiB), http_config=cfg) as srv:
+        port = int(srv.http_url.rsplit(":", 1)[1])
+        s = socket.create_connection((HOST, port), timeout=30)
+        s.sendall(f"POST /scenes/{SCENE}/esdf HTTP/1.1\r\nHost: t\r\nContent-Type: application/json\r\n"
+                  f"Content-Length: {1 << 40}\r\n\r\n".encode())
+        sent, cut = 0, False
+        chunk = b"0" * (256 * 1024)
+        while sent < 256 * MiB:  # 64 times the bound
+            try:
+                s.sendall(chunk)
+            except OSError:  # reset or broken pipe: the server closed
+                cut = True
+                break
+            sent += len(chunk)
+        s.close()
+        assert cut, f"the server read {sent} bytes past a 4 MiB linger bound without closing"
+        assert sent < 64 * MiB
+
+
+# --- 4. silent gRPC connections ---------------------------------------------------------------------
+
+def _closed_within(sock: socket.socket, seconds: float) -> bool:
+    """Whether the peer closes ``sock`` (EOF or reset) within ``seconds``; what it sends first (the
+    server's HTTP/2 SETTINGS) is read and dropped."""
+    sock.settimeout(0.2)
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        try:
+            if sock.recv(4096) == b"":
+                return True
+        except socket.timeout:
+            continue
+        except OSError:
+            return True
+    return False
+
+
+def test_a_silent_grpc_connection_is_cut_at_the_handshake_deadline(scenes_dir) -> None:
+    """A TCP connection that never sends the HTTP/2 preface used to stay open (40 s and more)."""
+    with LiveServer(scenes_dir, http=False, grpc_config=GrpcConfig(port=0, handshake_timeout_s=0.5)) as srv:
+        port = int(srv.grpc_target.rsplit(":", 1)[1])
+        with socket.create_connection((HOST, port)) as silent:
+            assert _closed_within(silent, 30.0)
+        # a real client is unaffected: it completes its handshake at once
+        with grpc.insecure_channel(srv.grpc_target) as ch:
+            scenes = pb_grpc.GeometryStub(ch).ListScenes(pb.ListScenesRequest(), timeout=30)
+            assert SCENE in [s.name for s in scenes.scenes]
+
+
+def test_the_handshake_deadline_defaults_to_restss_header_deadline() -> None:
+    from nerfgrad.api.grpc_base import server_options
+
+    assert GrpcConfig().handshake_timeout_s == HttpConfig().header_timeout_s == 10.0
+    assert ("grpc.server_handshake_timeout_ms", 10_000) in server_options(GrpcConfig())
+
+
+def test_a_stop_beside_a_silent_connection_does_not_wait_out_the_grace(scenes_dir) -> None:
+    """One silent connection stretched a SIGTERM from 0.3 s to the whole grace: core's stop waits
+    for connections, not calls. Here the handshake deadline and the grace are both 600 s, so only
+    the stop's own rule can end it: with no call in progress it ends at once (a stop that waits
+    out its grace fails the 60 s the test gives it)."""
+    cfg = GrpcConfig(port=0, handshake_timeout_s=600.0)
+    with LiveServer(scenes_dir, http=False, grpc_config=cfg) as srv:
+        port = int(srv.grpc_target.rsplit(":", 1)[1])
+        with socket.create_connection((HOST, port)) as silent:
+            time.sleep(0.2)  # accepted and handshaking on the server
+            srv.run(srv.grpc.stop(600.0), timeout=60)
+            assert _closed_within(silent, 30.0)
+
+
+def test_a_stop_still_lets_a_call_in_progress_finish(scenes_dir) -> None:
+    """The other half of the rule: a rollout in flight when the stop begins completes, with its
+    summary (OK), not cancelled, although a silent connection sits beside it."""
+    with LiveServer(scenes_dir, http=False) as srv:
+        port = int(srv.grpc_target.rsplit(":", 1)[1])
+        silent = socket.create_connection((HOST, port))
+        ch = grpc.insecure_channel(srv.grpc_target)
+        stub = pb_grpc.GeometryStub(ch)
+        req = pb.RolloutRequest(scene=SCENE, start=vec3([0.9, 0.9, 0.9]), goal=vec3([-0.9, -0.9, -0.9]),
+                                max_steps=3000, tolerance=1e-9)
+        with ThreadPoolExecutor(1) as pool:
+            started = time.monotonic()
+            rollout = pool.submit(lambda: list(stub.Rollout(req, timeout=300)))
+            while srv.grpc.servicer.calls.count == 0 and time.monotonic() - started < 30:
+                time.sleep(0.005)
+            assert srv.grpc.servicer.calls.count == 1, "the rollout never started"
+            srv.run(srv.grpc.stop(600.0), timeout=630)
+            msgs = rollout.result(timeout=60)
+        assert msgs[-1].HasField("summary") and msgs[-1].summary.steps > 0
+        ch.close()
+        silent.close()
