@@ -7,7 +7,7 @@ Runs ``nerfgrad build NAME --data DIR`` in its own process (wall clock from its 
 installed scene), into ``--work`` (default ``runs/bench-build-NAME/``: the scene is installed in
 ``<work>/scenes``, never over a shipped one), then ``nerfgrad eval-planning`` on the built scene
 with ``--pairs`` (200) seeded start/goal pairs judged against the build's own ground truth, and
-writes ``reports/build-NAME.md`` and ``.json``: the time of every stage, the targets with the
+writes ``runs/reports/build-NAME.md`` and ``.json``: the time of every stage, the targets with the
 measured value beside each, and the stamp (command, commit, machine, load).
 
 What "the bars" are (issue 15, on a 2-core machine): the whole build within ``--minutes`` (20),
@@ -54,7 +54,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--work", type=Path, default=None, metavar="DIR", help="[default runs/bench-build-NAME]")
     ap.add_argument("--pairs", type=int, default=200, help="planning pairs [default 200]")
     ap.add_argument("--minutes", type=float, default=20.0, help="the time bar [default 20]")
-    ap.add_argument("--report", type=Path, default=ROOT / "reports", metavar="DIR", help="[default reports/]")
+    ap.add_argument("--report", type=Path, default=ROOT / "runs" / "reports", metavar="DIR", help="[default runs/reports/]")
     a = ap.parse_args(ours)
     work = a.work or ROOT / "runs" / f"bench-build-{a.name}"
     scenes, build_work = work / "scenes", work / "build"

@@ -24,7 +24,7 @@ Per solver and step budget K: the head passes (pass equivalents), the share of p
 answer is within the bisection's own resolution ((r_max - r_min) / 2^steps) of the bisection's,
 the largest difference, and the time of the radius search and of the whole distance (trunk pass
 included) at the batch size, as a ratio to the bisection's, in one run (the plain network, one
-torch thread). Writes reports/distance-solvers.{json,md}.
+torch thread). Writes runs/reports/distance-solvers.{json,md}.
 """
 
 from __future__ import annotations
@@ -219,11 +219,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--quick", action="store_true", help="the demo scene, 4,096 points, one repeat")
-    ap.add_argument("--json", type=Path, default=None, help="[default reports/distance-solvers.json]")
+    ap.add_argument("--json", type=Path, default=None, help="[default runs/reports/distance-solvers.json]")
     a = ap.parse_args(argv)
     if a.quick:
         a.points, a.repeats, a.budgets = 4096, 1, [2, 4]
-    a.json = a.json or ROOT / "reports" / ("distance-solvers-quick.json" if a.quick else "distance-solvers.json")
+    a.json = a.json or ROOT / "runs" / "reports" / ("distance-solvers-quick.json" if a.quick else "distance-solvers.json")
     st = stamp("bench.distance_solvers", argv)
     with bench_scene(a.scenes or (None if a.quick else ROOT / "scenes"), None if a.quick else a.scene,
                      demo=a.quick) as (scenes, name):

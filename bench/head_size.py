@@ -17,7 +17,7 @@ between the measured grids), which the issue's ladder of grid sizes would otherw
 Trained heads are kept in <work>/heads/width-<w>-e<epochs>.safetensors: a rerun evaluates them
 again without training. Training uses ``--threads`` torch threads (1 by default, so a second core
 stays free); the served head took 566 s for 300 epochs on this machine. Writes
-reports/head-size.md and head-size.json. Not run in CI.
+runs/reports/head-size.md and head-size.json (--out). Not run in CI.
 """
 
 from __future__ import annotations
@@ -91,7 +91,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--epochs", type=int, default=None, help="default: the served head's")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--grids", default="64,96,128,192,256")
-    ap.add_argument("--out", type=Path, default=ROOT / "reports")
+    ap.add_argument("--out", type=Path, default=ROOT / "runs" / "reports")
     args = ap.parse_args(argv)
     t_all = time.time()
     torch.set_num_threads(args.threads)

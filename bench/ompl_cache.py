@@ -23,7 +23,7 @@ The safety check: every state and every motion the cache called free is asked of
 again, directly: each state, and each motion at points ``--spacing`` apart (0.005 units). A
 false free is one the server calls occupied (d <= margin). The target is 0, over every plan.
 
-Writes ``--json`` and ``--md`` (default reports/ompl-SCENE.*) and a picture of the paths.
+Writes ``--json`` and ``--md`` (default runs/reports/ompl-SCENE.*) and a picture of the paths.
 Timings depend on the machine and what else runs on it: the ratio is what this run measured.
 """
 
@@ -481,13 +481,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0, help="seed of the problems and of OMPL [default 0]")
     ap.add_argument("--box", type=float, nargs=6, default=None, metavar=("X0", "Y0", "Z0", "X1", "Y1", "Z1"),
                     help="the planning box, world units [default: the scene's bounds]; e.g. above a floor")
-    ap.add_argument("--json", type=Path, default=None, help="[default reports/ompl-SCENE.json]")
-    ap.add_argument("--md", type=Path, default=None, help="[default reports/ompl-SCENE.md]")
-    ap.add_argument("--picture", type=Path, default=None, help="[default reports/ompl-SCENE.png]")
+    ap.add_argument("--json", type=Path, default=None, help="[default runs/reports/ompl-SCENE.json]")
+    ap.add_argument("--md", type=Path, default=None, help="[default runs/reports/ompl-SCENE.md]")
+    ap.add_argument("--picture", type=Path, default=None, help="[default runs/reports/ompl-SCENE.png]")
     a = ap.parse_args(argv)
     if a.data and a.truth:
         ap.error("give --data or --truth, not both")
-    a.json = a.json or ROOT / "reports" / f"ompl-{a.scene}.json"
+    a.json = a.json or ROOT / "runs" / "reports" / f"ompl-{a.scene}.json"
     a.md = a.md or a.json.with_suffix(".md")
     a.picture = a.picture or a.json.with_suffix(".png")
     st = stamp("bench.ompl_cache", argv)  # before the run: its own picture must not read as a dirty tree

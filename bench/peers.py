@@ -1,7 +1,7 @@
 """Peers benchmark (issue 8): nerfgrad's served head against what a planner would use instead,
 side by side in one run, on one seeded query set, with the command that reproduces it.
 
-    .venv/bin/python -m bench.peers                 # scenes/lego + runs/bake-lego -> reports/peers.md
+    .venv/bin/python -m bench.peers                 # scenes/lego + runs/bake-lego -> runs/reports/peers.md
     .venv/bin/python -m bench.peers --quick         # smoke run: small sets, coarse grids, short service run
     .venv/bin/python -m bench.peers --scenes DIR --scene NAME --nerf DIR --work DIR --out DIR
 
@@ -10,7 +10,7 @@ threshold, the kd-tree ground truth) and the NeRF artifact the scene was baked f
 
 The methods, the query set and the accuracy metrics are nerfgrad.evaluation.peers' (its
 docstring says how each is made); this module times them, runs the service part and writes the
-report (reports/peers.md, peers.json and the figures).
+report (runs/reports/peers.md by default, peers.json and the figures; reports/peers.md is the one the docs show).
 
 The service part runs `nerfgrad serve` in a subprocess (tools.testing.serve_process, REST and
 gRPC in one process), drives REST with bench.http1's load generator and gRPC with the asyncio
@@ -530,7 +530,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     add_bake_options(ap)
     ap.add_argument("--nerf", type=Path, default=None, help="NeRF artifact (default <scenes>/<scene>/nerf)")
-    ap.add_argument("--out", type=Path, default=None, help="report dir (default reports/; --quick: a temp dir)")
+    ap.add_argument("--out", type=Path, default=None, help="report dir (default runs/reports/; --quick: a temp dir)")
     ap.add_argument("--quick", action="store_true", help="smoke run: small sets, coarse grids, short service run")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--stencil-radius", type=float, default=None, help="rho of the sampling stencils, world units")
@@ -563,7 +563,7 @@ def main(argv: list[str] | None = None) -> int:
     scene = load_scene(args.scenes, args.scene)
     nerf_dir = args.nerf or args.scenes / args.scene / "nerf"
     work = bake_work_dir(args)
-    out = args.out or (Path(tempfile.gettempdir()) / "nerfgrad-peers-quick" if args.quick else ROOT / "reports")
+    out = args.out or (Path(tempfile.gettempdir()) / "nerfgrad-peers-quick" if args.quick else ROOT / "runs" / "reports")
     if not (work / BAKE_FILE).is_file():
         raise SystemExit(f"{work}: no finished bake here ({BAKE_FILE} missing); pass --work, the work dir of the bake "
                          f"that wrote the scene (its provenance says: {scene.provenance.get('command', '?')})")

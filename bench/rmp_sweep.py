@@ -19,7 +19,7 @@ which lets a purely reactive robot swing past a face's edge). A guided robot nee
 in a room a goal lies a tenth of a unit from a wall: an overshoot carries the robot to the wall,
 where the served distance is least sure of itself.
 
-Writes reports/rmp-sweep-NAME.{md,json}: per setting, success and collisions summed over the
+Writes runs/reports/rmp-sweep-NAME.{md,json}: per setting, success and collisions summed over the
 seeds; the choice is the most successes among settings with no ground-truth collision (among all
 settings where every one has some), then the fewest collisions, then the fewest stalls.
 """
@@ -50,7 +50,7 @@ def main(argv: list[str] | None = None) -> int:
                     help="goal_beta values, 1/s, swept too (e.g. 1.5,3) [default: the scene's own, not swept]")
     ap.add_argument("--seeds", default="1,2", help="pair seeds, not the evaluation's 0 [default 1,2]")
     ap.add_argument("--pairs", type=int, default=100, help="pairs per seed [default 100]")
-    ap.add_argument("--out", type=Path, default=ROOT / "reports", metavar="DIR")
+    ap.add_argument("--out", type=Path, default=ROOT / "runs" / "reports", metavar="DIR")
     a = ap.parse_args(argv)
     st = stamp("bench.rmp_sweep", argv)
     seeds = [int(s) for s in a.seeds.split(",")]

@@ -19,7 +19,7 @@ Then the two drills of tools.drills:
   that were not 200, the longest time until every replica served a new version.
 
 Targets (issue "scale out"): 0 failed unary calls and every stream resumed in the drain; 0 failed
-or mixed-version answers in the swap. Writes reports/scale-out.{json,md,png}; exit 1 when a
+or mixed-version answers in the swap. Writes runs/reports/scale-out.{json,md,png}; exit 1 when a
 target is missed. The machine's 2 cores run 3 replicas, nginx and every client: the rates are
 this run's, the counts are what the targets are about.
 """
@@ -153,13 +153,13 @@ def main(argv: list[str] | None = None) -> int:
                     help="a REST client's wait between calls, s [0: none, as much load as it makes]")
     ap.add_argument("--swaps", type=int, default=4)
     ap.add_argument("--swap-clients", type=int, default=8)
-    ap.add_argument("--json", type=Path, default=None, help="[default reports/scale-out.json]")
+    ap.add_argument("--json", type=Path, default=None, help="[default runs/reports/scale-out.json]")
     a = ap.parse_args(argv)
     if find_nginx() is None:
         ap.error("nginx is not installed (Debian: apt-get install nginx)")
     if a.quick:
         a.rest_clients, a.streams, a.before, a.after, a.swaps, a.swap_clients = 2, 4, 2.0, 2.0, 2, 2
-    a.json = a.json or ROOT / "reports" / ("scale-out-quick.json" if a.quick else "scale-out.json")
+    a.json = a.json or ROOT / "runs" / "reports" / ("scale-out-quick.json" if a.quick else "scale-out.json")
     st = stamp("bench.scale_out", argv)
     with bench_scene(a.scenes or (None if a.quick else ROOT / "scenes"), None if a.quick else a.scene,
                      demo=a.quick) as (scenes, name):

@@ -18,11 +18,8 @@ from __future__ import annotations
 import argparse
 from typing import Any, Sequence
 
+from nerfgrad.pipeline import REPORTS_DIR as REPORTS  # where a regenerated report goes: runs/reports
 from nerfgrad.settings import Table, setting
-
-#: Where a command writes the report it regenerates unless told (--out): under runs/, which git
-#: ignores. reports/ keeps only what the docs show (reports/README.md).
-REPORTS = "runs/reports"
 
 
 def parse(root: type, argv: Sequence[str] | None, *, prog: str, description: str | None,

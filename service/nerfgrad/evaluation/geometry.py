@@ -27,7 +27,7 @@ uniform points kept where the true distance is at most 0.25):
   over the whole box that space sets the median error and the cosine. Both rows are reported;
 - a picture: served distance, true distance and their difference on a vertical slice.
 
-Writes ``reports/geometry-NAME.md`` and ``.json`` (``--out``).
+Writes ``geometry-NAME.md`` and ``.json`` under ``--out`` (default runs/reports/).
 """
 
 from __future__ import annotations
@@ -41,6 +41,7 @@ from typing import Callable
 import numpy as np
 
 from nerfgrad.groundtruth import AnalyticTruth, PointCloudTruth
+from nerfgrad.pipeline import REPORTS_DIR
 from nerfgrad.provenance import git_commit
 
 NEAR = 0.25  # world units: "near an obstacle", for the gradient and the near point set
@@ -336,7 +337,7 @@ def unseen_occupied_truth(work: Path, threshold: float, cameras: tuple[np.ndarra
 
 def judge_scene(scene_name: str, truth_file: str | Path, *, scenes: str | Path | None = None,
                 work: str | Path | None = None, points: int = 20_000, seed: int = 5005, margin: float = 0.02,
-                slice_y: float = 0.0, unseen_occupied: bool = False, out: str | Path = "runs/reports",
+                slice_y: float = 0.0, unseen_occupied: bool = False, out: str | Path = REPORTS_DIR,
                 command: str = "") -> tuple[str, dict, Path]:
     """A served scene against its exact geometry (and its bake's, given the bake's ``work`` dir):
     the function ``nerfgrad eval-geometry`` runs. Returns (scene name, results, report path);

@@ -30,6 +30,7 @@ from nerfgrad.groundtruth import AnalyticTruth, Box, Sphere
 from nerfgrad.model.fields import DistanceAndGradient
 from nerfgrad.motion.guide import FreeSpaceGrid, GuideConfig, follower
 from nerfgrad.motion.rmp import RmpParams, RolloutResult, rollout
+from nerfgrad.pipeline import REPORTS_DIR
 
 #: points (N,3) float64 world units -> ground-truth ESDF (N,), positive outside obstacles
 SignedDistance = Callable[[np.ndarray], np.ndarray]
@@ -498,7 +499,7 @@ def write_report(report: PlanningReport, out: Path) -> tuple[Path, Path]:
 
 def plan_on_scene(scene_name: str, cfg: EvalConfig, *, scenes: str | Path | None = None, work: str | Path | None = None,
                   truth: str | Path | None = None, anywhere: bool = False, overrides: dict | None = None,
-                  out: str | Path = "runs/reports", progress: bool = True, command: str = "") -> PlanningReport:
+                  out: str | Path = REPORTS_DIR, progress: bool = True, command: str = "") -> PlanningReport:
     """Reactive planning on a served scene, judged by its bake's kd-tree ground truth or, with
     ``truth`` (an environment.json of tools.synth), by the world's exact shapes.
 
@@ -555,7 +556,7 @@ def _run(dg: DistanceAndGradient, sd: SignedDistance, occupied: np.ndarray, para
                              command=command, guide_grid=grid, seen=seen)
 
 
-def plan_analytic(cfg: EvalConfig, *, overrides: dict | None = None, out: str | Path = "runs/reports",
+def plan_analytic(cfg: EvalConfig, *, overrides: dict | None = None, out: str | Path = REPORTS_DIR,
                   progress: bool = True, command: str = "") -> PlanningReport:
     """Reactive planning on the built-in analytic toy scene, its exact SDF both policy and judge (no
     network): ``nerfgrad eval-planning --analytic``. Raises ValueError on bad RMP overrides."""

@@ -38,6 +38,7 @@ from typing import Any, Callable
 
 from tqdm import tqdm
 
+from nerfgrad.pipeline import REPORTS_DIR
 from nerfgrad.settings import check, group, setting
 
 #: the build's stages in order; the run_bake sub-stages ("bake" .. "scene.json") are timed by its hook
@@ -163,7 +164,7 @@ def _bake_config(a: "BuildConfig", box: dict):
 
 
 def _build_report(name: str, summary: dict, path: Path) -> None:
-    """reports/NAME.md of a build without --study: what was built from what, and how well it does."""
+    """NAME.md of a build without --study: what was built from what, and how well it does."""
     s, d, t = summary["metrics"], summary["data"], summary["times_s"]
     lines = [f"# {name}: built by `nerfgrad build`", "",
              f"Command: `{summary['command']}`. Units: the data's world units; the scene box is "
@@ -202,11 +203,6 @@ def install(staged: Path, scenes_dir: Path, name: str) -> Path:
     tmp.rename(dest)
     shutil.rmtree(old, ignore_errors=True)
     return dest
-
-
-#: ``--report``'s default: a build's report is regenerated output, so it goes under the ignored runs/
-#: (reports/ keeps only what the docs show: reports/README.md)
-REPORT_DIR = "runs/reports"
 
 
 @dataclass(kw_only=True)
@@ -274,7 +270,7 @@ class BuildConfig:
     data: str = setting(metavar="DIR", help="NeRF-synthetic folder (transforms_{train,val,test}.json) or nerfstudio / "
                                             "Instant-NGP transforms.json (or its folder)")
     out: str = setting("scenes", metavar="SCENES_DIR", help="scenes dir to install into")
-    report: str = setting(REPORT_DIR, metavar="DIR", help="where NAME.md goes")
+    report: str = setting(REPORTS_DIR, metavar="DIR", help="where NAME.md goes")
     work: str | None = setting(None, metavar="DIR", none="", default_text="runs/build-NAME", help="work dir")
     resume: bool = setting(False, switch=True, help="skip the stages the work dir's ledger has finished")
     stop_after: str | None = setting(None, choices=STAGES[:-1], metavar="STAGE", default_text="the last",

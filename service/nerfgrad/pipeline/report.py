@@ -1,4 +1,4 @@
-"""reports/<name>.md: every number of a bake and every picture, each with the command that made it.
+"""<name>.md (under runs/reports/ unless --out): every number of a bake and every picture, each with the command that made it.
 
 Reads only the bake's work dir (``metrics.json`` and ``eval.npz``, written by `nerfgrad bake`),
 so the report can be redrawn at any time without re-running anything heavy.
@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
+from nerfgrad.pipeline import REPORTS_DIR
 from nerfgrad.pipeline.evaluate import minmax
 from nerfgrad.pipeline.figures import plot_attachment, plot_quiver, plot_slices, plot_threshold
 
@@ -86,7 +87,7 @@ def write_report(name: str, work: Path, out_dir: Path) -> Path:
     rel = {k: f"{name}/{p.name}" for k, p in figs.items()}
     bake_cmd = "nerfgrad " + " ".join(m["argv"])
     rep_cmd = f"nerfgrad report {name}" + (f" --work {work}" if str(work) != f"runs/bake-{name}" else "") + \
-              (f" --out {out_dir}" if str(out_dir) != "reports" else "")
+              (f" --out {out_dir}" if str(out_dir) != REPORTS_DIR else "")
     cfg, t, th, mt = m["config"], m["timings"], m["threshold"], m["metrics"]
     rr = m["radius_range_world"]
     served_k = mt["served"]["k"]

@@ -7,15 +7,15 @@
             the served k is chosen from it on validation
          -> served head, MSE-regression baseline, and both again on the paper's trunk (k=2, sigma 0)
          -> (a) logit calibration and (b) bisection distance, evaluated; the better one is served
-         -> scenes/<name>/ via scene.write_scene, and reports/<name>.md via report.py
+         -> scenes/<name>/ via scene.write_scene, and runs/reports/<name>.md via report.py
 
 Every choice (threshold, sigma, k, distance method) is made on training masks or validation
 samples; the numbers reported as held-out or test use seeds no choice ever saw.
 
 Everything expensive lands in the work dir (runs/bake-<name>/, outside the repo) and is reused:
 the bake (``baked.npz``), the threshold sweep, the heads, the full metrics and the arrays the
-figures are drawn from. The repo gets only the scene (tens of kB of JSON plus the head weights)
-and the report with its pictures. ``--quick`` is a smoke mode (small grid, short heads) that
+figures are drawn from. The scene (tens of kB of JSON plus the head weights) goes to scenes/<name>,
+the report with its pictures to runs/reports/ (reports/ keeps the ones the docs show). ``--quick`` is a smoke mode (small grid, short heads) that
 writes to runs/ unless told otherwise, so it never overwrites the shipped scene.
 
 An *epoch* is ``batches_per_epoch`` fresh batches of ``batch_size`` uniformly drawn samples
