@@ -76,8 +76,8 @@ class GrpcConfig:
                                          help="close a connection whose ping is not acknowledged within this long")
     handshake_timeout_s: float = setting(10.0, min=0.001, max=3_600, unit="s",
                                          help="a client connection must complete its HTTP/2 handshake within this of "
-                                              "connecting, else it is closed (as REST's header timeout; gRPC's own "
-                                              "default is 120 s)")
+                                              "connecting, else it is closed (as REST's header timeout; gRPC "
+                                              "core's own deadline held a silent connection 20 s here)")
 
     def __post_init__(self) -> None:
         check(self)
