@@ -15,8 +15,9 @@ before it is sent (the negative cases go as generated):
   coordinates, and its ``X-Shape`` header gives its shape: the document can say neither that the
   header goes with that media type only nor what the bytes must hold;
 - ``radii`` has one value per point (two arrays' lengths cannot be compared);
-- the ``radius`` and ``method`` query parameters are for binary bodies only, and a binary
-  occupancy query gives its radius either as ``radius`` or as a fourth column.
+- a JSON body may take the ``radius`` and ``method`` query parameters in place of its own
+  fields, but where it gives both they must agree (and a radius never goes beside per-point
+  radii); a binary occupancy query gives its radius either as ``radius`` or as a fourth column.
 
 (It also shortens positive /plan rollouts to :data:`MAX_STEPS`, for time.) And a schema-valid motion
 request whose policy cannot be computed (:data:`UNCOMPUTABLE`) may be refused with 422.
@@ -102,8 +103,16 @@ def keep_the_rules_schema_cannot_state(case: Any) -> Any:
         if isinstance(case.body, dict) and (case.body.get("max_steps") or 2000) > MAX_STEPS:
             case.body["max_steps"] = MAX_STEPS
     else:
-        case.query = {k: v for k, v in (case.query or {}).items() if k not in ("radius", "method")}
         body = case.body
+        own = body if isinstance(body, dict) else {}
+        query = dict(case.query or {})
+        if "method" in query and own.get("method") is not None:
+            query["method"] = own["method"]  # given in both: the two agree
+        if "radius" in query and own.get("radii"):
+            del query["radius"]  # never one radius beside per-point radii
+        elif "radius" in query and own.get("radius") is not None:
+            query["radius"] = own["radius"]
+        case.query = query
         if occupancy and isinstance(body, dict) and isinstance(body.get("radii"), list) and body["radii"]:
             n = len(body["points"])
             body["radii"] = (body["radii"] * n)[:n]

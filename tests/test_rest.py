@@ -386,8 +386,27 @@ def test_binary_errors(client: TestClient) -> None:
              422, "not both")
     _problem(client.post(occ + "?radius=nan", content=_bin(np.zeros((4, 3))), headers={**h, "x-shape": "4,3"}),
              422, "finite number")
-    # a query parameter on a JSON body is a mistake, not a second way
-    _problem(client.post(url + "?method=logit", json={"points": PTS}), 422, "put it in the JSON body")
+
+
+def test_a_json_body_takes_the_query_parameters_the_schema_offers_it(client: TestClient) -> None:
+    """The OpenAPI document offers ?method= and ?radius= on every body (schemathesis sent them
+    with JSON and was told 422 "is for binary bodies"): a JSON body may use them in place of its
+    own fields; given in both, they must agree."""
+    for path in ("esdf", "gradient"):
+        url = f"/scenes/{SCENE}/{path}"
+        by_body = client.post(url, json={"points": PTS, "method": "logit"})
+        by_query = client.post(url + "?method=logit", json={"points": PTS})
+        both = client.post(url + "?method=logit", json={"points": PTS, "method": "logit"})
+        assert by_body.status_code == by_query.status_code == both.status_code == 200
+        assert by_query.json() == both.json() == by_body.json()
+        _problem(client.post(url + "?method=logit", json={"points": PTS, "method": "bisection"}), 422,
+                 "'method' is 'bisection' in the body and 'logit' in the query")
+    occ = f"/scenes/{SCENE}/occupancy"
+    by_body = client.post(occ, json={"points": PTS, "radius": 0.05})
+    by_query = client.post(occ + "?radius=0.05", json={"points": PTS})
+    assert by_body.status_code == by_query.status_code == 200 and by_body.json() == by_query.json()
+    _problem(client.post(occ + "?radius=0.1", json={"points": PTS, "radius": 0.05}), 422, "in the query")
+    _problem(client.post(occ + "?radius=0.05", json={"points": PTS, "radii": [0.05] * len(PTS)}), 422, "not both")
 
 
 def test_too_many_points_is_413(client: TestClient) -> None:

@@ -22,7 +22,7 @@ from nerfgrad.serving.batching import BatchConfig
 from nerfgrad.validation import Limits
 from nerfgrad_client.proto import geometry_pb2 as pb
 from nerfgrad_client.proto import geometry_pb2_grpc as pb_grpc
-from nerfgrad_client.wire import vec3
+from nerfgrad_client.wire import encode_f32, vec3
 
 from tools.testing import HOST, LiveServer
 
@@ -182,3 +182,23 @@ def test_a_stop_still_lets_a_call_in_progress_finish(scenes_dir) -> None:
         assert msgs[-1].HasField("summary") and msgs[-1].summary.steps > 0
         ch.close()
         silent.close()
+
+
+# --- the offending field, on both protocols ------------------------------------------------------
+
+def test_a_refusal_names_its_field_on_both_protocols_and_in_both_clients(live: LiveServer) -> None:
+    """REST's problem body names the field it refused; gRPC says it in a ``field`` trailer
+    (nerfgrad_client.wire.FIELD_KEY), and both clients' errors carry it as ``.field``."""
+    from nerfgrad_client import Client, GrpcClient, InvalidArgumentError
+    from nerfgrad_client.wire import FIELD_KEY
+
+    with grpc.insecure_channel(live.grpc_target) as ch:
+        bad = pb.OccupancyRequest(scene=SCENE, points=encode_f32([[0.0, 0.0, 0.0]], 3), radius=float("nan"))
+        with pytest.raises(grpc.RpcError) as e:
+            pb_grpc.GeometryStub(ch).Occupancy(bad, timeout=30)
+        assert e.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+        assert dict(e.value.trailing_metadata())[FIELD_KEY] == "radius"
+    for client in (GrpcClient(live.grpc_target), Client(live.http_url)):
+        with client, pytest.raises(InvalidArgumentError) as err:
+            client.occupancy(SCENE, [[0.0, 0.0, 0.0]], radius=float("nan"))
+        assert err.value.field == "radius", (type(client).__name__, err.value)

@@ -27,15 +27,18 @@ class NerfgradError(Exception):
     """Base of every error the client raises.
 
     ``status`` is the HTTP status (int) or the gRPC code name (str), ``problem`` the server's
-    RFC 9457 problem document where there was one, else ``{}``.
+    RFC 9457 problem document where there was one, else ``{}``. ``field`` names the request
+    field the server refused, where it named one (REST: the problem's ``field``; gRPC: the
+    ``field`` trailer), else None.
     """
 
     def __init__(self, message: str, *, status: int | str | None = None,
-                 problem: Mapping[str, Any] | None = None) -> None:
+                 problem: Mapping[str, Any] | None = None, field: str | None = None) -> None:
         super().__init__(message)
         self.message = message
         self.status = status
         self.problem = dict(problem or {})
+        self.field = field if field is not None else self.problem.get("field")
 
 
 class InvalidArgumentError(NerfgradError, ValueError):

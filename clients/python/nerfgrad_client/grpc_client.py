@@ -24,14 +24,14 @@ from . import errors
 from .proto import geometry_pb2 as pb
 from .proto.geometry_pb2_grpc import GeometryStub
 from ._retry import RETRYABLE, RetryPolicy
-from .wire import WireError, decode_f32, encode_f32, from_vec3, params_dict, params_message, vec3
+from .wire import (FIELD_KEY, RETRY_AFTER_KEY, WireError, decode_f32, encode_f32, from_vec3, params_dict,
+                   params_message, vec3)
 from .types import Distances, PlanStep, RmpResult, Rollout, SceneInfo, VersionedDistance
 
 DEFAULT_TARGET = "127.0.0.1:50051"
 #: Explicit message-size limits (the gRPC default of 4 MiB would cap a batch at ~300k points but
 #: differs between implementations); the server sets the same.
 MAX_MESSAGE_BYTES = 64 * 1024 * 1024
-RETRY_AFTER_KEY = "retry-after-ms"
 
 _CODE_ERRORS: dict[grpc.StatusCode, type[errors.NerfgradError]] = {
     grpc.StatusCode.INVALID_ARGUMENT: errors.InvalidArgumentError,
@@ -61,13 +61,14 @@ def map_rpc_error(e: grpc.RpcError) -> errors.NerfgradError:
     code = e.code() if hasattr(e, "code") else grpc.StatusCode.UNKNOWN
     details = (e.details() if hasattr(e, "details") else None) or str(e)
     message = f"{code.name}: {details}"
+    trailing = e.trailing_metadata() if hasattr(e, "trailing_metadata") else None
     if code == grpc.StatusCode.UNAVAILABLE:
-        trailing = e.trailing_metadata() if hasattr(e, "trailing_metadata") else None
         hint = _metadata_value(trailing, RETRY_AFTER_KEY)
         if hint is not None:
             return errors.OverloadedError(message, status=code.name, retry_after=float(hint) / 1000.0)
         return errors.TransportError(message, status=code.name)
-    return _CODE_ERRORS.get(code, errors.ServerError)(message, status=code.name)
+    return _CODE_ERRORS.get(code, errors.ServerError)(message, status=code.name,
+                                                       field=_metadata_value(trailing, FIELD_KEY))
 
 
 def _points(points: Any, name: str = "points") -> bytes:

@@ -15,6 +15,15 @@ from .proto import geometry_pb2 as pb
 
 F32 = np.dtype("<f4")
 
+#: The trailing-metadata keys of the contract (geometry.proto's error model): an UNAVAILABLE
+#: from a full queue carries the server's retry hint in milliseconds, an INTERNAL error the id of
+#: its log line, an INVALID_ARGUMENT (and other refusals of one field) the field it names, and a
+#: query answer its scene version.
+RETRY_AFTER_KEY = "retry-after-ms"
+REQUEST_ID_KEY = "request-id"
+FIELD_KEY = "field"
+VERSION_KEY = "scene-version"
+
 
 class WireError(ValueError):
     """A field whose bytes cannot be the array it claims to be (length not a whole number of rows)."""

@@ -41,16 +41,22 @@ from nerfgrad.serving.motion import Robot, Tick
 from nerfgrad.validation import InvalidArgument, Overloaded, ServiceError
 from nerfgrad_client.proto import geometry_pb2 as pb
 from nerfgrad_client.proto import geometry_pb2_grpc as pb_grpc
-from nerfgrad_client.wire import WireError, decode_f32, encode_f32, params_dict, params_message, vec3
+from nerfgrad_client.wire import (
+    FIELD_KEY,
+    REQUEST_ID_KEY,
+    RETRY_AFTER_KEY,
+    VERSION_KEY,
+    WireError,
+    decode_f32,
+    encode_f32,
+    params_dict,
+    params_message,
+    vec3,
+)
 
 log = logging.getLogger("nerfgrad.grpc")
 
 SERVICE_NAME = pb.DESCRIPTOR.services_by_name["Geometry"].full_name  # "nerfgrad.v1.Geometry"
-RETRY_AFTER_KEY = "retry-after-ms"
-#: The trailing-metadata key of an INTERNAL error's request id (the id in its log line).
-REQUEST_ID_KEY = "request-id"
-#: The trailing-metadata key of a query answer's scene version (also its ``scene_version`` field).
-VERSION_KEY = "scene-version"
 #: After the last call in progress ends, how long a stop waits for a call that gRPC core accepted
 #: before the stop but whose handler has not started yet, before closing what is left.
 STOP_SETTLE_S = 0.05
@@ -68,6 +74,8 @@ async def _abort(context: grpc.aio.ServicerContext, e: Exception) -> None:
         e = InvalidArgument(str(e))
     if isinstance(e, ServiceError):
         trailing = ((RETRY_AFTER_KEY, str(int(1000 * e.retry_after_s))),) if isinstance(e, Overloaded) else ()
+        if e.field:  # the offending field, as REST's problem body names it
+            trailing += ((FIELD_KEY, str(e.field)),)
         await context.abort(_code(e), e.detail, trailing_metadata=trailing)
     # the last resort, as REST's (api/errors.LastResort): logged once, under an id the caller is told
     rid = errors.new_request_id()

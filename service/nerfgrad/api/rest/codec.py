@@ -124,10 +124,16 @@ def binary_array(request: Request, body: bytes, cols: tuple[int, ...]) -> np.nda
     return np.frombuffer(body, dtype="<f4").reshape(n, c)
 
 
-def no_query(request: Request, *names: str) -> None:
-    for name in names:
-        if name in request.query_params:
-            raise InvalidArgument(f"query parameter '{name}' is for binary bodies; put it in the JSON body", field=name)
+def body_or_query(body_value: T | None, query_value: T | None, name: str) -> T | None:
+    """A value a JSON body may give in its own field or in the query parameter of the same name
+    (the one a binary body uses, advertised for every body): either place, or both when they
+    agree; two different values are refused, naming the field, rather than one silently winning."""
+    if query_value is None:
+        return body_value
+    if body_value is None or body_value == query_value:
+        return query_value
+    raise InvalidArgument(f"'{name}' is {body_value!r} in the body and {query_value!r} in the query: "
+                          "give it once, or the same in both", field=name)
 
 
 def dumps(a: np.ndarray) -> str:

@@ -25,7 +25,7 @@ from nerfgrad.api.rest.codec import (
     is_json,
     json_object,
     negotiate,
-    no_query,
+    body_or_query,
     unless_disconnected,
 )
 from nerfgrad.api.rest.openapi import ERRORS, PROBLEM, openapi_body, openapi_json_body, responses
@@ -50,6 +50,19 @@ from nerfgrad.api.schemas import (
 from nerfgrad.serving.dataplane import GeometryService
 from nerfgrad.serving.motion import Robot
 from nerfgrad.validation import InvalidArgument
+
+
+#: The query parameters a binary body needs (it has nowhere else to put them); a JSON body may
+#: use them too, in place of its own field of the same name.
+RADIUS_QUERY_DOC = ("One radius for all points, world units. For a binary body of x,y,z rows; a JSON body may give "
+                    "it here instead of in its 'radius' field (given in both, the two must agree), never beside "
+                    "per-point radii.")
+METHOD_QUERY_DOC = ("For a binary body; a JSON body may give it here instead of in its 'method' field (given in "
+                    "both, the two must agree). " + METHOD_DOC)
+#: Why a schema-valid motion request can still be 422 (the schema cannot know the dynamics).
+UNCOMPUTABLE_DOC = ("A request within every bound can still be refused with 422 when its policy cannot be computed: "
+                    "gains, dt and distances that make the integration diverge (the robot leaves the coordinate "
+                    "bound: 'the rollout diverged') or an answer that would not be finite.")
 
 
 def add_health_routes(app: FastAPI, service: GeometryService) -> None:
@@ -98,8 +111,7 @@ def add_query_routes(app: FastAPI, service: GeometryService) -> None:
                                                             "N,4 (x,y,z,radius)."),
               responses=responses(OccupancyResponse, "X-Shape: N, X-Fields: probability"))
     async def occupancy(scene: str, request: Request,
-                        radius: float | None = Query(None, description="Binary bodies only: one radius for all "
-                                                                        "points, world units.")) -> Response:
+                        radius: float | None = Query(None, description=RADIUS_QUERY_DOC)) -> Response:
         binary_out = negotiate(request)
         with service.pin(scene) as served:  # validated, computed and labelled on one version
             body = await request.body()
@@ -111,9 +123,12 @@ def add_query_routes(app: FastAPI, service: GeometryService) -> None:
                                           "not both", field="radius")
                 p = await served.occupancy(pts, radius=radius, radii=radii)
             else:
-                no_query(request, "radius")
                 req = OccupancyRequest.model_validate_json(body)
-                p = await served.occupancy(req.points, radius=req.radius, radii=req.radii)
+                if radius is not None and req.radii is not None:
+                    raise InvalidArgument("give per-point radii (the body's 'radii') or one radius, not both",
+                                          field="radius")
+                p = await served.occupancy(req.points, radius=body_or_query(req.radius, radius, "radius"),
+                                           radii=req.radii)
         return answer(binary_out, {"probability": p}, p, "probability", served.version)
 
     async def _distance(scene: str, request: Request, model: type[EsdfRequest], method: str | None,
@@ -124,9 +139,8 @@ def add_query_routes(app: FastAPI, service: GeometryService) -> None:
             if is_binary(request):
                 pts: Any = binary_array(request, body, (3,))
             else:
-                no_query(request, "method")
                 req = model.model_validate_json(body)
-                pts, method = req.points, req.method
+                pts, method = req.points, body_or_query(req.method, method, "method")
             if not with_gradient:
                 d = await served.esdf(pts, method=method)
                 return answer(binary_out, {"distance": d}, d, "distance", served.version)
@@ -138,7 +152,7 @@ def add_query_routes(app: FastAPI, service: GeometryService) -> None:
               openapi_extra=openapi_body(EsdfRequest, "X-Shape: N,3 (x,y,z)."),
               responses=responses(EsdfResponse, "X-Shape: N, X-Fields: distance"))
     async def esdf(scene: str, request: Request,
-                   method: str | None = Query(None, description="Binary bodies only. " + METHOD_DOC,
+                   method: str | None = Query(None, description=METHOD_QUERY_DOC,
                                               json_schema_extra={"enum": METHOD_NAMES})) -> Response:
         return await _distance(scene, request, EsdfRequest, method, with_gradient=False)
 
@@ -147,7 +161,7 @@ def add_query_routes(app: FastAPI, service: GeometryService) -> None:
               openapi_extra=openapi_body(GradientRequest, "X-Shape: N,3 (x,y,z)."),
               responses=responses(GradientResponse, "X-Shape: N,4, X-Fields: distance,gx,gy,gz"))
     async def gradient(scene: str, request: Request,
-                       method: str | None = Query(None, description="Binary bodies only. " + METHOD_DOC,
+                       method: str | None = Query(None, description=METHOD_QUERY_DOC,
                                               json_schema_extra={"enum": METHOD_NAMES})) -> Response:
         return await _distance(scene, request, GradientRequest, method, with_gradient=True)
 
@@ -175,7 +189,8 @@ def add_motion_routes(app: FastAPI, service: GeometryService) -> None:
     @app.post("/scenes/{scene}/rmp", tags=["motion"],
               summary="The next RMP acceleration for one or many robots (one batched forward + backward pass).",
               description=f"{MOTION_UNITS} {MOTION_SIGN} The distance and gradient are the scene's default "
-                          "distance at each position, exactly as POST /scenes/{scene}/gradient answers them.",
+                          "distance at each position, exactly as POST /scenes/{scene}/gradient answers them. "
+                          + UNCOMPUTABLE_DOC,
               openapi_extra=openapi_json_body(RmpRequest),
               responses={200: {"model": RmpResponse, "description": "Per robot, in request order."}, **motion_errors})
     async def rmp(scene: str, request: Request) -> Response:
@@ -192,7 +207,7 @@ def add_motion_routes(app: FastAPI, service: GeometryService) -> None:
                           "Euler), one batched distance and gradient per control step, until it reaches the goal, "
                           "collides, stalls or runs out of steps (see 'status'). gRPC Rollout streams the same "
                           "rollout in chunks. Rollouts run in a bounded pool: when it is full the answer is 503 "
-                          "with Retry-After. A client that disconnects stops its rollout.",
+                          "with Retry-After. A client that disconnects stops its rollout. " + UNCOMPUTABLE_DOC,
               openapi_extra=openapi_json_body(PlanRequest),
               responses={200: {"model": PlanResponse, "description": "The trajectory and its summary."},
                          **plan_errors})
