@@ -7,7 +7,9 @@ so the report can be redrawn at any time without re-running anything heavy.
 from __future__ import annotations
 
 import json
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -75,24 +77,50 @@ def _draw(name: str, m: dict, ev: np.lib.npyio.NpzFile, fig_dir: Path) -> dict[s
     return figs
 
 
-def write_report(name: str, work: Path, out_dir: Path) -> Path:
-    work, out_dir = Path(work), Path(out_dir)
-    mpath = work / "metrics.json"
-    if not mpath.is_file():
-        raise SystemExit(f"{mpath}: missing; run `nerfgrad bake {name}` first (its work dir holds the evaluation)")
-    m = json.loads(mpath.read_text())
-    fig_dir = out_dir / name
-    with np.load(work / "eval.npz") as ev:
-        figs = _draw(name, m, ev, fig_dir)
-    rel = {k: f"{name}/{p.name}" for k, p in figs.items()}
+@dataclass(frozen=True)
+class _Facts:
+    """What every section of the report reads from the bake's metrics.json: loaded once, so each
+    section is a function of its own."""
+
+    name: str
+    work: Path
+    m: dict  # metrics.json
+    rel: dict[str, str]  # picture -> its path relative to the report
+    bake_cmd: str
+    rep_cmd: str
+    cfg: dict
+    t: dict  # timings
+    th: dict  # threshold
+    mt: dict  # the summary metrics
+    rr: list  # the trained radius range, world units
+    served_k: int
+    d: dict  # distance metrics per method
+    sm: str  # the served distance method
+    pl: str | None  # the paper's logit method, where its head was trained
+    pp: dict  # the paper protocol on the x=0 slice
+    acc: float  # the served head's held-out accuracy
+    b: dict  # the bake
+    st: dict  # the study heads' config
+    sv: dict  # the served head's config
+    sigma: float  # the served encoding low-pass
+
+
+def _facts(name: str, work: Path, out_dir: Path, m: dict, rel: dict[str, str]) -> _Facts:
     bake_cmd = "nerfgrad " + " ".join(m["argv"])
     rep_cmd = f"nerfgrad report {name}" + (f" --work {work}" if str(work) != f"runs/bake-{name}" else "") + \
               (f" --out {out_dir}" if str(out_dir) != REPORTS_DIR else "")
-    cfg, t, th, mt = m["config"], m["timings"], m["threshold"], m["metrics"]
-    rr = m["radius_range_world"]
-    served_k = mt["served"]["k"]
-    L: list[str] = []
-    w = L.append
+    cfg, mt = m["config"], m["metrics"]
+    d = mt["distance"]
+    return _Facts(name, work, m, rel, bake_cmd, rep_cmd, cfg, m["timings"], m["threshold"], mt,
+                  m["radius_range_world"], mt["served"]["k"], d, mt["distance_method"],
+                  "paper_logit" if "paper_logit" in d else None, mt["paper_protocol"]["slice_x0"],
+                  mt["served"]["held_out_accuracy"], m["bake"], cfg["study"], cfg["served"],
+                  mt["served"]["encoding_sigma"])
+
+
+def _title(f: _Facts, w: Callable[[str], None]) -> None:
+    """The title, the commands that made the numbers and the pictures, and the units."""
+    name, work, m, bake_cmd, rep_cmd, cfg, t, rr = f.name, f.work, f.m, f.bake_cmd, f.rep_cmd, f.cfg, f.t, f.rr
     w(f"# {name}: radius-occupancy heads on the NeRF, evaluated\n")
     w(f"Numbers: `{bake_cmd}` (git {str(m.get('git_commit'))[:10]}, {m['machine']['threads']} threads, "
       f"torch {m['machine']['torch']}), total {t['total_s'] / 60:.1f} min. "
@@ -100,6 +128,10 @@ def write_report(name: str, work: Path, out_dir: Path) -> Path:
     w("Units: world units of the scene (Lego: the data set's camera-pose frame); the scene box is "
       f"[{cfg['bake']['lo']}, {cfg['bake']['hi']}]^3; trained radius range {rr[0]:.4f}..{rr[1]:.4f} "
       f"(normalised {cfg['served']['r_min']}..{cfg['served']['r_max']} of the half-box {0.5 * (cfg['bake']['hi'] - cfg['bake']['lo'])}).\n")
+
+def _summary(f: _Facts, w: Callable[[str], None]) -> None:
+    """The summary table: the served head and the paper's method against the targets."""
+    cfg, mt, served_k = f.cfg, f.mt, f.served_k
     w("## Summary against the targets\n")
     d = mt["distance"]
     sm = mt["distance_method"]
@@ -128,6 +160,10 @@ def write_report(name: str, work: Path, out_dir: Path) -> Path:
       f"{_f(pp.get('logit_raw_served'))} / {_f(pp.get('regression_raw'))} | "
       f"{_f(pp.get('logit_raw_paper'))} / {_f(pp.get('paper_regression_raw'))} | paper: 0.039 / 0.175 |")
     w("")
+
+def _bake(f: _Facts, w: Callable[[str], None]) -> None:
+    """1. The density bake, its threshold sweep and the kd-tree ground truth."""
+    work, m, rel, bake_cmd, t, th = f.work, f.m, f.rel, f.bake_cmd, f.t, f.th
     w("## 1. Density bake and threshold\n")
     b = m["bake"]
     bake_time = (f"reused from the work dir, baked in {b['wall_s']} s by an earlier run with the same NeRF and grid"
@@ -155,8 +191,10 @@ def write_report(name: str, work: Path, out_dir: Path) -> Path:
       "or x lies in a kept cell; ESDF = distance to the nearest kept centre outside, minus the distance to the nearest "
       "free centre inside.\n")
 
+def _encoding(f: _Facts, w: Callable[[str], None]) -> None:
+    """2. The trunk's encoding low-pass: the sigma sweep and the random-trunk control."""
+    m, bake_cmd, cfg, t, mt = f.m, f.bake_cmd, f.cfg, f.t, f.mt
     st = cfg["study"]
-    sv = cfg["served"]
     sig = m["sigma"]
     sigma = mt["served"]["encoding_sigma"]
     w("## 2. The trunk's encoding: low-pass sigma (beyond the paper)\n")
@@ -194,6 +232,10 @@ def write_report(name: str, work: Path, out_dir: Path) -> Path:
     else:
         w(f"sigma = {sigma:g} ({sig['rule']}).\n")
 
+def _attachment(f: _Facts, w: Callable[[str], None]) -> None:
+    """3. The attachment study (the paper's Figure 2), or why it was not run."""
+    name, m, rel, bake_cmd, t, mt = f.name, f.m, f.rel, f.bake_cmd, f.t, f.mt
+    served_k, acc, st, sv, sigma = f.served_k, f.acc, f.st, f.sv, f.sigma
     w("## 3. Attachment study (the paper's Figure 2)\n")
     if not any(m["studies"].values()):
         w(f"Not run: the head's trunk is {m.get('trunk_source') or 'without trained layers'}, so there are no "
@@ -234,6 +276,9 @@ def write_report(name: str, work: Path, out_dir: Path) -> Path:
         for sg in sgs:
             w(f"![attachment study, sigma {sg}]({rel[f'attachment_{sg}']})\n")
 
+def _distance(f: _Facts, w: Callable[[str], None]) -> None:
+    """4. The two distance methods, their calibration and MAE on both sets."""
+    m, rel, bake_cmd, cfg, t, rr, d, sm, pp = f.m, f.rel, f.bake_cmd, f.cfg, f.t, f.rr, f.d, f.sm, f.pp
     w("## 4. Distance\n")
     cal = m["calibration"]["chosen"]
     w(f"Produced by `{bake_cmd}` (stage *evaluate*, {t['evaluate_s']} s; served head, MSE baseline and their sigma-0 twins trained two at a time in {t['served_and_baselines_s']} s).\n")
@@ -277,6 +322,9 @@ def write_report(name: str, work: Path, out_dir: Path) -> Path:
         w(f"The paper's head (sigma 0) has its own calibration, fitted the same way: R = {pc['radius']:.4f}, "
           f"scale = {pc['scale']:.5f}, offset = {pc['offset']:.5f}.\n")
 
+def _gradient(f: _Facts, w: Callable[[str], None]) -> None:
+    """5. The gradient cosine against the ground truth's near obstacles."""
+    rel, bake_cmd, cfg, mt, sm = f.rel, f.bake_cmd, f.cfg, f.mt, f.sm
     w("## 5. Gradient\n")
     w(f"Produced by `{bake_cmd}` (stage *evaluate*). Cosine similarity between a method's gradient and the ground-truth "
       f"ESDF gradient (unit vector from the nearest kept centre to x) at {cfg['grad_n']:,} uniform points with "
@@ -289,12 +337,19 @@ def write_report(name: str, work: Path, out_dir: Path) -> Path:
     if "quiver_paper" in rel:
         w(f"![the paper's gradient at x=0]({rel['quiver_paper']})\n")
 
+def _served(f: _Facts, w: Callable[[str], None]) -> None:
+    """6. What the scene directory holds."""
+    name, bake_cmd, served_k, sigma = f.name, f.bake_cmd, f.served_k, f.sigma
     w("## 6. What is served\n")
     w(f"- scenes/{name}/ (written by `{bake_cmd}` via scene.write_scene): trunk layers 1..{served_k} (encoding sigma "
       f"{sigma:g} folded in, recorded in scene.json `provenance.trunk`) and the head in "
       "geometry.safetensors, everything else in scene.json (`metrics` holds the summary above).")
     w("- Distances and gradients inside the box come from the network as described; points outside the box never "
       "reach it: the engine answers with the documented conservative bound from the nearest box point (engine.py).")
+
+def _budget(f: _Facts, w: Callable[[str], None]) -> None:
+    """7. Time per stage against the budget, and the rates."""
+    name, m, cfg, t, b = f.name, f.m, f.cfg, f.t, f.b
     w("\n## 7. Time budget\n")
     total = t["total_s"] + (b["wall_s"] if b.get("reused") else 0.0)
     w(f"Budget: `nerfgrad bake {name}` within 60 minutes on 2 cores; this run: {total / 60:.1f} min"
@@ -309,8 +364,26 @@ def write_report(name: str, work: Path, out_dir: Path) -> Path:
         w(f"| {k.removesuffix('_s')} | {v} |")
     w(f"\nRates: bake {b['evaluated'] / max(b['wall_s'], 1e-9):,.0f} MLP points/s; served head "
       f"{m['served_training']['steps'] / max(m['served_training']['wall_s'], 1e-9):.0f} steps/s.\n")
-    w("## Reproduce\n")
-    w(f"    {bake_cmd}\n    {rep_cmd}\n")
+
+#: The report's sections in order, each writing its lines through ``w``.
+SECTIONS = (_title, _summary, _bake, _encoding, _attachment, _distance, _gradient, _served, _budget)
+
+
+def write_report(name: str, work: Path, out_dir: Path) -> Path:
+    """``<out_dir>/<name>.md`` and its pictures from the bake's work dir; the report's path."""
+    work, out_dir = Path(work), Path(out_dir)
+    mpath = work / "metrics.json"
+    if not mpath.is_file():
+        raise SystemExit(f"{mpath}: missing; run `nerfgrad bake {name}` first (its work dir holds the evaluation)")
+    m = json.loads(mpath.read_text())
+    fig_dir = out_dir / name
+    with np.load(work / "eval.npz") as ev:
+        figs = _draw(name, m, ev, fig_dir)
+    f = _facts(name, work, out_dir, m, {k: f"{name}/{p.name}" for k, p in figs.items()})
+    L: list[str] = []
+    for section in SECTIONS:
+        section(f, L.append)
+    L += ["## Reproduce\n", f"    {f.bake_cmd}\n    {f.rep_cmd}\n"]
     out_dir.mkdir(parents=True, exist_ok=True)
     path = out_dir / f"{name}.md"
     path.write_text("\n".join(L) + "\n")
