@@ -165,7 +165,7 @@ import torch  # noqa: E402
 from conftest import SCENE  # noqa: E402
 
 from nerfgrad.serving.batching import BatchConfig  # noqa: E402
-from tools.testing import LiveServer, free_port  # noqa: E402
+from tools.testing import LiveServer, free_port, wait_until  # noqa: E402
 from nerfgrad_client import AsyncClient, AsyncGrpcClient, Client, GrpcClient  # noqa: E402
 
 
@@ -325,17 +325,7 @@ def test_plan_stream_in_lock_step_sync(live):
             a0 = s.step([1.0, 1.0, 1.0], [0, 0, 0]).acceleration
             a1 = s.step([1.0, 1.0, 1.0], [0, 0, 0], goal=[1.0, 1.0, -1.0]).acceleration
         assert a0[2] > 0 > a1[2]  # toward each goal's z
-    assert live.grpc.servicer.open_streams == 0 or _eventually(lambda: live.grpc.servicer.open_streams == 0)
-
-
-def _eventually(cond, limit_s=20.0):
-    import time
-    end = time.monotonic() + limit_s
-    while not cond():
-        if time.monotonic() > end:
-            return False
-        time.sleep(0.01)
-    return True
+    wait_until(lambda: live.grpc.servicer.open_streams == 0, 20, "the plan streams to be released")
 
 
 @pytest.mark.e2e

@@ -14,7 +14,6 @@ import dataclasses
 import json
 import shutil
 import signal
-import time
 from pathlib import Path
 
 import grpc
@@ -30,7 +29,7 @@ from prometheus_client import REGISTRY
 from nerfgrad.serving.batching import BatchConfig
 from nerfgrad.serving.motion import MAX_ROLLOUT_STEPS, MotionConfig
 from nerfgrad.motion.rmp import RmpParams, rmp_step
-from tools.testing import LiveServer, http_ready, serve_process
+from tools.testing import LiveServer, http_ready, serve_process, wait_until
 from nerfgrad_client.proto import geometry_pb2 as pb
 from nerfgrad_client.proto import geometry_pb2_grpc as pb_grpc
 from nerfgrad_client.wire import decode_f32, encode_f32, vec3
@@ -74,15 +73,6 @@ def _pts(n: int, seed: int = 0, lo: float = -1.4, hi: float = 1.4) -> np.ndarray
 
 def _code(excinfo: pytest.ExceptionInfo) -> grpc.StatusCode:
     return excinfo.value.code()
-
-
-def _wait_for(cond, what: str, limit_s: float = 20.0) -> None:
-    """Poll until ``cond()``; the limit only bounds a hang, nothing asserts a duration."""
-    end = time.monotonic() + limit_s
-    while not cond():
-        if time.monotonic() > end:
-            raise AssertionError(f"still waiting for {what}")
-        time.sleep(0.01)
 
 
 # --- unary RPCs --------------------------------------------------------------------------------
@@ -175,7 +165,7 @@ def test_plan_stream_survives_10000_steps(stub, server):
         seqs += 1
         last = m
     assert seqs == n and np.isfinite([last.acceleration.x, last.distance]).all()
-    _wait_for(lambda: server.grpc.servicer.open_streams == 0, "the stream to be released")
+    wait_until(lambda: server.grpc.servicer.open_streams == 0, 20, "the stream to be released")
 
 
 def test_plan_stream_goal_and_params_carry_over_and_change(stub, server, engine):
@@ -258,10 +248,10 @@ def test_cancelled_stream_frees_what_it_held(stub, server):
     call = stub.Plan(iter(q.get, None))
     q.put(pb.PlanRequest(scene=SCENE, position=vec3([1.0, 1.0, 1.0]), goal=vec3([-1.0, -1.0, -1.0])))
     next(call)
-    _wait_for(lambda: server.grpc.servicer.open_streams == 1, "the stream to be open")
+    wait_until(lambda: server.grpc.servicer.open_streams == 1, 20, "the stream to be open")
     call.cancel()
     q.put(None)
-    _wait_for(lambda: server.grpc.servicer.open_streams == 0, "the cancelled stream to be released")
+    wait_until(lambda: server.grpc.servicer.open_streams == 0, 20, "the cancelled stream to be released")
     assert all(s["pending"] == 0 for s in server.service.stats().values())
 
 
@@ -272,7 +262,7 @@ def test_rollout_deadline_is_honoured_and_stops_the_work(stub, server):
     with pytest.raises(grpc.RpcError) as e:
         list(stub.Rollout(req, timeout=0.5))
     assert _code(e) == grpc.StatusCode.DEADLINE_EXCEEDED
-    _wait_for(lambda: server.service.motion.running_rollouts == 0 and server.grpc.servicer.open_streams == 0,
+    wait_until(lambda: server.service.motion.running_rollouts == 0 and server.grpc.servicer.open_streams == 0, 20,
               "the rollout thread to stop")
 
 
@@ -312,7 +302,7 @@ def test_a_full_rollout_pool_refuses_at_once_and_plan_streams_still_plan(tight):
     stub = pb_grpc.GeometryStub(channel)
     holder = stub.Rollout(_rollout_request(FAST, _ENDLESS), timeout=120)
     try:
-        _wait_for(lambda: _rollouts(tight) == (1, 1), "the first rollout to run")
+        wait_until(lambda: _rollouts(tight) == (1, 1), 20, "the first rollout to run")
         r = httpx.post(f"{tight.http_url}/scenes/{FAST}/plan", json=_SHORT, timeout=30)
         p = _problem(r, 503, "1 rollouts are running or queued")
         assert r.headers["retry-after"] == "1" and p["code"] == "UNAVAILABLE"
@@ -330,7 +320,7 @@ def test_a_full_rollout_pool_refuses_at_once_and_plan_streams_still_plan(tight):
     finally:
         holder.cancel()
         channel.close()
-    _wait_for(lambda: _rollouts(tight) == (0, 0), "the cancelled rollout to free its slot")
+    wait_until(lambda: _rollouts(tight) == (0, 0), 20, "the cancelled rollout to free its slot")
 
 
 def test_a_plan_whose_client_disconnects_stops_its_rollout(tight):
@@ -348,9 +338,9 @@ def test_a_plan_whose_client_disconnects_stops_its_rollout(tight):
             f"Content-Length: {len(body)}\r\n\r\n").encode()
     with socket.create_connection((url.hostname, url.port), timeout=30) as sock:
         sock.sendall(head + body)
-        _wait_for(lambda: _rollouts(tight) == (1, 1), "the rollout to run")
-    _wait_for(lambda: _rollouts(tight) == (0, 0), "the rollout of the client that went to stop")
-    _wait_for(lambda: (REGISTRY.get_sample_value("nerfgrad_requests_total", labels) or 0.0) == before + 1,
+        wait_until(lambda: _rollouts(tight) == (1, 1), 20, "the rollout to run")
+    wait_until(lambda: _rollouts(tight) == (0, 0), 20, "the rollout of the client that went to stop")
+    wait_until(lambda: (REGISTRY.get_sample_value("nerfgrad_requests_total", labels) or 0.0) == before + 1, 20,
               "the request to be counted as closed by its client")
 
 

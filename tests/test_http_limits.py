@@ -19,7 +19,7 @@ import pytest
 from conftest import SCENE
 
 from nerfgrad.api.http import HttpConfig
-from tools.testing import LiveServer
+from tools.testing import LiveServer, wait_until
 
 pytestmark = pytest.mark.e2e
 
@@ -152,14 +152,14 @@ def test_connections_beyond_the_per_client_cap_get_503_with_retry_after(live: Li
             p = _problem(_read_until_closed(extra), 503, "too many connections from this client")
         assert p["code"] == "UNAVAILABLE" and p["headers"]["retry-after"] == "1"
         held.pop().close()
-        deadline = time.monotonic() + 5
-        while True:  # the server counts the closed one off as soon as it sees the close
+
+        def admitted() -> bool:
             with _connect(live) as again:
                 again.sendall(b"GET /healthz HTTP/1.1\r\nHost: t\r\nConnection: close\r\n\r\n")
-                if _read_until_closed(again).startswith(b"HTTP/1.1 200 ") or time.monotonic() > deadline:
-                    break
-            time.sleep(0.05)
-        assert time.monotonic() <= deadline
+                return _read_until_closed(again).startswith(b"HTTP/1.1 200 ")
+
+        # the server counts the closed one off as soon as it sees the close
+        wait_until(admitted, 5, "a new connection admitted once one of the cap's has closed")
     finally:
         for s in held:
             s.close()

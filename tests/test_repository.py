@@ -13,7 +13,6 @@ import json
 import os
 import shutil
 import threading
-import time
 import weakref
 from pathlib import Path
 from typing import Any, Awaitable, Callable
@@ -30,7 +29,7 @@ from nerfgrad.serving.batching import BatchConfig
 from nerfgrad.serving.dataplane import GeometryService
 from nerfgrad.serving.repository import SceneRepository
 from nerfgrad.scene import SCENE_JSON, load_scene
-from tools.testing import LiveServer, scene_variant
+from tools.testing import LiveServer, scene_variant, wait_until
 from nerfgrad.validation import NotFound
 from nerfgrad_client.proto import geometry_pb2 as pb
 from nerfgrad_client.proto import geometry_pb2_grpc as pb_grpc
@@ -54,13 +53,6 @@ def _run(scenes: Path, body: Callable[[GeometryService, SceneRepository], Awaita
             await service.stop()
 
     return asyncio.run(main())
-
-
-def _eventually(ok: Callable[[], bool], what: str, timeout: float = 30.0) -> None:
-    deadline = time.monotonic() + timeout
-    while not ok():
-        assert time.monotonic() < deadline, f"no {what} within {timeout:g} s"
-        time.sleep(0.05)
 
 
 def _loads(result: str) -> float:
@@ -239,17 +231,17 @@ def test_a_live_server_swaps_a_scene_its_answers_naming_the_version(scene_copy: 
             assert http.get("/readyz").status_code == 200  # throughout
             return http.get(f"/scenes/{SCENE}").json()["serving"]
 
-        _eventually(lambda: serving()["version"] != v0, "a swap")
+        wait_until(lambda: serving()["version"] != v0, 30, "a swap")
         v1, d1, g1, _ = both()
         assert v1 == g1 != v0 and (d1 < d0).all()
         (scene_copy / SCENE / SCENE_JSON).write_text("{")
         os.utime(scene_copy / SCENE / SCENE_JSON)
-        _eventually(lambda: serving()["last_error"] is not None, "the failed load reported")
+        wait_until(lambda: serving()["last_error"] is not None, 30, "the failed load reported")
         assert serving()["version"] == v1 and "not valid JSON" in serving()["last_error"]["message"]
         assert both()[0] == v1 and http.get("/readyz").status_code == 200
         health = health_pb2_grpc.HealthStub(ch)
         assert health.Check(health_pb2.HealthCheckRequest(service=""), timeout=5).status == SERVING
         shutil.rmtree(scene_copy / SCENE)  # the last scene goes: not ready, over both protocols
-        _eventually(lambda: http.get("/readyz").status_code == 503, "503 from /readyz")
-        _eventually(lambda: health.Check(health_pb2.HealthCheckRequest(service=""), timeout=5).status != SERVING,
+        wait_until(lambda: http.get("/readyz").status_code == 503, 30, "503 from /readyz")
+        wait_until(lambda: health.Check(health_pb2.HealthCheckRequest(service=""), timeout=5).status != SERVING, 30,
                     "gRPC health NOT_SERVING")

@@ -36,6 +36,7 @@ from nerfgrad_client import Client  # noqa: E402
 from nerfgrad_client.viewer import geometry as geo  # noqa: E402
 from nerfgrad_client.viewer import parse_args  # noqa: E402
 from nerfgrad_client.viewer.app import Viewer, ViewerOptions, default_grpc_target  # noqa: E402
+from tools.testing import wait_until  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENE, OTHER = "spheres", "spheres-copy"
@@ -44,14 +45,6 @@ CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 CHROMIUM_FLAGS = ["--headless=new", "--no-sandbox", "--use-gl=angle", "--use-angle=swiftshader",
                   "--enable-unsafe-swiftshader", "--hide-scrollbars", "--window-size=1000,700",
                   "--no-first-run", "--no-default-browser-check"]
-
-
-def _wait(cond: Callable[[], object], timeout: float, what: str) -> None:
-    deadline = time.monotonic() + timeout
-    while not cond():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout:g} s waiting for {what}")
-        time.sleep(0.05)
 
 
 def _screenshot(url: str, path: Path, connected: Callable[[], bool], user_dir: Path, settle_s: float = 3.0,
@@ -81,7 +74,7 @@ def _screenshot(url: str, path: Path, connected: Callable[[], bool], user_dir: P
             port = int(m.group(1)) if m else None
             return port is not None or proc.poll() is not None
 
-        _wait(devtools_port, timeout, "Chromium's DevTools port")
+        wait_until(devtools_port, timeout, "Chromium's DevTools port")
         assert port is not None, f"chromium exited with {proc.poll()}: {log.read_text(errors='replace')[-2000:]}"
         pages = httpx.get(f"http://127.0.0.1:{port}/json/list", timeout=10).json()
         ws_url = next(p["webSocketDebuggerUrl"] for p in pages if p["type"] == "page")
@@ -98,7 +91,7 @@ def _screenshot(url: str, path: Path, connected: Callable[[], bool], user_dir: P
 
             call("Emulation.setDeviceMetricsOverride", width=1000, height=700, deviceScaleFactor=1, mobile=False)
             call("Page.navigate", url=url)
-            _wait(connected, timeout, "the browser to open the viewer's websocket")
+            wait_until(connected, timeout, "the browser to open the viewer's websocket")
             time.sleep(settle_s)
             call("Runtime.evaluate", expression="document.querySelectorAll('.mantine-Notification-closeButton')"
                                                 ".forEach(b => b.click())")   # 'software WebGL' info
@@ -205,7 +198,7 @@ def test_an_unreachable_server_is_shown_and_retried(tmp_path: Path) -> None:
     dead = f"http://127.0.0.1:{_free_port()}"
     v = Viewer(ViewerOptions(target=dead, port=_free_port(), poll_s=0.2, cache_dir=tmp_path)).start()
     try:
-        _wait(lambda: "Disconnected" in v.status_md.content, 10, "the disconnected message")
+        wait_until(lambda: "Disconnected" in v.status_md.content, 10, "the disconnected message")
         assert dead in v.status_md.content and "Retrying" in v.status_md.content
         time.sleep(0.5)
         assert v._threads[0].is_alive(), "the health poll must keep retrying"
@@ -219,7 +212,6 @@ def test_viewer_in_a_browser(scenes_dir: Path, tmp_path: Path) -> None:
         pytest.skip("Debian's chromium is not installed: apt-get install -y --no-install-recommends chromium")
     from tools.testing import LiveServer
 
-    t0 = time.monotonic()
     # two scenes, for the picker: the demo scene and a copy of it under another name
     scenes = tmp_path / "scenes"
     shutil.copytree(scenes_dir / SCENE, scenes / SCENE)
@@ -234,7 +226,7 @@ def test_viewer_in_a_browser(scenes_dir: Path, tmp_path: Path) -> None:
                                       surface_resolution=48 if docs else 24, slice_resolution=64 if docs else 32,
                                       arrows=10 if docs else 8,
                                       cache_dir=tmp_path / "cache", poll_s=0.5)).start()
-        _wait(lambda: viewer.scene is not None and viewer.scene.name == SCENE, 30, "the scene list")
+        wait_until(lambda: viewer.scene is not None and viewer.scene.name == SCENE, 30, "the scene list")
         assert "Connected" in viewer.status_md.content
         assert viewer.wait_idle(60), "surface, slice and plan did not finish"
         assert "**surface failed" not in viewer.error_md.content.lower(), viewer.error_md.content
@@ -300,22 +292,21 @@ def test_viewer_in_a_browser(scenes_dir: Path, tmp_path: Path) -> None:
         # robots: two gRPC Plan streams, integrated here
         viewer.robots_realtime.value = False
         viewer.start_robots(2)
-        _wait(lambda: all(r.steps >= 20 for r in viewer.robots) and len(viewer.robots) == 2, 20, "robot steps")
+        wait_until(lambda: all(r.steps >= 20 for r in viewer.robots) and len(viewer.robots) == 2, 20, "robot steps")
         assert all(not r.error for r in viewer.robots), [r.error for r in viewer.robots]
-        _wait(lambda: "steps/s" in viewer.robots_md.content, 5, "the steps/s table")
+        wait_until(lambda: "steps/s" in viewer.robots_md.content, 5, "the steps/s table")
         viewer.stop_robots()
         assert "Stopped 2 robots" in viewer.robots_md.content
 
         # the server goes away: the GUI says so
         srv.__exit__(None, None, None)
         srv = None
-        _wait(lambda: "Disconnected" in viewer.status_md.content, 15, "the disconnected message")
+        wait_until(lambda: "Disconnected" in viewer.status_md.content, 15, "the disconnected message")
     finally:
         if viewer is not None:
             viewer.stop()
         if srv is not None:
             srv.__exit__(None, None, None)
-    assert time.monotonic() - t0 < 90
 
 
 @pytest.mark.e2e
@@ -331,14 +322,14 @@ def test_the_viewer_loads_a_server_that_comes_up_later_and_reconnects(scenes_dir
     v = Viewer(ViewerOptions(target=f"http://{HOST}:{http_port}", grpc=f"{HOST}:{grpc_port}", port=free_port(),
                              surface_resolution=16, slice_resolution=16, arrows=4, cache_dir=None, poll_s=0.3)).start()
     try:
-        _wait(lambda: "Disconnected" in v.status_md.content, 10, "the disconnected message")
+        wait_until(lambda: "Disconnected" in v.status_md.content, 10, "the disconnected message")
         cmd = [sys.executable, "-m", "nerfgrad", "serve", "--host", HOST, "--http-port", str(http_port),
                "--grpc-port", str(grpc_port), "--scenes", str(scenes_dir), "--log-level", "warning",
                "--threads", "1", "--spin-us", "0", "--shutdown-grace-s", "1"]
         with ServerProcess(cmd, http_port, grpc_port=grpc_port, capture=True, stop_timeout=20):
-            _wait(lambda: "Connected" in v.status_md.content and v.scene is not None, 20, "the reconnection")
-            _wait(lambda: v.last_plan is not None and v._surface_node is not None, 30, "the scene to load")
+            wait_until(lambda: "Connected" in v.status_md.content and v.scene is not None, 20, "the reconnection")
+            wait_until(lambda: v.last_plan is not None and v._surface_node is not None, 30, "the scene to load")
             assert v.wait_idle(30)
-        _wait(lambda: "Disconnected" in v.status_md.content, 15, "the disconnected message after the stop")
+        wait_until(lambda: "Disconnected" in v.status_md.content, 15, "the disconnected message after the stop")
     finally:
         v.stop()

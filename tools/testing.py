@@ -37,7 +37,7 @@ import threading
 import time
 from concurrent.futures import Future
 from pathlib import Path
-from typing import Any, Coroutine, Iterator, Sequence
+from typing import Any, Callable, Coroutine, Iterator, Sequence, TypeVar
 
 import uvicorn
 
@@ -52,6 +52,7 @@ from nerfgrad.scene import SCENE_JSON, WEIGHTS, check_scene_name
 from nerfgrad.validation import Limits
 
 HOST = "127.0.0.1"
+T = TypeVar("T")
 
 
 def free_port() -> int:
@@ -59,6 +60,21 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind((HOST, 0))
         return s.getsockname()[1]
+
+
+def wait_until(predicate: Callable[[], T], timeout: float, what: str, interval: float = 0.05) -> T:
+    """Poll ``predicate`` every ``interval`` s until it returns something true, and return that.
+
+    The tests' one way to wait for something another thread or process does. ``timeout`` only
+    bounds a hang, so make it generous: reaching it fails the test with AssertionError naming
+    ``what``, and nothing here claims how fast anything is (the guide: never assert a time). The
+    predicate may raise to stop the wait early (a process that exited, say)."""
+    deadline = time.monotonic() + timeout
+    while not (value := predicate()):
+        if time.monotonic() > deadline:
+            raise AssertionError(f"still waiting for {what} after {timeout:g} s")
+        time.sleep(interval)
+    return value
 
 
 class LiveServer:
