@@ -119,6 +119,8 @@ class GeometryServicer:
 
     def RmpStep(self, request, context):
         """One Riemannian-Motion-Policy evaluation for one or many robots: the next acceleration.
+        INVALID_ARGUMENT also when a request within every bound cannot be computed (an answer that
+        would not be finite): no bound can know the dynamics.
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
@@ -134,7 +136,9 @@ class GeometryServicer:
 
     def Rollout(self, request, context):
         """A server-side rollout from start to goal (REST: POST /scenes/{scene}/plan), streamed in
-        chunks of states followed by a summary.
+        chunks of states followed by a summary. INVALID_ARGUMENT ("the rollout diverged") also when
+        gains, dt and distances within every bound make the integration diverge (the robot leaves
+        the coordinate bound), as REST /plan's 422.
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
