@@ -202,3 +202,188 @@ def test_a_refusal_names_its_field_on_both_protocols_and_in_both_clients(live: L
         with client, pytest.raises(InvalidArgumentError) as err:
             client.occupancy(SCENE, [[0.0, 0.0, 0.0]], radius=float("nan"))
         assert err.value.field == "radius", (type(client).__name__, err.value)
+
+
+# --- 5. keep-alive connections across a SIGTERM ----------------------------------------------------
+
+@pytest.mark.slow  # a `nerfgrad serve` process
+def test_keep_alive_clients_get_an_answer_with_connection_close_across_a_sigterm(scenes_dir) -> None:
+    """Keep-alive clients that pause 50 ms between requests (their connections are idle nearly
+    all the time) across a SIGTERM: each connection ends with an answer that says
+    ``Connection: close``, never with a request sent into a connection the server closed (which
+    gave ReadError for 9-12 of 16 clients before the last call at shutdown)."""
+    import signal
+    import threading
+
+    from tools.testing import serve_process
+
+    clients = 8
+    with serve_process(scenes_dir, ["--threads", "1", "--shutdown-grace-s", "10"]) as srv:
+        ends: list[str] = [""] * clients
+        answered = [0] * clients
+        started = threading.Barrier(clients + 1)
+
+        def client(i: int) -> None:
+            conn = http.client.HTTPConnection(HOST, srv.port, timeout=30)
+            body = json.dumps({"points": [[0.0, 0.0, 0.5]]})
+            try:
+                while True:
+                    conn.request("POST", f"/scenes/{SCENE}/esdf", body=body, headers={"Content-Type": "application/json"})
+                    r = conn.getresponse()
+                    r.read()
+                    answered[i] += 1
+                    if answered[i] == 2:
+                        started.wait(timeout=60)
+                    if r.getheader("connection", "").lower() == "close":
+                        ends[i] = f"closed after an answer ({r.status})"
+                        return
+                    time.sleep(0.05)
+            except OSError as e:
+                ends[i] = f"{type(e).__name__} after {answered[i]} answers: {e}"
+            finally:
+                conn.close()
+
+        threads = [threading.Thread(target=client, args=(i,)) for i in range(clients)]
+        for t in threads:
+            t.start()
+        started.wait(timeout=60)  # every client has a kept-alive connection with answers on it
+        srv.proc.send_signal(signal.SIGTERM)
+        for t in threads:
+            t.join(timeout=60)
+        assert srv.proc.wait(timeout=60) == 0
+    assert ends == ["closed after an answer (200)"] * clients, ends
+
+
+class _ClosesAKeptConnection:
+    """A loopback HTTP/1.1 server that answers a connection's first request with a keep-alive
+    esdf answer and then closes that connection when its next request arrives, unanswered, as a
+    server shutting down (or timing out an idle connection) does at the wrong moment. Every
+    connection after the first is answered normally. ``requests`` counts requests answered."""
+
+    BODY = b'{"distance":[0.5]}'
+    ANSWER = b"HTTP/1.1 200 OK\r\ncontent-type: application/json\r\ncontent-length: %d\r\n\r\n%s" % (len(BODY), BODY)
+
+    def __init__(self) -> None:
+        import threading
+
+        self.sock = socket.create_server((HOST, 0))
+        self.port = self.sock.getsockname()[1]
+        self.requests, self.connections = 0, 0
+        self._thread = threading.Thread(target=self._serve, daemon=True)
+        self._thread.start()
+
+    def _read_request(self, c: socket.socket) -> bool:
+        data = b""
+        while b"\r\n\r\n" not in data:
+            chunk = c.recv(65536)
+            if not chunk:
+                return False
+            data += chunk
+        head, _, body = data.partition(b"\r\n\r\n")
+        length = next((int(v) for k, _, v in (ln.partition(b":") for ln in head.split(b"\r\n"))
+                       if k.strip().lower() == b"content-length"), 0)
+        while len(body) < length:
+            body += c.recv(65536)
+        return True
+
+    def _serve(self) -> None:
+        while True:
+            try:
+                c, _ = self.sock.accept()
+            except OSError:
+                return
+            self.connections += 1
+            first = self.connections == 1
+            with c:
+                while self._read_request(c):
+                    if first and self.requests >= 1:
+                        break  # the kept connection's second request: closed, unanswered
+                    c.sendall(self.ANSWER)
+                    self.requests += 1
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+def test_both_http_clients_resend_a_query_once_on_a_connection_closed_before_its_answer() -> None:
+    """With retries=0: the retry policy allows nothing, yet a pure query sent into a kept-alive
+    connection that the server closed before answering is sent once more, on a new connection."""
+    from nerfgrad_client import AsyncClient, Client
+
+    srv = _ClosesAKeptConnection()
+    try:
+        with Client(f"http://{HOST}:{srv.port}", retries=0) as c:
+            assert c.esdf(SCENE, [[0.0, 0.0, 0.0]]).tolist() == [0.5]  # opens the kept connection
+            assert c.esdf(SCENE, [[0.0, 0.0, 0.0]]).tolist() == [0.5]  # closed under it: resent
+        assert (srv.requests, srv.connections) == (2, 2)
+    finally:
+        srv.close()
+
+    async def twin() -> None:
+        async with AsyncClient(f"http://{HOST}:{asrv.port}", retries=0) as c:
+            assert (await c.esdf(SCENE, [[0.0, 0.0, 0.0]])).tolist() == [0.5]
+            assert (await c.esdf(SCENE, [[0.0, 0.0, 0.0]])).tolist() == [0.5]
+
+    import asyncio
+
+    asrv = _ClosesAKeptConnection()
+    try:
+        asyncio.run(twin())
+        assert (asrv.requests, asrv.connections) == (2, 2)
+    finally:
+        asrv.close()
+
+
+@pytest.mark.slow  # two `nerfgrad serve` processes and nginx
+def test_clients_without_retries_see_no_connection_error_across_a_replicas_sigterm_behind_nginx(scenes_dir) -> None:
+    """16 keep-alive clients (both HTTP clients, retries=0: the retry policy can hide nothing)
+    through nginx while one of two replicas is stopped with SIGTERM: none sees an error."""
+    import asyncio
+    import threading
+
+    from nerfgrad_client import AsyncClient, Client
+
+    from tools.testing import cluster, find_nginx
+
+    if find_nginx() is None:
+        pytest.skip("nginx is not installed (Debian: apt-get install nginx; .ci/run installs it)")
+    errors: list[str] = []
+    calls = [0]
+    stop = threading.Event()
+    with cluster(scenes_dir, replicas=2, grace_s=5) as (replicas, lb):
+
+        def sync_client() -> None:
+            with Client(lb.http_url, retries=0, timeout=30) as c:
+                while not stop.is_set():
+                    try:
+                        c.esdf(SCENE, [[0.0, 0.0, 0.5]])
+                        calls[0] += 1
+                    except Exception as e:  # noqa: BLE001 - whatever a planner would see fails the test
+                        errors.append(f"{type(e).__name__}: {e}")
+                    time.sleep(0.01)
+
+        async def async_clients(n: int) -> None:
+            async def one() -> None:
+                async with AsyncClient(lb.http_url, retries=0, timeout=30) as c:
+                    while not stop.is_set():
+                        try:
+                            await c.esdf(SCENE, [[0.0, 0.0, 0.5]])
+                            calls[0] += 1
+                        except Exception as e:  # noqa: BLE001
+                            errors.append(f"async {type(e).__name__}: {e}")
+                        await asyncio.sleep(0.01)
+
+            await asyncio.gather(*(one() for _ in range(n)))
+
+        threads = [threading.Thread(target=sync_client) for _ in range(8)]
+        threads.append(threading.Thread(target=lambda: asyncio.run(async_clients(8))))
+        for t in threads:
+            t.start()
+        time.sleep(2.0)
+        assert replicas[1].stop() == 0  # SIGTERM, drained, exit 0
+        time.sleep(2.0)
+        stop.set()
+        for t in threads:
+            t.join(timeout=60)
+    assert calls[0] > 100
+    assert errors == [], errors[:5]

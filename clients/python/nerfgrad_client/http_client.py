@@ -208,6 +208,21 @@ class _Query:
         return tuple(_f32(d[f]).reshape(-1, 3) if f == "gradient" else _f32(d[f]) for f in fields)
 
 
+#: A kept-alive connection the server closed as the request went out (a server shutting down
+#: gracefully closes its idle connections; so does its keep-alive timeout): the request never
+#: reached an answer. Every nerfgrad request is a pure query, so it is sent once more at once, on
+#: a fresh connection, whatever the retry policy allows (retries=0 included).
+_STALE_CONNECTION = (httpx.RemoteProtocolError, httpx.ReadError, httpx.WriteError)
+
+
+def _stale(e: httpx.HTTPError) -> bool:
+    """The connection closed before any answer byte (httpx's RemoteProtocolError says "without
+    sending a response"; a read or write reset on the reused connection is the same race)."""
+    if isinstance(e, httpx.RemoteProtocolError):
+        return "without sending a response" in str(e)
+    return isinstance(e, _STALE_CONNECTION)
+
+
 def _transport_error(e: httpx.HTTPError) -> errors.NerfgradError:
     if isinstance(e, httpx.TimeoutException):
         return errors.DeadlineExceededError(f"timed out: {e}", status="timeout")
@@ -231,10 +246,13 @@ class Client:
         t = self.timeout if timeout is None else timeout
 
         def once() -> httpx.Response:
-            try:
-                r = self._http.request(method, path, timeout=t, **_json_body(dict(kw)))
-            except httpx.HTTPError as e:
-                raise _transport_error(e) from None
+            for fresh in (False, True):
+                try:
+                    r = self._http.request(method, path, timeout=t, **_json_body(dict(kw)))
+                    break
+                except httpx.HTTPError as e:
+                    if fresh or not _stale(e):
+                        raise _transport_error(e) from None
             return _check(r)
 
         return self.retry.call(once)
@@ -319,10 +337,13 @@ class AsyncClient:
         t = self.timeout if timeout is None else timeout
 
         async def once() -> httpx.Response:
-            try:
-                r = await self._http.request(method, path, timeout=t, **_json_body(dict(kw)))
-            except httpx.HTTPError as e:
-                raise _transport_error(e) from None
+            for fresh in (False, True):
+                try:
+                    r = await self._http.request(method, path, timeout=t, **_json_body(dict(kw)))
+                    break
+                except httpx.HTTPError as e:
+                    if fresh or not _stale(e):
+                        raise _transport_error(e) from None
             return _check(r)
 
         return await self.retry.acall(once)

@@ -29,7 +29,16 @@ a dependency; ``uvicorn.Config(http=...)`` takes the class) that adds, per :clas
   connection, and a client still sending its body then gets ECONNRESET instead of the answer
   (13 of 20 tries with a 20 MB body). Both bounds keep a refusal from becoming a slow read
   (nginx's ``lingering_close`` does the same). A 408 closes at once: its client is cut for
-  being slow, and lingering would hand it more of the time it was cut for.
+  being slow, and lingering would hand it more of the time it was cut for;
+- a **last call at shutdown**: uvicorn's graceful shutdown closed every idle keep-alive
+  connection at once, racing the request its client may be sending on it at that moment (the
+  client sees the connection closed before any answer byte: 9-12 of 16 keep-alive clients per
+  SIGTERM). An idle connection now stays open for ``RETIRE_S``: a request that arrives is
+  answered with ``Connection: close``, then the connection closes; one with no request closes
+  then. Answers in progress get ``Connection: close`` as before. (The race cannot vanish on the
+  server's side alone, as an idle connection must close some time: the clients retry a pure
+  query once on a connection closed before any answer, and a balancer retries on another
+  replica.)
 
 Timers are armed at connection_made / the first byte of a request and cancelled when the head
 (or the body) is complete: two timer handles per request, a few microseconds.
@@ -54,6 +63,9 @@ log = logging.getLogger("nerfgrad.http")
 
 #: The Retry-After (seconds) of a connection refused by the per-client cap.
 RETRY_AFTER_S = 1
+#: At shutdown, how long an idle keep-alive connection waits for a last request (module doc): a
+#: busy client's next request is milliseconds away; an idle one costs the shutdown this long.
+RETIRE_S = 0.5
 
 
 @dataclass(frozen=True)
@@ -141,6 +153,8 @@ class GuardedHttpProtocol(HttpToolsProtocol):
         self._linger_left = 0  # bytes a lingering close may still discard
         self._linger_timer: asyncio.TimerHandle | None = None
         self._abrupt = False  # the next close is at once, unread bytes or not (a 408)
+        self._retiring = False  # the server is shutting down: every answer closes its connection
+        self._retire_timer: asyncio.TimerHandle | None = None
 
     # --- connection ---
 
@@ -159,9 +173,10 @@ class GuardedHttpProtocol(HttpToolsProtocol):
 
     def connection_lost(self, exc: Exception | None) -> None:
         self._disarm()
-        if self._linger_timer is not None:
-            self._linger_timer.cancel()
-            self._linger_timer = None
+        for timer in (self._linger_timer, self._retire_timer):
+            if timer is not None:
+                timer.cancel()
+        self._linger_timer = self._retire_timer = None
         if self._counted is not None:
             left = self.open_per_client.get(self._counted, 1) - 1
             if left > 0:
@@ -232,6 +247,8 @@ class GuardedHttpProtocol(HttpToolsProtocol):
         self._disarm()
         self._in_head = False
         super().on_headers_complete()
+        if self._retiring and self.cycle is not None:  # a last call: answered, then closed
+            self.cycle.keep_alive = False
         self._arm(self.limits.body_timeout_s, "body")
 
     def on_message_complete(self) -> None:
@@ -240,6 +257,23 @@ class GuardedHttpProtocol(HttpToolsProtocol):
         super().on_message_complete()
 
     # --- closing ---
+
+    def shutdown(self) -> None:
+        """uvicorn's graceful shutdown, with the last call of the module doc."""
+        self._retiring = True
+        if self.cycle is not None and not self.cycle.response_complete:
+            self.cycle.keep_alive = False  # the answer under way closes the connection
+            return
+        if self.transport is None or self.transport.is_closing():
+            return
+        self._unset_keepalive_if_required()
+        self._retire_timer = self.loop.call_later(RETIRE_S, self._retire_idle)
+
+    def _retire_idle(self) -> None:
+        self._retire_timer = None
+        idle = (self.cycle is None or self.cycle.response_complete) and not self._in_message
+        if idle and self.transport is not None:
+            self.transport.close()  # no last request came; one that did closes after its answer
 
     def _close(self) -> None:
         """Every close of this connection (uvicorn's and ours): at once when nothing of a request
