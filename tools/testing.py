@@ -149,7 +149,7 @@ class LiveServer:
 
 
 #: deploy/nginx's template, which the compose file's nginx renders too (one config for both).
-NGINX_TEMPLATE = Path(__file__).resolve().parents[2] / "deploy" / "nginx" / "nerfgrad.conf.template"
+NGINX_TEMPLATE = Path(__file__).resolve().parents[1] / "deploy" / "nginx" / "nerfgrad.conf.template"
 #: What the access log of :class:`Balancer` writes per request: the replicas tried (comma-separated
 #: when nginx retried on another), their statuses, and the status answered.
 _LB_LOG_FORMAT = "$upstream_addr|$upstream_status|$status"
