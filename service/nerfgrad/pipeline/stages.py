@@ -505,24 +505,48 @@ def choose_method(served: GeometryNet, cal: LogitCalibration, probe: ValidationP
 
 # --- the command ------------------------------------------------------------------------------
 
-def run_bake(name: str, nerf_dir: Path, out: Path, work: Path, cfg: PipelineConfig, data: str | None,
-             threshold: float | None, reuse: bool, argv: list[str], report_dir: Path | None,
-             on_stage: Callable[[str], None] | None = None) -> dict:
-    """``on_stage(name)`` is called as each stage begins ("bake", "ground truth", "head", "calibration",
-    "evaluation", "scene.json"): `nerfgrad build` times and announces them; `nerfgrad bake` passes none."""
-    from nerfgrad.scene import DistanceSettings, write_scene
+@dataclass
+class BakeSource:
+    """What the bake stage hands on: the density on the grid, the trunk the head attaches to, and
+    where both came from (for the report and scene.json's provenance)."""
 
-    stage = on_stage or (lambda _name: None)
-    t_all = time.time()
-    load_start = round(os.getloadavg()[0], 2)
-    timings: dict[str, float] = {}
-    torch.set_num_threads(cfg.threads)
-    work.mkdir(parents=True, exist_ok=True)
-    if out.name != name:
-        raise SystemExit(f"--out {out}: the scene directory's name must be the scene name {name!r}")
+    baked: BakedDensity
+    norm: Normalisation
+    trunk: NeRF  # the MLP whose first k point layers the head attaches to (:func:`trunk_source`)
+    trunk_note: str
+    source_dir: Path
+    source_sha: str
+    meta: dict  # the NeRF artifact's nerf.json
+    cfg: PipelineConfig  # the config, narrowed where the trunk has no trained layers to study
+    reused: bool
 
+
+@dataclass
+class Heads:
+    """The heads stage's outcome: the encoding sigma, the attachment depth and the trained heads."""
+
+    sigma: float
+    sigma_rec: dict
+    studies: dict
+    k: int
+    k_rule: str
+    served_cfg: HeadTrainConfig
+    paper_k: int
+    nets: dict[str, GeometryNet]
+    summaries: dict[str, dict]
+    served_acc: float
+    paper_acc: float | None
+    probe: ValidationProbe | None = None  # the validation samples every choice was made on
+
+    @property
+    def served(self) -> GeometryNet:
+        return self.nets["served"]
+
+
+def bake_from_nerf(nerf_dir: Path, cfg: PipelineConfig, work: Path, reuse: bool,
+                   timings: dict[str, float]) -> BakeSource:
+    """The bake stage: the NeRF's density on the grid (or the work dir's bake of the same NeRF), and its trunk."""
     t = time.time()
-    stage("bake")
     model, grid, _, nerf_meta = load_nerf(nerf_dir)
     nerf_sha = sha256(nerf_dir / NERF_WEIGHTS)
     norm = Normalisation(centre=(0.0, 0.0, 0.0), scale=0.5 * (cfg.bake.hi - cfg.bake.lo))
@@ -534,21 +558,27 @@ def run_bake(name: str, nerf_dir: Path, out: Path, work: Path, cfg: PipelineConf
     bake_reused = timings["bake_s"] < 0.5 * baked.wall_s  # loaded from the work dir, baked by an earlier run
     log(f"bake: {baked.evaluated} of {cfg.bake.res ** 3} cells inside the NeRF grid evaluated, {len(baked.cells)} "
         f"at density >= {baked.floor}; {timings['bake_s']} s")
+    return BakeSource(baked, norm, trunk_nerf, trunk_note, nerf_dir, nerf_sha, nerf_meta, cfg, bake_reused)
 
+
+def stage_ground_truth(baked: BakedDensity, data: str | None, threshold: float | None, cfg: PipelineConfig,
+                       work: Path, timings: dict[str, float]) -> tuple[dict, PointCloudTruth]:
+    """The ground-truth stage: the threshold, the cells no camera saw, and the kd-tree over the kept cells."""
     t = time.time()
-    stage("ground truth")
     th = stage_threshold(baked, data, threshold, cfg, work)
     seen = stage_unseen(baked, float(th["chosen"]), data, cfg, work)
     truth = baked.truth(float(th["chosen"]), seen=seen)
     timings["threshold_and_truth_s"] = round(time.time() - t, 1)
     log(f"ground truth: {len(truth.points)} surface voxels in the kd-tree; {timings['threshold_and_truth_s']} s")
+    return th, truth
 
-    curve_set = ValidationSet.draw(truth, norm, cfg.served, cfg.curve_n, seed=1001)
-    acc_set = ValidationSet.draw(truth, norm, cfg.served, cfg.acc_n, seed=12345)
-    rr = RadiusRange.of(norm, cfg.served)
 
+def stage_heads(trunk_nerf: NeRF, truth: GroundTruth, norm: Normalisation, cfg: PipelineConfig,
+                curve_set: ValidationSet, acc_set: ValidationSet, rr: RadiusRange, work: Path,
+                timings: dict[str, float]) -> Heads:
+    """The head stage: the sigma sweep, the control and the attachment studies, then the served
+    head (and its baselines), each saved in the work dir."""
     t = time.time()
-    stage("head")
     workers = cfg.parallel_heads
     probe = ValidationProbe.draw(truth, norm, cfg, curve_set)
     if cfg.sigma is None:
@@ -557,29 +587,48 @@ def run_bake(name: str, nerf_dir: Path, out: Path, work: Path, cfg: PipelineConf
         sigma, sigma_rec = float(cfg.sigma), {"chosen": float(cfg.sigma), "rule": "given (--sigma)", "sweep": []}
     timings["sigma_sweep_s"] = round(time.time() - t, 1)
     log(f"encoding sigma {sigma:g} ({sigma_rec['rule']})")
-
-    # the control and both attachment studies are independent: one batch of heads
     t = time.time()
+    studies, k, k_rule = stage_studies(trunk_nerf, truth, norm, cfg, sigma, sigma_rec, curve_set, acc_set, probe, rr)
+    timings["study_s"] = round(time.time() - t, 1)
+    log(f"attachment depth k={k} ({k_rule})")
+    t = time.time()
+    heads = stage_served_heads(trunk_nerf, truth, norm, cfg, sigma, sigma_rec, studies, k, k_rule, curve_set, acc_set,
+                               work)
+    timings["served_and_baselines_s"] = round(time.time() - t, 1)
+    s_sum = heads.summaries["served"]
+    log(f"served head k={k}: held-out accuracy {heads.served_acc:.4f} ({s_sum['wall_s']} s)"
+        + (f"; paper head (sigma 0): {heads.paper_acc:.4f}" if heads.paper_acc is not None else ""))
+    heads.probe = probe
+    return heads
+
+
+def stage_studies(trunk_nerf: NeRF, truth: GroundTruth, norm: Normalisation, cfg: PipelineConfig, sigma: float,
+                  sigma_rec: dict, curve_set: ValidationSet, acc_set: ValidationSet, probe: ValidationProbe,
+                  rr: RadiusRange) -> tuple[dict, int, str]:
+    """The control and both attachment studies, independent of each other: one batch of heads.
+    Records the control in ``sigma_rec``; returns the studies and the served depth k with its rule."""
     sigmas = [0.0] + ([sigma] if cfg.study_at_served_sigma and sigma != 0.0 else [])
     groups = [study_jobs(trunk_nerf, cfg, sg, curve_set) for sg in sigmas]
     jobs = ([control_job(trunk_nerf, cfg, sigma)] if cfg.control else []) + [j for g in groups for j in g]
-    results = train_many(jobs, truth, norm, workers)
+    results = train_many(jobs, truth, norm, cfg.parallel_heads)
     if cfg.control:
         sigma_rec["control_random_trunk"] = control_record(results.pop(0), sigma, probe, rr, cfg.bisection_steps)
     studies = {}
     for sg, g in zip(sigmas, groups):
         studies[f"{sg:g}"] = study_record(g, results[:len(g)], acc_set, probe, rr, cfg.bisection_steps)
         results = results[len(g):]
-    timings["study_s"] = round(time.time() - t, 1)
     if cfg.k is None:
         k, k_rule = choose_k(studies[f"{sigma:g}"] if f"{sigma:g}" in studies else studies["0"])
     else:
         k, k_rule = cfg.k, "given (--k)"
-    log(f"attachment depth k={k} ({k_rule})")
+    return studies, k, k_rule
 
-    # the served head and the MSE baseline, and (for the comparison with the paper) the same two on
-    # the paper's trunk (sigma 0), all with the served head's schedule
-    t = time.time()
+
+def stage_served_heads(trunk_nerf: NeRF, truth: GroundTruth, norm: Normalisation, cfg: PipelineConfig, sigma: float,
+                       sigma_rec: dict, studies: dict, k: int, k_rule: str, curve_set: ValidationSet,
+                       acc_set: ValidationSet, work: Path) -> Heads:
+    """The served head and the MSE baseline, and (for the comparison with the paper) the same two on
+    the paper's trunk (sigma 0), all with the served head's schedule."""
     served_cfg = replace(cfg.served, k=k, encoding_sigma=sigma)
     pk = cfg.served.k  # the paper's configuration: its depth (2) on its own trunk (sigma 0)
     curve = lambda e, n: {"val_acc": accuracy_on(n, curve_set)}  # noqa: E731
@@ -590,20 +639,20 @@ def run_bake(name: str, nerf_dir: Path, out: Path, work: Path, cfg: PipelineConf
         named["paper"] = HeadJob(f"paper head k={pk} sigma=0", trunk_nerf, replace(cfg.served, encoding_sigma=0.0), curve)
         if cfg.mse_baseline:
             named["paper_baseline"] = HeadJob(f"paper baseline (MSE, k={pk}, sigma=0)", trunk_nerf, cfg.baseline(0.0, pk))
-    trained = dict(zip(named, train_many(list(named.values()), truth, norm, workers)))
-    nets = {k: v[0] for k, v in trained.items()}
-    summaries = {k: v[1] for k, v in trained.items()}
-    served, s_sum = trained["served"]
-    served_acc = accuracy_on(served, acc_set)
+    trained = dict(zip(named, train_many(list(named.values()), truth, norm, cfg.parallel_heads)))
+    nets = {key: v[0] for key, v in trained.items()}
+    summaries = {key: v[1] for key, v in trained.items()}
+    served_acc = accuracy_on(nets["served"], acc_set)
     paper_acc = accuracy_on(nets["paper"], acc_set) if "paper" in nets else None
-    for key, (net_, summ_) in trained.items():  # not `k`: that is the served depth, used below
+    for key, (net_, summ_) in trained.items():
         save_head(net_, summ_, work / "heads" / f"{key}.safetensors")
-    timings["served_and_baselines_s"] = round(time.time() - t, 1)
-    log(f"served head k={k}: held-out accuracy {served_acc:.4f} ({s_sum['wall_s']} s)"
-        + (f"; paper head (sigma 0): {paper_acc:.4f}" if paper_acc is not None else ""))
+    return Heads(sigma, sigma_rec, studies, k, k_rule, served_cfg, pk, nets, summaries, served_acc, paper_acc)
 
-    t = time.time()
-    stage("calibration")
+
+def stage_calibration(nets: dict[str, GeometryNet], truth: GroundTruth, norm: Normalisation, rr: RadiusRange,
+                      cfg: PipelineConfig) -> tuple[dict[str, LogitCalibration], dict[str, list]]:
+    """The calibration stage: the logit calibration of the served head (and the paper's), per head
+    the chosen fit and its sweep over radii; a non-monotone head stops the bake."""
     torch.set_num_threads(cfg.threads)  # evaluation batches are large: both cores help again
     radii = [norm.scale * r for r in cfg.logit_radii_normalised]
     cals, cal_tables = {}, {}
@@ -614,23 +663,26 @@ def run_bake(name: str, nerf_dir: Path, out: Path, work: Path, cfg: PipelineConf
     log(f"logit calibration: radius {cal.radius:.4f}, d = {cal.scale:.5f} * (-logit) + {cal.offset:.5f}")
     if cal.scale <= 0:
         raise SystemExit(f"logit calibration has a non-positive scale {cal.scale}: the head is not monotone in distance")
-    stage("evaluation")
-    metrics_eval, arrays = evaluate_fields(nets, cals, truth, norm, rr, cfg)
-    method, why = choose_method(served, cal, probe, rr, cfg.bisection_steps)
-    timings["evaluate_s"] = round(time.time() - t, 1)
-    log(f"serving distance method {method!r}: {why}")
+    return cals, cal_tables
 
-    curves = {f"s{sg}_k{k}": v["curve"] for sg, st in studies.items() for k, v in st.items()}
-    curves["served"] = [[h["epoch"], h["val_acc"]] for h in s_sum["history"]]
+
+def save_eval_arrays(work: Path, arrays: dict, heads: Heads) -> None:
+    """The evaluation's arrays and every head's learning curve, for the report's figures."""
+    curves = {f"s{sg}_k{k}": v["curve"] for sg, st in heads.studies.items() for k, v in st.items()}
+    curves["served"] = [[h["epoch"], h["val_acc"]] for h in heads.summaries["served"]["history"]]
     np.savez(work / EVAL_FILE, **arrays,
              **{f"curve_{k}": np.asarray(v, dtype=np.float64) for k, v in curves.items()})
 
-    summary_metrics = {
-        "served": {"k": k, "k_rule": k_rule, "encoding_sigma": sigma, "held_out_accuracy": served_acc,
-                   "acc_samples": cfg.acc_n},
-        "paper_head": {"k": pk, "encoding_sigma": 0.0, "held_out_accuracy": paper_acc},
+
+def summarise_metrics(heads: Heads, cfg: PipelineConfig, method: str, metrics_eval: dict, th: dict) -> dict:
+    """The metrics scene.json and the report carry."""
+    k, studies = heads.k, heads.studies
+    return {
+        "served": {"k": k, "k_rule": heads.k_rule, "encoding_sigma": heads.sigma,
+                   "held_out_accuracy": heads.served_acc, "acc_samples": cfg.acc_n},
+        "paper_head": {"k": heads.paper_k, "encoding_sigma": 0.0, "held_out_accuracy": heads.paper_acc},
         "attachment_study": {f"sigma={sg}": {k: v["val_acc"] for k, v in st.items()} for sg, st in studies.items()},
-        "encoding_sigma": {k: v for k, v in sigma_rec.items() if k != "head"},
+        "encoding_sigma": {k: v for k, v in heads.sigma_rec.items() if k != "head"},
         "distance_method": method,
         "distance": {m: {"slice_x0": metrics_eval["slice_x0"][m], "random": metrics_eval["random"][m]}
                      for m in metrics_eval["slice_x0"]},
@@ -638,19 +690,27 @@ def run_bake(name: str, nerf_dir: Path, out: Path, work: Path, cfg: PipelineConf
         "gradient_cosine_near": metrics_eval["gradient_near"],
         "density_threshold": {k: th[k] for k in ("chosen", "rule", "kept", "chosen_iou", "held_out") if k in th},
     }
-    timings["total_s"] = round(time.time() - t_all, 1)
-    full = {
+
+
+def bake_record(name: str, argv: list[str], src: BakeSource, th: dict, truth: PointCloudTruth, heads: Heads,
+                cals: dict[str, LogitCalibration], cal_tables: dict[str, list], method: str, why: str,
+                summary_metrics: dict, metrics_eval: dict, rr: RadiusRange, timings: dict[str, float],
+                load_start: float) -> dict:
+    """metrics.json: everything the bake did and measured, which the report is regenerated from."""
+    cfg, baked, summaries = src.cfg, src.baked, heads.summaries
+    s_sum = summaries["served"]
+    return {
         "name": name, "argv": argv, "config": cfg.to_dict(), "timings": timings,
-        "nerf": {"dir": str(nerf_dir), "sha256": nerf_sha, "provenance": nerf_meta.get("provenance"),
-                 "training_summary": nerf_meta.get("training", {}).get("summary"),
-                 "test_psnr": nerf_meta.get("eval") or nerf_meta.get("test_psnr")},
+        "nerf": {"dir": str(src.source_dir), "sha256": src.source_sha, "provenance": src.meta.get("provenance"),
+                 "training_summary": src.meta.get("training", {}).get("summary"),
+                 "test_psnr": src.meta.get("eval") or src.meta.get("test_psnr")},
         "bake": {"res": baked.res, "evaluated": baked.evaluated, "stored": int(len(baked.cells)), "floor": baked.floor,
-                 "wall_s": baked.wall_s, "reused": bake_reused, "surface_voxels": int(len(truth.points))},
-        "threshold": th, "studies": studies, "sigma": sigma_rec, "trunk_source": trunk_note,
+                 "wall_s": baked.wall_s, "reused": src.reused, "surface_voxels": int(len(truth.points))},
+        "threshold": th, "studies": heads.studies, "sigma": heads.sigma_rec, "trunk_source": src.trunk_note,
         "served_training": {k: v for k, v in s_sum.items() if k != "history"},
         "baseline_training": {k: v for k, v in summaries.get("baseline", {}).items() if k != "history"},
         "head_training": {key: {k: v for k, v in summ_.items() if k != "history"} for key, summ_ in summaries.items()},
-        "calibration": {"chosen": cal.to_dict(), "sweep": cal_tables["served"],
+        "calibration": {"chosen": cals["served"].to_dict(), "sweep": cal_tables["served"],
                         "paper": ({"chosen": cals["paper"].to_dict(), "sweep": cal_tables["paper"]} if "paper" in cals else None)},
         "distance_choice": {"method": method, "why": why},
         "metrics": summary_metrics, "evaluation": metrics_eval,
@@ -662,23 +722,75 @@ def run_bake(name: str, nerf_dir: Path, out: Path, work: Path, cfg: PipelineConf
         "git_commit": git_commit(),
     }
 
-    stage("scene.json")
-    rmp_defaults = _rmp_defaults()
+
+def stage_scene(name: str, out: Path, argv: list[str], src: BakeSource, th: dict, truth: PointCloudTruth,
+                heads: Heads, cal: LogitCalibration, method: str, why: str, summary_metrics: dict,
+                timings: dict[str, float], git: str) -> Path:
+    """The scene.json stage: the served head, its distance method and its provenance, through the one writer."""
+    from nerfgrad.scene import DistanceSettings, write_scene
+
+    cfg, baked = src.cfg, src.baked
     provenance = {
-        "command": "nerfgrad " + " ".join(argv), "git_commit": full["git_commit"],
-        "nerf": {"dir": str(nerf_dir), "sha256": nerf_sha, "provenance": nerf_meta.get("provenance")},
+        "command": "nerfgrad " + " ".join(argv), "git_commit": git,
+        "nerf": {"dir": str(src.source_dir), "sha256": src.source_sha, "provenance": src.meta.get("provenance")},
         "bake": {"res": baked.res, "box": [cfg.bake.lo, cfg.bake.hi], "density_threshold": th["chosen"],
                  "threshold_rule": th["rule"], "kept_cells": th["kept"], "surface_voxels": int(len(truth.points))},
         "distance_choice": why,
         "timings_s": timings,
     }
-    provenance["trunk"] = {"encoding_sigma": sigma, "source": trunk_note,
+    provenance["trunk"] = {"encoding_sigma": heads.sigma, "source": src.trunk_note,
                            "note": "layers 1..k with the encoding low-passed by exp(-(2^l sigma)^2/2) folded into "
                                    "the columns that read it (head.Trunk.from_nerf)"}
-    scene_dir = write_scene(out.parent, name, served, served_cfg, norm,
-                            DistanceSettings(method=method, logit_calibration=cal, bisection_steps=cfg.bisection_steps),
-                            rmp=rmp_defaults, provenance=provenance, metrics=summary_metrics,
-                            units="Lego world units (the data set's camera-pose frame)" if name == "lego" else "scene units")
+    return write_scene(out.parent, name, heads.served, heads.served_cfg, src.norm,
+                       DistanceSettings(method=method, logit_calibration=cal, bisection_steps=cfg.bisection_steps),
+                       rmp=_rmp_defaults(), provenance=provenance, metrics=summary_metrics,
+                       units="Lego world units (the data set's camera-pose frame)" if name == "lego" else "scene units")
+
+
+def run_bake(name: str, nerf_dir: Path, out: Path, work: Path, cfg: PipelineConfig, data: str | None,
+             threshold: float | None, reuse: bool, argv: list[str], report_dir: Path | None,
+             on_stage: Callable[[str], None] | None = None) -> dict:
+    """``on_stage(name)`` is called as each stage begins ("bake", "ground truth", "head", "calibration",
+    "evaluation", "scene.json"): `nerfgrad build` times and announces them; `nerfgrad bake` passes none."""
+    stage = on_stage or (lambda _name: None)
+    t_all = time.time()
+    load_start = round(os.getloadavg()[0], 2)
+    timings: dict[str, float] = {}
+    torch.set_num_threads(cfg.threads)
+    work.mkdir(parents=True, exist_ok=True)
+    if out.name != name:
+        raise SystemExit(f"--out {out}: the scene directory's name must be the scene name {name!r}")
+
+    stage("bake")
+    src = bake_from_nerf(nerf_dir, cfg, work, reuse, timings)
+    cfg, norm = src.cfg, src.norm
+    stage("ground truth")
+    th, truth = stage_ground_truth(src.baked, data, threshold, cfg, work, timings)
+    curve_set = ValidationSet.draw(truth, norm, cfg.served, cfg.curve_n, seed=1001)
+    acc_set = ValidationSet.draw(truth, norm, cfg.served, cfg.acc_n, seed=12345)
+    rr = RadiusRange.of(norm, cfg.served)
+
+    stage("head")
+    heads = stage_heads(src.trunk, truth, norm, cfg, curve_set, acc_set, rr, work, timings)
+
+    t = time.time()
+    stage("calibration")
+    cals, cal_tables = stage_calibration(heads.nets, truth, norm, rr, cfg)
+    stage("evaluation")
+    metrics_eval, arrays = evaluate_fields(heads.nets, cals, truth, norm, rr, cfg)
+    method, why = choose_method(heads.served, cals["served"], heads.probe, rr, cfg.bisection_steps)
+    timings["evaluate_s"] = round(time.time() - t, 1)
+    log(f"serving distance method {method!r}: {why}")
+    save_eval_arrays(work, arrays, heads)
+
+    summary_metrics = summarise_metrics(heads, cfg, method, metrics_eval, th)
+    timings["total_s"] = round(time.time() - t_all, 1)
+    full = bake_record(name, argv, src, th, truth, heads, cals, cal_tables, method, why, summary_metrics,
+                       metrics_eval, rr, timings, load_start)
+
+    stage("scene.json")
+    scene_dir = stage_scene(name, out, argv, src, th, truth, heads, cals["served"], method, why, summary_metrics,
+                            timings, full["git_commit"])
     from nerfgrad.pipeline.lipschitz import stamp as stamp_lipschitz
 
     full["lipschitz"] = stamp_lipschitz(out.parent, name)  # the bound client caches rely on (scene.json)
