@@ -30,7 +30,7 @@ PACKAGE = "nerfgrad"
 LAYERS: tuple[tuple[tuple[str, ...], ...], ...] = (
     (("nerfgrad", "nerfgrad.settings", "nerfgrad.provenance", "nerfgrad.compiled", "nerfgrad.model"),),
     (("nerfgrad.motion",), ("nerfgrad.groundtruth",)),
-    (("nerfgrad.scene", "nerfgrad.engine", "nerfgrad.validation"),),
+    (("nerfgrad.scene", "nerfgrad.engine", "nerfgrad.validation", "nerfgrad.table"),),
     (("nerfgrad.serving",), ("nerfgrad.pipeline",)),
     (("nerfgrad.api",), ("nerfgrad.evaluation",)),
     (("nerfgrad.server",), ("nerfgrad.commands",)),

@@ -15,6 +15,8 @@ before it is sent (the negative cases go as generated):
   coordinates, and its ``X-Shape`` header gives its shape: the document can say neither that the
   header goes with that media type only nor what the bytes must hold;
 - ``radii`` has one value per point (two arrays' lengths cannot be compared);
+- a box query's ``lo`` is at most its ``hi`` on every axis, and its node count is within the
+  server's limit for its method (--max-box-nodes with the table, --max-points with the head);
 - a JSON body may take the ``radius`` and ``method`` query parameters in place of its own
   fields, but where it gives both they must agree (and a radius never goes beside per-point
   radii); a binary occupancy query gives its radius either as ``radius`` or as a fourth column.
@@ -46,6 +48,8 @@ pytestmark = [pytest.mark.e2e, pytest.mark.slow]
 EXAMPLES = int(os.environ.get("CONTRACT_EXAMPLES", "25"))
 SEED = 17
 BINARY = "application/octet-stream"
+#: The contract server's limits (small, so that a 413 is within the generated requests' reach).
+MAX_POINTS, MAX_BOX_NODES = 64, 262_144  # the box: the example 64 x 64 x 32 fits
 #: Positive /plan rollouts run at most this many steps (the contract admits 100,000, seconds each):
 #: the test's time, not a rule of the server.
 MAX_STEPS = 20
@@ -87,7 +91,9 @@ def filter_failure(context: Any, failure: Any, case: Any, response: Any) -> bool
 
 def keep_the_rules_schema_cannot_state(case: Any) -> Any:
     meta = case.meta
-    if meta is None or not meta.generation.mode.is_positive or not case.operation.path.startswith("/scenes/{scene}/"):
+    # explicit examples (no generation metadata) are positive cases too
+    positive = meta is None or meta.generation.mode.is_positive
+    if not positive or not case.operation.path.startswith("/scenes/{scene}/"):
         return case
     occupancy = case.operation.path.endswith("occupancy")
     if case.media_type == BINARY:
@@ -99,6 +105,18 @@ def keep_the_rules_schema_cannot_state(case: Any) -> Any:
             rows[:, 3] = 0.05
         case.body = rows.tobytes()
         case.headers = {**(case.headers or {}), "X-Shape": f"{n},{columns}"}
+    elif case.operation.path.endswith("/esdf/box"):
+        body = case.body
+        if isinstance(body, dict) and isinstance(body.get("lo"), list) and isinstance(body.get("hi"), list):
+            pairs = [sorted(v) for v in zip(body["lo"], body["hi"])]
+            body["lo"], body["hi"] = [p[0] for p in pairs], [p[1] for p in pairs]
+        if isinstance(body, dict) and isinstance(body.get("shape"), list) and len(body["shape"]) == 3:
+            cap = MAX_BOX_NODES if body.get("method") in (None, "", "table") else MAX_POINTS
+            shape = [max(1, int(n)) for n in body["shape"]]
+            while shape[0] * shape[1] * shape[2] > cap:
+                i = shape.index(max(shape))
+                shape[i] = max(1, shape[i] // 2)
+            body["shape"] = shape
     elif case.operation.path.endswith("/plan"):
         if isinstance(case.body, dict) and (case.body.get("max_steps") or 2000) > MAX_STEPS:
             case.body["max_steps"] = MAX_STEPS
@@ -146,9 +164,18 @@ def run_contract(base_url: str) -> tuple[list[str], dict[int, int], int]:
     return failures, statuses, requests
 
 
-def test_the_server_keeps_its_openapi_contract(scenes_dir) -> None:
-    # a small point limit, so that "too many points" (413) is within the generated arrays' reach
-    with LiveServer(scenes_dir, BatchConfig(threads=1, spin_us=0), limits=Limits(max_points=64)) as srv:
+def test_the_server_keeps_its_openapi_contract(scenes_dir, tmp_path) -> None:
+    # the scene with a distance table (a coarse one: a second to make), so that method "table" and
+    # the box query's default are served; small point and node limits, so that "too many" (413)
+    # is within the generated arrays' reach
+    import shutil
+
+    from nerfgrad.commands.table import main_table
+
+    shutil.copytree(scenes_dir / SCENE, tmp_path / SCENE)
+    assert main_table([SCENE, "--scenes", str(tmp_path), "--resolution", "16", "--points", "2000"]) == 0
+    limits = Limits(max_points=MAX_POINTS, max_box_nodes=MAX_BOX_NODES)
+    with LiveServer(tmp_path, BatchConfig(threads=1, spin_us=0), limits=limits) as srv:
         failures, statuses, requests = run_contract(srv.http_url)
         assert srv.service.ready
     print(f"schemathesis: {requests} requests, answers by status {dict(sorted(statuses.items()))}")

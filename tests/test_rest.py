@@ -49,7 +49,8 @@ def test_health_ready_and_scenes(client: TestClient, scene: Scene) -> None:
     assert s == {"name": SCENE, "units": scene.units, "bounds": {"lo": [-1.5] * 3, "hi": [1.5] * 3},
                  "radius_range": list(scene.radius_range.world), "distance_method": "bisection", "k": 2,
                  "max_points": 1000, "default_params": RmpParams.for_scene(scene.rmp).to_dict(),
-                 "version": scene.version, "lipschitz": scene.distance.lipschitz_bound, "metadata": scene.metadata()}
+                 "version": scene.version, "lipschitz": scene.distance.lipschitz_bound, "table": None,
+                 "metadata": scene.metadata()}
     assert len(s["version"]) == 16 and int(s["version"], 16) >= 0
     assert set(s["default_params"]) == set(RmpParams.names())
     described = client.get(f"/scenes/{SCENE}").json()

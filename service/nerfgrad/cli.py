@@ -28,6 +28,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "report": ("nerfgrad.commands.bake:main_report", "regenerate <scene>.md from the bake's work dir (runs/reports/)"),
     "eval-geometry": ("nerfgrad.commands.evaluate:main_eval_geometry",
                       "a served scene against its exact geometry: distance error, false-free rate, gradient"),
+    "table": ("nerfgrad.commands.table:main_table",
+              "a scene's distance table: the accelerated path of method 'table' and the box query"),
     "eval-lipschitz": ("nerfgrad.commands.evaluate:main_eval_lipschitz",
                        "how steep a served distance can be: the bound a client-side cache relies on"),
     "eval-planning": ("nerfgrad.commands.evaluate:main_eval_planning",

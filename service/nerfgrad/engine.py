@@ -72,6 +72,7 @@ from nerfgrad.model.head import (
 )
 from nerfgrad import compiled
 from nerfgrad.scene import METHODS, Scene
+from nerfgrad.table import TABLE_METHOD
 
 
 _log = logging.getLogger("nerfgrad.engine")
@@ -511,8 +512,12 @@ class Engine:
 
     def method(self, method: str | None) -> str:
         m = self.scene.distance.method if method is None else method
+        if m == TABLE_METHOD:
+            if self.scene.table is None:
+                raise ValueError(f"scene {self.scene.name!r} has no distance table (nerfgrad table {self.scene.name})")
+            return m
         if m not in METHODS:
-            raise ValueError(f"unknown distance method {m!r}; expected one of {list(METHODS)}")
+            raise ValueError(f"unknown distance method {m!r}; expected one of {list(METHODS) + [TABLE_METHOD]}")
         return m
 
     def _project(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None, bool]:
@@ -547,6 +552,10 @@ class Engine:
     def _distance_at(self, p: torch.Tensor, method: str, need_grad: bool,
                      rows: int) -> tuple[torch.Tensor, torch.Tensor | None]:
         """Distance (and gradient) at in-box points p; rows past ``rows`` are :meth:`_pad`'s copies."""
+        if method == TABLE_METHOD:
+            assert self.scene.table is not None  # method() admits "table" only with a table
+            with torch.no_grad():
+                return self.scene.table.query(p, need_grad)
         if method == "bisection":
             s = self.scene.distance
             if self._compiled is not None and rows <= compiled.MAX_ROWS:
@@ -629,6 +638,8 @@ class Engine:
         """Distance to the nearest obstacle (N,), world units (see the module doc for the methods)."""
         x = _as_points(points)
         m = self.method(method)
+        if m == TABLE_METHOD:
+            return self._table(x, need_grad=False)[0]
         return self._in_chunks(lambda xc: self._esdf(xc, m), x)
 
     def _esdf(self, x: torch.Tensor, m: str) -> torch.Tensor:
@@ -643,7 +654,20 @@ class Engine:
         """(distance (N,), gradient (N,3)): the gradient points away from obstacles, world units."""
         x = _as_points(points)
         m = self.method(method)
+        if m == TABLE_METHOD:
+            d, g = self._table(x, need_grad=True)
+            assert g is not None
+            return d, g
         return self._in_chunks(lambda xc: self._gradient(xc, m), x)
+
+    def _table(self, x: torch.Tensor, need_grad: bool) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """The accelerated path over the whole batch at once: one compiled loop needs neither the
+        padding (each point's answer is its own loop iteration) nor the chunks of the network."""
+        p, e, free, outside = self._project(x)
+        d, g = self._distance_at(p, TABLE_METHOD, need_grad, rows=p.shape[0])
+        if outside:
+            d, g = self._beyond_bounds(d, g, e, free)
+        return d, g
 
     def _gradient(self, x: torch.Tensor, m: str) -> tuple[torch.Tensor, torch.Tensor]:
         n, (x,) = self._pad(x)
@@ -666,6 +690,6 @@ class Engine:
         for n in (1, 2, 64):
             x = torch.zeros(n, 3)
             self.occupancy(x, self.r_min)
-            for m in METHODS:
+            for m in METHODS + ((TABLE_METHOD,) if self.scene.table is not None else ()):
                 self.esdf(x, m)
                 self.gradient(x, m)

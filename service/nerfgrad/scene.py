@@ -48,6 +48,7 @@ from nerfgrad.model.config import HeadTrainConfig, Normalisation, RadiusRange
 from nerfgrad.model.head import GeometryNet, HeadConfig, LogitCalibration
 from nerfgrad.model.nerf import NerfConfig
 from nerfgrad.motion.rmp import RmpInputError, RmpParams
+from nerfgrad.table import MAX_RESOLUTION, MIN_RESOLUTION, TABLE_FILE, TABLE_KEY, DistanceTable, from_values
 
 log = logging.getLogger("nerfgrad.scene")
 
@@ -137,6 +138,10 @@ class DistanceSettings:
     #: A learned distance is not exactly 1-Lipschitz (Lego's gradient reaches 2.9), so a client that
     #: proves points free from cached answers needs this figure, not the textbook 1.
     lipschitz: Mapping[str, Any] | None = None
+    #: The accelerated path's record (``distance.table`` in scene.json, written by ``nerfgrad
+    #: table``; see :mod:`nerfgrad.table`): resolution, margin, and its error against the head.
+    #: None: the scene has no table, and method "table" is refused.
+    table: Mapping[str, Any] | None = None
 
     @property
     def lipschitz_bound(self) -> float | None:
@@ -147,6 +152,8 @@ class DistanceSettings:
              "bisection": {"steps": self.bisection_steps}}
         if self.lipschitz is not None:
             d["lipschitz"] = copy.deepcopy(dict(self.lipschitz))
+        if self.table is not None:
+            d["table"] = copy.deepcopy(dict(self.table))
         return d
 
 
@@ -169,6 +176,8 @@ class Scene:
     provenance: Mapping[str, Any] = field(default_factory=dict, repr=False)
     metrics: Mapping[str, Any] = field(default_factory=dict, repr=False)
     format_version: int = FORMAT_VERSION
+    #: The accelerated path (nerfgrad.table), when scene.json's distance.table names one.
+    table: DistanceTable | None = field(default=None, repr=False)
     #: What a client ties cached answers to: the SHA-256 (first 16 hex digits) of the metadata and the
     #: weights as loaded, so any change to either, and nothing else, gives another version.
     version: str = ""
@@ -438,7 +447,17 @@ def _parse_meta(meta: Any, path: Path) -> _Meta:
             if not ok or not row[0] > 0 or not 1.0 <= row[1] <= MAX_LIPSCHITZ:
                 raise rd.fail(f"distance.lipschitz.clipped[{i}]",
                               f"expected [tau > 0, bound in [1, {MAX_LIPSCHITZ}]], got {row!r}")
-    distance = DistanceSettings(method=method, logit_calibration=cal, bisection_steps=steps, lipschitz=lip)
+    tab = None
+    if "table" in ds:
+        tab = rd.obj(ds, "table", "distance")
+        if tab.get("file") != TABLE_FILE:
+            raise rd.fail("distance.table.file", f"expected {TABLE_FILE!r} (the table's fixed name), got {tab.get('file')!r}")
+        rd.int_(tab, "resolution", "distance.table", MIN_RESOLUTION, MAX_RESOLUTION)
+        margin = rd.num(tab, "margin", "distance.table")
+        if not margin >= 0:
+            raise rd.fail("distance.table.margin", f"{margin} is negative: the margin is subtracted, never added")
+    distance = DistanceSettings(method=method, logit_calibration=cal, bisection_steps=steps, lipschitz=lip,
+                                table=tab)
 
     extras = {}
     for key in ("rmp", "provenance", "metrics"):
@@ -577,10 +596,39 @@ def load_scene(scenes_dir: str | Path, name: str, *, follow_symlinks: bool = Fal
             raise SceneError(f"{w_path}: tensor '{key}': contains NaN or inf")
     net.load_state_dict(tensors, strict=False)  # radius_scale comes from scene.json, checked above
     net.eval().requires_grad_(False)
+    table, hashed = None, dict(tensors)
+    if m.distance.table is not None:
+        table = _load_table(d, root, m, follow_symlinks)
+        hashed["distance.table"] = table.values  # the table's answers are the scene's too: in its version
     return Scene(name=m.name, path=d, units=m.units, bounds=m.bounds, normalisation=m.normalisation,
                  nerf_config=m.nerf_config, k=m.k, head_config=m.head_config, radius_range=m.radius_range,
                  distance=m.distance, net=net, rmp=m.rmp, provenance=m.provenance, metrics=m.metrics,
-                 version=scene_version(text, tensors))
+                 version=scene_version(text, hashed), table=table)
+
+
+def _load_table(d: Path, root: Path, m: Any, follow_symlinks: bool) -> DistanceTable:
+    """The scene's distance table (``distance.table`` names it; the file name is fixed): one
+    float16 tensor of resolution^3 finite values, checked from the header before it is read."""
+    t_path = d / TABLE_FILE
+    _regular_file(t_path)
+    if not follow_symlinks:
+        _inside(root, t_path)
+    res = int(m.distance.table["resolution"])
+    try:
+        with safe_open(str(t_path), "pt") as f:
+            keys = list(f.keys())
+            if keys != [TABLE_KEY]:
+                raise SceneError(f"{t_path}: expected one tensor {TABLE_KEY!r}, found {keys[:4]}")
+            sl = f.get_slice(TABLE_KEY)
+            if sl.get_dtype() != "F16" or list(sl.get_shape()) != [res] * 3:
+                raise SceneError(f"{t_path}: tensor {TABLE_KEY!r} is {sl.get_dtype()} {list(sl.get_shape())}, expected "
+                                 f"F16 {[res] * 3} (distance.table.resolution)")
+            values = f.get_tensor(TABLE_KEY)
+    except (SafetensorError, OSError, ValueError) as e:
+        raise SceneError(f"{t_path}: not a readable safetensors file ({e})") from None
+    if not torch.isfinite(values).all():
+        raise SceneError(f"{t_path}: tensor {TABLE_KEY!r} contains NaN or inf")
+    return from_values(values, m.distance.table, m.bounds.lo, m.bounds.hi, floor=m.radius_range.world[0])
 
 
 def scene_version(scene_json: str, tensors: Mapping[str, torch.Tensor]) -> str:

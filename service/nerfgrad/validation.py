@@ -45,6 +45,7 @@ from nerfgrad.motion.rmp import DT_RANGE, MAX_STEPS, PARAM_RANGES, TOLERANCE_RAN
 from nerfgrad.scene import METHODS, SCENE_NAME_RE, Scene, SceneError
 from nerfgrad.scene import check_scene_name as scene_name_rule
 from nerfgrad.settings import check, setting
+from nerfgrad.table import TABLE_METHOD
 
 log = logging.getLogger("nerfgrad")
 
@@ -116,6 +117,10 @@ class Limits:
                               help="most points in one request (413 / RESOURCE_EXHAUSTED beyond)")
     max_body_bytes: int = setting(16 * 1024 * 1024, min=1, unit="bytes",
                                   help="largest HTTP request body read before parsing (413 beyond)")
+    max_box_nodes: int = setting(2_097_152, min=1, max=1 << 27, unit="nodes",
+                                 help="most nodes of one box query answered from a scene's distance table (128^3 by "
+                                      "default; a box answered by the head is held to --max-points); 413 / "
+                                      "RESOURCE_EXHAUSTED beyond")
     max_request_evaluations: int = setting(
         200_000_000, min=1, unit="point evaluations",
         help="the most work one request may cost by its estimate (one network pass over one point is one "
@@ -218,9 +223,60 @@ def check_method(scene: Scene, method: str | None) -> str:
     """The distance method to use: the request's, or the scene's default when none is given."""
     if method is None or method == "":
         return scene.distance.method
+    if method == TABLE_METHOD:
+        if scene.table is None:
+            raise InvalidArgument(f"scene {scene.name!r} has no distance table for method 'table' (its owner makes "
+                                  f"one with `nerfgrad table {scene.name}`)", field="method")
+        return method
     if method not in METHODS:
-        raise InvalidArgument(f"unknown distance method {method!r}; expected one of {list(METHODS)}", field="method")
+        raise InvalidArgument(f"unknown distance method {method!r}; expected one of {list(METHODS) + [TABLE_METHOD]}",
+                              field="method")
     return method
+
+
+# --- box queries -----------------------------------------------------------------------------
+
+#: The most nodes along one axis of a box query.
+MAX_BOX_AXIS = 4096
+
+
+def box_method(scene: Scene, method: str | None) -> str:
+    """A box query's method: the request's, else the scene's table where it has one (the box is
+    what the accelerated path is for), else the scene's default."""
+    if method is None or method == "":
+        return TABLE_METHOD if scene.table is not None else scene.distance.method
+    return check_method(scene, method)
+
+
+def check_box(lo: Any, hi: Any, shape: Any, limits: Limits, method: str) -> tuple[np.ndarray, np.ndarray, tuple[int, int, int]]:
+    """(lo, hi, shape) of a box query, checked: corners of three finite coordinates within
+    +-MAX_COORDINATE with lo <= hi on every axis, three whole node counts in [1, MAX_BOX_AXIS],
+    and at most ``limits.max_box_nodes`` nodes with the table (``limits.max_points`` with the
+    head, whose cost per point is the point queries')."""
+    corners = []
+    for name, v in (("lo", lo), ("hi", hi)):
+        a = np.asarray(v, dtype=np.float64) if isinstance(v, (list, tuple, np.ndarray)) else None
+        if a is None or a.shape != (3,):
+            raise InvalidArgument(f"'{name}' must be three numbers [x, y, z] (world units)", field=name)
+        if not np.isfinite(a).all() or (np.abs(a) > MAX_COORDINATE).any():
+            raise InvalidArgument(f"'{name}' must be finite and within +-{MAX_COORDINATE:g}", field=name)
+        corners.append(a)
+    if (corners[0] > corners[1]).any():
+        axis = "xyz"[int(np.argmax(corners[0] > corners[1]))]
+        raise InvalidArgument(f"'lo' must not exceed 'hi' on any axis ({axis} does)", field="lo")
+    if (not isinstance(shape, (list, tuple)) or len(shape) != 3
+            or not all(isinstance(n, (int, np.integer)) and not isinstance(n, bool) for n in shape)):
+        raise InvalidArgument("'shape' must be three whole node counts [nx, ny, nz]", field="shape")
+    dims = tuple(int(n) for n in shape)
+    if not all(1 <= n <= MAX_BOX_AXIS for n in dims):
+        raise InvalidArgument(f"every node count of 'shape' must be in [1, {MAX_BOX_AXIS}], got {list(dims)}",
+                              field="shape")
+    n = dims[0] * dims[1] * dims[2]
+    cap, flag = ((limits.max_box_nodes, "--max-box-nodes") if method == TABLE_METHOD
+                 else (limits.max_points, "--max-points, as the head answers it"))
+    if n > cap:
+        raise TooLarge(f"a box of {n:,} nodes is more than this server's limit of {cap:,} ({flag})", field="shape")
+    return corners[0], corners[1], dims  # type: ignore[return-value]
 
 
 # --- motion positions ------------------------------------------------------------------------
@@ -280,6 +336,8 @@ def passes_per_point(scene: Scene, kind: str, method: str) -> int:
     the bisection distance, its steps."""
     if kind == "occupancy":
         return 1
+    if method == TABLE_METHOD:
+        return 1  # eight table reads per point: far under one network pass, counted as one
     steps = scene.distance.bisection_steps if method == "bisection" else 0
     if kind == "esdf":
         return max(1, steps)

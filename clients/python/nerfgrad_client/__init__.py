@@ -24,12 +24,12 @@ from .errors import (DeadlineExceededError, InvalidArgumentError, NerfgradError,
                      ServerError, TooLargeError, TransportError)
 from .grpc_client import AsyncGrpcClient, AsyncPlanStream, GrpcClient, PlanStream
 from .http_client import AsyncClient, Client
-from .types import Distances, PlanStep, RmpResult, Rollout, SceneInfo, VersionedDistance
+from .types import BoxAnswer, Distances, PlanStep, RmpResult, Rollout, SceneInfo, VersionedDistance
 
 __version__ = "0.1.0"
 
 __all__ = [
-    "AsyncClient", "AsyncDistanceCache", "AsyncGrpcClient", "AsyncPlanStream", "CacheStats", "Client",
+    "AsyncClient", "AsyncDistanceCache", "AsyncGrpcClient", "AsyncPlanStream", "BoxAnswer", "CacheStats", "Client",
     "DeadlineExceededError", "DistanceCache", "Distances", "GrpcClient", "InvalidArgumentError", "NerfgradError",
     "NotFoundError", "OverloadedError", "PlanStep", "PlanStream", "RmpResult", "Rollout", "SceneInfo",
     "SceneVersionChanged", "ServerError", "TooLargeError", "TransportError", "VersionedDistance",

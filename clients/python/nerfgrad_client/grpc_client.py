@@ -26,7 +26,7 @@ from .proto.geometry_pb2_grpc import GeometryStub
 from ._retry import RETRYABLE, RetryPolicy
 from .wire import (FIELD_KEY, RETRY_AFTER_KEY, WireError, decode_f32, encode_f32, from_vec3, params_dict,
                    params_message, vec3)
-from .types import Distances, PlanStep, RmpResult, Rollout, SceneInfo, VersionedDistance
+from .types import BoxAnswer, Distances, PlanStep, RmpResult, Rollout, SceneInfo, VersionedDistance
 
 DEFAULT_TARGET = "127.0.0.1:50051"
 #: Explicit message-size limits (the gRPC default of 4 MiB would cap a batch at ~300k points but
@@ -107,7 +107,30 @@ def _scene_info(m: pb.Scene) -> SceneInfo:
                      distance_method=m.distance_method, default_params=params_dict(m.default_params),
                      max_points=m.max_points or None,
                      metadata=json.loads(m.metadata_json) if m.metadata_json else {},
-                     version=m.version, lipschitz=m.lipschitz or None)
+                     version=m.version, lipschitz=m.lipschitz or None,
+                     table=json.loads(m.table_json) if m.table_json else None)
+
+
+def _box_request(scene: str, lo: Any, hi: Any, shape: Any, gradient: bool, method: str | None) -> pb.EsdfBoxRequest:
+    try:
+        nx, ny, nz = (int(n) for n in shape)
+        lo_, hi_ = (np.asarray(v, dtype=np.float64).reshape(3) for v in (lo, hi))
+    except (TypeError, ValueError) as e:
+        raise errors.InvalidArgumentError(f"a box is lo (3,), hi (3,) and shape (nx, ny, nz): {e}",
+                                          status="client") from None
+    if min(nx, ny, nz) < 0:
+        raise errors.InvalidArgumentError(f"node counts must be positive, got {(nx, ny, nz)}", status="client",
+                                          field="shape")
+    return pb.EsdfBoxRequest(scene=scene, lo=vec3(lo_), hi=vec3(hi_), nx=nx, ny=ny, nz=nz, gradient=gradient,
+                             method=method or "")
+
+
+def _box_answer(r: pb.EsdfBoxResponse, lo: Any, hi: Any, gradient: bool) -> BoxAnswer:
+    shape = (r.nx, r.ny, r.nz)
+    d = decode_f32(r.distance, None, "distance").reshape(shape)
+    g = decode_f32(r.gradient, 3, "gradient").reshape(*shape, 3) if gradient else None
+    return BoxAnswer(distance=d, gradient=g, lo=np.asarray(lo, np.float64).reshape(3),
+                     hi=np.asarray(hi, np.float64).reshape(3), method=r.method, scene_version=r.scene_version)
 
 
 def _occupancy_request(scene: str, points: Any, radius: float | None, radii: Any) -> pb.OccupancyRequest:
@@ -327,6 +350,13 @@ class GrpcClient:
         """P(an obstacle within radius) at each of N points: (N,) float32."""
         r = self._unary("Occupancy", _occupancy_request(scene, points, radius, radii), timeout)
         return decode_f32(r.probability, None, "probability")
+
+    def esdf_box(self, scene: str, lo: Any, hi: Any, shape: Any, *, gradient: bool = False,
+                 method: str | None = None, timeout: float | None = None) -> BoxAnswer:
+        """The distance (and gradient) on every node of the box [lo, hi] with (nx, ny, nz) nodes,
+        world units; the scene's distance table answers by default (see Client.esdf_box)."""
+        r = self._unary("EsdfBox", _box_request(scene, lo, hi, shape, gradient, method), timeout)
+        return _box_answer(r, lo, hi, gradient)
 
     def esdf(self, scene: str, points: Any, *, method: str | None = None,
              timeout: float | None = None) -> np.ndarray:
@@ -570,6 +600,11 @@ class AsyncGrpcClient:
                         timeout: float | None = None) -> np.ndarray:
         r = await self._unary("Occupancy", _occupancy_request(scene, points, radius, radii), timeout)
         return decode_f32(r.probability, None, "probability")
+
+    async def esdf_box(self, scene: str, lo: Any, hi: Any, shape: Any, *, gradient: bool = False,
+                       method: str | None = None, timeout: float | None = None) -> BoxAnswer:
+        r = await self._unary("EsdfBox", _box_request(scene, lo, hi, shape, gradient, method), timeout)
+        return _box_answer(r, lo, hi, gradient)
 
     async def esdf(self, scene: str, points: Any, *, method: str | None = None,
                    timeout: float | None = None) -> np.ndarray:

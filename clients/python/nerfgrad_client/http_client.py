@@ -17,7 +17,7 @@ import numpy as np
 
 from . import errors
 from ._retry import RetryPolicy
-from .types import Distances, RmpResult, Rollout, SceneInfo, VersionedDistance
+from .types import BoxAnswer, Distances, RmpResult, Rollout, SceneInfo, VersionedDistance
 
 DEFAULT_URL = "http://127.0.0.1:8000"
 #: The header on every query answer that names the version of the scene that computed it.
@@ -76,7 +76,23 @@ def _scene_info(d: Mapping[str, Any]) -> SceneInfo:
                      default_params={k: float(v) for k, v in d["default_params"].items()},
                      max_points=int(d["max_points"]), metadata=dict(d["metadata"]),
                      version=str(d.get("version", "")),
-                     lipschitz=float(d["lipschitz"]) if d.get("lipschitz") is not None else None)
+                     lipschitz=float(d["lipschitz"]) if d.get("lipschitz") is not None else None,
+                     table=dict(d["table"]) if d.get("table") else None)
+
+
+def _box_body(lo: Any, hi: Any, shape: Any, gradient: bool, method: str | None) -> dict[str, Any]:
+    return {"lo": _array(lo, "lo"), "hi": _array(hi, "hi"), "shape": [int(n) for n in shape], "gradient": gradient,
+            **({"method": method} if method else {})}
+
+
+def _box_answer(r: httpx.Response, lo: Any, hi: Any, gradient: bool) -> BoxAnswer:
+    """A box answer from the binary encoding the client asks for (X-Shape nx,ny,nz[,4])."""
+    shape = tuple(int(v) for v in r.headers["x-shape"].split(","))
+    a = np.frombuffer(r.content, dtype="<f4").reshape(shape)
+    d, g = (a[..., 0], np.ascontiguousarray(a[..., 1:4])) if gradient else (a, None)
+    return BoxAnswer(distance=np.ascontiguousarray(d), gradient=g, lo=np.asarray(lo, np.float64),
+                     hi=np.asarray(hi, np.float64), method=r.headers.get("x-distance-method", ""),
+                     scene_version=r.headers.get("x-scene-version", ""))
 
 
 class _Rest:
@@ -298,6 +314,16 @@ class Client:
         q = _Query(f"/scenes/{scene}/gradient", points, method=method, threshold=self.binary_threshold)
         return Distances(*self._query(q, ("distance", "gradient"), timeout))
 
+    def esdf_box(self, scene: str, lo: Any, hi: Any, shape: Any, *, gradient: bool = False,
+                 method: str | None = None, timeout: float | None = None) -> BoxAnswer:
+        """The distance (and with ``gradient`` its gradient) on every node of the box [lo, hi]
+        with ``shape`` = (nx, ny, nz) nodes (world units); the scene's distance table answers by
+        default (``method`` None), its head with ``method`` "bisection" or "logit". Travels as
+        float32."""
+        r = self._send("POST", f"/scenes/{scene}/esdf/box", timeout, json=_box_body(lo, hi, shape, gradient, method),
+                       headers={"accept": BINARY})
+        return _box_answer(r, lo, hi, gradient)
+
     def rmp_step(self, scene: str, position: Any, velocity: Any, goal: Any,
                  params: Mapping[str, float] | None = None, *, timeout: float | None = None) -> RmpResult:
         """The next acceleration for one robot ((3,) inputs) or B robots ((B, 3) inputs)."""
@@ -384,6 +410,12 @@ class AsyncClient:
                        timeout: float | None = None) -> Distances:
         q = _Query(f"/scenes/{scene}/gradient", points, method=method, threshold=self.binary_threshold)
         return Distances(*(await self._query(q, ("distance", "gradient"), timeout)))
+
+    async def esdf_box(self, scene: str, lo: Any, hi: Any, shape: Any, *, gradient: bool = False,
+                       method: str | None = None, timeout: float | None = None) -> BoxAnswer:
+        r = await self._send("POST", f"/scenes/{scene}/esdf/box", timeout,
+                             json=_box_body(lo, hi, shape, gradient, method), headers={"accept": BINARY})
+        return _box_answer(r, lo, hi, gradient)
 
     async def rmp_step(self, scene: str, position: Any, velocity: Any, goal: Any,
                        params: Mapping[str, float] | None = None, *, timeout: float | None = None) -> RmpResult:

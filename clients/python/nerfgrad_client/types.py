@@ -29,6 +29,32 @@ class SceneInfo:
     metadata: dict[str, Any] = field(default_factory=dict)
     version: str = ""               # a hash of the scene's scene.json and weights ("" from a server without versions)
     lipschitz: float | None = None  # measured bound L: |d(x) - d(y)| <= L |x - y| (None: never measured)
+    #: the scene's distance table (the accelerated path; None: none): resolution, margin (world
+    #: units), memory_bytes, error against the head, false_free_vs_head
+    table: dict[str, Any] | None = None
+
+
+@dataclass(frozen=True)
+class BoxAnswer:
+    """A box query's answer: the distance on every node of the box, node (i, j, k) at
+    lo + (hi - lo) * (i/(nx-1), j/(ny-1), k/(nz-1)) (an axis of one node: lo), world units."""
+
+    distance: np.ndarray             # (nx, ny, nz) float32, world units
+    gradient: np.ndarray | None      # (nx, ny, nz, 3) float32, pointing away from obstacles; None unless asked
+    lo: np.ndarray                   # (3,) the box's corners as asked
+    hi: np.ndarray
+    method: str                      # the distance method that answered ("table": the accelerated path)
+    scene_version: str
+
+    @property
+    def shape(self) -> tuple[int, int, int]:
+        return tuple(self.distance.shape)  # type: ignore[return-value]
+
+    def nodes(self) -> np.ndarray:
+        """The nodes' coordinates, (nx, ny, nz, 3) float64, world units."""
+        axes = [np.full(1, self.lo[a]) if n == 1 else self.lo[a] + (self.hi[a] - self.lo[a]) * np.arange(n) / (n - 1)
+                for a, n in enumerate(self.shape)]
+        return np.stack(np.meshgrid(*axes, indexing="ij"), -1)
 
 
 class Distances(NamedTuple):

@@ -200,7 +200,8 @@ class GeometryServicer(pb_grpc.GeometryServicer):
                         radius_max=s["radius_range"][1], distance_method=s["distance_method"],
                         max_points=s["max_points"], default_params=params_message(s["default_params"]),
                         metadata_json=json.dumps(s["metadata"], sort_keys=True), version=s["version"],
-                        lipschitz=s["lipschitz"] or 0.0)
+                        lipschitz=s["lipschitz"] or 0.0,
+                        table_json=json.dumps(s["table"], sort_keys=True) if s["table"] is not None else "")
 
     @_unary
     async def ListScenes(self, request: pb.ListScenesRequest, context: grpc.aio.ServicerContext) -> pb.ListScenesResponse:
@@ -233,6 +234,18 @@ class GeometryServicer(pb_grpc.GeometryServicer):
             d, g = await served.gradient(_points(request.points), request.method or None)
         _version_trailer(context, served.version)
         return pb.GradientResponse(distance=encode_f32(d), gradient=encode_f32(g), scene_version=served.version)
+
+    @_unary
+    async def EsdfBox(self, request: pb.EsdfBoxRequest, context: grpc.aio.ServicerContext) -> pb.EsdfBoxResponse:
+        with self.service.pin(request.scene) as served:
+            lo = _vec(request.lo) if request.HasField("lo") else None
+            hi = _vec(request.hi) if request.HasField("hi") else None
+            d, g, method = await served.esdf_box(lo, hi, [request.nx, request.ny, request.nz],
+                                                 gradient=request.gradient, method=request.method or None)
+        _version_trailer(context, served.version)
+        return pb.EsdfBoxResponse(distance=encode_f32(d), gradient=encode_f32(g) if g is not None else b"",
+                                  nx=request.nx, ny=request.ny, nz=request.nz, method=method,
+                                  scene_version=served.version)
 
     # --- motion policies (service.motion: the same rules, batching and rollout pool as REST) ----
 

@@ -16,6 +16,7 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, WithJsonSchema
 
 from nerfgrad.scene import METHODS
+from nerfgrad.table import TABLE_METHOD
 from nerfgrad.validation import (
     DT_RANGE,
     MAX_COORDINATE,
@@ -37,7 +38,9 @@ POINTS_DOC = ("Query points, shape (N, 3): [[x, y, z], ...], 1 <= N <= the serve
               f"{UNITS} Finite numbers only: NaN or Infinity (also as JSON literals) is rejected with 422, and so is "
               f"a coordinate beyond +-{MAX_COORDINATE:g}.")
 METHOD_DOC = ("Distance method: 'bisection' (metric: the radius where P(obstacle within r) = 0.5, clamped to the trained "
-              "radius range) or 'logit' (the paper's calibrated logit, may be negative inside obstacles). "
+              "radius range), 'logit' (the paper's calibrated logit, may be negative inside obstacles) or 'table' "
+              "(the accelerated path: the head's distance interpolated from a table, minus its measured margin, "
+              "so never more than the head's; only where GET /scenes lists a table). "
               "Default: the scene's distance.method.")
 DISTANCE_DOC = ("Distance to the nearest obstacle per point, in world (scene) units. Outside the scene bounds: "
                 "sqrt(d(p)^2 + |x-p|^2) for the nearest box point p (a conservative bound; the network is never "
@@ -76,7 +79,7 @@ WholeNumber = Annotated[int, BeforeValidator(_whole)]
 
 #: A distance method's name: decoded as a string, judged by nerfgrad.validation.check_method; the
 #: schema lists what it admits ('' and null: the scene's default, as gRPC's unset field).
-METHOD_NAMES = [*METHODS, ""]
+METHOD_NAMES = [*METHODS, TABLE_METHOD, ""]
 MethodName = Annotated[str | None, WithJsonSchema({"anyOf": [{"type": "string", "enum": METHOD_NAMES},
                                                              {"type": "null"}]})]
 
@@ -134,6 +137,39 @@ class GradientResponse(BaseModel):
                                                     "(dimensionless).", examples=[[[0.0, 0.1, 0.99], [0.7, 0.0, -0.7]]])
 
 
+BOX_DOC = ("The distance (and with 'gradient' its gradient) on every node of a box: node (i, j, k) is lo + (hi - lo) "
+           "* (i/(nx-1), j/(ny-1), k/(nz-1)) (an axis of one node: lo), world units, answered flat in C order (x "
+           "slowest: index (i*ny + j)*nz + k). By default the scene's distance table answers (method 'table', where "
+           "GET /scenes lists one: at grid speed, never more than the head's distance), else the scene's default "
+           "method. With Accept: application/octet-stream: little-endian float32 with X-Shape: nx,ny,nz (with "
+           "'gradient': nx,ny,nz,4, distance first), X-Distance-Method naming the method.")
+BoxNodes = Annotated[list[WholeNumber], WithJsonSchema({"type": "array", "items": {"type": "integer", "minimum": 1,
+                                                                                   "maximum": 4096},
+                                                        "minItems": 3, "maxItems": 3})]
+
+
+class BoxRequest(_Request):
+    """A box query: the distance on a regular grid of nodes, as a planner asks for the space around its robot."""
+
+    lo: Vec3 = Field(description="The box's lower corner [x, y, z], world units.", examples=[[-0.5, -0.5, 0.0]])
+    hi: Vec3 = Field(description="The box's upper corner [x, y, z], world units; hi >= lo on every axis.",
+                     examples=[[0.5, 0.5, 0.5]])
+    shape: BoxNodes = Field(description="Nodes along x, y, z [nx, ny, nz], each 1 to 4096; at most the server's "
+                                        "--max-box-nodes in all with the table (2,097,152 by default), its --max-points "
+                                        "with the head.", examples=[[64, 64, 32]])
+    gradient: bool = Field(False, description="Also answer the gradient at every node.")
+    method: MethodName = Field(None, description=METHOD_DOC + " A box's default is 'table' where the scene has one.",
+                               examples=["table"])
+
+
+class BoxResponse(BaseModel):
+    distance: list[float] = Field(description="nx*ny*nz distances, C order (x slowest). " + DISTANCE_DOC)
+    shape: list[int] = Field(description="[nx, ny, nz], as asked.")
+    method: str = Field(description="The method that answered.")
+    gradient: list[float] | None = Field(None, description=f"With 'gradient': nx*ny*nz*3 values, C order, [gx, gy, gz] "
+                                                           f"per node. {SIGN}")
+
+
 class BoundsModel(BaseModel):
     lo: list[float] = Field(description="Lower corner [x, y, z], world units.")
     hi: list[float] = Field(description="Upper corner [x, y, z], world units.")
@@ -161,6 +197,12 @@ class SceneSummary(BaseModel):
     lipschitz: float | None = Field(description="A measured bound L on the distance's slope: |d(x) - d(y)| <= L |x - y| "
                                                 "(scene.json distance.lipschitz; null where never measured).",
                                     examples=[3.7])
+    table: dict[str, Any] | None = Field(None, description=(
+        "The scene's distance table, the accelerated path of method 'table' and the box query (null: none): its "
+        "resolution (nodes per axis), margin (world units, subtracted from the interpolated distance so that it never "
+        "claims more clearance than the head), memory_bytes, its error against the head on held-out points (median, "
+        "p99, max; world units), false_free_vs_head (the share of held-out points where it answers more than the "
+        "head) and gradient_cosine_median_near. scene.json's distance.table has its rule."))
     metadata: dict[str, Any] = Field(description="The scene's scene.json, as GET /scenes/{scene} answers it (less "
                                                  "'serving').")
 

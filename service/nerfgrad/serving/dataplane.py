@@ -24,8 +24,11 @@ from nerfgrad.engine import Engine
 from nerfgrad.motion.rmp import RmpParams
 from nerfgrad.serving.motion import MotionConfig, MotionService
 from nerfgrad.scene import Scene, SceneError, list_scenes, load_scene
+from nerfgrad.table import nodes as box_nodes
 from nerfgrad.validation import (
     Limits,
+    box_method,
+    check_box,
     NotFound,
     check_answer,
     check_cost,
@@ -103,6 +106,26 @@ class LoadedScene:
         d, g = await self.batcher.gradient(pts, m)
         check_answer(f"gradient on {s.name}", distance=d, gradient=g)
         return d, g
+
+    async def esdf_box(self, lo: Any, hi: Any, shape: Any, *, gradient: bool = False,
+                       method: str | None = None) -> tuple[np.ndarray, np.ndarray | None, str]:
+        """The distance (and gradient) on a box's nodes, lo + (hi - lo) * (i, j, k) / (n - 1) in C
+        order (x slowest): (distance (N,), gradient (N, 3) or None, the method that answered).
+        The scene's table answers by default (:func:`box_method`)."""
+        s = self.scene
+        m = box_method(s, method)
+        lo_, hi_, dims = check_box(lo, hi, shape, self.limits, m)
+        n = dims[0] * dims[1] * dims[2]
+        check_cost(query_cost(s, "gradient" if gradient else "esdf", n, m), self.limits, "shape",
+                   f"a box query of {n:,} nodes")
+        pts = box_nodes(tuple(lo_), tuple(hi_), dims)
+        if gradient:
+            d, g = await self.batcher.gradient(pts, m)
+            check_answer(f"esdf box on {s.name}", distance=d, gradient=g)
+            return d, g, m
+        d = await self.batcher.esdf(pts, m)
+        check_answer(f"esdf box on {s.name}", distance=d)
+        return d, None, m
 
     def release(self) -> None:
         self.users -= 1
@@ -308,7 +331,14 @@ class GeometryService:
         return {"name": s.name, "units": s.units, "bounds": s.bounds.to_dict(),
                 "radius_range": list(s.radius_range.world), "distance_method": s.distance.method, "k": s.k,
                 "max_points": self.limits.max_points, "default_params": RmpParams.for_scene(s.rmp).to_dict(),
-                "version": s.version, "lipschitz": s.distance.lipschitz_bound, "metadata": s.metadata()}
+                "version": s.version, "lipschitz": s.distance.lipschitz_bound,
+                "table": None if s.distance.table is None else _table_summary(s.distance.table),
+                "metadata": s.metadata()}
+
+    async def esdf_box(self, name: str, lo: Any, hi: Any, shape: Any, *, gradient: bool = False,
+                       method: str | None = None) -> tuple[np.ndarray, np.ndarray | None, str]:
+        with self.pin(name) as s:
+            return await s.esdf_box(lo, hi, shape, gradient=gradient, method=method)
 
     def describe(self, name: str) -> dict[str, Any]:
         """Everything in the scene's scene.json."""
@@ -335,3 +365,10 @@ class GeometryService:
     def stats(self) -> Mapping[str, dict[str, int]]:
         return {n: {"engine_calls": s.batcher.engine_calls, "requests": s.batcher.requests_done,
                     "pending": s.batcher.pending} for n, s in self._loaded.items()}
+
+
+def _table_summary(record: Mapping[str, Any]) -> dict[str, Any]:
+    """What GET /scenes says of a scene's distance table: its size, margin and measured error
+    against the head (scene.json's distance.table has the rest, the rule among it)."""
+    keys = ("resolution", "margin", "memory_bytes", "error", "false_free_vs_head", "gradient_cosine_median_near")
+    return {k: record.get(k) for k in keys}

@@ -34,7 +34,7 @@ class GetSceneRequest(_message.Message):
     def __init__(self, scene: _Optional[str] = ...) -> None: ...
 
 class Scene(_message.Message):
-    __slots__ = ("name", "units", "bounds_min", "bounds_max", "radius_min", "radius_max", "distance_method", "max_points", "default_params", "metadata_json", "version", "lipschitz")
+    __slots__ = ("name", "units", "bounds_min", "bounds_max", "radius_min", "radius_max", "distance_method", "max_points", "default_params", "metadata_json", "version", "lipschitz", "table_json")
     NAME_FIELD_NUMBER: _ClassVar[int]
     UNITS_FIELD_NUMBER: _ClassVar[int]
     BOUNDS_MIN_FIELD_NUMBER: _ClassVar[int]
@@ -47,6 +47,7 @@ class Scene(_message.Message):
     METADATA_JSON_FIELD_NUMBER: _ClassVar[int]
     VERSION_FIELD_NUMBER: _ClassVar[int]
     LIPSCHITZ_FIELD_NUMBER: _ClassVar[int]
+    TABLE_JSON_FIELD_NUMBER: _ClassVar[int]
     name: str
     units: str
     bounds_min: Vec3
@@ -59,7 +60,8 @@ class Scene(_message.Message):
     metadata_json: str
     version: str
     lipschitz: float
-    def __init__(self, name: _Optional[str] = ..., units: _Optional[str] = ..., bounds_min: _Optional[_Union[Vec3, _Mapping]] = ..., bounds_max: _Optional[_Union[Vec3, _Mapping]] = ..., radius_min: _Optional[float] = ..., radius_max: _Optional[float] = ..., distance_method: _Optional[str] = ..., max_points: _Optional[int] = ..., default_params: _Optional[_Union[RmpParams, _Mapping]] = ..., metadata_json: _Optional[str] = ..., version: _Optional[str] = ..., lipschitz: _Optional[float] = ...) -> None: ...
+    table_json: str
+    def __init__(self, name: _Optional[str] = ..., units: _Optional[str] = ..., bounds_min: _Optional[_Union[Vec3, _Mapping]] = ..., bounds_max: _Optional[_Union[Vec3, _Mapping]] = ..., radius_min: _Optional[float] = ..., radius_max: _Optional[float] = ..., distance_method: _Optional[str] = ..., max_points: _Optional[int] = ..., default_params: _Optional[_Union[RmpParams, _Mapping]] = ..., metadata_json: _Optional[str] = ..., version: _Optional[str] = ..., lipschitz: _Optional[float] = ..., table_json: _Optional[str] = ...) -> None: ...
 
 class OccupancyRequest(_message.Message):
     __slots__ = ("scene", "points", "radius", "radii")
@@ -118,6 +120,44 @@ class GradientResponse(_message.Message):
     gradient: bytes
     scene_version: str
     def __init__(self, distance: _Optional[bytes] = ..., gradient: _Optional[bytes] = ..., scene_version: _Optional[str] = ...) -> None: ...
+
+class EsdfBoxRequest(_message.Message):
+    __slots__ = ("scene", "lo", "hi", "nx", "ny", "nz", "gradient", "method")
+    SCENE_FIELD_NUMBER: _ClassVar[int]
+    LO_FIELD_NUMBER: _ClassVar[int]
+    HI_FIELD_NUMBER: _ClassVar[int]
+    NX_FIELD_NUMBER: _ClassVar[int]
+    NY_FIELD_NUMBER: _ClassVar[int]
+    NZ_FIELD_NUMBER: _ClassVar[int]
+    GRADIENT_FIELD_NUMBER: _ClassVar[int]
+    METHOD_FIELD_NUMBER: _ClassVar[int]
+    scene: str
+    lo: Vec3
+    hi: Vec3
+    nx: int
+    ny: int
+    nz: int
+    gradient: bool
+    method: str
+    def __init__(self, scene: _Optional[str] = ..., lo: _Optional[_Union[Vec3, _Mapping]] = ..., hi: _Optional[_Union[Vec3, _Mapping]] = ..., nx: _Optional[int] = ..., ny: _Optional[int] = ..., nz: _Optional[int] = ..., gradient: _Optional[bool] = ..., method: _Optional[str] = ...) -> None: ...
+
+class EsdfBoxResponse(_message.Message):
+    __slots__ = ("distance", "gradient", "nx", "ny", "nz", "method", "scene_version")
+    DISTANCE_FIELD_NUMBER: _ClassVar[int]
+    GRADIENT_FIELD_NUMBER: _ClassVar[int]
+    NX_FIELD_NUMBER: _ClassVar[int]
+    NY_FIELD_NUMBER: _ClassVar[int]
+    NZ_FIELD_NUMBER: _ClassVar[int]
+    METHOD_FIELD_NUMBER: _ClassVar[int]
+    SCENE_VERSION_FIELD_NUMBER: _ClassVar[int]
+    distance: bytes
+    gradient: bytes
+    nx: int
+    ny: int
+    nz: int
+    method: str
+    scene_version: str
+    def __init__(self, distance: _Optional[bytes] = ..., gradient: _Optional[bytes] = ..., nx: _Optional[int] = ..., ny: _Optional[int] = ..., nz: _Optional[int] = ..., method: _Optional[str] = ..., scene_version: _Optional[str] = ...) -> None: ...
 
 class RmpParams(_message.Message):
     __slots__ = ("goal_alpha", "goal_beta", "goal_c", "goal_weight", "obstacle_eta_rep", "obstacle_nu_rep", "obstacle_eta_damp", "obstacle_nu_damp", "obstacle_eps_damp", "obstacle_c", "obstacle_r", "dt", "goal_weight_near", "goal_sigma")

@@ -61,6 +61,11 @@ class GeometryStub:
                 request_serializer=nerfgrad_dot_v1_dot_geometry__pb2.GradientRequest.SerializeToString,
                 response_deserializer=nerfgrad_dot_v1_dot_geometry__pb2.GradientResponse.FromString,
                 _registered_method=True)
+        self.EsdfBox = channel.unary_unary(
+                '/nerfgrad.v1.Geometry/EsdfBox',
+                request_serializer=nerfgrad_dot_v1_dot_geometry__pb2.EsdfBoxRequest.SerializeToString,
+                response_deserializer=nerfgrad_dot_v1_dot_geometry__pb2.EsdfBoxResponse.FromString,
+                _registered_method=True)
         self.RmpStep = channel.unary_unary(
                 '/nerfgrad.v1.Geometry/RmpStep',
                 request_serializer=nerfgrad_dot_v1_dot_geometry__pb2.RmpStepRequest.SerializeToString,
@@ -112,6 +117,14 @@ class GeometryServicer:
 
     def Gradient(self, request, context):
         """Distance and its gradient (pointing away from obstacles) for each point.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
+    def EsdfBox(self, request, context):
+        """The distance (and gradient) on every node of a box, by default from the scene's distance
+        table (REST: POST /scenes/{scene}/esdf/box).
         """
         context.set_code(grpc.StatusCode.UNIMPLEMENTED)
         context.set_details('Method not implemented!')
@@ -171,6 +184,11 @@ def add_GeometryServicer_to_server(servicer, server):
                     servicer.Gradient,
                     request_deserializer=nerfgrad_dot_v1_dot_geometry__pb2.GradientRequest.FromString,
                     response_serializer=nerfgrad_dot_v1_dot_geometry__pb2.GradientResponse.SerializeToString,
+            ),
+            'EsdfBox': grpc.unary_unary_rpc_method_handler(
+                    servicer.EsdfBox,
+                    request_deserializer=nerfgrad_dot_v1_dot_geometry__pb2.EsdfBoxRequest.FromString,
+                    response_serializer=nerfgrad_dot_v1_dot_geometry__pb2.EsdfBoxResponse.SerializeToString,
             ),
             'RmpStep': grpc.unary_unary_rpc_method_handler(
                     servicer.RmpStep,
@@ -324,6 +342,33 @@ class Geometry:
             '/nerfgrad.v1.Geometry/Gradient',
             nerfgrad_dot_v1_dot_geometry__pb2.GradientRequest.SerializeToString,
             nerfgrad_dot_v1_dot_geometry__pb2.GradientResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def EsdfBox(request,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.unary_unary(
+            request,
+            target,
+            '/nerfgrad.v1.Geometry/EsdfBox',
+            nerfgrad_dot_v1_dot_geometry__pb2.EsdfBoxRequest.SerializeToString,
+            nerfgrad_dot_v1_dot_geometry__pb2.EsdfBoxResponse.FromString,
             options,
             channel_credentials,
             insecure,

@@ -153,6 +153,27 @@ def answer(binary: bool, json_fields: dict[str, np.ndarray], columns: np.ndarray
     return Response(body, media_type="application/json", headers={VERSION_HEADER: version})
 
 
+#: A box answer's method (binary answers carry no JSON to say it in).
+METHOD_HEADER = "X-Distance-Method"
+
+
+def box_answer(binary: bool, d: np.ndarray, g: np.ndarray | None, shape: tuple[int, int, int], method: str,
+               version: str) -> Response:
+    """A box query's answer: flat C-order JSON arrays with the shape and method, or float32 with
+    X-Shape nx,ny,nz (gradient: nx,ny,nz,4, distance first)."""
+    headers = {VERSION_HEADER: version, METHOD_HEADER: method}
+    if binary:
+        cols = d.reshape(*shape) if g is None else np.column_stack((d, g)).reshape(*shape, 4)
+        data = np.ascontiguousarray(cols, dtype="<f4")
+        return Response(data.tobytes(), media_type=BINARY, headers={
+            **headers, SHAPE_HEADER: ",".join(str(s) for s in data.shape),
+            FIELDS_HEADER: "distance" if g is None else "distance,gx,gy,gz"})
+    parts = [f'"distance":{dumps(d)}', f'"shape":{json.dumps(list(shape))}', f'"method":{json.dumps(method)}']
+    if g is not None:
+        parts.append(f'"gradient":{dumps(g.reshape(-1))}')
+    return Response("{" + ",".join(parts) + "}", media_type="application/json", headers=headers)
+
+
 #: The status recorded for a request whose client went away before its answer (nginx's convention).
 CLIENT_CLOSED = 499
 T = TypeVar("T")

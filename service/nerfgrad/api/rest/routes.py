@@ -19,6 +19,7 @@ from nerfgrad.api import errors
 from nerfgrad.api.rest.codec import (
     CLIENT_CLOSED,
     answer,
+    box_answer,
     binary_array,
     content_type,
     is_binary,
@@ -30,10 +31,13 @@ from nerfgrad.api.rest.codec import (
 )
 from nerfgrad.api.rest.openapi import ERRORS, PROBLEM, openapi_body, openapi_json_body, responses
 from nerfgrad.api.schemas import (
+    BOX_DOC,
     METHOD_DOC,
     METHOD_NAMES,
     MOTION_SIGN,
     MOTION_UNITS,
+    BoxRequest,
+    BoxResponse,
     EsdfRequest,
     EsdfResponse,
     GradientRequest,
@@ -164,6 +168,20 @@ def add_query_routes(app: FastAPI, service: GeometryService) -> None:
                        method: str | None = Query(None, description=METHOD_QUERY_DOC,
                                               json_schema_extra={"enum": METHOD_NAMES})) -> Response:
         return await _distance(scene, request, GradientRequest, method, with_gradient=True)
+
+    @app.post("/scenes/{scene}/esdf/box", tags=["queries"],
+              summary="Distance (and gradient) on every node of a box, at grid speed.", description=BOX_DOC,
+              openapi_extra=openapi_json_body(BoxRequest),
+              responses=responses(BoxResponse, "X-Shape: nx,ny,nz (with 'gradient': nx,ny,nz,4, distance first)"))
+    async def esdf_box(scene: str, request: Request) -> Response:
+        binary_out = negotiate(request)
+        with service.pin(scene) as served:
+            ct = content_type(request, "application/json")
+            if not is_json(ct):
+                raise HTTPException(415, f"unsupported content type {ct!r}: a box query takes application/json")
+            req = BoxRequest.model_validate_json(await request.body())
+            d, g, method = await served.esdf_box(req.lo, req.hi, req.shape, gradient=req.gradient, method=req.method)
+        return box_answer(binary_out, d, g, tuple(req.shape), method, served.version)
 
 
 def add_motion_routes(app: FastAPI, service: GeometryService) -> None:
