@@ -111,6 +111,17 @@ class Renderer:
         return px
 
 
+def camera_rig(env: Environment, n: int, rng: np.random.Generator) -> list[np.ndarray]:
+    """n OpenGL camera-to-world poses of ``env``'s rig: around its ``look_at``, or inside its
+    ``camera_region`` (at least 0.1 from any shape). One ``rng`` drawn in order, so a split's
+    cameras depend only on the seed and the splits before it (:func:`write_dataset`, tools.synth.splat)."""
+    if env.camera_region is None:
+        return cameras(n, rng, np.asarray(env.look_at))
+    exact = truth_of(list(env.primitives))
+    return cameras_inside(n, rng, env.camera_region, env.look_region,
+                          lambda eye: float(exact.signed_distance(eye[None])[0]))
+
+
 def write_dataset(env: Environment, out: Path, size: int = 200, views: dict[str, int] | None = None,
                   progress: bool = True) -> Path:
     """Render ``env`` into ``out`` (NeRF-synthetic layout, ``size`` px square) and its ground truth."""
@@ -119,14 +130,10 @@ def write_dataset(env: Environment, out: Path, size: int = 200, views: dict[str,
     focal = 0.5 * size / math.tan(0.5 * env.camera_angle_x)
     r = Renderer(env)
     out.mkdir(parents=True, exist_ok=True)
-    target = np.asarray(env.look_at)
-    exact = truth_of(list(env.primitives))
-    clearance = lambda eye: float(exact.signed_distance(eye[None])[0])  # noqa: E731
     for split, n in views.items():
         (out / split).mkdir(exist_ok=True)
         frames = []
-        rig = (cameras_inside(n, rng, env.camera_region, env.look_region, clearance) if env.camera_region is not None
-               else cameras(n, rng, target))
+        rig = camera_rig(env, n, rng)
         for i, c2w in enumerate(tqdm(rig, desc=f"render {split}", disable=not progress, ncols=100)):
             img = r.render(c2w, size, focal)
             Image.fromarray((np.clip(img, 0, 1) * 255).round().astype(np.uint8), "RGBA").save(out / split / f"r_{i}.png")
