@@ -1,7 +1,8 @@
 """`python -m tools.synth NAME --out DIR`: render an environment's data set and write its ground truth.
 
 `python -m tools.synth depth ...` and `... seed-truth ...`: a NeRF's depth against the exact
-geometry, and a NeRF started from it (:mod:`tools.synth.depth`)."""
+geometry, and a NeRF started from it (:mod:`tools.synth.depth`). `python -m tools.synth splat NAME
+--out DIR`: a 3D Gaussian Splatting PLY of the environment's exact shapes (:mod:`tools.synth.splat`)."""
 
 from __future__ import annotations
 
@@ -19,6 +20,9 @@ def main(argv: list[str] | None = None) -> int:
     if argv[:1] == ["depth"]:
         from tools.synth.depth import main_depth
         return main_depth(argv[1:])
+    if argv[:1] == ["splat"]:
+        from tools.synth.splat import main_splat
+        return main_splat(argv[1:])
     if argv[:1] == ["seed-truth"]:
         from tools.synth.depth import seed_truth
         seed_truth(argv[1:])
