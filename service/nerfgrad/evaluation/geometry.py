@@ -186,12 +186,14 @@ def evaluate_geometry(served: Callable[[np.ndarray], tuple[np.ndarray, np.ndarra
                       seed: int = 5005, margin: float = 0.02,
                       bake: Callable[[np.ndarray], np.ndarray] | None = None,
                       cameras: tuple[np.ndarray, float] | None = None,
-                      bake_unseen: Callable[[np.ndarray], np.ndarray] | None = None) -> tuple[dict, dict]:
+                      bake_unseen: Callable[[np.ndarray], np.ndarray] | None = None,
+                      table: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]] | None = None) -> tuple[dict, dict]:
     """The figures (see the module doc) and the arrays they came from. ``cameras`` (camera-to-world
     poses and the horizontal field of view) adds the false-free rate by where a point is: inside
     matter, in free space any training camera saw, and in free space none saw. ``bake_unseen``:
     the bake's distance with the cells no training camera saw counted as occupied
-    (:func:`nerfgrad.pipeline.bake.observed_cells`), a lever on the false-free rate, measured beside."""
+    (:func:`nerfgrad.pipeline.bake.observed_cells`), a lever on the false-free rate, measured beside.
+    ``table``: the scene's accelerated path (method "table"), judged beside the head on the same points."""
     x = sample_points(truth, lo, hi, n, seed)
     d_true = truth.signed_distance(x)
     g_true = truth.signed_distance_gradient(x)
@@ -199,12 +201,15 @@ def evaluate_geometry(served: Callable[[np.ndarray], tuple[np.ndarray, np.ndarra
     r_lo, r_hi = radius_range
     arrays = {"x": x, "true": d_true, "served": d_srv}
     d_bake = bake(x) if bake is not None else None
+    d_tab, g_tab = table(x) if table is not None else (None, None)
     if d_bake is not None:
         arrays["bake"] = d_bake
 
     def split(m: np.ndarray | slice, suffix: str = "") -> dict:
         """The served distance against the truth and, with a bake, the split, over points m."""
         out = {"served_vs_truth" + suffix: _metrics(d_srv[m], d_true[m], r_lo, r_hi, margin, g_srv[m], g_true[m])}
+        if d_tab is not None:
+            out["table_vs_truth" + suffix] = _metrics(d_tab[m], d_true[m], r_lo, r_hi, margin, g_tab[m], g_true[m])
         if d_bake is not None:
             out["bake_vs_truth" + suffix] = _metrics(d_bake[m], d_true[m], r_lo, r_hi, margin)
             out["served_vs_bake" + suffix] = _metrics(d_srv[m], d_bake[m], r_lo, r_hi, margin)
@@ -278,8 +283,10 @@ def write_report(name: str, res: dict, out: Path, command: str, picture: Path | 
                  radius_range: tuple[float, float]) -> Path:
     labels = [("served_vs_truth", "served vs exact"), ("bake_vs_truth", "NeRF bake vs exact (the NeRF's share)"),
               ("served_vs_bake", "served vs bake (the head's share)"),
+              ("table_vs_truth", "accelerated path (method table) vs exact"),
               ("bake_unseen_vs_truth", "NeRF bake, cells no camera saw as occupied, vs exact (a lever)"),
               ("served_vs_truth_reachable", "served vs exact, where a robot at the cameras can reach"),
+              ("table_vs_truth_reachable", "accelerated path vs exact, reachable"),
               ("bake_vs_truth_reachable", "NeRF bake vs exact, reachable"),
               ("served_vs_bake_reachable", "served vs bake, reachable")]
     rows = [(label, res[key]) for key, label in labels if key in res]
@@ -364,7 +371,12 @@ def judge_scene(scene_name: str, truth_file: str | Path, *, scenes: str | Path |
             bake_unseen = unseen_occupied_truth(Path(work), float(th["chosen"]), cams).signed_distance
     lo, hi = np.asarray(scene.bounds.lo, dtype=np.float64), np.asarray(scene.bounds.hi, dtype=np.float64)
     rr = (float(scene.radius_range.world[0]), float(scene.radius_range.world[1]))
-    res, _ = evaluate_geometry(served, truth, lo, hi, rr, points, seed, margin, bake, cams, bake_unseen)
+    tabled = None
+    if scene.table is not None:
+        def tabled(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            d, g = engine.gradient(p.astype(np.float32), "table")
+            return d.numpy().astype(np.float64), g.numpy().astype(np.float64)
+    res, _ = evaluate_geometry(served, truth, lo, hi, rr, points, seed, margin, bake, cams, bake_unseen, tabled)
     out = Path(out)
     pic = slice_picture(out / f"geometry-{scene.name}-slice.png", lambda p: served(p)[0], truth, lo, hi, slice_y, rr[1])
     return scene.name, res, write_report(scene.name, res, out, command, pic, margin, rr)
