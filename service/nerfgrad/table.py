@@ -132,29 +132,9 @@ class DistanceTable:
     def interpolate(self, x: torch.Tensor, need_grad: bool) -> tuple[torch.Tensor, torch.Tensor | None]:
         """The trilinear interpolant at in-box points x (N, 3) and, with ``need_grad``, its exact
         gradient (N, 3); no margin (see :meth:`query`)."""
-        r = self.resolution
         u = (x - self._lo_t) / self._step  # type: ignore[attr-defined]
-        uc = u.clamp(0, r - 1)
-        i0 = uc.floor().clamp(max=r - 2)
-        t = uc - i0
-        i0 = i0.long()
-        base = (i0[:, 0] * r + i0[:, 1]) * r + i0[:, 2]
-        sx, sy = r * r, r
-        f = self._flat  # type: ignore[attr-defined]
-        c000, c100, c010, c001 = f[base], f[base + sx], f[base + sy], f[base + 1]
-        c110, c101, c011, c111 = f[base + sx + sy], f[base + sx + 1], f[base + sy + 1], f[base + sx + sy + 1]
-        tx, ty, tz = t[:, 0], t[:, 1], t[:, 2]
-        d00, d10, d01, d11 = c100 - c000, c110 - c010, c101 - c001, c111 - c011  # along x
-        c00, c10, c01, c11 = c000 + tx * d00, c010 + tx * d10, c001 + tx * d01, c011 + tx * d11
-        c0, c1 = c00 + ty * (c10 - c00), c01 + ty * (c11 - c01)
-        d = c0 + tz * (c1 - c0)
-        if not need_grad:
-            return d, None
-        gx = (1 - tz) * ((1 - ty) * d00 + ty * d10) + tz * ((1 - ty) * d01 + ty * d11)
-        gy = (1 - tz) * (c10 - c00) + tz * (c11 - c01)
-        gz = c1 - c0
-        g = torch.stack((gx, gy, gz), -1) / self._step  # type: ignore[attr-defined]
-        return d, g
+        d, g = trilinear(self._flat, self.resolution, u, need_grad)  # type: ignore[attr-defined]
+        return d, (g / self._step if g is not None else None)  # type: ignore[attr-defined]
 
     def query(self, x: torch.Tensor, need_grad: bool) -> tuple[torch.Tensor, torch.Tensor | None]:
         """The table's answer at in-box points: the interpolant minus the margin, at least the
@@ -174,6 +154,32 @@ class DistanceTable:
         if g is not None:
             g = torch.where(low[:, None], torch.zeros_like(g), g)
         return served, g
+
+
+def trilinear(flat: torch.Tensor, r: int, u: torch.Tensor, need_grad: bool = True
+              ) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """Trilinear interpolation of an r^3 grid of values (``flat``, C order) at grid coordinates u
+    (N, 3) (node i at u = i; clamped to the grid), and its exact gradient with respect to u. The
+    one torch implementation: the table's reference path and the dense-grid peer of bench.peers."""
+    uc = u.clamp(0, r - 1)
+    i0 = uc.floor().clamp(max=r - 2)
+    t = uc - i0
+    i0 = i0.long()
+    base = (i0[:, 0] * r + i0[:, 1]) * r + i0[:, 2]
+    sx, sy = r * r, r
+    c000, c100, c010, c001 = flat[base], flat[base + sx], flat[base + sy], flat[base + 1]
+    c110, c101, c011, c111 = flat[base + sx + sy], flat[base + sx + 1], flat[base + sy + 1], flat[base + sx + sy + 1]
+    tx, ty, tz = t[:, 0], t[:, 1], t[:, 2]
+    d00, d10, d01, d11 = c100 - c000, c110 - c010, c101 - c001, c111 - c011  # along x
+    c00, c10, c01, c11 = c000 + tx * d00, c010 + tx * d10, c001 + tx * d01, c011 + tx * d11
+    c0, c1 = c00 + ty * (c10 - c00), c01 + ty * (c11 - c01)
+    d = c0 + tz * (c1 - c0)
+    if not need_grad:
+        return d, None
+    gx = (1 - tz) * ((1 - ty) * d00 + ty * d10) + tz * ((1 - ty) * d01 + ty * d11)
+    gy = (1 - tz) * (c10 - c00) + tz * (c11 - c01)
+    gz = c1 - c0
+    return d, torch.stack((gx, gy, gz), -1)
 
 
 def nodes(lo: tuple[float, ...], hi: tuple[float, ...], shape: tuple[int, int, int]) -> np.ndarray:

@@ -77,6 +77,7 @@ from nerfgrad.pipeline.nerf.render import OccupancyGrid
 from nerfgrad.engine import Engine
 from nerfgrad.model.config import Normalisation, RadiusRange
 from nerfgrad.model.nerf import NeRF
+from nerfgrad.table import trilinear
 
 #: ``points (N,3) float32 -> (distance or cost (N,), gradient (N,3))``, numpy float32 out.
 Query = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
@@ -262,27 +263,11 @@ class VoxelEsdf:
         return self.flat.numel() * self.flat.element_size()
 
     def __call__(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        r = self.res
         u = torch.as_tensor(x, dtype=torch.float32) / self.voxel - (self.lo / self.voxel + 0.5)
-        uc = u.clamp(0, r - 1)
-        i0 = uc.floor().clamp(max=r - 2)
-        t = uc - i0
-        i0 = i0.long()
-        base = (i0[:, 0] * r + i0[:, 1]) * r + i0[:, 2]
-        sx, sy = r * r, r
-        f = self.flat
-        c000, c100, c010, c001 = f[base], f[base + sx], f[base + sy], f[base + 1]
-        c110, c101, c011, c111 = f[base + sx + sy], f[base + sx + 1], f[base + sy + 1], f[base + sx + sy + 1]
-        tx, ty, tz = t[:, 0], t[:, 1], t[:, 2]
-        d00, d10, d01, d11 = c100 - c000, c110 - c010, c101 - c001, c111 - c011  # along x
-        c00, c10, c01, c11 = c000 + tx * d00, c010 + tx * d10, c001 + tx * d01, c011 + tx * d11
-        c0, c1 = c00 + ty * (c10 - c00), c01 + ty * (c11 - c01)
-        d = c0 + tz * (c1 - c0)
-        gx = (1 - tz) * ((1 - ty) * d00 + ty * d10) + tz * ((1 - ty) * d01 + ty * d11)
-        gy = (1 - tz) * (c10 - c00) + tz * (c11 - c01)
-        gz = c1 - c0
-        g = torch.stack((gx, gy, gz), -1) / self.voxel
-        g = torch.where(u == uc, g, torch.zeros_like(g))  # held constant beyond the outer centres
+        d, g = trilinear(self.flat, self.res, u)
+        assert g is not None
+        g = g / self.voxel
+        g = torch.where(u == u.clamp(0, self.res - 1), g, torch.zeros_like(g))  # held constant beyond the outer centres
         return d.numpy(), g.numpy()
 
 
