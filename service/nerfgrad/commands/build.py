@@ -7,7 +7,8 @@ from pathlib import Path
 
 from nerfgrad.commands.flags import parse
 from nerfgrad.evaluation.planning import EvalConfig, plan_on_scene
-from nerfgrad.pipeline.build import BuildConfig, run_build
+from nerfgrad.pipeline.build import BuildConfig, one_source, run_build
+from nerfgrad.pipeline.splat_build import run_splat_build
 
 #: The smoke test's budget: enough steps for a pair across a shipped scene, no pictures, and a
 #: short control-rate benchmark (the build reports success and collisions, not speed).
@@ -29,9 +30,16 @@ def planning_check(name: str, scenes_dir: Path, work: Path, pairs: int, threads:
 
 
 def main_build(argv: list[str] | None = None) -> int:
-    """`nerfgrad build NAME --data DIR`: images in, a served scene and its report out."""
+    """`nerfgrad build NAME --data DIR` (images) or `--splat FILE.ply` (a 3D Gaussian Splatting
+    scene): a served scene and its report out."""
     argv = list(sys.argv[1:] if argv is None else argv)
     cfg, _ = parse(BuildConfig, argv, prog="nerfgrad build",
-                   description="Build a served scene from posed images: read the data, train the NeRF, bake, ground "
-                               "truth, head, calibration, evaluation, scene.json, report and a planning smoke test.")
+                   description="Build a served scene from posed images (--data: read the data, train the NeRF, bake, "
+                               "ground truth, head, calibration, evaluation, scene.json, report and a planning smoke "
+                               "test) or from a 3D Gaussian Splatting PLY (--splat: the splat's density is baked "
+                               "instead of a NeRF's, and the same stages follow).")
+    if not one_source(cfg):
+        return 2
+    if cfg.splats.splat is not None:
+        return run_splat_build(cfg, argv, planning=planning_check)
     return run_build(cfg, argv, planning=planning_check)

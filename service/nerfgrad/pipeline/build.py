@@ -263,12 +263,41 @@ class BuildHead:
 
 
 @dataclass(kw_only=True)
+class BuildSplat:
+    """The splat flags of ``nerfgrad build`` (``--splat`` instead of ``--data``)."""
+
+    splat: str | None = setting(None, metavar="FILE.ply", none="", default_text="none: build from --data",
+                                help="a 3D Gaussian Splatting PLY (the Inria layout: x y z, opacity, scale_0..2, "
+                                     "rot_0..3) to build the scene from instead of images")
+    dataparser_transforms: str | None = setting(None, metavar="FILE", none="", default_text="the PLY's own frame",
+                                                help="nerfstudio's dataparser_transforms.json: serve the splat in "
+                                                     "the capture's frame and units, not splatfacto's training frame")
+    cameras: str | None = setting(None, metavar="FILE", none="",
+                                  default_text="transforms.json, transforms_train.json or cameras.json beside the PLY",
+                                  help="the capture's cameras (for the unseen rule), in the frame the scene is served in")
+    opacity_floor: float = setting(0.1, min=0.0, max=1.0, metavar="ALPHA",
+                                   help="Gaussians fainter than this are dropped (floaters)")
+    size_cap: float = setting(0.02, min=1e-4, max=1.0, metavar="SHARE",
+                              help="Gaussians whose largest standard deviation exceeds this share of the box's "
+                                   "longest edge are dropped (background)")
+
+    def __post_init__(self) -> None:
+        check(self)
+
+    def rules(self) -> "SplatRules":
+        from nerfgrad.pipeline.splat import SplatRules
+
+        return SplatRules(opacity_floor=self.opacity_floor, size_cap=self.size_cap)
+
+
+@dataclass(kw_only=True)
 class BuildConfig:
-    """Everything ``nerfgrad build NAME --data DIR`` is told; each field is one of its flags."""
+    """Everything ``nerfgrad build NAME --data DIR`` (or ``--splat FILE``) is told; each field is one of its flags."""
 
     name: str = setting(positional=True, help="scene name (letters, digits, - and _)")
-    data: str = setting(metavar="DIR", help="NeRF-synthetic folder (transforms_{train,val,test}.json) or nerfstudio / "
-                                            "Instant-NGP transforms.json (or its folder)")
+    data: str | None = setting(None, metavar="DIR", none="", default_text="none: give --data or --splat",
+                               help="NeRF-synthetic folder (transforms_{train,val,test}.json) or nerfstudio / "
+                                    "Instant-NGP transforms.json (or its folder)")
     out: str = setting("scenes", metavar="SCENES_DIR", help="scenes dir to install into")
     report: str = setting(REPORTS_DIR, metavar="DIR", help="where NAME.md goes")
     work: str | None = setting(None, metavar="DIR", none="", default_text="runs/build-NAME", help="work dir")
@@ -295,6 +324,7 @@ class BuildConfig:
                           help="train the NeRF and bake on this device: cpu (the one tested) or cuda")
     nerf: BuildNerf = group(BuildNerf, title="NeRF (see nerfgrad nerf train)")
     head: BuildHead = group(BuildHead, title="bake and head")
+    splats: BuildSplat = group(BuildSplat, title="from a 3D Gaussian Splatting PLY (instead of --data; docs/splats.md)")
 
     def __post_init__(self) -> None:
         check(self)
@@ -512,6 +542,15 @@ class BuildRun:
         return dest
 
 
+def one_source(cfg: BuildConfig) -> bool:
+    """Whether exactly one of --data and --splat is given; if not, says so in one line."""
+    if (cfg.data is None) == (cfg.splats.splat is None):
+        print("nerfgrad build: give one of --data DIR (posed images) and --splat FILE.ply (a 3D Gaussian Splatting "
+              "scene)", file=sys.stderr)
+        return False
+    return True
+
+
 def run_build(cfg: BuildConfig, argv: list[str], planning: PlanningCheck | None = None) -> int:
     """`nerfgrad build NAME --data DIR`: see the module docstring; ``argv`` is recorded as the command.
     ``planning`` runs the planning smoke test (nerfgrad.commands.build gives the evaluation's); None
@@ -522,6 +561,11 @@ def run_build(cfg: BuildConfig, argv: list[str], planning: PlanningCheck | None 
         name = check_scene_name(cfg.name)
     except SceneError as e:
         print(f"nerfgrad build: {e}", file=sys.stderr)
+        return 2
+    if not one_source(cfg):
+        return 2
+    if cfg.data is None:  # --splat: nerfgrad.pipeline.splat_build.run_splat_build, which the command calls
+        print("nerfgrad build: run_build builds from --data; a --splat build is run_splat_build's", file=sys.stderr)
         return 2
     run = BuildRun(cfg, name, argv, planning)
     if not run.open_work():
@@ -552,8 +596,10 @@ def run_build(cfg: BuildConfig, argv: list[str], planning: PlanningCheck | None 
 
 
 def _run_bake_stages(b: Build, sub: tuple[str, ...], serve_inputs: dict, name: str, nerf_dir: Path, staged: Path,
-                     bake_work: Path, cfg, data: Path, threshold: float | None, argv: list[str]) -> dict:
-    """run_bake, its sub-stages timed through its hook and recorded in the ledger as they finish."""
+                     bake_work: Path, cfg, data: Path | None, threshold: float | None, argv: list[str],
+                     source: Callable | None = None) -> dict:
+    """run_bake, its sub-stages timed through its hook and recorded in the ledger as they finish;
+    ``source`` is run_bake's bake stage where the density is not the trained NeRF's (a splat's)."""
     from nerfgrad.pipeline.stages import run_bake
 
     state: dict[str, Any] = {"name": None, "t": 0.0}
@@ -579,8 +625,8 @@ def _run_bake_stages(b: Build, sub: tuple[str, ...], serve_inputs: dict, name: s
     if staged.exists():
         shutil.rmtree(staged)
     # reuse=True: a bake in the work dir with the same NeRF and grid is loaded, not redone (resume)
-    full = run_bake(name, nerf_dir, staged, bake_work, cfg, str(data), threshold, reuse=True,
-                    argv=["build", *argv], report_dir=None, on_stage=on_stage)
+    full = run_bake(name, nerf_dir, staged, bake_work, cfg, str(data) if source is None else None, threshold,
+                    reuse=True, argv=["build", *argv], report_dir=None, on_stage=on_stage, source=source)
     close()
     return full
 

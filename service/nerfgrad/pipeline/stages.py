@@ -32,7 +32,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 import torch
@@ -72,6 +72,9 @@ from nerfgrad.provenance import git_commit, sha256
 from nerfgrad.model.config import HeadTrainConfig, Normalisation, RadiusRange
 from nerfgrad.model.head import GeometryNet, LogitCalibration
 from nerfgrad.model.nerf import NeRF, NerfConfig
+
+if TYPE_CHECKING:
+    from nerfgrad.pipeline.splat import Cameras
 
 THRESHOLD_FILE = "threshold.json"
 #: The bake's cells some training camera saw (packed bits) and how they were counted: load_truth
@@ -188,31 +191,38 @@ def load_observed(path: Path, res: int) -> np.ndarray:
 
 
 def stage_unseen(baked: BakedDensity, threshold: float, data: str | None, cfg: "PipelineConfig",
-                 work: Path) -> np.ndarray | None:
+                 work: Path, cameras: "Cameras | None" = None) -> np.ndarray | None:
     """The cells some training camera saw (:func:`observed_cells`, on the bake's occupancy at
     ``threshold``), saved in the work dir for :func:`load_truth`; None where unseen cells stay
-    free (``--unseen free``, or no cameras)."""
+    free (``--unseen free``, or no cameras). The cameras are ``cameras`` where given (a splat's,
+    :mod:`nerfgrad.pipeline.splat`), else the training split of ``data``."""
     path = work / OBSERVED_FILE
     path.unlink(missing_ok=True)
-    if not cfg.unseen_occupied or data is None:
-        log("unseen cells: left free (" + ("--no-unseen-occupied" if data else "no --data: no cameras") + ")")
+    if not cfg.unseen_occupied or (data is None and cameras is None):
+        log("unseen cells: left free (" + ("--no-unseen-occupied" if data or cameras else
+                                           "no cameras: no --data, and none beside the splat") + ")")
         return None
     from nerfgrad.pipeline.bake import observed_cells
-    from nerfgrad.pipeline.nerf.datasets import read_dataset
 
-    tr = read_dataset(data, cfg.iou_resolution, ("train",)).train
-    h, w = tr.hw
-    s = max(1.0, baked.res / max(h, w))  # about a ray per cell across the frame
-    k = tr.intrinsics.to(torch.float64) * s
+    if cameras is None:
+        from nerfgrad.pipeline.nerf.datasets import read_dataset
+
+        tr = read_dataset(data, cfg.iou_resolution, ("train",)).train
+        (h, w), k0, c2w, views = tr.hw, tr.intrinsics.to(torch.float64), tr.c2w, len(tr.names)
+        s = max(1.0, baked.res / max(h, w))  # about a ray per cell across the frame
+    else:
+        h, w, k0, c2w, views = cameras.h, cameras.w, torch.from_numpy(cameras.k), cameras.c2w, len(cameras.c2w)
+        s = baked.res / max(h, w)  # a ray per cell across the frame (the cameras have no images to match)
+    k = k0 * s
     occ = baked.occupancy(threshold)
     tau = cfg.seen_optical_depth
     stop_at = {} if tau is None else {"sigma": baked.density_grid(), "optical_depth": tau}
-    seen = observed_cells(occ, baked.lo, baked.hi, tr.c2w, k, int(round(h * s)), int(round(w * s)), progress=True,
+    seen = observed_cells(occ, baked.lo, baked.hi, c2w, k, int(round(h * s)), int(round(w * s)), progress=True,
                           **stop_at)
     np.savez_compressed(path, seen=np.packbits(seen.reshape(-1)))
     stop = "the first kept cell" + ("" if tau is None else f" or optical depth {tau:g}, whichever is first")
     log(f"unseen cells: {int((~seen & ~occ).sum())} free cells no training camera saw count as occupied "
-        f"({len(tr.names)} cameras, {int(round(w * s))}x{int(round(h * s))} rays each, stopping at {stop})")
+        f"({views} cameras, {int(round(w * s))}x{int(round(h * s))} rays each, stopping at {stop})")
     return seen
 
 
@@ -519,6 +529,12 @@ class BakeSource:
     meta: dict  # the NeRF artifact's nerf.json
     cfg: PipelineConfig  # the config, narrowed where the trunk has no trained layers to study
     reused: bool
+    kind: str = "nerf"  # what the density came from: "nerf", or "splat" (nerfgrad.pipeline.splat)
+    #: a density threshold the source defines (its record, as stage_threshold writes one); None:
+    #: chosen on the data's masks or given
+    threshold: dict | None = None
+    cameras: Cameras | None = None  # the source's own cameras for the unseen rule; None: the data's
+    units: str | None = None  # scene.json's units (and frame); None: the data's world units
 
 
 @dataclass
@@ -561,12 +577,28 @@ def bake_from_nerf(nerf_dir: Path, cfg: PipelineConfig, work: Path, reuse: bool,
     return BakeSource(baked, norm, trunk_nerf, trunk_note, nerf_dir, nerf_sha, nerf_meta, cfg, bake_reused)
 
 
-def stage_ground_truth(baked: BakedDensity, data: str | None, threshold: float | None, cfg: PipelineConfig,
+def stage_ground_truth(src: BakeSource, data: str | None, threshold: float | None, cfg: PipelineConfig,
                        work: Path, timings: dict[str, float]) -> tuple[dict, PointCloudTruth]:
     """The ground-truth stage: the threshold, the cells no camera saw, and the kd-tree over the kept cells."""
     t = time.time()
-    th = stage_threshold(baked, data, threshold, cfg, work)
-    seen = stage_unseen(baked, float(th["chosen"]), data, cfg, work)
+    baked = src.baked
+    if src.threshold is not None and threshold is None:
+        th = dict(src.threshold, kept=int((baked.sigma >= src.threshold["chosen"]).sum()))
+        (work / THRESHOLD_FILE).write_text(json.dumps(th, indent=2) + "\n")
+        log(f"density threshold {th['chosen']:g} ({th['rule']}); {th['kept']} cells kept")
+    else:
+        th = stage_threshold(baked, data, threshold, cfg, work)
+    if src.cameras is not None:
+        # the march is many small ops, which a second thread slows on a shared machine (3.5x
+        # measured on the 2-core one): a source's own cameras are marched on one thread
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)
+        try:
+            seen = stage_unseen(baked, float(th["chosen"]), data, cfg, work, src.cameras)
+        finally:
+            torch.set_num_threads(threads)
+    else:
+        seen = stage_unseen(baked, float(th["chosen"]), data, cfg, work)
     truth = baked.truth(float(th["chosen"]), seen=seen)
     timings["threshold_and_truth_s"] = round(time.time() - t, 1)
     log(f"ground truth: {len(truth.points)} surface voxels in the kd-tree; {timings['threshold_and_truth_s']} s")
@@ -704,6 +736,7 @@ def bake_record(name: str, argv: list[str], src: BakeSource, th: dict, truth: Po
         "nerf": {"dir": str(src.source_dir), "sha256": src.source_sha, "provenance": src.meta.get("provenance"),
                  "training_summary": src.meta.get("training", {}).get("summary"),
                  "test_psnr": src.meta.get("eval") or src.meta.get("test_psnr")},
+        **({} if src.kind == "nerf" else {src.kind: src.meta}),
         "bake": {"res": baked.res, "evaluated": baked.evaluated, "stored": int(len(baked.cells)), "floor": baked.floor,
                  "wall_s": baked.wall_s, "reused": src.reused, "surface_voxels": int(len(truth.points))},
         "threshold": th, "studies": heads.studies, "sigma": heads.sigma_rec, "trunk_source": src.trunk_note,
@@ -732,7 +765,8 @@ def stage_scene(name: str, out: Path, argv: list[str], src: BakeSource, th: dict
     cfg, baked = src.cfg, src.baked
     provenance = {
         "command": "nerfgrad " + " ".join(argv), "git_commit": git,
-        "nerf": {"dir": str(src.source_dir), "sha256": src.source_sha, "provenance": src.meta.get("provenance")},
+        src.kind: ({"dir": str(src.source_dir), "sha256": src.source_sha, "provenance": src.meta.get("provenance")}
+                   if src.kind == "nerf" else {"file": str(src.source_dir), "sha256": src.source_sha, **src.meta}),
         "bake": {"res": baked.res, "box": [cfg.bake.lo, cfg.bake.hi], "density_threshold": th["chosen"],
                  "threshold_rule": th["rule"], "kept_cells": th["kept"], "surface_voxels": int(len(truth.points))},
         "distance_choice": why,
@@ -744,14 +778,18 @@ def stage_scene(name: str, out: Path, argv: list[str], src: BakeSource, th: dict
     return write_scene(out.parent, name, heads.served, heads.served_cfg, src.norm,
                        DistanceSettings(method=method, logit_calibration=cal, bisection_steps=cfg.bisection_steps),
                        rmp=_rmp_defaults(), provenance=provenance, metrics=summary_metrics,
-                       units="Lego world units (the data set's camera-pose frame)" if name == "lego" else "scene units")
+                       units=src.units or ("Lego world units (the data set's camera-pose frame)" if name == "lego"
+                                           else "scene units"))
 
 
 def run_bake(name: str, nerf_dir: Path, out: Path, work: Path, cfg: PipelineConfig, data: str | None,
              threshold: float | None, reuse: bool, argv: list[str], report_dir: Path | None,
-             on_stage: Callable[[str], None] | None = None) -> dict:
+             on_stage: Callable[[str], None] | None = None,
+             source: Callable[[PipelineConfig, Path, bool, dict[str, float]], BakeSource] | None = None) -> dict:
     """``on_stage(name)`` is called as each stage begins ("bake", "ground truth", "head", "calibration",
-    "evaluation", "scene.json"): `nerfgrad build` times and announces them; `nerfgrad bake` passes none."""
+    "evaluation", "scene.json"): `nerfgrad build` times and announces them; `nerfgrad bake` passes none.
+    ``source(cfg, work, reuse, timings)`` is the bake stage where the density is not the NeRF's at
+    ``nerf_dir`` (a splat's: :func:`nerfgrad.pipeline.splat_build.splat_source`)."""
     stage = on_stage or (lambda _name: None)
     t_all = time.time()
     load_start = round(os.getloadavg()[0], 2)
@@ -762,10 +800,10 @@ def run_bake(name: str, nerf_dir: Path, out: Path, work: Path, cfg: PipelineConf
         raise SystemExit(f"--out {out}: the scene directory's name must be the scene name {name!r}")
 
     stage("bake")
-    src = bake_from_nerf(nerf_dir, cfg, work, reuse, timings)
+    src = (source or (lambda c, w, r, t: bake_from_nerf(nerf_dir, c, w, r, t)))(cfg, work, reuse, timings)
     cfg, norm = src.cfg, src.norm
     stage("ground truth")
-    th, truth = stage_ground_truth(src.baked, data, threshold, cfg, work, timings)
+    th, truth = stage_ground_truth(src, data, threshold, cfg, work, timings)
     curve_set = ValidationSet.draw(truth, norm, cfg.served, cfg.curve_n, seed=1001)
     acc_set = ValidationSet.draw(truth, norm, cfg.served, cfg.acc_n, seed=12345)
     rr = RadiusRange.of(norm, cfg.served)
