@@ -79,7 +79,7 @@ class Gaussians:
     def __len__(self) -> int:
         return len(self.means)
 
-    def subset(self, keep: np.ndarray) -> "Gaussians":
+    def subset(self, keep: np.ndarray) -> Gaussians:
         return Gaussians(self.means[keep], self.scales[keep], self.rotations[keep], self.opacity[keep])
 
     def covariances(self) -> np.ndarray:
@@ -108,7 +108,7 @@ def read_splat(path: str | Path, limit: int | None = None) -> Gaussians:
     try:
         # memory-mapped where the file is binary: the count is known before any row is read
         ply = PlyData.read(str(path), mmap="r")
-    except Exception as e:  # noqa: BLE001 - plyfile raises many kinds; each is "not a readable PLY"
+    except Exception as e:
         raise SplatError(f"{path}: not a readable PLY file ({' '.join(str(e).split()) or type(e).__name__})") from None
     names = [el.name for el in ply.elements]
     if "vertex" not in names:
@@ -383,7 +383,7 @@ class Cameras:
     w: int
     source: str
 
-    def spread(self, n: int) -> "Cameras":
+    def spread(self, n: int) -> Cameras:
         """At most ``n`` of the cameras, evenly spaced through the file's order (a capture's
         neighbours in time see nearly the same): the unseen rule's cost is per camera."""
         if len(self.c2w) <= n:
@@ -415,7 +415,9 @@ def read_cameras(path: Path) -> Cameras:
         else:
             frames = meta["frames"]
             for fr in frames:
-                get = lambda k, d=None: fr.get(k, meta.get(k, d))  # noqa: E731 - a frame's own value wins
+                def get(k: str, d: object = None, fr: dict = fr) -> object:  # a frame's own value wins
+                    return fr.get(k, meta.get(k, d))
+
                 m = np.asarray(fr.get("transform_matrix", fr.get("transform")), dtype=np.float64)
                 if m.shape == (3, 4):
                     m = np.vstack([m, [0, 0, 0, 1]])
