@@ -524,6 +524,19 @@ class BuildRun:
 
         self.b.stage("report", {}, report_stage)
 
+    def finish(self, summary: dict) -> Path:
+        """The stages after the bake: the planning smoke test (its result into ``summary``), the
+        report, the install and ``summary.json``; the installed scene's path."""
+        # the report needs the planning result, the planning check needs the scene: plan first, report after
+        pl = self.plan()
+        summary["metrics"]["planning"] = (f"failed: {pl['error']}" if "error" in pl else
+                                          f"{pl['success_rate']:.0%} of {pl['pairs']} / {pl['collisions']}")
+        self.report(summary)
+        dest = self.install()
+        summary["times_s"], summary["skipped"] = dict(self.b.times), list(self.b.skipped)
+        (self.work / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+        return dest
+
     def install(self) -> Path:
         """The install step: the staged scene into the scenes dir, the report into --report."""
         self.b.bar.set_description("build: install")
@@ -583,14 +596,7 @@ def run_build(cfg: BuildConfig, argv: list[str], planning: PlanningCheck | None 
         "test_psnr_db": ev.get("psnr_db"), "held_out_accuracy": m["served"]["held_out_accuracy"],
         "distance_method": sm_, "distance_mae_norm": m["distance"][sm_]["random"]["mae_norm_clipped"],
         "gradient_cosine_median": m["gradient_cosine_near"][sm_]["median"]}}
-    # the report needs the planning result, the planning check needs the scene: plan first, report after
-    pl = run.plan()
-    summary["metrics"]["planning"] = (f"failed: {pl['error']}" if "error" in pl else
-                                      f"{pl['success_rate']:.0%} of {pl['pairs']} / {pl['collisions']}")
-    run.report(summary)
-    dest = run.install()
-    summary["times_s"], summary["skipped"] = dict(run.b.times), list(run.b.skipped)
-    (run.work / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    dest = run.finish(summary)
     _print_summary(name, dest, Path(cfg.report) / f"{name}.md", summary, run.b.skipped)
     return 0
 

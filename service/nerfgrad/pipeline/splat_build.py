@@ -245,13 +245,7 @@ def run_splat_build(cfg: BuildConfig, argv: list[str], planning: PlanningCheck |
                     "distance_mae_norm": m["distance"][sm_]["random"]["mae_norm_clipped"],
                     "gradient_cosine_median": m["gradient_cosine_near"][sm_]["median"],
                     "density_threshold": m["density_threshold"]}}
-    pl = run.plan()
-    summary["metrics"]["planning"] = (f"failed: {pl['error']}" if "error" in pl else
-                                      f"{pl['success_rate']:.0%} of {pl['pairs']} / {pl['collisions']}")
-    run.report(summary)
-    dest = run.install()
-    summary["times_s"], summary["skipped"] = dict(run.b.times), list(run.b.skipped)
-    (run.work / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    dest = run.finish(summary)
     s = summary["metrics"]
     print(f"\nbuilt {name} from {run.data}: scene {dest}, report {Path(cfg.report) / f'{name}.md'}")
     print("time per stage (s): " + ", ".join(f"{k} {v}" for k, v in summary["times_s"].items()))
