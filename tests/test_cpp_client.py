@@ -208,6 +208,10 @@ def test_every_call_answers_as_the_python_client_and_the_suite_passes(build: Pat
         assert _f32(out / "occupancy_radii.f32") == _bytes(py.occupancy("lego", points, radii=radii), "<f4")
         assert _f32(out / "esdf.f32") == _bytes(py.esdf("lego", points), "<f4")
         assert _f32(out / "esdf_logit.f32") == _bytes(py.esdf("lego", points, method="logit"), "<f4")
+        box = py.esdf_box("lego", [-0.5, -0.5, 0.0], [0.5, 0.5, 0.5], (8, 6, 4), gradient=True)
+        assert _f32(out / "box.distance.f32") == _bytes(box.distance.reshape(-1), "<f4")
+        assert _f32(out / "box.gradient.f32") == _bytes(box.gradient.reshape(-1, 3), "<f4")
+        assert (out / "box.txt").read_text() == f"method={box.method}\n"
         d = py.gradient("lego", points)
         assert _f32(out / "gradient.distance.f32") == _bytes(d.distance, "<f4")
         assert _f32(out / "gradient.gradient.f32") == _bytes(d.gradient, "<f4")

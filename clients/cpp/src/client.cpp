@@ -410,6 +410,23 @@ Distances Client::gradient(std::string_view scene, Points points, std::string_vi
   return {decode_f32(r.distance(), 1, "distance"), decode_f32(r.gradient(), 3, "gradient"), r.scene_version()};
 }
 
+Box Client::esdf_box(std::string_view scene, const Vec3& lo, const Vec3& hi, std::uint32_t nx, std::uint32_t ny,
+                     std::uint32_t nz, bool gradient, std::string_view method, Timeout timeout) {
+  pb::EsdfBoxRequest req;
+  req.set_scene(std::string(scene));
+  *req.mutable_lo() = vec3(lo);
+  *req.mutable_hi() = vec3(hi);
+  req.set_nx(nx);
+  req.set_ny(ny);
+  req.set_nz(nz);
+  req.set_gradient(gradient);
+  req.set_method(std::string(method));
+  auto r = impl_->unary(&pb::Geometry::Stub::EsdfBox, req, timeout);
+  Box out{decode_f32(r.distance(), 1, "distance"), {}, r.nx(), r.ny(), r.nz(), r.method(), r.scene_version()};
+  if (gradient) out.gradient = decode_f32(r.gradient(), 3, "gradient");
+  return out;
+}
+
 RmpResult Client::rmp_step(std::string_view scene, const std::vector<RobotState>& states, const RmpParams& params,
                            Timeout timeout) {
   pb::RmpStepRequest req;

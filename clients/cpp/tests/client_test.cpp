@@ -208,6 +208,15 @@ TEST(Server, EveryCallAnswersAsThePythonClient) {
   ASSERT_EQ(one.size(), 1u);
   EXPECT_EQ(one.distance[0], d.distance[0]);
 
+  // the box around a robot, from the scene's distance table (the shipped scenes have one)
+  const nerfgrad::Box box = c.esdf_box("lego", {-0.5, -0.5, 0.0}, {0.5, 0.5, 0.5}, 8, 6, 4, true);
+  ASSERT_EQ(box.distance.size(), 8u * 6u * 4u);
+  ASSERT_EQ(box.gradient.size(), 3u * 8u * 6u * 4u);
+  EXPECT_EQ(box.scene_version, lego.version);
+  write_array("box.distance.f32", box.distance);
+  write_array("box.gradient.f32", box.gradient);
+  write_text("box.txt", "method=" + box.method + "\n");
+
   std::vector<nerfgrad::RobotState> states;
   for (std::size_t i = 0; i < st.size(); i += 9)
     states.push_back({{st[i], st[i + 1], st[i + 2]}, {st[i + 3], st[i + 4], st[i + 5]}, {st[i + 6], st[i + 7], st[i + 8]}});

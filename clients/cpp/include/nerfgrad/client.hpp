@@ -105,6 +105,17 @@ struct Distances {
   std::size_t size() const { return distance.size(); }
 };
 
+/// A box query's answer: the distance on every node of the box [lo, hi], node (i, j, k) at
+/// lo + (hi - lo) * (i/(nx-1), j/(ny-1), k/(nz-1)) (an axis of one node: lo), flat in C order
+/// (x slowest: index (i*ny + j)*nz + k).
+struct Box {
+  std::vector<float> distance;  // nx*ny*nz, world units
+  std::vector<float> gradient;  // with gradient: 3*nx*ny*nz, pointing away from obstacles; else empty
+  std::uint32_t nx = 0, ny = 0, nz = 0;
+  std::string method;           // the method that answered ("table": the scene's distance table)
+  std::string scene_version;
+};
+
 /// One robot's state and goal, for RmpStep.
 struct RobotState {
   Vec3 position{};  // units
@@ -302,6 +313,10 @@ class Client {
   /// The distance and its gradient (pointing away from obstacles) at each point.
   Distances gradient(std::string_view scene, Points points, std::string_view method = "",
                      Timeout timeout = std::nullopt);
+  /// The distance (and with `gradient` its gradient) on every node of a box; `method` "" (the
+  /// scene's distance table where it has one, else its default), "table", "bisection" or "logit".
+  Box esdf_box(std::string_view scene, const Vec3& lo, const Vec3& hi, std::uint32_t nx, std::uint32_t ny,
+               std::uint32_t nz, bool gradient = false, std::string_view method = "", Timeout timeout = std::nullopt);
   /// The next acceleration for one or many robots.
   RmpResult rmp_step(std::string_view scene, const std::vector<RobotState>& states, const RmpParams& params = {},
                      Timeout timeout = std::nullopt);
