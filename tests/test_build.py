@@ -33,6 +33,7 @@ BLOCKS = Environment("blocks", (Box("floor", (0.5, 0.45, 0.4), (-1.0, -1.0, -0.8
 #: tiny settings: every stage runs, each in a second or two on one core
 TINY = ["--quick", "--steps", "30", "--density-res", "24", "--feature-res", "8", "--resolution", "32", "--batch-rays", "256", "--width", "32", "--samples", "32",
         "--grid-res", "32", "--eval-views", "4", "--bake-res", "48", "--head-epochs", "3", "--planning-pairs", "4",
+        "--table-res", "12",
         "--threads", "1"]
 
 
@@ -71,6 +72,13 @@ def test_build_interrupted_resumed_then_served_and_queried(tmp_path: Path, capsy
         assert word in out.out
     report = (tmp_path / "reports" / "blocks.md").read_text()
     assert "test PSNR" in report and "| nerf |" in report
+    # the accelerated path is built with the scene: method "table" and the box query work at once
+    assert "table" in ledger and "| distance table (method 'table'): nodes per axis, margin" in report
+    from nerfgrad.scene import load_scene
+
+    tabled = load_scene(tmp_path / "scenes", "blocks")
+    assert tabled.table is not None and tabled.table.resolution == 12
+    assert tabled.distance.table["false_free_vs_head"] <= 0.005  # measured on its second held-out set
     scenes = tmp_path / "scenes"
     assert sorted(p.name for p in scenes.iterdir()) == ["blocks"]  # no staging dir left behind
     assert (old / "scene.json").is_file() and not (old / "old-scene.txt").exists()

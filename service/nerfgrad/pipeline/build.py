@@ -39,11 +39,11 @@ from typing import Any, Callable
 from tqdm import tqdm
 
 from nerfgrad.pipeline import REPORTS_DIR
-from nerfgrad.settings import check, group, setting
+from nerfgrad.settings import ConfigError, check, group, setting
 
 #: the build's stages in order; the run_bake sub-stages ("bake" .. "scene.json") are timed by its hook
 STAGES = ("data", "budget", "nerf", "nerf eval", "bake", "ground truth", "head", "calibration", "evaluation",
-          "scene.json", "planning", "report", "install")
+          "scene.json", "planning", "table", "report", "install")
 LEDGER = "ledger.json"
 PROBE_STEPS = 10
 NERF_SHARE = 0.6  # of --budget-min: the rest is the bake, the head, the evaluation and the planning check
@@ -177,7 +177,10 @@ def _build_report(name: str, summary: dict, path: Path) -> None:
              f"| held-out accuracy of the served head | {_fmt(s['held_out_accuracy'])} |",
              f"| distance MAE, normalised, random points ({s['distance_method']}) | {_fmt(s['distance_mae_norm'])} |",
              f"| median gradient cosine near obstacles | {_fmt(s['gradient_cosine_median'])} |",
-             f"| planning smoke test: reached / collisions | {s['planning']} |", "",
+             f"| planning smoke test: reached / collisions | {s['planning']} |",
+             "| distance table (method 'table'): nodes per axis, margin, false frees against the head | "
+             + (f"{s['table']['resolution']}, {_fmt(s['table']['margin'])}, {_fmt(s['table']['false_free_vs_head'])} |"
+                if s.get("table") else "none |"), "",
              "Time per stage (s; a resumed stage shows the earlier run's time):", "",
              "| stage | s | |", "|---|---|---|",
              *[f"| {k} | {v} | {'resumed' if k in summary['skipped'] else ''} |" for k, v in t.items()], "",
@@ -257,8 +260,13 @@ class BuildHead:
                                              "a client cache's Lipschitz bound rests on "
                                              "(HeadTrainConfig.slope_penalty; 0: off)")
     planning_pairs: int = setting(8, help="smoke-test start/goal pairs")
+    table_res: int = setting(128, min=0, max=512, metavar="N",
+                             help="the scene's distance table, N^3 nodes (the accelerated path of method 'table' "
+                                  "and the box query: 4 N^3 bytes served; 0: none, or 2 to 512)")
 
     def __post_init__(self) -> None:
+        if self.table_res == 1:
+            raise ConfigError("table_res", "a distance table has at least 2 nodes per axis (0: none)")
         check(self)
 
 
@@ -508,6 +516,20 @@ class BuildRun:
 
         return self.b.stage("planning", {"pairs": pairs}, planning_stage)
 
+    def table(self) -> dict | None:
+        """The table stage: the staged scene's distance table (nerfgrad.pipeline.table), so that a
+        built scene answers method 'table' and box queries at grid speed from the start."""
+        res = self.cfg.head.table_res
+
+        def table_stage() -> dict:
+            if res == 0:
+                return {}
+            from nerfgrad.pipeline.table import stamp
+
+            return stamp(self.staged.parent, self.name, resolution=res)
+
+        return self.b.stage("table", {"resolution": res}, table_stage) or None
+
     def report(self, summary: dict) -> None:
         """The report stage: the full bake report with --study, else the build's short one."""
         path, study, name, bake_work, b = self.work / "report" / f"{self.name}.md", self.cfg.study, self.name, \
@@ -531,6 +553,9 @@ class BuildRun:
         pl = self.plan()
         summary["metrics"]["planning"] = (f"failed: {pl['error']}" if "error" in pl else
                                           f"{pl['success_rate']:.0%} of {pl['pairs']} / {pl['collisions']}")
+        tab = self.table()
+        summary["metrics"]["table"] = ({"resolution": tab["resolution"], "margin": tab["margin"],
+                                        "false_free_vs_head": tab["false_free_vs_head"]} if tab else None)
         self.report(summary)
         dest = self.install()
         summary["times_s"], summary["skipped"] = dict(self.b.times), list(self.b.skipped)
