@@ -18,7 +18,7 @@ from __future__ import annotations
 import argparse
 from typing import Any, Sequence
 
-from nerfgrad.pipeline import REPORTS_DIR as REPORTS  # where a regenerated report goes: runs/reports
+from nerfgrad.pipeline import REPORTS_DIR as REPORTS  # noqa: F401 - runs/reports, where a regenerated report goes
 from nerfgrad.settings import Table, setting
 
 

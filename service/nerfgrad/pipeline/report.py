@@ -301,7 +301,7 @@ def _distance(f: _Facts, w: Callable[[str], None]) -> None:
     w(f"- *clipped*: both fields clipped to the trained range [{rr[0]:.4f}, {rr[1]:.4f}] (what (b) can resolve); "
       "*normalised*: then each field min-max normalised to [0,1] over the evaluated set, as the paper does, "
       f"which amounts to dividing by about {rr[1] - rr[0]:.3f};")
-    w(f"- *in range*: no clipping, only points whose true ESDF lies in the trained range;")
+    w("- *in range*: no clipping, only points whose true ESDF lies in the trained range;")
     w("- *paper protocol*: the raw negated logit (or raw regression) and the unclipped ESDF, each min-max normalised "
       "over the x=0 slice (the paper's Figure 3 protocol; it rewards getting the far field's ordering right).\n")
     w(f"Sets: the x=0 slice ({cfg['slice_n']}x{cfg['slice_n']} cell centres over the box's y-z face) and "
