@@ -284,7 +284,10 @@ def _splat_report(name: str, summary: dict, path: Path) -> None:
              f"| held-out accuracy of the served head | {_fmt(s['held_out_accuracy'])} |",
              f"| distance MAE, normalised, random points ({s['distance_method']}) | {_fmt(s['distance_mae_norm'])} |",
              f"| median gradient cosine near obstacles | {_fmt(s['gradient_cosine_median'])} |",
-             f"| planning smoke test: reached / collisions | {s['planning']} |", "",
+             f"| planning smoke test: reached / collisions | {s['planning']} |",
+             "| distance table (method 'table'): nodes per axis, margin, false frees against the head | "
+             + (f"{s['table']['resolution']}, {_fmt(s['table']['margin'])}, {_fmt(s['table']['false_free_vs_head'])} |"
+                if s.get("table") else "none |"), "",
              "These are against the bake's own ground truth; `nerfgrad eval-geometry` and `nerfgrad eval-planning "
              "--truth` judge the scene against exact shapes where there are any.", "",
              "Time per stage (s; a resumed stage shows the earlier run's time):", "",
