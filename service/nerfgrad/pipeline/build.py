@@ -288,6 +288,9 @@ class BuildSplat:
     size_cap: float = setting(0.02, min=1e-4, max=1.0, metavar="SHARE",
                               help="Gaussians whose largest standard deviation exceeds this share of the box's "
                                    "longest edge are dropped (background)")
+    unseen_cameras: int = setting(48, min=1, max=100_000, metavar="N",
+                                  help="the unseen rule marches at most N of the cameras, evenly spaced through "
+                                       "the file (each costs seconds; space only the others saw stays occupied)")
 
     def __post_init__(self) -> None:
         check(self)

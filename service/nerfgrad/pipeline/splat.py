@@ -364,7 +364,8 @@ def bake_splat(g: Gaussians, cfg: BakeConfig, chunk: int = 400_000, progress: bo
 
 # --- cameras beside the PLY -------------------------------------------------------------------------
 
-#: the unseen rule marches at most this many of the cameras (:meth:`Cameras.spread`): each costs
+#: the unseen rule marches at most this many of the cameras (:meth:`Cameras.spread`;
+#: ``--unseen-cameras``): each costs
 #: about 2-3 s at a 256^3 bake on the shared 2-core machine, and a cell any of them sees is seen;
 #: one the dropped ones alone saw stays occupied (conservative)
 UNSEEN_CAMERAS = 48

@@ -80,8 +80,8 @@ def read_input(cfg: BuildConfig) -> SplatInput:
     return SplatInput(ply, frame, clean(g, s.rules(), box), find_cameras(ply, s.cameras))
 
 
-def splat_source(inp: SplatInput, cfg: PipelineConfig, work: Path, reuse: bool,
-                 timings: dict[str, float]) -> BakeSource:
+def splat_source(inp: SplatInput, cfg: PipelineConfig, work: Path, reuse: bool, timings: dict[str, float],
+                 unseen_cameras: int | None = None) -> BakeSource:
     """The bake stage of a splat build: the splat's density on the grid (or the work dir's bake of
     the same splat and grid), the seeded random trunk, the splat's threshold and cameras."""
     import time
@@ -106,6 +106,7 @@ def splat_source(inp: SplatInput, cfg: PipelineConfig, work: Path, reuse: bool,
     )
 
     t = time.time()
+    unseen_cameras = UNSEEN_CAMERAS if unseen_cameras is None else unseen_cameras
     sha = _file_sha(inp.ply)
     key = {"splat_sha256": sha, "frame": inp.frame.to_dict(), "counts": inp.cleaned.counts,
            "box": inp.cleaned.box.to_dict(), "res": cfg.bake.res, "lo": cfg.bake.lo, "hi": cfg.bake.hi,
@@ -131,7 +132,7 @@ def splat_source(inp: SplatInput, cfg: PipelineConfig, work: Path, reuse: bool,
     threshold = {"chosen": float(np.float32(scale * COVERAGE_THRESHOLD)),
                  "rule": f"the splat's own: where its opacity-weighted Gaussians sum to {COVERAGE_THRESHOLD:g} "
                          f"(a pixel 3DGS renders half opaque), times the density's scale {scale:.4g}"}
-    cams = inp.cameras.spread(UNSEEN_CAMERAS) if inp.cameras is not None else None
+    cams = inp.cameras.spread(unseen_cameras) if inp.cameras is not None else None
     meta = {"format": "3D Gaussian Splatting PLY (the Inria layout)", "gaussians": inp.cleaned.counts,
             "rules": {**cfg_rules(inp), "box": inp.cleaned.box.to_dict()}, "frame": inp.frame.to_dict(),
             "density": {"scale": scale, "thickness_floor": thickness_floor(cfg.bake), "cutoff_sigmas": CUTOFF,
@@ -197,15 +198,16 @@ class SplatRun(BuildRun):
     def bake(self, d: dict) -> dict:
         cfg = _bake_config(self.cfg, d["box"])
         sub = ("bake", "ground truth", "head", "calibration", "evaluation", "scene.json")
-        serve_inputs = {"cfg": cfg.to_dict(), "threshold": self.cfg.threshold, "splat": d}
+        serve_inputs = {"cfg": cfg.to_dict(), "threshold": self.cfg.threshold, "splat": d,
+                        "unseen_cameras": self.cfg.splats.unseen_cameras}
         if self.b.all_done(sub, {"serve": serve_inputs}):
             for s in sub:
                 self.b.stage(s, {"serve": serve_inputs}, dict)
             return json.loads((self.bake_work / "metrics.json").read_text())
-        inp = self.inp
+        inp, n_cams = self.inp, self.cfg.splats.unseen_cameras
         return _run_bake_stages(self.b, sub, serve_inputs, self.name, self.nerf_dir, self.staged, self.bake_work,
                                 cfg, self.data, self.cfg.threshold, self.argv,
-                                source=lambda c, w, r, t: splat_source(inp, c, w, r, t))  # type: ignore[arg-type]
+                                source=lambda c, w, r, t: splat_source(inp, c, w, r, t, n_cams))  # type: ignore[arg-type]
 
     def report(self, summary: dict) -> None:
         path, name, b = self.work / "report" / f"{self.name}.md", self.name, self.b
