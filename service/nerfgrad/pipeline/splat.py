@@ -270,7 +270,7 @@ class SplatDensity:
     matched only with Gaussians whose own reach covers it."""
 
     def __init__(self, g: Gaussians, scale: float, min_sigma: float = 0.0, cutoff: float = CUTOFF) -> None:
-        s = np.maximum(g.scales, min_sigma)
+        s = np.maximum(g.scales, max(min_sigma, 1e-9))  # a Gaussian of size 0 (exp of a huge negative log) has no axes
         self.amp = scale * g.opacity
         # Sigma^-1 = R diag(1/s^2) R^T
         self.prec = np.einsum("nij,nj,nkj->nik", g.rotations, 1.0 / (s * s), g.rotations)

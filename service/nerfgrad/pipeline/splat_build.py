@@ -124,7 +124,13 @@ def splat_source(inp: SplatInput, cfg: PipelineConfig, work: Path, reuse: bool, 
     trunk, _ = trunk_source(None, cfg.served.seed)  # type: ignore[arg-type] - not a NeRF: the seeded random trunk
     note = (f"a seeded random layer of the vanilla NeRF's shape (torch seed {GRID_TRUNK_SEED + cfg.served.seed}): a "
             "splat has no point layers; the trunk every grid-NeRF scene gets")
-    cfg = replace(cfg, k=cfg.k or GRID_TRUNK_K, control=False, study_ks=(), study_at_served_sigma=False)
+    # seen_optical_depth=None: a camera's ray stops at the first kept cell only. The optical-depth
+    # stop is for a NeRF's faint walls (below its threshold, opaque in its renders); a splat's walls
+    # are where its Gaussians sum past the coverage threshold, and what the stop would add is the
+    # haze of its floaters: on the room capture it left 1.1 M cells of the room's free space unseen
+    # (occupied), and the bake's reachable median error at 0.065 against the clean splat's 0.007
+    cfg = replace(cfg, k=cfg.k or GRID_TRUNK_K, control=False, study_ks=(), study_at_served_sigma=False,
+                  seen_optical_depth=None)
     timings["bake_s"] = round(time.time() - t, 1)
     bake_reused = timings["bake_s"] < 0.5 * baked.wall_s
     log(f"bake: the splat's density at {baked.evaluated} of {cfg.bake.res ** 3} cells (the rest beyond every "
@@ -279,8 +285,8 @@ def _splat_report(name: str, summary: dict, path: Path) -> None:
              f"(1 / (sqrt(2 pi) x the thickness floor {_fmt(dens.get('thickness_floor'))}, half a bake cell), each "
              f"Gaussian counted within {dens.get('cutoff_sigmas')} standard deviations. Threshold: "
              f"{_fmt(s['density_threshold']['chosen'])} ({s['density_threshold']['rule']}).", "",
-             f"Unseen space: {sp.get('unseen')}" + (f" (cameras: `{d['cameras']}`, {d['camera_views']} views)."
-                                                    if d.get("cameras") else "."), "",
+             f"Unseen space: {sp.get('unseen')}" + (f" (cameras: `{sp['cameras']}`; a ray stops at the first "
+                                                    "obstacle cell)." if sp.get("cameras") else "."), "",
              "## The served scene", "",
              "| quantity | value |", "|---|---|",
              f"| held-out accuracy of the served head | {_fmt(s['held_out_accuracy'])} |",
