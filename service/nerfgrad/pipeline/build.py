@@ -34,7 +34,7 @@ import sys
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any, Callable
+from typing import TYPE_CHECKING, Any, Callable
 
 from tqdm import tqdm
 
@@ -165,7 +165,7 @@ def _bake_config(a: "BuildConfig", box: dict):
 
 def _build_report(name: str, summary: dict, path: Path) -> None:
     """NAME.md of a build without --study: what was built from what, and how well it does."""
-    s, d, t = summary["metrics"], summary["data"], summary["times_s"]
+    s, d = summary["metrics"], summary["data"]
     lines = [f"# {name}: built by `nerfgrad build`", "",
              f"Command: `{summary['command']}`. Units: the data's world units; the scene box is "
              f"{d['box']['lo']} .. {d['box']['hi']} ({d['box'].get('source', 'the data')}).", "",
@@ -174,20 +174,29 @@ def _build_report(name: str, summary: dict, path: Path) -> None:
              "| quantity | value |", "|---|---|",
              f"| NeRF steps | {summary['nerf_steps']} |",
              f"| test PSNR (dB) | {_fmt(s['test_psnr_db'])} |",
-             f"| held-out accuracy of the served head | {_fmt(s['held_out_accuracy'])} |",
-             f"| distance MAE, normalised, random points ({s['distance_method']}) | {_fmt(s['distance_mae_norm'])} |",
-             f"| median gradient cosine near obstacles | {_fmt(s['gradient_cosine_median'])} |",
-             f"| planning smoke test: reached / collisions | {s['planning']} |",
-             "| distance table (method 'table'): nodes per axis, margin, false frees against the head | "
-             + (f"{s['table']['resolution']}, {_fmt(s['table']['margin'])}, {_fmt(s['table']['false_free_vs_head'])} |"
-                if s.get("table") else "none |"), "",
-             "Time per stage (s; a resumed stage shows the earlier run's time):", "",
-             "| stage | s | |", "|---|---|---|",
-             *[f"| {k} | {v} | {'resumed' if k in summary['skipped'] else ''} |" for k, v in t.items()], "",
+             *served_rows(s), "", *stage_rows(summary), "",
              "The research extras (attachment study, sigma sweep, MSE baseline) were not run; "
              "`nerfgrad build --study` runs them and writes the full report.", ""]
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text("\n".join(lines))
+
+
+def served_rows(s: dict) -> list[str]:
+    """The build report's rows on the served scene (a build from images and from a splat alike)."""
+    tab = s.get("table")
+    return [f"| held-out accuracy of the served head | {_fmt(s['held_out_accuracy'])} |",
+            f"| distance MAE, normalised, random points ({s['distance_method']}) | {_fmt(s['distance_mae_norm'])} |",
+            f"| median gradient cosine near obstacles | {_fmt(s['gradient_cosine_median'])} |",
+            f"| planning smoke test: reached / collisions | {s['planning']} |",
+            "| distance table (method 'table'): nodes per axis, margin, false frees against the head | "
+            + (f"{tab['resolution']}, {_fmt(tab['margin'])}, {_fmt(tab['false_free_vs_head'])} |" if tab else "none |")]
+
+
+def stage_rows(summary: dict) -> list[str]:
+    """The build report's time per stage."""
+    return ["Time per stage (s; a resumed stage shows the earlier run's time):", "",
+            "| stage | s | |", "|---|---|---|",
+            *[f"| {k} | {v} | {'resumed' if k in summary['skipped'] else ''} |" for k, v in summary["times_s"].items()]]
 
 
 def _fmt(v: Any) -> str:

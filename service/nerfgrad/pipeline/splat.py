@@ -28,7 +28,7 @@ Gaussians within reach of a point, so no point ever sums over all of them.
 widened to t, the peak kept: a surface 3DGS fits is a sheet of flat Gaussians far thinner than a
 bake cell, which would otherwise fall between the centres. The scale makes a Gaussian at the
 floor, crossed through its centre along its thin axis, as opaque as its opacity (3DGS's alpha,
-for small alphas), so the unseen rule's optical depth means what it means for a NeRF; and the
+for small alphas), so the density is in a NeRF's units (optical depth per world unit); and the
 threshold is :data:`COVERAGE_THRESHOLD` times the scale: an obstacle is where the opacity-weighted
 Gaussians sum to one half.
 """

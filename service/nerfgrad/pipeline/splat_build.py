@@ -31,6 +31,8 @@ from nerfgrad.pipeline.build import (
     _fmt,
     _run_bake_stages,
     log,
+    served_rows,
+    stage_rows,
 )
 
 if TYPE_CHECKING:
@@ -265,7 +267,7 @@ def run_splat_build(cfg: BuildConfig, argv: list[str], planning: PlanningCheck |
 def _splat_report(name: str, summary: dict, path: Path) -> None:
     """NAME.md of a splat build: the Gaussians and what each rule dropped, the density, the frame,
     the unseen rule, how well the head does, time per stage."""
-    d, sp, s, t = summary["data"], summary["splat"], summary["metrics"], summary["times_s"]
+    d, sp, s = summary["data"], summary["splat"], summary["metrics"]
     dens, rules = sp.get("density", {}), sp.get("rules", {})
     counts = d["gaussians"]
     lines = [f"# {name}: built by `nerfgrad build --splat`", "",
@@ -289,18 +291,10 @@ def _splat_report(name: str, summary: dict, path: Path) -> None:
                                                     "obstacle cell)." if sp.get("cameras") else "."), "",
              "## The served scene", "",
              "| quantity | value |", "|---|---|",
-             f"| held-out accuracy of the served head | {_fmt(s['held_out_accuracy'])} |",
-             f"| distance MAE, normalised, random points ({s['distance_method']}) | {_fmt(s['distance_mae_norm'])} |",
-             f"| median gradient cosine near obstacles | {_fmt(s['gradient_cosine_median'])} |",
-             f"| planning smoke test: reached / collisions | {s['planning']} |",
-             "| distance table (method 'table'): nodes per axis, margin, false frees against the head | "
-             + (f"{s['table']['resolution']}, {_fmt(s['table']['margin'])}, {_fmt(s['table']['false_free_vs_head'])} |"
-                if s.get("table") else "none |"), "",
+             *served_rows(s), "",
              "These are against the bake's own ground truth; `nerfgrad eval-geometry` and `nerfgrad eval-planning "
              "--truth` judge the scene against exact shapes where there are any.", "",
-             "Time per stage (s; a resumed stage shows the earlier run's time):", "",
-             "| stage | s | |", "|---|---|---|",
-             *[f"| {k} | {v} | {'resumed' if k in summary['skipped'] else ''} |" for k, v in t.items()], ""]
+             *stage_rows(summary), ""]
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text("\n".join(lines))
 
