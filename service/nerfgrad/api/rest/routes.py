@@ -69,6 +69,14 @@ UNCOMPUTABLE_DOC = ("A request within every bound can still be refused with 422 
                     "bound: 'the rollout diverged') or an answer that would not be finite.")
 
 
+async def json_only(request: Request, who: str) -> bytes:
+    """The body of a route that takes JSON alone (no binary encoding): 415 for any other type,
+    saying ``who`` ("the motion endpoints take", "a box query takes") application/json."""
+    ct = content_type(request, "application/json")
+    if not is_json(ct):
+        raise HTTPException(415, f"unsupported content type {ct!r}: {who} application/json")
+    return await request.body()
+
 def add_health_routes(app: FastAPI, service: GeometryService) -> None:
     """Liveness, readiness and Prometheus metrics."""
 
@@ -176,10 +184,7 @@ def add_query_routes(app: FastAPI, service: GeometryService) -> None:
     async def esdf_box(scene: str, request: Request) -> Response:
         binary_out = negotiate(request)
         with service.pin(scene) as served:
-            ct = content_type(request, "application/json")
-            if not is_json(ct):
-                raise HTTPException(415, f"unsupported content type {ct!r}: a box query takes application/json")
-            req = BoxRequest.model_validate_json(await request.body())
+            req = BoxRequest.model_validate_json(await json_only(request, "a box query takes"))
             d, g, method = await served.esdf_box(req.lo, req.hi, req.shape, gradient=req.gradient, method=req.method)
         return box_answer(binary_out, d, g, tuple(req.shape), method, served.version)
 
@@ -187,12 +192,6 @@ def add_query_routes(app: FastAPI, service: GeometryService) -> None:
 def add_motion_routes(app: FastAPI, service: GeometryService) -> None:
     """The motion policies (service.motion: the same rules, batching and rollout pool as gRPC
     RmpStep and Rollout)."""
-
-    async def _json_only(request: Request) -> bytes:
-        ct = content_type(request, "application/json")
-        if not is_json(ct):
-            raise HTTPException(415, f"unsupported content type {ct!r}: the motion endpoints take application/json")
-        return await request.body()
 
     motion_errors = dict(ERRORS)
     motion_errors[413] = {"description": "Too many states, too large a body, or an estimated cost over the server's "
@@ -212,7 +211,7 @@ def add_motion_routes(app: FastAPI, service: GeometryService) -> None:
               openapi_extra=openapi_json_body(RmpRequest),
               responses={200: {"model": RmpResponse, "description": "Per robot, in request order."}, **motion_errors})
     async def rmp(scene: str, request: Request) -> Response:
-        req = RmpRequest.model_validate_json(await _json_only(request))
+        req = RmpRequest.model_validate_json(await json_only(request, "the motion endpoints take"))
         states = None if req.states is None else [Robot(st.position, st.velocity, st.goal) for st in req.states]
         a = await service.motion.rmp(scene, states=states, robot=Robot(req.position, req.velocity, req.goal),
                                      params=req.params)
@@ -230,7 +229,7 @@ def add_motion_routes(app: FastAPI, service: GeometryService) -> None:
               responses={200: {"model": PlanResponse, "description": "The trajectory and its summary."},
                          **plan_errors})
     async def plan(scene: str, request: Request) -> Response:
-        req = PlanRequest.model_validate_json(await _json_only(request))
+        req = PlanRequest.model_validate_json(await json_only(request, "the motion endpoints take"))
         r = await unless_disconnected(request, service.motion.rollout(
             scene, req.start, req.goal, dt=req.dt, max_steps=req.max_steps, tolerance=req.tolerance,
             params=req.params, guide=req.guide))
