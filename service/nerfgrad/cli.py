@@ -30,6 +30,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
                       "a served scene against its exact geometry: distance error, false-free rate, gradient"),
     "table": ("nerfgrad.commands.table:main_table",
               "a scene's distance table: the accelerated path of method 'table' and the box query"),
+    "eval-capture": ("nerfgrad.commands.capture:main_eval_capture",
+                     "a served scene against its own capture: sparse points and sight lines (no mesh needed)"),
     "eval-lipschitz": ("nerfgrad.commands.evaluate:main_eval_lipschitz",
                        "how steep a served distance can be: the bound a client-side cache relies on"),
     "eval-planning": ("nerfgrad.commands.evaluate:main_eval_planning",

@@ -2,7 +2,9 @@
 
 `python -m tools.synth depth ...` and `... seed-truth ...`: a NeRF's depth against the exact
 geometry, and a NeRF started from it (:mod:`tools.synth.depth`). `python -m tools.synth splat NAME
---out DIR`: a 3D Gaussian Splatting PLY of the environment's exact shapes (:mod:`tools.synth.splat`)."""
+--out DIR`: a 3D Gaussian Splatting PLY of the environment's exact shapes (:mod:`tools.synth.splat`).
+`python -m tools.synth phone NAME --out DIR`: the environment as a phone video through COLMAP, with
+its sparse model (:mod:`tools.synth.phone`)."""
 
 from __future__ import annotations
 
@@ -23,6 +25,9 @@ def main(argv: list[str] | None = None) -> int:
     if argv[:1] == ["splat"]:
         from tools.synth.splat import main_splat
         return main_splat(argv[1:])
+    if argv[:1] == ["phone"]:
+        from tools.synth.phone import main_phone
+        return main_phone(argv[1:])
     if argv[:1] == ["seed-truth"]:
         from tools.synth.depth import seed_truth
         seed_truth(argv[1:])
