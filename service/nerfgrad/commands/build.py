@@ -1,4 +1,5 @@
-"""``nerfgrad build``: the pipeline's build with the evaluation's planning smoke test, in process."""
+"""``nerfgrad build``: the pipeline's build with the evaluation's planning smoke test and, where the
+data has a COLMAP sparse model, its self-check against the capture (``eval-capture``), in process."""
 
 from __future__ import annotations
 
@@ -29,6 +30,30 @@ def planning_check(name: str, scenes_dir: Path, work: Path, pairs: int, threads:
     return plan_on_scene(name, cfg, scenes=scenes_dir, work=work, out=out, command=command).summary
 
 
+def capture_check(name: str, scenes_dir: Path, data: Path, threads: int, out: Path, dry: bool) -> dict | None:
+    """The build's self-check (nerfgrad eval-capture) on the staged scene, where the data has a
+    COLMAP sparse model (None where it has none). ``dry``: only read the capture, raising
+    CaptureError (a ValueError, one line) for one that proves nothing, before the build starts."""
+    from nerfgrad.evaluation import capture
+
+    root = data if data.is_dir() else data.parent
+    if capture.find_sparse(root) is None:
+        return None
+    if dry:
+        capture.read_capture(data)
+        return None
+    import torch
+
+    torch.set_num_threads(threads)
+    command = f"nerfgrad eval-capture {name} --data {data} --scenes {scenes_dir} --out {out} --threads {threads}"
+    keys = ("lower_bound_false_free", "carved_share", "lines_fully_carved", "queries", "line_samples")
+    try:
+        res, md = capture.check_scene(name, data, scenes=scenes_dir, out=out, command=command)
+    except capture.CaptureError as e:  # e.g. no sparse point inside the served bounds: not a map to trust
+        return {"figures": dict.fromkeys(keys), "failures": [f"the self-check could not run: {e}"], "report": ""}
+    return {"figures": {k: res[k] for k in keys}, "failures": capture.failures(res), "report": str(md)}
+
+
 def main_build(argv: list[str] | None = None) -> int:
     """`nerfgrad build NAME --data DIR` (images) or `--splat FILE.ply` (a 3D Gaussian Splatting
     scene): a served scene and its report out."""
@@ -42,4 +67,4 @@ def main_build(argv: list[str] | None = None) -> int:
         return 2
     if cfg.splats.splat is not None:
         return run_splat_build(cfg, argv, planning=planning_check)
-    return run_build(cfg, argv, planning=planning_check)
+    return run_build(cfg, argv, planning=planning_check, capture=capture_check)

@@ -189,8 +189,8 @@ def read_capture(data: str | Path, margin: float = 0.02) -> Capture:
     _check_poses(rec, ids, meta, tf, a)
     if len(pts) < MIN_POINTS:
         raise CaptureError(f"{sparse}: {len(pts)} of {seen2} sparse points are triangulated to within "
-                           f"{POINT_SIGMA_SHARE * margin:g} world units (at least {MIN_POINTS} needed): the views share "
-                           "too little baseline")
+                           f"{POINT_SIGMA_SHARE * margin:g} world units (at least {MIN_POINTS} needed): too few views with "
+                           "a common view, or too little baseline between them")
     return Capture(np.array(pts), np.array(sig), centres, np.array(obs, dtype=np.int64), sparse,
                    {"points_total": total, "points_two_views": seen2, "points_kept": len(pts),
                     "registered_images": len(ids), "observations": len(obs),

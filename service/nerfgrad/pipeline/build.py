@@ -43,7 +43,7 @@ from nerfgrad.settings import ConfigError, check, group, setting
 
 #: the build's stages in order; the run_bake sub-stages ("bake" .. "scene.json") are timed by its hook
 STAGES = ("data", "budget", "nerf", "nerf eval", "bake", "ground truth", "head", "calibration", "evaluation",
-          "scene.json", "planning", "table", "report", "install")
+          "scene.json", "planning", "table", "self-check", "report", "install")
 LEDGER = "ledger.json"
 PROBE_STEPS = 10
 NERF_SHARE = 0.6  # of --budget-min: the rest is the bake, the head, the evaluation and the planning check
@@ -166,7 +166,7 @@ def _bake_config(a: "BuildConfig", box: dict):
 def _build_report(name: str, summary: dict, path: Path) -> None:
     """NAME.md of a build without --study: what was built from what, and how well it does."""
     s, d = summary["metrics"], summary["data"]
-    lines = [f"# {name}: built by `nerfgrad build`", "",
+    lines = [f"# {name}: built by `nerfgrad build`", "", *self_check_rows(summary.get("self_check")),
              f"Command: `{summary['command']}`. Units: the data's world units; the scene box is "
              f"{d['box']['lo']} .. {d['box']['hi']} ({d['box'].get('source', 'the data')}).", "",
              f"Data: {d['format']}, {d['train_views']} training views at {d['hw'][1]}x{d['hw'][0]}, "
@@ -179,6 +179,24 @@ def _build_report(name: str, summary: dict, path: Path) -> None:
              "`nerfgrad build --study` runs them and writes the full report.", ""]
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text("\n".join(lines))
+
+
+def self_check_rows(check: dict | None) -> list[str]:
+    """The report's lead: the self-check against the capture's own sparse points (nerfgrad
+    eval-capture), what a user reads before trusting the map; nothing where the data has none."""
+    if not check:
+        return []
+    f = check["figures"]
+    verdict = "passes" if not check["failures"] else "FAILS: " + "; ".join(check["failures"])
+    return ["Self-check against the capture (its COLMAP points and sight lines; "
+            f"[the full check]({Path(check['report']).name})): **{verdict}**", "",
+            "| self-check | value | gate |", "|---|---|---|",
+            f"| lower bound on the false-free rate | {_pct(f['lower_bound_false_free'])} | at most 1% |",
+            f"| sight-line samples served as free (carved) | {_pct(f['carved_share'])} | at least 90% |", ""]
+
+
+def _pct(v: Any) -> str:
+    return f"{v:.2%}" if isinstance(v, float) else str(v)
 
 
 def served_rows(s: dict) -> list[str]:
@@ -339,6 +357,10 @@ class BuildConfig:
     threshold: float | None = setting(None, metavar="SIGMA",
                                       default_text=f"chosen on the masks; {NO_ALPHA_THRESHOLD:g} without alpha",
                                       help="fix the density threshold")
+    accept_unsafe: bool = setting(False, switch=True,
+                                  help="install the scene even when its self-check against the capture's sparse "
+                                       "points fails (nerfgrad eval-capture: false-free lower bound over 1% or "
+                                       "under 90% of sight lines carved)")
     threads: int = setting(2, help="torch threads")
     device: str = setting("cpu", metavar="cpu|cuda",
                           help="train the NeRF and bake on this device: cpu (the one tested) or cuda")
@@ -354,6 +376,11 @@ class BuildConfig:
 #: threads, out_dir) -> the summary {"success_rate", "collisions", "pairs"}, raising on failure. The
 #: pipeline never imports the evaluation; the command layer (nerfgrad.commands.build) passes it in.
 PlanningCheck = Callable[[str, Path, Path, int, int, Path], dict]
+#: The self-check a build runs where its data has a COLMAP sparse model (nerfgrad eval-capture):
+#: (name, scenes_dir, data, threads, out_dir, dry) -> {"figures": ..., "failures": [lines], "report":
+#: path}, or None where the data has no sparse model; with dry=True it only reads the capture, raising
+#: ValueError (one line) for a bad one, so the build refuses it before anything is written.
+CaptureCheck = Callable[[str, Path, Path, int, Path, bool], dict | None]
 
 
 def _train_config(cfg: BuildConfig, data: Path, work: Path):
@@ -385,6 +412,7 @@ class BuildRun:
     and the summary the report and the install step read."""
 
     prog = "nerfgrad build"
+    capture: CaptureCheck | None = None  # the self-check the command layer gave (run_build sets it)
 
     def __init__(self, cfg: BuildConfig, name: str, argv: list[str], planning: PlanningCheck | None) -> None:
         self.cfg, self.name, self.argv, self.planning = cfg, name, argv, planning
@@ -542,6 +570,19 @@ class BuildRun:
 
         return self.b.stage("table", {"resolution": res}, table_stage) or None
 
+    def self_check(self) -> dict | None:
+        """The self-check stage: the staged scene against the capture's own evidence (sparse points
+        and sight lines), where the data has a sparse model; its figures and failed gates."""
+        check, name, staged, data, threads, out = (self.capture, self.name, self.staged, self.data,
+                                                   self.cfg.threads, self.work / "report")
+
+        def self_check_stage() -> dict:
+            if check is None:
+                return {}
+            return check(name, staged.parent, data, threads, out, False) or {}
+
+        return self.b.stage("self-check", {"data": str(data)}, self_check_stage) or None
+
     def report(self, summary: dict) -> None:
         """The report stage: the full bake report with --study, else the build's short one."""
         path, study, name, bake_work, b = self.work / "report" / f"{self.name}.md", self.cfg.study, self.name, \
@@ -568,7 +609,19 @@ class BuildRun:
         tab = self.table()
         summary["metrics"]["table"] = ({"resolution": tab["resolution"], "margin": tab["margin"],
                                         "false_free_vs_head": tab["false_free_vs_head"]} if tab else None)
+        summary["self_check"] = self.self_check()
         self.report(summary)
+        fails = (summary["self_check"] or {}).get("failures") or []
+        if fails and not self.cfg.accept_unsafe:  # a map its own capture proves unsafe is not installed
+            self.b.bar.close()
+            summary["times_s"], summary["skipped"] = dict(self.b.times), list(self.b.skipped)
+            (self.work / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+            print(f"{self.prog}: {self.name} not installed: its self-check against the capture failed "
+                  f"({summary['self_check']['report']}):", file=sys.stderr)
+            for f in fails:
+                print(f"  {f}", file=sys.stderr)
+            print("  (rerun with --resume --accept-unsafe to install it anyway)", file=sys.stderr)
+            raise SystemExit(1)
         dest = self.install()
         summary["times_s"], summary["skipped"] = dict(self.b.times), list(self.b.skipped)
         (self.work / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
@@ -601,7 +654,8 @@ def one_source(cfg: BuildConfig) -> bool:
     return True
 
 
-def run_build(cfg: BuildConfig, argv: list[str], planning: PlanningCheck | None = None) -> int:
+def run_build(cfg: BuildConfig, argv: list[str], planning: PlanningCheck | None = None,
+              capture: CaptureCheck | None = None) -> int:
     """`nerfgrad build NAME --data DIR`: see the module docstring; ``argv`` is recorded as the command.
     ``planning`` runs the planning smoke test (nerfgrad.commands.build gives the evaluation's); None
     skips the stage, reported as such. Returns the exit status."""
@@ -617,7 +671,14 @@ def run_build(cfg: BuildConfig, argv: list[str], planning: PlanningCheck | None 
     if cfg.data is None:  # --splat: nerfgrad.pipeline.splat_build.run_splat_build, which the command calls
         print("nerfgrad build: run_build builds from --data; a --splat build is run_splat_build's", file=sys.stderr)
         return 2
+    if capture is not None:  # a capture whose sparse model proves nothing is refused before anything is written
+        try:
+            capture(name, Path(cfg.out), Path(cfg.data), cfg.threads, Path(cfg.report), True)
+        except ValueError as e:
+            print(f"nerfgrad build: {' '.join(str(e).splitlines())}", file=sys.stderr)
+            return 2
     run = BuildRun(cfg, name, argv, planning)
+    run.capture = capture
     if not run.open_work():
         return 2
     d = run.read_data()
