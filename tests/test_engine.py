@@ -90,42 +90,48 @@ def test_gradient_points_away_from_obstacles(engine: Engine, method: str) -> Non
     assert np.median(cos) > 0.5 and (cos > 0).mean() > 0.8
 
 
+def _outside_points(n: int, seed: int) -> torch.Tensor:
+    """Points beyond the demo's [-1.5, 1.5]^3 bounds on one, two or three axes."""
+    rng = np.random.default_rng(seed)
+    x = torch.from_numpy(rng.uniform(-1, 1, size=(n, 3)) * 1.45).float()
+    axes = torch.from_numpy(rng.uniform(size=(n, 3)) < 0.5)
+    axes[:, 0] = True
+    return torch.where(axes, torch.sign(x) * (1.5 + torch.rand(n, 3) * 0.4), x)
+
+
 @pytest.mark.parametrize("method", METHODS)
 @pytest.mark.parametrize("where", ["inside", "outside"])
 def test_gradient_matches_finite_differences_of_the_served_distance(engine: Engine, method: str, where: str) -> None:
     """Central differences (h = 1e-4) of esdf against gradient. The head is a ReLU network, so a
     few percent of points sit within h of a kink, where a difference quotient straddles two
-    linear pieces; everywhere else the two agree to float32 precision."""
-    x, _ = _near_sphere(400, seed=1)
-    if where == "outside":  # beyond the bounds box on one, two or three axes
-        rng = np.random.default_rng(2)
-        x = torch.from_numpy(rng.uniform(-1, 1, size=(400, 3)) * 1.45).float()
-        axes = torch.from_numpy(rng.uniform(size=(400, 3)) < 0.5)
-        axes[:, 0] = True
-        x = torch.where(axes, torch.sign(x) * (1.5 + torch.rand(400, 3) * 0.4), x)
+    linear pieces; everywhere else the two agree to float32 precision. Outside the bounds the
+    bisection distance is the constant r_min (the exterior is an obstacle) and its gradient the
+    documented unit vector back into the box; the logit distance, min(d(p), 0) - |x - p|, has
+    its exact derivative."""
+    x = _near_sphere(400, seed=1)[0] if where == "inside" else _outside_points(400, seed=2)
     d, g = engine.gradient(x, method)
+    if where == "outside" and method == "bisection":
+        lo, hi = torch.tensor(engine.scene.bounds.lo), torch.tensor(engine.scene.bounds.hi)
+        e = x - torch.minimum(torch.maximum(x, lo), hi)
+        assert torch.equal(d, torch.full_like(d, engine.r_min))
+        assert torch.allclose(g, -e / e.norm(dim=-1, keepdim=True), atol=1e-6)
+        return
     fd = _fd_gradient(engine, x, method, h=1e-4)
     if method == "bisection":
-        lo, hi = torch.tensor(engine.scene.bounds.lo), torch.tensor(engine.scene.bounds.hi)
-        p = torch.minimum(torch.maximum(x, lo), hi)
-        dp = engine.esdf(p, method)
+        dp = engine.esdf(x, method)
         # where the network's distance is clamped to the radius range it is constant, and the
         # served gradient is the IFT direction there (documented), not the zero derivative
         resolved = (dp > engine.r_min + 1e-3) & (dp < engine.r_max - 1e-3)
-        if where == "inside":
-            g, fd = g[resolved], fd[resolved]
-            assert len(g) > 250
-        else:
-            # the box faces are farther than r_max from every demo obstacle, so d(p) is clamped
-            # everywhere: check the part that grows away from the box (the clamped axes)
-            assert not resolved.any()
-            clamped = (x != p).float()
-            g, fd = g * clamped, fd * clamped
+        g, fd = g[resolved], fd[resolved]
+        assert len(g) > 250
     rel = (g - fd).norm(dim=-1) / g.norm(dim=-1)
     assert (rel < 5e-2).float().mean() > 0.97 and rel.median() < 5e-3, (rel.median(), (rel < 5e-2).float().mean())
 
 
-def test_outside_the_bounds_is_a_safe_bound_never_an_extrapolation(engine: Engine) -> None:
+def test_outside_the_bounds_is_never_free_and_never_an_extrapolation(engine: Engine) -> None:
+    """Nothing outside the modelled box is served as free (issue 38): the box's exterior is an
+    obstacle, so there every method answers no clearance and occupancy 1 at every radius, and
+    the network is never evaluated there."""
     lo, hi = torch.tensor(engine.scene.bounds.lo), torch.tensor(engine.scene.bounds.hi)
     seen: list[torch.Tensor] = []
     hook = engine.net.trunk.register_forward_pre_hook(lambda m, a: seen.append(a[0].detach().clone()))
@@ -133,37 +139,41 @@ def test_outside_the_bounds_is_a_safe_bound_never_an_extrapolation(engine: Engin
         rng = np.random.default_rng(4)
         x = torch.from_numpy(rng.uniform(-6, 6, size=(2000, 3))).float()
         outside = ((x < lo) | (x > hi)).any(-1)
-        assert outside.float().mean() > 0.9
+        assert 0.9 < outside.float().mean() < 1.0  # some inside too: the mixed batch path
+        p = torch.minimum(torch.maximum(x, lo), hi)
+        e = x - p
+        n = e.norm(dim=-1)
         for method in METHODS:
             d, g = engine.gradient(x, method)
             assert torch.equal(engine.esdf(x, method), d)
-            p = torch.minimum(torch.maximum(x, lo), hi)
-            e = (x - p).norm(dim=-1)
-            dp = engine.esdf(p, method)
-            # |x - p| <= D <= |x - p| + d(p): never less than the distance to the box, never more
-            # than the triangle inequality allows
-            assert (d[outside] >= e[outside] - 1e-5).all()
-            assert (d[outside] <= e[outside] + dp[outside].clamp(min=0) + 1e-5).all()
-            # its gradient's component away from the box is |x-p| / sqrt(d(p)^2 + |x-p|^2): -> 1 far away
-            away = (g * (x - p)).sum(-1)[outside] / e[outside]
-            s = torch.sqrt(dp.clamp(min=0) ** 2 + e ** 2)[outside]
-            assert torch.allclose(away, e[outside] / s, atol=1e-5)
             assert torch.isfinite(d).all() and torch.isfinite(g).all()
-        prob = engine.occupancy(x, 0.2)
-        assert torch.equal(prob[e > 0.2], torch.zeros(int((e > 0.2).sum())))
+            if method == "bisection":
+                assert torch.equal(d[outside], torch.full((int(outside.sum()),), engine.r_min))
+            else:  # signed: at most minus the depth beyond the face
+                assert (d[outside] <= -n[outside] + 1e-5).all()
+            # the gradient leads back into the box, away from the exterior
+            back = (g[outside] * -e[outside]).sum(-1) / n[outside]
+            assert (back > 0.99).all()
+            # inside the box the answers are the network's, as before
+            assert torch.equal(d[~outside], engine.esdf(x[~outside], method))
+        for r in (engine.r_min, 0.2, engine.r_max):
+            prob = engine.occupancy(x, r)
+            assert torch.equal(prob[outside], torch.ones(int(outside.sum())))
         assert all(((s >= lo) & (s <= hi)).all() for s in seen), "the network saw a point outside its box"
     finally:
         hook.remove()
 
 
 @pytest.mark.parametrize("method", METHODS)
-def test_continuous_across_the_boundary(engine: Engine, method: str) -> None:
+def test_no_clearance_just_beyond_a_face(engine: Engine, method: str) -> None:
+    """A hair beyond a face the answer is no clearance, whatever the network says just inside:
+    the old rule (sqrt(d(p)^2 + |x - p|^2)) was continuous there because it took the exterior
+    to be free."""
     rng = np.random.default_rng(5)
     y = torch.from_numpy(rng.uniform(-1.4, 1.4, size=(200, 2))).float()
-    face = torch.full((200, 1), 1.5)
-    inside = torch.cat((face - 1e-4, y), 1)
-    outside = torch.cat((face + 1e-4, y), 1)
-    assert (engine.esdf(inside, method) - engine.esdf(outside, method)).abs().max() < 2e-3
+    outside = torch.cat((torch.full((200, 1), 1.5 + 1e-4), y), 1)
+    d = engine.esdf(outside, method)
+    assert (d <= engine.r_min + 1e-6).all()
 
 
 @pytest.mark.parametrize("threads", [1, 2])

@@ -33,23 +33,27 @@ Distance methods (``method=None`` takes the scene's default from scene.json):
 - ``"logit"``: the paper's calibrated ``scale * (-lambda(x, radius)) + offset``; may be negative
   inside obstacles. Its gradient is ``-scale * dlambda/dx`` by autograd.
 
-Points outside the scene bounds never reach the network (it was trained only inside the box,
-so anything it says outside is an extrapolation). All obstacles lie inside the box, so with
-p the nearest box point to x and e = x - p (p is x's projection on a convex box, so
-(x - p).(o - p) <= 0 for every obstacle point o):
+Points outside the scene bounds never reach the network, and are never served as free. The
+bounds are the box the scene was modelled in (a build's data box, from transforms.json or
+``--box``): nothing outside it was ever seen by the model, so a wall, a person or a stair may
+stand there and the service cannot know. The exterior of the box is therefore an obstacle, for
+every scene (docs/decisions/0017-outside-the-box-is-occupied.md). With p the nearest box point to
+x and e = x - p (|e| > 0 outside):
 
-    |x - o|^2 >= |e|^2 + |p - o|^2     =>     d(x) >= sqrt(d(p)^2 + |e|^2) >= |e|
+- bisection and table: ``r_min``, the value these methods give inside an obstacle (in contact:
+  a rollout counts it as a collision), with the unit gradient ``-e/|e|`` straight back into the
+  box (away from the exterior, as a gradient points away from obstacles);
+- logit (signed, negative inside obstacles): ``min(d(p), 0) - |e|``, and its exact derivative
+  (the network gradient on the axes where x is inside the box's slab where d(p) < 0, minus e/|e|);
+- occupancy: 1 for every radius.
 
-The engine serves ``D(x) = sqrt(max(d(p), 0)^2 + |e|^2) + min(d(p), 0)`` with d(p) from the
-network at p. Why this: whenever d(p) is right it is a lower bound of the true distance, so it
-never claims more clearance than there is (safe for a planner; d(p) + |e| is the upper bound and
-is not), it equals d(p) on the box surface (continuous, no cliff that a
-planner would fall off), it grows like |e| far away, and it is differentiable, so the returned
-gradient is its exact derivative: on the axes where x is inside the box's slab it is the
-network gradient scaled by d(p)/D, on the clamped axes it is e/D (straight back towards the box).
-Occupancy outside follows the same bound: an obstacle within r of x must lie within
-sqrt(r^2 - |e|^2) of p, so P(x, r) = P(p, max(sqrt(r^2 - |e|^2), r_min)), and 0 exactly when
-|e| > r. Clamping to r_min over-estimates the probability (conservative).
+Inside the box nothing changes: a scene built since this rule learnt the box's exterior as an
+obstacle (its ground truth is the bake's kept cells and the exterior: :meth:`PointCloudTruth.with_exterior`),
+so its answers near a face already stop at the face. A scene baked before it (the shipped ones)
+may claim clearance across a face near it, and its served distance then drops at the face.
+Why not the old rule (sqrt(d(p)^2 + |e|^2), free growing away from the box): it assumed every
+obstacle lies in the box, which a real capture's walls and rooms beyond the box break; a built
+hallway's margin between its box and the cube was 44% false-free (issue 38).
 """
 
 from __future__ import annotations
@@ -578,27 +582,29 @@ class Engine:
         lam, gx, _ = self.net.logit_and_grads(tape, torch.full(p.shape[:-1], cal.radius, dtype=p.dtype))
         return cal.scale * (-lam) + cal.offset, -cal.scale * gx
 
-    @staticmethod
-    def _beyond_bounds(d: torch.Tensor, g: torch.Tensor | None, e: torch.Tensor,
-                       free: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """D = sqrt(max(d,0)^2 + |e|^2) + min(d,0) and its exact gradient (see the module doc).
+    def _beyond_bounds(self, d: torch.Tensor, g: torch.Tensor | None, e: torch.Tensor, free: torch.Tensor,
+                       method: str) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """The answer outside the box (see the module doc): the exterior is an obstacle.
 
-        Computed in float64 and rounded once to float32: |e|^2 overflows float32 from |e| ~ 1.8e19
-        (a finite point would get an infinite distance). With every coordinate within
-        :data:`nerfgrad.validation.MAX_COORDINATE` the float32 answer is at most a few times
-        that, far inside float32's range."""
+        Computed in float64 and rounded once to float32 (|e| stays finite for every coordinate
+        within :data:`nerfgrad.validation.MAX_COORDINATE`)."""
         e64, d64 = e.double(), d.double()
-        e2 = (e64 * e64).sum(-1)
-        out = e2 > 0
-        dpos, dneg = d64.clamp(min=0), d64.clamp(max=0)
-        s = torch.sqrt(dpos * dpos + e2)
-        dist = torch.where(out, (s + dneg).float(), d)
+        n = torch.sqrt((e64 * e64).sum(-1))
+        out = n > 0
+        n_safe = torch.where(out, n, torch.ones_like(n))
+        back = -e64 / n_safe[:, None]  # unit, from x straight back into the box
+        if method == "logit":
+            dist64 = d64.clamp(max=0) - n
+            grad64 = None if g is None else torch.where(
+                (d64 < 0)[:, None] & free, g.double(), torch.zeros_like(e64)) + back
+        else:  # bisection and table: the clamped contact value, as inside an obstacle
+            dist64 = torch.full_like(d64, self.r_min)
+            grad64 = back
+        dist = torch.where(out, dist64.float(), d)
         if g is None:
             return dist, None
-        s_safe = torch.where(s > 0, s, torch.ones_like(s))
-        a = torch.where(d64 > 0, dpos / s_safe, torch.ones_like(d64))
-        grad = (a[:, None] * torch.where(free, g, torch.zeros_like(g)).double() + e64 / s_safe[:, None]).float()
-        return dist, torch.where(out[:, None], grad, g)
+        assert grad64 is not None
+        return dist, torch.where(out[:, None], grad64.float(), g)
 
     # --- queries ---------------------------------------------------------------------------
 
@@ -627,12 +633,11 @@ class Engine:
         n, (x, r) = self._pad(x, r)
         p, e, _, outside = self._project(x)
         with torch.no_grad():
+            prob = torch.sigmoid(self.net(p, r))
             if not outside:
-                return torch.sigmoid(self.net(x, r))[:n]
-            e2 = (e * e).sum(-1)
-            r_eff = torch.where(e2 > 0, torch.sqrt((r * r - e2).clamp(min=0)).clamp(min=self.r_min), r)
-            prob = torch.sigmoid(self.net(p, r_eff))
-            return torch.where(e2 > r * r, torch.zeros_like(prob), prob)[:n]
+                return prob[:n]
+            # outside the modelled box: the exterior is an obstacle, within every radius
+            return torch.where((e != 0).any(-1), torch.ones_like(prob), prob)[:n]
 
     def esdf(self, points: torch.Tensor | np.ndarray, method: str | None = None) -> torch.Tensor:
         """Distance to the nearest obstacle (N,), world units (see the module doc for the methods)."""
@@ -647,7 +652,7 @@ class Engine:
         p, e, free, outside = self._project(x)
         d, _ = self._distance_at(p, m, need_grad=False, rows=n)
         if outside:
-            d, _ = self._beyond_bounds(d, None, e, free)
+            d, _ = self._beyond_bounds(d, None, e, free, m)
         return d[:n]
 
     def gradient(self, points: torch.Tensor | np.ndarray, method: str | None = None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -666,7 +671,7 @@ class Engine:
         p, e, free, outside = self._project(x)
         d, g = self._distance_at(p, TABLE_METHOD, need_grad, rows=p.shape[0])
         if outside:
-            d, g = self._beyond_bounds(d, g, e, free)
+            d, g = self._beyond_bounds(d, g, e, free, TABLE_METHOD)
         return d, g
 
     def _gradient(self, x: torch.Tensor, m: str) -> tuple[torch.Tensor, torch.Tensor]:
@@ -675,7 +680,7 @@ class Engine:
         d, g = self._distance_at(p, m, need_grad=True, rows=n)
         assert g is not None
         if outside:
-            d, g = self._beyond_bounds(d, g, e, free)
+            d, g = self._beyond_bounds(d, g, e, free, m)
             assert g is not None
         return d[:n], g[:n]
 

@@ -57,6 +57,8 @@ class PointCloudTruth:
         self.occupancy = occupancy
         self.free_tree = None
         self.bounds: CoarseDistanceBounds | None = None  # set by from_voxels, where points == the voxels
+        #: the box whose exterior counts as an obstacle (:meth:`with_exterior`); None: no such box
+        self.exterior: tuple[np.ndarray, np.ndarray] | None = None
         if occupancy is not None:
             occupancy = np.asarray(occupancy, dtype=bool)
             if occupancy.ndim != 3 or len(set(occupancy.shape)) != 1:
@@ -80,30 +82,83 @@ class PointCloudTruth:
         truth.bounds = CoarseDistanceBounds(occupancy, truth.lo, truth.hi)
         return truth
 
+    def with_exterior(self, lo, hi) -> PointCloudTruth:
+        """This truth with everything outside the box lo..hi an obstacle too (returns self).
+
+        Why: a NeRF models only its box; what lies beyond (the walls and rooms of a real capture)
+        was never seen as what it is, so a distance that lets clearance reach across a face claims
+        space nobody modelled (issue 38). The exterior is the union's second member: the distance
+        is the smaller of the points' and the box faces' (exact for a union outside both), a point
+        outside the box is inside an obstacle, minus its distance to the box."""
+        lo3, hi3 = np.asarray(lo, dtype=np.float64).reshape(3), np.asarray(hi, dtype=np.float64).reshape(3)
+        if not (lo3 < hi3).all():
+            raise ValueError(f"the exterior's box needs lo < hi on every axis, got {lo3} .. {hi3}")
+        self.exterior = (lo3, hi3)
+        return self
+
+    def exterior_distance(self, x: np.ndarray) -> np.ndarray:
+        """Signed distance (N,) to the exterior of the box: to the nearest face inside it (> 0),
+        minus the distance to the box outside it; +inf everywhere without one."""
+        x = np.asarray(x, dtype=np.float64)
+        if self.exterior is None:
+            return np.full(len(x), np.inf)
+        lo, hi = self.exterior
+        inner = np.minimum(x - lo, hi - x).min(axis=-1)
+        out = np.linalg.norm(x - np.clip(x, lo, hi), axis=-1)
+        return np.where(out > 0, -out, inner)
+
+    def _exterior_gradient(self, x: np.ndarray) -> np.ndarray:
+        """Unit gradient (N,3) of :meth:`exterior_distance`: into the box, away from the exterior."""
+        lo, hi = self.exterior  # type: ignore[misc]
+        e = x - np.clip(x, lo, hi)
+        n = np.linalg.norm(e, axis=-1, keepdims=True)
+        lo_gap, hi_gap = x - lo, hi - x
+        gaps = np.concatenate((lo_gap, hi_gap), axis=-1)  # (N, 6)
+        k = np.argmin(gaps, axis=-1)
+        face = np.zeros_like(x)
+        face[np.arange(len(x)), k % 3] = np.where(k < 3, 1.0, -1.0)
+        return np.where(n > 0, -e / np.maximum(n, 1e-300), face)
+
     def nearest(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(distance (N,), nearest obstacle point (N,3)), world units."""
+        """(distance (N,), nearest obstacle point (N,3)), world units: of the points only (the
+        exterior, where there is one, is :meth:`exterior_distance`)."""
         d, i = self.tree.query(np.asarray(x, dtype=np.float64), workers=self.workers)
         return d, self.points[i]
 
     def distance(self, x: np.ndarray) -> np.ndarray:
-        return self.tree.query(np.asarray(x, dtype=np.float64), workers=self.workers)[0]
+        d = self.tree.query(np.asarray(x, dtype=np.float64), workers=self.workers)[0]
+        if self.exterior is not None:
+            d = np.minimum(d, np.maximum(self.exterior_distance(x), 0.0))
+        return d
 
     def inside(self, x: np.ndarray) -> np.ndarray:
+        ext = self.exterior_distance(x) < 0 if self.exterior is not None else np.zeros(len(x), dtype=bool)
         if self.occupancy is None:
-            return np.zeros(len(x), dtype=bool)
+            return ext
         g = self.occupancy.shape[0]
         u = (np.asarray(x) - self.lo) / (self.hi - self.lo)
         ok = np.all((u >= 0) & (u < 1), axis=-1)
         idx = np.clip((u * g).astype(int), 0, g - 1)
-        return ok & self.occupancy[idx[:, 0], idx[:, 1], idx[:, 2]]
+        return ext | (ok & self.occupancy[idx[:, 0], idx[:, 1], idx[:, 2]])
 
     def signed_distance(self, x: np.ndarray) -> np.ndarray:
-        d = self.distance(x)
-        ins = self.inside(x)
-        if ins.any() and self.free_tree is not None:
+        x = np.asarray(x, dtype=np.float64)
+        d = self.tree.query(x, workers=self.workers)[0]
+        grid = self.inside(x) if self.exterior is None else self._inside_grid(x)
+        if grid.any() and self.free_tree is not None:
             d = d.copy()
-            d[ins] = -self.free_tree.query(np.asarray(x)[ins], workers=self.workers)[0]
+            d[grid] = -self.free_tree.query(x[grid], workers=self.workers)[0]
+        if self.exterior is not None:
+            d = np.minimum(d, self.exterior_distance(x))
         return d
+
+    def _inside_grid(self, x: np.ndarray) -> np.ndarray:
+        """Inside an occupied cell of the grid (the exterior aside)."""
+        saved, self.exterior = self.exterior, None
+        try:
+            return self.inside(x)
+        finally:
+            self.exterior = saved
 
     def signed_distance_gradient(self, x: np.ndarray) -> np.ndarray:
         """Unit gradient (N,3) of the ESDF, pointing away from obstacles.
@@ -114,17 +169,25 @@ class PointCloudTruth:
         x = np.asarray(x, dtype=np.float64)
         d, p = self.nearest(x)
         g = x - p
-        ins = self.inside(x)
+        ins = self._inside_grid(x)
         if ins.any() and self.free_tree is not None:
             _, j = self.free_tree.query(x[ins], workers=self.workers)
             g[ins] = self.free_tree.data[j] - x[ins]
+            d = d.copy()
+            d[ins] = -np.linalg.norm(g[ins], axis=-1)
         n = np.linalg.norm(g, axis=-1, keepdims=True)
-        return g / np.maximum(n, 1e-12)
+        g = g / np.maximum(n, 1e-12)
+        if self.exterior is not None:  # where the exterior is the nearer obstacle, its gradient
+            nearer = self.exterior_distance(x) < d
+            g[nearer] = self._exterior_gradient(x[nearer])
+        return g
 
     def label(self, x: np.ndarray, r: np.ndarray) -> np.ndarray:
         x = np.asarray(x, dtype=np.float64)
         r = np.broadcast_to(np.asarray(r, dtype=np.float64), (len(x),))
         hit = self.inside(x)
+        if self.exterior is not None:  # the exterior within r
+            hit |= self.exterior_distance(x) <= r
         todo = ~hit
         if self.bounds is not None:  # settle most samples from the coarse bounds, exactly
             lower, upper = self.bounds.bounds(x)

@@ -12,7 +12,14 @@ Why this shape:
   the density has no natural unit, the masks are the one geometric measurement the data set
   has. IoU is pooled over all pixels of all views used (sum of intersections over sum of unions).
 
-Units: world (scene) units; cell centres are ``lo + (i + 0.5) * (hi - lo) / res``.
+Units: world (scene) units; cell centres are ``lo + (i + 0.5) * (hi - lo) / res`` per axis. The
+grid spans the box the NeRF modelled (a build's data box, from the data or ``--box``), res cells
+on every axis, so a box that is not a cube has cells of different edges per axis; ``lo`` and
+``hi`` are one number each for a cube (the NeRF-synthetic [-1.5, 1.5]^3) or three. Why the data
+box and not the cube around it: the NeRF's density is zero outside its box by definition, so the
+margin between the box and the cube looked like seen empty space and was served as free
+(issue 38). With ``exterior_occupied`` the ground truth treats everything outside the grid's box
+as an obstacle (:meth:`~nerfgrad.groundtruth.PointCloudTruth.with_exterior`).
 """
 
 from __future__ import annotations
@@ -34,6 +41,19 @@ from nerfgrad.pipeline.nerf.views import project as project_view
 from nerfgrad.model.nerf import NeRF
 
 BAKE_FILE = "baked.npz"
+
+
+def axes3(v) -> np.ndarray:
+    """A bound of the grid's box as three numbers (float64): one number is the same on every axis."""
+    a = np.broadcast_to(np.asarray(v, dtype=np.float64), (3,))
+    return a.copy()
+
+
+def bound_of(v):
+    """A bound as stored: one float where all three are equal (a cube, as bakes before the data box
+    stored it), else a tuple of three."""
+    a = axes3(v)
+    return float(a[0]) if a[0] == a[1] == a[2] else tuple(float(x) for x in a)
 #: where a camera's ray stops in :func:`observed_cells` given the density: transmittance 1/2, the
 #: renders' median depth
 SEEN_OPTICAL_DEPTH = math.log(2.0)
@@ -41,18 +61,26 @@ SEEN_OPTICAL_DEPTH = math.log(2.0)
 
 @dataclass(frozen=True)
 class BakeConfig:
-    """A res^3 grid of cell centres over [lo, hi]^3; 500 is the paper's 125 * 10^6 samples."""
+    """A res^3 grid of cell centres over the box lo..hi (one number: the same on every axis; or
+    three, world units); 500 is the paper's 125 * 10^6 samples. ``exterior_occupied``: the ground
+    truth counts everything outside the box as an obstacle (nothing there was modelled)."""
 
     res: int = 500
-    lo: float = -1.5
-    hi: float = 1.5
+    lo: float | tuple[float, float, float] = -1.5
+    hi: float | tuple[float, float, float] = 1.5
     floor: float = 0.5  # cells below this density are not stored (it is the lowest swept threshold)
     chunk: int = 131072  # MLP points per forward: bounds memory (~0.2 GB of activations)
     threads: int = 2
     device: str = "cpu"  # where the density is evaluated (`nerfgrad build --device cuda`); not part of the result
+    exterior_occupied: bool = True
 
     def cell(self) -> float:
-        return (self.hi - self.lo) / self.res
+        """The longest cell edge (world units): the edge of every cell where the box is a cube."""
+        return float(self.cells3().max())
+
+    def cells3(self) -> np.ndarray:
+        """The cell edge on each axis (3,), world units."""
+        return (axes3(self.hi) - axes3(self.lo)) / self.res
 
 
 @dataclass
@@ -60,13 +88,24 @@ class BakedDensity:
     """The sparse result of a bake: cells with density >= floor. Everything else has density < floor."""
 
     res: int
-    lo: float
-    hi: float
+    lo: float | tuple[float, float, float]
+    hi: float | tuple[float, float, float]
     floor: float
     cells: np.ndarray  # (N,) uint32 flat index i * res^2 + j * res + k, [ix, iy, iz] order
     sigma: np.ndarray  # (N,) float32 density (stored as float16)
     evaluated: int  # cells where the MLP ran (inside the occupancy grid)
     wall_s: float = 0.0
+    #: the ground truth counts everything outside lo..hi as an obstacle (False: bakes from before
+    #: the rule, loaded as they were made)
+    exterior_occupied: bool = False
+
+    @property
+    def lo3(self) -> np.ndarray:
+        return axes3(self.lo)
+
+    @property
+    def hi3(self) -> np.ndarray:
+        return axes3(self.hi)
 
     def index(self, threshold: float | None = None) -> np.ndarray:
         """(M,3) int voxel indices of cells with density >= threshold (default: all stored)."""
@@ -75,7 +114,7 @@ class BakedDensity:
 
     def points(self, threshold: float | None = None) -> np.ndarray:
         """(M,3) float32 world cell centres of cells with density >= threshold."""
-        return (self.lo + (self.index(threshold) + 0.5) * ((self.hi - self.lo) / self.res)).astype(np.float32)
+        return (self.lo3 + (self.index(threshold) + 0.5) * ((self.hi3 - self.lo3) / self.res)).astype(np.float32)
 
     def occupancy(self, threshold: float) -> np.ndarray:
         """Boolean (res,res,res) grid of the kept cells."""
@@ -92,13 +131,15 @@ class BakedDensity:
 
     def truth(self, threshold: float, workers: int = -1, seen: np.ndarray | None = None) -> PointCloudTruth:
         """The kd-tree ground truth over the kept cells (surface voxels + inside grid, exact);
-        with ``seen`` (:func:`observed_cells`), every cell no camera saw counts as kept too."""
+        with ``seen`` (:func:`observed_cells`), every cell no camera saw counts as kept too; with
+        ``exterior_occupied``, everything outside the grid's box is an obstacle."""
         if threshold < self.floor:
             raise ValueError(f"threshold {threshold} is below the bake's stored floor {self.floor}")
         occ = self.occupancy(threshold)
         if seen is not None:
             occ |= ~seen
-        return PointCloudTruth.from_voxels(occ, [self.lo] * 3, [self.hi] * 3, workers=workers)
+        truth = PointCloudTruth.from_voxels(occ, self.lo3, self.hi3, workers=workers)
+        return truth.with_exterior(self.lo3, self.hi3) if self.exterior_occupied else truth
 
     def save(self, path: str | Path) -> Path:
         path = Path(path)
@@ -106,7 +147,8 @@ class BakedDensity:
         tmp = path.with_name(path.name + ".tmp.npz")
         np.savez(tmp, cells=self.cells.astype(np.uint32), sigma=self.sigma.astype(np.float16),
                  meta=np.frombuffer(json.dumps({"res": self.res, "lo": self.lo, "hi": self.hi, "floor": self.floor,
-                                                "evaluated": self.evaluated, "wall_s": self.wall_s}).encode(), dtype=np.uint8))
+                                                "evaluated": self.evaluated, "wall_s": self.wall_s,
+                                                "exterior_occupied": self.exterior_occupied}).encode(), dtype=np.uint8))
         tmp.replace(path)
         return path
 
@@ -114,9 +156,11 @@ class BakedDensity:
     def load(path: str | Path) -> "BakedDensity":
         with np.load(Path(path)) as z:
             meta = json.loads(bytes(z["meta"]).decode())
-            return BakedDensity(res=int(meta["res"]), lo=float(meta["lo"]), hi=float(meta["hi"]), floor=float(meta["floor"]),
-                                cells=z["cells"].astype(np.uint32), sigma=z["sigma"].astype(np.float32),
-                                evaluated=int(meta["evaluated"]), wall_s=float(meta.get("wall_s", 0.0)))
+            return BakedDensity(res=int(meta["res"]), lo=bound_of(meta["lo"]), hi=bound_of(meta["hi"]),
+                                floor=float(meta["floor"]), cells=z["cells"].astype(np.uint32),
+                                sigma=z["sigma"].astype(np.float32), evaluated=int(meta["evaluated"]),
+                                wall_s=float(meta.get("wall_s", 0.0)),
+                                exterior_occupied=bool(meta.get("exterior_occupied", False)))
 
 
 @torch.no_grad()
@@ -128,14 +172,15 @@ def bake_density(model: NeRF, grid: OccupancyGrid, cfg: BakeConfig = BakeConfig(
     dev = next(iter(model.parameters()), torch.empty(0)).device  # the model's device: `nerfgrad build --device cuda`
     if res > 2 ** 10:
         raise ValueError(f"res={res}: flat cell indices must fit uint32 (res <= 1024)")
-    t = cfg.lo + (torch.arange(res, dtype=torch.float32) + 0.5) * cfg.cell()
-    yz = torch.stack(torch.meshgrid(t, t, indexing="ij"), dim=-1).reshape(-1, 2)  # (res^2, 2): [y, z] of one x-slab
+    lo3, cell3 = axes3(cfg.lo), cfg.cells3()
+    tx, ty, tz = (torch.from_numpy(lo3[a] + (np.arange(res) + 0.5) * cell3[a]).float() for a in range(3))
+    yz = torch.stack(torch.meshgrid(ty, tz, indexing="ij"), dim=-1).reshape(-1, 2)  # (res^2, 2): [y, z] of one x-slab
     slab = max(1, cfg.chunk // (res * res))  # x-slabs per step
     cells_out, sig_out, evaluated = [], [], 0
     bar = tqdm(total=res, desc=f"bake {res}^3", disable=not progress, mininterval=5, ncols=100, unit="slab")
     for i0 in range(0, res, slab):
         i1 = min(res, i0 + slab)
-        xs = t[i0:i1]
+        xs = tx[i0:i1]
         pts = torch.cat((xs.repeat_interleave(yz.shape[0])[:, None], yz.repeat(i1 - i0, 1)), dim=-1)
         live = grid.lookup(pts).nonzero().squeeze(-1)  # density is zero outside the grid by definition
         evaluated += live.numel()
@@ -151,8 +196,8 @@ def bake_density(model: NeRF, grid: OccupancyGrid, cfg: BakeConfig = BakeConfig(
     cells = np.concatenate(cells_out) if cells_out else np.zeros(0, np.uint32)
     # rounded to the stored float16 so that a fresh bake and a reloaded one threshold identically
     sigma = np.concatenate(sig_out).astype(np.float16).astype(np.float32) if sig_out else np.zeros(0, np.float32)
-    return BakedDensity(res=res, lo=cfg.lo, hi=cfg.hi, floor=cfg.floor, cells=cells, sigma=sigma,
-                        evaluated=evaluated, wall_s=round(time.time() - t0, 1))
+    return BakedDensity(res=res, lo=bound_of(cfg.lo), hi=bound_of(cfg.hi), floor=cfg.floor, cells=cells, sigma=sigma,
+                        evaluated=evaluated, wall_s=round(time.time() - t0, 1), exterior_occupied=cfg.exterior_occupied)
 
 
 # --- threshold choice -------------------------------------------------------------------------
@@ -273,7 +318,7 @@ def alpha_per_sample(sigma: float, delta: float) -> float:
 
 # --- what the cameras saw ---------------------------------------------------------------------
 
-def observed_cells(occ: np.ndarray, lo: float, hi: float, c2w: torch.Tensor | np.ndarray, k: torch.Tensor,
+def observed_cells(occ: np.ndarray, lo, hi, c2w: torch.Tensor | np.ndarray, k: torch.Tensor,
                    h: int, w: int, progress: bool = False, sigma: np.ndarray | None = None,
                    optical_depth: float = SEEN_OPTICAL_DEPTH) -> np.ndarray:
     """(res, res, res) bool: the free cells of ``occ`` that at least one camera sees, by the
@@ -298,20 +343,27 @@ def observed_cells(occ: np.ndarray, lo: float, hi: float, c2w: torch.Tensor | np
     time to its first occupied cell (a depth map); a free cell is seen when its centre projects
     into the frame and is nearer the camera than that pixel's depth by more than one cell. Cells
     already seen are not tested again. Conservative: a cell counts as seen only on this evidence
-    (the one-cell margin, and pixels coarser than cells, err towards "not seen")."""
+    (the one-cell margin, and pixels coarser than cells, err towards "not seen").
+
+    ``lo`` and ``hi`` are the grid's box (one number each for a cube, or three): the rays march
+    in steps of the shortest cell edge, and the margin is the longest."""
     res = occ.shape[0]
-    cell = (hi - lo) / res
+    lo3, hi3 = axes3(lo), axes3(hi)
+    cell3 = (hi3 - lo3) / res
+    step, margin = float(cell3.min()), float(cell3.max())
+    lo_t, cell_t = torch.from_numpy(lo3).float(), torch.from_numpy(cell3).float()
+    lo_b, hi_b = lo_t, torch.from_numpy(hi3).float()
     occ_t = torch.from_numpy(np.ascontiguousarray(occ)).reshape(-1)
     if sigma is not None and sigma.shape != occ.shape:
         raise ValueError(f"sigma's grid {sigma.shape} is not the occupancy's {occ.shape}")
-    # density times the step (one cell): the optical depth a ray gathers crossing one cell
-    tau_t = None if sigma is None else (torch.from_numpy(np.ascontiguousarray(sigma, dtype=np.float32)).reshape(-1) * cell)
+    # density times the step: the optical depth a ray gathers crossing one step
+    tau_t = None if sigma is None else (torch.from_numpy(np.ascontiguousarray(sigma, dtype=np.float32)).reshape(-1) * step)
     free = torch.from_numpy(np.flatnonzero(~occ.reshape(-1)))
-    centres = (lo + (torch.stack(torch.unravel_index(free, (res,) * 3), -1).to(torch.float32) + 0.5) * cell)
+    centres = (lo_t + (torch.stack(torch.unravel_index(free, (res,) * 3), -1).to(torch.float32) + 0.5) * cell_t)
     seen = torch.zeros(free.numel(), dtype=torch.bool)
     c2w = torch.as_tensor(np.asarray(c2w), dtype=torch.float32)
     k = torch.as_tensor(k, dtype=torch.float64).reshape(-1, 4).expand(c2w.shape[0], 4)
-    steps = int(math.ceil(math.sqrt(3) * (hi - lo) / cell)) + 2
+    steps = int(math.ceil(float(np.linalg.norm(hi3 - lo3)) / step)) + 2
     for v in tqdm(range(c2w.shape[0]), desc="cameras", disable=not progress, mininterval=5, ncols=100):
         todo = (~seen).nonzero().squeeze(-1)
         if todo.numel() == 0:
@@ -321,17 +373,17 @@ def observed_cells(occ: np.ndarray, lo: float, hi: float, c2w: torch.Tensor | np
         origin, d = o.reshape(-1, 3)[0], d.reshape(-1, 3)
         # box entry and exit (slab method), then march cell by cell to the first occupied cell
         inv = 1.0 / torch.where(d.abs() < 1e-9, torch.full_like(d, 1e-9), d)
-        t0 = ((lo - origin) * inv).minimum((hi - origin) * inv).amax(-1).clamp(min=0.0)
-        t1 = ((lo - origin) * inv).maximum((hi - origin) * inv).amin(-1)
+        t0 = ((lo_b - origin) * inv).minimum((hi_b - origin) * inv).amax(-1).clamp(min=0.0)
+        t1 = ((lo_b - origin) * inv).maximum((hi_b - origin) * inv).amin(-1)
         depth = torch.full((d.shape[0],), float("inf"))
         alive = (t1 > t0).nonzero().squeeze(-1)
         crossed = torch.zeros(alive.numel())  # optical depth gathered so far, per alive ray
         for s in range(steps):
             if alive.numel() == 0:
                 break
-            t = t0[alive] + (s + 0.5) * cell
+            t = t0[alive] + (s + 0.5) * step
             inside = t < t1[alive]
-            ijk = ((origin + d[alive] * t[:, None] - lo) / cell).floor().long().clamp(0, res - 1)
+            ijk = ((origin + d[alive] * t[:, None] - lo_t) / cell_t).floor().long().clamp(0, res - 1)
             flat = (ijk[:, 0] * res + ijk[:, 1]) * res + ijk[:, 2]
             hit = occ_t[flat]
             if tau_t is not None:
@@ -344,7 +396,7 @@ def observed_cells(occ: np.ndarray, lo: float, hi: float, c2w: torch.Tensor | np
         q = centres[todo]
         pix = project_view(q, c2w[v], k[v], h, w)
         ok = pix >= 0
-        ok &= (q - origin).norm(dim=-1) < depth[pix.clamp(min=0)] - cell
+        ok &= (q - origin).norm(dim=-1) < depth[pix.clamp(min=0)] - margin
         seen[todo[ok]] = True
     out = np.zeros(res ** 3, dtype=bool)
     out[free.numpy()[seen.numpy()]] = True

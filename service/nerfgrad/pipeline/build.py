@@ -142,12 +142,15 @@ class Build:
 
 
 def _bake_config(a: "BuildConfig", box: dict):
-    """The served head only (no study) unless --study; the bake box is the cube around the data's box."""
+    """The served head only (no study) unless --study. The bake grid spans the data's box (what
+    the NeRF modelled), and that box is the scene's served bounds; everything beyond it is an
+    obstacle to the ground truth and to the server (docs/decisions/0017-outside-the-box-is-occupied.md).
+    The cube around the box, once the bake's box, served its margin as free (issue 38)."""
     from nerfgrad.pipeline.stages import PipelineConfig
 
-    # the bake's box is a cube centred on the origin (run_bake normalises by its half-size)
-    hi = max(max(abs(v) for v in box["lo"]), max(abs(v) for v in box["hi"]))
-    lo = -hi
+    lo = tuple(float(v) for v in box["lo"])
+    hi = tuple(float(v) for v in box["hi"])
+    half = 0.5 * max(h - l for l, h in zip(lo, hi))  # the head's normalisation: the cube around the box
     cfg = PipelineConfig.quick() if a.quick else PipelineConfig.full()
     cfg = replace(cfg.with_threads(a.threads, 1), bake=replace(cfg.bake, res=a.head.bake_res, lo=lo, hi=hi, threads=a.threads,
                                                                    device=a.device))
@@ -158,7 +161,7 @@ def _bake_config(a: "BuildConfig", box: dict):
     cfg = replace(cfg, iou_resolution=a.nerf.resolution,  # the masks at the training images' width
                   unseen_occupied=a.unseen == "occupied")
     if not a.study:
-        cfg = replace(cfg, sigma=round(LEGO_SIGMA_PER_HALF_BOX * 0.5 * (hi - lo), 6), k=SERVED_K, control=False,
+        cfg = replace(cfg, sigma=round(LEGO_SIGMA_PER_HALF_BOX * half, 6), k=SERVED_K, control=False,
                       paper_heads=False, mse_baseline=False, study_ks=(), sigma_sweep=(), study_at_served_sigma=False)
     return cfg
 

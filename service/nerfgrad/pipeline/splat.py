@@ -45,7 +45,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 from tqdm import tqdm
 
-from nerfgrad.pipeline.bake import BakeConfig, BakedDensity
+from nerfgrad.pipeline.bake import BakeConfig, BakedDensity, axes3, bound_of
 from nerfgrad.pipeline.nerf.frames import DatasetError
 from nerfgrad.pipeline.nerf.scenebox import SceneBox
 
@@ -327,7 +327,7 @@ def bake_splat(g: Gaussians, cfg: BakeConfig, chunk: int = 400_000, progress: bo
     from scipy.ndimage import binary_dilation
 
     t0 = time.time()
-    res, cell = cfg.res, cfg.cell()
+    res, cell, lo = cfg.res, cfg.cells3(), axes3(cfg.lo)  # per axis: the grid spans the data box
     if res > 2 ** 10:
         raise ValueError(f"res={res}: flat cell indices must fit uint32 (res <= 1024)")
     dens = SplatDensity(g, density_scale(cfg), min_sigma=thickness_floor(cfg))
@@ -335,10 +335,10 @@ def bake_splat(g: Gaussians, cfg: BakeConfig, chunk: int = 400_000, progress: bo
     near = np.zeros((res,) * 3, dtype=bool)
     for r, idx, _ in dens.classes:
         # a centre beyond the grid marks its nearest edge cell: the dilation still covers its reach
-        ijk = np.clip(np.floor((g.means[idx] - cfg.lo) / cell).astype(np.int64), 0, res - 1)
+        ijk = np.clip(np.floor((g.means[idx] - lo) / cell).astype(np.int64), 0, res - 1)
         mark = np.zeros_like(near)
         mark[ijk[:, 0], ijk[:, 1], ijk[:, 2]] = True
-        near |= binary_dilation(mark, structure=np.ones((3, 3, 3), bool), iterations=int(math.ceil(r / cell)) + 1)
+        near |= binary_dilation(mark, structure=np.ones((3, 3, 3), bool), iterations=int(math.ceil(r / cell.min())) + 1)
     flat = np.flatnonzero(near.reshape(-1))
     del near
     cells_out, sig_out = [], []
@@ -347,7 +347,7 @@ def bake_splat(g: Gaussians, cfg: BakeConfig, chunk: int = 400_000, progress: bo
     for c0 in range(0, len(flat), chunk):
         f = flat[c0:c0 + chunk]
         ijk = np.stack(np.unravel_index(f, (res,) * 3), -1)
-        s = dens(cfg.lo + (ijk + 0.5) * cell)
+        s = dens(lo + (ijk + 0.5) * cell)
         keep = s >= cfg.floor
         cells_out.append(f[keep].astype(np.uint32))
         sig_out.append(s[keep].astype(np.float32))
@@ -358,8 +358,9 @@ def bake_splat(g: Gaussians, cfg: BakeConfig, chunk: int = 400_000, progress: bo
     # capped below float16's largest finite value, far above any threshold
     sigma = (np.minimum(np.concatenate(sig_out), 65000.0).astype(np.float16).astype(np.float32) if sig_out
              else np.zeros(0, np.float32))
-    return BakedDensity(res=res, lo=cfg.lo, hi=cfg.hi, floor=cfg.floor, cells=cells, sigma=sigma,
-                        evaluated=int(len(flat)), wall_s=round(time.time() - t0, 1))
+    return BakedDensity(res=res, lo=bound_of(cfg.lo), hi=bound_of(cfg.hi), floor=cfg.floor, cells=cells, sigma=sigma,
+                        evaluated=int(len(flat)), wall_s=round(time.time() - t0, 1),
+                        exterior_occupied=cfg.exterior_occupied)
 
 
 # --- cameras beside the PLY -------------------------------------------------------------------------

@@ -90,7 +90,6 @@ def splat_source(inp: SplatInput, cfg: PipelineConfig, work: Path, reuse: bool, 
 
     import numpy as np
 
-    from nerfgrad.model.config import Normalisation
     from nerfgrad.pipeline.bake import BAKE_FILE, BakedDensity
     from nerfgrad.pipeline.splat import (
         COVERAGE_THRESHOLD,
@@ -104,6 +103,7 @@ def splat_source(inp: SplatInput, cfg: PipelineConfig, work: Path, reuse: bool, 
         GRID_TRUNK_K,
         GRID_TRUNK_SEED,
         BakeSource,
+        bake_normalisation,
         trunk_source,
     )
 
@@ -112,7 +112,7 @@ def splat_source(inp: SplatInput, cfg: PipelineConfig, work: Path, reuse: bool, 
     sha = _file_sha(inp.ply)
     key = {"splat_sha256": sha, "frame": inp.frame.to_dict(), "counts": inp.cleaned.counts,
            "box": inp.cleaned.box.to_dict(), "res": cfg.bake.res, "lo": cfg.bake.lo, "hi": cfg.bake.hi,
-           "floor": cfg.bake.floor}
+           "floor": cfg.bake.floor, "exterior_occupied": cfg.bake.exterior_occupied}
     path, key_path = work / BAKE_FILE, work / "bake_key.json"
     work.mkdir(parents=True, exist_ok=True)
     if reuse and path.is_file() and key_path.is_file() and json.loads(key_path.read_text()) == key:
@@ -153,7 +153,7 @@ def splat_source(inp: SplatInput, cfg: PipelineConfig, work: Path, reuse: bool, 
                        "empty is free (inside closed shapes too)")}
     units = f"{inp.frame.units}; frame: {inp.frame.name}"
 
-    return BakeSource(baked, Normalisation(centre=(0.0, 0.0, 0.0), scale=0.5 * (cfg.bake.hi - cfg.bake.lo)), trunk,
+    return BakeSource(baked, bake_normalisation(cfg.bake), trunk,
                       note, inp.ply, sha, meta, cfg, bake_reused, kind="splat", threshold=threshold,
                       cameras=cams, units=units)
 

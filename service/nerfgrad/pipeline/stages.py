@@ -457,8 +457,9 @@ def evaluate_fields(nets: dict[str, GeometryNet], cals: dict[str, LogitCalibrati
         methods[name] = (bisection_method(net, rr, cfg.bisection_steps) if kind == "bisection" else
                          logit_method(net, cals[key]) if kind == "logit" else
                          regression_method(net, 0.5 * (rr.lo + rr.hi)))
-    lo, hi = float(norm.centre[0] - norm.scale), float(norm.centre[0] + norm.scale)
-    xs = slice_points(cfg.slice_n, lo, hi, x0=0.0)
+    # the slice x = centre through the normalisation cube (its y, z span), world units
+    centre = np.asarray(norm.centre, dtype=np.float64)
+    xs = slice_points(cfg.slice_n, -norm.scale, norm.scale, x0=0.0) + centre
     xr = uniform_points(norm, cfg.test_n, seed=3003)
     xn = near_points(truth, norm, cfg.grad_n, cfg.near, seed=4004)
     es, er = truth.signed_distance(xs), truth.signed_distance(xr)
@@ -491,7 +492,7 @@ def evaluate_fields(nets: dict[str, GeometryNet], cals: dict[str, LogitCalibrati
             pp[f"{name}_raw"] = paper_protocol_mae(arrays[f"slice_{name}"].reshape(-1).astype(np.float64), es)
     metrics["paper_protocol"] = {"slice_x0": pp}
     # gradients on a coarse slice for the quiver pictures
-    xq = slice_points(cfg.quiver_n, lo, hi, x0=0.0)
+    xq = slice_points(cfg.quiver_n, -norm.scale, norm.scale, x0=0.0) + centre
     for name in ("bisection", "logit", "paper_logit", "paper_bisection"):
         if name in methods:
             _, gq = batched(methods[name], xq, need_grad=True)
@@ -559,13 +560,22 @@ class Heads:
         return self.nets["served"]
 
 
+def bake_normalisation(bake: BakeConfig) -> Normalisation:
+    """The head's normalisation cube: centred on the bake's box, half its longest edge (world
+    units). The box is the scene's bounds; the cube around it is where the head is trained, the
+    part beyond the box as the obstacle it is taken to be (``exterior_occupied``)."""
+    lo, hi = np.broadcast_to(np.asarray(bake.lo, float), (3,)), np.broadcast_to(np.asarray(bake.hi, float), (3,))
+    return Normalisation(centre=tuple(float(v) for v in 0.5 * (lo + hi)),  # type: ignore[arg-type]
+                         scale=float(0.5 * (hi - lo).max()))
+
+
 def bake_from_nerf(nerf_dir: Path, cfg: PipelineConfig, work: Path, reuse: bool,
                    timings: dict[str, float]) -> BakeSource:
     """The bake stage: the NeRF's density on the grid (or the work dir's bake of the same NeRF), and its trunk."""
     t = time.time()
     model, grid, _, nerf_meta = load_nerf(nerf_dir)
     nerf_sha = sha256(nerf_dir / NERF_WEIGHTS)
-    norm = Normalisation(centre=(0.0, 0.0, 0.0), scale=0.5 * (cfg.bake.hi - cfg.bake.lo))
+    norm = bake_normalisation(cfg.bake)
     baked = stage_bake(model, grid, nerf_sha, cfg.bake, work, reuse)
     trunk_nerf, trunk_note = trunk_source(model, cfg.served.seed)
     if trunk_nerf is not model:  # no trained layers to attach to or to study: the served depth, no control
@@ -760,14 +770,15 @@ def stage_scene(name: str, out: Path, argv: list[str], src: BakeSource, th: dict
                 heads: Heads, cal: LogitCalibration, method: str, why: str, summary_metrics: dict,
                 timings: dict[str, float], git: str) -> Path:
     """The scene.json stage: the served head, its distance method and its provenance, through the one writer."""
-    from nerfgrad.scene import DistanceSettings, write_scene
+    from nerfgrad.scene import Bounds, DistanceSettings, write_scene
 
     cfg, baked = src.cfg, src.baked
     provenance = {
         "command": "nerfgrad " + " ".join(argv), "git_commit": git,
         src.kind: ({"dir": str(src.source_dir), "sha256": src.source_sha, "provenance": src.meta.get("provenance")}
                    if src.kind == "nerf" else {"file": str(src.source_dir), "sha256": src.source_sha, **src.meta}),
-        "bake": {"res": baked.res, "box": [cfg.bake.lo, cfg.bake.hi], "density_threshold": th["chosen"],
+        "bake": {"res": baked.res, "box": [baked.lo, baked.hi], "exterior_occupied": baked.exterior_occupied,
+                 "density_threshold": th["chosen"],
                  "threshold_rule": th["rule"], "kept_cells": th["kept"], "surface_voxels": int(len(truth.points))},
         "distance_choice": why,
         "timings_s": timings,
@@ -778,6 +789,8 @@ def stage_scene(name: str, out: Path, argv: list[str], src: BakeSource, th: dict
     return write_scene(out.parent, name, heads.served, heads.served_cfg, src.norm,
                        DistanceSettings(method=method, logit_calibration=cal, bisection_steps=cfg.bisection_steps),
                        rmp=_rmp_defaults(), provenance=provenance, metrics=summary_metrics,
+                       # the served bounds are the box the bake spans (the data box), not the cube around it
+                       bounds=Bounds(tuple(float(v) for v in baked.lo3), tuple(float(v) for v in baked.hi3)),  # type: ignore[arg-type]
                        units=src.units or ("Lego world units (the data set's camera-pose frame)" if name == "lego"
                                            else "scene units"))
 
