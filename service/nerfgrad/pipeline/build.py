@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import shutil
 import sys
@@ -308,8 +309,9 @@ class BuildSplat:
                                 help="a 3D Gaussian Splatting PLY (the Inria layout: x y z, opacity, scale_0..2, "
                                      "rot_0..3) to build the scene from instead of images")
     dataparser_transforms: str | None = setting(None, metavar="FILE", none="", default_text="the PLY's own frame",
-                                                help="nerfstudio's dataparser_transforms.json: serve the splat in "
-                                                     "the capture's frame and units, not splatfacto's training frame")
+                                                help="nerfstudio's dataparser_transforms.json: serve the splat (or, "
+                                                     "with --data, poses in nerfstudio's training frame) in the "
+                                                     "capture's frame and units, not the training frame")
     cameras: str | None = setting(None, metavar="FILE", none="",
                                   default_text="transforms.json, transforms_train.json or cameras.json beside the PLY",
                                   help="the capture's cameras (for the unseen rule), in the frame the scene is served in")
@@ -357,6 +359,12 @@ class BuildConfig:
                           help="cells of the box no training camera saw: 'occupied' (the distance never claims "
                                "clearance nobody measured, behind walls, inside hollow shells, outside every view) "
                                "or 'free' (the NeRF's density as it is)")
+    scale: float | None = setting(None, metavar="S", default_text="none: the poses' units",
+                                  help="metres per world unit of the poses: the scene is built and served in metres "
+                                       "(docs/training.md, 'The served frame')")
+    up: str | None = setting(None, metavar="cameras|x,y,z", none="", default_text="none: the poses' frame as it is",
+                             help="the up direction, turned onto +z so the floor is level: 'cameras' (their mean up "
+                                  "vector) or a vector in the poses' frame")
     threshold: float | None = setting(None, metavar="SIGMA",
                                       default_text=f"chosen on the masks; {NO_ALPHA_THRESHOLD:g} without alpha",
                                       help="fix the density threshold")
@@ -441,24 +449,51 @@ class BuildRun:
         """The data stage; on bad data (exit 2) a work dir with nothing worth keeping is removed."""
         from nerfgrad.pipeline.nerf.datasets import exit_on_dataset_error, read_dataset
 
+        from nerfgrad.pipeline.nerf.served_frame import served_frame, write_served_data
+
         res, box = self.cfg.nerf.resolution, self.cfg.box
+        frame_flags = {"scale": self.cfg.scale, "up": self.cfg.up, "dataparser": self.cfg.splats.dataparser_transforms}
+        source, framed = self.data, self.work / "data"
 
         def data_stage() -> dict:
             with exit_on_dataset_error(self.prog):  # bad data: one line naming the file and field, exit 2
-                ds = read_dataset(self.data, res, ("train",), box=box)
+                frame = served_frame(source, **frame_flags)
+                data = source
+                if frame.changed:  # the poses in the served frame, once, before anything reads them
+                    shutil.rmtree(framed, ignore_errors=True)
+                    data = write_served_data(source, frame, framed)
+                ds = read_dataset(data, res, ("train",), box=box)
             sm = ds.summary()
             return {"format": sm["flavour"], "box": sm["box"], "has_alpha": ds.has_alpha,
                     "background": ds.background, "train_views": len(ds.train.names), "hw": list(ds.train.hw),
-                    "notes": list(ds.notes)}
+                    "notes": list(ds.notes), "frame": frame.to_dict(), "units": frame.units_line(),
+                    "served_data": str(data)}
 
         try:
-            return self.b.stage("data", {"data": str(self.data), "json": data_fingerprint(self.data),
-                                         "resolution": res, "box": box}, data_stage)
+            d = self.b.stage("data", {"data": str(self.data), "json": data_fingerprint(self.data),
+                                      "resolution": res, "box": box, **({"frame": frame_flags} if any(
+                                          v is not None for v in frame_flags.values()) else {})}, data_stage)
         except SystemExit:
             self.b.bar.close()
             if not any(self.work.glob("*.json")) or not self.b.ledger.stages:
                 shutil.rmtree(self.work, ignore_errors=True)  # nothing of this build is worth keeping
             raise
+        if "served_data" in d:  # every later reader of the data reads it in the served frame
+            self.data = Path(d["served_data"])
+            self.tcfg = replace(self.tcfg, data=str(self.data))
+        return d
+
+    def stamp_frame(self, d: dict) -> None:
+        """The served frame and unit into the staged scene.json: ``units`` (shown by GET /scenes)
+        and ``provenance.frame`` (the similarity from the data's poses, how it was levelled)."""
+        if "frame" not in d:
+            return
+        from nerfgrad.scene import update_scene_json
+
+        def change(meta: dict) -> None:
+            meta["units"] = d["units"]
+            meta["provenance"]["frame"] = d["frame"]
+        update_scene_json(self.staged.parent, self.name, change)
 
     def nerf_key(self) -> dict:
         """The NeRF settings that make a trained NeRF this build's (the ledger key of budget and nerf)."""
@@ -649,10 +684,15 @@ class BuildRun:
 
 
 def one_source(cfg: BuildConfig) -> bool:
-    """Whether exactly one of --data and --splat is given; if not, says so in one line."""
+    """Whether exactly one of --data and --splat is given (and no --scale or --up with --splat,
+    whose frame is its --dataparser-transforms'); if not, says so in one line."""
     if (cfg.data is None) == (cfg.splats.splat is None):
         print("nerfgrad build: give one of --data DIR (posed images) and --splat FILE.ply (a 3D Gaussian Splatting "
               "scene)", file=sys.stderr)
+        return False
+    if cfg.splats.splat is not None and (cfg.scale is not None or cfg.up is not None):
+        print("nerfgrad build: --scale and --up apply to --data builds; a --splat build is served in its "
+              "--dataparser-transforms frame", file=sys.stderr)
         return False
     return True
 
@@ -670,6 +710,9 @@ def run_build(cfg: BuildConfig, argv: list[str], planning: PlanningCheck | None 
         print(f"nerfgrad build: {e}", file=sys.stderr)
         return 2
     if not one_source(cfg):
+        return 2
+    if cfg.scale is not None and not (math.isfinite(cfg.scale) and cfg.scale > 0):  # before anything is written
+        print(f"nerfgrad build: --scale {cfg.scale:g}: metres per world unit must be a positive number", file=sys.stderr)
         return 2
     if cfg.data is None:  # --splat: nerfgrad.pipeline.splat_build.run_splat_build, which the command calls
         print("nerfgrad build: run_build builds from --data; a --splat build is run_splat_build's", file=sys.stderr)
@@ -690,6 +733,7 @@ def run_build(cfg: BuildConfig, argv: list[str], planning: PlanningCheck | None 
     run.train_nerf(key_cfg)
     ev = run.eval_nerf()
     metrics = run.bake(d)
+    run.stamp_frame(d)
 
     m = metrics["metrics"]
     sm_ = m["distance_method"]
