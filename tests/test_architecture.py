@@ -29,7 +29,7 @@ PACKAGE = "nerfgrad"
 #: each other; neither do the API and the evaluation). docs/architecture.md draws the same picture.
 LAYERS: tuple[tuple[tuple[str, ...], ...], ...] = (
     (("nerfgrad", "nerfgrad.settings", "nerfgrad.provenance", "nerfgrad.compiled", "nerfgrad.model"),),
-    (("nerfgrad.motion",), ("nerfgrad.groundtruth",)),
+    (("nerfgrad.motion",), ("nerfgrad.groundtruth",), ("nerfgrad.obstacles",)),
     (("nerfgrad.scene", "nerfgrad.engine", "nerfgrad.validation", "nerfgrad.table"),),
     (("nerfgrad.serving",), ("nerfgrad.pipeline",)),
     (("nerfgrad.api",), ("nerfgrad.evaluation",)),

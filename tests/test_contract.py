@@ -96,6 +96,14 @@ def keep_the_rules_schema_cannot_state(case: Any) -> Any:
     if not positive or not case.operation.path.startswith("/scenes/{scene}/"):
         return case
     occupancy = case.operation.path.endswith("occupancy")
+    if isinstance(case.body, dict) and isinstance(case.body.get("obstacles"), list):
+        for item in case.body["obstacles"]:
+            box = item.get("box") if isinstance(item, dict) else None
+            q = box.get("rotation") if isinstance(box, dict) else None
+            # a rotation is a unit quaternion, normalised by the server within a range of lengths:
+            # JSON Schema cannot state a vector's length
+            if isinstance(q, list) and len(q) == 4 and not 1e-3 <= float(np.linalg.norm(q)) <= 1e3:
+                box["rotation"] = [1.0, 0.0, 0.0, 0.0]
     if case.media_type == BINARY:
         rng = np.random.default_rng(len(case.headers or {}) + len(case.query or {}))
         n = int(rng.integers(1, 8))

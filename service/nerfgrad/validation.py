@@ -42,6 +42,8 @@ import numpy as np
 # the motion bounds live with the math (which imports nothing of the service); re-exported here,
 # where the REST schema and the docs read every bound
 from nerfgrad.motion.rmp import DT_RANGE, MAX_STEPS, PARAM_RANGES, TOLERANCE_RANGE, Range  # noqa: F401
+from nerfgrad.obstacles import KINDS as OBSTACLE_KINDS
+from nerfgrad.obstacles import Cloud, Obstacles, quaternion_matrix, tree_work
 from nerfgrad.scene import METHODS, SCENE_NAME_RE, Scene, SceneError
 from nerfgrad.scene import check_scene_name as scene_name_rule
 from nerfgrad.settings import check, setting
@@ -121,6 +123,12 @@ class Limits:
                                  help="most nodes of one box query answered from a scene's distance table (128^3 by "
                                       "default; a box answered by the head is held to --max-points); 413 / "
                                       "RESOURCE_EXHAUSTED beyond")
+    max_obstacles: int = setting(10_000, min=0, max=1_000_000, unit="shapes",
+                                 help="most live obstacles (spheres, boxes, capsules and point clouds) one request or "
+                                      "Plan-stream message may carry (413 / RESOURCE_EXHAUSTED beyond)")
+    max_obstacle_points: int = setting(1_000_000, min=0, max=100_000_000, unit="points",
+                                       help="most points of all the 'points' obstacles (point clouds) of one request "
+                                            "together (413 / RESOURCE_EXHAUSTED beyond)")
     max_request_evaluations: int = setting(
         200_000_000, min=1, unit="point evaluations",
         help="the most work one request may cost by its estimate (one network pass over one point is one "
@@ -279,6 +287,146 @@ def check_box(lo: Any, hi: Any, shape: Any, limits: Limits, method: str) -> tupl
     return corners[0], corners[1], dims  # type: ignore[return-value]
 
 
+# --- live obstacles ---------------------------------------------------------------------------
+
+#: The fields of each obstacle kind: (name, "vec3" | "size" | "quaternion" | "points", required).
+OBSTACLE_FIELDS: dict[str, tuple[tuple[str, str, bool], ...]] = {
+    "sphere": (("center", "vec3", True), ("radius", "size", True)),
+    "box": (("center", "vec3", True), ("half_extents", "size3", True), ("rotation", "quaternion", False)),
+    "capsule": (("a", "vec3", True), ("b", "vec3", True), ("radius", "size", True)),
+    "points": (("points", "points", True), ("radius", "size", False)),
+}
+#: A quaternion whose length is outside this range is refused rather than normalised: it is more
+#: likely a mistake (a zero, a rotation vector, degrees) than a rounding error.
+QUATERNION_NORM = (1e-3, 1e3)
+_EYE = np.eye(3)
+
+
+def _number(v: Any, field: str, lo: float, hi: float, what: str) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
+        raise InvalidArgument(f"'{field}' must be a number ({what}), got {type(v).__name__}", field=field)
+    f = float(v)
+    if not math.isfinite(f):
+        raise InvalidArgument(f"'{field}' is not finite (NaN or inf)", field=field)
+    if not lo <= f <= hi:
+        raise InvalidArgument(f"'{field}' = {f:g} is outside [{lo:g}, {hi:g}] ({what})", field=field)
+    return f
+
+
+def _vector(v: Any, field: str, n: int, lo: float, hi: float, what: str) -> list[float]:
+    """``n`` numbers within [lo, hi], as floats. Plain Python, not numpy: a request may carry
+    thousands of these three-vectors, where numpy's per-call cost would be most of the work."""
+    if isinstance(v, np.ndarray):
+        v = v.tolist() if v.ndim == 1 else None
+    if not isinstance(v, (list, tuple)) or len(v) != n:
+        got = f"{len(v)} values" if isinstance(v, (list, tuple)) else type(v).__name__
+        raise InvalidArgument(f"'{field}' must be {n} numbers ({what}), got {got}", field=field)
+    out = []
+    for i, e in enumerate(v):
+        if type(e) is not float and (isinstance(e, bool) or not isinstance(e, (int, float, np.integer, np.floating))):
+            raise InvalidArgument(f"'{field}' must be {n} numbers ({what}), got {type(e).__name__} at [{i}]",
+                                  field=field)
+        f = float(e)
+        if not lo <= f <= hi:  # False for NaN too
+            if not math.isfinite(f):
+                raise InvalidArgument(f"{field}[{i}] is not finite (NaN or inf)", field=field)
+            raise InvalidArgument(f"{field}[{i}] = {f:g} is outside [{lo:g}, {hi:g}] ({what})", field=field)
+        out.append(f)
+    return out
+
+
+def check_obstacles(raw: Any, limits: Limits, field: str = "obstacles") -> Obstacles | None:
+    """A request's live obstacles as an :class:`~nerfgrad.obstacles.Obstacles`, or None (none given,
+    or an empty list). ``raw`` is a list of one-key mappings, the key the shape's kind
+    (:data:`OBSTACLE_FIELDS`), as JSON gives them and the gRPC adapter decodes them (a cloud's
+    points may be an (P, 3) array); an Obstacles passes through.
+
+    Bounds: at most ``limits.max_obstacles`` shapes and ``limits.max_obstacle_points`` cloud points
+    (TooLarge beyond); coordinates within +-MAX_COORDINATE, radii and half extents in [0,
+    MAX_COORDINATE] world units, a rotation a quaternion (w, x, y, z) of length within
+    :data:`QUATERNION_NORM` (normalised here). Every error names its field, e.g.
+    ``obstacles[2].sphere.radius``."""
+    if raw is None or isinstance(raw, Obstacles):
+        return None if raw is None or raw.empty else raw
+    if not isinstance(raw, (list, tuple)):
+        raise InvalidArgument(f"'{field}' must be a list of shapes, got {type(raw).__name__}", field=field)
+    if len(raw) > limits.max_obstacles:
+        raise TooLarge(f"{len(raw)} obstacles, more than this server's limit of {limits.max_obstacles} "
+                       "(--max-obstacles)", field=field)
+    if not raw:
+        return None
+    spheres: list[tuple[np.ndarray, float]] = []
+    boxes: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+    capsules: list[tuple[np.ndarray, np.ndarray, float]] = []
+    clouds: list[Cloud] = []
+    cloud_points = 0
+    C = MAX_COORDINATE
+    for i, item in enumerate(raw):
+        here = f"{field}[{i}]"
+        if not isinstance(item, dict) or len(item) != 1 or next(iter(item)) not in OBSTACLE_FIELDS:
+            got = list(item) if isinstance(item, dict) else type(item).__name__
+            raise InvalidArgument(f"'{here}' must be an object with exactly one of the keys {list(OBSTACLE_KINDS)}, "
+                                  f"got {got}", field=here)
+        kind, body = next(iter(item.items()))
+        here = f"{here}.{kind}"
+        if not isinstance(body, dict):
+            raise InvalidArgument(f"'{here}' must be an object", field=here)
+        known = {name for name, _, _ in OBSTACLE_FIELDS[kind]}
+        extra = sorted(set(body) - known)
+        if extra:
+            raise InvalidArgument(f"'{here}' has unknown fields {extra}; a {kind} takes {sorted(known)}",
+                                  field=f"{here}.{extra[0]}")
+        vals: dict[str, Any] = {}
+        for name, rule, required in OBSTACLE_FIELDS[kind]:
+            f, v = f"{here}.{name}", body.get(name)
+            if v is None:
+                if required:
+                    raise InvalidArgument(f"'{f}' is required", field=f)
+                continue
+            if rule == "vec3":
+                vals[name] = _vector(v, f, 3, -C, C, "world units")
+            elif rule == "size":
+                vals[name] = _number(v, f, 0.0, C, "world units")
+            elif rule == "size3":
+                vals[name] = _vector(v, f, 3, 0.0, C, "world units")
+            elif rule == "quaternion":
+                q = _vector(v, f, 4, -C, C, "a quaternion w, x, y, z")
+                n = math.sqrt(sum(c * c for c in q))
+                if not QUATERNION_NORM[0] <= n <= QUATERNION_NORM[1]:
+                    raise InvalidArgument(f"'{f}' has length {n:g}: a rotation is a unit quaternion [w, x, y, z]",
+                                          field=f)
+                vals[name] = [c / n for c in q]
+            else:  # points
+                room = limits.max_obstacle_points - cloud_points
+                n_given = len(v) if isinstance(v, (list, tuple, np.ndarray)) else 0
+                if isinstance(v, (list, tuple)) and n_given <= room and any(
+                        type(e) is bool for row in v if isinstance(row, (list, tuple)) for e in row):
+                    raise InvalidArgument(f"'{f}' must be a list of [x, y, z] triples of numbers, not booleans",
+                                          field=f)
+                if n_given > room:
+                    raise TooLarge(f"the point-cloud obstacles hold more than this server's limit of "
+                                   f"{limits.max_obstacle_points:,} points together (--max-obstacle-points)", field=f)
+                vals[name] = check_points(v, Limits(max_points=max(1, room)), f).astype(np.float64)
+                cloud_points += len(vals[name])
+        if kind == "sphere":
+            spheres.append((vals["center"], vals["radius"]))
+        elif kind == "box":
+            rot = quaternion_matrix(vals["rotation"]) if "rotation" in vals else _EYE
+            boxes.append((vals["center"], vals["half_extents"], rot))
+        elif kind == "capsule":
+            capsules.append((vals["a"], vals["b"], vals["radius"]))
+        else:
+            clouds.append(Cloud(vals["points"], vals.get("radius", 0.0)))
+
+    def stack(rows: list, k: int, shape: tuple[int, ...]) -> np.ndarray:
+        return np.array([r[k] for r in rows], dtype=np.float64).reshape(-1, *shape)
+
+    return Obstacles(sphere_center=stack(spheres, 0, (3,)), sphere_radius=stack(spheres, 1, ()),
+                     box_center=stack(boxes, 0, (3,)), box_half=stack(boxes, 1, (3,)),
+                     box_rotation=stack(boxes, 2, (3, 3)), capsule_a=stack(capsules, 0, (3,)),
+                     capsule_b=stack(capsules, 1, (3,)), capsule_radius=stack(capsules, 2, ()), clouds=tuple(clouds))
+
+
 # --- motion positions ------------------------------------------------------------------------
 
 def motion_box(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
@@ -357,6 +505,29 @@ def rollout_cost(scene: Scene, steps: int, guide: str, guide_nodes: int = 0) -> 
     per_step = passes_per_point(scene, "gradient", scene.distance.method) + ROLLOUT_STEP_EVALUATIONS
     nodes = guide_nodes if guide == "grid" else 0
     return Cost((steps + 1) * per_step + nodes, (steps + 1) * ROLLOUT_BYTES_PER_STEP + nodes * GUIDE_BYTES_PER_NODE)
+
+
+#: Point-shape pairs of a dense obstacle (sphere, box, capsule) per point evaluation, and k-d
+#: tree lookups of a point cloud per point evaluation (bench.obstacles measures both against the
+#: network's pass); bytes a cloud point holds (its float64 copy and its tree).
+OBSTACLE_PAIRS_PER_EVALUATION = 16
+CLOUD_LOOKUPS_PER_EVALUATION = 2
+CLOUD_BYTES_PER_POINT = 64
+
+
+def obstacle_cost(obstacles: Obstacles | None, n: int) -> Cost:
+    """What merging ``obstacles`` into an answer for ``n`` points costs: the dense shapes' pairs,
+    one tree lookup per point and cloud, and each cloud's tree built once."""
+    if obstacles is None:
+        return Cost(0, 0)
+    clouds = len(obstacles.clouds)
+    work = (n * obstacles.shapes / OBSTACLE_PAIRS_PER_EVALUATION + n * clouds / CLOUD_LOOKUPS_PER_EVALUATION
+            + sum(tree_work(len(c.points)) for c in obstacles.clouds))
+    return Cost(math.ceil(work), obstacles.cloud_points * CLOUD_BYTES_PER_POINT + n * 64)
+
+
+def plus(a: Cost, b: Cost) -> Cost:
+    return Cost(a.evaluations + b.evaluations, a.bytes + b.bytes)
 
 
 def check_cost(cost: Cost, limits: Limits, field: str, what: str) -> None:

@@ -17,6 +17,10 @@ holds (the distance's Lipschitz bound) and asks the server, batched, only where 
 Units and signs: positions, distances and radii in world (scene) units, velocities in units/s,
 accelerations in units/s^2. ``gradient`` is the gradient of the obstacle distance and points
 AWAY from the nearest obstacle.
+
+Live obstacles (:class:`Sphere`, :class:`Box`, :class:`Capsule`, :class:`PointCloud`) travel with
+any query or motion call (``obstacles=``) and merge with the scene for that call, or on a Plan
+stream until a step replaces them.
 """
 
 from .cache import AsyncDistanceCache, CacheStats, DistanceCache, SceneVersionChanged
@@ -24,12 +28,14 @@ from .errors import (DeadlineExceededError, InvalidArgumentError, NerfgradError,
                      ServerError, TooLargeError, TransportError)
 from .grpc_client import AsyncGrpcClient, AsyncPlanStream, GrpcClient, PlanStream
 from .http_client import AsyncClient, Client
+from .obstacles import Box, Capsule, PointCloud, Sphere
 from .types import BoxAnswer, Distances, PlanStep, RmpResult, Rollout, SceneInfo, VersionedDistance
 
 __version__ = "0.1.0"
 
 __all__ = [
-    "AsyncClient", "AsyncDistanceCache", "AsyncGrpcClient", "AsyncPlanStream", "BoxAnswer", "CacheStats", "Client",
+    "AsyncClient", "AsyncDistanceCache", "AsyncGrpcClient", "AsyncPlanStream", "Box", "BoxAnswer", "CacheStats",
+    "Capsule", "Client", "PointCloud", "Sphere",
     "DeadlineExceededError", "DistanceCache", "Distances", "GrpcClient", "InvalidArgumentError", "NerfgradError",
     "NotFoundError", "OverloadedError", "PlanStep", "PlanStream", "RmpResult", "Rollout", "SceneInfo",
     "SceneVersionChanged", "ServerError", "TooLargeError", "TransportError", "VersionedDistance",

@@ -26,6 +26,7 @@ from .proto.geometry_pb2_grpc import GeometryStub
 from ._retry import RETRYABLE, RetryPolicy
 from .wire import (FIELD_KEY, RETRY_AFTER_KEY, WireError, decode_f32, encode_f32, from_vec3, params_dict,
                    params_message, vec3)
+from .obstacles import Obstacles, to_proto
 from .types import BoxAnswer, Distances, PlanStep, RmpResult, Rollout, SceneInfo, VersionedDistance
 
 DEFAULT_TARGET = "127.0.0.1:50051"
@@ -111,7 +112,8 @@ def _scene_info(m: pb.Scene) -> SceneInfo:
                      table=json.loads(m.table_json) if m.table_json else None)
 
 
-def _box_request(scene: str, lo: Any, hi: Any, shape: Any, gradient: bool, method: str | None) -> pb.EsdfBoxRequest:
+def _box_request(scene: str, lo: Any, hi: Any, shape: Any, gradient: bool, method: str | None,
+                 obstacles: Obstacles | None = None) -> pb.EsdfBoxRequest:
     try:
         nx, ny, nz = (int(n) for n in shape)
         lo_, hi_ = (np.asarray(v, dtype=np.float64).reshape(3) for v in (lo, hi))
@@ -122,7 +124,7 @@ def _box_request(scene: str, lo: Any, hi: Any, shape: Any, gradient: bool, metho
         raise errors.InvalidArgumentError(f"node counts must be positive, got {(nx, ny, nz)}", status="client",
                                           field="shape")
     return pb.EsdfBoxRequest(scene=scene, lo=vec3(lo_), hi=vec3(hi_), nx=nx, ny=ny, nz=nz, gradient=gradient,
-                             method=method or "")
+                             method=method or "", obstacles=to_proto(obstacles))
 
 
 def _box_answer(r: pb.EsdfBoxResponse, lo: Any, hi: Any, gradient: bool) -> BoxAnswer:
@@ -133,10 +135,11 @@ def _box_answer(r: pb.EsdfBoxResponse, lo: Any, hi: Any, gradient: bool) -> BoxA
                      hi=np.asarray(hi, np.float64).reshape(3), method=r.method, scene_version=r.scene_version)
 
 
-def _occupancy_request(scene: str, points: Any, radius: float | None, radii: Any) -> pb.OccupancyRequest:
+def _occupancy_request(scene: str, points: Any, radius: float | None, radii: Any,
+                       obstacles: Obstacles | None = None) -> pb.OccupancyRequest:
     if (radius is None) == (radii is None):
         raise errors.InvalidArgumentError("give exactly one of radius and radii", status="client")
-    req = pb.OccupancyRequest(scene=scene, points=_points(points))
+    req = pb.OccupancyRequest(scene=scene, points=_points(points), obstacles=to_proto(obstacles))
     if radius is not None:
         req.radius = float(radius)
     else:
@@ -153,9 +156,9 @@ def _rmp_result(r: pb.RmpStepResponse) -> RmpResult:
 
 def _rollout_request(scene: str, start: Any, goal: Any, dt: float | None, max_steps: int | None,
                      tolerance: float | None, params: Mapping[str, float] | None,
-                     guide: str | None = None) -> pb.RolloutRequest:
+                     guide: str | None = None, obstacles: Obstacles | None = None) -> pb.RolloutRequest:
     req = pb.RolloutRequest(scene=scene, start=vec3(start), goal=vec3(goal), params=_params(params),
-                            guide=guide or "")
+                            guide=guide or "", obstacles=to_proto(obstacles))
     if dt is not None:
         req.dt = float(dt)
     if max_steps is not None:
@@ -194,8 +197,9 @@ class _RolloutAssembler:
 
 
 def _plan_request(seq: int, scene: str, position: Any, velocity: Any, goal: Any,
-                  params: Mapping[str, float] | None, guide: str | None = None) -> pb.PlanRequest:
-    req = pb.PlanRequest(position=vec3(position), guide=guide or "")
+                  params: Mapping[str, float] | None, guide: str | None = None,
+                  obstacles: Obstacles | None = None) -> pb.PlanRequest:
+    req = pb.PlanRequest(position=vec3(position), guide=guide or "", obstacles=to_proto(obstacles))
     if velocity is not None:
         req.velocity.CopyFrom(vec3(velocity))
     if goal is not None:
@@ -214,26 +218,30 @@ def _plan_step(m: pb.PlanResponse) -> PlanStep:
 
 class _Resume:
     """What a reopened plan stream needs to carry on: the goal in force (the last one a state
-    gave, else the stream's), and how many times it was reopened."""
+    gave, else the stream's), the live obstacles in force (the server's stream kept them; a new
+    stream must be given them again), and how many times it was reopened."""
 
-    def __init__(self, goal: Any) -> None:
+    def __init__(self, goal: Any, obstacles: Obstacles | None = None) -> None:
         self.goal, self.reconnects = goal, 0
+        self.obstacles = None if obstacles is None else list(obstacles)
 
-    def state(self, state: Any) -> tuple[Any, Any, Any]:
-        p, v, g = _split_state(state)
+    def state(self, state: Any) -> tuple[Any, Any, Any, Any]:
+        p, v, g, o = _split_state(state)
         if g is not None:
             self.goal = g
-        return p, v, g
+        if o is not None:
+            self.obstacles = list(o)
+        return p, v, g, o
 
 
-def _split_state(state: Any) -> tuple[Any, Any, Any]:
-    """A state from a user's iterable: (position, velocity) or (position, velocity, goal)."""
-    if len(state) == 2:
-        return state[0], state[1], None
-    if len(state) == 3:
-        return state[0], state[1], state[2]
-    raise errors.InvalidArgumentError("each state must be (position, velocity) or (position, velocity, goal)",
-                                      status="client")
+def _split_state(state: Any) -> tuple[Any, Any, Any, Any]:
+    """A state from a user's iterable: (position, velocity), (position, velocity, goal) or
+    (position, velocity, goal, obstacles); a goal or obstacles of None keep the stream's."""
+    if len(state) in (2, 3, 4):
+        p, v, g, o = (*state, None, None)[:4]
+        return p, v, g, o
+    raise errors.InvalidArgumentError("each state must be (position, velocity), (position, velocity, goal) or "
+                                      "(position, velocity, goal, obstacles)", status="client")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -250,18 +258,21 @@ class PlanStream:
     _END = object()
 
     def __init__(self, stub: GeometryStub, scene: str, goal: Any, params: Mapping[str, float] | None,
-                 timeout: float | None, guide: str | None = None) -> None:
+                 timeout: float | None, guide: str | None = None, obstacles: Obstacles | None = None) -> None:
         self._scene, self._goal, self._params, self._guide = scene, goal, params, guide
+        self._obstacles = obstacles
         self._requests: queue.SimpleQueue = queue.SimpleQueue()
         self._call = stub.Plan(iter(self._requests.get, self._END), timeout=timeout)
         self._seq = 0
         self._closed = False
 
     def step(self, position: Any, velocity: Any = None, goal: Any = None,
-             params: Mapping[str, float] | None = None) -> PlanStep:
+             params: Mapping[str, float] | None = None, obstacles: Obstacles | None = None) -> PlanStep:
         """Send the robot's state (units, units/s); get the acceleration to apply (units/s^2).
 
-        ``goal`` and ``params`` change the stream's goal and parameter overrides from now on.
+        ``goal`` and ``params`` change the stream's goal and parameter overrides from now on;
+        ``obstacles`` replaces the live obstacles (an empty list: none any more; None: keep them),
+        so send them only when they change.
         """
         if self._closed:
             raise errors.TransportError("plan stream is closed")
@@ -269,7 +280,8 @@ class PlanStream:
         req = _plan_request(self._seq, self._scene, position, velocity,
                             self._goal if first and goal is None else goal,
                             self._params if first and params is None else params,
-                            self._guide if first else None)
+                            self._guide if first else None,
+                            self._obstacles if first and obstacles is None else obstacles)
         self._requests.put(req)
         try:
             m = next(self._call)
@@ -346,49 +358,59 @@ class GrpcClient:
         return _scene_info(self._unary("GetScene", pb.GetSceneRequest(scene=scene), timeout))
 
     def occupancy(self, scene: str, points: Any, radius: float | None = None, *, radii: Any = None,
+                  obstacles: Obstacles | None = None,
                   timeout: float | None = None) -> np.ndarray:
         """P(an obstacle within radius) at each of N points: (N,) float32."""
-        r = self._unary("Occupancy", _occupancy_request(scene, points, radius, radii), timeout)
+        r = self._unary("Occupancy", _occupancy_request(scene, points, radius, radii, obstacles), timeout)
         return decode_f32(r.probability, None, "probability")
 
     def esdf_box(self, scene: str, lo: Any, hi: Any, shape: Any, *, gradient: bool = False,
-                 method: str | None = None, timeout: float | None = None) -> BoxAnswer:
+                 method: str | None = None, obstacles: Obstacles | None = None,
+                 timeout: float | None = None) -> BoxAnswer:
         """The distance (and gradient) on every node of the box [lo, hi] with (nx, ny, nz) nodes,
         world units; the scene's distance table answers by default (see Client.esdf_box)."""
-        r = self._unary("EsdfBox", _box_request(scene, lo, hi, shape, gradient, method), timeout)
+        r = self._unary("EsdfBox", _box_request(scene, lo, hi, shape, gradient, method, obstacles), timeout)
         return _box_answer(r, lo, hi, gradient)
 
     def esdf(self, scene: str, points: Any, *, method: str | None = None,
+             obstacles: Obstacles | None = None,
              timeout: float | None = None) -> np.ndarray:
         """Obstacle distance at each of N points: (N,) float32, world units. ``method`` picks the
         distance method ("bisection" or "logit"; None: the scene's default)."""
-        r = self._unary("Esdf", pb.EsdfRequest(scene=scene, points=_points(points), method=method or ""), timeout)
+        r = self._unary("Esdf", pb.EsdfRequest(scene=scene, points=_points(points), method=method or "",
+                             obstacles=to_proto(obstacles)), timeout)
         return decode_f32(r.distance, None, "distance")
 
-    def esdf_versioned(self, scene: str, points: Any, *, timeout: float | None = None) -> VersionedDistance:
+    def esdf_versioned(self, scene: str, points: Any, *, obstacles: Obstacles | None = None,
+             timeout: float | None = None) -> VersionedDistance:
         """The bisection distance at N points, with the version of the scene that answered."""
         r = self._unary("Esdf", pb.EsdfRequest(scene=scene, points=_points(points), method="bisection"), timeout)
         return VersionedDistance(decode_f32(r.distance, None, "distance"), r.scene_version)
 
     def gradient(self, scene: str, points: Any, *, method: str | None = None,
+                 obstacles: Obstacles | None = None,
                  timeout: float | None = None) -> Distances:
         """Distance (N,) and its gradient (N, 3), pointing away from obstacles."""
-        req = pb.GradientRequest(scene=scene, points=_points(points), method=method or "")
+        req = pb.GradientRequest(scene=scene, points=_points(points), method=method or "",
+                                 obstacles=to_proto(obstacles))
         r = self._unary("Gradient", req, timeout)
         return Distances(decode_f32(r.distance, None, "distance"), decode_f32(r.gradient, 3, "gradient"))
 
     def rmp_step(self, scene: str, position: Any, velocity: Any, goal: Any,
-                 params: Mapping[str, float] | None = None, *, timeout: float | None = None) -> RmpResult:
+                 params: Mapping[str, float] | None = None, *, obstacles: Obstacles | None = None,
+                 timeout: float | None = None) -> RmpResult:
         """The next acceleration for one robot ((3,) inputs) or B robots ((B, 3) inputs)."""
-        req = pb.RmpStepRequest(scene=scene, states=_states(position, velocity, goal), params=_params(params))
+        req = pb.RmpStepRequest(scene=scene, states=_states(position, velocity, goal), params=_params(params),
+                                obstacles=to_proto(obstacles))
         return _rmp_result(self._unary("RmpStep", req, timeout))
 
     def rollout(self, scene: str, start: Any, goal: Any, *, dt: float | None = None,
                 max_steps: int | None = None, tolerance: float | None = None,
                 params: Mapping[str, float] | None = None, guide: str | None = None,
+                obstacles: Obstacles | None = None,
                 timeout: float | None = None) -> Rollout:
         """A server-side rollout (REST POST /plan): the whole trajectory and how it ended."""
-        req = _rollout_request(scene, start, goal, dt, max_steps, tolerance, params, guide)
+        req = _rollout_request(scene, start, goal, dt, max_steps, tolerance, params, guide, obstacles)
         deadline = self.timeout if timeout is None else timeout
 
         def once() -> Rollout:
@@ -403,45 +425,50 @@ class GrpcClient:
         return self.retry.call(once)
 
     def open_plan_stream(self, scene: str, goal: Any, params: Mapping[str, float] | None = None, *,
-                         timeout: float | None = None, guide: str | None = None) -> PlanStream:
+                         timeout: float | None = None, guide: str | None = None,
+                         obstacles: Obstacles | None = None) -> PlanStream:
         """Open a Plan stream toward ``goal``; drive it with ``step()``. ``timeout`` bounds the
         whole stream (None: no deadline). ``guide``: "grid" (the server's default: accelerations
-        follow a clear path to the goal, replanned when the goal changes) or "none" (the pure RMP)."""
-        return PlanStream(self._stub, scene, goal, params, timeout, guide)
+        follow a clear path to the goal, replanned when the goal changes) or "none" (the pure RMP).
+        ``obstacles``: the live obstacles from the first step on (each step may replace them)."""
+        return PlanStream(self._stub, scene, goal, params, timeout, guide, obstacles)
 
     def plan_stream(self, scene: str, states: Iterable[Sequence[Any]], goal: Any,
                     params: Mapping[str, float] | None = None, *, timeout: float | None = None,
-                    guide: str | None = None, reconnect: bool = False) -> Iterator[PlanStep]:
+                    guide: str | None = None, reconnect: bool = False,
+                    obstacles: Obstacles | None = None) -> Iterator[PlanStep]:
         """Yield one :class:`PlanStep` per state taken from ``states``, in lock step.
 
-        ``states`` yields (position, velocity) or (position, velocity, goal). It is read lazily,
+        ``states`` yields (position, velocity), (position, velocity, goal) or (position, velocity,
+        goal, obstacles), a goal or obstacles of None keeping the stream's. It is read lazily,
         one state after each answer, so a generator may compute the next state from the last
         acceleration. The stream closes when ``states`` is exhausted or the loop stops early.
 
         ``reconnect=True``: when the stream ends with a retryable error (UNAVAILABLE: the replica
         drains or went away, behind a balancer or not), a new stream is opened, with the goal in
-        force and the parameters, and the state that went unanswered is sent on it: the robot
+        force, the parameters and the live obstacles in force, and the state that went unanswered
+        is sent on it: the robot
         resumes from its current state, on whichever replica the new stream reaches. At most
         ``retries`` reopenings per state, with the client's backoff; each step's ``reconnects``
         counts them, and ``seq`` restarts at 0 on each new stream. ``timeout`` bounds each stream.
         """
-        resume = _Resume(goal)
-        stream = self.open_plan_stream(scene, goal, params, timeout=timeout, guide=guide)
+        resume = _Resume(goal, obstacles)
+        stream = self.open_plan_stream(scene, goal, params, timeout=timeout, guide=guide, obstacles=obstacles)
         ok = False
         try:
             for state in states:
-                p, v, g = resume.state(state)
+                p, v, g, o = resume.state(state)
                 for attempt in range(self.retry.retries + 1):
                     try:
-                        step = stream.step(p, v, g)
+                        step = stream.step(p, v, g, obstacles=o)
                         break
                     except RETRYABLE as e:
                         if not reconnect or attempt == self.retry.retries:
                             raise
                         stream.cancel()
                         time.sleep(self.retry.delay(attempt, e))
-                        stream, g = self.open_plan_stream(scene, resume.goal, params, timeout=timeout,
-                                                          guide=guide), None
+                        stream, g, o = self.open_plan_stream(scene, resume.goal, params, timeout=timeout, guide=guide,
+                                                             obstacles=resume.obstacles), None, None
                         resume.reconnects += 1
                 yield step._replace(reconnects=resume.reconnects)
             ok = True
@@ -507,21 +534,24 @@ class AsyncPlanStream:
     """One open Plan stream (asyncio); ``await step(...)`` sends a state and returns its answer."""
 
     def __init__(self, stub: GeometryStub, scene: str, goal: Any, params: Mapping[str, float] | None,
-                 timeout: float | None, guide: str | None = None) -> None:
+                 timeout: float | None, guide: str | None = None, obstacles: Obstacles | None = None) -> None:
         self._scene, self._goal, self._params, self._guide = scene, goal, params, guide
+        self._obstacles = obstacles
         self._call = stub.Plan(timeout=timeout)
         self._seq = 0
         self._closed = False
 
     async def step(self, position: Any, velocity: Any = None, goal: Any = None,
-                   params: Mapping[str, float] | None = None) -> PlanStep:
+                   params: Mapping[str, float] | None = None, obstacles: Obstacles | None = None) -> PlanStep:
+        """As :meth:`PlanStream.step`."""
         if self._closed:
             raise errors.TransportError("plan stream is closed")
         first = self._seq == 0
         req = _plan_request(self._seq, self._scene, position, velocity,
                             self._goal if first and goal is None else goal,
                             self._params if first and params is None else params,
-                            self._guide if first else None)
+                            self._guide if first else None,
+                            self._obstacles if first and obstacles is None else obstacles)
         try:
             await self._call.write(req)
         except (grpc.RpcError, asyncio.InvalidStateError) as e:
@@ -597,42 +627,52 @@ class AsyncGrpcClient:
         return _scene_info(await self._unary("GetScene", pb.GetSceneRequest(scene=scene), timeout))
 
     async def occupancy(self, scene: str, points: Any, radius: float | None = None, *, radii: Any = None,
+                        obstacles: Obstacles | None = None,
                         timeout: float | None = None) -> np.ndarray:
-        r = await self._unary("Occupancy", _occupancy_request(scene, points, radius, radii), timeout)
+        r = await self._unary("Occupancy", _occupancy_request(scene, points, radius, radii, obstacles), timeout)
         return decode_f32(r.probability, None, "probability")
 
     async def esdf_box(self, scene: str, lo: Any, hi: Any, shape: Any, *, gradient: bool = False,
-                       method: str | None = None, timeout: float | None = None) -> BoxAnswer:
-        r = await self._unary("EsdfBox", _box_request(scene, lo, hi, shape, gradient, method), timeout)
+                       method: str | None = None, obstacles: Obstacles | None = None,
+                       timeout: float | None = None) -> BoxAnswer:
+        r = await self._unary("EsdfBox", _box_request(scene, lo, hi, shape, gradient, method, obstacles), timeout)
         return _box_answer(r, lo, hi, gradient)
 
     async def esdf(self, scene: str, points: Any, *, method: str | None = None,
+                   obstacles: Obstacles | None = None,
                    timeout: float | None = None) -> np.ndarray:
-        req = pb.EsdfRequest(scene=scene, points=_points(points), method=method or "")
+        req = pb.EsdfRequest(scene=scene, points=_points(points), method=method or "",
+                             obstacles=to_proto(obstacles))
         r = await self._unary("Esdf", req, timeout)
         return decode_f32(r.distance, None, "distance")
 
-    async def esdf_versioned(self, scene: str, points: Any, *, timeout: float | None = None) -> VersionedDistance:
+    async def esdf_versioned(self, scene: str, points: Any, *, obstacles: Obstacles | None = None,
+                   timeout: float | None = None) -> VersionedDistance:
         req = pb.EsdfRequest(scene=scene, points=_points(points), method="bisection")
         r = await self._unary("Esdf", req, timeout)
         return VersionedDistance(decode_f32(r.distance, None, "distance"), r.scene_version)
 
     async def gradient(self, scene: str, points: Any, *, method: str | None = None,
+                       obstacles: Obstacles | None = None,
                        timeout: float | None = None) -> Distances:
-        req = pb.GradientRequest(scene=scene, points=_points(points), method=method or "")
+        req = pb.GradientRequest(scene=scene, points=_points(points), method=method or "",
+                                 obstacles=to_proto(obstacles))
         r = await self._unary("Gradient", req, timeout)
         return Distances(decode_f32(r.distance, None, "distance"), decode_f32(r.gradient, 3, "gradient"))
 
     async def rmp_step(self, scene: str, position: Any, velocity: Any, goal: Any,
-                       params: Mapping[str, float] | None = None, *, timeout: float | None = None) -> RmpResult:
-        req = pb.RmpStepRequest(scene=scene, states=_states(position, velocity, goal), params=_params(params))
+                       params: Mapping[str, float] | None = None, *, obstacles: Obstacles | None = None,
+                       timeout: float | None = None) -> RmpResult:
+        req = pb.RmpStepRequest(scene=scene, states=_states(position, velocity, goal), params=_params(params),
+                                obstacles=to_proto(obstacles))
         return _rmp_result(await self._unary("RmpStep", req, timeout))
 
     async def rollout(self, scene: str, start: Any, goal: Any, *, dt: float | None = None,
                       max_steps: int | None = None, tolerance: float | None = None,
                       params: Mapping[str, float] | None = None, guide: str | None = None,
+                      obstacles: Obstacles | None = None,
                       timeout: float | None = None) -> Rollout:
-        req = _rollout_request(scene, start, goal, dt, max_steps, tolerance, params, guide)
+        req = _rollout_request(scene, start, goal, dt, max_steps, tolerance, params, guide, obstacles)
         deadline = self.timeout if timeout is None else timeout
 
         async def once() -> Rollout:
@@ -647,29 +687,32 @@ class AsyncGrpcClient:
         return await self.retry.acall(once)
 
     def open_plan_stream(self, scene: str, goal: Any, params: Mapping[str, float] | None = None, *,
-                         timeout: float | None = None, guide: str | None = None) -> AsyncPlanStream:
-        return AsyncPlanStream(self._stub, scene, goal, params, timeout, guide)
+                         timeout: float | None = None, guide: str | None = None,
+                         obstacles: Obstacles | None = None) -> AsyncPlanStream:
+        return AsyncPlanStream(self._stub, scene, goal, params, timeout, guide, obstacles)
 
     async def plan_stream(self, scene: str, states: Iterable[Sequence[Any]] | AsyncIterable[Sequence[Any]],
                           goal: Any, params: Mapping[str, float] | None = None, *, timeout: float | None = None,
-                          guide: str | None = None, reconnect: bool = False) -> AsyncIterator[PlanStep]:
+                          guide: str | None = None, reconnect: bool = False,
+                          obstacles: Obstacles | None = None) -> AsyncIterator[PlanStep]:
         """Async generator: one :class:`PlanStep` per state, read lazily in lock step;
         ``reconnect`` as :meth:`GrpcClient.plan_stream`."""
-        resume = _Resume(goal)
-        stream = self.open_plan_stream(scene, goal, params, timeout=timeout, guide=guide)
+        resume = _Resume(goal, obstacles)
+        stream = self.open_plan_stream(scene, goal, params, timeout=timeout, guide=guide, obstacles=obstacles)
 
         async def step(state: Sequence[Any]) -> PlanStep:
             nonlocal stream
-            p, v, g = resume.state(state)
+            p, v, g, o = resume.state(state)
             for attempt in range(self.retry.retries + 1):
                 try:
-                    return (await stream.step(p, v, g))._replace(reconnects=resume.reconnects)
+                    return (await stream.step(p, v, g, obstacles=o))._replace(reconnects=resume.reconnects)
                 except RETRYABLE as e:
                     if not reconnect or attempt == self.retry.retries:
                         raise
                     stream.cancel()
                     await asyncio.sleep(self.retry.delay(attempt, e))
-                    stream, g = self.open_plan_stream(scene, resume.goal, params, timeout=timeout, guide=guide), None
+                    stream, g, o = self.open_plan_stream(scene, resume.goal, params, timeout=timeout, guide=guide,
+                                                         obstacles=resume.obstacles), None, None
                     resume.reconnects += 1
             raise AssertionError("unreachable")
 

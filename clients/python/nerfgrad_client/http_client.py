@@ -17,6 +17,7 @@ import numpy as np
 
 from . import errors
 from ._retry import RetryPolicy
+from .obstacles import Obstacles, to_json
 from .types import BoxAnswer, Distances, RmpResult, Rollout, SceneInfo, VersionedDistance
 
 DEFAULT_URL = "http://127.0.0.1:8000"
@@ -80,9 +81,18 @@ def _scene_info(d: Mapping[str, Any]) -> SceneInfo:
                      table=dict(d["table"]) if d.get("table") else None)
 
 
-def _box_body(lo: Any, hi: Any, shape: Any, gradient: bool, method: str | None) -> dict[str, Any]:
-    return {"lo": _array(lo, "lo"), "hi": _array(hi, "hi"), "shape": [int(n) for n in shape], "gradient": gradient,
+def _box_body(lo: Any, hi: Any, shape: Any, gradient: bool, method: str | None,
+              obstacles: Obstacles | None = None) -> dict[str, Any]:
+    body = {"lo": _array(lo, "lo"), "hi": _array(hi, "hi"), "shape": [int(n) for n in shape], "gradient": gradient,
             **({"method": method} if method else {})}
+    return _with_obstacles(body, obstacles)
+
+
+def _with_obstacles(body: dict[str, Any], obstacles: Obstacles | None) -> dict[str, Any]:
+    shapes = to_json(obstacles)
+    if shapes is not None:
+        body["obstacles"] = shapes
+    return body
 
 
 def _box_answer(r: httpx.Response, lo: Any, hi: Any, gradient: bool) -> BoxAnswer:
@@ -99,7 +109,8 @@ class _Rest:
     """The REST contract: paths, request bodies and response parsing, transport-free."""
 
     @staticmethod
-    def rmp(position: Any, velocity: Any, goal: Any, params: Mapping[str, float] | None) -> dict:
+    def rmp(position: Any, velocity: Any, goal: Any, params: Mapping[str, float] | None,
+            obstacles: Obstacles | None = None) -> dict:
         p = np.asarray(position, dtype=np.float64)
         v = np.zeros_like(p) if velocity is None else np.asarray(velocity, dtype=np.float64)
         g = np.broadcast_to(np.asarray(goal, dtype=np.float64), p.shape)
@@ -112,7 +123,7 @@ class _Rest:
                                for a, b, c in zip(p, v, g)]}
         if params:
             body["params"] = dict(params)
-        return body
+        return _with_obstacles(body, obstacles)
 
     @staticmethod
     def rmp_result(d: Mapping[str, Any]) -> RmpResult:
@@ -122,14 +133,15 @@ class _Rest:
 
     @staticmethod
     def plan(start: Any, goal: Any, dt: float | None, max_steps: int | None, tolerance: float | None,
-             params: Mapping[str, float] | None, guide: str | None = None) -> dict:
+             params: Mapping[str, float] | None, guide: str | None = None,
+             obstacles: Obstacles | None = None) -> dict:
         body: dict[str, Any] = {"start": _array(start, "start"), "goal": _array(goal, "goal")}
         for k, v in (("dt", dt), ("max_steps", max_steps), ("tolerance", tolerance), ("guide", guide)):
             if v is not None:
                 body[k] = v
         if params:
             body["params"] = dict(params)
-        return body
+        return _with_obstacles(body, obstacles)
 
     @staticmethod
     def rollout(d: Mapping[str, Any]) -> Rollout:
@@ -171,11 +183,13 @@ class _Query:
 
     Binary format (see the server's API docs): a row-major little-endian float32 body with an
     ``X-Shape: N,C`` header; ``radius`` and ``method`` become query parameters; with
-    ``Accept: application/octet-stream`` the answer comes back the same way (``X-Shape``).
+    ``Accept: application/octet-stream`` the answer comes back the same way (``X-Shape``). A query
+    with live obstacles is JSON whatever its size: a binary body has nowhere to put them.
     """
 
     def __init__(self, path: str, points: Any, *, method: str | None = None, radius: float | None = None,
-                 radii: Any = None, occupancy: bool = False, threshold: int = BINARY_THRESHOLD) -> None:
+                 radii: Any = None, occupancy: bool = False, threshold: int = BINARY_THRESHOLD,
+                 obstacles: Obstacles | None = None) -> None:
         self.path = path
         pts = np.asarray(points, dtype=np.float64)
         if pts.shape == (3,):
@@ -184,7 +198,8 @@ class _Query:
             raise errors.InvalidArgumentError(f"points must have shape (N, 3), got {pts.shape}", status="client")
         if occupancy and (radius is None) == (radii is None):
             raise errors.InvalidArgumentError("give exactly one of radius and radii", status="client")
-        self.binary = pts.shape[0] >= threshold
+        shapes = to_json(obstacles)
+        self.binary = pts.shape[0] >= threshold and shapes is None
         self.json: dict[str, Any] | None = None
         self.content: bytes | None = None
         self.params: dict[str, Any] = {}
@@ -197,6 +212,8 @@ class _Query:
                 self.json["radius"] = float(radius)
             if radii is not None:
                 self.json["radii"] = np.asarray(radii, dtype=np.float64).reshape(-1).tolist()
+            if shapes is not None:
+                self.json["obstacles"] = shapes
             return
         cols = pts
         if radii is not None:
@@ -292,15 +309,17 @@ class Client:
         return _Rest.scenes(self._send("GET", _Rest.SCENES, timeout, params=_Rest.scene_params(scene)).json())[0]
 
     def occupancy(self, scene: str, points: Any, radius: float | None = None, *, radii: Any = None,
-                  timeout: float | None = None) -> np.ndarray:
+                  obstacles: Obstacles | None = None, timeout: float | None = None) -> np.ndarray:
         """P(an obstacle within radius) at each of N points: (N,) float32."""
         q = _Query(f"/scenes/{scene}/occupancy", points, radius=radius, radii=radii, occupancy=True,
-                   threshold=self.binary_threshold)
+                   threshold=self.binary_threshold, obstacles=obstacles)
         return self._query(q, ("probability",), timeout)[0]
 
-    def esdf(self, scene: str, points: Any, *, method: str | None = None, timeout: float | None = None) -> np.ndarray:
+    def esdf(self, scene: str, points: Any, *, method: str | None = None, obstacles: Obstacles | None = None,
+             timeout: float | None = None) -> np.ndarray:
         """Obstacle distance at each of N points: (N,) float32, world units."""
-        q = _Query(f"/scenes/{scene}/esdf", points, method=method, threshold=self.binary_threshold)
+        q = _Query(f"/scenes/{scene}/esdf", points, method=method, threshold=self.binary_threshold,
+                   obstacles=obstacles)
         return self._query(q, ("distance",), timeout)[0]
 
     def esdf_versioned(self, scene: str, points: Any, *, timeout: float | None = None) -> VersionedDistance:
@@ -308,34 +327,39 @@ class Client:
         q = _Query(f"/scenes/{scene}/esdf", points, method="bisection", threshold=self.binary_threshold)
         return _Rest.versioned(q, self._post(q, timeout))
 
-    def gradient(self, scene: str, points: Any, *, method: str | None = None,
+    def gradient(self, scene: str, points: Any, *, method: str | None = None, obstacles: Obstacles | None = None,
                  timeout: float | None = None) -> Distances:
         """Distance (N,) and its gradient (N, 3), pointing away from obstacles."""
-        q = _Query(f"/scenes/{scene}/gradient", points, method=method, threshold=self.binary_threshold)
+        q = _Query(f"/scenes/{scene}/gradient", points, method=method, threshold=self.binary_threshold,
+                   obstacles=obstacles)
         return Distances(*self._query(q, ("distance", "gradient"), timeout))
 
     def esdf_box(self, scene: str, lo: Any, hi: Any, shape: Any, *, gradient: bool = False,
-                 method: str | None = None, timeout: float | None = None) -> BoxAnswer:
+                 method: str | None = None, obstacles: Obstacles | None = None,
+                 timeout: float | None = None) -> BoxAnswer:
         """The distance (and with ``gradient`` its gradient) on every node of the box [lo, hi]
         with ``shape`` = (nx, ny, nz) nodes (world units); the scene's distance table answers by
         default (``method`` None), its head with ``method`` "bisection" or "logit". Travels as
         float32."""
-        r = self._send("POST", f"/scenes/{scene}/esdf/box", timeout, json=_box_body(lo, hi, shape, gradient, method),
+        r = self._send("POST", f"/scenes/{scene}/esdf/box", timeout,
+                       json=_box_body(lo, hi, shape, gradient, method, obstacles),
                        headers={"accept": BINARY})
         return _box_answer(r, lo, hi, gradient)
 
     def rmp_step(self, scene: str, position: Any, velocity: Any, goal: Any,
-                 params: Mapping[str, float] | None = None, *, timeout: float | None = None) -> RmpResult:
+                 params: Mapping[str, float] | None = None, *, obstacles: Obstacles | None = None,
+                 timeout: float | None = None) -> RmpResult:
         """The next acceleration for one robot ((3,) inputs) or B robots ((B, 3) inputs)."""
-        d = self._call("POST", f"/scenes/{scene}/rmp", _Rest.rmp(position, velocity, goal, params), timeout)
+        d = self._call("POST", f"/scenes/{scene}/rmp", _Rest.rmp(position, velocity, goal, params, obstacles),
+                       timeout)
         return _Rest.rmp_result(d)
 
     def rollout(self, scene: str, start: Any, goal: Any, *, dt: float | None = None,
                 max_steps: int | None = None, tolerance: float | None = None,
                 params: Mapping[str, float] | None = None, guide: str | None = None,
-                timeout: float | None = None) -> Rollout:
+                obstacles: Obstacles | None = None, timeout: float | None = None) -> Rollout:
         """A server-side rollout (POST /scenes/{scene}/plan)."""
-        body = _Rest.plan(start, goal, dt, max_steps, tolerance, params, guide)
+        body = _Rest.plan(start, goal, dt, max_steps, tolerance, params, guide, obstacles)
         return _Rest.rollout(self._call("POST", f"/scenes/{scene}/plan", body, timeout))
 
     def close(self) -> None:
@@ -392,14 +416,15 @@ class AsyncClient:
         return _Rest.scenes(r.json())[0]
 
     async def occupancy(self, scene: str, points: Any, radius: float | None = None, *, radii: Any = None,
-                        timeout: float | None = None) -> np.ndarray:
+                        obstacles: Obstacles | None = None, timeout: float | None = None) -> np.ndarray:
         q = _Query(f"/scenes/{scene}/occupancy", points, radius=radius, radii=radii, occupancy=True,
-                   threshold=self.binary_threshold)
+                   threshold=self.binary_threshold, obstacles=obstacles)
         return (await self._query(q, ("probability",), timeout))[0]
 
-    async def esdf(self, scene: str, points: Any, *, method: str | None = None,
+    async def esdf(self, scene: str, points: Any, *, method: str | None = None, obstacles: Obstacles | None = None,
                    timeout: float | None = None) -> np.ndarray:
-        q = _Query(f"/scenes/{scene}/esdf", points, method=method, threshold=self.binary_threshold)
+        q = _Query(f"/scenes/{scene}/esdf", points, method=method, threshold=self.binary_threshold,
+                   obstacles=obstacles)
         return (await self._query(q, ("distance",), timeout))[0]
 
     async def esdf_versioned(self, scene: str, points: Any, *, timeout: float | None = None) -> VersionedDistance:
@@ -407,26 +432,30 @@ class AsyncClient:
         return _Rest.versioned(q, await self._post(q, timeout))
 
     async def gradient(self, scene: str, points: Any, *, method: str | None = None,
-                       timeout: float | None = None) -> Distances:
-        q = _Query(f"/scenes/{scene}/gradient", points, method=method, threshold=self.binary_threshold)
+                       obstacles: Obstacles | None = None, timeout: float | None = None) -> Distances:
+        q = _Query(f"/scenes/{scene}/gradient", points, method=method, threshold=self.binary_threshold,
+                   obstacles=obstacles)
         return Distances(*(await self._query(q, ("distance", "gradient"), timeout)))
 
     async def esdf_box(self, scene: str, lo: Any, hi: Any, shape: Any, *, gradient: bool = False,
-                       method: str | None = None, timeout: float | None = None) -> BoxAnswer:
+                       method: str | None = None, obstacles: Obstacles | None = None,
+                       timeout: float | None = None) -> BoxAnswer:
         r = await self._send("POST", f"/scenes/{scene}/esdf/box", timeout,
-                             json=_box_body(lo, hi, shape, gradient, method), headers={"accept": BINARY})
+                             json=_box_body(lo, hi, shape, gradient, method, obstacles), headers={"accept": BINARY})
         return _box_answer(r, lo, hi, gradient)
 
     async def rmp_step(self, scene: str, position: Any, velocity: Any, goal: Any,
-                       params: Mapping[str, float] | None = None, *, timeout: float | None = None) -> RmpResult:
-        d = await self._call("POST", f"/scenes/{scene}/rmp", _Rest.rmp(position, velocity, goal, params), timeout)
+                       params: Mapping[str, float] | None = None, *, obstacles: Obstacles | None = None,
+                       timeout: float | None = None) -> RmpResult:
+        d = await self._call("POST", f"/scenes/{scene}/rmp", _Rest.rmp(position, velocity, goal, params, obstacles),
+                       timeout)
         return _Rest.rmp_result(d)
 
     async def rollout(self, scene: str, start: Any, goal: Any, *, dt: float | None = None,
                       max_steps: int | None = None, tolerance: float | None = None,
                       params: Mapping[str, float] | None = None, guide: str | None = None,
-                      timeout: float | None = None) -> Rollout:
-        body = _Rest.plan(start, goal, dt, max_steps, tolerance, params, guide)
+                      obstacles: Obstacles | None = None, timeout: float | None = None) -> Rollout:
+        body = _Rest.plan(start, goal, dt, max_steps, tolerance, params, guide, obstacles)
         return _Rest.rollout(await self._call("POST", f"/scenes/{scene}/plan", body, timeout))
 
     async def aclose(self) -> None:

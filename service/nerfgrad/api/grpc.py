@@ -128,8 +128,11 @@ def _unary(fn: Callable[..., Awaitable[Any]]) -> Callable[..., Awaitable[Any]]:
 def _points(data: bytes, field: str = "points") -> np.ndarray:
     """float32 points from bytes: (N, 3) when the length is whole rows, else left 1-D so that the
     shared validation rejects the shape with the same message as REST. Only a length that is
-    not whole float32 values fails here (it cannot be decoded at all)."""
-    flat = decode_f32(data, None, field).copy()  # a writable array of our own, not the message's buffer
+    not whole float32 values fails here (it cannot be decoded at all), naming ``field``."""
+    try:
+        flat = decode_f32(data, None, field).copy()
+    except WireError as e:
+        raise InvalidArgument(str(e), field=field) from None  # a writable array of our own, not the message's buffer
     return flat.reshape(-1, 3) if flat.size % 3 == 0 else flat
 
 
@@ -146,6 +149,33 @@ def _vec(m: pb.Vec3) -> list[float]:
 def _opt_vec(msg: Any, name: str) -> list[float] | None:
     """The message's Vec3 field ``name``, None when it is not set (proto3 presence)."""
     return _vec(getattr(msg, name)) if msg.HasField(name) else None
+
+
+def _obstacles(msg: Any) -> list[dict[str, Any]] | None:
+    """The message's live obstacles as the shared validation takes them (REST's JSON layout, a
+    cloud's points as an (P, 3) array): None when its ``obstacles`` is unset, a list (maybe empty)
+    when set, so that a Plan stream tells "keep" from "none any more"."""
+    if not msg.HasField("obstacles"):
+        return None
+    out: list[dict[str, Any]] = []
+    for i, o in enumerate(msg.obstacles.obstacles):
+        kind = o.WhichOneof("shape")
+        if kind == "sphere":
+            out.append({"sphere": {"center": _opt_vec(o.sphere, "center"), "radius": o.sphere.radius}})
+        elif kind == "box":
+            b = o.box
+            q = [b.rotation.w, b.rotation.x, b.rotation.y, b.rotation.z] if b.HasField("rotation") else None
+            out.append({"box": {"center": _opt_vec(b, "center"), "half_extents": _opt_vec(b, "half_extents"),
+                                "rotation": q}})
+        elif kind == "capsule":
+            c = o.capsule
+            out.append({"capsule": {"a": _opt_vec(c, "a"), "b": _opt_vec(c, "b"), "radius": c.radius}})
+        elif kind == "points":
+            out.append({"points": {"points": _points(o.points.points, f"obstacles[{i}].points.points"),
+                                   "radius": o.points.radius}})
+        else:
+            out.append({})  # no shape set: refused by the validation, naming obstacles[i]
+    return out
 
 
 def _version_trailer(context: grpc.aio.ServicerContext, version: str) -> None:
@@ -217,21 +247,21 @@ class GeometryServicer(pb_grpc.GeometryServicer):
             pts = _points(request.points)
             radius = request.radius if request.HasField("radius") else None
             radii = decode_f32(request.radii, None, "radii") if request.radii else None
-            p = await served.occupancy(pts, radius=radius, radii=radii)
+            p = await served.occupancy(pts, radius=radius, radii=radii, obstacles=_obstacles(request))
         _version_trailer(context, served.version)
         return pb.OccupancyResponse(probability=encode_f32(p), scene_version=served.version)
 
     @_unary
     async def Esdf(self, request: pb.EsdfRequest, context: grpc.aio.ServicerContext) -> pb.EsdfResponse:
         with self.service.pin(request.scene) as served:
-            d = await served.esdf(_points(request.points), request.method or None)
+            d = await served.esdf(_points(request.points), request.method or None, _obstacles(request))
         _version_trailer(context, served.version)
         return pb.EsdfResponse(distance=encode_f32(d), scene_version=served.version)
 
     @_unary
     async def Gradient(self, request: pb.GradientRequest, context: grpc.aio.ServicerContext) -> pb.GradientResponse:
         with self.service.pin(request.scene) as served:
-            d, g = await served.gradient(_points(request.points), request.method or None)
+            d, g = await served.gradient(_points(request.points), request.method or None, _obstacles(request))
         _version_trailer(context, served.version)
         return pb.GradientResponse(distance=encode_f32(d), gradient=encode_f32(g), scene_version=served.version)
 
@@ -241,7 +271,8 @@ class GeometryServicer(pb_grpc.GeometryServicer):
             lo = _vec(request.lo) if request.HasField("lo") else None
             hi = _vec(request.hi) if request.HasField("hi") else None
             d, g, method = await served.esdf_box(lo, hi, [request.nx, request.ny, request.nz],
-                                                 gradient=request.gradient, method=request.method or None)
+                                                 gradient=request.gradient, method=request.method or None,
+                                                 obstacles=_obstacles(request))
         _version_trailer(context, served.version)
         return pb.EsdfBoxResponse(distance=encode_f32(d), gradient=encode_f32(g) if g is not None else b"",
                                   nx=request.nx, ny=request.ny, nz=request.nz, method=method,
@@ -252,7 +283,8 @@ class GeometryServicer(pb_grpc.GeometryServicer):
     @_unary
     async def RmpStep(self, request: pb.RmpStepRequest, context: grpc.aio.ServicerContext) -> pb.RmpStepResponse:
         states = [Robot(_opt_vec(st, "position"), _vec(st.velocity), _opt_vec(st, "goal")) for st in request.states]
-        a = await self.service.motion.rmp(request.scene, states=states, params=_opt_params(request))
+        a = await self.service.motion.rmp(request.scene, states=states, params=_opt_params(request),
+                                          obstacles=_obstacles(request))
         return pb.RmpStepResponse(results=[
             pb.RmpResult(acceleration=vec3(acc), distance=float(d), gradient=vec3(g))
             for acc, d, g in zip(a.acceleration, a.distance, a.gradient)])
@@ -303,7 +335,8 @@ class GeometryServicer(pb_grpc.GeometryServicer):
                     t0 = time.perf_counter()
                     a = await stream.step(Tick(position=_opt_vec(req, "position"), velocity=_vec(req.velocity),
                                                goal=_opt_vec(req, "goal"), scene=req.scene or None,
-                                               params=_opt_params(req), guide=req.guide or None))
+                                               params=_opt_params(req), guide=req.guide or None,
+                                               obstacles=_obstacles(req)))
                     answer = pb.PlanResponse(acceleration=vec3(a.acceleration), distance=a.distance,
                                              gradient=vec3(a.gradient), seq=a.seq, target=vec3(a.target))
                     # the handler's share of a step: what the client's round trip holds beyond it is the
@@ -324,7 +357,7 @@ class GeometryServicer(pb_grpc.GeometryServicer):
                 dt=request.dt if request.HasField("dt") else None,
                 max_steps=request.max_steps if request.HasField("max_steps") else None,
                 tolerance=request.tolerance if request.HasField("tolerance") else None,
-                params=_opt_params(request), guide=request.guide or None)
+                params=_opt_params(request), guide=request.guide or None, obstacles=_obstacles(request))
             tr = r.trajectory(0)
             n = tr["positions"].shape[0]
             for a in range(0, n, ROLLOUT_CHUNK):

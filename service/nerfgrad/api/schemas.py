@@ -20,6 +20,7 @@ from nerfgrad.table import TABLE_METHOD
 from nerfgrad.validation import (
     DT_RANGE,
     MAX_COORDINATE,
+    QUATERNION_NORM,
     MAX_SPEED,
     MAX_STEPS,
     MOTION_MARGIN,
@@ -84,6 +85,45 @@ MethodName = Annotated[str | None, WithJsonSchema({"anyOf": [{"type": "string", 
                                                              {"type": "null"}]})]
 
 
+_VEC3_SCHEMA = {"type": "array", "items": {"type": "number", **_bounded(-MAX_COORDINATE, MAX_COORDINATE)}, **_TRIPLE}
+_SIZE_SCHEMA = {"type": "number", **_bounded(0, MAX_COORDINATE)}
+
+
+def _shape(kind: str, doc: str, props: dict[str, Any], required: list[str]) -> dict[str, Any]:
+    return {"type": "object", "title": kind, "description": doc, "additionalProperties": False, "required": [kind],
+            "properties": {kind: {"type": "object", "additionalProperties": False, "required": required,
+                                  "properties": props}}}
+
+
+OBSTACLES_DOC = (
+    "Live obstacles that no capture holds (people, carts, other robots: what the robot's own sensors track), merged "
+    "with the scene for this request only (the service keeps no state): distance = min(scene, obstacles), the "
+    "gradient of the nearer one (the scene's at a tie), occupancy within r = 1 - (1 - P_scene)(1 - P_obstacles) with "
+    "P_obstacles exactly 1 within r of a shape, else 0. Each item is an object with exactly one key, the shape's kind. "
+    "World units, the scene's frame. At most the server's --max-obstacles shapes (10,000 by default) and "
+    "--max-obstacle-points cloud points in all (1,000,000); 413 beyond, 422 naming the field (e.g. "
+    "'obstacles[2].sphere.radius') for a bad value. JSON bodies only. Obstacle distances are exact and signed "
+    "(negative inside a shape).")
+ObstacleList = Annotated[list[Any] | None, WithJsonSchema({
+    "type": ["array", "null"], "description": OBSTACLES_DOC,
+    "items": {"oneOf": [
+        _shape("sphere", "A ball.", {"center": _VEC3_SCHEMA, "radius": _SIZE_SCHEMA}, ["center", "radius"]),
+        _shape("box", "An oriented box: its centre, half extents along its own axes, and the unit quaternion "
+                      "[w, x, y, z] that takes its axes to world axes (default: axis-aligned; normalised, a length "
+                      f"outside [{QUATERNION_NORM[0]:g}, {QUATERNION_NORM[1]:g}] is refused).",
+               {"center": _VEC3_SCHEMA, "half_extents": {**_VEC3_SCHEMA, "items": _SIZE_SCHEMA},
+                "rotation": {"type": ["array", "null"], "items": {"type": "number"}, "minItems": 4, "maxItems": 4}},
+               ["center", "half_extents"]),
+        _shape("capsule", "Every point within 'radius' of the segment a-b.",
+               {"a": _VEC3_SCHEMA, "b": _VEC3_SCHEMA, "radius": _SIZE_SCHEMA}, ["a", "b", "radius"]),
+        _shape("points", "A point cloud (a depth camera's points), each point grown by 'radius' (default 0).",
+               {"points": {"type": "array", "items": _VEC3_SCHEMA, "minItems": 1},
+                "radius": {"anyOf": [_SIZE_SCHEMA, {"type": "null"}]}}, ["points"]),
+    ]},
+    "examples": [[{"sphere": {"center": [0.3, 0.0, 0.5], "radius": 0.1}},
+                  {"box": {"center": [0.0, 0.6, 0.3], "half_extents": [0.2, 0.1, 0.3], "rotation": [1, 0, 0, 0]}}]]})]
+
+
 class _Request(BaseModel):
     # strict: "1.5" or true is not a coordinate; extra fields are typos, not options
     model_config = ConfigDict(extra="forbid", strict=True)
@@ -97,6 +137,7 @@ class OccupancyRequest(_Request):
                                                    "trained radius_range (GET /scenes/{scene}).", examples=[0.05])
     radii: list[float] | None = Field(None, description="One radius per point (N,), world units, each inside the "
                                                         "scene's trained radius_range.", examples=[[0.05, 0.1]])
+    obstacles: ObstacleList = Field(None)
 
     # exactly one of the two, as the service rules (a null counts as absent); that radii has one value
     # per point is the service's rule alone: JSON Schema cannot compare two arrays' lengths
@@ -113,9 +154,11 @@ class EsdfRequest(_Request):
 
     points: list[Vec3] = Field(description=POINTS_DOC, examples=[_EXAMPLE_POINTS])
     method: MethodName = Field(None, description=METHOD_DOC, examples=["bisection"])
+    obstacles: ObstacleList = Field(None)
 
     model_config = ConfigDict(json_schema_extra={
-        "examples": [{"points": _EXAMPLE_POINTS}, {"points": _EXAMPLE_POINTS, "method": "logit"}]})
+        "examples": [{"points": _EXAMPLE_POINTS}, {"points": _EXAMPLE_POINTS, "method": "logit"},
+                     {"points": _EXAMPLE_POINTS, "obstacles": [{"sphere": {"center": [0.3, 0.0, 0.5], "radius": 0.1}}]}]})
 
 
 class GradientRequest(EsdfRequest):
@@ -160,6 +203,7 @@ class BoxRequest(_Request):
     gradient: bool = Field(False, description="Also answer the gradient at every node.")
     method: MethodName = Field(None, description=METHOD_DOC + " A box's default is 'table' where the scene has one.",
                                examples=["table"])
+    obstacles: ObstacleList = Field(None)
 
 
 class BoxResponse(BaseModel):
@@ -323,6 +367,7 @@ class RmpRequest(_Request):
     states: list[RobotState] | None = Field(None, description="Many robots, evaluated in one batched call (at most "
                                                               "the server's max points).")
     params: RmpParamsOverrides = Field(None)
+    obstacles: ObstacleList = Field(None)
 
     # one robot or many, never both, as the service rules (a null counts as absent)
     model_config = ConfigDict(json_schema_extra={"oneOf": [
@@ -374,6 +419,8 @@ class PlanRequest(_Request):
                           "scene's own distance, around faces where the pure RMP would stall; the obstacle policy "
                           "still reacts to the distance and gradient at every step. 'none': the pure reactive RMP.",
         examples=["grid"])
+    obstacles: ObstacleList = Field(None, description=OBSTACLES_DOC + " They stay where they are for the whole "
+                                                                      "rollout; the guide's path goes around them.")
 
     model_config = ConfigDict(json_schema_extra={"examples": [
         {"start": _EX_POS, "goal": _EX_GOAL},

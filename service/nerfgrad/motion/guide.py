@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 import torch
@@ -87,6 +87,21 @@ class FreeSpaceGrid:
         axes = [np.linspace(a, b, n) for a, b in zip(lo, hi)]
         pts = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3).astype(np.float32)
         return FreeSpaceGrid(lo, hi, np.asarray(esdf(pts), dtype=np.float32).reshape(n, n, n), config)
+
+    def with_obstacles(self, distance: Callable[[np.ndarray], np.ndarray] | None) -> "FreeSpaceGrid":
+        """This grid with more obstacles (a request's live ones): node distances min(grid,
+        ``distance(nodes)``), world units; ``self`` when none is given or none comes nearer than
+        the grid's own. Building the graph again costs about as much as a path (tens of ms at
+        48^3), so a Plan stream pays it once per obstacle set, not per tick. Obstacles outside the
+        grid's box are not in the grid (the path ignores them there); the policy still reacts to
+        them at every step, as it does to everything the grid cannot resolve."""
+        if distance is None:
+            return self
+        extra = np.asarray(distance(self._nodes), dtype=np.float32).reshape(self.distance.shape)
+        merged = np.minimum(self.distance, extra)
+        if np.array_equal(merged, self.distance):
+            return self
+        return FreeSpaceGrid(self.lo, self.hi, merged, self.config)
 
     def nodes(self) -> np.ndarray:
         n = self.distance.shape

@@ -23,6 +23,7 @@ from nerfgrad.serving.batching import BatchConfig, Batcher, Spinner
 from nerfgrad.engine import Engine
 from nerfgrad.motion.rmp import RmpParams
 from nerfgrad.serving.motion import MotionConfig, MotionService
+from nerfgrad.obstacles import Obstacles, merge, merge_occupancy
 from nerfgrad.scene import Scene, SceneError, list_scenes, load_scene
 from nerfgrad.table import nodes as box_nodes
 from nerfgrad.validation import (
@@ -33,13 +34,21 @@ from nerfgrad.validation import (
     check_answer,
     check_cost,
     check_method,
+    check_obstacles,
     check_points,
     check_radii,
     check_scene_name,
+    obstacle_cost,
+    plus,
     query_cost,
 )
 
 log = logging.getLogger("nerfgrad")
+
+#: Obstacle work (point-shape pairs, tree lookups weighted 4, points of trees still to build) up
+#: to which the obstacles are evaluated on the event loop: below it a thread hop costs more than
+#: the work. Above it they run in a worker thread, beside the scene's batched engine call.
+INLINE_OBSTACLE_WORK = 20_000
 
 
 @dataclass(eq=False)
@@ -76,56 +85,101 @@ class LoadedScene:
         return self.owner.limits  # the server's, one for every scene and version
 
     async def occupancy(self, points: Any, radius: float | None = None,
-                        radii: Sequence[float] | np.ndarray | None = None) -> np.ndarray:
-        """P(obstacle within r of x), (N,) float32; one ``radius`` or per-point ``radii``."""
+                        radii: Sequence[float] | np.ndarray | None = None, obstacles: Any = None) -> np.ndarray:
+        """P(obstacle within r of x), (N,) float32; one ``radius`` or per-point ``radii``; with
+        live ``obstacles`` (:func:`nerfgrad.validation.check_obstacles`), 1 - (1 - P_scene)(1 -
+        P_obstacles), P_obstacles exactly 1 within r of a shape, else 0."""
         s = self.scene
         pts = check_points(points, self.limits)
         r = check_radii(s, len(pts), radius, radii)
-        check_cost(query_cost(s, "occupancy", len(pts)), self.limits, "points", f"an occupancy query of {len(pts)} points")
-        p = await self.batcher.occupancy(pts, r)
+        obs = check_obstacles(obstacles, self.limits)
+        check_cost(plus(query_cost(s, "occupancy", len(pts)), obstacle_cost(obs, len(pts))), self.limits, "points",
+                   f"an occupancy query of {len(pts)} points")
+        p, (d_obs, _) = await self._with_obstacles(self.batcher.occupancy(pts, r), obs, pts)
+        if d_obs is not None:
+            p = merge_occupancy(p, (d_obs <= r).astype(np.float64))
         check_answer(f"occupancy on {s.name}", probability=p)
         return p
 
-    async def esdf(self, points: Any, method: str | None = None) -> np.ndarray:
-        """Distance to the nearest obstacle (N,) float32, world units."""
+    async def esdf(self, points: Any, method: str | None = None, obstacles: Any = None) -> np.ndarray:
+        """Distance to the nearest obstacle (N,) float32, world units; with live ``obstacles``,
+        min(scene, obstacles)."""
         s = self.scene
         pts = check_points(points, self.limits)
         m = check_method(s, method)
-        check_cost(query_cost(s, "esdf", len(pts), m), self.limits, "points", f"an esdf query of {len(pts)} points")
-        d = await self.batcher.esdf(pts, m)
+        obs = check_obstacles(obstacles, self.limits)
+        check_cost(plus(query_cost(s, "esdf", len(pts), m), obstacle_cost(obs, len(pts))), self.limits, "points",
+                   f"an esdf query of {len(pts)} points")
+        d, (d_obs, _) = await self._with_obstacles(self.batcher.esdf(pts, m), obs, pts)
+        if d_obs is not None:
+            d, _ = merge(d, None, d_obs, None)
         check_answer(f"esdf on {s.name}", distance=d)
         return d
 
-    async def gradient(self, points: Any, method: str | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """(distance (N,), gradient (N,3)) float32; the gradient points away from obstacles."""
+    async def gradient(self, points: Any, method: str | None = None,
+                       obstacles: Any = None) -> tuple[np.ndarray, np.ndarray]:
+        """(distance (N,), gradient (N,3)) float32; the gradient points away from obstacles. With
+        live ``obstacles``: min(scene, obstacles) and the nearer one's gradient
+        (:func:`nerfgrad.obstacles.merge`)."""
         s = self.scene
         pts = check_points(points, self.limits)
         m = check_method(s, method)
-        check_cost(query_cost(s, "gradient", len(pts), m), self.limits, "points",
+        obs = check_obstacles(obstacles, self.limits)
+        check_cost(plus(query_cost(s, "gradient", len(pts), m), obstacle_cost(obs, len(pts))), self.limits, "points",
                    f"a gradient query of {len(pts)} points")
-        d, g = await self.batcher.gradient(pts, m)
+        (d, g), (d_obs, g_obs) = await self._with_obstacles(self.batcher.gradient(pts, m), obs, pts)
+        if d_obs is not None:
+            d, g = merge(d, g, d_obs, g_obs)
         check_answer(f"gradient on {s.name}", distance=d, gradient=g)
         return d, g
 
     async def esdf_box(self, lo: Any, hi: Any, shape: Any, *, gradient: bool = False,
-                       method: str | None = None) -> tuple[np.ndarray, np.ndarray | None, str]:
+                       method: str | None = None, obstacles: Any = None) -> tuple[np.ndarray, np.ndarray | None, str]:
         """The distance (and gradient) on a box's nodes, lo + (hi - lo) * (i, j, k) / (n - 1) in C
         order (x slowest): (distance (N,), gradient (N, 3) or None, the method that answered).
-        The scene's table answers by default (:func:`box_method`)."""
+        The scene's table answers by default (:func:`box_method`); live ``obstacles`` merge as in
+        :meth:`gradient`."""
         s = self.scene
         m = box_method(s, method)
         lo_, hi_, dims = check_box(lo, hi, shape, self.limits, m)
+        obs = check_obstacles(obstacles, self.limits)
         n = dims[0] * dims[1] * dims[2]
-        check_cost(query_cost(s, "gradient" if gradient else "esdf", n, m), self.limits, "shape",
-                   f"a box query of {n:,} nodes")
+        check_cost(plus(query_cost(s, "gradient" if gradient else "esdf", n, m), obstacle_cost(obs, n)), self.limits,
+                   "shape", f"a box query of {n:,} nodes")
         pts = box_nodes(tuple(lo_), tuple(hi_), dims)
         if gradient:
-            d, g = await self.batcher.gradient(pts, m)
+            (d, g), (d_obs, g_obs) = await self._with_obstacles(self.batcher.gradient(pts, m), obs, pts)
+            if d_obs is not None:
+                d, g = merge(d, g, d_obs, g_obs)
             check_answer(f"esdf box on {s.name}", distance=d, gradient=g)
             return d, g, m
-        d = await self.batcher.esdf(pts, m)
+        d, (d_obs, _) = await self._with_obstacles(self.batcher.esdf(pts, m), obs, pts)
+        if d_obs is not None:
+            d, _ = merge(d, None, d_obs, None)
         check_answer(f"esdf box on {s.name}", distance=d)
         return d, None, m
+
+    async def _with_obstacles(self, scene_part: Any, obs: Obstacles | None,
+                              pts: np.ndarray) -> tuple[Any, tuple[np.ndarray | None, np.ndarray | None]]:
+        """(the scene's answer, (the obstacles' distance, their gradient)), the two computed side by
+        side: the scene's part through the batcher as for any request (requests with different
+        obstacles still share one engine call), the obstacles' on the event loop when small
+        (:data:`INLINE_OBSTACLE_WORK`), else in a worker thread, so that a large point cloud's
+        tree never holds the loop, nor the batcher's other callers."""
+        if obs is None:
+            return await scene_part, (None, None)
+        work = len(pts) * (obs.shapes + 4 * len(obs.clouds)) + sum(
+            len(c.points) for c in obs.clouds if "tree" not in c.__dict__)
+        if work <= INLINE_OBSTACLE_WORK:
+            return await scene_part, obs.distance_and_gradient(pts)
+        field_task = asyncio.ensure_future(self.owner.spinner.in_thread(
+            lambda: obs.prepare().distance_and_gradient(pts)))
+        try:
+            answer = await scene_part
+        except BaseException:
+            field_task.cancel()
+            raise
+        return answer, await field_task
 
     def release(self) -> None:
         self.users -= 1
@@ -336,9 +390,9 @@ class GeometryService:
                 "metadata": s.metadata()}
 
     async def esdf_box(self, name: str, lo: Any, hi: Any, shape: Any, *, gradient: bool = False,
-                       method: str | None = None) -> tuple[np.ndarray, np.ndarray | None, str]:
+                       method: str | None = None, obstacles: Any = None) -> tuple[np.ndarray, np.ndarray | None, str]:
         with self.pin(name) as s:
-            return await s.esdf_box(lo, hi, shape, gradient=gradient, method=method)
+            return await s.esdf_box(lo, hi, shape, gradient=gradient, method=method, obstacles=obstacles)
 
     def describe(self, name: str) -> dict[str, Any]:
         """Everything in the scene's scene.json."""
@@ -347,20 +401,21 @@ class GeometryService:
     # --- queries (validated, batched) ------------------------------------------------------
 
     async def occupancy(self, name: str, points: Any, radius: float | None = None,
-                        radii: Sequence[float] | np.ndarray | None = None) -> np.ndarray:
+                        radii: Sequence[float] | np.ndarray | None = None, obstacles: Any = None) -> np.ndarray:
         """P(obstacle within r of x), (N,) float32; one ``radius`` or per-point ``radii``."""
         with self.pin(name) as s:
-            return await s.occupancy(points, radius, radii)
+            return await s.occupancy(points, radius, radii, obstacles)
 
-    async def esdf(self, name: str, points: Any, method: str | None = None) -> np.ndarray:
+    async def esdf(self, name: str, points: Any, method: str | None = None, obstacles: Any = None) -> np.ndarray:
         """Distance to the nearest obstacle (N,) float32, world units."""
         with self.pin(name) as s:
-            return await s.esdf(points, method)
+            return await s.esdf(points, method, obstacles)
 
-    async def gradient(self, name: str, points: Any, method: str | None = None) -> tuple[np.ndarray, np.ndarray]:
+    async def gradient(self, name: str, points: Any, method: str | None = None,
+                       obstacles: Any = None) -> tuple[np.ndarray, np.ndarray]:
         """(distance (N,), gradient (N,3)) float32; the gradient points away from obstacles."""
         with self.pin(name) as s:
-            return await s.gradient(points, method)
+            return await s.gradient(points, method, obstacles)
 
     def stats(self) -> Mapping[str, dict[str, int]]:
         return {n: {"engine_calls": s.batcher.engine_calls, "requests": s.batcher.requests_done,

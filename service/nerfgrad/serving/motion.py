@@ -76,18 +76,23 @@ from nerfgrad.motion.rmp import (
     rmp_step,
     rollout,
 )
+from nerfgrad.obstacles import Obstacles, distance_function
 from nerfgrad.scene import Scene
 from nerfgrad.settings import check, setting
 from nerfgrad.validation import (
     MAX_COORDINATE,
     MAX_SPEED,
+    Cost,
     InvalidArgument,
     Limits,
     Overloaded,
     check_answer,
     check_cost,
     check_in_motion_box,
+    check_obstacles,
     check_points,
+    obstacle_cost,
+    plus,
     query_cost,
     rollout_cost,
 )
@@ -162,7 +167,8 @@ class Served(Protocol):
     scene: Scene
     batcher: Batcher
 
-    async def gradient(self, points: Any, method: str | None = None) -> tuple[np.ndarray, np.ndarray]: ...
+    async def gradient(self, points: Any, method: str | None = None,
+                       obstacles: Any = None) -> tuple[np.ndarray, np.ndarray]: ...
 
 
 @contextlib.contextmanager
@@ -232,7 +238,10 @@ class Tick:
     scene: required in the first message, the same one (or none) after it. goal: required in the
     first message; a later one changes the goal (and replans a guided stream's path). params:
     overrides of the scene's parameters, kept until a later message brings others. guide: the
-    first message's, or the default; later ones must repeat it or leave it out."""
+    first message's, or the default; later ones must repeat it or leave it out. obstacles: live
+    obstacles (:func:`nerfgrad.validation.check_obstacles`): None keeps the stream's last set, an
+    empty list clears it, a list replaces it (and replans a guided stream's path around them), so
+    a robot sends its tracked obstacles only when they change."""
 
     position: Any = None
     velocity: Any = None
@@ -240,6 +249,7 @@ class Tick:
     scene: str | None = None
     params: Mapping[str, Any] | None = None
     guide: str | None = None
+    obstacles: Any = None
 
 
 @dataclass(frozen=True)
@@ -422,13 +432,14 @@ _ROBOT_0 = np.zeros(1, dtype=np.int64)  # a stream's follower holds one robot
 class StreamGuide:
     """One Plan stream's guide: where its goal attractor pulls at each tick.
 
-    With "grid", a shortest clear path on the scene's guide grid from the robot's position when
-    the goal was set (or changed) to the goal, followed by pure pursuit
-    (:class:`nerfgrad.motion.guide.PathFollower`): what /plan does, one client tick at a time.
-    With "none", the goal itself. Planning a path takes tens of milliseconds, so it runs in the
-    service's guide lane, once per goal (a message that repeats the goal in force plans nothing:
-    clients that send the goal with every state cost one path, not one per tick); a tick costs a
-    few small tensor operations.
+    With "grid", a shortest clear path on the scene's guide grid (with the stream's live
+    obstacles in it) from the robot's position when the goal or the obstacles were set (or
+    changed) to the goal, followed by pure pursuit (:class:`nerfgrad.motion.guide.PathFollower`):
+    what /plan does, one client tick at a time. With "none", the goal itself. Planning a path
+    takes tens of milliseconds, so it runs in the service's guide lane, once per goal and
+    obstacle set (a message that repeats the goal in force plans nothing: clients that send the
+    goal with every state cost one path, not one per tick); a tick costs a few small array
+    operations.
     """
 
     def __init__(self, motion: "MotionService", scene: str, guide: str | None) -> None:
@@ -436,15 +447,22 @@ class StreamGuide:
         self._goal: list[float] | None = None
         self._follow: PathFollower | None = None
 
-    async def set_goal(self, position: list[float], goal: list[float]) -> None:
+    async def set_goal(self, position: list[float], goal: list[float], obstacles: Obstacles | None,
+                       replan: bool = False) -> None:
+        """Follow ``goal`` from ``position``; ``replan``: plan again even for the goal in force
+        (the obstacles changed)."""
         limits, scene = self.motion.geometry.limits, self.motion.geometry.scene(self.scene)
         for name, v in (("position", position), ("goal", goal)):  # finite and near the scene before any planning
             check_in_motion_box(scene, check_points([v], limits, name), name)
-        if self._goal is not None and list(goal) == self._goal:
+        if self._goal is not None and list(goal) == self._goal and not replan:
             return  # the goal in force, sent again (a client that sends it every tick): nothing to replan
         self._goal = list(goal)
         if self.kind == "grid":
-            self._follow = await self.motion.plan_path(self.scene, position, goal)
+            self._follow = await self.motion.plan_path(self.scene, position, goal, obstacles)
+
+    @property
+    def goal(self) -> list[float] | None:
+        return self._goal
 
     def target(self, position: list[float]) -> list[float]:
         """The attractor's target for the robot at ``position`` (world units)."""
@@ -467,6 +485,8 @@ class PlanStream:
         self.scene: str | None = None
         self.params: RmpParams | None = None
         self.guide: StreamGuide | None = None
+        #: the live obstacles in force (Tick.obstacles: kept until a message replaces them)
+        self.obstacles: Obstacles | None = None
 
     async def step(self, tick: Tick) -> TickAnswer:
         """Answer one message, in order: the acceleration for the robot's state."""
@@ -491,10 +511,18 @@ class PlanStream:
             self.params = m.params(scene, tick.params)
         if tick.position is None:
             raise InvalidArgument(f"Plan message {self.seq} has no 'position'", field="position")
-        if tick.goal is not None:
-            await guide.set_goal(tick.position, tick.goal)
+        changed = tick.obstacles is not None
+        if changed:
+            obs = check_obstacles(tick.obstacles, m.geometry.limits)
+            if obs is not None and obs.clouds:
+                obs = await m.geometry.spinner.in_thread(obs.prepare)  # a large cloud's tree, off the loop
+            self.obstacles = obs
+        goal = tick.goal if tick.goal is not None else guide.goal
+        if goal is not None and (tick.goal is not None or changed):
+            await guide.set_goal(tick.position, goal, self.obstacles, replan=changed)
         target = guide.target(tick.position)
-        a = await m.rmp(scene, robot=Robot(tick.position, tick.velocity, target), params=self.params)
+        a = await m.rmp(scene, robot=Robot(tick.position, tick.velocity, target), params=self.params,
+                        obstacles=self.obstacles)
         answer = TickAnswer(seq=self.seq, acceleration=a.acceleration[0], distance=float(a.distance[0]),
                             gradient=a.gradient[0], target=target)
         self.seq += 1
@@ -584,19 +612,21 @@ class MotionService:
     # --- RMP steps -----------------------------------------------------------------------------
 
     async def rmp(self, scene: str, *, states: Sequence[Robot] | None = None, robot: Robot = Robot(),
-                  params: RmpParams | Mapping[str, Any] | None = None) -> PolicyAnswer:
+                  params: RmpParams | Mapping[str, Any] | None = None, obstacles: Any = None) -> PolicyAnswer:
         """The next RMP acceleration for one robot (``robot``: row 0 of the answer) or many
         (``states``, answered in order; error fields then start with "states."), never both;
         ``params`` an RmpParams or overrides of the scene's.
 
         One batched distance-and-gradient call (merged with other callers' by the scene's
         batcher), then the policy, merged with the other robots answered by the same engine call.
-        The whole step runs on the version of the scene served when it began."""
+        The whole step runs on the version of the scene served when it began. Live ``obstacles``
+        (:func:`nerfgrad.validation.check_obstacles`) merge into the distance and gradient the
+        policy sees (:func:`nerfgrad.obstacles.merge`)."""
         with self.geometry.pin(scene) as served:
-            return await self._rmp(served, states, robot, params)
+            return await self._rmp(served, states, robot, params, obstacles)
 
     async def _rmp(self, served: Served, states: Sequence[Robot] | None, robot: Robot,
-                   params: RmpParams | Mapping[str, Any] | None) -> PolicyAnswer:
+                   params: RmpParams | Mapping[str, Any] | None, obstacles: Any = None) -> PolicyAnswer:
         s = served.scene
         if states is not None:
             if robot.given():
@@ -621,9 +651,10 @@ class MotionService:
                          f"{prefix}velocity", bound=MAX_SPEED, unit="units/s")
         g = check_in_motion_box(s, check_points([r.goal for r in robots], limits, f"{prefix}goal"), f"{prefix}goal")
         p = params if isinstance(params, RmpParams) else self.params(s, params)
-        check_cost(query_cost(s, "gradient", len(x)), limits, prefix.rstrip(".") or "position",
-                   f"an RMP step of {len(x)} robots")
-        d, grad = await served.gradient(x)
+        obs = check_obstacles(obstacles, limits)
+        check_cost(plus(query_cost(s, "gradient", len(x)), obstacle_cost(obs, len(x))), limits,
+                   prefix.rstrip(".") or "position", f"an RMP step of {len(x)} robots")
+        d, grad = await served.gradient(x, obstacles=obs)
         item = (x, v, g, d, grad)
         if self.geometry.batch_config.max_batch_requests == 1:
             acc = _policy([item], p)
@@ -660,9 +691,11 @@ class MotionService:
                          grid.config.resolution, time.perf_counter() - t0)
         return grid
 
-    async def plan_path(self, scene: str, start: Sequence[float], goal: Sequence[float]) -> PathFollower:
-        """A follower of the shortest clear grid path from ``start`` to ``goal`` (world units), planned in
-        the guide lane: never behind rollouts (only the scene's first grid build, once, is shared)."""
+    async def plan_path(self, scene: str, start: Sequence[float], goal: Sequence[float],
+                        obstacles: Obstacles | None = None) -> PathFollower:
+        """A follower of the shortest clear grid path from ``start`` to ``goal`` (world units), around
+        the scene and the live ``obstacles``, planned in the guide lane: never behind rollouts (only
+        the scene's first grid build, once, is shared)."""
         lane = self._guide_lane
         if lane is None:
             raise Overloaded("paths are not planned now: the service is starting or shutting down",
@@ -672,7 +705,8 @@ class MotionService:
             with self._planning_lock:
                 self._planning += 1
             try:
-                fol = follower(self.guide_grid(scene), [start], [goal])
+                grid = self.guide_grid(scene).with_obstacles(distance_function(obstacles))
+                fol = follower(grid, [start], [goal])
                 assert fol is not None
                 return fol
             finally:
@@ -685,7 +719,8 @@ class MotionService:
 
     async def rollout(self, scene: str, start: Sequence[float], goal: Sequence[float], *, dt: float | None = None,
                       max_steps: int | None = None, tolerance: float | None = None,
-                      params: Mapping[str, Any] | None = None, guide: str | None = None) -> RolloutResult:
+                      params: Mapping[str, Any] | None = None, guide: str | None = None,
+                      obstacles: Any = None) -> RolloutResult:
         """A server-side rollout of one robot from rest at ``start`` to ``goal`` ([x, y, z], world
         units), as REST /plan and gRPC Rollout.
 
@@ -702,14 +737,15 @@ class MotionService:
         the pure RMP stalls; "none" is the pure reactive RMP of docs/rmp.md.
 
         The whole rollout runs on the version of the scene served when it began (a swap meanwhile
-        leaves it alone).
+        leaves it alone). Live ``obstacles`` stay where they are for the whole rollout: the policy
+        sees them merged with the scene at every step and the guide's path goes around them.
         """
         with self.geometry.pin(scene) as served:
-            return await self._rollout(served, start, goal, dt, max_steps, tolerance, params, guide)
+            return await self._rollout(served, start, goal, dt, max_steps, tolerance, params, guide, obstacles)
 
     async def _rollout(self, served: Served, start: Sequence[float], goal: Sequence[float], dt: float | None,
                        max_steps: int | None, tolerance: float | None, params: Mapping[str, Any] | None,
-                       guide: str | None) -> RolloutResult:
+                       guide: str | None, obstacles: Any = None) -> RolloutResult:
         s = served.scene
         limits = self.geometry.limits
         x0 = check_in_motion_box(s, check_points([start], limits, "start"), "start")
@@ -722,8 +758,13 @@ class MotionService:
         collision = collision_distance(s)
         with _invalid_argument():
             check_rollout_settings(dt=period, max_steps=steps, tolerance=tol, collision_distance=collision)
-        check_cost(rollout_cost(s, steps, kind, GuideConfig().resolution ** 3), limits, "max_steps",
-                   f"a rollout of {steps} steps")
+        obs = check_obstacles(obstacles, limits)
+        nodes = GuideConfig().resolution ** 3
+        per_step = obstacle_cost(obs, 1)
+        obs_cost = obstacle_cost(obs, nodes if kind == "grid" else 0)
+        check_cost(plus(rollout_cost(s, steps, kind, nodes),
+                        Cost((steps + 1) * per_step.evaluations + obs_cost.evaluations, obs_cost.bytes)),
+                   limits, "max_steps", f"a rollout of {steps} steps")
         loop = asyncio.get_running_loop()
         stop = threading.Event()
 
@@ -734,7 +775,7 @@ class MotionService:
                 raise InvalidArgument(f"the rollout diverged: the robot reached {points[0].tolist()}, beyond "
                                       f"+-{MAX_COORDINATE:g} world units; lower 'dt' ({period:g} s) or the "
                                       "parameters' gains", field="dt")
-            fut = asyncio.run_coroutine_threadsafe(served.gradient(points.numpy()), loop)
+            fut = asyncio.run_coroutine_threadsafe(served.gradient(points.numpy(), obstacles=obs), loop)
             while True:  # never blocked for good on a loop that went away: the stop flag is seen
                 try:
                     return fut.result(timeout=_CANCEL_POLL_S)
@@ -744,7 +785,10 @@ class MotionService:
                         raise _Cancelled() from None
 
         def run() -> RolloutResult:
-            fol = follower(self.guide_grid(served), x0, g0) if kind == "grid" else None
+            if obs is not None:
+                obs.prepare()  # a cloud's tree, in this thread
+            grid = self.guide_grid(served).with_obstacles(distance_function(obs)) if kind == "grid" else None
+            fol = follower(grid, x0, g0)
             return rollout(distance_and_gradient, x0[0], g0[0], p, dt=period, max_steps=steps, tolerance=tol,
                            collision_distance=collision, guide=fol)
 

@@ -17,6 +17,72 @@ class Vec3(_message.Message):
     z: float
     def __init__(self, x: _Optional[float] = ..., y: _Optional[float] = ..., z: _Optional[float] = ...) -> None: ...
 
+class Obstacle(_message.Message):
+    __slots__ = ("sphere", "box", "capsule", "points")
+    SPHERE_FIELD_NUMBER: _ClassVar[int]
+    BOX_FIELD_NUMBER: _ClassVar[int]
+    CAPSULE_FIELD_NUMBER: _ClassVar[int]
+    POINTS_FIELD_NUMBER: _ClassVar[int]
+    sphere: Sphere
+    box: Box
+    capsule: Capsule
+    points: PointCloud
+    def __init__(self, sphere: _Optional[_Union[Sphere, _Mapping]] = ..., box: _Optional[_Union[Box, _Mapping]] = ..., capsule: _Optional[_Union[Capsule, _Mapping]] = ..., points: _Optional[_Union[PointCloud, _Mapping]] = ...) -> None: ...
+
+class Sphere(_message.Message):
+    __slots__ = ("center", "radius")
+    CENTER_FIELD_NUMBER: _ClassVar[int]
+    RADIUS_FIELD_NUMBER: _ClassVar[int]
+    center: Vec3
+    radius: float
+    def __init__(self, center: _Optional[_Union[Vec3, _Mapping]] = ..., radius: _Optional[float] = ...) -> None: ...
+
+class Box(_message.Message):
+    __slots__ = ("center", "half_extents", "rotation")
+    CENTER_FIELD_NUMBER: _ClassVar[int]
+    HALF_EXTENTS_FIELD_NUMBER: _ClassVar[int]
+    ROTATION_FIELD_NUMBER: _ClassVar[int]
+    center: Vec3
+    half_extents: Vec3
+    rotation: Quaternion
+    def __init__(self, center: _Optional[_Union[Vec3, _Mapping]] = ..., half_extents: _Optional[_Union[Vec3, _Mapping]] = ..., rotation: _Optional[_Union[Quaternion, _Mapping]] = ...) -> None: ...
+
+class Quaternion(_message.Message):
+    __slots__ = ("w", "x", "y", "z")
+    W_FIELD_NUMBER: _ClassVar[int]
+    X_FIELD_NUMBER: _ClassVar[int]
+    Y_FIELD_NUMBER: _ClassVar[int]
+    Z_FIELD_NUMBER: _ClassVar[int]
+    w: float
+    x: float
+    y: float
+    z: float
+    def __init__(self, w: _Optional[float] = ..., x: _Optional[float] = ..., y: _Optional[float] = ..., z: _Optional[float] = ...) -> None: ...
+
+class Capsule(_message.Message):
+    __slots__ = ("a", "b", "radius")
+    A_FIELD_NUMBER: _ClassVar[int]
+    B_FIELD_NUMBER: _ClassVar[int]
+    RADIUS_FIELD_NUMBER: _ClassVar[int]
+    a: Vec3
+    b: Vec3
+    radius: float
+    def __init__(self, a: _Optional[_Union[Vec3, _Mapping]] = ..., b: _Optional[_Union[Vec3, _Mapping]] = ..., radius: _Optional[float] = ...) -> None: ...
+
+class PointCloud(_message.Message):
+    __slots__ = ("points", "radius")
+    POINTS_FIELD_NUMBER: _ClassVar[int]
+    RADIUS_FIELD_NUMBER: _ClassVar[int]
+    points: bytes
+    radius: float
+    def __init__(self, points: _Optional[bytes] = ..., radius: _Optional[float] = ...) -> None: ...
+
+class ObstacleSet(_message.Message):
+    __slots__ = ("obstacles",)
+    OBSTACLES_FIELD_NUMBER: _ClassVar[int]
+    obstacles: _containers.RepeatedCompositeFieldContainer[Obstacle]
+    def __init__(self, obstacles: _Optional[_Iterable[_Union[Obstacle, _Mapping]]] = ...) -> None: ...
+
 class ListScenesRequest(_message.Message):
     __slots__ = ()
     def __init__(self) -> None: ...
@@ -64,16 +130,18 @@ class Scene(_message.Message):
     def __init__(self, name: _Optional[str] = ..., units: _Optional[str] = ..., bounds_min: _Optional[_Union[Vec3, _Mapping]] = ..., bounds_max: _Optional[_Union[Vec3, _Mapping]] = ..., radius_min: _Optional[float] = ..., radius_max: _Optional[float] = ..., distance_method: _Optional[str] = ..., max_points: _Optional[int] = ..., default_params: _Optional[_Union[RmpParams, _Mapping]] = ..., metadata_json: _Optional[str] = ..., version: _Optional[str] = ..., lipschitz: _Optional[float] = ..., table_json: _Optional[str] = ...) -> None: ...
 
 class OccupancyRequest(_message.Message):
-    __slots__ = ("scene", "points", "radius", "radii")
+    __slots__ = ("scene", "points", "radius", "radii", "obstacles")
     SCENE_FIELD_NUMBER: _ClassVar[int]
     POINTS_FIELD_NUMBER: _ClassVar[int]
     RADIUS_FIELD_NUMBER: _ClassVar[int]
     RADII_FIELD_NUMBER: _ClassVar[int]
+    OBSTACLES_FIELD_NUMBER: _ClassVar[int]
     scene: str
     points: bytes
     radius: float
     radii: bytes
-    def __init__(self, scene: _Optional[str] = ..., points: _Optional[bytes] = ..., radius: _Optional[float] = ..., radii: _Optional[bytes] = ...) -> None: ...
+    obstacles: ObstacleSet
+    def __init__(self, scene: _Optional[str] = ..., points: _Optional[bytes] = ..., radius: _Optional[float] = ..., radii: _Optional[bytes] = ..., obstacles: _Optional[_Union[ObstacleSet, _Mapping]] = ...) -> None: ...
 
 class OccupancyResponse(_message.Message):
     __slots__ = ("probability", "scene_version")
@@ -84,14 +152,16 @@ class OccupancyResponse(_message.Message):
     def __init__(self, probability: _Optional[bytes] = ..., scene_version: _Optional[str] = ...) -> None: ...
 
 class EsdfRequest(_message.Message):
-    __slots__ = ("scene", "points", "method")
+    __slots__ = ("scene", "points", "method", "obstacles")
     SCENE_FIELD_NUMBER: _ClassVar[int]
     POINTS_FIELD_NUMBER: _ClassVar[int]
     METHOD_FIELD_NUMBER: _ClassVar[int]
+    OBSTACLES_FIELD_NUMBER: _ClassVar[int]
     scene: str
     points: bytes
     method: str
-    def __init__(self, scene: _Optional[str] = ..., points: _Optional[bytes] = ..., method: _Optional[str] = ...) -> None: ...
+    obstacles: ObstacleSet
+    def __init__(self, scene: _Optional[str] = ..., points: _Optional[bytes] = ..., method: _Optional[str] = ..., obstacles: _Optional[_Union[ObstacleSet, _Mapping]] = ...) -> None: ...
 
 class EsdfResponse(_message.Message):
     __slots__ = ("distance", "scene_version")
@@ -102,14 +172,16 @@ class EsdfResponse(_message.Message):
     def __init__(self, distance: _Optional[bytes] = ..., scene_version: _Optional[str] = ...) -> None: ...
 
 class GradientRequest(_message.Message):
-    __slots__ = ("scene", "points", "method")
+    __slots__ = ("scene", "points", "method", "obstacles")
     SCENE_FIELD_NUMBER: _ClassVar[int]
     POINTS_FIELD_NUMBER: _ClassVar[int]
     METHOD_FIELD_NUMBER: _ClassVar[int]
+    OBSTACLES_FIELD_NUMBER: _ClassVar[int]
     scene: str
     points: bytes
     method: str
-    def __init__(self, scene: _Optional[str] = ..., points: _Optional[bytes] = ..., method: _Optional[str] = ...) -> None: ...
+    obstacles: ObstacleSet
+    def __init__(self, scene: _Optional[str] = ..., points: _Optional[bytes] = ..., method: _Optional[str] = ..., obstacles: _Optional[_Union[ObstacleSet, _Mapping]] = ...) -> None: ...
 
 class GradientResponse(_message.Message):
     __slots__ = ("distance", "gradient", "scene_version")
@@ -122,7 +194,7 @@ class GradientResponse(_message.Message):
     def __init__(self, distance: _Optional[bytes] = ..., gradient: _Optional[bytes] = ..., scene_version: _Optional[str] = ...) -> None: ...
 
 class EsdfBoxRequest(_message.Message):
-    __slots__ = ("scene", "lo", "hi", "nx", "ny", "nz", "gradient", "method")
+    __slots__ = ("scene", "lo", "hi", "nx", "ny", "nz", "gradient", "method", "obstacles")
     SCENE_FIELD_NUMBER: _ClassVar[int]
     LO_FIELD_NUMBER: _ClassVar[int]
     HI_FIELD_NUMBER: _ClassVar[int]
@@ -131,6 +203,7 @@ class EsdfBoxRequest(_message.Message):
     NZ_FIELD_NUMBER: _ClassVar[int]
     GRADIENT_FIELD_NUMBER: _ClassVar[int]
     METHOD_FIELD_NUMBER: _ClassVar[int]
+    OBSTACLES_FIELD_NUMBER: _ClassVar[int]
     scene: str
     lo: Vec3
     hi: Vec3
@@ -139,7 +212,8 @@ class EsdfBoxRequest(_message.Message):
     nz: int
     gradient: bool
     method: str
-    def __init__(self, scene: _Optional[str] = ..., lo: _Optional[_Union[Vec3, _Mapping]] = ..., hi: _Optional[_Union[Vec3, _Mapping]] = ..., nx: _Optional[int] = ..., ny: _Optional[int] = ..., nz: _Optional[int] = ..., gradient: _Optional[bool] = ..., method: _Optional[str] = ...) -> None: ...
+    obstacles: ObstacleSet
+    def __init__(self, scene: _Optional[str] = ..., lo: _Optional[_Union[Vec3, _Mapping]] = ..., hi: _Optional[_Union[Vec3, _Mapping]] = ..., nx: _Optional[int] = ..., ny: _Optional[int] = ..., nz: _Optional[int] = ..., gradient: _Optional[bool] = ..., method: _Optional[str] = ..., obstacles: _Optional[_Union[ObstacleSet, _Mapping]] = ...) -> None: ...
 
 class EsdfBoxResponse(_message.Message):
     __slots__ = ("distance", "gradient", "nx", "ny", "nz", "method", "scene_version")
@@ -202,14 +276,16 @@ class RobotState(_message.Message):
     def __init__(self, position: _Optional[_Union[Vec3, _Mapping]] = ..., velocity: _Optional[_Union[Vec3, _Mapping]] = ..., goal: _Optional[_Union[Vec3, _Mapping]] = ...) -> None: ...
 
 class RmpStepRequest(_message.Message):
-    __slots__ = ("scene", "states", "params")
+    __slots__ = ("scene", "states", "params", "obstacles")
     SCENE_FIELD_NUMBER: _ClassVar[int]
     STATES_FIELD_NUMBER: _ClassVar[int]
     PARAMS_FIELD_NUMBER: _ClassVar[int]
+    OBSTACLES_FIELD_NUMBER: _ClassVar[int]
     scene: str
     states: _containers.RepeatedCompositeFieldContainer[RobotState]
     params: RmpParams
-    def __init__(self, scene: _Optional[str] = ..., states: _Optional[_Iterable[_Union[RobotState, _Mapping]]] = ..., params: _Optional[_Union[RmpParams, _Mapping]] = ...) -> None: ...
+    obstacles: ObstacleSet
+    def __init__(self, scene: _Optional[str] = ..., states: _Optional[_Iterable[_Union[RobotState, _Mapping]]] = ..., params: _Optional[_Union[RmpParams, _Mapping]] = ..., obstacles: _Optional[_Union[ObstacleSet, _Mapping]] = ...) -> None: ...
 
 class RmpResult(_message.Message):
     __slots__ = ("acceleration", "distance", "gradient")
@@ -228,20 +304,22 @@ class RmpStepResponse(_message.Message):
     def __init__(self, results: _Optional[_Iterable[_Union[RmpResult, _Mapping]]] = ...) -> None: ...
 
 class PlanRequest(_message.Message):
-    __slots__ = ("scene", "position", "velocity", "goal", "params", "guide")
+    __slots__ = ("scene", "position", "velocity", "goal", "params", "guide", "obstacles")
     SCENE_FIELD_NUMBER: _ClassVar[int]
     POSITION_FIELD_NUMBER: _ClassVar[int]
     VELOCITY_FIELD_NUMBER: _ClassVar[int]
     GOAL_FIELD_NUMBER: _ClassVar[int]
     PARAMS_FIELD_NUMBER: _ClassVar[int]
     GUIDE_FIELD_NUMBER: _ClassVar[int]
+    OBSTACLES_FIELD_NUMBER: _ClassVar[int]
     scene: str
     position: Vec3
     velocity: Vec3
     goal: Vec3
     params: RmpParams
     guide: str
-    def __init__(self, scene: _Optional[str] = ..., position: _Optional[_Union[Vec3, _Mapping]] = ..., velocity: _Optional[_Union[Vec3, _Mapping]] = ..., goal: _Optional[_Union[Vec3, _Mapping]] = ..., params: _Optional[_Union[RmpParams, _Mapping]] = ..., guide: _Optional[str] = ...) -> None: ...
+    obstacles: ObstacleSet
+    def __init__(self, scene: _Optional[str] = ..., position: _Optional[_Union[Vec3, _Mapping]] = ..., velocity: _Optional[_Union[Vec3, _Mapping]] = ..., goal: _Optional[_Union[Vec3, _Mapping]] = ..., params: _Optional[_Union[RmpParams, _Mapping]] = ..., guide: _Optional[str] = ..., obstacles: _Optional[_Union[ObstacleSet, _Mapping]] = ...) -> None: ...
 
 class PlanResponse(_message.Message):
     __slots__ = ("acceleration", "distance", "gradient", "seq", "target")
@@ -258,7 +336,7 @@ class PlanResponse(_message.Message):
     def __init__(self, acceleration: _Optional[_Union[Vec3, _Mapping]] = ..., distance: _Optional[float] = ..., gradient: _Optional[_Union[Vec3, _Mapping]] = ..., seq: _Optional[int] = ..., target: _Optional[_Union[Vec3, _Mapping]] = ...) -> None: ...
 
 class RolloutRequest(_message.Message):
-    __slots__ = ("scene", "start", "goal", "dt", "max_steps", "tolerance", "params", "guide")
+    __slots__ = ("scene", "start", "goal", "dt", "max_steps", "tolerance", "params", "guide", "obstacles")
     SCENE_FIELD_NUMBER: _ClassVar[int]
     START_FIELD_NUMBER: _ClassVar[int]
     GOAL_FIELD_NUMBER: _ClassVar[int]
@@ -267,6 +345,7 @@ class RolloutRequest(_message.Message):
     TOLERANCE_FIELD_NUMBER: _ClassVar[int]
     PARAMS_FIELD_NUMBER: _ClassVar[int]
     GUIDE_FIELD_NUMBER: _ClassVar[int]
+    OBSTACLES_FIELD_NUMBER: _ClassVar[int]
     scene: str
     start: Vec3
     goal: Vec3
@@ -275,7 +354,8 @@ class RolloutRequest(_message.Message):
     tolerance: float
     params: RmpParams
     guide: str
-    def __init__(self, scene: _Optional[str] = ..., start: _Optional[_Union[Vec3, _Mapping]] = ..., goal: _Optional[_Union[Vec3, _Mapping]] = ..., dt: _Optional[float] = ..., max_steps: _Optional[int] = ..., tolerance: _Optional[float] = ..., params: _Optional[_Union[RmpParams, _Mapping]] = ..., guide: _Optional[str] = ...) -> None: ...
+    obstacles: ObstacleSet
+    def __init__(self, scene: _Optional[str] = ..., start: _Optional[_Union[Vec3, _Mapping]] = ..., goal: _Optional[_Union[Vec3, _Mapping]] = ..., dt: _Optional[float] = ..., max_steps: _Optional[int] = ..., tolerance: _Optional[float] = ..., params: _Optional[_Union[RmpParams, _Mapping]] = ..., guide: _Optional[str] = ..., obstacles: _Optional[_Union[ObstacleSet, _Mapping]] = ...) -> None: ...
 
 class RolloutResponse(_message.Message):
     __slots__ = ("chunk", "summary")

@@ -140,7 +140,7 @@ def add_query_routes(app: FastAPI, service: GeometryService) -> None:
                     raise InvalidArgument("give per-point radii (the body's 'radii') or one radius, not both",
                                           field="radius")
                 p = await served.occupancy(req.points, radius=body_or_query(req.radius, radius, "radius"),
-                                           radii=req.radii)
+                                           radii=req.radii, obstacles=req.obstacles)
         return answer(binary_out, {"probability": p}, p, "probability", served.version)
 
     async def _distance(scene: str, request: Request, model: type[EsdfRequest], method: str | None,
@@ -148,15 +148,16 @@ def add_query_routes(app: FastAPI, service: GeometryService) -> None:
         binary_out = negotiate(request)
         with service.pin(scene) as served:  # validated, computed and labelled on one version
             body = await request.body()
+            obstacles = None
             if is_binary(request):
                 pts: Any = binary_array(request, body, (3,))
             else:
                 req = model.model_validate_json(body)
-                pts, method = req.points, body_or_query(req.method, method, "method")
+                pts, method, obstacles = req.points, body_or_query(req.method, method, "method"), req.obstacles
             if not with_gradient:
-                d = await served.esdf(pts, method=method)
+                d = await served.esdf(pts, method=method, obstacles=obstacles)
                 return answer(binary_out, {"distance": d}, d, "distance", served.version)
-            d, g = await served.gradient(pts, method=method)
+            d, g = await served.gradient(pts, method=method, obstacles=obstacles)
         return answer(binary_out, {"distance": d, "gradient": g}, np.column_stack((d, g)), "distance,gx,gy,gz",
                        served.version)
 
@@ -185,7 +186,8 @@ def add_query_routes(app: FastAPI, service: GeometryService) -> None:
         binary_out = negotiate(request)
         with service.pin(scene) as served:
             req = BoxRequest.model_validate_json(await json_only(request, "a box query takes"))
-            d, g, method = await served.esdf_box(req.lo, req.hi, req.shape, gradient=req.gradient, method=req.method)
+            d, g, method = await served.esdf_box(req.lo, req.hi, req.shape, gradient=req.gradient, method=req.method,
+                                                 obstacles=req.obstacles)
         return box_answer(binary_out, d, g, tuple(req.shape), method, served.version)
 
 
@@ -214,7 +216,7 @@ def add_motion_routes(app: FastAPI, service: GeometryService) -> None:
         req = RmpRequest.model_validate_json(await json_only(request, "the motion endpoints take"))
         states = None if req.states is None else [Robot(st.position, st.velocity, st.goal) for st in req.states]
         a = await service.motion.rmp(scene, states=states, robot=Robot(req.position, req.velocity, req.goal),
-                                     params=req.params)
+                                     params=req.params, obstacles=req.obstacles)
         if states is None:  # one robot: a vector, a number and a vector
             return json_object({"acceleration": a.acceleration[0], "distance": a.distance[0], "gradient": a.gradient[0]})
         return json_object({"acceleration": a.acceleration, "distance": a.distance, "gradient": a.gradient})
@@ -232,7 +234,7 @@ def add_motion_routes(app: FastAPI, service: GeometryService) -> None:
         req = PlanRequest.model_validate_json(await json_only(request, "the motion endpoints take"))
         r = await unless_disconnected(request, service.motion.rollout(
             scene, req.start, req.goal, dt=req.dt, max_steps=req.max_steps, tolerance=req.tolerance,
-            params=req.params, guide=req.guide))
+            params=req.params, guide=req.guide, obstacles=req.obstacles))
         if r is None:  # nobody to answer; the status is for the request metrics and the access log
             return errors.problem(CLIENT_CLOSED, "the client disconnected before the rollout ended",
                                   instance=request.url.path, title="Client Closed Request", code="CANCELLED")
