@@ -68,25 +68,27 @@ def main(argv: list[str] | None = None) -> int:
         centre = (lo + hi) / 2
         # a point and a goal in free space near the middle: the policy is evaluated, not the edges
         start, goal = centre + 0.3 * (hi - lo), centre - 0.3 * (hi - lo)
-        rows = {}
-        for name, obs in _sets(lo, hi).items():
-            unary = []
+        sets = _sets(lo, hi)
+        unary: dict[str, list[float]] = {k: [] for k in sets}
+        steps: dict[str, list[float]] = {k: [] for k in sets}
+        # round-robin over the sets, call by call, so that whatever else runs on the machine
+        # falls on every set alike and the ratios stay fair
+        streams = {k: rpc.open_plan_stream(scene, goal, guide="none", obstacles=o or None) for k, o in sets.items()}
+        try:
             for i in range(a.calls + 5):
-                t0 = time.perf_counter()
-                rpc.gradient(scene, [start], obstacles=obs or None)
-                if i >= 5:
-                    unary.append(time.perf_counter() - t0)
-            stream = rpc.open_plan_stream(scene, goal, guide="none", obstacles=obs or None)
-            steps = []
-            try:
-                for i in range(a.calls + 5):
+                for name, obs in sets.items():
                     t0 = time.perf_counter()
-                    stream.step(start, [0.0, 0.0, 0.0])
+                    rpc.gradient(scene, [start], obstacles=obs or None)
+                    t1 = time.perf_counter()
+                    streams[name].step(start, [0.0, 0.0, 0.0])
+                    t2 = time.perf_counter()
                     if i >= 5:
-                        steps.append(time.perf_counter() - t0)
-            finally:
-                stream.close()
-            rows[name] = {"unary_gradient": percentiles_ms(unary), "plan_step": percentiles_ms(steps)}
+                        unary[name].append(t1 - t0)
+                        steps[name].append(t2 - t1)
+        finally:
+            for st in streams.values():
+                st.close()
+        rows = {k: {"unary_gradient": percentiles_ms(unary[k]), "plan_step": percentiles_ms(steps[k])} for k in sets}
     base = rows["none"]
     for name, r in rows.items():
         r["unary_ratio_p50"] = r["unary_gradient"]["p50_ms"] / base["unary_gradient"]["p50_ms"]
