@@ -39,6 +39,7 @@ from typing import Callable
 
 import numpy as np
 from scipy.spatial import cKDTree
+from scipy.spatial.distance import cdist
 
 #: The most point-shape pairs one chunk of a dense evaluation holds (x 3 components x 8 bytes:
 #: about 6 MB of temporaries).
@@ -153,48 +154,57 @@ def _keep_nearer(best: np.ndarray, grad: np.ndarray, d: np.ndarray, g: np.ndarra
     grad[nearer] = g[nearer]
 
 
-def _nearest_of(d: np.ndarray, g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per point the nearest of M shapes: d (n, M), g (n, M, 3) -> (n,), (n, 3)."""
-    k = d.argmin(1)
-    rows = np.arange(len(d))
-    return d[rows, k], g[rows, k]
+def _pick(d: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(rows, the nearest shape per row) of a distance matrix (n, M)."""
+    return np.arange(len(d)), d.argmin(1)
 
 
 def _spheres(x: np.ndarray, c: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    diff = x[:, None, :] - c[None]
-    n = np.linalg.norm(diff, axis=-1)
-    return _nearest_of(n - r[None], _unit(diff, n))
+    """The nearest sphere per point by a distance matrix (scipy's cdist), then its exact distance
+    and gradient for that one alone: the (n, M, 3) differences are never formed."""
+    rows, k = _pick(cdist(x, c) - r[None])
+    diff = x - c[k]
+    n = np.linalg.norm(diff, axis=1)
+    return n - r[k], _unit(diff, n)
 
 
 def _boxes(x: np.ndarray, c: np.ndarray, h: np.ndarray, rot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Oriented boxes: p = R^T (x - c) in box axes, q = |p| - h; outside the distance is
     |max(q, 0)|, inside max(q) (negative), the gradient the direction of the nearest face or
-    edge, rotated back to world axes."""
-    p = np.einsum("mji,nmj->nmi", rot, x[:, None, :] - c[None])  # R^T (x - c)
-    sign = np.where(p < 0, -1.0, 1.0)
+    edge, rotated back to world axes (for the nearest box alone)."""
+    # R^T (x - c) for every box as one matrix product: x @ [R_1 | R_2 | ...] - [c_1 R_1 | ...]
+    m = len(c)
+    R = rot.transpose(1, 0, 2).reshape(3, 3 * m)  # R[:, 3m + i] = rot[m][:, i]
+    cR = np.einsum("mj,mji->mi", c, rot).reshape(-1)
+    p = (x @ R - cR[None]).reshape(len(x), m, 3)
     q = np.abs(p) - h[None]
-    out = np.maximum(q, 0.0)
-    n_out = np.linalg.norm(out, axis=-1)
+    n_out = np.linalg.norm(np.maximum(q, 0.0), axis=-1)
+    rows, k = _pick(np.where(n_out > 0, n_out, q.max(-1)))
+    p, q, n_out = p[rows, k], q[rows, k], n_out[rows, k]  # (n, 3), (n, 3), (n,)
+    sign = np.where(p < 0, -1.0, 1.0)
     inside = n_out <= 0
     d = np.where(inside, q.max(-1), n_out)
-    g_local = _unit(sign * out, n_out)
+    g_local = _unit(sign * np.maximum(q, 0.0), n_out)
     if inside.any():
         face = q.argmax(-1)
         g_in = np.zeros_like(p)
-        np.put_along_axis(g_in, face[..., None], np.take_along_axis(sign, face[..., None], -1), -1)
-        g_local = np.where(inside[..., None], g_in, g_local)
-    g = np.einsum("mij,nmj->nmi", rot, g_local)
-    return _nearest_of(d, g)
+        g_in[np.arange(len(p)), face] = sign[np.arange(len(p)), face]
+        g_local = np.where(inside[:, None], g_in, g_local)
+    return d, np.einsum("nij,nj->ni", rot[k], g_local)
 
 
 def _capsules(x: np.ndarray, a: np.ndarray, b: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    ab = b - a  # (M, 3)
+    """The nearest capsule per point by matrix products (|x - a|^2, (x - a).ab, the clamped
+    parameter t), then its exact distance and gradient for that one alone."""
+    ab = b - a
     L2 = (ab * ab).sum(-1)
-    ax = x[:, None, :] - a[None]
-    t = np.clip(np.divide((ax * ab[None]).sum(-1), L2[None], out=np.zeros(ax.shape[:2]), where=L2[None] > 0), 0, 1)
-    diff = ax - t[..., None] * ab[None]
-    n = np.linalg.norm(diff, axis=-1)
-    return _nearest_of(n - r[None], _unit(diff, n))
+    xa_ab = x @ ab.T - (a * ab).sum(-1)[None]  # (n, M): (x - a).ab
+    t = np.clip(np.divide(xa_ab, L2[None], out=np.zeros_like(xa_ab), where=L2[None] > 0), 0, 1)
+    d2 = cdist(x, a, "sqeuclidean") - 2 * t * xa_ab + t * t * L2[None]
+    rows, k = _pick(np.sqrt(np.maximum(d2, 0.0)) - r[None])
+    diff = x - a[k] - t[rows, k][:, None] * ab[k]
+    n = np.linalg.norm(diff, axis=1)
+    return n - r[k], _unit(diff, n)
 
 
 # --- merging with a scene's answers ----------------------------------------------------------
@@ -226,6 +236,6 @@ def distance_function(obstacles: "Obstacles | None") -> Callable[[np.ndarray], n
 
 
 def tree_work(points: int) -> float:
-    """Point evaluations' worth of building a k-d tree over ``points`` (P log2 P node visits, at
-    about 1/8 of a network pass each: measured by bench.obstacles)."""
+    """Point evaluations' worth of building a k-d tree over ``points``: P log2 P steps at 25-40 ns
+    each (measured here), counted as 1/8 of a ~0.4 us network pass, a little above that."""
     return points * math.log2(points + 1) / 8 if points else 0.0

@@ -507,11 +507,14 @@ def rollout_cost(scene: Scene, steps: int, guide: str, guide_nodes: int = 0) -> 
     return Cost((steps + 1) * per_step + nodes, (steps + 1) * ROLLOUT_BYTES_PER_STEP + nodes * GUIDE_BYTES_PER_NODE)
 
 
-#: Point-shape pairs of a dense obstacle (sphere, box, capsule) per point evaluation, and k-d
-#: tree lookups of a point cloud per point evaluation (bench.obstacles measures both against the
-#: network's pass); bytes a cloud point holds (its float64 copy and its tree).
-OBSTACLE_PAIRS_PER_EVALUATION = 16
-CLOUD_LOOKUPS_PER_EVALUATION = 2
+#: Point evaluations (one network pass over one point, ~0.4 us here) that one point-shape pair of
+#: a dense obstacle (sphere, box, capsule) costs, and that one k-d tree lookup costs per level of
+#: a cloud's tree (log2 P levels); bytes a cloud point holds (its float64 copy and its tree).
+#: Measured on the reference 2-core machine: a sphere pair 30 ns, a capsule pair 70 ns, a box pair
+#: 350-450 ns; a lookup 1.1 us in a 10^4-point tree, 5.3 us in a 10^6-point one; a tree's build
+#: 25-40 ns per P log2 P.
+OBSTACLE_PAIR_EVALUATIONS = 1.0
+CLOUD_LEVEL_EVALUATIONS = 0.5
 CLOUD_BYTES_PER_POINT = 64
 
 
@@ -520,9 +523,9 @@ def obstacle_cost(obstacles: Obstacles | None, n: int) -> Cost:
     one tree lookup per point and cloud, and each cloud's tree built once."""
     if obstacles is None:
         return Cost(0, 0)
-    clouds = len(obstacles.clouds)
-    work = (n * obstacles.shapes / OBSTACLE_PAIRS_PER_EVALUATION + n * clouds / CLOUD_LOOKUPS_PER_EVALUATION
-            + sum(tree_work(len(c.points)) for c in obstacles.clouds))
+    work = n * obstacles.shapes * OBSTACLE_PAIR_EVALUATIONS
+    for c in obstacles.clouds:
+        work += n * math.log2(len(c.points) + 1) * CLOUD_LEVEL_EVALUATIONS + tree_work(len(c.points))
     return Cost(math.ceil(work), obstacles.cloud_points * CLOUD_BYTES_PER_POINT + n * 64)
 
 
