@@ -333,3 +333,56 @@ def test_the_viewer_loads_a_server_that_comes_up_later_and_reconnects(scenes_dir
         wait_until(lambda: "Disconnected" in v.status_md.content, 15, "the disconnected message after the stop")
     finally:
         v.stop()
+
+
+@pytest.mark.e2e
+def test_a_sphere_dropped_into_the_viewer_reaches_the_slice_the_plan_and_the_robots(scenes_dir: Path) -> None:
+    """Issue 42: the viewer drops a live sphere on the plan's straight line; the slice is asked
+    with it (its distance drops to the sphere's), the plan goes around it, the robots' streams
+    get it; taking it away restores the plain answers."""
+    from nerfgrad_client import Sphere
+    from tools.testing import LiveServer, free_port
+
+    with LiveServer(scenes_dir) as srv:
+        v = Viewer(ViewerOptions(target=srv.http_url, grpc=srv.grpc_target, port=free_port(), surface_resolution=16,
+                                 slice_resolution=16, arrows=4, cache_dir=None, poll_s=0.5)).start()
+        try:
+            wait_until(lambda: v.scene is not None and v.scene.name == SCENE, 30, "the scene list")
+            assert v.wait_idle(60)
+            start, goal, centre = np.array([-1.2, 1.0, 1.0]), np.array([1.2, 1.0, 1.0]), np.array([0.0, 1.0, 1.0])
+            v.start_ctl.position, v.goal_ctl.position = tuple(start), tuple(goal)
+            v.slice_ctl.position = tuple(centre)  # the horizontal slice through the sphere's centre
+            v.request_plan()
+            v.request_slice()
+            assert v.wait_idle(30)
+            plain_plan = v.last_plan[2]
+            assert np.linalg.norm(plain_plan.positions - centre, axis=1).min() < 0.3  # straight through
+            plain_min = float(v.slice_md.content.split("min **")[1].split("**")[0])
+
+            v.obstacle_ctl.position = tuple(centre)
+            v.obstacle_radius.value = 0.1  # 0.1 of the box: radius 0.3
+            v.obstacle_show.value = True
+            v._obstacle_changed()
+            assert v.wait_idle(30)
+            assert v.obstacles() == [Sphere(v.obstacles()[0].center, pytest.approx(0.3))]
+            assert v.error_md.content == "", v.error_md.content
+            ro = v.last_plan[2]
+            assert ro.status == "reached"
+            assert np.linalg.norm(ro.positions - centre, axis=1).min() > 0.3
+            slice_min = float(v.slice_md.content.split("min **")[1].split("**")[0])
+            # the sphere's centre lies on the slice: its grid reaches within a node of it
+            assert -0.3 <= slice_min < plain_min and slice_min < -0.1
+
+            v.robots_realtime.value = False
+            v.start_robots(1)
+            wait_until(lambda: v.robots and v.robots[0].steps >= 10, 20, "robot steps")
+            assert not v.robots[0].error, v.robots[0].error
+            v.stop_robots()
+
+            v.obstacle_show.value = False
+            v._obstacle_changed()
+            assert v.wait_idle(30)
+            assert v.obstacles() is None
+            assert v.last_plan[2].steps == plain_plan.steps
+        finally:
+            v.stop()

@@ -43,9 +43,10 @@ METHOD_DOC = ("Distance method: 'bisection' (metric: the radius where P(obstacle
               "(the accelerated path: the head's distance interpolated from a table, minus its measured margin, "
               "so never more than the head's; only where GET /scenes lists a table). "
               "Default: the scene's distance.method.")
-DISTANCE_DOC = ("Distance to the nearest obstacle per point, in world (scene) units. Outside the scene bounds: "
-                "sqrt(d(p)^2 + |x-p|^2) for the nearest box point p (a conservative bound; the network is never "
-                "evaluated outside its box).")
+DISTANCE_DOC = ("Distance to the nearest obstacle per point, in world (scene) units. Outside the scene bounds (the "
+                "box the scene was modelled in) nothing is served as free: 'bisection' and 'table' answer the "
+                "smallest trained radius, 'logit' min(d(p), 0) - |x - p| for the nearest box point p; the network is "
+                "never evaluated outside its box. With 'obstacles', the minimum of the scene's and theirs.")
 
 _EXAMPLE_POINTS = [[0.0, 0.0, 0.6], [0.9, -0.2, 0.1]]
 

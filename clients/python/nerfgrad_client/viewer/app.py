@@ -32,6 +32,7 @@ import viser
 from ..errors import NerfgradError
 from ..grpc_client import GrpcClient
 from ..http_client import DEFAULT_URL, Client
+from ..obstacles import Sphere
 from ..types import Rollout, SceneInfo
 from . import geometry as geo
 
@@ -40,6 +41,7 @@ log = logging.getLogger("nerfgrad_client.viewer")
 GRPC_PORT = 50051
 #: Colours (RGB): start and goal handles, robots, gradient arrows.
 START_RGB, GOAL_RGB, ROBOT_RGB, ARROW_RGB = (40, 120, 255), (230, 30, 200), (255, 255, 255), (250, 250, 250)
+OBSTACLE_RGB = (220, 40, 40)
 
 
 def default_grpc_target(http_target: str) -> str:
@@ -108,6 +110,10 @@ class Viewer:
         self._robots: list[_Robot] = []
         self._robots_stop = threading.Event()
         self._threads: list[threading.Thread] = []
+        #: the live obstacle dropped into the scene (None: none), and a count bumped at each change
+        #: so that the robots' streams send the new set once
+        self._obstacle: Sphere | None = None
+        self._obstacle_gen = 0
         self._build_gui()
 
     # ------------------------------------------------------------------ GUI
@@ -133,6 +139,13 @@ class Viewer:
             self.plan_md = gui.add_markdown("Move the blue start or the pink goal; it plans on release.")
             replan = gui.add_button("Plan again")
             replan.on_click(lambda _e: self.request_plan())
+        with gui.add_folder("Live obstacle"):
+            self.obstacle_show = gui.add_checkbox("Drop a sphere", False)
+            self.obstacle_show.on_update(lambda _: self._obstacle_changed())
+            self.obstacle_radius = gui.add_slider("Radius (fraction of the box)", 0.02, 0.3, 0.01, 0.1)
+            self.obstacle_radius.on_update(lambda _: self._obstacle_changed())
+            self.obstacle_md = gui.add_markdown("Drop a sphere into the scene (a person, a cart): the slice, the "
+                                                "plan and the robots see it merged with the scene.")
         with gui.add_folder("Robots"):
             self.robots_n = gui.add_slider("Robots", 1, self.options.max_robots, 1, 4)
             self.robots_realtime = gui.add_checkbox("Real time (dt 0.02 s)", True)
@@ -282,12 +295,47 @@ class Viewer:
             self.slice_ctl.on_update(self._on_slice_update)
             self.start_ctl = self._endpoint("/start", c + (lo - c) * np.array([0.7, 0.7, 0.0]), ext, limits, START_RGB)
             self.goal_ctl = self._endpoint("/goal", c + (hi - c) * np.array([0.7, 0.7, 0.0]), ext, limits, GOAL_RGB)
+            self.obstacle_ctl = self.server.scene.add_transform_controls(
+                "/obstacle", scale=0.15 * ext, position=tuple(c + np.array([0.0, 0.0, 0.25]) * (hi - c)),
+                disable_rotations=True, translation_limits=limits, visible=bool(self.obstacle_show.value))
+            self.obstacle_ctl.on_update(lambda e: self._obstacle_changed() if e.phase == "end" else None)
+            self._obstacle = None
             if self.trajectory is not None:
                 self.trajectory.remove()
                 self.trajectory = None
         self.request_surface()
         self.request_slice()
         self.request_plan()
+
+    # ------------------------------------------------------------------ live obstacle
+    def _obstacle_changed(self) -> None:
+        """The sphere was dropped, moved, resized or taken away: draw it, then ask the slice and
+        the plan again with it (the robots' streams get it at their next step)."""
+        info = self.scene
+        if info is None or not hasattr(self, "obstacle_ctl"):
+            return
+        ext = float(np.max(info.bounds_max - info.bounds_min))
+        on = bool(self.obstacle_show.value)
+        self.obstacle_ctl.visible = on
+        with self._lock:
+            if on:
+                r = float(self.obstacle_radius.value) * ext
+                self._obstacle = Sphere(np.array(self.obstacle_ctl.position, dtype=np.float64), r)
+                self.server.scene.add_icosphere("/obstacle/ball", radius=r, color=OBSTACLE_RGB, opacity=0.6)
+                where = ", ".join(f"{v:.2f}" for v in self._obstacle.center)
+                self.obstacle_md.content = f"A sphere of radius **{r:.3f}** at ({where}), world units."
+            else:
+                self._obstacle = None
+                self.server.scene.remove_by_name("/obstacle/ball")
+                self.obstacle_md.content = "No live obstacle."
+            self._obstacle_gen += 1
+        self.request_slice()
+        self.request_plan()
+
+    def obstacles(self) -> list[Sphere] | None:
+        """What every request carries now: the dropped sphere, or None."""
+        o = self._obstacle
+        return None if o is None else [o]
 
     def _endpoint(self, name: str, pos: np.ndarray, ext: float, limits: Any, rgb: tuple[int, int, int]) -> Any:
         ctl = self.server.scene.add_transform_controls(name, scale=0.12 * ext, position=tuple(pos),
@@ -398,7 +446,8 @@ class Viewer:
             return None
         gen = self._bump("slice")
         wxyz, pos = np.array(self.slice_ctl.wxyz), np.array(self.slice_ctl.position)
-        return self._submit("slice", lambda: self._slice(info, gen, wxyz, pos))
+        obstacles = self.obstacles()
+        return self._submit("slice", lambda: self._slice(info, gen, wxyz, pos, obstacles))
 
     def _reset_slice(self) -> None:
         if self.scene is not None:
@@ -412,7 +461,8 @@ class Viewer:
             if h is not None:
                 h.visible = bool(on)
 
-    def _slice(self, info: SceneInfo, gen: int, wxyz: np.ndarray, pos: np.ndarray) -> None:
+    def _slice(self, info: SceneInfo, gen: int, wxyz: np.ndarray, pos: np.ndarray,
+               obstacles: list[Sphere] | None = None) -> None:
         """Distance and gradient on an n x n grid of the slice's plane (world units), drawn as an
         image in the gizmo's frame, with arrows along the gradient (away from obstacles)."""
         n = self.options.slice_resolution
@@ -420,8 +470,8 @@ class Viewer:
         local = geo.slice_local_points(size, n)
         world = geo.to_world(local, wxyz, pos)
         self.slice_md.content = f"Asking distance and gradient at {n}x{n} points ..."
-        out = geo.query_chunked(lambda p: np.column_stack(self.client.gradient(info.name, p)), world,
-                                self._chunk(info))
+        out = geo.query_chunked(lambda p: np.column_stack(self.client.gradient(info.name, p, obstacles=obstacles)),
+                                world, self._chunk(info))
         if not self._current("slice", gen):
             return
         d, g = out[:, 0], out[:, 1:4]
@@ -447,15 +497,17 @@ class Viewer:
             return None
         gen = self._bump("plan")
         start, goal = np.array(self.start_ctl.position), np.array(self.goal_ctl.position)
-        return self._submit("plan", lambda: self._plan(info, gen, start, goal))
+        obstacles = self.obstacles()
+        return self._submit("plan", lambda: self._plan(info, gen, start, goal, obstacles))
 
-    def _plan(self, info: SceneInfo, gen: int, start: np.ndarray, goal: np.ndarray) -> None:
+    def _plan(self, info: SceneInfo, gen: int, start: np.ndarray, goal: np.ndarray,
+              obstacles: list[Sphere] | None = None) -> None:
         """The server's rollout (POST /plan) from start to goal, drawn coloured by clearance."""
         self.plan_bar.visible = True
         self.plan_md.content = "Planning ..."
         t0 = time.perf_counter()
         try:
-            ro = self.client.rollout(info.name, start, goal)
+            ro = self.client.rollout(info.name, start, goal, obstacles=obstacles)
         finally:
             if self._current("plan", gen):
                 self.plan_bar.visible = False
@@ -506,12 +558,17 @@ class Viewer:
                i: int) -> None:
         dt, tol = self.options.dt, 0.05 * float(np.max(info.bounds_max - info.bounds_min))
         new_goal: list[np.ndarray | None] = [None]
+        sent = [self._obstacle_gen]
 
         def states() -> Any:
             nxt = time.perf_counter()
             while not stop.is_set():
                 g, new_goal[0] = new_goal[0], None
-                yield (r.x.copy(), r.v.copy()) if g is None else (r.x.copy(), r.v.copy(), g)
+                obs = None
+                if sent[0] != self._obstacle_gen:  # changed since the stream last heard: send the new set once
+                    sent[0] = self._obstacle_gen
+                    obs = self.obstacles() or []
+                yield (r.x.copy(), r.v.copy(), g, obs)
                 if self.robots_realtime.value:
                     nxt += dt
                     time.sleep(max(0.0, nxt - time.perf_counter()))
@@ -519,7 +576,8 @@ class Viewer:
                     nxt = time.perf_counter()
 
         try:
-            for step in grpc.plan_stream(info.name, states(), goal=r.goal, reconnect=True):  # a replica that drains
+            for step in grpc.plan_stream(info.name, states(), goal=r.goal, reconnect=True,  # a replica that drains
+                                         obstacles=self.obstacles()):
                 r.x, r.v = geo.euler_step(r.x, r.v, step.acceleration, dt)
                 r.steps += 1
                 r.meter.tick(time.monotonic())
