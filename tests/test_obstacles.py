@@ -448,3 +448,37 @@ def test_a_grpc_plan_stream_goes_around_a_sphere_added_mid_way(live, scene: Scen
     assert np.linalg.norm(pos - c, axis=1).min() > r
     assert scene_d.min() > collision_distance(scene)
     assert min(dist[41:]) < min(dist[:40])  # the answers saw the sphere once it came
+
+
+def test_a_million_point_cloud_does_not_hold_up_other_callers(scene: Scene) -> None:
+    """A request carrying a 10^6-point cloud builds its k-d tree in a worker thread: single-point
+    requests sent meanwhile are answered before it, each through the batcher as usual."""
+    cloud = np.random.default_rng(3).uniform(-1.5, 1.5, (1_000_000, 3)).astype(np.float32)
+    service = GeometryService([scene], BatchConfig(threads=1))
+
+    async def run() -> tuple[list[str], np.ndarray]:
+        await service.start()
+        try:
+            order: list[str] = []
+
+            async def big() -> np.ndarray:
+                d, _ = await service.gradient(SCENE, _queries(2000), obstacles=[{"points": {"points": cloud}}])
+                order.append("big")
+                return d
+
+            async def small(i: int) -> None:
+                await service.gradient(SCENE, [[0.0, 1.0, 1.0]])
+                order.append(f"small{i}")
+
+            task = asyncio.ensure_future(big())
+            await asyncio.sleep(0)  # the big one is admitted first
+            for i in range(5):
+                await small(i)
+            d = await task
+            return order, d
+        finally:
+            await service.stop()
+
+    order, d = asyncio.run(run())
+    assert order == [f"small{i}" for i in range(5)] + ["big"]
+    assert np.isfinite(d).all() and len(d) == 2000
