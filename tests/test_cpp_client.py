@@ -9,7 +9,11 @@ clients/cpp/build (ignored), starts `nerfgrad serve` on free loopback ports thro
   RmpStep and Rollout and writes its answers; the Python client asks the same server the same
   questions here and every answer must match bit for bit. The binary itself checks bad input
   (status, class, field), a Plan stream across Lego that reaches its goal, and deadlines;
-- restarts the server while the binary's reconnecting Plan stream runs, which must carry on;
+- does the same with live obstacles (issue 42: a sphere, two boxes, a capsule and a point cloud)
+  on every query and motion call; the binary checks bad obstacles (the field named, e.g.
+  obstacles[0].sphere.radius) and a Plan stream that keeps a set given once until a step replaces it;
+- restarts the server while the binary's reconnecting Plan stream runs, which must carry on,
+  with the live obstacle it was given once before the restart;
 - runs the C++ point-robot example, which must reach its goal and print the Python example's
   summary line (wall-clock figures aside);
 - installs the package and builds a tiny consumer project with find_package(nerfgrad_client).
@@ -37,7 +41,7 @@ from typing import Iterator
 import numpy as np
 import pytest
 
-from nerfgrad_client import GrpcClient
+from nerfgrad_client import Box, Capsule, GrpcClient, PointCloud, Sphere
 
 pytestmark = [pytest.mark.e2e, pytest.mark.slow]
 
@@ -47,6 +51,8 @@ BUILD = CPP / "build"
 HOST = "127.0.0.1"
 #: The GoogleTest binary's tests that need the server restarted under them (run on their own).
 RESTART = "Restart.*"
+#: Its live-obstacle tests (run on their own, against the Python client's answers with obstacles).
+OBSTACLES = "Obstacles.*"
 
 
 def _missing() -> str | None:
@@ -184,12 +190,13 @@ def test_every_call_answers_as_the_python_client_and_the_suite_passes(build: Pat
         lo, hi = lego.bounds_min, lego.bounds_max
         points = rng.uniform(lo, hi, (257, 3)).astype("<f4")
         points[0] = (0.0, 0.0, 0.0)
+        points[1] = (0.3, 0.0, 0.5)  # the centre of _obstacles()'s sphere
         points.tofile(tmp_path / "points.f32")
         starts = rng.uniform(lo * 0.9, hi * 0.9, (5, 3))
         states = np.concatenate([starts, rng.uniform(-0.5, 0.5, (5, 3)), -starts], axis=1).astype("<f8")
         states.tofile(tmp_path / "states.f64")
 
-        cmd, env = _gtest(build, server, tmp_path, {}, f"-{RESTART}")
+        cmd, env = _gtest(build, server, tmp_path, {}, f"-{RESTART}:{OBSTACLES}")
         p = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
         assert p.returncode == 0, f"GoogleTest failed:\n{p.stdout[-6000:]}\n{p.stderr[-3000:]}"
         assert "[  PASSED  ] 7 tests" in p.stdout, p.stdout[-3000:]  # 3 offline + 4 server tests, none skipped
@@ -234,6 +241,72 @@ def test_every_call_answers_as_the_python_client_and_the_suite_passes(build: Pat
         ro2 = py.rollout("lego", [1.4, 0.0, 0.6], [-1.4, 0.0, 0.6], guide="none", max_steps=50, dt=0.01)
         assert _f32(out / "rollout_none.positions.f32") == _bytes(ro2.positions, "<f4")
         assert (out / "rollout_none.txt").read_text() == f"status={ro2.status}\nsteps={ro2.steps}\n"
+
+
+def _obstacles(cloud: np.ndarray) -> list:
+    """clients/cpp/tests/client_test.cpp's comparison_obstacles(): the same values, the same cloud."""
+    return [Sphere([0.3, 0.0, 0.5], 0.2),
+            Box([-0.4, 0.3, 0.3], [0.2, 0.1, 0.15], [0.9238795325112867, 0.0, 0.0, 0.3826834323650898]),
+            Box([0.5, 0.5, 0.2], [0.1, 0.1, 0.1]),
+            Capsule([-0.6, -0.6, 0.2], [0.6, -0.6, 0.8], 0.1),
+            PointCloud(cloud, 0.05)]
+
+
+def test_every_call_with_live_obstacles_answers_as_the_python_client(build: Path, server: Server,
+                                                                     tmp_path: Path) -> None:
+    rng = np.random.default_rng(42)
+    with GrpcClient(server.target) as py:
+        lego = py.scene("lego")
+        lo, hi = lego.bounds_min, lego.bounds_max
+        points = rng.uniform(lo, hi, (257, 3)).astype("<f4")
+        points[0] = (0.0, 0.0, 0.0)
+        points[1] = (0.3, 0.0, 0.5)  # the sphere's centre: the binary checks the distance -radius there
+        points.tofile(tmp_path / "points.f32")
+        # a depth camera's points on a patch, some of the query points near it
+        cloud = (np.array([0.0, 0.6, 0.4]) + rng.uniform(-0.15, 0.15, (300, 3))).astype("<f4")
+        cloud.tofile(tmp_path / "cloud.f32")
+        starts = rng.uniform(lo * 0.9, hi * 0.9, (5, 3))
+        states = np.concatenate([starts, rng.uniform(-0.5, 0.5, (5, 3)), -starts], axis=1).astype("<f8")
+        states.tofile(tmp_path / "states.f64")
+
+        cmd, env = _gtest(build, server, tmp_path, {}, OBSTACLES)
+        p = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
+        assert p.returncode == 0, f"GoogleTest failed:\n{p.stdout[-6000:]}\n{p.stderr[-3000:]}"
+        assert "[  PASSED  ] 4 tests" in p.stdout, p.stdout[-3000:]  # 1 offline + 3 server tests, none skipped
+
+        obs, out = _obstacles(cloud), tmp_path
+        assert _f32(out / "obst.occupancy.f32") == _bytes(py.occupancy("lego", points, 0.05, obstacles=obs), "<f4")
+        radii = np.fromfile(out / "obst.radii.f32", dtype="<f4")
+        assert _f32(out / "obst.occupancy_radii.f32") == _bytes(py.occupancy("lego", points, radii=radii,
+                                                                             obstacles=obs), "<f4")
+        assert _f32(out / "obst.esdf.f32") == _bytes(py.esdf("lego", points, obstacles=obs), "<f4")
+        assert _f32(out / "obst.esdf_logit.f32") == _bytes(py.esdf("lego", points, method="logit", obstacles=obs),
+                                                           "<f4")
+        d = py.gradient("lego", points, obstacles=obs)
+        assert _f32(out / "obst.gradient.distance.f32") == _bytes(d.distance, "<f4")
+        assert _f32(out / "obst.gradient.gradient.f32") == _bytes(d.gradient, "<f4")
+        # the obstacles changed the answers (else the comparison would prove nothing about them)
+        assert np.count_nonzero(d.distance < py.esdf("lego", points)) >= 10
+        box = py.esdf_box("lego", [-0.5, -0.5, 0.0], [0.5, 0.5, 0.5], (8, 6, 4), gradient=True, obstacles=obs)
+        assert _f32(out / "obst.box.distance.f32") == _bytes(box.distance.reshape(-1), "<f4")
+        assert _f32(out / "obst.box.gradient.f32") == _bytes(box.gradient.reshape(-1, 3), "<f4")
+
+        pos, vel, goal = states[:, :3], states[:, 3:6], states[:, 6:]
+        r = py.rmp_step("lego", pos, vel, goal, obstacles=obs)
+        assert _f32(out / "obst.rmp.acceleration.f64") == _bytes(r.acceleration, "<f8")
+        assert _f32(out / "obst.rmp.distance.f64") == _bytes(r.distance, "<f8")
+        assert _f32(out / "obst.rmp.gradient.f64") == _bytes(r.gradient, "<f8")
+        rp = py.rmp_step("lego", pos, vel, goal, {"obstacle_r": 0.25}, obstacles=obs)
+        assert _f32(out / "obst.rmp_params.acceleration.f64") == _bytes(rp.acceleration, "<f8")
+
+        ro = py.rollout("lego", [1.4, 0.0, 0.6], [-1.4, 0.0, 0.6], obstacles=obs)
+        summary = dict(line.split("=", 1) for line in (out / "obst.rollout.txt").read_text().splitlines())
+        assert summary["status"] == ro.status and int(summary["steps"]) == ro.steps
+        assert float(summary["min_clearance"]) == ro.min_clearance
+        assert _f32(out / "obst.rollout.positions.f32") == _bytes(ro.positions, "<f4")
+        assert _f32(out / "obst.rollout.distance.f32") == _bytes(ro.distance, "<f4")
+        # ... and the rollout went around them: not the path of the scene alone
+        assert not np.array_equal(ro.positions, py.rollout("lego", [1.4, 0.0, 0.6], [-1.4, 0.0, 0.6]).positions)
 
 
 def test_a_plan_stream_reconnects_across_a_server_restart(build: Path, server: Server, tmp_path: Path) -> None:

@@ -8,7 +8,7 @@
 # for the tests, GoogleTest (libgtest-dev). The stubs are generated at build time from the
 # repository's one contract, proto/nerfgrad/v1/geometry.proto (NERFGRAD_PROTO_DIR).
 cmake_minimum_required(VERSION 3.16)
-project(nerfgrad_client VERSION 0.1.0 LANGUAGES CXX)
+project(nerfgrad_client VERSION 0.2.0 LANGUAGES CXX)
 
 option(NERFGRAD_CLIENT_BUILD_EXAMPLES "Build clients/cpp/examples" ON)
 option(NERFGRAD_CLIENT_BUILD_TESTS "Build the GoogleTest suite (needs GTest)" ON)

@@ -72,7 +72,7 @@ std::string trailer(const grpc::ClientContext& ctx, const char* key) {
 /// and the RMP parameters as params.<name>).
 bool known_field(const std::string& f) {
   static const char* names[] = {"scene", "points", "radius", "radii", "method", "states", "position", "velocity",
-                                "goal", "params", "dt", "max_steps", "tolerance", "start", "guide"};
+                                "goal", "params", "dt", "max_steps", "tolerance", "start", "guide", "obstacles"};
   std::string head = f.substr(0, f.find_first_of(".["));
   for (const char* n : names)
     if (head == n) return true;
@@ -85,6 +85,7 @@ bool known_field(const std::string& f) {
 /// the field only in its message (REST puts it in the problem document's "field"), in a few
 /// fixed wordings: "'points' must ...", "points[0][0] is not finite", "radius 99 is outside ...",
 /// "RMP parameter 'goal_alpha' must ...", "200000 points in 'points', ...", "no scene named ...".
+/// A live obstacle's field keeps its index: "'obstacles[0].sphere.radius' = -1 is outside ...".
 std::string field_from_message(const std::string& details) {
   static const std::regex scene(R"(^no scene named )");
   static const std::regex method(R"(^unknown distance method )");
@@ -93,7 +94,9 @@ std::string field_from_message(const std::string& details) {
   static const std::regex one_of(R"(^give exactly one of '([A-Za-z_][\w.]*)')");
   static const std::regex quoted(R"(^'([A-Za-z_][\w.]*)')");
   static const std::regex leading(R"(^([A-Za-z_][\w.]*)(\[\d+\])*(?=[\[:= ]))");
+  static const std::regex obstacle(R"(^'?(obstacles(\[\d+\](\.[a-z_]+)*)?)(?=['\[:= ]))");
   std::smatch m;
+  if (std::regex_search(details, m, obstacle)) return m[1].str();
   if (std::regex_search(details, m, scene)) return "scene";
   if (std::regex_search(details, m, method)) return "method";
   if (std::regex_search(details, m, param)) return "params." + m[1].str();
@@ -209,6 +212,46 @@ pb::Vec3 vec3(const Vec3& v) {
 }
 
 Vec3 from_vec3(const pb::Vec3& m) { return {m.x(), m.y(), m.z()}; }
+
+/// The wire's ObstacleSet for `obstacles`, into `out` (cleared first). Values travel as given:
+/// the server judges them and names the field it refuses; a cloud that cannot be read (a null
+/// pointer) is refused here, as Python's client refuses one that is not (P, 3).
+void encode_obstacles(const Obstacles& obstacles, pb::ObstacleSet* out) {
+  out->Clear();
+  out->mutable_obstacles()->Reserve(static_cast<int>(obstacles.size()));
+  for (std::size_t i = 0; i < obstacles.size(); ++i) {
+    const Obstacle& o = obstacles[i];
+    pb::Obstacle* m = out->add_obstacles();
+    if (const auto* s = std::get_if<Sphere>(&o)) {
+      *m->mutable_sphere()->mutable_center() = vec3(s->center);
+      m->mutable_sphere()->set_radius(s->radius);
+    } else if (const auto* b = std::get_if<Box>(&o)) {
+      pb::Box* mb = m->mutable_box();
+      *mb->mutable_center() = vec3(b->center);
+      *mb->mutable_half_extents() = vec3(b->half_extents);
+      if (b->rotation) {
+        pb::Quaternion* q = mb->mutable_rotation();
+        q->set_w((*b->rotation)[0]);
+        q->set_x((*b->rotation)[1]);
+        q->set_y((*b->rotation)[2]);
+        q->set_z((*b->rotation)[3]);
+      }
+    } else if (const auto* c = std::get_if<Capsule>(&o)) {
+      pb::Capsule* mc = m->mutable_capsule();
+      *mc->mutable_a() = vec3(c->a);
+      *mc->mutable_b() = vec3(c->b);
+      mc->set_radius(c->radius);
+    } else {
+      const auto& p = std::get<PointCloud>(o);
+      const std::string field = "obstacles[" + std::to_string(i) + "].points.points";
+      if (p.points.size() && p.points.data() == nullptr)
+        client_error(field + ": a null pointer with " + std::to_string(p.points.size()) + " points", field);
+      pb::PointCloud* mp = m->mutable_points();
+      mp->set_points(reinterpret_cast<const char*>(p.points.data()), p.points.size() * 3 * sizeof(float));
+      mp->set_radius(p.radius);
+    }
+  }
+}
 
 #define NERFGRAD_RMP_FIELDS(X)                                                                              \
   X(goal_alpha) X(goal_beta) X(goal_c) X(goal_weight) X(obstacle_eta_rep) X(obstacle_nu_rep) X(obstacle_eta_damp) \
@@ -374,44 +417,31 @@ SceneInfo Client::scene(std::string_view scene, Timeout timeout) {
   return scene_info(impl_->unary(&pb::Geometry::Stub::GetScene, req, timeout));
 }
 
-Occupancy Client::occupancy(std::string_view scene, Points points, double radius, Timeout timeout) {
+namespace {
+
+// The requests of the query and motion calls; `obstacles` null: the field unset (the scene alone).
+
+pb::OccupancyRequest occupancy_request(std::string_view scene, const Points& points, const Obstacles* obstacles) {
   pb::OccupancyRequest req;
   req.set_scene(std::string(scene));
   req.set_points(encode_points(points));
-  req.set_radius(radius);
-  auto r = impl_->unary(&pb::Geometry::Stub::Occupancy, req, timeout);
-  return {decode_f32(r.probability(), 1, "probability"), r.scene_version()};
+  if (obstacles) encode_obstacles(*obstacles, req.mutable_obstacles());
+  return req;
 }
 
-Occupancy Client::occupancy(std::string_view scene, Points points, const std::vector<float>& radii, Timeout timeout) {
-  pb::OccupancyRequest req;
-  req.set_scene(std::string(scene));
-  req.set_points(encode_points(points));
-  req.set_radii(std::string(reinterpret_cast<const char*>(radii.data()), radii.size() * sizeof(float)));
-  auto r = impl_->unary(&pb::Geometry::Stub::Occupancy, req, timeout);
-  return {decode_f32(r.probability(), 1, "probability"), r.scene_version()};
-}
-
-Esdf Client::esdf(std::string_view scene, Points points, std::string_view method, Timeout timeout) {
-  pb::EsdfRequest req;
+template <class Req>
+Req points_request(std::string_view scene, const Points& points, std::string_view method, const Obstacles* obstacles) {
+  Req req;
   req.set_scene(std::string(scene));
   req.set_points(encode_points(points));
   req.set_method(std::string(method));
-  auto r = impl_->unary(&pb::Geometry::Stub::Esdf, req, timeout);
-  return {decode_f32(r.distance(), 1, "distance"), r.scene_version()};
+  if (obstacles) encode_obstacles(*obstacles, req.mutable_obstacles());
+  return req;
 }
 
-Distances Client::gradient(std::string_view scene, Points points, std::string_view method, Timeout timeout) {
-  pb::GradientRequest req;
-  req.set_scene(std::string(scene));
-  req.set_points(encode_points(points));
-  req.set_method(std::string(method));
-  auto r = impl_->unary(&pb::Geometry::Stub::Gradient, req, timeout);
-  return {decode_f32(r.distance(), 1, "distance"), decode_f32(r.gradient(), 3, "gradient"), r.scene_version()};
-}
-
-Box Client::esdf_box(std::string_view scene, const Vec3& lo, const Vec3& hi, std::uint32_t nx, std::uint32_t ny,
-                     std::uint32_t nz, bool gradient, std::string_view method, Timeout timeout) {
+pb::EsdfBoxRequest box_request(std::string_view scene, const Vec3& lo, const Vec3& hi, std::uint32_t nx,
+                               std::uint32_t ny, std::uint32_t nz, bool gradient, std::string_view method,
+                               const Obstacles* obstacles) {
   pb::EsdfBoxRequest req;
   req.set_scene(std::string(scene));
   *req.mutable_lo() = vec3(lo);
@@ -421,14 +451,18 @@ Box Client::esdf_box(std::string_view scene, const Vec3& lo, const Vec3& hi, std
   req.set_nz(nz);
   req.set_gradient(gradient);
   req.set_method(std::string(method));
-  auto r = impl_->unary(&pb::Geometry::Stub::EsdfBox, req, timeout);
-  Box out{decode_f32(r.distance(), 1, "distance"), {}, r.nx(), r.ny(), r.nz(), r.method(), r.scene_version()};
+  if (obstacles) encode_obstacles(*obstacles, req.mutable_obstacles());
+  return req;
+}
+
+BoxAnswer box_answer(const pb::EsdfBoxResponse& r, bool gradient) {
+  BoxAnswer out{decode_f32(r.distance(), 1, "distance"), {}, r.nx(), r.ny(), r.nz(), r.method(), r.scene_version()};
   if (gradient) out.gradient = decode_f32(r.gradient(), 3, "gradient");
   return out;
 }
 
-RmpResult Client::rmp_step(std::string_view scene, const std::vector<RobotState>& states, const RmpParams& params,
-                           Timeout timeout) {
+pb::RmpStepRequest rmp_request(std::string_view scene, const std::vector<RobotState>& states, const RmpParams& params,
+                               const Obstacles* obstacles) {
   pb::RmpStepRequest req;
   req.set_scene(std::string(scene));
   for (const auto& s : states) {
@@ -438,8 +472,92 @@ RmpResult Client::rmp_step(std::string_view scene, const std::vector<RobotState>
     *m->mutable_goal() = vec3(s.goal);
   }
   if (!params.empty()) *req.mutable_params() = params_message(params);
+  if (obstacles) encode_obstacles(*obstacles, req.mutable_obstacles());
+  return req;
+}
+
+std::string radii_bytes(const std::vector<float>& radii) {
+  return std::string(reinterpret_cast<const char*>(radii.data()), radii.size() * sizeof(float));
+}
+
+}  // namespace
+
+Occupancy Client::occupancy(std::string_view scene, Points points, double radius, Timeout timeout) {
+  pb::OccupancyRequest req = occupancy_request(scene, points, nullptr);
+  req.set_radius(radius);
+  auto r = impl_->unary(&pb::Geometry::Stub::Occupancy, req, timeout);
+  return {decode_f32(r.probability(), 1, "probability"), r.scene_version()};
+}
+
+Occupancy Client::occupancy(std::string_view scene, Points points, double radius, const Obstacles& obstacles,
+                            Timeout timeout) {
+  pb::OccupancyRequest req = occupancy_request(scene, points, &obstacles);
+  req.set_radius(radius);
+  auto r = impl_->unary(&pb::Geometry::Stub::Occupancy, req, timeout);
+  return {decode_f32(r.probability(), 1, "probability"), r.scene_version()};
+}
+
+Occupancy Client::occupancy(std::string_view scene, Points points, const std::vector<float>& radii, Timeout timeout) {
+  pb::OccupancyRequest req = occupancy_request(scene, points, nullptr);
+  req.set_radii(radii_bytes(radii));
+  auto r = impl_->unary(&pb::Geometry::Stub::Occupancy, req, timeout);
+  return {decode_f32(r.probability(), 1, "probability"), r.scene_version()};
+}
+
+Occupancy Client::occupancy(std::string_view scene, Points points, const std::vector<float>& radii,
+                            const Obstacles& obstacles, Timeout timeout) {
+  pb::OccupancyRequest req = occupancy_request(scene, points, &obstacles);
+  req.set_radii(radii_bytes(radii));
+  auto r = impl_->unary(&pb::Geometry::Stub::Occupancy, req, timeout);
+  return {decode_f32(r.probability(), 1, "probability"), r.scene_version()};
+}
+
+Esdf Client::esdf(std::string_view scene, Points points, std::string_view method, Timeout timeout) {
+  auto r = impl_->unary(&pb::Geometry::Stub::Esdf, points_request<pb::EsdfRequest>(scene, points, method, nullptr),
+                        timeout);
+  return {decode_f32(r.distance(), 1, "distance"), r.scene_version()};
+}
+
+Esdf Client::esdf(std::string_view scene, Points points, const Obstacles& obstacles, std::string_view method,
+                  Timeout timeout) {
+  auto r = impl_->unary(&pb::Geometry::Stub::Esdf,
+                        points_request<pb::EsdfRequest>(scene, points, method, &obstacles), timeout);
+  return {decode_f32(r.distance(), 1, "distance"), r.scene_version()};
+}
+
+Distances Client::gradient(std::string_view scene, Points points, std::string_view method, Timeout timeout) {
+  auto r = impl_->unary(&pb::Geometry::Stub::Gradient,
+                        points_request<pb::GradientRequest>(scene, points, method, nullptr), timeout);
+  return {decode_f32(r.distance(), 1, "distance"), decode_f32(r.gradient(), 3, "gradient"), r.scene_version()};
+}
+
+Distances Client::gradient(std::string_view scene, Points points, const Obstacles& obstacles, std::string_view method,
+                           Timeout timeout) {
+  auto r = impl_->unary(&pb::Geometry::Stub::Gradient,
+                        points_request<pb::GradientRequest>(scene, points, method, &obstacles), timeout);
+  return {decode_f32(r.distance(), 1, "distance"), decode_f32(r.gradient(), 3, "gradient"), r.scene_version()};
+}
+
+BoxAnswer Client::esdf_box(std::string_view scene, const Vec3& lo, const Vec3& hi, std::uint32_t nx, std::uint32_t ny,
+                           std::uint32_t nz, bool gradient, std::string_view method, Timeout timeout) {
+  return box_answer(impl_->unary(&pb::Geometry::Stub::EsdfBox,
+                                 box_request(scene, lo, hi, nx, ny, nz, gradient, method, nullptr), timeout),
+                    gradient);
+}
+
+BoxAnswer Client::esdf_box(std::string_view scene, const Vec3& lo, const Vec3& hi, std::uint32_t nx, std::uint32_t ny,
+                           std::uint32_t nz, const Obstacles& obstacles, bool gradient, std::string_view method,
+                           Timeout timeout) {
+  return box_answer(impl_->unary(&pb::Geometry::Stub::EsdfBox,
+                                 box_request(scene, lo, hi, nx, ny, nz, gradient, method, &obstacles), timeout),
+                    gradient);
+}
+
+namespace {
+
+RmpResult rmp_result(const pb::RmpStepResponse& r, std::string version) {
   RmpResult out;
-  auto r = impl_->unary(&pb::Geometry::Stub::RmpStep, req, timeout, &out.scene_version);
+  out.scene_version = std::move(version);
   for (const auto& x : r.results()) {
     const Vec3 a = from_vec3(x.acceleration()), g = from_vec3(x.gradient());
     out.acceleration.insert(out.acceleration.end(), a.begin(), a.end());
@@ -447,6 +565,23 @@ RmpResult Client::rmp_step(std::string_view scene, const std::vector<RobotState>
     out.gradient.insert(out.gradient.end(), g.begin(), g.end());
   }
   return out;
+}
+
+}  // namespace
+
+RmpResult Client::rmp_step(std::string_view scene, const std::vector<RobotState>& states, const Obstacles& obstacles,
+                           const RmpParams& params, Timeout timeout) {
+  std::string version;
+  auto r = impl_->unary(&pb::Geometry::Stub::RmpStep, rmp_request(scene, states, params, &obstacles), timeout,
+                        &version);
+  return rmp_result(r, std::move(version));
+}
+
+RmpResult Client::rmp_step(std::string_view scene, const std::vector<RobotState>& states, const RmpParams& params,
+                           Timeout timeout) {
+  std::string version;
+  auto r = impl_->unary(&pb::Geometry::Stub::RmpStep, rmp_request(scene, states, params, nullptr), timeout, &version);
+  return rmp_result(r, std::move(version));
 }
 
 Rollout Client::rollout(std::string_view scene, const Vec3& start, const Vec3& goal, const RolloutOptions& o,
@@ -460,6 +595,7 @@ Rollout Client::rollout(std::string_view scene, const Vec3& start, const Vec3& g
   if (o.tolerance) req.set_tolerance(*o.tolerance);
   if (!o.params.empty()) *req.mutable_params() = params_message(o.params);
   req.set_guide(o.guide);
+  if (!o.obstacles.empty()) encode_obstacles(o.obstacles, req.mutable_obstacles());
   const auto d = impl_->deadline(timeout);
   return impl_->call([&] {
     grpc::ClientContext ctx;
@@ -501,6 +637,10 @@ struct PlanStream::Impl {
   PlanOptions options;
   Vec3 goal;                   // the goal in force: the stream's, then the last one a state gave
   std::optional<RmpParams> params;  // the overrides in force: the stream's, then the last ones a state gave
+  /// The live obstacles in force, encoded: the stream's (PlanOptions), then the last set a state
+  /// gave (nullopt: none given yet). The server's stream kept them; a reopened one is given them
+  /// again in its first message, as the Python client's _Resume does.
+  std::optional<pb::ObstacleSet> obstacles;
   int reconnects = 0;
   bool closed = false;
 
@@ -543,8 +683,10 @@ struct PlanStream::Impl {
     throw_status(st, *ctx);
   }
 
+  /// One state on the raw stream. `replace`: this state gives a new obstacle set (already in
+  /// `obstacles`); the first message of a stream carries the set in force either way.
   PlanStep raw_step(const Vec3& p, const Vec3& v, const std::optional<Vec3>& g,
-                    const std::optional<RmpParams>& prm) {
+                    const std::optional<RmpParams>& prm, bool replace) {
     if (raw_done) transport_error("plan stream is closed");
     const bool first = seq == 0;
     pb::PlanRequest req;
@@ -560,7 +702,13 @@ struct PlanStream::Impl {
       if (g) *req.mutable_goal() = vec3(*g);
       if (prm) *req.mutable_params() = params_message(*prm);
     }
-    if (!rw->Write(req)) ended(true);
+    // The set travels by swap, not copy (a cloud may be megabytes): Write serialises the message
+    // before it returns, and the set goes back to `obstacles` before anything can throw.
+    const bool send_obstacles = obstacles && (first || replace);
+    if (send_obstacles) req.mutable_obstacles()->Swap(&*obstacles);
+    const bool written = rw->Write(req);
+    if (send_obstacles) req.mutable_obstacles()->Swap(&*obstacles);
+    if (!written) ended(true);
     pb::PlanResponse m;
     if (!rw->Read(&m)) ended(false);
     ++seq;
@@ -573,14 +721,22 @@ struct PlanStream::Impl {
     return s;
   }
 
-  PlanStep step(const Vec3& p, const Vec3& v, std::optional<Vec3> g, const std::optional<RmpParams>& prm) {
+  PlanStep step(const Vec3& p, const Vec3& v, std::optional<Vec3> g, const std::optional<RmpParams>& prm,
+                const std::optional<Obstacles>& o) {
     if (closed) transport_error("plan stream is closed");
+    bool replace = false;
+    if (o) {  // encoded first: a set refused here leaves the stream as it was
+      pb::ObstacleSet set;
+      encode_obstacles(*o, &set);
+      obstacles = std::move(set);
+      replace = true;
+    }
     if (g) goal = *g;
     if (prm) params = prm;
     const int n = client->retries();
     for (int attempt = 0;; ++attempt) {
       try {
-        PlanStep s = raw_step(p, v, g, prm);
+        PlanStep s = raw_step(p, v, g, prm, replace);
         s.reconnects = reconnects;
         return s;
       } catch (const Error& e) {
@@ -591,8 +747,9 @@ struct PlanStream::Impl {
         }
         cancel_raw();
         sleep_s(client->delay(attempt, e));
-        open();  // the goal and parameters in force travel in its first message
+        open();  // the goal, parameters and obstacles in force travel in its first message
         g.reset();
+        replace = false;
         ++reconnects;
       }
     }
@@ -625,8 +782,8 @@ PlanStream::~PlanStream() {
 }
 
 PlanStep PlanStream::step(const Vec3& position, const Vec3& velocity, const std::optional<Vec3>& goal,
-                          const std::optional<RmpParams>& params) {
-  return impl_->step(position, velocity, goal, params);
+                          const std::optional<RmpParams>& params, const std::optional<Obstacles>& obstacles) {
+  return impl_->step(position, velocity, goal, params, obstacles);
 }
 void PlanStream::close() { impl_->close(); }
 void PlanStream::cancel() {
@@ -643,6 +800,11 @@ PlanStream Client::plan(std::string_view scene, const Vec3& goal, const PlanOpti
   s->options = options;
   s->goal = goal;
   if (!options.params.empty()) s->params = options.params;
+  if (!options.obstacles.empty()) {  // encoded now: the stream keeps no view of the caller's floats
+    s->obstacles.emplace();
+    encode_obstacles(options.obstacles, &*s->obstacles);
+  }
+  s->options.obstacles.clear();
   s->open();
   return PlanStream(std::move(s));
 }

@@ -3,8 +3,9 @@
 // tests/test_cpp_client.py builds this, starts `nerfgrad serve` on free loopback ports and runs it
 // with (the tests that need one skip without it):
 //   NERFGRAD_TEST_TARGET          host:port of the server's gRPC port
-//   NERFGRAD_TEST_INPUT           a folder with points.f32 (N*3 float32) and states.f64 (B*9 float64:
-//                                 position, velocity, goal per robot), written by the pytest
+//   NERFGRAD_TEST_INPUT           a folder with points.f32 (N*3 float32), states.f64 (B*9 float64:
+//                                 position, velocity, goal per robot) and, for Obstacles.*,
+//                                 cloud.f32 (P*3 float32, a point-cloud obstacle), written by the pytest
 //   NERFGRAD_TEST_OUT             a folder this writes every call's answers to (raw little-endian
 //                                 arrays, scenes.txt): the pytest compares them with the Python
 //                                 client's answers on the same server, bit for bit
@@ -132,6 +133,13 @@ TEST(Errors, FieldFromTheServersWording) {
   EXPECT_EQ(field_from_message("no scene named 'nope' (loaded: lego)"), "scene");
   EXPECT_EQ(field_from_message("unknown distance method 'foo'; expected one of"), "method");
   EXPECT_EQ(field_from_message("dt must be in [0.0001, 1] s, got 5.0"), "dt");
+  EXPECT_EQ(field_from_message("'obstacles[0].sphere.radius' = -1 is outside [0, 1e+06] (world units)"),
+            "obstacles[0].sphere.radius");
+  EXPECT_EQ(field_from_message("obstacles[2].box.center[1] is not finite (NaN or inf)"), "obstacles[2].box.center");
+  EXPECT_EQ(field_from_message("obstacles[0].points.points[3][0] is not finite (NaN or inf)"),
+            "obstacles[0].points.points");
+  EXPECT_EQ(field_from_message("'obstacles[1]' must be an object with exactly one of the keys"), "obstacles[1]");
+  EXPECT_EQ(field_from_message("'obstacles' must be a list of shapes, got int"), "obstacles");
   EXPECT_EQ(field_from_message("internal error (request id abc); see the server log"), "");
   EXPECT_EQ(field_from_message("server is shutting down: reconnect"), "");
 }
@@ -209,7 +217,7 @@ TEST(Server, EveryCallAnswersAsThePythonClient) {
   EXPECT_EQ(one.distance[0], d.distance[0]);
 
   // the box around a robot, from the scene's distance table (the shipped scenes have one)
-  const nerfgrad::Box box = c.esdf_box("lego", {-0.5, -0.5, 0.0}, {0.5, 0.5, 0.5}, 8, 6, 4, true);
+  const nerfgrad::BoxAnswer box = c.esdf_box("lego", {-0.5, -0.5, 0.0}, {0.5, 0.5, 0.5}, 8, 6, 4, true);
   ASSERT_EQ(box.distance.size(), 8u * 6u * 4u);
   ASSERT_EQ(box.gradient.size(), 3u * 8u * 6u * 4u);
   EXPECT_EQ(box.scene_version, lego.version);
@@ -352,6 +360,187 @@ TEST(Server, DeadlinesFire) {
   EXPECT_GE(std::chrono::steady_clock::now() - t1, 400ms);
 }
 
+// --- live obstacles (issue 42) ---------------------------------------------------------------------
+
+namespace {
+
+/// The live obstacles of the comparison: tests/test_cpp_client.py's _obstacles() gives the Python
+/// client the same values (decimal literals read to the same doubles in both languages), and the
+/// same cloud (cloud.f32).
+nerfgrad::Obstacles comparison_obstacles(const std::vector<float>& cloud) {
+  using namespace nerfgrad;
+  return {Sphere{{0.3, 0.0, 0.5}, 0.2},
+          Box{{-0.4, 0.3, 0.3}, {0.2, 0.1, 0.15}, Quaternion{0.9238795325112867, 0.0, 0.0, 0.3826834323650898}},
+          Box{{0.5, 0.5, 0.2}, {0.1, 0.1, 0.1}, std::nullopt},
+          Capsule{{-0.6, -0.6, 0.2}, {0.6, -0.6, 0.8}, 0.1},
+          PointCloud{cloud, 0.05}};
+}
+
+/// A Plan stream's hover point (free space on Lego) and a sphere beside it, nearer than the scene:
+/// the merged distance there is the sphere's, 0.03 units.
+const nerfgrad::Vec3 kHover{1.4, 0.0, 0.6};
+const nerfgrad::Sphere kBeside{{1.4, 0.0, 0.65}, 0.02};
+constexpr double kBesideDistance = 0.03;
+
+}  // namespace
+
+TEST(Obstacles, ACloudWithoutItsFloatsIsRefusedBeforeSending) {
+  nerfgrad::ClientOptions o;
+  o.target = "127.0.0.1:1";  // nothing listens: the refusal must come before any call
+  o.retries = 0;
+  nerfgrad::Client c(o);
+  const nerfgrad::Obstacles bad{nerfgrad::Sphere{{0, 0, 0}, 0.1}, nerfgrad::PointCloud{nerfgrad::Points(nullptr, 4)}};
+  const std::array<float, 3> p{0, 0, 0};
+  expect_error<nerfgrad::InvalidArgumentError>([&] { c.esdf("lego", p, bad); }, "client",
+                                               "obstacles[1].points.points");
+  nerfgrad::PlanOptions po;
+  po.obstacles = bad;
+  expect_error<nerfgrad::InvalidArgumentError>([&] { c.plan("lego", kHover, po); }, "client",
+                                               "obstacles[1].points.points");
+}
+
+TEST(Obstacles, EveryCallAnswersAsThePythonClient) {
+  NEED_SERVER();
+  const std::string in = env("NERFGRAD_TEST_INPUT");
+  if (in.empty()) GTEST_SKIP() << "NERFGRAD_TEST_INPUT is not set";
+  const std::vector<float> pts = read_array<float>(in + "/points.f32");
+  const std::vector<double> st = read_array<double>(in + "/states.f64");
+  const std::vector<float> cloud = read_array<float>(in + "/cloud.f32");
+  ASSERT_FALSE(pts.empty());
+  ASSERT_FALSE(cloud.empty());
+  ASSERT_EQ(cloud.size() % 3, 0u);
+  const std::size_t n = pts.size() / 3;
+  const nerfgrad::Obstacles obs = comparison_obstacles(cloud);
+  auto c = client();
+
+  write_array("obst.occupancy.f32", c.occupancy("lego", pts, 0.05, obs).probability);
+  std::vector<float> radii(n);
+  for (std::size_t i = 0; i < n; ++i) radii[i] = 0.01f + 0.3f * static_cast<float>(i) / static_cast<float>(n);
+  write_array("obst.radii.f32", radii);
+  write_array("obst.occupancy_radii.f32", c.occupancy("lego", pts, radii, obs).probability);
+  const nerfgrad::Esdf e = c.esdf("lego", pts, obs);
+  write_array("obst.esdf.f32", e.distance);
+  write_array("obst.esdf_logit.f32", c.esdf("lego", pts, obs, "logit").distance);
+  const nerfgrad::Distances d = c.gradient("lego", pts, obs);
+  ASSERT_EQ(d.size(), n);
+  write_array("obst.gradient.distance.f32", d.distance);
+  write_array("obst.gradient.gradient.f32", d.gradient);
+
+  // the obstacles are in the answer: at the sphere's centre (point 1) the distance is -radius,
+  // the gradient points away from the centre; without them the scene's distance there is > 0
+  ASSERT_EQ(pts[3], 0.3f);
+  EXPECT_NEAR(e.distance[1], -0.2, 1e-6);
+  EXPECT_NEAR(d.distance[1], -0.2, 1e-6);
+  EXPECT_GT(c.esdf("lego", pts).distance[1], 0.0f);
+  int changed = 0;
+  const nerfgrad::Esdf scene_only = c.esdf("lego", pts);
+  for (std::size_t i = 0; i < n; ++i) {
+    EXPECT_LE(e.distance[i], scene_only.distance[i]) << "point " << i;  // min(scene, obstacles)
+    changed += e.distance[i] < scene_only.distance[i];
+  }
+  EXPECT_GE(changed, 10);
+  // an empty set is no obstacles: the scene alone, bit for bit
+  EXPECT_EQ(c.esdf("lego", pts, nerfgrad::Obstacles{}).distance, scene_only.distance);
+
+  const nerfgrad::BoxAnswer box = c.esdf_box("lego", {-0.5, -0.5, 0.0}, {0.5, 0.5, 0.5}, 8, 6, 4, obs, true);
+  ASSERT_EQ(box.gradient.size(), 3u * 8u * 6u * 4u);
+  write_array("obst.box.distance.f32", box.distance);
+  write_array("obst.box.gradient.f32", box.gradient);
+
+  std::vector<nerfgrad::RobotState> states;
+  for (std::size_t i = 0; i < st.size(); i += 9)
+    states.push_back({{st[i], st[i + 1], st[i + 2]}, {st[i + 3], st[i + 4], st[i + 5]}, {st[i + 6], st[i + 7], st[i + 8]}});
+  const nerfgrad::RmpResult r = c.rmp_step("lego", states, obs);
+  write_array("obst.rmp.acceleration.f64", r.acceleration);
+  write_array("obst.rmp.distance.f64", r.distance);
+  write_array("obst.rmp.gradient.f64", r.gradient);
+  nerfgrad::RmpParams prm;
+  prm.obstacle_r = 0.25;
+  write_array("obst.rmp_params.acceleration.f64", c.rmp_step("lego", states, obs, prm).acceleration);
+
+  nerfgrad::RolloutOptions ro;
+  ro.obstacles = obs;
+  const nerfgrad::Rollout roll = c.rollout("lego", {1.4, 0.0, 0.6}, {-1.4, 0.0, 0.6}, ro);
+  write_array("obst.rollout.positions.f32", roll.positions);
+  write_array("obst.rollout.distance.f32", roll.distance);
+  write_text("obst.rollout.txt", "status=" + roll.status + "\nsteps=" + std::to_string(roll.steps) +
+                                     "\nmin_clearance=" + g17(roll.min_clearance) + "\n");
+}
+
+TEST(Obstacles, BadOnesAreRefusedNamingTheField) {
+  NEED_SERVER();
+  auto c = client();
+  using namespace nerfgrad;
+  const std::array<float, 3> origin{0, 0, 0};
+  const RobotState ok{kHover, {0, 0, 0}, {-1.4, 0, 0.6}};
+  expect_error<InvalidArgumentError>([&] { c.esdf("lego", origin, {Sphere{{0, 0, 0}, -1.0}}); }, "INVALID_ARGUMENT",
+                                     "obstacles[0].sphere.radius");
+  expect_error<InvalidArgumentError>([&] { c.gradient("lego", origin, {Sphere{{0, 0, 0}, -1.0}}); },
+                                     "INVALID_ARGUMENT", "obstacles[0].sphere.radius");
+  expect_error<InvalidArgumentError>(
+      [&] { c.occupancy("lego", origin, 0.05, {Sphere{{0, 0, 0}, 0.1}, Capsule{{0, 0, std::nan("")}, {}, 0.1}}); },
+      "INVALID_ARGUMENT", "obstacles[1].capsule.a");
+  expect_error<InvalidArgumentError>([&] { c.rmp_step("lego", {ok}, {Box{{0, 0, 0}, {0.1, 0.1, 0.1}, Quaternion{}}}); },
+                                     "INVALID_ARGUMENT", "obstacles[0].box.rotation");
+  const std::vector<float> nan_cloud{0, 0, 0, 1, std::nanf(""), 0};
+  RolloutOptions ro;
+  ro.obstacles = {PointCloud{nan_cloud, 0.01}};
+  expect_error<InvalidArgumentError>([&] { c.rollout("lego", ok.position, ok.goal, ro); }, "INVALID_ARGUMENT",
+                                     "obstacles[0].points.points");
+  expect_error<InvalidArgumentError>(
+      [&] { c.esdf_box("lego", {0, 0, 0}, {0.1, 0.1, 0.1}, 2, 2, 2, {Box{{0, 0, 0}, {-0.1, 0.1, 0.1}, std::nullopt}}); },
+      "INVALID_ARGUMENT", "obstacles[0].box.half_extents");
+  // more shapes than the server takes (--max-obstacles, 10,000 by default)
+  const Obstacles many(10001, Sphere{{0, 0, 0}, 0.01});
+  expect_error<TooLargeError>([&] { c.esdf("lego", origin, many); }, "RESOURCE_EXHAUSTED", "obstacles");
+  // on a Plan stream the refused set ends the stream, as any bad state does
+  PlanStream s = c.plan("lego", ok.goal);
+  s.step(ok.position);
+  expect_error<InvalidArgumentError>([&] { s.step(ok.position, {}, {}, {}, Obstacles{Sphere{{0, 0, 0}, -1.0}}); },
+                                     "INVALID_ARGUMENT", "obstacles[0].sphere.radius");
+  EXPECT_TRUE(s.closed());
+}
+
+TEST(Obstacles, PlanStreamKeepsItsSetUntilAStepReplacesIt) {
+  NEED_SERVER();
+  auto c = client();
+  using namespace nerfgrad;
+  nerfgrad::PlanOptions po;
+  po.guide = "none";  // hover: the goal is the position, so every tick answers at the same point
+  // the scene alone at the hover point: farther than the sphere beside it
+  PlanStream bare = c.plan("lego", kHover, po);
+  const double scene_d = bare.step(kHover).distance;
+  bare.close();
+  ASSERT_GT(scene_d, kBesideDistance + 0.01) << "the hover point must be clear of the scene";
+
+  // set on the first state, then kept: every later state (none gives obstacles) sees the sphere
+  PlanStream s = c.plan("lego", kHover, po);
+  EXPECT_NEAR(s.step(kHover, {}, {}, {}, Obstacles{kBeside}).distance, kBesideDistance, 1e-5);
+  for (int i = 0; i < 20; ++i) {
+    const PlanStep a = s.step(kHover);
+    EXPECT_NEAR(a.distance, kBesideDistance, 1e-5) << "tick " << i + 1;
+    EXPECT_GT(a.gradient[2], -1.0 - 1e-6);  // away from the sphere (above): downward
+    EXPECT_LT(a.gradient[2], -0.99);
+  }
+  // replaced by an empty set: no obstacles any more, and that is kept too
+  EXPECT_NEAR(s.step(kHover, {}, {}, {}, Obstacles{}).distance, scene_d, 1e-9);
+  for (int i = 0; i < 5; ++i) EXPECT_NEAR(s.step(kHover).distance, scene_d, 1e-9);
+  // replaced again, together with a new goal: the new set holds from this state on
+  EXPECT_NEAR(s.step(kHover, {}, kHover, {}, Obstacles{kBeside}).distance, kBesideDistance, 1e-5);
+  EXPECT_NEAR(s.step(kHover).distance, kBesideDistance, 1e-5);
+  s.close();
+
+  // set when the stream opens (PlanOptions), as a cloud whose floats the caller reuses at once:
+  // the stream copied them, so later states still see the cloud's point beside the robot
+  std::vector<float> cloud{1.4f, 0.0f, 0.65f};
+  po.obstacles = {PointCloud{cloud, 0.02}};
+  PlanStream t = c.plan("lego", kHover, po);
+  cloud.assign({100.0f, 100.0f, 100.0f});
+  po.obstacles.clear();
+  for (int i = 0; i < 5; ++i) EXPECT_NEAR(t.step(kHover).distance, kBesideDistance, 1e-5) << "tick " << i;
+  t.close();
+}
+
 TEST(Restart, PlanStreamReconnectsAcrossAServerRestart) {
   NEED_SERVER();
   const std::string marker = env("NERFGRAD_TEST_RESTART_MARKER");
@@ -371,10 +560,14 @@ TEST(Restart, PlanStreamReconnectsAcrossAServerRestart) {
   const auto t0 = std::chrono::steady_clock::now();
   int steps = 0, after = 0;
   bool seq_restarted = false;
+  // a live obstacle given once, on the first state: the new stream must be given it again
+  ASSERT_EQ(here, kHover);
+  EXPECT_NEAR(s.step(here, {}, {}, {}, nerfgrad::Obstacles{kBeside}).distance, kBesideDistance, 1e-5);
   while (after < 50) {
     ASSERT_LT(std::chrono::steady_clock::now() - t0, 180s) << "no reconnect within 180 s (" << steps << " steps)";
     const nerfgrad::PlanStep step = s.step(here);
     ++steps;
+    EXPECT_NEAR(step.distance, kBesideDistance, 1e-5) << "step " << steps << ", " << step.reconnects << " reconnects";
     if (steps == 20) std::ofstream(marker) << "streaming\n";
     if (step.reconnects > 0) {
       if (after == 0) seq_restarted = step.seq == 0;  // the unanswered state, answered on the new stream

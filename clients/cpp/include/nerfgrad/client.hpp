@@ -4,6 +4,7 @@
 //   nerfgrad::Distances d = c.gradient("lego", points);   // points: N*3 floats, x y z per point
 //   nerfgrad::PlanStream s = c.plan("lego", goal);
 //   nerfgrad::PlanStep step = s.step(position, velocity);  // step.acceleration, units/s^2
+//   d = c.gradient("lego", points, {nerfgrad::Sphere{{0.3, 0, 0.5}, 0.1}});  // with a live obstacle
 //
 // The twin of the Python client's GrpcClient (clients/python/nerfgrad_client/grpc_client.py):
 // the same calls, the same retries (UNAVAILABLE, exponential backoff with full jitter, the
@@ -28,6 +29,7 @@
 #include <stdexcept>
 #include <string>
 #include <string_view>
+#include <variant>
 #include <vector>
 
 #if defined(__has_include)
@@ -61,6 +63,50 @@ class Points {
   const float* data_;
   std::size_t n_;
 };
+
+// ---------------------------------------------------------------------------------------------
+// Live obstacles (proto Obstacle / ObstacleSet; Python's nerfgrad_client.obstacles): what the
+// robot's own sensors track and no capture holds, merged with the scene by the server for one
+// call or, on a Plan stream, until a later step replaces them. World units, the scene's frame.
+// distance = min(scene, obstacles) (each shape's exact signed distance, negative inside), the
+// nearer one's gradient, occupancy 1 within r of a shape. The server judges every value and
+// names the field it refuses ("obstacles[2].sphere.radius"): radii and half extents in
+// [0, 1e6], coordinates within +-1e6, a rotation of length within [1e-3, 1e3].
+
+/// A unit quaternion (w, x, y, z); the server normalises it.
+using Quaternion = std::array<double, 4>;
+
+/// A ball.
+struct Sphere {
+  Vec3 center{};
+  double radius = 0;
+};
+
+/// An oriented box: half extents along its own axes, and the rotation taking its axes to world
+/// axes (nullopt: axis-aligned).
+struct Box {
+  Vec3 center{};
+  Vec3 half_extents{};
+  std::optional<Quaternion> rotation;
+};
+
+/// Every point within `radius` of the segment a-b.
+struct Capsule {
+  Vec3 a{}, b{};
+  double radius = 0;
+};
+
+/// A depth camera's points (a Points view: 3*P contiguous floats, P points), each grown by
+/// `radius` (0: the points alone). Not owning: the floats must outlive the call that takes the
+/// cloud (a call, plan(), or PlanStream::step(), which copy them into the request).
+struct PointCloud {
+  Points points;
+  double radius = 0;
+};
+
+/// One live obstacle, and a set of them (an empty set: none).
+using Obstacle = std::variant<Sphere, Box, Capsule, PointCloud>;
+using Obstacles = std::vector<Obstacle>;
 
 /// Overrides of the scene's default motion-policy parameters (docs/rmp.md); an unset field keeps
 /// the default. Names, units and ranges as RmpParams in proto/nerfgrad/v1/geometry.proto.
@@ -107,8 +153,9 @@ struct Distances {
 
 /// A box query's answer: the distance on every node of the box [lo, hi], node (i, j, k) at
 /// lo + (hi - lo) * (i/(nx-1), j/(ny-1), k/(nz-1)) (an axis of one node: lo), flat in C order
-/// (x slowest: index (i*ny + j)*nz + k).
-struct Box {
+/// (x slowest: index (i*ny + j)*nz + k). Python's BoxAnswer; until 0.2 it was named Box, which
+/// is now the box obstacle, as in Python.
+struct BoxAnswer {
   std::vector<float> distance;  // nx*ny*nz, world units
   std::vector<float> gradient;  // with gradient: 3*nx*ny*nz, pointing away from obstacles; else empty
   std::uint32_t nx = 0, ny = 0, nz = 0;
@@ -138,6 +185,8 @@ struct RolloutOptions {
   std::optional<double> tolerance;         // units, default 0.05
   RmpParams params;
   std::string guide;  // "" or "grid": follow a clear grid path; "none": the pure RMP
+  /// Live obstacles, still for the whole rollout; the guide goes around them (empty: none).
+  Obstacles obstacles;
 };
 
 /// A server-side rollout from start to goal: S steps, S+1 states.
@@ -260,6 +309,9 @@ struct PlanOptions {
   /// goal in force and the parameters, and resend the state that went unanswered: at most
   /// `retries` reopenings per state, with the client's backoff (Python's reconnect=True).
   bool reconnect = false;
+  /// Live obstacles from the first state on, until a step() replaces them (empty: none). Copied
+  /// into the stream by plan(): a PointCloud's floats need not outlive that call.
+  Obstacles obstacles;
 };
 
 class Client;
@@ -275,8 +327,12 @@ class PlanStream {
 
   /// Send the robot's state (position in units, velocity in units/s); get the acceleration to
   /// apply (units/s^2). `goal` and `params` change the stream's goal and overrides from now on.
+  /// `obstacles` replaces the live obstacles from this state on (nullopt: keep the set in force;
+  /// an empty set: none any more), so send them only when they change; a reconnect resends the
+  /// set in force. Copied into the request: a PointCloud's floats need not outlive the call.
   PlanStep step(const Vec3& position, const Vec3& velocity = {}, const std::optional<Vec3>& goal = std::nullopt,
-                const std::optional<RmpParams>& params = std::nullopt);
+                const std::optional<RmpParams>& params = std::nullopt,
+                const std::optional<Obstacles>& obstacles = std::nullopt);
   /// Half-close and wait for the server to finish; throws the stream's error if it failed.
   void close();
   /// Abort at once (the server sees CANCELLED and frees the stream).
@@ -303,24 +359,44 @@ class Client {
 
   std::vector<SceneInfo> list_scenes(Timeout timeout = std::nullopt);
   SceneInfo scene(std::string_view scene, Timeout timeout = std::nullopt);
+  // Each query and motion call has a twin taking live `obstacles` (after the inputs it answers
+  // for, before the options), which the server merges with the scene for that call; without
+  // them, the scene alone. Rollout takes them in RolloutOptions, Plan streams in PlanOptions and
+  // PlanStream::step().
+
   /// P(an obstacle within `radius` units) at each point.
   Occupancy occupancy(std::string_view scene, Points points, double radius, Timeout timeout = std::nullopt);
+  Occupancy occupancy(std::string_view scene, Points points, double radius, const Obstacles& obstacles,
+                      Timeout timeout = std::nullopt);
   /// ... with one radius per point (`radii.size()` == N).
   Occupancy occupancy(std::string_view scene, Points points, const std::vector<float>& radii,
                       Timeout timeout = std::nullopt);
+  Occupancy occupancy(std::string_view scene, Points points, const std::vector<float>& radii,
+                      const Obstacles& obstacles, Timeout timeout = std::nullopt);
   /// The obstacle distance at each point; `method` "" (the scene's default), "bisection" or "logit".
   Esdf esdf(std::string_view scene, Points points, std::string_view method = "", Timeout timeout = std::nullopt);
+  Esdf esdf(std::string_view scene, Points points, const Obstacles& obstacles, std::string_view method = "",
+            Timeout timeout = std::nullopt);
   /// The distance and its gradient (pointing away from obstacles) at each point.
   Distances gradient(std::string_view scene, Points points, std::string_view method = "",
                      Timeout timeout = std::nullopt);
+  Distances gradient(std::string_view scene, Points points, const Obstacles& obstacles, std::string_view method = "",
+                     Timeout timeout = std::nullopt);
   /// The distance (and with `gradient` its gradient) on every node of a box; `method` "" (the
   /// scene's distance table where it has one, else its default), "table", "bisection" or "logit".
-  Box esdf_box(std::string_view scene, const Vec3& lo, const Vec3& hi, std::uint32_t nx, std::uint32_t ny,
-               std::uint32_t nz, bool gradient = false, std::string_view method = "", Timeout timeout = std::nullopt);
+  BoxAnswer esdf_box(std::string_view scene, const Vec3& lo, const Vec3& hi, std::uint32_t nx, std::uint32_t ny,
+                     std::uint32_t nz, bool gradient = false, std::string_view method = "",
+                     Timeout timeout = std::nullopt);
+  BoxAnswer esdf_box(std::string_view scene, const Vec3& lo, const Vec3& hi, std::uint32_t nx, std::uint32_t ny,
+                     std::uint32_t nz, const Obstacles& obstacles, bool gradient = false, std::string_view method = "",
+                     Timeout timeout = std::nullopt);
   /// The next acceleration for one or many robots.
   RmpResult rmp_step(std::string_view scene, const std::vector<RobotState>& states, const RmpParams& params = {},
                      Timeout timeout = std::nullopt);
-  /// A server-side rollout from `start` to `goal` (units): the whole trajectory and how it ended.
+  RmpResult rmp_step(std::string_view scene, const std::vector<RobotState>& states, const Obstacles& obstacles,
+                     const RmpParams& params = {}, Timeout timeout = std::nullopt);
+  /// A server-side rollout from `start` to `goal` (units): the whole trajectory and how it ended;
+  /// `options.obstacles`: live obstacles for the whole rollout.
   Rollout rollout(std::string_view scene, const Vec3& start, const Vec3& goal, const RolloutOptions& options = {},
                   Timeout timeout = std::nullopt);
   /// Open a Plan stream toward `goal` (units).
