@@ -21,6 +21,7 @@ from nerfgrad.pipeline.splat import (
     SplatRules,
     clean,
     dataparser_frame,
+    read_cameras,
     read_splat,
 )
 from nerfgrad.serving.batching import BatchConfig
@@ -207,3 +208,55 @@ def test_one_of_data_and_splat(tmp_path: Path, capsys: pytest.CaptureFixture[str
     assert main_build(["x", "--out", str(tmp_path / "scenes")]) == 2
     assert main_build(["x", "--data", "d", "--splat", "s.ply", "--out", str(tmp_path / "scenes")]) == 2
     assert "give one of --data DIR" in capsys.readouterr().err and not (tmp_path / "scenes").exists()
+
+
+def _inria_cameras_json(c2w_gl: np.ndarray, w: int, h: int, fx: float, fy: float) -> list[dict]:
+    """cameras.json as the Inria 3DGS code writes it (scene/cameras.py camera_to_JSON): from a
+    COLMAP world-to-camera pose, Rt = [R | T] inverted, 'position' and 'rotation' its
+    camera-to-world translation and rotation, OpenCV camera axes (x right, y down, z ahead)."""
+    out = []
+    for i, m in enumerate(c2w_gl):
+        w2c = np.linalg.inv(m @ np.diag([1.0, -1.0, -1.0, 1.0]))  # COLMAP's world-to-camera (OpenCV axes)
+        R, T = w2c[:3, :3].T, w2c[:3, 3]  # as the Inria code stores a camera: R transposed
+        Rt = np.eye(4)
+        Rt[:3, :3], Rt[:3, 3] = R.T, T
+        C2W = np.linalg.inv(Rt)  # the code calls this W2C; it is the camera-to-world matrix
+        out.append({"id": i, "img_name": f"frame_{i:05d}", "width": w, "height": h, "position": C2W[:3, 3].tolist(),
+                    "rotation": [r.tolist() for r in C2W[:3, :3]], "fy": fy, "fx": fx})
+    return out
+
+
+def test_inria_cameras_json_gives_the_same_cameras_as_transforms_json(tmp_path: Path) -> None:
+    """The Inria code's cameras.json and a transforms.json of the same cameras read alike: the
+    same OpenGL poses, and every world point projects to the same pixel."""
+    rng = np.random.default_rng(5)
+    c2w = []
+    for _ in range(6):  # cameras on a sphere looking at the origin, OpenGL (looking down -z)
+        eye = rng.normal(size=3)
+        eye *= 3.0 / np.linalg.norm(eye)
+        z = eye / np.linalg.norm(eye)
+        x = np.cross([0.0, 0.0, 1.0], z)
+        x /= np.linalg.norm(x)
+        m = np.eye(4)
+        m[:3, 0], m[:3, 1], m[:3, 2], m[:3, 3] = x, np.cross(z, x), z, eye
+        c2w.append(m)
+    c2w = np.stack(c2w)
+    w, h, fx, fy = 320, 240, 300.0, 310.0
+    (tmp_path / "cameras.json").write_text(json.dumps(_inria_cameras_json(c2w, w, h, fx, fy)))
+    (tmp_path / "transforms.json").write_text(json.dumps({
+        "w": w, "h": h, "fl_x": fx, "fl_y": fy, "cx": w / 2, "cy": h / 2,
+        "frames": [{"file_path": f"f{i}.png", "transform_matrix": m.tolist()} for i, m in enumerate(c2w)]}))
+    inria = read_cameras(tmp_path / "cameras.json")
+    ns = read_cameras(tmp_path / "transforms.json")
+    np.testing.assert_allclose(inria.c2w, c2w, atol=1e-9)
+    np.testing.assert_allclose(inria.k, ns.k)
+    assert (inria.h, inria.w) == (ns.h, ns.w) == (h, w)
+    # a point in front of every camera projects to the same pixel through both readings
+    p = np.array([0.1, -0.2, 0.3, 1.0])
+    for a, b, k in zip(inria.c2w, ns.c2w, inria.k):
+        for m in (a, b):
+            q = np.linalg.inv(m) @ p  # camera frame, OpenGL: in front is -z
+            assert q[2] < 0
+        uv = [(k[0] * q[0] / -q[2] + k[2], k[3] - k[1] * q[1] / -q[2]) for q in (np.linalg.inv(a) @ p,
+                                                                                   np.linalg.inv(b) @ p)]
+        np.testing.assert_allclose(uv[0], uv[1], atol=1e-9)
