@@ -302,37 +302,51 @@ QUATERNION_NORM = (1e-3, 1e3)
 _EYE = np.eye(3)
 
 
-def _number(v: Any, field: str, lo: float, hi: float, what: str) -> float:
-    if isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating)):
-        raise InvalidArgument(f"'{field}' must be a number ({what}), got {type(v).__name__}", field=field)
+def _fname(at: tuple[str, int, str, str]) -> str:
+    """The field name of (list field, index, kind, name), e.g. ``obstacles[2].sphere.radius``: built
+    only for an error, since a request may carry thousands of valid fields."""
+    field, i, kind, name = at
+    return f"{field}[{i}].{kind}.{name}"
+
+
+def _refuse(at: tuple[str, int, str, str], why: str) -> InvalidArgument:
+    f = _fname(at)
+    return InvalidArgument(why.replace("FIELD", f), field=f)
+
+
+def _number(v: Any, at: tuple[str, int, str, str], lo: float, hi: float, what: str) -> float:
+    if type(v) is not float and (isinstance(v, bool) or not isinstance(v, (int, float, np.integer, np.floating))):
+        raise _refuse(at, f"'FIELD' must be a number ({what}), got {type(v).__name__}")
     f = float(v)
-    if not math.isfinite(f):
-        raise InvalidArgument(f"'{field}' is not finite (NaN or inf)", field=field)
-    if not lo <= f <= hi:
-        raise InvalidArgument(f"'{field}' = {f:g} is outside [{lo:g}, {hi:g}] ({what})", field=field)
+    if not lo <= f <= hi:  # False for NaN too
+        if not math.isfinite(f):
+            raise _refuse(at, "'FIELD' is not finite (NaN or inf)")
+        raise _refuse(at, f"'FIELD' = {f:g} is outside [{lo:g}, {hi:g}] ({what})")
     return f
 
 
-def _vector(v: Any, field: str, n: int, lo: float, hi: float, what: str) -> list[float]:
+def _vector(v: Any, at: tuple[str, int, str, str], n: int, lo: float, hi: float, what: str) -> list[float]:
     """``n`` numbers within [lo, hi], as floats. Plain Python, not numpy: a request may carry
     thousands of these three-vectors, where numpy's per-call cost would be most of the work."""
     if isinstance(v, np.ndarray):
         v = v.tolist() if v.ndim == 1 else None
     if not isinstance(v, (list, tuple)) or len(v) != n:
         got = f"{len(v)} values" if isinstance(v, (list, tuple)) else type(v).__name__
-        raise InvalidArgument(f"'{field}' must be {n} numbers ({what}), got {got}", field=field)
+        raise _refuse(at, f"'FIELD' must be {n} numbers ({what}), got {got}")
     out = []
     for i, e in enumerate(v):
         if type(e) is not float and (isinstance(e, bool) or not isinstance(e, (int, float, np.integer, np.floating))):
-            raise InvalidArgument(f"'{field}' must be {n} numbers ({what}), got {type(e).__name__} at [{i}]",
-                                  field=field)
+            raise _refuse(at, f"'FIELD' must be {n} numbers ({what}), got {type(e).__name__} at [{i}]")
         f = float(e)
         if not lo <= f <= hi:  # False for NaN too
             if not math.isfinite(f):
-                raise InvalidArgument(f"{field}[{i}] is not finite (NaN or inf)", field=field)
-            raise InvalidArgument(f"{field}[{i}] = {f:g} is outside [{lo:g}, {hi:g}] ({what})", field=field)
+                raise _refuse(at, f"FIELD[{i}] is not finite (NaN or inf)")
+            raise _refuse(at, f"FIELD[{i}] = {f:g} is outside [{lo:g}, {hi:g}] ({what})")
         out.append(f)
     return out
+
+
+_KNOWN = {kind: frozenset(name for name, _, _ in rules) for kind, rules in OBSTACLE_FIELDS.items()}
 
 
 def check_obstacles(raw: Any, limits: Limits, field: str = "obstacles") -> Obstacles | None:
@@ -355,48 +369,47 @@ def check_obstacles(raw: Any, limits: Limits, field: str = "obstacles") -> Obsta
                        "(--max-obstacles)", field=field)
     if not raw:
         return None
-    spheres: list[tuple[np.ndarray, float]] = []
-    boxes: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
-    capsules: list[tuple[np.ndarray, np.ndarray, float]] = []
+    spheres: list[tuple[list[float], float]] = []
+    boxes: list[tuple[list[float], list[float], np.ndarray]] = []
+    capsules: list[tuple[list[float], list[float], float]] = []
     clouds: list[Cloud] = []
     cloud_points = 0
     C = MAX_COORDINATE
     for i, item in enumerate(raw):
-        here = f"{field}[{i}]"
         if not isinstance(item, dict) or len(item) != 1 or next(iter(item)) not in OBSTACLE_FIELDS:
+            here = f"{field}[{i}]"
             got = list(item) if isinstance(item, dict) else type(item).__name__
             raise InvalidArgument(f"'{here}' must be an object with exactly one of the keys {list(OBSTACLE_KINDS)}, "
                                   f"got {got}", field=here)
         kind, body = next(iter(item.items()))
-        here = f"{here}.{kind}"
         if not isinstance(body, dict):
-            raise InvalidArgument(f"'{here}' must be an object", field=here)
-        known = {name for name, _, _ in OBSTACLE_FIELDS[kind]}
-        extra = sorted(set(body) - known)
+            raise InvalidArgument(f"'{field}[{i}].{kind}' must be an object", field=f"{field}[{i}].{kind}")
+        extra = body.keys() - _KNOWN[kind]
         if extra:
-            raise InvalidArgument(f"'{here}' has unknown fields {extra}; a {kind} takes {sorted(known)}",
-                                  field=f"{here}.{extra[0]}")
+            first = sorted(extra)[0]
+            raise _refuse((field, i, kind, first), f"'{field}[{i}].{kind}' has unknown fields {sorted(extra)}; a "
+                                                   f"{kind} takes {sorted(_KNOWN[kind])}")
         vals: dict[str, Any] = {}
         for name, rule, required in OBSTACLE_FIELDS[kind]:
-            f, v = f"{here}.{name}", body.get(name)
+            at, v = (field, i, kind, name), body.get(name)
             if v is None:
                 if required:
-                    raise InvalidArgument(f"'{f}' is required", field=f)
+                    raise _refuse(at, "'FIELD' is required")
                 continue
             if rule == "vec3":
-                vals[name] = _vector(v, f, 3, -C, C, "world units")
+                vals[name] = _vector(v, at, 3, -C, C, "world units")
             elif rule == "size":
-                vals[name] = _number(v, f, 0.0, C, "world units")
+                vals[name] = _number(v, at, 0.0, C, "world units")
             elif rule == "size3":
-                vals[name] = _vector(v, f, 3, 0.0, C, "world units")
+                vals[name] = _vector(v, at, 3, 0.0, C, "world units")
             elif rule == "quaternion":
-                q = _vector(v, f, 4, -C, C, "a quaternion w, x, y, z")
+                q = _vector(v, at, 4, -C, C, "a quaternion w, x, y, z")
                 n = math.sqrt(sum(c * c for c in q))
                 if not QUATERNION_NORM[0] <= n <= QUATERNION_NORM[1]:
-                    raise InvalidArgument(f"'{f}' has length {n:g}: a rotation is a unit quaternion [w, x, y, z]",
-                                          field=f)
+                    raise _refuse(at, f"'FIELD' has length {n:g}: a rotation is a unit quaternion [w, x, y, z]")
                 vals[name] = [c / n for c in q]
             else:  # points
+                f = _fname(at)
                 room = limits.max_obstacle_points - cloud_points
                 n_given = len(v) if isinstance(v, (list, tuple, np.ndarray)) else 0
                 if isinstance(v, (list, tuple)) and n_given <= room and any(
