@@ -381,8 +381,7 @@ class GrpcClient:
                              obstacles=to_proto(obstacles)), timeout)
         return decode_f32(r.distance, None, "distance")
 
-    def esdf_versioned(self, scene: str, points: Any, *, obstacles: Obstacles | None = None,
-             timeout: float | None = None) -> VersionedDistance:
+    def esdf_versioned(self, scene: str, points: Any, *, timeout: float | None = None) -> VersionedDistance:
         """The bisection distance at N points, with the version of the scene that answered."""
         r = self._unary("Esdf", pb.EsdfRequest(scene=scene, points=_points(points), method="bisection"), timeout)
         return VersionedDistance(decode_f32(r.distance, None, "distance"), r.scene_version)
@@ -646,8 +645,7 @@ class AsyncGrpcClient:
         r = await self._unary("Esdf", req, timeout)
         return decode_f32(r.distance, None, "distance")
 
-    async def esdf_versioned(self, scene: str, points: Any, *, obstacles: Obstacles | None = None,
-                   timeout: float | None = None) -> VersionedDistance:
+    async def esdf_versioned(self, scene: str, points: Any, *, timeout: float | None = None) -> VersionedDistance:
         req = pb.EsdfRequest(scene=scene, points=_points(points), method="bisection")
         r = await self._unary("Esdf", req, timeout)
         return VersionedDistance(decode_f32(r.distance, None, "distance"), r.scene_version)
