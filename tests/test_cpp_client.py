@@ -355,3 +355,47 @@ def test_the_installed_package_is_found_and_linked_by_a_consumer(build: Path, se
     _run(["cmake", "--build", str(consumer), "-j2"], 600)
     names = _run([str(consumer / "consumer"), server.target], 60).stdout.split()
     assert "lego" in names
+
+
+def _planner_cpp_runtime_packages() -> list[str]:
+    """The Debian packages the Dockerfile's planner-cpp stage installs (its one apt-get line)."""
+    text = (ROOT / "Dockerfile").read_text(encoding="utf-8")
+    stage = text.split("AS planner-cpp\n", 1)[1].split("\nFROM ", 1)[0]
+    line = next(ln for ln in stage.replace("\\\n", " ").splitlines() if "apt-get install" in ln)
+    return [w for w in line.split("--no-install-recommends", 1)[1].split(";")[0].split() if not w.startswith("-")]
+
+
+def test_the_planner_cpp_image_stage_holds_every_library_the_example_links(build: Path, tmp_path: Path) -> None:
+    """What the planner-cpp image's runtime stage would hold, checked without Docker: the example
+    installed as that stage installs it (cmake --install into a prefix) links only its own library
+    (found in the prefix) and libraries of the stage's Debian packages or of what they depend on
+    (and the base image's C and C++ runtimes)."""
+    for tool in ("ldd", "dpkg", "apt-cache"):
+        if shutil.which(tool) is None:
+            pytest.skip(f"{tool} is not on this machine: the check reads Debian's package database")
+    prefix = tmp_path / "opt"
+    _run(["cmake", "--install", str(build), "--prefix", str(prefix)], 120)
+    exe = prefix / "bin" / "nerfgrad-point-robot"
+    assert exe.is_file()
+    packages = _planner_cpp_runtime_packages()
+    assert "libgrpc++1.51" in packages and "libprotobuf32" in packages, packages
+    deps = _run(["apt-cache", "depends", "--recurse", "--no-recommends", "--no-suggests", "--no-conflicts",
+                 "--no-breaks", "--no-replaces", "--no-enhances", *packages], 120).stdout
+    closure = {ln.strip().split(":")[0] for ln in deps.splitlines() if ln.strip() and not ln.startswith(" ")}
+    closure |= {"libc6", "libstdc++6", "libgcc-s1"}  # the base image's own (python:3.11-slim, Debian bookworm)
+    libs = [ln.split("=>")[1].split("(")[0].strip() for ln in _run(["ldd", str(exe)], 60).stdout.splitlines()
+            if "=>" in ln and "/" in ln.split("=>")[1]]
+    assert libs and not [ln for ln in _run(["ldd", str(exe)], 60).stdout.splitlines() if "not found" in ln]
+    missing = []
+    for lib in libs:
+        path = Path(lib)
+        if prefix in path.resolve().parents:
+            continue  # libnerfgrad_client, found through the installed RUNPATH
+        owner = subprocess.run(["dpkg", "-S", str(path.resolve())], capture_output=True, text=True)
+        if owner.returncode != 0:
+            owner = subprocess.run(["dpkg", "-S", str(path)], capture_output=True, text=True)
+        pkg = owner.stdout.split(":")[0].strip() if owner.returncode == 0 else None
+        if pkg not in closure:
+            missing.append(f"{lib} ({pkg or 'no package'})")
+    assert not missing, f"libraries the planner-cpp stage would lack: {missing}"
+    assert any(prefix in Path(lib).resolve().parents for lib in libs), "the client library is not found in the prefix"
