@@ -240,6 +240,12 @@ def test_eval_capture_on_the_shipped_floor_scene(phone: Path, tmp_path: Path, ca
     md = (out / "capture-floor.md").read_text()
     assert "lower bound on the false-free rate" in md and "commit" in md
     assert math.isfinite(res["capture"]["kept_sigma_max"])
+    # the viewer's overlay: the evidence in the served frame, its figures and the scene it judged
+    ov = np.load(out / "capture-floor.npz")
+    assert str(ov["scene"]) == "floor" and float(ov["lower_bound"]) == pytest.approx(res["lower_bound_false_free"])
+    assert ov["cameras"].shape[1] == 3 and len(ov["points"]) == res["points_in_bounds"]
+    assert len(ov["flagged"]) == round(res["lower_bound_false_free"] * res["queries"]) > 0
+    assert ov["sight_lines"].shape[1:] == (2, 3)
 
 
 # --- the build's gate --------------------------------------------------------------------------

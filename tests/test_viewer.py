@@ -386,3 +386,46 @@ def test_a_sphere_dropped_into_the_viewer_reaches_the_slice_the_plan_and_the_rob
             assert v.last_plan[2].steps == plain_plan.steps
         finally:
             v.stop()
+
+
+@pytest.mark.e2e
+def test_the_viewer_draws_a_captures_evidence_over_its_scene(scenes_dir: Path, tmp_path: Path) -> None:
+    """Issue 38: ``--capture capture-NAME.npz`` (eval-capture's overlay) draws the cameras, the
+    sparse points, sight lines, the red points where the map claims too much and the magenta
+    samples it fills, with the figures; a file that judged another scene is said so, not drawn."""
+    from tools.testing import LiveServer, free_port
+
+    rng = np.random.default_rng(0)
+    path = tmp_path / f"capture-{SCENE}.npz"
+    with LiveServer(scenes_dir) as srv:
+        with Client(srv.http_url) as c:
+            version = c.scene(SCENE).version
+        np.savez_compressed(path, cameras=rng.uniform(-1, 1, (12, 3)).astype(np.float32),
+                            points=rng.uniform(-1, 1, (300, 3)).astype(np.float32),
+                            flagged=rng.uniform(-1, 1, (7, 3)).astype(np.float32),
+                            uncarved=rng.uniform(-1, 1, (5, 3)).astype(np.float32),
+                            sight_lines=rng.uniform(-1, 1, (20, 2, 3)).astype(np.float32), scene=np.array(SCENE),
+                            version=np.array(version), lower_bound=np.array(0.0125), carved=np.array(0.975))
+        other = tmp_path / "capture-other.npz"
+        np.savez_compressed(other, **{**dict(np.load(path)), "scene": np.array("other")})
+        for capture, drawn in ((path, True), (other, False)):
+            v = Viewer(ViewerOptions(target=srv.http_url, grpc=srv.grpc_target, port=free_port(), surface_resolution=16,
+                                     slice_resolution=16, arrows=4, cache_dir=None, poll_s=0.5, capture=capture)).start()
+            try:
+                wait_until(lambda: v.scene is not None and v.scene.name == SCENE, 30, "the scene list")
+                assert v.wait_idle(60)
+                if drawn:
+                    nodes = {h.name: h for h in v._capture_nodes}
+                    assert set(nodes) == {f"/capture/{k}" for k in ("cameras", "points", "flagged", "uncarved",
+                                                                    "sight_lines")}
+                    assert nodes["/capture/flagged"].points.shape == (7, 3)
+                    assert nodes["/capture/sight_lines"].points.shape == (20, 2, 3)
+                    assert "**1.25%** (7 red points)" in v.capture_md.content and "**97.5%**" in v.capture_md.content
+                    assert "judged version" not in v.capture_md.content
+                    v.capture_show.value = False
+                    v._capture_visibility()
+                    assert not any(h.visible for h in v._capture_nodes)
+                else:
+                    assert v._capture_nodes == [] and "judged scene **other**" in v.capture_md.content
+            finally:
+                v.stop()

@@ -37,7 +37,7 @@ phone``), the same points are also judged against the truth: the exact false-fre
 query points (never below the lower bound, when the bound is sound), and the carved share the
 exact shapes themselves reach (the metric's ceiling).
 
-Writes ``capture-NAME.md``, ``.json`` and ``capture-NAME.png`` (a horizontal and a vertical slice
+Writes ``capture-NAME.md``, ``.json``, ``.npz`` (the evidence for ``nerfgrad-view --capture``) and ``capture-NAME.png`` (a horizontal and a vertical slice
 of the served distance with the sparse points, sight lines, and where the map claims too much)
 under ``--out``.
 """
@@ -421,6 +421,33 @@ def write_report(name: str, res: dict, out: Path, command: str, picture: Path | 
     return md
 
 
+#: The overlay's keys (``capture-NAME.npz``), all world units in the served frame: what
+#: ``nerfgrad-view --capture FILE`` draws over the scene.
+OVERLAY_KEYS = ("cameras", "points", "flagged", "uncarved", "sight_lines")
+
+
+def write_overlay(path: Path, scene: str, version: str, cap: Capture, arrays: dict, res: dict,
+                  max_lines: int = 400) -> Path:
+    """The evidence as arrays for the viewer (:data:`OVERLAY_KEYS`): the cameras' centres, the kept
+    sparse points in the bounds, the query points where the map claims more clearance than the
+    capture allows, the sight-line samples it fills, and a few sight lines (K, 2, 3); with the
+    scene's name and version, and the two figures. numpy only, so the client reads it without the
+    pipeline."""
+    lines = arrays["lines"]
+    if len(lines) > max_lines:
+        lines = lines[np.linspace(0, len(lines) - 1, max_lines).round().astype(int)]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(path, cameras=cap.centres.astype(np.float32),
+                        points=cap.points[arrays["inbox"]].astype(np.float32),
+                        flagged=arrays["q"][arrays["flagged"]].astype(np.float32),
+                        uncarved=arrays["s"][~arrays["free"]].astype(np.float32),
+                        sight_lines=np.asarray(lines, dtype=np.float32), scene=np.array(scene), version=np.array(version),
+                        lower_bound=np.array(np.nan if res["lower_bound_false_free"] is None
+                                             else res["lower_bound_false_free"]),
+                        carved=np.array(np.nan if res["carved_share"] is None else res["carved_share"]))
+    return path
+
+
 def check_scene(scene_name: str, data: str | Path, *, scenes: str | Path | None = None, method: str | None = None,
                 margin: float = 0.02, queries: int = 20_000, lines: int = 4000, samples: int = 16,
                 seed: int = 3803, slice_z: float | None = None, slice_y: float | None = None,
@@ -460,6 +487,7 @@ def check_scene(scene_name: str, data: str | Path, *, scenes: str | Path | None 
     y = float(np.median(inb[:, 1])) if slice_y is None else slice_y
     out = Path(out)
     pic = slice_picture(out / f"capture-{scene.name}.png", served, cap, arrays, lo, hi, rr[1], z, y)
+    write_overlay(out / f"capture-{scene.name}.npz", scene.name, scene.version, cap, arrays, res)
     return res, write_report(scene.name, res, out, command, pic)
 
 

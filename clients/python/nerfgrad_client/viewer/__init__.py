@@ -6,7 +6,8 @@
 Per scene: the obstacle surface (marching cubes of the served occupancy at the smallest trained
 radius), a slice you drag and turn coloured by the served distance with gradient arrows (they
 point away from obstacles), start and goal handles that plan on release (the server's /plan, drawn
-by clearance), and live robots on gRPC Plan streams. It uses the public API only (Client and
+by clearance), and live robots on gRPC Plan streams; with ``--capture``, a capture's evidence (eval-capture's
+cameras, sparse points, and where the map claims too much). It uses the public API only (Client and
 GrpcClient), so it works against any running server. World units throughout.
 
 :mod:`.geometry` holds the pure functions (grids, marching cubes, colour maps), :mod:`.app` the
@@ -38,6 +39,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                     help="also keep surfaces in this folder between runs, per scene version "
                          "(default: in memory only, for this run)")
     ap.add_argument("--poll-s", type=float, default=1.0, help="health poll period, seconds")
+    ap.add_argument("--capture", type=Path, default=None,
+                    help="eval-capture's capture-NAME.npz (runs/reports/): draw the capture's cameras, sparse points "
+                         "and the points where the map claims too much over scene NAME")
     ap.add_argument("-v", "--verbose", action="store_true")
     return ap.parse_args(argv)
 
@@ -52,7 +56,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     viewer = Viewer(ViewerOptions(target=a.target, grpc=a.grpc, host=a.host, port=a.port,
                                   surface_resolution=a.surface_resolution, slice_resolution=a.slice_resolution,
-                                  cache_dir=a.cache_dir, poll_s=a.poll_s)).start()
+                                  cache_dir=a.cache_dir, poll_s=a.poll_s, capture=a.capture)).start()
     print(f"nerfgrad-view: {viewer.url} (server {a.target}, gRPC {viewer.grpc_target}); Ctrl-C stops", flush=True)
     try:
         while True:

@@ -42,6 +42,9 @@ GRPC_PORT = 50051
 #: Colours (RGB): start and goal handles, robots, gradient arrows.
 START_RGB, GOAL_RGB, ROBOT_RGB, ARROW_RGB = (40, 120, 255), (230, 30, 200), (255, 255, 255), (250, 250, 250)
 OBSTACLE_RGB = (220, 40, 40)
+#: the capture overlay: cameras, sparse points, sight lines, where the map claims too much, what it fills
+CAMERA_RGB, POINT_RGB, LINE_RGB, FLAGGED_RGB, UNCARVED_RGB = (80, 200, 255), (20, 20, 20), (230, 230, 230), \
+    (255, 0, 0), (255, 0, 255)
 
 
 def default_grpc_target(http_target: str) -> str:
@@ -70,6 +73,7 @@ class ViewerOptions:
     dt: float = 0.02                          # robots' integration step, seconds
     max_robots: int = 16
     seed: int = 0
+    capture: Path | None = None               # eval-capture's capture-NAME.npz: the capture's evidence drawn over its scene
 
 
 @dataclass
@@ -146,6 +150,11 @@ class Viewer:
             self.obstacle_radius.on_update(lambda _: self._obstacle_changed())
             self.obstacle_md = gui.add_markdown("Drop a sphere into the scene (a person, a cart): the slice, the "
                                                 "plan and the robots see it merged with the scene.")
+        if self.options.capture is not None:
+            with gui.add_folder("Capture"):
+                self.capture_show = gui.add_checkbox("Show the capture's evidence", True)
+                self.capture_show.on_update(lambda _: self._capture_visibility())
+                self.capture_md = gui.add_markdown("Loading the capture ...")
         with gui.add_folder("Robots"):
             self.robots_n = gui.add_slider("Robots", 1, self.options.max_robots, 1, 4)
             self.robots_realtime = gui.add_checkbox("Real time (dt 0.02 s)", True)
@@ -306,6 +315,51 @@ class Viewer:
         self.request_surface()
         self.request_slice()
         self.request_plan()
+        self._show_capture(info)
+
+    # ------------------------------------------------------------------ capture overlay
+    def _show_capture(self, info: SceneInfo) -> None:
+        """eval-capture's evidence over its scene (``--capture``): the cameras (cyan), the sparse
+        points (black), some sight lines (white), the points where the map claims clearance the
+        capture rules out (red) and the sight-line samples it fills (magenta). World units, the
+        served frame (eval-capture wrote them in it)."""
+        path = self.options.capture
+        if path is None:
+            return
+        self._capture_nodes: list[Any] = []
+        try:
+            ov = np.load(path)
+            judged, version = str(ov["scene"]), str(ov["version"])
+        except (OSError, KeyError, ValueError) as e:
+            self.capture_md.content = f"**Cannot read** `{path}`: {type(e).__name__}: {e}"
+            return
+        if judged != info.name:
+            self.capture_md.content = f"`{path.name}` judged scene **{judged}**; this is **{info.name}**."
+            return
+        ext = float(np.max(info.bounds_max - info.bounds_min))
+        add = self.server.scene
+        for name, key, rgb, size in (("cameras", "cameras", CAMERA_RGB, 0.02), ("points", "points", POINT_RGB, 0.006),
+                                     ("flagged", "flagged", FLAGGED_RGB, 0.012),
+                                     ("uncarved", "uncarved", UNCARVED_RGB, 0.01)):
+            pts = np.asarray(ov[key], dtype=np.float32).reshape(-1, 3)
+            if len(pts):
+                self._capture_nodes.append(add.add_point_cloud(f"/capture/{name}", pts, rgb, point_size=size * ext,
+                                                               point_shape="circle"))
+        lines = np.asarray(ov["sight_lines"], dtype=np.float32).reshape(-1, 2, 3)
+        if len(lines):
+            self._capture_nodes.append(add.add_line_segments("/capture/sight_lines", lines, LINE_RGB,
+                                                             thickness=0.002 * ext))
+        lb, cv = float(ov["lower_bound"]), float(ov["carved"])
+        stale = "" if version == info.version else (f" It judged version `{version}`; the server serves "
+                                                    f"`{info.version}`.")
+        self.capture_md.content = (f"Lower bound on false-free **{lb:.2%}** ({len(ov['flagged'])} red points), carved "
+                                   f"**{cv:.1%}** (magenta: sight-line samples the map fills); "
+                                   f"{len(ov['cameras'])} cameras, {len(ov['points'])} sparse points.{stale}")
+        self._capture_visibility()
+
+    def _capture_visibility(self) -> None:
+        for h in getattr(self, "_capture_nodes", []):
+            h.visible = bool(self.capture_show.value)
 
     # ------------------------------------------------------------------ live obstacle
     def _obstacle_changed(self) -> None:
