@@ -482,3 +482,26 @@ def test_a_million_point_cloud_does_not_hold_up_other_callers(scene: Scene) -> N
     order, d = asyncio.run(run())
     assert order == [f"small{i}" for i in range(5)] + ["big"]
     assert np.isfinite(d).all() and len(d) == 2000
+
+
+def test_requests_with_different_obstacles_share_one_engine_call(scene: Scene) -> None:
+    """Batching stays: 16 concurrent gradient requests, each with an obstacle set of its own, are
+    answered from one or two engine calls for the scene's part, each answer its own merge."""
+    service = GeometryService([scene], BatchConfig(threads=1, max_wait_us=50_000))
+    pts = _queries(16)
+
+    async def run() -> tuple[list, int]:
+        await service.start()
+        try:
+            calls0 = service.batcher(SCENE).engine_calls
+            res = await asyncio.gather(*(service.gradient(SCENE, [p.tolist()], obstacles=[
+                {"sphere": {"center": (p + [0.0, 0.0, 0.05 * (i + 1)]).tolist(), "radius": 0.01}}])
+                for i, p in enumerate(pts)))
+            return res, service.batcher(SCENE).engine_calls - calls0
+        finally:
+            await service.stop()
+
+    res, calls = asyncio.run(run())
+    assert calls <= 2
+    for i, (d, g) in enumerate(res):  # each saw its own sphere, 0.05 (i + 1) - 0.01 above it
+        assert d[0] <= 0.05 * (i + 1) - 0.01 + 1e-6
