@@ -1,12 +1,14 @@
 """The NeRF stage's occupancy-grid schedule on a capture without masks: seconds a step, and the
 share of the box the grid keeps, for the build's schedule against another (issue 38).
 
-    .venv/bin/python -m bench.grid_refine [--steps 200] [--schedules 1000:500,50:50]
+    .venv/bin/python -m bench.grid_refine [--steps 200] [--schedules 1000:500,50:50:0,50:50]
 
 Renders tools.synth's blocks scene (a floor, boxes, spheres) at 48 px, drops the alpha (a phone
 capture has no masks, so the grid starts full), trains the grid NeRF twice on one thread with the
-same seed, and prints per schedule the wall time of the whole run, of its last quarter (after
-the refinements) and the grid's share of the box after each refinement. Small on purpose: a
+same seed, and prints per schedule the wall and CPU time of the whole run and of its last quarter
+(after the refinements; the run is stopped at three quarters and resumed from its checkpoint, so
+the learning rate decays over the three quarters first), and the grid's share of the box after each
+refinement. CPU seconds a step are the figure to compare on a machine shared with other work. Small on purpose: a
 figure in a minute on the 2-core machine, not the chairs capture's 82 minutes.
 """
 
@@ -18,6 +20,7 @@ import re
 import tempfile
 import time
 from contextlib import redirect_stdout
+from dataclasses import replace
 from io import StringIO
 from pathlib import Path
 
@@ -43,34 +46,46 @@ def capture(root: Path, size: int, views: int) -> Path:
     return root
 
 
-def run(data: Path, steps: int, start: int, every: int, work: Path) -> dict:
+def run(data: Path, steps: int, start: int, every: int, work: Path, seen_min: float | None = None) -> dict:
     from nerfgrad.pipeline.nerf.train import TrainConfig, train
 
     cfg = TrainConfig(data=str(data), run_dir=str(work), resolution=48, steps=steps, model="grid", density_res=48,
                       feature_res=16, batch_rays=1024, grid_res=64, threads=1, checkpoint_every_s=1e9,
-                      grid_update_start=start, grid_update_every=every)
+                      grid_update_start=start, grid_update_every=every, grid_seen_min=seen_min)
     log = StringIO()
-    t = time.time()
-    with redirect_stdout(log):
+    head = steps - steps // 4
+    t, c = time.time(), time.process_time()
+    with redirect_stdout(log):  # the first three quarters, then the last quarter resumed from their checkpoint
+        train(replace(cfg, steps=head))
+        t_tail, c_tail = time.time(), time.process_time()
         summary = train(cfg)
-    wall = time.time() - t
+    wall, cpu = time.time() - t, time.process_time() - c
+    tail_wall, tail_cpu = time.time() - t_tail, time.process_time() - c_tail
     shares = [float(m) for m in re.findall(r"grid refined to ([0-9.]+)%", log.getvalue())]
-    return {"start": start, "every": every, "wall_s": round(wall, 1), "s_per_step": round(wall / steps, 4),
-            "refined_share_pct": shares, "summary_wall_s": summary.get("wall_s")}
+    tail = max(1, steps - head)
+    return {"start": start, "every": every, "seen_min": cfg.seen_min(False), "wall_s": round(wall, 1),
+            "s_per_step": round(wall / steps, 4), "cpu_s_per_step": round(cpu / steps, 4),
+            "last_quarter_s_per_step": round(tail_wall / tail, 4),
+            "last_quarter_cpu_s_per_step": round(tail_cpu / tail, 4), "refined_share_pct": shares,
+            "summary_wall_s": summary.get("wall_s"), "train_psnr_ema_db": round(summary["final_train_psnr_ema_db"], 2)}
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(prog="python -m bench.grid_refine")
     ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--views", type=int, default=24)
-    ap.add_argument("--schedules", default="1000:500,50:50", help="start:every pairs, comma separated")
+    ap.add_argument("--schedules", default="1000:500,50:50:0,50:50",
+                    help="start:every[:seen-min] comma separated; seen-min left out: the trainer's default "
+                         "without masks (--grid-seen-min), 0: pruning by density alone (before issue 38's fix)")
     a = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         data = capture(Path(tmp) / "data", 48, a.views)
         rows = []
         for i, sch in enumerate(a.schedules.split(",")):
-            start, every = (int(v) for v in sch.split(":"))
-            rows.append(run(data, a.steps, start, every, Path(tmp) / f"run{i}"))
+            parts = sch.split(":")
+            start, every = int(parts[0]), int(parts[1])
+            seen_min = float(parts[2]) if len(parts) > 2 else None
+            rows.append(run(data, a.steps, start, every, Path(tmp) / f"run{i}", seen_min))
             print(json.dumps(rows[-1]), flush=True)
 
 

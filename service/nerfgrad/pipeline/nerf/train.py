@@ -119,6 +119,13 @@ class TrainConfig:
     grid_update_start: int = setting(1000, unit="steps", help="the first grid refinement's step")
     grid_sigma_min: float = setting(0.5, help="cells whose sampled density never reaches this are skipped "
                                               "(alpha ~1.5% per sample)")
+    grid_seen_min: float | None = setting(None, min=0.0, max=1.0, default_text="0.01 without masks, 0 with masks",
+                                          help="cells that no training sample since the last refinement reached "
+                                               "with at least this transmittance (light left of the ray) are "
+                                               "skipped too: they can change no training pixel by more than this "
+                                               "(behind surfaces, outside every view). Without masks nothing else "
+                                               "prunes the start's fog there, so every step would sample the "
+                                               "whole box. 0: off")
     checkpoint_every_s: float = setting(180.0, unit="s", help="wall time between checkpoints")
     threads: int = setting(2, help="torch threads")
     device: str = setting("cpu", help="where to train: cpu (the default, and the one tested) or cuda (a GPU, "
@@ -145,9 +152,20 @@ class TrainConfig:
     def mlp_lr_final(self) -> float:
         return self.lr_final if self.lr_final is not None else self.mlp_lr / 10
 
+    def seen_min(self, has_alpha: bool) -> float:
+        """``--grid-seen-min`` as this data takes it: 0 (off) where masks carve a visual hull."""
+        if self.grid_seen_min is not None:
+            return self.grid_seen_min
+        return 0.0 if has_alpha else SEEN_MIN_NO_MASKS
+
     @property
     def ray_samples(self) -> int:
         return self.samples if self.samples is not None else (256 if self.model == "grid" else 128)
+
+
+#: ``--grid-seen-min`` without masks: a cell that no training ray reaches with 1% of its light left
+#: cannot change any training pixel by more than 1% (the renderer's COLOUR_WEIGHT_MIN is 1e-4 a sample)
+SEEN_MIN_NO_MASKS = 0.01
 
 
 #: a coarse-to-fine training reaches the full table sizes by this share of its steps
@@ -249,12 +267,34 @@ def _hitting_rays(grid: OccupancyGrid, o: torch.Tensor, d: torch.Tensor, cfg: Re
 
 
 @torch.no_grad()
+def note_seen(seen: torch.Tensor, grid: OccupancyGrid, o: torch.Tensor, d: torch.Tensor, out: dict) -> None:
+    """Raise ``seen`` ((G, G, G) float, the occupancy grid's cells) to the transmittance each of a
+    training step's samples reached its cell with: how much light of some training ray is left
+    there. ``out`` is :func:`render_rays`'s result for the rays ``o``, ``d``."""
+    g = grid.res
+    x = o[:, None] + d[:, None] * out["t"][..., None]
+    u = (x - grid.lo) / (grid.hi - grid.lo)
+    inside = ((u >= 0) & (u < 1)).all(-1)
+    idx = (u[inside].clamp(0, 1 - 1e-7) * g).long()
+    flat = (idx[:, 0] * g + idx[:, 1]) * g + idx[:, 2]
+    seen.view(-1).scatter_reduce_(0, flat, out["transmittance"].detach()[inside], reduce="amax")
+
+
+@torch.no_grad()
 def refine_grid(model: NerfModel, hull: OccupancyGrid, sigma_min: float, gen: torch.Generator, jitters: int = 2,
-                chunk: int = 65536) -> OccupancyGrid:
+                chunk: int = 65536, seen: torch.Tensor | None = None, seen_min: float = 0.0) -> OccupancyGrid:
     """Keep the hull cells where the network's density reaches sigma_min at a jittered point, dilated by one cell.
 
     The density is re-read from the network every time, so a cell pruned early can come back at
     a boundary through the dilation; the result never leaves the visual hull.
+
+    ``seen`` ((G, G, G), :func:`note_seen`) with ``seen_min`` > 0: a cell that no training sample
+    reached with transmittance ``seen_min`` is not kept by its density either (before the
+    dilation). Why: without masks the hull is the whole box, and the fog the density starts at
+    stays where the rays' light never arrives (behind surfaces, outside every view), above any
+    density cut, so the grid never prunes and every step samples the whole box (bench.grid_refine).
+    What is pruned there can change no training pixel by more than ``seen_min``; and the bake's
+    unseen rule counts such space as occupied whatever density the NeRF leaves in it.
     """
     cells = hull.occupied.nonzero()
     size = (hull.hi - hull.lo) / hull.res
@@ -264,7 +304,10 @@ def refine_grid(model: NerfModel, hull: OccupancyGrid, sigma_min: float, gen: to
         for i in range(0, x.shape[0], chunk):
             best[i:i + chunk] = torch.maximum(best[i:i + chunk], torch.relu(model.density(x[i:i + chunk])))
     occ = torch.zeros_like(hull.occupied)
-    keep = cells[best >= sigma_min]
+    dense = best >= sigma_min
+    if seen is not None and seen_min > 0:
+        dense &= seen[cells[:, 0], cells[:, 1], cells[:, 2]] >= seen_min
+    keep = cells[dense]
     occ[keep[:, 0], keep[:, 1], keep[:, 2]] = True
     grown = OccupancyGrid(occ, hull.lo, hull.hi).dilate(1)
     grown.occupied &= hull.occupied
@@ -325,6 +368,10 @@ def train(cfg: TrainConfig, export_dir: str | None = None) -> dict:
         print("[nerf] no visual hull (no alpha in the images): the occupancy grid starts full", flush=True)
     hull = hull.to(dev)
     grid = hull
+    seen_min = cfg.seen_min(views.alpha is not None)
+    # the light training rays carried into each cell since the last refinement (--grid-seen-min)
+    seen = torch.zeros(hull.occupied.shape, device=dev) if seen_min > 0 else None
+    seen_whole = True  # False: resumed from a checkpoint without it, so the window holds only part of its steps
     o, d = views.rays()
     o, d, target = o.reshape(-1, 3).to(dev), d.reshape(-1, 3).to(dev), views.rgb.reshape(-1, 3).to(dev)
     # random backgrounds on RGBA data re-composite the target: rgb_white + (1 - alpha) (bg - 1) is the image on bg
@@ -355,6 +402,10 @@ def train(cfg: TrainConfig, export_dir: str | None = None) -> dict:
         gen.set_state(ck["rng"])
         if "grid" in ck:
             grid = OccupancyGrid(ck["grid"].to(dev), hull.lo, hull.hi)
+        if seen is not None:
+            seen_whole = ck.get("seen") is not None and ck["seen"].shape == seen.shape
+            if seen_whole:
+                seen = ck["seen"].to(dev).float()
         torch.set_rng_state(ck["torch_rng"].cpu())
         print(f"[nerf] resumed from {ckpt_path} at step {step}", flush=True)
     elif cfg.init == "stereo" and isinstance(model, GridNeRF):
@@ -373,7 +424,8 @@ def train(cfg: TrainConfig, export_dir: str | None = None) -> dict:
     def save_ckpt() -> None:
         tmp = ckpt_path.with_suffix(".tmp")
         torch.save({"model": model.state_dict(), "optim": opt.state_dict(), "step": step, "elapsed_s": elapsed,
-                    "rng": gen.get_state(), "grid": grid.occupied, "torch_rng": torch.get_rng_state(), "config": asdict(cfg)}, tmp)
+                    "rng": gen.get_state(), "grid": grid.occupied,
+                    "seen": None if seen is None else seen.to(torch.float16), "torch_rng": torch.get_rng_state(), "config": asdict(cfg)}, tmp)
         tmp.replace(ckpt_path)
         (run / "config.json").write_text(json.dumps(asdict(cfg), indent=2) + "\n")
 
@@ -402,6 +454,8 @@ def train(cfg: TrainConfig, export_dir: str | None = None) -> dict:
             loss = loss + cfg.distortion_weight * distortion(out["weights"], out["t"], out["delta"]).mean()
         if prior is not None:
             loss = loss + cfg.depth_prior * depth_prior(out["weights"], out["t"], prior[0][idx], prior[1][idx]).mean()
+        if seen is not None:
+            note_seen(seen, grid, o[idx], d[idx], out)
         opt.zero_grad(set_to_none=True)
         if loss.requires_grad:  # False only if no sampled point fell in an occupied cell
             loss.backward()
@@ -412,8 +466,13 @@ def train(cfg: TrainConfig, export_dir: str | None = None) -> dict:
                 grow_tables(model, opt, dres, fres)
                 tqdm.write(f"[nerf] step {step}: tables grown to {dres}^3 density, {fres}^3 features")
         if step >= cfg.grid_update_start and (step - cfg.grid_update_start) % cfg.grid_update_every == 0:
-            grid = refine_grid(model, hull, cfg.grid_sigma_min, gen)
-            tqdm.write(f"[nerf] step {step}: grid refined to {grid.occupied.float().mean().item():.2%} of the box")
+            grid = refine_grid(model, hull, cfg.grid_sigma_min, gen, seen=seen if seen_whole else None,
+                               seen_min=seen_min)
+            seen_whole = True
+            lit = "" if seen is None else f" ({(seen >= seen_min).float().mean().item():.2%} reached by the rays' light)"
+            tqdm.write(f"[nerf] step {step}: grid refined to {grid.occupied.float().mean().item():.2%} of the box{lit}")
+            if seen is not None:
+                seen.zero_()  # each refinement judges by the light of the field as it is now
         ema = mse.item() if ema is None else 0.98 * ema + 0.02 * mse.item()
         bar.set_postfix(loss=f"{ema:.5f}", psnr=f"{-10 * math.log10(ema):.2f}", lr=f"{lr:.1e}", refresh=False)
         bar.update(1)
