@@ -182,10 +182,16 @@ def test_bake_threshold_takes_any_layout(capture: tuple[Path, bool], tmp_path: P
         assert abs(radius_of(th["chosen"]) - RADIUS) < 0.06 and th["chosen_iou"] > 0.7, th
         assert th["held_out"]["views"] == 2 and th["held_out"]["iou"] > 0.6
         return
-    err = _exit_2(lambda argv: stage_threshold(baked, argv[0], None, cfg, tmp_path), [str(root)], capsys)
-    assert err.strip().splitlines() == [(f"nerfgrad bake: {root}: the training images have no alpha, so there are no "
-                                         "masks to choose the density threshold from; pass --threshold SIGMA (NeRF "
-                                         "density units) to fix it")]
+    # no masks: the rendered surface. Along a ray through the centre sigma = 100 s / 0.5 at depth s
+    # into the ball, so its opacity crosses 1/2 at s = sqrt(ln 2 / 100) = 0.083, radius 0.417; a ray
+    # off the centre crosses the shell obliquely, so nearer the ball's edge (0.5)
+    th = stage_threshold(baked, str(root), None, cfg, tmp_path)
+    assert 0.5 - math.sqrt(math.log(2) / 100) - 3.0 / 64 < radius_of(th["chosen"]) < radius_of(baked.floor), th
+    i = th["thresholds"].index(th["chosen"])
+    assert th["depth_error"][i] <= min(th["depth_error"]) + 0.05 * 3.0 / 64 < th["depth_error"][0] < th["depth_error"][-1]
+    assert th["surface_rays"] > 0 and not th["sparse"] and "accumulated opacity crosses 1/2" in th["rule"]
+    assert json.loads((tmp_path / "threshold.json").read_text())["chosen"] == th["chosen"]
+    (tmp_path / "threshold.json").unlink()
     err = _exit_2(lambda argv: stage_threshold(baked, None, None, cfg, tmp_path), [], capsys)
     assert len(err.strip().splitlines()) == 1 and "no --data given" in err and "--threshold SIGMA" in err
     missing = tmp_path / "nowhere"

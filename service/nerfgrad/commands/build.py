@@ -33,15 +33,15 @@ def planning_check(name: str, scenes_dir: Path, work: Path, pairs: int, threads:
 def capture_check(name: str, scenes_dir: Path, data: Path, threads: int, out: Path, dry: bool) -> dict | None:
     """The build's self-check (nerfgrad eval-capture) on the staged scene, where the data has a
     COLMAP sparse model (None where it has none). ``dry``: only read the capture, raising
-    CaptureError (a ValueError, one line) for one that proves nothing, before the build starts."""
+    CaptureError (a ValueError, one line) for one that proves nothing, before the build starts;
+    its kept sparse points ({"points"}), which check the threshold of a capture without masks."""
     from nerfgrad.evaluation import capture
 
     root = data if data.is_dir() else data.parent
     if capture.find_sparse(root) is None:
         return None
     if dry:
-        capture.read_capture(data)
-        return None
+        return {"points": capture.read_capture(data).points}
     import torch
 
     torch.set_num_threads(threads)

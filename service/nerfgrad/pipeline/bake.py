@@ -316,6 +316,157 @@ def alpha_per_sample(sigma: float, delta: float) -> float:
     return 1.0 - math.exp(-sigma * delta)
 
 
+# --- the threshold without masks: the rendered surface -------------------------------------------
+
+#: rays marched to choose a threshold without masks (spread over every training view), and the
+#: least share of the capture's sparse points in the box that the kept cells must touch
+SURFACE_RAYS = 20000
+SPARSE_COVER_MIN = 0.9
+#: a ray's distance from its first kept cell to its rendered surface counts at most this many cells
+#: (a ray whose surface the threshold misses altogether is one miss, not the box's length); means
+#: within this share of a cell of the least are tied (the lowest threshold wins)
+ERROR_CLIP_CELLS = 10.0
+TIE_CELLS = 0.05
+
+
+@dataclass
+class SurfaceChoice:
+    """The threshold of a capture without masks (:func:`surface_threshold`): the sweep, each
+    threshold's median distance from a ray's first kept cell to its rendered surface, and the
+    sparse points' check."""
+
+    thresholds: list[float]
+    depth_error: list[float]  # per threshold, world units, mean over the rays that render a surface (clipped)
+    kept_cells: list[int]
+    chosen: float
+    kept: int
+    rule: str
+    rays: int  # marched
+    surface_rays: int  # of them, whose accumulated opacity reaches 1/2 inside the box
+    by_opacity: float  # the threshold the rendered surface alone chose
+    sparse: dict = field(default_factory=dict)  # {"points", "covered": per threshold, "lowered"}; empty: none
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def _march(sigma: torch.Tensor, lo: np.ndarray, hi: np.ndarray, o: torch.Tensor, d: torch.Tensor,
+           step: float) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(R, S) density at steps of ``step`` along rays through the box (nearest cell; 0 outside
+    the ray's segment in the box), the steps' distances (R, S), and each ray's exit distance (R,)."""
+    res = sigma.shape[0]
+    lo_t, hi_t = torch.from_numpy(lo).float(), torch.from_numpy(hi).float()
+    inv = 1.0 / torch.where(d.abs() < 1e-9, torch.full_like(d, 1e-9), d)
+    t0 = ((lo_t - o) * inv).minimum((hi_t - o) * inv).amax(-1).clamp(min=0.0)
+    t1 = ((lo_t - o) * inv).maximum((hi_t - o) * inv).amin(-1)
+    n = int(math.ceil(float(np.linalg.norm(hi - lo)) / step)) + 1
+    t = t0[:, None] + (torch.arange(n, dtype=torch.float32) + 0.5) * step
+    x = o[:, None] + d[:, None] * t[..., None]
+    ijk = ((x - lo_t) / (hi_t - lo_t) * res).floor().long().clamp(0, res - 1)
+    s = sigma[ijk[..., 0], ijk[..., 1], ijk[..., 2]]
+    return torch.where(t < t1[:, None], s, torch.zeros_like(s)), t, t1
+
+
+def sparse_cover(baked: BakedDensity, thresholds: list[float], points: np.ndarray) -> tuple[int, list[float]]:
+    """Of the sparse points inside the bake's box, how many, and per threshold the share whose
+    cell or one of its 26 neighbours is kept: matter where the capture triangulated a surface."""
+    lo, hi = baked.lo3, baked.hi3
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    p = p[((p >= lo) & (p < hi)).all(1)]
+    if len(p) == 0:
+        return 0, []
+    ijk = np.clip(((p - lo) / (hi - lo) * baked.res).astype(np.int64), 0, baked.res - 1)
+    dense = torch.from_numpy(baked.density_grid())[None, None]
+    near = torch.nn.functional.max_pool3d(dense, 3, stride=1, padding=1)[0, 0].numpy()  # the 27 cells' top density
+    top = near[ijk[:, 0], ijk[:, 1], ijk[:, 2]]
+    return len(p), [round(float((top >= t).mean()), 5) for t in thresholds]
+
+
+def surface_threshold(baked: BakedDensity, c2w: torch.Tensor, camera: Camera, h: int, w: int,
+                      points: np.ndarray | None = None, thresholds: list[float] | None = None,
+                      rays: int = SURFACE_RAYS, seed: int = 0) -> SurfaceChoice:
+    """The density threshold of a capture without masks, from its training rays and, where given,
+    its sparse points (world units of the bake's frame).
+
+    Rule: along each of ``rays`` training rays (pixels drawn at random from every view) the baked
+    density is marched in steps of a cell, and the ray's rendered surface is where its
+    accumulated opacity crosses 1/2 (optical depth ln 2). A threshold puts the ray's surface at
+    its first kept cell; the one chosen makes that nearest the rendered surface, mean over the
+    rays that render one, each ray's distance clipped at ``ERROR_CLIP_CELLS`` (ties within
+    ``TIE_CELLS`` of a cell: the lowest threshold, an extra obstacle being safer than a missing one). Haze is why not "the density where the opacity crosses": a ray that
+    gathers its opacity from a long faint haze would call the haze a surface.
+
+    The check: the capture's sparse points are on real surfaces, so the kept cells should touch
+    them. Where fewer than ``SPARSE_COVER_MIN`` of the points in the box have a kept cell among
+    their cell's 27, the threshold is lowered to the largest swept one at which that many do (the
+    lowest swept one if none does); the record says so."""
+    if len(baked.cells) == 0:
+        raise ValueError(f"the bake kept no cell above its floor {baked.floor}: nothing to threshold")
+    thresholds = sorted(thresholds or sweep_thresholds(baked, 25))
+    lo, hi = baked.lo3, baked.hi3
+    step = float(((hi - lo) / baked.res).min())
+    sigma = torch.from_numpy(baked.density_grid())
+    n_views = c2w.shape[0]
+    k = intrinsics_of(camera, n_views, h, w).float()
+    gen = torch.Generator().manual_seed(seed)
+    view = torch.randint(n_views, (rays,), generator=gen)
+    px = torch.rand(rays, 2, generator=gen) * torch.tensor([float(w), float(h)])
+    th = torch.tensor(thresholds, dtype=torch.float32)
+    errs, surf = [], 0
+    for i in range(0, rays, 2048):
+        v, uv = view[i:i + 2048], px[i:i + 2048]
+        kk = k[v]
+        # camera-space direction (OpenGL: x right, y up, looking down -z), then to the world
+        dc = torch.stack(((uv[:, 0] - kk[:, 2]) / kk[:, 0], -(uv[:, 1] - kk[:, 3]) / kk[:, 1],
+                          -torch.ones(len(v))), -1)
+        rot = c2w[v, :3, :3].float()
+        d = torch.einsum("rij,rj->ri", rot, dc)
+        d = d / d.norm(dim=-1, keepdim=True)
+        o = c2w[v, :3, 3].float()
+        s, t, t1 = _march(sigma, lo, hi, o, d, step)
+        tau = torch.cumsum(s * step, -1)
+        crossed = tau[:, -1] >= math.log(2.0)
+        if not crossed.any():
+            continue
+        s, t, t1, tau = s[crossed], t[crossed], t1[crossed], tau[crossed]
+        surf += int(crossed.sum())
+        # each step's density holds over [t - step/2, t + step/2]; tau is the optical depth at its end
+        j = torch.searchsorted(tau, torch.full((len(t), 1), math.log(2.0))).clamp(max=t.shape[1] - 1)
+        t_half = (t.gather(1, j) + 0.5 * step
+                  - (tau.gather(1, j) - math.log(2.0)) / s.gather(1, j).clamp_min(1e-12))
+        first = torch.searchsorted(torch.cummax(s, -1).values, th[None].expand(len(s), -1).contiguous())
+        hit_t = torch.where(first < t.shape[1], t.gather(1, first.clamp(max=t.shape[1] - 1)) - 0.5 * step,
+                            t1[:, None])
+        errs.append((hit_t - t_half).abs().clamp(max=ERROR_CLIP_CELLS * step))
+    if not errs:
+        raise ValueError("no training ray's accumulated opacity reaches 1/2 inside the box: the bake renders no "
+                         "surface to choose a threshold from; pass --threshold SIGMA")
+    med = torch.cat(errs).mean(0)
+    best = float(med.min())
+    chosen_i = int(next(j for j in range(len(thresholds)) if float(med[j]) <= best + TIE_CELLS * step))
+    by_opacity = thresholds[chosen_i]
+    kept = [int((baked.sigma >= t).sum()) for t in thresholds]
+    rule = (f"the rendered surface: the threshold whose first kept cell along {surf} training rays lies nearest "
+            f"where their accumulated opacity crosses 1/2 (mean distance, each ray's clipped at "
+            f"{ERROR_CLIP_CELLS:g} cells; within {TIE_CELLS:g} of a cell of the least, the lowest)")
+    sparse: dict = {}
+    if points is not None:
+        n_in, covered = sparse_cover(baked, thresholds, points)
+        sparse = {"points": n_in, "covered": covered, "min_share": SPARSE_COVER_MIN, "lowered": False}
+        if n_in and covered[chosen_i] < SPARSE_COVER_MIN:
+            ok = [j for j in range(chosen_i) if covered[j] >= SPARSE_COVER_MIN]
+            chosen_i = ok[-1] if ok else 0
+            sparse["lowered"] = True
+            rule += (f"; lowered to {thresholds[chosen_i]:g}, where {covered[chosen_i]:.1%} of the capture's {n_in} "
+                     f"sparse points in the box touch a kept cell ({covered[thresholds.index(by_opacity)]:.1%} at "
+                     f"{by_opacity:g})")
+        elif n_in:
+            rule += f"; {covered[chosen_i]:.1%} of the capture's {n_in} sparse points in the box touch a kept cell"
+    return SurfaceChoice(thresholds=thresholds, depth_error=[round(float(v), 5) for v in med], kept_cells=kept,
+                         chosen=thresholds[chosen_i], kept=kept[chosen_i], rule=rule, rays=rays, surface_rays=surf,
+                         by_opacity=by_opacity, sparse=sparse)
+
+
 # --- what the cameras saw ---------------------------------------------------------------------
 
 def observed_cells(occ: np.ndarray, lo, hi, c2w: torch.Tensor | np.ndarray, k: torch.Tensor,

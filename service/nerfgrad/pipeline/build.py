@@ -54,9 +54,10 @@ DEFAULT_STEPS = {"grid": 1000, "mlp": 4000}
 #: units on a half-box of 1.5), scaled by the scene's half-box
 LEGO_SIGMA_PER_HALF_BOX = 0.12 / 1.5
 SERVED_K = 1  # the attachment depth the Lego study chose
-#: no alpha, no masks to choose the density threshold from: this density (1/world unit) is used
-#: unless --threshold is given (a slab 0.1 world units thick at it lets e^-1 of the light through)
-NO_ALPHA_THRESHOLD = 10.0
+#: no alpha, no masks to choose the density threshold from: it is chosen where the training rays'
+#: accumulated opacity crosses 1/2, checked by the capture's sparse points
+#: (:func:`nerfgrad.pipeline.bake.surface_threshold`), unless --threshold is given
+SURFACE_RULE = "rendered surface (opacity 1/2), checked by the sparse points"
 
 
 def log(msg: str) -> None:
@@ -366,7 +367,8 @@ class BuildConfig:
                              help="the up direction, turned onto +z so the floor is level: 'cameras' (their mean up "
                                   "vector) or a vector in the poses' frame")
     threshold: float | None = setting(None, metavar="SIGMA",
-                                      default_text=f"chosen on the masks; {NO_ALPHA_THRESHOLD:g} without alpha",
+                                      default_text="chosen on the masks; without alpha, where the training rays' "
+                                                   "opacity crosses 1/2, checked by the sparse points",
                                       help="fix the density threshold")
     accept_unsafe: bool = setting(False, switch=True,
                                   help="install the scene even when its self-check against the capture's sparse "
@@ -390,7 +392,8 @@ PlanningCheck = Callable[[str, Path, Path, int, int, Path], dict]
 #: The self-check a build runs where its data has a COLMAP sparse model (nerfgrad eval-capture):
 #: (name, scenes_dir, data, threads, out_dir, dry) -> {"figures": ..., "failures": [lines], "report":
 #: path}, or None where the data has no sparse model; with dry=True it only reads the capture, raising
-#: ValueError (one line) for a bad one, so the build refuses it before anything is written.
+#: ValueError (one line) for a bad one, so the build refuses it before anything is written, and
+#: returns {"points": (P, 3) kept sparse points in the data's frame}.
 CaptureCheck = Callable[[str, Path, Path, int, Path, bool], dict | None]
 
 
@@ -565,15 +568,38 @@ class BuildRun:
     def bake(self, d: dict) -> dict:
         """run_bake's stages (bake .. scene.json) on the trained NeRF; its metrics.json."""
         cfg = _bake_config(self.cfg, d["box"])
-        threshold = self.cfg.threshold if self.cfg.threshold is not None or d["has_alpha"] else NO_ALPHA_THRESHOLD
+        threshold = self.cfg.threshold  # None: chosen on the masks, or without them on the rendered surface
         sub = ("bake", "ground truth", "head", "calibration", "evaluation", "scene.json")
         serve_inputs = {"cfg": cfg.to_dict(), "threshold": threshold}
+        if threshold is None and not d["has_alpha"]:
+            serve_inputs["threshold_rule"] = SURFACE_RULE
+            self.sparse_points()
         if self.b.all_done(sub, {"serve": serve_inputs}):
             for s in sub:  # the whole bake was finished: skip its stages as one
                 self.b.stage(s, {"serve": serve_inputs}, lambda: {})
             return json.loads((self.bake_work / "metrics.json").read_text())
         return _run_bake_stages(self.b, sub, serve_inputs, self.name, self.nerf_dir, self.staged, self.bake_work,
                                 cfg, self.data, threshold, self.argv)
+
+    def sparse_points(self) -> None:
+        """The capture's sparse points in the served frame into the bake's work dir, where the data
+        has a sparse model (the check of the threshold without masks); removed where it has none."""
+        from nerfgrad.pipeline.stages import SPARSE_POINTS_FILE
+
+        path = self.bake_work / SPARSE_POINTS_FILE
+        path.unlink(missing_ok=True)
+        if self.capture is None:
+            return
+        try:
+            got = self.capture(self.name, Path(self.cfg.out), self.data, self.cfg.threads, self.work / "report", True)
+        except ValueError as e:  # read once before the build; here only in the served frame
+            log(f"the threshold is not checked by the sparse points: {e}")
+            return
+        if got and got.get("points") is not None:
+            import numpy as np
+
+            self.bake_work.mkdir(parents=True, exist_ok=True)
+            np.save(path, np.asarray(got["points"], dtype=np.float64))
 
     def plan(self) -> dict:
         """The planning stage: the smoke test the command layer gave, or a record that none was."""

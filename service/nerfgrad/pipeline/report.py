@@ -41,7 +41,7 @@ def _draw(name: str, m: dict, ev: np.lib.npyio.NpzFile, fig_dir: Path) -> dict[s
     ext = (lo, hi, lo, hi)
     figs = {}
     th = m["threshold"]
-    if "thresholds" in th:
+    if "iou" in th:
         figs["threshold"] = plot_threshold(th["thresholds"], th["iou"], th["chosen"], fig_dir / "threshold.png")
     for sg, st in m["studies"].items():
         if not st:  # no attachment study (a grid NeRF has no trained layers to attach along)
@@ -173,7 +173,7 @@ def _bake(f: _Facts, w: Callable[[str], None]) -> None:
       f"occupancy grid by definition, so the MLP ran on the {b['evaluated']:,} centres inside it "
       f"({b['evaluated'] / b['res'] ** 3:.2%}); {b['stored']:,} had density >= {b['floor']} and are stored in "
       f"`{work}/baked.npz` (uint32 cell index + float16 density).")
-    if "thresholds" in th:
+    if "iou" in th:
         w(f"- Threshold: {th['rule']}. Masks: alpha >= {th['mask_alpha']} at {th['resolution']}x{th['resolution']}, "
           f"{th['views']} training views; IoU pooled over all their pixels. Chosen sigma = **{th['chosen']:g}**, "
           f"IoU {th['chosen_iou']:.4f}, {th['kept']:,} cells kept.")
@@ -184,6 +184,17 @@ def _bake(f: _Facts, w: Callable[[str], None]) -> None:
         for s_, i_, k_ in zip(th["thresholds"], th["iou"], th["kept_cells"]):
             w(f"| {s_:g}{' (chosen)' if s_ == th['chosen'] else ''} | {i_:.4f} | {k_:,} |")
         w(f"\n![threshold sweep]({rel['threshold']})\n")
+    elif "depth_error" in th:  # no masks: the rendered surface (nerfgrad.pipeline.bake.surface_threshold)
+        w(f"- Threshold: {th['rule']}. Chosen sigma = **{th['chosen']:g}** ({th['by_opacity']:g} by the rendered "
+          f"surface alone), {th['kept']:,} cells kept; {th['surface_rays']:,} of {th['rays']:,} training rays "
+          "render a surface inside the box.")
+        cov = th.get("sparse", {}).get("covered") or [None] * len(th["thresholds"])
+        w("\n| sigma | median distance, first kept cell to the rendered surface | sparse points touching a kept cell "
+          "| cells kept |\n|---|---|---|---|")
+        for s_, e_, c_, k_ in zip(th["thresholds"], th["depth_error"], cov, th["kept_cells"]):
+            w(f"| {s_:g}{' (chosen)' if s_ == th['chosen'] else ''} | {e_:.4f} | "
+              f"{'-' if c_ is None else f'{c_:.1%}'} | {k_:,} |")
+        w("")
     else:
         w(f"- Threshold: sigma = {th['chosen']:g} ({th['rule']}); {th['kept']:,} cells kept.\n")
     w(f"- Ground truth: the kept cells' centres in a kd-tree (scipy cKDTree); only the {b['surface_voxels']:,} surface "

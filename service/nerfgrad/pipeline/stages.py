@@ -244,13 +244,18 @@ def stage_bake(model: NeRF, grid, nerf_sha: str, cfg: BakeConfig, work: Path, re
     return baked
 
 
+#: in a bake's work dir: the capture's sparse points in the served frame ((P, 3) float64, .npy), which
+#: a build writes where its data has a sparse model; the threshold without masks is checked by them
+SPARSE_POINTS_FILE = "capture-points.npy"
+
+
 def stage_threshold(baked: BakedDensity, data: str | None, fixed: float | None, cfg: PipelineConfig,
                     work: Path) -> dict:
     if fixed is not None:
         th = {"chosen": float(fixed), "rule": "given on the command line (--threshold)", "kept": int((baked.sigma >= fixed).sum())}
     else:  # any layout read_dataset takes, each view through its own intrinsics; bad data: one line, exit 2
         from nerfgrad.pipeline.nerf.datasets import exit_on_dataset_error, read_dataset
-        from nerfgrad.pipeline.nerf.frames import DatasetError, DatasetNotFound
+        from nerfgrad.pipeline.nerf.frames import DatasetNotFound
 
         with exit_on_dataset_error("nerfgrad bake"):
             if data is None:
@@ -258,9 +263,20 @@ def stage_threshold(baked: BakedDensity, data: str | None, fixed: float | None, 
                                       f"--data DIR (or set {DATA_ENV}), or --threshold SIGMA to fix it. For the "
                                       f"NeRF-synthetic scenes download {DATASET_SOURCE}")
             tr = read_dataset(data, cfg.iou_resolution, ("train",)).train
-            if tr.alpha is None:
-                raise DatasetError(f"{data}: the training images have no alpha, so there are no masks to choose the "
-                                   "density threshold from; pass --threshold SIGMA (NeRF density units) to fix it")
+        if tr.alpha is None:  # no masks: the rendered surface of the training rays, checked by the sparse points
+            from nerfgrad.pipeline.bake import surface_threshold
+
+            pts_file = work / SPARSE_POINTS_FILE
+            points = np.load(pts_file) if pts_file.is_file() else None
+            h, w = tr.hw
+            try:
+                th = surface_threshold(baked, tr.c2w, tr.intrinsics, h, w, points=points).to_dict()
+            except ValueError as e:
+                raise SystemExit(f"nerfgrad bake: {data}: {e}") from None
+            (work / THRESHOLD_FILE).write_text(json.dumps(th, indent=2) + "\n")
+            log(f"density threshold {th['chosen']:g} ({th['rule']}); {th['kept']} cells kept")
+            return th
+        with exit_on_dataset_error("nerfgrad bake"):
             sel = np.linspace(0, len(tr.names) - 1, min(cfg.iou_views, len(tr.names))).round().astype(int)
             choice: ThresholdChoice = choose_threshold(baked, tr.alpha[sel], tr.c2w[sel], tr.intrinsics[sel])
             te = None
