@@ -179,7 +179,12 @@ def test_no_clearance_just_beyond_a_face(engine: Engine, method: str) -> None:
 @pytest.mark.parametrize("threads", [1, 2])
 @pytest.mark.parametrize("method", METHODS)
 def test_a_point_gets_the_same_bits_alone_or_in_any_batch(engine: Engine, method: str, threads: int) -> None:
-    """What lets the batcher merge requests without changing answers (plain MKL matmuls fail this)."""
+    """What lets the batcher merge requests without changing answers (plain MKL matmuls fail this).
+    Bit for bit within each path: the torch path at every batch size; the compiled kernel (the
+    bisection's batches of up to compiled.MAX_ROWS points) at each of its sizes, and within its
+    stated bounds of the torch path (tests/test_compiled.py; decision 0018)."""
+    from nerfgrad import compiled
+
     torch.set_num_threads(threads)
     try:
         x = torch.rand(3000, 3) * 3.4 - 1.7
@@ -189,8 +194,16 @@ def test_a_point_gets_the_same_bits_alone_or_in_any_batch(engine: Engine, method
         for n in (1, 2, 7, 33, 100, 1000):
             for i in (0, 17, 1001):
                 di, gi = engine.gradient(x[i:i + n], method)
-                assert torch.equal(di, d[i:i + n]) and torch.equal(gi, g[i:i + n]), (n, i)
-                assert torch.equal(engine.esdf(x[i:i + n], method), e[i:i + n]), (n, i)
+                if engine._few(x[i:i + n], method):  # the kernel: the same bits as each point alone
+                    alone = [engine.gradient(x[j:j + 1], method) for j in range(i, i + n)]
+                    assert torch.equal(di, torch.cat([a[0] for a in alone])), (n, i)
+                    assert torch.equal(gi, torch.cat([a[1] for a in alone])), (n, i)
+                    assert torch.equal(engine.esdf(x[i:i + n], method), di), (n, i)
+                    bound = compiled.distance_bound(engine.r_min, engine.r_max, engine.scene.distance.bisection_steps)
+                    assert (di - d[i:i + n]).abs().max() <= bound, (n, i)
+                else:
+                    assert torch.equal(di, d[i:i + n]) and torch.equal(gi, g[i:i + n]), (n, i)
+                    assert torch.equal(engine.esdf(x[i:i + n], method), e[i:i + n]), (n, i)
                 assert torch.equal(engine.occupancy(x[i:i + n], 0.05), p[i:i + n]), (n, i)
     finally:
         torch.set_num_threads(1)

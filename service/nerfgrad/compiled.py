@@ -6,6 +6,11 @@ then costs its dispatched ops, not its arithmetic: some 60 torch calls of 2-10 u
 about 50,000 multiply-adds. Here the trunk, the 16 bisection steps, the head at r* and the
 hand-written backward pass run in one call per point, with no allocation per step.
 
+What the engine serves is :func:`answer` (and a Plan tick, :func:`tick`, at the end of this
+module): this kernel with its own encoding, within stated bounds of the torch path, not its bits
+(docs/decisions/0018-compiled-kernel-within-a-bound.md, which replaced 0011). The kernel below,
+fed torch's encoding, still gives the torch path's bits where each product's order is found:
+
 The same bits as the torch path, for any batch size (tests/test_compiled.py): every product of
 the torch path is an MKL fixed-shape tile product, which sums each output in order with one fused
 multiply-add per term (from zero, then adds the bias with one rounding); this kernel does exactly
@@ -16,7 +21,8 @@ Xeon fuses every product of the net; an AMD EPYC (Zen 4, the same MKL) fuses the
 those with at most 8 output columns (the head's output and radius columns, and an 8-wide l_ir's
 input gradient), and sums 5-7 and 9-11 columns some third way. So the order of each product is
 found on the machine (:func:`machine_orders`: each product's shape through torch's bmm against both
-chains) and kept in ``Weights.fused``; a shape that follows neither keeps the kernel off. The
+chains) and kept in ``Weights.fused``; where a shape follows neither, every product is fused (the
+answers then lie within the bounds, not on torch's bits). The
 remaining reductions of the torch path are written out in an order both can follow (the engine's
 ``tree_sum``, a weight column instead of ``.sum()``, the explicit norm of the clamped gradient),
 and elementwise steps (ReLU, its derivative, float32 products, sums and quotients) are exactly
@@ -338,3 +344,295 @@ def machine_orders(w: Weights, tile: int) -> Weights | None:
                 return None
         fused[i] = known[(k, n)]
     return replace(w, fused=fused)
+
+
+# --- the whole few-point answer, and the whole control tick, in one call ----------------------------
+#
+# Why: the kernel above takes the encoding from torch, and the engine around it (padding, the box
+# test, the encoding, the copies) and the policy (rmp_step: some 80 torch ops on 3-vectors and 3x3
+# metrics) and the guide (PathFollower.step: some 40 numpy ops) cost 10-15 times the kernel's own
+# arithmetic for one robot. Here each of them is written out per row, so that one call answers a
+# point (:func:`answer`) or a whole Plan-stream tick (:func:`tick`). The encoding's sine is libm's,
+# not torch's vectorised one, and the policy is computed in float64 and rounded once, so these
+# answers are not the torch path's bits: they lie within :data:`DISTANCE_BOUND` and
+# :data:`GRADIENT_BOUND` of it (docs/decisions/0018-compiled-kernel-within-a-bound.md), which the
+# engine checks on its own scene before it serves with them.
+
+#: The most the kernel's distance may differ from the torch path's (world units), as a multiple of
+#: the bisection's resolution (r_max - r_min) / 2^steps: a midpoint whose logit is within rounding
+#: of 0 may be decided either way, which moves r* by at most about two of the last intervals.
+DISTANCE_BOUND_QUANTA = 2.5
+#: The most the kernel's gradient may differ from the torch path's, |g_k - g_t| / max(|g_t|, 1).
+GRADIENT_BOUND = 1e-3
+#: The RMP acceleration's bound, |a_k - a_t| <= ACCEL_BOUND_REL * kappa * |a_t| + ACCEL_BOUND_ABS
+#: (units/s^2) for the same distance (d >= 0) and gradient, kappa the summed metric's condition
+#: number: the torch path's own float32 rounding (the kernel computes in float64).
+ACCEL_BOUND_REL, ACCEL_BOUND_ABS = 1e-4, 1e-5
+
+
+def distance_bound(r_lo: float, r_hi: float, steps: int) -> float:
+    """:data:`DISTANCE_BOUND_QUANTA` bisection quanta of this range, world units."""
+    return DISTANCE_BOUND_QUANTA * (r_hi - r_lo) / 2 ** steps
+
+
+#: RmpParams as the policy kernel reads it (:func:`rmp_vector`), in this order.
+RMP_FIELDS = ("goal_alpha", "goal_beta", "goal_c", "goal_weight", "goal_weight_near", "goal_sigma",
+              "obstacle_eta_rep", "obstacle_nu_rep", "obstacle_eta_damp", "obstacle_nu_damp", "obstacle_eps_damp",
+              "obstacle_c", "obstacle_r")
+MAX_REPULSION_EXPONENT = 40.0  # nerfgrad.motion.rmp's (not imported: this module needs no torch)
+
+
+def rmp_vector(params: object) -> np.ndarray:
+    """An RmpParams' policy numbers as float64 (len(RMP_FIELDS),)."""
+    return np.array([getattr(params, f) for f in RMP_FIELDS], dtype=np.float64)
+
+
+#: The least goal weight the policy kernel takes: with d >= 0 the summed metric's condition number
+#: kappa = 1 + w_r |s|^2 / w is then at most about 1 / MIN_GOAL_WEIGHT, where the torch path's own
+#: float32 solve stays within the bound (its error grows with kappa; the kernel's float64 does not).
+MIN_GOAL_WEIGHT = 1e-3
+
+
+def rmp_supported(params: object) -> bool:
+    """Whether :func:`rmp` answers for these parameters within its bound: both goal weights at
+    least MIN_GOAL_WEIGHT (positive definite, well conditioned); otherwise rmp_step serves."""
+    return min(params.goal_weight, params.goal_weight_near) >= MIN_GOAL_WEIGHT  # type: ignore[attr-defined]
+
+
+if AVAILABLE:
+    @_jit
+    def _encode(x, freqs, enc, d_sc):  # noqa: ANN001
+        """gamma(x) (3 + 6L,) and each entry's derivative by its own coordinate (2L, 3), float32,
+        laid out as the engine's encoding and d_encoding (libm's sinf and cosf)."""
+        for c in range(3):
+            enc[c] = x[c]
+        for l in range(freqs.shape[0]):
+            f = freqs[l]
+            for c in range(3):
+                xf = x[c] * f  # a power of two: exact
+                s, co = np.sin(xf), np.cos(xf)
+                enc[3 + 6 * l + c] = s
+                enc[6 + 6 * l + c] = co
+                d_sc[2 * l, c] = co * f
+                d_sc[2 * l + 1, c] = s * -f
+
+    @_jit
+    def _answer_rows(x, lo, hi, freqs, w0t, b0, w0, tr_t, tr_b, tr_w, wa_t, ba, wa, wb_t, wb, hid_t, hid_b, hid_w,  # noqa: ANN001
+                     w_ir, b_ir, w_out, b_out, rscale, r_lo, r_hi, steps, clamp_lo, clamp_hi, need_grad, fu,
+                     out_r, out_g):
+        """The engine's bisection answer for world points x (m, 3) float32: inside the box the
+        kernel with its own encoding; outside it r_lo and the unit gradient back into the box
+        (the engine's _beyond_bounds, in float64 rounded once)."""
+        n_j = 2 * freqs.shape[0]
+        enc = np.empty((1, 3 + 3 * n_j), np.float32)
+        d_sc = np.empty((1, n_j, 3), np.float32)
+        r1 = np.empty(1, np.float32)
+        g1 = np.empty((1, 3), np.float32)
+        p = np.empty(3, np.float32)
+        for i in range(x.shape[0]):
+            e2 = 0.0
+            for c in range(3):
+                v = x[i, c]
+                q = lo[c] if v < lo[c] else (hi[c] if v > hi[c] else v)
+                p[c] = q
+                e2 += np.float64(v - q) ** 2  # e = x - p in float32, as the engine's
+            if e2 > 0.0:
+                out_r[i] = r_lo
+                n = np.sqrt(e2)
+                for c in range(3):
+                    out_g[i, c] = np.float32(-np.float64(x[i, c] - p[c]) / n)
+                continue
+            _encode(p, freqs, enc[0], d_sc[0])
+            _rows(enc, d_sc, w0t, b0, w0, tr_t, tr_b, tr_w, wa_t, ba, wa, wb_t, wb, hid_t, hid_b, hid_w, w_ir, b_ir,
+                  w_out, b_out, rscale, r_lo, r_hi, steps, clamp_lo, clamp_hi, need_grad, fu, r1, g1)
+            out_r[i] = r1[0]
+            for c in range(3):
+                out_g[i, c] = g1[0, c]
+
+    @_jit
+    def _soft_h(z, c):  # noqa: ANN001
+        """z + c softplus(-2 c z), as nerfgrad.motion.rmp.soft_h (float64)."""
+        y = -2.0 * c * z
+        return z + c * (y if y > 20.0 else np.log1p(np.exp(y)))
+
+    @_jit
+    def _rmp(x, v, goal, d, g, prm, out_a):  # noqa: ANN001
+        """nerfgrad.motion.rmp.rmp_step for one robot and one obstacle term, in float64, rounded
+        once into out_a (3,) float32. The summed metric w I + a s s^T (w > 0: rmp_supported) is
+        solved exactly by Sherman-Morrison."""
+        alpha, beta, gc, gw, gwn, gs = prm[0], prm[1], prm[2], prm[3], prm[4], prm[5]
+        eta_rep, nu_rep, eta_damp, nu_damp, eps_damp, oc, orad = prm[6], prm[7], prm[8], prm[9], prm[10], prm[11], prm[12]
+        e0, e1, e2 = np.float64(goal[0]) - x[0], np.float64(goal[1]) - x[1], np.float64(goal[2]) - x[2]
+        en2 = e0 * e0 + e1 * e1 + e2 * e2
+        he = _soft_h(np.sqrt(en2), gc)
+        fg0 = alpha * e0 / he - beta * v[0]
+        fg1 = alpha * e1 / he - beta * v[1]
+        fg2 = alpha * e2 / he - beta * v[2]
+        w = gw + (gwn - gw) * np.exp(-en2 / (2.0 * gs * gs))
+        gn = np.sqrt(np.float64(g[0]) ** 2 + np.float64(g[1]) ** 2 + np.float64(g[2]) ** 2)
+        if gn > 1e-12:
+            n0, n1, n2 = g[0] / gn, g[1] / gn, g[2] / gn
+        else:
+            n0, n1, n2 = 0.0, 0.0, 0.0
+        dd = np.float64(d)
+        ex = -dd / nu_rep
+        a_rep = eta_rep * np.exp(ex if ex < MAX_REPULSION_EXPONENT else MAX_REPULSION_EXPONENT)
+        a_damp = eta_damp / ((dd if dd > 0.0 else 0.0) / nu_damp + eps_damp)
+        vn = v[0] * n0 + v[1] * n1 + v[2] * n2
+        toward = -vn if vn < 0.0 else 0.0
+        k = a_rep - a_damp * toward * vn
+        fo0, fo1, fo2 = k * n0, k * n1, k * n2
+        hf = _soft_h(np.sqrt(fo0 * fo0 + fo1 * fo1 + fo2 * fo2), oc)
+        s0, s1, s2 = fo0 / hf, fo1 / hf, fo2 / hf
+        wr = (1.0 - dd / orad) ** 2 if dd <= orad else 0.0
+        # b = w f_goal + wr s (s . f_obs); x = (b - wr s (s . b) / (w + wr |s|^2)) / w
+        sfo = s0 * fo0 + s1 * fo1 + s2 * fo2
+        b0, b1, b2 = w * fg0 + wr * s0 * sfo, w * fg1 + wr * s1 * sfo, w * fg2 + wr * s2 * sfo
+        q = wr * (s0 * b0 + s1 * b1 + s2 * b2) / (w + wr * (s0 * s0 + s1 * s1 + s2 * s2))
+        out_a[0] = np.float32((b0 - q * s0) / w)
+        out_a[1] = np.float32((b1 - q * s1) / w)
+        out_a[2] = np.float32((b2 - q * s2) / w)
+
+    @_jit
+    def _follow(vertices, seg_len, arc, total, progress, lookahead, x, target):  # noqa: ANN001
+        """PathFollower.step for one robot (its row's vertices (K, 3), seg_len (K-1,), arc (K,),
+        total, progress (1,) updated in place), float64: writes target (3,), returns remaining."""
+        K = vertices.shape[0]
+        s_now = progress[0]
+        far = s_now + 2.0 * lookahead
+        best_off, best_s, has = np.inf, 0.0, False
+        for k in range(K - 1):
+            L, a0 = seg_len[k], arc[k]
+            if not (a0 + L >= s_now - 1e-9 and a0 <= far):
+                continue
+            safe = L if L > 0.0 else 1.0
+            u_lo = min(max((s_now - a0) / safe, 0.0), 1.0)
+            u_hi = min(max((far - a0) / safe, 0.0), 1.0)
+            dx = vertices[k + 1, 0] - vertices[k, 0]
+            dy = vertices[k + 1, 1] - vertices[k, 1]
+            dz = vertices[k + 1, 2] - vertices[k, 2]
+            L2 = dx * dx + dy * dy + dz * dz
+            u = ((x[0] - vertices[k, 0]) * dx + (x[1] - vertices[k, 1]) * dy + (x[2] - vertices[k, 2]) * dz) / L2 \
+                if L2 > 0.0 else 0.0
+            u = min(max(u, u_lo), u_hi)
+            ox = x[0] - (vertices[k, 0] + u * dx)
+            oy = x[1] - (vertices[k, 1] + u * dy)
+            oz = x[2] - (vertices[k, 2] + u * dz)
+            off = np.sqrt(ox * ox + oy * oy + oz * oz)
+            if off < best_off:  # the first of equal offsets, as argmin
+                best_off, best_s, has = off, a0 + u * L, True
+        s_new = max(s_now, best_s) if has else s_now
+        progress[0] = s_new
+        s = min(s_new + lookahead, total)
+        k = 0
+        for j in range(K):
+            if arc[j] <= s:
+                k = j
+        k = min(max(k, 0), K - 2)
+        L = seg_len[k]
+        u = min(max((s - arc[k]) / L, 0.0), 1.0) if L > 0.0 else 0.0
+        for c in range(3):
+            target[c] = vertices[k, c] + u * (vertices[k + 1, c] - vertices[k, c])
+        if has:
+            return (total - s_new) + best_off
+        tx, ty, tz = x[0] - target[0], x[1] - target[1], x[2] - target[2]
+        return (total - s_new) + np.sqrt(tx * tx + ty * ty + tz * tz)
+
+    @_jit
+    def _tick(position, velocity, goal, guided, vertices, seg_len, arc, total, progress, lookahead, rmp_prm,  # noqa: ANN001
+              lo, hi, freqs, w0t, b0, w0, tr_t, tr_b, tr_w, wa_t, ba, wa, wb_t, wb, hid_t, hid_b, hid_w,
+              w_ir, b_ir, w_out, b_out, rscale, r_lo, r_hi, steps, clamp_lo, clamp_hi, fu,
+              out_target, out_a, out_r, out_g):
+        """One Plan-stream tick: the guide's target (float64), the distance and gradient at the
+        position (float32) and the RMP acceleration toward the target (float32)."""
+        if guided:
+            _follow(vertices, seg_len, arc, total, progress, lookahead, position, out_target)
+        else:
+            for c in range(3):
+                out_target[c] = goal[c]
+        x = np.empty((1, 3), np.float32)
+        v = np.empty(3, np.float32)
+        t = np.empty(3, np.float32)
+        for c in range(3):
+            x[0, c] = np.float32(position[c])
+            v[c] = np.float32(velocity[c])
+            t[c] = np.float32(out_target[c])
+        _answer_rows(x, lo, hi, freqs, w0t, b0, w0, tr_t, tr_b, tr_w, wa_t, ba, wa, wb_t, wb, hid_t, hid_b, hid_w,
+                     w_ir, b_ir, w_out, b_out, rscale, r_lo, r_hi, steps, clamp_lo, clamp_hi, True, fu, out_r, out_g)
+        _rmp(x[0], v, t, out_r[0], out_g[0], rmp_prm, out_a)
+
+
+@dataclass(frozen=True)
+class Scope:
+    """What the few-point answer needs besides the weights: the box, the encoding's frequencies,
+    the bisection range and steps (one per engine)."""
+
+    lo: np.ndarray  # (3,) float32
+    hi: np.ndarray
+    freqs: np.ndarray  # (L,) float32
+    r_lo: float
+    r_hi: float
+    steps: int
+
+    def clamps(self) -> tuple[np.float32, np.float32]:
+        last = (self.r_hi - self.r_lo) / 2 ** self.steps
+        return np.float32(self.r_lo + last), np.float32(self.r_hi - last)
+
+
+def _net_args(w: Weights, s: Scope) -> tuple:
+    c_lo, c_hi = s.clamps()
+    return (w.w0t, w.b0, w.w0, w.tr_t, w.tr_b, w.tr_w, w.wa_t, w.ba, w.wa, w.wb_t, w.wb, w.hid_t, w.hid_b, w.hid_w,
+            w.w_ir, w.b_ir, w.w_out, w.b_out, w.rscale, np.float32(s.r_lo), np.float32(s.r_hi), s.steps, c_lo, c_hi)
+
+
+def answer(w: Weights, s: Scope, x: np.ndarray, need_grad: bool) -> tuple[np.ndarray, np.ndarray | None]:
+    """(distance (m,), gradient (m, 3) or None) float32 at world points x (m, 3): the engine's
+    bisection answer, in and out of the box, within the bounds above of its torch path."""
+    x = np.ascontiguousarray(x, dtype=np.float32)
+    m = x.shape[0]
+    out_r = np.empty(m, np.float32)
+    out_g = np.empty((m, 3), np.float32)
+    _answer_rows(x, s.lo, s.hi, s.freqs, *_net_args(w, s), need_grad, w.fused, out_r, out_g)
+    return out_r, (out_g if need_grad else None)
+
+
+if AVAILABLE:
+    @_jit
+    def _rmp_rows(x, v, goal, d, g, prm, out):  # noqa: ANN001
+        for i in range(x.shape[0]):
+            _rmp(x[i], v[i], goal[i], d[i], g[i], prm, out[i])
+
+
+def rmp(x: np.ndarray, v: np.ndarray, goal: np.ndarray, d: np.ndarray, g: np.ndarray, prm: np.ndarray) -> np.ndarray:
+    """rmp_step's acceleration (B, 3) float32 for B robots with one obstacle term each (float32
+    inputs; ``prm`` from :func:`rmp_vector` of parameters that :func:`rmp_supported` accepts),
+    within ACCEL_BOUND_REL |a| + ACCEL_BOUND_ABS of rmp_step's."""
+    def f32(a: np.ndarray) -> np.ndarray:
+        return np.ascontiguousarray(a, dtype=np.float32)
+
+    out = np.empty((x.shape[0], 3), np.float32)
+    _rmp_rows(f32(x), f32(v), f32(goal), f32(d), f32(g), prm, out)
+    return out
+
+
+_NO_PATH = (np.zeros((2, 3)), np.zeros(1), np.zeros(2), np.zeros(1))
+
+
+def tick(w: Weights, s: Scope, position: np.ndarray, velocity: np.ndarray, goal: np.ndarray,
+         follower: object | None, prm: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.float32, np.ndarray]:
+    """One Plan-stream tick in one compiled call: (target (3,) float64, acceleration (3,),
+    distance, gradient (3,) float32). ``follower``: a one-robot PathFollower (its progress
+    advances, as its ``step`` does), or None to pull at ``goal``."""
+    target = np.empty(3)
+    out_a = np.empty(3, np.float32)
+    out_r = np.empty(1, np.float32)
+    out_g = np.empty((1, 3), np.float32)
+    if follower is not None:
+        f = follower
+        path = (f.vertices[0], f.seg_len[0], f.arc[0], f.total[0:1], f.progress[0:1], float(f.lookahead))  # type: ignore[attr-defined]
+    else:
+        path = (*_NO_PATH, np.zeros(1), 1.0)
+    verts, seg, arc, total, progress, look = path
+    _tick(position, velocity, goal, follower is not None, verts, seg, arc, total[0], progress, look, prm,
+          s.lo, s.hi, s.freqs, *_net_args(w, s), w.fused, target, out_a, out_r, out_g)
+    return target, out_a, out_r[0], out_g[0]

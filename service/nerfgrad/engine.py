@@ -474,45 +474,78 @@ class Engine:
 
     def __init__(self, scene: Scene, use_kernel: bool = True) -> None:
         """``use_kernel``: answer batches of up to :data:`nerfgrad.compiled.MAX_ROWS` points with the
-        compiled kernel where it computes this scene (the same bits; False: torch for all)."""
+        compiled kernel where it computes this scene (within its stated bounds of the torch path; False: torch for all)."""
         self.scene = scene
         self.net = batch_invariant(scene.net)  # the scene's net, made batch-invariant
         self._lo = torch.tensor(scene.bounds.lo, dtype=torch.float32)
         self._hi = torch.tensor(scene.bounds.hi, dtype=torch.float32)
         self._lo_np, self._hi_np = self._lo.numpy(), self._hi.numpy()
         self.r_min, self.r_max = scene.radius_range.world
-        # the few-point kernel's copy of the weights, where it computes this net (same bits)
+        self._scope = compiled.Scope(self._lo_np, self._hi_np, self.net._freqs.numpy().astype(np.float32),
+                                     self.r_min, self.r_max, scene.distance.bisection_steps)
+        # the few-point kernel's copy of the weights, where it computes this net within the bounds
         self._compiled = self._kernel() if use_kernel and compiled.supports(self.net) else None
 
     # --- helpers ---------------------------------------------------------------------------
 
     def _kernel(self) -> "compiled.Weights | None":
         """The compiled kernel's weights, with each product summed as this machine's MKL sums it
-        (:func:`nerfgrad.compiled.machine_orders`), once it has given the torch path's bits on
-        seeded points of this scene (in range and clamped at both ends); None, with a warning,
-        where it does not (a product MKL sums some third way here) or cannot compile: the torch
-        path then serves."""
-        lo, hi = self._lo.numpy(), self._hi.numpy()
-        x = torch.from_numpy(np.random.default_rng(0).uniform(lo, hi, (KERNEL_CHECK_POINTS, 3)).astype(np.float32))
-        steps = self.scene.distance.bisection_steps
+        where one of its two chains matches (:func:`nerfgrad.compiled.machine_orders`; else every
+        product fused), once its answers lie within the stated bounds of the torch path on
+        seeded points of this scene (:meth:`kernel_deviation`); None, with a warning, where they
+        do not or numba cannot compile: the torch path then serves."""
         try:
-            w = compiled.machine_orders(compiled.weights_of(self.net), TILE)
-            same = w is not None
-            if same:
-                enc = self.net.encoding(x)
-                r, g = compiled.bisection_distance_and_gradient(w, enc.numpy(), np.ascontiguousarray(
-                    self.net.d_encoding(enc).numpy()), self.r_min, self.r_max, steps, True)
+            base = compiled.weights_of(self.net)
+            w = compiled.machine_orders(base, TILE) or base
+            dev = self.kernel_deviation(w, self.check_points())
         except Exception as e:  # noqa: BLE001 - any failure to compile leaves the torch path serving
             _log.warning("scene %s: the compiled few-point kernel is off (%s: %s)", self.scene.name, type(e).__name__, e)
             return None
-        if same:
-            r_t, g_t = bisection_distance_and_gradient(self.net, x, self.r_min, self.r_max, steps, True)
-            same = np.array_equal(r, r_t.numpy()) and np.array_equal(g, g_t.numpy())
-        if not same:
-            _log.warning("scene %s: the compiled few-point kernel is off: its answers differ from the torch "
-                         "path's in the last bits on this machine", self.scene.name)
+        if not dev["within"]:
+            _log.warning("scene %s: the compiled few-point kernel is off: its answers differ from the torch path's by "
+                         "more than the stated bound on this machine (%s)", self.scene.name, dev)
             return None
         return w
+
+    def check_points(self, n: int = KERNEL_CHECK_POINTS, seed: int = 0) -> np.ndarray:
+        """Seeded points on which the kernel is compared with the torch path (n, 3) float32: half
+        uniform over the box and a margin around it (in range, clamped at both ends, outside), half
+        near obstacles (uniform points moved along the torch gradient to within a random fraction
+        of 0.1 r_max of their nearest obstacle, twice, so that the range just above the bisection's
+        lower clamp is covered densely)."""
+        lo, hi = self._lo_np.astype(np.float64), self._hi_np.astype(np.float64)
+        rng = np.random.default_rng(seed)
+        pad = 0.1 * (hi - lo)
+        a = rng.uniform(lo - pad, hi + pad, (n - n // 2, 3)).astype(np.float32)
+        b = rng.uniform(lo, hi, (n // 2, 3)).astype(np.float32)
+        keep = rng.uniform(0.0, 0.1 * self.r_max, (2, len(b)))
+        saved, self._compiled = getattr(self, "_compiled", None), None
+        try:
+            for k in range(2):
+                d, g = (t.numpy().astype(np.float64) for t in self._gradient(torch.from_numpy(b), "bisection"))
+                unit = g / np.maximum(np.linalg.norm(g, axis=1, keepdims=True), 1e-12)
+                b = np.clip(b - np.maximum(d - keep[k], 0.0)[:, None] * unit, lo, hi).astype(np.float32)
+        finally:
+            self._compiled = saved
+        return np.concatenate([a, b])
+
+    def kernel_deviation(self, w: "compiled.Weights", x: np.ndarray) -> dict:
+        """The kernel's largest differences from the torch path at points x (n, 3): distance
+        (world units) and gradient (relative, |dg| / max(|g|, 1)), each with its bound
+        (:data:`nerfgrad.compiled.GRADIENT_BOUND`, :func:`nerfgrad.compiled.distance_bound`),
+        and whether both are within."""
+        r_k, g_k = compiled.answer(w, self._scope, x, True)
+        saved, self._compiled = getattr(self, "_compiled", None), None
+        try:
+            r_t, g_t = (t.numpy() for t in self._gradient(torch.from_numpy(np.ascontiguousarray(x)), "bisection"))
+        finally:
+            self._compiled = saved
+        dd = float(np.abs(r_k.astype(np.float64) - r_t).max())
+        dg = float((np.linalg.norm(g_k.astype(np.float64) - g_t, axis=1)
+                    / np.maximum(np.linalg.norm(g_t.astype(np.float64), axis=1), 1.0)).max())
+        bd = compiled.distance_bound(self.r_min, self.r_max, self.scene.distance.bisection_steps)
+        return {"distance": dd, "distance_bound": bd, "gradient": dg, "gradient_bound": compiled.GRADIENT_BOUND,
+                "within": dd <= bd and dg <= compiled.GRADIENT_BOUND}
 
     def method(self, method: str | None) -> str:
         m = self.scene.distance.method if method is None else method
@@ -562,16 +595,6 @@ class Engine:
                 return self.scene.table.query(p, need_grad)
         if method == "bisection":
             s = self.scene.distance
-            if self._compiled is not None and rows <= compiled.MAX_ROWS:
-                with torch.no_grad():  # the encoding over the padded rows: torch's sine, as the torch path's
-                    enc = self.net.encoding(p)
-                    d_sc = self.net.d_encoding(enc) if need_grad else enc[:, :0, None]
-                r, g = compiled.bisection_distance_and_gradient(
-                    self._compiled, enc[:rows].numpy(), np.ascontiguousarray(d_sc[:rows].numpy()), self.r_min,
-                    self.r_max, s.bisection_steps, need_grad)
-                pad = p.shape[0] - rows  # the padding rows are copies of the last: the same answers
-                r_t = repeat_last_row(torch.from_numpy(r), pad)
-                return r_t, (repeat_last_row(torch.from_numpy(g), pad) if g is not None else None)
             return bisection_distance_and_gradient(self.net, p, self.r_min, self.r_max, s.bisection_steps, need_grad,
                                                    rows=rows)
         cal = self.scene.distance.logit_calibration
@@ -645,6 +668,8 @@ class Engine:
         m = self.method(method)
         if m == TABLE_METHOD:
             return self._table(x, need_grad=False)[0]
+        if self._few(x, m):
+            return torch.from_numpy(compiled.answer(self._compiled, self._scope, x.numpy(), False)[0])
         return self._in_chunks(lambda xc: self._esdf(xc, m), x)
 
     def _esdf(self, x: torch.Tensor, m: str) -> torch.Tensor:
@@ -663,7 +688,16 @@ class Engine:
             d, g = self._table(x, need_grad=True)
             assert g is not None
             return d, g
+        if self._few(x, m):
+            d_np, g_np = compiled.answer(self._compiled, self._scope, x.numpy(), True)
+            return torch.from_numpy(d_np), torch.from_numpy(g_np)
         return self._in_chunks(lambda xc: self._gradient(xc, m), x)
+
+    def _few(self, x: torch.Tensor, method: str) -> bool:
+        """Whether the compiled kernel answers this query: the bisection distance, at most
+        :data:`nerfgrad.compiled.MAX_ROWS` points, the kernel on (its answers within the stated
+        bounds of the torch path: docs/decisions/0018-compiled-kernel-within-a-bound.md)."""
+        return self._compiled is not None and method == "bisection" and x.shape[0] <= compiled.MAX_ROWS
 
     def _table(self, x: torch.Tensor, need_grad: bool) -> tuple[torch.Tensor, torch.Tensor | None]:
         """The accelerated path over the whole batch at once: one compiled loop needs neither the

@@ -82,7 +82,7 @@ class BatchConfig:
                                                  "(none: torch's default, one per core)")
     retry_after_s: int = setting(1, min=0, unit="s", help="the Retry-After an overloaded scene tells callers")
     compiled: bool = setting(True, help="answer batches of up to 64 points with the compiled kernel "
-                                        "(nerfgrad.compiled: the same bits, several times faster); "
+                                        "(nerfgrad.compiled: within a stated bound of torch, several times faster); "
                                         "--no-compiled: the torch path for every batch (for comparisons)")
     inline_max_points: int = setting(64, min=0, unit="points",
                                      help="a lone caller's batch of at most this many points runs on the event loop "
@@ -277,6 +277,24 @@ class Batcher:
     def pending(self) -> int:
         """Requests admitted and not yet answered."""
         return self._pending
+
+    def lone(self) -> bool:
+        """Whether a request submitted now would be computed alone on the event loop: nothing
+        admitted and unanswered, the previous batch a single request, and at least
+        ``inline_idle_us`` since it was answered (see BatchConfig.inline_max_points). A caller
+        that computes such a request itself (nerfgrad.serving.motion's fused Plan tick) then
+        calls :meth:`answered_inline`."""
+        cfg = self.config
+        return (self._task is not None and not self._closing and self._pending == 0 and not self._queue
+                and self._last_merged == 1 and cfg.inline_max_points >= 1
+                and time.perf_counter() - self._t_answered >= cfg.inline_idle_us * 1e-6)
+
+    def answered_inline(self) -> None:
+        """Count one request answered outside the queue (see :meth:`lone`), as an inline batch."""
+        self.engine_calls += 1
+        self.requests_done += 1
+        self._t_answered = time.perf_counter()
+        self.spinner.poke()
 
     # --- submission ------------------------------------------------------------------------
 

@@ -64,6 +64,7 @@ from typing import Any, Callable, Iterator, Mapping, Protocol, Sequence, TypeVar
 import numpy as np
 import torch
 
+from nerfgrad import compiled
 from nerfgrad.serving import metrics
 from nerfgrad.serving.batching import BatchConfig, Batcher, Spinner
 from nerfgrad.motion.guide import GUIDES, FreeSpaceGrid, GuideConfig, PathFollower, follower
@@ -267,9 +268,13 @@ class TickAnswer:
 # --- policy merging ------------------------------------------------------------------------------
 
 def _policy(items: list[tuple[np.ndarray, ...]], params: RmpParams) -> np.ndarray:
-    """rmp_step on the concatenated states of ``items`` (x, v, goal, d, grad), float32 (B, 3)."""
-    cat = [torch.from_numpy(np.ascontiguousarray(np.concatenate(col), dtype=np.float32)) for col in zip(*items)]
-    acc, _ = rmp_step(*cat, params)
+    """The policy on the concatenated states of ``items`` (x, v, goal, d, grad), float32 (B, 3):
+    the compiled policy (:func:`nerfgrad.compiled.rmp`, within its stated bound of rmp_step) where
+    it applies (well-conditioned parameters, d >= 0), else rmp_step in torch."""
+    cat = [np.ascontiguousarray(np.concatenate(col), dtype=np.float32) for col in zip(*items)]
+    if compiled.AVAILABLE and compiled.rmp_supported(params) and bool((cat[3] >= 0).all()):
+        return compiled.rmp(*cat, compiled.rmp_vector(params))
+    acc, _ = rmp_step(*(torch.from_numpy(c) for c in cat), params)
     return acc.numpy()
 
 
@@ -464,6 +469,11 @@ class StreamGuide:
     def goal(self) -> list[float] | None:
         return self._goal
 
+    @property
+    def follower(self) -> PathFollower | None:
+        """The path follower in force (None: the attractor pulls at the goal itself)."""
+        return self._follow
+
     def target(self, position: list[float]) -> list[float]:
         """The attractor's target for the robot at ``position`` (world units)."""
         assert self._goal is not None, "set_goal first"
@@ -520,9 +530,13 @@ class PlanStream:
         goal = tick.goal if tick.goal is not None else guide.goal
         if goal is not None and (tick.goal is not None or changed):
             await guide.set_goal(tick.position, goal, self.obstacles, replan=changed)
-        target = guide.target(tick.position)
-        a = await m.rmp(scene, robot=Robot(tick.position, tick.velocity, target), params=self.params,
-                        obstacles=self.obstacles)
+        fused = None if self.obstacles is not None else m.fused_tick(scene, tick, guide, self.params)
+        if fused is not None:
+            target, a = fused
+        else:
+            target = guide.target(tick.position)
+            a = await m.rmp(scene, robot=Robot(tick.position, tick.velocity, target), params=self.params,
+                            obstacles=self.obstacles)
         answer = TickAnswer(seq=self.seq, acceleration=a.acceleration[0], distance=float(a.distance[0]),
                             gradient=a.gradient[0], target=target)
         self.seq += 1
@@ -665,6 +679,37 @@ class MotionService:
             acc = await self._merger.submit(p, item)
         check_answer(f"rmp on {s.name}", acceleration=acc)
         return PolicyAnswer(acc, d, grad)
+
+    def fused_tick(self, scene: str, tick: Tick, guide: StreamGuide,
+                   params: RmpParams) -> tuple[list[float], PolicyAnswer] | None:
+        """A Plan-stream tick as one compiled call (:func:`nerfgrad.compiled.tick`: the guide's
+        target, the distance and gradient, the policy), on the event loop; None where it does not
+        apply and the tick takes the batcher and the policy merger instead: the scene's kernel off
+        or its default distance not the bisection, parameters the policy kernel does not take
+        (:func:`nerfgrad.compiled.rmp_supported`), or other requests in the scene's batcher now
+        (the caller is not lone: merged, many streams share one engine call). The caller keeps
+        live obstacles on the other path (the merge with the scene is not compiled). The same
+        rules as :meth:`rmp`: the position, velocity and target are checked alike, and the answer
+        lies within the compiled kernel's stated bounds of that path's (decision 0018)."""
+        with self.geometry.pin(scene) as served:
+            s, batcher = served.scene, served.batcher
+            engine = batcher.engine
+            w = engine._compiled
+            if w is None or s.distance.method != "bisection" or not compiled.rmp_supported(params) \
+                    or not batcher.lone():
+                return None
+            limits = self.geometry.limits
+            x = check_in_motion_box(s, check_points([tick.position], limits, "position"), "position")
+            v = check_points([[0.0, 0.0, 0.0] if tick.velocity is None else tick.velocity], limits, "velocity",
+                             bound=MAX_SPEED, unit="units/s")
+            goal = np.asarray(guide.goal, dtype=np.float64)
+            t, acc, d, g = compiled.tick(w, engine._scope, np.asarray(tick.position, dtype=np.float64).reshape(3),
+                                         v[0].astype(np.float64), goal, guide.follower, compiled.rmp_vector(params))
+            target = t.tolist()
+            check_in_motion_box(s, check_points([target], limits, "goal"), "goal")
+            batcher.answered_inline()
+            check_answer(f"rmp on {s.name}", acceleration=acc)
+            return target, PolicyAnswer(acc[None], np.array([d], np.float32), g[None].copy())
 
     def stream(self) -> PlanStream:
         """A new Plan stream: call its ``step`` with each message, in order."""
