@@ -104,13 +104,18 @@ def test_the_grid_distance_outside_its_box_is_the_served_bound() -> None:
 @pytest.mark.parametrize("x", [1e19, 3e19, 1e20, 3e38])
 def test_the_distance_outside_the_box_does_not_overflow(engine: Engine, x: float) -> None:
     """Reproduction 2's root: |x - p|^2 overflowed float32 from ~1.8e19 (distance inf, and a 500
-    over JSON). Computed in float64 and rounded once, it is finite up to float32's range."""
+    over JSON). Computed in float64 and rounded once, it is finite up to float32's range. Outside
+    the box is an obstacle (decision 0017): the bisection distance is r_min there, its gradient
+    straight back into the box, and the signed logit distance about -|x - p|."""
     pts = np.array([[x, 0.0, 0.0], [0.0, -x, 0.0]], np.float32)
     d, g = engine.gradient(pts)
     assert torch.isfinite(d).all() and torch.isfinite(g).all()
-    assert torch.allclose(d, torch.tensor(np.float32(x) - 1.5).expand(2), rtol=1e-6)
-    assert torch.allclose(g, torch.tensor([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0]]), atol=1e-6)
-    assert torch.isfinite(engine.esdf(pts)).all() and torch.isfinite(engine.esdf(pts, "logit")).all()
+    assert torch.allclose(d, torch.tensor(engine.r_min, dtype=torch.float32).expand(2))
+    assert torch.allclose(g, torch.tensor([[-1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]), atol=1e-6)
+    assert torch.isfinite(engine.esdf(pts)).all()
+    logit = engine.esdf(pts, "logit")
+    assert torch.isfinite(logit).all()
+    assert torch.allclose(logit, -torch.tensor(np.float32(x) - 1.5).expand(2), rtol=1e-5)
 
 
 def test_the_policy_is_finite_at_the_ends_of_every_parameter_range() -> None:
@@ -278,14 +283,21 @@ def test_far_starts_and_positions_are_refused_naming_them(rest, stub) -> None:
 
 @pytest.mark.e2e
 def test_a_goal_beyond_the_scanned_box_but_within_the_margin_is_planned(rest, stub) -> None:
-    """Start and goal outside the scene's bounds (the guide grid's box), inside the margin: guided."""
+    """Start or goal outside the scene's bounds (the guide grid's box), inside the margin: answered,
+    not refused. The box's exterior is an obstacle (decision 0017), so a start out there is in
+    collision at once, and a robot sent toward a goal out there never gets past the box's face."""
     body = {"start": [1.2, 1.2, 3.5], "goal": [-4.0, 1.2, 1.2], "max_steps": 50}
     r = rest.post(PLAN, json=body)
     assert r.status_code == 200, r.text
-    assert r.json()["steps"] == 50 and np.isfinite(r.json()["positions"]).all()
+    assert (r.json()["status"], r.json()["steps"]) == ("collided", 0) and np.isfinite(r.json()["positions"]).all()
     out = list(stub.Rollout(pb.RolloutRequest(scene=SCENE, start=vec3(body["start"]), goal=vec3(body["goal"]),
                                               max_steps=50), timeout=60))
-    assert out[-1].summary.steps == 50
+    assert (out[-1].summary.status, out[-1].summary.steps) == ("collided", 0)
+    inside = {"start": [1.2, 1.2, 1.2], "goal": [-4.0, 1.2, 1.2], "max_steps": 200}
+    r = rest.post(PLAN, json=inside)
+    assert r.status_code == 200, r.text
+    pos = np.asarray(r.json()["positions"])
+    assert np.isfinite(pos).all() and pos[:, 0].min() > -1.5 - 0.05  # at most one step's overshoot past the face
 
 
 @pytest.mark.e2e
@@ -315,7 +327,7 @@ def test_a_point_on_the_bound_gets_a_finite_answer(rest, stub) -> None:
     pts = [[MAX_COORDINATE, 0.0, 0.0], [0.0, -MAX_COORDINATE, MAX_COORDINATE]]
     r = rest.post(f"/scenes/{SCENE}/gradient", json={"points": pts})
     assert r.status_code == 200, r.text
-    assert r.json()["distance"][0] == pytest.approx(MAX_COORDINATE - 1.5)
+    assert r.json()["distance"][0] == pytest.approx(0.0075)  # r_min: the box's exterior is an obstacle
     g = stub.Gradient(pb.GradientRequest(scene=SCENE, points=encode_f32(np.array(pts))), timeout=30)
     assert np.isfinite(np.frombuffer(g.distance, "<f4")).all() and np.isfinite(np.frombuffer(g.gradient, "<f4")).all()
 
@@ -379,13 +391,19 @@ def test_dt_tolerance_and_max_steps_have_both_bounds(rest, stub, extra: dict, fi
 @pytest.mark.e2e
 def test_a_diverging_rollout_ends_with_a_clear_error(rest, stub) -> None:
     """A damping gain that the explicit integrator cannot follow at this dt (beta dt = 20000)
-    blows the robot away within a few steps: refused as diverged, never inf or NaN positions."""
+    blows the robot away within a few steps: it leaves the box, whose exterior is an obstacle
+    (decision 0017), so the rollout ends "collided" there with finite states, before the
+    integration can reach the coordinate bound. (The guard that refuses a rollout beyond that
+    bound as diverged stays, as defence in depth: since the exterior rule, the first step out of
+    the box ends a rollout, and one step cannot cross the bound within the parameters' ranges.)"""
     body = {"start": START, "goal": GOAL, "max_steps": 200, "guide": "none", "params": {"goal_beta": 1e6}}
-    assert problem(rest.post(PLAN, json=body), 422, "the rollout diverged", "lower 'dt'")["field"] == "dt"
-    e = _rpc_error(lambda: stub.Rollout(pb.RolloutRequest(scene=SCENE, start=vec3(START), goal=vec3(GOAL),
-                                                          max_steps=200, guide="none",
-                                                          params=pb.RmpParams(goal_beta=1e6)), timeout=60))
-    assert e.code() == grpc.StatusCode.INVALID_ARGUMENT and "diverged" in e.details()
+    r = rest.post(PLAN, json=body)
+    assert r.status_code == 200, r.text
+    assert r.json()["status"] == "collided" and r.json()["steps"] < 10
+    assert np.isfinite(r.json()["positions"]).all() and np.isfinite(r.json()["velocities"]).all()
+    out = list(stub.Rollout(pb.RolloutRequest(scene=SCENE, start=vec3(START), goal=vec3(GOAL), max_steps=200,
+                                              guide="none", params=pb.RmpParams(goal_beta=1e6)), timeout=60))
+    assert out[-1].summary.status == "collided"
     _alive(rest, stub)
 
 
