@@ -35,13 +35,26 @@ def _fd_gradient(engine: Engine, x: torch.Tensor, method: str, h: float) -> torc
                         for i in range(3)], -1)
 
 
+def _face_gap(engine: Engine, x: torch.Tensor) -> torch.Tensor:
+    """The gap from in-box points to the box's nearest face: the exterior is an obstacle."""
+    lo, hi = torch.tensor(engine.scene.bounds.lo), torch.tensor(engine.scene.bounds.hi)
+    return torch.minimum((x - lo).min(-1).values, (hi - x).min(-1).values)
+
+
 def test_occupancy_is_the_heads_probability(engine: Engine) -> None:
+    """The head's probability, except within r of the box's faces, where the exterior (an
+    obstacle: decision 0017) lies within r: 1 there."""
     x = torch.rand(512, 3) * 2.8 - 1.4
     r = torch.rand(512) * (engine.r_max - engine.r_min) + engine.r_min
     p = engine.occupancy(x, r)
     assert p.dtype == torch.float32 and p.shape == (512,)
-    assert torch.equal(p, torch.sigmoid(engine.net(x, r)))  # the engine's (batch-invariant) net
-    assert torch.allclose(p, torch.sigmoid(engine.scene.net(x, r)), atol=1e-6)  # = the trained net, to rounding
+    near_face = _face_gap(engine, x) <= r
+    assert near_face.any() and (~near_face).sum() > 300
+    assert (p[near_face] == 1).all()
+    head = torch.sigmoid(engine.net(x, r))
+    assert torch.equal(p[~near_face], head[~near_face])  # the engine's (batch-invariant) net
+    trained = torch.sigmoid(engine.scene.net(x, r))
+    assert torch.allclose(p[~near_face], trained[~near_face], atol=1e-6)  # = the trained net, to rounding
     # one radius for all equals the same radius given per point
     assert torch.equal(engine.occupancy(x, 0.1), engine.occupancy(x, torch.full((512,), 0.1)))
     # monotone in the radius where it matters: a bigger ball holds at least as much obstacle, mostly
@@ -53,7 +66,9 @@ def test_occupancy_matches_the_ground_truth(engine: Engine) -> None:
     x = rng.uniform(-1.5, 1.5, size=(4000, 3))
     r = rng.uniform(engine.r_min, engine.r_max, size=4000)
     pred = engine.occupancy(x, r.astype(np.float32)).numpy() > 0.5
-    assert (pred == (DEMO_TRUTH.label(x, r) > 0.5)).mean() > 0.9
+    # the served scene's truth: the demo's shapes and the box's exterior (decision 0017)
+    gap = np.minimum((x + 1.5).min(-1), (1.5 - x).min(-1))
+    assert (pred == ((DEMO_TRUTH.label(x, r) > 0.5) | (gap <= r))).mean() > 0.9
 
 
 @pytest.mark.parametrize("method", METHODS)
@@ -64,8 +79,9 @@ def test_esdf_values(engine: Engine, method: str) -> None:
     assert torch.equal(d, engine.gradient(x, method)[0])  # esdf and gradient serve one distance
     if method == "bisection":
         assert d.min() >= engine.r_min and d.max() <= engine.r_max
-    else:
-        assert torch.allclose(d, logit_distance(engine.scene.net, x, engine.scene.distance.logit_calibration), atol=1e-6)
+    else:  # the head's logit distance, or the gap to the box's nearest face where that is nearer
+        head = logit_distance(engine.scene.net, x, engine.scene.distance.logit_calibration)
+        assert torch.allclose(d, torch.minimum(head, _face_gap(engine, x)), atol=1e-6)
     truth = DEMO_TRUTH.signed_distance(x.numpy().astype(np.float64))
     # the demo head is trained for seconds on a random trunk: metric to about a tenth of a unit
     assert np.abs(d.numpy() - truth).mean() < 0.2
@@ -267,15 +283,18 @@ def test_few_point_bisection_is_the_step_by_step_bisection(engine: Engine, n: in
 
 def test_clamped_distances_get_a_unit_gradient_away_from_the_obstacle(engine: Engine) -> None:
     """Beyond the trained range the bisection distance is flat: the gradient is then the unit
-    direction away from the obstacle, not the flat distance's zero derivative."""
-    far = torch.tensor([[0.5, 0.0, 1.3], [0.5, 1.2, 0.0]])  # > r_max from every demo obstacle
+    direction away from the obstacle, not the flat distance's zero derivative. Near a face of the
+    box, the face (the exterior is an obstacle) is the nearest obstacle: its gap and normal."""
+    far = torch.tensor([[0.5, 0.0, 1.0], [0.5, 1.0, 0.0]])  # > r_max from every demo obstacle and face
     inside = torch.tensor([[0.5, 0.0, 0.05], [0.45, 0.02, 0.0]])  # deep in the first sphere
     for x in (far, inside):
         d, g = engine.gradient(x, "bisection")
         assert ((d == engine.esdf(x, "bisection")) & ((d >= engine.r_max - 1e-4) | (d <= engine.r_min + 1e-4))).all()
         assert torch.allclose(torch.linalg.vector_norm(g, dim=1), torch.ones(2), atol=1e-5)
-    _, g = engine.gradient(far, "bisection")
-    assert (g[:, 2] > 0.5).sum() >= 1 or (g[:, 1] > 0.5).sum() >= 1  # pointing away from the sphere below / beside
+    near_faces = torch.tensor([[0.5, 0.0, 1.3], [0.5, 1.2, 0.0]])  # 0.2 below the top, 0.3 from the y face
+    d, g = engine.gradient(near_faces, "bisection")
+    assert torch.allclose(d, torch.tensor([0.2, 0.3]), atol=1e-6)
+    assert torch.equal(g, torch.tensor([[0.0, 0.0, -1.0], [0.0, -1.0, 0.0]]))
 
 
 @pytest.mark.parametrize("k, add_hidden", [(1, (48, 32)), (6, (96,)), (2, (32, 80, 16))])

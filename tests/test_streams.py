@@ -76,9 +76,9 @@ def test_a_goal_sent_again_with_every_state_is_planned_once(scene: Scene, monkey
     plans: list[list[float]] = []
     real = MotionService.plan_path
 
-    async def counted(self, scene_name, start, goal):  # noqa: ANN001
+    async def counted(self, scene_name, start, goal, obstacles=None):  # noqa: ANN001
         plans.append(list(goal))
-        return await real(self, scene_name, start, goal)
+        return await real(self, scene_name, start, goal, obstacles)
 
     monkeypatch.setattr(MotionService, "plan_path", counted)
 

@@ -445,6 +445,23 @@ if AVAILABLE:
             _encode(p, freqs, enc[0], d_sc[0])
             _rows(enc, d_sc, w0t, b0, w0, tr_t, tr_b, tr_w, wa_t, ba, wa, wb_t, wb, hid_t, hid_b, hid_w, w_ir, b_ir,
                   w_out, b_out, rscale, r_lo, r_hi, steps, clamp_lo, clamp_hi, need_grad, fu, r1, g1)
+            # the box's faces, an obstacle seen from inside (the engine's _faces): the gap to the
+            # nearest, in the order lo_x, hi_x, lo_y, ..., the first at a tie, clamped below at r_lo
+            f = np.float32(np.inf)
+            ax, sg = 0, np.float32(1.0)
+            for c in range(3):
+                a = np.float32(p[c] - lo[c])
+                if a < f:
+                    f, ax, sg = a, c, np.float32(1.0)
+                b = np.float32(hi[c] - p[c])
+                if b < f:
+                    f, ax, sg = b, c, np.float32(-1.0)
+            fd = f if f > r_lo else np.float32(r_lo)
+            if fd < r1[0]:
+                out_r[i] = fd
+                for c in range(3):
+                    out_g[i, c] = sg if c == ax else np.float32(0.0)
+                continue
             out_r[i] = r1[0]
             for c in range(3):
                 out_g[i, c] = g1[0, c]

@@ -47,10 +47,14 @@ x and e = x - p (|e| > 0 outside):
   (the network gradient on the axes where x is inside the box's slab where d(p) < 0, minus e/|e|);
 - occupancy: 1 for every radius.
 
-Inside the box nothing changes: a scene built since this rule learnt the box's exterior as an
-obstacle (its ground truth is the bake's kept cells and the exterior: :meth:`PointCloudTruth.with_exterior`),
-so its answers near a face already stop at the face. A scene baked before it (the shipped ones)
-may claim clearance across a face near it, and its served distance then drops at the face.
+Inside the box the exterior is an obstacle like any other, whose distance is known exactly: the
+gap f to the nearest face. Where it is nearer than the network's answer it is the answer (f for
+logit; clamped below at r_min for bisection and table), with the unit normal into the box as its
+gradient, and occupancy is 1 within r of a face (:meth:`Engine._faces`). So a robot is warned
+as it nears a face, as it is near any obstacle, instead of meeting a jump from the network's
+answer to r_min at the face. A scene built since the rule also learnt the exterior (its ground
+truth is the bake's kept cells and the exterior: :meth:`PointCloudTruth.with_exterior`); for one
+baked before it (the shipped ones), the faces come from this rule alone.
 Why not the old rule (sqrt(d(p)^2 + |e|^2), free growing away from the box): it assumed every
 obstacle lies in the box, which a real capture's walls and rooms beyond the box break; a built
 hallway's margin between its box and the cube was 44% false-free (issue 38).
@@ -629,6 +633,30 @@ class Engine:
         assert grad64 is not None
         return dist, torch.where(out[:, None], grad64.float(), g)
 
+    def _faces(self, x: torch.Tensor, d: torch.Tensor, g: torch.Tensor | None, method: str,
+               e: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """The box's exterior seen from inside it (see the module doc): an obstacle whose distance
+        is known exactly, the gap f to the nearest face. Where it is nearer than the network's
+        answer, that is the answer: f for logit, clamped to the trained range below (r_min) for
+        bisection and table, as any obstacle's; its gradient the unit normal into the box. Rows
+        outside the box (``e`` nonzero) are :meth:`_beyond_bounds`'s. Faces in the order lo_x,
+        hi_x, lo_y, ... and the first nearest at a tie, as the compiled kernel takes them."""
+        gaps = torch.stack((x - self._lo, self._hi - x), -1).reshape(-1, 6)
+        k = gaps.argmin(-1)
+        f = gaps.gather(1, k[:, None])[:, 0]
+        fd = f if method == "logit" else f.clamp(min=self.r_min)
+        nearer = fd < d
+        if e is not None:
+            nearer &= (e == 0).all(-1)
+        if not bool(nearer.any()):
+            return d, g
+        d = torch.where(nearer, fd, d)
+        if g is None:
+            return d, None
+        normal = torch.zeros_like(g)
+        normal[torch.arange(len(k)), k // 2] = torch.where(k % 2 == 0, 1.0, -1.0)
+        return d, torch.where(nearer[:, None], normal, g)
+
     # --- queries ---------------------------------------------------------------------------
 
     def _in_chunks(self, fn: Callable, *tensors: torch.Tensor):
@@ -657,6 +685,9 @@ class Engine:
         p, e, _, outside = self._project(x)
         with torch.no_grad():
             prob = torch.sigmoid(self.net(p, r))
+            # the box's faces: an obstacle within r where the gap to the nearest is at most r
+            gap = torch.minimum((p - self._lo).min(-1).values, (self._hi - p).min(-1).values)
+            prob = torch.where(gap <= r, torch.ones_like(prob), prob)
             if not outside:
                 return prob[:n]
             # outside the modelled box: the exterior is an obstacle, within every radius
@@ -676,6 +707,7 @@ class Engine:
         n, (x,) = self._pad(x)
         p, e, free, outside = self._project(x)
         d, _ = self._distance_at(p, m, need_grad=False, rows=n)
+        d, _ = self._faces(p, d, None, m, e)
         if outside:
             d, _ = self._beyond_bounds(d, None, e, free, m)
         return d[:n]
@@ -704,6 +736,7 @@ class Engine:
         padding (each point's answer is its own loop iteration) nor the chunks of the network."""
         p, e, free, outside = self._project(x)
         d, g = self._distance_at(p, TABLE_METHOD, need_grad, rows=p.shape[0])
+        d, g = self._faces(p, d, g, TABLE_METHOD, e)
         if outside:
             d, g = self._beyond_bounds(d, g, e, free, TABLE_METHOD)
         return d, g
@@ -712,6 +745,8 @@ class Engine:
         n, (x,) = self._pad(x)
         p, e, free, outside = self._project(x)
         d, g = self._distance_at(p, m, need_grad=True, rows=n)
+        assert g is not None
+        d, g = self._faces(p, d, g, m, e)
         assert g is not None
         if outside:
             d, g = self._beyond_bounds(d, g, e, free, m)
