@@ -316,10 +316,17 @@ def test_concurrent_http_requests_get_exactly_the_numbers_of_separate_calls(scen
             await service.stop()
 
     responses, calls = asyncio.run(go())
+    # alone, a few points are the compiled kernel's; merged past its 64 rows, the torch path's:
+    # the same numbers within the kernel's stated bounds (decision 0018), bit for bit on each path
+    from nerfgrad import compiled
+
+    d_bound = compiled.distance_bound(engine.r_min, engine.r_max, scene.distance.bisection_steps)
     for b, r in zip(bodies, responses):
         d, g = engine.gradient(b)
-        assert np.array_equal(np.array(r.json()["distance"], np.float32), d.numpy())
-        assert np.array_equal(np.array(r.json()["gradient"], np.float32), g.numpy())
+        got_d, got_g = np.array(r.json()["distance"], np.float32), np.array(r.json()["gradient"], np.float32)
+        assert np.abs(got_d - d.numpy()).max() <= d_bound
+        assert (np.linalg.norm(got_g - g.numpy(), axis=1)
+                <= compiled.GRADIENT_BOUND * np.maximum(np.linalg.norm(g.numpy(), axis=1), 1.0)).all()
     assert calls < 40  # merged
 
 
