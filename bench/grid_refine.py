@@ -1,7 +1,7 @@
 """The NeRF stage's occupancy-grid schedule on a capture without masks: seconds a step, and the
 share of the box the grid keeps, for the build's schedule against another (issue 38).
 
-    .venv/bin/python -m bench.grid_refine [--steps 200] [--schedules 1000:500,50:50:0,50:50]
+    .venv/bin/python -m bench.grid_refine [--steps 200] [--schedules 50:50:0:0.5,50:50]
 
 Renders tools.synth's blocks scene (a floor, boxes, spheres) at 48 px, drops the alpha (a phone
 capture has no masks, so the grid starts full), trains the grid NeRF twice on one thread with the
@@ -46,12 +46,14 @@ def capture(root: Path, size: int, views: int) -> Path:
     return root
 
 
-def run(data: Path, steps: int, start: int, every: int, work: Path, seen_min: float | None = None) -> dict:
+def run(data: Path, steps: int, start: int, every: int, work: Path, seen_min: float | None = None,
+        sigma_min: float | None = None) -> dict:
     from nerfgrad.pipeline.nerf.train import TrainConfig, train
 
     cfg = TrainConfig(data=str(data), run_dir=str(work), resolution=48, steps=steps, model="grid", density_res=48,
                       feature_res=16, batch_rays=1024, grid_res=64, threads=1, checkpoint_every_s=1e9,
-                      grid_update_start=start, grid_update_every=every, grid_seen_min=seen_min)
+                      grid_update_start=start, grid_update_every=every, grid_seen_min=seen_min,
+                      grid_sigma_min=sigma_min)
     log = StringIO()
     head = steps - steps // 4
     t, c = time.time(), time.process_time()
@@ -63,7 +65,8 @@ def run(data: Path, steps: int, start: int, every: int, work: Path, seen_min: fl
     tail_wall, tail_cpu = time.time() - t_tail, time.process_time() - c_tail
     shares = [float(m) for m in re.findall(r"grid refined to ([0-9.]+)%", log.getvalue())]
     tail = max(1, steps - head)
-    return {"start": start, "every": every, "seen_min": cfg.seen_min(False), "wall_s": round(wall, 1),
+    return {"start": start, "every": every, "seen_min": cfg.seen_min(False), "sigma_min": cfg.sigma_cut(False),
+            "wall_s": round(wall, 1),
             "s_per_step": round(wall / steps, 4), "cpu_s_per_step": round(cpu / steps, 4),
             "last_quarter_s_per_step": round(tail_wall / tail, 4),
             "last_quarter_cpu_s_per_step": round(tail_cpu / tail, 4), "refined_share_pct": shares,
@@ -74,9 +77,10 @@ def main() -> None:
     ap = argparse.ArgumentParser(prog="python -m bench.grid_refine")
     ap.add_argument("--steps", type=int, default=200)
     ap.add_argument("--views", type=int, default=24)
-    ap.add_argument("--schedules", default="1000:500,50:50:0,50:50",
-                    help="start:every[:seen-min] comma separated; seen-min left out: the trainer's default "
-                         "without masks (--grid-seen-min), 0: pruning by density alone (before issue 38's fix)")
+    ap.add_argument("--schedules", default="50:50:0:0.5,50:50",
+                    help="start:every[:seen-min[:sigma-min]] comma separated; left out: the trainer's defaults "
+                         "without masks (--grid-seen-min, --grid-sigma-min); 0:0.5 is pruning by density alone at "
+                         "the masked cut, as before issue 38's fix")
     a = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         data = capture(Path(tmp) / "data", 48, a.views)
@@ -85,7 +89,8 @@ def main() -> None:
             parts = sch.split(":")
             start, every = int(parts[0]), int(parts[1])
             seen_min = float(parts[2]) if len(parts) > 2 else None
-            rows.append(run(data, a.steps, start, every, Path(tmp) / f"run{i}", seen_min))
+            sigma_min = float(parts[3]) if len(parts) > 3 else None
+            rows.append(run(data, a.steps, start, every, Path(tmp) / f"run{i}", seen_min, sigma_min))
             print(json.dumps(rows[-1]), flush=True)
 
 

@@ -7,7 +7,7 @@ from __future__ import annotations
 import torch
 
 from nerfgrad.pipeline.nerf.render import OccupancyGrid, RenderConfig, render_rays
-from nerfgrad.pipeline.nerf.train import SEEN_MIN_NO_MASKS, TrainConfig, note_seen, refine_grid
+from nerfgrad.pipeline.nerf.train import SEEN_MIN_NO_MASKS, SIGMA_MIN, TrainConfig, note_seen, refine_grid
 
 
 class Wall(torch.nn.Module):
@@ -56,9 +56,22 @@ def test_cells_behind_a_wall_or_outside_every_ray_are_pruned() -> None:
     assert not occ[:, cx.abs() > 0.7].any()
     assert occ.float().mean() < 0.35
 
+    # without masks the cut is above the start's fog (2 x density_init 1): what the rays' loss
+    # left at the fog is dropped as well; the wall, and its cells dilated by one, stay
+    cut = TrainConfig(data="unused").sigma_cut(has_alpha=False)
+    assert cut == 2.0
+    lean = refine_grid(model, full, cut, gen, seen=seen, seen_min=SEEN_MIN_NO_MASKS).occupied
+    near_wall = ((cx > 0.2 - 0.25) & (cx < 0.4 + 0.25)).nonzero().squeeze(-1)  # a partly filled cell, dilated
+    assert lean[wall][:, mid][:, :, mid].all()
+    assert not lean[(cx < 0.2 - 0.25)].any() and not lean[(cx > 0.4 + 0.25)].any()
+    assert lean[near_wall].any() and lean.float().mean() < 0.15
 
-def test_seen_rule_is_off_with_masks_and_on_without() -> None:
+
+def test_seen_rule_and_fog_cut_are_off_with_masks_and_on_without() -> None:
     cfg = TrainConfig(data="unused")
+    assert cfg.sigma_cut(has_alpha=True) == SIGMA_MIN == 0.5
+    assert TrainConfig(data="unused", density_init=0.1).sigma_cut(has_alpha=False) == SIGMA_MIN
+    assert TrainConfig(data="unused", grid_sigma_min=0.7).sigma_cut(has_alpha=False) == 0.7
     assert cfg.seen_min(has_alpha=True) == 0.0
     assert cfg.seen_min(has_alpha=False) == SEEN_MIN_NO_MASKS
     assert TrainConfig(data="unused", grid_seen_min=0.0).seen_min(has_alpha=False) == 0.0

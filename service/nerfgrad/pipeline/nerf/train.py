@@ -74,7 +74,8 @@ class TrainConfig:
                                                  "capture needs it (16 for a room): a fine table from the start paints "
                                                  "each view on a shell in front of its own camera")
     density_init: float = setting(1.0, min=1e-4, help="grid model: density per world unit everywhere at the start. "
-                                                     "1 keeps every untrained cell above --grid-sigma-min; an "
+                                                     "1 keeps every untrained cell above --grid-sigma-min with masks "
+                                                     "(without masks the cut is above the fog); an "
                                                      "inside-out capture wants less (a fog that thick in front of "
                                                      "every camera is what its rays learn from, not the walls)")
     init: str = setting("fog", choices=INITS,
@@ -117,8 +118,13 @@ class TrainConfig:
                                      help="refine the grid from the network's own density this often "
                                           "(after the first update step)")
     grid_update_start: int = setting(1000, unit="steps", help="the first grid refinement's step")
-    grid_sigma_min: float = setting(0.5, help="cells whose sampled density never reaches this are skipped "
-                                              "(alpha ~1.5% per sample)")
+    grid_sigma_min: float | None = setting(None, min=0.0, default_text="0.5 with masks; without, "
+                                                                      "2 x --density-init (at least 0.5)",
+                                           help="cells whose sampled density never reaches this are skipped "
+                                                "(0.5: alpha ~1.5% per sample). Without masks the rays' loss "
+                                                "keeps the start's fog where it is harmless (random backgrounds "
+                                                "want every ray opaque), so the cut is above the fog: a cell "
+                                                "must have been raised to be kept")
     grid_seen_min: float | None = setting(None, min=0.0, max=1.0, default_text="0.01 without masks, 0 with masks",
                                           help="cells that no training sample since the last refinement reached "
                                                "with at least this transmittance (light left of the ray) are "
@@ -152,6 +158,12 @@ class TrainConfig:
     def mlp_lr_final(self) -> float:
         return self.lr_final if self.lr_final is not None else self.mlp_lr / 10
 
+    def sigma_cut(self, has_alpha: bool) -> float:
+        """``--grid-sigma-min`` as this data takes it (its help says why it differs without masks)."""
+        if self.grid_sigma_min is not None:
+            return self.grid_sigma_min
+        return SIGMA_MIN if has_alpha else max(SIGMA_MIN, FOG_CUT * self.density_init)
+
     def seen_min(self, has_alpha: bool) -> float:
         """``--grid-seen-min`` as this data takes it: 0 (off) where masks carve a visual hull."""
         if self.grid_seen_min is not None:
@@ -163,6 +175,9 @@ class TrainConfig:
         return self.samples if self.samples is not None else (256 if self.model == "grid" else 128)
 
 
+#: ``--grid-sigma-min`` with masks, and without them the cut's multiple of the start's fog
+SIGMA_MIN = 0.5
+FOG_CUT = 2.0
 #: ``--grid-seen-min`` without masks: a cell that no training ray reaches with 1% of its light left
 #: cannot change any training pixel by more than 1% (the renderer's COLOUR_WEIGHT_MIN is 1e-4 a sample)
 SEEN_MIN_NO_MASKS = 0.01
@@ -368,7 +383,7 @@ def train(cfg: TrainConfig, export_dir: str | None = None) -> dict:
         print("[nerf] no visual hull (no alpha in the images): the occupancy grid starts full", flush=True)
     hull = hull.to(dev)
     grid = hull
-    seen_min = cfg.seen_min(views.alpha is not None)
+    seen_min, sigma_cut = cfg.seen_min(views.alpha is not None), cfg.sigma_cut(views.alpha is not None)
     # the light training rays carried into each cell since the last refinement (--grid-seen-min)
     seen = torch.zeros(hull.occupied.shape, device=dev) if seen_min > 0 else None
     seen_whole = True  # False: resumed from a checkpoint without it, so the window holds only part of its steps
@@ -466,7 +481,7 @@ def train(cfg: TrainConfig, export_dir: str | None = None) -> dict:
                 grow_tables(model, opt, dres, fres)
                 tqdm.write(f"[nerf] step {step}: tables grown to {dres}^3 density, {fres}^3 features")
         if step >= cfg.grid_update_start and (step - cfg.grid_update_start) % cfg.grid_update_every == 0:
-            grid = refine_grid(model, hull, cfg.grid_sigma_min, gen, seen=seen if seen_whole else None,
+            grid = refine_grid(model, hull, sigma_cut, gen, seen=seen if seen_whole else None,
                                seen_min=seen_min)
             seen_whole = True
             lit = "" if seen is None else f" ({(seen >= seen_min).float().mean().item():.2%} reached by the rays' light)"
