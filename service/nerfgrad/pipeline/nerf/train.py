@@ -481,11 +481,16 @@ def train(cfg: TrainConfig, export_dir: str | None = None) -> dict:
                 grow_tables(model, opt, dres, fres)
                 tqdm.write(f"[nerf] step {step}: tables grown to {dres}^3 density, {fres}^3 features")
         if step >= cfg.grid_update_start and (step - cfg.grid_update_start) % cfg.grid_update_every == 0:
-            grid = refine_grid(model, hull, sigma_cut, gen, seen=seen if seen_whole else None,
-                               seen_min=seen_min)
+            lit_seen = seen if seen_whole else None
+            grid = refine_grid(model, hull, sigma_cut, gen, seen=lit_seen, seen_min=seen_min)
+            note = ""
+            if not grid.occupied.any() and sigma_cut > SIGMA_MIN:  # refined before the rays raised anything
+                grid = refine_grid(model, hull, SIGMA_MIN, gen, seen=lit_seen, seen_min=seen_min)
+                note = f"; nothing raised above {sigma_cut:g} yet, so cut at {SIGMA_MIN:g}"
             seen_whole = True
             lit = "" if seen is None else f" ({(seen >= seen_min).float().mean().item():.2%} reached by the rays' light)"
-            tqdm.write(f"[nerf] step {step}: grid refined to {grid.occupied.float().mean().item():.2%} of the box{lit}")
+            tqdm.write(f"[nerf] step {step}: grid refined to {grid.occupied.float().mean().item():.2%} of the box{lit}"
+                       f"{note}")
             if seen is not None:
                 seen.zero_()  # each refinement judges by the light of the field as it is now
         ema = mse.item() if ema is None else 0.98 * ema + 0.02 * mse.item()
