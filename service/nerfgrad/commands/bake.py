@@ -27,12 +27,14 @@ class BakeCommand:
     report: str | None = optional_dir(f"{REPORTS}; with --quick <work>/report", "where <name>.md and its figures go")
     no_report: bool = setting(False, switch=True, help="write no report (the scene and the work dir only)")
     data: str | None = setting(None, metavar="DIR", none="", env=DATA_ENV, default_text="none",
-                               help="NeRF-synthetic scene folder whose training masks choose the density threshold "
-                                    "(not needed with --threshold; the data path a NeRF artifact records is "
+                               help="the NeRF's data folder: its training masks choose the density threshold, or "
+                                    "without alpha its training rays' rendered surface (not needed with --threshold; the data path a NeRF artifact records is "
                                     "provenance from another machine and is never used)")
-    threshold: float | None = setting(None, metavar="SIGMA", default_text="chosen from the masks",
+    threshold: float | None = setting(None, metavar="SIGMA",
+                                      default_text="chosen from the masks; without alpha, where the training rays' "
+                                                   "opacity crosses 1/2",
                                       help="fix the density threshold (NeRF density units, 1/world unit) instead of "
-                                           "choosing it from the masks")
+                                           "choosing it from the data")
     res: int | None = setting(None, default_text="500; quick 160", help="bake grid resolution, cells per axis")
     k: int | None = setting(None, metavar="K", default_text="chosen from the attachment study",
                             help="attachment depth of the served head, a trunk layer 1-8")
