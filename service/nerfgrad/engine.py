@@ -466,6 +466,32 @@ def batch_invariant(net: GeometryNet) -> GeometryNet:
     return _InvariantNet(net)
 
 
+def box_faces(x: torch.Tensor, d: torch.Tensor, g: torch.Tensor | None, lo: torch.Tensor, hi: torch.Tensor,
+              r_min: float, method: str, e: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """The box's exterior seen from inside it (see the module doc): an obstacle whose distance is
+    known exactly, the gap f to the nearest face. Where it is nearer than the answer ``d`` it is
+    the answer: f for logit (and any unclamped distance), clamped below at ``r_min`` for bisection
+    and table, as any obstacle's; its gradient the unit normal into the box. Rows outside the box
+    (``e`` nonzero) are left alone (the engine's :meth:`Engine._beyond_bounds` answers them). Faces
+    in the order lo_x, hi_x, lo_y, ... and the first nearest at a tie, as the compiled kernel takes
+    them. The one rule for the served answers and the build's offline evaluation of them."""
+    gaps = torch.stack((x - lo, hi - x), -1).reshape(-1, 6)
+    k = gaps.argmin(-1)
+    f = gaps.gather(1, k[:, None])[:, 0]
+    fd = f if method not in ("bisection", TABLE_METHOD) else f.clamp(min=r_min)
+    nearer = fd < d
+    if e is not None:
+        nearer &= (e == 0).all(-1)
+    if not bool(nearer.any()):
+        return d, g
+    d = torch.where(nearer, fd.to(d.dtype), d)
+    if g is None:
+        return d, None
+    normal = torch.zeros_like(g)
+    normal[torch.arange(len(k)), k // 2] = torch.where(k % 2 == 0, 1.0, -1.0).to(g.dtype)
+    return d, torch.where(nearer[:, None], normal, g)
+
+
 def _as_points(points: torch.Tensor | np.ndarray) -> torch.Tensor:
     x = torch.as_tensor(points, dtype=torch.float32)
     if x.ndim != 2 or x.shape[1] != 3 or x.shape[0] < 1:
@@ -635,27 +661,8 @@ class Engine:
 
     def _faces(self, x: torch.Tensor, d: torch.Tensor, g: torch.Tensor | None, method: str,
                e: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """The box's exterior seen from inside it (see the module doc): an obstacle whose distance
-        is known exactly, the gap f to the nearest face. Where it is nearer than the network's
-        answer, that is the answer: f for logit, clamped to the trained range below (r_min) for
-        bisection and table, as any obstacle's; its gradient the unit normal into the box. Rows
-        outside the box (``e`` nonzero) are :meth:`_beyond_bounds`'s. Faces in the order lo_x,
-        hi_x, lo_y, ... and the first nearest at a tie, as the compiled kernel takes them."""
-        gaps = torch.stack((x - self._lo, self._hi - x), -1).reshape(-1, 6)
-        k = gaps.argmin(-1)
-        f = gaps.gather(1, k[:, None])[:, 0]
-        fd = f if method == "logit" else f.clamp(min=self.r_min)
-        nearer = fd < d
-        if e is not None:
-            nearer &= (e == 0).all(-1)
-        if not bool(nearer.any()):
-            return d, g
-        d = torch.where(nearer, fd, d)
-        if g is None:
-            return d, None
-        normal = torch.zeros_like(g)
-        normal[torch.arange(len(k)), k // 2] = torch.where(k % 2 == 0, 1.0, -1.0)
-        return d, torch.where(nearer[:, None], normal, g)
+        """:func:`box_faces` over this scene's bounds."""
+        return box_faces(x, d, g, self._lo, self._hi, self.r_min, method, e)
 
     # --- queries ---------------------------------------------------------------------------
 

@@ -25,6 +25,7 @@ from typing import Callable
 import numpy as np
 import torch
 
+from nerfgrad.engine import box_faces
 from nerfgrad.groundtruth import GroundTruth
 from nerfgrad.pipeline.training import sample_batch
 from nerfgrad.model.config import HeadTrainConfig, Normalisation, RadiusRange
@@ -88,6 +89,19 @@ def logit_method(net: GeometryNet, cal: LogitCalibration) -> DistanceMethod:
 def regression_method(net: GeometryNet, r_query: float) -> DistanceMethod:
     """The MSE head ignores r in its targets; it is queried at one fixed r (the range's middle)."""
     return _autograd_method(lambda x: net(x, torch.full(x.shape[:-1], r_query, dtype=x.dtype)))
+
+
+def with_box_faces(fn: DistanceMethod, lo: np.ndarray, hi: np.ndarray, r_min: float, kind: str) -> DistanceMethod:
+    """``fn`` as the engine serves it inside the box [lo, hi]: the exterior is an obstacle whose
+    gap to the nearest face answers where it is nearer (:func:`nerfgrad.engine.box_faces`), so
+    that the build's figures are of what is served."""
+    lo_t, hi_t = torch.as_tensor(lo, dtype=torch.float32), torch.as_tensor(hi, dtype=torch.float32)
+
+    def faced(x: torch.Tensor, need_grad: bool):
+        d, g = fn(x, need_grad)
+        p = torch.minimum(torch.maximum(x, lo_t), hi_t)
+        return box_faces(p, d, g, lo_t, hi_t, r_min, kind, x - p)
+    return faced
 
 
 def batched(fn: DistanceMethod, x: np.ndarray, need_grad: bool, chunk: int = 32768) -> tuple[np.ndarray, np.ndarray | None]:

@@ -62,6 +62,7 @@ from nerfgrad.pipeline.evaluate import (
     regression_method,
     slice_points,
     uniform_points,
+    with_box_faces,
 )
 from nerfgrad.groundtruth import GroundTruth, PointCloudTruth
 from nerfgrad.pipeline.nerf.artifact import WEIGHTS as NERF_WEIGHTS
@@ -463,16 +464,20 @@ METHODS = {
 
 
 def evaluate_fields(nets: dict[str, GeometryNet], cals: dict[str, LogitCalibration], truth: GroundTruth,
-                    norm: Normalisation, rr: RadiusRange, cfg: PipelineConfig) -> tuple[dict, dict]:
-    """Distance and gradient metrics of every method on the slice, random points and near points."""
+                    norm: Normalisation, rr: RadiusRange, cfg: PipelineConfig,
+                    box: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[dict, dict]:
+    """Distance and gradient metrics of every method on the slice, random points and near points;
+    with ``box`` (the served bounds), each as the engine serves it there (the box's faces an
+    obstacle: :func:`~nerfgrad.pipeline.evaluate.with_box_faces`)."""
     methods = {}
     for name, (key, kind) in METHODS.items():
         if key not in nets:
             continue
         net = nets[key]
-        methods[name] = (bisection_method(net, rr, cfg.bisection_steps) if kind == "bisection" else
-                         logit_method(net, cals[key]) if kind == "logit" else
-                         regression_method(net, 0.5 * (rr.lo + rr.hi)))
+        fn = (bisection_method(net, rr, cfg.bisection_steps) if kind == "bisection" else
+              logit_method(net, cals[key]) if kind == "logit" else
+              regression_method(net, 0.5 * (rr.lo + rr.hi)))
+        methods[name] = fn if box is None else with_box_faces(fn, box[0], box[1], rr.lo, kind)
     # the slice x = centre through the normalisation cube (its y, z span), world units
     centre = np.asarray(norm.centre, dtype=np.float64)
     xs = slice_points(cfg.slice_n, -norm.scale, norm.scale, x0=0.0) + centre
@@ -844,7 +849,8 @@ def run_bake(name: str, nerf_dir: Path, out: Path, work: Path, cfg: PipelineConf
     stage("calibration")
     cals, cal_tables = stage_calibration(heads.nets, truth, norm, rr, cfg)
     stage("evaluation")
-    metrics_eval, arrays = evaluate_fields(heads.nets, cals, truth, norm, rr, cfg)
+    metrics_eval, arrays = evaluate_fields(heads.nets, cals, truth, norm, rr, cfg,
+                                           box=(np.asarray(src.baked.lo3), np.asarray(src.baked.hi3)))
     method, why = choose_method(heads.served, cals["served"], heads.probe, rr, cfg.bisection_steps)
     timings["evaluate_s"] = round(time.time() - t, 1)
     log(f"serving distance method {method!r}: {why}")

@@ -289,8 +289,15 @@ class Batcher:
                 and self._last_merged == 1 and cfg.inline_max_points >= 1
                 and time.perf_counter() - self._t_answered >= cfg.inline_idle_us * 1e-6)
 
-    def answered_inline(self) -> None:
-        """Count one request answered outside the queue (see :meth:`lone`), as an inline batch."""
+    def answered_inline(self, seconds: float | None = None, kind: Kind = "gradient", points: int = 1) -> None:
+        """Count one request answered outside the queue (see :meth:`lone`), as an inline batch of
+        one request; ``seconds``: its engine call's time, observed as every engine call's is
+        (``nerfgrad_engine_seconds``), so the metrics still split a step that took this path."""
+        if seconds is not None:
+            m_seconds, m_points, m_requests = self._m_kind[kind]
+            m_seconds.observe(seconds)
+            m_points.observe(points)
+            m_requests.observe(1)
         self.engine_calls += 1
         self.requests_done += 1
         self._t_answered = time.perf_counter()

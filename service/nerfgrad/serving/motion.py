@@ -703,11 +703,13 @@ class MotionService:
             v = check_points([[0.0, 0.0, 0.0] if tick.velocity is None else tick.velocity], limits, "velocity",
                              bound=MAX_SPEED, unit="units/s")
             goal = np.asarray(guide.goal, dtype=np.float64)
+            t0 = time.perf_counter()
             t, acc, d, g = compiled.tick(w, engine._scope, np.asarray(tick.position, dtype=np.float64).reshape(3),
                                          v[0].astype(np.float64), goal, guide.follower, compiled.rmp_vector(params))
+            engine_s = time.perf_counter() - t0  # the one compiled call: guide step, distance, gradient, policy
             target = t.tolist()
             check_in_motion_box(s, check_points([target], limits, "goal"), "goal")
-            batcher.answered_inline()
+            batcher.answered_inline(engine_s)
             check_answer(f"rmp on {s.name}", acceleration=acc)
             return target, PolicyAnswer(acc[None], np.array([d], np.float32), g[None].copy())
 
