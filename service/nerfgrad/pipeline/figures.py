@@ -75,8 +75,10 @@ def plot_quiver(occ: np.ndarray, grad_yz: np.ndarray, extent: tuple[float, float
                 title: str) -> Path:
     """The served gradient's (y, z) components on the x=0 slice, occupancy in black (paper appendix)."""
     lo, hi = extent[0], extent[1]
-    t = lo + (np.arange(grad_yz.shape[0]) + 0.5) * (hi - lo) / grad_yz.shape[0]
-    yy, zz = np.meshgrid(t, t, indexing="ij")
+    n = grad_yz.shape[0]
+    ty = lo + (np.arange(n) + 0.5) * (hi - lo) / n
+    tz = extent[2] + (np.arange(n) + 0.5) * (extent[3] - extent[2]) / n
+    yy, zz = np.meshgrid(ty, tz, indexing="ij")
     fig, ax = plt.subplots(figsize=(6, 6))
     ax.imshow(occ.T, origin="lower", extent=extent, cmap="gray_r", vmin=0, vmax=1, interpolation="nearest")
     g = grad_yz / np.maximum(np.linalg.norm(grad_yz, axis=-1, keepdims=True), 1e-12)

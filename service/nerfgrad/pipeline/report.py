@@ -37,8 +37,12 @@ def _f(v, nd: int = 4) -> str:
 
 def _draw(name: str, m: dict, ev: np.lib.npyio.NpzFile, fig_dir: Path) -> dict[str, Path]:
     rr = m["radius_range_world"]
-    lo, hi = m["config"]["bake"]["lo"], m["config"]["bake"]["hi"]
-    ext = (lo, hi, lo, hi)
+    # the evaluation's x = centre slice spans the head's normalisation cube (y, z), world units: centred
+    # on the bake's box, half its longest edge (stages.bake_normalisation); the box may be per-axis
+    lo3 = np.broadcast_to(np.asarray(m["config"]["bake"]["lo"], dtype=np.float64), (3,))
+    hi3 = np.broadcast_to(np.asarray(m["config"]["bake"]["hi"], dtype=np.float64), (3,))
+    c, half = 0.5 * (lo3 + hi3), 0.5 * float((hi3 - lo3).max())
+    ext = (float(c[1] - half), float(c[1] + half), float(c[2] - half), float(c[2] + half))
     figs = {}
     th = m["threshold"]
     if "iou" in th:
@@ -125,9 +129,14 @@ def _title(f: _Facts, w: Callable[[str], None]) -> None:
     w(f"Numbers: `{bake_cmd}` (git {str(m.get('git_commit'))[:10]}, {m['machine']['threads']} threads, "
       f"torch {m['machine']['torch']}), total {t['total_s'] / 60:.1f} min. "
       f"Pictures and this file: `{rep_cmd}`. Full record: `{work}/metrics.json`.\n")
+    lo3 = np.broadcast_to(np.asarray(cfg["bake"]["lo"], dtype=np.float64), (3,))
+    hi3 = np.broadcast_to(np.asarray(cfg["bake"]["hi"], dtype=np.float64), (3,))
+    box = (f"[{float(lo3[0]):g}, {float(hi3[0]):g}]^3" if (lo3 == lo3[0]).all() and (hi3 == hi3[0]).all() else
+           f"[{', '.join(f'{v:g}' for v in lo3)}] .. [{', '.join(f'{v:g}' for v in hi3)}]")
     w("Units: world units of the scene (Lego: the data set's camera-pose frame); the scene box is "
-      f"[{cfg['bake']['lo']}, {cfg['bake']['hi']}]^3; trained radius range {rr[0]:.4f}..{rr[1]:.4f} "
-      f"(normalised {cfg['served']['r_min']}..{cfg['served']['r_max']} of the half-box {0.5 * (cfg['bake']['hi'] - cfg['bake']['lo'])}).\n")
+      f"{box}; trained radius range {rr[0]:.4f}..{rr[1]:.4f} "
+      f"(normalised {cfg['served']['r_min']}..{cfg['served']['r_max']} of the half-box "
+      f"{0.5 * float((hi3 - lo3).max()):g}: the normalisation cube's).\n")
 
 def _summary(f: _Facts, w: Callable[[str], None]) -> None:
     """The summary table: the served head and the paper's method against the targets."""
