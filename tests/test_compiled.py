@@ -326,3 +326,43 @@ def test_a_fused_tick_is_within_the_bounds_of_the_path_it_replaces(scene) -> Non
     err = np.linalg.norm(a_k.astype(np.float64) - a_t.numpy(), axis=1)
     # kappa <= 2 with the default weights (w >= 1, w_r |s|^2 < 1)
     assert np.all(err <= 2 * compiled.ACCEL_BOUND_REL * np.linalg.norm(a_t.numpy(), axis=1) + compiled.ACCEL_BOUND_ABS)
+
+
+def test_the_compiled_tick_and_policy_are_compiled_before_the_service_is_ready(scene) -> None:
+    """numba compiles at the first call: a stream's first tick would otherwise compile on the
+    event loop (7.7 s on Lego without a numba cache on disk, every stream of the replica held),
+    so the service calls both once while preparing each scene, in the guide lane."""
+    import asyncio
+
+    from nerfgrad.serving.batching import BatchConfig
+    from nerfgrad.serving.dataplane import GeometryService
+
+    if not compiled.AVAILABLE:
+        pytest.skip("numba is not installed")
+    service = GeometryService([scene], BatchConfig(threads=1))
+    if service.batcher(scene.name).engine._compiled is None:
+        pytest.skip("the kernel is off for this scene on this machine")
+    calls: list[str] = []
+    real_tick, real_rmp = compiled.tick, compiled.rmp
+
+    def tick(*a, **k):  # noqa: ANN002, ANN003
+        calls.append("tick")
+        return real_tick(*a, **k)
+
+    def rmp(*a, **k):  # noqa: ANN002, ANN003
+        calls.append("rmp")
+        return real_rmp(*a, **k)
+
+    compiled.tick, compiled.rmp = tick, rmp
+    try:
+        async def run() -> None:
+            await service.start()
+            try:
+                assert service.ready and calls == ["tick", "rmp"]
+                assert compiled._tick.signatures and compiled._rmp_rows.signatures  # compiled, not just called
+            finally:
+                await service.stop()
+
+        asyncio.run(run())
+    finally:
+        compiled.tick, compiled.rmp = real_tick, real_rmp

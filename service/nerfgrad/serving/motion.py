@@ -580,6 +580,26 @@ class MotionService:
             raise Overloaded("scenes are not prepared now: the service is starting or shutting down",
                              retry_after_s=self.config.retry_after_s)
         await self.geometry.spinner.in_thread(self.guide_grid, served, executor=lane)
+        await self.geometry.spinner.in_thread(self._warm_compiled, served, executor=lane)
+
+    @staticmethod
+    def _warm_compiled(served: Served) -> None:
+        """Call the compiled tick and policy once (the guide lane's thread), so that numba compiles
+        them now, not on the event loop at a stream's first tick: a fresh install (no numba cache
+        on disk) spends seconds there, which held every stream of a replica (a 24 s gap in the
+        balancer's drain drill on a loaded 2-core machine)."""
+        engine = served.batcher.engine
+        w = engine._compiled
+        if w is None or served.scene.distance.method != "bisection":
+            return
+        params = RmpParams.for_scene(served.scene.rmp)
+        if not compiled.rmp_supported(params):
+            return
+        prm = compiled.rmp_vector(params)
+        c = 0.5 * (np.asarray(served.scene.bounds.lo, np.float64) + np.asarray(served.scene.bounds.hi, np.float64))
+        compiled.tick(w, engine._scope, c, np.zeros(3), c, None, prm)
+        one = np.zeros((1, 3), np.float32)
+        compiled.rmp(c[None].astype(np.float32), one, c[None].astype(np.float32), np.ones(1, np.float32), one, prm)
 
     async def stop(self) -> None:
         """Refuse new rollouts and stop the running ones (their callers get Overloaded); call it
@@ -699,7 +719,7 @@ class MotionService:
                     or not batcher.lone():
                 return None
             limits = self.geometry.limits
-            x = check_in_motion_box(s, check_points([tick.position], limits, "position"), "position")
+            check_in_motion_box(s, check_points([tick.position], limits, "position"), "position")
             v = check_points([[0.0, 0.0, 0.0] if tick.velocity is None else tick.velocity], limits, "velocity",
                              bound=MAX_SPEED, unit="units/s")
             goal = np.asarray(guide.goal, dtype=np.float64)
