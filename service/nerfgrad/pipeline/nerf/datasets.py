@@ -147,7 +147,7 @@ class BackgroundPlan:
     text: str  # the sentence the report and the artifact's provenance carry
 
 
-def background_plan(has_alpha: bool, mode: str = "auto") -> BackgroundPlan:
+def background_plan(has_alpha: bool, mode: str = "auto", outer: bool = False) -> BackgroundPlan:
     """The background handling for data with or without alpha.
 
     Why these: with alpha, the target is known on any background, so white (NeRF-synthetic's
@@ -158,6 +158,8 @@ def background_plan(has_alpha: bool, mode: str = "auto") -> BackgroundPlan:
     random colour per ray the render can match a pixel only with opaque matter, never by letting
     a fixed backdrop colour show through (white would let white-ish walls be learnt as empty
     space). Such a NeRF is rendered on mid grey, the mean of the colours it was trained against.
+    ``outer``: the NeRF has an outer volume (:class:`~nerfgrad.pipeline.nerf.grid.OuterVolume`), so
+    that matter may lie beyond the box as well as inside it.
     """
     if mode not in BACKGROUND_MODES:
         raise ValueError(f"background {mode!r}: expected one of {', '.join(BACKGROUND_MODES)}")
@@ -174,9 +176,11 @@ def background_plan(has_alpha: bool, mode: str = "auto") -> BackgroundPlan:
         return BackgroundPlan(mode, 1.0, "no alpha: the images keep their captured background; rendered on white, so "
                                          "white-ish background may be learnt as empty space (right only for a white "
                                          "backdrop); no visual hull")
+    where = ("inside the scene box or beyond it, in the outer volume (contracted coordinates; never baked or "
+             "served)") if outer else "inside the scene box"
     return BackgroundPlan(mode, RANDOM_MEAN,
                           "no alpha: the images keep their captured background, which the NeRF must explain as matter "
-                          "inside the scene box; each training ray is composited on a random background colour, so only "
+                          f"{where}; each training ray is composited on a random background colour, so only "
                           f"opaque matter matches a pixel; rendered and evaluated on grey {RANDOM_MEAN:g}; no visual hull")
 
 

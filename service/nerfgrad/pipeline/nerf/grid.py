@@ -44,6 +44,11 @@ class GridNerfConfig:
     # (0.5), so a cell no ray has trained yet is never pruned; alpha ~1.6% per 0.016-unit sample
     lo: tuple[float, float, float] = (-1.5, -1.5, -1.5)  # world box the tables span
     hi: tuple[float, float, float] = (1.5, 1.5, 1.5)
+    # the world beyond the box (:class:`OuterVolume`): a capture without masks sees it in every frame
+    outer: bool = False
+    outer_density_res: int = 64  # cells per axis of its density table over the contracted cube [-2, 2]^3
+    outer_feature_res: int = 32
+    outer_samples: int = 48  # samples per ray outside the box (a quarter before it, the rest after)
 
     kind = "grid"
 
@@ -113,6 +118,7 @@ class GridNeRF(nn.Module):
                                      nn.Linear(c.width, c.width), nn.ReLU(), nn.Linear(c.width, 3))
         self.register_buffer("lo", torch.tensor(c.lo, dtype=torch.float32), persistent=False)
         self.register_buffer("hi", torch.tensor(c.hi, dtype=torch.float32), persistent=False)
+        self.outer = OuterVolume(c) if c.outer else None
 
     @property
     def scale(self) -> float:
@@ -153,10 +159,12 @@ class GridNeRF(nn.Module):
 
     def grid_parameters(self) -> list[nn.Parameter]:
         """The tables: trained with a far larger learning rate than the MLP (DVGO's 0.1 vs 1e-3)."""
-        return [self.density_grid, self.feature_grid]
+        outer = [] if self.outer is None else self.outer.field.grid_parameters()
+        return [self.density_grid, self.feature_grid, *outer]
 
     def mlp_parameters(self) -> list[nn.Parameter]:
-        return list(self.rgb_net.parameters())
+        outer = [] if self.outer is None else self.outer.field.mlp_parameters()
+        return [*self.rgb_net.parameters(), *outer]
 
     def density(self, x: torch.Tensor) -> torch.Tensor:
         """Density per world unit at world points x (..., 3), shape (...,); >= 0."""
@@ -186,5 +194,57 @@ class GridNeRF(nn.Module):
         the colour loss cannot see (the lesson of the floor scene: PSNR does not measure geometry)."""
         n = self.density_res
         g = self.density_grid.view(n, n, n)
-        return ((g[1:] - g[:-1]).pow(2).mean() + (g[:, 1:] - g[:, :-1]).pow(2).mean()
-                + (g[:, :, 1:] - g[:, :, :-1]).pow(2).mean())
+        tv = ((g[1:] - g[:-1]).pow(2).mean() + (g[:, 1:] - g[:, :-1]).pow(2).mean()
+              + (g[:, :, 1:] - g[:, :, :-1]).pow(2).mean())
+        return tv if self.outer is None else tv + self.outer.field.total_variation()
+
+
+#: the contracted cube's half-size: the box maps onto [-1, 1]^3 and the rest of space into the shell up to 2
+CONTRACTED = 2.0
+#: the outer volume's fog at the start, per contracted unit: thin (a ray's light crosses the whole
+#: shell at ~10% opacity), so the box's fog and the outer volume start on an equal footing and the
+#: rays' parallax, not the start, decides which of them holds a wall
+OUTER_DENSITY_INIT = 0.1
+
+
+class OuterVolume(nn.Module):
+    """Density and colour beyond the box, on a grid in mip-NeRF 360's contracted coordinates.
+
+    Why: without masks every pixel is matter somewhere, and a NeRF that has only its box must
+    paint the hall around it onto the box's faces, which the bake then serves as obstacles
+    hanging in the robot's space and which keeps every cell of the box sampled (issue 38). Here
+    what lies beyond the box is learnt beyond it. The box maps onto [-1, 1]^3 by its own centre
+    and half-sizes per axis (u = (x - centre) / half); outside it the L-infinity contraction
+    u -> (2 - 1/|u|_inf) u / |u|_inf (nerfacto's, with the box norm) folds all of space into the
+    shell up to |u|_inf = 2, where a second, coarse :class:`GridNeRF` spans [-2, 2]^3 (its nodes
+    inside the box are never read). Its density is optical depth per *contracted* unit, so a far
+    wall is as easy to make opaque as a near one.
+
+    The outer volume is never baked or served: the served box is what the bake sees, and space
+    beyond it is an obstacle (decision 0017). It only takes the blame for colours that come from
+    beyond the box.
+    """
+
+    def __init__(self, config: GridNerfConfig) -> None:
+        super().__init__()
+        c = CONTRACTED
+        self.field = GridNeRF(GridNerfConfig(density_res=config.outer_density_res, feature_res=config.outer_feature_res,
+                                             features=8, width=32, dir_freqs=2, view_dependent=config.view_dependent,
+                                             density_init=OUTER_DENSITY_INIT, lo=(-c, -c, -c), hi=(c, c, c)))
+        lo, hi = torch.tensor(config.lo, dtype=torch.float32), torch.tensor(config.hi, dtype=torch.float32)
+        self.register_buffer("centre", (lo + hi) / 2, persistent=False)
+        self.register_buffer("half_size", (hi - lo) / 2, persistent=False)
+        self.samples = config.outer_samples
+
+    def contract(self, x: torch.Tensor) -> torch.Tensor:
+        """World points (..., 3) -> contracted coordinates in [-2, 2]^3 (the box itself -> [-1, 1]^3)."""
+        u = (x - self.centre) / self.half_size
+        n = u.abs().amax(-1, keepdim=True).clamp_min(1e-9)
+        return torch.where(n <= 1.0, u, (CONTRACTED - 1.0 / n) * u / n)
+
+    def density(self, xc: torch.Tensor) -> torch.Tensor:
+        """Density per contracted unit at contracted points xc (P, 3)."""
+        return self.field.density(xc)
+
+    def colour(self, xc: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
+        return self.field.colour(xc, d)

@@ -145,7 +145,13 @@ def render_rays(model: NeRF, grid: OccupancyGrid, o: torch.Tensor, d: torch.Tens
     """Colour, opacity and expected depth of rays (R,3), evaluating the MLP only in occupied cells.
 
     ``background``: each ray's background colour (R, 3), e.g. random ones while training; None
-    composites on the fixed grey level ``cfg.background``."""
+    composites on the fixed grey level ``cfg.background``.
+
+    A grid model with an outer volume (:class:`~nerfgrad.pipeline.nerf.grid.OuterVolume`) also
+    samples each ray outside the box (:func:`outer_samples`), composited in order with the box's
+    samples; ``weights``, ``t``, ``delta``, ``transmittance`` and ``depth`` are then the box's
+    samples alone (what the distortion loss, the light bookkeeping and depth read), ``acc`` the
+    whole ray's opacity and ``acc_box`` the box's share of it."""
     r, s = o.shape[0], cfg.samples
     tn, tf = ray_segment(grid, o, d, cfg)
     hit = tf > tn
@@ -159,6 +165,9 @@ def render_rays(model: NeRF, grid: OccupancyGrid, o: torch.Tensor, d: torch.Tens
     mask = grid.lookup(x) & hit[:, None]
     sigma = torch.zeros(r, s, device=dev)
     rgb = torch.zeros(r, s, 3, device=dev)
+    outer = getattr(model, "outer", None)
+    if outer is not None:
+        return _render_with_outer(model, outer, o, d, t, delta, mask, tn, tf, hit, cfg, perturb, background)
     if mask.any() and hasattr(model, "colour"):  # density first, colour only where its weight can show
         sigma = sigma.masked_scatter(mask, model.density(x[mask]))
         with torch.no_grad():
@@ -172,6 +181,83 @@ def render_rays(model: NeRF, grid: OccupancyGrid, o: torch.Tensor, d: torch.Tens
         sigma = sigma.masked_scatter(mask, torch.relu(raw))
         rgb = rgb.masked_scatter(mask[..., None].expand(-1, -1, 3), c)
     return composite(sigma, rgb, t, delta, cfg.background if background is None else background)
+
+
+#: the outer volume's far end, in box half-sizes from the box's centre: contracted to within
+#: 1e-4 of the shell's edge, so that what a ray has not met by then is the background
+OUTER_FAR = 1e4
+
+
+def outer_samples(outer, o: torch.Tensor, d: torch.Tensor, tn: torch.Tensor, tf: torch.Tensor, hit: torch.Tensor,
+                  near: float, perturb: bool) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Samples of rays outside the box: (t (R, N) world units, their contracted points (R, N, 3),
+    each sample's bin length in contracted units (R, N)), in order along the ray.
+
+    A quarter before the box (from ``near`` to where the ray enters it, uniform in t; nothing when
+    the camera is inside the box) and the rest after it (from where the ray leaves it, or from
+    ``near`` for a ray that misses it, to ``OUTER_FAR`` half-sizes away), uniform in
+    g(t) = t / (t + R) with R the largest half-size: even near the box, even in disparity far from
+    it, as mip-NeRF 360 spaces its samples. The bins' lengths are measured in the contracted space,
+    where the outer volume's density lives."""
+    r, n = o.shape[0], outer.samples
+    n_pre = n // 4
+    n_post = n - n_pre
+    dev = o.device
+    big = float(outer.half_size.max())
+    t_end = torch.as_tensor(OUTER_FAR * big, device=dev)
+    pre_end = torch.where(hit, tn, torch.full_like(tn, near)).clamp(min=near)
+    edges_pre = near + (pre_end - near)[:, None] * torch.linspace(0, 1, n_pre + 1, device=dev)
+    start = torch.where(hit, tf, torch.full_like(tf, near)).clamp(min=near)
+    g0, g1 = start / (start + big), t_end / (t_end + big)
+    g = g0[:, None] + (g1 - g0)[:, None] * torch.linspace(0, 1, n_post + 1, device=dev)
+    edges_post = big * g / (1.0 - g).clamp_min(1e-12)
+    lo_e = torch.cat((edges_pre[:, :-1], edges_post[:, :-1]), dim=1)
+    hi_e = torch.cat((edges_pre[:, 1:], edges_post[:, 1:]), dim=1)
+    frac = torch.rand(r, n, device=dev) if perturb else torch.full((r, n), 0.5, device=dev)
+    t = lo_e + (hi_e - lo_e) * frac
+    c_lo = outer.contract(o[:, None] + d[:, None] * lo_e[..., None])
+    c_hi = outer.contract(o[:, None] + d[:, None] * hi_e[..., None])
+    delta_c = (c_hi - c_lo).norm(dim=-1)
+    return t, outer.contract(o[:, None] + d[:, None] * t[..., None]), delta_c
+
+
+def _render_with_outer(model, outer, o: torch.Tensor, d: torch.Tensor, t: torch.Tensor, delta: torch.Tensor,
+                       mask: torch.Tensor, tn: torch.Tensor, tf: torch.Tensor, hit: torch.Tensor, cfg: RenderConfig,
+                       perturb: bool, background: torch.Tensor | None) -> dict[str, torch.Tensor]:
+    """:func:`render_rays` for a model with an outer volume: the pre-box, box and post-box samples
+    composited in order (the box's in world units, the outer ones in contracted units)."""
+    r, s = t.shape
+    n_pre = outer.samples // 4
+    t_out, xc, delta_c = outer_samples(outer, o, d, tn, tf, hit, cfg.near, perturb)
+    x = o[:, None] + d[:, None] * t[..., None]
+    sigma_box = torch.zeros(r, s, device=o.device)
+    if mask.any():
+        sigma_box = sigma_box.masked_scatter(mask, model.density(x[mask]))
+    sigma_out = outer.density(xc.reshape(-1, 3)).reshape(r, -1)
+    sig = torch.cat((sigma_out[:, :n_pre], sigma_box, sigma_out[:, n_pre:]), dim=1)
+    dl = torch.cat((delta_c[:, :n_pre], delta, delta_c[:, n_pre:]), dim=1)
+    with torch.no_grad():
+        w = composite(sig.detach(), torch.zeros(*sig.shape, 3, device=o.device), torch.zeros_like(sig), dl, 0.0)["weights"]
+    w_pre, w_box, w_post = w[:, :n_pre], w[:, n_pre:n_pre + s], w[:, n_pre + s:]
+    dirs = d[:, None]
+    rgb_box = torch.zeros(r, s, 3, device=o.device)
+    live = mask & (w_box > COLOUR_WEIGHT_MIN)
+    if live.any():
+        rgb_box = rgb_box.masked_scatter(live[..., None].expand(-1, -1, 3),
+                                         model.colour(x[live], dirs.expand(-1, s, -1)[live]))
+    w_out = torch.cat((w_pre, w_post), dim=1)
+    rgb_out = torch.zeros(r, w_out.shape[1], 3, device=o.device)
+    live_o = w_out > COLOUR_WEIGHT_MIN
+    if live_o.any():
+        rgb_out = rgb_out.masked_scatter(live_o[..., None].expand(-1, -1, 3),
+                                         outer.colour(xc[live_o], dirs.expand(-1, w_out.shape[1], -1)[live_o]))
+    rgb = torch.cat((rgb_out[:, :n_pre], rgb_box, rgb_out[:, n_pre:]), dim=1)
+    tt = torch.cat((t_out[:, :n_pre], t, t_out[:, n_pre:]), dim=1)
+    out = composite(sig, rgb, tt, dl, cfg.background if background is None else background)
+    box = slice(n_pre, n_pre + s)
+    wb = out["weights"][:, box]
+    return {"rgb": out["rgb"], "acc": out["acc"], "acc_box": wb.sum(-1), "depth": (wb * t).sum(-1), "weights": wb,
+            "transmittance": out["transmittance"][:, box], "t": t, "delta": delta}
 
 
 def composite(sigma: torch.Tensor, rgb: torch.Tensor, t: torch.Tensor, delta: torch.Tensor,

@@ -114,6 +114,10 @@ class TrainConfig:
     background: str = setting("auto", choices=BACKGROUND_MODES,
                               help="what a training ray is composited on: auto is white where the images have "
                                    "alpha and a random colour per ray where they have none")
+    outer: str = setting("auto", choices=("auto", "on", "off"),
+                         help="grid model: an outer volume (nerfgrad.pipeline.nerf.grid.OuterVolume) learns what the "
+                              "cameras see beyond the box, in contracted coordinates, so that it is not painted onto "
+                              "matter inside the box; auto is on without alpha (a real capture), off with masks")
     grid_update_every: int = setting(500, unit="steps",
                                      help="refine the grid from the network's own density this often "
                                           "(after the first update step)")
@@ -143,6 +147,8 @@ class TrainConfig:
         check(self)
         if self.init == "stereo" and self.model != "grid":
             raise ConfigError("init", "--init stereo: only the grid model has a density table to start (--model grid)")
+        if self.outer == "on" and self.model != "grid":
+            raise ConfigError("outer", "--outer on: only the grid model has an outer volume (--model grid)")
         if self.depth_prior > 0 and self.init != "stereo":
             raise ConfigError("depth_prior", "--depth-prior: needs the stereo start's depths (--init stereo)")
 
@@ -163,6 +169,10 @@ class TrainConfig:
         if self.grid_sigma_min is not None:
             return self.grid_sigma_min
         return SIGMA_MIN if has_alpha else max(SIGMA_MIN, FOG_CUT * self.density_init)
+
+    def outer_on(self, has_alpha: bool) -> bool:
+        """``--outer`` as this data takes it: on where there are no masks (auto), for the grid model."""
+        return self.model == "grid" and (self.outer == "on" or (self.outer == "auto" and not has_alpha))
 
     def seen_min(self, has_alpha: bool) -> float:
         """``--grid-seen-min`` as this data takes it: 0 (off) where masks carve a visual hull."""
@@ -204,13 +214,15 @@ def table_schedule(cfg: TrainConfig) -> list[tuple[int, int, int]]:
     return rows[:-1] + [(rows[-1][0], cfg.density_res, cfg.feature_res)]  # exactly the full sizes, whatever the rounding
 
 
-def make_model(cfg: TrainConfig, lo: torch.Tensor, hi: torch.Tensor, sizes: tuple[int, int] | None = None) -> NerfModel:
+def make_model(cfg: TrainConfig, lo: torch.Tensor, hi: torch.Tensor, sizes: tuple[int, int] | None = None,
+               outer: bool = False) -> NerfModel:
     """The untrained representation ``--model`` names, over the data's box (world units); a grid
-    model's tables at ``sizes`` (density, feature cells per axis), by default its schedule's start."""
+    model's tables at ``sizes`` (density, feature cells per axis), by default its schedule's start,
+    with an outer volume beyond the box where ``outer``."""
     if cfg.model == "grid":
         d, f = sizes or table_schedule(cfg)[0][1:]
         return GridNeRF(GridNerfConfig(density_res=cfg.density_res, feature_res=cfg.feature_res,
-                                       view_dependent=cfg.view_dependent, density_init=cfg.density_init,
+                                       view_dependent=cfg.view_dependent, density_init=cfg.density_init, outer=outer,
                                        lo=tuple(float(v) for v in lo), hi=tuple(float(v) for v in hi)),
                         density_res=d, feature_res=f)
     return NeRF(NerfConfig(depth=cfg.depth, width=cfg.width))
@@ -218,8 +230,8 @@ def make_model(cfg: TrainConfig, lo: torch.Tensor, hi: torch.Tensor, sizes: tupl
 
 def grow_tables(model: GridNeRF, opt: torch.optim.Adam, density_res: int, feature_res: int) -> None:
     """Resample the tables (:meth:`GridNeRF.grow`) and start their Adam moments afresh: the old
-    moments belong to cells that no longer exist."""
-    for p in model.grid_parameters():
+    moments belong to cells that no longer exist (the outer volume's tables keep theirs)."""
+    for p in (model.density_grid, model.feature_grid):
         opt.state.pop(p, None)
     model.grow(density_res, feature_res)
     opt.param_groups[0]["params"] = model.grid_parameters()
@@ -367,7 +379,8 @@ def train(cfg: TrainConfig, export_dir: str | None = None) -> dict:
     # first, so that bad data leaves no run dir behind; the box is the data's (or --box), checked against the cameras
     ds = read_dataset(cfg.data, cfg.resolution, ("train",), box=cfg.box)
     views = ds.train
-    plan = background_plan(views.alpha is not None, cfg.background)
+    outer = cfg.outer_on(views.alpha is not None)
+    plan = background_plan(views.alpha is not None, cfg.background, outer=outer)
     run = Path(cfg.run_dir)
     run.mkdir(parents=True, exist_ok=True)
     ckpt_path = run / "ckpt.pt"
@@ -391,14 +404,15 @@ def train(cfg: TrainConfig, export_dir: str | None = None) -> dict:
     o, d, target = o.reshape(-1, 3).to(dev), d.reshape(-1, 3).to(dev), views.rgb.reshape(-1, 3).to(dev)
     # random backgrounds on RGBA data re-composite the target: rgb_white + (1 - alpha) (bg - 1) is the image on bg
     clear = None if views.alpha is None or plan.mode != "random" else (1.0 - views.alpha.reshape(-1, 1)).to(dev)
-    hit = _hitting_rays(grid, o, d, rcfg)
+    # with an outer volume every ray is matter somewhere, inside the box or beyond it: all of them train
+    hit = torch.arange(o.shape[0], device=dev) if outer else _hitting_rays(grid, o, d, rcfg)
     print(f"[nerf] {len(views.names)} views at {w}x{h}; box {list(lo)} .. {list(hi)} ({ds.box.source}); "
           f"occupancy grid {grid.res}^3 keeps {grid.occupied.float().mean().item():.1%} of the box; "
           f"{hit.numel()} of {o.shape[0]} rays cross it", flush=True)
     print(f"[nerf] background: {plan.text}", flush=True)
 
     schedule = table_schedule(cfg)
-    model = make_model(cfg, lo, hi).to(dev)
+    model = make_model(cfg, lo, hi, outer=outer).to(dev)
     opt = make_optimizer(model, cfg)
     step, elapsed = 0, 0.0
     gen = torch.Generator().manual_seed(cfg.seed)
@@ -409,7 +423,7 @@ def train(cfg: TrainConfig, export_dir: str | None = None) -> dict:
         if isinstance(model, GridNeRF):  # a coarse-to-fine run stopped before its full sizes: its tables' sizes now
             sizes = tuple(round(ck["model"][k].shape[0] ** (1 / 3)) for k in ("density_grid", "feature_grid"))
             if sizes != (model.density_res, model.feature_res):
-                model = make_model(cfg, lo, hi, sizes).to(dev)
+                model = make_model(cfg, lo, hi, sizes, outer=outer).to(dev)
                 opt = make_optimizer(model, cfg)
         model.load_state_dict(ck["model"])
         opt.load_state_dict(ck["optim"])
