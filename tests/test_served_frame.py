@@ -110,6 +110,27 @@ def test_a_scale_that_is_not_positive_is_one_line_and_exit_2(tmp_path: Path, val
     assert not (tmp_path / "work").exists() and not (tmp_path / "scenes").exists()
 
 
+def test_two_cameras_or_two_points_a_known_distance_apart_give_the_scale(tmp_path: Path) -> None:
+    """--scale-from: a tape measure between where the phone stood at two frames (or between two
+    points of the scene) gives metres per unit; the capture here is in half metres."""
+    data, truth = _capture(tmp_path / "data")
+    meta = json.loads((data / "transforms_train.json").read_text())
+    a, b = (str(Path(meta["frames"][i]["file_path"]).with_suffix("")) for i in (0, 9))  # names shared by the splits
+    metres = float(np.linalg.norm(truth["transforms_train.json"][0][:3, 3] - truth["transforms_train.json"][9][:3, 3]))
+    frame = served_frame(data, None, None, None, f"{a},{b},{metres!r}")
+    assert frame.metres_per_unit == pytest.approx(METRES_PER_UNIT, rel=1e-9)
+    assert frame.units.startswith("metres (--scale-from")
+    p, q = np.array([0.1, 0.2, 0.3]), np.array([0.4, -0.2, 0.3])  # 0.5 units apart: 1 m in half-metre units
+    frame = served_frame(data, None, None, None, ",".join(str(v) for v in (*p, *q, 1.0)))
+    assert frame.metres_per_unit == pytest.approx(2.0, rel=1e-9)
+    for bad, why in ((f"{a},nope,1", "no frame named 'nope'"), (f"{a},{a},1", "same place"),
+                     (f"{a},{b},0", "positive"), (f"{a},{b},x", "expected two cameras"), ("1,2,3,4", "expected")):
+        with pytest.raises(DatasetError, match=why):
+            served_frame(data, None, None, None, bad)
+    with pytest.raises(DatasetError, match="give one of them"):
+        served_frame(data, 2.0, None, None, f"{a},{b},1")
+
+
 def test_a_bad_up_is_refused(tmp_path: Path) -> None:
     with pytest.raises(DatasetError, match="--up"):
         served_frame(tmp_path, None, "0,0,0", None)

@@ -274,6 +274,9 @@ class BuildNerf:
                                  help="grid with --init stereo: weight of the loss that holds each ray's weight near "
                                       "its trusted stereo depth, so that surfaces stay where the stereo start put "
                                       "them (0: off)")
+    outer: str = setting("auto", choices=("auto", "on", "off"),
+                         help="grid: an outer volume learns what the cameras see beyond the box (never baked or "
+                              "served), so that it is not painted onto matter inside the box; auto: on without alpha")
     grid_res: int = setting(128, help="occupancy grid cells per axis")
     eval_views: int = setting(200, help="test views for the PSNR")
 
@@ -363,6 +366,10 @@ class BuildConfig:
     scale: float | None = setting(None, metavar="S", default_text="none: the poses' units",
                                   help="metres per world unit of the poses: the scene is built and served in metres "
                                        "(docs/training.md, 'The served frame')")
+    scale_from: str | None = setting(None, metavar="A,B,D", none="", default_text="none",
+                                     help="the scale from two things D metres apart: two cameras by their images' "
+                                          "stems (frame_00012,frame_00080,1.5) or two points in the poses' frame "
+                                          "(x,y,z,x,y,z,D); instead of --scale")
     up: str | None = setting(None, metavar="cameras|x,y,z", none="", default_text="none: the poses' frame as it is",
                              help="the up direction, turned onto +z so the floor is level: 'cameras' (their mean up "
                                   "vector) or a vector in the poses' frame")
@@ -409,7 +416,7 @@ def _train_config(cfg: BuildConfig, data: Path, work: Path):
                        model=n.model, density_res=n.density_res, feature_res=n.feature_res,
                        view_dependent=not n.lambertian, density_init=n.density_init, near=n.near,
                        density_res_start=n.density_res_start, init=n.init, depth_prior=n.depth_prior,
-                       batch_rays=n.batch_rays, width=n.width, samples=n.samples, grid_res=n.grid_res,
+                       batch_rays=n.batch_rays, width=n.width, samples=n.samples, grid_res=n.grid_res, outer=n.outer,
                        box=cfg.box, threads=cfg.threads, checkpoint_every_s=60.0, device=cfg.device)
     # the issue's floor-scene finding: refining the occupancy grid early is what keeps a step fast
     tcfg = replace(tcfg, grid_update_start=min(300, max(1, steps // 4)), grid_update_every=min(500, max(1, steps // 4)))
@@ -455,7 +462,8 @@ class BuildRun:
         from nerfgrad.pipeline.nerf.served_frame import served_frame, write_served_data
 
         res, box = self.cfg.nerf.resolution, self.cfg.box
-        frame_flags = {"scale": self.cfg.scale, "up": self.cfg.up, "dataparser": self.cfg.splats.dataparser_transforms}
+        frame_flags = {"scale": self.cfg.scale, "up": self.cfg.up, "dataparser": self.cfg.splats.dataparser_transforms,
+                       "scale_between": self.cfg.scale_from}
         source, framed = self.data, self.work / "data"
 
         def data_stage() -> dict:
@@ -716,8 +724,8 @@ def one_source(cfg: BuildConfig) -> bool:
         print("nerfgrad build: give one of --data DIR (posed images) and --splat FILE.ply (a 3D Gaussian Splatting "
               "scene)", file=sys.stderr)
         return False
-    if cfg.splats.splat is not None and (cfg.scale is not None or cfg.up is not None):
-        print("nerfgrad build: --scale and --up apply to --data builds; a --splat build is served in its "
+    if cfg.splats.splat is not None and (cfg.scale is not None or cfg.up is not None or cfg.scale_from):
+        print("nerfgrad build: --scale, --scale-from and --up apply to --data builds; a --splat build is served in its "
               "--dataparser-transforms frame", file=sys.stderr)
         return False
     return True
@@ -739,6 +747,9 @@ def run_build(cfg: BuildConfig, argv: list[str], planning: PlanningCheck | None 
         return 2
     if cfg.scale is not None and not (math.isfinite(cfg.scale) and cfg.scale > 0):  # before anything is written
         print(f"nerfgrad build: --scale {cfg.scale:g}: metres per world unit must be a positive number", file=sys.stderr)
+        return 2
+    if cfg.scale is not None and cfg.scale_from:
+        print("nerfgrad build: --scale and --scale-from: give one of them", file=sys.stderr)
         return 2
     if cfg.data is None:  # --splat: nerfgrad.pipeline.splat_build.run_splat_build, which the command calls
         print("nerfgrad build: run_build builds from --data; a --splat build is run_splat_build's", file=sys.stderr)

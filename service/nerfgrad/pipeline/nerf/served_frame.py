@@ -12,7 +12,11 @@ x in transforms.json's frame). ``nerfgrad build`` serves, in this order:
 2. levelled with ``--up``: ``cameras`` (the cameras' mean up vector, OpenGL +y of each view) or a
    vector ``x,y,z`` in that frame is turned onto +z by the smallest rotation, so a floor the
    cameras stood on is level; no ``--up``: the frame as it is;
-3. in metres with ``--scale S`` (metres per world unit of the poses, > 0): every length times S.
+3. in metres with ``--scale S`` (metres per world unit of the poses, > 0): every length times S;
+   or with ``--scale-from A,B,D``: two things a tape measure found D metres apart, either two
+   cameras (the stems of their images' file names, ``frame_00012,frame_00080``: where the phone
+   was at those frames) or two points ``x,y,z,x,y,z`` in the poses' frame (read off the viewer or
+   the sparse model); S is then D over their distance in the capture's frame.
 
 The composite is one similarity, served = M [x; 1] with M's 3x3 part c Q (Q a rotation, c > 0).
 It is applied to the poses once, before anything is read: the build writes the transformed
@@ -129,10 +133,65 @@ def _poses(files: list[Path]) -> np.ndarray:
     return np.stack([np.vstack([p[:3], [0, 0, 0, 1]]) for p in out])
 
 
-def served_frame(root: Path, scale: float | None, up: str | None, dataparser: str | None) -> ServedFrame:
+def _camera_centres(files: list[Path]) -> dict[str, np.ndarray]:
+    """Each frame's camera centre in the poses' frame, by its image's path without the suffix
+    (``images/frame_00012``) and, where no other frame shares it, by its stem (``frame_00012``)."""
+    out: dict[str, np.ndarray] = {}
+    stems: dict[str, list[np.ndarray]] = {}
+    for f in files:
+        try:
+            for fr in json.loads(f.read_text())["frames"]:
+                path = Path(str(fr["file_path"]))
+                c = np.asarray(fr["transform_matrix"], dtype=np.float64)[:3, 3]
+                out[str(path.with_suffix("")).removeprefix("./")] = c
+                stems.setdefault(path.stem, []).append(c)
+        except (OSError, ValueError, KeyError, TypeError, IndexError) as e:
+            raise DatasetError(f"{f}: cannot read the poses (frames[].file_path, transform_matrix): {e}") from None
+    out.update({k: v[0] for k, v in stems.items() if len(v) == 1 and k not in out})
+    return out
+
+
+def scale_from(root: Path, text: str, m: np.ndarray) -> float:
+    """``--scale-from``: metres per unit of the frame ``m`` maps the poses into (the capture's),
+    from two cameras ``A,B,D`` or two points ``x,y,z,x,y,z,D`` that are D metres apart."""
+    parts = [p.strip() for p in text.split(",")]
+    usage = (f"--scale-from {text!r}: expected two cameras and their distance in metres (frame_00012,frame_00080,1.5) "
+             "or two points in the poses' frame and theirs (x,y,z,x,y,z,D)")
+    try:
+        dist = float(parts[-1])
+    except (ValueError, IndexError):
+        raise DatasetError(usage) from None
+    if len(parts) == 3:
+        centres = _camera_centres(pose_files(root))
+        keys = [str(Path(n).with_suffix("")).removeprefix("./") for n in parts[:2]]
+        missing = [n for n, k in zip(parts[:2], keys) if k not in centres]
+        if missing:
+            some = ", ".join(sorted(centres)[:3])
+            raise DatasetError(f"--scale-from: no frame named {missing[0]!r} in the poses (their images: {some}, ...)")
+        a, b = (centres[k] for k in keys)
+    elif len(parts) == 7:
+        try:
+            a, b = np.asarray([float(v) for v in parts[:3]]), np.asarray([float(v) for v in parts[3:6]])
+        except ValueError:
+            raise DatasetError(usage) from None
+    else:
+        raise DatasetError(usage)
+    if not (math.isfinite(dist) and dist > 0):
+        raise DatasetError(f"--scale-from: the distance {parts[-1]!r} must be a positive number of metres")
+    apart = float(np.linalg.norm(m[:3, :3] @ (np.asarray(a) - np.asarray(b))))
+    if not (math.isfinite(apart) and apart > 1e-9):
+        raise DatasetError(f"--scale-from: {parts[0]} and {parts[1] if len(parts) == 3 else 'the second point'} are at "
+                           "the same place; give two that are apart")
+    return dist / apart
+
+
+def served_frame(root: Path, scale: float | None, up: str | None, dataparser: str | None,
+                 scale_between: str | None = None) -> ServedFrame:
     """The similarity from the data's poses to the served frame (see the module doc)."""
     if scale is not None and not (math.isfinite(scale) and scale > 0):
         raise DatasetError(f"--scale {scale!r}: metres per world unit must be a positive number")
+    if scale is not None and scale_between:
+        raise DatasetError("--scale and --scale-from: give one of them")
     want_up = parse_up(up)
     m = np.eye(4)
     name, units = "the poses' frame (transforms.json)", "the poses' world units"
@@ -141,6 +200,10 @@ def served_frame(root: Path, scale: float | None, up: str | None, dataparser: st
         m[:3, :3], m[:3, 3] = r.T / s, -r.T @ t
         name = "the capture's frame (transforms.json's, nerfstudio's dataparser transform undone)"
         units = "the capture's units (those of its transforms.json poses)"
+    scale_text = None
+    if scale_between:
+        scale = scale_from(root, scale_between, m)
+        scale_text = f"--scale-from {scale_between}: {scale:.6g} metres per unit"
     up_text = "as given"
     if want_up is not None:
         poses = np.einsum("ij,njk->nik", m, _poses(pose_files(root)))
@@ -158,7 +221,7 @@ def served_frame(root: Path, scale: float | None, up: str | None, dataparser: st
         name += ", levelled (+z up)"
     if scale is not None:
         m = np.diag([scale, scale, scale, 1.0]) @ m
-        units = "metres"
+        units = "metres" if scale_text is None else f"metres ({scale_text})"
     return ServedFrame(tuple(tuple(float(v) for v in row) for row in m), name, units,
                        None if scale is None else float(scale), up_text,
                        changed=dataparser is not None or want_up is not None or scale is not None)
