@@ -47,13 +47,13 @@ def capture(root: Path, size: int, views: int) -> Path:
 
 
 def run(data: Path, steps: int, start: int, every: int, work: Path, seen_min: float | None = None,
-        sigma_min: float | None = None) -> dict:
+        sigma_min: float | None = None, outer: str = "auto") -> dict:
     from nerfgrad.pipeline.nerf.train import TrainConfig, train
 
     cfg = TrainConfig(data=str(data), run_dir=str(work), resolution=48, steps=steps, model="grid", density_res=48,
                       feature_res=16, batch_rays=1024, grid_res=64, threads=1, checkpoint_every_s=1e9,
                       grid_update_start=start, grid_update_every=every, grid_seen_min=seen_min,
-                      grid_sigma_min=sigma_min)
+                      grid_sigma_min=sigma_min, outer=outer)
     log = StringIO()
     head = steps - steps // 4
     t, c = time.time(), time.process_time()
@@ -65,7 +65,7 @@ def run(data: Path, steps: int, start: int, every: int, work: Path, seen_min: fl
     tail_wall, tail_cpu = time.time() - t_tail, time.process_time() - c_tail
     shares = [float(m) for m in re.findall(r"grid refined to ([0-9.]+)%", log.getvalue())]
     tail = max(1, steps - head)
-    return {"start": start, "every": every, "seen_min": cfg.seen_min(False), "sigma_min": cfg.sigma_cut(False),
+    return {"start": start, "every": every, "outer": cfg.outer_on(False), "seen_min": cfg.seen_min(False), "sigma_min": cfg.sigma_cut(False),
             "wall_s": round(wall, 1),
             "s_per_step": round(wall / steps, 4), "cpu_s_per_step": round(cpu / steps, 4),
             "last_quarter_s_per_step": round(tail_wall / tail, 4),
@@ -81,6 +81,8 @@ def main() -> None:
                     help="start:every[:seen-min[:sigma-min]] comma separated; left out: the trainer's defaults "
                          "without masks (--grid-seen-min, --grid-sigma-min); 0:0.5 is pruning by density alone at "
                          "the masked cut, as before issue 38's fix")
+    ap.add_argument("--outer", choices=("auto", "on", "off"), default="auto",
+                    help="the trainer's --outer (auto: on, as without masks); off: the box alone, as before it")
     a = ap.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         data = capture(Path(tmp) / "data", 48, a.views)
@@ -90,7 +92,8 @@ def main() -> None:
             start, every = int(parts[0]), int(parts[1])
             seen_min = float(parts[2]) if len(parts) > 2 else None
             sigma_min = float(parts[3]) if len(parts) > 3 else None
-            rows.append(run(data, a.steps, start, every, Path(tmp) / f"run{i}", seen_min, sigma_min))
+            rows.append(run(data, a.steps, start, every, Path(tmp) / f"run{i}", seen_min, sigma_min,
+                            a.outer))
             print(json.dumps(rows[-1]), flush=True)
 
 

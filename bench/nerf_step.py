@@ -34,7 +34,8 @@ def main() -> None:
     ck = torch.load(f"{a.run_dir}/ckpt.pt", weights_only=False, map_location="cpu")
     cfg = TrainConfig.from_dict(ck["config"])
     ds = read_dataset(cfg.data, cfg.resolution, ("train",), box=cfg.box)
-    plan = background_plan(ds.train.alpha is not None, cfg.background)
+    outer = any(k.startswith("outer.") for k in ck["model"])  # the run's model had an outer volume
+    plan = background_plan(ds.train.alpha is not None, cfg.background, outer=outer)
     o, d = ds.train.rays()
     o, d, tgt = o.reshape(-1, 3), d.reshape(-1, 3), ds.train.rgb.reshape(-1, 3)
     near = ds.near_far[0] if cfg.near is None else cfg.near
@@ -43,9 +44,9 @@ def main() -> None:
     refined = OccupancyGrid(ck["grid"], lo, hi)
     gen = torch.Generator().manual_seed(1)
     batches = [torch.randint(o.shape[0], (cfg.batch_rays,), generator=gen) for _ in range(a.steps)]
-    rows = {"step": ck["step"], "kept_share_of_box": round(float(ck["grid"].float().mean()), 4)}
+    rows = {"step": ck["step"], "kept_share_of_box": round(float(ck["grid"].float().mean()), 4), "outer": outer}
     for name, grid in (("refined", refined), ("full", OccupancyGrid(torch.ones_like(ck["grid"]), lo, hi))):
-        model = make_model(cfg, ds.box.lo, ds.box.hi)
+        model = make_model(cfg, ds.box.lo, ds.box.hi, outer=outer)
         model.load_state_dict(ck["model"])
         opt = make_optimizer(model, cfg)
         seen = torch.zeros(grid.occupied.shape)
