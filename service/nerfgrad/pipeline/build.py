@@ -476,7 +476,7 @@ class BuildRun:
                 ds = read_dataset(data, res, ("train",), box=box)
             sm = ds.summary()
             return {"format": sm["flavour"], "box": sm["box"], "has_alpha": ds.has_alpha,
-                    "background": ds.background, "train_views": len(ds.train.names), "hw": list(ds.train.hw),
+                    "background": self.background_text(ds.has_alpha), "train_views": len(ds.train.names), "hw": list(ds.train.hw),
                     "notes": list(ds.notes), "frame": frame.to_dict(), "units": frame.units_line(),
                     "served_data": str(data)}
 
@@ -505,6 +505,12 @@ class BuildRun:
             meta["units"] = d["units"]
             meta["provenance"]["frame"] = d["frame"]
         update_scene_json(self.staged.parent, self.name, change)
+
+    def background_text(self, has_alpha: bool) -> str:
+        """How the NeRF stage handles the background: the data's rule and the trainer's ``--outer``."""
+        from nerfgrad.pipeline.nerf.datasets import background_plan
+
+        return background_plan(has_alpha, self.tcfg.background, outer=self.tcfg.outer_on(has_alpha)).text
 
     def nerf_key(self) -> dict:
         """The NeRF settings that make a trained NeRF this build's (the ledger key of budget and nerf)."""

@@ -115,7 +115,7 @@ class Dataset:
     @property
     def background(self) -> str:
         """How the trainer handles the background by default (``--background auto``), in a sentence for the report."""
-        return background_plan(self.has_alpha).text
+        return background_plan(self.has_alpha, outer=not self.has_alpha).text  # --outer auto: on without alpha
 
     def summary(self) -> dict:
         """What a report or scene.json records about the data."""
@@ -521,7 +521,7 @@ def read_dataset(root: str | Path, resolution: int, splits: Sequence[str] = ("tr
         views[s], split_notes = _load_views(lay.chosen[s][:limit] if limit else lay.chosen[s], resolution, s)
         notes += split_notes
     if not all(v.alpha is not None for v in views.values()):
-        notes.append(background_plan(False).text)
+        notes.append(background_plan(False, outer=True).text)  # --outer auto
     nf, nf_rule = near_far(lay.layout, scene_box, _cameras(lay.frames)[0])
     return Dataset(root=root, layout=lay.layout, flavour=lay.flavour, resolution=resolution, splits=views,
                    box=scene_box, split_rule=lay.rule, camera_model=lay.model, undistorted=undistorted,
