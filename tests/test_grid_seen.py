@@ -58,7 +58,7 @@ def test_cells_behind_a_wall_or_outside_every_ray_are_pruned() -> None:
 
     # without masks the cut is above the start's fog (2 x density_init 1): what the rays' loss
     # left at the fog is dropped as well; the wall, and its cells dilated by one, stay
-    cut = TrainConfig(data="unused").sigma_cut(has_alpha=False)
+    cut = TrainConfig(data="unused", outer="off").sigma_cut(has_alpha=False)
     assert cut == 2.0
     lean = refine_grid(model, full, cut, gen, seen=seen, seen_min=SEEN_MIN_NO_MASKS).occupied
     near_wall = ((cx > 0.2 - 0.25) & (cx < 0.4 + 0.25)).nonzero().squeeze(-1)  # a partly filled cell, dilated
@@ -70,7 +70,10 @@ def test_cells_behind_a_wall_or_outside_every_ray_are_pruned() -> None:
 def test_seen_rule_and_fog_cut_are_off_with_masks_and_on_without() -> None:
     cfg = TrainConfig(data="unused")
     assert cfg.sigma_cut(has_alpha=True) == SIGMA_MIN == 0.5
-    assert TrainConfig(data="unused", density_init=0.1).sigma_cut(has_alpha=False) == SIGMA_MIN
+    assert TrainConfig(data="unused", density_init=0.1, outer="off").sigma_cut(has_alpha=False) == SIGMA_MIN
+    # an outer volume lets the rays see through the box, so they lower the fog themselves: the masked cut
+    assert cfg.sigma_cut(has_alpha=False) == SIGMA_MIN
+    assert TrainConfig(data="unused", outer="off").sigma_cut(has_alpha=False) == 2.0
     assert TrainConfig(data="unused", grid_sigma_min=0.7).sigma_cut(has_alpha=False) == 0.7
     assert cfg.seen_min(has_alpha=True) == 0.0
     assert cfg.seen_min(has_alpha=False) == SEEN_MIN_NO_MASKS

@@ -8,7 +8,7 @@ import torch
 
 from nerfgrad.pipeline.nerf.artifact import load_nerf, save_nerf
 from nerfgrad.pipeline.nerf.grid import GridNeRF, GridNerfConfig
-from nerfgrad.pipeline.nerf.train import FOG_CUT
+from nerfgrad.pipeline.nerf.train import SIGMA_MIN
 from nerfgrad.pipeline.nerf.render import OccupancyGrid, RenderConfig, outer_samples, ray_segment, render_rays
 
 BOX = ((-1.0, -1.0, -1.0), (1.0, 1.0, 1.0))
@@ -81,9 +81,9 @@ def _train(outer: bool, steps: int = 150) -> tuple[GridNeRF, float, float, float
         out = render_rays(model, grid, o, d, RCFG, perturb=False)
         box_acc = float(out.get("acc_box", out["acc"]).mean())
         mse = float(((out["rgb"] - tgt) ** 2).mean())
-        # what the trainer's first refinement would keep of the box: density raised above its cut,
-        # twice the start's fog (the rule without masks, TrainConfig.sigma_cut)
-        kept = float((model.density(torch.rand(20000, 3, generator=gen) * 2 - 1) > FOG_CUT * 1.0).float().mean())
+        # what a refinement would keep of the box by density (TrainConfig.sigma_cut): the cut with an
+        # outer volume, below the start's fog 1, so a cell must have been lowered to be dropped
+        kept = float((model.density(torch.rand(20000, 3, generator=gen) * 2 - 1) > SIGMA_MIN).float().mean())
     return model, box_acc, mse, kept
 
 
@@ -92,8 +92,8 @@ def test_a_far_wall_is_learnt_beyond_the_box_not_painted_into_it() -> None:
     inside the box (the phone capture's "opaque block"); with one, the box stays clear."""
     _, box_off, mse_off, kept_off = _train(outer=False)
     _, box_on, mse_on, kept_on = _train(outer=True)
-    assert box_off > 0.9 and kept_off > 0.5  # the box was filled to paint the wall
-    assert box_on < 0.5 and kept_on < 0.1, (box_on, kept_on)  # the wall went beyond the box; the fog is going
+    assert box_off > 0.9 and kept_off > 0.9, (box_off, kept_off)  # the box was filled to paint the wall
+    assert box_on < 0.5 and kept_on < 0.6, (box_on, kept_on)  # the wall went beyond the box; the fog is going
     assert mse_on < 0.5 * mse_off  # and the pixels are matched better where they come from
 
 

@@ -122,13 +122,13 @@ class TrainConfig:
                                      help="refine the grid from the network's own density this often "
                                           "(after the first update step)")
     grid_update_start: int = setting(1000, unit="steps", help="the first grid refinement's step")
-    grid_sigma_min: float | None = setting(None, min=0.0, default_text="0.5 with masks; without, "
-                                                                      "2 x --density-init (at least 0.5)",
+    grid_sigma_min: float | None = setting(None, min=0.0, default_text="0.5 with masks or an outer volume; "
+                                                                      "else 2 x --density-init (at least 0.5)",
                                            help="cells whose sampled density never reaches this are skipped "
-                                                "(0.5: alpha ~1.5% per sample). Without masks the rays' loss "
-                                                "keeps the start's fog where it is harmless (random backgrounds "
-                                                "want every ray opaque), so the cut is above the fog: a cell "
-                                                "must have been raised to be kept")
+                                                "(0.5: alpha ~1.5% per sample). Without masks and without an "
+                                                "outer volume the rays' loss keeps the start's fog where it is "
+                                                "harmless (random backgrounds want every ray opaque), so the cut "
+                                                "is above the fog: a cell must have been raised to be kept")
     grid_seen_min: float | None = setting(None, min=0.0, max=1.0, default_text="0.01 without masks, 0 with masks",
                                           help="cells that no training sample since the last refinement reached "
                                                "with at least this transmittance (light left of the ray) are "
@@ -168,7 +168,12 @@ class TrainConfig:
         """``--grid-sigma-min`` as this data takes it (its help says why it differs without masks)."""
         if self.grid_sigma_min is not None:
             return self.grid_sigma_min
-        return SIGMA_MIN if has_alpha else max(SIGMA_MIN, FOG_CUT * self.density_init)
+        if has_alpha or self.outer_on(has_alpha):
+            # with an outer volume a ray may be transparent through the box (its light comes from beyond),
+            # so the rays lower the fog where they see through it; a cut above the fog pruned the surfaces
+            # before the rays had raised them, while the outer volume took their colours (decision 0020)
+            return SIGMA_MIN
+        return max(SIGMA_MIN, FOG_CUT * self.density_init)
 
     def outer_on(self, has_alpha: bool) -> bool:
         """``--outer`` as this data takes it: on where there are no masks (auto), for the grid model."""
