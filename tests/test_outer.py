@@ -33,7 +33,7 @@ def test_contraction_keeps_the_box_and_folds_the_rest_into_the_shell() -> None:
     assert (outer.contract(ray)[:, 0].diff() > 0).all()  # monotone along a ray
 
 
-def test_outer_samples_lie_outside_the_box_in_order() -> None:
+def test_outer_samples_lie_beyond_the_box_in_order() -> None:
     outer = _model(True).outer
     grid = OccupancyGrid.full(*BOX, res=8)
     gen = torch.Generator().manual_seed(1)
@@ -43,11 +43,10 @@ def test_outer_samples_lie_outside_the_box_in_order() -> None:
     hit = tf > tn
     t, xc, delta_c = outer_samples(outer, o, d, tn, tf, hit, RCFG.near, perturb=True)
     x = o[:, None] + d[:, None] * t[..., None]
-    live = delta_c > 0  # a camera inside the box has no run before it: zero-length bins at the camera
-    assert (x.abs().amax(-1) >= 1 - 1e-4)[live].all()
-    assert not live[:64, : outer.samples // 4].any() and live[:, outer.samples // 4:].all()
-    assert (t.diff(dim=1)[:, outer.samples // 4:] > 0).all()
-    assert (xc.abs().amax(-1) < 2).all() and (delta_c >= 0).all()
+    assert (x.abs().amax(-1) >= 1 - 1e-4).all()  # never inside the box
+    assert (t[hit] >= tf[hit, None] - 1e-5).all()  # nothing between a camera and the box it looks at
+    assert (t.diff(dim=1) > 0).all() and (delta_c > 0).all()
+    assert (xc.abs().amax(-1) < 2).all()
     # a ray's contracted length beyond the box is at most the shell's diagonal crossing
     assert (delta_c.sum(-1) <= 2 * 2 * math.sqrt(3) + 1e-3).all()
 

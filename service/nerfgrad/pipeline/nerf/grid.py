@@ -48,7 +48,7 @@ class GridNerfConfig:
     outer: bool = False
     outer_density_res: int = 64  # cells per axis of its density table over the contracted cube [-2, 2]^3
     outer_feature_res: int = 32
-    outer_samples: int = 48  # samples per ray outside the box (a quarter before it, the rest after)
+    outer_samples: int = 48  # samples per ray beyond the box
 
     kind = "grid"
 

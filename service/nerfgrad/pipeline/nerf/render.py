@@ -190,30 +190,30 @@ OUTER_FAR = 1e4
 
 def outer_samples(outer, o: torch.Tensor, d: torch.Tensor, tn: torch.Tensor, tf: torch.Tensor, hit: torch.Tensor,
                   near: float, perturb: bool) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Samples of rays outside the box: (t (R, N) world units, their contracted points (R, N, 3),
+    """Samples of rays beyond the box: (t (R, N) world units, their contracted points (R, N, 3),
     each sample's bin length in contracted units (R, N)), in order along the ray.
 
-    A quarter before the box (from ``near`` to where the ray enters it, uniform in t; nothing when
-    the camera is inside the box) and the rest after it (from where the ray leaves it, or from
-    ``near`` for a ray that misses it, to ``OUTER_FAR`` half-sizes away), uniform in
-    g(t) = t / (t + R) with R the largest half-size: even near the box, even in disparity far from
-    it, as mip-NeRF 360 spaces its samples. The bins' lengths are measured in the contracted space,
-    where the outer volume's density lives."""
-    r, n = o.shape[0], outer.samples
-    n_pre = n // 4
-    n_post = n - n_pre
+    From where the ray leaves the box (a ray that misses it: from its closest approach to the
+    box's centre, or ``near``) to ``OUTER_FAR`` half-sizes away, uniform in g(t) = t / (t + R)
+    with R the largest half-size: even near the box, even in disparity far from it, as mip-NeRF
+    360 spaces its samples. The bins' lengths are measured in the contracted space, where the
+    outer volume's density lives.
+
+    Why nothing before the box: the cameras of a capture stand around the box, in the outer
+    volume's coarse shell; sampled there, it painted each view on a haze in front of its own
+    camera (opacity 0.78 before the rays reached the box, on the floor's phone capture), and
+    the box's surfaces never saw the light (decision 0020)."""
+    n = outer.samples
     dev = o.device
     big = float(outer.half_size.max())
     t_end = torch.as_tensor(OUTER_FAR * big, device=dev)
-    pre_end = torch.where(hit, tn, torch.full_like(tn, near)).clamp(min=near)
-    edges_pre = near + (pre_end - near)[:, None] * torch.linspace(0, 1, n_pre + 1, device=dev)
-    start = torch.where(hit, tf, torch.full_like(tf, near)).clamp(min=near)
+    closest = ((outer.centre - o) * d).sum(-1)
+    start = torch.where(hit, tf, closest).clamp(min=near)
     g0, g1 = start / (start + big), t_end / (t_end + big)
-    g = g0[:, None] + (g1 - g0)[:, None] * torch.linspace(0, 1, n_post + 1, device=dev)
-    edges_post = big * g / (1.0 - g).clamp_min(1e-12)
-    lo_e = torch.cat((edges_pre[:, :-1], edges_post[:, :-1]), dim=1)
-    hi_e = torch.cat((edges_pre[:, 1:], edges_post[:, 1:]), dim=1)
-    frac = torch.rand(r, n, device=dev) if perturb else torch.full((r, n), 0.5, device=dev)
+    g = g0[:, None] + (g1 - g0)[:, None] * torch.linspace(0, 1, n + 1, device=dev)
+    edges = big * g / (1.0 - g).clamp_min(1e-12)
+    lo_e, hi_e = edges[:, :-1], edges[:, 1:]
+    frac = torch.rand(o.shape[0], n, device=dev) if perturb else torch.full((o.shape[0], n), 0.5, device=dev)
     t = lo_e + (hi_e - lo_e) * frac
     c_lo = outer.contract(o[:, None] + d[:, None] * lo_e[..., None])
     c_hi = outer.contract(o[:, None] + d[:, None] * hi_e[..., None])
@@ -224,40 +224,36 @@ def outer_samples(outer, o: torch.Tensor, d: torch.Tensor, tn: torch.Tensor, tf:
 def _render_with_outer(model, outer, o: torch.Tensor, d: torch.Tensor, t: torch.Tensor, delta: torch.Tensor,
                        mask: torch.Tensor, tn: torch.Tensor, tf: torch.Tensor, hit: torch.Tensor, cfg: RenderConfig,
                        perturb: bool, background: torch.Tensor | None) -> dict[str, torch.Tensor]:
-    """:func:`render_rays` for a model with an outer volume: the pre-box, box and post-box samples
-    composited in order (the box's in world units, the outer ones in contracted units)."""
+    """:func:`render_rays` for a model with an outer volume: the box's samples, then the outer
+    volume's beyond it (the box's in world units, the outer ones in contracted units)."""
     r, s = t.shape
-    n_pre = outer.samples // 4
     t_out, xc, delta_c = outer_samples(outer, o, d, tn, tf, hit, cfg.near, perturb)
     x = o[:, None] + d[:, None] * t[..., None]
     sigma_box = torch.zeros(r, s, device=o.device)
     if mask.any():
         sigma_box = sigma_box.masked_scatter(mask, model.density(x[mask]))
     sigma_out = outer.density(xc.reshape(-1, 3)).reshape(r, -1)
-    sig = torch.cat((sigma_out[:, :n_pre], sigma_box, sigma_out[:, n_pre:]), dim=1)
-    dl = torch.cat((delta_c[:, :n_pre], delta, delta_c[:, n_pre:]), dim=1)
+    sig = torch.cat((sigma_box, sigma_out), dim=1)
+    dl = torch.cat((delta, delta_c), dim=1)
     with torch.no_grad():
         w = composite(sig.detach(), torch.zeros(*sig.shape, 3, device=o.device), torch.zeros_like(sig), dl, 0.0)["weights"]
-    w_pre, w_box, w_post = w[:, :n_pre], w[:, n_pre:n_pre + s], w[:, n_pre + s:]
+    w_box, w_out = w[:, :s], w[:, s:]
     dirs = d[:, None]
     rgb_box = torch.zeros(r, s, 3, device=o.device)
     live = mask & (w_box > COLOUR_WEIGHT_MIN)
     if live.any():
         rgb_box = rgb_box.masked_scatter(live[..., None].expand(-1, -1, 3),
                                          model.colour(x[live], dirs.expand(-1, s, -1)[live]))
-    w_out = torch.cat((w_pre, w_post), dim=1)
     rgb_out = torch.zeros(r, w_out.shape[1], 3, device=o.device)
     live_o = w_out > COLOUR_WEIGHT_MIN
     if live_o.any():
         rgb_out = rgb_out.masked_scatter(live_o[..., None].expand(-1, -1, 3),
                                          outer.colour(xc[live_o], dirs.expand(-1, w_out.shape[1], -1)[live_o]))
-    rgb = torch.cat((rgb_out[:, :n_pre], rgb_box, rgb_out[:, n_pre:]), dim=1)
-    tt = torch.cat((t_out[:, :n_pre], t, t_out[:, n_pre:]), dim=1)
-    out = composite(sig, rgb, tt, dl, cfg.background if background is None else background)
-    box = slice(n_pre, n_pre + s)
-    wb = out["weights"][:, box]
+    out = composite(sig, torch.cat((rgb_box, rgb_out), dim=1), torch.cat((t, t_out), dim=1), dl,
+                    cfg.background if background is None else background)
+    wb = out["weights"][:, :s]
     return {"rgb": out["rgb"], "acc": out["acc"], "acc_box": wb.sum(-1), "depth": (wb * t).sum(-1), "weights": wb,
-            "transmittance": out["transmittance"][:, box], "t": t, "delta": delta}
+            "transmittance": out["transmittance"][:, :s], "t": t, "delta": delta}
 
 
 def composite(sigma: torch.Tensor, rgb: torch.Tensor, t: torch.Tensor, delta: torch.Tensor,
