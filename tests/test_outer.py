@@ -110,3 +110,23 @@ def test_the_artifact_keeps_the_outer_volume(tmp_path) -> None:
     # the bake reads the box's density alone: the outer volume changes nothing there
     x = torch.rand(100, 3) * 2 - 1
     assert torch.equal(back.density(x), model.density(x))
+
+
+def test_a_run_resumed_with_the_other_outer_setting_is_one_line_and_exit_2(tmp_path, capsys) -> None:
+    import pytest
+
+    from nerfgrad.commands.nerf import main_train
+    from tools.synth.environments import box_room
+    from tools.synth.render import write_dataset
+
+    write_dataset(box_room(0), tmp_path / "box", size=16, views={"train": 4, "val": 1, "test": 1}, progress=False)
+    flags = ["--data", str(tmp_path / "box"), "--resolution", "16", "--box", "0.75", "--density-res", "16",
+             "--feature-res", "8", "--samples", "16", "--steps", "1", "--batch-rays", "32", "--threads", "1",
+             "--run-dir", str(tmp_path / "run")]
+    main_train([*flags, "--outer", "off"])
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as e:
+        main_train([*flags, "--steps", "2"])  # --outer auto: on, since the images have no alpha
+    err = capsys.readouterr().err.strip().splitlines()
+    assert e.value.code == 2 and len(err) == 1 and "without an outer volume" in err[0] and "--outer off" in err[0]
+    main_train([*flags, "--steps", "2", "--outer", "off"])  # resumed as it was trained

@@ -125,7 +125,7 @@ def seed_truth(argv: list[str]) -> Path:
         raise SystemExit("seed-truth: only the grid model has a density table to seed (--model grid)")
     ds = read_dataset(cfg.data, cfg.resolution, ("train",), box=cfg.box)
     torch.manual_seed(cfg.seed)  # what train() does before it builds the model
-    model = make_model(cfg, ds.box.lo, ds.box.hi)
+    model = make_model(cfg, ds.box.lo, ds.box.hi, outer=cfg.outer_on(ds.train.alpha is not None))  # as train() makes it
     assert isinstance(model, GridNeRF)
     n = model.density_res
     axes = [np.linspace(float(a), float(b), n) for a, b in zip(ds.box.lo, ds.box.hi)]

@@ -425,6 +425,12 @@ def train(cfg: TrainConfig, export_dir: str | None = None) -> dict:
         ck = torch.load(ckpt_path, weights_only=False, map_location=dev)
         if ck["config"] != asdict(cfg):
             print("[nerf] note: resuming with a config that differs from the checkpoint's", flush=True)
+        had_outer = any(k.startswith("outer.") for k in ck["model"])
+        if had_outer != outer:  # one line, not a state-dict traceback
+            print(f"nerfgrad nerf train: {ckpt_path} was trained {'with' if had_outer else 'without'} an outer volume "
+                  f"and --outer {cfg.outer} means {'one' if outer else 'none'} here: resume it with --outer "
+                  f"{'on' if had_outer else 'off'}, or start a new --run-dir", file=sys.stderr)
+            raise SystemExit(2)
         if isinstance(model, GridNeRF):  # a coarse-to-fine run stopped before its full sizes: its tables' sizes now
             sizes = tuple(round(ck["model"][k].shape[0] ** (1 / 3)) for k in ("density_grid", "feature_grid"))
             if sizes != (model.density_res, model.feature_res):
