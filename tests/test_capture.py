@@ -174,6 +174,11 @@ def test_an_opaque_block_fails_on_the_carved_share_and_says_what_to_try(phone: P
     assert res["carved_share"] == 0.0 and res["lower_bound_false_free"] == 0.0
     (fail,) = cap_eval.failures(res)
     assert fail.startswith("carved share 0.0% < 90%") and "try" in fail
+    # a bisection answers "in contact" a few millionths above r_min (its last step, 2^-16 of the
+    # range): still a block, not carved (the phone floor's second default build was served so)
+    last_step = (RR[1] - RR[0]) * 2.0 ** -16
+    res = _judge(phone, lambda p: np.full(len(p), RR[0] + last_step))
+    assert res["carved_share"] == 0.0 and cap_eval.failures(res)
 
 
 # --- bad captures: one line, exit 2, nothing written -------------------------------------------

@@ -15,7 +15,10 @@ No mesh exists for a real place, but a capture posed by COLMAP proves two things
   ``--lines`` observations (camera centre to point), stopping short of the point by r_min plus
   the margin (the served distance means "in contact" at r_min, and the point itself is only
   known to within the margin), inside the served bounds: the **carved share** is the share of
-  them where the served distance is above r_min.
+  them where the served distance is above r_min by more than ``FREE_ABOVE`` of the radius range.
+  Why not just above r_min: a bisection answers "in contact" a few millionths above it (its last
+  step, 2^-16 of the range), and an opaque block then counted as carved (the phone floor's
+  build 2, docs/captures.md).
 
 Which sparse points count as evidence: those seen by at least 2 registered images whose position
 uncertainty, estimated from their own track (:func:`position_sigma`: the rays' geometry, with
@@ -69,6 +72,9 @@ MAX_POSE_REPROJ_PX = 8.0
 #: the build's gate (issue 38): above this lower bound, or below this carved share, not installed
 MAX_LOWER_BOUND = 0.01
 MIN_CARVED = 0.90
+#: a sight-line sample is served as free where the served distance exceeds r_min by more than this
+#: share of the radius range: 256 of a 16-step bisection's last steps, far below the stop short of the point
+FREE_ABOVE = 2.0 ** -8
 
 
 class CaptureError(ValueError):
@@ -284,7 +290,8 @@ def evaluate_capture(served: Served, cap: Capture, lo: np.ndarray, hi: np.ndarra
     keep = np.all((s >= lo) & (s <= hi), axis=1)
     s, line_id = s[keep], line_id[keep]
     d_line = served(s) if len(s) else np.zeros(0)
-    free = d_line > r_lo + 1e-6
+    free_above = r_lo + FREE_ABOVE * (r_hi - r_lo)
+    free = d_line > free_above
     lines_in = np.unique(line_id)
     uncarved_lines = np.unique(line_id[~free])
     res = {"lower_bound_false_free": float(flagged.mean()) if len(q) else None, "queries": len(q),
@@ -298,7 +305,7 @@ def evaluate_capture(served: Served, cap: Capture, lo: np.ndarray, hi: np.ndarra
         d_true = truth(q)
         res["exact_false_free_at_queries"] = float((np.clip(d_srv, r_lo, r_hi) - np.clip(d_true, r_lo, r_hi)
                                                     > margin).mean()) if len(q) else None
-        res["exact_carved_ceiling"] = float((truth(s) > r_lo + 1e-6).mean()) if len(s) else None
+        res["exact_carved_ceiling"] = float((truth(s) > free_above).mean()) if len(s) else None
         off = np.abs(truth(cap.points))
         res["points_off_surface"] = {"median": float(np.median(off)), "p99": float(np.percentile(off, 99)),
                                      "max": float(off.max())}
