@@ -41,7 +41,7 @@ def test_outer_samples_lie_beyond_the_box_in_order() -> None:
     d = torch.nn.functional.normalize(torch.randn(128, 3, generator=gen), dim=-1)
     tn, tf = ray_segment(grid, o, d, RCFG)
     hit = tf > tn
-    t, xc, delta_c = outer_samples(outer, o, d, tn, tf, hit, RCFG.near, perturb=True)
+    t, xc, delta_c = outer_samples(outer, o, d, tf, hit, RCFG.near, perturb=True)
     x = o[:, None] + d[:, None] * t[..., None]
     assert (x.abs().amax(-1) >= 1 - 1e-4).all()  # never inside the box
     assert (t[hit] >= tf[hit, None] - 1e-5).all()  # nothing between a camera and the box it looks at

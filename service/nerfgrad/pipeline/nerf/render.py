@@ -167,7 +167,7 @@ def render_rays(model: NeRF, grid: OccupancyGrid, o: torch.Tensor, d: torch.Tens
     rgb = torch.zeros(r, s, 3, device=dev)
     outer = getattr(model, "outer", None)
     if outer is not None:
-        return _render_with_outer(model, outer, o, d, t, delta, mask, tn, tf, hit, cfg, perturb, background)
+        return _render_with_outer(model, outer, o, d, x, t, delta, mask, tf, hit, cfg, perturb, background)
     if mask.any() and hasattr(model, "colour"):  # density first, colour only where its weight can show
         sigma = sigma.masked_scatter(mask, model.density(x[mask]))
         with torch.no_grad():
@@ -188,7 +188,7 @@ def render_rays(model: NeRF, grid: OccupancyGrid, o: torch.Tensor, d: torch.Tens
 OUTER_FAR = 1e4
 
 
-def outer_samples(outer, o: torch.Tensor, d: torch.Tensor, tn: torch.Tensor, tf: torch.Tensor, hit: torch.Tensor,
+def outer_samples(outer, o: torch.Tensor, d: torch.Tensor, tf: torch.Tensor, hit: torch.Tensor,
                   near: float, perturb: bool) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Samples of rays beyond the box: (t (R, N) world units, their contracted points (R, N, 3),
     each sample's bin length in contracted units (R, N)), in order along the ray.
@@ -221,14 +221,13 @@ def outer_samples(outer, o: torch.Tensor, d: torch.Tensor, tn: torch.Tensor, tf:
     return t, outer.contract(o[:, None] + d[:, None] * t[..., None]), delta_c
 
 
-def _render_with_outer(model, outer, o: torch.Tensor, d: torch.Tensor, t: torch.Tensor, delta: torch.Tensor,
-                       mask: torch.Tensor, tn: torch.Tensor, tf: torch.Tensor, hit: torch.Tensor, cfg: RenderConfig,
+def _render_with_outer(model, outer, o: torch.Tensor, d: torch.Tensor, x: torch.Tensor, t: torch.Tensor,
+                       delta: torch.Tensor, mask: torch.Tensor, tf: torch.Tensor, hit: torch.Tensor, cfg: RenderConfig,
                        perturb: bool, background: torch.Tensor | None) -> dict[str, torch.Tensor]:
     """:func:`render_rays` for a model with an outer volume: the box's samples, then the outer
     volume's beyond it (the box's in world units, the outer ones in contracted units)."""
     r, s = t.shape
-    t_out, xc, delta_c = outer_samples(outer, o, d, tn, tf, hit, cfg.near, perturb)
-    x = o[:, None] + d[:, None] * t[..., None]
+    t_out, xc, delta_c = outer_samples(outer, o, d, tf, hit, cfg.near, perturb)
     sigma_box = torch.zeros(r, s, device=o.device)
     if mask.any():
         sigma_box = sigma_box.masked_scatter(mask, model.density(x[mask]))
