@@ -209,6 +209,18 @@ def test_passage_pairs_thread_the_passage_and_unseen_points_are_never_drawn():
     assert not sample_pairs(wall.signed_distance, replace(cfg, passages=())).passage.any()
 
 
+def test_a_map_with_no_free_space_is_refused_in_words():
+    # an opaque block over the whole box (a failed build's map): one clear line, not numpy's
+    # "zero-size array to reduction operation" from an empty set of drawn points
+    block = AnalyticTruth([Box((0.0, 0.0, 0.0), (2.0, 2.0, 2.0))])
+    cfg = EvalConfig(pairs=8, seed=0, lo=(-1.0, -1.0, -1.0), hi=(1.0, 1.0, 1.0))
+    assert straight_line_clearance(block.signed_distance, np.empty((0, 3)), np.empty((0, 3))).shape == (0,)
+    with pytest.raises(RuntimeError, match="no free space to plan in"):
+        sample_pairs(block.signed_distance, cfg)
+    with pytest.raises(RuntimeError, match="where a training camera saw"):
+        sample_pairs(SMALL.signed_distance, cfg, seen=lambda q: np.zeros(len(q), dtype=bool))
+
+
 @pytest.mark.slow
 def test_evaluate_planning_on_an_analytic_scene(tmp_path):
     cfg = EvalConfig(pairs=24, seed=0, lo=(-1.0, -1.0, -1.0), hi=(1.0, 1.0, 1.0), max_steps=1500,

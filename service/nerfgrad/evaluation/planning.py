@@ -142,8 +142,15 @@ def segment_clearance(signed_distance: SignedDistance, a: np.ndarray, b: np.ndar
 
 def straight_line_clearance(signed_distance: SignedDistance, a: np.ndarray, b: np.ndarray, spacing: float = 0.01) -> np.ndarray:
     """Minimum ground-truth ESDF along straight segments a->b, sampled every ``spacing`` units."""
+    if len(a) == 0:
+        return np.empty(0)
     k = max(2, int(math.ceil(np.linalg.norm(b - a, axis=-1).max() / spacing)) + 1)
     return np.minimum(signed_distance(a), segment_clearance(signed_distance, a, b, k))
+
+
+#: draws of 4 * pairs + 64 uniform points after which a box with not one free point among them is
+#: refused as having no free space (an opaque block), rather than after all 1000 draws
+NO_FREE_DRAWS = 10
 
 
 @dataclass(frozen=True)
@@ -189,7 +196,12 @@ def sample_pairs(signed_distance: SignedDistance, cfg: EvalConfig,
             ok &= vis
         return ok
 
-    for _ in range(1000):
+    drawn = 0
+    for attempt in range(1000):
+        if attempt == NO_FREE_DRAWS and drawn == 0:  # a map with no free space: say so now, not after 1000 draws
+            raise RuntimeError(f"no free space to plan in: none of the {NO_FREE_DRAWS * (4 * cfg.pairs + 64)} points "
+                               f"drawn uniformly in the box has ground-truth clearance above margin {cfg.margin}"
+                               + (" where a training camera saw" if seen is not None else ""))
         if len(got["passage"]) < n_pass:
             n_p, j0 = len(cfg.passages), len(got["passage"])
             ends = np.array([cfg.passages[j % n_p][::1 if (j // n_p) % 2 == 0 else -1]  # both ways, in turn
@@ -200,6 +212,7 @@ def sample_pairs(signed_distance: SignedDistance, cfg: EvalConfig,
                 got["passage"].append((s, g))
         pts = rng.uniform(cfg.lo, cfg.hi, size=(4 * cfg.pairs + 64, 3))
         pts = pts[keep(pts)]
+        drawn += len(pts)
         m = len(pts) // 2
         s, g = pts[:m], pts[m: 2 * m]
         ok = np.linalg.norm(g - s, axis=-1) >= cfg.min_separation
