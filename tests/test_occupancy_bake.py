@@ -175,3 +175,33 @@ def test_a_faint_wall_below_the_threshold_still_hides_what_is_behind_it() -> Non
     assert (observed_cells(occ, lo, hi, cam[None], k, 128, 128, sigma=haze) == blind).all()
     with pytest.raises(ValueError, match="not the occupancy"):
         observed_cells(occ, lo, hi, cam[None], k, 128, 128, sigma=faint[:-1])
+
+
+def test_leaping_over_empty_space_sees_exactly_the_cells_the_cell_by_cell_march_sees() -> None:
+    """The distance-transform leap is a speed-up only: on scattered blobs of every size, thin walls
+    and an anisotropic box, with cameras inside and outside, each ray stops at the same sample."""
+    rng = np.random.default_rng(7)
+    res = 40
+    occ = rng.random((res, res, res)) < 0.004  # single cells: the thinnest obstacles a leap could jump
+    occ[5:9, 10:30, 12:20] = True
+    occ[25, :, :] = rng.random((res, res)) < 0.5  # a wall full of holes
+    lo, hi = (-1.0, -1.0, -0.5), (1.0, 1.0, 0.5)
+    cams = []
+    for eye, target in (((0.1, 0.2, 0.3), (-0.5, 0.0, 0.0)), ((0.3, 0.0, 3.0), (0.0, 0.0, 0.0)),
+                        ((2.5, -1.5, 0.4), (0.0, 0.2, -0.1)), ((-0.9, 0.9, -0.4), (0.5, -0.5, 0.2))):
+        back = np.subtract(eye, target) / np.linalg.norm(np.subtract(eye, target))  # OpenGL: looks down -z
+        right = np.cross((0.0, 0.0, 1.0), back)
+        right /= np.linalg.norm(right)
+        c = np.eye(4)
+        c[:3, :3] = np.stack([right, np.cross(back, right), back], -1)
+        c[:3, 3] = eye
+        cams.append(c)
+    c2w = np.stack(cams)
+    f = 24 / math.tan(0.6)
+    k = torch.tensor([[f, f, 24.0, 18.0]], dtype=torch.float64)
+    leap = observed_cells(occ, lo, hi, c2w, k, 36, 48)
+    march = observed_cells(occ, lo, hi, c2w, k, 36, 48, accelerate=False)
+    assert leap.sum() > 0.3 * (~occ).sum()  # the cameras see much of the box, so the rays did march
+    assert (leap == march).all()
+    assert (observed_cells(np.zeros_like(occ), lo, hi, c2w, k, 36, 48)
+            == observed_cells(np.zeros_like(occ), lo, hi, c2w, k, 36, 48, accelerate=False)).all()

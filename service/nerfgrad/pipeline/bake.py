@@ -469,9 +469,59 @@ def surface_threshold(baked: BakedDensity, c2w: torch.Tensor, camera: Camera, h:
 
 # --- what the cameras saw ---------------------------------------------------------------------
 
+
+class _Bricks:
+    """The free cells of a grid grouped in bricks of ``B``^3 cells, with each brick's count of cells
+    no camera has seen yet: :func:`observed_cells` projects only the unseen cells of bricks a
+    camera's frustum can hold."""
+
+    B = 8
+
+    def __init__(self, free: torch.Tensor, res: int, lo3: np.ndarray, cell3: np.ndarray) -> None:
+        nb = -(-res // self.B)
+        i, j, kk = torch.unravel_index(free, (res,) * 3)
+        brick = ((i // self.B) * nb + j // self.B) * nb + kk // self.B
+        order = torch.argsort(brick, stable=True)
+        self.free, self.brick = free[order], brick[order]
+        self.count = torch.bincount(self.brick, minlength=nb ** 3)
+        self.start = torch.cumsum(self.count, 0) - self.count
+        self.unseen = self.count.clone()
+        b = torch.arange(nb ** 3)
+        bijk = torch.stack(torch.unravel_index(b, (nb,) * 3), -1).to(torch.float64)
+        self.centre = torch.from_numpy(lo3) + (bijk + 0.5) * self.B * torch.from_numpy(cell3)
+        # every cell centre of a brick is within this of the brick's centre (the brick's half
+        # diagonal), with slack for float32 rounding in the projection
+        self.radius = 0.5 * self.B * float(np.linalg.norm(cell3)) * (1 + 1e-3) + 1e-6
+
+    def candidates(self, c2w: torch.Tensor, k: tuple[float, float, float, float], h: int, w: int,
+                   seen: torch.Tensor) -> torch.Tensor:
+        """Indices of the unseen cells in the bricks whose bounding sphere meets the view frustum
+        (OpenGL camera ``c2w``, pinhole ``k`` = fx, fy, cx, cy of an h x w frame)."""
+        fx, fy, cx, cy = k
+        live = (self.unseen > 0).nonzero().squeeze(-1)
+        if fx > 0 and fy > 0:
+            w2c = torch.linalg.inv(c2w.double())
+            pc = self.centre[live] @ w2c[:3, :3].T + w2c[:3, 3]
+            x, y, zf = pc[:, 0], pc[:, 1], -pc[:, 2]  # zf: depth in front of the camera
+            planes = torch.tensor([[fx, 0.0, cx], [-fx, 0.0, w - cx], [0.0, -fy, cy], [0.0, fy, h - cy],
+                                   [0.0, 0.0, 1.0]], dtype=torch.float64)
+            planes = planes / planes.norm(dim=-1, keepdim=True)  # each side of the frame, and the camera's plane
+            dist = torch.stack([x, y, zf], -1) @ planes.T
+            live = live[(dist >= -self.radius).all(-1)]
+        n = self.count[live]
+        if n.numel() == 0:
+            return torch.zeros(0, dtype=torch.long)
+        first = torch.repeat_interleave(self.start[live] - (torch.cumsum(n, 0) - n), n)
+        idx = first + torch.arange(int(n.sum()))
+        return idx[~seen[idx]]
+
+    def mark(self, idx: torch.Tensor) -> None:
+        """The cells at ``idx`` (brick order) are now seen."""
+        self.unseen -= torch.bincount(self.brick[idx], minlength=self.unseen.numel())
+
 def observed_cells(occ: np.ndarray, lo, hi, c2w: torch.Tensor | np.ndarray, k: torch.Tensor,
                    h: int, w: int, progress: bool = False, sigma: np.ndarray | None = None,
-                   optical_depth: float = SEEN_OPTICAL_DEPTH) -> np.ndarray:
+                   optical_depth: float = SEEN_OPTICAL_DEPTH, accelerate: bool = True) -> np.ndarray:
     """(res, res, res) bool: the free cells of ``occ`` that at least one camera sees, by the
     occupancy's own occlusion. Cameras as the data reader gives them: OpenGL camera-to-world poses
     ``c2w`` (V, 4, 4) and per-view pinholes ``k`` (V, 4: fx, fy, cx, cy in pixels of an h x w
@@ -497,7 +547,24 @@ def observed_cells(occ: np.ndarray, lo, hi, c2w: torch.Tensor | np.ndarray, k: t
     (the one-cell margin, and pixels coarser than cells, err towards "not seen").
 
     ``lo`` and ``hi`` are the grid's box (one number each for a cube, or three): the rays march
-    in steps of the shortest cell edge, and the margin is the longest."""
+    in steps of the shortest cell edge, and the margin is the longest.
+
+    ``accelerate`` (the default; off, the plain algorithm above, which the tests hold it to) changes
+    the cost, never the answer, by two shortcuts, each skipping only work whose outcome is known:
+
+    - without ``sigma``, a ray leaps over empty space: from a sample whose cell centre is a
+      distance D from the nearest occupied cell centre (one Euclidean distance transform of
+      ``occ``, made once), every sample nearer than D minus a cell diagonal lies in a free cell,
+      so the march goes on at the first sample beyond. The samples are the same lattice and the
+      skipped ones are free, so each ray stops at the very sample the cell-by-cell march stops at.
+      (With ``sigma`` every sample's density counts, and the march visits all.)
+    - the free cells are held in bricks of 8^3, and a camera projects only the unseen cells of
+      bricks whose bounding sphere meets its view frustum: a cell outside every side plane is
+      outside the frame whatever the depth map says.
+
+    Why: the plain march and projection cost 2 to 4 s a camera at 256^3 (``bench.unseen_march``),
+    so a build marched 48 of a room capture's 300 cameras, and space only the others saw stayed
+    occupied: every failed plan on the room splat started or ended there."""
     res = occ.shape[0]
     lo3, hi3 = axes3(lo), axes3(hi)
     cell3 = (hi3 - lo3) / res
@@ -510,14 +577,27 @@ def observed_cells(occ: np.ndarray, lo, hi, c2w: torch.Tensor | np.ndarray, k: t
     # density times the step: the optical depth a ray gathers crossing one step
     tau_t = None if sigma is None else (torch.from_numpy(np.ascontiguousarray(sigma, dtype=np.float32)).reshape(-1) * step)
     free = torch.from_numpy(np.flatnonzero(~occ.reshape(-1)))
+    bricks = _Bricks(free, res, lo3, cell3) if accelerate else None
+    if bricks is not None:
+        free = bricks.free  # in brick order
     centres = (lo_t + (torch.stack(torch.unravel_index(free, (res,) * 3), -1).to(torch.float32) + 0.5) * cell_t)
     seen = torch.zeros(free.numel(), dtype=torch.bool)
     c2w = torch.as_tensor(np.asarray(c2w), dtype=torch.float32)
     k = torch.as_tensor(k, dtype=torch.float64).reshape(-1, 4).expand(c2w.shape[0], 4)
     steps = int(math.ceil(float(np.linalg.norm(hi3 - lo3)) / step)) + 2
+    leap_t = None  # per cell: how many samples past this one are certainly in free cells
+    if accelerate and tau_t is None:
+        from scipy.ndimage import distance_transform_edt
+
+        if occ.any():
+            free_d = distance_transform_edt(~occ, sampling=cell3).astype(np.float32)  # world units, centre to centre
+        else:
+            free_d = np.full(occ.shape, np.float32(steps * step * 2))
+        leap = np.floor((free_d - np.float32(np.linalg.norm(cell3))) / np.float32(step))
+        leap_t = torch.from_numpy(np.clip(leap, 1, steps).astype(np.int32).reshape(-1))
+        del free_d, leap
     for v in tqdm(range(c2w.shape[0]), desc="cameras", disable=not progress, mininterval=5, ncols=100):
-        todo = (~seen).nonzero().squeeze(-1)
-        if todo.numel() == 0:
+        if bricks is not None and bricks.unseen.sum() == 0 or bricks is None and bool(seen.all()):
             break
         fx, fy, cx, cy = (float(t) for t in k[v])
         o, d = pinhole_rays(c2w[v], h, w, fx, fy, cx, cy)
@@ -529,10 +609,11 @@ def observed_cells(occ: np.ndarray, lo, hi, c2w: torch.Tensor | np.ndarray, k: t
         depth = torch.full((d.shape[0],), float("inf"))
         alive = (t1 > t0).nonzero().squeeze(-1)
         crossed = torch.zeros(alive.numel())  # optical depth gathered so far, per alive ray
-        for s in range(steps):
+        at = torch.zeros(alive.numel())  # the sample each alive ray is at: t = t0 + (at + 1/2) step
+        for _ in range(steps):
             if alive.numel() == 0:
                 break
-            t = t0[alive] + (s + 0.5) * step
+            t = t0[alive] + (at + 0.5) * step
             inside = t < t1[alive]
             ijk = ((origin + d[alive] * t[:, None] - lo_t) / cell_t).floor().long().clamp(0, res - 1)
             flat = (ijk[:, 0] * res + ijk[:, 1]) * res + ijk[:, 2]
@@ -543,12 +624,16 @@ def observed_cells(occ: np.ndarray, lo, hi, c2w: torch.Tensor | np.ndarray, k: t
             hit &= inside
             depth[alive[hit]] = t[hit]
             go = ~hit & inside
-            alive, crossed = alive[go], crossed[go]
+            at = at + (1 if leap_t is None else leap_t[flat])
+            alive, crossed, at = alive[go], crossed[go], at[go]
+        todo = (~seen).nonzero().squeeze(-1) if bricks is None else bricks.candidates(c2w[v], (fx, fy, cx, cy), h, w, seen)
         q = centres[todo]
         pix = project_view(q, c2w[v], k[v], h, w)
         ok = pix >= 0
         ok &= (q - origin).norm(dim=-1) < depth[pix.clamp(min=0)] - margin
         seen[todo[ok]] = True
+        if bricks is not None:
+            bricks.mark(todo[ok])
     out = np.zeros(res ** 3, dtype=bool)
     out[free.numpy()[seen.numpy()]] = True
     return out.reshape((res,) * 3)

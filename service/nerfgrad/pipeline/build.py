@@ -75,6 +75,14 @@ def data_fingerprint(root: Path) -> dict:
     return {str(p.name): hashlib.sha256(p.read_bytes()).hexdigest() for p in files}
 
 
+#: a splat build's unseen rule marches at most this many of the cameras beside the PLY
+#: (:meth:`nerfgrad.pipeline.splat.Cameras.spread`; ``--unseen-cameras``): each costs about 0.4 s at a
+#: 256^3 bake on the 2-core machine after a one-off 7 s (``bench.unseen_march``: the leap over empty
+#: space and the frustum's bricks), and a cell any of them sees is seen; one the dropped ones alone
+#: saw stays occupied (conservative). 400 covers the captures nerfstudio and the Inria code write
+#: (100 to 300 frames) whole; 48 left the room splat's failed plans starting where only others saw
+UNSEEN_CAMERAS = 400
+
 @dataclass
 class Ledger:
     """Finished stages, each with its key and what it produced; rewritten after every stage."""
@@ -324,9 +332,10 @@ class BuildSplat:
     size_cap: float = setting(0.02, min=1e-4, max=1.0, metavar="SHARE",
                               help="Gaussians whose largest standard deviation exceeds this share of the box's "
                                    "longest edge are dropped (background)")
-    unseen_cameras: int = setting(48, min=1, max=100_000, metavar="N",
+    unseen_cameras: int = setting(UNSEEN_CAMERAS, min=1, max=100_000, metavar="N",
                                   help="the unseen rule marches at most N of the cameras, evenly spaced through "
-                                       "the file (each costs seconds; space only the others saw stays occupied)")
+                                       "the file (each costs about 0.4 s at 256^3; space only the others saw stays "
+                                       "occupied)")
 
     def __post_init__(self) -> None:
         check(self)

@@ -365,11 +365,6 @@ def bake_splat(g: Gaussians, cfg: BakeConfig, chunk: int = 400_000, progress: bo
 
 # --- cameras beside the PLY -------------------------------------------------------------------------
 
-#: the unseen rule marches at most this many of the cameras (:meth:`Cameras.spread`;
-#: ``--unseen-cameras``): each costs
-#: about 2-3 s at a 256^3 bake on the shared 2-core machine, and a cell any of them sees is seen;
-#: one the dropped ones alone saw stays occupied (conservative)
-UNSEEN_CAMERAS = 48
 #: files beside the PLY whose cameras give the unseen rule, in the order tried
 CAMERA_FILES = ("transforms.json", "transforms_train.json", "cameras.json")
 

@@ -94,7 +94,6 @@ def splat_source(inp: SplatInput, cfg: PipelineConfig, work: Path, reuse: bool, 
     from nerfgrad.pipeline.splat import (
         COVERAGE_THRESHOLD,
         CUTOFF,
-        UNSEEN_CAMERAS,
         bake_splat,
         density_scale,
         thickness_floor,
@@ -108,6 +107,8 @@ def splat_source(inp: SplatInput, cfg: PipelineConfig, work: Path, reuse: bool, 
     )
 
     t = time.time()
+    from nerfgrad.pipeline.build import UNSEEN_CAMERAS
+
     unseen_cameras = UNSEEN_CAMERAS if unseen_cameras is None else unseen_cameras
     sha = _file_sha(inp.ply)
     key = {"splat_sha256": sha, "frame": inp.frame.to_dict(), "counts": inp.cleaned.counts,
