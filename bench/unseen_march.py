@@ -21,6 +21,8 @@ import time
 import numpy as np
 import torch
 
+from bench.harness import add_json_option, machine_line, write_json
+
 
 def occupancy(env_name: str, res: int, lo: float, hi: float) -> np.ndarray:
     from tools.synth.environments import ENVIRONMENTS
@@ -41,6 +43,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--env", default="room", choices=("floor", "room", "box_room"))
     ap.add_argument("--res", type=int, default=256)
     ap.add_argument("--cameras", type=int, default=8)
+    add_json_option(ap)
     a = ap.parse_args(argv)
     from nerfgrad.pipeline.bake import observed_cells
     from tools.synth.environments import ENVIRONMENTS
@@ -71,6 +74,9 @@ def main(argv: list[str] | None = None) -> int:
            "leap_setup_s": round(t_setup, 2), "ratio_march_over_leap_whole": round(t_march / t_leap, 2),
            "same_cells": bool((leap == march).all())}
     print(json.dumps(out, indent=2))
+    print(machine_line())
+    if a.json:
+        write_json(a.json, out, "bench.unseen_march", argv)
     return 0 if out["same_cells"] else 1
 
 
