@@ -24,6 +24,7 @@ from nerfgrad.pipeline.splat import (
     read_cameras,
     read_splat,
 )
+from nerfgrad.pipeline.stages import BUILT_SCENE_RMP
 from nerfgrad.serving.batching import BatchConfig
 from plyfile import PlyData, PlyElement
 from test_nerf import _snapshot
@@ -149,6 +150,8 @@ def test_a_small_splat_is_built_served_and_queried(tmp_path: Path, capsys: pytes
     meta = json.loads((tmp_path / "scenes" / "splat" / "scene.json").read_text())
     assert "frame" in meta["units"] and meta["provenance"]["splat"]["gaussians"]["read"] > 200
     assert meta["provenance"]["splat"]["cameras"].endswith("transforms.json")
+    # a built scene carries the built-scene gains (decision 0021), not Lego's
+    assert {k: meta["rmp"][k] for k in BUILT_SCENE_RMP} == BUILT_SCENE_RMP and meta["rmp"]["obstacle_eta_rep"] != 30.0
     report = (tmp_path / "reports" / "splat.md").read_text()
     assert "opacity below the floor" in report and "Unseen space: cells no camera saw count as occupied" in report
     with LiveServer(tmp_path / "scenes", batch=BatchConfig(threads=1, max_wait_us=0)) as srv:

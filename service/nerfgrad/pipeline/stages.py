@@ -877,10 +877,19 @@ def run_bake(name: str, nerf_dir: Path, out: Path, work: Path, cfg: PipelineConf
     return full
 
 
+#: the RMP gains a built scene's scene.json carries (its ``rmp``; a request's own still win): a
+#: weaker, shorter-range push and a better-damped goal than the defaults chosen on Lego, an object
+#: seen from outside (decision 0021). Lego's push stops robots in front of a 0.30-unit gate: the
+#: floor splat built with it reached 90.0% of 200 pairs (gate 11 of 30), with these 100% (30 of 30);
+#: the room splat 99.5% and 100%, both with 0 collisions against the exact shapes
+BUILT_SCENE_RMP = {"obstacle_eta_rep": 15.0, "obstacle_nu_rep": 0.04, "goal_beta": 2.25}
+
+
 def _rmp_defaults() -> dict:
-    """The planning engineer's defaults, if rmp.py provides them (else empty: the planner fills it)."""
+    """The planning defaults a build writes: RmpParams' with :data:`BUILT_SCENE_RMP` (else empty
+    where rmp.py is absent: the planner fills it)."""
     try:
         from nerfgrad.motion.rmp import RmpParams
     except ImportError:
         return {}
-    return RmpParams().to_dict()
+    return RmpParams().replace(BUILT_SCENE_RMP).to_dict()
