@@ -36,6 +36,27 @@ def test_points_accepted_forms() -> None:
     assert check_points(np.zeros((4, 3), np.float64), lim).dtype == np.float32
 
 
+def test_a_few_points_take_the_short_path_to_the_same_answer() -> None:
+    """A control tick's one point is checked in plain Python; the array it gets, and every
+    refusal, are the general path's (which a five-point list still takes)."""
+    lim = Limits()
+    for pts in ([[0, 1, 2]], [(0.1, -0.2, 0.3)], [[1e6, -1e6, 0.0]], [[1, 2, 3]] * 4, [[True, 0, 0]],
+                [[1 / 3, 2 / 3, 1e-40]]):
+        few = check_points(pts, lim)
+        general = np.asarray(pts, dtype=np.float64).astype(np.float32)
+        assert few.dtype == np.float32 and few.flags.c_contiguous and few.flags.writeable
+        assert np.array_equal(few, general) and few.tobytes() == general.tobytes()
+    assert np.array_equal(check_points([[1, 2, 3]] * 5, lim), np.tile(np.float32([1, 2, 3]), (5, 1)))
+    for pts, message in (([[0, 0, float("nan")]], "points[0][2] is not finite"),
+                         ([[0, 1e6 + 0.01, 0]], "points[0][1] = 1e+06 is beyond the bound"),
+                         ([[0, 0]], "shape (N, 3)"), ([], "empty")):
+        with pytest.raises(InvalidArgument) as e:
+            check_points(pts, lim)
+        assert message in e.value.detail
+    with pytest.raises(TooLarge):  # the limit holds below the short path's size too
+        check_points([[0, 0, 0]] * 2, Limits(max_points=1))
+
+
 @pytest.mark.parametrize("points,error,message", [
     ([[0, 0]], InvalidArgument, "shape (N, 3), got [1, 2]"),
     ([[0, 0, 0], [1, 1]], InvalidArgument, "[x, y, z] triples"),

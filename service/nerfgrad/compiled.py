@@ -40,6 +40,7 @@ Units: world units for points, radii and distances; the gradient points away fro
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -383,7 +384,15 @@ MAX_REPULSION_EXPONENT = 40.0  # nerfgrad.motion.rmp's (not imported: this modul
 
 
 def rmp_vector(params: object) -> np.ndarray:
-    """An RmpParams' policy numbers as float64 (len(RMP_FIELDS),)."""
+    """An RmpParams' policy numbers as float64 (len(RMP_FIELDS),): made once per parameter set
+    (RmpParams is frozen), since a Plan stream asks for it every tick. Shared, so never written;
+    left writeable all the same, because numba compiles a kernel again for a read-only array
+    (the first tick of a stream would pay that compile)."""
+    return _rmp_vector(params)
+
+
+@functools.lru_cache(maxsize=1024)
+def _rmp_vector(params: object) -> np.ndarray:
     return np.array([getattr(params, f) for f in RMP_FIELDS], dtype=np.float64)
 
 

@@ -32,6 +32,7 @@ request's estimated cost (:func:`query_cost`, :func:`rollout_cost`) within the s
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 from dataclasses import dataclass
@@ -164,6 +165,8 @@ def check_points(points: Any, limits: Limits, field: str = "points", bound: floa
 
     The bound is checked on the values as sent (a JSON list is read as float64), before the
     float32 rounding that could pull 1000000.01 down to 1e6."""
+    if isinstance(points, (list, tuple)) and len(points) <= min(_FEW, limits.max_points) and _few_in_bounds(points, bound):
+        return np.array(points, dtype=np.float32)  # a control tick's one point: no float64 pass
     if isinstance(points, (list, tuple)):
         n = len(points)
         if n > limits.max_points:
@@ -194,6 +197,23 @@ def check_points(points: Any, limits: Limits, field: str = "points", bound: floa
     # float32 (exact within the bound), contiguous, aligned and writeable: torch takes it without
     # a copy or a read-only warning
     return np.require(arr.astype(np.float32, copy=False), np.float32, ["C_CONTIGUOUS", "ALIGNED", "WRITEABLE"])
+
+
+#: lists of at most this many points are checked in plain Python first (a control tick sends one
+#: position, one velocity and gets one target: six numpy passes each cost more than the check)
+_FEW = 4
+
+
+def _few_in_bounds(points: list | tuple, bound: float) -> bool:
+    """Whether every entry is an [x, y, z] of Python ints or floats within +-``bound``; False
+    sends the points down the general path, which also words the error (a NaN fails ``<=``)."""
+    for p in points:
+        if type(p) not in (list, tuple) or len(p) != 3:
+            return False
+        for v in p:
+            if type(v) not in (float, int) or not abs(v) <= bound:
+                return False
+    return len(points) > 0
 
 
 def check_radii(scene: Scene, n: int, radius: float | None = None,
@@ -444,10 +464,19 @@ def check_obstacles(raw: Any, limits: Limits, field: str = "obstacles") -> Obsta
 
 def motion_box(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
     """(lo, hi), world units: where motion positions, starts and goals may lie, the scene's box
-    grown on every side by MOTION_MARGIN times its largest edge (Lego's [-1.5, 1.5]^3: [-4.5, 4.5]^3)."""
-    lo, hi = np.asarray(scene.bounds.lo, dtype=np.float64), np.asarray(scene.bounds.hi, dtype=np.float64)
+    grown on every side by MOTION_MARGIN times its largest edge (Lego's [-1.5, 1.5]^3: [-4.5, 4.5]^3).
+    Read-only arrays, made once per box (a Plan stream checks two points a tick against it)."""
+    return _motion_box(tuple(scene.bounds.lo), tuple(scene.bounds.hi))
+
+
+@functools.lru_cache(maxsize=256)
+def _motion_box(lo3: tuple[float, ...], hi3: tuple[float, ...]) -> tuple[np.ndarray, np.ndarray]:
+    lo, hi = np.asarray(lo3, dtype=np.float64), np.asarray(hi3, dtype=np.float64)
     grow = MOTION_MARGIN * float((hi - lo).max())
-    return lo - grow, hi + grow
+    lo, hi = lo - grow, hi + grow
+    lo.setflags(write=False)
+    hi.setflags(write=False)
+    return lo, hi
 
 
 def check_in_motion_box(scene: Scene, points: np.ndarray, field: str) -> np.ndarray:
