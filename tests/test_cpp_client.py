@@ -355,6 +355,15 @@ def test_the_installed_package_is_found_and_linked_by_a_consumer(build: Path, se
     _run(["cmake", "--build", str(consumer), "-j2"], 600)
     names = _run([str(consumer / "consumer"), server.target], 60).stdout.split()
     assert "lego" in names
+    # the SONAME carries the minor version while it is 0.x (each 0.x may break the ABI)
+    major, minor = re.search(r"project\(nerfgrad_client VERSION (\d+)\.(\d+)",
+                             (CPP / "CMakeLists.txt").read_text(encoding="utf-8")).groups()
+    want = f"libnerfgrad_client.so.{major}.{minor}" if major == "0" else f"libnerfgrad_client.so.{major}"
+    libs = list(prefix.glob("lib*/libnerfgrad_client.so.*.*.*"))  # shared by default (BUILD_SHARED_LIBS)
+    assert len(libs) == 1, sorted(str(p.relative_to(prefix)) for p in prefix.rglob("*"))
+    dyn = _run(["readelf", "-d", str(libs[0])], 60).stdout  # binutils, which g++ brings
+    assert f"[{want}]" in dyn, [ln for ln in dyn.splitlines() if "SONAME" in ln]
+    assert want in _run(["readelf", "-d", str(consumer / "consumer")], 60).stdout  # what the consumer asks for
 
 
 def _planner_cpp_runtime_packages() -> list[str]:

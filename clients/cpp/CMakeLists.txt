@@ -66,8 +66,17 @@ target_include_directories(nerfgrad_client
 # Private: the public header includes neither gRPC nor protobuf. A static build still exports them
 # as link-only dependencies, which the package config then finds (find_dependency).
 target_link_libraries(nerfgrad_client PRIVATE gRPC::grpc++ protobuf::libprotobuf)
+# The SONAME changes whenever the ABI may: with the major version from 1.0 on, and before that
+# with the minor too, since every 0.x release may break it (0.2.0 renamed Box to BoxAnswer and
+# grew the obstacle overloads), so a program linked against 0.1 is refused by 0.2's loader rather
+# than crashing in it: libnerfgrad_client.so.0.2
+if(PROJECT_VERSION_MAJOR EQUAL 0)
+  set(_soversion ${PROJECT_VERSION_MAJOR}.${PROJECT_VERSION_MINOR})
+else()
+  set(_soversion ${PROJECT_VERSION_MAJOR})
+endif()
 set_target_properties(nerfgrad_client PROPERTIES
-  VERSION ${PROJECT_VERSION} SOVERSION ${PROJECT_VERSION_MAJOR}
+  VERSION ${PROJECT_VERSION} SOVERSION ${_soversion}
   CXX_VISIBILITY_PRESET default EXPORT_NAME nerfgrad_client)
 
 # --- install and the CMake package ----------------------------------------------------------------------
