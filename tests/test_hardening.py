@@ -36,11 +36,13 @@ from nerfgrad.scene import Scene
 from tools.testing import LiveServer, ServerProcess, serve_process
 from nerfgrad.validation import (
     MAX_COORDINATE,
+    InvalidArgument,
     Limits,
     NonFiniteAnswer,
     TooLarge,
     check_answer,
     check_cost,
+    check_in_motion_box,
     motion_box,
     query_cost,
     rollout_cost,
@@ -162,6 +164,15 @@ def test_a_stall_window_beyond_every_step_does_not_overflow() -> None:
 def test_motion_box_and_cost_estimates(scene: Scene) -> None:
     lo, hi = motion_box(scene)
     assert np.allclose(lo, -4.5) and np.allclose(hi, 4.5)
+    # a tick's few points take plain Python, many take numpy: the same points pass, the same fail
+    for n in (1, 2, 4, 5, 64):
+        inside = np.full((n, 3), 4.5, np.float32)
+        assert check_in_motion_box(scene, inside, "position") is inside
+        for i, j, v in ((0, 0, -4.51), (n - 1, 2, 4.51)):
+            bad = inside.copy()
+            bad[i, j] = v
+            with pytest.raises(InvalidArgument, match=rf"position\[{i}\] = .* outside the region motion"):
+                check_in_motion_box(scene, bad, "position")
     steps = scene.distance.bisection_steps
     assert query_cost(scene, "occupancy", 10).evaluations == 10
     assert query_cost(scene, "esdf", 10).evaluations == 10 * steps

@@ -14,6 +14,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 
 import grpc
+import numpy as np
 import pytest
 from conftest import SCENE
 from nerfgrad.api.grpc import GrpcConfig
@@ -22,7 +23,7 @@ from nerfgrad.serving.batching import BatchConfig
 from nerfgrad.validation import Limits
 from nerfgrad_client.proto import geometry_pb2 as pb
 from nerfgrad_client.proto import geometry_pb2_grpc as pb_grpc
-from nerfgrad_client.wire import encode_f32, vec3
+from nerfgrad_client.wire import WireError, encode_f32, vec3
 
 from tools.testing import HOST, LiveServer
 
@@ -387,3 +388,16 @@ def test_clients_without_retries_see_no_connection_error_across_a_replicas_sigte
             t.join(timeout=60)
     assert calls[0] > 100
     assert errors == [], errors[:5]
+
+
+def test_vec3_short_paths_write_the_same_message() -> None:
+    """A tick's flat triples skip numpy; every other form takes the general path, same fields."""
+    for v in (np.float32([0.1, -0.2, 1e-30]), np.float64([1 / 3, 2.0, -4.5]), [0.1, 0.2, 0.3], (1.5, -2.5, 3.0),
+              [1, 2, 3], [[1.0, 2.0, 3.0]], np.float32([[0.5], [0.25], [0.125]]), np.int64([1, 2, 3])):
+        general = np.asarray(v, dtype=np.float64).reshape(-1)
+        m = vec3(v)
+        assert (m.x, m.y, m.z) == tuple(float(c) for c in general)
+    for bad in ([1.0, 2.0], np.zeros(4), [[1.0, 2.0, 3.0, 4.0]]):
+        with pytest.raises(WireError, match="expected 3 numbers"):
+            vec3(bad)
+

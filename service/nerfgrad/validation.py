@@ -483,6 +483,10 @@ def check_in_motion_box(scene: Scene, points: np.ndarray, field: str) -> np.ndar
     """``points`` (N,3), already through :func:`check_points`, or InvalidArgument naming ``field``
     when one lies outside :func:`motion_box`."""
     lo, hi = motion_box(scene)
+    if len(points) <= _FEW:  # a tick's point or two: plain Python over the rows
+        lo3, hi3 = lo.tolist(), hi.tolist()
+        if all(a <= v <= b for row in points.tolist() for v, a, b in zip(row, lo3, hi3)):
+            return points
     out = (points < lo) | (points > hi)
     if out.any():
         i = int(np.argmax(out.any(1)))

@@ -61,7 +61,12 @@ def decode_f32(data: bytes, cols: int | None = None, name: str = "array") -> np.
 
 
 def vec3(v: Any) -> pb.Vec3:
-    """A Vec3 message from any 3 numbers."""
+    """A Vec3 message from any 3 numbers (a Plan tick makes three: a flat triple skips numpy)."""
+    if isinstance(v, np.ndarray) and v.size == 3 and v.dtype.kind == "f":
+        x, y, z = v.reshape(-1).tolist()
+        return pb.Vec3(x=x, y=y, z=z)
+    if isinstance(v, (list, tuple)) and len(v) == 3 and all(type(c) is float for c in v):
+        return pb.Vec3(x=v[0], y=v[1], z=v[2])
     a = np.asarray(v, dtype=np.float64).reshape(-1)
     if a.shape != (3,):
         raise WireError(f"expected 3 numbers, got shape {np.shape(v)}")
