@@ -205,3 +205,8 @@ def test_leaping_over_empty_space_sees_exactly_the_cells_the_cell_by_cell_march_
     assert (leap == march).all()
     assert (observed_cells(np.zeros_like(occ), lo, hi, c2w, k, 36, 48)
             == observed_cells(np.zeros_like(occ), lo, hi, c2w, k, 36, 48, accelerate=False)).all()
+    # with a density (a NeRF's faint walls) the march visits every sample; the bricks still cull
+    sigma = np.where(rng.random(occ.shape) < 0.05, 30.0, 0.0).astype(np.float32)
+    faint = observed_cells(occ, lo, hi, c2w, k, 36, 48, sigma=sigma)
+    assert (faint == observed_cells(occ, lo, hi, c2w, k, 36, 48, sigma=sigma, accelerate=False)).all()
+    assert 0 < faint.sum() < leap.sum()
