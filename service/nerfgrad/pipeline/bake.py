@@ -597,7 +597,7 @@ def observed_cells(occ: np.ndarray, lo, hi, c2w: torch.Tensor | np.ndarray, k: t
         leap_t = torch.from_numpy(np.clip(leap, 1, steps).astype(np.int32).reshape(-1))
         del free_d, leap
     for v in tqdm(range(c2w.shape[0]), desc="cameras", disable=not progress, mininterval=5, ncols=100):
-        if bricks is not None and bricks.unseen.sum() == 0 or bricks is None and bool(seen.all()):
+        if bool(seen.all()):  # every free cell seen: no camera can add one
             break
         fx, fy, cx, cy = (float(t) for t in k[v])
         o, d = pinhole_rays(c2w[v], h, w, fx, fy, cx, cy)
