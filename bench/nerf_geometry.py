@@ -35,15 +35,13 @@ def _load(path: Path):
     from nerfgrad.pipeline.nerf.artifact import load_nerf
     from nerfgrad.pipeline.nerf.datasets import read_dataset
     from nerfgrad.pipeline.nerf.render import OccupancyGrid
-    from nerfgrad.pipeline.nerf.train import TrainConfig, make_model
+    from nerfgrad.pipeline.nerf.train import TrainConfig, checkpoint_model
 
     if (path / "ckpt.pt").is_file():
         ck = torch.load(path / "ckpt.pt", weights_only=False, map_location="cpu")
         cfg = TrainConfig.from_dict(ck["config"])
         box = read_dataset(cfg.data, cfg.resolution, ("train",), box=cfg.box).box
-        outer = any(k.startswith("outer.") for k in ck["model"])
-        model = make_model(cfg, box.lo, box.hi, outer=outer)
-        model.load_state_dict(ck["model"])
+        model = checkpoint_model(ck, cfg, box.lo, box.hi)
         lo, hi = torch.tensor(box.lo, dtype=torch.float32), torch.tensor(box.hi, dtype=torch.float32)
         return model.eval(), OccupancyGrid(ck["grid"], lo, hi), None, int(ck["step"])
     model, grid, rcfg, _ = load_nerf(path)

@@ -29,12 +29,12 @@ def main() -> None:
     torch.set_num_threads(1)
     from nerfgrad.pipeline.nerf.datasets import background_plan, read_dataset
     from nerfgrad.pipeline.nerf.render import OccupancyGrid, RenderConfig, distortion, render_rays
-    from nerfgrad.pipeline.nerf.train import TrainConfig, make_model, make_optimizer, note_seen
+    from nerfgrad.pipeline.nerf.train import TrainConfig, checkpoint_model, checkpoint_outer, make_optimizer, note_seen
 
     ck = torch.load(f"{a.run_dir}/ckpt.pt", weights_only=False, map_location="cpu")
     cfg = TrainConfig.from_dict(ck["config"])
     ds = read_dataset(cfg.data, cfg.resolution, ("train",), box=cfg.box)
-    outer = any(k.startswith("outer.") for k in ck["model"])  # the run's model had an outer volume
+    outer = checkpoint_outer(ck)  # the run's model had an outer volume
     plan = background_plan(ds.train.alpha is not None, cfg.background, outer=outer)
     o, d = ds.train.rays()
     o, d, tgt = o.reshape(-1, 3), d.reshape(-1, 3), ds.train.rgb.reshape(-1, 3)
@@ -46,8 +46,7 @@ def main() -> None:
     batches = [torch.randint(o.shape[0], (cfg.batch_rays,), generator=gen) for _ in range(a.steps)]
     rows = {"step": ck["step"], "kept_share_of_box": round(float(ck["grid"].float().mean()), 4), "outer": outer}
     for name, grid in (("refined", refined), ("full", OccupancyGrid(torch.ones_like(ck["grid"]), lo, hi))):
-        model = make_model(cfg, ds.box.lo, ds.box.hi, outer=outer)
-        model.load_state_dict(ck["model"])
+        model = checkpoint_model(ck, cfg, ds.box.lo, ds.box.hi)
         opt = make_optimizer(model, cfg)
         seen = torch.zeros(grid.occupied.shape)
         t = dict.fromkeys(("render", "backward", "adam", "light"), 0.0)

@@ -75,14 +75,6 @@ def data_fingerprint(root: Path) -> dict:
     return {str(p.name): hashlib.sha256(p.read_bytes()).hexdigest() for p in files}
 
 
-#: a splat build's unseen rule marches at most this many of the cameras beside the PLY
-#: (:meth:`nerfgrad.pipeline.splat.Cameras.spread`; ``--unseen-cameras``): each costs about 0.4 s at a
-#: 256^3 bake on the 2-core machine after a one-off 7 s (``bench.unseen_march``: the leap over empty
-#: space and the frustum's bricks), and a cell any of them sees is seen; one the dropped ones alone
-#: saw stays occupied (conservative). 400 covers the captures nerfstudio and the Inria code write
-#: (100 to 300 frames) whole; 48 left the room splat's failed plans starting where only others saw
-UNSEEN_CAMERAS = 400
-
 @dataclass
 class Ledger:
     """Finished stages, each with its key and what it produced; rewritten after every stage."""
@@ -311,6 +303,15 @@ class BuildHead:
         if self.table_res == 1:
             raise ConfigError("table_res", "a distance table has at least 2 nodes per axis (0: none)")
         check(self)
+
+
+#: a splat build's unseen rule marches at most this many of the cameras beside the PLY
+#: (:meth:`nerfgrad.pipeline.splat.Cameras.spread`; ``--unseen-cameras``): each costs about 0.4 s at a
+#: 256^3 bake on the 2-core machine after a one-off 7 s (``bench.unseen_march``: the leap over empty
+#: space and the frustum's bricks), and a cell any of them sees is seen; one the dropped ones alone
+#: saw stays occupied (conservative). 400 covers the captures nerfstudio and the Inria code write
+#: (100 to 300 frames) whole; 48 left the room splat's failed plans starting where only others saw
+UNSEEN_CAMERAS = 400
 
 
 @dataclass(kw_only=True)

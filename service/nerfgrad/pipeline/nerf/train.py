@@ -233,6 +233,26 @@ def make_model(cfg: TrainConfig, lo: torch.Tensor, hi: torch.Tensor, sizes: tupl
     return NeRF(NerfConfig(depth=cfg.depth, width=cfg.width))
 
 
+def checkpoint_outer(ck: dict) -> bool:
+    """Whether the trainer checkpoint ``ck`` (a run dir's ckpt.pt) holds an outer volume."""
+    return any(k.startswith("outer.") for k in ck["model"])
+
+
+def checkpoint_model(ck: dict, cfg: TrainConfig, lo: torch.Tensor, hi: torch.Tensor) -> NerfModel:
+    """The model the trainer checkpoint ``ck`` holds, its weights loaded (on the CPU): ``cfg``'s
+    kind, with an outer volume where the checkpoint has one, and a grid model's tables at the sizes
+    it had reached (a coarse-to-fine run stopped before its full sizes). A resumed run and the
+    NeRF-stage benches (bench.nerf_step, bench.nerf_geometry) read a run dir alike."""
+    outer = checkpoint_outer(ck)
+    model = make_model(cfg, lo, hi, outer=outer)
+    if isinstance(model, GridNeRF):
+        sizes = tuple(round(ck["model"][k].shape[0] ** (1 / 3)) for k in ("density_grid", "feature_grid"))
+        if sizes != (model.density_res, model.feature_res):
+            model = make_model(cfg, lo, hi, sizes, outer=outer)  # type: ignore[arg-type]
+    model.load_state_dict(ck["model"])
+    return model
+
+
 def grow_tables(model: GridNeRF, opt: torch.optim.Adam, density_res: int, feature_res: int) -> None:
     """Resample the tables (:meth:`GridNeRF.grow`) and start their Adam moments afresh: the old
     moments belong to cells that no longer exist (the outer volume's tables keep theirs)."""
@@ -425,18 +445,14 @@ def train(cfg: TrainConfig, export_dir: str | None = None) -> dict:
         ck = torch.load(ckpt_path, weights_only=False, map_location=dev)
         if ck["config"] != asdict(cfg):
             print("[nerf] note: resuming with a config that differs from the checkpoint's", flush=True)
-        had_outer = any(k.startswith("outer.") for k in ck["model"])
+        had_outer = checkpoint_outer(ck)
         if had_outer != outer:  # one line, not a state-dict traceback
             print(f"nerfgrad nerf train: {ckpt_path} was trained {'with' if had_outer else 'without'} an outer volume "
                   f"and --outer {cfg.outer} means {'one' if outer else 'none'} here: resume it with --outer "
                   f"{'on' if had_outer else 'off'}, or start a new --run-dir", file=sys.stderr)
             raise SystemExit(2)
-        if isinstance(model, GridNeRF):  # a coarse-to-fine run stopped before its full sizes: its tables' sizes now
-            sizes = tuple(round(ck["model"][k].shape[0] ** (1 / 3)) for k in ("density_grid", "feature_grid"))
-            if sizes != (model.density_res, model.feature_res):
-                model = make_model(cfg, lo, hi, sizes, outer=outer).to(dev)
-                opt = make_optimizer(model, cfg)
-        model.load_state_dict(ck["model"])
+        model = checkpoint_model(ck, cfg, lo, hi).to(dev)
+        opt = make_optimizer(model, cfg)
         opt.load_state_dict(ck["optim"])
         step, elapsed = ck["step"], ck.get("elapsed_s", 0.0)
         gen.set_state(ck["rng"])
