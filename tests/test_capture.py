@@ -169,6 +169,24 @@ def test_the_lower_bound_is_never_above_the_exact_false_free_rate(phone: Path, h
     assert res["carved_share"] > 0.99  # nothing was added, so nothing blocks a sight line
 
 
+def test_training_and_the_self_check_share_no_sight_line(phone: Path) -> None:
+    """The NeRF's free-space loss trains on the sight lines of four fifths of the points; the
+    carved share is judged only on the lines to the other fifth, the same fifth on every read."""
+    from nerfgrad.evidence import held_out, sight_lines
+
+    c, again = cap_eval.read_capture(phone), cap_eval.read_capture(phone)
+    held = held_out(c)
+    assert 0.1 < held.mean() < 0.3 and np.array_equal(held, held_out(again))
+    train, judged = sight_lines(c, held=False), sight_lines(c, held=True)
+    assert len(train) + len(judged) == len(c.observations) and len(judged) > 0
+    held_pts = {tuple(p) for p in c.points[held]}
+    assert not {tuple(p) for p in train[:, 1]} & held_pts
+    assert {tuple(p) for p in judged[:, 1]} <= held_pts
+    _, arrays = cap_eval.evaluate_capture(_truth(phone).signed_distance, c, LO, HI, RR, queries=500, lines=400,
+                                          samples=4)
+    assert {tuple(p) for p in arrays["lines"][:, 1]} <= held_pts
+
+
 def test_an_opaque_block_fails_on_the_carved_share_and_says_what_to_try(phone: Path) -> None:
     res = _judge(phone, lambda p: np.full(len(p), RR[0]))
     assert res["carved_share"] == 0.0 and res["lower_bound_false_free"] == 0.0

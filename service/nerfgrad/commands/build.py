@@ -35,13 +35,14 @@ def capture_check(name: str, scenes_dir: Path, data: Path, threads: int, out: Pa
     COLMAP sparse model (None where it has none). ``dry``: only read the capture, raising
     CaptureError (a ValueError, one line) for one that proves nothing, before the build starts;
     its kept sparse points ({"points"}), which check the threshold of a capture without masks."""
+    from nerfgrad import evidence
     from nerfgrad.evaluation import capture
 
     root = data if data.is_dir() else data.parent
-    if capture.find_sparse(root) is None:
+    if evidence.find_sparse(root) is None:
         return None
     if dry:
-        return {"points": capture.read_capture(data).points}
+        return {"points": evidence.read_capture(data).points}
     import torch
 
     torch.set_num_threads(threads)

@@ -12,7 +12,9 @@ No mesh exists for a real place, but a capture posed by COLMAP proves two things
   both clipped to the radius range, is a **lower bound on the false-free rate** at those points.
 - **Sight lines are empty.** The segment from a camera to a point it observed crosses only free
   space, so the map must call it free. Measured at ``--samples`` stratified points along each of
-  ``--lines`` observations (camera centre to point), stopping short of the point by r_min plus
+  ``--lines`` observations (camera centre to point) of the held-out fifth of the points, whose
+  sight lines no build trains on (the NeRF's free-space loss uses the rest,
+  :func:`nerfgrad.evidence.held_out`), stopping short of the point by r_min plus
   the margin (the served distance means "in contact" at r_min, and the point itself is only
   known to within the margin), inside the served bounds: the **carved share** is the share of
   them where the served distance is above r_min by more than ``FREE_ABOVE`` of the radius range.
@@ -20,8 +22,12 @@ No mesh exists for a real place, but a capture posed by COLMAP proves two things
   step, 2^-16 of the range), and an opaque block then counted as carved (the phone floor's
   build 2, docs/captures.md).
 
-Which sparse points count as evidence: those seen by at least 2 registered images whose position
-uncertainty, estimated from their own track (:func:`position_sigma`: the rays' geometry, with
+The lower bound uses every kept point: training never places matter at them (it only clears
+space short of them), so a NeRF that learnt from the rest cannot make it look better.
+
+Which sparse points count as evidence (:func:`nerfgrad.evidence.read_capture`): those seen by at
+least 2 registered images whose position
+uncertainty, estimated from their own track (:func:`nerfgrad.evidence.position_sigma`: the rays' geometry, with
 the point's reprojection error, at least 0.5 px, over the focal length as each ray's angular
 error), is at most ``POINT_SIGMA_SHARE`` x margin. Far, thinly triangulated points (distant walls seen from one
 side of a room) are not; they would claim matter where there is none.
@@ -48,205 +54,22 @@ under ``--out``.
 from __future__ import annotations
 
 import json
-import math
 import platform
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from scipy.spatial import cKDTree
 
+from nerfgrad.evidence import POINT_SIGMA_SHARE, Capture, CaptureError, read_capture, sight_lines
 from nerfgrad.provenance import git_commit
 
-#: where a capture's sparse model may be, in order: ns-process-data's layout, then COLMAP's own
-SPARSE_DIRS = ("colmap/sparse/0", "sparse/0", "sparse", "colmap/sparse")
-#: a kept point's position uncertainty is at most this share of the margin (and the lower bound's
-#: margin is widened by as much, so that a kept point off its surface by that much cannot make a
-#: correct map look false-free)
-POINT_SIGMA_SHARE = 0.5
-MIN_POINTS = 20  # sparse points seen by two views, fewer and the capture proves nothing
-#: median reprojection error (pixels) of the sparse points in the transforms.json poses above which
-#: the poses are not the ones the points were triangulated with
-MAX_POSE_REPROJ_PX = 8.0
 #: the build's gate (issue 38): above this lower bound, or below this carved share, not installed
 MAX_LOWER_BOUND = 0.01
 MIN_CARVED = 0.90
 #: a sight-line sample is served as free where the served distance exceeds r_min by more than this
 #: share of the radius range: 256 of a 16-step bisection's last steps, far below the stop short of the point
 FREE_ABOVE = 2.0 ** -8
-
-
-class CaptureError(ValueError):
-    """A capture that proves nothing about its map (the message says why, in one line)."""
-
-
-@dataclass
-class Capture:
-    """The evidence, in the served frame (world units): kept sparse points (P, 3) with their
-    position uncertainty (P,), the registered cameras' centres (I, 3), and the observations
-    (O, 2) as (camera index, point index)."""
-
-    points: np.ndarray
-    sigma: np.ndarray
-    centres: np.ndarray
-    observations: np.ndarray
-    sparse_dir: Path
-    stats: dict
-
-
-def find_sparse(data: Path) -> Path | None:
-    """The capture's sparse model directory (cameras.bin or cameras.txt in it), or None."""
-    for rel in SPARSE_DIRS:
-        d = data / rel
-        if (d / "cameras.bin").is_file() or (d / "cameras.txt").is_file():
-            return d
-    return None
-
-
-def _transforms(data: Path) -> tuple[dict, Path]:
-    f = data / "transforms.json" if data.is_dir() else data
-    try:
-        return json.loads(f.read_text()), f
-    except (OSError, ValueError) as e:
-        raise CaptureError(f"{f}: cannot read the capture's transforms.json ({e})") from None
-
-
-def _applied(meta: dict, where: Path) -> np.ndarray:
-    """nerfstudio's applied_transform as (3, 4): its frame = A @ COLMAP's; identity where absent."""
-    if "applied_transform" not in meta:
-        return np.eye(4)[:3]
-    try:
-        a = np.asarray(meta["applied_transform"], dtype=np.float64)[:3]
-    except (TypeError, ValueError):
-        a = np.zeros(0)
-    if a.shape != (3, 4) or not np.isfinite(a).all():
-        raise CaptureError(f"{where}: applied_transform must be a 3x4 matrix of numbers")
-    if np.linalg.det(a[:, :3]) <= 1e-12:
-        raise CaptureError(f"{where}: applied_transform has a scale that is not positive "
-                           f"(determinant {np.linalg.det(a[:, :3]):.3g}); the sparse points cannot be put in the "
-                           "poses' frame")
-    return a
-
-
-def position_sigma(rays: np.ndarray, depth: np.ndarray, angle_sigma: float) -> float:
-    """A triangulated point's position uncertainty (its covariance's largest standard deviation,
-    world units of the rays' frame) to first order: each view's ray, unit ``rays`` (K, 3) at
-    ``depth`` (K,), misses by depth x angle_sigma (radians) across itself, and the least-squares
-    point's covariance is angle_sigma^2 (sum_k (I - r_k r_k^T) / depth_k^2)^-1. A point seen along
-    nearly parallel rays has a long axis along them, and is not kept."""
-    info = (np.eye(3)[None] - rays[:, :, None] * rays[:, None, :]) / (depth ** 2)[:, None, None]
-    w = np.linalg.eigvalsh(info.sum(0))
-    return float(angle_sigma / math.sqrt(max(w[0], 1e-300)))
-
-
-def read_capture(data: str | Path, margin: float = 0.02) -> Capture:
-    """The capture's evidence in the served frame (module doc); CaptureError for a bad capture."""
-    data = Path(data)
-    if not data.exists():
-        raise CaptureError(f"{data}: not found")
-    root = data if data.is_dir() else data.parent
-    sparse = find_sparse(root)
-    if sparse is None:
-        raise CaptureError(f"{root}: no COLMAP sparse model (looked in {', '.join(SPARSE_DIRS)}); run COLMAP or "
-                           "ns-process-data, which write colmap/sparse/0")
-    meta, tf = _transforms(root)
-    a = _applied(meta, tf)
-    try:
-        import pycolmap
-    except ImportError:
-        raise CaptureError("reading a COLMAP model needs pycolmap (pip install 'nerfgrad[pipeline]')") from None
-    try:
-        rec = pycolmap.Reconstruction(str(sparse))
-    except Exception as e:  # noqa: BLE001 - pycolmap raises its own errors for damaged files
-        raise CaptureError(f"{sparse}: not a readable COLMAP sparse model ({e})") from None
-    ids = sorted(rec.reg_image_ids())
-    if len(ids) < 2:
-        raise CaptureError(f"{sparse}: {len(ids)} registered image(s); a capture needs at least 2 views with a "
-                           "common view")
-    where = {iid: k for k, iid in enumerate(ids)}
-    scale = float(np.cbrt(np.linalg.det(a[:, :3])))
-    centres = np.array([a[:, :3] @ rec.images[iid].projection_center() + a[:, 3] for iid in ids])
-    pts, sig, obs, errs = [], [], [], []
-    total = seen2 = 0
-    for p in rec.points3D.values():
-        total += 1
-        el = [e.image_id for e in p.track.elements if e.image_id in where]
-        if len(set(el)) < 2:
-            continue
-        seen2 += 1
-        cams = np.array([rec.images[i].projection_center() for i in el])
-        rays = p.xyz - cams
-        depth = np.linalg.norm(rays, axis=1)
-        rays /= np.maximum(depth[:, None], 1e-12)
-        f = rec.images[el[0]].camera.mean_focal_length()
-        err = max(float(p.error) if p.has_error() else 0.5, 0.5)
-        sigma = scale * position_sigma(rays, depth, err / f)
-        errs.append(err)
-        if sigma > POINT_SIGMA_SHARE * margin:
-            continue
-        j = len(pts)
-        pts.append(a[:, :3] @ p.xyz + a[:, 3])
-        sig.append(sigma)
-        obs += [(where[i], j) for i in sorted(set(el))]
-    if seen2 < MIN_POINTS:
-        raise CaptureError(f"{sparse}: {seen2} sparse points are seen by two or more registered images (at least "
-                           f"{MIN_POINTS} needed): too few views with a common view")
-    _check_poses(rec, ids, meta, tf, a)
-    if len(pts) < MIN_POINTS:
-        raise CaptureError(f"{sparse}: {len(pts)} of {seen2} sparse points are triangulated to within "
-                           f"{POINT_SIGMA_SHARE * margin:g} world units (at least {MIN_POINTS} needed): too few views with "
-                           "a common view, or too little baseline between them")
-    return Capture(np.array(pts), np.array(sig), centres, np.array(obs, dtype=np.int64), sparse,
-                   {"points_total": total, "points_two_views": seen2, "points_kept": len(pts),
-                    "registered_images": len(ids), "observations": len(obs),
-                    "median_reprojection_px": float(np.median(errs)) if errs else None,
-                    "kept_sigma_median": float(np.median(sig)), "kept_sigma_max": float(np.max(sig)),
-                    "rule": f"seen by >= 2 images, position uncertainty <= {POINT_SIGMA_SHARE * margin:g}"})
-
-
-def _check_poses(rec, ids: list[int], meta: dict, tf: Path, a: np.ndarray) -> None:
-    """The transforms.json poses must be the ones the points were triangulated with: the sparse
-    points reprojected through them (matched by image name) land near their keypoints."""
-    by_name: dict[str, np.ndarray] = {}
-    for fr in meta.get("frames", []):
-        try:
-            by_name[Path(str(fr["file_path"])).name] = np.asarray(fr["transform_matrix"], dtype=np.float64)
-        except (KeyError, TypeError, ValueError):
-            raise CaptureError(f"{tf}: a frame without a file_path and a 4x4 transform_matrix") from None
-    errs = []
-    matched = 0
-    ainv = np.linalg.inv(np.vstack([a, [0, 0, 0, 1]]))
-    flip = np.diag([1.0, -1.0, -1.0])  # OpenGL camera axes (transforms.json) -> OpenCV's (COLMAP)
-    for iid in ids:
-        im = rec.images[iid]
-        c2w = by_name.get(Path(im.name).name)
-        if c2w is None or c2w.shape != (4, 4):
-            continue
-        matched += 1
-        c2w_colmap = ainv @ c2w  # camera (OpenGL) -> COLMAP world
-        r = c2w_colmap[:3, :3] @ flip
-        r_cw, c = r / np.cbrt(np.linalg.det(r)), c2w_colmap[:3, 3]
-        kp, xyz = [], []
-        for p2 in im.points2D:
-            if p2.has_point3D():
-                kp.append(p2.xy)
-                xyz.append(rec.points3D[p2.point3D_id].xyz)
-        if not xyz:
-            continue
-        local = (np.array(xyz) - c) @ r_cw
-        front = local[:, 2] > 1e-9
-        if front.any():
-            px = im.camera.img_from_cam(local[front])
-            errs += list(np.linalg.norm(px - np.array(kp)[front], axis=1))
-        errs += [math.inf] * int((~front).sum())
-    if matched == 0:
-        raise CaptureError(f"{tf}: none of the sparse model's {len(ids)} images is a frame of this transforms.json")
-    med = float(np.median(errs)) if errs else math.inf
-    if not med <= MAX_POSE_REPROJ_PX:
-        raise CaptureError(f"{tf}: the poses disagree with the images: the sparse points reproject "
-                           f"{med:.1f} px (median) from their keypoints through them (at most {MAX_POSE_REPROJ_PX:g}); "
-                           "the transforms.json is not from this COLMAP model")
 
 
 Served = Callable[[np.ndarray], np.ndarray]
@@ -276,8 +99,9 @@ def evaluate_capture(served: Served, cap: Capture, lo: np.ndarray, hi: np.ndarra
     widened = margin * (1 + POINT_SIGMA_SHARE)
     flagged = excess > widened
     # (b) the carved share along the sight lines
-    pick = cap.observations[rng.permutation(len(cap.observations))[:lines]]
-    c, p = cap.centres[pick[:, 0]], cap.points[pick[:, 1]]
+    held = sight_lines(cap, held=True)  # never trained on (nerfgrad.evidence.held_out)
+    pick = held[rng.permutation(len(held))[:lines]]
+    c, p = pick[:, 0], pick[:, 1]
     length = np.linalg.norm(p - c, axis=1)
     stop = r_lo + margin
     usable = length > stop
@@ -296,7 +120,7 @@ def evaluate_capture(served: Served, cap: Capture, lo: np.ndarray, hi: np.ndarra
     uncarved_lines = np.unique(line_id[~free])
     res = {"lower_bound_false_free": float(flagged.mean()) if len(q) else None, "queries": len(q),
            "carved_share": float(free.mean()) if len(s) else None, "line_samples": len(s),
-           "lines": len(lines_in), "lines_fully_carved": (float(1 - len(uncarved_lines) / len(lines_in))
+           "lines": len(lines_in), "lines_from": "the held-out points (never trained on)", "lines_fully_carved": (float(1 - len(uncarved_lines) / len(lines_in))
                                                               if len(lines_in) else None),
            "margin": margin, "lower_bound_margin": widened, "stop_short": stop,
            "points_in_bounds": int(inbox.sum()), "radius_range": [r_lo, r_hi], "capture": cap.stats}

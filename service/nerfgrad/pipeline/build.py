@@ -274,6 +274,10 @@ class BuildNerf:
                                  help="grid with --init stereo: weight of the loss that holds each ray's weight near "
                                       "its trusted stereo depth, so that surfaces stay where the stereo start put "
                                       "them (0: off)")
+    free_space: float = setting(0.1, min=0.0, max=10.0, metavar="W",
+                                help="grid, data with a COLMAP sparse model: weight of the loss that clears the "
+                                     "capture's sight lines (camera to each point it saw) inside the box, from all "
+                                     "but the held-out fifth of the points the self-check judges by (0: off)")
     outer: str = setting("auto", choices=("auto", "on", "off"),
                          help="grid: an outer volume learns what the cameras see beyond the box (never baked or "
                               "served), so that it is not painted onto matter inside the box; auto: on without alpha")
@@ -425,7 +429,7 @@ def _train_config(cfg: BuildConfig, data: Path, work: Path):
     tcfg = TrainConfig(data=str(data), run_dir=str(work / "nerf-run"), resolution=n.resolution, steps=steps,
                        model=n.model, density_res=n.density_res, feature_res=n.feature_res,
                        view_dependent=not n.lambertian, density_init=n.density_init, near=n.near,
-                       density_res_start=n.density_res_start, init=n.init, depth_prior=n.depth_prior,
+                       density_res_start=n.density_res_start, init=n.init, depth_prior=n.depth_prior, free_space=n.free_space,
                        batch_rays=n.batch_rays, width=n.width, samples=n.samples, grid_res=n.grid_res, outer=n.outer,
                        box=cfg.box, threads=cfg.threads, checkpoint_every_s=60.0, device=cfg.device)
     # the floor-scene finding: refining the occupancy grid early is what keeps a step fast
@@ -530,6 +534,11 @@ class BuildRun:
                            ("density_res_start", None), ("init", "fog"), ("depth_prior", 0.0)):
             if key_cfg.get(k) == default:  # newer settings at their defaults: a work dir from before they
                 del key_cfg[k]  # existed resumes rather than retrains
+        from nerfgrad.evidence import find_sparse
+
+        root = self.data if self.data.is_dir() else self.data.parent
+        if find_sparse(root) is None or key_cfg.get("model") != "grid":
+            del key_cfg["free_space"]  # no sight lines to train on: the setting changes nothing
         return key_cfg
 
     def budget(self, key_cfg: dict) -> None:

@@ -32,6 +32,7 @@ from nerfgrad.pipeline.nerf.datasets import (
     background_plan,
     read_dataset,
 )
+from nerfgrad.pipeline.nerf.free_space import SAMPLES, SightLines
 from nerfgrad.pipeline.nerf.grid import GridNeRF, GridNerfConfig
 from nerfgrad.pipeline.nerf.render import OccupancyGrid, RenderConfig, distortion, ray_segment, render_rays, visual_hull
 from nerfgrad.pipeline.nerf.stereo import depth_prior, initial_density, ray_targets, sweep
@@ -96,6 +97,13 @@ class TrainConfig:
                                       "(nerfgrad.pipeline.nerf.stereo.depth_prior, world units); 0: off. It keeps "
                                       "surfaces where the stereo start put them, where the colours alone let them "
                                       "slide (a room's walls)")
+    free_space: float = setting(0.1, min=0.0, max=10.0,
+                                help="grid model: weight of a loss on the mean optical depth of the capture's sight "
+                                     "lines inside the box (camera centre to each sparse point it saw, stopping two "
+                                     "density cells short; nerfgrad.pipeline.nerf.free_space), where the data has a "
+                                     "COLMAP sparse model; the held-out fifth of the points is never used (the "
+                                     "self-check judges by it). It clears the haze the colours leave between the "
+                                     "cameras and what they see. 0: off")
     tv_weight: float = setting(1e-4, help="grid model: weight of the density table's total variation in the loss "
                                           "(suppresses haze the colours cannot see)")
     seed: int = setting(0, help="seed of the network init and the ray draws")
@@ -477,6 +485,21 @@ def train(cfg: TrainConfig, export_dir: str | None = None) -> dict:
         print(f"[nerf] depth prior, weight {cfg.depth_prior:g}: {float((~torch.isnan(pk['depth'])).float().mean()):.0%} "
               "of the training rays have a trusted stereo depth", flush=True)
 
+    lines = None
+    if isinstance(model, GridNeRF) and cfg.free_space > 0:
+        cell = min(b - a for a, b in zip(lo, hi)) / (cfg.density_res - 1)  # the full table's, not the start's
+        try:
+            lines = SightLines.from_capture(cfg.data, lo, hi, cell)
+        except ValueError as e:  # a sparse model that proves nothing (nerfgrad.evidence.CaptureError): no lines
+            print(f"[nerf] free-space loss off: {e}", flush=True)
+        if lines is not None and len(lines) == 0:
+            print("[nerf] free-space loss off: none of the capture's sight lines crosses the box", flush=True)
+            lines = None
+        elif lines is not None:
+            lines = lines.to(dev)
+            print(f"[nerf] free-space loss, weight {cfg.free_space:g}: {len(lines)} of the capture's {lines.lines} "
+                  f"training sight lines cross the box (mean {lines.mean_span:.3f} world units inside it)", flush=True)
+
     def save_ckpt() -> None:
         tmp = ckpt_path.with_suffix(".tmp")
         torch.save({"model": model.state_dict(), "optim": opt.state_dict(), "step": step, "elapsed_s": elapsed,
@@ -508,6 +531,8 @@ def train(cfg: TrainConfig, export_dir: str | None = None) -> dict:
             loss = loss + cfg.tv_weight * model.total_variation()
         if isinstance(model, GridNeRF) and cfg.distortion_weight > 0:
             loss = loss + cfg.distortion_weight * distortion(out["weights"], out["t"], out["delta"]).mean()
+        if lines is not None:
+            loss = loss + cfg.free_space * lines.loss(model.density, SAMPLES, gen)
         if prior is not None:
             loss = loss + cfg.depth_prior * depth_prior(out["weights"], out["t"], prior[0][idx], prior[1][idx]).mean()
         if seen is not None:
