@@ -58,3 +58,30 @@ def test_the_loss_clears_the_sight_lines_and_leaves_space_behind_and_beside_them
     assert float(on.median()) < 0.1 * fog, float(on.median())
     assert abs(float(behind.median()) - fog) < 0.05 * fog and abs(float(beside.median()) - fog) < 0.05 * fog
     assert left < 0.1 * lines.mean_span * fog
+
+
+def test_nerf_train_on_a_phone_capture_clears_its_sight_lines_with_the_loss_and_not_without(tmp_path, capsys) -> None:
+    """`nerf train` reads the capture's sparse model itself: the same run with and without the
+    loss, judged on the held-out fifth's lines (never trained on)."""
+    from nerfgrad.commands.nerf import main_train
+    from nerfgrad.evidence import read_capture, sight_lines
+    from nerfgrad.pipeline.nerf.artifact import load_nerf
+    from tools.synth.environments import floor
+    from tools.synth.phone import PhoneConfig, write_capture
+
+    data = tmp_path / "phone"
+    write_capture(floor(0), data, PhoneConfig(frames=16, width=192, height=108, points=5000,
+                                                              keypoint_sigma_px=0.3), progress=False)
+    box = "-1.5,-1.5,-1.2,1.5,1.5,0.7"
+    flags = ["--data", str(data), "--resolution", "48", f"--box={box}", "--density-res", "24", "--feature-res", "12",
+             "--samples", "32", "--steps", "40", "--batch-rays", "256", "--threads", "1"]
+    depth = {}
+    for w in ("0", "0.1"):
+        main_train([*flags, "--free-space", w, "--run-dir", str(tmp_path / f"run{w}"), "--export", str(tmp_path / w)])
+        log = capsys.readouterr().out
+        assert ("free-space loss, weight 0.1:" in log) == (w == "0.1")
+        model = load_nerf(tmp_path / w)[0]
+        held = SightLines(sight_lines(read_capture(data), held=True), (-1.5, -1.5, -1.2), (1.5, 1.5, 0.7), 0.3)
+        with torch.no_grad():
+            depth[w] = float(held.loss(model.density, 8000, torch.Generator().manual_seed(0)))
+    assert depth["0.1"] < 0.5 * depth["0"], depth
