@@ -13,7 +13,11 @@ writes beside a capture (exact signed distances, positive outside). Printed, as 
   (the start's fog is 1: a median there is space the rays never changed);
 - with ``--data``, over 4,000 training rays: the box's share of the ray's opacity, for rays whose
   exact first hit is inside the box and for those whose hit is beyond it (with an outer volume,
-  what the box explains of each), rendered by the current renderer.
+  what the box explains of each), rendered by the current renderer;
+- with ``--data`` of a capture with a COLMAP sparse model: the mean optical depth inside the box of
+  its sight lines (camera to observed point, stopping two density cells short), for the held-out
+  fifth the self-check judges by and for the rest the free-space loss trains on, and the median
+  density on each (:mod:`nerfgrad.pipeline.nerf.free_space`).
 
 Random points are drawn with a fixed seed, so two artifacts are compared on the same points.
 """
@@ -77,7 +81,29 @@ def main() -> None:
                      "median_density": round(float(np.median(sigma[m])), 3)}
     if a.data:
         row["rays"] = _rays(model, grid, rcfg, a.data, truth)
+        row["sight_lines"] = sight_line_depth(model, a.data, lo, hi)
     print(json.dumps(row))
+
+
+def sight_line_depth(model, data: str, lo: np.ndarray, hi: np.ndarray, samples: int = 100_000) -> dict | None:
+    """The optical depth of the capture's sight lines inside the box, held-out and training shares
+    (None where the data has no sparse model)."""
+    from nerfgrad.evidence import find_sparse, read_capture, sight_lines
+    from nerfgrad.pipeline.nerf.free_space import STOP_CELLS, SightLines
+
+    root = Path(data) if Path(data).is_dir() else Path(data).parent
+    if find_sparse(root) is None:
+        return None
+    cap = read_capture(data)
+    cell = float(np.min(hi - lo)) / (model.density_res - 1)
+    out = {}
+    for name, held in (("held_out", True), ("training", False)):
+        lines = SightLines(sight_lines(cap, held=held), tuple(lo), tuple(hi), STOP_CELLS * cell)
+        with torch.no_grad():
+            s = model.density(lines.sample(samples, torch.Generator().manual_seed(0)))
+        out[name] = {"lines_in_box": len(lines), "optical_depth": round(lines.mean_span * float(s.mean()), 3),
+                     "median_density": round(float(s.median()), 3), "density>2": round(float((s > 2).float().mean()), 4)}
+    return out
 
 
 def _rays(model, grid, rcfg, data: str, truth) -> dict:

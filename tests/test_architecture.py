@@ -28,7 +28,8 @@ PACKAGE = "nerfgrad"
 #: nothing above it and no other group of its own layer (serving and the pipeline know nothing of
 #: each other; neither do the API and the evaluation). docs/architecture.md draws the same picture.
 LAYERS: tuple[tuple[tuple[str, ...], ...], ...] = (
-    (("nerfgrad", "nerfgrad.settings", "nerfgrad.provenance", "nerfgrad.compiled", "nerfgrad.model"),),
+    (("nerfgrad", "nerfgrad.settings", "nerfgrad.provenance", "nerfgrad.evidence", "nerfgrad.compiled",
+      "nerfgrad.model"),),
     (("nerfgrad.motion",), ("nerfgrad.groundtruth",), ("nerfgrad.obstacles",)),
     (("nerfgrad.scene", "nerfgrad.engine", "nerfgrad.validation", "nerfgrad.table"),),
     (("nerfgrad.serving",), ("nerfgrad.pipeline",)),
