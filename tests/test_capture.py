@@ -325,3 +325,32 @@ def test_a_build_whose_self_check_fails_is_not_installed_unless_accepted(tmp_pat
     report = (run.work / "report" / "x.md").read_text().splitlines()
     assert report[2].startswith("Self-check against the capture") and "FAILS" in report[2]
     assert json.loads((run.work / "summary.json").read_text())["self_check"]["figures"]["carved_share"] == 0.49
+
+
+# --- a build from a phone capture, end to end ---------------------------------------------------
+
+@pytest.mark.slow
+def test_a_phone_capture_builds_end_to_end_and_its_self_check_is_judged_against_the_exact_shapes(
+        phone: Path, tmp_path: Path, capsys) -> None:
+    """`nerfgrad build` on the synthetic phone capture at smoke sizes: the NeRF trains on its sight
+    lines, the self-check runs on the staged scene, and its lower bound is never above the exact
+    false-free rate at the same points (the capture's environment.json). A 30-step NeRF is no map
+    to trust, so it is built with --accept-unsafe; the gate itself is tested above."""
+    from nerfgrad.commands.build import main_build
+    from test_build import TINY
+
+    work, scenes, reports = tmp_path / "work", tmp_path / "scenes", tmp_path / "reports"
+    rc = main_build(["phone", "--data", str(phone), "--work", str(work), "--out", str(scenes), "--report",
+                     str(reports), "--accept-unsafe", *TINY])
+    out = capsys.readouterr().out
+    assert rc == 0 and "free-space loss, weight 0.1:" in out
+    summary = json.loads((work / "summary.json").read_text())
+    figures = summary["self_check"]["figures"]
+    res = json.loads((work / "report" / "capture-phone.json").read_text())
+    assert res["lines_from"].startswith("the held-out points") and res["lines"] > 0
+    assert figures["lower_bound_false_free"] == res["lower_bound_false_free"]
+    assert res["lower_bound_false_free"] <= res["exact_false_free_at_queries"]
+    assert 0.0 <= res["carved_share"] <= res["exact_carved_ceiling"] + 0.02
+    report = (reports / "phone.md").read_text().splitlines()
+    assert report[2].startswith("Self-check against the capture")
+    assert (scenes / "phone" / "scene.json").is_file()
