@@ -255,7 +255,9 @@ def open_stream(floor: Floor, channel: aio.Channel) -> tuple[Step, Step]:
     return (lambda: stream.step(x, v)), stream.close
 
 
-async def _floor(port: int, steps: int) -> dict[str, float]:
+async def _floor(port: int, steps: int, keep: list[float] | None = None) -> dict[str, float]:
+    """``steps`` timed lock-step round trips on a fresh echo stream (``keep``: their times in
+    seconds are appended to it, for a caller that pools rounds)."""
     from bench.harness import atime_calls, percentiles_ms
     from tools.testing import HOST
 
@@ -268,7 +270,10 @@ async def _floor(port: int, steps: int) -> dict[str, float]:
         ts = await atime_calls(step, steps)
         wall = time.perf_counter() - t0
         await call.done_writing()
-    return {**percentiles_ms(ts), "n": len(ts), "steps_per_s": steps / wall, "message_bytes": MESSAGE_BYTES}
+    if keep is not None:
+        keep.extend(ts)
+    return {**percentiles_ms(ts), "n": len(ts), "steps_per_s": steps / wall, "wall_s": wall,
+            "message_bytes": MESSAGE_BYTES}
 
 
 def transport_floor(steps: int) -> dict[str, float]:

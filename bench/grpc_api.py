@@ -86,7 +86,8 @@ async def _robot(client: AsyncGrpcClient, scene: str, steps: int, seed: int, ts:
 
 
 async def streams(client: AsyncGrpcClient, scene: str, k: int, steps: int, bar: tqdm,
-                  guide: str | None = None, before_clock: Callable[[], object] | None = None) -> dict[str, float]:
+                  guide: str | None = None, before_clock: Callable[[], object] | None = None,
+                  keep: list[float] | None = None) -> dict[str, float]:
     """``k`` robots on Plan streams of their own, ``steps`` lock-step steps each, timed from when
     every stream is open: per-step round-trip percentiles and total steps/s. ``before_clock()``
     runs once every stream is open and before the first timed step (bench.grpc_transport reads
@@ -103,7 +104,9 @@ async def streams(client: AsyncGrpcClient, scene: str, k: int, steps: int, bar: 
     gate.set()
     await asyncio.gather(*tasks)
     wall = time.perf_counter() - t0
-    return {**_pct(ts), "steps_per_s": k * steps / wall, "streams": k}
+    if keep is not None:  # the step times, for a caller that pools rounds
+        keep.extend(ts)
+    return {**_pct(ts), "steps_per_s": k * steps / wall, "wall_s": wall, "streams": k}
 
 
 async def measure(target: str, scene: str, args: argparse.Namespace, label: str) -> dict[str, object]:

@@ -24,3 +24,9 @@ def test_the_control_loop_bench_runs_and_reports_every_ratio(tmp_path: Path, cap
     keys |= {f"plan_{g}_{k}_{m}" for g in ("grid", "none") for k in ("kernel", "torch") for m in ("steps", "p99")}
     assert keys <= set(report["ratios"]) and all(math.isfinite(v) and v > 0 for v in report["ratios"].values())
     assert "| REST single-point gradient p50" in capsys.readouterr().out
+    # each Plan configuration is judged against the echo floor timed in the same alternated rounds
+    for g in ("grid", "none"):
+        for k in ("kernel", "torch"):
+            plan, floor = report[f"plan_{g}_{k}"], report[f"grpc_floor_{g}_{k}"]
+            assert plan["rounds"] == floor["rounds"] == 2 and plan["n"] == floor["n"] == 30
+            assert report["ratios"][f"plan_{g}_{k}_p99"] == pytest.approx(plan["p99_ms"] / floor["p99_ms"])
