@@ -17,8 +17,9 @@ Measured, each against its floor in the same run:
   zero-work grpc.aio echo stream in the same lock step (bench.echo's transport floor).
   Targets: >= 0.5x the floor's steps/s, p99 <= 2x the floor's. Each configuration and the floor
   alternate in ``--rounds`` rounds of ``--steps / --rounds`` steps (a fresh stream each), with
-  the echo server up beside the Plan server throughout; steps/s is all steps over all timed
-  wall, p99 is over the pooled step times. Why rounds: the echo floor alone moved 3,539 to 4,095
+  the echo server up beside the Plan server throughout, each round's stream after 50 untimed
+  steps (the floor's own warm-up); steps/s is all steps over all timed wall, p99 is over the
+  pooled step times. Why rounds: the echo floor alone moved 3,539 to 4,095
   steps/s between runs on a quiet 2-core machine, and a floor timed minutes after the Plan
   streams it judged carried that drift into the ratio (docs/benchmarks.md, cf38782's two runs).
 
@@ -49,6 +50,8 @@ from tools.testing import serve_process
 from nerfgrad_client import AsyncGrpcClient, Client
 
 POINT = np.array([[0.3, -0.2, 0.5]])
+#: untimed steps at the start of each round's Plan stream, as bench.echo's floor has on its own
+WARMUP_STEPS = 50
 
 
 def engine_ratio(scenes: Path, scene: str, seconds: float) -> dict[str, float]:
@@ -91,7 +94,8 @@ async def _plan_rounds(target: str, echo_port: int, scene: str, steps: int, roun
         with tqdm(total=per * rounds, desc=desc, leave=False) as bar:
             for _ in range(rounds):
                 floor_wall += (await _floor(echo_port, per, keep=floor_ts))["wall_s"]
-                plan_wall += (await streams(client, scene, 1, per, bar, guide, keep=plan_ts))["wall_s"]
+                plan_wall += (await streams(client, scene, 1, per, bar, guide, keep=plan_ts,
+                                            warmup=WARMUP_STEPS))["wall_s"]
     return ({**percentiles_ms(plan_ts), "n": len(plan_ts), "steps_per_s": len(plan_ts) / plan_wall, "rounds": rounds},
             {**percentiles_ms(floor_ts), "n": len(floor_ts), "steps_per_s": len(floor_ts) / floor_wall,
              "rounds": rounds})

@@ -64,8 +64,9 @@ async def unary(client: AsyncGrpcClient, scene: str, n: int, bar: tqdm) -> dict[
 
 async def _robot(client: AsyncGrpcClient, scene: str, steps: int, seed: int, ts: list[float], bar: tqdm,
                  start_gate: asyncio.Event, opened: list[int], all_open: asyncio.Event, k: int,
-                 guide: str | None) -> None:
-    """One 100 Hz point robot on its own Plan stream, from one box corner region to the opposite."""
+                 guide: str | None, warmup: int = 0, timed_from: list[float] | None = None) -> None:
+    """One 100 Hz point robot on its own Plan stream, from one box corner region to the opposite;
+    ``warmup`` untimed steps once the clock may start, before the timed ones."""
     rng = np.random.default_rng(seed)
     x = rng.uniform(0.9, 1.3, 3) * rng.choice([-1, 1], 3)
     goal, v, dt = -x, np.zeros(3), 0.01
@@ -75,10 +76,13 @@ async def _robot(client: AsyncGrpcClient, scene: str, steps: int, seed: int, ts:
     if opened[0] == k:
         all_open.set()
     await start_gate.wait()
-    for _ in range(steps):
+    for i in range(warmup + steps):
         t = time.perf_counter()
+        if i == warmup and timed_from is not None:
+            timed_from.append(t)
         s = await stream.step(x, v)
-        ts.append(time.perf_counter() - t)
+        if i >= warmup:
+            ts.append(time.perf_counter() - t)
         v = v + s.acceleration * dt
         x = x + v * dt
         bar.update()
@@ -87,15 +91,16 @@ async def _robot(client: AsyncGrpcClient, scene: str, steps: int, seed: int, ts:
 
 async def streams(client: AsyncGrpcClient, scene: str, k: int, steps: int, bar: tqdm,
                   guide: str | None = None, before_clock: Callable[[], object] | None = None,
-                  keep: list[float] | None = None) -> dict[str, float]:
+                  keep: list[float] | None = None, warmup: int = 0) -> dict[str, float]:
     """``k`` robots on Plan streams of their own, ``steps`` lock-step steps each, timed from when
     every stream is open: per-step round-trip percentiles and total steps/s. ``before_clock()``
     runs once every stream is open and before the first timed step (bench.grpc_transport reads
     the server's metrics there, so that the streams' opening steps are not in its figures)."""
     ts: list[float] = []
     gate, all_open, opened = asyncio.Event(), asyncio.Event(), [0]
-    tasks = [asyncio.create_task(_robot(client, scene, steps, i, ts, bar, gate, opened, all_open, k, guide))
-             for i in range(k)]
+    timed_from: list[float] = []
+    tasks = [asyncio.create_task(_robot(client, scene, steps, i, ts, bar, gate, opened, all_open, k, guide, warmup,
+                                        timed_from)) for i in range(k)]
     await asyncio.wait_for(all_open.wait(), timeout=600)  # every stream open (a guided one planned its path)
     if before_clock is not None:
         before_clock()
@@ -103,7 +108,7 @@ async def streams(client: AsyncGrpcClient, scene: str, k: int, steps: int, bar: 
     t0 = time.perf_counter()
     gate.set()
     await asyncio.gather(*tasks)
-    wall = time.perf_counter() - t0
+    wall = time.perf_counter() - (min(timed_from) if warmup and timed_from else t0)
     if keep is not None:  # the step times, for a caller that pools rounds
         keep.extend(ts)
     return {**_pct(ts), "steps_per_s": k * steps / wall, "wall_s": wall, "streams": k}

@@ -169,22 +169,42 @@ def test_the_lower_bound_is_never_above_the_exact_false_free_rate(phone: Path, h
     assert res["carved_share"] > 0.99  # nothing was added, so nothing blocks a sight line
 
 
+def _line_points(lines: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """For each sight line (camera, end), the index of the point it runs towards (its direction
+    from the camera, to 1e-6 rad)."""
+    u = lines[:, 1] - lines[:, 0]
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    out = np.empty(len(lines), dtype=np.int64)
+    for i, (c, d) in enumerate(zip(lines[:, 0], u)):
+        w = pts - c
+        w /= np.linalg.norm(w, axis=1, keepdims=True)
+        j = int(np.argmax(w @ d))
+        assert w[j] @ d > 1 - 1e-9
+        out[i] = j
+    return out
+
+
 def test_training_and_the_self_check_share_no_sight_line(phone: Path) -> None:
     """The NeRF's free-space loss trains on the sight lines of four fifths of the points; the
-    carved share is judged only on the lines to the other fifth, the same fifth on every read."""
-    from nerfgrad.evidence import held_out, sight_lines
+    carved share is judged only on the lines to the other fifth, the same fifth on every read.
+    Every point seen by two views has lines, far ones too, each ending three of its position
+    uncertainties short of it."""
+    from nerfgrad.evidence import HELD_OUT_EVERY, SIGHT_STOP_SIGMAS, held_out, sight_lines
 
     c, again = cap_eval.read_capture(phone), cap_eval.read_capture(phone)
     held = held_out(c)
     assert 0.1 < held.mean() < 0.3 and np.array_equal(held, held_out(again))
+    pts, sig, ids, obs = c.seen
+    assert len(pts) == c.stats["points_two_views"] > len(c.points)  # far points draw lines, not bounds
     train, judged = sight_lines(c, held=False), sight_lines(c, held=True)
-    assert len(train) + len(judged) == len(c.observations) and len(judged) > 0
-    held_pts = {tuple(p) for p in c.points[held]}
-    assert not {tuple(p) for p in train[:, 1]} & held_pts
-    assert {tuple(p) for p in judged[:, 1]} <= held_pts
+    assert 0 < len(judged) and len(train) + len(judged) <= len(obs)
+    to_train, to_judged = _line_points(train, pts), _line_points(judged, pts)
+    assert (ids[to_train] % HELD_OUT_EVERY != 0).all() and (ids[to_judged] % HELD_OUT_EVERY == 0).all()
+    short = np.linalg.norm(pts[to_judged] - judged[:, 1], axis=1)
+    np.testing.assert_allclose(short, SIGHT_STOP_SIGMAS * sig[to_judged], rtol=1e-6, atol=1e-9)
     _, arrays = cap_eval.evaluate_capture(_truth(phone).signed_distance, c, LO, HI, RR, queries=500, lines=400,
                                           samples=4)
-    assert {tuple(p) for p in arrays["lines"][:, 1]} <= held_pts
+    assert (ids[_line_points(arrays["lines"], pts)] % HELD_OUT_EVERY == 0).all()
 
 
 def test_an_opaque_block_fails_on_the_carved_share_and_says_what_to_try(phone: Path) -> None:

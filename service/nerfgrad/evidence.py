@@ -37,6 +37,10 @@ MAX_POSE_REPROJ_PX = 8.0
 #: every HELD_OUT_EVERY-th sparse point (by COLMAP point id) is held out of training: its sight
 #: lines judge the map (the self-check's carved share) and never shape it
 HELD_OUT_EVERY = 5
+#: a sight line ends this many of its point's position uncertainties short of the point: a far,
+#: thinly triangulated point (a hall's wall seen from one side) claims no matter, but the space
+#: between the camera and it is still empty
+SIGHT_STOP_SIGMAS = 3.0
 
 
 class CaptureError(ValueError):
@@ -56,6 +60,9 @@ class Capture:
     sparse_dir: Path
     stats: dict
     point_ids: np.ndarray | None = None  # (P,) COLMAP point3D ids, which :func:`held_out` splits by
+    #: every point seen by two registered images, kept or not, as (S, 3), (S,), (S,) ids and (OS, 2)
+    #: observations: what the sight lines run to (:func:`sight_lines`); None: the kept points'
+    seen: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
 
 
 def find_sparse(data: Path) -> Path | None:
@@ -131,6 +138,7 @@ def read_capture(data: str | Path, margin: float = 0.02) -> Capture:
     scale = float(np.cbrt(np.linalg.det(a[:, :3])))
     centres = np.array([a[:, :3] @ rec.images[iid].projection_center() + a[:, 3] for iid in ids])
     pts, sig, obs, errs, pids = [], [], [], [], []
+    s_pts, s_sig, s_ids, s_obs = [], [], [], []  # every two-view point, for the sight lines
     total = seen2 = 0
     for pid, p in sorted(rec.points3D.items()):
         total += 1
@@ -146,6 +154,11 @@ def read_capture(data: str | Path, margin: float = 0.02) -> Capture:
         err = max(float(p.error) if p.has_error() else 0.5, 0.5)
         sigma = scale * position_sigma(rays, depth, err / f)
         errs.append(err)
+        js = len(s_pts)
+        s_pts.append(a[:, :3] @ p.xyz + a[:, 3])
+        s_sig.append(sigma)
+        s_ids.append(int(pid))
+        s_obs += [(where[i], js) for i in sorted(set(el))]
         if sigma > POINT_SIGMA_SHARE * margin:
             continue
         j = len(pts)
@@ -166,8 +179,12 @@ def read_capture(data: str | Path, margin: float = 0.02) -> Capture:
                     "registered_images": len(ids), "observations": len(obs),
                     "median_reprojection_px": float(np.median(errs)) if errs else None,
                     "kept_sigma_median": float(np.median(sig)), "kept_sigma_max": float(np.max(sig)),
-                    "rule": f"seen by >= 2 images, position uncertainty <= {POINT_SIGMA_SHARE * margin:g}"},
-                   np.array(pids, dtype=np.int64))
+                    "rule": f"seen by >= 2 images, position uncertainty <= {POINT_SIGMA_SHARE * margin:g}",
+                    "sight_line_points": len(s_pts), "sight_lines": len(s_obs),
+                    "sight_line_rule": f"camera to every point seen by >= 2 images, ending {SIGHT_STOP_SIGMAS:g} "
+                                       "position uncertainties short of it"},
+                   np.array(pids, dtype=np.int64),
+                   (np.array(s_pts), np.array(s_sig), np.array(s_ids, dtype=np.int64), np.array(s_obs, dtype=np.int64)))
 
 
 def _check_poses(rec, ids: list[int], meta: dict, tf: Path, a: np.ndarray) -> None:
@@ -222,8 +239,21 @@ def held_out(cap: Capture) -> np.ndarray:
 
 
 def sight_lines(cap: Capture, held: bool) -> np.ndarray:
-    """(L, 2, 3) segments camera centre -> observed point in the served frame: those of the held-out
-    points (``held``), or those of the rest (what training may use)."""
-    mask = held_out(cap)[cap.observations[:, 1]]
-    obs = cap.observations[mask if held else ~mask]
-    return np.stack([cap.centres[obs[:, 0]], cap.points[obs[:, 1]]], axis=1)
+    """(L, 2, 3) segments from a camera centre towards a point it observed, in the served frame,
+    ending ``SIGHT_STOP_SIGMAS`` of the point's position uncertainties short of it (a line that
+    short leaves nothing is dropped): those of the held-out points (``held``), or those of the
+    rest (what training may use). Every point seen by two views counts, kept or not: a far point
+    pins no surface, but the camera saw it through the space in between."""
+    if cap.seen is not None:
+        pts, sig, ids, observations = cap.seen
+    else:
+        pts, sig, observations = cap.points, cap.sigma, cap.observations
+        ids = cap.point_ids if cap.point_ids is not None else np.arange(len(pts))
+    mask = (ids % HELD_OUT_EVERY == 0)[observations[:, 1]]
+    obs = observations[mask if held else ~mask]
+    c, p = cap.centres[obs[:, 0]], pts[obs[:, 1]]
+    length = np.linalg.norm(p - c, axis=1)
+    end = length - SIGHT_STOP_SIGMAS * sig[obs[:, 1]]
+    ok = end > 0
+    u = (p[ok] - c[ok]) / length[ok, None]
+    return np.stack([c[ok], c[ok] + u * end[ok, None]], axis=1)
