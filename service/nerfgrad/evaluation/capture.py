@@ -14,7 +14,9 @@ No mesh exists for a real place, but a capture posed by COLMAP proves two things
   space, so the map must call it free. Measured at ``--samples`` stratified points along each of
   ``--lines`` observations (camera centre to point) of the held-out fifth of the points, whose
   sight lines no build trains on (the NeRF's free-space loss uses the rest,
-  :func:`nerfgrad.evidence.held_out`), stopping short of the point by r_min plus
+  :func:`nerfgrad.evidence.held_out`). Every point seen by two views has lines, far ones too,
+  each ending three of the point's position uncertainties short of it
+  (:func:`nerfgrad.evidence.sight_lines`); the samples stop shorter still, by r_min plus
   the margin (the served distance means "in contact" at r_min, and the point itself is only
   known to within the margin), inside the served bounds: the **carved share** is the share of
   them where the served distance is above r_min by more than ``FREE_ABOVE`` of the radius range.
