@@ -88,17 +88,14 @@ def main() -> None:
 def sight_line_depth(model, data: str, lo: np.ndarray, hi: np.ndarray, samples: int = 100_000) -> dict | None:
     """The optical depth of the capture's sight lines inside the box, held-out and training shares
     (None where the data has no sparse model)."""
-    from nerfgrad.evidence import find_sparse, read_capture, sight_lines
-    from nerfgrad.pipeline.nerf.free_space import STOP_CELLS, SightLines
+    from nerfgrad.pipeline.nerf.free_space import SightLines
 
-    root = Path(data) if Path(data).is_dir() else Path(data).parent
-    if find_sparse(root) is None:
-        return None
-    cap = read_capture(data)
     cell = float(np.min(hi - lo)) / (model.density_res - 1)
     out = {}
     for name, held in (("held_out", True), ("training", False)):
-        lines = SightLines(sight_lines(cap, held=held), tuple(lo), tuple(hi), STOP_CELLS * cell)
+        lines = SightLines.from_capture(data, tuple(lo), tuple(hi), cell, held=held)
+        if lines is None:
+            return None
         with torch.no_grad():
             s = model.density(lines.sample(samples, torch.Generator().manual_seed(0)))
         out[name] = {"lines_in_box": len(lines), "optical_depth": round(lines.mean_span * float(s.mean()), 3),

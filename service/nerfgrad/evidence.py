@@ -59,10 +59,10 @@ class Capture:
     observations: np.ndarray
     sparse_dir: Path
     stats: dict
-    point_ids: np.ndarray | None = None  # (P,) COLMAP point3D ids, which :func:`held_out` splits by
+    point_ids: np.ndarray  # (P,) COLMAP point3D ids, which :func:`held_out` splits by
     #: every point seen by two registered images, kept or not, as (S, 3), (S,), (S,) ids and (OS, 2)
-    #: observations: what the sight lines run to (:func:`sight_lines`); None: the kept points'
-    seen: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = None
+    #: observations: what the sight lines run to (:func:`sight_lines`)
+    seen: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
 
 
 def find_sparse(data: Path) -> Path | None:
@@ -231,11 +231,14 @@ def _check_poses(rec, ids: list[int], meta: dict, tf: Path, a: np.ndarray) -> No
                            "the transforms.json is not from this COLMAP model")
 
 
-def held_out(cap: Capture) -> np.ndarray:
-    """(P,) bool: the points whose sight lines no training sees (every ``HELD_OUT_EVERY``-th by
-    COLMAP id, so the split is the same on every read of the same model)."""
-    ids = cap.point_ids if cap.point_ids is not None else np.arange(len(cap.points))
+def _held(ids: np.ndarray) -> np.ndarray:
     return ids % HELD_OUT_EVERY == 0
+
+
+def held_out(cap: Capture) -> np.ndarray:
+    """(P,) bool: the kept points whose sight lines no training sees (every ``HELD_OUT_EVERY``-th
+    by COLMAP id, so the split is the same on every read of the same model)."""
+    return _held(cap.point_ids)
 
 
 def sight_lines(cap: Capture, held: bool) -> np.ndarray:
@@ -244,12 +247,8 @@ def sight_lines(cap: Capture, held: bool) -> np.ndarray:
     short leaves nothing is dropped): those of the held-out points (``held``), or those of the
     rest (what training may use). Every point seen by two views counts, kept or not: a far point
     pins no surface, but the camera saw it through the space in between."""
-    if cap.seen is not None:
-        pts, sig, ids, observations = cap.seen
-    else:
-        pts, sig, observations = cap.points, cap.sigma, cap.observations
-        ids = cap.point_ids if cap.point_ids is not None else np.arange(len(pts))
-    mask = (ids % HELD_OUT_EVERY == 0)[observations[:, 1]]
+    pts, sig, ids, observations = cap.seen
+    mask = _held(ids)[observations[:, 1]]
     obs = observations[mask if held else ~mask]
     c, p = cap.centres[obs[:, 0]], pts[obs[:, 1]]
     length = np.linalg.norm(p - c, axis=1)

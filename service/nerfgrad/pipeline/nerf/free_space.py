@@ -62,16 +62,18 @@ class SightLines:
         self.mean_span = float(self.span.mean()) if len(self.span) else 0.0
 
     @staticmethod
-    def from_capture(data: str | Path, lo: tuple[float, ...], hi: tuple[float, ...], cell: float) -> "SightLines | None":
-        """The training share of the capture's sight lines, or None where the data has no sparse
-        model (a masked or synthetic data set). A capture that proves nothing raises CaptureError
-        (the build has refused it before training)."""
+    def from_capture(data: str | Path, lo: tuple[float, ...], hi: tuple[float, ...], cell: float,
+                     held: bool = False) -> "SightLines | None":
+        """The training share of the capture's sight lines (``held``: the held-out share, which
+        only judges), or None where the data has no sparse model (a masked or synthetic data set).
+        A capture that proves nothing raises CaptureError (the build has refused it before
+        training)."""
         from nerfgrad.evidence import find_sparse, read_capture, sight_lines
 
         root = Path(data) if Path(data).is_dir() else Path(data).parent
         if find_sparse(root) is None:
             return None
-        return SightLines(sight_lines(read_capture(data), held=False), lo, hi, STOP_CELLS * cell)
+        return SightLines(sight_lines(read_capture(data), held=held), lo, hi, STOP_CELLS * cell)
 
     def __len__(self) -> int:
         return int(self.span.numel())
